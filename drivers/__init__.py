@@ -1,0 +1,1 @@
+"""Hardware abstraction: the driver interface, the simulated rig and the real adapters."""
