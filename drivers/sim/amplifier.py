@@ -1,0 +1,219 @@
+"""An NF BP4610-like power amplifier emulator in current mode (constant-current, CC).
+
+The output current follows ``gain_a_per_v * (v_in + v_extra)`` (``v_in`` the commanded input voltage,
+``v_extra`` the lock-in's excitation summed into the input) through, in this order:
+
+1. the **current limit** (configured ``current_limit_a``, at most the rating ``rated_current_a``);
+2. a **first-order bandwidth** (``bandwidth_hz``, 150 kHz rated: at 20 kSa/s sub-steps it is exact
+   to double precision, i.e. ideal, but it is there);
+3. the **slew limit** ``slew_a_per_s``. The BP4610 catalogue gives slew rates for voltage mode only; the
+   default 2e4 A/s (1 A per 50 µs sub-step) is a stand-in for the current loop's own limit. With the
+   SSGMT drive coil (≈ 22 Ω, ≈ 100 mH) the voltage compliance binds long before it: 60 V / 0.1 H =
+   600 A/s;
+4. the **voltage compliance** ``|v_out| <= voltage_limit_v`` across the load, ``v_out = R i + L di/dt``.
+   Over each sub-step the load is solved exactly for a constant voltage:
+   ``i' = a i + (1 - a)/R * v`` with ``a = exp(-R dt / L)``; if the current asked for needs more than the
+   compliance, the output sits at ±voltage_limit_v and the current lags (flag AMP_VOLTAGE_LIMIT).
+
+Output off (or a fault) gives 0 A and 0 V at once (the output relay opens). The watchdog: once a first
+command has arrived, if more than ``watchdog_s`` passes without a fresh :meth:`command`, the target
+current becomes 0 (flag WATCHDOG_TRIPPED, the current decays through the same slew/compliance
+limits) until the next command. ``watchdog_s = 0`` disables it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.interface import Flag, PowerAmplifier, RigError
+from ssgmt_rt.config import ConfigError, bounds, load_section, to_mapping
+
+
+@dataclass(frozen=True)
+class AmplifierParams:
+    """The emulated BP4610 (config section ``rig.amplifier``). Ratings as remembered from the
+    maker's catalogue (±10 A, ±60 V, DC-150 kHz); the configured limits must not exceed them."""
+
+    gain_a_per_v: float = field(default=1.0, metadata=bounds(gt=0, doc="transconductance (CC mode)"))
+    current_limit_a: float = field(default=3.0, metadata=bounds(gt=0, doc="configured current limit"))
+    rated_current_a: float = field(default=10.0, metadata=bounds(gt=0, doc="rated output current"))
+    voltage_limit_v: float = field(default=60.0, metadata=bounds(gt=0, doc="configured voltage compliance"))
+    rated_voltage_v: float = field(default=60.0, metadata=bounds(gt=0, doc="rated output voltage"))
+    slew_a_per_s: float = field(default=2e4, metadata=bounds(gt=0, doc="current slew limit"))
+    bandwidth_hz: float = field(default=150e3, metadata=bounds(gt=0, doc="first-order small-signal bandwidth"))
+    watchdog_s: float = field(default=0.05, metadata=bounds(ge=0, doc="command watchdog; 0 disables"))
+
+    def validate(self) -> None:
+        if self.current_limit_a > self.rated_current_a:
+            raise ConfigError("current_limit_a", f"must be <= rated_current_a {self.rated_current_a:g} A, "
+                                                 f"got {self.current_limit_a!r}")
+        if self.voltage_limit_v > self.rated_voltage_v:
+            raise ConfigError("voltage_limit_v", f"must be <= rated_voltage_v {self.rated_voltage_v:g} V, "
+                                                 f"got {self.voltage_limit_v!r}")
+
+
+def _positive(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"amplifier.{name}", f"must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+class AmplifierEmulator(PowerAmplifier):
+    """The emulated BP4610 in current mode. Per tick: :meth:`command` (input voltage, feeds the
+    watchdog), then :meth:`step` over the plant's sub-steps with the coil's present R and L."""
+
+    def __init__(self, params: AmplifierParams):
+        self.params = load_section(AmplifierParams, to_mapping(params), "rig.amplifier")
+        self._bufs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.configure(gain_a_per_v=self.params.gain_a_per_v, current_limit_a=self.params.current_limit_a,
+                       voltage_limit_v=self.params.voltage_limit_v)
+        self.reset()
+
+    # ------------------------------------------------------------------------------ supervision
+    def configure(self, *, gain_a_per_v: float, current_limit_a: float, voltage_limit_v: float) -> None:
+        """Current mode with this gain and these (symmetric) limits. Limits above the ratings raise
+        ConfigError naming the field (``amplifier.current_limit_a`` ...); nothing changes then."""
+        gain = _positive("gain_a_per_v", gain_a_per_v)
+        ilim = _positive("current_limit_a", current_limit_a)
+        vlim = _positive("voltage_limit_v", voltage_limit_v)
+        p = self.params
+        if ilim > p.rated_current_a:
+            raise ConfigError("amplifier.current_limit_a",
+                              f"{ilim:g} A is above the rated {p.rated_current_a:g} A")
+        if vlim > p.rated_voltage_v:
+            raise ConfigError("amplifier.voltage_limit_v",
+                              f"{vlim:g} V is above the rated {p.rated_voltage_v:g} V")
+        self.gain_a_per_v, self.current_limit_a, self.voltage_limit_v = gain, ilim, vlim
+
+    def set_output(self, on: bool) -> None:
+        """Output stage on/off. Switching on with an active fault raises RigError (clear it first)."""
+        if on and self._faults:
+            raise RigError(f"amplifier: cannot switch the output on with active faults: {'; '.join(self._faults)}")
+        self._on = bool(on)
+
+    def output_on(self) -> bool:
+        return self._on
+
+    def faults(self) -> list[str]:
+        return list(self._faults)
+
+    def inject_fault(self, reason: str) -> None:
+        """Simulate a protection trip (over-temperature, ...): the output switches off and AMP_FAULT
+        is flagged until :meth:`clear_faults` (the output then stays off until switched on)."""
+        self._faults.append(str(reason))
+        self._on = False
+
+    def clear_faults(self) -> None:
+        self._faults.clear()
+
+    def close(self) -> None:
+        self._on = False
+
+    def reset(self) -> None:
+        """Power-on state: output off, no current, input 0 V, watchdog not armed, no faults."""
+        self._on = False
+        self._faults: list[str] = []
+        self._v_in = 0.0
+        self._last_cmd_t: float | None = None
+        self._i_a = 0.0
+        self._v_out = 0.0
+
+    # ---------------------------------------------------------------------------------- signals
+    @property
+    def current_a(self) -> float:
+        """The output current at the end of the last step."""
+        return self._i_a
+
+    @property
+    def input_v(self) -> float:
+        return self._v_in
+
+    def command(self, v_in: float, t_s: float) -> None:
+        """Set the input voltage at time ``t_s`` (the watchdog counts from here)."""
+        if not math.isfinite(v_in):
+            raise ValueError(f"amplifier command: input voltage must be finite, got {v_in!r}")
+        if not math.isfinite(t_s):
+            raise ValueError(f"amplifier command: time must be finite, got {t_s!r}")
+        self._v_in = float(v_in)
+        self._last_cmd_t = float(t_s)
+
+    def step(self, t_s: float, dt_s: float, n: int, r_ohm: float, l_h: float, v_extra=None):
+        """Advance ``n`` sub-steps of ``dt_s`` from time ``t_s`` into a load of ``r_ohm``, ``l_h``.
+
+        Returns ``(i_a, v_out_v, flags)``: the output current and voltage at the end of each sub-step
+        and the Flags seen during the block. The two arrays are buffers owned by the emulator and
+        reused by the next call with the same ``n``: copy them to keep them.
+        """
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise ValueError(f"amplifier step: dt_s must be finite and > 0, got {dt_s!r}")
+        if not (r_ohm >= 0 and l_h >= 0 and math.isfinite(r_ohm) and math.isfinite(l_h)) or r_ohm + l_h == 0:
+            raise ValueError(f"amplifier step: load needs r_ohm >= 0, l_h >= 0, not both 0; "
+                             f"got r_ohm={r_ohm!r}, l_h={l_h!r}")
+        if v_extra is not None and len(v_extra) != n:
+            raise ValueError(f"amplifier step: v_extra has {len(v_extra)} samples, expected n={n}")
+        bufs = self._bufs.get(n)
+        if bufs is None:
+            bufs = self._bufs[n] = (np.empty(n), np.empty(n))
+        i_out, v_out = bufs
+        flags = Flag.NONE
+        if self._faults or not self._on:
+            i_out[:] = 0.0
+            v_out[:] = 0.0
+            self._i_a = self._v_out = 0.0
+            flags |= Flag.AMP_DISABLED | (Flag.AMP_FAULT if self._faults else Flag.NONE)
+            return i_out, v_out, flags
+
+        # exact response of the R-L load to a constant voltage v over dt: i' = a i + g v
+        if l_h > 0:
+            a = math.exp(-r_ohm * dt_s / l_h)
+            g = (1.0 - a) / r_ohm if r_ohm > 0 else dt_s / l_h
+        else:
+            a, g = 0.0, 1.0 / r_ohm
+        alpha = -math.expm1(-2.0 * math.pi * self.params.bandwidth_hz * dt_s)
+        max_di = self.params.slew_a_per_s * dt_s
+        ilim, vlim, gain = self.current_limit_a, self.voltage_limit_v, self.gain_a_per_v
+        wd = self.params.watchdog_s
+        last = self._last_cmd_t
+        v_in = self._v_in
+        extra = v_extra.tolist() if isinstance(v_extra, np.ndarray) else v_extra
+        i = self._i_a
+        hit_i = hit_v = tripped_any = False
+        for k in range(n):
+            if wd > 0 and last is not None and t_s + k * dt_s - last > wd:
+                target = 0.0
+                tripped_any = True
+            else:
+                target = gain * (v_in + extra[k]) if extra is not None else gain * v_in
+                if target > ilim:
+                    target, hit_i = ilim, True
+                elif target < -ilim:
+                    target, hit_i = -ilim, True
+            di = (target - i) * alpha
+            if di > max_di:
+                di = max_di
+            elif di < -max_di:
+                di = -max_di
+            want = i + di
+            free = a * i
+            hi = free + g * vlim
+            lo = free - g * vlim
+            if want > hi:
+                want, v, hit_v = hi, vlim, True
+            elif want < lo:
+                want, v, hit_v = lo, -vlim, True
+            else:
+                v = (want - free) / g
+            i = want
+            i_out[k] = i
+            v_out[k] = v
+        self._i_a, self._v_out = i, v
+        if hit_i:
+            flags |= Flag.AMP_CURRENT_LIMIT
+        if hit_v:
+            flags |= Flag.AMP_VOLTAGE_LIMIT
+        if tripped_any:
+            flags |= Flag.WATCHDOG_TRIPPED
+        return i_out, v_out, flags
