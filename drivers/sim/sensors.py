@@ -1,0 +1,100 @@
+"""Reference sensors of the simulated rig: laser displacement (LK-G10-like), thermocouple, force (LDC-08).
+
+Each is a small stateful object sampled once per loop tick; randomness comes only from the
+``numpy.random.Generator`` passed in, so the same seed gives the same readings.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ssgmt_rt.config import bounds, load_section, to_mapping
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Reference sensors (config section ``rig.sensors``)."""
+
+    laser_noise_m: float = field(default=10e-9, metadata=bounds(ge=0, doc="laser noise (RMS)"))
+    laser_range_m: float = field(default=1e-3, metadata=bounds(
+        gt=0, doc="laser measuring range (± about the reference distance); outside it reads NaN"))
+    force_noise_n: float = field(default=0.05, metadata=bounds(ge=0, doc="force sensor noise (RMS)"))
+    thermocouple_tau_s: float = field(default=3.0, metadata=bounds(ge=0, doc="first-order lag; 0 = none"))
+    thermocouple_resolution_c: float = field(default=0.1, metadata=bounds(
+        ge=0, doc="reading quantisation step; 0 = none"))
+
+
+def _validated(params: SensorParams) -> SensorParams:
+    return load_section(SensorParams, to_mapping(params), "rig.sensors")
+
+
+def _finite(what: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise ValueError(f"{what} must be finite, got {value!r}")
+    return float(value)
+
+
+class Laser:
+    """Laser displacement sensor: true displacement + white noise (``laser_noise_m`` RMS). Outside
+    ``±laser_range_m`` the sensor has no valid reading and returns NaN (its alarm state), never a
+    plausible number."""
+
+    def __init__(self, params: SensorParams, rng: np.random.Generator):
+        self.params = _validated(params)
+        self.rng = rng
+
+    def measure(self, x_m: float) -> float:
+        x_m = _finite("laser: true displacement x_m", x_m)
+        if abs(x_m) > self.params.laser_range_m:
+            return math.nan
+        return x_m + self.params.laser_noise_m * float(self.rng.standard_normal())
+
+
+class Thermocouple:
+    """Thermocouple on the actuator: first-order lag of ``thermocouple_tau_s`` (exact discretisation,
+    exact for a true temperature held constant over each step), read quantised to
+    ``thermocouple_resolution_c`` (rounded to the nearest step)."""
+
+    def __init__(self, params: SensorParams, initial_c: float):
+        self.params = _validated(params)
+        self._junction_c = _finite("thermocouple: initial_c", initial_c)
+
+    @property
+    def junction_c(self) -> float:
+        """The lagged (unquantised) junction temperature."""
+        return self._junction_c
+
+    def step(self, true_c: float, dt_s: float) -> float:
+        """Advance by ``dt_s`` with the actuator at ``true_c``; returns the quantised reading."""
+        true_c = _finite("thermocouple: true_c", true_c)
+        if not (math.isfinite(dt_s) and dt_s >= 0):
+            raise ValueError(f"thermocouple: dt_s must be finite and >= 0, got {dt_s!r}")
+        tau = self.params.thermocouple_tau_s
+        if tau > 0:
+            self._junction_c = true_c + (self._junction_c - true_c) * math.exp(-dt_s / tau)
+        else:
+            self._junction_c = true_c
+        return self.reading_c()
+
+    def reading_c(self) -> float:
+        """The present reading (quantised) without advancing."""
+        res = self.params.thermocouple_resolution_c
+        if res == 0:
+            return self._junction_c
+        return round(math.floor(self._junction_c / res + 0.5) * res, 12)
+
+
+class ForceSensor:
+    """Force sensor: true force (the rig computes preload + k_disc x + load) + white noise
+    (``force_noise_n`` RMS)."""
+
+    def __init__(self, params: SensorParams, rng: np.random.Generator):
+        self.params = _validated(params)
+        self.rng = rng
+
+    def measure(self, force_n: float) -> float:
+        force_n = _finite("force sensor: true force_n", force_n)
+        return force_n + self.params.force_noise_n * float(self.rng.standard_normal())
