@@ -1,0 +1,218 @@
+"""The fixed-rate loop: scheduling against a clock, self-measurement, faults from misses and I/O."""
+
+import gc
+import math
+import os
+import threading
+import time
+
+import pytest
+
+from drivers.interface import RigError
+from ssgmt_rt.config import ConfigError, load_section
+from ssgmt_rt.loop import (Loop, LoopConfig, LoopStats, RealClock, RealtimeOptions, SimClock,
+                           loop_from_config)
+from standins_loop import FirstOrderRig
+
+
+def make(tick_fn=None, period_s=1e-3, **kw):
+    rig = FirstOrderRig()
+    rig.open(period_s)
+    clock = SimClock()
+    calls = []
+
+    def default_tick(s, t):
+        calls.append((s.seq, t, clock.now_s()))
+        return 0.5 + 0.001 * s.seq
+
+    loop = Loop(rig, tick_fn or default_tick, clock, period_s, **kw)
+    return loop, rig, clock, calls
+
+
+def test_one_read_tick_write_per_period_in_simulated_time():
+    loop, rig, clock, calls = make()
+    stats = loop.run(50)
+    assert stats.ticks == 50 and rig.reads == 50 and len(rig.writes) == 50
+    assert [c[0] for c in calls] == list(range(1, 51))           # one read per tick, in order
+    assert [round(c[1], 9) for c in calls] == [round(k * 1e-3, 9) for k in range(50)]
+    assert all(abs(c[2] - c[1]) < 1e-12 for c in calls)          # sim clock sits at the deadline
+    assert rig.writes == [0.5 + 0.001 * k for k in range(1, 51)]  # tick_fn's output is written
+    assert stats.misses == 0 and stats.late_max_s == 0.0
+
+
+def test_run_in_blocks_equals_one_run():
+    a, rig_a, _, calls_a = make()
+    a.run(120)
+    b, rig_b, _, calls_b = make()
+    b.run(40)
+    b.run(80)
+    assert calls_a == calls_b and rig_a.writes == rig_b.writes
+    assert b.tick_index == 120 and b.stats.ticks == 120
+
+
+def test_stop_event_ends_the_run():
+    ev = threading.Event()
+
+    def tick(s, t):
+        if s.seq == 7:
+            ev.set()
+        return 0.0
+
+    loop, rig, _, _ = make(tick)
+    loop.run(stop_event=ev)
+    assert rig.reads == 7
+
+
+def test_overruns_are_counted_and_a_run_of_them_is_a_fault():
+    faults = []
+    holder = {}
+
+    def tick(s, t):
+        clock = holder["clock"]
+        if 10 <= s.seq < 16:                       # six ticks that take 1.5 periods each
+            clock.sleep_until(clock.now_s() + 1.5e-3)
+        return 0.0
+
+    loop, rig, clock, _ = make(tick, max_consecutive_misses=4, on_fault=faults.append)
+    holder["clock"] = clock
+    stats = loop.run(40)
+    assert stats.ticks == 40 and rig.reads == 40          # nothing skipped
+    assert stats.misses >= 6
+    assert stats.longest_miss_run >= 6
+    assert stats.last_miss_tick >= 14
+    assert len(faults) == 1 and "consecutive deadline misses" in faults[0]
+    assert stats.late_max_s > 0.4e-3                      # the overdue ticks woke late
+    s = stats.summary()
+    assert s["overruns"] == stats.misses and s["last_miss_t_s"] == pytest.approx(
+        stats.last_miss_tick * 1e-3)
+
+
+def test_isolated_misses_do_not_fault():
+    faults = []
+    holder = {}
+
+    def tick(s, t):
+        if s.seq % 10 == 0:
+            holder["clock"].sleep_until(holder["clock"].now_s() + 1.2e-3)
+        return 0.0
+
+    loop, _, clock, _ = make(tick, max_consecutive_misses=3, on_fault=faults.append)
+    holder["clock"] = clock
+    stats = loop.run(100)
+    assert stats.misses >= 10 and faults == []
+
+
+def test_rig_error_makes_safe_faults_and_keeps_running():
+    faults = []
+    loop, rig, _, calls = make(on_fault=faults.append)
+    rig.fail_reads = 2
+    stats = loop.run(10)
+    assert stats.ticks == 10 and stats.io_errors == 2
+    assert rig.safe_calls == 2 and len(faults) == 2 and "timed out" in faults[0]
+    assert len(calls) == 8                                # tick_fn not called without a sample
+
+
+def test_other_exceptions_make_the_rig_safe_and_propagate():
+    def tick(s, t):
+        if s.seq == 3:
+            raise ZeroDivisionError("bug")
+        return 1.0
+
+    loop, rig, _, _ = make(tick)
+    with pytest.raises(ZeroDivisionError):
+        loop.run(10)
+    assert rig.safe_calls == 1 and rig.cmd_a == 0.0
+
+
+def test_observer_sees_every_tick():
+    seen = []
+    loop, rig, _, _ = make(observer=lambda k, t, s, u, late, comp: seen.append((k, s.seq, u)))
+    loop.run(5)
+    assert seen == [(k, k + 1, 0.5 + 0.001 * (k + 1)) for k in range(5)]
+
+
+def test_manual_gc_is_disabled_in_the_hot_loop_and_restored():
+    states = []
+    loop, _, _, _ = make(lambda s, t: states.append(gc.isenabled()) or 0.0,
+                         realtime=RealtimeOptions(gc_mode="manual", gc_every_ticks=3))
+    assert gc.isenabled()
+    loop.run(7)
+    assert states == [False] * 7 and gc.isenabled()
+    gc.unfreeze()
+
+
+def test_rate_outside_the_accepted_range_is_refused():
+    rig = FirstOrderRig()
+    with pytest.raises(ValueError, match="100-10000 Hz"):
+        Loop(rig, lambda s, t: 0.0, SimClock(), 1 / 50)
+    with pytest.raises(ValueError, match="100-10000 Hz"):
+        Loop(rig, lambda s, t: 0.0, SimClock(), 1 / 20000)
+
+
+def test_stats_percentiles_on_known_values():
+    st = LoopStats(1e-3)
+    for i in range(1, 101):                      # lateness 1..100 µs (in the middle of bins)
+        st.record((i - 0.5) * 1e-6, 10.5e-6, False, 0.0)
+    s = st.summary()
+    assert s["ticks"] == 100 and s["overruns"] == 0
+    assert s["late_us"]["p50"] == pytest.approx(50.0)
+    assert s["late_us"]["p99"] == pytest.approx(99.0)
+    assert s["late_us"]["max"] == pytest.approx(99.5)
+    assert s["compute_us"]["p50"] == pytest.approx(10.5)    # capped at the exact max
+    edges, counts = st.late_histogram_us()
+    assert sum(counts) == 100 and len(edges) == 100
+    st.record(1.0, 1.0, True, 2.5)                       # beyond the histogram: overflow bin
+    assert st.summary()["late_us"]["max"] == pytest.approx(1e6)
+    assert st.last_miss_t_s == 2.5 and st.misses == 1
+
+
+def test_loop_config_errors_name_the_key():
+    with pytest.raises(ConfigError, match=r"loop\.rate_hz: must be >= 100"):
+        load_section(LoopConfig, {"rate_hz": 50}, "loop")
+    with pytest.raises(ConfigError, match=r"loop\.wait_policy: must be 'sleep' at real-time"):
+        load_section(LoopConfig, {"priority": 50, "wait_policy": "sleep_spin"}, "loop")
+    with pytest.raises(ConfigError, match=r"loop\.wait_policy: must be one of"):
+        load_section(LoopConfig, {"wait_policy": "busy"}, "loop")
+    cfg = load_section(LoopConfig, {"rate_hz": 5000, "wait_policy": "sleep"}, "loop")
+    assert cfg.period_s == pytest.approx(2e-4)
+
+
+@pytest.mark.parametrize("policy", ["sleep", "sleep_spin"])
+def test_real_clock_holds_the_rate(policy):
+    """The loop never runs ahead of its deadlines (a lower bound; timing figures are in bench/)."""
+    cfg = load_section(LoopConfig, {"rate_hz": 1000, "wait_policy": policy}, "loop")
+    rig = FirstOrderRig()
+    rig.open(cfg.period_s)
+    stamps = []
+    loop = loop_from_config(cfg, rig, lambda s, t: stamps.append(time.monotonic()) or 0.0)
+    t0 = time.monotonic()
+    stats = loop.run(100)
+    assert stats.ticks == 100
+    assert stamps[-1] - t0 >= 99 * 1e-3 - 1e-6
+    assert all(b - t0 >= k * 1e-3 - 1e-6 for k, b in enumerate(stamps))
+    assert sum(stats.late_hist) == 100 and stats.late_max_s >= 0
+
+
+def test_spinning_at_realtime_priority_is_refused():
+    rig = FirstOrderRig()
+    loop = Loop(rig, lambda s, t: 0.0, RealClock("sleep_spin"), 1e-3,
+                realtime=RealtimeOptions(priority=1))
+    with pytest.raises(ValueError, match="starve"):
+        loop.run(1)
+    assert rig.reads == 0
+
+
+def test_realtime_priority_applies_or_warns_and_is_restored():
+    """SCHED_FIFO in the loop's thread where permitted, else a clear warning; never silent."""
+    seen = []
+    rig = FirstOrderRig()
+    loop = Loop(rig, lambda s, t: seen.append(os.sched_getscheduler(0)) or 0.0,
+                RealClock("sleep"), 1e-3, realtime=RealtimeOptions(priority=1, cpus=(0,)))
+    th = threading.Thread(target=loop.run, args=(5,))
+    th.start()
+    th.join(5)
+    assert len(seen) == 5
+    if seen[0] == os.SCHED_FIFO:
+        assert not any("SCHED_FIFO" in w for w in loop.warnings)
+    else:
+        assert any("not permitted" in w for w in loop.warnings)
