@@ -1,0 +1,82 @@
+# The default rig: the simulated SSGMT (drivers/sim). Every parameter of the simulation lives here and
+# is validated on load (ssgmt_rt.config: unknown keys, wrong types and out-of-range values are errors
+# that name the key, e.g. "rig.plant.ja.k_am: must be > 0, got -1").
+#
+# Models and starting values: ../shared/spec/physics.md. The values marked "calibrated" come from
+# scripts/fit_sensing.py (least squares to the paper's targets); rerun it when the model changes.
+# SI units, the unit in each name; temperatures in °C.
+rig:
+  driver: sim
+  seed: 1   # one seed for every random stream
+  variation: 0.0   # unit-to-unit spread: each physical parameter x U(1-v, 1+v)
+  plant_hz: 20000.0   # sub-step rate
+  waveform_oversample: 2   # sensing waveform samples per plant sub-step
+  ambient_c: 22.0
+  stroke_m: 9.5e-05   # usable stroke (capabilities)
+  command_ramp: true   # the I/O ramps the amplifier command linearly over each period (first-order hold) instead of stepping it: no induced-voltage spike train at the loop rate
+  plant:
+    coil:
+      field_per_a_am: 30700.0   # centre field per ampere of the thick solenoid (A/m per A)
+      field_efficiency: 0.95   # eta_H: fraction of the centre field that reaches the rod
+      resistance_ohm: 22.4
+      inductance_h: 0.1   # with the rod inside
+      h_bias_am: 24000.0   # bias field of the permanent magnets at t0_c
+      h_bias_tempco_per_k: -0.0012   # relative change of the bias field per kelvin (NdFeB)
+    ja:
+      ms_am: 765000.0   # saturation magnetisation
+      a_am: 17000.0   # anhysteretic shape parameter
+      k_am: 4000.0   # pinning (loss) parameter
+      c: 0.18   # reversibility
+      lambda_sat: 0.00139   # saturation strain
+      rod_length_m: 0.1
+      rod_radius_m: 0.005
+      eddy_tau_s: 4.0e-05   # eddy-current field lag
+      max_step_am: 100.0   # largest field increment per Jiles–Atherton integration step
+    magnetoelastic:
+      d_max_m_per_a: 1.46e-08
+      h_d_am: 16500.0
+      mu_t_extra: 8.4
+      mu_t_h_am: 80000.0
+      e_b_pa: 5.07e+10
+    mechanics:
+      m_eff_kg: 0.49
+      q_m: 2.05   # quality factor (underdamped)
+      k_disc_n_per_m: 1.0e+06   # disc-spring stiffness
+      preload_n: 630.0
+    thermal:
+      t0_c: 22.0   # reference temperature
+      curie_c: 380.0   # Curie temperature
+      ms_exponent: 0.36
+      r_th_k_per_w: 0.3   # rod/coil to ambient
+      c_th_j_per_k: 1000.0   # heat capacity
+      expansion_m_per_k: -5.3e-07   # thermal growth of the stack at the tool: (12 - 17.3) ppm/K x 0.1 m
+  sensing:
+    turns_gain: 781.0   # N_cs x G: sensing-coil turns times preamplifier gain
+    air_area_ratio: 1.55   # A_air / A_m: the coil's air gap flux area relative to the rod
+    conductivity_s_per_m: 1.66667e+06   # rod conductivity for the eddy-current factor (0 disables it)
+    noise_v_per_rthz: 0.0   # coil + preamplifier white noise (the lock-in adds its own input noise)
+  lockin:
+    frequency_hz: 950.0   # oscillator (excitation) frequency
+    time_constant_s: 0.000273606   # filter time constant; the default gives f_-3dB = 175 Hz at order 8
+    order: 8   # filter order (6 dB/oct each)
+    rate_hz: 1000.0   # demodulator output rate
+    input_range_v: 1.0   # signal-input range (peak); snaps up to an MFLI range
+    excitation_v: 0.00343   # signal-output amplitude (peak)
+    input_noise_v_per_rthz: 9.0e-06   # white noise density added at the signal input
+    harmonic: 1   # demodulate at n x oscillator
+    phase_offset_rad: 0.0   # reference phase shift
+  amplifier:
+    gain_a_per_v: 1.0   # transconductance (CC mode)
+    current_limit_a: 3.0   # configured current limit
+    rated_current_a: 10.0   # rated output current
+    voltage_limit_v: 60.0   # configured voltage compliance
+    rated_voltage_v: 60.0   # rated output voltage
+    slew_a_per_s: 20000.0   # current slew limit
+    bandwidth_hz: 150000.0   # first-order small-signal bandwidth
+    watchdog_s: 0.05   # command watchdog; 0 disables
+  sensors:
+    laser_noise_m: 1.0e-08   # laser noise (RMS)
+    laser_range_m: 0.001   # laser measuring range (± about the reference distance); outside it reads NaN
+    force_noise_n: 0.05   # force sensor noise (RMS)
+    thermocouple_tau_s: 3.0   # first-order lag; 0 = none
+    thermocouple_resolution_c: 0.1   # reading quantisation step; 0 = none

@@ -1,0 +1,566 @@
+"""The physics plant of the simulated SSGMT: the rod, its coil, its mechanics and its temperature.
+
+Signal path of one block of sub-steps (``Plant.step``)::
+
+    coil current i(t) ──► H_a = H_bias(T) + eta_H * H0/I * i          (drive coil + bias magnets)
+                     ──► H    first-order eddy-current lag, tau_e     (exact discretisation)
+                     ──► M    Jiles–Atherton, rate independent         (integrated in field increments)
+                     ──► x_free = l_m * lambda_sat(T) * (M/Ms(T))**2   (quadratic magnetostriction)
+                     ──► x    M_eff x'' + c_m x' + (k_m + k_disc) x = k_m x_free - F_load
+                                                                      (exact zero-order hold)
+    plus   x_total = x + expansion * (T - T0)                          (thermal expansion of the stack)
+    and    C_th dT/dt = i^2 R_coil - (T - T_amb) / R_th                 (lumped thermal state)
+
+The small excitation at the lock-in frequency does *not* go through Jiles–Atherton: it is a
+small-signal perturbation handled by the phasor model in :mod:`drivers.sim.sensing`, which reads the
+rod's small-signal properties at its present magnetic state (:meth:`Plant.small_signal`).
+
+Jiles–Atherton with alpha = 0 (the preload's stress term is folded into ``a``): along a monotone field
+path of length ``s`` the irreversible magnetisation relaxes towards the anhysteretic one,
+``dM_irr/ds = (M_an - M_irr) / k``, but only in the direction the field moves (``dM_irr = 0`` while
+``sign(dH) (M_an - M_irr) <= 0``); ``M = c M_an + (1 - c) M_irr``. Each field increment (at most
+``ja.max_step_am``) is integrated exactly for an ``M_an`` linear along the increment, with the point
+where the clamp releases located inside the increment. The result depends on the field path only,
+never on time (rate independent), and converges as the increment shrinks (tests/test_sim_plant.py).
+
+The magneto-elastic laws used by the ΔE effect (the mechanics' stiffness) and by the sensing coil are
+evaluated at the field that corresponds to the rod's magnetisation, ``H_eq = a L^-1(M / Ms)``: the
+magnetic *state*, not the applied field.
+
+Pure numerics: no I/O, no clock. State is an explicit :class:`PlantState` (``Plant.state``) that can
+be copied and restored. SI units inside; temperatures in °C at the interface (kelvin inside the laws).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+from ssgmt_rt.config import ConfigError, bounds
+
+MU0 = 4e-7 * math.pi
+KELVIN = 273.15
+
+
+# ------------------------------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class CoilParams:
+    """Drive coil and bias magnets (config ``rig.plant.coil``)."""
+
+    field_per_a_am: float = field(default=30.7e3, metadata=bounds(
+        gt=0, doc="centre field per ampere of the thick solenoid (A/m per A)"))
+    field_efficiency: float = field(default=0.95, metadata=bounds(
+        gt=0, le=1, doc="eta_H: fraction of the centre field that reaches the rod"))
+    resistance_ohm: float = field(default=22.4, metadata=bounds(gt=0))
+    inductance_h: float = field(default=0.1, metadata=bounds(ge=0, doc="with the rod inside"))
+    h_bias_am: float = field(default=24e3, metadata=bounds(
+        ge=0, doc="bias field of the permanent magnets at t0_c"))
+    h_bias_tempco_per_k: float = field(default=-0.0012, metadata=bounds(
+        gt=-0.01, lt=0.01, doc="relative change of the bias field per kelvin (NdFeB)"))
+
+
+@dataclass(frozen=True)
+class JilesAthertonParams:
+    """Magnetisation and magnetostriction of the Terfenol-D rod at t0_c (config ``rig.plant.ja``)."""
+
+    ms_am: float = field(default=7.65e5, metadata=bounds(gt=0, doc="saturation magnetisation"))
+    a_am: float = field(default=17e3, metadata=bounds(gt=0, doc="anhysteretic shape parameter"))
+    k_am: float = field(default=4e3, metadata=bounds(gt=0, doc="pinning (loss) parameter"))
+    c: float = field(default=0.18, metadata=bounds(ge=0, le=1, doc="reversibility"))
+    lambda_sat: float = field(default=1390e-6, metadata=bounds(gt=0, lt=0.01, doc="saturation strain"))
+    rod_length_m: float = field(default=0.1, metadata=bounds(gt=0))
+    rod_radius_m: float = field(default=5e-3, metadata=bounds(gt=0))
+    eddy_tau_s: float = field(default=40e-6, metadata=bounds(ge=0, doc="eddy-current field lag"))
+    max_step_am: float = field(default=100.0, metadata=bounds(
+        gt=0, le=2000, doc="largest field increment per Jiles–Atherton integration step"))
+
+
+@dataclass(frozen=True)
+class MagnetoelasticParams:
+    """Small-signal laws of the rod at the magnetic state H_eq (config ``rig.plant.magnetoelastic``):
+    piezomagnetic coefficient d = d_max (H/H_d) exp(1 - |H|/H_d), permeability at constant stress
+    mu_T/mu0 = 1 + mu_t_extra / (1 + (H/mu_t_h_am)^2), Young's modulus at constant B, E^B; the ΔE
+    effect gives E^H = 1 / (1/E^B + d^2/mu_T)."""
+
+    d_max_m_per_a: float = field(default=1.46e-8, metadata=bounds(gt=0))
+    h_d_am: float = field(default=16.5e3, metadata=bounds(gt=0))
+    mu_t_extra: float = field(default=8.4, metadata=bounds(ge=0))
+    mu_t_h_am: float = field(default=80e3, metadata=bounds(gt=0))
+    e_b_pa: float = field(default=50.7e9, metadata=bounds(gt=0))
+
+
+@dataclass(frozen=True)
+class MechanicsParams:
+    """Mass–spring–damper of rod, output part and tool (config ``rig.plant.mechanics``)."""
+
+    m_eff_kg: float = field(default=0.49, metadata=bounds(gt=0))
+    q_m: float = field(default=2.05, metadata=bounds(gt=0.5, doc="quality factor (underdamped)"))
+    k_disc_n_per_m: float = field(default=1.0e6, metadata=bounds(ge=0, doc="disc-spring stiffness"))
+    preload_n: float = field(default=630.0, metadata=bounds(ge=0))
+
+
+@dataclass(frozen=True)
+class ThermalParams:
+    """Temperature laws and the lumped thermal state (config ``rig.plant.thermal``)."""
+
+    t0_c: float = field(default=22.0, metadata=bounds(gt=-50, lt=150, doc="reference temperature"))
+    curie_c: float = field(default=380.0, metadata=bounds(gt=150, doc="Curie temperature"))
+    ms_exponent: float = field(default=0.36, metadata=bounds(gt=0, lt=2))
+    r_th_k_per_w: float = field(default=0.3, metadata=bounds(gt=0, doc="rod/coil to ambient"))
+    c_th_j_per_k: float = field(default=1000.0, metadata=bounds(gt=0, doc="heat capacity"))
+    expansion_m_per_k: float = field(default=-0.53e-6, metadata=bounds(
+        doc="thermal growth of the stack at the tool: (12 - 17.3) ppm/K x 0.1 m"))
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """All the physics of one unit (config ``rig.plant``)."""
+
+    coil: CoilParams = field(default_factory=CoilParams)
+    ja: JilesAthertonParams = field(default_factory=JilesAthertonParams)
+    magnetoelastic: MagnetoelasticParams = field(default_factory=MagnetoelasticParams)
+    mechanics: MechanicsParams = field(default_factory=MechanicsParams)
+    thermal: ThermalParams = field(default_factory=ThermalParams)
+
+    def validate(self) -> None:
+        if self.thermal.curie_c <= self.thermal.t0_c + 100:
+            raise ConfigError("thermal.curie_c", f"must be well above t0_c, got {self.thermal.curie_c}")
+
+
+#: The parameters a unit-to-unit ``variation`` scales: (section, field). Geometry and the
+#: integration step are not varied.
+VARIED = (
+    ("coil", "field_efficiency"), ("coil", "resistance_ohm"), ("coil", "inductance_h"),
+    ("coil", "h_bias_am"),
+    ("ja", "ms_am"), ("ja", "a_am"), ("ja", "k_am"), ("ja", "c"), ("ja", "lambda_sat"),
+    ("ja", "eddy_tau_s"),
+    ("magnetoelastic", "d_max_m_per_a"), ("magnetoelastic", "h_d_am"),
+    ("magnetoelastic", "mu_t_extra"), ("magnetoelastic", "e_b_pa"),
+    ("mechanics", "m_eff_kg"), ("mechanics", "q_m"), ("mechanics", "k_disc_n_per_m"),
+    ("mechanics", "preload_n"),
+    ("thermal", "r_th_k_per_w"), ("thermal", "c_th_j_per_k"), ("thermal", "expansion_m_per_k"),
+)
+
+
+def vary(params: PlantParams, variation: float, rng: np.random.Generator) -> PlantParams:
+    """A unit drawn from the population: each parameter in :data:`VARIED` scaled by an independent
+    factor uniform in ``[1 - variation, 1 + variation]`` (``c`` kept <= 1, ``q_m`` > 0.5)."""
+    if not 0 <= variation < 0.5:
+        raise ConfigError("variation", f"must be in [0, 0.5), got {variation!r}")
+    factors = rng.uniform(1.0 - variation, 1.0 + variation, size=len(VARIED))
+    sections = {f.name: getattr(params, f.name) for f in fields(params)}
+    changes: dict[str, dict[str, float]] = {}
+    for (sec, name), fac in zip(VARIED, factors):
+        value = getattr(sections[sec], name) * float(fac)
+        if name == "c":
+            value = min(value, 1.0)
+        if name == "q_m":
+            value = max(value, 0.51)
+        changes.setdefault(sec, {})[name] = value
+    return replace(params, **{sec: replace(sections[sec], **ch) for sec, ch in changes.items()})
+
+
+# ------------------------------------------------------------------------------ Langevin helpers
+def langevin(x: float) -> float:
+    """L(x) = coth(x) - 1/x (odd, |L| < 1)."""
+    if -1e-3 < x < 1e-3:
+        return x / 3.0 - x * x * x / 45.0
+    return 1.0 / math.tanh(x) - 1.0 / x
+
+
+def langevin_slope(x: float) -> float:
+    """L'(x) = 1/x^2 - 1/sinh(x)^2."""
+    if -1e-3 < x < 1e-3:
+        return 1.0 / 3.0 - x * x / 15.0
+    if x > 350.0 or x < -350.0:
+        return 1.0 / (x * x)
+    s = math.sinh(x)
+    return 1.0 / (x * x) - 1.0 / (s * s)
+
+
+def inverse_langevin(y: float, guess: float | None = None) -> float:
+    """x with L(x) = y, for |y| < 1 (Newton from Cohen's Padé approximation or ``guess``)."""
+    if y >= 1.0 or y <= -1.0:
+        raise ValueError(f"inverse_langevin needs |y| < 1, got {y!r}")
+    x = y * (3.0 - y * y) / (1.0 - y * y) if guess is None else guess
+    for _ in range(20):
+        f = langevin(x) - y
+        d = langevin_slope(x)
+        step = f / d
+        x -= step
+        if abs(step) <= 1e-12 * (1.0 + abs(x)):
+            break
+    return x
+
+
+# ------------------------------------------------------------------------ temperature-scaled laws
+@dataclass(frozen=True)
+class ThermalScaling:
+    """The Jiles–Atherton and bias parameters at temperature T (the paper's laws)."""
+
+    ms_am: float
+    a_am: float
+    k_am: float
+    lambda_sat: float
+    h_bias_am: float
+
+
+def scaled_at(params: PlantParams, temperature_c: float) -> ThermalScaling:
+    """Ms ∝ ((Tc - T)/(Tc - T0))^0.36, lambda_sat ∝ (Tc - T), a ∝ T, k ∝ (Tc - T) (T in kelvin),
+    H_bias relative tempco."""
+    th, ja, coil = params.thermal, params.ja, params.coil
+    t_k, t0_k, tc_k = temperature_c + KELVIN, th.t0_c + KELVIN, th.curie_c + KELVIN
+    if t_k >= tc_k - 1.0:
+        raise ValueError(f"rod temperature {temperature_c:.1f} °C at or above the Curie temperature")
+    rel = (tc_k - t_k) / (tc_k - t0_k)
+    return ThermalScaling(
+        ms_am=ja.ms_am * rel ** th.ms_exponent,
+        a_am=ja.a_am * t_k / t0_k,
+        k_am=ja.k_am * rel,
+        lambda_sat=ja.lambda_sat * rel,
+        h_bias_am=coil.h_bias_am * (1.0 + coil.h_bias_tempco_per_k * (temperature_c - th.t0_c)),
+    )
+
+
+# ---------------------------------------------------------------------------- Jiles–Atherton core
+def ja_advance(h0: float, h1: float, m_irr: float, ms: float, a: float, k: float,
+               max_step: float) -> tuple[float, float]:
+    """Advance the irreversible magnetisation along the monotone field path h0 → h1 (A/m).
+
+    Pure and rate independent: the result depends on (h0, h1, m_irr) and the parameters only.
+    Returns ``(M_irr, M_an)`` at h1; the anhysteretic magnetisation is ``ms * L(h / a)``.
+    """
+    dh = h1 - h0
+    if dh == 0.0:
+        return m_irr, ms * langevin(h1 / a)
+    n = int(abs(dh) / max_step) + 1
+    step = dh / n
+    delta = 1.0 if dh > 0 else -1.0
+    ds = abs(step)
+    decay = math.exp(-ds / k)
+    h = h0
+    u0 = ms * langevin(h / a)
+    for _ in range(n):
+        h += step
+        u1 = ms * langevin(h / a)
+        if delta * (u0 - m_irr) > 0.0:
+            # active over the whole increment: exact for M_an linear along the increment
+            m_irr = _relax(m_irr, u0, u1, ds, k, decay)
+        elif delta * (u1 - m_irr) > 0.0:
+            # the clamp releases inside the increment, where M_an reaches M_irr
+            ds_r = ds * (u1 - m_irr) / (u1 - u0)
+            m_irr = _relax(m_irr, m_irr, u1, ds_r, k, math.exp(-ds_r / k))
+        u0 = u1
+    return m_irr, u0
+
+
+def _relax(y0: float, u0: float, u1: float, ds: float, k: float, decay: float) -> float:
+    """Exact solution of dy/ds = (u(s) - y)/k over [0, ds] for u linear from u0 to u1."""
+    if ds <= 0.0:
+        return y0
+    gk = (u1 - u0) / ds * k
+    return u1 - gk + (y0 - u0 + gk) * decay
+
+
+def ja_path(h_path, params: PlantParams, temperature_c: float | None = None,
+            m_irr0: float = 0.0, h0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Quasi-static Jiles–Atherton along a field path (A/m) starting from ``(h0, m_irr0)``
+    (default: the demagnetised rod at zero field). Returns ``(M, M_irr)`` at each point of the path.
+    Rate independent by construction; the reference for :class:`Plant` and for the calibration."""
+    sc = scaled_at(params, params.thermal.t0_c if temperature_c is None else temperature_c)
+    c, step = params.ja.c, params.ja.max_step_am
+    m_out, mi_out = [], []
+    h_prev, m_irr = h0, m_irr0
+    for h in h_path:
+        h = float(h)
+        m_irr, m_an = ja_advance(h_prev, h, m_irr, sc.ms_am, sc.a_am, sc.k_am, step)
+        m_out.append(c * m_an + (1.0 - c) * m_irr)
+        mi_out.append(m_irr)
+        h_prev = h
+    return np.asarray(m_out), np.asarray(mi_out)
+
+
+# ------------------------------------------------------------------------- small-signal laws
+@dataclass(frozen=True)
+class RodSmallSignal:
+    """The rod's small-signal properties at its present magnetic state (for ΔE and sensing)."""
+
+    h_eq_am: float        # the state field a L^-1(M/Ms)
+    d_m_per_a: float      # piezomagnetic coefficient d33
+    mu_t: float           # permeability at constant stress (H/m)
+    e_h_pa: float         # Young's modulus at constant H (ΔE effect)
+    k_m_n_per_m: float    # rod stiffness E^H A_m / l_m
+    k_t_n_per_m: float    # k_m + k_disc
+    m_eff_kg: float
+    c_m_n_s_per_m: float  # damping sqrt(k_t M_eff) / Q_m
+    area_m2: float        # rod cross-section A_m
+    length_m: float       # rod length l_m
+    radius_m: float
+
+
+def small_signal_at(h_eq_am: float, params: PlantParams) -> RodSmallSignal:
+    """The magneto-elastic laws (:class:`MagnetoelasticParams`) at the state field ``h_eq_am``."""
+    me, mech, ja = params.magnetoelastic, params.mechanics, params.ja
+    h = h_eq_am
+    d = me.d_max_m_per_a * (h / me.h_d_am) * math.exp(1.0 - abs(h) / me.h_d_am)
+    r = h / me.mu_t_h_am
+    mu_t = MU0 * (1.0 + me.mu_t_extra / (1.0 + r * r))
+    e_h = 1.0 / (1.0 / me.e_b_pa + d * d / mu_t)
+    area = math.pi * ja.rod_radius_m ** 2
+    k_m = e_h * area / ja.rod_length_m
+    k_t = k_m + mech.k_disc_n_per_m
+    c_m = math.sqrt(k_t * mech.m_eff_kg) / mech.q_m
+    return RodSmallSignal(h, d, mu_t, e_h, k_m, k_t, mech.m_eff_kg, c_m, area, ja.rod_length_m,
+                          ja.rod_radius_m)
+
+
+def zoh_second_order(k: float, c: float, m: float, dt: float) -> tuple[float, ...]:
+    """Exact zero-order-hold discretisation of m x'' + c x' + k x = u (underdamped):
+    returns (p11, p12, p21, p22, g1, g2) with [x, v]' = P [x, v] + g u."""
+    wn2 = k / m
+    sigma = c / (2.0 * m)
+    wd = math.sqrt(wn2 - sigma * sigma)
+    e = math.exp(-sigma * dt)
+    cs, sn = math.cos(wd * dt), math.sin(wd * dt)
+    p11 = e * (cs + sigma / wd * sn)
+    p12 = e * sn / wd
+    p21 = -wn2 * e * sn / wd
+    p22 = e * (cs - sigma / wd * sn)
+    return p11, p12, p21, p22, (1.0 - p11) / k, -p21 / k
+
+
+# ------------------------------------------------------------------------------------ the plant
+@dataclass
+class PlantState:
+    """Everything that evolves. Copy it (``copy.copy``) to snapshot, assign it back to restore."""
+
+    h_am: float = 0.0           # internal field (after the eddy-current lag)
+    h_ja_am: float = 0.0        # field at which the Jiles–Atherton state was last advanced
+    m_irr_am: float = 0.0
+    m_am: float = 0.0
+    h_eq_am: float = 0.0        # state field a L^-1(M/Ms)
+    x_m: float = 0.0            # mechanical displacement (rod and tool, without thermal growth)
+    v_m_per_s: float = 0.0
+    temperature_c: float = 22.0  # lumped rod/coil temperature
+    ambient_c: float = 22.0
+    load_force_n: float = 0.0   # external (cutting) load, positive pushes the tool back
+
+
+@dataclass
+class BlockResult:
+    """What one block of sub-steps produced (arrays have one entry per sub-step)."""
+
+    h_am: list[float]           # internal field
+    m_am: list[float]           # magnetisation
+    moved: bool                 # whether H or M changed during the block
+    x_mean_m: float             # mean total displacement over the block (incl. thermal growth)
+    x_end_m: float              # total displacement at the end of the block
+
+
+class Plant:
+    """The rod, coil, mechanics and thermal state of one unit. Pure: time enters only as ``dt_s``.
+
+    ``Plant(params, ambient_c, current_a)`` starts from a demagnetised rod at the ambient temperature,
+    magnetised along its initial curve to the field of the bias magnets plus ``current_a``, at rest.
+    """
+
+    #: field changes smaller than this (A/m) within a sub-step are carried to the next one
+    H_EPS_AM = 1e-3
+    #: largest monotone in-block field span integrated once and interpolated (A/m)
+    INTERP_MAX_AM = 400.0
+
+    def __init__(self, params: PlantParams, ambient_c: float | None = None, current_a: float = 0.0):
+        self.params = params
+        t = params.thermal.t0_c if ambient_c is None else float(ambient_c)
+        self.state = PlantState(temperature_c=t, ambient_c=t)
+        self._area = math.pi * params.ja.rod_radius_m ** 2
+        self._set_temperature_laws()
+        h = self.applied_field_am(current_a)
+        st = self.state
+        st.m_irr_am, m_an = ja_advance(0.0, h, 0.0, self._ms, self._a, self._k, params.ja.max_step_am)
+        st.m_am = params.ja.c * m_an + (1.0 - params.ja.c) * st.m_irr_am
+        st.h_am = st.h_ja_am = h
+        self._update_state_field()
+        st.x_m = self.static_displacement_m() - self.thermal_growth_m()
+        self._mech_key = None
+
+    # ------------------------------------------------------------------------------ laws
+    def _set_temperature_laws(self) -> None:
+        sc = scaled_at(self.params, self.state.temperature_c)
+        self._ms, self._a, self._k = sc.ms_am, sc.a_am, sc.k_am
+        self._lambda, self._h_bias = sc.lambda_sat, sc.h_bias_am
+        self._t_laws = self.state.temperature_c
+
+    def _update_state_field(self) -> None:
+        st = self.state
+        y = st.m_am / self._ms
+        y = max(min(y, 1.0 - 1e-12), -1.0 + 1e-12)
+        guess = st.h_eq_am / self._a if st.h_eq_am != 0.0 else None
+        st.h_eq_am = self._a * inverse_langevin(y, guess)
+        self._small = small_signal_at(st.h_eq_am, self.params)
+
+    def applied_field_am(self, current_a: float) -> float:
+        """H_a = H_bias(T) + eta_H H0/I i: the field the coil and magnets apply to the rod."""
+        coil = self.params.coil
+        return self._h_bias + coil.field_efficiency * coil.field_per_a_am * current_a
+
+    def current_for_field_a(self, h_a_am: float) -> float:
+        """The coil current that applies ``h_a_am`` at the present temperature."""
+        coil = self.params.coil
+        return (h_a_am - self._h_bias) / (coil.field_efficiency * coil.field_per_a_am)
+
+    def small_signal(self) -> RodSmallSignal:
+        """The rod's small-signal properties at its present magnetic state."""
+        return self._small
+
+    def free_strain(self, m_am: float) -> float:
+        """lambda_sat(T) (M/Ms(T))^2."""
+        y = m_am / self._ms
+        return self._lambda * y * y
+
+    def thermal_growth_m(self) -> float:
+        th = self.params.thermal
+        return th.expansion_m_per_k * (self.state.temperature_c - th.t0_c)
+
+    def static_displacement_m(self) -> float:
+        """Where the tool comes to rest for the present magnetisation, load and temperature."""
+        s = self._small
+        x_free = self.params.ja.rod_length_m * self.free_strain(self.state.m_am)
+        return (s.k_m_n_per_m * x_free - self.state.load_force_n) / s.k_t_n_per_m \
+            + self.thermal_growth_m()
+
+    def displacement_m(self) -> float:
+        """The present total displacement of the tool (mechanics plus thermal growth)."""
+        return self.state.x_m + self.thermal_growth_m()
+
+    def force_on_sensor_n(self) -> float:
+        """The force sensor's true input: preload + k_disc x + load."""
+        mech = self.params.mechanics
+        return mech.preload_n + mech.k_disc_n_per_m * self.state.x_m + self.state.load_force_n
+
+    # --------------------------------------------------------------------------- controls
+    def set_ambient_c(self, ambient_c: float) -> None:
+        self.state.ambient_c = float(ambient_c)
+
+    def set_load_force_n(self, force_n: float) -> None:
+        self.state.load_force_n = float(force_n)
+
+    def equilibrium_temperature_c(self, current_rms_a: float) -> float:
+        th, coil = self.params.thermal, self.params.coil
+        return self.state.ambient_c + current_rms_a ** 2 * coil.resistance_ohm * th.r_th_k_per_w
+
+    def settle_thermal(self, current_rms_a: float = 0.0) -> None:
+        """Jump the thermal state to equilibrium with the ambient at this RMS coil current. The
+        magnetisation follows the new laws at once; the mechanics rest at the new static point."""
+        self.state.temperature_c = self.equilibrium_temperature_c(current_rms_a)
+        self._set_temperature_laws()
+        self._refresh_magnetisation()
+        self.state.x_m = self.static_displacement_m() - self.thermal_growth_m()
+        self.state.v_m_per_s = 0.0
+
+    def _refresh_magnetisation(self) -> None:
+        st = self.state
+        m_an = self._ms * langevin(st.h_ja_am / self._a)
+        st.m_am = self.params.ja.c * m_an + (1.0 - self.params.ja.c) * st.m_irr_am
+        self._update_state_field()
+
+    # ------------------------------------------------------------------------------- step
+    def step(self, current_a, dt_s: float) -> BlockResult:
+        """Advance one block: ``current_a`` holds the coil current of each sub-step of ``dt_s``.
+
+        Per sub-step: applied field → eddy lag → Jiles–Atherton → free strain → mechanics (exact ZOH,
+        stiffness from the state at the block start). After the block: the thermal state (exact for
+        the block's mean i^2), the temperature laws and the state field.
+
+        Jiles–Atherton is advanced to every sub-step's field, except on a block whose field path is
+        monotone and spans at most ``INTERP_MAX_AM``: there it is advanced once, to the block's last
+        field, and the sub-steps in between take M interpolated linearly in H (the end state is the
+        same, since the model is rate independent; the in-block error is far below a nanometre).
+        """
+        p, st = self.params, self.state
+        n = len(current_a)
+        mech_key = (self._small.k_t_n_per_m, dt_s)
+        if mech_key != self._mech_key:
+            s = self._small
+            self._zoh = zoh_second_order(s.k_t_n_per_m, s.c_m_n_s_per_m, s.m_eff_kg, dt_s)
+            self._lag = math.exp(-dt_s / p.ja.eddy_tau_s) if p.ja.eddy_tau_s > 0 else 0.0
+            self._mech_key = mech_key
+        coil = p.coil
+        gain_h = coil.field_efficiency * coil.field_per_a_am
+        hb = self._h_bias
+        lag = self._lag
+        lag1 = 1.0 - lag
+        ms, a, k, c, max_step = self._ms, self._a, self._k, p.ja.c, p.ja.max_step_am
+        h0 = h = st.h_am
+        h_ja, m_irr, m0 = st.h_ja_am, st.m_irr_am, st.m_am
+
+        # field path: eddy lag of the applied field
+        hs = [0.0] * n
+        i2_sum = 0.0
+        rising = falling = False
+        prev = h
+        for j, i in enumerate(current_a.tolist() if isinstance(current_a, np.ndarray) else current_a):
+            i2_sum += i * i
+            h = lag * h + lag1 * (hb + gain_h * i)
+            hs[j] = h
+            if h > prev:
+                rising = True
+            elif h < prev:
+                falling = True
+            prev = h
+
+        # magnetisation along it
+        span = h - h0
+        if -self.H_EPS_AM <= h - h_ja <= self.H_EPS_AM and not (rising and falling):
+            ms_list = [m0] * n
+            moved = h != h0
+        elif not (rising and falling) and -self.INTERP_MAX_AM <= span <= self.INTERP_MAX_AM:
+            m_irr, m_an = ja_advance(h_ja, h, m_irr, ms, a, k, max_step)
+            m1 = c * m_an + (1.0 - c) * m_irr
+            h_ja = h
+            if span != 0.0:
+                slope = (m1 - m0) / span
+                ms_list = [m0 + slope * (hj - h0) for hj in hs]
+            else:
+                ms_list = [m0] * (n - 1) + [m1]
+            moved = True
+        else:
+            ms_list = [0.0] * n
+            m = m0
+            eps = self.H_EPS_AM
+            for j, hj in enumerate(hs):
+                if hj - h_ja > eps or h_ja - hj > eps:
+                    m_irr, m_an = ja_advance(h_ja, hj, m_irr, ms, a, k, max_step)
+                    m = c * m_an + (1.0 - c) * m_irr
+                    h_ja = hj
+                ms_list[j] = m
+            moved = True
+
+        # mechanics (exact ZOH per sub-step)
+        p11, p12, p21, p22, g1, g2 = self._zoh
+        drive = self._small.k_m_n_per_m * p.ja.rod_length_m * self._lambda / (ms * ms)
+        load = st.load_force_n
+        x, v = st.x_m, st.v_m_per_s
+        x_sum = 0.0
+        for m in ms_list:
+            u = drive * m * m - load
+            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+            x_sum += x
+        st.h_am, st.h_ja_am, st.m_irr_am, st.m_am = h, h_ja, m_irr, ms_list[-1]
+        st.x_m, st.v_m_per_s = x, v
+        growth = self.thermal_growth_m()
+
+        # thermal state: exact for the block's mean heating power
+        th = p.thermal
+        t_eq = st.ambient_c + (i2_sum / n) * coil.resistance_ohm * th.r_th_k_per_w
+        st.temperature_c = t_eq + (st.temperature_c - t_eq) * math.exp(
+            -n * dt_s / (th.r_th_k_per_w * th.c_th_j_per_k))
+        if abs(st.temperature_c - self._t_laws) > 1e-3:
+            self._set_temperature_laws()
+            self._refresh_magnetisation()
+        elif moved:
+            self._update_state_field()
+        return BlockResult(hs, ms_list, moved, x_sum / n + growth, x + growth)

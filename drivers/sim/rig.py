@@ -1,0 +1,316 @@
+"""The simulated SSGMT rig: plant, sensing coil, lock-in, amplifier and reference sensors composed
+behind :class:`drivers.interface.Rig`.
+
+One ``read()`` advances the whole rig by exactly one loop period with the last ``write()`` command::
+
+    amplifier (slow command, watchdog, limits) ─► plant sub-steps (field, eddy lag, Jiles–Atherton,
+    mechanics, thermal) ─► sensing-coil waveform (phasor carrier + slow induced voltage) ─► lock-in
+    (noise, overload, demodulation) ─► reference sensors (laser, thermocouple, force) ─► Sample
+
+The lock-in's excitation is summed into the amplifier input in the lab; here the amplifier's
+150 kHz bandwidth makes the excitation current ideal (``gain * excitation_v * cos(phase)``), so it
+enters through the phasor model only and the amplifier emulator runs on the slow command. (Its
+≈ 2 V share of the coil voltage is not counted against the compliance.)
+
+Simulation-only controls are plain methods (:meth:`SimRig.set_ambient_c`,
+:meth:`SimRig.settle_thermal`, :meth:`SimRig.set_load_force_n`, :meth:`SimRig.true_displacement_m`)
+and attributes (``lockin``, ``amplifier``, ``plant``, ``time_s``). The controller never uses them.
+
+Seeded: one ``seed`` feeds independent streams (unit variation, lock-in input noise, coil noise,
+laser, force), so the same configuration and seed give the same run bit for bit.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from drivers.interface import Capabilities, Flag, Rig, RigError, Sample
+from ssgmt_rt.config import ConfigError, bounds, default_config_path, load_section, read_yaml
+
+from .amplifier import AmplifierEmulator, AmplifierParams
+from .lockin import LockInEmulator, LockInEmulatorParams
+from .plant import Plant, PlantParams, vary
+from .sensing import SensingParams, coil_phasor, flux_per_turn, synthesize
+from .sensors import ForceSensor, Laser, SensorParams, Thermocouple
+
+#: Minimum waveform samples per carrier period.
+MIN_SAMPLES_PER_PERIOD = 20
+PERIOD_MIN_S, PERIOD_MAX_S = 100e-6, 10e-3
+
+
+@dataclass(frozen=True)
+class SimRigConfig:
+    """The simulated rig (config section ``rig`` with ``driver: sim``)."""
+
+    seed: int = field(default=1, metadata=bounds(ge=0, doc="one seed for every random stream"))
+    variation: float = field(default=0.0, metadata=bounds(
+        ge=0, lt=0.5, doc="unit-to-unit spread: each physical parameter x U(1-v, 1+v)"))
+    plant_hz: float = field(default=20000.0, metadata=bounds(ge=1000, le=200000, doc="sub-step rate"))
+    waveform_oversample: int = field(default=2, metadata=bounds(
+        ge=1, le=16, doc="sensing waveform samples per plant sub-step"))
+    ambient_c: float = field(default=22.0, metadata=bounds(ge=-20, le=150))
+    stroke_m: float = field(default=95e-6, metadata=bounds(gt=0, doc="usable stroke (capabilities)"))
+    command_ramp: bool = field(default=True, metadata=bounds(
+        doc="the I/O ramps the amplifier command linearly over each period (first-order hold) "
+            "instead of stepping it: no induced-voltage spike train at the loop rate"))
+    plant: PlantParams = field(default_factory=PlantParams)
+    sensing: SensingParams = field(default_factory=SensingParams)
+    lockin: LockInEmulatorParams = field(default_factory=LockInEmulatorParams)
+    amplifier: AmplifierParams = field(default_factory=AmplifierParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+
+
+def load_sim_config(path: str | Path | None = None, **overrides: Any) -> SimRigConfig:
+    """The ``rig`` section of a configuration file (default config/sim.yaml) as a SimRigConfig.
+    ``overrides`` replace top-level fields (``seed=3, variation=0.1, ambient_c=40``)."""
+    path = default_config_path("sim.yaml") if path is None else Path(path)
+    data = read_yaml(path)
+    section = data.get("rig")
+    if not isinstance(section, Mapping):
+        raise ConfigError(f"{path}: rig", "must be a mapping with driver: sim")
+    section = dict(section)
+    driver = section.pop("driver", "sim")
+    if driver != "sim":
+        raise ConfigError("rig.driver", f"must be 'sim' for the simulated rig, got {driver!r}")
+    cfg = load_section(SimRigConfig, section, "rig")
+    if overrides:
+        cfg = replace(cfg, **overrides)
+    return cfg
+
+
+class SimRig(Rig):
+    """The simulated rig. ``SimRig(config)``; or ``SimRig.from_config(mapping, prefix)`` (registry);
+    or ``SimRig.from_file(path=None, seed=..., variation=..., ambient_c=...)``."""
+
+    name = "sim"
+
+    def __init__(self, config: SimRigConfig | None = None):
+        self.config = SimRigConfig() if config is None else config
+        cfg = self.config
+        seeds = np.random.SeedSequence(cfg.seed).spawn(5)
+        rng_unit, rng_lockin, rng_coil, rng_laser, rng_force = (np.random.default_rng(s) for s in seeds)
+        params = vary(cfg.plant, cfg.variation, rng_unit) if cfg.variation > 0 else cfg.plant
+        self.plant = Plant(params, cfg.ambient_c, 0.0)
+        self.sub_dt_s = 1.0 / cfg.plant_hz
+        self.waveform_hz = cfg.plant_hz * cfg.waveform_oversample
+        self.lockin = LockInEmulator(cfg.lockin, self.waveform_hz, rng_lockin)
+        self.amplifier = AmplifierEmulator(cfg.amplifier)
+        self.laser = Laser(cfg.sensors, rng_laser)
+        self.thermocouple = Thermocouple(cfg.sensors, self.plant.state.temperature_c)
+        self.force_sensor = ForceSensor(cfg.sensors, rng_force)
+        self._rng_coil = rng_coil
+        self.time_s = 0.0
+        self.seq = 0
+        self._open = False
+        self._caps: Capabilities | None = None
+        self._period_s = 1e-3
+        self._n_sub = 0
+        coil = params.coil
+        self._h_per_a = coil.field_efficiency * coil.field_per_a_am
+        rod = self.plant.small_signal()
+        self._flux_prev = float(flux_per_turn(self.plant.state.h_am, self.plant.state.m_am,
+                                              rod.area_m2, cfg.sensing.air_area_ratio))
+        self._v_prev = 0j
+        self._freq_checked = None
+        self._pm_key = None
+        self._ramps: dict[int, np.ndarray] = {}
+        self._v_ramp_from = 0.0
+        self._true_x_m = self.plant.displacement_m()
+        self._last_sample = Sample()
+
+    # ------------------------------------------------------------------------------ factories
+    @classmethod
+    def from_config(cls, mapping: Mapping[str, Any] | None, prefix: str = "rig") -> "SimRig":
+        return cls(load_section(SimRigConfig, mapping, prefix))
+
+    @classmethod
+    def from_file(cls, path: str | Path | None = None, **overrides: Any) -> "SimRig":
+        return cls(load_sim_config(path, **overrides))
+
+    # ------------------------------------------------------------------------------- the Rig
+    def open(self, period_s: float = 1e-3) -> Capabilities:
+        if not (isinstance(period_s, (int, float)) and math.isfinite(period_s)
+                and PERIOD_MIN_S - 1e-12 <= period_s <= PERIOD_MAX_S + 1e-12):
+            raise ValueError(f"sim rig: period_s must be in [{PERIOD_MIN_S:g}, {PERIOD_MAX_S:g}] s, "
+                             f"got {period_s!r}")
+        n = round(period_s * self.config.plant_hz)
+        if n < 1 or abs(n / self.config.plant_hz - period_s) > 1e-9 * max(1.0, period_s):
+            raise ValueError(f"sim rig: period_s {period_s!r} is not a whole number of plant sub-steps "
+                             f"at plant_hz {self.config.plant_hz:g}")
+        self._period_s = float(period_s)
+        self._n_sub = int(n)
+        self._check_frequency()
+        self.amplifier.set_output(False)
+        self._open = True
+        amp = self.amplifier
+        self._caps = Capabilities(
+            name=self.name, period_s=self._period_s, simulated=True,
+            has_reference_displacement=True, has_force=True, has_temperature=True,
+            has_lockin_phase=True, current_limit_a=amp.current_limit_a,
+            stroke_m=self.config.stroke_m, safe_current_a=0.0,
+            lockin_frequency_hz=self.lockin.settings().frequency_hz,
+            extras={"plant_hz": self.config.plant_hz, "waveform_hz": self.waveform_hz,
+                    "seed": self.config.seed, "variation": self.config.variation})
+        return self._caps
+
+    def close(self) -> None:
+        if self._open:
+            self.safe()
+            self.amplifier.set_output(False)
+        self._open = False
+
+    def capabilities(self) -> Capabilities:
+        if self._caps is None:
+            raise RigError("sim rig: capabilities() before open()")
+        return self._caps
+
+    def write(self, current_a: float) -> None:
+        if not isinstance(current_a, (int, float)) or not math.isfinite(current_a):
+            raise ValueError(f"sim rig: write() needs a finite current in amperes, got {current_a!r}")
+        self.amplifier.command(float(current_a) / self.amplifier.gain_a_per_v, self.time_s)
+
+    def enable_output(self, on: bool) -> None:
+        self.amplifier.set_output(bool(on))
+
+    def safe(self) -> None:
+        try:
+            self.amplifier.command(0.0, self.time_s)
+            self.amplifier.set_output(False)
+        except Exception:       # must not raise
+            pass
+
+    def status(self) -> dict[str, Any]:
+        st = self.plant.state
+        return {"rig": "sim", "time_s": self.time_s, "seq": self.seq, "open": self._open,
+                "amplifier": {"on": self.amplifier.output_on(), "faults": self.amplifier.faults(),
+                              "current_a": self.amplifier.current_a},
+                "lockin": vars(self.lockin.settings()) if hasattr(self.lockin.settings(), "__dict__")
+                else str(self.lockin.settings()),
+                "plant": {"temperature_c": st.temperature_c, "ambient_c": st.ambient_c,
+                          "load_force_n": st.load_force_n, "h_am": st.h_am}}
+
+    def read(self) -> Sample:
+        if not self._open:
+            raise RigError("sim rig: read() before open() or after close()")
+        n = self._n_sub
+        dt = self.sub_dt_s
+        plant, lockin, amp = self.plant, self.lockin, self.amplifier
+        coil = plant.params.coil
+        v_cmd = amp.input_v
+        ramp = None
+        if self.config.command_ramp and v_cmd != self._v_ramp_from:
+            ramp = self._ramp_shape(n) * (self._v_ramp_from - v_cmd)
+        self._v_ramp_from = v_cmd
+        i_a, v_out, flags = amp.step(self.time_s, dt, n, coil.resistance_ohm, coil.inductance_h, ramp)
+        res = plant.step(i_a, dt)
+
+        # sensing coil: phasor at the new state, slow induced voltage from the sub-step flux
+        settings = lockin.settings()
+        if settings.frequency_hz != self._freq_checked:
+            self._check_frequency()
+        cfg = self.config
+        rod = plant.small_signal()
+        h_s = self._h_per_a * amp.gain_a_per_v * settings.excitation_v if amp.output_on() else 0.0
+        ph = coil_phasor(rod, settings.frequency_hz, h_s, cfg.sensing)
+        ov = cfg.waveform_oversample
+        nw = n * ov
+        phases = lockin.oscillator_phase(nw)
+        if res.moved:
+            flux = flux_per_turn(np.array(res.h_am), np.array(res.m_am), rod.area_m2,
+                                 cfg.sensing.air_area_ratio)
+            emf = np.empty(n)
+            emf[0] = flux[0] - self._flux_prev
+            np.subtract(flux[1:], flux[:-1], out=emf[1:])
+            emf *= cfg.sensing.turns_gain / dt
+            self._flux_prev = float(flux[-1])
+            if ov > 1:
+                emf = np.repeat(emf, ov)
+        else:
+            emf = 0.0
+        noise = None
+        if cfg.sensing.noise_v_per_rthz > 0:
+            noise = self._rng_coil.standard_normal(nw)
+            noise *= cfg.sensing.noise_v_per_rthz * math.sqrt(self.waveform_hz / 2.0)
+        v = synthesize(phases, self._v_prev, ph.v, emf, noise)
+        self._v_prev = ph.v
+        x_v, y_v, r_v, theta, overload = lockin.demodulate(v, phases)
+        if overload:
+            flags |= Flag.LOCKIN_OVERLOAD
+
+        # reference sensors: the laser sees the block mean including the excitation's vibration
+        vib = 0.0
+        if h_s > 0.0:
+            vib = (ph.x * cmath.exp(1j * float(phases[0])) * self._phase_mean(nw, settings.frequency_hz)).real
+        self.time_s += self._period_s
+        self.seq += 1
+        self._true_x_m = res.x_end_m
+        st = plant.state
+        s = Sample(
+            t_s=self.time_s, seq=self.seq,
+            lockin_x_v=x_v, lockin_y_v=y_v, lockin_r_v=r_v, lockin_theta_rad=theta,
+            current_a=float(i_a[-1]), amp_voltage_v=float(v_out[-1]),
+            temperature_c=self.thermocouple.step(st.temperature_c, self._period_s),
+            force_n=self.force_sensor.measure(plant.force_on_sensor_n()),
+            ref_displacement_m=self.laser.measure(res.x_mean_m + vib),
+            flags=flags)
+        self._last_sample = s
+        return s
+
+    def _ramp_shape(self, n: int) -> np.ndarray:
+        """1 - (k+1)/n for the sub-steps k of a period: the command ramp's remaining fraction."""
+        got = self._ramps.get(n)
+        if got is None:
+            got = self._ramps[n] = 1.0 - np.arange(1, n + 1, dtype=float) / n
+        return got
+
+    def _phase_mean(self, nw: int, frequency_hz: float) -> complex:
+        """mean(exp(j k dphi)) over k = 0..nw-1 (dphi per waveform sample), cached per frequency."""
+        key = (nw, frequency_hz)
+        if key != self._pm_key:
+            dphi = 2.0 * math.pi * frequency_hz / self.waveform_hz
+            self._pm = complex(np.exp(1j * dphi * np.arange(nw)).mean())
+            self._pm_key = key
+        return self._pm
+
+    def _check_frequency(self) -> None:
+        f = self.lockin.settings().frequency_hz
+        if self.waveform_hz / f < MIN_SAMPLES_PER_PERIOD:
+            raise RigError(f"sim rig: lock-in frequency {f:g} Hz leaves fewer than "
+                           f"{MIN_SAMPLES_PER_PERIOD} waveform samples per period at "
+                           f"{self.waveform_hz:g} Sa/s (raise rig.waveform_oversample)")
+        self._freq_checked = f
+
+    # --------------------------------------------------------------- simulation-only controls
+    def set_ambient_c(self, ambient_c: float) -> None:
+        """The temperature chamber: the thermal state then relaxes towards it (minutes)."""
+        if not math.isfinite(ambient_c) or not -20 <= ambient_c <= 150:
+            raise ValueError(f"sim rig: ambient_c must be in [-20, 150] °C, got {ambient_c!r}")
+        self.plant.set_ambient_c(ambient_c)
+
+    def settle_thermal(self) -> None:
+        """Jump the thermal state (and the thermocouple) to equilibrium with the ambient at the
+        present coil current: a calibration at a new temperature without minutes of simulated time."""
+        self.plant.settle_thermal(abs(self.amplifier.current_a))
+        self.thermocouple = Thermocouple(self.config.sensors, self.plant.state.temperature_c)
+
+    def set_load_force_n(self, force_n: float) -> None:
+        """External (cutting) load on the tool, newtons, positive pushes it back."""
+        if not math.isfinite(force_n):
+            raise ValueError(f"sim rig: load force must be finite, got {force_n!r}")
+        self.plant.set_load_force_n(force_n)
+
+    def true_displacement_m(self) -> float:
+        """The tool's true displacement at the end of the last period, for scoring: the plant's
+        displacement without the excitation's small vibration at the lock-in frequency (the plant
+        keeps the two apart by linearity), so it carries neither carrier ripple nor filter delay."""
+        return self._true_x_m
+
+    def temperature_c(self) -> float:
+        """The rod's true (lumped) temperature."""
+        return self.plant.state.temperature_c

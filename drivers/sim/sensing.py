@@ -1,0 +1,134 @@
+"""The sensing coil: its small-signal response to the excitation, and the waveform the lock-in sees.
+
+Phasor model (small signal, at the oscillator frequency f_s, omega = 2 pi f_s). The excitation field
+``H_s`` (peak) at f_s drives a flux through the sensing coil of ``N_cs`` turns (with preamplifier gain
+``G``)::
+
+    V = j omega N_cs G H_s (eta(omega) A_m mu_eff + A_air mu0)          (peak phasor, volts)
+    mu_eff = mu_S + d^2 E^H k_m / (k_t - M_eff omega^2 + j omega c_m),   mu_S = mu_T - d^2 E^H
+    eta(omega) = 2 J1(kappa r) / (kappa r J0(kappa r)),  kappa = sqrt(-j omega mu_T sigma_el)
+
+``d``, ``mu_T``, ``E^H`` (ΔE effect), ``k_m``, ``k_t``, ``c_m`` come from the rod's present magnetic
+*state* (:meth:`drivers.sim.plant.Plant.small_signal`), so the signal follows the hysteretic state and
+the displacement is observable from it on both branches. The lock-in reads ``R = |V| / sqrt(2)`` and
+``theta = arg V`` (its reference is the excitation current's phase).
+
+The same phasor gives the tool's small vibration at f_s:
+``x_s = eta d l_m H_s k_m / (k_t - M_eff omega^2 + j omega c_m)`` (peak), which the laser sees and the
+scoring's true displacement does not.
+
+Waveform synthesis (:func:`synthesize`): the carrier ``Re(V(t) exp(j phase))`` with the phasor
+interpolated linearly across the block, plus the slow induced voltage of the drive current
+``N_cs G dPhi/dt`` (Phi = mu0 (A_m (H + M) + A_air H) from the plant's sub-steps), plus optional
+coil/preamplifier white noise (the lock-in adds its own input noise). Pure functions, no state.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ssgmt_rt.config import bounds
+
+from .plant import MU0, RodSmallSignal
+
+SQRT2 = math.sqrt(2.0)
+
+
+@dataclass(frozen=True)
+class SensingParams:
+    """The sensing coil and its preamplifier (config ``rig.sensing``)."""
+
+    turns_gain: float = field(default=781.0, metadata=bounds(
+        gt=0, doc="N_cs x G: sensing-coil turns times preamplifier gain"))
+    air_area_ratio: float = field(default=1.55, metadata=bounds(
+        ge=0, doc="A_air / A_m: the coil's air gap flux area relative to the rod"))
+    conductivity_s_per_m: float = field(default=1.0 / 0.6e-6, metadata=bounds(
+        ge=0, doc="rod conductivity for the eddy-current factor (0 disables it)"))
+    noise_v_per_rthz: float = field(default=0.0, metadata=bounds(
+        ge=0, doc="coil + preamplifier white noise (the lock-in adds its own input noise)"))
+
+
+def eddy_factor(omega: float, mu: float, sigma: float, radius_m: float) -> complex:
+    """2 J1(kappa r) / (kappa r J0(kappa r)) with kappa = sqrt(-j omega mu sigma): the mean field in a
+    conducting cylinder relative to the surface field. Power series in q = (kappa r / 2)^2 (entire,
+    converges fast for the |q| < ~5 met here; checked against scipy.special.jv in the tests)."""
+    q = -1j * omega * mu * sigma * radius_m * radius_m / 4.0
+    if q == 0:
+        return 1.0 + 0j
+    if abs(q) > 30.0:
+        raise ValueError(f"eddy_factor: |kappa r / 2|^2 = {abs(q):.1f} too large for the series")
+    # J1(z)/(z/2) = sum (-q)^n / (n! (n+1)!),  J0(z) = sum (-q)^n / (n!)^2
+    num = 0j
+    den = 0j
+    term = 1.0 + 0j          # (-q)^n / (n!)^2
+    for n in range(60):
+        den += term
+        num += term / (n + 1)
+        term *= -q / ((n + 1) * (n + 1))
+        if abs(term) < 1e-17 * abs(den):
+            break
+    return num / den
+
+
+@dataclass(frozen=True)
+class Phasor:
+    """The sensing coil's response at one state: voltage (peak phasor, V) and tool vibration (peak
+    phasor, m), both relative to the excitation current ``i_s cos(phase)``."""
+
+    v: complex
+    x: complex
+
+    @property
+    def r_v(self) -> float:
+        """What the lock-in reads: RMS amplitude."""
+        return abs(self.v) / SQRT2
+
+    @property
+    def theta_rad(self) -> float:
+        return cmath.phase(self.v)
+
+
+def coil_phasor(rod: RodSmallSignal, frequency_hz: float, h_s_am: float,
+                params: SensingParams) -> Phasor:
+    """The phasor model at the rod's state ``rod`` for an excitation field ``h_s_am`` (peak) at
+    ``frequency_hz``."""
+    w = 2.0 * math.pi * frequency_hz
+    d, e_h, k_m = rod.d_m_per_a, rod.e_h_pa, rod.k_m_n_per_m
+    mech = complex(rod.k_t_n_per_m - rod.m_eff_kg * w * w, w * rod.c_m_n_s_per_m)
+    d2e = d * d * e_h
+    mu_eff = (rod.mu_t - d2e) + d2e * k_m / mech
+    if params.conductivity_s_per_m > 0:
+        eta = eddy_factor(w, rod.mu_t, params.conductivity_s_per_m, rod.radius_m)
+    else:
+        eta = 1.0 + 0j
+    flux_per_h = eta * rod.area_m2 * mu_eff + params.air_area_ratio * rod.area_m2 * MU0
+    v = 1j * w * params.turns_gain * h_s_am * flux_per_h
+    x = eta * d * rod.length_m * h_s_am * k_m / mech
+    return Phasor(v, x)
+
+
+def flux_per_turn(h_am, m_am, area_m2: float, air_area_ratio: float):
+    """Phi = mu0 (A_m (H + M) + A_air H): the slow flux through one sensing-coil turn (arrays ok)."""
+    return MU0 * area_m2 * ((1.0 + air_area_ratio) * h_am + m_am)
+
+
+def synthesize(phase_rad: np.ndarray, v_start: complex, v_end: complex,
+               v_slow: np.ndarray | float = 0.0, noise_v: np.ndarray | None = None) -> np.ndarray:
+    """The sensing-coil voltage at the oscillator phases of one block: the carrier
+    ``Re(V_k exp(j phase_k))`` with V_k linear from ``v_start`` (just before the block) to ``v_end``
+    (its last sample), plus the slow induced voltage ``v_slow`` (per sample or a constant) and
+    ``noise_v``. A new array."""
+    n = len(phase_rad)
+    frac = np.arange(1, n + 1, dtype=float) / n
+    re0, im0 = v_start.real, v_start.imag
+    dre, dim = v_end.real - re0, v_end.imag - im0
+    out = (re0 + dre * frac) * np.cos(phase_rad)
+    out -= (im0 + dim * frac) * np.sin(phase_rad)
+    out += v_slow
+    if noise_v is not None:
+        out += noise_v
+    return out
