@@ -1,0 +1,53 @@
+"""Fakes of the lab devices, for tests and for running the lab rig without hardware.
+
+* ``crio_server``: a real UDP server in another process speaking docs/CRIO-FRAMES.md.
+* ``nifpga_fake``: a stand-in for ``nifpga.Session`` built from a real ``.lvbitx`` description.
+* ``labone``: a stand-in for ``zhinst.core.ziDAQServer`` that rejects any node path or type not in
+  ``shared/hardware/mfli-nodedoc.json``.
+* ``bp4610_fake``: a Python BP4610 where state interacts (mode vs output, latched faults).
+
+Importable as ``fakes`` with ``tests/`` on ``sys.path`` (pytest puts it there for tests/*.py; for
+the command line: ``PYTHONPATH=tests``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+TESTS_DIR = Path(__file__).resolve().parent.parent
+REPO_DIR = TESTS_DIR.parent
+LAB_FAKES_CONFIG = Path(__file__).resolve().parent / "lab-fakes.yaml"
+
+
+@contextlib.contextmanager
+def crio_server(config: str | os.PathLike = LAB_FAKES_CONFIG, *args: str, physics: str = "linear",
+                sim_config: str | os.PathLike | None = None, timeout_s: float = 30.0):
+    """Start ``fakes.crio_server`` in a subprocess; yields its UDP port; stops it on exit."""
+    cmd = [sys.executable, "-m", "fakes.crio_server", "--config", str(config), "--physics", physics,
+           "--idle-exit-s", "60", *args]
+    if sim_config is not None:
+        cmd += ["--sim-config", str(sim_config)]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS_DIR), str(REPO_DIR), env.get("PYTHONPATH", "")])
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        if not line.startswith("PORT "):
+            proc.kill()
+            _, err = proc.communicate(timeout=timeout_s)
+            raise RuntimeError(f"fake cRIO server did not start: {line!r} {err}")
+        yield int(line.split()[1])
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
