@@ -1,0 +1,300 @@
+"""Self-sensing: the generalized regression neural network (GRNN, Specht 1991) of spec control.md §4.
+
+A GRNN is Nadaraya–Watson kernel regression with one Gaussian width σ on standardised inputs::
+
+    ŷ(x) = Σ_i y_i k_i(x) / Σ_i k_i(x),   k_i(x) = exp(−‖s(x) − c_i‖² / 2σ²),   s(x) = (x − mean) / std
+
+evaluated with log-sum-exp (the largest exponent is subtracted before exp), so it neither under- nor
+overflows however far x is from the centres.
+
+σ is chosen by leave-one-out cross-validation in closed form: with the kernel matrix's diagonal
+zeroed, row i of the weighted average *is* the prediction of y_i from all other centres. A log grid
+locates the minimum, golden-section search on log σ refines it (:func:`select_sigma`).
+
+Centres are capped (:func:`fit_grnn` subsamples to ``max_centres``, default 2000) so that one
+evaluation costs O(N) and fits a 1 kHz tick: :meth:`GRNN.step` is five numpy calls on preallocated
+buffers (one matrix–vector product folds in the centres' norms, one exp, one product gives numerator
+and denominator together).
+
+Inputs. Which sample fields feed the network is part of the model (``input_names``), chosen among
+``r`` (lock-in R, V), ``theta`` (lock-in phase, rad), ``current`` (drive-current monitor, A) and
+``temperature`` (thermocouple, °C). R alone does not always separate the hysteresis branches; the
+calibration (ssgmt_rt/calibrate.py) compares subsets by their LOO error and keeps the smallest one
+close to the best. Temperature is handled by :class:`TemperatureTable` (one network per calibrated
+temperature, outputs interpolated linearly in the measured temperature): kernel regression
+extrapolates badly across three sparse temperature levels, while each level's network is dense.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "INPUT_FIELDS",
+    "GRNN",
+    "fit_grnn",
+    "loo_rmse",
+    "select_sigma",
+    "TemperatureTable",
+]
+
+# Network input name → drivers.interface.Sample attribute.
+INPUT_FIELDS = {
+    "r": "lockin_r_v",
+    "theta": "lockin_theta_rad",
+    "current": "current_a",
+    "temperature": "temperature_c",
+    "x": "lockin_x_v",
+    "y": "lockin_y_v",
+}
+
+
+class GRNN:
+    """A fitted network. ``centres``: raw inputs (N, D); ``targets`` (N,); ``sigma`` (standardised)."""
+
+    def __init__(self, centres, targets, sigma: float, *, mean=None, std=None,
+                 input_names: tuple[str, ...] = ("r",)):
+        c = np.asarray(centres, dtype=float)
+        if c.ndim == 1:
+            c = c[:, None]
+        y = np.asarray(targets, dtype=float).ravel()
+        if c.shape[0] != y.size:
+            raise ValueError(f"{c.shape[0]} centres but {y.size} targets")
+        if c.shape[0] < 2:
+            raise ValueError("a GRNN needs at least two centres")
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(y))):
+            raise ValueError("centres and targets must be finite")
+        if not (sigma > 0 and math.isfinite(sigma)):
+            raise ValueError(f"sigma must be > 0, got {sigma}")
+        names = tuple(input_names)
+        if len(names) != c.shape[1]:
+            raise ValueError(f"{c.shape[1]} input columns but input_names {names}")
+        for n in names:
+            if n not in INPUT_FIELDS:
+                raise ValueError(f"unknown GRNN input {n!r} (known: {', '.join(INPUT_FIELDS)})")
+        self.centres = c
+        self.targets = y
+        self.sigma = float(sigma)
+        self.input_names = names
+        self.mean = c.mean(axis=0) if mean is None else np.asarray(mean, dtype=float).ravel()
+        std = c.std(axis=0) if std is None else np.asarray(std, dtype=float).ravel()
+        self.std = np.where(std > 0, std, 1.0)
+        self._prepare()
+
+    @property
+    def n_centres(self) -> int:
+        return self.targets.size
+
+    @property
+    def n_inputs(self) -> int:
+        return self.centres.shape[1]
+
+    def standardise(self, x) -> np.ndarray:
+        return (np.asarray(x, dtype=float) - self.mean) / self.std
+
+    def _prepare(self) -> None:
+        s = self.standardise(self.centres)                    # (N, D)
+        inv2 = 1.0 / (self.sigma * self.sigma)
+        n, d = s.shape
+        # logit_i = s(x)·c_i/σ² − ‖c_i‖²/2σ² (the −‖s(x)‖²/2σ² term is common and cancels)
+        self._ct = np.empty((d + 1, n))
+        self._ct[:d] = s.T
+        self._ct[d] = -0.5 * inv2 * np.sum(s * s, axis=1)
+        self._y2 = np.empty((n, 2))
+        self._y2[:, 0] = self.targets
+        self._y2[:, 1] = 1.0
+        self._q = np.zeros(d + 1)
+        self._q[d] = 1.0
+        self._qd = self._q[:d]
+        self._scale = inv2 / self.std
+        self._buf = np.empty(n)
+        self._out = np.empty(2)
+        self._cs = s
+
+    # -------------------------------------------------------------- per tick
+    def step(self, x: np.ndarray) -> float:
+        """ŷ for one raw input vector ``x`` (D,), allocation-free (preallocated buffers)."""
+        q = self._qd
+        np.subtract(x, self.mean, out=q)
+        np.multiply(q, self._scale, out=q)
+        buf = self._buf
+        np.dot(self._q, self._ct, out=buf)
+        np.subtract(buf, buf.max(), out=buf)
+        # exp's underflow path is ~15x slower than its normal path: clip far-away centres first
+        # (e^-600 ≈ 1e-261 is as good as zero against the nearest centre's weight of 1).
+        np.maximum(buf, -600.0, out=buf)
+        np.exp(buf, out=buf)
+        o = self._out
+        np.dot(buf, self._y2, out=o)
+        return float(o[0] / o[1])
+
+    # -------------------------------------------------------------- whole signal
+    def predict(self, x, chunk: int = 2048) -> np.ndarray:
+        """ŷ for many raw inputs (M, D) (or (M,) for one input), in chunks."""
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 1:
+            x = x[:, None] if self.n_inputs == 1 else x[None, :]
+        if x.shape[1] != self.n_inputs:
+            raise ValueError(f"expected {self.n_inputs} inputs {self.input_names}, got {x.shape[1]}")
+        s = self.standardise(x)
+        out = np.empty(x.shape[0])
+        c = self._cs
+        c2 = np.sum(c * c, axis=1)
+        inv2 = 1.0 / (self.sigma * self.sigma)
+        for a in range(0, x.shape[0], chunk):
+            sb = s[a: a + chunk]
+            d2 = np.sum(sb * sb, axis=1)[:, None] - 2.0 * sb @ c.T + c2[None, :]
+            logit = -0.5 * inv2 * np.maximum(d2, 0.0)
+            logit -= logit.max(axis=1, keepdims=True)
+            np.maximum(logit, -600.0, out=logit)
+            w = np.exp(logit)
+            out[a: a + chunk] = (w @ self.targets) / w.sum(axis=1)
+        return out
+
+    def to_dict(self) -> dict:
+        return {"centres": self.centres, "targets": self.targets, "sigma": self.sigma,
+                "mean": self.mean, "std": self.std, "input_names": list(self.input_names)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GRNN":
+        return cls(d["centres"], d["targets"], float(d["sigma"]), mean=d["mean"], std=d["std"],
+                   input_names=tuple(str(n) for n in d["input_names"]))
+
+
+def _sq_dists(s: np.ndarray) -> np.ndarray:
+    sq = np.sum(s * s, axis=1)
+    d2 = sq[:, None] - 2.0 * s @ s.T + sq[None, :]
+    np.maximum(d2, 0.0, out=d2)
+    return d2
+
+
+def loo_rmse(d2: np.ndarray, y: np.ndarray, sigma: float) -> float:
+    """Closed-form leave-one-out RMS error for width ``sigma`` from squared distances ``d2`` (N, N).
+
+    The diagonal is excluded (kernel zeroed), the largest remaining exponent of each row subtracted.
+    """
+    n = y.size
+    logit = d2 * (-0.5 / (sigma * sigma))
+    np.fill_diagonal(logit, -np.inf)
+    logit -= logit.max(axis=1, keepdims=True)
+    np.maximum(logit, -600.0, out=logit)      # also maps the −inf diagonal to e^-600 ≈ 0
+    np.exp(logit, out=logit)
+    pred = (logit @ y) / logit.sum(axis=1)
+    e = pred - y
+    return float(np.sqrt(np.dot(e, e) / n))
+
+
+@dataclass(frozen=True)
+class SigmaSearch:
+    sigma: float
+    loo_rmse: float
+    grid_sigma: tuple[float, ...]
+    grid_rmse: tuple[float, ...]
+
+
+def select_sigma(s: np.ndarray, y: np.ndarray, *, lo: float = 1e-3, hi: float = 3.0, n_grid: int = 24,
+                 tol: float = 0.01) -> SigmaSearch:
+    """σ minimising the closed-form LOO error: log grid over [lo, hi], then golden section on log σ.
+
+    ``s``: standardised inputs (N, D); ``tol``: relative tolerance on σ of the golden-section stage.
+    """
+    s = np.asarray(s, dtype=float)
+    if s.ndim == 1:
+        s = s[:, None]
+    y = np.asarray(y, dtype=float).ravel()
+    d2 = _sq_dists(s)
+    grid = np.geomspace(lo, hi, n_grid)
+    errs = np.array([loo_rmse(d2, y, g) for g in grid])
+    i = int(np.argmin(errs))
+    a = math.log(grid[max(i - 1, 0)])
+    b = math.log(grid[min(i + 1, n_grid - 1)])
+    f = lambda ls: loo_rmse(d2, y, math.exp(ls))  # noqa: E731
+    gr = (math.sqrt(5.0) - 1.0) / 2.0
+    c = b - gr * (b - a)
+    d = a + gr * (b - a)
+    fc, fd = f(c), f(d)
+    while (b - a) > tol:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - gr * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + gr * (b - a)
+            fd = f(d)
+    best_ls, best_f = (c, fc) if fc < fd else (d, fd)
+    if errs[i] < best_f:                     # the grid point itself (edge of the grid)
+        best_ls, best_f = math.log(grid[i]), float(errs[i])
+    return SigmaSearch(math.exp(best_ls), float(best_f), tuple(grid.tolist()), tuple(errs.tolist()))
+
+
+def fit_grnn(x, y, *, input_names: tuple[str, ...] = ("r",), max_centres: int = 2000,
+             sigma: float | None = None, seed: int = 0) -> tuple[GRNN, SigmaSearch | None]:
+    """Fit a GRNN to inputs ``x`` (M, D) and targets ``y`` (M,).
+
+    Samples are thinned to at most ``max_centres`` (evenly by index: calibration records are time
+    series, so this keeps the coverage of every sweep), the inputs standardised, and σ chosen by
+    :func:`select_sigma` unless given. Returns the network and the σ search (None if σ was given).
+    """
+    x = np.asarray(x, dtype=float)
+    if x.ndim == 1:
+        x = x[:, None]
+    y = np.asarray(y, dtype=float).ravel()
+    if x.shape[0] != y.size:
+        raise ValueError(f"{x.shape[0]} input rows but {y.size} targets")
+    good = np.all(np.isfinite(x), axis=1) & np.isfinite(y)
+    if good.sum() < 10:
+        raise ValueError(f"only {int(good.sum())} finite samples to fit a GRNN")
+    x, y = x[good], y[good]
+    if max_centres < 10:
+        raise ValueError(f"max_centres must be >= 10, got {max_centres}")
+    if y.size > max_centres:
+        rng = np.random.default_rng(seed)
+        # even thinning with a random phase inside each stride (no aliasing with periodic sweeps)
+        edges = np.linspace(0, y.size, max_centres + 1)
+        idx = np.minimum((edges[:-1] + rng.random(max_centres) * np.diff(edges)).astype(int), y.size - 1)
+        x, y = x[idx], y[idx]
+    mean = x.mean(axis=0)
+    std = x.std(axis=0)
+    std = np.where(std > 0, std, 1.0)
+    search = None
+    if sigma is None:
+        search = select_sigma((x - mean) / std, y)
+        sigma = search.sigma
+    return GRNN(x, y, sigma, mean=mean, std=std, input_names=input_names), search
+
+
+class TemperatureTable:
+    """Models at calibrated temperatures, blended linearly in the measured temperature.
+
+    ``temperatures_c``: sorted, distinct. :meth:`bracket` returns ``(i, j, alpha)`` so that the blended
+    output is ``(1 − alpha)·out_i + alpha·out_j``; outside the range the nearest end is used (no
+    extrapolation), and ``alpha`` is exactly 0 at a calibrated temperature so one model suffices.
+    """
+
+    def __init__(self, temperatures_c):
+        t = [float(v) for v in temperatures_c]
+        if not t:
+            raise ValueError("need at least one calibrated temperature")
+        if any(b <= a for a, b in zip(t, t[1:])):
+            raise ValueError(f"calibrated temperatures must be increasing, got {t}")
+        self.temperatures_c = tuple(t)
+
+    def bracket(self, temperature_c: float) -> tuple[int, int, float]:
+        t = self.temperatures_c
+        if not (temperature_c > t[0]):       # also NaN → the first
+            return 0, 0, 0.0
+        if temperature_c >= t[-1]:
+            n = len(t) - 1
+            return n, n, 0.0
+        j = 1
+        while t[j] < temperature_c:
+            j += 1
+        i = j - 1
+        alpha = (temperature_c - t[i]) / (t[j] - t[i])
+        if alpha >= 1.0:
+            return j, j, 0.0
+        return i, j, alpha

@@ -1,0 +1,101 @@
+"""GRNN self-sensing estimator: LOO σ selection, log-sum-exp, per-tick = whole-signal, temperature table."""
+
+import numpy as np
+import pytest
+
+from ssgmt_rt.control.grnn import GRNN, TemperatureTable, fit_grnn, loo_rmse, select_sigma, _sq_dists
+
+
+def _data(n=1500, noise=0.02, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0, 1, n)
+    return x, np.sin(2 * np.pi * x) + noise * rng.standard_normal(n)
+
+
+def test_loo_closed_form_matches_explicit_leave_one_out():
+    x, y = _data(60)
+    s = ((x - x.mean()) / x.std())[:, None]
+    sigma = 0.2
+    explicit = []
+    for i in range(y.size):
+        keep = np.arange(y.size) != i
+        g = GRNN(s[keep], y[keep], sigma, mean=[0.0], std=[1.0])
+        explicit.append(g.predict(s[i:i + 1])[0] - y[i])
+    assert loo_rmse(_sq_dists(s), y, sigma) == pytest.approx(np.sqrt(np.mean(np.square(explicit))), rel=1e-9)
+
+
+def test_loo_sigma_on_known_function():
+    x, y = _data()
+    s = ((x - x.mean()) / x.std())[:, None]
+    search = select_sigma(s, y)
+    grid = np.array(search.grid_sigma)
+    errs = np.array(search.grid_rmse)
+    # the refined minimum is no worse than every grid point and sits between its neighbours
+    assert search.loo_rmse <= errs.min() + 1e-12
+    i = int(np.argmin(errs))
+    assert grid[max(i - 1, 0)] <= search.sigma <= grid[min(i + 1, grid.size - 1)]
+    # too small and too large σ are both worse (a real interior minimum)
+    d2 = _sq_dists(s)
+    assert loo_rmse(d2, y, search.sigma / 5) > search.loo_rmse
+    assert loo_rmse(d2, y, search.sigma * 5) > search.loo_rmse
+    # the LOO error approaches the noise level (0.02) on this smooth function
+    assert search.loo_rmse < 0.03
+
+
+def test_fit_and_predict_known_function():
+    x, y = _data(5000)
+    net, search = fit_grnn(x, y, max_centres=2000)
+    assert net.n_centres == 2000                 # capped
+    xt = np.linspace(0.05, 0.95, 200)
+    err = net.predict(xt) - np.sin(2 * np.pi * xt)
+    assert np.sqrt(np.mean(err ** 2)) < 0.02
+    assert search is not None and search.sigma > 0
+
+
+def test_step_equals_predict_and_far_inputs_are_stable():
+    rng = np.random.default_rng(4)
+    x = rng.uniform(0, 1, (800, 2))
+    y = x[:, 0] ** 2 + np.sin(3 * x[:, 1])
+    net, _ = fit_grnn(x, y, input_names=("r", "current"))
+    xt = rng.uniform(-0.2, 1.2, (300, 2))
+    batch = net.predict(xt)
+    buf = np.empty(2)
+    one = []
+    for row in xt:
+        buf[:] = row
+        one.append(net.step(buf))
+    assert np.allclose(one, batch, rtol=0, atol=1e-9)
+    # log-sum-exp: an input very far away still gives a finite answer (the nearest centre's target)
+    far = np.array([1e3, 1e3])
+    v = net.step(far)
+    assert np.isfinite(v) and y.min() <= v <= y.max()
+
+
+def test_bad_construction_is_refused():
+    with pytest.raises(ValueError, match="sigma"):
+        GRNN(np.zeros((3, 1)), np.zeros(3), 0.0)
+    with pytest.raises(ValueError, match="unknown GRNN input"):
+        GRNN(np.arange(3.0)[:, None], np.zeros(3), 1.0, input_names=("volts",))
+    with pytest.raises(ValueError, match="finite"):
+        GRNN(np.array([[0.0], [np.nan]]), np.zeros(2), 1.0)
+
+
+def test_roundtrip_dict():
+    x, y = _data(300)
+    net, _ = fit_grnn(x, y)
+    again = GRNN.from_dict(net.to_dict())
+    assert np.array_equal(again.predict(x[:50]), net.predict(x[:50]))
+
+
+def test_temperature_table_bracket():
+    tab = TemperatureTable([22.0, 40.0, 70.0])
+    assert tab.bracket(22.0) == (0, 0, 0.0)
+    assert tab.bracket(10.0) == (0, 0, 0.0)
+    assert tab.bracket(80.0) == (2, 2, 0.0)
+    i, j, a = tab.bracket(31.0)
+    assert (i, j) == (0, 1) and a == pytest.approx(0.5)
+    i, j, a = tab.bracket(55.0)
+    assert (i, j) == (1, 2) and a == pytest.approx(0.5)
+    assert tab.bracket(40.0)[2] in (0.0, 1.0)
+    with pytest.raises(ValueError):
+        TemperatureTable([40.0, 22.0])

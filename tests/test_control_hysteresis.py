@@ -1,0 +1,149 @@
+"""Play operators and the polynomial-input PI model: known sequences, identification, monotonicity."""
+
+import math
+
+import numpy as np
+import pytest
+
+from ssgmt_rt.control.hysteresis import (PIModel, bernstein_to_monomial, fit_pi, play, play_step,
+                                         rrms_pct, thresholds)
+
+
+def test_play_operator_known_sequence():
+    # threshold 1, state starts at 0: z(0) = max(0.5 - 1, min(0.5, 0)) = 0
+    x = [0.5, 2.0, 3.0, 2.5, 1.0, 1.5, 4.0, 0.0]
+    z, zf = play(x, [1.0])
+    # hand-computed: z = clip(z_prev, x - 1, x)
+    expected = [0.0, 1.0, 2.0, 2.0, 1.0, 1.0, 3.0, 0.0]
+    assert z[:, 0].tolist() == expected
+    assert zf.tolist() == [0.0]
+
+
+def test_play_zero_threshold_is_identity_and_negative_start():
+    x = np.array([-1.0, 2.0, -3.0, 0.5])
+    z, _ = play(x, [0.0, 0.5])
+    assert np.array_equal(z[:, 0], x)
+    # z(0) = max(-1 - 0.5, min(-1, 0)) = -1 (the spec's initial condition)
+    assert z[0, 1] == -1.0
+    assert z[1, 1] == 1.5          # rising: x - r
+    assert z[2, 1] == -3.0         # falling below the state: follows x
+
+
+def test_play_blockwise_equals_whole_signal():
+    rng = np.random.default_rng(0)
+    x = np.cumsum(rng.standard_normal(300))
+    r = thresholds(6) * 5
+    z_all, zf_all = play(x, r)
+    z1, zf1 = play(x[:137], r)
+    z2, zf2 = play(x[137:], r, zf1)
+    assert np.array_equal(np.vstack((z1, z2)), z_all)
+    assert np.array_equal(zf2, zf_all)
+    z = [0.0] * r.size
+    rows = []
+    for v in x:
+        play_step(v, r, z)
+        rows.append(list(z))
+    assert np.array_equal(np.array(rows), z_all)
+
+
+def test_play_rejects_negative_threshold():
+    with pytest.raises(ValueError, match="thresholds"):
+        play([1.0, 2.0], [-0.1])
+
+
+def test_bernstein_conversion_matches_definition():
+    beta = [0.0, 0.2, 0.7, 1.0]
+    w = bernstein_to_monomial(beta)
+    x = np.linspace(0, 1, 11)
+    b = sum(bk * math.comb(3, k) * x ** k * (1 - x) ** (3 - k) for k, bk in enumerate(beta))
+    assert np.allclose(np.polynomial.polynomial.polyval(x, w), b)
+
+
+def _known_model():
+    beta = [0.0, 0.15, 0.45, 0.8, 1.0]
+    return PIModel(in_lo=0.4, in_span=1.6, out_lo=10.0, out_span=80.0,
+                   w_p=tuple(bernstein_to_monomial(beta)), r=tuple(thresholds(10)),
+                   w_h=(0.5, 0.2, 0.1, 0.08, 0.05, 0.04, 0.03, 0.02, 0.01, 0.01, 0.01))
+
+
+def _excitation(t):
+    # 0.1 Hz sine between 0.4 and 2 A with a slow amplitude modulation: major and minor loops
+    return 1.2 + 0.8 * np.sin(2 * np.pi * 0.1 * t) * (0.6 + 0.4 * np.cos(2 * np.pi * 0.037 * t))
+
+
+def test_step_equals_evaluate():
+    model = _known_model()
+    u = _excitation(np.arange(0, 30, 0.01))
+    y, zf = model.evaluate(u)
+    z = model.initial_state()
+    ys = np.array([model.step(v, z) for v in u])
+    assert np.allclose(ys, y, rtol=0, atol=1e-12)
+    assert np.allclose(z, zf, atol=1e-15)
+
+
+def test_fit_recovers_known_model():
+    true = _known_model()
+    t = np.arange(0, 40, 0.01)
+    u = _excitation(t)
+    fit = fit_pi(u, true(u))
+    assert fit.rrms_pct < 0.1
+    assert fit.model.is_monotone()
+    # validated on a different input (not the fitted one): a chirp-like sweep of the range
+    tv = np.arange(0, 30, 0.01)
+    uv = 1.2 + 0.75 * np.sin(2 * np.pi * (0.05 * tv + 0.004 * tv ** 2))
+    assert rrms_pct(true(uv), fit.model(uv)) < 0.2
+    # the polynomial shape is recovered (normalised input is the same: same input range)
+    assert np.allclose(fit.model.w_p, true.w_p, atol=0.1)
+
+
+def test_inverse_identified_from_data_compensates():
+    true = _known_model()
+    t = np.arange(0, 40, 0.01)
+    u = _excitation(t)
+    y = true(u)
+    inv = fit_pi(y, u).model                     # displacement in, current out
+    assert inv.is_monotone()
+    # drive the true hysteresis through the inverse: the output follows the demand. Both start
+    # with a sweep of the whole range (PI operators remember their start state until wiped out).
+    tv = np.arange(0, 30, 0.01)
+    warm = 50 + 40 * np.sin(2 * np.pi * 0.2 * tv[:1000])
+    d = np.concatenate((warm, 50 + 30 * np.sin(2 * np.pi * 0.2 * tv) * (0.7 + 0.3 * np.sin(2 * np.pi * 0.05 * tv))))
+    y_comp = true(inv(d))
+    steady = np.arange(d.size) >= 1000
+    assert rrms_pct(d[steady], y_comp[steady]) < 1.5
+    # without compensation (a straight line through the data) it is much worse
+    a, b = np.polyfit(y, u, 1)
+    y_lin = true(a * d + b)
+    assert rrms_pct(d[steady], y_lin[steady]) > 3 * rrms_pct(d[steady], y_comp[steady])
+
+
+def test_monotone_even_on_noisy_data():
+    true = _known_model()
+    rng = np.random.default_rng(3)
+    t = np.arange(0, 40, 0.01)
+    u = _excitation(t)
+    y = true(u) + rng.standard_normal(u.size) * 2.0      # heavy noise
+    inv = fit_pi(y, u).model
+    assert np.all(inv.cumulative_weights() > 0)
+    assert inv.is_monotone()
+    # a monotone map: a rising input never gives a falling output
+    ramp = np.linspace(y.min() - 5, y.max() + 5, 2000)
+    out = inv(ramp)
+    assert np.all(np.diff(out) >= -1e-12)
+
+
+def test_fit_rejects_bad_data():
+    with pytest.raises(ValueError, match="samples"):
+        fit_pi(np.arange(10.0), np.arange(10.0))
+    x = np.linspace(0, 1, 500)
+    with pytest.raises(ValueError, match="finite"):
+        fit_pi(x, np.where(x > 0.5, np.nan, x))
+    with pytest.raises(ValueError, match="vary"):
+        fit_pi(x, np.ones_like(x))
+
+
+def test_model_roundtrip_dict():
+    m = _known_model()
+    m2 = PIModel.from_dict(m.to_dict())
+    u = _excitation(np.arange(0, 10, 0.01))
+    assert np.array_equal(m(u), m2(u))
