@@ -24,23 +24,23 @@ rig:
       h_bias_tempco_per_k: -0.0012   # relative change of the bias field per kelvin (NdFeB)
     ja:
       ms_am: 765000.0   # saturation magnetisation
-      a_am: 17000.0   # anhysteretic shape parameter
-      k_am: 4000.0   # pinning (loss) parameter
+      a_am: 13036   # anhysteretic shape parameter
+      k_am: 3845.28   # pinning (loss) parameter
       c: 0.18   # reversibility
-      lambda_sat: 0.00139   # saturation strain
+      lambda_sat: 0.00130459   # saturation strain
       rod_length_m: 0.1
       rod_radius_m: 0.005
       eddy_tau_s: 4.0e-05   # eddy-current field lag
       max_step_am: 100.0   # largest field increment per Jiles–Atherton integration step
     magnetoelastic:
-      d_max_m_per_a: 1.46e-08
-      h_d_am: 16500.0
-      mu_t_extra: 8.4
-      mu_t_h_am: 80000.0
-      e_b_pa: 5.07e+10
+      d_max_m_per_a: 1.50898e-08
+      h_d_am: 16854.6
+      mu_t_extra: 7.47595
+      mu_t_h_am: 92294.4
+      e_b_pa: 5.97193e+10
     mechanics:
       m_eff_kg: 0.49
-      q_m: 2.05   # quality factor (underdamped)
+      q_m: 2.05551   # quality factor (underdamped)
       k_disc_n_per_m: 1.0e+06   # disc-spring stiffness
       preload_n: 630.0
     thermal:
@@ -51,7 +51,7 @@ rig:
       c_th_j_per_k: 1000.0   # heat capacity
       expansion_m_per_k: -5.3e-07   # thermal growth of the stack at the tool: (12 - 17.3) ppm/K x 0.1 m
   sensing:
-    turns_gain: 781.0   # N_cs x G: sensing-coil turns times preamplifier gain
+    turns_gain: 744.242   # N_cs x G: sensing-coil turns times preamplifier gain
     air_area_ratio: 1.55   # A_air / A_m: the coil's air gap flux area relative to the rod
     conductivity_s_per_m: 1.66667e+06   # rod conductivity for the eddy-current factor (0 disables it)
     noise_v_per_rthz: 0.0   # coil + preamplifier white noise (the lock-in adds its own input noise)

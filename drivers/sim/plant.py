@@ -461,6 +461,20 @@ class Plant:
         self.state.x_m = self.static_displacement_m() - self.thermal_growth_m()
         self.state.v_m_per_s = 0.0
 
+    def move_quasi_static(self, current_a: float) -> None:
+        """Move the coil current to ``current_a`` infinitely slowly: Jiles–Atherton along the field
+        path, the mechanics at rest at the static point, no time passes (no heating). For the
+        calibration and for tests; the rig never calls it."""
+        st, p = self.state, self.params
+        h = self.applied_field_am(current_a)
+        st.m_irr_am, m_an = ja_advance(st.h_ja_am, h, st.m_irr_am, self._ms, self._a, self._k,
+                                       p.ja.max_step_am)
+        st.m_am = p.ja.c * m_an + (1.0 - p.ja.c) * st.m_irr_am
+        st.h_am = st.h_ja_am = h
+        self._update_state_field()
+        st.x_m = self.static_displacement_m() - self.thermal_growth_m()
+        st.v_m_per_s = 0.0
+
     def _refresh_magnetisation(self) -> None:
         st = self.state
         m_an = self._ms * langevin(st.h_ja_am / self._a)
