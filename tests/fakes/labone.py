@@ -297,3 +297,12 @@ class FakeDAQServer:
             n = max(1, int(round(recording_time_s * self.inst.nodes["demods/0/rate"])))
             out[p] = self.inst.next_samples(n)
         return out
+
+
+class AutoFakeDAQServer(FakeDAQServer):
+    """For configuration files: installs a default fake MFLI at (host, port) on first use."""
+
+    def __init__(self, host: str, port: int, api_level: int = 6, allow_version_mismatch: bool = False):
+        if (host, int(port)) not in SERVERS:
+            install(host, port)
+        super().__init__(host, port, api_level, allow_version_mismatch)
