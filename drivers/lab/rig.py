@@ -116,7 +116,7 @@ class LabRig(Rig):
             from .crio_fpga import CrioFpga, CrioFpgaConfig
 
             fpga_cfg = load_section(CrioFpgaConfig, c.fpga, f"{prefix}.crio.fpga")
-            aio = CrioFpga(inputs, outputs, fpga_cfg, prefix=f"{prefix}.crio")
+            aio = CrioFpga(inputs, outputs, fpga_cfg, period_s=c.period_s, prefix=f"{prefix}.crio")
         amp_cfg = replace(amp_cfg, visa_library=_resolve_visa_library(amp_cfg.visa_library))
         amplifier = Bp4610(amp_cfg)
         lockin = MfliLockIn(cfg.lockin) if cfg.lockin is not None else None

@@ -51,3 +51,26 @@ def crio_server(config: str | os.PathLike = LAB_FAKES_CONFIG, *args: str, physic
                 proc.wait()
         proc.stdout.close()
         proc.stderr.close()
+
+
+def lab_fakes_config(*, udp_port: int | None = None, fpga_bitfile: str | os.PathLike | None = None,
+                     fpga_mode: str = "registers", fpga_resource: str = "RIO-FAKE") -> dict:
+    """The ``rig`` section of lab-fakes.yaml, for the UDP fake (``udp_port``) or the FPGA fake."""
+    import copy
+
+    import yaml
+
+    rig = copy.deepcopy(yaml.safe_load(LAB_FAKES_CONFIG.read_text())["rig"])
+    crio = rig["crio"]
+    if udp_port is not None:
+        crio["udp"]["port"] = udp_port
+    if fpga_bitfile is not None:
+        crio["transport"] = "fpga"
+        crio["fpga"] = {"bitfile": str(fpga_bitfile), "resource": fpga_resource, "mode": fpga_mode,
+                        "session_factory": "fakes.nifpga_fake:FakeSession", "watchdog_ms": 5000,
+                        "ai_fifo": "AI FIFO", "ao_fifo": "AO FIFO", "timeout_ms": 0}
+        for name, ch in crio["inputs"].items():
+            ch["register"] = f"AI{ch['slot']} (V)"
+        for name, ch in crio["outputs"].items():
+            ch["register"] = f"AO{ch['slot']} (V)"
+    return rig
