@@ -147,3 +147,20 @@ def test_model_roundtrip_dict():
     m2 = PIModel.from_dict(m.to_dict())
     u = _excitation(np.arange(0, 10, 0.01))
     assert np.array_equal(m(u), m2(u))
+
+
+def test_fit_with_temperature_covariate():
+    true = _known_model()
+    t = np.arange(0, 40, 0.01)
+    u = _excitation(t)
+    temp = 25.0 + 2.0 * t / t[-1]                      # a slow thermal drift during the record
+    y = true(u) - 0.53 * (temp - 25.0)                 # thermal expansion, µm/K
+    fit = fit_pi(u, y, cov=temp)
+    assert fit.model.cov_weights[0] == pytest.approx(-0.53, abs=0.03)
+    assert fit.rrms_pct < 0.1
+    plain = fit_pi(u, y)
+    assert plain.rrms_pct > 3 * fit.rrms_pct           # without it the drift is fit error
+    # evaluated at another temperature the covariate term shifts the output
+    y_hot = fit.model(u, cov=np.full(u.size, 30.0))
+    y_ref = fit.model(u)                               # at the reference (mean) temperature
+    assert np.allclose(y_hot - y_ref, -0.53 * (30.0 - fit.model.cov_ref[0]), atol=0.2)

@@ -13,7 +13,10 @@ The model (forward H or, with the roles of input and output swapped, the inverse
     p    = P(xn) = sum_j w_p[j] xn**j                  polynomial input operator, P(0)=0, P(1)=1,
                                                        extrapolated linearly outside [0, 1]
     yn   = c + sum_i w_h[i] z_{r_i}[p]                 r_i = i / (m + 1), i = 0..m
-    y    = out_lo + out_span * yn
+    y    = out_lo + out_span * yn + sum_k g[k] (q_k - q_ref[k])
+
+The last term is optional: linear covariates q (e.g. the rod temperature, whose thermal expansion
+shifts the whole curve) with weights g about reference values q_ref (the fit data's means).
 
 Monotone by construction when fitted by :func:`fit_pi`: P is a Bernstein polynomial with increasing
 coefficients (so P' > 0 on [0, 1], and the linear extrapolation keeps that slope), and the cumulative
@@ -143,6 +146,8 @@ class PIModel:
     c: float = 0.0
     input_unit: str = ""
     output_unit: str = ""
+    cov_weights: tuple[float, ...] = ()      # output units per covariate unit
+    cov_ref: tuple[float, ...] = ()
     # Derived, for the per-tick path (plain floats: faster than numpy for ~10 operators).
     _fast: tuple = field(default=(), init=False, repr=False, compare=False)
 
@@ -162,6 +167,10 @@ class PIModel:
         slope1 = sum(d_p)
         w_out = tuple(self.out_span * float(w) for w in self.w_h)
         c_out = self.out_lo + self.out_span * float(self.c)
+        if len(self.cov_weights) != len(self.cov_ref):
+            raise ValueError(f"{len(self.cov_weights)} covariate weights but {len(self.cov_ref)} references")
+        object.__setattr__(self, "cov_weights", tuple(float(v) for v in self.cov_weights))
+        object.__setattr__(self, "cov_ref", tuple(float(v) for v in self.cov_ref))
         object.__setattr__(self, "w_p", w_p)
         object.__setattr__(self, "r", tuple(float(v) for v in self.r))
         object.__setattr__(self, "w_h", tuple(float(v) for v in self.w_h))
@@ -200,20 +209,41 @@ class PIModel:
         p = np.where(xn < 0.0, p0 + s0 * xn, p)
         return np.where(xn > 1.0, p1 + s1 * (xn - 1.0), p)
 
-    def evaluate(self, x, z0=None) -> tuple[np.ndarray, np.ndarray]:
-        """Whole-signal output for input sequence ``x``; returns ``(y, zf)`` (see :func:`play`)."""
+    @property
+    def n_covariates(self) -> int:
+        return len(self.cov_weights)
+
+    def covariate_term(self, cov) -> np.ndarray | float:
+        """sum_k g[k] (q_k − q_ref[k]) for covariates ``cov`` ((n, k) or (k,)); 0 without covariates."""
+        if not self.cov_weights:
+            return 0.0
+        q = np.asarray(cov, dtype=float)
+        if q.ndim == 1 and self.n_covariates > 1:
+            q = q[None, :]
+        q = q.reshape(q.shape[0], -1) if q.ndim > 1 else q[:, None]
+        if q.shape[1] != self.n_covariates:
+            raise ValueError(f"model has {self.n_covariates} covariates, got {q.shape[1]}")
+        return (q - np.asarray(self.cov_ref)) @ np.asarray(self.cov_weights)
+
+    def evaluate(self, x, z0=None, cov=None) -> tuple[np.ndarray, np.ndarray]:
+        """Whole-signal output for input sequence ``x`` (and covariates ``cov`` (n, k), default their
+        reference values); returns ``(y, zf)`` (see :func:`play`)."""
         xn = (np.asarray(x, dtype=float) - self.in_lo) / self.in_span
         z, zf = play(self.poly(xn), self.r, z0)
         yn = self.c + z @ np.asarray(self.w_h)
-        return self.out_lo + self.out_span * yn, zf
+        y = self.out_lo + self.out_span * yn
+        if cov is not None:
+            y = y + self.covariate_term(cov)
+        return y, zf
 
-    def __call__(self, x, z0=None) -> np.ndarray:
-        return self.evaluate(x, z0)[0]
+    def __call__(self, x, z0=None, cov=None) -> np.ndarray:
+        return self.evaluate(x, z0, cov)[0]
 
     def step(self, x: float, z: list) -> float:
         """One sample: advance state ``z`` (a list from :meth:`initial_state`) in place, return y.
 
-        Plain float arithmetic, no allocation; equals :meth:`evaluate` sample by sample.
+        Plain float arithmetic, no allocation; equals :meth:`evaluate` sample by sample (at the
+        covariates' reference values: add ``cov_weights[k] * (q_k − cov_ref[k])`` for others).
         """
         lo, inv, w_rev, p0, p1, s0, s1, r, w_out, c_out = self._fast
         xn = (x - lo) * inv
@@ -242,14 +272,16 @@ class PIModel:
         return {"in_lo": self.in_lo, "in_span": self.in_span, "out_lo": self.out_lo,
                 "out_span": self.out_span, "w_p": list(self.w_p), "r": list(self.r),
                 "w_h": list(self.w_h), "c": self.c, "input_unit": self.input_unit,
-                "output_unit": self.output_unit}
+                "output_unit": self.output_unit, "cov_weights": list(self.cov_weights),
+                "cov_ref": list(self.cov_ref)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "PIModel":
         return cls(in_lo=float(d["in_lo"]), in_span=float(d["in_span"]), out_lo=float(d["out_lo"]),
                    out_span=float(d["out_span"]), w_p=tuple(d["w_p"]), r=tuple(d["r"]),
                    w_h=tuple(d["w_h"]), c=float(d.get("c", 0.0)),
-                   input_unit=str(d.get("input_unit", "")), output_unit=str(d.get("output_unit", "")))
+                   input_unit=str(d.get("input_unit", "")), output_unit=str(d.get("output_unit", "")),
+                   cov_weights=tuple(d.get("cov_weights", ())), cov_ref=tuple(d.get("cov_ref", ())))
 
 
 @dataclass(frozen=True)
@@ -283,7 +315,7 @@ def _bernstein_beta(a: np.ndarray, order: int) -> np.ndarray:
 
 def fit_pi(x, y, *, m: int = 10, order: int = 4, min_cumulative: float = 1e-4,
            skip_warmup: bool = True, max_samples: int = 4000, input_unit: str = "",
-           output_unit: str = "") -> PIFit:
+           output_unit: str = "", cov=None) -> PIFit:
     """Identify a monotone polynomial-input PI model y ≈ H[x] from samples.
 
     ``m``: index of the last operator (m + 1 operators, thresholds i/(m+1)); ``order``: polynomial
@@ -292,6 +324,8 @@ def fit_pi(x, y, *, m: int = 10, order: int = 4, min_cumulative: float = 1e-4,
     before the input has swept its whole range once (the operators' zero start state is not the
     rig's). Long records are decimated to at most ``max_samples`` for the fit (the operators still
     see every sample). For the inverse H⁻¹ call ``fit_pi(displacement, current)``.
+    ``cov``: optional covariates (n,) or (n, k) entering linearly (unbounded weights), e.g. the rod
+    temperature; a covariate that hardly varies gets a weight near 0 (ridge-regularised).
     """
     x = np.asarray(x, dtype=float).ravel()
     y = np.asarray(y, dtype=float).ravel()
@@ -308,6 +342,21 @@ def fit_pi(x, y, *, m: int = 10, order: int = 4, min_cumulative: float = 1e-4,
     if in_hi - in_lo <= 0 or out_hi - out_lo <= 0:
         raise ValueError("input and output must both vary")
     in_span, out_span = in_hi - in_lo, out_hi - out_lo
+    if cov is not None:
+        q = np.asarray(cov, dtype=float)
+        q = q[:, None] if q.ndim == 1 else q
+        if q.shape[0] != x.size:
+            raise ValueError(f"covariates have {q.shape[0]} rows, data {x.size}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError("covariates must be finite")
+        q_ref = q.mean(axis=0)
+        qc = q - q_ref
+        q_scale = np.where(qc.std(axis=0) > 0, qc.std(axis=0), 1.0)
+    else:
+        q_ref = np.zeros(0)
+        qc = np.zeros((x.size, 0))
+        q_scale = np.zeros(0)
+    n_cov = qc.shape[1]
     xn = (x - in_lo) / in_span
     yn = (y - out_lo) / out_span
     r = thresholds(m)
@@ -319,19 +368,26 @@ def fit_pi(x, y, *, m: int = 10, order: int = 4, min_cumulative: float = 1e-4,
         idx = idx[np.linspace(0, idx.size - 1, max_samples).round().astype(int)]
     target = yn[idx]
     # Cumulative parametrisation: sum_i w_i z_i = sum_i s_i (z_i - z_{i+1}), s_i = sum_{j<=i} w_j.
-    lb = np.concatenate(([-np.inf], np.full(m + 1, min_cumulative)))
-    ub = np.full(m + 2, np.inf)
+    lb = np.concatenate(([-np.inf], np.full(m + 1, min_cumulative), np.full(n_cov, -np.inf)))
+    ub = np.full(m + 2 + n_cov, np.inf)
+    qs = qc[idx] / q_scale / out_span if n_cov else np.zeros((idx.size, 0))
+    # a light ridge on the covariate weights keeps them ~0 when the covariate carries no information
+    ridge = np.zeros((n_cov, m + 2 + n_cov))
+    if n_cov:
+        ridge[:, m + 2:] = 1e-3 * np.sqrt(idx.size) * np.eye(n_cov) / out_span
 
     def design(beta):
         p = np.polynomial.polynomial.polyval(xn, bernstein_to_monomial(beta))
         z, _ = play(p, r)
         zd = z.copy()
         zd[:, :-1] -= z[:, 1:]
-        return np.column_stack((np.ones(idx.size), zd[idx]))
+        return np.column_stack((np.ones(idx.size), zd[idx], qs))
 
     def inner(beta):
         a_mat = design(beta)
-        sol = lsq_linear(a_mat, target, bounds=(lb, ub), method="bvls")
+        a_aug = np.vstack((a_mat, ridge)) if n_cov else a_mat
+        t_aug = np.concatenate((target, np.zeros(n_cov))) if n_cov else target
+        sol = lsq_linear(a_aug, t_aug, bounds=(lb, ub), method="bvls")
         return sol.x, a_mat @ sol.x - target
 
     def residual(a):
@@ -345,12 +401,15 @@ def fit_pi(x, y, *, m: int = 10, order: int = 4, min_cumulative: float = 1e-4,
         a_best = a0
     beta = _bernstein_beta(a_best, order)
     sol, _ = inner(beta)
-    s = sol[1:]
+    s = sol[1: m + 2]
     w_h = np.diff(np.concatenate(([0.0], s)))
+    # covariate weights back to output units per covariate unit
+    g_cov = sol[m + 2:] / q_scale if n_cov else np.zeros(0)
     model = PIModel(in_lo=in_lo, in_span=in_span, out_lo=out_lo, out_span=out_span,
                     w_p=tuple(bernstein_to_monomial(beta)), r=tuple(r), w_h=tuple(w_h), c=float(sol[0]),
-                    input_unit=input_unit, output_unit=output_unit)
-    y_hat = model(x)
+                    input_unit=input_unit, output_unit=output_unit, cov_weights=tuple(g_cov),
+                    cov_ref=tuple(q_ref))
+    y_hat = model(x, cov=(q_ref + qc) if n_cov else None)
     e = (y - y_hat)[start:]
     yy = y[start:]
     rms = float(np.sqrt(np.mean(e * e)))
