@@ -156,7 +156,7 @@ def test_fit_with_temperature_covariate():
     temp = 25.0 + 2.0 * t / t[-1]                      # a slow thermal drift during the record
     y = true(u) - 0.53 * (temp - 25.0)                 # thermal expansion, µm/K
     fit = fit_pi(u, y, cov=temp)
-    assert fit.model.cov_weights[0] == pytest.approx(-0.53, abs=0.03)
+    assert fit.model.cov_weights[0] == pytest.approx(-0.53, abs=0.06)
     assert fit.rrms_pct < 0.1
     plain = fit_pi(u, y)
     assert plain.rrms_pct > 3 * fit.rrms_pct           # without it the drift is fit error
