@@ -158,9 +158,13 @@ def test_fit_with_temperature_covariate():
     fit = fit_pi(u, y, cov=temp)
     assert fit.model.cov_weights[0] == pytest.approx(-0.53, abs=0.06)
     assert fit.rrms_pct < 0.1
-    plain = fit_pi(u, y)
-    assert plain.rrms_pct > 3 * fit.rrms_pct           # without it the drift is fit error
-    # evaluated at another temperature the covariate term shifts the output
+    # evaluated at another temperature the covariate term shifts the output ...
     y_hot = fit.model(u, cov=np.full(u.size, 30.0))
     y_ref = fit.model(u)                               # at the reference (mean) temperature
     assert np.allclose(y_hot - y_ref, -0.53 * (30.0 - fit.model.cov_ref[0]), atol=0.2)
+    # ... which a model without the covariate cannot do (it fits the drift into its memory instead)
+    plain = fit_pi(u, y).model
+    truth_hot = true(u) - 0.53 * (30.0 - 25.0)
+    late = t > 10
+    assert rrms_pct(truth_hot[late], y_hot[late]) < 1.0
+    assert rrms_pct(truth_hot[late], plain(u)[late]) > 3 * rrms_pct(truth_hot[late], y_hot[late])
