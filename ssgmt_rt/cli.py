@@ -17,6 +17,8 @@ from ssgmt_rt.config import ConfigError
 # Modules that contribute commands, in the order they appear in --help.
 COMMAND_MODULES = [
     "ssgmt_rt.characterize",
+    "ssgmt_rt.design.cli",
+    "ssgmt_rt.commands_daemon",
 ]
 
 
