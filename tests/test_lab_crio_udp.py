@@ -16,7 +16,7 @@ from drivers.lab.common import INPUT_FIELDS, load_channels
 from drivers.lab.crio_udp import CrioUdp, CrioUdpConfig
 from ssgmt_rt.config import ConfigError, load_section, read_yaml
 
-from fakes import LAB_FAKES_CONFIG, crio_server
+from fakes import LAB_FAKES_CONFIG, start_crio_server
 
 CFG = read_yaml(LAB_FAKES_CONFIG)["rig"]["crio"]
 INPUTS = load_channels(CFG["inputs"], "rig.crio.inputs", tuple(INPUT_FIELDS), "slot")
@@ -76,7 +76,7 @@ def test_channel_map_must_fit_the_frame():
 # --- against the fake target --------------------------------------------------------------
 
 def test_exchange_scales_and_counts():
-    with crio_server() as port:
+    with start_crio_server() as port:
         io = make(port)
         io.open()
         io.set_enabled(True)
@@ -108,13 +108,13 @@ def test_target_absent_is_a_fast_clear_error():
 
 
 def test_wrong_identity_of_the_server():
-    with crio_server(LAB_FAKES_CONFIG, "--bad-magic") as port:
+    with start_crio_server(LAB_FAKES_CONFIG, "--bad-magic") as port:
         with pytest.raises(RigError, match="bad sample magic.*not an SSGMT cRIO I/O server"):
             make(port).open()
 
 
 def test_lost_frames_are_flagged_then_fatal():
-    with crio_server(LAB_FAKES_CONFIG, "--drop-every", "3") as port:
+    with start_crio_server(LAB_FAKES_CONFIG, "--drop-every", "3") as port:
         io = make(port, timeout_s=0.05, max_lost=1)
         io.open()
         flags = []
@@ -124,7 +124,7 @@ def test_lost_frames_are_flagged_then_fatal():
         lost = [f for f in flags if f & Flag.STALE and f & Flag.IO_ERROR]
         assert len(lost) == 2 and io.counters["lost"] == 2
         io.close()
-    with crio_server(LAB_FAKES_CONFIG, "--silent-after", "4") as port:
+    with start_crio_server(LAB_FAKES_CONFIG, "--silent-after", "4") as port:
         io = make(port, timeout_s=0.05, max_lost=2)
         io.open()
         with pytest.raises(RigError, match="3 consecutive frames lost"):
@@ -135,7 +135,7 @@ def test_lost_frames_are_flagged_then_fatal():
 
 
 def test_stale_data_is_flagged_then_fatal():
-    with crio_server(LAB_FAKES_CONFIG, "--stale-after", "3") as port:
+    with start_crio_server(LAB_FAKES_CONFIG, "--stale-after", "3") as port:
         io = make(port, max_stale=2)
         io.open()
         got = []
@@ -148,14 +148,14 @@ def test_stale_data_is_flagged_then_fatal():
 
 
 def test_out_of_range_readback_is_nan_with_a_flag():
-    with crio_server(LAB_FAKES_CONFIG, "--overrange-slot", "1") as port:
+    with start_crio_server(LAB_FAKES_CONFIG, "--overrange-slot", "1") as port:
         io = make(port)
         io.open()
         values, flags, _, _ = io.receive()
         assert math.isnan(values["ref_displacement"]) and flags & Flag.IO_ERROR
         assert not math.isnan(values["force"])
         io.close()
-    with crio_server(LAB_FAKES_CONFIG, "--overrange-slot", "0") as port:
+    with start_crio_server(LAB_FAKES_CONFIG, "--overrange-slot", "0") as port:
         io = make(port)
         io.open()
         values, flags, _, _ = io.receive()
@@ -164,7 +164,7 @@ def test_out_of_range_readback_is_nan_with_a_flag():
 
 
 def test_applied_output_that_differs_from_the_command_is_flagged():
-    with crio_server(LAB_FAKES_CONFIG, "--ao-offset-v", "0.1") as port:
+    with start_crio_server(LAB_FAKES_CONFIG, "--ao-offset-v", "0.1") as port:
         io = make(port)
         io.open()
         io.set_enabled(True)
@@ -174,7 +174,7 @@ def test_applied_output_that_differs_from_the_command_is_flagged():
 
 
 def test_watchdog_trips_to_safe_output_and_needs_a_rearm():
-    with crio_server() as port:
+    with start_crio_server() as port:
         io = make(port, watchdog_ms=50)
         io.open()
         io.set_enabled(True)
@@ -197,7 +197,7 @@ def test_watchdog_trips_to_safe_output_and_needs_a_rearm():
 
 
 def test_disabled_outputs_stay_at_safe_values():
-    with crio_server() as port:
+    with start_crio_server() as port:
         io = make(port)
         io.open()
         for _ in range(20):
@@ -208,7 +208,7 @@ def test_disabled_outputs_stay_at_safe_values():
 
 
 def test_non_finite_command_is_refused():
-    with crio_server() as port:
+    with start_crio_server() as port:
         io = make(port)
         io.open()
         with pytest.raises(ValueError, match="output 'drive' must be finite"):

@@ -13,7 +13,7 @@ from drivers.lab.rig import LabRig
 from drivers.registry import rig_from_config
 from ssgmt_rt.config import ConfigError, default_config_path, read_yaml
 
-from fakes import crio_server, lab_fakes_config
+from fakes import LAB_FAKES_CONFIG, lab_fakes_config, start_crio_server
 from fakes import labone
 from fakes.bp4610_fake import FakeBp4610
 
@@ -23,7 +23,7 @@ FIELDS = ("lockin_r_v", "current_a", "ref_displacement_m", "force_n", "temperatu
 
 @pytest.fixture(scope="module")
 def sim_port():
-    with crio_server(physics="sim", sim_config=SIM_CONFIG) as port:
+    with start_crio_server(physics="sim", sim_config=SIM_CONFIG) as port:
         yield port
 
 
@@ -91,7 +91,7 @@ def test_a_loop_closes_through_the_fakes_like_on_the_simulated_rig(sim_port):
 
 
 def test_lost_target_raises_and_leaves_the_amplifier_off():
-    with crio_server(lab_fakes_config.__globals__["LAB_FAKES_CONFIG"], "--silent-after", "20") as port:
+    with start_crio_server(LAB_FAKES_CONFIG, "--silent-after", "20") as port:
         cfg = lab_fakes_config(udp_port=port)
         cfg["crio"]["udp"]["timeout_s"] = 0.05
         rig = rig_from_config(cfg)

@@ -19,7 +19,7 @@ from drivers.interface import Capabilities, Flag, Rig, RigError, Sample
 from drivers.registry import rig_from_config
 from ssgmt_rt.config import default_config_path, read_yaml
 
-from fakes import crio_server, lab_fakes_config
+from fakes import LAB_FAKES_CONFIG, lab_fakes_config, start_crio_server
 
 PERIOD_S = 1e-3
 SIM_CONFIG = default_config_path("sim.yaml")
@@ -27,7 +27,7 @@ SIM_CONFIG = default_config_path("sim.yaml")
 
 @pytest.fixture(scope="module")
 def udp_port():
-    with crio_server(physics="sim", sim_config=SIM_CONFIG) as port:
+    with start_crio_server(physics="sim", sim_config=SIM_CONFIG) as port:
         yield port
 
 

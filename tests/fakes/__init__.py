@@ -24,7 +24,7 @@ LAB_FAKES_CONFIG = Path(__file__).resolve().parent / "lab-fakes.yaml"
 
 
 @contextlib.contextmanager
-def crio_server(config: str | os.PathLike = LAB_FAKES_CONFIG, *args: str, physics: str = "linear",
+def start_crio_server(config: str | os.PathLike = LAB_FAKES_CONFIG, *args: str, physics: str = "linear",
                 sim_config: str | os.PathLike | None = None, timeout_s: float = 30.0):
     """Start ``fakes.crio_server`` in a subprocess; yields its UDP port; stops it on exit."""
     cmd = [sys.executable, "-m", "fakes.crio_server", "--config", str(config), "--physics", physics,
