@@ -69,7 +69,7 @@ design:
     sensing_turns: maximize             # eq. 22 maximises N_cs; the text after eq. 15 says keep it "as small
                                         #   as the design index allows". We follow eq. 22; `minimize` is the
                                         #   other reading (also: --sensing-turns on the command line).
-    weights:                            # weighted sum J = sum w_i s_i f_i / f_i(Table 1 selected) / sum w_i,
+    weights:                            # weighted sum J = sum w_i s_i (f_i / f_i(Table 1 selected) - 1) / sum w_i,
       h_rod_am: 1                       #   s_i = -1 for a maximised objective: J = 0 at the built design,
       n_cs: 1                           #   negative where a design is better on balance. The paper does not
       f_m_hz: 1                         #   say how it combined them; equal weights on relative change.

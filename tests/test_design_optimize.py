@@ -69,6 +69,23 @@ def test_weighted_sum_is_zero_at_the_reference_and_the_swarm_beats_it(obj):
     np.testing.assert_array_equal(res.x_m, again.x_m)
 
 
+@pytest.mark.parametrize("sense", ["maximize", "minimize"])
+def test_every_normalised_objective_is_zero_at_the_reference(sense):
+    o = DesignObjectives(DesignConfig(objectives=Objectives(sensing_turns=sense)))
+    f, _ = o.normalised(np.array([[TABLE1_SELECTED_MM[n] * 1e-3 for n in PARAMETER_NAMES]]))
+    np.testing.assert_allclose(f, 0.0, atol=1e-12)
+    # physical() undoes the normalisation
+    ev = evaluate(DesignParams.from_mm(TABLE1_SELECTED_MM))
+    np.testing.assert_allclose(o.physical(f)[0], [float(v) for v in ev.objectives.values()], rtol=1e-12)
+    # another design scores its relative change: + where worse, - where better
+    other = dict(TABLE1_SELECTED_MM, l_cs=22.0, t_y=2.5)
+    g, _ = o.normalised(np.array([[other[n] * 1e-3 for n in PARAMETER_NAMES]]))
+    ev2 = evaluate(DesignParams.from_mm(other))
+    assert g[0, 5] == pytest.approx(float(ev2.objectives["m_kg"] / ev.objectives["m_kg"]) - 1) and g[0, 5] > 0
+    n_cs_change = float(ev2.objectives["n_cs"] / ev.objectives["n_cs"]) - 1          # +10 %
+    assert g[0, 1] == pytest.approx(-n_cs_change if sense == "maximize" else n_cs_change)
+
+
 def test_sense_of_sensing_turns_moves_l_cs_to_the_other_bound():
     i = PARAMETER_NAMES.index("l_cs")
     hi = weighted_swarm(DesignObjectives(DesignConfig()), swarm=16, iterations=40, seed=2)

@@ -135,7 +135,8 @@ class ParameterBounds:
 
 @dataclass(frozen=True)
 class Weights:
-    """Weights of the weighted sum; each objective enters as sign * f / f(reference design)."""
+    """Weights of the weighted sum; each objective enters as its relative change from the reference
+    design, sign * (f / f_ref - 1), sign -1 for a maximised one."""
 
     h_rod_am: float = field(default=1.0, metadata=bounds(ge=0))
     n_cs: float = field(default=1.0, metadata=bounds(ge=0))

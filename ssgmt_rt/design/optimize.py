@@ -6,10 +6,10 @@ for the weighted sum, which is what the paper did with MATLAB's single-objective
 Constraints go to pymoo as g(x) <= 0 (relative violations, see ``model.Constraint.violation``) and are
 handled feasibility-first; the parameter bounds are the search box.
 
-Every objective enters in the same normalised, minimised form F_i = s_i f_i / f_i(ref) with s_i = -1
-for a maximised one and ref the design of ``reference`` (default: Table 1's selected design), so the
-weighted sum J = sum w_i F_i / sum w_i is 0 at the reference and negative where a design is better on
-balance. Same seed, same settings -> the same front and the same optimum.
+Every objective enters in the same normalised, minimised form F_i = s_i (f_i / f_i(ref) - 1) with
+s_i = -1 for a maximised one and ref the design of ``reference`` (default: Table 1's selected design):
+F_i is the relative change from the reference, negative where better. The weighted sum
+J = sum w_i F_i / sum w_i is then 0 at the reference and negative where a design is better on balance. Same seed, same settings -> the same front and the same optimum.
 """
 
 from __future__ import annotations
@@ -69,14 +69,14 @@ class DesignObjectives:
         f = np.column_stack([np.broadcast_to(ev.objectives[n], len(x)) for n in OBJECTIVE_NAMES])
         g = np.column_stack([np.broadcast_to(c.violation, len(x)) for c in ev.constraints
                              if c.name in self.constraint_names])
-        return self.sign * f / self.scale, g
+        return self.sign * (f / self.scale - 1.0), g
 
     def weighted(self, f_normalised: np.ndarray) -> np.ndarray:
         return f_normalised @ self.weights / self.weights.sum()
 
     def physical(self, f_normalised: np.ndarray) -> np.ndarray:
         """Back from the normalised form to the objectives in their units."""
-        return f_normalised * self.scale / self.sign
+        return (f_normalised / self.sign + 1.0) * self.scale
 
 
 class _DesignProblem(Problem):
