@@ -198,7 +198,8 @@ def end_yoke_reluctance(rod_r_m, outer_r_m, t_y_m, yoke_mu_r):
     R = ln(r_ca2 / r_m) / (2 pi mu_iron t_y).
 
     Eq. 11's yoke term 2/(mu_iron t_y) has the same form with the factor ln(r2/r_m)/(2 pi) taken as 1
-    (eight times larger at Table 1's geometry); with mu_iron ~ 5000 mu0 either is < 0.1 % of the rod's.
+    (eight times larger at Table 1's geometry); with mu_iron = 5000 mu0 the two yokes add 0.016 % (this
+    form) or 0.13 % (printed) to the rod's reluctance, so H_rod hardly depends on t_y either way.
     """
     return np.log(outer_r_m / rod_r_m) / (2 * np.pi * yoke_mu_r * MU0 * t_y_m)
 
@@ -232,8 +233,9 @@ def yoke_eddy_loss(flux_peak_wb, rod_r_m, outer_r_m, t_y_m, frequency_hz, resist
     W_yl = 2 * pi t_y f^2 Phi^2 ln(r_ca2 / r_m) / (12 rho).
 
     Eq. 13-14 instead divide the flux by the yoke's face area, i.e. take B normal to the plate, for
-    which the thin-sheet formula does not hold. Valid while t_y is well below the skin depth of the
-    yoke (permalloy at 10 Hz: ~1.6 mm with mu_r 5000, so only roughly).
+    which the thin-sheet formula does not hold. The formula assumes t_y well below the yoke's skin
+    depth; at 10 Hz with mu_r 5000 that is 0.7 mm for the printed rho (1.6 mm for real permalloy), so
+    for t_y = 1.5-3 mm it overstates the loss. It is kept as the paper's loss index.
     """
     return (2 * np.pi * t_y_m * frequency_hz**2 * flux_peak_wb**2 * np.log(outer_r_m / rod_r_m)
             / (12 * resistivity_ohm_m))
