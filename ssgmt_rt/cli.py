@@ -18,6 +18,7 @@ from ssgmt_rt.config import ConfigError
 COMMAND_MODULES = [
     "ssgmt_rt.characterize",
     "ssgmt_rt.design.cli",
+    "ssgmt_rt.commands_daemon",
 ]
 
 

@@ -60,6 +60,7 @@ from __future__ import annotations
 import collections
 import math
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -67,6 +68,7 @@ import numpy as np
 
 from drivers.interface import Flag, Sample
 from ssgmt_rt.config import ConfigError, bounds
+from ssgmt_rt.control.trajectory import Trajectory
 
 IDLE, ARMED, RUNNING, EXPERIMENT, FAULT, OFF = "idle", "armed", "running", "experiment", "fault", "off"
 STATES = (IDLE, ARMED, RUNNING, EXPERIMENT, FAULT, OFF)
@@ -146,17 +148,28 @@ def _traj_values(traj: Any, t_s: np.ndarray) -> np.ndarray:
     return np.fromiter((f(float(t)) for t in t_s), dtype=float, count=len(t_s))
 
 
-class Plan:
-    """Desired displacement (µm) over loop time: ``move`` from ``start_um`` at ``t0_s`` to the
-    trajectory's first value with a raised-cosine blend, then ``traj`` (its own time origin at the
-    end of the move), then a hold at its last value. ``traj`` None: the move's end is held."""
+class Plan(Trajectory):
+    """Desired displacement (µm) over *loop* time: a move from ``start_um`` at ``t0_s`` to the
+    trajectory's first value (a raised-cosine blend whose peak speed is ``move_speed_um_per_s``),
+    then ``traj`` (its own time origin at the end of the move), then a hold at its last value.
+    ``traj`` None: the move's end is held.
+
+    It is a control-core Trajectory whose time is the loop's: the supervisor hands it to the
+    controller with ``set_trajectory(plan, start_s=0.0)``. ``range_um``/``max_slew_um_per_s`` come
+    from the check made before motion (``checked``: min_um, max_um, max_slew_um_per_s of ``traj``),
+    so the controller's own validation costs the loop nothing.
+    """
+
+    kind = "plan"
 
     def __init__(self, t0_s: float, start_um: float, end_um: float, move_speed_um_per_s: float,
-                 traj: Any = None, label: str = "setpoint"):
+                 traj: Any = None, label: str = "setpoint", checked: dict | None = None):
+        super().__init__({"kind": "plan", "label": label})
         self.t0_s = float(t0_s)
         self.start_um = float(start_um)
         self.end_um = float(end_um)
         dist = abs(self.end_um - self.start_um)
+        self.move_speed_um_per_s = float(move_speed_um_per_s)
         self.move_s = (math.pi / 2.0) * dist / move_speed_um_per_s if dist > 0 else 0.0
         self.t1_s = self.t0_s + self.move_s
         self.traj = traj
@@ -166,7 +179,40 @@ class Plan:
         self.hold_um = self.end_um
         if traj is not None and math.isfinite(self.traj_duration_s):
             self.hold_um = float(traj.value_um(self.traj_duration_s))
-        self.duration_s = self.t_end_s - self.t0_s
+        self.span_s = self.t_end_s - self.t0_s
+        op = getattr(traj, "operating_point_um", None) if traj is not None else None
+        op = op() if callable(op) else op
+        self._op = float(op) if op is not None else self.end_um
+        self.continuous = bool(getattr(traj, "continuous", True)) if traj is not None else True
+        lo, hi = min(self.start_um, self.end_um), max(self.start_um, self.end_um)
+        slew = self.move_speed_um_per_s if dist > 0 else 0.0
+        if traj is not None:
+            if checked is None:
+                checked = {}
+            lo = min(lo, checked.get("min_um", self.end_um))
+            hi = max(hi, checked.get("max_um", self.end_um))
+            slew = max(slew, checked.get("max_slew_um_per_s", 0.0))
+        self._checked_traj = traj is None or bool(checked)
+        self._range = (lo, hi)
+        self._slew = slew
+
+    @property
+    def operating_point_um(self) -> float:
+        return self._op
+
+    @property
+    def duration_s(self) -> float | None:
+        return self.t_end_s if math.isfinite(self.t_end_s) else None
+
+    def range_um(self, horizon_s: float) -> tuple[float, float]:
+        if self._checked_traj:
+            return self._range
+        return super().range_um(horizon_s)
+
+    def max_slew_um_per_s(self, horizon_s: float) -> float:
+        if self._checked_traj:
+            return self._slew
+        return super().max_slew_um_per_s(horizon_s)
 
     def value_um(self, t_s: float) -> float:
         if t_s < self.t1_s:
@@ -299,7 +345,7 @@ def random_current_program(center_a: float, rms_a: float, f_lo_hz: float, f_hi_h
 class Request:
     """A queued command: ``wait(timeout_s)`` returns its result or raises its error."""
 
-    __slots__ = ("name", "kwargs", "result", "error", "_done")
+    __slots__ = ("name", "kwargs", "result", "error", "_done", "_lock", "_state")
 
     def __init__(self, name: str, kwargs: dict):
         self.name = name
@@ -307,6 +353,24 @@ class Request:
         self.result: Any = None
         self.error: BaseException | None = None
         self._done = threading.Event()
+        self._lock = threading.Lock()
+        self._state = "queued"          # queued → started | cancelled
+
+    def take(self) -> bool:
+        """The loop's thread: claim the request for applying (False if it was cancelled)."""
+        with self._lock:
+            if self._state == "cancelled":
+                return False
+            self._state = "started"
+            return True
+
+    def cancel(self) -> bool:
+        """Withdraw a request that has not been applied (True); False if it is already applied."""
+        with self._lock:
+            if self._state == "queued":
+                self._state = "cancelled"
+                return True
+            return False
 
     def finish(self, result: Any = None, error: BaseException | None = None) -> None:
         self.result, self.error = result, error
@@ -424,6 +488,8 @@ class Supervisor:
         q = self._queue
         while q:
             req = q.popleft()
+            if not req.take():
+                continue
             try:
                 result = getattr(self, f"_apply_{req.name}")(**req.kwargs)
             except SupervisorError as exc:
@@ -448,6 +514,7 @@ class Supervisor:
         return self._apply_setpoint(**self._prepare_setpoint(um=um))
 
     def track(self, trajectory: Any, label: str = "trajectory"):
+        """Follow ``trajectory`` (a control-core Trajectory, time 0 = its start) after a smooth move."""
         return self._apply_track(**self._prepare_track(trajectory=trajectory, label=label))
 
     def stop(self):
@@ -465,8 +532,8 @@ class Supervisor:
     def calibrate(self, **kw):
         return self._apply_calibrate(**self._prepare_calibrate(**kw))
 
-    def load_models(self, models: Any):
-        return self._apply_load_models(models=models)
+    def load_models(self, controller: Any):
+        return self._apply_load_models(controller=controller)
 
     def shutdown(self):
         return self._apply_shutdown()
@@ -482,7 +549,7 @@ class Supervisor:
         um = float(um)
         if not math.isfinite(um):
             raise BadArgument(f"{what} must be finite, got {um!r}")
-        lo, hi = self.cfg.stroke_min_um, self.cfg.stroke_max_um
+        lo, hi, _ = self.limits()
         if not (lo <= um <= hi):
             raise OutOfRange(f"{what} {um:g} um is beyond the stroke [{lo:g}, {hi:g}] um")
         return um
@@ -490,8 +557,13 @@ class Supervisor:
     def _prepare_setpoint(self, um: Any) -> dict:
         return {"um": self._check_um(um, "setpoint")}
 
-    def check_trajectory(self, traj: Any) -> None:
-        """Refuse a trajectory beyond the stroke or steeper than the slew limit (before motion)."""
+    def check_trajectory(self, traj: Any, chunk: int = 8192) -> None:
+        """Refuse a trajectory beyond the stroke or steeper than the slew limit (before motion).
+
+        Sampled at a quarter of the loop period over its duration (endless ones: over
+        ``validate_horizon_s``), in chunks with a GIL yield between them: this runs in the command
+        thread while the loop runs, and one long numpy call would hold the loop off.
+        """
         if not callable(getattr(traj, "value_um", None)):
             raise BadArgument(f"a trajectory needs value_um(t_s), got {type(traj).__name__}")
         dur = _traj_duration(traj)
@@ -501,29 +573,57 @@ class Supervisor:
         if n > 2_000_000:
             dt = horizon / 2_000_000
             n = 2_000_001
-        t = np.arange(n) * dt
-        if math.isfinite(dur):
-            t = np.append(t[t < dur], dur)
-        v = _traj_values(traj, t)
-        if not np.all(np.isfinite(v)):
-            i = int(np.argmin(np.isfinite(v)))
-            raise BadArgument(f"trajectory is not finite at t = {t[i]:.6g} s")
-        lo, hi = self.cfg.stroke_min_um, self.cfg.stroke_max_um
-        bad = (v < lo) | (v > hi)
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise OutOfRange(f"trajectory reaches {v[i]:.6g} um at t = {t[i]:.6g} s, beyond the "
-                             f"stroke [{lo:g}, {hi:g}] um")
-        if len(v) > 1:
-            slope = np.abs(np.diff(v) / np.diff(t))
-            i = int(np.argmax(slope))
-            if slope[i] > self.cfg.max_slew_um_per_s:
-                raise OutOfRange(f"trajectory slews at {slope[i]:.6g} um/s at t = {t[i]:.6g} s, "
-                                 f"above the limit {self.cfg.max_slew_um_per_s:g} um/s")
+        # the change over one loop period on the fine grid: a slope for smooth trajectories, the
+        # per-tick jump for stepped ones. Kinds with intended jumps (step, staircase: continuous =
+        # False) are checked for stroke only; the controller's command slew limit shapes their edges.
+        w = max(1, int(round(self.period_s / dt)))
+        check_slew = bool(getattr(traj, "continuous", True))
+        lo, hi, max_slew = self.limits()
+        tail_t = np.empty(0)
+        tail_v = np.empty(0)
+        vmin, vmax, smax = math.inf, -math.inf, 0.0
+        for i0 in range(0, n, chunk):
+            t = np.arange(i0, min(n, i0 + chunk)) * dt
+            if math.isfinite(dur) and i0 + chunk >= n:
+                t = np.append(t[t < dur], dur)
+            v = _traj_values(traj, t)
+            if not np.all(np.isfinite(v)):
+                i = int(np.argmin(np.isfinite(v)))
+                raise BadArgument(f"trajectory is not finite at t = {t[i]:.6g} s")
+            bad = (v < lo) | (v > hi)
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise OutOfRange(f"trajectory reaches {v[i]:.6g} um at t = {t[i]:.6g} s, beyond "
+                                 f"the stroke [{lo:g}, {hi:g}] um")
+            vmin, vmax = min(vmin, float(v.min())), max(vmax, float(v.max()))
+            if check_slew:
+                tt = np.concatenate([tail_t, t])
+                vv = np.concatenate([tail_v, v])
+                if len(vv) > w:
+                    slope = np.abs(vv[w:] - vv[:-w]) / (tt[w:] - tt[:-w])
+                    i = int(np.argmax(slope))
+                    smax = max(smax, float(slope[i]))
+                    if slope[i] > max_slew:
+                        raise OutOfRange(f"trajectory slews at {slope[i]:.6g} um/s at t = "
+                                         f"{tt[i]:.6g} s, above the limit {max_slew:g} um/s")
+                tail_t, tail_v = tt[-w:], vv[-w:]
+            time.sleep(0)                # let the loop's thread have the GIL
+        return {"min_um": vmin, "max_um": vmax, "max_slew_um_per_s": smax}
+
+    def limits(self) -> tuple[float, float, float]:
+        """(stroke min, stroke max, slew) in µm, µm/s: the supervisor's config intersected with the
+        controller's own limits where it has them (so the controller never refuses a checked plan)."""
+        lo, hi, slew = self.cfg.stroke_min_um, self.cfg.stroke_max_um, self.cfg.max_slew_um_per_s
+        lim = getattr(self.controller, "limits", None)
+        if lim is not None:
+            lo = max(lo, float(getattr(lim, "min_um", lo)))
+            hi = min(hi, float(getattr(lim, "max_um", hi)))
+            slew = min(slew, float(getattr(lim, "max_slew_um_per_s", slew)))
+        return lo, hi, slew
 
     def _prepare_track(self, trajectory: Any, label: str = "trajectory") -> dict:
-        self.check_trajectory(trajectory)
-        return {"trajectory": trajectory, "label": label}
+        checked = self.check_trajectory(trajectory)
+        return {"trajectory": trajectory, "label": label, "checked": checked}
 
     def _prepare_mode(self, name: Any) -> dict:
         modes = getattr(self.controller, "MODES", None) or getattr(self.controller, "modes", None)
@@ -644,12 +744,18 @@ class Supervisor:
             return self.cfg.rest_um
         return 0.5 * (self.cfg.stroke_min_um + self.cfg.stroke_max_um)
 
+    def _hand_plan(self, plan: Plan) -> None:
+        try:
+            self.controller.set_trajectory(plan, start_s=0.0)   # the plan runs on loop time
+        except (ValueError, TypeError) as exc:
+            raise OutOfRange(f"{plan.label}: the controller refused it: {exc}") from None
+
     def _start_plan(self, plan: Plan) -> None:
+        self._hand_plan(plan)
         if self.state == ARMED:
             self.rest_um = self.cfg.rest_um if self.cfg.rest_um is not None else plan.start_um
         self.plan = plan
         self.stopping = False
-        self.controller.set_trajectory(plan)
         self._set_state(RUNNING, plan.label)
         self.activity = plan.label
 
@@ -660,11 +766,11 @@ class Supervisor:
         self._start_plan(plan)
         return {"state": self.state, "from_um": start, "to_um": um, "move_s": plan.move_s}
 
-    def _apply_track(self, trajectory: Any, label: str = "trajectory"):
+    def _apply_track(self, trajectory: Any, label: str = "trajectory", checked: dict | None = None):
         self._require("track")
         start = self._sensed_now_um()
         first = float(trajectory.value_um(0.0))
-        plan = Plan(self.t_s, start, first, self.cfg.move_speed_um_per_s, trajectory, label)
+        plan = Plan(self.t_s, start, first, self.cfg.move_speed_um_per_s, trajectory, label, checked)
         self._start_plan(plan)
         return {"state": self.state, "from_um": start, "starts_at_s": plan.t1_s,
                 "duration_s": plan.traj_duration_s if math.isfinite(plan.traj_duration_s) else None}
@@ -681,8 +787,8 @@ class Supervisor:
         rest = self.rest_um if math.isfinite(self.rest_um) else self._sensed_now_um()
         start = self.plan.value_um(self.t_s) if self.plan is not None else self._sensed_now_um()
         plan = Plan(self.t_s, start, rest, self.cfg.move_speed_um_per_s, None, "stopping")
+        self._hand_plan(plan)
         self.plan = plan
-        self.controller.set_trajectory(plan)
         self.stopping = True
         self.activity = "stopping"
         return {"state": self.state, "to_um": rest, "move_s": plan.move_s}
@@ -719,14 +825,13 @@ class Supervisor:
     def _apply_calibrate(self, experiment: Experiment):
         return self._apply_experiment(experiment)
 
-    def _apply_load_models(self, models: Any):
+    def _apply_load_models(self, controller: Any):
+        """Swap in a controller built (off the loop) from new models; keeps the mode."""
         self._require("load_models")
-        load = getattr(self.controller, "load_models", None)
-        if load is None:
-            raise BadArgument("this controller cannot load models")
-        load(models)
-        self._event("models", status="loaded")
-        return {"loaded": True}
+        controller.set_mode(self.mode_name)
+        self.controller = controller
+        self._event("models", status="controller replaced")
+        return {"loaded": True, "state": self.state}
 
     def _apply_shutdown(self):
         self.plan = None
@@ -876,7 +981,7 @@ class Supervisor:
             "experiment": None if exp is None else {"name": exp.name, "progress": exp.progress},
             "plan": None if self.plan is None else {"label": self.plan.label,
                                                      "t0_s": self.plan.t0_s,
-                                                     "duration_s": _json_float(self.plan.duration_s)},
+                                                     "span_s": _json_float(self.plan.span_s)},
             "commands_applied": self.commands_applied,
         }
 

@@ -91,6 +91,7 @@ class StandinController:
         self.period_s = period_s
         self.mode = "hybrid"
         self.traj = None
+        self.t0 = None
         self.kp = 0.0
         self.ki_per_s = 0.0
         self.integ_a = 0.0
@@ -110,8 +111,9 @@ class StandinController:
             raise ValueError(f"unknown mode {name!r}")
         self.mode = name
 
-    def set_trajectory(self, traj) -> None:
+    def set_trajectory(self, traj, start_s=None) -> None:
         self.traj = traj
+        self.t0 = start_s
 
     def set_params(self, **kw):
         for k, v in kw.items():
@@ -139,7 +141,9 @@ class StandinController:
         if self.output_override is not None:
             return self.output_override
         y = self.sense_um(sample)
-        d = self.traj.value_um(t_s) if self.traj is not None else y
+        if self.traj is not None and self.t0 is None:
+            self.t0 = t_s
+        d = self.traj.value_um(t_s - self.t0) if self.traj is not None else y
         e = d - y
         u = d / GAIN_UM_PER_A
         if self.mode == "hybrid_feedback":
@@ -158,3 +162,64 @@ class SineTrajectory:
 
     def value_um(self, t_s: float) -> float:
         return self.o + self.a * math.sin(2 * math.pi * self.f * t_s)
+
+
+class LaserPIController:
+    """Test-only stand-in for the composite controller on the *simulated* rig, before calibrated
+    models exist: a PI on the laser reference (the real controller never reads the laser; this
+    one is for exercising the daemon, not for accuracy)."""
+
+    MODES = ("open_loop", "feedforward", "hybrid", "hybrid_feedback")
+
+    def __init__(self, period_s: float, bias_current_a: float = 1.2, ki_a_per_um_s: float = 0.8):
+        self.period_s = period_s
+        self.mode = "hybrid"
+        self.traj = None
+        self.t0 = None
+        self.u = bias_current_a
+        self.ki = ki_a_per_um_s
+        self.last_sensed_um = math.nan
+        self.last_desired_um = math.nan
+        self.last_error_um = math.nan
+
+    def sense_um(self, sample: Sample) -> float:
+        return sample.ref_displacement_m * 1e6
+
+    def set_mode(self, name):
+        if name not in self.MODES:
+            raise ValueError(f"unknown mode {name!r}")
+        self.mode = name
+
+    def set_trajectory(self, traj, start_s=None):
+        self.traj, self.t0 = traj, start_s
+
+    def set_params(self, **kw):
+        for k, v in kw.items():
+            if k != "ki_a_per_um_s":
+                raise KeyError(f"unknown parameter {k!r} (known: ki_a_per_um_s)")
+            self.ki = float(v)
+        return self.params()
+
+    def params(self):
+        return {"ki_a_per_um_s": self.ki}
+
+    def weights(self):
+        return {"g": [self.ki], "c": [self.u]}
+
+    def reset_state(self):
+        pass
+
+    def step(self, sample: Sample, t_s: float) -> float:
+        y = self.sense_um(sample)
+        if self.t0 is None:
+            self.t0 = t_s
+        d = self.traj.value_um(t_s - self.t0) if self.traj is not None else y
+        e = d - y
+        self.u = min(max(self.u + self.ki * e * self.period_s, 0.0), 2.5)
+        self.last_sensed_um, self.last_desired_um, self.last_error_um = y, d, e
+        return self.u
+
+
+def laser_pi_factory(config, period_s, caps, base_dir):
+    """daemon.controller_factory for the subprocess tests: "standins_loop:laser_pi_factory"."""
+    return LaserPIController(period_s)

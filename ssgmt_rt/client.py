@@ -1,0 +1,236 @@
+"""Python client of the daemon (what the CLI and the tests use).
+
+    from ssgmt_rt.client import Client
+    with Client.from_config(read_yaml("config/sim.yaml")) as c:
+        c.arm()
+        c.setpoint(40.0)
+        c.track({"kind": "sine", "amplitude_um": 20, "frequency_hz": 3, "offset_um": 40})
+        with c.subscribe(["state", "event"]) as sub:
+            for msg in sub:                     # dicts as in docs/PROTOCOL.md
+                if msg["topic"] == "state":
+                    print(msg["cols"]["sensed_um"][-1])
+        c.stop(); c.disarm()
+
+``Client(command_endpoint, telemetry_endpoint=None, timeout_s=5.0)``: ``call(cmd, **args)`` returns
+the result or raises :class:`DaemonError` (``code``, ``message``) for an error reply and
+:class:`DaemonUnavailable` when no daemon answers in time. The command socket is a DEALER, so a
+timed-out request does not wedge the client: a late reply is recognised by its id and dropped.
+Shortcuts: ``ping status arm disarm reset setpoint track stop mode get_params set_params identify
+calibrate save_models load_models shutdown``.
+
+``subscribe(topics=("state",), hwm=100_000)`` → :class:`Subscription`, an iterator of decoded
+telemetry messages that counts sequence gaps per topic (``gaps``, ``lost``) and tick gaps in
+``state`` frames (``lost_ticks``); ``next(timeout_s)`` returns None on timeout.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import zmq
+
+from ssgmt_rt.protocol import (PROTOCOL_VERSION, TOPICS, decode_frame, encode_request, unpackb)
+
+
+class DaemonError(Exception):
+    """The daemon answered with an error."""
+
+    def __init__(self, code: str, message: str):
+        self.code = code
+        self.message = message
+        super().__init__(f"{code}: {message}")
+
+
+class DaemonUnavailable(Exception):
+    """No daemon answered."""
+
+
+class Subscription:
+    def __init__(self, ctx: zmq.Context, endpoint: str, topics: Iterable[str], hwm: int):
+        self.sock = ctx.socket(zmq.SUB)
+        self.sock.setsockopt(zmq.RCVHWM, hwm)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.connect(endpoint)
+        self.topics = list(topics)
+        for t in self.topics:
+            if t not in TOPICS:
+                raise ValueError(f"unknown topic {t!r} (topics: {', '.join(TOPICS)})")
+            self.sock.setsockopt(zmq.SUBSCRIBE, t.encode())
+        self.last_seq: dict[str, int] = {}
+        self.gaps = 0            # discontinuities in any topic's sequence numbers
+        self.lost = 0            # messages missing across those gaps
+        self.next_tick: int | None = None
+        self.lost_ticks = 0      # ticks missing between consecutive state frames
+        self.received = 0
+
+    def _account(self, msg: dict) -> None:
+        topic, seq = msg.get("topic"), msg.get("seq")
+        last = self.last_seq.get(topic)
+        if last is not None and seq != last + 1:
+            self.gaps += 1
+            self.lost += max(0, seq - last - 1)
+        self.last_seq[topic] = seq
+        if topic == "state":
+            tick0, n = msg["tick0"], msg["n"]
+            if self.next_tick is not None and tick0 != self.next_tick:
+                self.lost_ticks += max(0, tick0 - self.next_tick)
+            self.next_tick = tick0 + n
+        self.received += 1
+
+    def next(self, timeout_s: float | None = None) -> dict | None:
+        if timeout_s is not None and not self.sock.poll(int(timeout_s * 1000)):
+            return None
+        msg = decode_frame(self.sock.recv_multipart())
+        self._account(msg)
+        return msg
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        return self.next()
+
+    def close(self) -> None:
+        self.sock.close(0)
+
+    def __enter__(self) -> "Subscription":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class Client:
+    def __init__(self, command_endpoint: str, telemetry_endpoint: str | None = None, *,
+                 timeout_s: float = 5.0, context: zmq.Context | None = None):
+        self.command_endpoint = command_endpoint
+        self.telemetry_endpoint = telemetry_endpoint
+        self.timeout_s = timeout_s
+        self._own_ctx = context is None
+        self.ctx = context or zmq.Context()
+        self.sock = self.ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.connect(command_endpoint)
+        self._ids = itertools.count(1)
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any], **kw) -> "Client":
+        from ssgmt_rt.config import load_section
+        from ssgmt_rt.daemon import DaemonConfig, endpoints
+
+        cmd, tel = endpoints(load_section(DaemonConfig, config.get("daemon"), "daemon"))
+        return cls(cmd, tel, **kw)
+
+    def _check_endpoint(self) -> None:
+        ep = self.command_endpoint
+        if ep.startswith("ipc://") and not Path(ep[len("ipc://"):]).exists():
+            raise DaemonUnavailable(f"no daemon at {ep} (socket file missing: start it with "
+                                    f"`ssgmt run` or the ssgmt-rt service)")
+
+    def call(self, cmd: str, timeout_s: float | None = None, **args) -> Any:
+        """Send ``cmd`` with ``args``; the result, or DaemonError / DaemonUnavailable."""
+        self._check_endpoint()
+        rid = next(self._ids)
+        self.sock.send_multipart([b"", encode_request(cmd, args, rid)])
+        return self._wait(rid, cmd, self.timeout_s if timeout_s is None else timeout_s)
+
+    def call_raw(self, payload: bytes, timeout_s: float | None = None) -> dict:
+        """Send an arbitrary payload frame (tests of malformed input); the decoded reply map."""
+        self._check_endpoint()
+        self.sock.send_multipart([b"", payload])
+        deadline_ms = int(1000 * (self.timeout_s if timeout_s is None else timeout_s))
+        if not self.sock.poll(deadline_ms):
+            raise DaemonUnavailable(f"no reply from {self.command_endpoint}")
+        return unpackb(self.sock.recv_multipart()[-1])
+
+    def _wait(self, rid: int, cmd: str, timeout_s: float) -> Any:
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not self.sock.poll(max(1, int(left * 1000))):
+                raise DaemonUnavailable(f"no reply to {cmd!r} from {self.command_endpoint} within "
+                                        f"{timeout_s:g} s (is the daemon running?)")
+            reply = unpackb(self.sock.recv_multipart()[-1])
+            if not isinstance(reply, dict) or reply.get("id") != rid:
+                continue  # a late reply to an earlier, timed-out request
+            if reply.get("v") != PROTOCOL_VERSION:
+                raise DaemonError("bad_request", f"daemon speaks protocol {reply.get('v')}, "
+                                                 f"this client {PROTOCOL_VERSION}")
+            if reply.get("ok"):
+                return reply.get("result")
+            err = reply.get("error") or {}
+            raise DaemonError(err.get("code", "internal"), err.get("message", "unknown error"))
+
+    # -- shortcuts ------------------------------------------------------------------------------------
+    def ping(self) -> dict:
+        return self.call("ping")
+
+    def status(self) -> dict:
+        return self.call("status")
+
+    def arm(self):
+        return self.call("arm")
+
+    def disarm(self):
+        return self.call("disarm")
+
+    def reset(self):
+        return self.call("reset")
+
+    def setpoint(self, um: float):
+        return self.call("setpoint", um=um)
+
+    def track(self, trajectory: Mapping[str, Any], label: str | None = None):
+        args: dict[str, Any] = {"trajectory": dict(trajectory)}
+        if label:
+            args["label"] = label
+        return self.call("track", **args)
+
+    def stop(self):
+        return self.call("stop")
+
+    def mode(self, name: str):
+        return self.call("mode", name=name)
+
+    def get_params(self) -> dict:
+        return self.call("get_params")
+
+    def set_params(self, **params):
+        return self.call("set_params", params=params)
+
+    def identify(self, **kw):
+        return self.call("identify", **kw)
+
+    def calibrate(self, **kw):
+        return self.call("calibrate", **kw)
+
+    def save_models(self, path: str | os.PathLike):
+        return self.call("save_models", path=str(path))
+
+    def load_models(self, path: str | os.PathLike):
+        return self.call("load_models", path=str(path))
+
+    def shutdown(self):
+        return self.call("shutdown")
+
+    # -- telemetry --------------------------------------------------------------------------------------
+    def subscribe(self, topics: Iterable[str] = ("state",), hwm: int = 100_000) -> Subscription:
+        if not self.telemetry_endpoint:
+            raise DaemonUnavailable("no telemetry endpoint known to this client")
+        return Subscription(self.ctx, self.telemetry_endpoint, topics, hwm)
+
+    def close(self) -> None:
+        self.sock.close(0)
+        if self._own_ctx:
+            self.ctx.destroy(0)   # also closes subscriptions made from this client
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,560 @@
+"""CLI commands of the daemon: run, status, arm, disarm, reset, setpoint, track, stop, mode, params,
+telemetry, plot, demo. All but ``run``/``plot``/``demo`` talk to a running daemon through
+:class:`ssgmt_rt.client.Client`, at the endpoints the configuration gives (``--config``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from ssgmt_rt.config import ConfigError, default_config_path, read_yaml
+
+
+def _user_error(msg: str) -> Exception:
+    from ssgmt_rt.cli import UserError
+
+    return UserError(msg)
+
+
+def _config(args) -> tuple[dict, Path]:
+    path = Path(args.config) if args.config else default_config_path()
+    return read_yaml(path), path
+
+
+def _client(args, timeout_s: float | None = None):
+    from ssgmt_rt.client import Client
+
+    config, _ = _config(args)
+    return Client.from_config(config, timeout_s=timeout_s or getattr(args, "timeout", 5.0))
+
+
+def _call(args, cmd: str, **kw) -> Any:
+    from ssgmt_rt.client import DaemonError, DaemonUnavailable
+
+    try:
+        with _client(args) as c:
+            return c.call(cmd, **kw)
+    except DaemonError as exc:
+        raise _user_error(f"{exc.code}: {exc.message}") from None
+    except DaemonUnavailable as exc:
+        raise _user_error(str(exc)) from None
+
+
+def _print_result(args, result: Any) -> int:
+    if getattr(args, "json", False):
+        print(json.dumps(result, indent=2, sort_keys=True, default=str))
+    elif isinstance(result, dict):
+        print("  ".join(f"{k}={_fmt(v)}" for k, v in result.items()))
+    else:
+        print(result)
+    return 0
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _parse_kv(items: list[str], what: str) -> dict:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise _user_error(f"{what}: expected KEY=VALUE, got {item!r}")
+        try:
+            out[key] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            out[key] = value
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# run / status
+# --------------------------------------------------------------------------------------------------
+
+
+def cmd_run(args) -> int:
+    import logging
+
+    from ssgmt_rt.daemon import Daemon
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
+    config, path = _config(args)
+    if args.runtime_dir:
+        config.setdefault("daemon", {})
+        config["daemon"] = {**(config["daemon"] or {}), "runtime_dir": args.runtime_dir}
+    return Daemon.from_config(config, config_path=str(path)).run()
+
+
+def _status_table(st: dict) -> str:
+    loop = st["loop"]
+    late, comp = loop["late_us"], loop["compute_us"]
+    frac = 100.0 * loop.get("miss_fraction", 0.0)
+    last = loop.get("last_miss_t_s")
+    tel = st.get("telemetry", {})
+    d = st.get("daemon", {})
+    rows = [
+        ("state", f"{st['state']} ({st['mode']}) - {st.get('activity', '')}"),
+        ("fault", st.get("fault") or "-"),
+        ("output", f"{'on' if st.get('output_on') else 'off'}, {st.get('current_a', math.nan):.4f} A"),
+        ("desired", "-" if st.get("desired_um") is None else f"{st['desired_um']:.3f} um"),
+        ("sensed", "-" if st.get("sensed_um") is None else f"{st['sensed_um']:.3f} um"),
+        ("loop", f"{loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns "
+                 f"({frac:.3f} %)" + (f", last at t={last:.3f} s" if last is not None else "")
+                 + ("" if loop.get("running", True) else "  NOT RUNNING")),
+        ("late", f"p50 {late['p50']:.1f} us  p99 {late['p99']:.1f} us  max {late['max']:.1f} us"),
+        ("compute", f"p50 {comp['p50']:.1f} us  p99 {comp['p99']:.1f} us  max {comp['max']:.1f} us"),
+        ("telemetry", f"{tel.get('frames_sent', 0)} frames, {tel.get('ticks_dropped', 0)} ticks "
+                      f"dropped, {tel.get('batch_ticks', 0)} ticks/frame"),
+        ("rig", f"{st.get('rig', {}).get('name', '?')}"
+                + (" (simulated)" if st.get("rig", {}).get("simulated") else "")),
+        ("daemon", f"pid {d.get('pid')}, up {d.get('uptime_s', 0):.1f} s, protocol {d.get('protocol')}"),
+        ("commands", d.get("command_endpoint", "")),
+        ("telemetry", d.get("telemetry_endpoint", "")),
+    ]
+    for w in loop.get("warnings", []):
+        rows.append(("warning", w))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def cmd_status(args) -> int:
+    st = _call(args, "status")
+    if args.json:
+        print(json.dumps(st, indent=2, sort_keys=True, default=str))
+    else:
+        print(_status_table(st))
+    return 0
+
+
+def _simple(name: str):
+    def run(args) -> int:
+        return _print_result(args, _call(args, name))
+
+    return run
+
+
+def cmd_setpoint(args) -> int:
+    return _print_result(args, _call(args, "setpoint", um=args.um))
+
+
+def cmd_track(args) -> int:
+    spec: dict[str, Any] = {"kind": args.kind, **_parse_kv(args.values, "track")}
+    if args.file:
+        if args.kind != "samples":
+            raise _user_error("track: --file goes with the 'samples' kind")
+        from ssgmt_rt.control.trajectory import trajectory_from_config
+
+        try:   # read and check the file here; upload the samples (the daemon reads no client files)
+            trajectory_from_config({"kind": "samples", "file": args.file}, "track")
+        except ConfigError as exc:
+            raise _user_error(str(exc)) from None
+        t, d = _read_two_columns(args.file)
+        spec["t_s"], spec["d_um"] = t.astype("<f8").tobytes(), d.astype("<f8").tobytes()
+    return _print_result(args, _call(args, "track", trajectory=spec))
+
+
+def _read_two_columns(path: str) -> tuple[np.ndarray, np.ndarray]:
+    p = Path(path)
+    arr = np.load(p) if p.suffix == ".npy" else np.loadtxt(
+        p, delimiter="," if p.suffix == ".csv" else None, comments="#", ndmin=2)
+    return arr[:, 0], arr[:, 1]
+
+
+def cmd_mode(args) -> int:
+    return _print_result(args, _call(args, "mode", name=args.name))
+
+
+def cmd_params(args) -> int:
+    if args.values:
+        result = _call(args, "set_params", params=_parse_kv(args.values, "params"))
+    else:
+        result = _call(args, "get_params")
+    if args.json or not isinstance(result, dict):
+        print(json.dumps(result, indent=2, sort_keys=True, default=str))
+        return 0
+    for section, values in result.items():
+        if isinstance(values, dict):
+            for k, v in values.items():
+                if isinstance(v, dict):
+                    for kk, vv in v.items():
+                        print(f"{section}.{k}.{kk} = {_fmt(vv)}")
+                else:
+                    print(f"{section}.{k} = {_fmt(v)}")
+        else:
+            print(f"{section} = {_fmt(values)}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# telemetry / plot
+# --------------------------------------------------------------------------------------------------
+
+TABLE_COLS = (("t_s", "t s", "{:9.3f}"), ("state", "state", "{:>10}"), ("mode", "mode", "{:>15}"),
+              ("desired_um", "desired", "{:8.3f}"), ("sensed_um", "sensed", "{:8.3f}"),
+              ("reference_um", "ref", "{:8.3f}"), ("error_um", "error", "{:8.3f}"),
+              ("current_a", "I A", "{:7.4f}"), ("lockin_r_v", "R V", "{:7.4f}"),
+              ("temperature_c", "T C", "{:6.2f}"), ("late_us", "late us", "{:7.1f}"))
+
+
+def record_telemetry(sub, *, duration_s: float | None = None, count: int | None = None,
+                     on_row=None, every: int = 1, idle_timeout_s: float = 5.0) -> dict:
+    """Collect state frames into arrays until ``duration_s`` (loop time) or ``count`` ticks."""
+    chunks: dict[str, list[np.ndarray]] = {}
+    enums: dict[str, list[str]] = {}
+    n_total = 0
+    t_start = None
+    frames = 0
+    while True:
+        msg = sub.next(idle_timeout_s)
+        if msg is None:
+            raise _user_error(f"telemetry: no state frame within {idle_timeout_s:g} s "
+                              f"(is the loop running?)")
+        if msg["topic"] != "state":
+            continue
+        frames += 1
+        cols = msg["cols"]
+        enums = msg.get("enums", enums)
+        n = msg["n"]
+        take = n
+        if count is not None:
+            take = min(n, count - n_total)
+        if t_start is None and n:
+            t_start = float(cols["t_s"][0])
+        if duration_s is not None and n:
+            t = cols["t_s"][:take]
+            take = int(np.searchsorted(t, t_start + duration_s, side="left"))
+        for k, v in cols.items():
+            chunks.setdefault(k, []).append(np.array(v[:take]))
+        if on_row is not None:
+            for i in range(take):
+                if (n_total + i) % every == 0:
+                    on_row({k: v[i] for k, v in cols.items()}, enums)
+        n_total += take
+        if (count is not None and n_total >= count) or (duration_s is not None and take < n):
+            break
+    data = {k: np.concatenate(v) if v else np.empty(0) for k, v in chunks.items()}
+    return {"data": data, "enums": enums, "ticks": n_total, "frames": frames,
+            "gaps": sub.gaps, "lost_ticks": sub.lost_ticks}
+
+
+def save_recording(path: str | Path, data: dict[str, np.ndarray], enums: dict) -> None:
+    path = Path(path)
+    if path.suffix == ".npz":
+        np.savez(path, **data, enums=json.dumps(enums))
+        return
+    if path.suffix != ".csv":
+        raise _user_error(f"telemetry --record: {path}: the file must end in .csv or .npz")
+    names = list(data)
+    with open(path, "w") as fh:
+        fh.write("# ssgmt telemetry; state/mode codes: " + json.dumps(enums) + "\n")
+        fh.write(",".join(names) + "\n")
+        cols = [data[n] for n in names]
+        for i in range(len(cols[0]) if cols else 0):
+            fh.write(",".join(repr(float(c[i])) if c.dtype.kind == "f" else str(int(c[i]))
+                              for c in cols) + "\n")
+
+
+def load_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    path = Path(path)
+    if not path.exists():
+        raise _user_error(f"plot: no such file: {path}")
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files if k != "enums"}
+                enums = json.loads(str(z["enums"])) if "enums" in z.files else {}
+            return data, enums
+        with open(path) as fh:
+            first = fh.readline()
+            enums = json.loads(first.split(":", 1)[1]) if first.startswith("#") else {}
+            header = fh.readline().strip().split(",") if first.startswith("#") else first.strip().split(",")
+            arr = np.loadtxt(fh, delimiter=",", ndmin=2)
+        return {name: arr[:, i] for i, name in enumerate(header)}, enums
+    except (ValueError, OSError, KeyError, json.JSONDecodeError) as exc:
+        raise _user_error(f"plot: cannot read {path}: {exc}") from None
+
+
+def cmd_telemetry(args) -> int:
+    from ssgmt_rt.client import DaemonUnavailable
+
+    if args.record and args.duration is None and args.count is None:
+        raise _user_error("telemetry --record needs --duration S or --count N")
+    try:
+        with _client(args) as c:
+            with c.subscribe(["state"]) as sub:
+                header = " ".join(f"{h:>{len(f.format(0) if 's' not in f else f.format('x'))}}"
+                                  for _, h, f in TABLE_COLS)
+                on_row = None
+                if not args.record or args.show:
+                    print(header)
+
+                    def on_row(row, enums):
+                        vals = []
+                        for key, _, f in TABLE_COLS:
+                            v = row[key]
+                            if key in ("state", "mode"):
+                                names = enums.get(key, [])
+                                v = names[int(v)] if int(v) < len(names) else str(int(v))
+                            vals.append(f.format(v))
+                        print(" ".join(vals), flush=True)
+
+                every = args.every or 100
+                rec = record_telemetry(sub, duration_s=args.duration, count=args.count,
+                                       on_row=on_row, every=every)
+    except DaemonUnavailable as exc:
+        raise _user_error(str(exc)) from None
+    if args.record:
+        save_recording(args.record, rec["data"], rec["enums"])
+    summary = {"ticks": rec["ticks"], "frames": rec["frames"], "gaps": rec["gaps"],
+               "lost_ticks": rec["lost_ticks"], "file": args.record}
+    print("telemetry: " + "  ".join(f"{k}={v}" for k, v in summary.items()), file=sys.stderr)
+    return 0
+
+
+def plot_recording(data: dict[str, np.ndarray], out: str | Path, title: str = "") -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = data["t_s"]
+    fig, ax = plt.subplots(3, 1, figsize=(9, 9))
+    for key, label in (("desired_um", "desired"), ("sensed_um", "sensed (self-sensing)"),
+                       ("reference_um", "reference (laser)")):
+        if key in data and np.isfinite(data[key]).any():
+            ax[0].plot(t, data[key], label=label, lw=1)
+    ax[0].set_ylabel("displacement (um)")
+    ax[0].legend(loc="upper right")
+    ax[0].set_title(title or "tracking")
+    if "desired_um" in data and "reference_um" in data:
+        ax[1].plot(t, data["desired_um"] - data["reference_um"], lw=1, label="desired - reference")
+    if "error_um" in data:
+        ax[1].plot(t, data["error_um"], lw=1, label="controller error (target - sensed)")
+    ax[1].set_ylabel("error (um)")
+    ax[1].set_xlabel("loop time (s)")
+    ax[1].legend(loc="upper right")
+    if "late_us" in data:
+        late = data["late_us"][np.isfinite(data["late_us"])]
+        if late.size:
+            ax[2].hist(late, bins=100, log=True, label="wake-up lateness")
+        if "compute_us" in data:
+            comp = data["compute_us"][np.isfinite(data["compute_us"])]
+            ax[2].hist(comp, bins=100, log=True, alpha=0.6, label="compute")
+        ax[2].set_xlabel("us")
+        ax[2].set_ylabel("ticks")
+        ax[2].legend(loc="upper right")
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def cmd_plot(args) -> int:
+    data, _ = load_recording(args.file)
+    missing = [k for k in ("t_s", "desired_um", "late_us") if k not in data]
+    if missing:
+        raise _user_error(f"plot: {args.file} lacks column {missing[0]!r} (record it with "
+                          f"`ssgmt telemetry --record`)")
+    out = args.out or str(Path(args.file).with_suffix(".png"))
+    print(plot_recording(data, out, title=Path(args.file).name))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# demo
+# --------------------------------------------------------------------------------------------------
+
+
+def start_daemon_process(config: dict, workdir: Path, *, env: dict | None = None,
+                         config_path: Path | None = None) -> tuple[subprocess.Popen, Path]:
+    """Write ``config`` (with a private runtime directory) and start ``ssgmt run`` on it."""
+    config = dict(config)
+    daemon = dict(config.get("daemon") or {})
+    daemon.setdefault("runtime_dir", str(workdir / "run"))
+    if daemon.get("models") and config_path is not None:
+        p = Path(daemon["models"]).expanduser()
+        if not p.is_absolute():
+            daemon["models"] = str((config_path.parent / p).resolve())
+    config["daemon"] = daemon
+    path = workdir / "daemon.yaml"
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
+    log = open(workdir / "daemon.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "ssgmt_rt", "run", "--config", str(path)],
+                            stdout=log, stderr=subprocess.STDOUT, env=env)
+    return proc, path
+
+
+def wait_ready(client, proc: subprocess.Popen, timeout_s: float = 60.0) -> dict:
+    from ssgmt_rt.client import DaemonUnavailable
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise _user_error(f"the daemon exited with status {proc.returncode} before it was ready")
+        try:
+            st = client.call("status", timeout_s=1.0)
+            if st["loop"]["ticks"] > 0:
+                return st
+        except DaemonUnavailable:
+            time.sleep(0.1)
+    raise _user_error(f"the daemon was not ready within {timeout_s:g} s")
+
+
+def _wait_state(client, state: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if client.status()["state"] == state:
+            return
+        time.sleep(0.05)
+    raise _user_error(f"the daemon did not reach state {state!r} within {timeout_s:g} s")
+
+
+def cmd_demo(args) -> int:
+    from ssgmt_rt.client import Client, DaemonError
+    from ssgmt_rt.metrics import tracking_metrics
+
+    config, path = _config(args)
+    workdir = Path(tempfile.mkdtemp(prefix="ssgmt-demo-"))
+    traj = {"kind": "sine", "amplitude_um": args.amplitude, "frequency_hz": args.frequency,
+            "offset_um": args.offset}
+    print(f"demo: starting the daemon on the simulated rig ({workdir}/daemon.log)", file=sys.stderr)
+    proc, cfg_path = start_daemon_process(config, workdir, config_path=path)
+    cmd_ep = tel_ep = None
+    try:
+        from ssgmt_rt.daemon import DaemonConfig, endpoints
+        from ssgmt_rt.config import load_section
+
+        cmd_ep, tel_ep = endpoints(load_section(DaemonConfig, read_yaml(cfg_path).get("daemon"), "daemon"))
+        with Client(cmd_ep, tel_ep, timeout_s=10.0) as c:
+            wait_ready(c, proc)
+            c.mode(args.mode)
+            c.arm()
+            time.sleep(args.settle)
+            with c.subscribe(["state"]) as sub:
+                time.sleep(0.2)
+                res = c.track(traj, label=f"demo sine {args.frequency:g} Hz")
+                print(f"demo: tracking {args.amplitude:g} um at {args.frequency:g} Hz on "
+                      f"{args.offset:g} um in {args.mode} mode for {args.duration:g} s", file=sys.stderr)
+                rec = record_telemetry(sub, duration_s=args.duration + res["starts_at_s"] - 0.0)
+            c.stop()
+            _wait_state(c, "armed", 10.0)
+            c.disarm()
+            _wait_state(c, "idle", 10.0)
+            final = c.status()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+    except DaemonError as exc:
+        raise _user_error(f"demo: {exc.code}: {exc.message}") from None
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    data = rec["data"]
+    t = data["t_s"]
+    t_track = res["starts_at_s"]
+    win = (t >= t_track + args.score_after) & np.isfinite(data["desired_um"]) & np.isfinite(data["reference_um"])
+    if win.sum() < 10:
+        raise _user_error("demo: too few scored ticks (was the tracking window shorter than score_after?)")
+    m = tracking_metrics(data["desired_um"][win], data["reference_um"][win])
+    ms = tracking_metrics(data["reference_um"][win], data["sensed_um"][win])
+    loop = final["loop"]
+    report = {
+        "trajectory": traj, "mode": args.mode, "scored_s": float(win.sum() * (t[1] - t[0])),
+        "tracking_vs_laser": m, "sensed_vs_laser_rms_um": ms["rms_um"],
+        "telemetry": {"ticks": rec["ticks"], "gaps": rec["gaps"], "lost_ticks": rec["lost_ticks"]},
+        "loop": {k: loop[k] for k in ("rate_hz", "ticks", "overruns", "late_us", "compute_us")},
+        "daemon_exit": rc,
+    }
+    if args.record:
+        save_recording(args.record, data, rec["enums"])
+    if args.json:
+        print(json.dumps(report, indent=2, default=float))
+    else:
+        print(f"sine {args.amplitude:g} um {args.frequency:g} Hz on {args.offset:g} um, {args.mode}, "
+              f"scored after {args.score_after:g} s of tracking ({report['scored_s']:.1f} s):")
+        print(f"  tracking error vs laser: RMS {m['rms_um']:.3f} um, RRMS {m['rrms_pct']:.2f} %, "
+              f"NRMSE_pp {m['nrmse_pp_pct']:.2f} %, max {m['max_abs_err_um']:.3f} um")
+        print(f"  self-sensing vs laser:   RMS {ms['rms_um']:.3f} um")
+        print(f"  telemetry: {rec['ticks']} ticks, {rec['gaps']} gaps, {rec['lost_ticks']} lost")
+        print(f"  loop: {loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns, "
+              f"late p99 {loop['late_us']['p99']:.1f} us, compute p99 {loop['compute_us']['p99']:.1f} us")
+        print(f"  daemon stopped (SIGTERM), exit status {rc}")
+    return 0 if rc == 0 else 1
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+def register(subparsers, parent) -> None:
+    p = subparsers.add_parser("run", parents=[parent], help="run the daemon in the foreground")
+    p.add_argument("--runtime-dir", default=None, help="directory of the IPC sockets")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    p.set_defaults(func=cmd_run)
+
+    def client_parser(name: str, help_: str, func) -> argparse.ArgumentParser:
+        sp = subparsers.add_parser(name, parents=[parent], help=help_)
+        sp.add_argument("--json", action="store_true", help="print the reply as JSON")
+        sp.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
+        sp.set_defaults(func=func)
+        return sp
+
+    client_parser("status", "state, mode, loop timing and telemetry of the running daemon", cmd_status)
+    client_parser("arm", "idle -> armed: amplifier on, hold the bias point", _simple("arm"))
+    client_parser("disarm", "armed/running -> idle: ramp to safe, amplifier off", _simple("disarm"))
+    client_parser("reset", "fault -> idle, once the cause is gone", _simple("reset"))
+    sp = client_parser("setpoint", "move to a displacement (um), slew-limited", cmd_setpoint)
+    sp.add_argument("um", type=float, help="desired displacement in um")
+    sp = client_parser("track", "follow a trajectory: KIND key=value ... "
+                                "(e.g. sine amplitude_um=20 frequency_hz=3 offset_um=40)", cmd_track)
+    sp.add_argument("kind", help="hold, step, staircase, ramp, sine, sweep, triangle, multisine, samples")
+    sp.add_argument("values", nargs="*", metavar="KEY=VALUE")
+    sp.add_argument("--file", default=None, help="samples: a .csv/.txt/.npy of (t_s, d_um), uploaded")
+    client_parser("stop", "running -> armed: back to the rest point, hold the bias", _simple("stop"))
+    sp = client_parser("mode", "open_loop, feedforward, hybrid or hybrid_feedback", cmd_mode)
+    sp.add_argument("name")
+    sp = client_parser("params", "show the parameters, or set KEY=VALUE ...", cmd_params)
+    sp.add_argument("values", nargs="*", metavar="KEY=VALUE")
+    sp = client_parser("telemetry", "tail the per-tick state as a table, or record it", cmd_telemetry)
+    sp.add_argument("--count", type=int, default=None, help="stop after N ticks")
+    sp.add_argument("--duration", type=float, default=None, help="stop after S seconds of loop time")
+    sp.add_argument("--record", default=None, metavar="FILE", help="write the ticks to FILE (.csv or .npz)")
+    sp.add_argument("--every", type=int, default=None, help="print every Nth tick (default 100)")
+    sp.add_argument("--show", action="store_true", help="print the table also while recording")
+
+    p = subparsers.add_parser("plot", parents=[parent], help="a recording to PNG: tracking, error, timing")
+    p.add_argument("file", help="a recording of `ssgmt telemetry --record` (.csv or .npz)")
+    p.add_argument("--out", default=None, help="PNG path (default: beside the recording)")
+    p.set_defaults(func=cmd_plot)
+
+    p = subparsers.add_parser("demo", parents=[parent],
+                              help="start the daemon on the simulated rig, track the paper's 3 Hz sine, "
+                                   "print the tracking figures, stop it")
+    p.add_argument("--duration", type=float, default=8.0, help="seconds of tracking (default 8)")
+    p.add_argument("--score-after", type=float, default=3.0, help="seconds before scoring (default 3)")
+    p.add_argument("--settle", type=float, default=0.5, help="seconds armed before tracking")
+    p.add_argument("--amplitude", type=float, default=20.0)
+    p.add_argument("--frequency", type=float, default=3.0)
+    p.add_argument("--offset", type=float, default=40.0)
+    p.add_argument("--mode", default="hybrid")
+    p.add_argument("--record", default=None, metavar="FILE", help="also save the telemetry (.csv/.npz)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo)

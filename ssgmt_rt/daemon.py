@@ -1,0 +1,841 @@
+"""The daemon: the loop at a fixed rate, commands over ZeroMQ, telemetry to any number of subscribers.
+
+Threads (one process)::
+
+    ssgmt-loop       Loop.run(): rig.read → Supervisor.tick → rig.write, and the telemetry capture
+                     (a row into a preallocated batch; full batches go to a bounded hand-off queue)
+    ssgmt-publisher  encodes batches into columnar ``state`` frames and sends them on the PUB socket
+                     (never blocks: SNDHWM per subscriber, NOBLOCK); ``stats`` at ~10 Hz, ``event``,
+                     ``model`` at ~1 Hz; counts what it could not send
+    main             the ROUTER command socket, signals, sd_notify (READY, WATCHDOG, STATUS, STOPPING)
+
+Commands reach the loop through ``Supervisor.submit`` (applied at the start of the next tick); the
+main thread waits for the result (``daemon.command_timeout_s``) and replies. A client vanishing
+mid-request costs nothing: a ROUTER drops replies to peers that are gone. Bad input (unknown
+command, wrong types, malformed msgpack, values out of range, illegal transitions) gets an error
+reply and changes nothing.
+
+The watchdog pings (``WATCHDOG=1``) are sent only if the loop has ticked since the previous ping,
+so a stalled loop stops them. ``SIGTERM``/``SIGINT`` (or the ``shutdown`` command): STOPPING, the
+supervisor ramps the output to safe and switches the amplifier off, the loop stops, the rig is
+closed, exit status 0.
+
+Configuration sections read from the file: ``rig`` (drivers.registry), ``loop``
+(:class:`ssgmt_rt.loop.LoopConfig`), ``supervisor`` (:class:`ssgmt_rt.supervisor.SupervisorConfig`),
+``daemon`` (:class:`DaemonConfig`), ``controller`` (the control core's section).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import os
+import signal
+import sys
+import tempfile
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import zmq
+
+from drivers.interface import Rig
+from ssgmt_rt import __version__
+from ssgmt_rt.config import ConfigError, bounds, load_section, read_yaml
+from ssgmt_rt.control.trajectory import trajectory_from_config
+from ssgmt_rt.loop import Loop, LoopConfig, loop_from_config
+from ssgmt_rt.notify import Notifier
+from ssgmt_rt.protocol import (MAX_REQUEST_BYTES, PROTOCOL_VERSION, STATE_COLUMNS, ProtocolError,
+                               array_arg, check_args, check_finite, decode_request, encode_error,
+                               encode_frame, encode_ok, encode_state_frame, request_id_of)
+from ssgmt_rt.supervisor import (RUNNING, STATES, Request, Supervisor, SupervisorConfig,
+                                 SupervisorError)
+
+log = logging.getLogger("ssgmt_rt.daemon")
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """The ``daemon:`` section."""
+
+    runtime_dir: str = ""            # "" → $RUNTIME_DIRECTORY, /run/ssgmt-rt, $XDG_RUNTIME_DIR/ssgmt-rt, /tmp/ssgmt-rt-UID
+    command_endpoint: str = ""       # "" → ipc://<runtime_dir>/command.sock
+    telemetry_endpoint: str = ""     # "" → ipc://<runtime_dir>/telemetry.sock
+    telemetry_batch_s: float = field(default=0.002, metadata=bounds(ge=1e-4, le=0.1,
+                                     doc="ticks per state frame = batch / period"))
+    telemetry_buffers: int = field(default=256, metadata=bounds(ge=4, le=100_000))
+    telemetry_hwm: int = field(default=2000, metadata=bounds(ge=1, le=10_000_000))
+    telemetry_sense_idle: bool = True   # sensed displacement also when not running (costs a GRNN eval)
+    stats_hz: float = field(default=10.0, metadata=bounds(gt=0, le=100))
+    model_hz: float = field(default=1.0, metadata=bounds(gt=0, le=100))
+    status_hz: float = field(default=1.0, metadata=bounds(gt=0, le=100))
+    command_timeout_s: float = field(default=2.0, metadata=bounds(gt=0, le=60))
+    shutdown_timeout_s: float = field(default=5.0, metadata=bounds(gt=0, le=600))
+    switch_interval_s: float = field(default=5e-5, metadata=bounds(ge=1e-6, le=0.1,
+                                     doc="sys.setswitchinterval: how long another thread may hold "
+                                         "the GIL while the loop waits for it"))
+    max_request_bytes: int = field(default=MAX_REQUEST_BYTES, metadata=bounds(ge=1024))
+    allow_debug: bool = False        # test-only commands (debug_stall)
+    aux_priority: int = field(default=-1, metadata=bounds(ge=-1, le=99,
+                              doc="SCHED_FIFO priority of the command and publisher threads when "
+                                  "the loop runs at real-time priority; -1: loop priority - 10"))
+    models: str = ""                 # the parameter file of `ssgmt calibrate` (relative: to the config file)
+    controller_factory: str = ""     # "module:callable(config, period_s, caps, base_dir)"; "" = composite
+
+    def validate(self) -> None:
+        for key in ("command_endpoint", "telemetry_endpoint"):
+            ep = getattr(self, key)
+            if ep and not ep.startswith(("ipc://", "tcp://", "inproc://")):
+                raise ConfigError(key, f"must be an ipc://, tcp:// or inproc:// endpoint, got {ep!r}")
+
+
+def runtime_dir(cfg: DaemonConfig, create: bool = False) -> Path:
+    """Where the IPC sockets live (see DaemonConfig.runtime_dir)."""
+    if cfg.runtime_dir:
+        d = Path(cfg.runtime_dir)
+    elif os.environ.get("RUNTIME_DIRECTORY"):
+        d = Path(os.environ["RUNTIME_DIRECTORY"].split(":")[0])
+    elif Path("/run/ssgmt-rt").is_dir() and os.access("/run/ssgmt-rt", os.W_OK):
+        d = Path("/run/ssgmt-rt")
+    elif os.environ.get("XDG_RUNTIME_DIR"):
+        d = Path(os.environ["XDG_RUNTIME_DIR"]) / "ssgmt-rt"
+    else:
+        d = Path(tempfile.gettempdir()) / f"ssgmt-rt-{os.getuid()}"
+    if create:
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    return d
+
+
+def endpoints(cfg: DaemonConfig, create: bool = False) -> tuple[str, str]:
+    """(command, telemetry) endpoints."""
+    if cfg.command_endpoint and cfg.telemetry_endpoint:
+        return cfg.command_endpoint, cfg.telemetry_endpoint
+    d = runtime_dir(cfg, create)
+    return (cfg.command_endpoint or f"ipc://{d}/command.sock",
+            cfg.telemetry_endpoint or f"ipc://{d}/telemetry.sock")
+
+
+def load_daemon_config(config: Mapping[str, Any]) -> tuple[LoopConfig, SupervisorConfig, DaemonConfig]:
+    return (load_section(LoopConfig, config.get("loop"), "loop"),
+            load_section(SupervisorConfig, config.get("supervisor"), "supervisor"),
+            load_section(DaemonConfig, config.get("daemon"), "daemon"))
+
+
+# --------------------------------------------------------------------------------------------------
+# Telemetry: capture in the loop's thread, publish in another
+# --------------------------------------------------------------------------------------------------
+
+COLUMN_NAMES = tuple(name for name, _ in STATE_COLUMNS)
+N_COLS = len(COLUMN_NAMES)
+
+
+class _Batch:
+    __slots__ = ("rows", "n", "tick0")
+
+    def __init__(self, size: int):
+        self.rows: list[tuple | None] = [None] * size   # the loop stores row tuples (no conversion)
+        self.n = 0
+        self.tick0 = 0
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The publisher's side: rows → float64 columns."""
+        arr = np.array(self.rows[:self.n], dtype=float).reshape(self.n, N_COLS)
+        return {name: arr[:, j] for j, name in enumerate(COLUMN_NAMES)}
+
+
+class TelemetryCapture:
+    """Rows into preallocated batches (loop thread); full batches into ``ready`` (publisher thread).
+
+    If the publisher falls behind and every batch is in use, the tick is dropped and counted
+    (``dropped_ticks``): the loop never waits.
+    """
+
+    def __init__(self, period_s: float, batch_s: float, n_buffers: int):
+        self.batch_n = max(1, int(round(batch_s / period_s)))
+        self.free: collections.deque[_Batch] = collections.deque(_Batch(self.batch_n)
+                                                                 for _ in range(n_buffers))
+        self.ready: collections.deque[_Batch] = collections.deque()
+        self.cur: _Batch | None = None
+        self.dropped_ticks = 0
+        self.captured_ticks = 0
+        self.wake = threading.Event()
+
+    def capture(self, row: tuple) -> None:
+        b = self.cur
+        if b is None:
+            if not self.free:
+                self.dropped_ticks += 1
+                return
+            b = self.cur = self.free.popleft()
+            b.n = 0
+            b.tick0 = int(row[0])
+        b.rows[b.n] = row
+        b.n += 1
+        self.captured_ticks += 1
+        if b.n == self.batch_n:
+            self.ready.append(b)
+            self.cur = None
+            self.wake.set()
+
+    def flush(self) -> None:
+        """Hand over a partly filled batch (the loop's thread, e.g. when it stops)."""
+        b = self.cur
+        if b is not None and b.n:
+            self.ready.append(b)
+            self.cur = None
+            self.wake.set()
+
+    def release(self, b: _Batch) -> None:
+        self.free.append(b)
+
+
+def _model_snapshot(ctrl: Any) -> dict:
+    fn = getattr(ctrl, "weights", None) or getattr(ctrl, "model_snapshot", None)
+    if fn is None:
+        return {}
+    try:
+        w = fn() if callable(fn) else fn
+    except Exception as exc:  # a snapshot must never take the publisher down
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    out = {}
+    for k, v in dict(w).items():
+        if isinstance(v, np.ndarray):
+            out[k] = np.array(v, dtype=float).tolist()
+        else:
+            out[k] = v
+    return out
+
+
+class Publisher(threading.Thread):
+    """The telemetry PUB socket's only user."""
+
+    def __init__(self, daemon: "Daemon", endpoint: str):
+        super().__init__(name="ssgmt-publisher", daemon=True)
+        self.d = daemon
+        self.endpoint = endpoint
+        self.stop_event = threading.Event()
+        self.bound = threading.Event()
+        self.error: BaseException | None = None
+        self.seq = {t: 0 for t in ("state", "stats", "event", "model")}
+        self.sent_frames = 0
+        self.send_errors = 0
+        self.events: collections.deque[tuple[str, dict]] = collections.deque(maxlen=10_000)
+        self.events_dropped = 0
+
+    def post_event(self, kind: str, data: dict) -> None:
+        if len(self.events) == self.events.maxlen:
+            self.events_dropped += 1
+        self.events.append((kind, data))
+        self.d.capture.wake.set()
+
+    def _send(self, sock: zmq.Socket, topic: str, frames: list[bytes]) -> None:
+        try:
+            sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
+            self.sent_frames += 1
+        except zmq.Again:
+            self.send_errors += 1
+        self.seq[topic] += 1
+
+    def counters(self) -> dict:
+        cap = self.d.capture
+        return {"frames_sent": self.sent_frames, "send_errors": self.send_errors,
+                "ticks_captured": cap.captured_ticks, "ticks_dropped": cap.dropped_ticks,
+                "events_dropped": self.events_dropped, "batch_ticks": cap.batch_n,
+                "seq": dict(self.seq)}
+
+    def run(self) -> None:
+        d = self.d
+        try:
+            sock = d.ctx.socket(zmq.PUB)
+            sock.setsockopt(zmq.SNDHWM, d.dcfg.telemetry_hwm)
+            sock.setsockopt(zmq.LINGER, 200)
+            sock.bind(self.endpoint)
+        except zmq.ZMQError as exc:
+            self.error = exc
+            self.bound.set()
+            return
+        self.bound.set()
+        w = _aux_realtime(d.loop_cfg, d.dcfg)
+        if w:
+            self.post_event("warning", {"message": w})
+        cap = d.capture
+        enums = {"state": list(STATES), "mode": list(d.mode_names)}
+        next_stats = next_model = time.monotonic()
+        stats_dt, model_dt = 1.0 / d.dcfg.stats_hz, 1.0 / d.dcfg.model_hz
+        try:
+            while True:
+                cap.wake.wait(0.01)
+                cap.wake.clear()
+                while cap.ready:
+                    b = cap.ready.popleft()
+                    try:
+                        cols = b.columns()
+                        frames = encode_state_frame(self.seq["state"], cols, b.n, b.tick0, enums,
+                                                    cap.dropped_ticks)
+                    finally:
+                        cap.release(b)
+                    self._send(sock, "state", frames)
+                while self.events:
+                    kind, data = self.events.popleft()
+                    body = {"kind": kind, **{k: v for k, v in data.items() if k != "t_s"}}
+                    self._send(sock, "event", encode_frame("event", self.seq["event"],
+                                                           data.get("t_s", d.loop_t_s()), body))
+                now = time.monotonic()
+                if now >= next_stats:
+                    next_stats = max(next_stats + stats_dt, now)
+                    body = {"loop": d.loop.stats.summary(), "telemetry": self.counters(),
+                            "state": d.sup.state, "mode": d.sup.mode_name}
+                    self._send(sock, "stats", encode_frame("stats", self.seq["stats"], d.loop_t_s(), body))
+                if now >= next_model:
+                    next_model = max(next_model + model_dt, now)
+                    body = {"weights": _model_snapshot(d.controller), "mode": d.sup.mode_name}
+                    self._send(sock, "model", encode_frame("model", self.seq["model"], d.loop_t_s(), body))
+                if self.stop_event.is_set() and not cap.ready and not self.events:
+                    break
+        except BaseException as exc:  # pragma: no cover - reported by the main thread
+            self.error = exc
+            log.error("publisher failed: %s", traceback.format_exc())
+        finally:
+            sock.close()
+
+
+# --------------------------------------------------------------------------------------------------
+# Controller construction (the control core)
+# --------------------------------------------------------------------------------------------------
+
+
+def _aux_realtime(loop_cfg: LoopConfig, dcfg: DaemonConfig) -> str | None:
+    """Put the calling (non-loop) thread at a real-time priority below the loop's, so that a thread
+    holding the GIL is not preempted by ordinary processes while the loop waits for it."""
+    if loop_cfg.priority <= 0:
+        return None
+    prio = dcfg.aux_priority if dcfg.aux_priority >= 0 else max(1, loop_cfg.priority - 10)
+    if prio == 0:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(prio, loop_cfg.priority)))
+    except (AttributeError, OSError) as exc:
+        return f"{threading.current_thread().name}: SCHED_FIFO {prio} not permitted ({exc})"
+    return None
+
+
+def _resolve(path: str, base_dir: Path | None) -> Path:
+    p = Path(path).expanduser()
+    return p if p.is_absolute() or base_dir is None else (base_dir / p)
+
+
+def build_controller(config: Mapping[str, Any], period_s: float, caps: Any,
+                     base_dir: Path | None = None) -> Any:
+    """The controller the configuration names.
+
+    Default: the composite controller (ssgmt_rt.control.composite) with the models of
+    ``daemon.models`` and the ``control:`` section. ``daemon.controller_factory: "module:callable"``
+    plugs in another one, called as ``callable(config, period_s, caps, base_dir)``.
+    """
+    dcfg = load_section(DaemonConfig, config.get("daemon"), "daemon")
+    if dcfg.controller_factory:
+        import importlib
+
+        mod, _, attr = dcfg.controller_factory.partition(":")
+        try:
+            factory = getattr(importlib.import_module(mod), attr)
+        except (ImportError, AttributeError, ValueError) as exc:
+            raise ConfigError("daemon.controller_factory",
+                              f"cannot load {dcfg.controller_factory!r}: {exc}") from None
+        return factory(config, period_s, caps, base_dir)
+    from ssgmt_rt.control.composite import CompositeController
+    from ssgmt_rt.control.params import load_models
+
+    if not dcfg.models:
+        raise ConfigError("daemon.models", "is required: the parameter file written by "
+                                           "`ssgmt calibrate --out FILE`")
+    models = load_models(_resolve(dcfg.models, base_dir))
+    return CompositeController.from_config(models, config.get("control"), period_s,
+                                           rig_current_limit_a=caps.current_limit_a,
+                                           rig_stroke_um=caps.stroke_m * 1e6)
+
+
+# --------------------------------------------------------------------------------------------------
+# The daemon
+# --------------------------------------------------------------------------------------------------
+
+
+class Daemon:
+    """Build with :meth:`from_config` (or inject ``rig``/``controller`` in tests), then :meth:`run`."""
+
+    def __init__(self, config: Mapping[str, Any], *, rig: Rig, controller: Any | None = None,
+                 controller_factory: Callable[[float, Any], Any] | None = None,
+                 notifier: Notifier | None = None, config_path: str | None = None):
+        self.config = dict(config)
+        self.config_path = config_path
+        self.loop_cfg, self.sup_cfg, self.dcfg = load_daemon_config(self.config)
+        self.rig = rig
+        self.controller = controller
+        self.controller_factory = controller_factory
+        self.notifier = notifier or Notifier()
+        self.ctx: zmq.Context | None = None
+        self.cmd_sock: zmq.Socket | None = None
+        self.command_endpoint, self.telemetry_endpoint = endpoints(self.dcfg)
+        self.stop_loop = threading.Event()
+        self.loop_error: BaseException | None = None
+        self.loop_thread: threading.Thread | None = None
+        self.started_wall = time.time()
+        self.shutdown_reason: str | None = None
+        self.shutdown_started: float | None = None
+        self.last_experiment: dict | None = None
+        self.requests_served = 0
+        self.requests_failed = 0
+        self._term = False
+        self.exit_code = 0
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any], config_path: str | None = None, **kw) -> "Daemon":
+        from drivers.registry import rig_from_config
+
+        if "rig" not in config:
+            raise ConfigError("rig", "is required (the rig section: driver and its settings)")
+        rig = rig_from_config(config["rig"])
+        base = Path(config_path).resolve().parent if config_path else None
+        factory = (lambda period_s, caps: build_controller(config, period_s, caps, base))
+        return cls(config, rig=rig, controller_factory=factory, config_path=config_path, **kw)
+
+    # -- setup --------------------------------------------------------------------------------------
+    def _refuse_if_running(self) -> None:
+        """Another daemon answering on our command endpoint: refuse to steal its sockets."""
+        if self.command_endpoint.startswith("ipc://"):
+            path = Path(self.command_endpoint[len("ipc://"):])
+            if not path.exists():
+                return
+        from ssgmt_rt.client import Client, DaemonUnavailable
+
+        try:
+            with Client(self.command_endpoint, timeout_s=0.3) as c:
+                pid = c.ping().get("pid")
+        except DaemonUnavailable:
+            return
+        raise ConfigError("daemon.command_endpoint",
+                          f"another daemon (pid {pid}) is serving {self.command_endpoint}")
+
+    def start(self) -> None:
+        runtime_dir(self.dcfg, create=True) if not (self.dcfg.command_endpoint and
+                                                    self.dcfg.telemetry_endpoint) else None
+        self._refuse_if_running()
+        period = self.loop_cfg.period_s
+        caps = self.rig.open(period)
+        if self.controller is None:
+            if self.controller_factory is None:
+                raise ConfigError("controller", "no controller given")
+            self.controller = self.controller_factory(period, caps)
+        ctrl = self.controller
+        self.mode_names = tuple(getattr(ctrl, "MODES", None) or getattr(ctrl, "modes", None) or ())
+        if self.sup_cfg.stroke_max_um > caps.stroke_m * 1e6 + 1e-9:
+            raise ConfigError("supervisor.stroke_max_um",
+                              f"must not exceed the rig's stroke {caps.stroke_m * 1e6:g} um, got "
+                              f"{self.sup_cfg.stroke_max_um:g}")
+        self.capture = TelemetryCapture(period, self.dcfg.telemetry_batch_s, self.dcfg.telemetry_buffers)
+        self.publisher = Publisher(self, self.telemetry_endpoint)
+        self.sup = Supervisor(ctrl, self.sup_cfg, period_s=period,
+                              safe_current_a=caps.safe_current_a,
+                              current_limit_a=caps.current_limit_a,
+                              enable_output=self.rig.enable_output,
+                              on_event=self.publisher.post_event,
+                              on_experiment_done=self._experiment_done)
+        self.loop = loop_from_config(self.loop_cfg, self.rig, self.sup.tick, on_fault=self.sup.fault,
+                                     observer=self._make_observer())
+        self.ctx = zmq.Context()
+        self.publisher.start()
+        self.publisher.bound.wait(5)
+        if self.publisher.error is not None:
+            raise ConfigError("daemon.telemetry_endpoint",
+                              f"cannot bind {self.telemetry_endpoint}: {self.publisher.error}")
+        self.cmd_sock = self.ctx.socket(zmq.ROUTER)
+        self.cmd_sock.setsockopt(zmq.LINGER, 0)
+        self.cmd_sock.setsockopt(zmq.RCVHWM, 1000)
+        self.cmd_sock.setsockopt(zmq.MAXMSGSIZE, 4 * self.dcfg.max_request_bytes)
+        try:
+            self.cmd_sock.bind(self.command_endpoint)
+        except zmq.ZMQError as exc:
+            raise ConfigError("daemon.command_endpoint",
+                              f"cannot bind {self.command_endpoint}: {exc}") from None
+        sys.setswitchinterval(self.dcfg.switch_interval_s)
+        self.loop_thread = threading.Thread(target=self._loop_main, name="ssgmt-loop", daemon=True)
+        self.loop_thread.start()
+
+    def _make_observer(self):
+        sup = self.sup
+        cap = self.capture
+        state_code = {s: i for i, s in enumerate(STATES)}
+        mode_code = {m: i for i, m in enumerate(self.mode_names)}
+        sense_idle = self.dcfg.telemetry_sense_idle
+        nan = math.nan
+
+        def observer(k, t_s, s, u, late, compute):
+            st = sup.state
+            ctrl = sup.controller      # read each tick: load_models may swap it
+            if st == RUNNING:
+                d = getattr(ctrl, "last_desired_um", nan)
+                y = getattr(ctrl, "last_sensed_um", nan)
+            else:
+                d = nan
+                y = nan
+                if sense_idle:
+                    sense = getattr(ctrl, "sense_um", None)
+                    if sense is not None:
+                        try:
+                            y = sense(s)
+                        except Exception:
+                            y = nan
+            cap.capture((k, t_s, d, y, s.ref_displacement_m * 1e6, d - y, u, s.current_a,
+                         s.lockin_r_v, s.lockin_theta_rad, s.temperature_c, s.force_n,
+                         late * 1e6, compute * 1e6, int(s.flags), state_code[st],
+                         mode_code.get(sup.mode_name, 255)))
+
+        return observer
+
+    def _loop_main(self) -> None:
+        try:
+            self.loop.run(stop_event=self.stop_loop)
+        except BaseException as exc:
+            self.loop_error = exc
+            log.error("the loop stopped on an error: %s", traceback.format_exc())
+        finally:
+            self.capture.flush()
+
+    def loop_t_s(self) -> float:
+        return self.loop.tick_index * self.loop.period_s
+
+    def _experiment_done(self, name: str, record: dict, meta: dict) -> None:
+        # the loop's thread: keep it short; fits (slow) belong in another thread
+        self.last_experiment = {"name": name, "record": record, "meta": meta, "wall": time.time()}
+
+    # -- status ---------------------------------------------------------------------------------------
+    def status(self) -> dict:
+        sup = self.sup.status()
+        loop = self.loop.stats.summary()
+        loop["running"] = bool(self.loop_thread and self.loop_thread.is_alive() and self.loop.running)
+        loop["warnings"] = list(self.loop.warnings)
+        loop["wait_policy"] = self.loop_cfg.wait_policy
+        loop["priority"] = self.loop_cfg.priority
+        caps = self.rig.capabilities()
+        last = getattr(self.controller, "last_sensed_um", None)
+        return {
+            "state": sup["state"],
+            "mode": sup["mode"],
+            "activity": sup["activity"],
+            "fault": sup["fault"],
+            "output_on": sup["output_on"],
+            "current_a": sup["current_a"],
+            "desired_um": sup["desired_um"],
+            "sensed_um": last if isinstance(last, float) and math.isfinite(last) else None,
+            "loop": loop,
+            "telemetry": self.publisher.counters(),
+            "supervisor": sup,
+            "rig": {"name": caps.name, "simulated": caps.simulated,
+                    "current_limit_a": caps.current_limit_a, "stroke_um": caps.stroke_m * 1e6},
+            "daemon": {"pid": os.getpid(), "version": __version__, "protocol": PROTOCOL_VERSION,
+                       "uptime_s": time.time() - self.started_wall,
+                       "command_endpoint": self.command_endpoint,
+                       "telemetry_endpoint": self.telemetry_endpoint,
+                       "config": self.config_path,
+                       "stopping": self.shutdown_started is not None,
+                       "requests": self.requests_served, "request_errors": self.requests_failed,
+                       "last_experiment": None if self.last_experiment is None else {
+                           "name": self.last_experiment["name"],
+                           "ticks": int(len(self.last_experiment["record"]["t_s"]))}},
+        }
+
+    def _status_line(self) -> str:
+        st = self.loop.stats
+        return (f"{self.sup.state} ({self.sup.mode_name}) {1 / self.loop.period_s:.0f} Hz "
+                f"ticks={st.ticks} overruns={st.misses}"
+                + (f" fault: {self.sup.fault_cause}" if self.sup.fault_cause else ""))
+
+    # -- commands -------------------------------------------------------------------------------------
+    def _submit(self, name: str, /, **kwargs) -> Any:
+        req: Request = self.sup.submit(name, **kwargs)
+        try:
+            return req.wait(self.dcfg.command_timeout_s)
+        except TimeoutError:
+            if req.cancel():
+                raise ProtocolError("timeout", f"{name}: the loop did not take the command within "
+                                               f"{self.dcfg.command_timeout_s} s (nothing was done)")
+            return req.wait(None)
+
+    def _trajectory(self, spec: Mapping[str, Any]) -> Any:
+        spec = dict(spec)
+        if spec.get("kind") == "samples":
+            for key in ("t_s", "d_um"):
+                if key in spec:
+                    spec[key] = array_arg(spec[key], f"track: trajectory.{key}")
+            if "file" in spec:
+                raise ProtocolError("bad_argument", "track: upload the samples (t_s, d_um), the daemon "
+                                                    "does not read client files")
+        check_finite(spec, "track: trajectory")
+        try:
+            return trajectory_from_config(spec, "trajectory")
+        except ConfigError as exc:
+            raise ProtocolError("bad_argument", f"track: {exc}") from None
+
+    def _dispatch(self, cmd: str, args: dict) -> Any:
+        if self.shutdown_started is not None and cmd not in ("ping", "status", "get_params", "shutdown"):
+            raise ProtocolError("illegal_state", f"{cmd}: the daemon is shutting down")
+        if cmd == "ping":
+            return {"pong": True, "protocol": PROTOCOL_VERSION, "version": __version__,
+                    "pid": os.getpid(), "t_wall": time.time()}
+        if cmd == "status":
+            return self.status()
+        if cmd in ("arm", "disarm", "reset", "stop"):
+            return self._submit(cmd)
+        if cmd == "setpoint":
+            return self._submit("setpoint", um=args["um"])
+        if cmd == "track":
+            traj = self._trajectory(args["trajectory"])
+            label = args.get("label") or f"track {args['trajectory'].get('kind')}"
+            return self._submit("track", trajectory=traj, label=label)
+        if cmd == "mode":
+            return self._submit("mode", name=args["name"])
+        if cmd == "get_params":
+            return self.sup.get_params()
+        if cmd == "set_params":
+            check_finite(args["params"], "set_params: params")
+            return self._submit("set_params", params=dict(args["params"]))
+        if cmd in ("identify", "calibrate"):
+            return self._submit(cmd, **args)
+        if cmd == "save_models":
+            return self._save_models(args["path"])
+        if cmd == "load_models":
+            return self._load_models(args["path"])
+        if cmd == "shutdown":
+            self.request_shutdown("shutdown command")
+            return {"state": "stopping"}
+        if cmd == "debug_stall":
+            if not self.dcfg.allow_debug:
+                raise ProtocolError("not_supported", "debug commands are disabled "
+                                                     "(daemon.allow_debug: false)")
+            if not (0 < args["seconds"] <= 60):
+                raise ProtocolError("out_of_range", f"debug_stall: seconds must be in (0, 60], "
+                                                    f"got {args['seconds']}")
+            return self._submit("debug_stall", seconds=float(args["seconds"]))
+        raise ProtocolError("not_supported", f"{cmd}: not implemented")
+
+    def _save_models(self, path: str) -> dict:
+        """The controller's models with the adapted Ĝ as the new starting point, written atomically."""
+        try:
+            from ssgmt_rt.control.params import save_models
+        except ImportError as exc:
+            raise ProtocolError("not_supported", f"save_models: {exc}") from None
+        ctrl = self.sup.controller
+        if getattr(ctrl, "models", None) is None:
+            raise ProtocolError("not_supported", "save_models: this controller has no models")
+
+        def snapshot():                         # in the loop's thread: a consistent copy
+            w = ctrl.weights()
+            return ctrl.models, np.array(w["g"], dtype=float)
+
+        models, g = self._submit("snapshot", fn=snapshot)
+        import dataclasses
+
+        prov = dict(models.provenance)
+        prov["saved_by_daemon"] = {"wall": time.time(), "g_fir": "adapted online"}
+        if g.shape == models.g_fir.shape:
+            models = dataclasses.replace(models, g_fir=g, provenance=prov)
+        try:
+            out = save_models(models, path)
+        except OSError as exc:
+            raise ProtocolError("io_error", f"save_models: {path}: {exc.strerror or exc}") from None
+        self.publisher.post_event("models", {"status": "saved", "path": str(out)})
+        return {"path": str(out)}
+
+    def _load_models(self, path: str) -> dict:
+        """A new controller from the file (built here, off the loop), swapped in between ticks."""
+        try:
+            from ssgmt_rt.control.composite import CompositeController
+            from ssgmt_rt.control.params import load_models
+        except ImportError as exc:
+            raise ProtocolError("not_supported", f"load_models: {exc}") from None
+        old = self.sup.controller
+        if not isinstance(old, CompositeController):
+            raise ProtocolError("not_supported", "load_models: only the composite controller loads models")
+        try:
+            models = load_models(path)
+            caps = self.rig.capabilities()
+            new = CompositeController.from_models(models, self.loop.period_s,
+                                                  rig_current_limit_a=caps.current_limit_a,
+                                                  rig_stroke_um=caps.stroke_m * 1e6)
+            params = {k: v for k, v in old.params().items() if k != "effective"}
+            new.set_params(**params)
+        except ConfigError as exc:
+            raise ProtocolError("bad_argument", f"load_models: {exc}") from None
+        result = self._submit("load_models", controller=new)
+        self.controller = new
+        self.publisher.post_event("models", {"status": "loaded", "path": str(path)})
+        return {**result, "path": str(path)}
+
+    def handle(self, frames: list[bytes]) -> list[bytes]:
+        """One request (ROUTER frames) → the reply frames (same envelope)."""
+        envelope, payload = frames[:-1], frames[-1]
+        rid = None
+        self.requests_served += 1
+        try:
+            rid, cmd, raw = decode_request(payload, self.dcfg.max_request_bytes)
+            args = check_args(cmd, raw)
+            return envelope + [encode_ok(rid, self._dispatch(cmd, args))]
+        except ProtocolError as exc:
+            if exc.code == "bad_request":
+                rid = request_id_of(payload) if len(payload) <= self.dcfg.max_request_bytes else None
+            code, message = exc.code, exc.message
+        except SupervisorError as exc:
+            code, message = exc.code, str(exc)
+        except ConfigError as exc:
+            code, message = "bad_argument", str(exc)
+        except Exception as exc:
+            log.error("request failed: %s", traceback.format_exc())
+            code, message = "internal", f"{type(exc).__name__}: {exc}"
+        self.requests_failed += 1
+        return envelope + [encode_error(rid, code, message)]
+
+    # -- main thread ----------------------------------------------------------------------------------
+    def request_shutdown(self, why: str) -> None:
+        if self.shutdown_started is None:
+            self.shutdown_started = time.monotonic()
+            self.shutdown_reason = why
+            log.info("shutting down: %s", why)
+            self.notifier.stopping(f"stopping ({why}): ramping the output to safe")
+            self.publisher.post_event("shutdown", {"status": "started", "why": why})
+            self.sup.submit("shutdown")
+
+    def _on_signal(self, signum, frame) -> None:
+        self._term = signal.Signals(signum).name
+
+    def serve(self) -> int:
+        """The main thread's loop until shutdown; returns the exit status."""
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._on_signal)
+            signal.signal(signal.SIGINT, self._on_signal)
+        w = _aux_realtime(self.loop_cfg, self.dcfg)
+        if w:
+            self.loop.warnings.append(w)
+        poller = zmq.Poller()
+        poller.register(self.cmd_sock, zmq.POLLIN)
+        n = self.notifier
+        ready_sent = False
+        wd_dt = (n.watchdog_s / 2.0) if n.watchdog_s else None
+        next_wd = time.monotonic()
+        wd_ticks = -1
+        status_dt = 1.0 / self.dcfg.status_hz
+        next_status = time.monotonic() + status_dt
+        for w in self.loop.warnings:
+            self.publisher.post_event("warning", {"message": w})
+        while True:
+            events = dict(poller.poll(20))
+            if self.cmd_sock in events:
+                for _ in range(100):
+                    try:
+                        frames = self.cmd_sock.recv_multipart(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    reply = self.handle(frames)
+                    try:
+                        self.cmd_sock.send_multipart(reply, zmq.NOBLOCK)
+                    except zmq.ZMQError:
+                        pass  # the peer is gone: nothing to do
+            if self._term:
+                self.request_shutdown(f"signal {self._term}")
+                self._term = False
+            now = time.monotonic()
+            ticks = self.loop.tick_index
+            if not ready_sent and ticks > 0:
+                ready_sent = True
+                for w in self.loop.warnings:
+                    self.publisher.post_event("warning", {"message": w})
+                n.ready(self._status_line())
+                log.info("ready: %s; commands %s, telemetry %s", self._status_line(),
+                         self.command_endpoint, self.telemetry_endpoint)
+                print(f"ssgmt run: ready at {1 / self.loop.period_s:g} Hz; commands "
+                      f"{self.command_endpoint}, telemetry {self.telemetry_endpoint}",
+                      file=sys.stderr, flush=True)
+            if wd_dt is not None and now >= next_wd:
+                next_wd = now + wd_dt
+                healthy = (ticks != wd_ticks and self.loop_error is None
+                           and self.loop_thread.is_alive())
+                if healthy:
+                    n.watchdog()
+                wd_ticks = ticks
+            if now >= next_status:
+                next_status = now + status_dt
+                n.status(self._status_line())
+            if self.loop_error is not None or not self.loop_thread.is_alive():
+                if self.shutdown_started is None or self.loop_error is not None:
+                    err = self.loop_error
+                    log.error("the loop is not running (%s): exiting", err)
+                    self.exit_code = 1
+                    break
+            if self.shutdown_started is not None:
+                if self.sup.finished:
+                    break
+                if now - self.shutdown_started > self.dcfg.shutdown_timeout_s:
+                    log.error("shutdown: the output did not reach safe within %.1f s",
+                              self.dcfg.shutdown_timeout_s)
+                    self.exit_code = 1
+                    break
+        return self.exit_code
+
+    def close(self) -> None:
+        self.stop_loop.set()
+        if self.loop_thread is not None:
+            self.loop_thread.join(max(1.0, 50 * self.loop.period_s))
+            if self.loop_thread.is_alive():
+                log.error("the loop thread did not stop; making the rig safe from the main thread")
+        try:
+            self.rig.safe()
+            self.rig.enable_output(False)
+        except Exception:
+            log.error("rig.safe failed: %s", traceback.format_exc())
+        try:
+            self.rig.close()
+        except Exception:
+            log.error("rig.close failed: %s", traceback.format_exc())
+        if hasattr(self, "publisher"):
+            self.publisher.post_event("shutdown", {"status": "done", "exit_code": self.exit_code})
+            self.publisher.stop_event.set()
+            self.capture.wake.set()
+            self.publisher.join(2.0)
+        if self.cmd_sock is not None:
+            self.cmd_sock.close(0)
+        if self.ctx is not None:
+            self.ctx.term()
+        if self.command_endpoint.startswith("ipc://"):
+            for ep in (self.command_endpoint, self.telemetry_endpoint):
+                if ep.startswith("ipc://"):
+                    try:
+                        os.unlink(ep[len("ipc://"):])
+                    except OSError:
+                        pass
+        self.notifier.close()
+
+    def run(self) -> int:
+        try:
+            self.start()
+        except BaseException:
+            try:
+                self.rig.close()
+            finally:
+                if self.ctx is not None:
+                    self.ctx.destroy(0)
+            raise
+        try:
+            return self.serve()
+        finally:
+            self.close()
+
+
+def run_from_file(path: str | Path) -> int:
+    """``ssgmt run``: the daemon in the foreground."""
+    config = read_yaml(path)
+    daemon = Daemon.from_config(config, config_path=str(path))
+    return daemon.run()

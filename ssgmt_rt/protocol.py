@@ -1,0 +1,302 @@
+"""The wire protocol of the daemon (version 1): msgpack over ZeroMQ. Written down in docs/PROTOCOL.md.
+
+Command socket (daemon: ROUTER; clients: DEALER or REQ). A request is one msgpack map in the last
+frame (a DEALER sends an empty delimiter frame first, as REQ does)::
+
+    {"v": 1, "id": 7, "cmd": "setpoint", "args": {"um": 40.0}}
+
+and its reply, sent back along the same envelope::
+
+    {"v": 1, "id": 7, "ok": true,  "result": {...}}
+    {"v": 1, "id": 7, "ok": false, "error": {"code": "out_of_range", "message": "..."}}
+
+Telemetry socket (daemon: PUB; clients: SUB). Two frames per message: the topic (``state``,
+``stats``, ``event``, ``model``) and a msgpack map that always holds ``v``, ``topic``, ``seq``
+(per topic, +1 per message: a gap is a lost message), ``t_wall`` (UNIX time of sending) and
+``t_s`` (loop time). ``state`` frames are columnar: ``n`` ticks from ``tick0`` with ``cols``
+mapping a column name to a msgpack bin of ``n`` little-endian values (dtype in ``dtypes``; the
+``tick`` column is contiguous across frames unless ticks were dropped, which ``dropped_ticks``
+counts). Enumerations (``state``, ``mode``) are small integer codes with their names in ``enums``.
+
+This module is pure: encoding, decoding, argument checking; no sockets.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Mapping
+
+import msgpack
+import numpy as np
+
+PROTOCOL_VERSION = 1
+MAX_REQUEST_BYTES = 16 * 1024 * 1024
+
+TOPICS = ("state", "stats", "event", "model")
+
+# column name → dtype (little-endian); the order is the order of the columns in a frame
+STATE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("tick", "<i8"),
+    ("t_s", "<f8"),              # loop time
+    ("desired_um", "<f8"),
+    ("sensed_um", "<f8"),        # self-sensing estimate (the controller's)
+    ("reference_um", "<f8"),     # reference sensor (laser) where the rig has one, else NaN
+    ("error_um", "<f8"),         # desired - sensed
+    ("current_a", "<f8"),        # current command written to the rig
+    ("current_meas_a", "<f8"),   # amplifier current monitor
+    ("lockin_r_v", "<f8"),
+    ("lockin_theta_rad", "<f8"),
+    ("temperature_c", "<f8"),
+    ("force_n", "<f8"),
+    ("late_us", "<f4"),          # wake-up lateness of the tick
+    ("compute_us", "<f4"),       # read + control + write
+    ("flags", "<u4"),            # drivers.interface.Flag bits of the sample
+    ("state", "u1"),             # code into enums["state"]
+    ("mode", "u1"),              # code into enums["mode"]
+)
+
+ERROR_CODES = {
+    "bad_request": "the frame is not a valid request (not msgpack, not a map, no cmd, wrong version, too large)",
+    "unknown_command": "no such command",
+    "bad_argument": "a missing, unknown or wrongly typed argument, or a non-finite number",
+    "out_of_range": "a value outside its limits (stroke, slew, current window)",
+    "illegal_state": "the command is not allowed in the present state (the message names the states that allow it)",
+    "timeout": "the loop did not apply the command in time",
+    "not_supported": "the daemon or its controller cannot do this",
+    "io_error": "a file could not be read or written",
+    "internal": "an unexpected error in the daemon (it keeps running)",
+}
+
+
+class ProtocolError(Exception):
+    """A request that gets an error reply. ``code`` is one of ERROR_CODES."""
+
+    def __init__(self, code: str, message: str):
+        assert code in ERROR_CODES, code
+        self.code = code
+        self.message = message
+        super().__init__(f"{code}: {message}")
+
+
+# --------------------------------------------------------------------------------------------------
+# Commands and their arguments
+# --------------------------------------------------------------------------------------------------
+
+NUM, INT, STR, MAP, BOOL = "number", "integer", "string", "map", "bool"
+
+# command → {argument: (type, required)}
+COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
+    "ping": {},
+    "status": {},
+    "arm": {},
+    "disarm": {},
+    "reset": {},
+    "setpoint": {"um": (NUM, True)},
+    "track": {"trajectory": (MAP, True), "label": (STR, False)},
+    "stop": {},
+    "mode": {"name": (STR, True)},
+    "get_params": {},
+    "set_params": {"params": (MAP, True)},
+    "identify": {"duration_s": (NUM, False), "rms_a": (NUM, False), "f_lo_hz": (NUM, False),
+                 "f_hi_hz": (NUM, False), "center_a": (NUM, False), "seed": (INT, False)},
+    "calibrate": {"duration_s": (NUM, False), "low_a": (NUM, False), "high_a": (NUM, False),
+                  "frequency_hz": (NUM, False)},
+    "save_models": {"path": (STR, True)},
+    "load_models": {"path": (STR, True)},
+    "shutdown": {},
+    # test-only (refused unless the daemon's config says daemon.allow_debug: true)
+    "debug_stall": {"seconds": (NUM, True)},
+}
+
+
+def _type_ok(value: Any, kind: str) -> bool:
+    if kind == NUM:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind == INT:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind == STR:
+        return isinstance(value, str)
+    if kind == MAP:
+        return isinstance(value, Mapping)
+    if kind == BOOL:
+        return isinstance(value, bool)
+    return True
+
+
+def check_finite(value: Any, where: str) -> None:
+    """Every number anywhere in ``value`` (nested maps/lists) must be finite."""
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ProtocolError("bad_argument", f"{where} must be finite, got {value!r}")
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            check_finite(v, f"{where}.{k}")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            check_finite(v, f"{where}[{i}]")
+
+
+def check_args(cmd: str, args: Any) -> dict:
+    """Validate ``args`` of ``cmd`` against COMMANDS; returns them as a plain dict."""
+    if cmd not in COMMANDS:
+        raise ProtocolError("unknown_command",
+                            f"unknown command {cmd!r} (commands: {', '.join(sorted(COMMANDS))})")
+    if args is None:
+        args = {}
+    if not isinstance(args, Mapping):
+        raise ProtocolError("bad_argument", f"{cmd}: args must be a map, got {type(args).__name__}")
+    schema = COMMANDS[cmd]
+    for key in args:
+        if key not in schema:
+            known = ", ".join(sorted(schema)) or "none"
+            raise ProtocolError("bad_argument", f"{cmd}: unknown argument {key!r} (arguments: {known})")
+    for key, (kind, required) in schema.items():
+        if key not in args:
+            if required:
+                raise ProtocolError("bad_argument", f"{cmd}: argument {key!r} ({kind}) is required")
+            continue
+        v = args[key]
+        if not _type_ok(v, kind):
+            raise ProtocolError("bad_argument", f"{cmd}: {key} must be a {kind}, got "
+                                                f"{type(v).__name__} {_short(v)}")
+        if kind != MAP:
+            check_finite(v, f"{cmd}: {key}")
+    return dict(args)
+
+
+def _short(v: Any) -> str:
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+# --------------------------------------------------------------------------------------------------
+# Encoding
+# --------------------------------------------------------------------------------------------------
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (set, frozenset, tuple)):
+        return list(obj)
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def packb(obj: Any) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True, default=_default)
+
+
+def unpackb(data: bytes) -> Any:
+    return msgpack.unpackb(data, raw=False, strict_map_key=False)
+
+
+def encode_request(cmd: str, args: Mapping[str, Any] | None = None, req_id: int | str = 0) -> bytes:
+    return packb({"v": PROTOCOL_VERSION, "id": req_id, "cmd": cmd, "args": dict(args or {})})
+
+
+def decode_request(frame: bytes, max_bytes: int = MAX_REQUEST_BYTES) -> tuple[Any, str, dict]:
+    """(id, cmd, raw args) from a request frame; ProtocolError("bad_request") when malformed."""
+    if len(frame) > max_bytes:
+        raise ProtocolError("bad_request", f"request of {len(frame)} bytes exceeds the limit of "
+                                           f"{max_bytes} bytes")
+    try:
+        msg = unpackb(frame)
+    except Exception as exc:
+        raise ProtocolError("bad_request", f"not valid msgpack ({type(exc).__name__}: {exc})") from None
+    if not isinstance(msg, Mapping):
+        raise ProtocolError("bad_request", f"a request must be a map, got {type(msg).__name__}")
+    req_id = msg.get("id")
+    if not (req_id is None or isinstance(req_id, (int, str))) or isinstance(req_id, bool):
+        raise ProtocolError("bad_request", f"id must be an integer or a string, got {_short(req_id)}")
+    v = msg.get("v", PROTOCOL_VERSION)
+    if v != PROTOCOL_VERSION:
+        raise ProtocolError("bad_request", f"protocol version {v!r} not supported (this daemon "
+                                           f"speaks version {PROTOCOL_VERSION})")
+    cmd = msg.get("cmd")
+    if not isinstance(cmd, str):
+        raise ProtocolError("bad_request", f"cmd must be a string, got {_short(cmd)}")
+    unknown = set(msg) - {"v", "id", "cmd", "args"}
+    if unknown:
+        raise ProtocolError("bad_request", f"unknown request field {sorted(map(str, unknown))[0]!r} "
+                                           f"(fields: v, id, cmd, args)")
+    return req_id, cmd, msg.get("args")
+
+
+def request_id_of(frame: bytes) -> Any:
+    """Best effort: the id of a request that failed to decode fully (None if unknown)."""
+    try:
+        msg = unpackb(frame)
+        rid = msg.get("id") if isinstance(msg, Mapping) else None
+        return rid if isinstance(rid, (int, str)) and not isinstance(rid, bool) else None
+    except Exception:
+        return None
+
+
+def encode_ok(req_id: Any, result: Any) -> bytes:
+    return packb({"v": PROTOCOL_VERSION, "id": req_id, "ok": True, "result": result})
+
+
+def encode_error(req_id: Any, code: str, message: str) -> bytes:
+    return packb({"v": PROTOCOL_VERSION, "id": req_id, "ok": False,
+                  "error": {"code": code, "message": message}})
+
+
+# --------------------------------------------------------------------------------------------------
+# Telemetry frames
+# --------------------------------------------------------------------------------------------------
+
+
+def encode_frame(topic: str, seq: int, t_s: float, body: Mapping[str, Any],
+                 t_wall: float | None = None) -> list[bytes]:
+    msg = {"v": PROTOCOL_VERSION, "topic": topic, "seq": seq,
+           "t_wall": time.time() if t_wall is None else t_wall, "t_s": t_s}
+    msg.update(body)
+    return [topic.encode(), packb(msg)]
+
+
+def encode_state_frame(seq: int, columns: Mapping[str, np.ndarray], n: int, tick0: int,
+                       enums: Mapping[str, list[str]], dropped_ticks: int,
+                       t_wall: float | None = None) -> list[bytes]:
+    """A columnar ``state`` frame of the first ``n`` entries of each column."""
+    cols = {}
+    dtypes = {}
+    for name, dt in STATE_COLUMNS:
+        arr = columns[name][:n]
+        cols[name] = arr.astype(dt, copy=False).tobytes()
+        dtypes[name] = dt
+    t_s = float(columns["t_s"][n - 1]) if n else 0.0
+    return encode_frame("state", seq, t_s, {"n": n, "tick0": tick0, "cols": cols, "dtypes": dtypes,
+                                             "enums": enums, "dropped_ticks": dropped_ticks}, t_wall)
+
+
+def decode_frame(frames: list[bytes]) -> dict:
+    """(topic frame, payload) → dict; a ``state`` frame's columns become numpy arrays."""
+    if len(frames) != 2:
+        raise ProtocolError("bad_request", f"a telemetry message has 2 frames, got {len(frames)}")
+    msg = unpackb(frames[1])
+    if msg.get("topic") == "state":
+        dtypes = msg.get("dtypes", {})
+        msg["cols"] = {k: np.frombuffer(v, dtype=dtypes.get(k, "<f8")) for k, v in msg["cols"].items()}
+    return msg
+
+
+def array_arg(value: Any, name: str) -> list[float]:
+    """A sample array sent as a list of numbers or as a bin of little-endian float64."""
+    if isinstance(value, (bytes, bytearray)):
+        if len(value) % 8:
+            raise ProtocolError("bad_argument", f"{name}: a binary array must hold float64 values "
+                                                f"(length a multiple of 8), got {len(value)} bytes")
+        arr = np.frombuffer(value, dtype="<f8")
+    elif isinstance(value, (list, tuple)):
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+            raise ProtocolError("bad_argument", f"{name}: must be a list of numbers")
+        arr = np.asarray(value, dtype=float)
+    else:
+        raise ProtocolError("bad_argument", f"{name}: must be a list of numbers or a float64 bin, "
+                                            f"got {type(value).__name__}")
+    if not np.all(np.isfinite(arr)):
+        raise ProtocolError("bad_argument", f"{name}: must be finite everywhere")
+    return arr.tolist()

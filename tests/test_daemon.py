@@ -1,0 +1,299 @@
+"""The daemon as a real process on the simulated rig, driven by the CLI as a user types it.
+
+The controller in these runs is a test stand-in (tests/standins_loop.py: a PI on the laser, plugged
+in through ``daemon.controller_factory``) so the daemon can be exercised without calibrated models;
+the real composite controller is exercised by test_daemon_composite.py.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import yaml
+
+from ssgmt_rt.client import Client, DaemonError
+from ssgmt_rt.commands_daemon import load_recording, start_daemon_process, wait_ready
+from ssgmt_rt.config import default_config_path, read_yaml
+
+TESTS = Path(__file__).resolve().parent
+
+
+def _env(extra: dict | None = None) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), env.get("PYTHONPATH", "")])
+    env.pop("NOTIFY_SOCKET", None)
+    env.pop("WATCHDOG_USEC", None)
+    env.update(extra or {})
+    return env
+
+
+def _config(tmp: Path, **daemon) -> dict:
+    cfg = read_yaml(default_config_path("sim.yaml"))          # the shipped simulated rig
+    cfg["loop"] = {"rate_hz": 1000, "wait_policy": "sleep",
+                   "max_consecutive_misses": 1000}             # a shared test machine misses some
+    cfg["supervisor"] = {"stroke_min_um": 0, "stroke_max_um": 90, "bias_current_a": 1.2,
+                         "move_speed_um_per_s": 400}
+    cfg["daemon"] = {"runtime_dir": str(tmp / "run"), "allow_debug": True,
+                     "controller_factory": "standins_loop:laser_pi_factory", **daemon}
+    return cfg
+
+
+class Running:
+    def __init__(self, tmp: Path, env_extra: dict | None = None, **daemon):
+        tmp.mkdir(parents=True, exist_ok=True)
+        self.tmp = tmp
+        self.env = _env(env_extra)
+        self.proc, self.cfg_path = start_daemon_process(_config(tmp, **daemon), tmp, env=self.env)
+        cfg = read_yaml(self.cfg_path)["daemon"]
+        run = Path(cfg["runtime_dir"])
+        self.client = Client(f"ipc://{run}/command.sock", f"ipc://{run}/telemetry.sock", timeout_s=10)
+        wait_ready(self.client, self.proc, 60)
+
+    def cli(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+        r = subprocess.run([sys.executable, "-m", "ssgmt_rt", *args, "--config", str(self.cfg_path)],
+                           capture_output=True, text=True, timeout=60, env=self.env)
+        if check and r.returncode != 0:
+            raise AssertionError(f"ssgmt {' '.join(args)} -> {r.returncode}\n{r.stdout}\n{r.stderr}")
+        return r
+
+    def wait_state(self, state: str, timeout_s: float = 10.0) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            st = self.client.status()
+            if st["state"] == state:
+                return st
+            time.sleep(0.05)
+        raise AssertionError(f"state {state!r} not reached: {self.client.status()['state']}")
+
+    def log(self) -> str:
+        return (self.tmp / "daemon.log").read_text()
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self.client.close()
+        return self.proc.returncode
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    d = Running(tmp_path_factory.mktemp("daemon"))
+    yield d
+    d.stop()
+
+
+def test_a_user_session_through_the_cli(daemon):
+    st = yaml.safe_load(daemon.cli("status", "--json").stdout)
+    assert st["state"] == "idle" and st["loop"]["rate_hz"] == 1000 and st["loop"]["ticks"] > 0
+    for key in ("p50", "p99", "max"):
+        assert key in st["loop"]["late_us"] and key in st["loop"]["compute_us"]
+    assert "overruns" in st["loop"] and st["mode"] == "hybrid"
+    table = daemon.cli("status").stdout
+    assert "state" in table and "late" in table and "p99" in table
+
+    r = daemon.cli("setpoint", "40", check=False)               # illegal transition
+    assert r.returncode == 2
+    assert "illegal_state: setpoint is allowed in state armed, running; the state is idle" in r.stderr
+
+    daemon.cli("arm")
+    assert daemon.client.status()["state"] == "armed"
+    r = daemon.cli("setpoint", "500", check=False)              # beyond the stroke
+    assert r.returncode == 2 and "out_of_range" in r.stderr and "[0, 90] um" in r.stderr
+
+    daemon.cli("setpoint", "50")
+    time.sleep(1.0)
+    st = daemon.client.status()
+    assert st["state"] == "running" and st["desired_um"] == pytest.approx(50.0)
+
+    daemon.cli("track", "sine", "amplitude_um=10", "frequency_hz=3", "offset_um=50")
+    time.sleep(0.3)                                              # the move onto the sine (0 um)
+    rec = daemon.tmp / "rec.npz"
+    r = daemon.cli("telemetry", "--duration", "1.5", "--record", str(rec))
+    assert "gaps=0" in r.stderr and "lost_ticks=0" in r.stderr
+    data, enums = load_recording(rec)
+    tick = data["tick"].astype(np.int64)
+    assert len(tick) == 1500 and np.all(np.diff(tick) == 1)     # no tick missing
+    d = data["desired_um"]
+    assert np.nanmax(d) == pytest.approx(60.0, abs=0.2) and np.nanmin(d) == pytest.approx(40.0, abs=0.2)
+    assert np.corrcoef(d, data["reference_um"])[0, 1] > 0.6      # the rig follows (a slow PI)
+    assert {enums["state"][int(c)] for c in data["state"]} == {"running"}
+
+    r = daemon.cli("telemetry", "--count", "250", "--every", "50")
+    rows = [ln for ln in r.stdout.splitlines()[1:] if ln.strip()]
+    assert len(rows) == 5 and all("running" in ln for ln in rows)
+
+    png = daemon.tmp / "rec.png"
+    r = daemon.cli("plot", str(rec), "--out", str(png))
+    assert png.stat().st_size > 10_000
+
+    daemon.cli("stop")
+    daemon.wait_state("armed")
+    daemon.cli("disarm")
+    st = daemon.wait_state("idle")
+    time.sleep(0.3)
+    assert daemon.client.status()["output_on"] is False
+
+
+def _expect(client, code, cmd, **args):
+    with pytest.raises(DaemonError) as ei:
+        client.call(cmd, **args)
+    assert ei.value.code == code, ei.value
+    return ei.value.message
+
+
+def test_bad_input_gets_errors_and_leaves_the_daemon_running(daemon):
+    c = daemon.client
+    ticks0 = c.status()["loop"]["ticks"]
+    assert "unknown command 'fly'" in _expect(c, "unknown_command", "fly")
+    assert "um must be a number" in _expect(c, "bad_argument", "setpoint", um="forty")
+    assert "must be finite" in _expect(c, "bad_argument", "setpoint", um=float("nan"))
+    assert "unknown argument 'speed'" in _expect(c, "bad_argument", "setpoint", um=40, speed=3)
+    assert "is required" in _expect(c, "bad_argument", "setpoint")
+    assert "trajectory.kind" in _expect(c, "bad_argument", "track", trajectory={"kind": "spiral"})
+    assert "reset is allowed in state fault" in _expect(c, "illegal_state", "reset")
+    c.arm()
+    assert "beyond the stroke" in _expect(c, "out_of_range", "setpoint", um=1e4)
+    assert "beyond the stroke" in _expect(c, "out_of_range", "track", trajectory={
+        "kind": "sine", "amplitude_um": 80, "frequency_hz": 1, "offset_um": 50})
+    assert "arm is allowed in state idle" in _expect(c, "illegal_state", "arm")
+    assert "unknown mode" in _expect(c, "bad_argument", "mode", name="warp")
+    assert "unknown parameter" in _expect(c, "bad_argument", "set_params", params={"kd": 1})
+    c.disarm()
+    # malformed frames
+    for payload in (b"\xc1\xc1\xc1", b"", msgpack.packb([1, 2, 3]), msgpack.packb({"cmd": 5}),
+                    msgpack.packb({"v": 99, "cmd": "ping"}), b"\x81" * 5000):
+        reply = c.call_raw(payload)
+        assert reply["ok"] is False and reply["error"]["code"] == "bad_request", reply
+    # a client that vanishes mid-request
+    import zmq
+
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.DEALER)
+    s.connect(c.command_endpoint)
+    s.send_multipart([b"", msgpack.packb({"v": 1, "id": 1, "cmd": "status"})])
+    s.close(0)
+    # still there, still ticking, nothing changed
+    assert c.ping()["pong"] is True
+    st = c.status()
+    assert st["state"] == "idle" and st["loop"]["ticks"] > ticks0 and st["loop"]["running"]
+    assert st["daemon"]["request_errors"] >= 15
+
+
+def _events(sub, seconds):
+    out = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        m = sub.next(0.1)
+        if m is not None:
+            out.append(m)
+    return out
+
+
+def test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0(tmp_path):
+    d = Running(tmp_path / "term")
+    try:
+        c = d.client
+        c.arm()
+        c.setpoint(60)
+        time.sleep(0.6)
+        sub = c.subscribe(["state", "event"])
+        time.sleep(0.3)
+        d.proc.send_signal(signal.SIGTERM)
+        msgs = _events(sub, 3.0)
+        rc = d.proc.wait(20)
+    finally:
+        d.stop()
+    assert rc == 0
+    states = [m for m in msgs if m["topic"] == "state"]
+    events = [m for m in msgs if m["topic"] == "event"]
+    cur = np.concatenate([m["cols"]["current_a"] for m in states])
+    assert cur[0] > 0.5 and cur[-1] == 0.0                       # was driving, ended at safe
+    assert np.max(np.abs(np.diff(cur))) <= 20.0 * 1e-3 + 1e-9    # ramped at the current slew
+    kinds = [(e["kind"], e.get("status"), e.get("new")) for e in events]
+    assert ("state", None, "off") in kinds
+    assert ("shutdown", "output safe, amplifier off", None) in kinds
+    assert "shutting down" in d.log() or rc == 0
+
+
+class NotifySocket:
+    def __init__(self, path: Path):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.settimeout(0.05)
+        self.messages: list[tuple[float, str]] = []
+        self._stop = False
+        self.th = threading.Thread(target=self._run, daemon=True)
+        self.th.start()
+
+    def _run(self):
+        while not self._stop:
+            try:
+                data = self.sock.recv(4096)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            self.messages.append((time.monotonic(), data.decode()))
+
+    def times(self, key: str) -> list[float]:
+        return [t for t, m in self.messages if key in m.split("\n")]
+
+    def close(self):
+        self._stop = True
+        self.th.join(1)
+        self.sock.close()
+
+
+def test_notify_ready_watchdog_and_a_stalled_loop_stops_the_pings(tmp_path):
+    ns = NotifySocket(tmp_path / "notify.sock")
+    d = None
+    try:
+        d = Running(tmp_path / "wd", env_extra={"NOTIFY_SOCKET": str(tmp_path / "notify.sock"),
+                                                "WATCHDOG_USEC": "200000"})
+        time.sleep(1.0)
+        assert ns.times("READY=1"), ns.messages
+        before = ns.times("WATCHDOG=1")
+        assert len(before) >= 5                                   # every ~100 ms
+        assert max(np.diff(before)) < 0.5
+        t_stall = time.monotonic()
+        d.client.call("debug_stall", seconds=1.5)                 # test-only: block the loop
+        time.sleep(2.5)
+        after = ns.times("WATCHDOG=1")
+        during = [t for t in after if t_stall + 0.2 < t < t_stall + 1.4]
+        assert during == []                                       # no pings while stalled
+        assert any(t > t_stall + 1.6 for t in after)              # back when the loop is
+        assert any("STATUS=" in m for _, m in ns.messages)
+        st = d.client.status()
+        assert st["loop"]["overruns"] >= 1000 and st["loop"]["longest_miss_run"] >= 1000
+        d.proc.send_signal(signal.SIGTERM)
+        assert d.proc.wait(20) == 0
+        time.sleep(0.1)
+        assert ns.times("STOPPING=1")
+    finally:
+        if d is not None:
+            d.stop()
+        ns.close()
+
+
+def test_debug_commands_are_refused_unless_enabled(tmp_path):
+    d = Running(tmp_path / "nodebug", allow_debug=False)
+    try:
+        assert "allow_debug" in _expect(d.client, "not_supported", "debug_stall", seconds=1)
+        assert d.client.ping()["pong"]
+    finally:
+        assert d.stop() == 0
