@@ -4,7 +4,8 @@
 #
 # Models and starting values: ../shared/spec/physics.md. The values marked "calibrated" come from
 # scripts/fit_sensing.py (least squares to the paper's targets); rerun it when the model changes.
-# SI units, the unit in each name; temperatures in °C.
+# SI units, the unit in each name; temperatures in °C. Calibrated (scripts/fit_sensing.py --write):
+# plant.ja.a_am, k_am, lambda_sat; plant.magnetoelastic.*; plant.mechanics.q_m; sensing.turns_gain.
 rig:
   driver: sim
   seed: 1   # one seed for every random stream
@@ -24,23 +25,27 @@ rig:
       h_bias_tempco_per_k: -0.0012   # relative change of the bias field per kelvin (NdFeB)
     ja:
       ms_am: 765000.0   # saturation magnetisation
-      a_am: 13036   # anhysteretic shape parameter
-      k_am: 3845.28   # pinning (loss) parameter
-      c: 0.18   # reversibility
-      lambda_sat: 0.00130459   # saturation strain
+      a_am: 15944.8   # anhysteretic shape parameter
+      k_am: 3891.83   # pinning (loss) parameter
+      # c is 0.85, not the spec's major-loop 0.18: with 0.18 a micro-amplitude random current sees only
+      # the reversible susceptibility on its minor loops while the slow part sees the full one, and the
+      # small-signal response (Fig. 10, 20-tap FIR) rolls off above ~15 Hz instead of staying flat to
+      # 100 Hz. a, k and lambda_sat are fitted with this c (scripts/fit_sensing.py).
+      c: 0.85   # reversibility
+      lambda_sat: 0.00138375   # saturation strain
       rod_length_m: 0.1
       rod_radius_m: 0.005
       eddy_tau_s: 4.0e-05   # eddy-current field lag
       max_step_am: 100.0   # largest field increment per Jiles–Atherton integration step
     magnetoelastic:
-      d_max_m_per_a: 1.50898e-08
-      h_d_am: 16854.6
-      mu_t_extra: 7.47595
-      mu_t_h_am: 92294.4
-      e_b_pa: 5.97193e+10
+      d_max_m_per_a: 1.53377e-08
+      h_d_am: 18828.3
+      mu_t_extra: 7.23568
+      mu_t_h_am: 97795.7
+      e_b_pa: 6.35974e+10
     mechanics:
       m_eff_kg: 0.49
-      q_m: 2.05551   # quality factor (underdamped)
+      q_m: 2.07823   # quality factor (underdamped)
       k_disc_n_per_m: 1.0e+06   # disc-spring stiffness
       preload_n: 630.0
     thermal:
@@ -51,9 +56,14 @@ rig:
       c_th_j_per_k: 1000.0   # heat capacity
       expansion_m_per_k: -5.3e-07   # thermal growth of the stack at the tool: (12 - 17.3) ppm/K x 0.1 m
   sensing:
-    turns_gain: 744.242   # N_cs x G: sensing-coil turns times preamplifier gain
+    turns_gain: 743.66   # N_cs x G: sensing-coil turns times preamplifier gain
     air_area_ratio: 1.55   # A_air / A_m: the coil's air gap flux area relative to the rod
     conductivity_s_per_m: 1.66667e+06   # rod conductivity for the eddy-current factor (0 disables it)
+    # The drive current's own induced voltage in the sensing coil is as large as the carrier (~0.3 V
+    # for 20 mA at 100 Hz); an uncompensated coil (1.0) leaks it through the lock-in's 8th-order filter
+    # at f_s +- f and the self-sensed response is no longer flat above ~5 Hz. The paper's self-sensing
+    # is flat to 100 Hz (Fig. 10), so the coil is taken as compensated to 1 % (a compensation winding).
+    drive_coupling: 0.01
     noise_v_per_rthz: 0.0   # coil + preamplifier white noise (the lock-in adds its own input noise)
   lockin:
     frequency_hz: 950.0   # oscillator (excitation) frequency

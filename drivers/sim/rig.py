@@ -221,18 +221,21 @@ class SimRig(Rig):
         ov = cfg.waveform_oversample
         nw = n * ov
         phases = lockin.oscillator_phase(nw)
-        if res.moved:
+        if res.moved and cfg.sensing.drive_coupling > 0.0:
             flux = flux_per_turn(np.array(res.h_am), np.array(res.m_am), rod.area_m2,
                                  cfg.sensing.air_area_ratio)
             emf = np.empty(n)
             emf[0] = flux[0] - self._flux_prev
             np.subtract(flux[1:], flux[:-1], out=emf[1:])
-            emf *= cfg.sensing.turns_gain / dt
+            emf *= cfg.sensing.turns_gain * cfg.sensing.drive_coupling / dt
             self._flux_prev = float(flux[-1])
             if ov > 1:
                 emf = np.repeat(emf, ov)
         else:
             emf = 0.0
+            if res.moved:
+                self._flux_prev = float(flux_per_turn(res.h_am[-1], res.m_am[-1], rod.area_m2,
+                                                      cfg.sensing.air_area_ratio))
         noise = None
         if cfg.sensing.noise_v_per_rthz > 0:
             noise = self._rng_coil.standard_normal(nw)
@@ -293,10 +296,14 @@ class SimRig(Rig):
             raise ValueError(f"sim rig: ambient_c must be in [-20, 150] °C, got {ambient_c!r}")
         self.plant.set_ambient_c(ambient_c)
 
-    def settle_thermal(self) -> None:
+    def settle_thermal(self, current_rms_a: float | None = None) -> None:
         """Jump the thermal state (and the thermocouple) to equilibrium with the ambient at the
-        present coil current: a calibration at a new temperature without minutes of simulated time."""
-        self.plant.settle_thermal(abs(self.amplifier.current_a))
+        present coil current (or at ``current_rms_a``, e.g. the RMS of a planned excitation): a
+        calibration at a new temperature without minutes of simulated time."""
+        i = abs(self.amplifier.current_a) if current_rms_a is None else float(current_rms_a)
+        if not math.isfinite(i):
+            raise ValueError(f"sim rig: current_rms_a must be finite, got {current_rms_a!r}")
+        self.plant.settle_thermal(i)
         self.thermocouple = Thermocouple(self.config.sensors, self.plant.state.temperature_c)
 
     def set_load_force_n(self, force_n: float) -> None:

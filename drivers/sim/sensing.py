@@ -48,6 +48,9 @@ class SensingParams:
         ge=0, doc="A_air / A_m: the coil's air gap flux area relative to the rod"))
     conductivity_s_per_m: float = field(default=1.0 / 0.6e-6, metadata=bounds(
         ge=0, doc="rod conductivity for the eddy-current factor (0 disables it)"))
+    drive_coupling: float = field(default=1.0, metadata=bounds(
+        ge=0, le=1, doc="fraction of the drive-induced (slow) voltage reaching the lock-in: 1 = an "
+                        "uncompensated coil; a compensation winding would lower it"))
     noise_v_per_rthz: float = field(default=0.0, metadata=bounds(
         ge=0, doc="coil + preamplifier white noise (the lock-in adds its own input noise)"))
 
