@@ -22,7 +22,7 @@ design:
                                         #   losses and the yoke loss are evaluated ("when the input current
                                         #   is constant"); the paper's large-signal tests go to 2 A
     operating_frequency_hz: 10.0        # f_c of that current: the paper's hysteresis tests run 0.5-10 Hz.
-                                        #   (At 950 Hz the coil could not carry 2 A: ~600 Ohm of reactance.)
+                                        #   (At 950 Hz it could not carry 2 A: ~100 mH with the rod is ~600 Ohm.)
     peak_current_a: 3.3                 # short-time current for "the coil field should reach 100 kA/m";
                                         #   3.3 A is the least with which the built design meets it
                                         #   (101.3 kA/m). Not the BP4610's +-60 V: that allows 2.7 A DC.
