@@ -174,3 +174,21 @@ def test_cross_checks_name_the_key():
     cfg["amplifier"]["gain_a_per_v"] = "one"
     with pytest.raises(ConfigError, match=r"rig.amplifier.gain_a_per_v: must be a number"):
         rig_from_config(cfg)
+
+
+def test_a_rig_without_the_mfli(sim_port):
+    """``lockin: null``: R still arrives on the cRIO input; nothing talks to a lock-in."""
+    cfg = lab_fakes_config(udp_port=sim_port)
+    cfg["lockin"] = None
+    rig = rig_from_config(cfg)
+    assert rig.lockin is None
+    caps = rig.open(1e-3)
+    try:
+        assert math.isnan(caps.lockin_frequency_hz)
+        rig.enable_output(True)
+        for _ in range(20):
+            rig.write(1.0)
+            s = rig.read()
+        assert s.lockin_r_v > 0 and "lockin" not in rig.status()
+    finally:
+        rig.close()

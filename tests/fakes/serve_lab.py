@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 
@@ -56,6 +57,7 @@ def main(argv=None) -> int:
     p.add_argument("--demo", action="store_true", help="run the PI tracking demo and exit")
     p.add_argument("--seconds", type=float, default=3.0)
     args = p.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     with start_crio_server(physics="sim", sim_config=SIM_CONFIG) as port:
         if args.demo:
             rms_lab, tick_lab = pi_track(rig_from_config(lab_fakes_config(udp_port=port)), args.seconds)
