@@ -84,7 +84,9 @@ class DaemonConfig:
     aux_priority: int = field(default=-1, metadata=bounds(ge=-1, le=99,
                               doc="SCHED_FIFO priority of the command and publisher threads when "
                                   "the loop runs at real-time priority; -1: loop priority - 10"))
-    models: str = ""                 # the parameter file of `ssgmt calibrate` (relative: to the config file)
+    models: str = "auto"             # the parameter file of `ssgmt calibrate` (relative: to the config
+                                     # file); "auto" on the simulated rig: the cached calibration of
+                                     # `ssgmt simulate` (made now if missing: minutes, once)
     controller_factory: str = ""     # "module:callable(config, period_s, caps, base_dir)"; "" = composite
 
     def validate(self) -> None:
@@ -354,7 +356,27 @@ def build_controller(config: Mapping[str, Any], period_s: float, caps: Any,
     if not dcfg.models:
         raise ConfigError("daemon.models", "is required: the parameter file written by "
                                            "`ssgmt calibrate --out FILE`")
-    models = load_models(_resolve(dcfg.models, base_dir))
+    if dcfg.models == "auto":
+        if not caps.simulated:
+            raise ConfigError("daemon.models", "'auto' is for the simulated rig only: give the "
+                                               "parameter file of `ssgmt calibrate` for this rig")
+        from ssgmt_rt.simulate import auto_calibration
+
+        rig = config.get("rig") or {}
+        path = (base_dir / "config.yaml") if base_dir is not None else Path("config.yaml")
+
+        def progress(what: str, frac: float) -> None:
+            print(f"\rcalibrating (once, cached): {what} {100 * frac:3.0f} %", end="",
+                  file=sys.stderr, flush=True)
+
+        models, cal_path, cached = auto_calibration(dict(config), path, seed=int(rig.get("seed", 1)),
+                                                    variation=float(rig.get("variation", 0.0)),
+                                                    progress=progress)
+        if not cached:
+            print(f"\ncalibration saved to {cal_path}", file=sys.stderr)
+        log.info("models: %s (%s)", cal_path, "cached" if cached else "calibrated now")
+    else:
+        models = load_models(_resolve(dcfg.models, base_dir))
     return CompositeController.from_config(models, config.get("control"), period_s,
                                            rig_current_limit_a=caps.current_limit_a,
                                            rig_stroke_um=caps.stroke_m * 1e6)

@@ -62,13 +62,13 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from drivers.interface import Flag, Sample
 from ssgmt_rt.config import ConfigError, bounds
-from ssgmt_rt.control.trajectory import Trajectory
+from ssgmt_rt.control.trajectory import Trajectory, trajectory_from_config
 
 IDLE, ARMED, RUNNING, EXPERIMENT, FAULT, OFF = "idle", "armed", "running", "experiment", "fault", "off"
 STATES = (IDLE, ARMED, RUNNING, EXPERIMENT, FAULT, OFF)
@@ -514,7 +514,8 @@ class Supervisor:
         return self._apply_setpoint(**self._prepare_setpoint(um=um))
 
     def track(self, trajectory: Any, label: str = "trajectory"):
-        """Follow ``trajectory`` (a control-core Trajectory, time 0 = its start) after a smooth move."""
+        """Follow ``trajectory`` (a control-core Trajectory, or a mapping such as ``{kind: sine, ...}``;
+        its time 0 is where it starts) after a smooth move from where the desired value is now."""
         return self._apply_track(**self._prepare_track(trajectory=trajectory, label=label))
 
     def stop(self):
@@ -622,6 +623,13 @@ class Supervisor:
         return lo, hi, slew
 
     def _prepare_track(self, trajectory: Any, label: str = "trajectory") -> dict:
+        if isinstance(trajectory, Mapping):
+            try:
+                trajectory = trajectory_from_config(trajectory, "trajectory")
+            except ConfigError as exc:
+                raise BadArgument(str(exc)) from None
+            if label == "trajectory":
+                label = f"track {trajectory.kind}"
         checked = self.check_trajectory(trajectory)
         return {"trajectory": trajectory, "label": label, "checked": checked}
 

@@ -294,3 +294,13 @@ def test_config_errors_name_the_key():
         load_section(SupervisorConfig, {"bias_current_a": 4.0}, "supervisor")
     with pytest.raises(ConfigError, match=r"supervisor\.move_speed: unknown key"):
         load_section(SupervisorConfig, {"move_speed": 4.0}, "supervisor")
+
+
+def test_track_accepts_a_mapping_and_names_bad_keys():
+    b = Bench()
+    b.sup.arm()
+    b.run(0.05)
+    with pytest.raises(BadArgument, match="trajectory.frequency_hz"):
+        b.sup.track({"kind": "sine", "amplitude_um": 5, "offset_um": 40})
+    res = b.sup.track({"kind": "sine", "amplitude_um": 5, "frequency_hz": 2, "offset_um": 40})
+    assert b.sup.state == RUNNING and b.sup.plan.label == "track sine" and res["duration_s"] is None
