@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "ssgmt_rt.characterize",
     "ssgmt_rt.design.cli",
     "ssgmt_rt.commands_daemon",
+    "ssgmt_rt.simulate",
 ]
 
 

@@ -1,0 +1,77 @@
+"""Scenario files: what `ssgmt simulate` and `ssgmt compare` run.
+
+A scenario (YAML)::
+
+    rig: {temperature_c: 22, seed: 1, variation: 0.0}   # ambient, randomness, unit spread (0.1 = ±10 %)
+    loop_hz: 1000
+    mode: hybrid                 # open_loop | feedforward | hybrid | hybrid_feedback
+    calibration: auto            # or the path of a saved parameter file (relative to the scenario)
+    trajectory: {kind: sine, amplitude_um: 20, frequency_hz: 3, offset_um: 40}
+    duration_s: 10
+    score_after_s: 3
+
+Optional: ``settle_s`` (time armed at the bias point before tracking starts, default 0.5 s),
+``calibration_rig`` (``{seed, variation}`` of the unit the calibration is made on, when it differs
+from the unit that tracks — the spread scenario calibrates on the nominal unit), ``faults`` (a list
+of ``{t_s, kind, ...}`` injected into the simulated rig, see drivers/sim).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ssgmt_rt.config import ConfigError, bounds, load_section, read_yaml
+
+MODES = ("open_loop", "feedforward", "hybrid", "hybrid_feedback")
+
+
+@dataclass(frozen=True)
+class ScenarioRig:
+    temperature_c: float = field(default=22.0, metadata=bounds(ge=-20, le=120))
+    seed: int = field(default=1, metadata=bounds(ge=0))
+    variation: float = field(default=0.0, metadata=bounds(ge=0, lt=0.5))
+
+
+@dataclass(frozen=True)
+class CalibrationRig:
+    seed: int = field(default=1, metadata=bounds(ge=0))
+    variation: float = field(default=0.0, metadata=bounds(ge=0, lt=0.5))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    trajectory: dict
+    rig: ScenarioRig = field(default_factory=ScenarioRig)
+    loop_hz: float = field(default=1000.0, metadata=bounds(ge=100, le=10000))
+    mode: str = field(default="hybrid", metadata=bounds(choices=MODES))
+    calibration: str = "auto"
+    calibration_rig: CalibrationRig | None = None
+    duration_s: float = field(default=10.0, metadata=bounds(gt=0, le=3600))
+    score_after_s: float = field(default=3.0, metadata=bounds(ge=0))
+    settle_s: float = field(default=0.5, metadata=bounds(ge=0, le=60))
+    faults: list = field(default_factory=list)
+    name: str = ""
+
+    def validate(self) -> None:
+        if self.score_after_s >= self.duration_s:
+            raise ConfigError("score_after_s",
+                              f"must be < duration_s ({self.duration_s}), got {self.score_after_s}")
+        if "kind" not in self.trajectory:
+            raise ConfigError("trajectory.kind", "is required")
+
+
+def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
+    """Read and validate a scenario file; a relative calibration path is taken from the file's folder."""
+    path = Path(path)
+    data = read_yaml(path)
+    data.update(overrides or {})
+    data.setdefault("name", path.stem)
+    scenario = load_section(Scenario, data, "")
+    if scenario.calibration != "auto":
+        cal = Path(scenario.calibration)
+        if not cal.is_absolute():
+            cal = (path.parent / cal).resolve()
+        scenario = Scenario(**{**scenario.__dict__, "calibration": str(cal)})
+    return scenario

@@ -1,0 +1,347 @@
+"""``ssgmt simulate SCENARIO.yaml`` and ``ssgmt compare SCENARIO.yaml``: a scenario in simulated time.
+
+The scenario runs through exactly the code the daemon runs: the rig from the registry (the simulated
+rig of ``--config``), the composite controller, the :class:`~ssgmt_rt.supervisor.Supervisor` state
+machine and the :class:`~ssgmt_rt.loop.Loop`, here against a :class:`~ssgmt_rt.loop.SimClock`.
+The loop closes on self-sensing only; the rig's *true* displacement (``SimRig.true_displacement_m``,
+free of the excitation's vibration and of any filter delay) is recorded for scoring alone.
+
+Calibration: ``calibration: auto`` runs ``ssgmt calibrate``'s experiments on a fresh unit of the same
+rig (the scenario's seed and spread, or ``calibration_rig``) and caches the parameter file under
+``$SSGMT_CACHE_DIR`` (default ``~/.cache/ssgmt-rt``), keyed by the rig configuration, the
+calibration settings and the source of the code that produces it; a path loads a saved file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ssgmt_rt.config import ConfigError, default_config_path, load_section, read_yaml, to_mapping
+from ssgmt_rt.metrics import tracking_metrics
+from ssgmt_rt.scenario import MODES, Scenario, load_scenario
+
+Progress = Callable[[str, float], None]
+
+
+# ------------------------------------------------------------------------------------ calibration
+def _source_digest() -> str:
+    """A digest of the code that produces a calibration (sim rig + experiments + control core)."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for sub in ("drivers/sim", "ssgmt_rt/control", "ssgmt_rt/calibrate.py", "ssgmt_rt/loop.py"):
+        p = root / sub
+        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
+        for f in files:
+            if f.exists():
+                h.update(f.name.encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("SSGMT_CACHE_DIR") or Path.home() / ".cache" / "ssgmt-rt")
+
+
+def _sim_rig_config(config: dict, config_path: Path, **overrides: Any):
+    from drivers.sim.rig import SimRigConfig
+
+    section = dict(config.get("rig") or {})
+    driver = section.pop("driver", "sim")
+    if driver != "sim":
+        raise ConfigError("rig.driver", f"`ssgmt simulate` needs the simulated rig (driver: sim), "
+                                        f"{config_path} has {driver!r}")
+    cfg = load_section(SimRigConfig, section, "rig")
+    return replace(cfg, **overrides)
+
+
+def auto_calibration(config: dict, config_path: Path, *, seed: int, variation: float,
+                     progress: Progress | None = None) -> tuple[Any, Path, bool]:
+    """The parameter set for this unit: from the cache, or calibrated now (then cached).
+    Returns (models, path, from_cache)."""
+    from drivers.sim.rig import SimRig
+    from ssgmt_rt.calibrate import CalibrationConfig, run_calibration, sim_chamber
+    from ssgmt_rt.control.params import ParamFileError, load_models, save_models
+
+    rig_cfg = _sim_rig_config(config, config_path, seed=seed, variation=variation)
+    cal_cfg = load_section(CalibrationConfig, config.get("calibration") or {}, "calibration")
+    key_doc = json.dumps({"rig": to_mapping(rig_cfg), "cal": to_mapping(cal_cfg),
+                          "code": _source_digest()}, sort_keys=True, default=str)
+    key = hashlib.sha256(key_doc.encode()).hexdigest()[:20]
+    path = cache_dir() / f"cal-{key}.npz"
+    if path.exists():
+        try:
+            return load_models(path), path, True
+        except ParamFileError as exc:  # a corrupt cache entry is recalibrated, not trusted
+            print(f"simulate: ignoring cached calibration: {exc}", file=sys.stderr)
+    rig = SimRig(rig_cfg)
+    models, _ = run_calibration(rig, cal_cfg, chamber=sim_chamber(rig), progress=progress, rig_name="sim")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_models(models, path)
+    return models, path, False
+
+
+# --------------------------------------------------------------------------------------- the run
+@dataclass
+class Recording:
+    """Per-tick record of a scenario (loop time, desired/true/sensed µm, current A)."""
+
+    t_s: np.ndarray
+    desired_um: np.ndarray
+    true_um: np.ndarray
+    sensed_um: np.ndarray
+    current_a: np.ndarray
+    track_start_s: float
+    score_from_s: float
+
+
+def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: str | None = None,
+                 models: Any = None, progress: Progress | None = None) -> tuple[dict, Recording]:
+    """Run one scenario; returns (report, recording). ``models`` skips the calibration step."""
+    from drivers.sim.rig import SimRig
+    from ssgmt_rt.control.composite import CompositeController
+    from ssgmt_rt.control.params import load_models
+    from ssgmt_rt.control.trajectory import trajectory_from_config
+    from ssgmt_rt.loop import Loop, SimClock
+    from ssgmt_rt.supervisor import Supervisor, SupervisorConfig
+
+    config_path = Path(config_path) if config_path else default_config_path("sim.yaml")
+    config = read_yaml(config_path)
+    mode = mode or scenario.mode
+    period_s = 1.0 / scenario.loop_hz
+    wall0 = time.perf_counter()
+
+    cal_path = None
+    cal_cached = False
+    if models is None:
+        if scenario.calibration == "auto":
+            cr = scenario.calibration_rig
+            seed = cr.seed if cr else scenario.rig.seed
+            variation = cr.variation if cr else scenario.rig.variation
+            models, cal_path, cal_cached = auto_calibration(config, config_path, seed=seed,
+                                                            variation=variation, progress=progress)
+        else:
+            cal_path = Path(scenario.calibration)
+            models = load_models(cal_path)
+    wall_cal = time.perf_counter() - wall0
+
+    rig_cfg = _sim_rig_config(config, config_path, seed=scenario.rig.seed,
+                              variation=scenario.rig.variation, ambient_c=scenario.rig.temperature_c)
+    rig: Any = SimRig(rig_cfg)
+    if scenario.faults:
+        from drivers.sim.faults import FaultInjectingRig, parse_faults
+
+        rig = FaultInjectingRig(rig, parse_faults(scenario.faults))
+    sup_cfg = load_section(SupervisorConfig, config.get("supervisor") or {}, "supervisor")
+    ctrl = CompositeController.from_config(models, config.get("control") or {}, period_s)
+    ctrl.set_mode(mode)
+
+    n_settle = int(round(scenario.settle_s / period_s))
+    n_run = int(round(scenario.duration_s / period_s))
+    # Recording buffers, sized for the move to the trajectory's start plus the trajectory itself.
+    cap = n_run + n_settle + int(round(5.0 / period_s))
+    rec = {k: np.full(cap, np.nan) for k in ("t", "d", "x", "y", "u")}
+    state = {"i": 0, "on": False}
+
+    def observer(k, t_s, sample, u, late_s, compute_s):
+        if state["on"] and state["i"] < cap:
+            i = state["i"]
+            rec["t"][i] = t_s
+            rec["d"][i] = ctrl.last_desired_um
+            rec["x"][i] = rig.true_displacement_m() * 1e6
+            rec["y"][i] = ctrl.last_sensed_um
+            rec["u"][i] = u
+            state["i"] = i + 1
+
+    caps = rig.open(period_s)
+    rig.settle_thermal()
+    sup = Supervisor(ctrl, sup_cfg, period_s=period_s, safe_current_a=caps.safe_current_a,
+                     current_limit_a=caps.current_limit_a, enable_output=rig.enable_output)
+    loop = Loop(rig, sup.tick, SimClock(), period_s, observer=observer, on_fault=sup.fault)
+    wall_run0 = time.perf_counter()
+    try:
+        sup.arm()
+        loop.run(n_settle)
+        sup.track(trajectory_from_config(dict(scenario.trajectory), "trajectory"))
+        plan = ctrl.trajectory
+        track_start_s = float(getattr(plan, "t1_s", loop_time(loop, period_s)))
+        # run the move to the trajectory's first value, then the scenario's duration
+        n_move = max(0, int(math.ceil((track_start_s - loop_time(loop, period_s)) / period_s)))
+        state["on"] = True
+        step = max(1, int(round(1.0 / period_s)))
+        total = n_move + n_run
+        done = 0
+        while done < total:
+            n = min(step, total - done)
+            loop.run(n)
+            done += n
+            if progress:
+                progress(f"{scenario.name or 'scenario'} ({mode})", done / total)
+        state["on"] = False
+        end_state = sup.state
+        if end_state == "running":
+            sup.stop()
+    finally:
+        rig.safe()
+        rig.close()
+    wall_run = time.perf_counter() - wall_run0
+
+    n = state["i"]
+    r = Recording(t_s=rec["t"][:n], desired_um=rec["d"][:n], true_um=rec["x"][:n], sensed_um=rec["y"][:n],
+                  current_a=rec["u"][:n], track_start_s=track_start_s,
+                  score_from_s=track_start_s + scenario.score_after_s)
+    win = (r.t_s >= r.score_from_s) & (r.t_s < track_start_s + scenario.duration_s)
+    if not np.any(win):
+        raise ConfigError("score_after_s", "leaves no samples to score")
+    m = tracking_metrics(r.desired_um[win], r.true_um[win])
+    sensed = tracking_metrics(r.true_um[win], r.sensed_um[win])
+    report = {
+        "scenario": scenario.name, "mode": mode, "temperature_c": scenario.rig.temperature_c,
+        "seed": scenario.rig.seed, "variation": scenario.rig.variation,
+        "trajectory": dict(scenario.trajectory), "loop_hz": scenario.loop_hz,
+        "duration_s": scenario.duration_s, "score_after_s": scenario.score_after_s,
+        **m,
+        "sensed_rms_err_um": sensed["rms_um"], "sensed_max_abs_err_um": sensed["max_abs_err_um"],
+        "state_at_end": end_state, "loop": loop.stats.summary(),
+        "calibration": {"path": str(cal_path) if cal_path else None, "cached": cal_cached,
+                        "wall_s": round(wall_cal, 2)},
+        "sim_speed_x": (n_settle + total) * period_s / wall_run if wall_run > 0 else math.inf,
+    }
+    if end_state == "fault":
+        report["fault"] = sup.status().get("fault")
+    return report, r
+
+
+def loop_time(loop: Any, period_s: float) -> float:
+    return loop.stats.ticks * period_s
+
+
+# ------------------------------------------------------------------------------------------ output
+def plot_recording(r: Recording, report: dict, path: str | Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True,
+                                   gridspec_kw={"height_ratios": [2, 1]})
+    t = r.t_s - r.track_start_s
+    ax1.plot(t, r.desired_um, "k-", lw=1.2, label="desired")
+    ax1.plot(t, r.true_um, "C0-", lw=0.9, label="true (simulated plant)")
+    ax1.plot(t, r.sensed_um, "C1--", lw=0.8, label="sensed (lock-in → GRNN)")
+    ax1.set_ylabel("displacement (µm)")
+    ax1.legend(loc="upper right", fontsize=8)
+    ax1.set_title(f"{report['scenario']}: {report['mode']} at {report['temperature_c']} °C — "
+                  f"RMS {report['rms_um']:.3f} µm, RRMS {report['rrms_pct']:.2f} %, "
+                  f"NRMSE_pp {report['nrmse_pp_pct']:.2f} %", fontsize=9)
+    ax2.plot(t, r.desired_um - r.true_um, "C3-", lw=0.8, label="desired − true")
+    ax2.plot(t, r.sensed_um - r.true_um, "C2-", lw=0.6, alpha=0.7, label="sensed − true")
+    ax2.axvspan(t[0], r.score_from_s - r.track_start_s, color="0.9", label="not scored")
+    ax2.set_ylabel("error (µm)")
+    ax2.set_xlabel("time since tracking began (s)")
+    ax2.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def format_report(rep: dict) -> str:
+    lines = [
+        f"scenario {rep['scenario']}: {rep['mode']} at {rep['temperature_c']} °C, "
+        f"{rep['trajectory'].get('kind')} trajectory, {rep['duration_s']} s "
+        f"(scored after {rep['score_after_s']} s)",
+        f"  tracking (desired vs true): RMS {rep['rms_um']:.3f} µm   RRMS {rep['rrms_pct']:.2f} %   "
+        f"NRMSE_pp {rep['nrmse_pp_pct']:.2f} %   max |e| {rep['max_abs_err_um']:.3f} µm",
+        f"  self-sensing (sensed vs true): RMS {rep['sensed_rms_err_um']:.3f} µm   "
+        f"max {rep['sensed_max_abs_err_um']:.3f} µm",
+        f"  simulated {rep['sim_speed_x']:.1f}x faster than real time; state at end: {rep['state_at_end']}"
+        + (f" ({rep['fault']})" if rep.get("fault") else ""),
+    ]
+    cal = rep["calibration"]
+    if cal["path"]:
+        how = "cached" if cal["cached"] else f"made in {cal['wall_s']} s"
+        lines.append(f"  calibration: {cal['path']} ({how})")
+    return "\n".join(lines)
+
+
+def _progress_printer(prefix: str) -> Progress:
+    last = {"label": None, "t": 0.0}
+
+    def progress(label: str, frac: float) -> None:
+        now = time.perf_counter()
+        if label != last["label"] or frac >= 1.0 or now - last["t"] > 2.0:
+            print(f"{prefix}: {label} {100 * frac:5.1f} %", file=sys.stderr, flush=True)
+            last.update(label=label, t=now)
+
+    return progress
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    overrides = {}
+    if args.mode:
+        overrides["mode"] = args.mode
+    if args.calibration:
+        overrides["calibration"] = str(Path(args.calibration).resolve())
+    scenario = load_scenario(args.scenario, overrides)
+    progress = None if args.quiet else _progress_printer("simulate")
+    report, rec = run_scenario(scenario, args.config, progress=progress)
+    if args.plot:
+        plot_recording(rec, report, args.plot)
+        print(f"simulate: plot written to {args.plot}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_report(report))
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    progress = None if args.quiet else _progress_printer("compare")
+    rows = []
+    models = None
+    for mode in MODES:
+        report, _ = run_scenario(scenario, args.config, mode=mode, models=models, progress=progress)
+        if models is None and report["calibration"]["path"]:
+            from ssgmt_rt.control.params import load_models
+
+            models = load_models(report["calibration"]["path"])
+        rows.append(report)
+    if args.json:
+        print(json.dumps({"scenario": scenario.name, "modes": rows}))
+        return 0
+    print(f"scenario {scenario.name} at {scenario.rig.temperature_c} °C, "
+          f"{scenario.trajectory.get('kind')} trajectory (scored after {scenario.score_after_s} s)")
+    print(f"{'mode':<16} {'RMS µm':>8} {'RRMS %':>8} {'NRMSE_pp %':>11} {'max|e| µm':>10} {'sensed RMS µm':>14}")
+    for r in rows:
+        print(f"{r['mode']:<16} {r['rms_um']:8.3f} {r['rrms_pct']:8.2f} {r['nrmse_pp_pct']:11.2f} "
+              f"{r['max_abs_err_um']:10.3f} {r['sensed_rms_err_um']:14.3f}")
+    return 0
+
+
+def register(sub, parent) -> None:
+    p = sub.add_parser("simulate", parents=[parent],
+                       help="run a scenario on the simulated rig in simulated time and score it")
+    p.add_argument("scenario", help="scenario YAML (see config/scenarios/)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.add_argument("--plot", metavar="PNG", help="draw desired vs true vs sensed and the error")
+    p.add_argument("--mode", choices=MODES, help="override the scenario's mode")
+    p.add_argument("--calibration", metavar="FILE", help="use this parameter file (not auto)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=cmd_simulate)
+    c = sub.add_parser("compare", parents=[parent],
+                       help="run a scenario in every mode and print one table")
+    c.add_argument("scenario")
+    c.add_argument("--json", action="store_true")
+    c.add_argument("-q", "--quiet", action="store_true")
+    c.set_defaults(func=cmd_compare)
