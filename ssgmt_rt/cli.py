@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "ssgmt_rt.design.cli",
     "ssgmt_rt.commands_daemon",
     "ssgmt_rt.simulate",
+    "ssgmt_rt.commands_keys",
 ]
 
 
