@@ -36,6 +36,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field, fields, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -186,12 +187,10 @@ def inverse_langevin(y: float, guess: float | None = None) -> float:
     if y >= 1.0 or y <= -1.0:
         raise ValueError(f"inverse_langevin needs |y| < 1, got {y!r}")
     x = y * (3.0 - y * y) / (1.0 - y * y) if guess is None else guess
-    for _ in range(20):
-        f = langevin(x) - y
-        d = langevin_slope(x)
-        step = f / d
+    for _ in range(30):
+        step = (langevin(x) - y) / langevin_slope(x)
         x -= step
-        if abs(step) <= 1e-12 * (1.0 + abs(x)):
+        if -1e-10 <= step <= 1e-10:
             break
     return x
 
@@ -284,9 +283,9 @@ def ja_path(h_path, params: PlantParams, temperature_c: float | None = None,
 
 
 # ------------------------------------------------------------------------- small-signal laws
-@dataclass(frozen=True)
-class RodSmallSignal:
-    """The rod's small-signal properties at its present magnetic state (for ΔE and sensing)."""
+class RodSmallSignal(NamedTuple):
+    """The rod's small-signal properties at its present magnetic state (for ΔE and sensing).
+    A NamedTuple: built once per tick on the hot path."""
 
     h_eq_am: float        # the state field a L^-1(M/Ms)
     d_m_per_a: float      # piezomagnetic coefficient d33
@@ -305,11 +304,12 @@ def small_signal_at(h_eq_am: float, params: PlantParams) -> RodSmallSignal:
     """The magneto-elastic laws (:class:`MagnetoelasticParams`) at the state field ``h_eq_am``."""
     me, mech, ja = params.magnetoelastic, params.mechanics, params.ja
     h = h_eq_am
-    d = me.d_max_m_per_a * (h / me.h_d_am) * math.exp(1.0 - abs(h) / me.h_d_am)
+    q = h / me.h_d_am
+    d = me.d_max_m_per_a * q * math.exp(1.0 - (q if q >= 0.0 else -q))
     r = h / me.mu_t_h_am
     mu_t = MU0 * (1.0 + me.mu_t_extra / (1.0 + r * r))
     e_h = 1.0 / (1.0 / me.e_b_pa + d * d / mu_t)
-    area = math.pi * ja.rod_radius_m ** 2
+    area = math.pi * ja.rod_radius_m * ja.rod_radius_m
     k_m = e_h * area / ja.rod_length_m
     k_t = k_m + mech.k_disc_n_per_m
     c_m = math.sqrt(k_t * mech.m_eff_kg) / mech.q_m
@@ -526,43 +526,50 @@ class Plant:
                 falling = True
             prev = h
 
-        # magnetisation along it
-        span = h - h0
-        if -self.H_EPS_AM <= h - h_ja <= self.H_EPS_AM and not (rising and falling):
-            ms_list = [m0] * n
-            moved = h != h0
-        elif not (rising and falling) and -self.INTERP_MAX_AM <= span <= self.INTERP_MAX_AM:
-            m_irr, m_an = ja_advance(h_ja, h, m_irr, ms, a, k, max_step)
-            m1 = c * m_an + (1.0 - c) * m_irr
-            h_ja = h
-            if span != 0.0:
-                slope = (m1 - m0) / span
-                ms_list = [m0 + slope * (hj - h0) for hj in hs]
-            else:
-                ms_list = [m0] * (n - 1) + [m1]
-            moved = True
-        else:
-            ms_list = [0.0] * n
-            m = m0
-            eps = self.H_EPS_AM
-            for j, hj in enumerate(hs):
-                if hj - h_ja > eps or h_ja - hj > eps:
-                    m_irr, m_an = ja_advance(h_ja, hj, m_irr, ms, a, k, max_step)
-                    m = c * m_an + (1.0 - c) * m_irr
-                    h_ja = hj
-                ms_list[j] = m
-            moved = True
-
-        # mechanics (exact ZOH per sub-step)
+        # magnetisation along it, then the mechanics (exact ZOH per sub-step)
         p11, p12, p21, p22, g1, g2 = self._zoh
         drive = self._small.k_m_n_per_m * p.ja.rod_length_m * self._lambda / (ms * ms)
         load = st.load_force_n
         x, v = st.x_m, st.v_m_per_s
         x_sum = 0.0
-        for m in ms_list:
-            u = drive * m * m - load
-            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
-            x_sum += x
+        span = h - h0
+        monotone = not (rising and falling)
+        if monotone and -self.H_EPS_AM <= h - h_ja <= self.H_EPS_AM:
+            ms_list = [m0] * n                     # the field did not move (enough)
+            moved = h != h0
+            u = drive * m0 * m0 - load
+            for _ in range(n):
+                x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+                x_sum += x
+        elif monotone and -self.INTERP_MAX_AM <= span <= self.INTERP_MAX_AM:
+            m_irr, m_an = ja_advance(h_ja, h, m_irr, ms, a, k, max_step)
+            m1 = c * m_an + (1.0 - c) * m_irr
+            h_ja = h
+            slope = (m1 - m0) / span if span != 0.0 else 0.0
+            ms_list = [0.0] * n
+            for j in range(n):
+                m = m0 + slope * (hs[j] - h0)
+                ms_list[j] = m
+                u = drive * m * m - load
+                x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+                x_sum += x
+            ms_list[-1] = m1
+            moved = True
+        else:
+            ms_list = [0.0] * n
+            m = m0
+            eps = self.H_EPS_AM
+            for j in range(n):
+                hj = hs[j]
+                if hj - h_ja > eps or h_ja - hj > eps:
+                    m_irr, m_an = ja_advance(h_ja, hj, m_irr, ms, a, k, max_step)
+                    m = c * m_an + (1.0 - c) * m_irr
+                    h_ja = hj
+                ms_list[j] = m
+                u = drive * m * m - load
+                x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+                x_sum += x
+            moved = True
         st.h_am, st.h_ja_am, st.m_irr_am, st.m_am = h, h_ja, m_irr, ms_list[-1]
         st.x_m, st.v_m_per_s = x, v
         growth = self.thermal_growth_m()

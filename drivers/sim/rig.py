@@ -35,8 +35,8 @@ from ssgmt_rt.config import ConfigError, bounds, default_config_path, load_secti
 
 from .amplifier import AmplifierEmulator, AmplifierParams
 from .lockin import LockInEmulator, LockInEmulatorParams
-from .plant import Plant, PlantParams, vary
-from .sensing import SensingParams, coil_phasor, flux_per_turn, synthesize
+from .plant import MU0, Plant, PlantParams, vary
+from .sensing import SensingParams, coil_phasor, synthesize
 from .sensors import ForceSensor, Laser, SensorParams, Thermocouple
 
 #: Minimum waveform samples per carrier period.
@@ -114,12 +114,16 @@ class SimRig(Rig):
         coil = params.coil
         self._h_per_a = coil.field_efficiency * coil.field_per_a_am
         rod = self.plant.small_signal()
-        self._flux_prev = float(flux_per_turn(self.plant.state.h_am, self.plant.state.m_am,
-                                              rod.area_m2, cfg.sensing.air_area_ratio))
+        self._hm_prev = (self.plant.state.h_am, self.plant.state.m_am)
+        emf_per_b = cfg.sensing.turns_gain * cfg.sensing.drive_coupling * MU0 * rod.area_m2 \
+            * cfg.plant_hz
+        self._emf_h = emf_per_b * (1.0 + cfg.sensing.air_area_ratio)
+        self._emf_m = emf_per_b
         self._v_prev = 0j
         self._freq_checked = None
         self._pm_key = None
         self._ramps: dict[int, np.ndarray] = {}
+        self._wave: dict[int, np.ndarray] = {}
         self._v_ramp_from = 0.0
         self._true_x_m = self.plant.displacement_m()
         self._last_sample = Sample()
@@ -221,26 +225,26 @@ class SimRig(Rig):
         ov = cfg.waveform_oversample
         nw = n * ov
         phases = lockin.oscillator_phase(nw)
-        if res.moved and cfg.sensing.drive_coupling > 0.0:
-            flux = flux_per_turn(np.array(res.h_am), np.array(res.m_am), rod.area_m2,
-                                 cfg.sensing.air_area_ratio)
-            emf = np.empty(n)
-            emf[0] = flux[0] - self._flux_prev
-            np.subtract(flux[1:], flux[:-1], out=emf[1:])
-            emf *= cfg.sensing.turns_gain * cfg.sensing.drive_coupling / dt
-            self._flux_prev = float(flux[-1])
-            if ov > 1:
-                emf = np.repeat(emf, ov)
+        if res.moved and self._emf_h != 0.0:
+            # N_cs G dPhi/dt, Phi = mu0 A_m ((1 + A_air/A_m) H + M), per sub-step
+            kh, km = self._emf_h, self._emf_m
+            hs, ms = res.h_am, res.m_am
+            h_prev, m_prev = self._hm_prev
+            emf = [0.0] * n
+            for j in range(n):
+                h, m = hs[j], ms[j]
+                emf[j] = kh * (h - h_prev) + km * (m - m_prev)
+                h_prev, m_prev = h, m
+            emf = np.repeat(emf, ov) if ov > 1 else np.array(emf)
         else:
             emf = 0.0
-            if res.moved:
-                self._flux_prev = float(flux_per_turn(res.h_am[-1], res.m_am[-1], rod.area_m2,
-                                                      cfg.sensing.air_area_ratio))
+        if res.moved:
+            self._hm_prev = (res.h_am[-1], res.m_am[-1])
         noise = None
         if cfg.sensing.noise_v_per_rthz > 0:
             noise = self._rng_coil.standard_normal(nw)
             noise *= cfg.sensing.noise_v_per_rthz * math.sqrt(self.waveform_hz / 2.0)
-        v = synthesize(phases, self._v_prev, ph.v, emf, noise)
+        v = synthesize(phases, self._v_prev, ph.v, emf, noise, self._wave_buf(nw))
         self._v_prev = ph.v
         x_v, y_v, r_v, theta, overload = lockin.demodulate(v, phases)
         if overload:
@@ -264,6 +268,12 @@ class SimRig(Rig):
             flags=flags)
         self._last_sample = s
         return s
+
+    def _wave_buf(self, nw: int) -> np.ndarray:
+        buf = self._wave.get(nw)
+        if buf is None:
+            buf = self._wave[nw] = np.empty(nw)
+        return buf
 
     def _ramp_shape(self, n: int) -> np.ndarray:
         """1 - (k+1)/n for the sub-steps k of a period: the command ramp's remaining fraction."""

@@ -77,6 +77,29 @@ def eddy_factor(omega: float, mu: float, sigma: float, radius_m: float) -> compl
     return num / den
 
 
+_EDDY_CACHE: dict[tuple[float, float, float], tuple[float, complex, complex]] = {}
+_EDDY_REL = 2e-3
+
+
+def _eddy_cached(omega: float, mu: float, sigma: float, radius_m: float) -> complex:
+    """eddy_factor with a first-order expansion in mu around a cached point (refreshed when mu
+    moves by more than 0.2 %; the second-order error is < 1e-6 relative)."""
+    key = (omega, sigma, radius_m)
+    got = _EDDY_CACHE.get(key)
+    if got is not None:
+        mu0_, eta0, deta = got
+        dm = mu - mu0_
+        if -_EDDY_REL * mu0_ <= dm <= _EDDY_REL * mu0_:
+            return eta0 + deta * dm
+    eta0 = eddy_factor(omega, mu, sigma, radius_m)
+    h = 1e-4 * mu
+    deta = (eddy_factor(omega, mu + h, sigma, radius_m) - eta0) / h
+    if len(_EDDY_CACHE) > 64:
+        _EDDY_CACHE.clear()
+    _EDDY_CACHE[key] = (mu, eta0, deta)
+    return eta0
+
+
 @dataclass(frozen=True)
 class Phasor:
     """The sensing coil's response at one state: voltage (peak phasor, V) and tool vibration (peak
@@ -105,7 +128,7 @@ def coil_phasor(rod: RodSmallSignal, frequency_hz: float, h_s_am: float,
     d2e = d * d * e_h
     mu_eff = (rod.mu_t - d2e) + d2e * k_m / mech
     if params.conductivity_s_per_m > 0:
-        eta = eddy_factor(w, rod.mu_t, params.conductivity_s_per_m, rod.radius_m)
+        eta = _eddy_cached(w, rod.mu_t, params.conductivity_s_per_m, rod.radius_m)
     else:
         eta = 1.0 + 0j
     flux_per_h = eta * rod.area_m2 * mu_eff + params.air_area_ratio * rod.area_m2 * MU0
@@ -120,18 +143,55 @@ def flux_per_turn(h_am, m_am, area_m2: float, air_area_ratio: float):
 
 
 def synthesize(phase_rad: np.ndarray, v_start: complex, v_end: complex,
-               v_slow: np.ndarray | float = 0.0, noise_v: np.ndarray | None = None) -> np.ndarray:
+               v_slow: np.ndarray | float = 0.0, noise_v: np.ndarray | None = None,
+               out: np.ndarray | None = None) -> np.ndarray:
     """The sensing-coil voltage at the oscillator phases of one block: the carrier
     ``Re(V_k exp(j phase_k))`` with V_k linear from ``v_start`` (just before the block) to ``v_end``
     (its last sample), plus the slow induced voltage ``v_slow`` (per sample or a constant) and
-    ``noise_v``. A new array."""
+    ``noise_v``. Written into ``out`` if given (then returned), else a new array."""
     n = len(phase_rad)
-    frac = np.arange(1, n + 1, dtype=float) / n
-    re0, im0 = v_start.real, v_start.imag
-    dre, dim = v_end.real - re0, v_end.imag - im0
-    out = (re0 + dre * frac) * np.cos(phase_rad)
-    out -= (im0 + dim * frac) * np.sin(phase_rad)
-    out += v_slow
+    if out is None:
+        out = np.empty(n)
+    tmp = _scratch(n)
+    np.cos(phase_rad, out=out)
+    if v_start == v_end:
+        # constant phasor: Re(V e^{j phi}) = |V| cos(phi + arg V)
+        np.add(phase_rad, cmath.phase(v_end), out=out)
+        np.cos(out, out=out)
+        out *= abs(v_end)
+    else:
+        frac = _fraction(n)
+        re0, im0 = v_start.real, v_start.imag
+        dre, dim = v_end.real - re0, v_end.imag - im0
+        np.multiply(frac, dre, out=tmp)
+        tmp += re0
+        out *= tmp                                   # (re0 + dre f) cos(phi)
+        np.multiply(frac, dim, out=tmp)
+        tmp += im0
+        ph_sin = _scratch(n, 1)
+        np.sin(phase_rad, out=ph_sin)
+        tmp *= ph_sin
+        out -= tmp                                   # - (im0 + dim f) sin(phi)
+    if not (isinstance(v_slow, float) and v_slow == 0.0):
+        out += v_slow
     if noise_v is not None:
         out += noise_v
     return out
+
+
+_SCRATCH: dict[tuple[int, int], np.ndarray] = {}
+_FRACTIONS: dict[int, np.ndarray] = {}
+
+
+def _scratch(n: int, slot: int = 0) -> np.ndarray:
+    buf = _SCRATCH.get((n, slot))
+    if buf is None:
+        buf = _SCRATCH[(n, slot)] = np.empty(n)
+    return buf
+
+
+def _fraction(n: int) -> np.ndarray:
+    f = _FRACTIONS.get(n)
+    if f is None:
+        f = _FRACTIONS[n] = np.arange(1, n + 1, dtype=float) / n
+    return f
