@@ -1,0 +1,617 @@
+"""Fault injection for the simulated rig, scriptable from a scenario, and the harness that shows
+what the supervisor does about each fault.
+
+A scenario's ``faults:`` is a list of ``{t_s, kind, duration_s?, ...params}``; :func:`parse_faults`
+validates it (``ConfigError("faults[2].kind: unknown fault 'x' (known: ...)")``) and
+:class:`FaultInjectingRig` plays it::
+
+    rig = FaultInjectingRig(SimRig.from_file(), [{"t_s": 0.2, "kind": "stuck", "duration_s": 0.1}])
+
+The wrapper implements :class:`drivers.interface.Rig` by delegation, so the loop, the supervisor and
+the daemon see an ordinary rig (no ``if simulation:`` anywhere); the wrapped rig's sim-only methods
+and attributes (``set_ambient_c``, ``amplifier``, ``plant``...) stay reachable through it. Time is
+the loop's: read number ``k`` is loop tick ``k`` at ``t_s = k * period_s``; a fault is active for
+the reads with ``t_s <= k * period_s < t_s + duration_s`` (no ``duration_s``: to the end).
+
+One kind per fault class of :data:`ssgmt_rt.faults.FAULT_CLASSES` (:data:`FAULT_KINDS`):
+
+=================== =========================== ===================================================
+kind                class                       what the rig does (parameters, defaults)
+=================== =========================== ===================================================
+nonfinite           sensor.nonfinite            ``field`` (lockin_r_v) reads ``value`` (nan | inf | -inf)
+out_of_range        sensor.range                ``field`` (lockin_r_v) reads ``value`` (1.5)
+stuck               sensor.stuck                ``field`` (lockin_r_v) frozen at its last value
+lockin_overload     lockin.overload             Flag.LOCKIN_OVERLOAD raised
+lockin_unlock       lockin.unlocked             Flag.LOCKIN_UNLOCKED raised
+io_error            rig.io_error                RigError from ``on`` (read | write)
+timeout             rig.stale                   each read takes ``delay_s`` (0) longer and returns
+                                                the previous sample again, flagged STALE
+over_current        amp.over_current            the amplifier runs away to ``current_a`` (3 A) at
+                                                ``slew_a_per_s`` (20 A/s; null: a step), ignoring the
+                                                command, until its output is switched off
+amp_fault           amp.fault                   the amplifier trips (``inject_fault(reason)``); its
+                                                fault clears when the entry ends
+over_temperature    thermal.over_temperature    the thermocouple reads ``rise_c`` (70) hotter, reached
+                                                over ``ramp_s`` (0)
+preload_lost        force.preload_lost          external load ``load_n`` (-600 N: the preload gone)
+force_overload      force.overload              external load ``load_n`` (+1500 N)
+stall               loop.deadline_misses        one read blocks for ``stall_s`` (0.02 s) (the loop
+                                                then misses deadlines; duration_s is ignored)
+controller_diverge  controller.diverged         not the rig's: the harness's controller multiplies
+                                                its weights by ``growth`` (2) per tick
+=================== =========================== ===================================================
+
+Delays go through ``sleep`` (default ``time.sleep``); under a :class:`ssgmt_rt.loop.SimClock` pass
+``sleep=lambda s: clock.sleep_until(clock.now_s() + s)`` so that a stall is a jump of simulated time.
+
+:func:`run_fault_case` is the harness of tests/test_fault_injection.py and
+scripts/reliability_table.py: SimRig in FaultInjectingRig, Loop on a SimClock, Supervisor, a
+stand-in controller whose command moves, and a FaultMonitor wired in front of the supervisor, as
+the daemon will be. It returns the tick at which the fault latched, the tick at which the command
+reached the safe value, the latched cause, the event, and how ``reset`` fared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field, fields as dc_fields
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from drivers.interface import Capabilities, Flag, Rig, RigError, Sample
+from ssgmt_rt.config import ConfigError, bounds, load_section
+
+SAMPLE_FIELDS = ("lockin_x_v", "lockin_y_v", "lockin_r_v", "lockin_theta_rad", "current_a",
+                 "amp_voltage_v", "temperature_c", "force_n")
+
+
+# --------------------------------------------------------------------------------------------------
+# Fault entries
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """Common to every entry: when it starts and how long it lasts (None: to the end)."""
+
+    kind: str
+    t_s: float = field(metadata=bounds(ge=0, doc="loop time the fault starts"))
+    duration_s: float | None = field(default=None, metadata=bounds(gt=0))
+
+    def active(self, t_s: float) -> bool:
+        eps = 1e-9
+        if t_s < self.t_s - eps:
+            return False
+        return self.duration_s is None or t_s < self.t_s + self.duration_s - eps
+
+    def params(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dc_fields(self)
+                if f.name not in ("kind", "t_s", "duration_s")}
+
+
+@dataclass(frozen=True)
+class NonFinite(FaultSpec):
+    field: str = dataclasses.field(default="lockin_r_v", metadata=bounds(choices=SAMPLE_FIELDS))
+    value: str = dataclasses.field(default="nan", metadata=bounds(choices=("nan", "inf", "-inf")))
+
+
+@dataclass(frozen=True)
+class OutOfRange(FaultSpec):
+    field: str = dataclasses.field(default="lockin_r_v", metadata=bounds(choices=SAMPLE_FIELDS))
+    value: float = 1.5
+
+
+@dataclass(frozen=True)
+class Stuck(FaultSpec):
+    field: str = dataclasses.field(default="lockin_r_v", metadata=bounds(choices=SAMPLE_FIELDS))
+
+
+@dataclass(frozen=True)
+class LockinOverload(FaultSpec):
+    pass
+
+
+@dataclass(frozen=True)
+class LockinUnlock(FaultSpec):
+    pass
+
+
+@dataclass(frozen=True)
+class IoError(FaultSpec):
+    on: str = field(default="read", metadata=bounds(choices=("read", "write")))
+
+
+@dataclass(frozen=True)
+class Timeout(FaultSpec):
+    delay_s: float = field(default=0.0, metadata=bounds(ge=0, le=10))
+
+
+@dataclass(frozen=True)
+class OverCurrent(FaultSpec):
+    current_a: float = field(default=3.0, metadata=bounds(ge=-20, le=20))
+    slew_a_per_s: float | None = field(default=20.0, metadata=bounds(
+        gt=0, doc="the runaway drifts from the command at this rate; null: a step"))
+
+
+@dataclass(frozen=True)
+class AmpFault(FaultSpec):
+    reason: str = "over-temperature trip (injected)"
+
+
+@dataclass(frozen=True)
+class OverTemperature(FaultSpec):
+    rise_c: float = field(default=70.0, metadata=bounds(gt=0, le=1000))
+    ramp_s: float = field(default=0.0, metadata=bounds(ge=0, le=3600))
+
+
+@dataclass(frozen=True)
+class PreloadLost(FaultSpec):
+    load_n: float = field(default=-600.0, metadata=bounds(ge=-1e5, le=1e5))
+
+
+@dataclass(frozen=True)
+class ForceOverload(FaultSpec):
+    load_n: float = field(default=1500.0, metadata=bounds(ge=-1e5, le=1e5))
+
+
+@dataclass(frozen=True)
+class Stall(FaultSpec):
+    stall_s: float = field(default=0.02, metadata=bounds(gt=0, le=60))
+
+
+@dataclass(frozen=True)
+class ControllerDiverge(FaultSpec):
+    growth: float = field(default=2.0, metadata=bounds(gt=1, le=1e6, doc="weights × this per tick"))
+
+
+#: kind → (entry class, fault class it provokes)
+FAULT_KINDS: dict[str, tuple[type[FaultSpec], str]] = {
+    "nonfinite": (NonFinite, "sensor.nonfinite"),
+    "out_of_range": (OutOfRange, "sensor.range"),
+    "stuck": (Stuck, "sensor.stuck"),
+    "lockin_overload": (LockinOverload, "lockin.overload"),
+    "lockin_unlock": (LockinUnlock, "lockin.unlocked"),
+    "io_error": (IoError, "rig.io_error"),
+    "timeout": (Timeout, "rig.stale"),
+    "over_current": (OverCurrent, "amp.over_current"),
+    "amp_fault": (AmpFault, "amp.fault"),
+    "over_temperature": (OverTemperature, "thermal.over_temperature"),
+    "preload_lost": (PreloadLost, "force.preload_lost"),
+    "force_overload": (ForceOverload, "force.overload"),
+    "stall": (Stall, "loop.deadline_misses"),
+    "controller_diverge": (ControllerDiverge, "controller.diverged"),
+}
+
+#: kinds the rig wrapper does not play (they act on the controller)
+CONTROLLER_KINDS = ("controller_diverge",)
+
+
+def parse_fault(entry: Any, key: str = "faults[0]") -> FaultSpec:
+    """One entry ``{t_s, kind, ...}`` → its FaultSpec; ConfigError names ``key`` and the field."""
+    if isinstance(entry, FaultSpec):
+        return entry
+    if not isinstance(entry, Mapping):
+        raise ConfigError(key, f"must be a mapping {{t_s, kind, ...}}, got {type(entry).__name__} {entry!r}")
+    kind = entry.get("kind")
+    if kind is None:
+        raise ConfigError(f"{key}.kind", f"is required (known: {', '.join(FAULT_KINDS)})")
+    if not isinstance(kind, str) or kind not in FAULT_KINDS:
+        raise ConfigError(f"{key}.kind", f"unknown fault {kind!r} (known: {', '.join(FAULT_KINDS)})")
+    return load_section(FAULT_KINDS[kind][0], entry, key)
+
+
+def parse_faults(entries: Iterable[Any] | None, prefix: str = "faults") -> tuple[FaultSpec, ...]:
+    """A scenario's ``faults:`` list → FaultSpecs (sorted by start time)."""
+    if entries is None:
+        return ()
+    if isinstance(entries, (str, bytes, Mapping)) or not isinstance(entries, Iterable):
+        raise ConfigError(prefix, f"must be a list of {{t_s, kind, ...}}, got {type(entries).__name__}")
+    specs = [parse_fault(e, f"{prefix}[{i}]") for i, e in enumerate(entries)]
+    return tuple(sorted(specs, key=lambda f: f.t_s))
+
+
+# --------------------------------------------------------------------------------------------------
+# The wrapper
+# --------------------------------------------------------------------------------------------------
+
+
+class FaultInjectingRig(Rig):
+    """``FaultInjectingRig(rig, faults, *, sleep=time.sleep)``: ``rig`` with ``faults`` played on it.
+
+    Attributes for tests: ``reads`` (reads so far = the next tick), ``commands`` (per tick, the
+    command in force at the rig after that tick: the last ``write``, or the safe current after
+    ``safe()``), ``started``/``ended`` (entry index → first/last tick it acted on), ``log``
+    ((tick, index, kind, "start" | "end")), ``controller_faults`` (the entries for the controller).
+    """
+
+    def __init__(self, rig: Rig, faults: Iterable[Any] = (), *, sleep: Callable[[float], None] = time.sleep,
+                 prefix: str = "faults"):
+        self._rig = rig
+        specs = parse_faults(faults, prefix)
+        self.faults = specs
+        self.controller_faults = tuple(f for f in specs if f.kind in CONTROLLER_KINDS)
+        self._rig_faults = tuple((i, f) for i, f in enumerate(specs) if f.kind not in CONTROLLER_KINDS)
+        for i, f in self._rig_faults:
+            need = {"amp_fault": "amplifier", "preload_lost": "set_load_force_n",
+                    "force_overload": "set_load_force_n"}.get(f.kind)
+            if need and not hasattr(rig, need):
+                raise ConfigError(f"{prefix}[{i}].kind", f"{f.kind!r} needs a rig with {need} "
+                                                         f"(the simulated rig), got {type(rig).__name__}")
+        self.sleep = sleep
+        self.period_s = 1e-3
+        self.reads = 0
+        self.commands: list[float] = []
+        self.started: dict[int, int] = {}
+        self.ended: dict[int, int] = {}
+        self.log: list[tuple[int, int, str, str]] = []
+        self._active: dict[int, FaultSpec] = {}
+        self._frozen: dict[int, float] = {}
+        self._saved_load: dict[int, float] = {}
+        self._runaway_from: dict[int, float] = {}
+        self._cmd = math.nan
+        self._safe_a = 0.0
+        self._last: Sample | None = None
+        self._write_error: FaultSpec | None = None
+        self._runaway: OverCurrent | None = None
+
+    # -- sim-only controls of the wrapped rig ---------------------------------------------------------
+    def __getattr__(self, name: str) -> Any:
+        rig = self.__dict__.get("_rig")
+        if rig is None or name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(rig, name)
+
+    @property
+    def wrapped(self) -> Rig:
+        return self._rig
+
+    # -- the Rig ---------------------------------------------------------------------------------------
+    def open(self, period_s: float) -> Capabilities:
+        caps = self._rig.open(period_s)
+        self.period_s = float(caps.period_s)
+        self._safe_a = caps.safe_current_a
+        self._cmd = caps.safe_current_a
+        return caps
+
+    def close(self) -> None:
+        self._rig.close()
+
+    def capabilities(self) -> Capabilities:
+        return self._rig.capabilities()
+
+    def enable_output(self, on: bool) -> None:
+        self._rig.enable_output(on)
+
+    def safe(self) -> None:
+        self._rig.safe()
+        self._cmd = self._safe_a
+        if self.commands:
+            self.commands[-1] = self._safe_a
+
+    def status(self) -> dict[str, Any]:
+        st = dict(self._rig.status())
+        st["fault_injection"] = [{"kind": f.kind, "t_s": f.t_s} for f in self._active.values()]
+        return st
+
+    def write(self, current_a: float) -> None:
+        if self._write_error is not None:
+            raise RigError(f"fault injection: write failed (io_error since t={self._write_error.t_s:g} s)")
+        self._cmd = current_a
+        if self.commands:
+            self.commands[-1] = current_a
+        if self._runaway is not None:
+            i, f = next((i, f) for i, f in self._active.items() if f is self._runaway)
+            current_a = self._runaway_a(i, f, (self.reads - 1) * self.period_s)
+        self._rig.write(current_a)
+
+    def _runaway_a(self, i: int, f: "OverCurrent", t_s: float) -> float:
+        if f.slew_a_per_s is None:
+            return f.current_a
+        start = self._runaway_from.setdefault(i, self._cmd if math.isfinite(self._cmd) else 0.0)
+        step = f.slew_a_per_s * (t_s - f.t_s + self.period_s)
+        return min(f.current_a, start + step) if f.current_a >= start else max(f.current_a, start - step)
+
+    def _begin(self, k: int, i: int, f: FaultSpec) -> None:
+        self.started[i] = k
+        self.log.append((k, i, f.kind, "start"))
+        rig = self._rig
+        if f.kind == "amp_fault":
+            rig.amplifier.inject_fault(f.reason)
+        elif f.kind in ("preload_lost", "force_overload"):
+            load = rig.status().get("plant", {}).get("load_force_n", 0.0)
+            self._saved_load[i] = float(load)
+            rig.set_load_force_n(float(load) + f.load_n)
+        elif f.kind == "stuck" and self._last is not None:
+            self._frozen[i] = getattr(self._last, f.field)
+        elif f.kind == "stall":
+            self.sleep(f.stall_s)
+
+    def _finish(self, k: int, i: int, f: FaultSpec) -> None:
+        self.ended[i] = k - 1
+        self.log.append((k, i, f.kind, "end"))
+        rig = self._rig
+        if f.kind == "amp_fault":
+            rig.amplifier.clear_faults()
+        elif f.kind in ("preload_lost", "force_overload"):
+            rig.set_load_force_n(self._saved_load.pop(i, 0.0))
+        self._frozen.pop(i, None)
+
+    def read(self) -> Sample:
+        k = self.reads
+        self.reads = k + 1
+        self.commands.append(self._cmd)
+        t = k * self.period_s
+        active = self._active
+        for i, f in self._rig_faults:
+            on = f.active(t) and not (f.kind == "stall" and i in self.started)
+            if on and i not in active:
+                active[i] = f
+                self._begin(k, i, f)
+            elif not on and i in active:
+                del active[i]
+                self._finish(k, i, f)
+        self._write_error = None
+        self._runaway = None
+        stale = False
+        for i, f in active.items():
+            kind = f.kind
+            if kind == "io_error":
+                if f.on == "read":
+                    self._rig.read()                 # the rig's time goes on; the data are lost
+                    raise RigError(f"fault injection: read failed (io_error since t={f.t_s:g} s)")
+                self._write_error = f
+            elif kind == "timeout":
+                if f.delay_s:
+                    self.sleep(f.delay_s)
+                stale = True
+            elif kind == "over_current":
+                self._runaway = f
+                self._rig.write(self._runaway_a(i, f, t))   # whatever is commanded
+        s = self._rig.read()
+        if stale and self._last is not None:
+            s = self._last.copy()
+            s.flags |= Flag.STALE
+            return s
+        for i, f in active.items():
+            kind = f.kind
+            if kind == "nonfinite":
+                setattr(s, f.field, float(f.value))
+            elif kind == "out_of_range":
+                setattr(s, f.field, f.value)
+            elif kind == "stuck":
+                if i not in self._frozen:
+                    self._frozen[i] = getattr(s, f.field)
+                setattr(s, f.field, self._frozen[i])
+            elif kind == "lockin_overload":
+                s.flags |= Flag.LOCKIN_OVERLOAD
+            elif kind == "lockin_unlock":
+                s.flags |= Flag.LOCKIN_UNLOCKED
+            elif kind == "over_temperature":
+                frac = 1.0 if f.ramp_s == 0 else min(1.0, (t - f.t_s + self.period_s) / f.ramp_s)
+                s.temperature_c += f.rise_c * frac
+        self._last = s
+        return s
+
+
+# --------------------------------------------------------------------------------------------------
+# The harness
+# --------------------------------------------------------------------------------------------------
+
+
+class WobbleController:
+    """A stand-in controller (mock level, not the composite): bias + a sine, so the command moves
+    (what the stuck-signal check needs), with a weight vector it exposes like the composite
+    controller (``weights_view()``) and that a ``controller_diverge`` entry makes grow."""
+
+    MODES = ("wobble",)
+
+    def __init__(self, bias_a: float = 1.2, amplitude_a: float = 0.1, frequency_hz: float = 5.0,
+                 faults: Sequence[FaultSpec] = ()):
+        self.bias_a, self.amplitude_a, self.frequency_hz = bias_a, amplitude_a, frequency_hz
+        self.mode = "wobble"
+        self.w0 = np.array([1.0, 0.5, 0.25])
+        self.w = self.w0.copy()
+        self.faults = tuple(f for f in faults if f.kind == "controller_diverge")
+        self.last_current_a = math.nan
+        self.traj = None
+
+    def set_trajectory(self, traj, start_s: float | None = None) -> None:
+        self.traj = traj
+
+    def set_mode(self, name: str) -> None:
+        self.mode = name
+
+    def set_params(self, **kw) -> dict:
+        if kw:
+            raise KeyError(f"unknown parameter {sorted(kw)[0]!r} (the stand-in has none)")
+        return {}
+
+    def params(self) -> dict:
+        return {}
+
+    def weights_view(self) -> tuple[np.ndarray]:
+        return (self.w,)
+
+    def reset_state(self) -> None:
+        self.w[:] = self.w0
+
+    def step(self, sample: Sample, t_s: float) -> float:
+        for f in self.faults:
+            if f.active(t_s):
+                self.w *= f.growth
+        u = self.bias_a + self.amplitude_a * math.sin(2 * math.pi * self.frequency_hz * t_s)
+        self.last_current_a = u
+        return u
+
+
+#: the cases of docs/RELIABILITY.md: one per fault kind, starting at 0.2 s (running since 0.1 s)
+DEFAULT_CASES: tuple[dict, ...] = (
+    {"t_s": 0.2, "kind": "nonfinite", "duration_s": 0.05},
+    {"t_s": 0.2, "kind": "out_of_range", "duration_s": 0.05},
+    {"t_s": 0.2, "kind": "stuck", "duration_s": 0.1},
+    {"t_s": 0.2, "kind": "lockin_overload", "duration_s": 0.05},
+    {"t_s": 0.2, "kind": "lockin_unlock", "duration_s": 0.05},
+    {"t_s": 0.2, "kind": "io_error", "duration_s": 0.005},
+    {"t_s": 0.2, "kind": "timeout", "duration_s": 0.05},
+    {"t_s": 0.2, "kind": "over_current", "duration_s": 0.15},
+    {"t_s": 0.2, "kind": "amp_fault", "duration_s": 0.05},
+    {"t_s": 0.2, "kind": "over_temperature", "duration_s": 0.05},
+    {"t_s": 0.2, "kind": "preload_lost", "duration_s": 0.05},
+    {"t_s": 0.2, "kind": "force_overload", "duration_s": 0.05},
+    {"t_s": 0.2, "kind": "stall", "stall_s": 0.02},
+    {"t_s": 0.2, "kind": "controller_diverge", "duration_s": 0.05},
+)
+
+
+@dataclass
+class CaseResult:
+    """What :func:`run_fault_case` observed. Ticks are loop ticks; offsets count from
+    ``inject_tick``, the first tick whose read the fault acted on (``+0``: the same tick)."""
+
+    spec: FaultSpec
+    expected_class: str
+    inject_tick: int
+    latch_tick: int | None              # the tick after which the supervisor was in fault
+    safe_tick: int | None               # first tick >= inject whose command in force was the safe one
+    state: str                          # supervisor state right after the latch
+    cause: str | None                   # the latched cause
+    event: dict | None                  # the "fault" event the supervisor published
+    output_on_after: bool               # the supervisor's amplifier switch after its first tick in fault
+    measured_current_a: float           # the amplifier's output current 5 ticks after the latch
+    reset_while_present: str | None     # how a reset fared while the cause was there ("ok" or the
+                                        # error); None: not tried (no duration, or reset clears it)
+    reset_after: str | None             # the state after a reset once the cause was gone (or the error)
+    state_end: str                      # the state at the end of the run
+    safe_current_a: float = 0.0
+    commands: list[float] = field(default_factory=list, repr=False)
+    states: list[str] = field(default_factory=list, repr=False)
+
+    @property
+    def latch_offset(self) -> int | None:
+        return None if self.latch_tick is None else self.latch_tick - self.inject_tick
+
+    @property
+    def safe_offset(self) -> int | None:
+        return None if self.safe_tick is None else self.safe_tick - self.inject_tick
+
+    @property
+    def cause_class(self) -> str:
+        from ssgmt_rt.faults import fault_class
+
+        return fault_class(self.cause or "")
+
+
+def run_fault_case(fault: Mapping[str, Any] | FaultSpec, *, period_s: float = 1e-3,
+                   setpoint_at_s: float = 0.1, setpoint_um: float = 45.0, post_s: float = 0.1,
+                   rig_factory: Callable[[], Rig] | None = None, monitor_config: Any = None,
+                   supervisor_config: Any = None, try_reset: bool = True) -> CaseResult:
+    """Run one fault on the simulated rig under the supervisor and report what happened.
+
+    Timeline: arm at 0 (bias ramp), ``setpoint(setpoint_um)`` at ``setpoint_at_s`` (running; the
+    stand-in controller's command wobbles ±0.1 A at 5 Hz around 1.2 A), the fault at its ``t_s``.
+    Five ticks after the latch a ``reset`` is submitted if the fault is still there (it must be
+    refused); 20 ticks after the fault's end (or the latch) another (accepted once the cause is
+    gone); then ``post_s`` more. One ``Loop.run`` call does it all (actions are scheduled from the
+    tick function, in the loop's thread, as the daemon's commands are), so a stall is followed by
+    the overdue ticks run back to back, as in the daemon.
+    """
+    from drivers.sim.rig import SimRig
+    from ssgmt_rt.faults import RESET_CLEARS, FaultConfig, FaultMonitor, loop_cause
+    from ssgmt_rt.loop import Loop, SimClock
+    from ssgmt_rt.supervisor import FAULT, Supervisor, SupervisorConfig, SupervisorError
+
+    spec = parse_fault(fault, "fault")
+    expected = FAULT_KINDS[spec.kind][1]
+    clock = SimClock()
+    inner = rig_factory() if rig_factory is not None else SimRig.from_file()
+    rig = FaultInjectingRig(inner, [spec], sleep=lambda s: clock.sleep_until(clock.now_s() + s))
+    caps = rig.open(period_s)
+    ctrl = WobbleController(faults=rig.controller_faults)
+    events: list[tuple[str, dict]] = []
+    sup = Supervisor(ctrl, supervisor_config or SupervisorConfig(), period_s=period_s,
+                     safe_current_a=caps.safe_current_a, current_limit_a=caps.current_limit_a,
+                     enable_output=rig.enable_output, on_event=lambda k, d: events.append((k, d)))
+    monitor = FaultMonitor(monitor_config or FaultConfig(), period_s, capabilities=caps)
+    amp = getattr(inner, "amplifier", None)
+
+    def ticks(t_s: float) -> int:
+        return int(math.ceil(t_s / period_s - 1e-9))
+
+    inject_tick = ticks(spec.t_s)
+    end_tick = ticks(spec.t_s + spec.duration_s) if spec.duration_s is not None else None
+    early_ok = try_reset and expected not in RESET_CLEARS and end_tick is not None
+    setpoint_tick = ticks(setpoint_at_s)
+    n_total = ticks(max(spec.t_s + (spec.duration_s or 0.0), spec.t_s + 0.1) + 0.03 + post_s)
+    st: dict[str, Any] = {"latch": None, "late_tick": None, "early": None, "late": None,
+                          "measured": math.nan, "state": None, "cause": None, "output_on": None}
+    states: dict[int, str] = {}
+
+    def on_latch(k: int, in_tick: bool) -> None:
+        st["latch"] = k
+        st["state"], st["cause"] = sup.state, sup.fault_cause
+        if in_tick:
+            st["output_on"] = sup.output_on
+        st["late_tick"] = max(end_tick if end_tick is not None else 0, k + 6) + 20
+
+    def tick(sample: Sample, t_s: float) -> float:
+        k = int(round(t_s / period_s))
+        if k == setpoint_tick:
+            sup.setpoint(setpoint_um)
+        cause = monitor.check(sample, sup.u_a, ctrl)
+        if cause is not None:
+            sup.fault(cause, monitor.condition(cause))
+        u = sup.tick(sample, t_s)
+        states[k] = sup.state
+        latch = st["latch"]
+        if latch is None:
+            if sup.state == FAULT:
+                on_latch(k, True)
+            return u
+        if st["output_on"] is None:             # latched by the loop: the first tick after it
+            st["output_on"] = sup.output_on
+        if k == latch + 5:
+            if amp is not None:
+                st["measured"] = float(amp.current_a)
+            if early_ok and k < end_tick:
+                st["early"] = sup.submit("reset")
+        elif k == st["late_tick"] and try_reset and sup.state == FAULT:
+            st["late"] = sup.submit("reset")
+        return u
+
+    def on_fault(message: str) -> None:
+        sup.fault(loop_cause(message))
+        if st["latch"] is None and sup.state == FAULT:
+            on_latch(loop.tick_index, False)
+
+    loop = Loop(rig, tick, clock, period_s, on_fault=on_fault)
+    sup.arm()
+    loop.run(n_total)
+    rig.close()
+
+    def outcome(req) -> str | None:
+        if req is None:
+            return None
+        try:
+            req.wait(0)
+        except SupervisorError as exc:
+            return f"{exc.code}: {exc}"
+        except TimeoutError:
+            return "not applied"
+        return "ok"
+
+    late = outcome(st["late"])
+    if late == "ok":
+        late = states.get(st["late_tick"] + 1, sup.state)
+    safe = caps.safe_current_a
+    safe_tick = next((k for k in range(inject_tick, len(rig.commands)) if rig.commands[k] == safe), None)
+    event = next((d for kind, d in events if kind == "fault"), None)
+    return CaseResult(spec=spec, expected_class=expected, inject_tick=inject_tick,
+                      latch_tick=st["latch"], safe_tick=safe_tick,
+                      state=st["state"] or sup.state, cause=st["cause"], event=event,
+                      output_on_after=bool(st["output_on"]), measured_current_a=st["measured"],
+                      reset_while_present=outcome(st["early"]), reset_after=late,
+                      state_end=sup.state, safe_current_a=safe, commands=list(rig.commands),
+                      states=[states.get(k, "") for k in range(len(rig.commands))])
