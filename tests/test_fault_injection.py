@@ -218,9 +218,6 @@ def test_over_current_seen_by_the_current_monitor():
     assert r.reset_after == "idle"
 
 
-@pytest.mark.xfail(strict=True, raises=ZeroDivisionError,
-                   reason="drivers/sim/plant.py: inverse_langevin diverges (ZeroDivisionError) when the "
-                          "amplifier output is switched off at >= ~2 A; reported to the plant's owner")
 def test_over_current_runaway_amplifier():
     r = run_fault_case({"t_s": 0.2, "kind": "over_current", "duration_s": 0.15})
     assert r.cause_class == "amp.over_current"

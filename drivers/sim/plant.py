@@ -183,16 +183,36 @@ def langevin_slope(x: float) -> float:
 
 
 def inverse_langevin(y: float, guess: float | None = None) -> float:
-    """x with L(x) = y, for |y| < 1 (Newton from Cohen's Padé approximation or ``guess``)."""
-    if y >= 1.0 or y <= -1.0:
+    """x with L(x) = y, for |y| < 1. Newton from ``guess`` (when it is close) or from Cohen's Padé
+    approximation, kept inside a bracket of the root (bisection when a step leaves it), so it
+    converges from any start."""
+    if not -1.0 < y < 1.0:
         raise ValueError(f"inverse_langevin needs |y| < 1, got {y!r}")
-    x = y * (3.0 - y * y) / (1.0 - y * y) if guess is None else guess
-    for _ in range(30):
-        step = (langevin(x) - y) / langevin_slope(x)
-        x -= step
-        if -1e-10 <= step <= 1e-10:
+    if y == 0.0:
+        return 0.0
+    sign = 1.0 if y > 0.0 else -1.0
+    y = abs(y)
+    pade = y * (3.0 - y * y) / (1.0 - y * y)
+    x = pade
+    if guess is not None and guess * sign > 0.0 and abs(langevin(abs(guess)) - y) < 0.02:
+        x = abs(guess)
+    lo, hi = 0.0, math.inf            # L(lo) < y < L(hi)
+    for _ in range(200):
+        f = langevin(x) - y
+        if f > 0.0:
+            hi = x
+        elif f < 0.0:
+            lo = x
+        else:
             break
-    return x
+        x_new = x - f / langevin_slope(x)
+        if not lo < x_new < hi:
+            x_new = 0.5 * (lo + hi) if hi < math.inf else 2.0 * x + 1.0
+        if abs(x_new - x) <= 1e-10 * (1.0 + x):
+            x = x_new
+            break
+        x = x_new
+    return sign * x
 
 
 # ------------------------------------------------------------------------ temperature-scaled laws
