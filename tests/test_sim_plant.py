@@ -40,6 +40,23 @@ def test_inverse_langevin_inverts(y):
     assert langevin(inverse_langevin(y)) == pytest.approx(y, abs=1e-12)
 
 
+@pytest.mark.parametrize("guess", [1e-6, 0.5, 50.0, 1e4, -3.0])
+def test_inverse_langevin_converges_from_a_bad_warm_start(guess):
+    for y in (1e-6, 0.3, 0.9, 0.999999):
+        assert langevin(inverse_langevin(y, guess)) == pytest.approx(y, abs=1e-11)
+
+
+def test_plant_survives_a_large_field_jump(params):
+    """The output opening at 2.5 A drops the field by ~70 kA/m within a sub-step."""
+    plant = Plant(params)
+    for _ in range(100):
+        plant.step(np.full(20, 2.5), 5e-5)
+    for _ in range(20):
+        plant.step(np.zeros(20), 5e-5)
+    assert plant.state.h_am == pytest.approx(plant.applied_field_am(0.0), rel=1e-6)
+    assert math.isfinite(plant.state.h_eq_am)
+
+
 def test_inverse_langevin_rejects_saturation():
     with pytest.raises(ValueError, match=r"\|y\| < 1"):
         inverse_langevin(1.0)
