@@ -31,7 +31,7 @@ def test_loo_sigma_on_known_function():
     grid = np.array(search.grid_sigma)
     errs = np.array(search.grid_rmse)
     # the refined minimum is no worse than every grid point and sits between its neighbours
-    assert search.loo_rmse <= errs.min() + 1e-12
+    assert search.loo_rmse <= errs.min() * (1 + 1e-4)   # (the grid runs in float32)
     i = int(np.argmin(errs))
     assert grid[max(i - 1, 0)] <= search.sigma <= grid[min(i + 1, grid.size - 1)]
     # too small and too large σ are both worse (a real interior minimum)

@@ -195,23 +195,48 @@ class SigmaSearch:
     grid_rmse: tuple[float, ...]
 
 
+class _LooKernel:
+    """Distances prepared once for many σ: float32, each row's nearest *other* centre subtracted
+    (the log-sum-exp shift, independent of σ), the diagonal at +inf (its kernel is zero)."""
+
+    def __init__(self, d2: np.ndarray, y: np.ndarray):
+        d = d2.copy()
+        np.fill_diagonal(d, np.inf)
+        d -= d.min(axis=1, keepdims=True)
+        self.d = d.astype(np.float32)
+        self.w = np.empty_like(self.d)
+        self.y = y.astype(np.float32)
+        self.y64 = y
+
+    def rmse(self, sigma: float) -> float:
+        w = self.w
+        np.multiply(self.d, np.float32(-0.5 / (sigma * sigma)), out=w)
+        np.maximum(w, np.float32(-80.0), out=w)          # float32 exp: stay clear of denormals
+        np.exp(w, out=w)
+        pred = (w @ self.y) / w.sum(axis=1)
+        e = pred.astype(np.float64) - self.y64
+        return float(np.sqrt(np.dot(e, e) / e.size))
+
+
 def select_sigma(s: np.ndarray, y: np.ndarray, *, lo: float = 1e-3, hi: float = 3.0, n_grid: int = 24,
                  tol: float = 0.01) -> SigmaSearch:
     """σ minimising the closed-form LOO error: log grid over [lo, hi], then golden section on log σ.
 
-    ``s``: standardised inputs (N, D); ``tol``: relative tolerance on σ of the golden-section stage.
+    ``s``: standardised inputs (N, D); ``tol``: tolerance on log σ of the golden-section stage.
+    The search runs in float32 (fast); the returned error is recomputed in float64.
     """
     s = np.asarray(s, dtype=float)
     if s.ndim == 1:
         s = s[:, None]
     y = np.asarray(y, dtype=float).ravel()
     d2 = _sq_dists(s)
+    kern = _LooKernel(d2, y)
     grid = np.geomspace(lo, hi, n_grid)
-    errs = np.array([loo_rmse(d2, y, g) for g in grid])
+    errs = np.array([kern.rmse(g) for g in grid])
     i = int(np.argmin(errs))
     a = math.log(grid[max(i - 1, 0)])
     b = math.log(grid[min(i + 1, n_grid - 1)])
-    f = lambda ls: loo_rmse(d2, y, math.exp(ls))  # noqa: E731
+    f = lambda ls: kern.rmse(math.exp(ls))  # noqa: E731
     gr = (math.sqrt(5.0) - 1.0) / 2.0
     c = b - gr * (b - a)
     d = a + gr * (b - a)
@@ -227,8 +252,9 @@ def select_sigma(s: np.ndarray, y: np.ndarray, *, lo: float = 1e-3, hi: float = 
             fd = f(d)
     best_ls, best_f = (c, fc) if fc < fd else (d, fd)
     if errs[i] < best_f:                     # the grid point itself (edge of the grid)
-        best_ls, best_f = math.log(grid[i]), float(errs[i])
-    return SigmaSearch(math.exp(best_ls), float(best_f), tuple(grid.tolist()), tuple(errs.tolist()))
+        best_ls = math.log(grid[i])
+    sigma = math.exp(best_ls)
+    return SigmaSearch(sigma, loo_rmse(d2, y, sigma), tuple(grid.tolist()), tuple(errs.tolist()))
 
 
 def fit_grnn(x, y, *, input_names: tuple[str, ...] = ("r",), max_centres: int = 2000,

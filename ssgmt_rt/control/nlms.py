@@ -24,6 +24,7 @@ import math
 import numpy as np
 
 __all__ = [
+    "fractional_delay",
     "DelayLine",
     "NLMS",
     "GHatIdentifier",
@@ -247,12 +248,14 @@ class FirFit:
         return self.y_mean + self.bias + y
 
 
-def fit_fir(u, y, taps: int = 20, *, delay: int = 1, ridge: float = 0.0, skip: int | None = None
-            ) -> FirFit:
+def fit_fir(u, y, taps: int = 20, *, delay: int = 1, ridge: float = 0.0, ridge_growth: float = 1.0,
+            skip: int | None = None) -> FirFit:
     """Least-squares K-tap FIR from input ``u`` to output ``y`` (tick convention: tap k ↔ u(n−delay−k)).
 
     Means are removed first (the operating point) and a constant is fitted beside the taps.
-    ``ridge``: Tikhonov weight relative to the regressor's energy (0 = plain least squares).
+    ``ridge``: Tikhonov weight relative to the regressor's energy (0 = plain least squares);
+    ``ridge_growth``: the penalty of tap k is scaled by ``ridge_growth**k`` (> 1: a decaying impulse
+    response is preferred, the usual prior when a band-limited input leaves late taps undetermined).
     ``skip``: samples to leave out at the start (default taps + delay, the start-up transient).
     """
     u = np.asarray(u, dtype=float).ravel()
@@ -280,7 +283,7 @@ def fit_fir(u, y, taps: int = 20, *, delay: int = 1, ridge: float = 0.0, skip: i
     if ridge > 0:
         lam = ridge * float(np.mean(np.sum(a_fit[:, :taps] ** 2, axis=1)))
         reg = np.zeros((taps, taps + 1))
-        reg[:, :taps] = np.sqrt(lam) * np.eye(taps)
+        reg[:, :taps] = np.sqrt(lam) * np.diag(float(ridge_growth) ** np.arange(taps))
         a_fit = np.vstack((a_fit, reg))
         y_fit = np.concatenate((y_fit, np.zeros(taps)))
     sol, *_ = np.linalg.lstsq(a_fit, y_fit, rcond=None)
@@ -343,3 +346,35 @@ def delayed_inverse_fir(g_weights, taps: int, total_delay_ticks: float, *, perio
     b = np.concatenate((b, np.zeros(taps)))
     sol, *_ = np.linalg.lstsq(a_mat, b, rcond=None)
     return sol
+
+
+def fractional_delay(reference, delayed, *, max_ticks: float = 10.0, step: float = 0.05) -> tuple[float, float]:
+    """The delay D (ticks, fractional) and gain b minimising ‖delayed(n) − a − b·reference(n − D)‖.
+
+    ``reference(n − D)`` is linearly interpolated (fine for signals well below the Nyquist rate).
+    A grid over [0, max_ticks] then a parabola through the best three points. Returns (D, b).
+    """
+    r = np.asarray(reference, dtype=float)
+    d = np.asarray(delayed, dtype=float)
+    if r.size != d.size or r.size < 10:
+        raise ValueError("need two records of equal length (>= 10 samples)")
+    n = np.arange(r.size, dtype=float)
+    lo = int(math.ceil(max_ticks)) + 1
+
+    def cost(dl):
+        shifted = np.interp(n - dl, n, r)[lo:]
+        a_mat = np.column_stack((np.ones(shifted.size), shifted))
+        sol, res, *_ = np.linalg.lstsq(a_mat, d[lo:], rcond=None)
+        e = d[lo:] - a_mat @ sol
+        return float(np.dot(e, e)), float(sol[1])
+
+    grid = np.arange(0.0, max_ticks + step / 2, step)
+    costs = np.array([cost(g)[0] for g in grid])
+    i = int(np.argmin(costs))
+    best = grid[i]
+    if 0 < i < grid.size - 1:
+        c0, c1, c2 = costs[i - 1], costs[i], costs[i + 1]
+        den = c0 - 2 * c1 + c2
+        if den > 0:
+            best = grid[i] + 0.5 * step * (c0 - c2) / den
+    return float(best), cost(best)[1]

@@ -1,0 +1,448 @@
+"""The composite controller of the paper, per tick: self-sensing → error → adaptation → H⁻¹ → limits.
+
+API (what the loop, the daemon and ``ssgmt simulate`` use)
+----------------------------------------------------------
+``ctrl = CompositeController.from_file(path, period_s=1e-3, **params)`` (or ``from_models(models,
+period_s, **params)`` / ``CompositeController(models, ControlParams(...), period_s)``), then per tick::
+
+    current_a = ctrl.step(sample, t_s)      # sample: drivers.interface.Sample; t_s: loop time (s)
+
+and, between ticks (not real-time critical):
+
+- ``set_mode(name)``: ``open_loop`` | ``feedforward`` | ``hybrid`` | ``hybrid_feedback``;
+- ``set_trajectory(traj, start_s=None)``: a :class:`~ssgmt_rt.control.trajectory.Trajectory` or a
+  mapping such as ``{kind: sine, amplitude_um: 20, frequency_hz: 3, offset_um: 40}``; it is validated
+  against the stroke/slew limits (ConfigError naming the key) and starts at ``start_s`` (default: the
+  next tick's ``t_s``). ``None`` holds the present sensed position;
+- ``set_params(**kw) -> dict``: any field of :class:`ControlParams` (gains, step sizes, limits,
+  preview, manual current); validated as a whole, ConfigError (a ValueError) naming the key on a bad
+  or unknown one, nothing changed then; returns ``params()``;
+- ``params() -> dict``, ``weights() -> dict`` (Ĝ and C taps and bias weights, as lists),
+  ``weights_view()`` (the live numpy arrays, no copy), ``reset_state()`` (filters back to their
+  calibrated start, integrator cleared);
+- telemetry attributes after each step: ``last_sensed_um``, ``last_desired_um`` (d at this tick),
+  ``last_target_um`` (d delayed by the sensing delay, what the sensed value is compared with),
+  ``last_error_um``, ``last_ff_um`` (input of H⁻¹), ``last_current_a``, ``last_temperature_c``,
+  ``last_saturated`` (a limit was active), ``bad_samples`` (consecutive invalid samples).
+
+Self-sensing only: the sensed displacement comes from the lock-in fields (and the drive-current
+monitor and thermocouple) through the calibrated GRNN. ``sample.ref_displacement_m`` is never read,
+nor anything of a simulated plant.
+
+The per tick law (spec control.md; units µm inside, deviations from the trajectory's operating
+point ``d_op`` in the adaptive filters)::
+
+    T        = thermocouple; (i, j, α) = bracket of T among the calibrated levels
+    y        = (1−α)[GRNN_i(x) + β_i (T − T_i)] + α[GRNN_j(x) + β_j (T − T_j)]
+    target   = d(t − D_s)                        D_s: sensing delay (ticks · period), calibrated
+    e        = target − y
+    Ĝ        ← NLMS on (y − d_op) with regressor [v(n−1) … v(n−K)]         (hybrid modes)
+    C        ← FxNLMS on e with f(n) = Ĝᵀ d⃗(n−1)                           (hybrid modes)
+    u_ff     = d_op + Cᵀ d⃗(n),  d⃗(n) = [d(t+Δ) − d_op, …]                (hybrid modes)
+             + kp e + ki ∫e                                                  (hybrid_feedback)
+    u_ff     = d(t + Δ_ff)                                                   (feedforward)
+    current  = (1−α) H⁻¹_i(u_ff, T) + α H⁻¹_j(u_ff, T)   (every level's H⁻¹ is stepped every tick
+                                                     so its memory stays consistent; T enters
+                                                     each as a linear covariate)
+    open_loop: current = manual_current_a, or the straight-line inverse of d(t + Δ_ff)
+
+Limits enforced here: the desired value and u_ff are clamped to the stroke, the current to
+[current_min_a, current_max_a] and its change per tick to slew_a_per_s · period. Adaptation and the
+integrator freeze while a limit is active. An invalid sample (NaN in a used field, lock-in overload
+or unlock) makes the controller hold its last current; ``max_bad_samples`` in a row raise
+:class:`SensorError` (the loop then makes the rig safe).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from drivers.interface import Flag, Sample
+from ssgmt_rt.config import ConfigError, bounds, load_section, to_mapping
+
+from .grnn import INPUT_FIELDS, TemperatureTable
+from .nlms import FxNLMSController, GHatIdentifier, delayed_inverse_fir, unit_impulse_inverse
+from .params import ControlModels, load_models
+from .trajectory import Hold, Trajectory, TrajectoryLimits, trajectory_from_config, validate
+
+__all__ = ["MODES", "ControlParams", "CompositeController", "SensorError"]
+
+MODES = ("open_loop", "feedforward", "hybrid", "hybrid_feedback")
+_BAD_FLAGS = Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED | Flag.IO_ERROR
+
+
+class SensorError(RuntimeError):
+    """Too many invalid samples in a row for the self-sensing estimate; the message names the field."""
+
+
+@dataclass(frozen=True)
+class ControlParams:
+    """Tunable parameters of the composite controller (the ``control:`` section of a config)."""
+
+    mode: str = field(default="hybrid", metadata=bounds(choices=MODES))
+    # preview Δ (ticks) of the planned trajectory fed to C; and of the feedforward/open-loop modes
+    preview_ticks: int = field(default=2, metadata=bounds(ge=0, le=50))
+    ff_preview_ticks: int = field(default=1, metadata=bounds(ge=0, le=50))
+    # NLMS step sizes (2μ convention) and regularisations (µm²)
+    mu_g: float = field(default=0.02, metadata=bounds(ge=0, lt=1))
+    mu_c: float = field(default=0.01, metadata=bounds(ge=0, lt=1))
+    tau_g_um2: float = field(default=1.0, metadata=bounds(gt=0))
+    tau_c_um2: float = field(default=1.0, metadata=bounds(gt=0))
+    adapt_g: bool = True
+    adapt_c: bool = True
+    bias_tap: bool = True                      # C and Ĝ learn a constant (operating-point handling)
+    bias_value_um: float = field(default=10.0, metadata=bounds(gt=0))
+    c_init: str = field(default="inverse", metadata=bounds(choices=("inverse", "impulse")))
+    # feedback term of hybrid_feedback (µm of H⁻¹ input per µm of error; per second)
+    kp: float = field(default=0.1, metadata=bounds(ge=0, le=5))
+    ki_per_s: float = field(default=5.0, metadata=bounds(ge=0, le=1000))
+    integral_limit_um: float = field(default=10.0, metadata=bounds(ge=0))
+    # limits (None: from the calibration / rig)
+    current_min_a: float | None = None
+    current_max_a: float | None = None
+    slew_a_per_s: float = field(default=500.0, metadata=bounds(gt=0))
+    stroke_min_um: float | None = None
+    stroke_max_um: float | None = None
+    max_trajectory_slew_um_per_s: float = field(default=5000.0, metadata=bounds(gt=0))
+    manual_current_a: float | None = None      # open_loop: command this current
+    sensing_delay_ticks: float | None = field(default=None, metadata=bounds(ge=0, le=50))
+    max_bad_samples: int = field(default=5, metadata=bounds(ge=1))
+
+    def validate(self) -> None:
+        if self.current_min_a is not None and self.current_max_a is not None \
+                and not self.current_max_a > self.current_min_a:
+            raise ConfigError("current_max_a", f"must be > current_min_a ({self.current_min_a}), "
+                                               f"got {self.current_max_a}")
+        if self.stroke_min_um is not None and self.stroke_max_um is not None \
+                and not self.stroke_max_um > self.stroke_min_um:
+            raise ConfigError("stroke_max_um", f"must be > stroke_min_um ({self.stroke_min_um}), "
+                                               f"got {self.stroke_max_um}")
+
+
+class CompositeController:
+    """See the module docstring. Construct with calibrated :class:`ControlModels`."""
+
+    MODES = MODES
+
+    def __init__(self, models: ControlModels, params: ControlParams | None = None, period_s: float = 1e-3, *,
+                 rig_current_limit_a: float | None = None, rig_stroke_um: float | None = None):
+        if not (period_s > 0 and math.isfinite(period_s)):
+            raise ValueError(f"period_s must be > 0, got {period_s}")
+        if abs(models.period_s - period_s) > 1e-9:
+            raise ConfigError("period_s", f"the models were calibrated at a {models.period_s * 1e3:g} ms "
+                                          f"period, the loop runs at {period_s * 1e3:g} ms: re-calibrate")
+        self.models = models
+        self.period_s = float(period_s)
+        self._rig_current_limit_a = rig_current_limit_a
+        self._rig_stroke_um = rig_stroke_um
+        self._table = TemperatureTable(models.temperatures_c)
+        self._levels = models.levels
+        self._sensors = [lv.sensor for lv in models.levels]
+        self._slopes = [lv.sensor_temp_slope_um_per_c for lv in models.levels]
+        self._temps = [lv.temperature_c for lv in models.levels]
+        self._inverse = [lv.inverse for lv in models.levels]
+        self._inv_state = [m.initial_state() for m in self._inverse]
+        self._inv_out = [0.0] * len(self._inverse)
+        # the inverse models' temperature covariate (first covariate, if any): weight, reference
+        self._inv_cov = [(m.cov_weights[0], m.cov_ref[0]) if m.n_covariates else (0.0, 0.0)
+                         for m in self._inverse]
+        self._alpha = 0.0
+        self._bracket = (0, 0)
+        self._fields = tuple(INPUT_FIELDS[n] for n in models.sensor_inputs)
+        self._x = np.zeros(len(self._fields))
+        self._traj: Trajectory | None = None
+        self._traj_t0: float | None = None
+        self._d_op = 0.0
+        self._apply_params(params or ControlParams())
+        self.reset_state()
+
+    # ------------------------------------------------------------------ construction helpers
+    @classmethod
+    def from_models(cls, models: ControlModels, period_s: float = 1e-3, *,
+                    rig_current_limit_a: float | None = None, rig_stroke_um: float | None = None,
+                    **params: Any) -> "CompositeController":
+        p = load_section(ControlParams, params, "control")
+        return cls(models, p, period_s, rig_current_limit_a=rig_current_limit_a, rig_stroke_um=rig_stroke_um)
+
+    @classmethod
+    def from_file(cls, path, period_s: float = 1e-3, **kw: Any) -> "CompositeController":
+        return cls.from_models(load_models(path), period_s, **kw)
+
+    @classmethod
+    def from_config(cls, models: ControlModels, mapping: Mapping[str, Any] | None, period_s: float = 1e-3,
+                    prefix: str = "control", **kw: Any) -> "CompositeController":
+        """From a ``control:`` configuration section (ConfigError naming ``prefix.key``)."""
+        return cls(models, load_section(ControlParams, mapping, prefix), period_s, **kw)
+
+    # ------------------------------------------------------------------ parameters
+    def _apply_params(self, p: ControlParams) -> None:
+        m = self.models
+        lo, hi = m.current_range_a
+        span = hi - lo
+        cmin = p.current_min_a if p.current_min_a is not None else lo - 0.1 * span
+        cmax = p.current_max_a if p.current_max_a is not None else hi + 0.1 * span
+        if self._rig_current_limit_a is not None:
+            lim = abs(self._rig_current_limit_a)
+            cmin, cmax = max(cmin, -lim), min(cmax, lim)
+        if not cmax > cmin:
+            raise ConfigError("control.current_max_a", f"the current window is empty ({cmin}..{cmax} A)")
+        dlo, dhi = m.displacement_range_um
+        smin = p.stroke_min_um if p.stroke_min_um is not None else dlo
+        smax = p.stroke_max_um if p.stroke_max_um is not None else dhi
+        if self._rig_stroke_um is not None:
+            smax = min(smax, self._rig_stroke_um)
+        if not smax > smin:
+            raise ConfigError("control.stroke_max_um", f"the stroke window is empty ({smin}..{smax} µm)")
+        self.p = p
+        self.mode = p.mode
+        self._cmin, self._cmax = float(cmin), float(cmax)
+        self._smin, self._smax = float(smin), float(smax)
+        self._dslew = p.slew_a_per_s * self.period_s
+        self._delay = float(m.sensing_delay_ticks if p.sensing_delay_ticks is None else p.sensing_delay_ticks)
+        self._delay_s = self._delay * self.period_s
+        self._preview_s = p.preview_ticks * self.period_s
+        self._ff_preview_s = p.ff_preview_ticks * self.period_s
+        self._ki_dt = p.ki_per_s * self.period_s
+        self.limits = TrajectoryLimits(self._smin, self._smax, p.max_trajectory_slew_um_per_s)
+
+    def params(self) -> dict:
+        out = to_mapping(self.p)
+        out["effective"] = {"current_min_a": self._cmin, "current_max_a": self._cmax,
+                            "stroke_min_um": self._smin, "stroke_max_um": self._smax,
+                            "sensing_delay_ticks": self._delay}
+        return out
+
+    def set_params(self, **kw: Any) -> dict:
+        """Change parameters (validated together; on error nothing changes). Returns ``params()``."""
+        merged = to_mapping(self.p)
+        merged.update(kw)
+        new = load_section(ControlParams, merged, "control")
+        old = self.p
+        self._apply_params(new)
+        if self._traj is not None and not isinstance(self._traj, Hold):
+            try:
+                validate(self._traj, self.limits)
+            except ConfigError:
+                self._apply_params(old)
+                raise
+        g, c = self.g_hat.nlms, self.c.nlms
+        g.set_step(new.mu_g, new.tau_g_um2)
+        c.set_step(new.mu_c, new.tau_c_um2)
+        if (new.bias_tap, new.bias_value_um, new.c_init) != (old.bias_tap, old.bias_value_um, old.c_init):
+            self.reset_state()
+        return self.params()
+
+    def set_mode(self, name: str) -> None:
+        if name not in MODES:
+            raise ConfigError("control.mode", f"must be one of {', '.join(MODES)}, got {name!r}")
+        if name == self.mode:
+            return
+        self.p = dataclasses.replace(self.p, mode=name)
+        self.mode = name
+        self._integ = 0.0
+
+    # ------------------------------------------------------------------ trajectory
+    def set_trajectory(self, traj: Trajectory | Mapping[str, Any] | None, start_s: float | None = None,
+                       *, default_duration_s: float | None = None) -> None:
+        """Validate and start ``traj`` (a Trajectory or a mapping); ``None`` holds the sensed position."""
+        if traj is None:
+            self._traj = None
+            return
+        if not isinstance(traj, Trajectory):
+            traj = trajectory_from_config(traj, "trajectory", default_duration_s=default_duration_s)
+        validate(traj, self.limits)
+        self._start(traj, start_s)
+
+    def _start(self, traj: Trajectory, start_s: float | None) -> None:
+        old_op = self._d_op
+        new_op = float(traj.operating_point_um)
+        # re-base the adaptive filters' stored deviations on the new operating point
+        self.g_hat.shift_inputs(old_op - new_op)
+        self.c.shift_inputs(old_op - new_op)
+        self._d_op = new_op
+        self._traj = traj
+        self._traj_t0 = start_s
+        # C's past previews as if the trajectory had been running (a smooth start)
+        d = self.c._d_taps
+        for k in range(d.size):
+            d[k] = self._clamp_d(traj.value_um(self._preview_s - (k + 1) * self.period_s)) - new_op
+
+    @property
+    def trajectory(self) -> Trajectory | None:
+        return self._traj
+
+    # ------------------------------------------------------------------ state
+    def reset_state(self) -> None:
+        """Adaptive filters back to their calibrated start; integrator and output history cleared."""
+        p, m = self.p, self.models
+        k = m.taps
+        self.g_hat = GHatIdentifier(m.g_fir, p.mu_g, p.tau_g_um2, bias=p.bias_tap, bias_value=p.bias_value_um)
+        dc = float(m.g_fir.sum())
+        if p.c_init == "inverse":
+            w0 = delayed_inverse_fir(m.g_fir, k, p.preview_ticks + self._delay, period_s=self.period_s,
+                                     band_hz=min(100.0, 0.2 / self.period_s))
+        else:
+            w0 = unit_impulse_inverse(k, dc if abs(dc) > 1e-6 else 1.0)
+        self.c = FxNLMSController(w0, p.mu_c, p.tau_c_um2, bias=p.bias_tap, bias_value=p.bias_value_um)
+        self.g_hat.shift_inputs(0.0)
+        self._integ = 0.0
+        self._last_i = math.nan
+        self.last_sensed_um = math.nan
+        self.last_desired_um = math.nan
+        self.last_target_um = math.nan
+        self.last_error_um = math.nan
+        self.last_ff_um = math.nan
+        self.last_current_a = math.nan
+        self.last_temperature_c = math.nan
+        self.last_saturated = False
+        self.bad_samples = 0
+        self.ticks = 0
+        if self._traj is not None:
+            traj, t0 = self._traj, self._traj_t0
+            self._d_op = 0.0
+            self._start(traj, t0)
+
+    def weights(self) -> dict:
+        return {"g": self.g_hat.weights.tolist(), "c": self.c.weights.tolist(),
+                "g_bias": self.g_hat.bias_weight, "c_bias": self.c.bias_weight}
+
+    def weights_view(self) -> tuple[np.ndarray, np.ndarray]:
+        """(Ĝ taps, C taps): live arrays, not copies (for telemetry that copies them itself)."""
+        return self.g_hat.weights, self.c.weights
+
+    # ------------------------------------------------------------------ per tick
+    def _clamp_d(self, d: float) -> float:
+        if d < self._smin:
+            return self._smin
+        if d > self._smax:
+            return self._smax
+        return d
+
+    def sense_um(self, sample: Sample) -> float:
+        """The self-sensing displacement estimate (µm) for ``sample`` (NaN if a used field is bad)."""
+        x = self._x
+        for k, name in enumerate(self._fields):
+            x[k] = getattr(sample, name)
+        t = sample.temperature_c
+        if t != t:                                   # no thermocouple reading: the first level
+            t = self._temps[0] if self.last_temperature_c != self.last_temperature_c else self.last_temperature_c
+        self.last_temperature_c = t
+        i, j, a = self._table.bracket(t)
+        y = self._sensors[i].step(x) + self._slopes[i] * (t - self._temps[i])
+        if a > 0.0:
+            yj = self._sensors[j].step(x) + self._slopes[j] * (t - self._temps[j])
+            y += a * (yj - y)
+        self._alpha = a
+        self._bracket = (i, j)
+        return y
+
+    def _invalid(self, sample: Sample) -> str | None:
+        if sample.flags & _BAD_FLAGS:
+            return f"sample flags {Flag(sample.flags & _BAD_FLAGS)!r}"
+        for name in self._fields:
+            v = getattr(sample, name)
+            if not math.isfinite(v):
+                return f"sample.{name} is {v!r}"
+        return None
+
+    def step(self, sample: Sample, t_s: float) -> float:
+        """One tick: returns the drive-current command (A) for the next period."""
+        self.ticks += 1
+        why = self._invalid(sample)
+        if why is not None:
+            self.bad_samples += 1
+            if self.bad_samples >= self.p.max_bad_samples:
+                raise SensorError(f"controller: {self.bad_samples} invalid samples in a row ({why})")
+            i_hold = self._last_i if self._last_i == self._last_i else 0.5 * (self._cmin + self._cmax)
+            self.last_current_a = i_hold
+            return i_hold
+        self.bad_samples = 0
+        y = self.sense_um(sample)
+        self.last_sensed_um = y
+
+        # trajectory time
+        if self._traj is None:
+            self._start(Hold(self._clamp_d(y)), t_s)
+        if self._traj_t0 is None:
+            self._traj_t0 = t_s
+        tt = t_s - self._traj_t0
+        traj = self._traj
+        d_now = self._clamp_d(traj.value_um(tt))
+        target = self._clamp_d(traj.value_um(tt - self._delay_s))
+        e = target - y
+        self.last_desired_um = d_now
+        self.last_target_um = target
+        self.last_error_um = e
+        d_op = self._d_op
+        mode = self.mode
+        adapt_ok = not self.last_saturated
+
+        if mode == "hybrid" or mode == "hybrid_feedback":
+            g = self.g_hat
+            g.update(y - d_op, adapt=self.p.adapt_g and adapt_ok)
+            c = self.c
+            c.adapt(e, g.weights, adapt=self.p.adapt_c and adapt_ok)
+            u_ff = d_op + c.output(self._clamp_d(traj.value_um(tt + self._preview_s)) - d_op)
+            if mode == "hybrid_feedback":
+                if adapt_ok:
+                    integ = self._integ + self._ki_dt * e
+                    lim = self.p.integral_limit_um
+                    self._integ = lim if integ > lim else (-lim if integ < -lim else integ)
+                u_ff += self.p.kp * e + self._integ
+        else:
+            u_ff = self._clamp_d(traj.value_um(tt + self._ff_preview_s))
+
+        sat = False
+        if u_ff < self._smin:
+            u_ff, sat = self._smin, True
+        elif u_ff > self._smax:
+            u_ff, sat = self._smax, True
+        self.last_ff_um = u_ff
+
+        # H⁻¹ of every level (memory kept consistent), blended in temperature
+        inv_in = u_ff if mode != "open_loop" else self._clamp_d(y)
+        states = self._inv_state
+        outs = self._inv_out
+        temp = self.last_temperature_c
+        cov = self._inv_cov
+        for k, model in enumerate(self._inverse):
+            gk, rk = cov[k]
+            outs[k] = model.step(inv_in, states[k]) + gk * (temp - rk)
+        if mode == "open_loop":
+            if self.p.manual_current_a is not None:
+                i_cmd = self.p.manual_current_a
+            else:
+                a0, b0 = self.models.open_loop
+                i_cmd = (u_ff - a0) / b0
+        else:
+            bi, bj = self._bracket
+            i_cmd = outs[bi] + self._alpha * (outs[bj] - outs[bi])
+
+        # current and slew limits
+        if i_cmd < self._cmin:
+            i_cmd, sat = self._cmin, True
+        elif i_cmd > self._cmax:
+            i_cmd, sat = self._cmax, True
+        last = self._last_i
+        if last == last:
+            dmax = self._dslew
+            if i_cmd > last + dmax:
+                i_cmd, sat = last + dmax, True
+            elif i_cmd < last - dmax:
+                i_cmd, sat = last - dmax, True
+        self.last_saturated = sat
+        self._last_i = i_cmd
+        self.last_current_a = i_cmd
+        if mode == "hybrid" or mode == "hybrid_feedback":
+            self.g_hat.push(u_ff - d_op)
+        else:
+            # keep Ĝ's regressor meaningful for a later switch to a hybrid mode
+            self.g_hat.push(u_ff - d_op)
+            self.c.output(self._clamp_d(traj.value_um(tt + self._preview_s)) - d_op)
+        return i_cmd
+

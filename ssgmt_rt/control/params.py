@@ -1,0 +1,268 @@
+"""The parameter file: every model the composite controller needs, with provenance.
+
+Written by ``ssgmt calibrate`` (ssgmt_rt/calibrate.py), read by the controller
+(:meth:`ssgmt_rt.control.composite.CompositeController.from_params`).
+
+Contents (:class:`ControlModels`):
+
+- ``levels``: one :class:`LevelModels` per calibrated temperature (sorted by the *measured* rod
+  temperature, not the chamber setpoint): the static hysteresis forward H (current → µm) and
+  inverse H⁻¹ (µm → current, identified directly from data), the GRNN self-sensing network and its
+  local temperature slope, and that level's fit errors.
+- ``g_fir``: the K-tap FIR Ĝ from the compensated command (µm) to the *sensed* displacement (µm),
+  the online NLMS's starting point; ``g_fir_ref``: the same against the laser (the plant's own
+  bandwidth, for reports); ``sensing_delay_ticks``: the self-sensing chain's low-frequency group
+  delay relative to the laser (lock-in filter + timing), used to align the tracking error.
+- ``open_loop``: a straight line displacement ≈ a + b·current (the "open loop" mode's only model).
+- ``current_range_a`` / ``displacement_range_um``: what the calibration covered.
+- ``provenance``: rig, date, temperatures, software version, experiment settings, fit errors.
+
+File format: a NumPy ``.npz`` (no pickles) holding the arrays plus one JSON document ``meta``
+(``format: ssgmt-params``, ``version``), and ``checksum``: SHA-256 over every other entry's name,
+dtype, shape and bytes. Writes are atomic (temporary file in the same folder, fsync, rename). A file
+that is not a parameter file, has another version, fails its checksum or lacks an entry is refused
+with :class:`ParamFileError` naming the file and what was wrong. :func:`merge_models` combines
+calibrations made at different temperatures (on a real rig a person changes the chamber between
+runs) into one file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ssgmt_rt.config import ConfigError
+
+from .grnn import GRNN
+from .hysteresis import PIModel
+
+__all__ = ["FORMAT", "VERSION", "ParamFileError", "LevelModels", "ControlModels", "save_models",
+           "load_models", "merge_models"]
+
+FORMAT = "ssgmt-params"
+VERSION = 1
+
+
+class ParamFileError(ConfigError):
+    """A parameter file cannot be used (missing, corrupt, wrong format or version). ``key`` is the path."""
+
+
+@dataclass(frozen=True)
+class LevelModels:
+    """The models calibrated at one temperature."""
+
+    temperature_c: float                 # mean measured rod temperature during this calibration
+    forward: PIModel                     # current (A) → displacement (µm)
+    inverse: PIModel                     # displacement (µm) → current (A)
+    sensor: GRNN                         # sample inputs → displacement (µm)
+    sensor_temp_slope_um_per_c: float = 0.0   # ŷ = GRNN(x) + slope·(T − temperature_c)
+    ambient_c: float | None = None       # the chamber setpoint, if known
+    fit: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ControlModels:
+    levels: tuple[LevelModels, ...]
+    g_fir: np.ndarray                    # Ĝ taps, tap k ↔ command k + 1 ticks ago (sensed output)
+    period_s: float
+    sensing_delay_ticks: float = 0.0
+    g_fir_ref: np.ndarray | None = None  # the same against the reference sensor
+    open_loop: tuple[float, float] = (0.0, 1.0)       # displacement ≈ a + b·current (µm, µm/A)
+    current_range_a: tuple[float, float] = (0.0, 1.0)
+    displacement_range_um: tuple[float, float] = (0.0, 100.0)
+    provenance: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not self.levels:
+            raise ValueError("parameter set has no calibrated temperature")
+        levels = tuple(sorted(self.levels, key=lambda lv: lv.temperature_c))
+        temps = [lv.temperature_c for lv in levels]
+        if any(b - a < 0.5 for a, b in zip(temps, temps[1:])):
+            raise ValueError(f"calibrated temperatures must be at least 0.5 °C apart, got {temps}")
+        names = {lv.sensor.input_names for lv in levels}
+        if len(names) > 1:
+            raise ValueError(f"every level's self-sensing network must use the same inputs, got {sorted(names)}")
+        object.__setattr__(self, "levels", levels)
+        object.__setattr__(self, "g_fir", np.asarray(self.g_fir, dtype=float).ravel())
+        if self.g_fir_ref is not None:
+            object.__setattr__(self, "g_fir_ref", np.asarray(self.g_fir_ref, dtype=float).ravel())
+
+    @property
+    def temperatures_c(self) -> tuple[float, ...]:
+        return tuple(lv.temperature_c for lv in self.levels)
+
+    @property
+    def taps(self) -> int:
+        return int(self.g_fir.size)
+
+    @property
+    def sensor_inputs(self) -> tuple[str, ...]:
+        return self.levels[0].sensor.input_names
+
+
+# ------------------------------------------------------------------------------------------------
+# Writing
+# ------------------------------------------------------------------------------------------------
+
+
+def _checksum(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _to_arrays(models: ControlModels) -> dict[str, np.ndarray]:
+    arrays: dict[str, np.ndarray] = {}
+    levels_meta = []
+    for i, lv in enumerate(models.levels):
+        net = lv.sensor.to_dict()
+        for key in ("centres", "targets", "mean", "std"):
+            arrays[f"level{i}.sensor.{key}"] = np.asarray(net[key], dtype=float)
+        levels_meta.append({
+            "temperature_c": lv.temperature_c, "ambient_c": lv.ambient_c,
+            "forward": lv.forward.to_dict(), "inverse": lv.inverse.to_dict(),
+            "sensor": {"sigma": net["sigma"], "input_names": net["input_names"]},
+            "sensor_temp_slope_um_per_c": lv.sensor_temp_slope_um_per_c, "fit": lv.fit,
+        })
+    arrays["g_fir"] = models.g_fir
+    if models.g_fir_ref is not None:
+        arrays["g_fir_ref"] = models.g_fir_ref
+    meta = {
+        "format": FORMAT, "version": VERSION, "period_s": models.period_s,
+        "sensing_delay_ticks": models.sensing_delay_ticks, "open_loop": list(models.open_loop),
+        "current_range_a": list(models.current_range_a),
+        "displacement_range_um": list(models.displacement_range_um),
+        "levels": levels_meta, "provenance": models.provenance,
+    }
+    arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True, default=_json_default).encode(),
+                                   dtype=np.uint8)
+    return arrays
+
+
+def _json_default(obj: Any):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def save_models(models: ControlModels, path: str | Path) -> Path:
+    """Write ``models`` to ``path`` atomically (temp file + fsync + rename); returns the path."""
+    path = Path(path)
+    arrays = _to_arrays(models)
+    arrays["checksum"] = np.frombuffer(_checksum(arrays).encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    folder = path.parent if str(path.parent) else Path(".")
+    folder.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(buf.getvalue())
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return path
+
+
+# ------------------------------------------------------------------------------------------------
+# Reading
+# ------------------------------------------------------------------------------------------------
+
+
+def load_models(path: str | Path) -> ControlModels:
+    """Read a parameter file; refuses (ParamFileError naming the file) anything not intact."""
+    path = Path(path)
+    key = str(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ParamFileError(key, f"cannot read parameter file: {exc.strerror or exc}") from None
+    try:
+        with np.load(io.BytesIO(raw), allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+        raise ParamFileError(key, f"not a readable parameter file (corrupt or wrong format): {exc}") from None
+    if "meta" not in arrays or "checksum" not in arrays:
+        raise ParamFileError(key, "not a parameter file (no meta/checksum entries)")
+    stored = bytes(arrays.pop("checksum")).decode(errors="replace")
+    actual = _checksum(arrays)
+    if stored != actual:
+        raise ParamFileError(key, "checksum mismatch: the file is corrupt or was edited "
+                                  f"(stored {stored[:12]}…, computed {actual[:12]}…)")
+    try:
+        meta = json.loads(bytes(arrays["meta"]).decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ParamFileError(key, f"meta entry is not JSON: {exc}") from None
+    if meta.get("format") != FORMAT:
+        raise ParamFileError(key, f"not an {FORMAT} file (format {meta.get('format')!r})")
+    if meta.get("version") != VERSION:
+        raise ParamFileError(key, f"parameter file version {meta.get('version')!r}, this software reads "
+                                  f"version {VERSION}: re-run ssgmt calibrate")
+    try:
+        levels = []
+        for i, lm in enumerate(meta["levels"]):
+            sensor = GRNN(arrays[f"level{i}.sensor.centres"], arrays[f"level{i}.sensor.targets"],
+                          float(lm["sensor"]["sigma"]), mean=arrays[f"level{i}.sensor.mean"],
+                          std=arrays[f"level{i}.sensor.std"],
+                          input_names=tuple(lm["sensor"]["input_names"]))
+            levels.append(LevelModels(
+                temperature_c=float(lm["temperature_c"]), forward=PIModel.from_dict(lm["forward"]),
+                inverse=PIModel.from_dict(lm["inverse"]), sensor=sensor,
+                sensor_temp_slope_um_per_c=float(lm.get("sensor_temp_slope_um_per_c", 0.0)),
+                ambient_c=lm.get("ambient_c"), fit=dict(lm.get("fit", {}))))
+        return ControlModels(
+            levels=tuple(levels), g_fir=arrays["g_fir"], period_s=float(meta["period_s"]),
+            sensing_delay_ticks=float(meta["sensing_delay_ticks"]),
+            g_fir_ref=arrays.get("g_fir_ref"), open_loop=tuple(meta["open_loop"]),
+            current_range_a=tuple(meta["current_range_a"]),
+            displacement_range_um=tuple(meta["displacement_range_um"]),
+            provenance=dict(meta.get("provenance", {})))
+    except KeyError as exc:
+        raise ParamFileError(key, f"parameter file lacks entry {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise ParamFileError(key, f"parameter file has an invalid model: {exc}") from None
+
+
+def merge_models(base: ControlModels, new: ControlModels, *, replace_within_c: float = 2.0) -> ControlModels:
+    """Combine two calibrations: ``new``'s levels are added to ``base``'s, replacing any base level
+    within ``replace_within_c`` of one of them. The dynamic model (Ĝ, sensing delay) and ranges come
+    from ``new`` (the latest measurement); provenance keeps both histories."""
+    if abs(base.period_s - new.period_s) > 1e-12:
+        raise ValueError(f"cannot merge calibrations made at different loop periods "
+                         f"({base.period_s} s and {new.period_s} s)")
+    if base.sensor_inputs != new.sensor_inputs:
+        raise ValueError(f"cannot merge: self-sensing inputs differ ({base.sensor_inputs} vs {new.sensor_inputs})")
+    kept = [lv for lv in base.levels
+            if all(abs(lv.temperature_c - n.temperature_c) > replace_within_c for n in new.levels)]
+    history = list(base.provenance.get("history", [])) + [
+        {k: v for k, v in base.provenance.items() if k != "history"}]
+    prov = dict(new.provenance)
+    prov["history"] = history
+    lo = min(base.current_range_a[0], new.current_range_a[0])
+    hi = max(base.current_range_a[1], new.current_range_a[1])
+    dlo = min(base.displacement_range_um[0], new.displacement_range_um[0])
+    dhi = max(base.displacement_range_um[1], new.displacement_range_um[1])
+    return replace(new, levels=tuple(kept) + tuple(new.levels), current_range_a=(lo, hi),
+                   displacement_range_um=(dlo, dhi), provenance=prov)
