@@ -204,6 +204,16 @@ def test_eddy_factor_matches_bessel(mu_r):
     assert eddy_factor(w, mu_r * 4e-7 * math.pi, sigma, r) == pytest.approx(complex(ref), rel=1e-12)
 
 
+def test_cached_eddy_factor_is_exact_enough():
+    from drivers.sim.sensing import EddyFactorCache
+
+    _eddy_cached = EddyFactorCache()
+    w, sigma, r = 2 * math.pi * 950.0, 1 / 0.6e-6, 5e-3
+    for mu_r in np.linspace(3.0, 9.0, 301):
+        mu = mu_r * 4e-7 * math.pi
+        assert abs(_eddy_cached(w, mu, sigma, r) / eddy_factor(w, mu, sigma, r) - 1) < 3e-7
+
+
 def test_the_magnetic_state_drives_the_signal(params):
     """On the rising and falling branches the same applied field gives different R; R against
     displacement is one curve (both follow the magnetisation), so displacement is observable."""
@@ -250,6 +260,26 @@ def test_synthesized_carrier_demodulates_to_the_phasor():
     x, y, _ = demodulate_signal(v, phase, fs, 1e-3, 4)
     assert math.hypot(x[-1], y[-1]) == pytest.approx(abs(v_ph) / math.sqrt(2), rel=1e-4)
     assert math.atan2(y[-1], x[-1]) == pytest.approx(0.7, abs=1e-4)
+
+
+def test_carrier_synth_equals_the_reference_synthesis():
+    from drivers.sim.sensing import CarrierSynth
+
+    synth = CarrierSynth()
+    dphi = 2 * math.pi * 950.0 / 40000.0
+    rng = np.random.default_rng(3)
+    phase0 = 0.0
+    for _ in range(5):
+        v0, v1 = complex(*rng.normal(size=2)), complex(*rng.normal(size=2))
+        slow = rng.normal(size=40)
+        phase = phase0 + np.arange(40) * dphi
+        ref = synthesize(phase, v0, v1, slow)
+        np.testing.assert_allclose(synth(phase0, dphi, 40, v0, v1, slow), ref, rtol=0, atol=1e-12)
+        per_pair = slow[::2]
+        ref2 = synthesize(phase, v0, v1, np.repeat(per_pair, 2))
+        np.testing.assert_allclose(synth(phase0, dphi, 40, v0, v1, per_pair, repeat=2), ref2,
+                                   rtol=0, atol=1e-12)
+        phase0 = (phase0 + 40 * dphi) % (2 * math.pi)
 
 
 def test_no_prandtl_ishlinskii_in_the_plant():

@@ -183,7 +183,7 @@ def langevin_slope(x: float) -> float:
 
 
 def inverse_langevin(y: float, guess: float | None = None) -> float:
-    """x with L(x) = y, for |y| < 1. Newton from ``guess`` (when it is close) or from Cohen's Padé
+    """x with L(x) = y, for |y| < 1. Newton from ``guess`` (same sign as y) or from Cohen's Padé
     approximation, kept inside a bracket of the root (bisection when a step leaves it), so it
     converges from any start."""
     if not -1.0 < y < 1.0:
@@ -192,10 +192,7 @@ def inverse_langevin(y: float, guess: float | None = None) -> float:
         return 0.0
     sign = 1.0 if y > 0.0 else -1.0
     y = abs(y)
-    pade = y * (3.0 - y * y) / (1.0 - y * y)
-    x = pade
-    if guess is not None and guess * sign > 0.0 and abs(langevin(abs(guess)) - y) < 0.02:
-        x = abs(guess)
+    x = abs(guess) if guess is not None and guess * sign > 0.0 else y * (3.0 - y * y) / (1.0 - y * y)
     lo, hi = 0.0, math.inf            # L(lo) < y < L(hi)
     for _ in range(200):
         f = langevin(x) - y

@@ -36,7 +36,7 @@ from ssgmt_rt.config import ConfigError, bounds, default_config_path, load_secti
 from .amplifier import AmplifierEmulator, AmplifierParams
 from .lockin import LockInEmulator, LockInEmulatorParams
 from .plant import MU0, Plant, PlantParams, vary
-from .sensing import SensingParams, coil_phasor, synthesize
+from .sensing import CarrierSynth, EddyFactorCache, SensingParams, coil_phasor
 from .sensors import ForceSensor, Laser, SensorParams, Thermocouple
 
 #: Minimum waveform samples per carrier period.
@@ -123,7 +123,9 @@ class SimRig(Rig):
         self._freq_checked = None
         self._pm_key = None
         self._ramps: dict[int, np.ndarray] = {}
-        self._wave: dict[int, np.ndarray] = {}
+        self._synth = CarrierSynth()
+        self._eddy = EddyFactorCache()
+        self._dphi = 0.0
         self._v_ramp_from = 0.0
         self._true_x_m = self.plant.displacement_m()
         self._last_sample = Sample()
@@ -221,7 +223,7 @@ class SimRig(Rig):
         cfg = self.config
         rod = plant.small_signal()
         h_s = self._h_per_a * amp.gain_a_per_v * settings.excitation_v if amp.output_on() else 0.0
-        ph = coil_phasor(rod, settings.frequency_hz, h_s, cfg.sensing)
+        ph = coil_phasor(rod, settings.frequency_hz, h_s, cfg.sensing, self._eddy)
         ov = cfg.waveform_oversample
         nw = n * ov
         phases = lockin.oscillator_phase(nw)
@@ -235,7 +237,7 @@ class SimRig(Rig):
                 h, m = hs[j], ms[j]
                 emf[j] = kh * (h - h_prev) + km * (m - m_prev)
                 h_prev, m_prev = h, m
-            emf = np.repeat(emf, ov) if ov > 1 else np.array(emf)
+            emf = np.array(emf)
         else:
             emf = 0.0
         if res.moved:
@@ -244,7 +246,7 @@ class SimRig(Rig):
         if cfg.sensing.noise_v_per_rthz > 0:
             noise = self._rng_coil.standard_normal(nw)
             noise *= cfg.sensing.noise_v_per_rthz * math.sqrt(self.waveform_hz / 2.0)
-        v = synthesize(phases, self._v_prev, ph.v, emf, noise, self._wave_buf(nw))
+        v = self._synth(float(phases[0]), self._dphi, nw, self._v_prev, ph.v, emf, noise, ov)
         self._v_prev = ph.v
         x_v, y_v, r_v, theta, overload = lockin.demodulate(v, phases)
         if overload:
@@ -269,12 +271,6 @@ class SimRig(Rig):
         self._last_sample = s
         return s
 
-    def _wave_buf(self, nw: int) -> np.ndarray:
-        buf = self._wave.get(nw)
-        if buf is None:
-            buf = self._wave[nw] = np.empty(nw)
-        return buf
-
     def _ramp_shape(self, n: int) -> np.ndarray:
         """1 - (k+1)/n for the sub-steps k of a period: the command ramp's remaining fraction."""
         got = self._ramps.get(n)
@@ -298,6 +294,7 @@ class SimRig(Rig):
                            f"{MIN_SAMPLES_PER_PERIOD} waveform samples per period at "
                            f"{self.waveform_hz:g} Sa/s (raise rig.waveform_oversample)")
         self._freq_checked = f
+        self._dphi = 2.0 * math.pi * f / self.waveform_hz
 
     # --------------------------------------------------------------- simulation-only controls
     def set_ambient_c(self, ambient_c: float) -> None:

@@ -77,27 +77,32 @@ def eddy_factor(omega: float, mu: float, sigma: float, radius_m: float) -> compl
     return num / den
 
 
-_EDDY_CACHE: dict[tuple[float, float, float], tuple[float, complex, complex]] = {}
-_EDDY_REL = 2e-3
+class EddyFactorCache:
+    """:func:`eddy_factor` from a second-order expansion in mu around a cached point, refreshed
+    when mu moves by more than 2 % (third-order error < 3e-7 relative, 0.1 µV on R; tests). One per rig:
+    the values depend on the order of calls, so a shared cache would break bit-for-bit runs."""
 
+    REL = 0.02
 
-def _eddy_cached(omega: float, mu: float, sigma: float, radius_m: float) -> complex:
-    """eddy_factor with a first-order expansion in mu around a cached point (refreshed when mu
-    moves by more than 0.2 %; the second-order error is < 1e-6 relative)."""
-    key = (omega, sigma, radius_m)
-    got = _EDDY_CACHE.get(key)
-    if got is not None:
-        mu0_, eta0, deta = got
-        dm = mu - mu0_
-        if -_EDDY_REL * mu0_ <= dm <= _EDDY_REL * mu0_:
-            return eta0 + deta * dm
-    eta0 = eddy_factor(omega, mu, sigma, radius_m)
-    h = 1e-4 * mu
-    deta = (eddy_factor(omega, mu + h, sigma, radius_m) - eta0) / h
-    if len(_EDDY_CACHE) > 64:
-        _EDDY_CACHE.clear()
-    _EDDY_CACHE[key] = (mu, eta0, deta)
-    return eta0
+    def __init__(self):
+        self._cache: dict[tuple[float, float, float], tuple[float, complex, complex, complex]] = {}
+
+    def __call__(self, omega: float, mu: float, sigma: float, radius_m: float) -> complex:
+        key = (omega, sigma, radius_m)
+        got = self._cache.get(key)
+        if got is not None:
+            mu_c, eta0, d1, d2 = got
+            dm = mu - mu_c
+            if -self.REL * mu_c <= dm <= self.REL * mu_c:
+                return eta0 + dm * (d1 + 0.5 * dm * d2)
+        h = 0.01 * mu
+        e_m, eta0, e_p = (eddy_factor(omega, m, sigma, radius_m) for m in (mu - h, mu, mu + h))
+        d1 = (e_p - e_m) / (2.0 * h)
+        d2 = (e_p - 2.0 * eta0 + e_m) / (h * h)
+        if len(self._cache) > 64:
+            self._cache.clear()
+        self._cache[key] = (mu, eta0, d1, d2)
+        return eta0
 
 
 @dataclass(frozen=True)
@@ -119,16 +124,17 @@ class Phasor:
 
 
 def coil_phasor(rod: RodSmallSignal, frequency_hz: float, h_s_am: float,
-                params: SensingParams) -> Phasor:
+                params: SensingParams, eddy=eddy_factor) -> Phasor:
     """The phasor model at the rod's state ``rod`` for an excitation field ``h_s_am`` (peak) at
-    ``frequency_hz``."""
+    ``frequency_hz``. ``eddy``: the eddy-current factor function (an :class:`EddyFactorCache` on
+    the hot path)."""
     w = 2.0 * math.pi * frequency_hz
     d, e_h, k_m = rod.d_m_per_a, rod.e_h_pa, rod.k_m_n_per_m
     mech = complex(rod.k_t_n_per_m - rod.m_eff_kg * w * w, w * rod.c_m_n_s_per_m)
     d2e = d * d * e_h
     mu_eff = (rod.mu_t - d2e) + d2e * k_m / mech
     if params.conductivity_s_per_m > 0:
-        eta = _eddy_cached(w, rod.mu_t, params.conductivity_s_per_m, rod.radius_m)
+        eta = eddy(w, rod.mu_t, params.conductivity_s_per_m, rod.radius_m)
     else:
         eta = 1.0 + 0j
     flux_per_h = eta * rod.area_m2 * mu_eff + params.air_area_ratio * rod.area_m2 * MU0
@@ -177,6 +183,42 @@ def synthesize(phase_rad: np.ndarray, v_start: complex, v_end: complex,
     if noise_v is not None:
         out += noise_v
     return out
+
+
+class CarrierSynth:
+    """:func:`synthesize` for blocks whose phases advance uniformly, ``phase_k = phase_0 + k dphi``
+    (the lock-in oscillator's): the carrier of a linearly interpolated phasor is then one small
+    matrix product with a basis precomputed per (n, dphi), ``Re(e^{j phase_0} (V0 + dV f_k)
+    e^{j k dphi})``. Equal to :func:`synthesize` to rounding (tests)."""
+
+    def __init__(self):
+        self._key = None
+
+    def __call__(self, phase0: float, dphi: float, n: int, v_start: complex, v_end: complex,
+                 v_slow=0.0, noise_v=None, repeat: int = 1) -> np.ndarray:
+        """``v_slow``: a constant, or one value per sample, or (``repeat`` > 1) one value per group
+        of ``repeat`` consecutive samples."""
+        if (n, dphi) != self._key:
+            k = np.arange(n, dtype=float)
+            f = np.arange(1, n + 1, dtype=float) / n
+            c, s = np.cos(k * dphi), np.sin(k * dphi)
+            self._basis = np.stack([c, -s, f * c, -f * s], axis=1)
+            self._coef = np.empty(4)
+            self._out = np.empty(n)
+            self._key = (n, dphi)
+        rot = cmath.exp(1j * phase0)
+        a = v_start * rot
+        b = (v_end - v_start) * rot
+        coef = self._coef
+        coef[0], coef[1], coef[2], coef[3] = a.real, a.imag, b.real, b.imag
+        out = np.dot(self._basis, coef, out=self._out)
+        if repeat > 1 and not isinstance(v_slow, float):
+            out.reshape(-1, repeat)[:] += np.asarray(v_slow).reshape(-1, 1)
+        elif not (isinstance(v_slow, float) and v_slow == 0.0):
+            out += v_slow
+        if noise_v is not None:
+            out += noise_v
+        return out
 
 
 _SCRATCH: dict[tuple[int, int], np.ndarray] = {}
