@@ -30,13 +30,13 @@ def keys_dir_of(args) -> Path:
 
 
 def register(subparsers, parent) -> None:
-    p = subparsers.add_parser("keys", parents=[parent], help="CurveZMQ keys for TCP access (roles)",
+    p = subparsers.add_parser("keys", help="CurveZMQ keys for TCP access (roles)",
                               description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="keys_command", metavar="ACTION")
     sub.required = True
     dir_help = "key directory (default: security.keys_dir of --config, $SSGMT_KEYS_DIR, ~/.config/ssgmt-rt/keys)"
 
-    g = sub.add_parser("generate", help="make a key pair (the server's, or a client's in a role)")
+    g = sub.add_parser("generate", parents=[parent], help="make a key pair (the server's, or a client's in a role)")
     g.add_argument("name", help="'server' (with --role server) or the client's name")
     g.add_argument("--dir", default=None, help=dir_help)
     g.add_argument("--role", default=OBSERVER, choices=ROLES + (SERVER,),
@@ -44,7 +44,7 @@ def register(subparsers, parent) -> None:
     g.add_argument("--force", action="store_true", help="replace existing files")
     g.set_defaults(func=run_generate)
 
-    a = sub.add_parser("allow", help="allow-list a client's public key file in a role")
+    a = sub.add_parser("allow", parents=[parent], help="allow-list a client's public key file in a role")
     a.add_argument("file", help="the client's public certificate (NAME.key)")
     a.add_argument("--role", required=True, choices=ROLES)
     a.add_argument("--name", default=None, help="name on the list (default: the file's name)")
@@ -52,7 +52,7 @@ def register(subparsers, parent) -> None:
     a.add_argument("--force", action="store_true", help="replace an existing entry")
     a.set_defaults(func=run_allow)
 
-    ls = sub.add_parser("list", help="list the key files and the allow-lists")
+    ls = sub.add_parser("list", parents=[parent], help="list the key files and the allow-lists")
     ls.add_argument("--dir", default=None, help=dir_help)
     ls.add_argument("--json", action="store_true", help="one JSON array on stdout")
     ls.set_defaults(func=run_list)
