@@ -90,3 +90,21 @@ rig:
     force_noise_n: 0.05   # force sensor noise (RMS)
     thermocouple_tau_s: 3.0   # first-order lag; 0 = none
     thermocouple_resolution_c: 0.1   # reading quantisation step; 0 = none
+
+# The daemon (`ssgmt run`, `ssgmt demo`; ssgmt_rt/loop.py, supervisor.py, daemon.py). Every key has a
+# default; these are the ones worth knowing. docs/PROTOCOL.md describes the sockets.
+loop:
+  rate_hz: 1000.0   # 100 Hz .. 10 kHz
+  wait_policy: sleep   # sleep | sleep_spin (spin the last spin_s before each deadline; never at real-time priority)
+  priority: 0   # SCHED_FIFO priority of the loop thread (1..99) where permitted; 0 = normal scheduling
+  lock_memory: false   # mlockall where permitted
+  max_consecutive_misses: 100   # a run of missed deadlines this long latches a fault (a shared machine misses some)
+supervisor:
+  stroke_min_um: 0.0
+  stroke_max_um: 90.0
+  move_speed_um_per_s: 200.0   # peak speed of setpoint moves and of the move onto a trajectory
+  max_slew_um_per_s: 20000.0   # steepest trajectory accepted
+  current_slew_a_per_s: 20.0   # arm/disarm/stop/shutdown current ramps
+daemon:
+  runtime_dir: ""   # "" = $RUNTIME_DIRECTORY, /run/ssgmt-rt, $XDG_RUNTIME_DIR/ssgmt-rt or /tmp/ssgmt-rt-UID
+  models: auto   # the parameter file of `ssgmt calibrate`; auto = the cached calibration of this simulated rig

@@ -425,11 +425,44 @@ def _wait_state(client, state: str, timeout_s: float) -> None:
     raise _user_error(f"the daemon did not reach state {state!r} within {timeout_s:g} s")
 
 
+def ensure_sim_calibration(config: dict, path: Path, who: str = "demo") -> dict:
+    """With ``daemon.models: auto`` (the default) make (or find) the cached calibration here, with
+    progress on the terminal, and return the config with that file as ``daemon.models``, so the
+    daemon loads exactly it."""
+    from ssgmt_rt.config import load_section
+    from ssgmt_rt.daemon import DaemonConfig
+
+    dcfg = load_section(DaemonConfig, config.get("daemon"), "daemon")
+    if dcfg.models != "auto" or dcfg.controller_factory:
+        return config
+    if (config.get("rig") or {}).get("driver") != "sim":
+        raise _user_error(f"{who}: models 'auto' needs the simulated rig (rig.driver: sim)")
+    from ssgmt_rt.simulate import auto_calibration
+
+    rig = config.get("rig") or {}
+    last = [""]
+
+    def progress(what: str, frac: float) -> None:
+        if what != last[0] or frac >= 1.0:
+            print(f"\r{who}: calibrating the simulated rig (once; cached): {what} "
+                  f"{100 * frac:3.0f} %   ", end="", file=sys.stderr, flush=True)
+            last[0] = what
+
+    t0 = time.monotonic()
+    _, cal_path, cached = auto_calibration(config, path, seed=int(rig.get("seed", 1)),
+                                           variation=float(rig.get("variation", 0.0)),
+                                           progress=progress)
+    if not cached:
+        print(f"\n{who}: calibrated in {time.monotonic() - t0:.0f} s -> {cal_path}", file=sys.stderr)
+    return {**config, "daemon": {**(config.get("daemon") or {}), "models": str(cal_path)}}
+
+
 def cmd_demo(args) -> int:
     from ssgmt_rt.client import Client, DaemonError
     from ssgmt_rt.metrics import tracking_metrics
 
     config, path = _config(args)
+    config = ensure_sim_calibration(config, path)
     workdir = Path(tempfile.mkdtemp(prefix="ssgmt-demo-"))
     traj = {"kind": "sine", "amplitude_um": args.amplitude, "frequency_hz": args.frequency,
             "offset_um": args.offset}

@@ -137,12 +137,13 @@ N_COLS = len(COLUMN_NAMES)
 
 
 class _Batch:
-    __slots__ = ("rows", "n", "tick0")
+    __slots__ = ("rows", "n", "tick0", "t_wall0")
 
     def __init__(self, size: int):
         self.rows: list[tuple | None] = [None] * size   # the loop stores row tuples (no conversion)
         self.n = 0
         self.tick0 = 0
+        self.t_wall0 = 0.0                               # wall time when the first row was captured
 
     def columns(self) -> dict[str, np.ndarray]:
         """The publisher's side: rows → float64 columns."""
@@ -176,6 +177,7 @@ class TelemetryCapture:
             b = self.cur = self.free.popleft()
             b.n = 0
             b.tick0 = int(row[0])
+            b.t_wall0 = time.time()
         b.rows[b.n] = row
         b.n += 1
         self.captured_ticks += 1
@@ -278,7 +280,7 @@ class Publisher(threading.Thread):
                     try:
                         cols = b.columns()
                         frames = encode_state_frame(self.seq["state"], cols, b.n, b.tick0, enums,
-                                                    cap.dropped_ticks)
+                                                    cap.dropped_ticks, t_wall0=b.t_wall0)
                     finally:
                         cap.release(b)
                     self._send(sock, "state", frames)
@@ -484,6 +486,12 @@ class Daemon:
         except zmq.ZMQError as exc:
             raise ConfigError("daemon.command_endpoint",
                               f"cannot bind {self.command_endpoint}: {exc}") from None
+        for ep in (self.command_endpoint, self.telemetry_endpoint):
+            if ep.startswith("ipc://"):   # owner and group (the service's group) may connect
+                try:
+                    os.chmod(ep[len("ipc://"):], 0o660)
+                except OSError as exc:
+                    log.warning("cannot set the mode of %s: %s", ep, exc)
         sys.setswitchinterval(self.dcfg.switch_interval_s)
         self.loop_thread = threading.Thread(target=self._loop_main, name="ssgmt-loop", daemon=True)
         self.loop_thread.start()

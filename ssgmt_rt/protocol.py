@@ -259,8 +259,9 @@ def encode_frame(topic: str, seq: int, t_s: float, body: Mapping[str, Any],
 
 def encode_state_frame(seq: int, columns: Mapping[str, np.ndarray], n: int, tick0: int,
                        enums: Mapping[str, list[str]], dropped_ticks: int,
-                       t_wall: float | None = None) -> list[bytes]:
-    """A columnar ``state`` frame of the first ``n`` entries of each column."""
+                       t_wall: float | None = None, t_wall0: float | None = None) -> list[bytes]:
+    """A columnar ``state`` frame of the first ``n`` entries of each column. ``t_wall0``: the wall
+    time at which the first of them was captured (tick-to-subscriber latency)."""
     cols = {}
     dtypes = {}
     for name, dt in STATE_COLUMNS:
@@ -269,7 +270,8 @@ def encode_state_frame(seq: int, columns: Mapping[str, np.ndarray], n: int, tick
         dtypes[name] = dt
     t_s = float(columns["t_s"][n - 1]) if n else 0.0
     return encode_frame("state", seq, t_s, {"n": n, "tick0": tick0, "cols": cols, "dtypes": dtypes,
-                                             "enums": enums, "dropped_ticks": dropped_ticks}, t_wall)
+                                             "enums": enums, "dropped_ticks": dropped_ticks,
+                                             "t_wall0": t_wall0}, t_wall)
 
 
 def decode_frame(frames: list[bytes]) -> dict:

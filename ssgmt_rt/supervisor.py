@@ -102,8 +102,10 @@ class SupervisorConfig:
                                        doc="peak speed of setpoint moves and transitions"))
     max_slew_um_per_s: float = field(default=20000.0, metadata=bounds(gt=0, le=1e7,
                                      doc="steepest trajectory accepted"))
-    bias_current_a: float = field(default=1.2, metadata=bounds(ge=-20, le=20))
-    current_min_a: float = field(default=0.0, metadata=bounds(ge=-20, le=20))
+    # the armed state's current; None: the controller's suggestion (bias_current_a(), e.g. from its
+    # model at the middle of its stroke), else the middle of the current window
+    bias_current_a: float | None = field(default=None, metadata=bounds(ge=-20, le=20))
+    current_min_a: float = field(default=-2.5, metadata=bounds(ge=-20, le=20))
     current_max_a: float = field(default=2.5, metadata=bounds(ge=-20, le=20))
     current_slew_a_per_s: float = field(default=20.0, metadata=bounds(gt=0, le=1e6,
                                         doc="arm/disarm/stop/shutdown current ramps"))
@@ -120,7 +122,8 @@ class SupervisorConfig:
         if self.current_max_a <= self.current_min_a:
             raise ConfigError("current_max_a", f"must be > current_min_a ({self.current_min_a}), "
                                                f"got {self.current_max_a}")
-        if not (self.current_min_a <= self.bias_current_a <= self.current_max_a):
+        if self.bias_current_a is not None and not (
+                self.current_min_a <= self.bias_current_a <= self.current_max_a):
             raise ConfigError("bias_current_a", f"must be within [current_min_a, current_max_a] = "
                               f"[{self.current_min_a}, {self.current_max_a}], got {self.bias_current_a}")
         if self.rest_um is not None and not (self.stroke_min_um <= self.rest_um <= self.stroke_max_um):
@@ -412,6 +415,27 @@ _FATAL_FLAGS = {Flag.AMP_FAULT: "amplifier fault", Flag.IO_ERROR: "rig I/O error
                 Flag.WATCHDOG_TRIPPED: "amplifier watchdog tripped"}
 
 
+def suggest_bias_current_a(controller: Any) -> float | None:
+    """The controller's idea of the bias point: ``controller.bias_current_a()`` if it has one; for
+    a controller with calibrated models (the composite) the current that its open-loop line
+    ``models.open_loop`` (d = a + b i) gives for the middle of its stroke (``limits``); else None."""
+    fn = getattr(controller, "bias_current_a", None)
+    try:
+        if callable(fn):
+            v = float(fn())
+            return v if math.isfinite(v) else None
+        models, lim = getattr(controller, "models", None), getattr(controller, "limits", None)
+        line = getattr(models, "open_loop", None)
+        if line is not None and lim is not None:
+            a, b = float(line[0]), float(line[1])
+            mid = 0.5 * (float(lim.min_um) + float(lim.max_um))
+            v = (mid - a) / b if b else math.nan
+            return v if math.isfinite(v) else None
+    except Exception:
+        return None
+    return None
+
+
 class Supervisor:
     """See the module docstring."""
 
@@ -430,7 +454,12 @@ class Supervisor:
             # the safe current always wins over the configured window
             self.current_lo_a = min(self.current_lo_a, self.safe_current_a)
             self.current_hi_a = max(self.current_hi_a, self.safe_current_a)
-        self.bias_current_a = min(max(self.cfg.bias_current_a, self.current_lo_a), self.current_hi_a)
+        bias = self.cfg.bias_current_a
+        if bias is None:
+            bias = suggest_bias_current_a(controller)
+            if bias is None:
+                bias = 0.5 * (self.current_lo_a + self.current_hi_a)
+        self.bias_current_a = min(max(bias, self.current_lo_a), self.current_hi_a)
         self.enable_output = enable_output
         self.on_event = on_event
         self.on_experiment_done = on_experiment_done
@@ -742,12 +771,12 @@ class Supervisor:
             try:
                 v = float(sense(self.last_sample))
                 if math.isfinite(v):
-                    return min(max(v, self.cfg.stroke_min_um), self.cfg.stroke_max_um)
+                    return v
             except Exception:
                 pass
         v = getattr(self.controller, "last_sensed_um", math.nan)
         if isinstance(v, (int, float)) and math.isfinite(v):
-            return min(max(float(v), self.cfg.stroke_min_um), self.cfg.stroke_max_um)
+            return float(v)
         if self.cfg.rest_um is not None:
             return self.cfg.rest_um
         return 0.5 * (self.cfg.stroke_min_um + self.cfg.stroke_max_um)
@@ -767,16 +796,27 @@ class Supervisor:
         self._set_state(RUNNING, plan.label)
         self.activity = plan.label
 
+    def _start_um(self) -> float:
+        """Where a move starts; refused (clearly) if the tool is outside the allowed stroke."""
+        start = self._sensed_now_um()
+        lo, hi, _ = self.limits()
+        if not (lo - 1e-6 <= start <= hi + 1e-6):
+            raise OutOfRange(f"the tool is at {start:.4g} um, outside the stroke [{lo:.4g}, {hi:.4g}] "
+                             f"um the controller allows: a move cannot start there (bias point "
+                             f"{self.bias_current_a:.3g} A; check supervisor.bias_current_a and the "
+                             f"calibrated range)")
+        return start
+
     def _apply_setpoint(self, um: float):
         self._require("setpoint")
-        start = self._sensed_now_um()
+        start = self._start_um()
         plan = Plan(self.t_s, start, um, self.cfg.move_speed_um_per_s, None, f"setpoint {um:g} um")
         self._start_plan(plan)
         return {"state": self.state, "from_um": start, "to_um": um, "move_s": plan.move_s}
 
     def _apply_track(self, trajectory: Any, label: str = "trajectory", checked: dict | None = None):
         self._require("track")
-        start = self._sensed_now_um()
+        start = self._start_um()
         first = float(trajectory.value_um(0.0))
         plan = Plan(self.t_s, start, first, self.cfg.move_speed_um_per_s, trajectory, label, checked)
         self._start_plan(plan)

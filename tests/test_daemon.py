@@ -204,20 +204,17 @@ def _events(sub, seconds):
     return out
 
 
-def test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0(tmp_path):
-    d = Running(tmp_path / "term")
-    try:
-        c = d.client
-        c.arm()
-        c.setpoint(60)
-        time.sleep(0.6)
-        sub = c.subscribe(["state", "event"])
-        time.sleep(0.3)
-        d.proc.send_signal(signal.SIGTERM)
-        msgs = _events(sub, 3.0)
-        rc = d.proc.wait(20)
-    finally:
-        d.stop()
+def test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0(daemon):
+    """(Last user of the module's daemon: it ends it.)"""
+    c = daemon.client
+    c.arm()
+    c.setpoint(60)
+    time.sleep(0.6)
+    sub = c.subscribe(["state", "event"])
+    time.sleep(0.3)
+    daemon.proc.send_signal(signal.SIGTERM)
+    msgs = _events(sub, 3.0)
+    rc = daemon.proc.wait(20)
     assert rc == 0
     states = [m for m in msgs if m["topic"] == "state"]
     events = [m for m in msgs if m["topic"] == "event"]
@@ -227,7 +224,7 @@ def test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0(tmp_path):
     kinds = [(e["kind"], e.get("status"), e.get("new")) for e in events]
     assert ("state", None, "off") in kinds
     assert ("shutdown", "output safe, amplifier off", None) in kinds
-    assert "shutting down" in d.log() or rc == 0
+    assert not Path(c.command_endpoint[len("ipc://"):]).exists()   # sockets removed
 
 
 class NotifySocket:
@@ -290,10 +287,16 @@ def test_notify_ready_watchdog_and_a_stalled_loop_stops_the_pings(tmp_path):
         ns.close()
 
 
-def test_debug_commands_are_refused_unless_enabled(tmp_path):
-    d = Running(tmp_path / "nodebug", allow_debug=False)
-    try:
-        assert "allow_debug" in _expect(d.client, "not_supported", "debug_stall", seconds=1)
-        assert d.client.ping()["pong"]
-    finally:
-        assert d.stop() == 0
+def test_debug_commands_are_refused_unless_enabled():
+    """In-process: the request path alone (no sockets, no loop)."""
+    from ssgmt_rt.daemon import Daemon
+    from ssgmt_rt.protocol import encode_request, unpackb
+    from standins_loop import FirstOrderRig, StandinController
+
+    d = Daemon({"daemon": {"runtime_dir": "/nonexistent"}}, rig=FirstOrderRig(),
+               controller=StandinController())
+    reply = d.handle([b"peer", b"", encode_request("debug_stall", {"seconds": 1}, 3)])
+    assert reply[:2] == [b"peer", b""]
+    msg = unpackb(reply[-1])
+    assert msg["id"] == 3 and msg["ok"] is False and msg["error"]["code"] == "not_supported"
+    assert "allow_debug" in msg["error"]["message"]

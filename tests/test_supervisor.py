@@ -304,3 +304,27 @@ def test_track_accepts_a_mapping_and_names_bad_keys():
         b.sup.track({"kind": "sine", "amplitude_um": 5, "offset_um": 40})
     res = b.sup.track({"kind": "sine", "amplitude_um": 5, "frequency_hz": 2, "offset_um": 40})
     assert b.sup.state == RUNNING and b.sup.plan.label == "track sine" and res["duration_s"] is None
+
+
+def test_a_move_cannot_start_outside_the_stroke():
+    b = Bench(bias_current_a=2.4, stroke_max_um=80.0)     # 2.4 A holds the stand-in at 96 um
+    b.sup.arm()
+    b.run(0.3)
+    with pytest.raises(OutOfRange, match=r"the tool is at 9\d(\.\d+)? um, outside the stroke \[0, 80\]"):
+        b.sup.setpoint(40.0)
+    assert b.sup.state == ARMED
+
+
+def test_bias_point_from_the_controller_or_the_middle_of_the_window():
+    from ssgmt_rt.supervisor import suggest_bias_current_a
+
+    class WithModels(StandinController):
+        class models:
+            open_loop = (10.0, 40.0)             # d = 10 + 40 i
+        class limits:
+            min_um, max_um = 10.0, 90.0
+
+    assert suggest_bias_current_a(WithModels()) == pytest.approx(1.0)
+    assert Supervisor(WithModels(), period_s=DT).bias_current_a == pytest.approx(1.0)
+    assert Supervisor(StandinController(), SupervisorConfig(current_min_a=0.0, current_max_a=2.0),
+                      period_s=DT).bias_current_a == pytest.approx(1.0)

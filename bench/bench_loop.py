@@ -1,0 +1,261 @@
+"""The daemon's loop timing, side by side with cyclictest (rt-tests), in one run on this machine.
+
+    python bench/bench_loop.py [--rate 1000] [--duration 60] [--priority 0] [--policy sleep]
+                               [--json] [--keep DIR]
+
+What it runs: ``ssgmt run`` as a subprocess (the product: the simulated rig of config/sim.yaml,
+the composite controller with the cached calibration, the supervisor) tracking the paper's 3 Hz,
+20 um sine in hybrid mode, with two telemetry subscribers: one that reads every state frame and
+one that is connected and never reads (a stalled subscriber). Over the same ``--duration``
+window, ``cyclictest`` runs one thread at the same interval and scheduling policy (normal
+scheduling at ``--priority 0``, SCHED_FIFO at that priority otherwise; ``-m`` memory locking when
+the loop locks memory). Needs ``cyclictest`` (``apt-get install rt-tests``); without it the loop
+figures are printed alone.
+
+Printed: ticks and deadline misses in the window (from the daemon's own counters), wake-up
+lateness p50/p99/max from the per-tick ``late_us`` telemetry column (every tick of the window)
+next to cyclictest's latency p50/p99/max, compute time p50/p99, what the reading subscriber lost
+(sequence and tick gaps), the ticks the daemon dropped for the stalled one (counted, not waited
+for), and the daemon's resident memory (VmRSS and peak VmHWM).
+
+At a rate other than 1 kHz the calibration is made at that period (one temperature, 22 C; minutes
+the first time, cached by ``ssgmt simulate``'s cache) and the simulated lock-in's output rate is
+set to the loop rate. This machine is shared and has 2 cores: figures are noisy, say so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from ssgmt_rt.client import Client  # noqa: E402
+from ssgmt_rt.commands_daemon import ensure_sim_calibration, start_daemon_process, wait_ready  # noqa: E402
+from ssgmt_rt.config import default_config_path, read_yaml  # noqa: E402
+
+SINE = {"kind": "sine", "amplitude_um": 20.0, "frequency_hz": 3.0, "offset_um": 40.0}
+
+
+def bench_config(rate_hz: float, priority: int, policy: str, runtime_dir: Path,
+                 lock_memory: bool) -> dict:
+    cfg = read_yaml(default_config_path("sim.yaml"))
+    loop = dict(cfg.get("loop") or {})
+    loop.update({"rate_hz": rate_hz, "wait_policy": policy, "priority": priority,
+                 "lock_memory": lock_memory, "max_consecutive_misses": 1_000_000})
+    cfg["loop"] = loop
+    daemon = dict(cfg.get("daemon") or {})
+    daemon.update({"runtime_dir": str(runtime_dir), "models": "auto"})
+    cfg["daemon"] = daemon
+    if abs(rate_hz - 1000.0) > 1e-9:
+        cal = dict(cfg.get("calibration") or {})
+        cal.update({"period_s": 1.0 / rate_hz, "temperatures_c": [22.0]})
+        cfg["calibration"] = cal
+        rig = dict(cfg["rig"])
+        rig["lockin"] = {**(rig.get("lockin") or {}), "rate_hz": rate_hz}
+        cfg["rig"] = rig
+    return cfg
+
+
+class Reader(threading.Thread):
+    """A subscriber that keeps up: every state frame, its late_us/compute_us columns."""
+
+    def __init__(self, client: Client):
+        super().__init__(daemon=True)
+        self.sub = client.subscribe(["state"])
+        self.stop = threading.Event()
+        self.window: tuple[int, int] | None = None
+        self.late: list[np.ndarray] = []
+        self.comp: list[np.ndarray] = []
+        self.ticks: list[np.ndarray] = []
+        self.age_s: list[float] = []
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            msg = self.sub.next(0.2)
+            if msg is None:
+                continue
+            now = time.time()
+            if msg.get("t_wall0"):
+                self.age_s.append(now - msg["t_wall0"])
+            c = msg["cols"]
+            self.ticks.append(c["tick"].astype(np.int64))
+            self.late.append(c["late_us"].astype(float))
+            self.comp.append(c["compute_us"].astype(float))
+
+    def columns(self, t0: int, t1: int) -> dict[str, np.ndarray]:
+        tick = np.concatenate(self.ticks)
+        sel = (tick >= t0) & (tick < t1)
+        return {"tick": tick[sel], "late_us": np.concatenate(self.late)[sel],
+                "compute_us": np.concatenate(self.comp)[sel]}
+
+
+def run_cyclictest(interval_us: int, duration_s: float, priority: int, lock: bool,
+                   out: dict) -> None:
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        out["error"] = "cyclictest not found (apt-get install rt-tests)"
+        return
+    cmd = [exe, "-t1", f"-i{interval_us}", f"-D{int(round(duration_s))}", "-q", "-h20000"]
+    cmd += [f"-p{priority}"] if priority > 0 else ["--policy=other", "-p0"]
+    if lock:
+        cmd.append("-m")
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60)
+    out["cmd"] = " ".join(cmd)
+    if r.returncode != 0:
+        out["error"] = (r.stderr or r.stdout).strip()[-300:]
+        return
+    hist = {}
+    for line in r.stdout.splitlines():
+        m = re.match(r"^(\d+)\s+(\d+)\s*$", line)
+        if m:
+            hist[int(m.group(1))] = int(m.group(2))
+    mx = re.search(r"# Max Latencies:\s+(\d+)", r.stdout)
+    ov = re.search(r"# Histogram Overflows:\s+(\d+)", r.stdout)
+    us = np.array(sorted(hist))
+    n = np.array([hist[k] for k in us])
+    total = n.sum() + (int(ov.group(1)) if ov else 0)
+    cum = np.cumsum(n)
+
+    def pct(q):
+        i = int(np.searchsorted(cum, q * total))
+        return float(us[min(i, len(us) - 1)])
+
+    out.update({"samples": int(total), "p50_us": pct(0.5), "p99_us": pct(0.99),
+                "max_us": float(mx.group(1)) if mx else float(us[n > 0].max())})
+
+
+def proc_memory_mb(pid: int) -> dict:
+    out = {}
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(("VmRSS", "VmHWM")):
+                k, v = line.split(":")
+                out[k.lower() + "_mb"] = round(int(v.split()[0]) / 1024, 1)
+    except OSError:
+        pass
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0: normal)")
+    ap.add_argument("--policy", default="sleep", choices=("sleep", "sleep_spin"))
+    ap.add_argument("--lock-memory", action="store_true", help="mlockall (and cyclictest -m)")
+    ap.add_argument("--no-cyclictest", action="store_true")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--keep", default=None, help="work directory to keep (daemon.log, config)")
+    args = ap.parse_args(argv)
+
+    work = Path(args.keep or tempfile.mkdtemp(prefix="bench-loop-"))
+    work.mkdir(parents=True, exist_ok=True)
+    cfg = bench_config(args.rate, args.priority, args.policy, work / "run", args.lock_memory)
+    cfg = ensure_sim_calibration(cfg, default_config_path("sim.yaml"), "bench_loop")
+    print(f"bench_loop: starting the daemon at {args.rate:g} Hz ({work}/daemon.log; a first run "
+          f"at a new rate calibrates first)", file=sys.stderr)
+    proc, cfg_path = start_daemon_process(cfg, work)
+    client = Client(f"ipc://{work}/run/command.sock", f"ipc://{work}/run/telemetry.sock", timeout_s=10)
+    result: dict = {"rate_hz": args.rate, "duration_s": args.duration, "priority": args.priority,
+                    "policy": args.policy, "lock_memory": args.lock_memory}
+    try:
+        wait_ready(client, proc, timeout_s=3600)
+        reader = Reader(client)
+        reader.start()
+        stalled = client.subscribe(["state", "stats", "event", "model"], hwm=1000)  # never read
+        client.mode("hybrid")
+        client.arm()
+        time.sleep(0.5)
+        client.track(SINE, label="bench sine 3 Hz")
+        time.sleep(1.5)
+        st0 = client.status()
+        cyc: dict = {}
+        th = None
+        if not args.no_cyclictest:
+            th = threading.Thread(target=run_cyclictest,
+                                  args=(int(round(1e6 / args.rate)), args.duration, args.priority,
+                                        args.lock_memory, cyc))
+            th.start()
+        time.sleep(args.duration)
+        st1 = client.status()
+        mem = proc_memory_mb(proc.pid)
+        if th is not None:
+            th.join(args.duration + 60)
+        time.sleep(0.3)
+        reader.stop.set()
+        reader.join(2)
+        t0, t1 = st0["loop"]["ticks"], st1["loop"]["ticks"]
+        cols = reader.columns(t0, t1)
+        late, comp = cols["late_us"], cols["compute_us"]
+        ticks = t1 - t0
+        misses = st1["loop"]["overruns"] - st0["loop"]["overruns"]
+        result.update({
+            "ticks": ticks, "misses": misses, "miss_pct": 100.0 * misses / max(ticks, 1),
+            "late_us": {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
+                        "max": float(late.max())},
+            "compute_us": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)),
+                           "max": float(comp.max())},
+            "reader": {"ticks_seen": int(len(cols["tick"])), "seq_gaps": reader.sub.gaps,
+                       "lost_ticks": reader.sub.lost_ticks},
+            "daemon_dropped_ticks": st1["telemetry"]["ticks_dropped"],
+            "state_at_end": st1["state"], "fault": st1["fault"],
+            "memory": mem, "warnings": st1["loop"]["warnings"], "cyclictest": cyc,
+        })
+        stalled.close()
+        client.stop()
+        time.sleep(0.5)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        client.close()
+    result["daemon_exit"] = proc.returncode
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    r = result
+    print(f"loop {r['rate_hz']:g} Hz, {r['duration_s']:g} s, policy {r['policy']}, "
+          f"priority {r['priority']} ({'SCHED_FIFO' if r['priority'] else 'SCHED_OTHER'}), "
+          f"memory lock {'on' if r['lock_memory'] else 'off'}")
+    print(f"  ticks {r['ticks']}, deadline misses {r['misses']} ({r['miss_pct']:.3f} %), "
+          f"state {r['state_at_end']}" + (f", fault {r['fault']}" if r['fault'] else ""))
+    lu, cu = r["late_us"], r["compute_us"]
+    print(f"  wake-up lateness  p50 {lu['p50']:7.1f} us  p99 {lu['p99']:7.1f} us  max {lu['max']:8.1f} us")
+    c = r["cyclictest"]
+    if "p99_us" in c:
+        print(f"  cyclictest        p50 {c['p50_us']:7.1f} us  p99 {c['p99_us']:7.1f} us  "
+              f"max {c['max_us']:8.1f} us   ({c['cmd']})")
+    elif c:
+        print(f"  cyclictest: {c.get('error')}")
+    print(f"  compute           p50 {cu['p50']:7.1f} us  p99 {cu['p99']:7.1f} us  max {cu['max']:8.1f} us")
+    rd = r["reader"]
+    print(f"  subscriber that reads: {rd['ticks_seen']} ticks, {rd['seq_gaps']} sequence gaps, "
+          f"{rd['lost_ticks']} ticks lost; stalled subscriber: daemon dropped "
+          f"{r['daemon_dropped_ticks']} ticks (never waited)")
+    m = r["memory"]
+    print(f"  daemon memory: VmRSS {m.get('vmrss_mb')} MB, peak VmHWM {m.get('vmhwm_mb')} MB; "
+          f"exit status {r['daemon_exit']}")
+    for w in r["warnings"]:
+        print(f"  warning: {w}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,115 @@
+"""The wire protocol, without sockets: requests, replies, argument checks, telemetry frames."""
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from ssgmt_rt.protocol import (COMMANDS, PROTOCOL_VERSION, STATE_COLUMNS, ProtocolError, array_arg,
+                               check_args, decode_frame, decode_request, encode_error, encode_ok,
+                               encode_request, encode_state_frame, unpackb)
+
+
+def test_request_round_trip():
+    rid, cmd, args = decode_request(encode_request("setpoint", {"um": 40.0}, 9))
+    assert (rid, cmd, args) == (9, "setpoint", {"um": 40.0})
+    assert check_args(cmd, args) == {"um": 40.0}
+    ok = unpackb(encode_ok(9, {"state": "running"}))
+    assert ok == {"v": PROTOCOL_VERSION, "id": 9, "ok": True, "result": {"state": "running"}}
+    err = unpackb(encode_error(9, "out_of_range", "too far"))
+    assert err["ok"] is False and err["error"] == {"code": "out_of_range", "message": "too far"}
+
+
+@pytest.mark.parametrize("frame,needle", [
+    (b"\xc1", "not valid msgpack"),
+    (msgpack.packb([1, 2]), "must be a map"),
+    (msgpack.packb({"cmd": 3}), "cmd must be a string"),
+    (msgpack.packb({"v": 2, "cmd": "ping"}), "version 2 not supported"),
+    (msgpack.packb({"cmd": "ping", "extra": 1}), "unknown request field 'extra'"),
+    (msgpack.packb({"cmd": "ping", "id": [1]}), "id must be"),
+])
+def test_malformed_requests_are_bad_request(frame, needle):
+    with pytest.raises(ProtocolError) as ei:
+        decode_request(frame)
+    assert ei.value.code == "bad_request" and needle in ei.value.message
+
+
+def test_oversized_request_is_refused_before_decoding():
+    with pytest.raises(ProtocolError, match="exceeds the limit"):
+        decode_request(b"\x90" * 2000, max_bytes=1024)
+
+
+@pytest.mark.parametrize("cmd,args,code,needle", [
+    ("fly", {}, "unknown_command", "unknown command 'fly'"),
+    ("setpoint", {}, "bad_argument", "'um' (number) is required"),
+    ("setpoint", {"um": "x"}, "bad_argument", "um must be a number, got str"),
+    ("setpoint", {"um": True}, "bad_argument", "um must be a number, got bool"),
+    ("setpoint", {"um": math.inf}, "bad_argument", "must be finite"),
+    ("setpoint", {"um": 1, "fast": 1}, "bad_argument", "unknown argument 'fast'"),
+    ("mode", {"name": 3}, "bad_argument", "name must be a string"),
+    ("identify", {"seed": 1.5}, "bad_argument", "seed must be a integer"),
+    ("status", [1], "bad_argument", "args must be a map"),
+])
+def test_argument_errors_name_what_was_wrong(cmd, args, code, needle):
+    with pytest.raises(ProtocolError) as ei:
+        check_args(cmd, args)
+    assert ei.value.code == code and needle in ei.value.message
+
+
+def test_state_frame_round_trip_keeps_columns_and_dtypes():
+    n = 5
+    cols = {name: np.arange(n, dtype=float) + i for i, (name, _) in enumerate(STATE_COLUMNS)}
+    frames = encode_state_frame(3, cols, n, 100, {"state": ["idle"], "mode": ["hybrid"]}, 7,
+                                t_wall0=12.5)
+    assert frames[0] == b"state"
+    msg = decode_frame(frames)
+    assert msg["seq"] == 3 and msg["tick0"] == 100 and msg["n"] == n and msg["dropped_ticks"] == 7
+    assert msg["t_wall0"] == 12.5 and msg["t_s"] == cols["t_s"][-1]
+    for name, dt in STATE_COLUMNS:
+        assert msg["cols"][name].dtype == np.dtype(dt)
+        assert np.allclose(msg["cols"][name], cols[name].astype(dt))
+
+
+def test_sample_arrays_as_lists_or_float64_bins():
+    assert array_arg([0, 1.5], "t_s") == [0.0, 1.5]
+    assert array_arg(np.array([2.0, 3.0]).astype("<f8").tobytes(), "t_s") == [2.0, 3.0]
+    with pytest.raises(ProtocolError, match="multiple of 8"):
+        array_arg(b"123", "t_s")
+    with pytest.raises(ProtocolError, match="finite"):
+        array_arg([0.0, math.nan], "d_um")
+    with pytest.raises(ProtocolError, match="list of numbers"):
+        array_arg(["a"], "d_um")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_any_bytes_decode_to_a_request_or_a_bad_request(data):
+    try:
+        rid, cmd, args = decode_request(data)
+    except ProtocolError as exc:
+        assert exc.code == "bad_request"
+        return
+    try:
+        check_args(cmd, args)
+    except ProtocolError as exc:
+        assert exc.code in ("unknown_command", "bad_argument")
+
+
+_values = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=5),
+                       lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=4), c, max_size=3),
+                       max_leaves=8)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(sorted(COMMANDS)), st.dictionaries(st.text(max_size=8), _values, max_size=3))
+def test_any_arguments_are_accepted_only_if_they_fit_the_schema(cmd, args):
+    try:
+        out = check_args(cmd, args)
+    except ProtocolError as exc:
+        assert exc.code == "bad_argument"
+        return
+    schema = COMMANDS[cmd]
+    assert set(out) <= set(schema)
+    assert all(k in out for k, (_, req) in schema.items() if req)
