@@ -219,7 +219,32 @@ def test_over_current_seen_by_the_current_monitor():
 
 
 def test_over_current_runaway_amplifier():
-    r = run_fault_case({"t_s": 0.2, "kind": "over_current", "duration_s": 0.15})
-    assert r.cause_class == "amp.over_current"
-    assert r.safe_offset == r.latch_offset
-    assert r.measured_current_a == 0.0
+    """The amplifier ignores its command and runs to 3 A: at its 60 V compliance the coil current
+    rises towards 60 V / 22.4 ohm = 2.68 A with L/R = 4.5 ms, so it passes 2.6 A ~13 ms later; the
+    output switch is the safe action. The cause (a current) cannot be seen once the
+    output is off, so a reset is accepted then; re-arming would show it again."""
+    r = run_fault_case({"t_s": 0.2, "kind": "over_current", "duration_s": 0.05})
+    assert r.cause_class == "amp.over_current" and r.state == "fault"
+    assert 10 <= r.latch_offset <= 16                    # 4.5 ms * ln((2.68 - 1.2) / (2.68 - 2.6))
+    assert r.safe_offset == r.latch_offset and not r.output_on_after
+    assert r.measured_current_a == 0.0                   # the output switch opened
+    assert r.reset_while_present == "ok" and r.state_end == "idle"
+
+    drift = run_fault_case({"t_s": 0.2, "kind": "over_current", "slew_a_per_s": 20.0,
+                            "duration_s": 0.15})
+    assert drift.cause_class == "amp.over_current"
+    assert drift.latch_offset == pytest.approx((2.6 - 1.2) / 20.0 / P, abs=8)
+
+
+def test_reliability_table_has_a_row_per_class_and_no_crash():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / "reliability_table.py"
+    spec = importlib.util.spec_from_file_location("reliability_table", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    text = mod.build()
+    for cls in FAULT_CLASSES:
+        assert f"| `{cls}` | `" in text
+    assert "crashed" not in text and "(expected" not in text

@@ -26,9 +26,9 @@ lockin_unlock       lockin.unlocked             Flag.LOCKIN_UNLOCKED raised
 io_error            rig.io_error                RigError from ``on`` (read | write)
 timeout             rig.stale                   each read takes ``delay_s`` (0) longer and returns
                                                 the previous sample again, flagged STALE
-over_current        amp.over_current            the amplifier runs away to ``current_a`` (3 A) at
-                                                ``slew_a_per_s`` (20 A/s; null: a step), ignoring the
-                                                command, until its output is switched off
+over_current        amp.over_current            the amplifier runs away to ``current_a`` (3 A), at once
+                                                or at ``slew_a_per_s`` (null), ignoring the command,
+                                                until its output is switched off
 amp_fault           amp.fault                   the amplifier trips (``inject_fault(reason)``); its
                                                 fault clears when the entry ends
 over_temperature    thermal.over_temperature    the thermocouple reads ``rise_c`` (70) hotter, reached
@@ -132,8 +132,8 @@ class Timeout(FaultSpec):
 @dataclass(frozen=True)
 class OverCurrent(FaultSpec):
     current_a: float = field(default=3.0, metadata=bounds(ge=-20, le=20))
-    slew_a_per_s: float | None = field(default=20.0, metadata=bounds(
-        gt=0, doc="the runaway drifts from the command at this rate; null: a step"))
+    slew_a_per_s: float | None = field(default=None, metadata=bounds(
+        gt=0, doc="the runaway drifts from the command at this rate; null (default): a step"))
 
 
 @dataclass(frozen=True)
@@ -456,7 +456,7 @@ DEFAULT_CASES: tuple[dict, ...] = (
     {"t_s": 0.2, "kind": "lockin_unlock", "duration_s": 0.05},
     {"t_s": 0.2, "kind": "io_error", "duration_s": 0.005},
     {"t_s": 0.2, "kind": "timeout", "duration_s": 0.05},
-    {"t_s": 0.2, "kind": "over_current", "duration_s": 0.15},
+    {"t_s": 0.2, "kind": "over_current", "duration_s": 0.05},
     {"t_s": 0.2, "kind": "amp_fault", "duration_s": 0.05},
     {"t_s": 0.2, "kind": "over_temperature", "duration_s": 0.05},
     {"t_s": 0.2, "kind": "preload_lost", "duration_s": 0.05},
