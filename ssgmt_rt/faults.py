@@ -82,6 +82,11 @@ FAULT_CLASSES: dict[str, str] = {
 #: Classes whose cause is gone once the supervisor resets (the condition is always False).
 RESET_CLEARS = ("controller.diverged", "loop.deadline_misses")
 
+# plain ints: IntFlag arithmetic costs ~1 µs per operation, an int's ~30 ns
+_IO_ERROR, _STALE = int(Flag.IO_ERROR), int(Flag.STALE)
+_OVERLOAD, _UNLOCKED = int(Flag.LOCKIN_OVERLOAD), int(Flag.LOCKIN_UNLOCKED)
+_AMP_FAULT, _WATCHDOG, _DISABLED = int(Flag.AMP_FAULT), int(Flag.WATCHDOG_TRIPPED), int(Flag.AMP_DISABLED)
+
 _BIG = 1e300          # "any finite value" bound: inf and NaN fail ``-_BIG <= v <= _BIG``
 _THETA_LIM = math.pi + 1e-9
 
@@ -229,20 +234,20 @@ class FaultMonitor:
     # -- tracking (every tick, every state) --------------------------------------------------------
     def _track(self, s: Sample, command_a: float) -> None:
         self.ticks += 1
-        flags = s.flags
-        if flags & Flag.AMP_DISABLED:
+        flags = int(s.flags)
+        if flags & _DISABLED:
             self.on_ticks = 0
         else:
             self.on_ticks += 1
         seq = s.seq
-        if flags & Flag.STALE or (self.last_seq > 0 and seq <= self.last_seq):
+        if flags & _STALE or (self.last_seq > 0 and seq <= self.last_seq):
             self.stale_run += 1
         else:
             self.stale_run = 0
         if seq > self.last_seq:
             self.last_seq = seq
-        self.overload_run = self.overload_run + 1 if flags & Flag.LOCKIN_OVERLOAD else 0
-        self.unlock_run = self.unlock_run + 1 if flags & Flag.LOCKIN_UNLOCKED else 0
+        self.overload_run = self.overload_run + 1 if flags & _OVERLOAD else 0
+        self.unlock_run = self.unlock_run + 1 if flags & _UNLOCKED else 0
         # stuck: the run of ticks R stays within tolerance of the run's first value, and the
         # command's excursion over that run
         r = s.lockin_r_v
@@ -274,15 +279,15 @@ class FaultMonitor:
 
     def _find(self, s: Sample, command_a: float, controller: Any) -> str | None:
         cfg = self.config
-        flags = s.flags
-        if flags & Flag.IO_ERROR:
+        flags = int(s.flags)
+        if flags & _IO_ERROR:
             return "rig.io_error: the sample is flagged IO_ERROR (a transport error while reading it)"
         if self.stale_run >= cfg.stale_ticks:
             return (f"rig.stale: {self.stale_run} stale samples in a row (limit {cfg.stale_ticks}; "
                     f"seq {s.seq})")
-        if flags & Flag.AMP_FAULT:           # before the lock-in: a trip overloads its input
+        if flags & _AMP_FAULT:               # before the lock-in: a trip overloads its input
             return "amp.fault: the amplifier reports a fault (AMP_FAULT)"
-        if flags & Flag.WATCHDOG_TRIPPED and not flags & Flag.AMP_DISABLED:
+        if flags & _WATCHDOG and not flags & _DISABLED:
             return "amp.fault: the amplifier's watchdog zeroed the output with the output on"
         r = s.lockin_r_v
         if not (-_BIG <= r <= _BIG):

@@ -175,6 +175,30 @@ def test_controller_kinds_are_handed_over_not_played():
     assert rig.started == {}
 
 
+def test_controller_faults_grow_the_live_weights_and_reset_restores_them():
+    import numpy as np
+
+    from drivers.sim.faults import FaultInjectingController, WobbleController, inject_controller_faults
+
+    inner = WobbleController()
+    assert inject_controller_faults(inner, [{"t_s": 0, "kind": "stuck"}]) is inner
+    ctrl = inject_controller_faults(inner, [{"t_s": 0.002, "kind": "controller_diverge",
+                                             "growth": 3.0, "duration_s": 0.002}])
+    assert isinstance(ctrl, FaultInjectingController) and ctrl.MODES == inner.MODES
+    for k in range(6):
+        ctrl.step(None, k * P)
+    assert np.allclose(inner.w, inner.w0 * 9.0)          # ticks 2 and 3 only
+    ctrl.reset_state()
+    assert np.array_equal(inner.w, inner.w0)
+
+    class NoWeights:
+        def step(self, s, t):
+            return 0.0
+
+    with pytest.raises(ConfigError, match=r"^faults: controller_diverge needs a controller with weights_view"):
+        inject_controller_faults(NoWeights(), [{"t_s": 0, "kind": "controller_diverge"}])
+
+
 # -- every class through the loop and the supervisor ----------------------------------------------------
 
 #: the latest tick (after the first faulty sample) at which the latch is acceptable, per kind:

@@ -5,7 +5,8 @@ A scenario's ``faults:`` is a list of ``{t_s, kind, duration_s?, ...params}``; :
 validates it (``ConfigError("faults[2].kind: unknown fault 'x' (known: ...)")``) and
 :class:`FaultInjectingRig` plays it::
 
-    rig = FaultInjectingRig(SimRig.from_file(), [{"t_s": 0.2, "kind": "stuck", "duration_s": 0.1}])
+    rig = FaultInjectingRig(SimRig.from_file(), faults, sleep=...)   # the rig kinds
+    ctrl = inject_controller_faults(controller, faults)                 # the controller kinds
 
 The wrapper implements :class:`drivers.interface.Rig` by delegation, so the loop, the supervisor and
 the daemon see an ordinary rig (no ``if simulation:`` anywhere); the wrapped rig's sim-only methods
@@ -37,8 +38,8 @@ preload_lost        force.preload_lost          external load ``load_n`` (-600 N
 force_overload      force.overload              external load ``load_n`` (+1500 N)
 stall               loop.deadline_misses        one read blocks for ``stall_s`` (0.02 s) (the loop
                                                 then misses deadlines; duration_s is ignored)
-controller_diverge  controller.diverged         not the rig's: the harness's controller multiplies
-                                                its weights by ``growth`` (2) per tick
+controller_diverge  controller.diverged         not the rig's: FaultInjectingController multiplies
+                                                the controller's live weights by ``growth`` (2) per tick
 =================== =========================== ===================================================
 
 Delays go through ``sleep`` (default ``time.sleep``); under a :class:`ssgmt_rt.loop.SimClock` pass
@@ -57,7 +58,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field, fields as dc_fields
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -396,6 +397,50 @@ class FaultInjectingRig(Rig):
         return s
 
 
+class FaultInjectingController:
+    """``FaultInjectingController(controller, faults)``: plays the controller kinds of a ``faults:``
+    list (``controller_diverge``) on any controller that exposes its live weight arrays through
+    ``weights_view()`` (the composite controller does): after each ``step`` in an active entry the
+    arrays are multiplied in place by ``growth``. Everything else is delegated (``reset_state``
+    restores the controller's own calibrated weights)."""
+
+    def __init__(self, controller: Any, faults: Iterable[Any] = (), prefix: str = "faults"):
+        self._ctrl = controller
+        specs = parse_faults(faults, prefix)
+        self.faults = tuple(f for f in specs if f.kind in CONTROLLER_KINDS)
+        if self.faults and not callable(getattr(controller, "weights_view", None)):
+            raise ConfigError(f"{prefix}", f"controller_diverge needs a controller with weights_view(), "
+                                           f"got {type(controller).__name__}")
+
+    def __getattr__(self, name: str) -> Any:
+        ctrl = self.__dict__.get("_ctrl")
+        if ctrl is None or name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(ctrl, name)
+
+    @property
+    def wrapped(self) -> Any:
+        return self._ctrl
+
+    def step(self, sample: Sample, t_s: float) -> float:
+        u = self._ctrl.step(sample, t_s)
+        for f in self.faults:
+            if f.active(t_s):
+                w = self._ctrl.weights_view()
+                for arr in (w if isinstance(w, tuple) else (w,)):
+                    arr *= f.growth
+        return u
+
+
+def inject_controller_faults(controller: Any, faults: Iterable[Any] = (), prefix: str = "faults") -> Any:
+    """``controller`` wrapped in a FaultInjectingController if ``faults`` has controller kinds, else
+    ``controller`` itself (what a scenario runner calls beside ``FaultInjectingRig``)."""
+    specs = parse_faults(faults, prefix)
+    if not any(f.kind in CONTROLLER_KINDS for f in specs):
+        return controller
+    return FaultInjectingController(controller, specs, prefix)
+
+
 # --------------------------------------------------------------------------------------------------
 # The harness
 # --------------------------------------------------------------------------------------------------
@@ -404,17 +449,15 @@ class FaultInjectingRig(Rig):
 class WobbleController:
     """A stand-in controller (mock level, not the composite): bias + a sine, so the command moves
     (what the stuck-signal check needs), with a weight vector it exposes like the composite
-    controller (``weights_view()``) and that a ``controller_diverge`` entry makes grow."""
+    controller (``weights_view()``, live) for FaultInjectingController to make grow."""
 
     MODES = ("wobble",)
 
-    def __init__(self, bias_a: float = 1.2, amplitude_a: float = 0.1, frequency_hz: float = 5.0,
-                 faults: Sequence[FaultSpec] = ()):
+    def __init__(self, bias_a: float = 1.2, amplitude_a: float = 0.1, frequency_hz: float = 5.0):
         self.bias_a, self.amplitude_a, self.frequency_hz = bias_a, amplitude_a, frequency_hz
         self.mode = "wobble"
         self.w0 = np.array([1.0, 0.5, 0.25])
         self.w = self.w0.copy()
-        self.faults = tuple(f for f in faults if f.kind == "controller_diverge")
         self.last_current_a = math.nan
         self.traj = None
 
@@ -439,9 +482,6 @@ class WobbleController:
         self.w[:] = self.w0
 
     def step(self, sample: Sample, t_s: float) -> float:
-        for f in self.faults:
-            if f.active(t_s):
-                self.w *= f.growth
         u = self.bias_a + self.amplitude_a * math.sin(2 * math.pi * self.frequency_hz * t_s)
         self.last_current_a = u
         return u
@@ -529,7 +569,7 @@ def run_fault_case(fault: Mapping[str, Any] | FaultSpec, *, period_s: float = 1e
     inner = rig_factory() if rig_factory is not None else SimRig.from_file()
     rig = FaultInjectingRig(inner, [spec], sleep=lambda s: clock.sleep_until(clock.now_s() + s))
     caps = rig.open(period_s)
-    ctrl = WobbleController(faults=rig.controller_faults)
+    ctrl = inject_controller_faults(WobbleController(), [spec])
     events: list[tuple[str, dict]] = []
     sup = Supervisor(ctrl, supervisor_config or SupervisorConfig(), period_s=period_s,
                      safe_current_a=caps.safe_current_a, current_limit_a=caps.current_limit_a,
