@@ -353,6 +353,7 @@ class RoleAuthenticator(ThreadAuthenticator):
         self.keys = keys
         self.denied = 0
         self.admitted = 0
+        self._denied_keys: set[bytes] = set()     # logged once each (a client retries every 100 ms)
 
     def start(self) -> "RoleAuthenticator":
         super().start()
@@ -366,7 +367,10 @@ class RoleAuthenticator(ThreadAuthenticator):
             self.admitted += 1
         else:
             self.denied += 1
-            log.warning("refused a CURVE client with an unknown key %s", key.decode(errors="replace"))
+            if key not in self._denied_keys and len(self._denied_keys) < 1000:
+                self._denied_keys.add(bytes(key))
+                log.warning("refused a CURVE client with an unknown key %s (logged once per key)",
+                            key.decode(errors="replace"))
         return ok
 
     def curve_user_id(self, client_public_key: bytes) -> str:
