@@ -66,11 +66,17 @@ class QuasiStaticCfg:
     """Major loops over the working range, then minor loops around several centres."""
 
     current_min_a: float = -0.45
-    current_max_a: float = 2.2
+    current_max_a: float = 2.9          # the cap; see displacement_max_um
+    # If set, a slow probe ramp first finds the current at which the reference reads this much, and
+    # the sweeps stop there (never above current_max_a): the working stroke is covered at every
+    # temperature (thermal expansion shifts the curve by tens of µm) without wasting the PI model's
+    # operators on a range the trajectories never use.
+    displacement_max_um: float | None = 72.0
+    probe_rate_a_per_s: float = field(default=1.0, metadata=bounds(gt=0))
     frequency_hz: float = field(default=0.2, metadata=bounds(gt=0, le=2))
     major_loops: int = field(default=2, metadata=bounds(ge=1))
-    minor_centres: list[float] = field(default_factory=lambda: [0.2, 0.4, 0.6, 0.8])   # of the range
-    minor_amplitudes: list[float] = field(default_factory=lambda: [0.2, 0.1])          # of the range
+    minor_centres: list[float] = field(default_factory=lambda: [0.15, 0.3, 0.45, 0.6, 0.75, 0.9])  # of the range
+    minor_amplitudes: list[float] = field(default_factory=lambda: [0.25, 0.12])                  # of the range
     minor_frequency_hz: float = field(default=0.5, metadata=bounds(gt=0, le=10))
     minor_loops: int = field(default=2, metadata=bounds(ge=1))
 
@@ -288,6 +294,24 @@ def _settle(rig: Rig, current_a: float, cfg: CalibrationConfig, label: str) -> N
     run_waveform(rig, np.full(n, current_a), period_s=cfg.period_s, label=f"{label} settle")
 
 
+def probe_current_for(rig: Rig, q: QuasiStaticCfg, period_s: float, tag: str) -> float:
+    """Ramp up from ``current_min_a`` at ``probe_rate_a_per_s`` until the reference reads
+    ``displacement_max_um`` (or ``current_max_a``); returns that current, then ramps back down."""
+    lo, cap = q.current_min_a, q.current_max_a
+    run_waveform(rig, _ramp_to(0.0, lo, period_s), period_s=period_s, label=f"{tag} ramp")
+    n = max(2, int(round((cap - lo) / q.probe_rate_a_per_s / period_s)))
+    ramp = np.linspace(lo, cap, n)
+    rec = run_waveform(rig, ramp, period_s=period_s, label=f"{tag}: probing the current range")
+    ref = rec.ref_um
+    hit = np.flatnonzero(np.isfinite(ref) & (ref >= q.displacement_max_um))
+    hi = float(rec.applied_a()[hit[0]]) if hit.size else cap
+    back = np.flatnonzero(ramp >= hi)
+    top = ramp[back[0]] if back.size else ramp[-1]
+    run_waveform(rig, _ramp_to(float(top), lo, period_s, 1.0), period_s=period_s, label=f"{tag} ramp")
+    # the probe stopped at the first crossing; the descending branch lies higher, so this is enough
+    return min(hi, cap)
+
+
 def _ramp_to(start_a: float, end_a: float, period_s: float, duration_s: float = 0.5) -> np.ndarray:
     n = max(2, int(round(duration_s / period_s)))
     return np.linspace(start_a, end_a, n)
@@ -298,8 +322,8 @@ def _ramp_to(start_a: float, end_a: float, period_s: float, duration_s: float = 
 # ------------------------------------------------------------------------------------------------
 
 
-def quasi_static_waveform(q: QuasiStaticCfg, period_s: float) -> np.ndarray:
-    lo, hi = q.current_min_a, q.current_max_a
+def quasi_static_waveform(q: QuasiStaticCfg, period_s: float, current_max_a: float | None = None) -> np.ndarray:
+    lo, hi = q.current_min_a, (q.current_max_a if current_max_a is None else current_max_a)
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     t = np.arange(int(round(q.major_loops / q.frequency_hz / period_s))) * period_s
     parts = [mid - half * np.cos(2 * np.pi * q.frequency_hz * t)]          # starts at lo
@@ -445,9 +469,13 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
     records = {}
     fit: dict[str, Any] = {}
 
-    # 1. quasi-static sweeps and minor loops
-    wave = quasi_static_waveform(q, per)
-    mid = 0.5 * (q.current_min_a + q.current_max_a)
+    # 1. quasi-static sweeps and minor loops (after a probe for the current range, if asked)
+    hi_a = q.current_max_a
+    if q.displacement_max_um is not None:
+        hi_a = probe_current_for(rig, q, per, tag)
+        fit["probe_current_max_a"] = hi_a
+    wave = quasi_static_waveform(q, per, hi_a)
+    mid = 0.5 * (q.current_min_a + hi_a)
     _settle(rig, mid, cfg, tag)
     run_waveform(rig, _ramp_to(mid, wave[0], per), period_s=per, label=f"{tag} ramp")
     rec = run_waveform(rig, wave, period_s=per, progress=progress, label=f"{tag}: quasi-static sweeps")
@@ -499,7 +527,8 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
         n = int(round(dur / per))
         demand = fr.operating_um + band_limited_noise(n, per, fr.band_min_hz, f_hi, fr.rms_um, rng)
         i_fr, z_inv = inv.model.evaluate(demand, z0=z_inv, cov=None if cov is None else np.full(n, t_ref))
-        i_fr = np.clip(i_fr, q.current_min_a - 0.2, q.current_max_a + 0.2)
+        lim = rig.capabilities().current_limit_a
+        i_fr = np.clip(i_fr, max(q.current_min_a - 0.2, -lim), min(hi_a + 0.2, lim))
         run_waveform(rig, _ramp_to(last, i_fr[0], per), period_s=per, label=f"{tag} ramp")
         frec = run_waveform(rig, i_fr, period_s=per, progress=progress,
                             label=f"{tag}: frequency response 0.1-{f_hi:g} Hz")
@@ -542,7 +571,7 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
     # 4. dynamic (Hammerstein) model validation: forward H then the laser FIR
     centre = float(np.clip(inv.model.evaluate(np.array([fr.operating_um]), z0=z_inv)[0][0],
                            q.current_min_a + cfg.validation.amplitude_a,
-                           q.current_max_a - cfg.validation.amplitude_a))
+                           hi_a - cfg.validation.amplitude_a))
     dyn = {}
     _, z_fwd = fwd.model.evaluate(fr_runs["tracking"][1].applied_a(), z0=z_fwd)
     for fv in cfg.validation.frequencies_hz:
@@ -638,8 +667,9 @@ def run_calibration(rig: Rig, cfg: CalibrationConfig, *, chamber: Chamber | None
         rig.close()
     first = min(results, key=lambda r: r.level.temperature_c)
     a, b = _open_loop_line(first)
-    d_lo = max(r.level.inverse.in_lo for r in results)
-    d_hi = min(r.level.inverse.in_lo + r.level.inverse.in_span for r in results)
+    # the union of the levels' ranges (at a given temperature the current limits bound the motion)
+    d_lo = min(r.level.inverse.in_lo for r in results)
+    d_hi = max(r.level.inverse.in_lo + r.level.inverse.in_span for r in results)
     provenance = {
         "rig": rig_name or caps.name, "simulated": caps.simulated,
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -652,7 +682,8 @@ def run_calibration(rig: Rig, cfg: CalibrationConfig, *, chamber: Chamber | None
     models = ControlModels(
         levels=tuple(r.level for r in results), g_fir=first.g_sensed, period_s=cfg.period_s,
         sensing_delay_ticks=float(np.mean([r.delay_ticks for r in results])), g_fir_ref=first.g_ref,
-        open_loop=(a, b), current_range_a=(cfg.quasi_static.current_min_a, cfg.quasi_static.current_max_a),
+        open_loop=(a, b), current_range_a=(min(r.level.forward.in_lo for r in results),
+                                           max(r.level.forward.in_lo + r.level.forward.in_span for r in results)),
         displacement_range_um=(d_lo, d_hi), provenance=provenance)
     return models, results
 

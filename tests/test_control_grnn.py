@@ -88,14 +88,30 @@ def test_roundtrip_dict():
 
 
 def test_temperature_table_bracket():
-    tab = TemperatureTable([22.0, 40.0, 70.0])
+    tab = TemperatureTable([22.0, 40.0, 70.0], extrapolate_c=5.0)
     assert tab.bracket(22.0) == (0, 0, 0.0)
-    assert tab.bracket(10.0) == (0, 0, 0.0)
-    assert tab.bracket(80.0) == (2, 2, 0.0)
+    assert tab.bracket(70.0) == (2, 2, 0.0)
     i, j, a = tab.bracket(31.0)
     assert (i, j) == (0, 1) and a == pytest.approx(0.5)
     i, j, a = tab.bracket(55.0)
     assert (i, j) == (1, 2) and a == pytest.approx(0.5)
     assert tab.bracket(40.0)[2] in (0.0, 1.0)
+    # linear extrapolation along the end intervals, limited to 5 °C, then held
+    i, j, a = tab.bracket(20.2)
+    assert (i, j) == (0, 1) and a == pytest.approx(-0.1)
+    assert tab.bracket(0.0)[2] == pytest.approx(-5.0 / 18.0)
+    i, j, a = tab.bracket(73.0)
+    assert (i, j) == (2, 1) and a == pytest.approx(-0.1)      # out_2 + 0.1 (out_2 - out_1)
+    assert tab.bracket(float("nan")) == (0, 0, 0.0)
+    assert TemperatureTable([30.0]).bracket(60.0) == (0, 0, 0.0)
     with pytest.raises(ValueError):
         TemperatureTable([40.0, 22.0])
+
+
+def test_blending_reproduces_a_linear_temperature_law():
+    tab = TemperatureTable([22.0, 40.0, 70.0], extrapolate_c=5.0)
+    law = lambda t: 30.0 - 0.85 * (t - 22.0)  # noqa: E731   thermal shift, µm
+    outs = [law(t) for t in tab.temperatures_c]
+    for t in (20.0, 22.0, 25.0, 39.5, 55.0, 72.0):
+        i, j, a = tab.bracket(t)
+        assert outs[i] + a * (outs[j] - outs[i]) == pytest.approx(law(t))

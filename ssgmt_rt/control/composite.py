@@ -32,8 +32,9 @@ nor anything of a simulated plant.
 The per tick law (spec control.md; units µm inside, deviations from the trajectory's operating
 point ``d_op`` in the adaptive filters)::
 
-    T        = thermocouple; (i, j, α) = bracket of T among the calibrated levels
-    y        = (1−α)[GRNN_i(x) + β_i (T − T_i)] + α[GRNN_j(x) + β_j (T − T_j)]
+    T        = thermocouple; (i, j, α) = bracket of T among the calibrated levels (linear
+               interpolation, and extrapolation up to 5 °C beyond the end levels)
+    y        = GRNN_i(x) + α (GRNN_j(x) − GRNN_i(x))      (one level: GRNN(x) + β (T − T_level))
     target   = d(t − D_s)                        D_s: sensing delay (ticks · period), calibrated
     e        = target − y
     Ĝ        ← NLMS on (y − d_op) with regressor [v(n−1) … v(n−K)]         (hybrid modes)
@@ -41,9 +42,9 @@ point ``d_op`` in the adaptive filters)::
     u_ff     = d_op + Cᵀ d⃗(n),  d⃗(n) = [d(t+Δ) − d_op, …]                (hybrid modes)
              + kp e + ki ∫e                                                  (hybrid_feedback)
     u_ff     = d(t + Δ_ff)                                                   (feedforward)
-    current  = (1−α) H⁻¹_i(u_ff, T) + α H⁻¹_j(u_ff, T)   (every level's H⁻¹ is stepped every tick
-                                                     so its memory stays consistent; T enters
-                                                     each as a linear covariate)
+    current  = H⁻¹_i(u_ff) + α (H⁻¹_j(u_ff) − H⁻¹_i(u_ff))   (every level's H⁻¹ is stepped every
+                                                     tick so its memory stays consistent; with a
+                                                     single level T enters as its covariate)
     open_loop: current = manual_current_a, or the straight-line inverse of d(t + Δ_ff)
 
 Limits enforced here: the desired value and u_ff are clamped to the stroke, the current to
@@ -143,13 +144,17 @@ class CompositeController:
         self._table = TemperatureTable(models.temperatures_c)
         self._levels = models.levels
         self._sensors = [lv.sensor for lv in models.levels]
-        self._slopes = [lv.sensor_temp_slope_um_per_c for lv in models.levels]
+        # Within-level temperature slopes (GRNN β, H⁻¹ covariate) are used only with a single level:
+        # with several, the blend between levels *is* the temperature model (mixing both would count
+        # the slope twice, badly where one level's slope could not be estimated).
+        single = len(models.levels) == 1
+        self._slopes = [lv.sensor_temp_slope_um_per_c if single else 0.0 for lv in models.levels]
         self._temps = [lv.temperature_c for lv in models.levels]
         self._inverse = [lv.inverse for lv in models.levels]
         self._inv_state = [m.initial_state() for m in self._inverse]
         self._inv_out = [0.0] * len(self._inverse)
         # the inverse models' temperature covariate (first covariate, if any): weight, reference
-        self._inv_cov = [(m.cov_weights[0], m.cov_ref[0]) if m.n_covariates else (0.0, 0.0)
+        self._inv_cov = [(m.cov_weights[0], m.cov_ref[0]) if (m.n_covariates and single) else (0.0, 0.0)
                          for m in self._inverse]
         self._alpha = 0.0
         self._bracket = (0, 0)
@@ -158,6 +163,7 @@ class CompositeController:
         self._traj: Trajectory | None = None
         self._traj_t0: float | None = None
         self._d_op = 0.0
+        self._fresh = False
         self._apply_params(params or ControlParams())
         self.reset_state()
 
@@ -267,10 +273,15 @@ class CompositeController:
         self._d_op = new_op
         self._traj = traj
         self._traj_t0 = start_s
-        # C's past previews as if the trajectory had been running (a smooth start)
+        self._fresh = True          # the first step fills C's past previews (it knows the time then)
+
+    def _fill_previews(self, tt: float) -> None:
+        """C's regressor as if the trajectory had been running (a smooth start at trajectory time tt)."""
         d = self.c._d_taps
+        traj, op = self._traj, self._d_op
         for k in range(d.size):
-            d[k] = self._clamp_d(traj.value_um(self._preview_s - (k + 1) * self.period_s)) - new_op
+            d[k] = self._clamp_d(traj.value_um(tt + self._preview_s - (k + 1) * self.period_s)) - op
+        self._fresh = False
 
     @property
     def trajectory(self) -> Trajectory | None:
@@ -334,7 +345,7 @@ class CompositeController:
         self.last_temperature_c = t
         i, j, a = self._table.bracket(t)
         y = self._sensors[i].step(x) + self._slopes[i] * (t - self._temps[i])
-        if a > 0.0:
+        if a != 0.0:
             yj = self._sensors[j].step(x) + self._slopes[j] * (t - self._temps[j])
             y += a * (yj - y)
         self._alpha = a
@@ -372,6 +383,8 @@ class CompositeController:
             self._traj_t0 = t_s
         tt = t_s - self._traj_t0
         traj = self._traj
+        if self._fresh:
+            self._fill_previews(tt)
         d_now = self._clamp_d(traj.value_um(tt))
         target = self._clamp_d(traj.value_um(tt - self._delay_s))
         e = target - y

@@ -21,8 +21,9 @@ Inputs. Which sample fields feed the network is part of the model (``input_names
 ``temperature`` (thermocouple, °C). R alone does not always separate the hysteresis branches; the
 calibration (ssgmt_rt/calibrate.py) compares subsets by their LOO error and keeps the smallest one
 close to the best. Temperature is handled by :class:`TemperatureTable` (one network per calibrated
-temperature, outputs interpolated linearly in the measured temperature): kernel regression
-extrapolates badly across three sparse temperature levels, while each level's network is dense.
+temperature, outputs interpolated linearly in the measured temperature, and extrapolated a few
+degrees beyond the end levels): kernel regression extrapolates badly across three sparse
+temperature levels, while each level's network is dense.
 """
 
 from __future__ import annotations
@@ -296,26 +297,39 @@ def fit_grnn(x, y, *, input_names: tuple[str, ...] = ("r",), max_centres: int = 
 class TemperatureTable:
     """Models at calibrated temperatures, blended linearly in the measured temperature.
 
-    ``temperatures_c``: sorted, distinct. :meth:`bracket` returns ``(i, j, alpha)`` so that the blended
-    output is ``(1 − alpha)·out_i + alpha·out_j``; outside the range the nearest end is used (no
-    extrapolation), and ``alpha`` is exactly 0 at a calibrated temperature so one model suffices.
+    ``temperatures_c``: increasing, distinct. :meth:`bracket` returns ``(i, j, alpha)`` so that the
+    blended output is ``out_i + alpha·(out_j − out_i)``: linear interpolation between neighbouring
+    levels and, up to ``extrapolate_c`` beyond the first or last level, linear extrapolation along
+    the end interval (alpha < 0 or > 1); further out the value is held. ``alpha`` is exactly 0 at a
+    calibrated temperature (one model suffices). With one level: always ``(0, 0, 0.0)``.
     """
 
-    def __init__(self, temperatures_c):
+    def __init__(self, temperatures_c, extrapolate_c: float = 5.0):
         t = [float(v) for v in temperatures_c]
         if not t:
             raise ValueError("need at least one calibrated temperature")
         if any(b <= a for a, b in zip(t, t[1:])):
             raise ValueError(f"calibrated temperatures must be increasing, got {t}")
+        if not extrapolate_c >= 0:
+            raise ValueError(f"extrapolate_c must be >= 0, got {extrapolate_c}")
         self.temperatures_c = tuple(t)
+        self.extrapolate_c = float(extrapolate_c)
 
     def bracket(self, temperature_c: float) -> tuple[int, int, float]:
         t = self.temperatures_c
-        if not (temperature_c > t[0]):       # also NaN → the first
+        n = len(t)
+        if n == 1 or temperature_c != temperature_c:      # one level, or NaN: the first level
             return 0, 0, 0.0
+        if temperature_c <= t[0]:
+            x = max(temperature_c, t[0] - self.extrapolate_c)
+            if x == t[0]:
+                return 0, 0, 0.0
+            return 0, 1, (x - t[0]) / (t[1] - t[0])
         if temperature_c >= t[-1]:
-            n = len(t) - 1
-            return n, n, 0.0
+            x = min(temperature_c, t[-1] + self.extrapolate_c)
+            if x == t[-1]:
+                return n - 1, n - 1, 0.0
+            return n - 1, n - 2, (x - t[-1]) / (t[-2] - t[-1])
         j = 1
         while t[j] < temperature_c:
             j += 1
