@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "ssgmt_rt.commands_daemon",
     "ssgmt_rt.simulate",
     "ssgmt_rt.commands_keys",
+    "ssgmt_rt.calibrate",
 ]
 
 
