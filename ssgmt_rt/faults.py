@@ -419,3 +419,22 @@ class FaultMonitor:
         if not self.cause_class:
             return True
         return not self.present(self.cause_class, sample)
+
+
+def monitored_tick(supervisor: Any, monitor: "FaultMonitor") -> Callable[[Sample, float], float]:
+    """The Loop's tick function used by the daemon and by ``ssgmt simulate`` alike: check the
+    sample (and the supervisor's last command and the controller), latch any fault with its reset
+    condition, then let the supervisor compute the command (the safe output once latched)."""
+    check = monitor.check
+    condition = monitor.condition
+    fault = supervisor.fault
+    sup_tick = supervisor.tick
+    ctrl = supervisor.controller
+
+    def tick(sample: Sample, t_s: float) -> float:
+        cause = check(sample, supervisor.u_a, ctrl)
+        if cause is not None:
+            fault(cause, condition(cause))
+        return sup_tick(sample, t_s)
+
+    return tick

@@ -112,6 +112,7 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
     from ssgmt_rt.control.composite import CompositeController
     from ssgmt_rt.control.params import load_models
     from ssgmt_rt.control.trajectory import trajectory_from_config
+    from ssgmt_rt.faults import FaultConfig, FaultMonitor, loop_cause, monitored_tick
     from ssgmt_rt.loop import Loop, SimClock
     from ssgmt_rt.supervisor import Supervisor, SupervisorConfig
 
@@ -137,14 +138,19 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
 
     rig_cfg = _sim_rig_config(config, config_path, seed=scenario.rig.seed,
                               variation=scenario.rig.variation, ambient_c=scenario.rig.temperature_c)
+    clock = SimClock()
     rig: Any = SimRig(rig_cfg)
-    if scenario.faults:
-        from drivers.sim.faults import FaultInjectingRig, parse_faults
-
-        rig = FaultInjectingRig(rig, parse_faults(scenario.faults))
     sup_cfg = load_section(SupervisorConfig, config.get("supervisor") or {}, "supervisor")
-    ctrl = CompositeController.from_config(models, config.get("control") or {}, period_s)
+    fault_cfg = load_section(FaultConfig, config.get("faults") or {}, "faults")
+    ctrl: Any = CompositeController.from_config(models, config.get("control") or {}, period_s)
     ctrl.set_mode(mode)
+    if scenario.faults:
+        from drivers.sim.faults import FaultInjectingRig, inject_controller_faults, parse_faults
+
+        specs = parse_faults(scenario.faults)
+        # a scripted stall or timeout passes in simulated time, not in real time
+        rig = FaultInjectingRig(rig, specs, sleep=lambda s: clock.sleep_until(clock.now_s() + s))
+        ctrl = inject_controller_faults(ctrl, specs)
 
     n_settle = int(round(scenario.settle_s / period_s))
     n_run = int(round(scenario.duration_s / period_s))
@@ -167,7 +173,9 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
     rig.settle_thermal()
     sup = Supervisor(ctrl, sup_cfg, period_s=period_s, safe_current_a=caps.safe_current_a,
                      current_limit_a=caps.current_limit_a, enable_output=rig.enable_output)
-    loop = Loop(rig, sup.tick, SimClock(), period_s, observer=observer, on_fault=sup.fault)
+    monitor = FaultMonitor(fault_cfg, period_s, capabilities=caps)
+    loop = Loop(rig, monitored_tick(sup, monitor), clock, period_s, observer=observer,
+                on_fault=lambda msg: sup.fault(loop_cause(msg)))
     wall_run0 = time.perf_counter()
     try:
         sup.arm()
