@@ -51,14 +51,14 @@ SINE = {"kind": "sine", "amplitude_um": 20.0, "frequency_hz": 3.0, "offset_um": 
 
 
 def bench_config(rate_hz: float, priority: int, policy: str, runtime_dir: Path,
-                 lock_memory: bool) -> dict:
+                 lock_memory: bool, models: str = "auto") -> dict:
     cfg = read_yaml(default_config_path("sim.yaml"))
     loop = dict(cfg.get("loop") or {})
     loop.update({"rate_hz": rate_hz, "wait_policy": policy, "priority": priority,
                  "lock_memory": lock_memory, "max_consecutive_misses": 1_000_000})
     cfg["loop"] = loop
     daemon = dict(cfg.get("daemon") or {})
-    daemon.update({"runtime_dir": str(runtime_dir), "models": "auto"})
+    daemon.update({"runtime_dir": str(runtime_dir), "models": models})
     cfg["daemon"] = daemon
     if abs(rate_hz - 1000.0) > 1e-9:
         cal = dict(cfg.get("calibration") or {})
@@ -160,11 +160,14 @@ def main(argv=None) -> int:
     ap.add_argument("--no-cyclictest", action="store_true")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None, help="work directory to keep (daemon.log, config)")
+    ap.add_argument("--models", default="auto", help="parameter file (default: the cached calibration)")
+    ap.add_argument("--dump", default=None, help="save the window's per-tick late/compute to this .npz")
     args = ap.parse_args(argv)
 
     work = Path(args.keep or tempfile.mkdtemp(prefix="bench-loop-"))
     work.mkdir(parents=True, exist_ok=True)
-    cfg = bench_config(args.rate, args.priority, args.policy, work / "run", args.lock_memory)
+    cfg = bench_config(args.rate, args.priority, args.policy, work / "run", args.lock_memory,
+                       args.models)
     cfg = ensure_sim_calibration(cfg, default_config_path("sim.yaml"), "bench_loop")
     print(f"bench_loop: starting the daemon at {args.rate:g} Hz ({work}/daemon.log; a first run "
           f"at a new rate calibrates first)", file=sys.stderr)
@@ -201,6 +204,8 @@ def main(argv=None) -> int:
         t0, t1 = st0["loop"]["ticks"], st1["loop"]["ticks"]
         cols = reader.columns(t0, t1)
         late, comp = cols["late_us"], cols["compute_us"]
+        if args.dump:
+            np.savez(args.dump, **cols)
         ticks = t1 - t0
         misses = st1["loop"]["overruns"] - st0["loop"]["overruns"]
         result.update({

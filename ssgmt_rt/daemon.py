@@ -239,7 +239,9 @@ class Publisher(threading.Thread):
 
     def _send(self, sock: zmq.Socket, topic: str, frames: list[bytes]) -> None:
         try:
-            sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
+            # copy=True: a zero-copy send would have pyzmq's own (normal-priority) garbage thread take
+            # the GIL to release the buffer: preempted by other processes there, it stalls the loop
+            sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=True)
             self.sent_frames += 1
         except zmq.Again:
             self.send_errors += 1

@@ -46,6 +46,7 @@ Public API (the lead's ``ssgmt simulate`` and the daemon build on it)
 
 from __future__ import annotations
 
+import array
 import ctypes
 import ctypes.util
 import gc
@@ -56,6 +57,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
+
+import numpy as np
 
 from drivers.interface import Rig, RigError, Sample
 from ssgmt_rt.config import ConfigError, bounds
@@ -261,8 +264,9 @@ class LoopStats:
         self.compute_max_s = 0.0
         self.late_sum_s = 0.0
         self.compute_sum_s = 0.0
-        self.late_hist = [0] * (self.n_bins + 1)
-        self.compute_hist = [0] * (self.n_bins + 1)
+        # array('q'): as cheap as a list to bump per tick, and readable as numpy without a copy
+        self.late_hist = array.array("q", bytes(8 * (self.n_bins + 1)))
+        self.compute_hist = array.array("q", bytes(8 * (self.n_bins + 1)))
 
     def record(self, late_s: float, compute_s: float, missed: bool, t_s: float) -> None:
         self.ticks += 1
@@ -290,34 +294,34 @@ class LoopStats:
             self.consecutive_misses = 0
 
     @staticmethod
-    def _percentile(hist: list[int], q: float, bin_s: float, max_s: float) -> float:
-        total = sum(hist)
+    def _percentile(cum: np.ndarray, q: float, bin_s: float, max_s: float) -> float:
+        """From a cumulative histogram (numpy; the reader's thread holds the GIL only briefly)."""
+        total = int(cum[-1]) if len(cum) else 0
         if total == 0:
             return 0.0
-        target = q * total
-        acc = 0
-        for i, n in enumerate(hist):
-            acc += n
-            if acc >= target:
-                return min((i + 1) * bin_s, max_s)
-        return max_s
+        i = int(np.searchsorted(cum, q * total, side="left"))
+        return min((i + 1) * bin_s, max_s)
+
+    def _cum(self, kind: str) -> np.ndarray:
+        hist = self.late_hist if kind == "late" else self.compute_hist
+        return np.cumsum(np.frombuffer(hist, dtype=np.int64))
 
     def percentile_us(self, kind: str, q: float) -> float:
         """``kind`` "late" or "compute"; ``q`` in [0, 1]."""
-        hist, mx = ((list(self.late_hist), self.late_max_s) if kind == "late"
-                    else (list(self.compute_hist), self.compute_max_s))
-        return 1e6 * self._percentile(hist, q, self.bin_s, mx)
+        mx = self.late_max_s if kind == "late" else self.compute_max_s
+        return 1e6 * self._percentile(self._cum(kind), q, self.bin_s, mx)
 
     def late_histogram_us(self) -> tuple[list[float], list[int]]:
         """(bin lower edges in µs, counts) up to the last non-empty bin (the overflow bin last)."""
-        hist = list(self.late_hist)
-        last = max((i for i, n in enumerate(hist) if n), default=0)
-        return [i * self.bin_s * 1e6 for i in range(last + 1)], hist[: last + 1]
+        hist = np.frombuffer(self.late_hist, dtype=np.int64).copy()
+        nz = np.flatnonzero(hist)
+        last = int(nz[-1]) if nz.size else 0
+        return [i * self.bin_s * 1e6 for i in range(last + 1)], hist[: last + 1].tolist()
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready figures: what ``ssgmt status --json`` shows under ``loop``."""
-        late = list(self.late_hist)
-        comp = list(self.compute_hist)
+        late = self._cum("late")
+        comp = self._cum("compute")
         b = self.bin_s
         lmax, cmax = self.late_max_s, self.compute_max_s
         ticks = self.ticks
