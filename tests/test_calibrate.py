@@ -1,0 +1,146 @@
+"""Calibration experiments through the driver interface, on a small stand-in rig (fast), and the
+``ssgmt calibrate`` command's argument errors. The simulated rig's bars are in test_calibrate_sim.py."""
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.interface import Capabilities, Rig
+from ssgmt_rt.calibrate import (CalibrationConfig, _parse_temperatures, run_calibration, run_waveform,
+                                sim_chamber, summary)
+from ssgmt_rt.cli import main
+from ssgmt_rt.config import ConfigError, load_section
+from ssgmt_rt.control.composite import CompositeController
+from test_control_composite import PERIOD, SINE, StandinPlant, rrms, run, settle
+
+
+class StandinRig(Rig):
+    """The stand-in plant behind the Rig interface; an optional 'chamber' shifts it thermally."""
+
+    def __init__(self, chamber=False):
+        self.plant = StandinPlant()
+        self.on = False
+        self.opened = False
+        self.closed = False
+        self.ambient_calls = []
+        if chamber:
+            self.set_ambient_c = self._set_ambient
+
+    def _set_ambient(self, t):
+        self.ambient_calls.append(t)
+        self.plant.temperature_c = t
+        self.plant.offset = -0.5 * (t - 25.0)        # thermal expansion
+
+    def open(self, period_s):
+        self.opened = True
+        return self.capabilities()
+
+    def capabilities(self):
+        return Capabilities(name="stand-in", period_s=PERIOD, simulated=True, has_reference_displacement=True,
+                            has_force=False, has_temperature=True, has_lockin_phase=True,
+                            current_limit_a=3.0, stroke_m=95e-6)
+
+    def close(self):
+        self.closed = True
+
+    def read(self):
+        return self.plant.step()
+
+    def write(self, current_a):
+        self.plant.current = current_a if self.on else 0.0
+
+    def enable_output(self, on):
+        self.on = on
+
+    def safe(self):
+        self.plant.current = 0.0
+
+
+QUICK = {
+    "settle_s": 0.2,
+    "quasi_static": {"current_min_a": -0.5, "current_max_a": 2.5, "displacement_max_um": None,
+                     "frequency_hz": 0.5, "major_loops": 2, "minor_centres": [0.3, 0.6],
+                     "minor_amplitudes": [0.2], "minor_frequency_hz": 1.0, "minor_loops": 2},
+    "static": {"frequency_hz": 0.5, "periods": 2},
+    "frequency_response": {"duration_s": 4.0, "sensing_duration_s": 4.0},
+    "validation": {"frequencies_hz": [1.0, 5.0], "min_duration_s": 1.0},
+    "max_centres": 800,
+}
+
+
+def quick(**kw):
+    return load_section(CalibrationConfig, {**QUICK, **kw}, "calibration")
+
+
+def test_run_waveform_records_each_tick():
+    rig = StandinRig()
+    rig.open(PERIOD)
+    rig.enable_output(True)
+    cmd = np.linspace(0.0, 1.0, 50)
+    rec = run_waveform(rig, cmd, period_s=PERIOD)
+    assert len(rec) == 50
+    # sample n was read before command n was written: it reflects command n - 1
+    assert np.allclose(rec.data["current_a"][1:], cmd[:-1])
+    assert np.array_equal(rec.applied_a()[1:], cmd[:-1])
+    assert np.all(np.isfinite(rec.ref_um))
+    with pytest.raises(ConfigError, match="current limit"):
+        run_waveform(rig, np.full(5, 4.0), period_s=PERIOD, label="too much")
+    with pytest.raises(ValueError, match="finite"):
+        run_waveform(rig, np.array([0.0, math.nan]), period_s=PERIOD)
+
+
+def test_calibration_on_a_standin_rig_gives_a_working_controller():
+    rig = StandinRig()
+    models, results = run_calibration(rig, quick(temperatures_c=[25.0]), rig_name="stand-in")
+    assert rig.closed
+    assert models.temperatures_c[0] == pytest.approx(25.0)
+    assert models.sensing_delay_ticks == pytest.approx(2.5, abs=0.3)   # 2 ticks + the reference lag
+    fit = models.levels[0].fit
+    assert fit["static_forward"]["rrms_pct"] < 1.0
+    assert fit["static_inverse"]["rrms_pct"] < 1.0
+    assert all(v["rrms_pct"] < 1.5 for v in fit["dynamic_model"].values())
+    assert models.provenance["rig"] == "stand-in" and "date" in models.provenance
+    s = summary(models)
+    assert s["levels"][0]["static_forward_rrms_pct"] == fit["static_forward"]["rrms_pct"]
+    plant = StandinPlant()
+    ctrl = CompositeController.from_models(models, PERIOD, mode="hybrid")
+    settle(ctrl, plant)
+    # the stand-in's laser is instantaneous: the 0.5-tick reference lag of the default config
+    # makes a small phase error, well inside 1 %
+    assert rrms(run(ctrl, plant, SINE, 6.0)) < 1.0
+
+
+def test_several_temperatures_need_a_chamber():
+    with pytest.raises(ConfigError, match="chamber"):
+        run_calibration(StandinRig(), quick(temperatures_c=[22.0, 40.0]))
+
+
+def test_chamber_hook_sets_each_temperature():
+    rig = StandinRig(chamber=True)
+    chamber = sim_chamber(rig)
+    assert chamber is not None and sim_chamber(StandinRig()) is None
+    models, _ = run_calibration(rig, quick(temperatures_c=[22.0, 40.0]), chamber=chamber)
+    assert rig.ambient_calls == [22.0, 40.0]
+    assert models.temperatures_c == (22.0, 40.0)
+    assert [lv.ambient_c for lv in models.levels] == [22.0, 40.0]
+
+
+def test_parse_temperatures():
+    assert _parse_temperatures("70, 22,40") == [22.0, 40.0, 70.0]
+    for bad, words in (("22,x", "not a number"), ("22,22", "repeated"), ("", "no temperature"),
+                       ("500", "outside")):
+        with pytest.raises(ConfigError, match=words):
+            _parse_temperatures(bad)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert main(["calibrate", "--out", str(tmp_path / "x.npz"), "--temperatures", "22,abc"]) == 2
+    err = capsys.readouterr().err
+    assert "--temperatures" in err and "abc" in err and "Traceback" not in err
+    assert main(["calibrate", "--out", str(tmp_path / "x.npz"), "--merge", str(tmp_path / "none.npz")]) == 2
+    assert "cannot read parameter file" in capsys.readouterr().err
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("rig: {driver: sim}\ncalibration: {pi_order: 0}\n")
+    assert main(["calibrate", "--config", str(cfg), "--out", str(tmp_path / "x.npz")]) == 2
+    assert "calibration.pi_order" in capsys.readouterr().err
