@@ -13,8 +13,9 @@ What is fitted, under this repository's model (drivers/sim/plant.py, drivers/sim
   950 Hz is 345.6 → 185.7 mV over the same sweep, falling monotonically, and the self-sensing
   resonance f_sr (the f_s of maximum R, Fig. 7 protocol: bias → 10 kA/m, then up) has its minimum
   at H_a = 20 kA/m at 950 Hz;
-* every parameter is pulled weakly towards its starting value (spec/physics.md), so the fit stays
-  physical where the targets leave it free.
+* every parameter is pulled weakly towards the value it starts from (the configuration's; the first
+  calibration started from spec/physics.md), so the fit stays physical where the targets leave it
+  free and a rerun on a calibrated file moves nothing by more than a fraction of a percent.
 
 The model is evaluated exactly as the rig runs it at rest (the lock-in's R at steady state is the
 phasor's RMS), with the plant moved quasi-statically (``Plant.move_quasi_static``) along the same field
