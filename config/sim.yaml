@@ -96,7 +96,7 @@ rig:
 loop:
   rate_hz: 1000.0   # 100 Hz .. 10 kHz
   wait_policy: sleep   # sleep | sleep_spin (spin the last spin_s before each deadline; never at real-time priority)
-  priority: 0   # SCHED_FIFO priority of the loop thread (1..99) where permitted; 0 = normal scheduling
+  priority: 40   # SCHED_FIFO priority of the loop thread (1..99) where permitted (root, LimitRTPRIO=, or rtprio in limits.conf), else a warning and normal scheduling; 0 = normal scheduling
   lock_memory: false   # mlockall where permitted
   max_consecutive_misses: 100   # a run of missed deadlines this long latches a fault (a shared machine misses some)
 supervisor:

@@ -22,7 +22,9 @@ closed, exit status 0.
 
 Configuration sections read from the file: ``rig`` (drivers.registry), ``loop``
 (:class:`ssgmt_rt.loop.LoopConfig`), ``supervisor`` (:class:`ssgmt_rt.supervisor.SupervisorConfig`),
-``daemon`` (:class:`DaemonConfig`), ``controller`` (the control core's section).
+``daemon`` (:class:`DaemonConfig`), ``control`` (the composite controller's parameters) and
+``faults`` (:class:`ssgmt_rt.faults.FaultConfig`: the per-tick fault monitor that runs before the
+supervisor, ``ssgmt_rt.faults.monitored_tick``, as in ``ssgmt simulate``).
 """
 
 from __future__ import annotations
@@ -471,7 +473,14 @@ class Daemon:
                               enable_output=self.rig.enable_output,
                               on_event=self.publisher.post_event,
                               on_experiment_done=self._experiment_done)
-        self.loop = loop_from_config(self.loop_cfg, self.rig, self.sup.tick, on_fault=self.sup.fault,
+        # the same tick function as `ssgmt simulate`: the fault monitor, then the supervisor
+        from ssgmt_rt.faults import FaultConfig, FaultMonitor, loop_cause, monitored_tick
+
+        self.monitor = FaultMonitor(load_section(FaultConfig, self.config.get("faults"), "faults"),
+                                    period, capabilities=caps)
+        sup = self.sup
+        self.loop = loop_from_config(self.loop_cfg, self.rig, monitored_tick(sup, self.monitor),
+                                     on_fault=lambda message: sup.fault(loop_cause(message)),
                                      observer=self._make_observer())
         self.ctx = zmq.Context()
         self.publisher.start()
