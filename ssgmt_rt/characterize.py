@@ -527,8 +527,9 @@ def write_plots(res: dict, directory) -> list[Path]:
 
     rs = res["resonance"]
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for h, r in zip(rs["h_a_kam"], rs["r_mv"]):
-        ax.plot(rs["frequency_hz"], r, label=f"{h:.0f} kA/m")
+    colours = plt.cm.viridis(np.linspace(0.0, 0.95, len(rs["h_a_kam"])))
+    for h, r, col in zip(rs["h_a_kam"], rs["r_mv"], colours):
+        ax.plot(rs["frequency_hz"], r, color=col, label=f"{h:.0f} kA/m")
     ax.set(xlabel="f_s (Hz)", ylabel="R (mV)", title="Fig. 7: self-sensing signal vs f_s")
     ax.legend(fontsize=7, ncol=2)
     save(fig, "fig07_resonance.png")
