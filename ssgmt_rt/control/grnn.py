@@ -100,37 +100,62 @@ class GRNN:
         s = self.standardise(self.centres)                    # (N, D)
         inv2 = 1.0 / (self.sigma * self.sigma)
         n, d = s.shape
-        # logit_i = s(x)·c_i/σ² − ‖c_i‖²/2σ² (the −‖s(x)‖²/2σ² term is common and cancels)
-        self._ct = np.empty((d + 1, n))
-        self._ct[:d] = s.T
-        self._ct[d] = -0.5 * inv2 * np.sum(s * s, axis=1)
+        # With s(x) = (x − m)/std:  −‖s(x) − c_i‖²/2σ² = a_i·x + b_i − ‖s(x)‖²/2σ², where
+        # a_i = c_i/(std σ²) and b_i = −a_i·m − ‖c_i‖²/2σ². One product of [x, 1, −‖s(x)‖²/2σ²]
+        # with the rows [a; b; 1] gives the exact log-kernels (≤ 0; 0 at a centre), so the
+        # log-sum-exp shift is known without a max over the centres.
+        a = s / (self.std * self.sigma * self.sigma)
+        self._ct = np.empty((d + 2, n))
+        self._ct[:d] = a.T
+        self._ct[d] = -(a @ self.mean) - 0.5 * inv2 * np.sum(s * s, axis=1)
+        self._ct[d + 1] = 1.0
         self._y2 = np.empty((n, 2))
         self._y2[:, 0] = self.targets
         self._y2[:, 1] = 1.0
-        self._q = np.zeros(d + 1)
+        self._q = np.zeros(d + 2)
         self._q[d] = 1.0
-        self._qd = self._q[:d]
-        self._scale = inv2 / self.std
+        self._d = d
+        self._inv_std = (1.0 / self.std).tolist()
+        self._mean_l = self.mean.tolist()
+        self._half_inv2 = 0.5 * inv2
         self._buf = np.empty(n)
         self._out = np.empty(2)
         self._cs = s
 
     # -------------------------------------------------------------- per tick
-    def step(self, x: np.ndarray) -> float:
-        """ŷ for one raw input vector ``x`` (D,), allocation-free (preallocated buffers)."""
-        q = self._qd
-        np.subtract(x, self.mean, out=q)
-        np.multiply(q, self._scale, out=q)
+    def step(self, x) -> float:
+        """ŷ for one raw input vector ``x`` (D,), allocation-free (preallocated buffers).
+
+        Four numpy calls: one product for the log-kernels, a clip, exp, one product for numerator
+        and denominator together. If ``x`` is so far from every centre that all kernels vanish,
+        the exact max-shifted log-sum-exp is used instead (the nearest centre's target).
+        """
+        q = self._q
+        d = self._d
+        ss = 0.0
+        for k in range(d):
+            xk = x[k]
+            q[k] = xk
+            sk = (xk - self._mean_l[k]) * self._inv_std[k]
+            ss += sk * sk
+        q[d + 1] = -self._half_inv2 * ss
         buf = self._buf
-        np.dot(self._q, self._ct, out=buf)
-        np.subtract(buf, buf.max(), out=buf)
+        np.dot(q, self._ct, out=buf)
         # exp's underflow path is ~15x slower than its normal path: clip far-away centres first
-        # (e^-600 ≈ 1e-261 is as good as zero against the nearest centre's weight of 1).
+        # (e^-600 ≈ 1e-261 is as good as zero against a kernel near 1).
         np.maximum(buf, -600.0, out=buf)
         np.exp(buf, out=buf)
         o = self._out
         np.dot(buf, self._y2, out=o)
-        return float(o[0] / o[1])
+        den = o[1]
+        if den < 1e-200:                     # no centre within reach: shift by the exact max
+            np.dot(q, self._ct, out=buf)
+            np.subtract(buf, buf.max(), out=buf)
+            np.maximum(buf, -600.0, out=buf)
+            np.exp(buf, out=buf)
+            np.dot(buf, self._y2, out=o)
+            den = o[1]
+        return float(o[0] / den)
 
     # -------------------------------------------------------------- whole signal
     def predict(self, x, chunk: int = 2048) -> np.ndarray:
