@@ -483,6 +483,16 @@ class Daemon:
                                      on_fault=lambda message: sup.fault(loop_cause(message)),
                                      observer=self._make_observer())
         self.ctx = zmq.Context()
+        if self.loop_cfg.priority > 0:
+            # libzmq's I/O thread carries every telemetry frame and command: at real-time priority
+            # (below the loop's) ordinary processes cannot delay it. Must be set before any socket.
+            prio = (self.dcfg.aux_priority if self.dcfg.aux_priority >= 0
+                    else max(1, self.loop_cfg.priority - 10))
+            try:
+                self.ctx.set(zmq.THREAD_SCHED_POLICY, os.SCHED_FIFO)
+                self.ctx.set(zmq.THREAD_PRIORITY, prio)
+            except (zmq.ZMQError, AttributeError) as exc:
+                self.loop.warnings.append(f"zmq I/O thread priority not set ({exc})")
         self.publisher.start()
         self.publisher.bound.wait(5)
         if self.publisher.error is not None:
