@@ -39,7 +39,8 @@ Public API (the lead's ``ssgmt simulate`` and the daemon build on it)
   mlockall(MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT); each one that is not permitted adds a warning to
   ``Loop.warnings`` (and the log) instead of failing. ``gc_mode``: ``"normal"``; ``"freeze"``
   (gc.freeze() before the loop); ``"manual"`` (freeze, disable the collector in the hot loop and run
-  a young-generation collection every ``gc_every_ticks`` ticks, after the tick's work).
+  a collection every ``gc_every_ticks`` ticks after the tick's work: the young generation, every
+  10th time the middle one, every 100th the old one).
 - ``LoopConfig`` (the ``loop:`` section of a configuration) and ``loop_from_config(cfg, rig, tick_fn,
   clock=None, ...)``.
 """
@@ -558,7 +559,11 @@ class Loop:
                 self.tick_index = k + 1
                 j += 1
                 if gc_every and self.tick_index % gc_every == 0:
-                    gc.collect(0)
+                    # young generation every gc_every ticks, the middle one every 10th time, the
+                    # old one every 100th: cyclic garbage is still freed (the frozen start-up heap
+                    # is never scanned), each collection in one tick's slack
+                    n = self.tick_index // gc_every
+                    gc.collect(2 if n % 100 == 0 else 1 if n % 10 == 0 else 0)
         except BaseException:
             rig.safe()
             raise

@@ -937,10 +937,9 @@ class Supervisor:
         self.last_sample = sample
         if self._queue:
             self._drain()
-        if self.debug_stall_s:
-            import time as _time
+        if self.debug_stall_s:              # test-only (the daemon gates it behind config)
             stall, self.debug_stall_s = self.debug_stall_s, 0.0
-            _time.sleep(stall)
+            time.sleep(stall)
         if self.state not in (FAULT, OFF):
             self._check_sample(sample)
         st = self.state
