@@ -280,3 +280,24 @@ def test_reset_state_restores_the_calibrated_filters(models):
     assert ctrl.weights()["c"] != c0
     ctrl.reset_state()
     assert ctrl.weights()["g"] == g0 and ctrl.weights()["c"] == c0
+
+
+def test_per_tick_path_allocates_no_arrays(models):
+    """Steady-state ticks allocate no numpy buffers (a 1000-centre GRNN temporary alone is 8 kB)."""
+    import tracemalloc
+
+    plant = StandinPlant()
+    ctrl = CompositeController.from_models(models, PERIOD, mode="hybrid_feedback")
+    ctrl.set_trajectory(SINE)
+    samples = [plant.step() for _ in range(64)]
+    for k in range(200):
+        ctrl.step(samples[k % 64], k * PERIOD)
+    tracemalloc.start()
+    try:
+        tracemalloc.reset_peak()
+        for k in range(200, 500):
+            ctrl.step(samples[k % 64], k * PERIOD)
+        current, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 4096, peak
