@@ -47,7 +47,7 @@ from ssgmt_rt.control.hysteresis import PIModel, fit_pi, rrms_pct
 from ssgmt_rt.control.nlms import fir_group_delay_ticks, fir_response, fit_fir, fractional_delay
 from ssgmt_rt.control.params import ControlModels, LevelModels, load_models, merge_models, save_models
 
-__all__ = ["CalibrationConfig", "Record", "run_waveform", "sim_chamber", "calibrate_level",
+__all__ = ["CalibrationConfig", "Record", "run_waveform", "while_holding", "sim_chamber", "calibrate_level",
            "run_calibration", "summary", "fit_sensor", "choose_sensor_inputs", "register"]
 
 Progress = Callable[[str, float], None]
@@ -288,6 +288,44 @@ def sim_chamber(rig: Rig) -> Chamber | None:
     return chamber
 
 
+def while_holding(rig: Rig, period_s: float, current_a: float, fn: Callable[[], Any]) -> Any:
+    """Run ``fn()`` (a fit) while the loop keeps commanding ``current_a``, and return its result.
+
+    On a real rig time runs by itself: seconds of fitting without commands would trip the
+    amplifier's watchdog and let the magnetic state wander, so the loop holds the output in this
+    thread while ``fn`` runs in another. A simulated rig's time stands still between reads: ``fn``
+    simply runs.
+    """
+    if rig.capabilities().simulated:
+        return fn()
+    import threading
+
+    from ssgmt_rt.loop import Loop, RealClock
+
+    box: dict[str, Any] = {}
+    done = threading.Event()
+
+    def work() -> None:
+        try:
+            box["value"] = fn()
+        except BaseException as exc:          # re-raised in the caller's thread
+            box["error"] = exc
+        finally:
+            done.set()
+
+    worker = threading.Thread(target=work, name="calibrate-fit", daemon=True)
+    worker.start()
+    faults: list[str] = []
+    Loop(rig, lambda sample, t_s: current_a, RealClock(), period_s, on_fault=faults.append).run(
+        None, stop_event=done)
+    worker.join()
+    if "error" in box:
+        raise box["error"]
+    if faults:
+        raise RuntimeError(f"rig fault while holding {current_a:g} A during a fit: {faults[0]}")
+    return box["value"]
+
+
 def _settle(rig: Rig, current_a: float, cfg: CalibrationConfig, label: str) -> None:
     """Hold ``current_a`` for ``settle_s`` (magnetic and mechanical transients die out)."""
     n = max(2, int(round(cfg.settle_s / cfg.period_s)))
@@ -483,22 +521,26 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
     _check_record(rec, "quasi-static sweeps")
     i_app, y_ref, temp = rec.applied_a(), rec.ref_um, rec.temperature_c
     cov = temp if np.ptp(temp) >= cfg.min_temperature_span_c else None
-    fwd = fit_pi(i_app, y_ref, m=cfg.pi_m, order=cfg.pi_order, input_unit="a", output_unit="um", cov=cov)
-    inv = fit_pi(y_ref, i_app, m=cfg.pi_m, order=cfg.pi_order, input_unit="um", output_unit="a", cov=cov)
-    fit["compensator_forward"] = _fit_summary(fwd)
-    fit["compensator_inverse"] = _fit_summary(inv)
-    if sensor_inputs is None:
-        if cfg.sensor_inputs is not None:
-            sensor_inputs = tuple(cfg.sensor_inputs)
-            scores = {}
-        else:
-            sensor_inputs, scores = choose_sensor_inputs(rec, cfg.max_centres, cfg.seed)
-    else:
-        scores = {}
     n_levels = max(1, min(2, len(cfg.temperatures_c)))
     per_level = max(50, cfg.max_centres // n_levels)
-    net, beta, t_mean, loo = fit_sensor(rec.features(sensor_inputs), y_ref, temp, sensor_inputs, per_level,
-                                        cfg.seed, min_span_c=cfg.min_temperature_span_c)
+
+    def fit_compensator_and_sensor():
+        fwd = fit_pi(i_app, y_ref, m=cfg.pi_m, order=cfg.pi_order, input_unit="a", output_unit="um", cov=cov)
+        inv = fit_pi(y_ref, i_app, m=cfg.pi_m, order=cfg.pi_order, input_unit="um", output_unit="a", cov=cov)
+        names, scores = sensor_inputs, {}
+        if names is None:
+            if cfg.sensor_inputs is not None:
+                names = tuple(cfg.sensor_inputs)
+            else:
+                names, scores = choose_sensor_inputs(rec, cfg.max_centres, cfg.seed)
+        sensor = fit_sensor(rec.features(names), y_ref, temp, names, per_level, cfg.seed,
+                            min_span_c=cfg.min_temperature_span_c)
+        return fwd, inv, names, scores, sensor
+
+    fwd, inv, sensor_inputs, scores, (net, beta, t_mean, loo) = while_holding(
+        rig, per, float(wave[-1]), fit_compensator_and_sensor)
+    fit["compensator_forward"] = _fit_summary(fwd)
+    fit["compensator_inverse"] = _fit_summary(inv)
     fit["sensor"] = {"inputs": list(sensor_inputs), "centres": net.n_centres, "sigma": net.sigma,
                      "loo_rmse_um": loo, "temp_slope_um_per_c": beta, "subset_loo_rmse_um": scores}
 
@@ -509,8 +551,9 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
     records["static"] = srec
     _check_record(srec, "static hysteresis")
     s_cov = srec.temperature_c if np.ptp(srec.temperature_c) >= cfg.min_temperature_span_c else None
-    s_fwd = fit_pi(srec.applied_a(), srec.ref_um, m=cfg.pi_m, order=cfg.pi_order, cov=s_cov)
-    s_inv = fit_pi(srec.ref_um, srec.applied_a(), m=cfg.pi_m, order=cfg.pi_order, cov=s_cov)
+    s_fwd, s_inv = while_holding(rig, per, float(sw[-1]), lambda: (
+        fit_pi(srec.applied_a(), srec.ref_um, m=cfg.pi_m, order=cfg.pi_order, cov=s_cov),
+        fit_pi(srec.ref_um, srec.applied_a(), m=cfg.pi_m, order=cfg.pi_order, cov=s_cov)))
     fit["static_forward"] = _fit_summary(s_fwd)
     fit["static_inverse"] = _fit_summary(s_inv)
 
@@ -538,24 +581,28 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
         last = i_fr[-1]
         fr_runs[name] = (demand, frec)
     demand, frec = fr_runs["wide"]
-    # The Hammerstein model's linear part: from v = H(current) (the forward model, with its memory
-    # replayed from the start of the calibration and the temperature covariate) to the laser.
-    # A light ridge: the band-limited input leaves the taps undetermined above the band, and
-    # unregularised they grow into huge cancelling values that amplify any out-of-band input.
-    _, z_fwd = fwd.model.evaluate(np.concatenate((i_app, srec.applied_a())))
-    v_wide, z_fwd = fwd.model.evaluate(frec.applied_a(), z0=z_fwd,
-                                       cov=None if cov is None else frec.temperature_c)
-    g_r = fit_fir(v_wide, frec.ref_um, fr.taps, skip=skip, ridge=fr.ridge, ridge_growth=fr.ridge_growth)
     demand_t, frec_t = fr_runs["tracking"]
-    y_s = net.predict(frec_t.features(sensor_inputs)) + beta * (frec_t.temperature_c - t_mean)
-    # what the loop sees: from the demand (the input of H⁻¹) to the sensed displacement
-    g_s = fit_fir(demand_t, y_s, fr.taps, skip=skip, ridge=fr.ridge, ridge_growth=fr.ridge_growth)
-    # the sensing chain's delay relative to the laser, measured directly between the two records
-    delay, sens_gain = fractional_delay(frec_t.ref_um[skip:], y_s[skip:])
-    delay += cfg.reference_lag_ticks
+
+    def fit_dynamics():
+        # The Hammerstein model's linear part: from v = H(current) (the forward model, with its
+        # memory replayed from the start of the calibration and the temperature covariate) to the
+        # laser. A light ridge: the band-limited input leaves the taps undetermined above the band,
+        # and unregularised they grow into huge cancelling values that amplify any out-of-band input.
+        _, z_f = fwd.model.evaluate(np.concatenate((i_app, srec.applied_a())))
+        v_wide, z_f = fwd.model.evaluate(frec.applied_a(), z0=z_f,
+                                         cov=None if cov is None else frec.temperature_c)
+        g_ref = fit_fir(v_wide, frec.ref_um, fr.taps, skip=skip, ridge=fr.ridge, ridge_growth=fr.ridge_growth)
+        sensed = net.predict(frec_t.features(sensor_inputs)) + beta * (frec_t.temperature_c - t_mean)
+        # what the loop sees: from the demand (the input of H⁻¹) to the sensed displacement
+        g_sensed = fit_fir(demand_t, sensed, fr.taps, skip=skip, ridge=fr.ridge, ridge_growth=fr.ridge_growth)
+        # the sensing chain's delay relative to the laser, measured directly between the two records
+        d_ticks, gain = fractional_delay(frec_t.ref_um[skip:], sensed[skip:])
+        sensed_wide = net.predict(frec.features(sensor_inputs)) + beta * (frec.temperature_c - t_mean)
+        return g_ref, z_f, sensed, g_sensed, d_ticks + cfg.reference_lag_ticks, gain, sensed_wide
+
+    g_r, z_fwd, y_s, g_s, delay, sens_gain, y_s_wide = while_holding(rig, per, float(last), fit_dynamics)
     f = np.geomspace(max(fr.band_min_hz, 0.1), fr.band_max_hz, 50)
     mag = np.abs(fir_response(g_r.weights, f, per)) / abs(g_r.dc_gain())
-    y_s_wide = net.predict(frec.features(sensor_inputs)) + beta * (frec.temperature_c - t_mean)
     fit["frequency_response"] = {
         "fir_ref_rrms_pct": g_r.rrms_pct, "fir_sensed_rrms_pct": g_s.rrms_pct,
         "dc_gain_ref": g_r.dc_gain(), "dc_gain_sensed": g_s.dc_gain(),

@@ -144,3 +144,48 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     cfg.write_text("rig: {driver: sim}\ncalibration: {pi_order: 0}\n")
     assert main(["calibrate", "--config", str(cfg), "--out", str(tmp_path / "x.npz")]) == 2
     assert "calibration.pi_order" in capsys.readouterr().err
+
+
+class RealTimeStandin(StandinRig):
+    """The stand-in posing as a real rig (its time runs by itself: the loop uses a real clock)."""
+
+    def __init__(self):
+        super().__init__()
+        self.writes = []
+
+    def capabilities(self):
+        import dataclasses
+        return dataclasses.replace(super().capabilities(), simulated=False)
+
+    def write(self, current_a):
+        self.writes.append(current_a)
+        super().write(current_a)
+
+
+def test_fits_on_a_real_rig_run_while_the_loop_holds_the_output():
+    import time
+
+    from ssgmt_rt.calibrate import while_holding
+
+    rig = RealTimeStandin()
+    rig.open(PERIOD)
+    rig.enable_output(True)
+
+    def slow_fit():
+        time.sleep(0.15)
+        return 42
+
+    assert while_holding(rig, PERIOD, 0.8, slow_fit) == 42
+    # the output was commanded every period meanwhile (the amplifier's watchdog stays fed)
+    assert len(rig.writes) >= 100 and set(rig.writes) == {0.8}
+
+    def broken():
+        raise ValueError("fit diverged")
+
+    with pytest.raises(ValueError, match="diverged"):
+        while_holding(rig, PERIOD, 0.8, broken)
+    # on the simulated stand-in the fit just runs (simulated time stands still)
+    sim = StandinRig()
+    sim.open(PERIOD)
+    reads = sim.plant.seq
+    assert while_holding(sim, PERIOD, 0.8, lambda: 7) == 7 and sim.plant.seq == reads
