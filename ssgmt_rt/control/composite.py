@@ -3,7 +3,9 @@
 API (what the loop, the daemon and ``ssgmt simulate`` use)
 ----------------------------------------------------------
 ``ctrl = CompositeController.from_file(path, period_s=1e-3, **params)`` (or ``from_models(models,
-period_s, **params)`` / ``CompositeController(models, ControlParams(...), period_s)``), then per tick::
+period_s, **params)``, ``from_config(models, control_section, period_s)`` for a ``control:``
+mapping, or ``CompositeController(models, ControlParams(...), period_s)``; the keyword arguments
+``rig_current_limit_a`` / ``rig_stroke_um`` narrow the limits to the rig's), then per tick::
 
     current_a = ctrl.step(sample, t_s)      # sample: drivers.interface.Sample; t_s: loop time (s)
 
@@ -17,6 +19,9 @@ and, between ticks (not real-time critical):
 - ``set_params(**kw) -> dict``: any field of :class:`ControlParams` (gains, step sizes, limits,
   preview, manual current); validated as a whole, ConfigError (a ValueError) naming the key on a bad
   or unknown one, nothing changed then; returns ``params()``;
+- ``sense_um(sample) -> float``: the self-sensing estimate alone (no state but the temperature
+  bracket changes; the supervisor uses it to start a move where the tool is);
+- ``trajectory``: the trajectory in force;
 - ``params() -> dict``, ``weights() -> dict`` (Ĝ and C taps and bias weights, as lists),
   ``weights_view()`` (the live numpy arrays, no copy), ``reset_state()`` (filters back to their
   calibrated start, integrator cleared);
@@ -239,7 +244,9 @@ class CompositeController:
         g, c = self.g_hat.nlms, self.c.nlms
         g.set_step(new.mu_g, new.tau_g_um2)
         c.set_step(new.mu_c, new.tau_c_um2)
-        if (new.bias_tap, new.bias_value_um, new.c_init) != (old.bias_tap, old.bias_value_um, old.c_init):
+        # C's and Ĝ's start depends on these: begin again from the calibrated filters
+        if (new.bias_tap, new.bias_value_um, new.c_init, new.preview_ticks, new.sensing_delay_ticks) != \
+                (old.bias_tap, old.bias_value_um, old.c_init, old.preview_ticks, old.sensing_delay_ticks):
             self.reset_state()
         return self.params()
 
@@ -369,7 +376,10 @@ class CompositeController:
             self.bad_samples += 1
             if self.bad_samples >= self.p.max_bad_samples:
                 raise SensorError(f"controller: {self.bad_samples} invalid samples in a row ({why})")
-            i_hold = self._last_i if self._last_i == self._last_i else 0.5 * (self._cmin + self._cmax)
+            i_hold = self._last_i
+            if i_hold != i_hold:                     # nothing commanded yet: what the amplifier gives
+                i_hold = sample.current_a if math.isfinite(sample.current_a) else 0.0
+                i_hold = min(max(i_hold, self._cmin), self._cmax)
             self.last_current_a = i_hold
             return i_hold
         self.bad_samples = 0
@@ -442,6 +452,8 @@ class CompositeController:
         elif i_cmd > self._cmax:
             i_cmd, sat = self._cmax, True
         last = self._last_i
+        if last != last:                 # first tick: slew from what the amplifier gives now
+            last = sample.current_a
         if last == last:
             dmax = self._dslew
             if i_cmd > last + dmax:
