@@ -201,10 +201,11 @@ class FaultMonitor:
         has_f = capabilities is None or capabilities.has_force
         has_th = capabilities is None or capabilities.has_lockin_phase
         # (field, lo, hi): one comparison per field per tick; NaN and inf fail it
-        fields: list[tuple[str, float, float]] = [
-            ("lockin_x_v", -_BIG, _BIG), ("lockin_y_v", -_BIG, _BIG), ("current_a", -_BIG, _BIG)]
+        # A rig without the lock-in's phase (the lab rig: R alone on an analog input) has no X/Y/θ.
+        fields: list[tuple[str, float, float]] = [("current_a", -_BIG, _BIG)]
         if has_th:
-            fields.append(("lockin_theta_rad", -_THETA_LIM, _THETA_LIM))
+            fields += [("lockin_x_v", -_BIG, _BIG), ("lockin_y_v", -_BIG, _BIG),
+                       ("lockin_theta_rad", -_THETA_LIM, _THETA_LIM)]
         if has_t:
             fields.append(("temperature_c", cfg.temperature_sensor_min_c, cfg.temperature_sensor_max_c))
         if has_f:

@@ -53,29 +53,49 @@ def cache_dir() -> Path:
     return Path(os.environ.get("SSGMT_CACHE_DIR") or Path.home() / ".cache" / "ssgmt-rt")
 
 
+def _is_sim(config: dict) -> bool:
+    return (config.get("rig") or {}).get("driver", "sim") == "sim"
+
+
 def _sim_rig_config(config: dict, config_path: Path, **overrides: Any):
     from drivers.sim.rig import SimRigConfig
 
     section = dict(config.get("rig") or {})
-    driver = section.pop("driver", "sim")
-    if driver != "sim":
-        raise ConfigError("rig.driver", f"`ssgmt simulate` needs the simulated rig (driver: sim), "
-                                        f"{config_path} has {driver!r}")
+    section.pop("driver", None)
     cfg = load_section(SimRigConfig, section, "rig")
     return replace(cfg, **overrides)
+
+
+def build_rig(config: dict, config_path: Path, *, seed: int, variation: float,
+              ambient_c: float | None = None):
+    """The rig of ``config``. The scenario's ``rig:`` entries (seed, spread, chamber temperature)
+    shape the simulated rig; any other rig (the lab rig, on fakes or real) is built as configured."""
+    if _is_sim(config):
+        from drivers.sim.rig import SimRig
+
+        extra = {} if ambient_c is None else {"ambient_c": ambient_c}
+        return SimRig(_sim_rig_config(config, config_path, seed=seed, variation=variation, **extra))
+    from drivers.registry import rig_from_config
+
+    return rig_from_config(config["rig"], "rig")
 
 
 def auto_calibration(config: dict, config_path: Path, *, seed: int, variation: float,
                      progress: Progress | None = None) -> tuple[Any, Path, bool]:
     """The parameter set for this unit: from the cache, or calibrated now (then cached).
-    Returns (models, path, from_cache)."""
-    from drivers.sim.rig import SimRig
+    Returns (models, path, from_cache). A rig without a chamber is calibrated at one temperature."""
     from ssgmt_rt.calibrate import CalibrationConfig, run_calibration, sim_chamber
     from ssgmt_rt.control.params import ParamFileError, load_models, save_models
 
-    rig_cfg = _sim_rig_config(config, config_path, seed=seed, variation=variation)
-    cal_cfg = load_section(CalibrationConfig, config.get("calibration") or {}, "calibration")
-    key_doc = json.dumps({"rig": to_mapping(rig_cfg), "cal": to_mapping(cal_cfg),
+    rig = build_rig(config, config_path, seed=seed, variation=variation)
+    chamber = sim_chamber(rig)
+    cal_section = dict(config.get("calibration") or {})
+    if chamber is None:
+        cal_section.setdefault("temperatures_c", [float(getattr(rig, "ambient_c", 22.0))])
+        cal_section["temperatures_c"] = cal_section["temperatures_c"][:1]
+    cal_cfg = load_section(CalibrationConfig, cal_section, "calibration")
+    rig_doc = to_mapping(rig.config) if hasattr(rig, "config") else config.get("rig")
+    key_doc = json.dumps({"rig": rig_doc, "seed": seed, "variation": variation, "cal": to_mapping(cal_cfg),
                           "code": _source_digest()}, sort_keys=True, default=str)
     key = hashlib.sha256(key_doc.encode()).hexdigest()[:20]
     path = cache_dir() / f"cal-{key}.npz"
@@ -84,8 +104,8 @@ def auto_calibration(config: dict, config_path: Path, *, seed: int, variation: f
             return load_models(path), path, True
         except ParamFileError as exc:  # a corrupt cache entry is recalibrated, not trusted
             print(f"simulate: ignoring cached calibration: {exc}", file=sys.stderr)
-    rig = SimRig(rig_cfg)
-    models, _ = run_calibration(rig, cal_cfg, chamber=sim_chamber(rig), progress=progress, rig_name="sim")
+    models, _ = run_calibration(rig, cal_cfg, chamber=chamber, progress=progress,
+                                rig_name=str((config.get("rig") or {}).get("driver", "sim")))
     path.parent.mkdir(parents=True, exist_ok=True)
     save_models(models, path)
     return models, path, False
@@ -108,7 +128,6 @@ class Recording:
 def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: str | None = None,
                  models: Any = None, progress: Progress | None = None) -> tuple[dict, Recording]:
     """Run one scenario; returns (report, recording). ``models`` skips the calibration step."""
-    from drivers.sim.rig import SimRig
     from ssgmt_rt.control.composite import CompositeController
     from ssgmt_rt.control.params import load_models
     from ssgmt_rt.control.trajectory import trajectory_from_config
@@ -136,10 +155,11 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
             models = load_models(cal_path)
     wall_cal = time.perf_counter() - wall0
 
-    rig_cfg = _sim_rig_config(config, config_path, seed=scenario.rig.seed,
-                              variation=scenario.rig.variation, ambient_c=scenario.rig.temperature_c)
     clock = SimClock()
-    rig: Any = SimRig(rig_cfg)
+    rig: Any = build_rig(config, config_path, seed=scenario.rig.seed, variation=scenario.rig.variation,
+                         ambient_c=scenario.rig.temperature_c)
+    # Score against the plant's true displacement where the rig has one, else the reference laser.
+    truth = getattr(rig, "true_displacement_m", None)
     sup_cfg = load_section(SupervisorConfig, config.get("supervisor") or {}, "supervisor")
     fault_cfg = load_section(FaultConfig, config.get("faults") or {}, "faults")
     ctrl: Any = CompositeController.from_config(models, config.get("control") or {}, period_s)
@@ -164,13 +184,14 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
             i = state["i"]
             rec["t"][i] = t_s
             rec["d"][i] = ctrl.last_desired_um
-            rec["x"][i] = rig.true_displacement_m() * 1e6
+            rec["x"][i] = (truth() if truth is not None else sample.ref_displacement_m) * 1e6
             rec["y"][i] = ctrl.last_sensed_um
             rec["u"][i] = u
             state["i"] = i + 1
 
     caps = rig.open(period_s)
-    rig.settle_thermal()
+    if hasattr(rig, "settle_thermal"):
+        rig.settle_thermal()
     sup = Supervisor(ctrl, sup_cfg, period_s=period_s, safe_current_a=caps.safe_current_a,
                      current_limit_a=caps.current_limit_a, enable_output=rig.enable_output)
     monitor = FaultMonitor(fault_cfg, period_s, capabilities=caps)
@@ -220,6 +241,8 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
         "duration_s": scenario.duration_s, "score_after_s": scenario.score_after_s,
         **m,
         "sensed_rms_err_um": sensed["rms_um"], "sensed_max_abs_err_um": sensed["max_abs_err_um"],
+        "scored_against": "true displacement" if truth is not None else "reference laser",
+        "rig": str((config.get("rig") or {}).get("driver", "sim")),
         "state_at_end": end_state, "loop": loop.stats.summary(),
         "calibration": {"path": str(cal_path) if cal_path else None, "cached": cal_cached,
                         "wall_s": round(wall_cal, 2)},
@@ -268,7 +291,7 @@ def format_report(rep: dict) -> str:
         f"scenario {rep['scenario']}: {rep['mode']} at {rep['temperature_c']} °C, "
         f"{rep['trajectory'].get('kind')} trajectory, {rep['duration_s']} s "
         f"(scored after {rep['score_after_s']} s)",
-        f"  tracking (desired vs true): RMS {rep['rms_um']:.3f} µm   RRMS {rep['rrms_pct']:.2f} %   "
+        f"  tracking (desired vs {rep.get('scored_against', 'true')}): RMS {rep['rms_um']:.3f} µm   RRMS {rep['rrms_pct']:.2f} %   "
         f"NRMSE_pp {rep['nrmse_pp_pct']:.2f} %   max |e| {rep['max_abs_err_um']:.3f} µm",
         f"  self-sensing (sensed vs true): RMS {rep['sensed_rms_err_um']:.3f} µm   "
         f"max {rep['sensed_max_abs_err_um']:.3f} µm",

@@ -53,7 +53,9 @@ def test_lab_rig_on_fakes_reproduces_the_simulated_rig(sim_port):
                 x, y = getattr(a, f), getattr(b, f)
                 worst[f] = max(worst[f], abs(x - y) / max(abs(y), 1e-12))
         assert max(worst.values()) < 1e-5, worst      # float32 in the frame: ~6e-8 relative
-        assert math.isnan(a.lockin_x_v)               # X/Y do not travel the analog path
+        # X/Y do not travel the analog path: the rig derives them from R and θ
+        assert a.lockin_x_v == pytest.approx(b.lockin_x_v, rel=1e-4, abs=1e-7)
+        assert a.lockin_y_v == pytest.approx(b.lockin_y_v, rel=1e-4, abs=1e-6)
         # sim-only flags (lock-in overload, amplifier at compliance) do not travel either: in the lab
         # they are not on the cRIO's inputs (see docs/LAB.md)
     finally:

@@ -49,6 +49,9 @@ class CrioConfig:
 class LabRigConfig:
     name: str = "lab"
     stroke_m: float = field(default=95e-6, metadata=bounds(gt=0))
+    # True only for the lab rig on fakes (tests/fakes): the fake target answers every frame at once,
+    # so time is the host's and experiments may run in simulated time. A real target is never this.
+    host_paced: bool = False
     safe_current_a: float = 0.0
     crio: CrioConfig = field(default_factory=CrioConfig)
     lockin: MfliConfig | None = field(default_factory=MfliConfig)
@@ -74,6 +77,7 @@ class LabRig(Rig):
                  lockin: MfliLockIn | None):
         self.config = config
         self.inputs, self.outputs = inputs, outputs
+        self._has_theta = "lockin_theta" in inputs and "lockin_r" in inputs
         self.aio, self.amplifier, self.lockin = aio, amplifier, lockin
         self._caps: Capabilities | None = None
         self._open = False
@@ -148,10 +152,10 @@ class LabRig(Rig):
         self._open = True
         self._last_seq = None
         self._caps = Capabilities(
-            name=self.config.name, period_s=float(period_s), simulated=False,
+            name=self.config.name, period_s=float(period_s), simulated=self.config.host_paced,
             has_reference_displacement="ref_displacement" in self.inputs,
             has_force="force" in self.inputs, has_temperature="temperature" in self.inputs,
-            has_lockin_phase="lockin_theta" in self.inputs,
+            has_lockin_phase=self._has_theta,
             current_limit_a=a.current_limit_a, stroke_m=self.config.stroke_m,
             safe_current_a=self.config.safe_current_a,
             lockin_frequency_hz=applied.frequency_hz if applied else math.nan,
@@ -193,6 +197,9 @@ class LabRig(Rig):
         s = Sample(t_s=t_s, seq=seq, flags=flags)
         for name, value in values.items():
             setattr(s, INPUT_FIELDS[name], value)
+        if self._has_theta:   # X and Y follow from R and θ when both come in
+            s.lockin_x_v = s.lockin_r_v * math.cos(s.lockin_theta_rad)
+            s.lockin_y_v = s.lockin_r_v * math.sin(s.lockin_theta_rad)
         return s
 
     def write(self, current_a: float) -> None:

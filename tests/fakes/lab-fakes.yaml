@@ -5,6 +5,7 @@
 rig:
   driver: lab
   name: "lab rig on fakes"
+  host_paced: true   # the fakes answer each frame at once: simulated time is allowed
   stroke_m: 95.0e-6
   safe_current_a: 0.0
   crio:
