@@ -839,13 +839,16 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     section = dict(cfg_all.get("calibration") or {})
     if args.temperatures is not None:
         section["temperatures_c"] = _parse_temperatures(args.temperatures)
+    base = load_models(args.merge) if args.merge else None
+    if base is not None and section.get("sensor_inputs") is None:
+        # levels merged into one file must share the self-sensing inputs: take the file's
+        section["sensor_inputs"] = list(base.sensor_inputs)
     cal = load_section(CalibrationConfig, section, "calibration")
     rig = rig_from_config(cfg_all["rig"], "rig")
     chamber = sim_chamber(rig)
     if len(cal.temperatures_c) > 1 and chamber is None:
         raise UserError(f"this rig cannot set the chamber temperature: calibrate one temperature per run "
                         f"(--temperatures T) and merge the files (--merge FILE)")
-    base = load_models(args.merge) if args.merge else None
     progress = None if args.quiet else _stderr_progress()
     t0 = time.perf_counter()
     models, _ = run_calibration(rig, cal, chamber=chamber, progress=progress,
