@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "ssgmt_rt.simulate",
     "ssgmt_rt.commands_keys",
     "ssgmt_rt.calibrate",
+    "ssgmt_rt.resolution",
 ]
 
 
