@@ -41,18 +41,23 @@ Public API
   safe_current_a=0.0, current_limit_a=inf, enable_output=None, on_event=None,
   on_experiment_done=None)``.
 - ``tick(sample, t_s) -> current_a`` — the Loop's ``tick_fn``.
-- commands: ``arm() disarm() reset() setpoint(um) track(trajectory) stop() mode(name)
-  set_params(**params) identify(**kw) calibrate(**kw) shutdown() fault(cause)``; queries:
-  ``status() -> dict``, ``get_params() -> dict``, ``state``, ``finished``, ``telemetry()``.
+- commands: ``arm() disarm() reset() setpoint(um) track(trajectory | mapping) stop() mode(name)
+  set_params(**params) identify(**kw) calibrate(**kw) load_models(controller) shutdown()
+  fault(cause, condition=None)``; queries: ``status() -> dict``, ``get_params() -> dict``,
+  ``desired_um()``, ``limits()``, attributes ``state``, ``mode_name``, ``fault_cause``,
+  ``finished``, ``u_a`` (last command), ``bias_current_a``, ``plan``.
 - errors: ``SupervisorError`` (``code``), ``IllegalState``, ``OutOfRange``, ``BadArgument``.
-- ``Plan``: the desired displacement over loop time handed to ``controller.set_trajectory``.
+- ``Plan``: the desired displacement over loop time handed to the controller.
+- ``suggest_bias_current_a(controller)``: the bias point used when ``bias_current_a`` is not set.
 
-The controller protocol (the stand-in in tests and ssgmt_rt.control.composite): ``step(sample,
-t_s) -> current_a``; ``set_trajectory(traj)`` where ``traj.value_um(t_s)`` is the desired value at
-loop time ``t_s`` (a :class:`Plan`); ``set_mode(name)``; ``set_params(**kw)``; optional
-``params() -> dict``, ``last_sensed_um``, ``last_desired_um``, ``last_error_um``,
-``sense_um(sample)`` (sensed displacement without acting, used to start a move where the tool is),
-``reset_state()``. ``enable_output(on)`` is the rig's (the supervisor decides, the callback acts).
+The controller protocol (ssgmt_rt.control.composite, and the stand-ins in tests): ``step(sample,
+t_s) -> current_a``; ``set_trajectory(traj, start_s=0.0)`` with a :class:`Plan` whose
+``value_um(t_s)`` is the desired value at loop time ``t_s``; ``set_mode(name)``;
+``set_params(**kw)``; optional ``MODES``, ``limits`` (min_um, max_um, max_slew_um_per_s: checks are
+made against them too), ``params() -> dict``, ``last_sensed_um``, ``last_desired_um``,
+``sense_um(sample)`` (the sensed displacement without acting: a move starts where the tool is),
+``reset_state()``, ``bias_current_a()`` / ``models.open_loop``. ``enable_output(on)`` is the
+rig's (the supervisor decides, the callback acts).
 """
 
 from __future__ import annotations

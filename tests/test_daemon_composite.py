@@ -52,7 +52,10 @@ def _wait(c, state, timeout=10.0):
 
 def test_tracks_a_sine_on_self_sensing_and_streams_every_tick(composite):
     c, proc, tmp, models = composite
-    lo, hi = models.displacement_range_um
+    p = c.get_params()
+    eff, sup = p["controller"]["effective"], p["supervisor"]
+    lo = max(eff["stroke_min_um"], sup["stroke_min_um"])
+    hi = min(eff["stroke_max_um"], sup["stroke_max_um"])
     mid, amp = 0.5 * (lo + hi), 0.3 * (hi - lo)
     c.mode("hybrid")
     c.arm()
