@@ -68,6 +68,7 @@ class AmplifierEmulator(PowerAmplifier):
     def __init__(self, params: AmplifierParams):
         self.params = load_section(AmplifierParams, to_mapping(params), "rig.amplifier")
         self._bufs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._load_key = None
         self.configure(gain_a_per_v=self.params.gain_a_per_v, current_limit_a=self.params.current_limit_a,
                        voltage_limit_v=self.params.voltage_limit_v)
         self.reset()
@@ -147,73 +148,96 @@ class AmplifierEmulator(PowerAmplifier):
         and the Flags seen during the block. The two arrays are buffers owned by the emulator and
         reused by the next call with the same ``n``: copy them to keep them.
         """
-        if not (dt_s > 0 and math.isfinite(dt_s)):
-            raise ValueError(f"amplifier step: dt_s must be finite and > 0, got {dt_s!r}")
-        if not (r_ohm >= 0 and l_h >= 0 and math.isfinite(r_ohm) and math.isfinite(l_h)) or r_ohm + l_h == 0:
-            raise ValueError(f"amplifier step: load needs r_ohm >= 0, l_h >= 0, not both 0; "
-                             f"got r_ohm={r_ohm!r}, l_h={l_h!r}")
-        if v_extra is not None and len(v_extra) != n:
-            raise ValueError(f"amplifier step: v_extra has {len(v_extra)} samples, expected n={n}")
+        i_list, v_list, flags = self.step_values(t_s, dt_s, n, r_ohm, l_h, v_extra)
         bufs = self._bufs.get(n)
         if bufs is None:
             bufs = self._bufs[n] = (np.empty(n), np.empty(n))
         i_out, v_out = bufs
-        flags = Flag.NONE
+        i_out[:] = i_list
+        v_out[:] = v_list
+        return i_out, v_out, flags
+
+    def step_values(self, t_s: float, dt_s: float, n: int, r_ohm: float, l_h: float, v_extra=None):
+        """:meth:`step` with plain lists of floats ``(i_a, v_out_v, flags)`` (new lists each call):
+        the simulated rig's hot path, which reads them as floats. ``v_extra``: None, or ``n``
+        values (a list or an array)."""
+        key = (dt_s, r_ohm, l_h)
+        if key != self._load_key:
+            self._load_constants(dt_s, r_ohm, l_h)
+        if v_extra is not None and len(v_extra) != n:
+            raise ValueError(f"amplifier step: v_extra has {len(v_extra)} samples, expected n={n}")
         if self._faults or not self._on:
-            i_out[:] = 0.0
-            v_out[:] = 0.0
             self._i_a = self._v_out = 0.0
-            flags |= Flag.AMP_DISABLED | (Flag.AMP_FAULT if self._faults else Flag.NONE)
-            return i_out, v_out, flags
+            flags = Flag.AMP_DISABLED | (Flag.AMP_FAULT if self._faults else Flag.NONE)
+            return [0.0] * n, [0.0] * n, flags
 
         # exact response of the R-L load to a constant voltage v over dt: i' = a i + g v
-        if l_h > 0:
-            a = math.exp(-r_ohm * dt_s / l_h)
-            g = (1.0 - a) / r_ohm if r_ohm > 0 else dt_s / l_h
-        else:
-            a, g = 0.0, 1.0 / r_ohm
-        alpha = -math.expm1(-2.0 * math.pi * self.params.bandwidth_hz * dt_s)
-        max_di = self.params.slew_a_per_s * dt_s
+        a, g, alpha, max_di = self._a, self._g, self._alpha, self._max_di
         ilim, vlim, gain = self.current_limit_a, self.voltage_limit_v, self.gain_a_per_v
+        gv = g * vlim
+        v_in = self._v_in
+        if v_extra is None:
+            targets = [gain * v_in] * n
+        else:
+            extra = v_extra.tolist() if isinstance(v_extra, np.ndarray) else v_extra
+            targets = [gain * (v_in + e) for e in extra]
         wd = self.params.watchdog_s
         last = self._last_cmd_t
-        v_in = self._v_in
-        extra = v_extra.tolist() if isinstance(v_extra, np.ndarray) else v_extra
+        tripped_any = False
+        # the watchdog time t_s + k dt - last grows with k: if the last sub-step is inside, all are
+        if wd > 0 and last is not None and t_s + (n - 1) * dt_s - last > wd:
+            for k in range(n):
+                if t_s + k * dt_s - last > wd:
+                    targets[k] = 0.0
+                    tripped_any = True
         i = self._i_a
-        hit_i = hit_v = tripped_any = False
-        for k in range(n):
-            if wd > 0 and last is not None and t_s + k * dt_s - last > wd:
-                target = 0.0
-                tripped_any = True
-            else:
-                target = gain * (v_in + extra[k]) if extra is not None else gain * v_in
-                if target > ilim:
-                    target, hit_i = ilim, True
-                elif target < -ilim:
-                    target, hit_i = -ilim, True
-            di = (target - i) * alpha
+        hit_i = hit_v = False
+        i_list = [0.0] * n
+        v_list = [0.0] * n
+        for k, target in enumerate(targets):
+            if target > ilim:
+                target, hit_i = ilim, True
+            elif target < -ilim:
+                target, hit_i = -ilim, True
+            di = target - i if alpha == 1.0 else (target - i) * alpha
             if di > max_di:
                 di = max_di
             elif di < -max_di:
                 di = -max_di
             want = i + di
             free = a * i
-            hi = free + g * vlim
-            lo = free - g * vlim
-            if want > hi:
-                want, v, hit_v = hi, vlim, True
-            elif want < lo:
-                want, v, hit_v = lo, -vlim, True
+            if want > free + gv:
+                want, v, hit_v = free + gv, vlim, True
+            elif want < free - gv:
+                want, v, hit_v = free - gv, -vlim, True
             else:
                 v = (want - free) / g
             i = want
-            i_out[k] = i
-            v_out[k] = v
+            i_list[k] = i
+            v_list[k] = v
         self._i_a, self._v_out = i, v
+        flags = Flag.NONE
         if hit_i:
             flags |= Flag.AMP_CURRENT_LIMIT
         if hit_v:
             flags |= Flag.AMP_VOLTAGE_LIMIT
         if tripped_any:
             flags |= Flag.WATCHDOG_TRIPPED
-        return i_out, v_out, flags
+        return i_list, v_list, flags
+
+    def _load_constants(self, dt_s: float, r_ohm: float, l_h: float) -> None:
+        """Validate a sub-step and load, and cache what :meth:`step_values` needs for them."""
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise ValueError(f"amplifier step: dt_s must be finite and > 0, got {dt_s!r}")
+        if not (r_ohm >= 0 and l_h >= 0 and math.isfinite(r_ohm) and math.isfinite(l_h)) or r_ohm + l_h == 0:
+            raise ValueError(f"amplifier step: load needs r_ohm >= 0, l_h >= 0, not both 0; "
+                             f"got r_ohm={r_ohm!r}, l_h={l_h!r}")
+        if l_h > 0:
+            a = math.exp(-r_ohm * dt_s / l_h)
+            g = (1.0 - a) / r_ohm if r_ohm > 0 else dt_s / l_h
+        else:
+            a, g = 0.0, 1.0 / r_ohm
+        self._a, self._g = a, g
+        self._alpha = -math.expm1(-2.0 * math.pi * self.params.bandwidth_hz * dt_s)
+        self._max_di = self.params.slew_a_per_s * dt_s
+        self._load_key = (dt_s, r_ohm, l_h)

@@ -11,6 +11,8 @@ Two layers:
   oscillator phase, adds the input noise, flags and clips overload at the input range, runs the same
   filter on each block (a precomputed block form, checked against :func:`demodulate_signal` in the
   tests) and holds its output between demodulator output samples (``rate_hz``).
+  :meth:`LockInEmulator.demodulate_linear` is the simulated rig's hot path for a block that is a
+  fixed linear combination of waveforms: input noise, mixer and filter folded into one small matrix.
 
 Conventions (as on the MFLI): X and Y are RMS volts; a signal ``v = sqrt(2) A cos(phase + theta)``
 demodulates to ``X = A cos(theta)``, ``Y = A sin(theta)``, ``R = A``. The signal output is
@@ -24,6 +26,7 @@ with ``p = exp(-dt/TC)`` (unit DC gain). Its -3 dB bandwidth is the MFLI formula
 
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass, field, replace
 
@@ -186,6 +189,32 @@ class _CascadeFilter:
         self.state[:] = 0.0
 
 
+class _NormalStream:
+    """Standard normal draws from ``rng``, generated ``CHUNK`` at a time and handed out in order: the
+    same numbers as drawing each block directly (numpy's Generator gives the same sequence however
+    the draws are split), at a fraction of the per-call cost. Also an upper bound of ``|draw|`` over
+    the chunk in hand, for the overload check of :meth:`LockInEmulator.demodulate_linear`."""
+
+    CHUNK = 4096
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self._buf = np.empty(0)
+        self._i = 0
+        self._abs_max = 0.0
+
+    def take(self, n: int) -> tuple[np.ndarray, float]:
+        """The next ``n`` draws (a view, valid until the next call) and a bound of their ``|.|``."""
+        i = self._i
+        if i + n > len(self._buf):
+            new = self.rng.standard_normal(max(self.CHUNK, n))
+            self._buf = np.concatenate([self._buf[i:], new])
+            self._abs_max = float(np.abs(self._buf).max())
+            i = 0
+        self._i = i + n
+        return self._buf[i:i + n], self._abs_max
+
+
 _DEFAULT_TC_S = time_constant_for_bandwidth(175.0, 8)   # ≈ 2.736e-4 s
 
 
@@ -242,8 +271,11 @@ class LockInEmulator(LockIn):
             raise ValueError(f"lock-in waveform sample_rate_hz must be finite and > 0, got {sample_rate_hz!r}")
         self.sample_rate_hz = float(sample_rate_hz)
         self.rng = rng
+        self._normals = _NormalStream(rng)
         self._settings: DemodSettings | None = None
         self._filter: _CascadeFilter | None = None
+        self._frame_rad: float | None = None   # None: filter state in the lab frame (see _to_lab)
+        self._fused: dict = {}
         self._bufs: dict[int, tuple[np.ndarray, ...]] = {}
         self._ramps: dict[int, np.ndarray] = {}
         self._phase_rad = 0.0
@@ -277,6 +309,8 @@ class LockInEmulator(LockIn):
             raise ConfigError("lockin.excitation_v",
                               f"must be 0..{MAX_EXCITATION_V:g} V peak, got {s.excitation_v!r}")
         applied = replace(s, order=int(s.order), input_range_v=snap_input_range(s.input_range_v))
+        self._to_lab()
+        self._fused.clear()
         if self._filter is None:
             self._filter = _CascadeFilter(self.sample_rate_hz, applied.time_constant_s, applied.order)
         elif (applied.time_constant_s, applied.order) != (self._settings.time_constant_s, self._settings.order):
@@ -297,6 +331,10 @@ class LockInEmulator(LockIn):
         return bandwidth_hz(self._settings.time_constant_s, self._settings.order)
 
     # --------------------------------------------------------------------------------- oscillator
+    def next_phase_rad(self) -> float:
+        """The oscillator phase (rad, in [0, 2 pi)) of the next waveform sample; does not advance."""
+        return self._phase_rad
+
     def oscillator_phase(self, n: int) -> np.ndarray:
         """The oscillator phase (rad, wrapped to [0, 2 pi) at the block start) of the next ``n``
         waveform samples; advances the oscillator. Continuous across frequency changes. A new array."""
@@ -336,14 +374,21 @@ class LockInEmulator(LockIn):
                 math.atan2(self._y_v, self._x_v), self._overload
         if len(phase_block) != n:
             raise ValueError(f"demodulate: v_block has {n} samples but phase_block {len(phase_block)}")
-        vn, ref, tmp, u = self._buffers(n)
-        s = self._settings
+        vn = self._buffers(n)[0]
         if self._noise_std_v > 0:
-            self.rng.standard_normal(out=vn)
-            vn *= self._noise_std_v
+            np.multiply(self._normals.take(n)[0], self._noise_std_v, out=vn)
             vn += v_block
         else:
             vn[:] = v_block
+        return self._demodulate_input(vn, phase_block)
+
+    def _demodulate_input(self, vn: np.ndarray, phase_block: np.ndarray):
+        """:meth:`demodulate` of a block that already carries the input noise (``vn``, a buffer of
+        :meth:`_buffers`, clipped in place)."""
+        n = len(vn)
+        _, ref, tmp, u = self._buffers(n)
+        s = self._settings
+        self._to_lab()
         rng_v = s.input_range_v
         hi, lo = vn.max(), vn.min()
         if not (math.isfinite(hi) and math.isfinite(lo)):
@@ -362,20 +407,118 @@ class LockInEmulator(LockIn):
         np.sin(ref, out=tmp)
         np.multiply(vn, tmp, out=u[:, 1])
         filtered = self._filter.run(u)        # low-passed v cos(ref), v sin(ref)
-        # demodulator output samples fall on sample k (counted since the rate grid started) when
-        # floor((k+1) * rate/fs) steps up; report the last one inside this block, else hold.
+        k_last = self._output_index(n)
+        if k_last is not None:
+            self._x_v = SQRT2 * float(filtered[k_last, 0])
+            self._y_v = -SQRT2 * float(filtered[k_last, 1])
+        self._n_since_rate += n
+        self._overload = bool(overload)
+        x, y = self._x_v, self._y_v
+        return x, y, math.hypot(x, y), math.atan2(y, x), self._overload
+
+    def _output_index(self, n: int) -> int | None:
+        """The sample of the next ``n``-sample block that the output reports, or None (hold).
+        Demodulator output samples fall on sample k (counted since the rate grid started) when
+        floor((k+1) * rate/fs) steps up; the last one inside the block is reported."""
         n0 = self._n_since_rate
         q = self._out_per_sample
         m_end = math.floor((n0 + n) * q + 1e-9)
         if m_end > math.floor(n0 * q + 1e-9):
             k_last = math.ceil(m_end / q - 1e-9) - 1 - n0
-            k_last = min(max(k_last, 0), n - 1)
-            self._x_v = SQRT2 * float(filtered[k_last, 0])
-            self._y_v = -SQRT2 * float(filtered[k_last, 1])
-        self._n_since_rate = n0 + n
-        self._overload = bool(overload)
+            return min(max(k_last, 0), n - 1)
+        return None
+
+    # ----------------------------------------------------------------- linear blocks (hot path)
+    def demodulate_linear(self, waveforms: np.ndarray, key, coef: np.ndarray, peak_bound_v: float):
+        """:meth:`demodulate` of the block ``waveforms @ coef`` at the next ``n`` oscillator phases,
+        advancing the oscillator as :meth:`oscillator_phase` does, without forming the block.
+
+        For the simulated rig, whose sensing-coil block is linear in a few numbers per tick (the
+        carrier phasor, the induced voltage of each sub-step): ``waveforms`` is a fixed ``(n, p)``
+        matrix and ``key`` a hashable name for it (the same key must mean the same matrix);
+        ``peak_bound_v`` an upper bound of ``max |waveforms @ coef|``. The input noise (the same
+        draws :meth:`demodulate` would take), the mixer and the filter are folded into one matrix per
+        (key, settings, output sample), so a block costs one small matrix-vector product; the
+        filter state is then kept in a frame that rotates with the reference (``_to_lab`` turns
+        it back). When the bound plus the noise could reach the input range, or is not finite, the
+        block is formed and demodulated exactly as :meth:`demodulate` does (overload flag and
+        clipping exact). Equal to ``demodulate(waveforms @ coef, oscillator_phase(n))`` to
+        rounding (tests)."""
+        n = waveforms.shape[0]
+        xi, xi_max = self._normals.take(n) if self._noise_std_v > 0 else (None, 0.0)
+        s = self._settings
+        if not peak_bound_v + self._noise_std_v * xi_max < s.input_range_v * (1.0 - 1e-9):
+            vn = self._buffers(n)[0]
+            np.matmul(waveforms, coef, out=vn)
+            if xi is not None:
+                vn += xi * self._noise_std_v
+            return self._demodulate_input(vn, self.oscillator_phase(n))
+        k_last = self._output_index(n)
+        fkey = (key, n, k_last)
+        got = self._fused.get(fkey)
+        if got is None:
+            got = self._fused[fkey] = self._build_fused(waveforms, k_last)
+        g, w, res = got
+        o2 = 2 * self._filter.order
+        p = waveforms.shape[1]
+        h, off = self.params.harmonic, self.params.phase_offset_rad
+        phase0 = self._phase_rad
+        state = self._filter.state
+        if self._frame_rad is None:                # into the frame of this block's reference
+            state.view(np.complex128)[:, 0] *= cmath.exp(-1j * (h * phase0 + off))
+        w[:o2] = state.reshape(-1)
+        w[o2:o2 + p] = coef
+        if xi is not None:
+            w[o2 + p:] = xi
+        np.matmul(g, w, out=res)
+        state.reshape(-1)[:] = res[:o2]
+        self._phase_rad = (phase0 + n * self._wdt) % (2.0 * math.pi)
+        self._frame_rad = h * self._phase_rad + off
+        if k_last is not None:
+            f = complex(res[o2], res[o2 + 1]) * cmath.exp(1j * (h * phase0 + off))
+            self._x_v = SQRT2 * f.real
+            self._y_v = -SQRT2 * f.imag
+        self._n_since_rate += n
+        self._overload = False
         x, y = self._x_v, self._y_v
-        return x, y, math.hypot(x, y), math.atan2(y, x), self._overload
+        return x, y, math.hypot(x, y), math.atan2(y, x), False
+
+    def _build_fused(self, waveforms: np.ndarray, k_last: int | None):
+        """The real matrix of one linear block in the rotating frame, an input buffer and a result
+        buffer. Input ``[state (Re, Im per section), coef, noise draws]``; result ``[state',
+        (Re, Im of the output sample k_last, in this block's frame)]``. With ``E_i = exp(j i dr)``
+        (dr the reference step per sample) and ``P``/``Q``/``r_k``/``h_k`` the filter's block
+        matrices: ``state' = exp(-j n dr) (P state + (Q E) v)``, ``out = r_k state + (h_k E) v``,
+        ``v = waveforms @ coef + sigma xi``."""
+        n, p = waveforms.shape
+        o = self._filter.order
+        big = self._filter._matrices(n)[0]
+        dr = self.params.harmonic * self._wdt
+        e = np.exp(1j * dr * np.arange(n))
+        rot = cmath.exp(-1j * dr * n)
+        rows = [(rot * big[n:, :o], rot * big[n:, o:] * e)]
+        if k_last is not None:
+            rows.append((big[k_last:k_last + 1, :o].astype(complex), big[k_last:k_last + 1, o:] * e))
+        sig = self._noise_std_v
+        blocks = []
+        for a, qe in rows:                         # complex state map a, complex input map qe
+            m = a.shape[0]
+            real = np.zeros((2 * m, 2 * o + p + (n if sig > 0 else 0)))
+            real[0::2, 0:2 * o:2], real[0::2, 1:2 * o:2] = a.real, -a.imag
+            real[1::2, 0:2 * o:2], real[1::2, 1:2 * o:2] = a.imag, a.real
+            qw = qe @ waveforms
+            real[0::2, 2 * o:2 * o + p], real[1::2, 2 * o:2 * o + p] = qw.real, qw.imag
+            if sig > 0:
+                real[0::2, 2 * o + p:], real[1::2, 2 * o + p:] = sig * qe.real, sig * qe.imag
+            blocks.append(real)
+        g = np.ascontiguousarray(np.vstack(blocks))
+        return g, np.empty(g.shape[1]), np.empty(g.shape[0])
+
+    def _to_lab(self) -> None:
+        """Bring the filter state back from the rotating frame of :meth:`demodulate_linear`."""
+        if self._frame_rad is not None:
+            self._filter.state.view(np.complex128)[:, 0] *= cmath.exp(1j * self._frame_rad)
+            self._frame_rad = None
 
     def poll(self) -> tuple[float, float, bool]:
         """The latest demodulator sample ``(x_v, y_v, overload)``."""
@@ -384,6 +527,7 @@ class LockInEmulator(LockIn):
     def reset(self) -> None:
         """Back to rest: filter state, oscillator phase and output hold to zero; settings kept."""
         self._filter.reset()
+        self._frame_rad = None
         self._phase_rad = 0.0
         self._n_since_rate = 0
         self._x_v = self._y_v = 0.0

@@ -36,7 +36,7 @@ from ssgmt_rt.config import ConfigError, bounds, default_config_path, load_secti
 from .amplifier import AmplifierEmulator, AmplifierParams
 from .lockin import LockInEmulator, LockInEmulatorParams
 from .plant import MU0, Plant, PlantParams, vary
-from .sensing import CarrierSynth, EddyFactorCache, SensingParams, coil_phasor
+from .sensing import EddyFactorCache, SensingParams, coil_phasor
 from .sensors import ForceSensor, Laser, SensorParams, Thermocouple
 
 #: Minimum waveform samples per carrier period.
@@ -122,8 +122,9 @@ class SimRig(Rig):
         self._v_prev = 0j
         self._freq_checked = None
         self._pm_key = None
-        self._ramps: dict[int, np.ndarray] = {}
-        self._synth = CarrierSynth()
+        self._ramps: dict[int, list[float]] = {}
+        self._wf_key = None
+        self._emf_zero = True
         self._eddy = EddyFactorCache()
         self._dphi = 0.0
         self._v_ramp_from = 0.0
@@ -211,9 +212,11 @@ class SimRig(Rig):
         v_cmd = amp.input_v
         ramp = None
         if self.config.command_ramp and v_cmd != self._v_ramp_from:
-            ramp = self._ramp_shape(n) * (self._v_ramp_from - v_cmd)
+            dv = self._v_ramp_from - v_cmd
+            ramp = [f * dv for f in self._ramp_shape(n)]
         self._v_ramp_from = v_cmd
-        i_a, v_out, flags = amp.step(self.time_s, dt, n, coil.resistance_ohm, coil.inductance_h, ramp)
+        i_a, v_out, flags = amp.step_values(self.time_s, dt, n, coil.resistance_ohm, coil.inductance_h,
+                                            ramp)
         res = plant.step(i_a, dt)
 
         # sensing coil: phasor at the new state, slow induced voltage from the sub-step flux
@@ -226,36 +229,48 @@ class SimRig(Rig):
         ph = coil_phasor(rod, settings.frequency_hz, h_s, cfg.sensing, self._eddy)
         ov = cfg.waveform_oversample
         nw = n * ov
-        phases = lockin.oscillator_phase(nw)
-        if res.moved and self._emf_h != 0.0:
-            # N_cs G dPhi/dt, Phi = mu0 A_m ((1 + A_air/A_m) H + M), per sub-step
-            kh, km = self._emf_h, self._emf_m
-            hs, ms = res.h_am, res.m_am
-            h_prev, m_prev = self._hm_prev
-            emf = [0.0] * n
-            for j in range(n):
-                h, m = hs[j], ms[j]
-                emf[j] = kh * (h - h_prev) + km * (m - m_prev)
-                h_prev, m_prev = h, m
-            emf = np.array(emf)
-        else:
-            emf = 0.0
+        coil_noise = cfg.sensing.noise_v_per_rthz > 0
+        waveforms, key, coef = self._block_waveforms(nw, ov, coil_noise)
+        # the block is linear in: the carrier phasor, interpolated from the last block's to this
+        # one's (Re(e^{j phase_0} (V0 + dV f_k) e^{j k dphi})), the field and magnetisation of each
+        # sub-step and the one before the block (the induced voltage N_cs G dPhi/dt with
+        # Phi = mu0 A_m ((1 + A_air/A_m) H + M) is their difference), and the coil noise per sample.
+        # For the overload check: |carrier| <= max(|V0|, |V1|) and |induced| <= its gains times the
+        # spans of H and M over the block.
+        phase0 = lockin.next_phase_rad()
+        rot = cmath.exp(1j * phase0)
+        v0, v1 = self._v_prev, ph.v
+        a = v0 * rot
+        b = (v1 - v0) * rot
+        coef[0], coef[1], coef[2], coef[3] = a.real, a.imag, b.real, b.imag
+        bound = max(abs(v0), abs(v1))
         if res.moved:
+            h_prev, m_prev = self._hm_prev
+            if self._emf_h != 0.0:
+                hp = [h_prev, *res.h_am]
+                mp = [m_prev, *res.m_am]
+                coef[4:5 + n] = hp
+                coef[5 + n:6 + 2 * n] = mp
+                self._emf_zero = False
+                bound += self._emf_h * (max(hp) - min(hp)) + self._emf_m * (max(mp) - min(mp))
             self._hm_prev = (res.h_am[-1], res.m_am[-1])
-        noise = None
-        if cfg.sensing.noise_v_per_rthz > 0:
-            noise = self._rng_coil.standard_normal(nw)
+        elif not self._emf_zero:
+            coef[4:6 + 2 * n] = 0.0
+            self._emf_zero = True
+        if coil_noise:
+            noise = coef[6 + 2 * n:]
+            self._rng_coil.standard_normal(out=noise)
             noise *= cfg.sensing.noise_v_per_rthz * math.sqrt(self.waveform_hz / 2.0)
-        v = self._synth(float(phases[0]), self._dphi, nw, self._v_prev, ph.v, emf, noise, ov)
-        self._v_prev = ph.v
-        x_v, y_v, r_v, theta, overload = lockin.demodulate(v, phases)
+            bound += float(np.abs(noise).max())
+        self._v_prev = v1
+        x_v, y_v, r_v, theta, overload = lockin.demodulate_linear(waveforms, key, coef, bound)
         if overload:
             flags |= Flag.LOCKIN_OVERLOAD
 
         # reference sensors: the laser sees the block mean including the excitation's vibration
         vib = 0.0
         if h_s > 0.0:
-            vib = (ph.x * cmath.exp(1j * float(phases[0])) * self._phase_mean(nw, settings.frequency_hz)).real
+            vib = (ph.x * rot * self._phase_mean(nw, settings.frequency_hz)).real
         self.time_s += self._period_s
         self.seq += 1
         self._true_x_m = res.x_end_m
@@ -263,7 +278,7 @@ class SimRig(Rig):
         s = Sample(
             t_s=self.time_s, seq=self.seq,
             lockin_x_v=x_v, lockin_y_v=y_v, lockin_r_v=r_v, lockin_theta_rad=theta,
-            current_a=float(i_a[-1]), amp_voltage_v=float(v_out[-1]),
+            current_a=i_a[-1], amp_voltage_v=v_out[-1],
             temperature_c=self.thermocouple.step(st.temperature_c, self._period_s),
             force_n=self.force_sensor.measure(plant.force_on_sensor_n()),
             ref_displacement_m=self.laser.measure(res.x_mean_m + vib),
@@ -271,11 +286,37 @@ class SimRig(Rig):
         self._last_sample = s
         return s
 
-    def _ramp_shape(self, n: int) -> np.ndarray:
+    def _block_waveforms(self, nw: int, ov: int, coil_noise: bool):
+        """The fixed waveforms of one sensing-coil block of ``nw`` samples (``ov`` per sub-step) at
+        the present lock-in frequency, their cache key and a coefficient buffer. Columns: ``cos(k
+        dphi), -sin(k dphi), f_k cos(k dphi), -f_k sin(k dphi)`` with ``f_k = (k+1)/nw`` (the carrier
+        of an interpolated phasor, as :class:`~drivers.sim.sensing.CarrierSynth`); the field at the
+        sub-step before the block and at each sub-step, then the same for the magnetisation, whose
+        differences times the induced-voltage gains give each sub-step's ``ov`` samples; with
+        ``coil_noise`` one unit column per sample."""
+        key = ("sensing-coil", nw, ov, self._dphi, coil_noise)
+        if key != self._wf_key:
+            n = nw // ov
+            k = np.arange(nw, dtype=float)
+            f = np.arange(1, nw + 1, dtype=float) / nw
+            c, s = np.cos(k * self._dphi), np.sin(k * self._dphi)
+            diff = np.eye(n, n + 1, 1) - np.eye(n, n + 1)          # x_j - x_{j-1}, x_{-1} first
+            per_sample = np.repeat(diff, ov, axis=0)
+            cols = [np.stack([c, -s, f * c, -f * s], axis=1),
+                    self._emf_h * per_sample, self._emf_m * per_sample]
+            if coil_noise:
+                cols.append(np.eye(nw))
+            self._wf = np.ascontiguousarray(np.hstack(cols))
+            self._coef = np.zeros(self._wf.shape[1])
+            self._emf_zero = True
+            self._wf_key = key
+        return self._wf, key, self._coef
+
+    def _ramp_shape(self, n: int) -> list[float]:
         """1 - (k+1)/n for the sub-steps k of a period: the command ramp's remaining fraction."""
         got = self._ramps.get(n)
         if got is None:
-            got = self._ramps[n] = 1.0 - np.arange(1, n + 1, dtype=float) / n
+            got = self._ramps[n] = (1.0 - np.arange(1, n + 1, dtype=float) / n).tolist()
         return got
 
     def _phase_mean(self, nw: int, frequency_hz: float) -> complex:

@@ -1,7 +1,8 @@
 """Reference sensors of the simulated rig: laser displacement (LK-G10-like), thermocouple, force (LDC-08).
 
 Each is a small stateful object sampled once per loop tick; randomness comes only from the
-``numpy.random.Generator`` passed in, so the same seed gives the same readings.
+``numpy.random.Generator`` passed in, so the same seed gives the same readings (drawn a chunk at a
+time: the same numbers as one draw per reading, without a generator call per tick).
 """
 
 from __future__ import annotations
@@ -31,6 +32,26 @@ def _validated(params: SensorParams) -> SensorParams:
     return load_section(SensorParams, to_mapping(params), "rig.sensors")
 
 
+class _Normals:
+    """Standard normal draws from ``rng`` handed out one at a time, generated ``CHUNK`` at a time
+    (numpy's Generator gives the same sequence however the draws are split)."""
+
+    CHUNK = 1024
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self._buf: list[float] = []
+        self._i = 0
+
+    def next(self) -> float:
+        i = self._i
+        if i >= len(self._buf):
+            self._buf = self.rng.standard_normal(self.CHUNK).tolist()
+            i = 0
+        self._i = i + 1
+        return self._buf[i]
+
+
 def _finite(what: str, value: float) -> float:
     if not math.isfinite(value):
         raise ValueError(f"{what} must be finite, got {value!r}")
@@ -45,12 +66,13 @@ class Laser:
     def __init__(self, params: SensorParams, rng: np.random.Generator):
         self.params = _validated(params)
         self.rng = rng
+        self._normals = _Normals(rng)
 
     def measure(self, x_m: float) -> float:
-        x_m = _finite("laser: true displacement x_m", x_m)
-        if abs(x_m) > self.params.laser_range_m:
+        if not -self.params.laser_range_m <= x_m <= self.params.laser_range_m:
+            _finite("laser: true displacement x_m", x_m)
             return math.nan
-        return x_m + self.params.laser_noise_m * float(self.rng.standard_normal())
+        return float(x_m) + self.params.laser_noise_m * self._normals.next()
 
 
 class Thermocouple:
@@ -61,6 +83,8 @@ class Thermocouple:
     def __init__(self, params: SensorParams, initial_c: float):
         self.params = _validated(params)
         self._junction_c = _finite("thermocouple: initial_c", initial_c)
+        self._decay_key: float | None = None
+        self._decay = 0.0
 
     @property
     def junction_c(self) -> float:
@@ -74,7 +98,9 @@ class Thermocouple:
             raise ValueError(f"thermocouple: dt_s must be finite and >= 0, got {dt_s!r}")
         tau = self.params.thermocouple_tau_s
         if tau > 0:
-            self._junction_c = true_c + (self._junction_c - true_c) * math.exp(-dt_s / tau)
+            if dt_s != self._decay_key:
+                self._decay, self._decay_key = math.exp(-dt_s / tau), dt_s
+            self._junction_c = true_c + (self._junction_c - true_c) * self._decay
         else:
             self._junction_c = true_c
         return self.reading_c()
@@ -94,7 +120,8 @@ class ForceSensor:
     def __init__(self, params: SensorParams, rng: np.random.Generator):
         self.params = _validated(params)
         self.rng = rng
+        self._normals = _Normals(rng)
 
     def measure(self, force_n: float) -> float:
         force_n = _finite("force sensor: true force_n", force_n)
-        return force_n + self.params.force_noise_n * float(self.rng.standard_normal())
+        return force_n + self.params.force_noise_n * self._normals.next()

@@ -1,0 +1,202 @@
+"""The simulated rig's fast paths give what the plain forms give: the lock-in's fused linear-block
+demodulation against forming the block and demodulating it, the rig's block against the synthesized
+sensing-coil waveform, the amplifier's list form against its array form, chunked noise draws
+against one draw per use."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import drivers.sim.rig as rigmod
+from drivers.interface import DemodSettings
+from drivers.sim.amplifier import AmplifierEmulator, AmplifierParams
+from drivers.sim.lockin import LockInEmulator, LockInEmulatorParams
+from drivers.sim.rig import SimRig, load_sim_config
+from drivers.sim.sensing import flux_per_turn, synthesize
+from drivers.sim.sensors import ForceSensor, Laser, SensorParams
+
+FS = 40_000.0
+N = 40
+
+
+def carrier_and_steps(n: int, dphi: float, ov: int) -> np.ndarray:
+    """Waveforms like the rig's: an interpolated carrier (4 columns) and one column per sub-step."""
+    k = np.arange(n)
+    f = np.arange(1, n + 1) / n
+    c, s = np.cos(k * dphi), np.sin(k * dphi)
+    return np.column_stack([c, -s, f * c, -f * s, np.repeat(np.eye(n // ov), ov, axis=0)])
+
+
+@pytest.mark.parametrize("params", [
+    LockInEmulatorParams(),                                                    # rig defaults, noise on
+    LockInEmulatorParams(harmonic=2, phase_offset_rad=0.4, rate_hz=950.0, order=3),
+    LockInEmulatorParams(input_noise_v_per_rthz=0.0, rate_hz=300.0),          # output held between samples
+], ids=["default", "harmonic-offset-rate950", "quiet-rate300"])
+def test_demodulate_linear_equals_demodulating_the_formed_block(params):
+    fast = LockInEmulator(params, FS, np.random.default_rng(5))
+    ref = LockInEmulator(params, FS, np.random.default_rng(5))
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for blk in range(1200):
+        if blk == 600:          # settings change mid-run: new frequency, time constant and order
+            for li in (fast, ref):
+                li.configure(replace(li.settings(), frequency_hz=1100.0, time_constant_s=2e-4, order=4))
+        f_hz = fast.settings().frequency_hz
+        w = carrier_and_steps(N, 2 * math.pi * f_hz / FS, 2)
+        v0, v1 = 0.3 * np.exp(0.3j), 0.3 * np.exp(1j * (0.3 + 1e-3 * blk))
+        rot = np.exp(1j * fast.next_phase_rad())
+        a, b = v0 * rot, (v1 - v0) * rot
+        slow = 0.02 * rng.standard_normal(N // 2)
+        if blk % 300 == 7:
+            slow *= 100.0       # over the 1 V range: overload, clipped
+        coef = np.concatenate([[a.real, a.imag, b.real, b.imag], slow])
+        bound = max(abs(v0), abs(v1)) + np.abs(slow).max()
+        if blk % 97 == 3:       # the plain path now and then: the filter state must carry over
+            out = fast.demodulate(w @ coef, fast.oscillator_phase(N))
+        else:
+            out = fast.demodulate_linear(w, ("test", N, f_hz), coef, bound)
+        want = ref.demodulate(w @ coef, ref.oscillator_phase(N))
+        assert out[4] == want[4]
+        assert fast.next_phase_rad() == ref.next_phase_rad()
+        worst = max(worst, abs(out[0] - want[0]), abs(out[1] - want[1]), abs(out[2] - want[2]))
+    assert worst < 1e-13
+    assert any(ref.demodulate(np.zeros(N), ref.oscillator_phase(N))[:2])   # outputs were not all 0
+
+
+def test_demodulate_linear_overload_and_bad_blocks_are_checked_on_the_block():
+    li = LockInEmulator(LockInEmulatorParams(), FS, np.random.default_rng(0))
+    w = carrier_and_steps(N, 2 * math.pi * 950.0 / FS, 2)
+    coef = np.zeros(w.shape[1])
+    coef[0] = 1.3                                   # a 1.3 V carrier on the 1 V range
+    assert li.demodulate_linear(w, "k", coef, 1.3)[4] is True
+    coef[0] = 0.5
+    assert li.demodulate_linear(w, "k", coef, 0.5)[4] is False
+    coef[5] = math.nan
+    with pytest.raises(ValueError, match="NaN"):
+        li.demodulate_linear(w, "k", coef, math.nan)
+
+
+def test_lockin_noise_is_the_same_draws_as_one_draw_per_block():
+    params = LockInEmulatorParams()
+    li = LockInEmulator(replace(params, order=1, time_constant_s=1e-9), FS, np.random.default_rng(9))
+    rng = np.random.default_rng(9)
+    sigma = params.input_noise_v_per_rthz * math.sqrt(FS / 2)
+    for _ in range(300):        # an all-pass-like filter: X tracks the last noisy sample's mixing
+        ph = li.oscillator_phase(N)
+        x = li.demodulate(np.zeros(N), ph)[0]
+        noise = sigma * rng.standard_normal(N)
+        assert x == pytest.approx(math.sqrt(2) * noise[-1] * math.cos(ph[-1]), rel=1e-6, abs=1e-12)
+
+
+def test_rig_block_is_the_synthesized_sensing_waveform(monkeypatch):
+    """The rig hands the lock-in ``waveforms @ coef``: it must be the carrier of the interpolated
+    phasor plus N_cs G dPhi/dt of each sub-step (sensing.synthesize, sensing.flux_per_turn), and
+    the overload bound must hold."""
+    cfg = load_sim_config()
+    cfg = replace(cfg, sensing=replace(cfg.sensing, drive_coupling=0.3, noise_v_per_rthz=2e-7))
+    rig = SimRig(cfg)
+    rig.open(1e-3)
+    rig.enable_output(True)
+    got: dict = {}
+    real_phasor, real_step, li = rigmod.coil_phasor, rig.plant.step, rig.lockin
+    real_demod = li.demodulate_linear
+
+    def phasor(*a, **k):
+        got["ph"] = real_phasor(*a, **k)
+        return got["ph"]
+
+    def step(i, dt):
+        got["res"] = real_step(i, dt)
+        return got["res"]
+
+    def demod(w, key, coef, bound):
+        got["block"] = (w @ coef, li.next_phase_rad(), bound)
+        return real_demod(w, key, coef, bound)
+
+    monkeypatch.setattr(rigmod, "coil_phasor", phasor)
+    rig.plant.step = step
+    li.demodulate_linear = demod
+    sens, area = cfg.sensing, rig.plant.small_signal().area_m2
+    ov, n = cfg.waveform_oversample, 20
+    dphi = 2 * math.pi * li.settings().frequency_hz / rig.waveform_hz
+    st = rig.plant.state
+    flux_prev = flux_per_turn(st.h_am, st.m_am, area, sens.air_area_ratio)
+    v_prev = 0j
+    t = np.arange(400) * 1e-3
+    currents = 0.6 + 0.4 * np.sin(2 * math.pi * 20 * t) + 0.3 * (t > 0.3)      # turns and a step
+    for c in currents:
+        rig.write(float(c))
+        rig.read()
+        v_block, phase0, bound = got["block"]
+        res, ph = got["res"], got["ph"]
+        flux = flux_per_turn(np.array(res.h_am), np.array(res.m_am), area, sens.air_area_ratio)
+        emf = sens.turns_gain * sens.drive_coupling * cfg.plant_hz * np.diff(np.r_[flux_prev, flux])
+        want = synthesize(phase0 + np.arange(n * ov) * dphi, v_prev, ph.v, np.repeat(emf, ov))
+        noise = v_block - want                       # what is left is the coil noise
+        sigma = sens.noise_v_per_rthz * math.sqrt(rig.waveform_hz / 2)
+        assert np.max(np.abs(noise)) < 6 * sigma
+        assert np.max(np.abs(v_block)) <= bound
+        flux_prev, v_prev = flux[-1], ph.v
+    assert np.std(noise) == pytest.approx(sigma, rel=0.5)
+
+
+def test_amplifier_step_values_are_step_as_lists():
+    a = AmplifierEmulator(AmplifierParams(watchdog_s=0.0103))
+    b = AmplifierEmulator(AmplifierParams(watchdog_s=0.0103))
+    for x in (a, b):
+        x.set_output(True)
+    dt, n = 5e-5, 20
+    for k in range(40):
+        t = k * n * dt
+        v = [0.2, 2.9, 3.5, -1.0, 0.0][k % 5] if k < 25 else None   # limits, compliance, watchdog
+        for x in (a, b):
+            if v is not None:
+                x.command(v, t)
+        extra = [0.01 * j for j in range(n)] if k % 3 == 0 else None
+        il, vl, fl = a.step_values(t, dt, n, 22.4, 0.1, extra)
+        ia, va, fa = b.step(t, dt, n, 22.4, 0.1, None if extra is None else np.array(extra))
+        assert il == ia.tolist() and vl == va.tolist() and fl == fa
+
+
+def test_sensor_noise_is_the_same_draws_as_one_draw_per_reading():
+    params = SensorParams()
+    laser = Laser(params, np.random.default_rng(3))
+    force = ForceSensor(params, np.random.default_rng(4))
+    r3, r4 = np.random.default_rng(3), np.random.default_rng(4)
+    for k in range(3000):
+        x = 1e-7 * k
+        assert laser.measure(x) == x + params.laser_noise_m * float(r3.standard_normal())
+        assert force.measure(600.0) == 600.0 + params.force_noise_n * float(r4.standard_normal())
+
+
+def test_lockin_reconfigured_mid_run_keeps_the_rig_on_the_fused_path():
+    """A rig whose lock-in changes frequency mid-run (characterisation does) reads the same as the
+    plain path: the fused matrices follow the settings."""
+    cfg = load_sim_config()
+    rigs = [SimRig(cfg), SimRig(cfg)]
+    for r in rigs:
+        r.open(1e-3)
+        r.enable_output(True)
+    plain = rigs[1].lockin
+
+    def demod(w, key, coef, bound):
+        return plain.demodulate(w @ coef, plain.oscillator_phase(w.shape[0]))
+
+    plain.demodulate_linear = demod
+    for k in range(300):
+        if k == 150:
+            for r in rigs:
+                r.lockin.configure(replace(r.lockin.settings(), frequency_hz=1250.0,
+                                           time_constant_s=3e-4))
+        out = []
+        for r in rigs:
+            r.write(0.5 + 0.1 * math.sin(k * 0.05))
+            out.append(r.read())
+        assert out[0].lockin_x_v == pytest.approx(out[1].lockin_x_v, abs=1e-13)
+        assert out[0].lockin_y_v == pytest.approx(out[1].lockin_y_v, abs=1e-13)
+        assert out[0].ref_displacement_m == out[1].ref_displacement_m
+    assert isinstance(rigs[0].lockin.settings(), DemodSettings)
