@@ -59,9 +59,24 @@ class Running:
         self.client = Client(f"ipc://{run}/command.sock", f"ipc://{run}/telemetry.sock", timeout_s=10)
         wait_ready(self.client, self.proc, 60)
 
-    def cli(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
-        r = subprocess.run([sys.executable, "-m", "ssgmt_rt", *args, "--config", str(self.cfg_path)],
-                           capture_output=True, text=True, timeout=60, env=self.env)
+    def cli(self, *args: str, check: bool = True, subprocess_: bool = False):
+        """``ssgmt ARGS --config CFG`` as typed: a new interpreter (``subprocess_``) or, to keep the
+        suite fast (each interpreter imports scipy for the other commands), the same ``main(argv)``
+        in this process. Either way: argv in, exit status and printed text out."""
+        argv = [*args, "--config", str(self.cfg_path)]
+        if subprocess_:
+            r = subprocess.run([sys.executable, "-m", "ssgmt_rt", *argv], capture_output=True,
+                               text=True, timeout=60, env=self.env)
+        else:
+            import contextlib
+            import io
+
+            from ssgmt_rt.cli import main
+
+            out, err = io.StringIO(), io.StringIO()
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                rc = main(argv)
+            r = subprocess.CompletedProcess(["ssgmt", *argv], rc, out.getvalue(), err.getvalue())
         if check and r.returncode != 0:
             raise AssertionError(f"ssgmt {' '.join(args)} -> {r.returncode}\n{r.stdout}\n{r.stderr}")
         return r
@@ -98,7 +113,7 @@ def daemon(tmp_path_factory):
 
 
 def test_a_user_session_through_the_cli(daemon):
-    st = yaml.safe_load(daemon.cli("status", "--json").stdout)
+    st = yaml.safe_load(daemon.cli("status", "--json", subprocess_=True).stdout)
     assert st["state"] == "idle" and st["loop"]["rate_hz"] == 1000 and st["loop"]["ticks"] > 0
     for key in ("p50", "p99", "max"):
         assert key in st["loop"]["late_us"] and key in st["loop"]["compute_us"]
@@ -106,7 +121,7 @@ def test_a_user_session_through_the_cli(daemon):
     table = daemon.cli("status").stdout
     assert "state" in table and "late" in table and "p99" in table
 
-    r = daemon.cli("setpoint", "40", check=False)               # illegal transition
+    r = daemon.cli("setpoint", "40", check=False, subprocess_=True)   # illegal transition
     assert r.returncode == 2
     assert "illegal_state: setpoint is allowed in state armed, running; the state is idle" in r.stderr
 
