@@ -18,11 +18,13 @@ rig waits for the coil's heat at the operating current, skipped in no time) and
 1. **Static lock-in settings.** ``rig.lockin.configure(...)`` with the rig's own frequency, rate,
    range and excitation and a long filter: by default TC = 100 ms, 4th order (-3 dB at 0.69 Hz,
    noise-equivalent bandwidth 0.78 Hz, settles to 1 % of a step in 10 TC = 1 s). Why: at 950 Hz and
-   20 kA/m the carrier's sensitivity is only ≈ 0.6 µV/nm in R (≈ 0.87 µV/nm in |X + jY|, the phase
-   moves too), so the 9 µV/√Hz input noise is ≈ 10 nm/√Hz of displacement. At the tracking setting
-   (8th order, 175 Hz) the self-sensed *trace* carries ≈ 140 nm RMS noise and no 45 nm step is
-   visible in it; at 100 ms / 4th order ≈ 9 nm RMS, a fifth of a step. The settings in force before
-   are restored at the end.
+   20 kA/m the carrier moves only ≈ 0.6 µV/nm in R (≈ 0.9 µV/nm in X + jY: the phase moves too),
+   so the 9 µV/√Hz input noise is ≈ 10 nm/√Hz of displacement, ≈ 9 nm RMS in the self-sensed
+   trace at this filter (a fifth of a step) but ≈ 140 nm at the tracking filter (8th order,
+   175 Hz, ENBW 191 Hz): there no step stands out of the trace, and a map fitted by least squares on
+   inputs that noisy is compressed (regression dilution: the self-sensed steps come out ≈ 33 nm).
+   ``ssgmt resolution --time-constant-s 0.000273606 --order 8`` shows it. The settings in force
+   before are restored at the end.
 2. **Operating point.** Either ``operating_current_a`` from the configuration, or found by
    measurement: a slow current triangle through H_a = 0, where the magnetostriction (even in M) has
    its minimum; the laser's minima on the falling and rising branches sit at ∓ the coercive field,
@@ -32,10 +34,11 @@ rig waits for the coil's heat at the operating current, skipped in no time) and
 3. **Local self-sensing calibration.** A probe step (+``probe_step_a``) measures the laser gain
    (m/A); a slow current triangle then spans the staircase's displacement range plus
    ``calibration_margin_nm`` either side, ``calibration_cycles`` times, ending at its bottom. The
-   map from the lock-in output to the laser is a **local polynomial** (least squares, degree 1 by
+   map from the lock-in output to the laser is a **local polynomial** (least squares, degree 2 by
    default) in X and Y (or R alone when the rig has no phase, or ``inputs: r``), not the GRNN: over
-   half a micrometre the relation is linear to well below the noise, a linear fit uses every sample
-   (its offset and slope errors are ≈ 1 nm), while a kernel average is a local *constant* with bias
+   a span of ≈ 0.7 µm the relation is smooth but not straight (a linear map leaves ≈ ±6 nm of
+   curvature, the "x,y deg 1" line of the report), a polynomial fit uses every sample (its offset
+   and slope errors are ≈ 1-2 nm after 40 s), while a kernel average is a local *constant* with bias
    at the ends of the range and a width to choose. The lock-in output is delayed by its filter
    (≈ order · TC = 0.4 s), so the laser is passed through the same filter (order first-order
    sections of time constant TC at the loop period) before the fit; the lock-in's own applied
@@ -134,8 +137,6 @@ class ResolutionConfig:
     calibration_period_s: float = field(default=10.0, metadata=bounds(gt=0))
     calibration_margin_nm: float = field(default=100.0, metadata=bounds(
         ge=0, doc="the triangle spans the staircase range plus this either side"))
-    calibration_discard_s: float = field(default=1.0, metadata=bounds(
-        ge=0, doc="start of the (filtered) calibration record left out of the fit"))
     inputs: str = field(default="auto", metadata=bounds(
         choices=INPUT_CHOICES, doc="map inputs: xy (X, Y), r (R alone), auto (xy if the rig has phase)"))
     degree: int = field(default=2, metadata=bounds(ge=1, le=2, doc="polynomial degree of the map"))
@@ -489,6 +490,9 @@ def run_resolution(rig: Rig, cfg: ResolutionConfig | None = None,
     if not isinstance(lockin, LockIn):
         raise ConfigError("rig.lockin", "the resolution experiment configures the lock-in's filter; "
                                         "this rig has no lock-in device")
+    if cfg.average_s < 10 * cfg.batches * caps.period_s:
+        raise ConfigError("resolution.average_s", f"too short for {cfg.batches} batches of 10 samples "
+                                                  f"at {caps.period_s:g} s, got {cfg.average_s!r}")
     wall0 = time.perf_counter()
     saved = lockin.settings()
     applied = lockin.configure(replace(saved, time_constant_s=cfg.lockin.time_constant_s,
@@ -518,9 +522,6 @@ def run_resolution(rig: Rig, cfg: ResolutionConfig | None = None,
 def _experiment(rig: Rig, rec: _Recorder, cfg: ResolutionConfig, applied: DemodSettings,
                 progress: Progress) -> dict:
     tc, order, dt = applied.time_constant_s, applied.order, rec.period_s
-    if cfg.average_s < 10 * cfg.batches * dt:
-        raise ConfigError("resolution.average_s", f"too short for {cfg.batches} batches of 10 samples "
-                                                  f"at {dt:g} s, got {cfg.average_s!r}")
     settle_thermal = getattr(rig, "settle_thermal", None)
 
     # --- 2. operating point, approached from below (rising branch)
@@ -540,8 +541,7 @@ def _experiment(rig: Rig, rec: _Recorder, cfg: ResolutionConfig, applied: DemodS
     _check_flags(base, "operating point")
 
     # --- 3. gain probe, then the calibration triangle
-    n_avg = max(cfg.batches, round(cfg.average_s / dt))
-    tail = slice(-min(n_avg, round(1.0 / dt)), None)
+    tail = slice(-round(1.0 / dt), None)                  # the last second of a hold
     x0 = float(np.mean(base["ref_displacement_m"][tail]))
     probe = rec.hold(cfg.settle_s + 1.0, "gain probe", i_op + cfg.probe_step_a)
     _check_flags(probe, "gain probe")
@@ -563,11 +563,13 @@ def _experiment(rig: Rig, rec: _Recorder, cfg: ResolutionConfig, applied: DemodS
     wave = np.concatenate([first] + [np.concatenate([up, down])] * cfg.calibration_cycles)
     tri = rec.play(wave, "calibration triangle")
     _check_flags(tri, "calibration triangle")
-    cal = _concat([probe, tri])
+    # the laser is filtered from the operating-point hold on, so that its filter and the lock-in's
+    # are both settled when the fitted record (probe and triangle) begins
+    cal = _concat([base, probe, tri])
+    keep = slice(base["command_a"].size, None)
 
     names = _input_names(cfg.inputs, rig, cal)
     laser_f = lockin_filter(cal["ref_displacement_m"], dt, tc, order)
-    keep = slice(round(cfg.calibration_discard_s / dt), None)
     target = laser_f[keep]
     # every candidate map on the same calibration data; the configured one is scored, the others
     # are reported beside it
@@ -796,7 +798,8 @@ def register(subparsers, parent) -> None:
     p.add_argument("--plot", metavar="PNG", default=None, help="draw the staircase and the errors")
     p.add_argument("--seed", type=int, default=None, help="simulated rig only: override rig.seed")
     p.add_argument("--time-constant-s", type=float, default=None,
-                   help="override resolution.lockin.time_constant_s")
+                   help="override resolution.lockin.time_constant_s (settle_s then follows: at "
+                        "least 10 TC, unless the file sets it)")
     p.add_argument("--order", type=int, default=None, help="override resolution.lockin.order")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_resolution)
@@ -812,13 +815,18 @@ def cmd_resolution(args) -> int:
     if not isinstance(rig_section, dict):
         raise ConfigError("rig", f"{path}: needs a rig: section")
     rig_section = dict(rig_section)
-    rig_section.setdefault("driver", "sim")
     if args.seed is not None:
-        if rig_section["driver"] != "sim":
+        if rig_section.get("driver") != "sim":
             raise UserError("--seed applies to the simulated rig only")
         rig_section["seed"] = args.seed
-    section = dict(data.get("resolution") or {})
-    lockin = dict(section.get("lockin") or {})
+    section = data.get("resolution") or {}
+    if not isinstance(section, dict):
+        raise ConfigError("resolution", f"must be a mapping, got {type(section).__name__}")
+    section = dict(section)
+    lockin = section.get("lockin") or {}
+    if not isinstance(lockin, dict):
+        raise ConfigError("resolution.lockin", f"must be a mapping, got {type(lockin).__name__}")
+    lockin = dict(lockin)
     if args.time_constant_s is not None:
         lockin["time_constant_s"] = args.time_constant_s
     if args.order is not None:

@@ -288,11 +288,14 @@ def test_cli_text_report(tmp_path, capsys):
     assert "sensed vs laser: max |err|" in text and "steps resolved" in text
 
 
-def test_cli_bad_config_is_one_line_naming_the_key(tmp_path, capsys):
-    path = _config_file(tmp_path, {"stepz": 3})
+@pytest.mark.parametrize("section, key", [({"stepz": 3}, "resolution.stepz"),
+                                          ([1, 2], "resolution: must be a mapping"),
+                                          ({"lockin": {"order": 0}}, "resolution.lockin.order")])
+def test_cli_bad_config_is_one_line_naming_the_key(tmp_path, capsys, section, key):
+    path = _config_file(tmp_path, section)
     assert main(["resolution", "--config", str(path)]) == 2
     err = capsys.readouterr().err
-    assert "resolution.stepz" in err and "Traceback" not in err
+    assert key in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 # ------------------------------------------------------------------------------------ slow
