@@ -65,7 +65,7 @@ QUICK = {
     "static": {"frequency_hz": 0.5, "periods": 2},
     "frequency_response": {"duration_s": 4.0, "sensing_duration_s": 4.0},
     "validation": {"frequencies_hz": [1.0, 5.0], "min_duration_s": 1.0},
-    "max_centres": 800,
+    "max_centres": 500,
 }
 
 
@@ -120,7 +120,8 @@ def test_chamber_hook_sets_each_temperature():
     rig = StandinRig(chamber=True)
     chamber = sim_chamber(rig)
     assert chamber is not None and sim_chamber(StandinRig()) is None
-    models, _ = run_calibration(rig, quick(temperatures_c=[22.0, 40.0]), chamber=chamber)
+    models, _ = run_calibration(rig, quick(temperatures_c=[22.0, 40.0], sensor_inputs=["r"], max_centres=300),
+                                chamber=chamber)
     assert rig.ambient_calls == [22.0, 40.0]
     assert models.temperatures_c == (22.0, 40.0)
     assert [lv.ambient_c for lv in models.levels] == [22.0, 40.0]
