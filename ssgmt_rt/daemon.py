@@ -418,6 +418,7 @@ class Daemon:
         self.last_experiment: dict | None = None
         self.requests_served = 0
         self.requests_failed = 0
+        self.last_sensed_um = math.nan   # the observer's, every tick (also when not running)
         self._term = False
         self.exit_code = 0
 
@@ -518,6 +519,7 @@ class Daemon:
         self.loop_thread.start()
 
     def _make_observer(self):
+        daemon = self
         sup = self.sup
         cap = self.capture
         state_code = {s: i for i, s in enumerate(STATES)}
@@ -541,6 +543,7 @@ class Daemon:
                             y = sense(s)
                         except Exception:
                             y = nan
+            daemon.last_sensed_um = y
             cap.capture((k, t_s, d, y, s.ref_displacement_m * 1e6, d - y, u, s.current_a,
                          s.lockin_r_v, s.lockin_theta_rad, s.temperature_c, s.force_n,
                          late * 1e6, compute * 1e6, int(s.flags), state_code[st],
@@ -573,7 +576,7 @@ class Daemon:
         loop["wait_policy"] = self.loop_cfg.wait_policy
         loop["priority"] = self.loop_cfg.priority
         caps = self.rig.capabilities()
-        last = getattr(self.controller, "last_sensed_um", None)
+        last = self.last_sensed_um
         return {
             "state": sup["state"],
             "mode": sup["mode"],
