@@ -76,6 +76,7 @@ def main(argv=None) -> int:
     ap.add_argument("--priority", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None)
+    ap.add_argument("--models", default="auto", help="parameter file (default: the cached calibration)")
     ap.add_argument("--subscriber", default=None, help=argparse.SUPPRESS)   # internal: child mode
     args = ap.parse_args(argv)
     if args.subscriber:
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
 
     work = Path(args.keep or tempfile.mkdtemp(prefix="bench-telemetry-"))
     work.mkdir(parents=True, exist_ok=True)
-    cfg = bench_config(args.rate, args.priority, "sleep", work / "run", False)
+    cfg = bench_config(args.rate, args.priority, "sleep", work / "run", False, args.models)
     cfg = ensure_sim_calibration(cfg, ROOT / "config" / "sim.yaml", "bench_telemetry")
     print(f"bench_telemetry: starting the daemon ({work}/daemon.log)", file=sys.stderr)
     proc, _ = start_daemon_process(cfg, work)
