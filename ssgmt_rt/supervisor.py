@@ -326,17 +326,13 @@ def sine_current_program(low_a: float, high_a: float, frequency_hz: float) -> Ca
 
 def random_current_program(center_a: float, rms_a: float, f_lo_hz: float, f_hi_hz: float,
                            duration_s: float, period_s: float, seed: int = 0) -> Callable[[float], float]:
-    """Band-limited random current (flat spectrum f_lo..f_hi), precomputed at the loop period."""
+    """Band-limited random current (flat spectrum f_lo..f_hi, the calibration's own generator),
+    precomputed at the loop period."""
+    from ssgmt_rt.calibrate import band_limited_noise
+
     n = int(math.ceil(duration_s / period_s)) + 1
-    rng = np.random.default_rng(seed)
-    spec = np.zeros(n // 2 + 1, dtype=complex)
-    f = np.fft.rfftfreq(n, period_s)
-    band = (f >= f_lo_hz) & (f <= f_hi_hz)
-    spec[band] = np.exp(2j * np.pi * rng.random(band.sum()))
-    x = np.fft.irfft(spec, n)
-    x *= rms_a / (np.sqrt(np.mean(x ** 2)) or 1.0)
-    x += center_a
-    xs = x.tolist()
+    x = band_limited_noise(n, period_s, f_lo_hz, f_hi_hz, rms_a, np.random.default_rng(seed))
+    xs = (x + center_a).tolist()
 
     def program(t: float) -> float:
         i = int(t / period_s)
