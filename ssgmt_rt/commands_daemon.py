@@ -7,7 +7,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -211,6 +210,21 @@ TABLE_COLS = (("t_s", "t s", "{:9.3f}"), ("state", "state", "{:>10}"), ("mode", 
               ("temperature_c", "T C", "{:6.2f}"), ("late_us", "late us", "{:7.1f}"))
 
 
+def _table_header() -> str:
+    return " ".join(f"{h:>{len(f.format(0))}}" for _, h, f in TABLE_COLS)
+
+
+def _table_row(row: dict, enums: dict) -> str:
+    vals = []
+    for key, _, f in TABLE_COLS:
+        v = row[key]
+        if key in ("state", "mode"):
+            names = enums.get(key, [])
+            v = names[int(v)] if int(v) < len(names) else str(int(v))
+        vals.append(f.format(v))
+    return " ".join(vals)
+
+
 def record_telemetry(sub, *, duration_s: float | None = None, count: int | None = None,
                      on_row=None, every: int = 1, idle_timeout_s: float = 5.0) -> dict:
     """Collect state frames into arrays until ``duration_s`` (loop time) or ``count`` ticks."""
@@ -297,22 +311,10 @@ def cmd_telemetry(args) -> int:
     try:
         with _client(args) as c:
             with c.subscribe(["state"]) as sub:
-                header = " ".join(f"{h:>{len(f.format(0) if 's' not in f else f.format('x'))}}"
-                                  for _, h, f in TABLE_COLS)
-                on_row = None
-                if not args.record or args.show:
-                    print(header)
-
-                    def on_row(row, enums):
-                        vals = []
-                        for key, _, f in TABLE_COLS:
-                            v = row[key]
-                            if key in ("state", "mode"):
-                                names = enums.get(key, [])
-                                v = names[int(v)] if int(v) < len(names) else str(int(v))
-                            vals.append(f.format(v))
-                        print(" ".join(vals), flush=True)
-
+                table = not args.record or args.show
+                if table:
+                    print(_table_header())
+                on_row = (lambda row, enums: print(_table_row(row, enums), flush=True)) if table else None
                 every = args.every or 100
                 rec = record_telemetry(sub, duration_s=args.duration, count=args.count,
                                        on_row=on_row, every=every)

@@ -50,7 +50,7 @@ from drivers.interface import Rig
 from ssgmt_rt import __version__
 from ssgmt_rt.config import ConfigError, bounds, load_section, read_yaml
 from ssgmt_rt.control.trajectory import trajectory_from_config
-from ssgmt_rt.loop import Loop, LoopConfig, loop_from_config
+from ssgmt_rt.loop import LoopConfig, loop_from_config
 from ssgmt_rt.notify import Notifier
 from ssgmt_rt.protocol import (MAX_REQUEST_BYTES, PROTOCOL_VERSION, STATE_COLUMNS, ProtocolError,
                                array_arg, check_args, check_finite, decode_request, encode_error,

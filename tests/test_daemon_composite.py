@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import signal
 import time
-from pathlib import Path
 
-import numpy as np
 import pytest
 
 from ssgmt_rt.client import Client, DaemonError

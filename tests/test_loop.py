@@ -1,14 +1,13 @@
 """The fixed-rate loop: scheduling against a clock, self-measurement, faults from misses and I/O."""
 
 import gc
-import math
 import os
 import threading
 import time
 
 import pytest
 
-from drivers.interface import RigError
+
 from ssgmt_rt.config import ConfigError, load_section
 from ssgmt_rt.loop import (Loop, LoopConfig, LoopStats, RealClock, RealtimeOptions, SimClock,
                            loop_from_config)

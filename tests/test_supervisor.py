@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from drivers.interface import Flag, Sample
+from drivers.interface import Flag
 from ssgmt_rt.config import ConfigError, load_section
 from ssgmt_rt.loop import Loop, SimClock
 from ssgmt_rt.supervisor import (ARMED, EXPERIMENT, FAULT, IDLE, OFF, RUNNING, BadArgument,
