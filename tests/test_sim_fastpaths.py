@@ -144,22 +144,61 @@ def test_rig_block_is_the_synthesized_sensing_waveform(monkeypatch):
     assert np.std(noise) == pytest.approx(sigma, rel=0.5)
 
 
-def test_amplifier_step_values_are_step_as_lists():
-    a = AmplifierEmulator(AmplifierParams(watchdog_s=0.0103))
-    b = AmplifierEmulator(AmplifierParams(watchdog_s=0.0103))
-    for x in (a, b):
+def reference_amplifier_block(amp, t_s, dt, n, r, l, extra):
+    """The amplifier's documented per-sub-step rule, written out plainly: watchdog, current limit,
+    first-order bandwidth, slew limit, exact R-L compliance. Returns (i, v, i_end)."""
+    p = amp.params
+    a = math.exp(-r * dt / l)
+    g = (1.0 - a) / r
+    alpha = -math.expm1(-2.0 * math.pi * p.bandwidth_hz * dt)
+    i, out_i, out_v = amp.current_a, [], []
+    for k in range(n):
+        if p.watchdog_s > 0 and t_s + k * dt - amp._last_cmd_t > p.watchdog_s:
+            target = 0.0
+        else:
+            target = amp.gain_a_per_v * (amp.input_v + (extra[k] if extra is not None else 0.0))
+            target = min(max(target, -amp.current_limit_a), amp.current_limit_a)
+        di = min(max((target - i) * alpha, -p.slew_a_per_s * dt), p.slew_a_per_s * dt)
+        want, free = i + di, a * i
+        hi, lo = free + g * amp.voltage_limit_v, free - g * amp.voltage_limit_v
+        if want > hi:
+            want, v = hi, amp.voltage_limit_v
+        elif want < lo:
+            want, v = lo, -amp.voltage_limit_v
+        else:
+            v = (want - free) / g
+        i = want
+        out_i.append(i)
+        out_v.append(v)
+    return out_i, out_v
+
+
+def test_amplifier_blocks_are_the_per_substep_rule_exactly():
+    """step_values (with its no-limit shortcut) and step give exactly the plain per-sub-step rule:
+    ramps of either sign, through zero, at the limits, slewing, in compliance, watchdog."""
+    rng = np.random.default_rng(11)
+    fast = AmplifierEmulator(AmplifierParams(watchdog_s=0.0103))
+    arr = AmplifierEmulator(AmplifierParams(watchdog_s=0.0103))
+    for x in (fast, arr):
         x.set_output(True)
-    dt, n = 5e-5, 20
-    for k in range(40):
-        t = k * n * dt
-        v = [0.2, 2.9, 3.5, -1.0, 0.0][k % 5] if k < 25 else None   # limits, compliance, watchdog
-        for x in (a, b):
-            if v is not None:
+    dt, n, t = 5e-5, 20, 0.0
+    shape = 1.0 - np.arange(1, n + 1) / n
+    v_from = 0.0
+    for k in range(3000):
+        phase = k // 100
+        if phase % 7 != 6:                         # every 7th stretch: no commands (watchdog)
+            v = [0.8 + 0.4 * math.sin(k * 0.02), 0.01 * math.sin(k * 0.3), 2.95, -2.0,
+                 rng.uniform(-3.5, 3.5), 1e-3 * k % 0.5][phase % 6]
+            for x in (fast, arr):
                 x.command(v, t)
-        extra = [0.01 * j for j in range(n)] if k % 3 == 0 else None
-        il, vl, fl = a.step_values(t, dt, n, 22.4, 0.1, extra)
-        ia, va, fa = b.step(t, dt, n, 22.4, 0.1, None if extra is None else np.array(extra))
-        assert il == ia.tolist() and vl == va.tolist() and fl == fa
+        extra = (shape * (v_from - fast.input_v)).tolist() if k % 4 else None
+        v_from = fast.input_v
+        want_i, want_v = reference_amplifier_block(fast, t, dt, n, 22.4, 0.1, extra)
+        il, v_end, fl = fast.step_values(t, dt, n, 22.4, 0.1, extra)
+        ia, va, fa = arr.step(t, dt, n, 22.4, 0.1, None if extra is None else np.array(extra))
+        assert il == want_i and v_end == want_v[-1] and fast.current_a == want_i[-1]
+        assert ia.tolist() == want_i and va.tolist() == want_v and fl == fa
+        t += n * dt
 
 
 def test_sensor_noise_is_the_same_draws_as_one_draw_per_reading():

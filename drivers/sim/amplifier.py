@@ -148,7 +148,7 @@ class AmplifierEmulator(PowerAmplifier):
         and the Flags seen during the block. The two arrays are buffers owned by the emulator and
         reused by the next call with the same ``n``: copy them to keep them.
         """
-        i_list, v_list, flags = self.step_values(t_s, dt_s, n, r_ohm, l_h, v_extra)
+        i_list, v_list, _, flags = self._advance(t_s, dt_s, n, r_ohm, l_h, v_extra, True)
         bufs = self._bufs.get(n)
         if bufs is None:
             bufs = self._bufs[n] = (np.empty(n), np.empty(n))
@@ -158,9 +158,14 @@ class AmplifierEmulator(PowerAmplifier):
         return i_out, v_out, flags
 
     def step_values(self, t_s: float, dt_s: float, n: int, r_ohm: float, l_h: float, v_extra=None):
-        """:meth:`step` with plain lists of floats ``(i_a, v_out_v, flags)`` (new lists each call):
-        the simulated rig's hot path, which reads them as floats. ``v_extra``: None, or ``n``
-        values (a list or an array)."""
+        """:meth:`step` for the simulated rig's hot path: ``(i_a, v_end_v, flags)``, the output
+        current of each sub-step as a new list of floats and the output voltage at the end of the
+        block. ``v_extra``: None, or ``n`` values (a list or an array)."""
+        i_list, _, v_end, flags = self._advance(t_s, dt_s, n, r_ohm, l_h, v_extra, False)
+        return i_list, v_end, flags
+
+    def _advance(self, t_s, dt_s, n, r_ohm, l_h, v_extra, all_v: bool):
+        """The block: ``(i_list, v_list or None unless all_v, v_end, flags)``."""
         key = (dt_s, r_ohm, l_h)
         if key != self._load_key:
             self._load_constants(dt_s, r_ohm, l_h)
@@ -169,7 +174,7 @@ class AmplifierEmulator(PowerAmplifier):
         if self._faults or not self._on:
             self._i_a = self._v_out = 0.0
             flags = Flag.AMP_DISABLED | (Flag.AMP_FAULT if self._faults else Flag.NONE)
-            return [0.0] * n, [0.0] * n, flags
+            return [0.0] * n, [0.0] * n, 0.0, flags
 
         # exact response of the R-L load to a constant voltage v over dt: i' = a i + g v
         a, g, alpha, max_di = self._a, self._g, self._alpha, self._max_di
@@ -184,13 +189,32 @@ class AmplifierEmulator(PowerAmplifier):
         wd = self.params.watchdog_s
         last = self._last_cmd_t
         tripped_any = False
+        i = self._i_a
         # the watchdog time t_s + k dt - last grows with k: if the last sub-step is inside, all are
         if wd > 0 and last is not None and t_s + (n - 1) * dt_s - last > wd:
             for k in range(n):
                 if t_s + k * dt_s - last > wd:
                     targets[k] = 0.0
                     tripped_any = True
-        i = self._i_a
+        elif alpha == 1.0:
+            # Nothing binds and the output is the target itself when: no target beyond the current
+            # limit; the targets and the present current of one sign within a factor 2 of each
+            # other, so that i + (target - i) is the target exactly (Sterbenz); their spread within
+            # the slew limit; and v = (target - a i_prev) / g = (target - i_prev) / g + r_eff i_prev
+            # bounded inside the compliance with a margin far above rounding. The loop below
+            # would then give exactly these values.
+            t_hi, t_lo = max(targets), min(targets)
+            hi = t_hi if t_hi > i else i
+            lo = t_lo if t_lo < i else i
+            if (-ilim <= t_lo and t_hi <= ilim and hi - lo <= max_di
+                    and (hi == lo or (lo > 0.0 and hi <= 2.0 * lo) or (hi < 0.0 and lo >= 2.0 * hi))
+                    and (hi - lo) / g + self._r_eff * (hi if hi > -lo else -lo) < vlim * (1.0 - 1e-9)
+                    and gv > 1e-6 * (hi if hi > -lo else -lo)):
+                t_end = targets[-1]
+                v_end = (t_end - a * (targets[-2] if n > 1 else i)) / g
+                v_list = [(t - a * tp) / g for t, tp in zip(targets, [i, *targets])] if all_v else None
+                self._i_a, self._v_out = t_end, v_end
+                return targets, v_list, v_end, Flag.NONE
         hit_i = hit_v = False
         i_list = [0.0] * n
         v_list = [0.0] * n
@@ -223,7 +247,7 @@ class AmplifierEmulator(PowerAmplifier):
             flags |= Flag.AMP_VOLTAGE_LIMIT
         if tripped_any:
             flags |= Flag.WATCHDOG_TRIPPED
-        return i_list, v_list, flags
+        return i_list, v_list, v, flags
 
     def _load_constants(self, dt_s: float, r_ohm: float, l_h: float) -> None:
         """Validate a sub-step and load, and cache what :meth:`step_values` needs for them."""
@@ -238,6 +262,7 @@ class AmplifierEmulator(PowerAmplifier):
         else:
             a, g = 0.0, 1.0 / r_ohm
         self._a, self._g = a, g
+        self._r_eff = (1.0 - a) / g           # v = (i - i_prev) / g + r_eff i_prev
         self._alpha = -math.expm1(-2.0 * math.pi * self.params.bandwidth_hz * dt_s)
         self._max_di = self.params.slew_a_per_s * dt_s
         self._load_key = (dt_s, r_ohm, l_h)

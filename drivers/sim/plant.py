@@ -194,15 +194,26 @@ def inverse_langevin(y: float, guess: float | None = None) -> float:
     y = abs(y)
     x = abs(guess) if guess is not None and guess * sign > 0.0 else y * (3.0 - y * y) / (1.0 - y * y)
     lo, hi = 0.0, math.inf            # L(lo) < y < L(hi)
+    tanh, sinh = math.tanh, math.sinh
     for _ in range(200):
-        f = langevin(x) - y
+        # langevin(x) - y and langevin_slope(x), inlined (the same arithmetic)
+        if -1e-3 < x < 1e-3:
+            f = (x / 3.0 - x * x * x / 45.0) - y
+            slope = 1.0 / 3.0 - x * x / 15.0
+        else:
+            f = (1.0 / tanh(x) - 1.0 / x) - y
+            if x > 350.0 or x < -350.0:
+                slope = 1.0 / (x * x)
+            else:
+                sh = sinh(x)
+                slope = 1.0 / (x * x) - 1.0 / (sh * sh)
         if f > 0.0:
             hi = x
         elif f < 0.0:
             lo = x
         else:
             break
-        x_new = x - f / langevin_slope(x)
+        x_new = x - f / slope
         if not lo < x_new < hi:
             x_new = 0.5 * (lo + hi) if hi < math.inf else 2.0 * x + 1.0
         if abs(x_new - x) <= 1e-10 * (1.0 + x):
@@ -366,9 +377,9 @@ class PlantState:
     load_force_n: float = 0.0   # external (cutting) load, positive pushes the tool back
 
 
-@dataclass
-class BlockResult:
-    """What one block of sub-steps produced (arrays have one entry per sub-step)."""
+class BlockResult(NamedTuple):
+    """What one block of sub-steps produced (lists have one entry per sub-step). A NamedTuple:
+    built once per tick on the hot path."""
 
     h_am: list[float]           # internal field
     m_am: list[float]           # magnetisation
@@ -403,6 +414,8 @@ class Plant:
         self._update_state_field()
         st.x_m = self.static_displacement_m() - self.thermal_growth_m()
         self._mech_key = None
+        self._dt_key = None
+        self._th_key = None
 
     # ------------------------------------------------------------------------------ laws
     def _set_temperature_laws(self) -> None:
@@ -513,12 +526,15 @@ class Plant:
         """
         p, st = self.params, self.state
         n = len(current_a)
-        mech_key = (self._small.k_t_n_per_m, dt_s)
-        if mech_key != self._mech_key:
-            s = self._small
-            self._zoh = zoh_second_order(s.k_t_n_per_m, s.c_m_n_s_per_m, s.m_eff_kg, dt_s)
+        if dt_s != self._dt_key:
             self._lag = math.exp(-dt_s / p.ja.eddy_tau_s) if p.ja.eddy_tau_s > 0 else 0.0
-            self._mech_key = mech_key
+            self._dt_key = dt_s
+            self._mech_key = None
+        k_t = self._small.k_t_n_per_m
+        if k_t != self._mech_key:
+            s = self._small
+            self._zoh = zoh_second_order(k_t, s.c_m_n_s_per_m, s.m_eff_kg, dt_s)
+            self._mech_key = k_t
         coil = p.coil
         gain_h = coil.field_efficiency * coil.field_per_a_am
         hb = self._h_bias
@@ -529,19 +545,16 @@ class Plant:
         h_ja, m_irr, m0 = st.h_ja_am, st.m_irr_am, st.m_am
 
         # field path: eddy lag of the applied field
-        hs = [0.0] * n
+        hs = []
+        append = hs.append
         i2_sum = 0.0
-        rising = falling = False
-        prev = h
-        for j, i in enumerate(current_a.tolist() if isinstance(current_a, np.ndarray) else current_a):
+        for i in current_a.tolist() if isinstance(current_a, np.ndarray) else current_a:
             i2_sum += i * i
             h = lag * h + lag1 * (hb + gain_h * i)
-            hs[j] = h
-            if h > prev:
-                rising = True
-            elif h < prev:
-                falling = True
-            prev = h
+            append(h)
+        path = [h0, *hs]
+        # monotone: never both a rise and a fall between consecutive sub-steps
+        monotone = path == sorted(path) or path == sorted(path, reverse=True)
 
         # magnetisation along it, then the mechanics (exact ZOH per sub-step)
         p11, p12, p21, p22, g1, g2 = self._zoh
@@ -550,7 +563,6 @@ class Plant:
         x, v = st.x_m, st.v_m_per_s
         x_sum = 0.0
         span = h - h0
-        monotone = not (rising and falling)
         if monotone and -self.H_EPS_AM <= h - h_ja <= self.H_EPS_AM:
             ms_list = [m0] * n                     # the field did not move (enough)
             moved = h != h0
@@ -563,10 +575,8 @@ class Plant:
             m1 = c * m_an + (1.0 - c) * m_irr
             h_ja = h
             slope = (m1 - m0) / span if span != 0.0 else 0.0
-            ms_list = [0.0] * n
-            for j in range(n):
-                m = m0 + slope * (hs[j] - h0)
-                ms_list[j] = m
+            ms_list = [m0 + slope * (hj - h0) for hj in hs]
+            for m in ms_list:
                 u = drive * m * m - load
                 x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
                 x_sum += x
@@ -589,13 +599,15 @@ class Plant:
             moved = True
         st.h_am, st.h_ja_am, st.m_irr_am, st.m_am = h, h_ja, m_irr, ms_list[-1]
         st.x_m, st.v_m_per_s = x, v
-        growth = self.thermal_growth_m()
+        th = p.thermal
+        growth = th.expansion_m_per_k * (st.temperature_c - th.t0_c)     # thermal_growth_m()
 
         # thermal state: exact for the block's mean heating power
-        th = p.thermal
         t_eq = st.ambient_c + (i2_sum / n) * coil.resistance_ohm * th.r_th_k_per_w
-        st.temperature_c = t_eq + (st.temperature_c - t_eq) * math.exp(
-            -n * dt_s / (th.r_th_k_per_w * th.c_th_j_per_k))
+        if (n, dt_s) != self._th_key:
+            self._th_decay = math.exp(-n * dt_s / (th.r_th_k_per_w * th.c_th_j_per_k))
+            self._th_key = (n, dt_s)
+        st.temperature_c = t_eq + (st.temperature_c - t_eq) * self._th_decay
         if abs(st.temperature_c - self._t_laws) > 1e-3:
             self._set_temperature_laws()
             self._refresh_magnetisation()

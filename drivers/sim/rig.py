@@ -215,7 +215,7 @@ class SimRig(Rig):
             dv = self._v_ramp_from - v_cmd
             ramp = [f * dv for f in self._ramp_shape(n)]
         self._v_ramp_from = v_cmd
-        i_a, v_out, flags = amp.step_values(self.time_s, dt, n, coil.resistance_ohm, coil.inductance_h,
+        i_a, v_end, flags = amp.step_values(self.time_s, dt, n, coil.resistance_ohm, coil.inductance_h,
                                             ramp)
         res = plant.step(i_a, dt)
 
@@ -278,7 +278,7 @@ class SimRig(Rig):
         s = Sample(
             t_s=self.time_s, seq=self.seq,
             lockin_x_v=x_v, lockin_y_v=y_v, lockin_r_v=r_v, lockin_theta_rad=theta,
-            current_a=i_a[-1], amp_voltage_v=v_out[-1],
+            current_a=i_a[-1], amp_voltage_v=v_end,
             temperature_c=self.thermocouple.step(st.temperature_c, self._period_s),
             force_n=self.force_sensor.measure(plant.force_on_sensor_n()),
             ref_displacement_m=self.laser.measure(res.x_mean_m + vib),
