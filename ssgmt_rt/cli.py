@@ -30,7 +30,32 @@ class UserError(Exception):
     """An error the user can fix; printed as one line, exit status 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Which module provides each command, so that `ssgmt status` imports the daemon client alone and not
+# scipy and the whole control core (≈ 1.5 s). tests/test_cli.py checks this table against what the
+# modules register.
+COMMANDS = {
+    "characterize": "ssgmt_rt.characterize",
+    "design": "ssgmt_rt.design.cli",
+    **{name: "ssgmt_rt.commands_daemon" for name in (
+        "run", "status", "arm", "disarm", "reset", "setpoint", "track", "stop", "mode", "params",
+        "telemetry", "plot", "demo")},
+    "simulate": "ssgmt_rt.simulate",
+    "compare": "ssgmt_rt.simulate",
+    "keys": "ssgmt_rt.commands_keys",
+    "calibrate": "ssgmt_rt.calibrate",
+    "resolution": "ssgmt_rt.resolution",
+}
+
+
+def _first_command(argv: list[str]) -> str | None:
+    for arg in argv:
+        if not arg.startswith("-"):
+            return arg
+    return None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``argv`` naming a known command only that command's module is imported."""
     parent = argparse.ArgumentParser(add_help=False)
     parent.add_argument("--config", metavar="FILE", default=None,
                         help="configuration file (default: config/sim.yaml, the simulated rig)")
@@ -43,13 +68,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ssgmt-rt {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMAND_MODULES:
+    first = _first_command(argv) if argv is not None else None
+    modules = [COMMANDS[first]] if first in COMMANDS else COMMAND_MODULES
+    for name in modules:
         importlib.import_module(name).register(sub, parent)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
