@@ -38,7 +38,7 @@ rig waits for the coil's heat at the operating current, skipped in no time) and
    default) in X and Y (or R alone when the rig has no phase, or ``inputs: r``), not the GRNN: over
    a span of ≈ 0.7 µm the relation is smooth but not straight (a linear map leaves ≈ ±6 nm of
    curvature, the "x,y deg 1" line of the report), a polynomial fit uses every sample (its offset
-   and slope errors are ≈ 1-2 nm after 40 s), while a kernel average is a local *constant* with bias
+   and slope errors are ≈ 1-2 nm after 60 s), while a kernel average is a local *constant* with bias
    at the ends of the range and a width to choose. The lock-in output is delayed by its filter
    (≈ order · TC = 0.4 s), so the laser is passed through the same filter (order first-order
    sections of time constant TC at the loop period) before the fit; the lock-in's own applied
@@ -56,6 +56,13 @@ self-sensed step is within ±50 % of the laser's step and at least ``resolve_snr
 trace noise of the levels either side: a step that stands out of the self-sensed signal at the
 lock-in's bandwidth, not only after averaging. The experiment **passes** when the largest
 |sensed − laser| is at most ``max_error_nm`` (10) and every step is resolved.
+
+Error budget (simulated rig, seed spread from ``for s in 1 2 3 4 5; do ssgmt resolution -q --seed
+$s; done``): the white input noise alone leaves ≈ 10 nm/√Hz / √(2 · 15 s) ≈ 1.9 nm on each level's
+mean; the calibration's offset, slope and curvature another ≈ 1.5 nm; and the stack's thermal
+growth, which the laser sees and the magnetic signal does not, drifts by ≈ 1-2 nm over the run as
+the coil current changes. The largest of eleven levels is then typically 4-8 nm: the 10 nm bar is
+met, but not by a wide margin (the paper's own figure is "less than 10 nm").
 
 The analysis functions (:func:`lockin_filter`, :func:`zero_field_current`,
 :func:`fit_local_polynomial`, :func:`plateau_stats`, :func:`score_staircase`) are pure.
@@ -130,10 +137,10 @@ class ResolutionConfig:
     thermal_wait_s: float = field(default=300.0, metadata=bounds(
         ge=0, doc="hold at the operating point for the coil's heat to settle (rigs without "
                   "settle_thermal; a simulated rig jumps to equilibrium instead)"))
-    average_s: float = field(default=10.0, metadata=bounds(gt=0, doc="scored part of each level"))
+    average_s: float = field(default=15.0, metadata=bounds(gt=0, doc="scored part of each level"))
     batches: int = field(default=5, metadata=bounds(ge=2, le=100,
                                                     doc="batch means for the standard errors"))
-    calibration_cycles: int = field(default=4, metadata=bounds(ge=1, le=100))
+    calibration_cycles: int = field(default=6, metadata=bounds(ge=1, le=100))
     calibration_period_s: float = field(default=10.0, metadata=bounds(gt=0))
     calibration_margin_nm: float = field(default=100.0, metadata=bounds(
         ge=0, doc="the triangle spans the staircase range plus this either side"))

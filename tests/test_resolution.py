@@ -32,7 +32,9 @@ from ssgmt_rt.resolution import (
 
 #: The rig's tracking filter (config/sim.yaml: 8th order, -3 dB at 175 Hz).
 TRACKING = {"time_constant_s": 0.000273606, "order": 8}
-SHORT = {"steps": 4}
+#: The default-run variant: 4 steps (the full protocol has 10), 10 s averaged each (15), a 40 s
+#: calibration (60 s).
+SHORT = {"steps": 4, "average_s": 10.0, "calibration_cycles": 4}
 
 
 # ------------------------------------------------------------------------------ pure analysis
