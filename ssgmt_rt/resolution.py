@@ -75,7 +75,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
@@ -373,7 +373,7 @@ class _Recorder:
     (and the true displacement where the rig has it). Sample n of a segment was read before command
     n was written: it reflects command n − 1."""
 
-    def __init__(self, rig: Rig, period_s: float):
+    def __init__(self, rig: Rig, period_s: float, current_a: float = 0.0):
         from ssgmt_rt.loop import Loop, RealClock, SimClock
 
         self.rig = rig
@@ -386,7 +386,7 @@ class _Recorder:
         self.loop = Loop(rig, self._tick, clock, period_s, on_fault=self.faults.append,
                          observer=self._observe)
         self.period_s = period_s
-        self.current_a = 0.0
+        self.current_a = float(current_a)     # the command in force (segments start from it)
         self.simulated_s = 0.0
         self.limit_a = rig.capabilities().current_limit_a
 
@@ -483,10 +483,10 @@ def _find_operating_current(rec: _Recorder, cfg: ResolutionConfig, progress: Pro
 
 
 def run_resolution(rig: Rig, cfg: ResolutionConfig | None = None,
-                   progress: Progress | None = None) -> dict:
-    """Run the experiment on an open rig with its output enabled; returns the result mapping
-    (``summary`` holds the scores). The lock-in settings in force before are restored and the
-    current is ramped back to where it was."""
+                   progress: Progress | None = None, *, start_current_a: float = 0.0) -> dict:
+    """Run the experiment on an open rig with its output enabled, commanding ``start_current_a``
+    now; returns the result mapping (``summary`` holds the scores). The lock-in settings in force
+    before are restored and the current is ramped back to ``start_current_a``."""
     cfg = ResolutionConfig() if cfg is None else cfg
     progress = progress or (lambda msg: None)
     caps = rig.capabilities()
@@ -500,14 +500,17 @@ def run_resolution(rig: Rig, cfg: ResolutionConfig | None = None,
     if cfg.average_s < 10 * cfg.batches * caps.period_s:
         raise ConfigError("resolution.average_s", f"too short for {cfg.batches} batches of 10 samples "
                                                   f"at {caps.period_s:g} s, got {cfg.average_s!r}")
+    if not math.isfinite(start_current_a) or abs(start_current_a) > caps.current_limit_a:
+        raise ValueError(f"start_current_a must be finite and within the rig's limit, "
+                         f"got {start_current_a!r}")
+    rec = _Recorder(rig, caps.period_s, start_current_a)
+    start_a = rec.current_a
     wall0 = time.perf_counter()
     saved = lockin.settings()
     applied = lockin.configure(replace(saved, time_constant_s=cfg.lockin.time_constant_s,
                                        order=cfg.lockin.order))
     progress(f"lock-in: TC {applied.time_constant_s * 1e3:g} ms, order {applied.order}, "
              f"{applied.frequency_hz:g} Hz")
-    rec = _Recorder(rig, caps.period_s)
-    start_a = rec.current_a
     done = False
     try:
         result = _experiment(rig, rec, cfg, applied, progress)
