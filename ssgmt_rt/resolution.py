@@ -36,8 +36,10 @@ rig waits for the coil's heat at the operating current, skipped in no time) and
    ``calibration_margin_nm`` either side, ``calibration_cycles`` times, ending at its bottom. The
    map from the lock-in output to the laser is a **local polynomial** (least squares, degree 2 by
    default) in X and Y (or R alone when the rig has no phase, or ``inputs: r``), not the GRNN: over
-   a span of ≈ 0.7 µm the relation is smooth but not straight (a linear map leaves ≈ ±6 nm of
-   curvature, the "x,y deg 1" line of the report), a polynomial fit uses every sample (its offset
+   a span of ≈ 0.7 µm the carrier's phasor moves on an arc, so X and Y each curve against the
+   displacement; a linear map in both, fitted on noisy inputs, mixes that curvature in (``ssgmt
+   resolution``, seed 1: max error 9.3 nm linear, 4.5 nm quadratic, the "x,y deg 1" line of the
+   report; with the noise switched off the two agree), a polynomial fit uses every sample (its offset
    and slope errors are ≈ 1-2 nm after 60 s), while a kernel average is a local *constant* with bias
    at the ends of the range and a width to choose. The lock-in output is delayed by its filter
    (≈ order · TC = 0.4 s), so the laser is passed through the same filter (order first-order
