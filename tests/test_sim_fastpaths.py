@@ -191,10 +191,14 @@ def test_amplifier_blocks_are_the_per_substep_rule_exactly():
                  rng.uniform(-3.5, 3.5), 1e-3 * k % 0.5][phase % 6]
             for x in (fast, arr):
                 x.command(v, t)
-        extra = (shape * (v_from - fast.input_v)).tolist() if k % 4 else None
+        dv = v_from - fast.input_v
+        extra = (shape * dv).tolist() if k % 4 else None
         v_from = fast.input_v
         want_i, want_v = reference_amplifier_block(fast, t, dt, n, 22.4, 0.1, extra)
-        il, v_end, fl = fast.step_values(t, dt, n, 22.4, 0.1, extra)
+        if k % 2:                                   # the same ramp, described by its fractions
+            il, v_end, fl = fast.step_values(t, dt, n, 22.4, 0.1, ramp=(shape.tolist(), dv))
+        else:
+            il, v_end, fl = fast.step_values(t, dt, n, 22.4, 0.1, extra)
         ia, va, fa = arr.step(t, dt, n, 22.4, 0.1, None if extra is None else np.array(extra))
         assert il == want_i and v_end == want_v[-1] and fast.current_a == want_i[-1]
         assert ia.tolist() == want_i and va.tolist() == want_v and fl == fa

@@ -157,20 +157,24 @@ class AmplifierEmulator(PowerAmplifier):
         v_out[:] = v_list
         return i_out, v_out, flags
 
-    def step_values(self, t_s: float, dt_s: float, n: int, r_ohm: float, l_h: float, v_extra=None):
+    def step_values(self, t_s: float, dt_s: float, n: int, r_ohm: float, l_h: float, v_extra=None,
+                    ramp: tuple | None = None):
         """:meth:`step` for the simulated rig's hot path: ``(i_a, v_end_v, flags)``, the output
         current of each sub-step as a new list of floats and the output voltage at the end of the
-        block. ``v_extra``: None, or ``n`` values (a list or an array)."""
-        i_list, _, v_end, flags = self._advance(t_s, dt_s, n, r_ohm, l_h, v_extra, False)
+        block. ``v_extra``: None, or ``n`` values (a list or an array); or ``ramp = (fractions,
+        dv)``, the same as ``v_extra = [f * dv for f in fractions]`` (a ramp of the input)."""
+        i_list, _, v_end, flags = self._advance(t_s, dt_s, n, r_ohm, l_h, v_extra, False, ramp)
         return i_list, v_end, flags
 
-    def _advance(self, t_s, dt_s, n, r_ohm, l_h, v_extra, all_v: bool):
+    def _advance(self, t_s, dt_s, n, r_ohm, l_h, v_extra, all_v: bool, ramp=None):
         """The block: ``(i_list, v_list or None unless all_v, v_end, flags)``."""
         key = (dt_s, r_ohm, l_h)
         if key != self._load_key:
             self._load_constants(dt_s, r_ohm, l_h)
         if v_extra is not None and len(v_extra) != n:
             raise ValueError(f"amplifier step: v_extra has {len(v_extra)} samples, expected n={n}")
+        if ramp is not None and (v_extra is not None or len(ramp[0]) != n):
+            raise ValueError(f"amplifier step: ramp needs n={n} fractions and no v_extra")
         if self._faults or not self._on:
             self._i_a = self._v_out = 0.0
             flags = Flag.AMP_DISABLED | (Flag.AMP_FAULT if self._faults else Flag.NONE)
@@ -181,7 +185,10 @@ class AmplifierEmulator(PowerAmplifier):
         ilim, vlim, gain = self.current_limit_a, self.voltage_limit_v, self.gain_a_per_v
         gv = g * vlim
         v_in = self._v_in
-        if v_extra is None:
+        if ramp is not None:
+            fractions, dv = ramp
+            targets = [gain * (v_in + f * dv) for f in fractions]
+        elif v_extra is None:
             targets = [gain * v_in] * n
         else:
             extra = v_extra.tolist() if isinstance(v_extra, np.ndarray) else v_extra

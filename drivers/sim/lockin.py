@@ -275,7 +275,8 @@ class LockInEmulator(LockIn):
         self._settings: DemodSettings | None = None
         self._filter: _CascadeFilter | None = None
         self._frame_rad: float | None = None   # None: filter state in the lab frame (see _to_lab)
-        self._fused: dict = {}
+        self._fused: dict = {}                 # (key, n) -> (input buffer, {k_last: (matrix, result)})
+        self._hot: tuple | None = None         # the block form in use (_enter_fused)
         self._bufs: dict[int, tuple[np.ndarray, ...]] = {}
         self._ramps: dict[int, np.ndarray] = {}
         self._phase_rad = 0.0
@@ -449,39 +450,58 @@ class LockInEmulator(LockIn):
         s = self._settings
         if not peak_bound_v + self._noise_std_v * xi_max < s.input_range_v * (1.0 - 1e-9):
             vn = self._buffers(n)[0]
-            np.matmul(waveforms, coef, out=vn)
+            waveforms.dot(coef, out=vn)
             if xi is not None:
                 vn += xi * self._noise_std_v
             return self._demodulate_input(vn, self.oscillator_phase(n))
         k_last = self._output_index(n)
-        fkey = (key, n, k_last)
-        got = self._fused.get(fkey)
-        if got is None:
-            got = self._fused[fkey] = self._build_fused(waveforms, k_last)
-        g, w, res = got
-        o2 = 2 * self._filter.order
-        p = waveforms.shape[1]
-        h, off = self.params.harmonic, self.params.phase_offset_rad
-        phase0 = self._phase_rad
-        state = self._filter.state
-        if self._frame_rad is None:                # into the frame of this block's reference
-            state.view(np.complex128)[:, 0] *= cmath.exp(-1j * (h * phase0 + off))
-        w[:o2] = state.reshape(-1)
+        hot = self._hot
+        if hot is None or hot[1] != n or hot[2] != k_last or (hot[0] is not key and hot[0] != key):
+            hot = self._enter_fused(waveforms, key, k_last)
+        g, w, res, o2, p = hot[3:]
         w[o2:o2 + p] = coef
         if xi is not None:
             w[o2 + p:] = xi
-        np.matmul(g, w, out=res)
-        state.reshape(-1)[:] = res[:o2]
+        g.dot(w, out=res)
+        w[:o2] = res[:o2]                           # the filter state, in the rotating frame
+        h, off = self.params.harmonic, self.params.phase_offset_rad
+        phase0 = self._phase_rad
         self._phase_rad = (phase0 + n * self._wdt) % (2.0 * math.pi)
         self._frame_rad = h * self._phase_rad + off
         if k_last is not None:
-            f = complex(res[o2], res[o2 + 1]) * cmath.exp(1j * (h * phase0 + off))
+            f = complex(res.item(o2), res.item(o2 + 1)) * cmath.exp(1j * (h * phase0 + off))
             self._x_v = SQRT2 * f.real
             self._y_v = -SQRT2 * f.imag
         self._n_since_rate += n
         self._overload = False
         x, y = self._x_v, self._y_v
         return x, y, math.hypot(x, y), math.atan2(y, x), False
+
+    def _enter_fused(self, waveforms: np.ndarray, key, k_last: int | None):
+        """Make ``(key, n, k_last)`` the block form in use: its matrices (built once per settings),
+        and the filter state in its input buffer, in the frame of the next block's reference. While
+        a block form is in use its input buffer holds the filter state (``_to_lab`` puts it back)."""
+        n, p = waveforms.shape
+        o2 = 2 * self._filter.order
+        state = self._filter.state
+        if self._hot is not None:                   # leave the form in use: state back, still rotated
+            state.reshape(-1)[:] = self._hot[4][:self._hot[6]]
+            self._hot = None
+        if self._frame_rad is None:                 # into the frame of the next block's reference
+            self._frame_rad = self.params.harmonic * self._phase_rad + self.params.phase_offset_rad
+            state.view(np.complex128)[:, 0] *= cmath.exp(-1j * self._frame_rad)
+        form = self._fused.get((key, n))
+        if form is None:
+            w = np.empty(o2 + p + (n if self._noise_std_v > 0 else 0))
+            form = self._fused[(key, n)] = (w, {})
+        w, mats = form
+        got = mats.get(k_last)
+        if got is None:
+            g = self._build_fused(waveforms, k_last)
+            got = mats[k_last] = (g, np.empty(g.shape[0]))
+        w[:o2] = state.reshape(-1)
+        self._hot = (key, n, k_last, got[0], w, got[1], o2, p)
+        return self._hot
 
     def _build_fused(self, waveforms: np.ndarray, k_last: int | None):
         """The real matrix of one linear block in the rotating frame, an input buffer and a result
@@ -511,11 +531,14 @@ class LockInEmulator(LockIn):
             if sig > 0:
                 real[0::2, 2 * o + p:], real[1::2, 2 * o + p:] = sig * qe.real, sig * qe.imag
             blocks.append(real)
-        g = np.ascontiguousarray(np.vstack(blocks))
-        return g, np.empty(g.shape[1]), np.empty(g.shape[0])
+        return np.ascontiguousarray(np.vstack(blocks))
 
     def _to_lab(self) -> None:
-        """Bring the filter state back from the rotating frame of :meth:`demodulate_linear`."""
+        """Bring the filter state back from :meth:`demodulate_linear`'s input buffer and rotating
+        frame into the filter."""
+        if self._hot is not None:
+            self._filter.state.reshape(-1)[:] = self._hot[4][:self._hot[6]]
+            self._hot = None
         if self._frame_rad is not None:
             self._filter.state.view(np.complex128)[:, 0] *= cmath.exp(1j * self._frame_rad)
             self._frame_rad = None
@@ -526,8 +549,9 @@ class LockInEmulator(LockIn):
 
     def reset(self) -> None:
         """Back to rest: filter state, oscillator phase and output hold to zero; settings kept."""
-        self._filter.reset()
+        self._hot = None
         self._frame_rad = None
+        self._filter.reset()
         self._phase_rad = 0.0
         self._n_since_rate = 0
         self._x_v = self._y_v = 0.0

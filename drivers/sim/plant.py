@@ -268,18 +268,22 @@ def ja_advance(h0: float, h1: float, m_irr: float, ms: float, a: float, k: float
     delta = 1.0 if dh > 0 else -1.0
     ds = abs(step)
     decay = math.exp(-ds / k)
+    tanh, exp = math.tanh, math.exp
     h = h0
     u0 = ms * langevin(h / a)
     for _ in range(n):
         h += step
-        u1 = ms * langevin(h / a)
+        x = h / a                               # u1 = ms * langevin(h / a), inlined
+        u1 = ms * ((x / 3.0 - x * x * x / 45.0) if -1e-3 < x < 1e-3 else (1.0 / tanh(x) - 1.0 / x))
         if delta * (u0 - m_irr) > 0.0:
             # active over the whole increment: exact for M_an linear along the increment
-            m_irr = _relax(m_irr, u0, u1, ds, k, decay)
+            # (_relax(m_irr, u0, u1, ds, k, decay), inlined)
+            gk = (u1 - u0) / ds * k
+            m_irr = u1 - gk + (m_irr - u0 + gk) * decay
         elif delta * (u1 - m_irr) > 0.0:
             # the clamp releases inside the increment, where M_an reaches M_irr
             ds_r = ds * (u1 - m_irr) / (u1 - u0)
-            m_irr = _relax(m_irr, m_irr, u1, ds_r, k, math.exp(-ds_r / k))
+            m_irr = _relax(m_irr, m_irr, u1, ds_r, k, exp(-ds_r / k))
         u0 = u1
     return m_irr, u0
 
@@ -345,6 +349,31 @@ def small_signal_at(h_eq_am: float, params: PlantParams) -> RodSmallSignal:
                           ja.rod_radius_m)
 
 
+def _small_signal_law(params: PlantParams):
+    """:func:`small_signal_at` for fixed ``params`` as a one-argument function (the same
+    arithmetic, the parameters looked up once): the plant's hot path."""
+    me, mech, ja = params.magnetoelastic, params.mechanics, params.ja
+    h_d, d_max, mu_t_h, mu_t_extra = me.h_d_am, me.d_max_m_per_a, me.mu_t_h_am, me.mu_t_extra
+    inv_e_b = 1.0 / me.e_b_pa
+    area = math.pi * ja.rod_radius_m * ja.rod_radius_m
+    l_m, r_m = ja.rod_length_m, ja.rod_radius_m
+    k_disc, m_eff, q_m = mech.k_disc_n_per_m, mech.m_eff_kg, mech.q_m
+    exp, sqrt = math.exp, math.sqrt
+
+    def law(h: float) -> RodSmallSignal:
+        q = h / h_d
+        d = d_max * q * exp(1.0 - (q if q >= 0.0 else -q))
+        r = h / mu_t_h
+        mu_t = MU0 * (1.0 + mu_t_extra / (1.0 + r * r))
+        e_h = 1.0 / (inv_e_b + d * d / mu_t)
+        k_m = e_h * area / l_m
+        k_t = k_m + k_disc
+        c_m = sqrt(k_t * m_eff) / q_m
+        return RodSmallSignal(h, d, mu_t, e_h, k_m, k_t, m_eff, c_m, area, l_m, r_m)
+
+    return law
+
+
 def zoh_second_order(k: float, c: float, m: float, dt: float) -> tuple[float, ...]:
     """Exact zero-order-hold discretisation of m x'' + c x' + k x = u (underdamped):
     returns (p11, p12, p21, p22, g1, g2) with [x, v]' = P [x, v] + g u."""
@@ -405,6 +434,7 @@ class Plant:
         t = params.thermal.t0_c if ambient_c is None else float(ambient_c)
         self.state = PlantState(temperature_c=t, ambient_c=t)
         self._area = math.pi * params.ja.rod_radius_m ** 2
+        self._small_signal_at = _small_signal_law(params)
         self._set_temperature_laws()
         h = self.applied_field_am(current_a)
         st = self.state
@@ -427,10 +457,13 @@ class Plant:
     def _update_state_field(self) -> None:
         st = self.state
         y = st.m_am / self._ms
-        y = max(min(y, 1.0 - 1e-12), -1.0 + 1e-12)
+        if y > 1.0 - 1e-12:
+            y = 1.0 - 1e-12
+        elif y < -1.0 + 1e-12:
+            y = -1.0 + 1e-12
         guess = st.h_eq_am / self._a if st.h_eq_am != 0.0 else None
         st.h_eq_am = self._a * inverse_langevin(y, guess)
-        self._small = small_signal_at(st.h_eq_am, self.params)
+        self._small = self._small_signal_at(st.h_eq_am)
 
     def applied_field_am(self, current_a: float) -> float:
         """H_a = H_bias(T) + eta_H H0/I i: the field the coil and magnets apply to the rod."""

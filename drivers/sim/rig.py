@@ -26,7 +26,7 @@ import cmath
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
@@ -84,6 +84,17 @@ def load_sim_config(path: str | Path | None = None, **overrides: Any) -> SimRigC
     return cfg
 
 
+class _Block(NamedTuple):
+    """The fixed parts of the sensing-coil block (:meth:`SimRig._block_setup`)."""
+
+    frequency_hz: float
+    waveforms: np.ndarray
+    key: tuple
+    coef: np.ndarray
+    coil_noise_v: float          # coil noise per waveform sample (RMS), 0 without
+    phase_mean: complex
+
+
 class SimRig(Rig):
     """The simulated rig. ``SimRig(config)``; or ``SimRig.from_config(mapping, prefix)`` (registry);
     or ``SimRig.from_file(path=None, seed=..., variation=..., ambient_c=...)``."""
@@ -121,9 +132,8 @@ class SimRig(Rig):
         self._emf_m = emf_per_b
         self._v_prev = 0j
         self._freq_checked = None
-        self._pm_key = None
         self._ramps: dict[int, list[float]] = {}
-        self._wf_key = None
+        self._block: _Block | None = None
         self._emf_zero = True
         self._eddy = EddyFactorCache()
         self._dphi = 0.0
@@ -153,6 +163,7 @@ class SimRig(Rig):
         self._period_s = float(period_s)
         self._n_sub = int(n)
         self._check_frequency()
+        self._block = None
         self.amplifier.set_output(False)
         self._open = True
         amp = self.amplifier
@@ -212,105 +223,110 @@ class SimRig(Rig):
         v_cmd = amp.input_v
         ramp = None
         if self.config.command_ramp and v_cmd != self._v_ramp_from:
-            dv = self._v_ramp_from - v_cmd
-            ramp = [f * dv for f in self._ramp_shape(n)]
+            ramp = (self._ramp_shape(n), self._v_ramp_from - v_cmd)
         self._v_ramp_from = v_cmd
         i_a, v_end, flags = amp.step_values(self.time_s, dt, n, coil.resistance_ohm, coil.inductance_h,
-                                            ramp)
+                                            ramp=ramp)
         res = plant.step(i_a, dt)
 
         # sensing coil: phasor at the new state, slow induced voltage from the sub-step flux
         settings = lockin.settings()
-        if settings.frequency_hz != self._freq_checked:
-            self._check_frequency()
-        cfg = self.config
+        blk = self._block
+        if blk is None or settings.frequency_hz != blk.frequency_hz:
+            blk = self._block_setup()
         rod = plant.small_signal()
         h_s = self._h_per_a * amp.gain_a_per_v * settings.excitation_v if amp.output_on() else 0.0
-        ph = coil_phasor(rod, settings.frequency_hz, h_s, cfg.sensing, self._eddy)
-        ov = cfg.waveform_oversample
-        nw = n * ov
-        coil_noise = cfg.sensing.noise_v_per_rthz > 0
-        waveforms, key, coef = self._block_waveforms(nw, ov, coil_noise)
-        # the block is linear in: the carrier phasor, interpolated from the last block's to this
+        ph = coil_phasor(rod, settings.frequency_hz, h_s, self.config.sensing, self._eddy)
+        # The block is linear in: the carrier phasor, interpolated from the last block's to this
         # one's (Re(e^{j phase_0} (V0 + dV f_k) e^{j k dphi})), the field and magnetisation of each
         # sub-step and the one before the block (the induced voltage N_cs G dPhi/dt with
-        # Phi = mu0 A_m ((1 + A_air/A_m) H + M) is their difference), and the coil noise per sample.
-        # For the overload check: |carrier| <= max(|V0|, |V1|) and |induced| <= its gains times the
-        # spans of H and M over the block.
-        phase0 = lockin.next_phase_rad()
-        rot = cmath.exp(1j * phase0)
+        # Phi = mu0 A_m ((1 + A_air/A_m) H + M) is their difference), and the coil noise per sample
+        # (see _block_setup). For the overload check: |carrier| <= max(|V0|, |V1|) and |induced|
+        # <= its gains times the spans of H and M over the block.
+        rot = cmath.exp(1j * lockin.next_phase_rad())
         v0, v1 = self._v_prev, ph.v
+        self._v_prev = v1
         a = v0 * rot
         b = (v1 - v0) * rot
-        coef[0], coef[1], coef[2], coef[3] = a.real, a.imag, b.real, b.imag
-        bound = max(abs(v0), abs(v1))
+        coef = blk.coef
+        av0, av1 = abs(v0), abs(v1)
+        bound = av0 if av0 > av1 else av1
         if res.moved:
+            hs, ms = res.h_am, res.m_am
             h_prev, m_prev = self._hm_prev
+            self._hm_prev = (hs[-1], ms[-1])
             if self._emf_h != 0.0:
-                hp = [h_prev, *res.h_am]
-                mp = [m_prev, *res.m_am]
-                coef[4:5 + n] = hp
-                coef[5 + n:6 + 2 * n] = mp
+                coef[0:6 + 2 * n] = [a.real, a.imag, b.real, b.imag, h_prev, *hs, m_prev, *ms]
                 self._emf_zero = False
-                bound += self._emf_h * (max(hp) - min(hp)) + self._emf_m * (max(mp) - min(mp))
-            self._hm_prev = (res.h_am[-1], res.m_am[-1])
-        elif not self._emf_zero:
-            coef[4:6 + 2 * n] = 0.0
-            self._emf_zero = True
-        if coil_noise:
+                h_hi, h_lo, m_hi, m_lo = max(hs), min(hs), max(ms), min(ms)
+                h_span = (h_hi if h_hi > h_prev else h_prev) - (h_lo if h_lo < h_prev else h_prev)
+                m_span = (m_hi if m_hi > m_prev else m_prev) - (m_lo if m_lo < m_prev else m_prev)
+                bound += self._emf_h * h_span + self._emf_m * m_span
+            else:
+                coef[0:4] = (a.real, a.imag, b.real, b.imag)
+        else:
+            coef[0:4] = (a.real, a.imag, b.real, b.imag)
+            if not self._emf_zero:
+                coef[4:6 + 2 * n] = 0.0
+                self._emf_zero = True
+        if blk.coil_noise_v:
             noise = coef[6 + 2 * n:]
             self._rng_coil.standard_normal(out=noise)
-            noise *= cfg.sensing.noise_v_per_rthz * math.sqrt(self.waveform_hz / 2.0)
+            noise *= blk.coil_noise_v
             bound += float(np.abs(noise).max())
-        self._v_prev = v1
-        x_v, y_v, r_v, theta, overload = lockin.demodulate_linear(waveforms, key, coef, bound)
+        x_v, y_v, r_v, theta, overload = lockin.demodulate_linear(blk.waveforms, blk.key, coef, bound)
         if overload:
             flags |= Flag.LOCKIN_OVERLOAD
 
         # reference sensors: the laser sees the block mean including the excitation's vibration
         vib = 0.0
         if h_s > 0.0:
-            vib = (ph.x * rot * self._phase_mean(nw, settings.frequency_hz)).real
-        self.time_s += self._period_s
-        self.seq += 1
+            vib = (ph.x * rot * blk.phase_mean).real
+        self.time_s = t_s = self.time_s + self._period_s
+        self.seq = seq = self.seq + 1
         self._true_x_m = res.x_end_m
-        st = plant.state
-        s = Sample(
-            t_s=self.time_s, seq=self.seq,
-            lockin_x_v=x_v, lockin_y_v=y_v, lockin_r_v=r_v, lockin_theta_rad=theta,
-            current_a=i_a[-1], amp_voltage_v=v_end,
-            temperature_c=self.thermocouple.step(st.temperature_c, self._period_s),
-            force_n=self.force_sensor.measure(plant.force_on_sensor_n()),
-            ref_displacement_m=self.laser.measure(res.x_mean_m + vib),
-            flags=flags)
+        # positional: t_s, seq, lock-in X, Y, R, theta, current, amplifier voltage, temperature,
+        # force, reference displacement, flags
+        s = Sample(t_s, seq, x_v, y_v, r_v, theta, i_a[-1], v_end,
+                   self.thermocouple.step(plant.state.temperature_c, self._period_s),
+                   self.force_sensor.measure(plant.force_on_sensor_n()),
+                   self.laser.measure(res.x_mean_m + vib), flags)
         self._last_sample = s
         return s
 
-    def _block_waveforms(self, nw: int, ov: int, coil_noise: bool):
-        """The fixed waveforms of one sensing-coil block of ``nw`` samples (``ov`` per sub-step) at
-        the present lock-in frequency, their cache key and a coefficient buffer. Columns: ``cos(k
-        dphi), -sin(k dphi), f_k cos(k dphi), -f_k sin(k dphi)`` with ``f_k = (k+1)/nw`` (the carrier
-        of an interpolated phasor, as :class:`~drivers.sim.sensing.CarrierSynth`); the field at the
-        sub-step before the block and at each sub-step, then the same for the magnetisation, whose
-        differences times the induced-voltage gains give each sub-step's ``ov`` samples; with
-        ``coil_noise`` one unit column per sample."""
-        key = ("sensing-coil", nw, ov, self._dphi, coil_noise)
-        if key != self._wf_key:
-            n = nw // ov
-            k = np.arange(nw, dtype=float)
-            f = np.arange(1, nw + 1, dtype=float) / nw
-            c, s = np.cos(k * self._dphi), np.sin(k * self._dphi)
-            diff = np.eye(n, n + 1, 1) - np.eye(n, n + 1)          # x_j - x_{j-1}, x_{-1} first
-            per_sample = np.repeat(diff, ov, axis=0)
-            cols = [np.stack([c, -s, f * c, -f * s], axis=1),
-                    self._emf_h * per_sample, self._emf_m * per_sample]
-            if coil_noise:
-                cols.append(np.eye(nw))
-            self._wf = np.ascontiguousarray(np.hstack(cols))
-            self._coef = np.zeros(self._wf.shape[1])
-            self._emf_zero = True
-            self._wf_key = key
-        return self._wf, key, self._coef
+    def _block_setup(self) -> "_Block":
+        """The sensing-coil block's fixed parts at the present lock-in frequency and period (made
+        again when either changes). The waveforms, one column per coefficient, over the ``nw = n
+        ov`` samples of a block (``ov`` per sub-step): ``cos(k dphi), -sin(k dphi), f_k cos(k dphi),
+        -f_k sin(k dphi)`` with ``f_k = (k+1)/nw`` (the carrier of an interpolated phasor, as
+        :class:`~drivers.sim.sensing.CarrierSynth`); the field at the sub-step before the block
+        and at each sub-step, then the same for the magnetisation, whose differences times the
+        induced-voltage gains give each sub-step's ``ov`` samples; with coil noise, one unit
+        column per sample. Also the mean of ``exp(j k dphi)`` over the block (the laser's view of
+        the excitation's vibration)."""
+        self._check_frequency()
+        f = self._freq_checked
+        n, ov = self._n_sub, self.config.waveform_oversample
+        nw = n * ov
+        dphi = self._dphi
+        k = np.arange(nw, dtype=float)
+        frac = np.arange(1, nw + 1, dtype=float) / nw
+        c, s = np.cos(k * dphi), np.sin(k * dphi)
+        diff = np.eye(n, n + 1, 1) - np.eye(n, n + 1)          # x_j - x_{j-1}, x_{-1} first
+        per_sample = np.repeat(diff, ov, axis=0)
+        cols = [np.stack([c, -s, frac * c, -frac * s], axis=1),
+                self._emf_h * per_sample, self._emf_m * per_sample]
+        sens = self.config.sensing
+        coil_noise_v = sens.noise_v_per_rthz * math.sqrt(self.waveform_hz / 2.0)
+        if coil_noise_v > 0:
+            cols.append(np.eye(nw))
+        waveforms = np.ascontiguousarray(np.hstack(cols))
+        self._emf_zero = True
+        self._block = _Block(
+            frequency_hz=f, waveforms=waveforms, key=("sensing-coil", n, ov, dphi, coil_noise_v > 0),
+            coef=np.zeros(waveforms.shape[1]), coil_noise_v=coil_noise_v,
+            phase_mean=complex(np.exp(1j * dphi * np.arange(nw)).mean()))
+        return self._block
 
     def _ramp_shape(self, n: int) -> list[float]:
         """1 - (k+1)/n for the sub-steps k of a period: the command ramp's remaining fraction."""
@@ -318,15 +334,6 @@ class SimRig(Rig):
         if got is None:
             got = self._ramps[n] = (1.0 - np.arange(1, n + 1, dtype=float) / n).tolist()
         return got
-
-    def _phase_mean(self, nw: int, frequency_hz: float) -> complex:
-        """mean(exp(j k dphi)) over k = 0..nw-1 (dphi per waveform sample), cached per frequency."""
-        key = (nw, frequency_hz)
-        if key != self._pm_key:
-            dphi = 2.0 * math.pi * frequency_hz / self.waveform_hz
-            self._pm = complex(np.exp(1j * dphi * np.arange(nw)).mean())
-            self._pm_key = key
-        return self._pm
 
     def _check_frequency(self) -> None:
         f = self.lockin.settings().frequency_hz

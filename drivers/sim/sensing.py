@@ -28,6 +28,7 @@ from __future__ import annotations
 import cmath
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -105,10 +106,10 @@ class EddyFactorCache:
         return eta0
 
 
-@dataclass(frozen=True)
-class Phasor:
+class Phasor(NamedTuple):
     """The sensing coil's response at one state: voltage (peak phasor, V) and tool vibration (peak
-    phasor, m), both relative to the excitation current ``i_s cos(phase)``."""
+    phasor, m), both relative to the excitation current ``i_s cos(phase)``. A NamedTuple: built once
+    per tick on the hot path."""
 
     v: complex
     x: complex
@@ -129,17 +130,15 @@ def coil_phasor(rod: RodSmallSignal, frequency_hz: float, h_s_am: float,
     ``frequency_hz``. ``eddy``: the eddy-current factor function (an :class:`EddyFactorCache` on
     the hot path)."""
     w = 2.0 * math.pi * frequency_hz
-    d, e_h, k_m = rod.d_m_per_a, rod.e_h_pa, rod.k_m_n_per_m
-    mech = complex(rod.k_t_n_per_m - rod.m_eff_kg * w * w, w * rod.c_m_n_s_per_m)
+    h_eq, d, mu_t, e_h, k_m, k_t, m_eff, c_m, area, length, radius = rod
+    mech = complex(k_t - m_eff * w * w, w * c_m)
     d2e = d * d * e_h
-    mu_eff = (rod.mu_t - d2e) + d2e * k_m / mech
-    if params.conductivity_s_per_m > 0:
-        eta = eddy(w, rod.mu_t, params.conductivity_s_per_m, rod.radius_m)
-    else:
-        eta = 1.0 + 0j
-    flux_per_h = eta * rod.area_m2 * mu_eff + params.air_area_ratio * rod.area_m2 * MU0
+    mu_eff = (mu_t - d2e) + d2e * k_m / mech
+    sigma = params.conductivity_s_per_m
+    eta = eddy(w, mu_t, sigma, radius) if sigma > 0 else 1.0 + 0j
+    flux_per_h = eta * area * mu_eff + params.air_area_ratio * area * MU0
     v = 1j * w * params.turns_gain * h_s_am * flux_per_h
-    x = eta * d * rod.length_m * h_s_am * k_m / mech
+    x = eta * d * length * h_s_am * k_m / mech
     return Phasor(v, x)
 
 

@@ -94,16 +94,20 @@ class Thermocouple:
     def step(self, true_c: float, dt_s: float) -> float:
         """Advance by ``dt_s`` with the actuator at ``true_c``; returns the quantised reading."""
         true_c = _finite("thermocouple: true_c", true_c)
-        if not (math.isfinite(dt_s) and dt_s >= 0):
-            raise ValueError(f"thermocouple: dt_s must be finite and >= 0, got {dt_s!r}")
-        tau = self.params.thermocouple_tau_s
-        if tau > 0:
-            if dt_s != self._decay_key:
-                self._decay, self._decay_key = math.exp(-dt_s / tau), dt_s
+        if dt_s != self._decay_key:             # a new step length: check it (and cache the decay)
+            if not (math.isfinite(dt_s) and dt_s >= 0):
+                raise ValueError(f"thermocouple: dt_s must be finite and >= 0, got {dt_s!r}")
+            tau = self.params.thermocouple_tau_s
+            self._decay = math.exp(-dt_s / tau) if tau > 0 else 0.0
+            self._decay_key = dt_s
+        if self._decay > 0.0:
             self._junction_c = true_c + (self._junction_c - true_c) * self._decay
         else:
             self._junction_c = true_c
-        return self.reading_c()
+        res = self.params.thermocouple_resolution_c      # reading_c(), inlined
+        if res == 0:
+            return self._junction_c
+        return round(math.floor(self._junction_c / res + 0.5) * res, 12)
 
     def reading_c(self) -> float:
         """The present reading (quantised) without advancing."""
