@@ -759,7 +759,7 @@ def write_plot(res: dict, path) -> None:
                   label="laser plateau mean" if p["level"] == 0 else None)
         a1.hlines(p["sensed_nm"], t0, t0 + tr["window_s"], color="C3", lw=1.2,
                   label="self-sensed plateau mean" if p["level"] == 0 else None)
-    a1.set(ylabel="displacement (nm, re level 0)",
+    a1.set(xlabel="t (s)", ylabel="displacement (nm, re level 0)",
            title=f"{sm['step_nm']:g} nm staircase, TC {res['lockin']['time_constant_s'] * 1e3:g} ms "
                  f"order {res['lockin']['order']}: max |sensed - laser| {sm['max_abs_err_nm']:.1f} nm, "
                  f"{sm['resolved_steps']}/{sm['steps']} steps resolved")
