@@ -25,10 +25,12 @@ LAB_FAKES_CONFIG = Path(__file__).resolve().parent / "lab-fakes.yaml"
 
 @contextlib.contextmanager
 def start_crio_server(config: str | os.PathLike = LAB_FAKES_CONFIG, *args: str, physics: str = "linear",
-                sim_config: str | os.PathLike | None = None, timeout_s: float = 30.0):
-    """Start ``fakes.crio_server`` in a subprocess; yields its UDP port; stops it on exit."""
+                sim_config: str | os.PathLike | None = None, timeout_s: float = 30.0,
+                idle_exit_s: float = 60.0):
+    """Start ``fakes.crio_server`` in a subprocess; yields its UDP port; stops it on exit.
+    The server also exits by itself after ``idle_exit_s`` without frames, or when its parent dies."""
     cmd = [sys.executable, "-m", "fakes.crio_server", "--config", str(config), "--physics", physics,
-           "--idle-exit-s", "60", *args]
+           "--idle-exit-s", f"{idle_exit_s:g}", *args]
     if sim_config is not None:
         cmd += ["--sim-config", str(sim_config)]
     env = dict(os.environ)

@@ -12,6 +12,16 @@ It plays the LabVIEW side: answers each command frame with one sample frame, kee
 Time is driven by the frames (one command frame = one target period), like the simulated rig, so a
 loop runs on it as fast as the CPU allows. Faults can be injected from the command line.
 
+The watchdog counts wall-clock time between frames, as a real target counts its own clock, unless
+``--host-paced``: then the target's clock is the frames' (one period per frame, as the physics), so
+a host that pauses between frames (a host-paced loop fitting models for seconds in simulated time,
+as ``ssgmt calibrate`` does on a rig whose capabilities say simulated) does not trip it. It goes
+with ``rig.host_paced: true`` in the host's configuration (tests/fakes/lab-fakes.yaml).
+
+A new host session (a client at a new address) starts the target afresh: protocol state (sequence
+numbers, target time, watchdog, enable) and a fresh plant (at the ambient temperature, magnetically
+virgin), so every session is reproducible whatever ran before.
+
 Run: ``PYTHONPATH=tests python -m fakes.crio_server --config config/lab-fakes.yaml``; it prints
 ``PORT <n>`` once it listens.
 """
@@ -106,6 +116,7 @@ class Target:
         self.reset()
 
     def reset(self) -> None:
+        """A new host session: the protocol state and the plant afresh."""
         self.seq = 0
         self.frames = 0
         self.tripped = False
@@ -131,9 +142,12 @@ class Target:
             return None
         self.frames += 1
         a = self.args
-        # watchdog: the gap since the previous frame, against that frame's watchdog_ms
-        if self.last_rx is not None and (now - self.last_rx) * 1e3 > self.last_wd_ms:
-            self.tripped = True
+        # watchdog: the gap since the previous frame on the target's clock, against that frame's
+        # watchdog_ms (host-paced: the clock is the frames', one period per frame)
+        if self.last_rx is not None:
+            gap_s = self.period_us * 1e-6 if a.host_paced else now - self.last_rx
+            if gap_s * 1e3 > self.last_wd_ms:
+                self.tripped = True
         if self.last_cmd_seq is not None and cmd.seq != ((self.last_cmd_seq + 1) & 0xFFFFFFFF):
             self.pending_status |= fr.ST_CMD_GAP
         self.last_rx, self.last_wd_ms, self.last_cmd_seq = now, cmd.watchdog_ms, cmd.seq
@@ -189,6 +203,9 @@ def main(argv=None) -> int:
     p.add_argument("--overrange-slot", type=int, default=None, help="drive this AI slot to 99 V")
     p.add_argument("--ao-offset-v", type=float, default=0.0, help="report applied AO off by this")
     p.add_argument("--bad-magic", action="store_true", help="answer with a wrong magic number")
+    p.add_argument("--host-paced", action="store_true",
+                   help="the watchdog counts frames (one period each), not wall-clock time: the host may "
+                        "pause between frames (rig.host_paced: true)")
     p.add_argument("--idle-exit-s", type=float, default=120.0, help="exit after this long without frames")
     args = p.parse_args(argv)
 

@@ -24,7 +24,7 @@ import yaml
 from drivers.registry import rig_from_config
 from ssgmt_rt.config import default_config_path, read_yaml
 
-from . import lab_fakes_config, start_crio_server
+from . import LAB_FAKES_CONFIG, lab_fakes_config, start_crio_server
 
 SIM_CONFIG = default_config_path("sim.yaml")
 
@@ -58,7 +58,12 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=3.0)
     args = p.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    with start_crio_server(physics="sim", sim_config=SIM_CONFIG) as port:
+    # The fake cRIO is host-paced like the configuration written (rig.host_paced: true): ssgmt
+    # calibrate fits between frames in simulated time, which must not trip the target's watchdog.
+    # It serves for as long as this process runs; each host session gets a fresh plant.
+    fake_args = (LAB_FAKES_CONFIG, "--host-paced")
+    with start_crio_server(*fake_args, physics="sim", sim_config=SIM_CONFIG,
+                           idle_exit_s=60.0 if args.demo else 1e9) as port:
         if args.demo:
             rms_lab, tick_lab = pi_track(rig_from_config(lab_fakes_config(udp_port=port)), args.seconds)
             rms_sim, tick_sim = pi_track(rig_from_config(read_yaml(SIM_CONFIG)["rig"]), args.seconds)
