@@ -128,7 +128,10 @@ def test_rig_block_is_the_synthesized_sensing_waveform(monkeypatch):
     v_prev = 0j
     t = np.arange(400) * 1e-3
     currents = 0.6 + 0.4 * np.sin(2 * math.pi * 20 * t) + 0.3 * (t > 0.3)      # turns and a step
-    for c in currents:
+    for k, c in enumerate(currents):
+        if k == 200:            # a chamber jump: M moves at a held field before the next block
+            rig.set_ambient_c(45.0)
+            rig.settle_thermal()
         rig.write(float(c))
         rig.read()
         v_block, phase0, bound = got["block"]

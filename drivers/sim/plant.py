@@ -415,7 +415,8 @@ class BlockResult(NamedTuple):
     moved: bool                 # whether H or M changed during the block
     x_mean_m: float             # mean total displacement over the block (incl. thermal growth)
     x_end_m: float              # total displacement at the end of the block
-
+    monotone: bool = True       # H never both rose and fell over the block (from the state before
+                                # it), so neither did M: each sub-step's change is within the total
 
 class Plant:
     """The rod, coil, mechanics and thermal state of one unit. Pure: time enters only as ``dt_s``.
@@ -646,4 +647,4 @@ class Plant:
             self._refresh_magnetisation()
         elif moved:
             self._update_state_field()
-        return BlockResult(hs, ms_list, moved, x_sum / n + growth, x + growth)
+        return BlockResult(hs, ms_list, moved, x_sum / n + growth, x + growth, monotone)

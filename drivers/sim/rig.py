@@ -258,9 +258,15 @@ class SimRig(Rig):
             if self._emf_h != 0.0:
                 coef[0:6 + 2 * n] = [a.real, a.imag, b.real, b.imag, h_prev, *hs, m_prev, *ms]
                 self._emf_zero = False
-                h_hi, h_lo, m_hi, m_lo = max(hs), min(hs), max(ms), min(ms)
-                h_span = (h_hi if h_hi > h_prev else h_prev) - (h_lo if h_lo < h_prev else h_prev)
-                m_span = (m_hi if m_hi > m_prev else m_prev) - (m_lo if m_lo < m_prev else m_prev)
+                if res.monotone:
+                    # each step within the block is within its total change; the first step
+                    # (from the last block's end: M differs after a temperature-law refresh) apart
+                    h_span = abs(hs[0] - h_prev) + abs(hs[-1] - hs[0])
+                    m_span = abs(ms[0] - m_prev) + abs(ms[-1] - ms[0])
+                else:
+                    h_hi, h_lo, m_hi, m_lo = max(hs), min(hs), max(ms), min(ms)
+                    h_span = (h_hi if h_hi > h_prev else h_prev) - (h_lo if h_lo < h_prev else h_prev)
+                    m_span = (m_hi if m_hi > m_prev else m_prev) - (m_lo if m_lo < m_prev else m_prev)
                 bound += self._emf_h * h_span + self._emf_m * m_span
             else:
                 coef[0:4] = (a.real, a.imag, b.real, b.imag)

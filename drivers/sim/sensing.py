@@ -87,14 +87,22 @@ class EddyFactorCache:
 
     def __init__(self):
         self._cache: dict[tuple[float, float, float], tuple[float, complex, complex, complex]] = {}
+        self._last: tuple = (None, None, None, None)
 
     def __call__(self, omega: float, mu: float, sigma: float, radius_m: float) -> complex:
+        last = self._last                       # the entry used last (one frequency at a time)
+        if omega == last[0] and sigma == last[1] and radius_m == last[2]:
+            mu_c, eta0, d1, d2 = last[3]
+            dm = mu - mu_c
+            if -self.REL * mu_c <= dm <= self.REL * mu_c:
+                return eta0 + dm * (d1 + 0.5 * dm * d2)
         key = (omega, sigma, radius_m)
         got = self._cache.get(key)
         if got is not None:
             mu_c, eta0, d1, d2 = got
             dm = mu - mu_c
             if -self.REL * mu_c <= dm <= self.REL * mu_c:
+                self._last = (*key, got)
                 return eta0 + dm * (d1 + 0.5 * dm * d2)
         h = 0.01 * mu
         e_m, eta0, e_p = (eddy_factor(omega, m, sigma, radius_m) for m in (mu - h, mu, mu + h))
@@ -103,6 +111,7 @@ class EddyFactorCache:
         if len(self._cache) > 64:
             self._cache.clear()
         self._cache[key] = (mu, eta0, d1, d2)
+        self._last = (*key, self._cache[key])
         return eta0
 
 
