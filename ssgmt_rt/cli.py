@@ -38,7 +38,7 @@ COMMANDS = {
     "design": "ssgmt_rt.design.cli",
     **{name: "ssgmt_rt.commands_daemon" for name in (
         "run", "status", "arm", "disarm", "reset", "setpoint", "track", "stop", "mode", "params",
-        "telemetry", "plot", "demo")},
+        "save-models", "load-models", "telemetry", "plot", "demo")},
     "simulate": "ssgmt_rt.simulate",
     "compare": "ssgmt_rt.simulate",
     "keys": "ssgmt_rt.commands_keys",

@@ -11,7 +11,11 @@
                     print(msg["cols"]["sensed_um"][-1])
         c.stop(); c.disarm()
 
-``Client(command_endpoint, telemetry_endpoint=None, timeout_s=5.0)``: ``call(cmd, **args)`` returns
+``Client(command_endpoint, telemetry_endpoint=None, timeout_s=5.0, curve=None)``: ``curve`` (a
+:class:`ssgmt_rt.security.ClientKeys`) makes both sockets CurveZMQ clients of the daemon (TCP
+endpoints; ``Client.from_config`` takes them from ``security.client_key`` / ``security.server_key``
+or ``key_file``). A key the daemon does not know gets no reply at all (``DaemonUnavailable``); an
+observer's key gets ``forbidden`` for anything but ping, status, get_params. ``call(cmd, **args)`` returns
 the result or raises :class:`DaemonError` (``code``, ``message``) for an error reply and
 :class:`DaemonUnavailable` when no daemon answers in time. The command socket is a DEALER, so a
 timed-out request does not wedge the client: a late reply is recognised by its id and dropped.
@@ -49,10 +53,15 @@ class DaemonUnavailable(Exception):
 
 
 class Subscription:
-    def __init__(self, ctx: zmq.Context, endpoint: str, topics: Iterable[str], hwm: int):
+    def __init__(self, ctx: zmq.Context, endpoint: str, topics: Iterable[str], hwm: int,
+                 curve: Any = None):
         self.sock = ctx.socket(zmq.SUB)
         self.sock.setsockopt(zmq.RCVHWM, hwm)
         self.sock.setsockopt(zmq.LINGER, 0)
+        if curve is not None:
+            from ssgmt_rt.security import make_curve_client
+
+            make_curve_client(self.sock, curve)
         self.sock.connect(endpoint)
         self.topics = list(topics)
         for t in self.topics:
@@ -105,24 +114,37 @@ class Subscription:
 
 class Client:
     def __init__(self, command_endpoint: str, telemetry_endpoint: str | None = None, *,
-                 timeout_s: float = 5.0, context: zmq.Context | None = None):
+                 timeout_s: float = 5.0, context: zmq.Context | None = None, curve: Any = None):
         self.command_endpoint = command_endpoint
         self.telemetry_endpoint = telemetry_endpoint
         self.timeout_s = timeout_s
+        self.curve = curve
         self._own_ctx = context is None
         self.ctx = context or zmq.Context()
         self.sock = self.ctx.socket(zmq.DEALER)
         self.sock.setsockopt(zmq.LINGER, 0)
+        if curve is not None:
+            from ssgmt_rt.security import make_curve_client
+
+            make_curve_client(self.sock, curve)
         self.sock.connect(command_endpoint)
         self._ids = itertools.count(1)
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any], **kw) -> "Client":
+    def from_config(cls, config: Mapping[str, Any], base_dir: str | os.PathLike | None = None,
+                    key_file: str | None = None, **kw) -> "Client":
+        """The endpoints of the config's ``daemon:`` section; for a TCP endpoint the CurveZMQ keys
+        of ``key_file`` (else ``security.client_key``), relative paths from ``base_dir``."""
         from ssgmt_rt.config import load_section
         from ssgmt_rt.daemon import DaemonConfig, endpoints
+        from ssgmt_rt.security import SecurityConfig, any_tcp
 
         cmd, tel = endpoints(load_section(DaemonConfig, config.get("daemon"), "daemon"))
-        return cls(cmd, tel, **kw)
+        sec = load_section(SecurityConfig, config.get("security"), "security")
+        curve = kw.pop("curve", None)
+        if curve is None and (key_file or any_tcp([cmd, tel])):
+            curve = sec.client_keys(base_dir, key_file)      # None: no key configured (insecure TCP)
+        return cls(cmd, tel, curve=curve, **kw)
 
     def _check_endpoint(self) -> None:
         ep = self.command_endpoint
@@ -153,8 +175,10 @@ class Client:
         while True:
             left = deadline - time.monotonic()
             if left <= 0 or not self.sock.poll(max(1, int(left * 1000))):
+                hint = ("is the daemon running, and is this client's key allow-listed?"
+                        if self.curve is not None else "is the daemon running?")
                 raise DaemonUnavailable(f"no reply to {cmd!r} from {self.command_endpoint} within "
-                                        f"{timeout_s:g} s (is the daemon running?)")
+                                        f"{timeout_s:g} s ({hint})")
             reply = unpackb(self.sock.recv_multipart()[-1])
             if not isinstance(reply, dict) or reply.get("id") != rid:
                 continue  # a late reply to an earlier, timed-out request
@@ -209,8 +233,9 @@ class Client:
     def calibrate(self, **kw):
         return self.call("calibrate", **kw)
 
-    def save_models(self, path: str | os.PathLike):
-        return self.call("save_models", path=str(path))
+    def save_models(self, path: str | os.PathLike | None = None):
+        """To ``path`` on the daemon's machine, or (None) the saved-models file it starts from."""
+        return self.call("save_models", **({} if path is None else {"path": str(path)}))
 
     def load_models(self, path: str | os.PathLike):
         return self.call("load_models", path=str(path))
@@ -222,7 +247,7 @@ class Client:
     def subscribe(self, topics: Iterable[str] = ("state",), hwm: int = 100_000) -> Subscription:
         if not self.telemetry_endpoint:
             raise DaemonUnavailable("no telemetry endpoint known to this client")
-        return Subscription(self.ctx, self.telemetry_endpoint, topics, hwm)
+        return Subscription(self.ctx, self.telemetry_endpoint, topics, hwm, self.curve)
 
     def close(self) -> None:
         self.sock.close(0)

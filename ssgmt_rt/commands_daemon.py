@@ -1,6 +1,8 @@
 """CLI commands of the daemon: run, status, arm, disarm, reset, setpoint, track, stop, mode, params,
-telemetry, plot, demo. All but ``run``/``plot``/``demo`` talk to a running daemon through
-:class:`ssgmt_rt.client.Client`, at the endpoints the configuration gives (``--config``)."""
+save-models, load-models, telemetry, plot, demo. All but ``run``/``plot``/``demo`` talk to a running
+daemon through :class:`ssgmt_rt.client.Client`, at the endpoints the configuration gives
+(``--config``); for TCP endpoints with CurveZMQ, with the key pair of ``--key FILE`` (else
+``security.client_key`` of the configuration)."""
 
 from __future__ import annotations
 
@@ -35,8 +37,9 @@ def _config(args) -> tuple[dict, Path]:
 def _client(args, timeout_s: float | None = None):
     from ssgmt_rt.client import Client
 
-    config, _ = _config(args)
-    return Client.from_config(config, timeout_s=timeout_s or getattr(args, "timeout", 5.0))
+    config, path = _config(args)
+    return Client.from_config(config, base_dir=path.resolve().parent, key_file=getattr(args, "key", None),
+                              timeout_s=timeout_s or getattr(args, "timeout", 5.0))
 
 
 def _call(args, cmd: str, **kw) -> Any:
@@ -174,6 +177,14 @@ def _read_two_columns(path: str) -> tuple[np.ndarray, np.ndarray]:
     return arr[:, 0], arr[:, 1]
 
 
+def cmd_save_models(args) -> int:
+    return _print_result(args, _call(args, "save_models", **({"path": args.path} if args.path else {})))
+
+
+def cmd_load_models(args) -> int:
+    return _print_result(args, _call(args, "load_models", path=args.path))
+
+
 def cmd_mode(args) -> int:
     return _print_result(args, _call(args, "mode", name=args.name))
 
@@ -251,7 +262,8 @@ def record_telemetry(sub, *, duration_s: float | None = None, count: int | None 
             t_start = float(cols["t_s"][0])
         if duration_s is not None and n:
             t = cols["t_s"][:take]
-            take = int(np.searchsorted(t, t_start + duration_s, side="left"))
+            # t_s = tick x period: the end tick itself is excluded whatever the float rounding
+            take = int(np.searchsorted(t, t_start + duration_s - 1e-9, side="left"))
         for k, v in cols.items():
             chunks.setdefault(k, []).append(np.array(v[:take]))
         if on_row is not None:
@@ -389,6 +401,7 @@ def start_daemon_process(config: dict, workdir: Path, *, env: dict | None = None
     config = dict(config)
     daemon = dict(config.get("daemon") or {})
     daemon.setdefault("runtime_dir", str(workdir / "run"))
+    daemon.setdefault("state_dir", str(workdir / "state"))     # saved models stay with this run
     if daemon.get("models") and config_path is not None:
         p = Path(daemon["models"]).expanduser()
         if not p.is_absolute():
@@ -549,6 +562,9 @@ def register(subparsers, parent) -> None:
         sp = subparsers.add_parser(name, parents=[parent], help=help_)
         sp.add_argument("--json", action="store_true", help="print the reply as JSON")
         sp.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
+        sp.add_argument("--key", default=None, metavar="FILE",
+                        help="CurveZMQ key pair of this client (NAME.key_secret) for TCP endpoints "
+                             "(default: security.client_key of the configuration)")
         sp.set_defaults(func=func)
         return sp
 
@@ -568,6 +584,13 @@ def register(subparsers, parent) -> None:
     sp.add_argument("name")
     sp = client_parser("params", "show the parameters, or set KEY=VALUE ...", cmd_params)
     sp.add_argument("values", nargs="*", metavar="KEY=VALUE")
+    sp = client_parser("save-models", "save the controller's models (with the adapted G) atomically; "
+                                      "the daemon starts from them after a restart", cmd_save_models)
+    sp.add_argument("path", nargs="?", default=None,
+                    help="a file on the daemon's machine (default: <daemon.state_dir>/models.npz)")
+    sp = client_parser("load-models", "swap in the models of a parameter file (idle or armed)",
+                       cmd_load_models)
+    sp.add_argument("path", help="a parameter file on the daemon's machine")
     sp = client_parser("telemetry", "tail the per-tick state as a table, or record it", cmd_telemetry)
     sp.add_argument("--count", type=int, default=None, help="stop after N ticks")
     sp.add_argument("--duration", type=float, default=None, help="stop after S seconds of loop time")

@@ -24,7 +24,24 @@ Configuration sections read from the file: ``rig`` (drivers.registry), ``loop``
 (:class:`ssgmt_rt.loop.LoopConfig`), ``supervisor`` (:class:`ssgmt_rt.supervisor.SupervisorConfig`),
 ``daemon`` (:class:`DaemonConfig`), ``control`` (the composite controller's parameters) and
 ``faults`` (:class:`ssgmt_rt.faults.FaultConfig`: the per-tick fault monitor that runs before the
-supervisor, ``ssgmt_rt.faults.monitored_tick``, as in ``ssgmt simulate``).
+supervisor, ``ssgmt_rt.faults.monitored_tick``, as in ``ssgmt simulate``) and ``security``
+(:class:`ssgmt_rt.security.SecurityConfig`). Any other top-level section is refused unless it
+belongs to another command that reads the same file (:data:`KNOWN_SECTIONS`).
+
+Access control (ssgmt_rt.security): IPC endpoints (the default) live in the runtime directory,
+created 0700 or tightened to at most 0750; the socket files are 0660 where the directory lets its
+group in (the service's ``RuntimeDirectoryMode=0750``: group ``ssgmt``), else 0600. A TCP endpoint
+needs the CurveZMQ server key pair (``security.keys_dir``) — the ZAP handler admits allow-listed
+client keys only, and every request is authorized by its connection's role (observers: ``ping``,
+``status``, ``get_params`` and telemetry; operators: everything; else the reply is ``forbidden``)
+— or ``security.insecure: true``, which is allowed with a warning (log, ``warning`` event, status).
+
+Saved models: ``save_models`` (no path) writes the controller's models, with the online-adapted
+Ĝ, atomically and with a checksum to ``<daemon.state_dir>/models.npz``. At start the daemon loads
+that file instead of ``daemon.models`` when it was adapted from the same calibration (SHA-256 of
+the ``daemon.models`` file, kept in its provenance); a saved file adapted from another calibration
+is left alone (warning); a corrupt one is refused (the daemon does not start; the message names the
+file and what to do). The daemon always starts ``idle``: it never resumes motion by itself.
 """
 
 from __future__ import annotations
@@ -55,10 +72,19 @@ from ssgmt_rt.notify import Notifier
 from ssgmt_rt.protocol import (MAX_REQUEST_BYTES, PROTOCOL_VERSION, STATE_COLUMNS, ProtocolError,
                                array_arg, check_args, check_finite, decode_request, encode_error,
                                encode_frame, encode_ok, encode_state_frame, request_id_of)
+from ssgmt_rt.security import (OPERATOR, AccessDenied, KeySet, RoleAuthenticator, SecurityConfig,
+                               any_tcp, authorize, check_endpoints, load_keyset, message_role,
+                               message_user, secure_bind)
 from ssgmt_rt.supervisor import (RUNNING, STATES, Request, Supervisor, SupervisorConfig,
                                  SupervisorError)
 
 log = logging.getLogger("ssgmt_rt.daemon")
+
+#: top-level sections of a configuration file the daemon accepts: its own, and those other commands
+#: read from the same file (``ssgmt simulate``/``calibrate``: calibration; ``ssgmt resolution``)
+KNOWN_SECTIONS = ("rig", "loop", "supervisor", "daemon", "control", "faults", "security",
+                  "calibration", "resolution")
+SAVED_MODELS_NAME = "models.npz"
 
 
 @dataclass(frozen=True)
@@ -82,7 +108,7 @@ class DaemonConfig:
                                      doc="sys.setswitchinterval: how long another thread may hold "
                                          "the GIL while the loop waits for it"))
     max_request_bytes: int = field(default=MAX_REQUEST_BYTES, metadata=bounds(ge=1024))
-    allow_debug: bool = False        # test-only commands (debug_stall)
+    allow_debug: bool = False        # test-only commands (debug_stall, debug_fault)
     aux_priority: int = field(default=-1, metadata=bounds(ge=-1, le=99,
                               doc="SCHED_FIFO priority of the command and publisher threads when "
                                   "the loop runs at real-time priority; -1: loop priority - 10"))
@@ -90,6 +116,11 @@ class DaemonConfig:
                                      # file); "auto" on the simulated rig: the cached calibration of
                                      # `ssgmt simulate` (made now if missing: minutes, once)
     controller_factory: str = ""     # "module:callable(config, period_s, caps, base_dir)"; "" = composite
+    state_dir: str = ""              # saved models (save_models): "" → $STATE_DIRECTORY (systemd's
+                                     # StateDirectory=, /var/lib/ssgmt-rt), $XDG_STATE_HOME/ssgmt-rt,
+                                     # ~/.local/state/ssgmt-rt
+    load_saved_models: bool = True   # start from <state_dir>/models.npz when it was adapted from
+                                     # daemon.models (else from daemon.models itself)
 
     def validate(self) -> None:
         for key in ("command_endpoint", "telemetry_endpoint"):
@@ -113,6 +144,35 @@ def runtime_dir(cfg: DaemonConfig, create: bool = False) -> Path:
     if create:
         d.mkdir(mode=0o700, parents=True, exist_ok=True)
     return d
+
+
+def state_dir(cfg: DaemonConfig, base_dir: Path | None = None) -> Path:
+    """Where saved models go (see DaemonConfig.state_dir)."""
+    if cfg.state_dir:
+        return _resolve(cfg.state_dir, base_dir)
+    if os.environ.get("STATE_DIRECTORY"):
+        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "ssgmt-rt"
+
+
+def saved_models_path(cfg: DaemonConfig, base_dir: Path | None = None) -> Path:
+    return state_dir(cfg, base_dir) / SAVED_MODELS_NAME
+
+
+def file_sha256(path: str | Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def check_sections(config: Mapping[str, Any]) -> None:
+    """Refuse a top-level key no command reads (a misspelt section would otherwise be ignored)."""
+    if not isinstance(config, Mapping):
+        raise ConfigError("config", f"must be a mapping of sections, got {type(config).__name__}")
+    for key in config:
+        if key not in KNOWN_SECTIONS:
+            raise ConfigError(str(key), f"unknown section (sections: {', '.join(KNOWN_SECTIONS)})")
 
 
 def endpoints(cfg: DaemonConfig, create: bool = False) -> tuple[str, str]:
@@ -220,10 +280,13 @@ def _model_snapshot(ctrl: Any) -> dict:
 class Publisher(threading.Thread):
     """The telemetry PUB socket's only user."""
 
-    def __init__(self, daemon: "Daemon", endpoint: str):
+    def __init__(self, daemon: "Daemon", endpoint: str, keys: KeySet | None = None,
+                 insecure: bool = False):
         super().__init__(name="ssgmt-publisher", daemon=True)
         self.d = daemon
         self.endpoint = endpoint
+        self.keys = keys
+        self.insecure = insecure
         self.stop_event = threading.Event()
         self.bound = threading.Event()
         self.error: BaseException | None = None
@@ -262,8 +325,9 @@ class Publisher(threading.Thread):
             sock = d.ctx.socket(zmq.PUB)
             sock.setsockopt(zmq.SNDHWM, d.dcfg.telemetry_hwm)
             sock.setsockopt(zmq.LINGER, 200)
-            sock.bind(self.endpoint)
-        except zmq.ZMQError as exc:
+            secure_bind(sock, self.endpoint, self.keys, insecure=self.insecure,
+                        key="daemon.telemetry_endpoint")
+        except (zmq.ZMQError, ConfigError) as exc:
             self.error = exc
             self.bound.set()
             return
@@ -338,13 +402,18 @@ def _resolve(path: str, base_dir: Path | None) -> Path:
 
 
 def build_controller(config: Mapping[str, Any], period_s: float, caps: Any,
-                     base_dir: Path | None = None) -> Any:
+                     base_dir: Path | None = None, info: dict | None = None) -> Any:
     """The controller the configuration names.
 
     Default: the composite controller (ssgmt_rt.control.composite) with the models of
-    ``daemon.models`` and the ``control:`` section. ``daemon.controller_factory: "module:callable"``
-    plugs in another one, called as ``callable(config, period_s, caps, base_dir)``.
+    ``daemon.models`` — or of the daemon's saved models (``<daemon.state_dir>/models.npz``) when
+    they were adapted from that same file — and the ``control:`` section.
+    ``daemon.controller_factory: "module:callable"`` plugs in another one, called as
+    ``callable(config, period_s, caps, base_dir)``. ``info`` (a dict) receives what was loaded:
+    ``source`` (config | saved | factory), ``path``, ``sha256``, ``configured_path``,
+    ``based_on_sha256`` (the calibration the models descend from), ``warning``.
     """
+    info = {} if info is None else info
     dcfg = load_section(DaemonConfig, config.get("daemon"), "daemon")
     if dcfg.controller_factory:
         import importlib
@@ -355,9 +424,10 @@ def build_controller(config: Mapping[str, Any], period_s: float, caps: Any,
         except (ImportError, AttributeError, ValueError) as exc:
             raise ConfigError("daemon.controller_factory",
                               f"cannot load {dcfg.controller_factory!r}: {exc}") from None
+        info.update(source="factory", path=None, factory=dcfg.controller_factory)
         return factory(config, period_s, caps, base_dir)
     from ssgmt_rt.control.composite import CompositeController
-    from ssgmt_rt.control.params import load_models
+    from ssgmt_rt.control.params import ParamFileError, load_models
 
     if not dcfg.models:
         raise ConfigError("daemon.models", "is required: the parameter file written by "
@@ -381,8 +451,34 @@ def build_controller(config: Mapping[str, Any], period_s: float, caps: Any,
         if not cached:
             print(f"\ncalibration saved to {cal_path}", file=sys.stderr)
         log.info("models: %s (%s)", cal_path, "cached" if cached else "calibrated now")
+        configured = Path(cal_path)
     else:
-        models = load_models(_resolve(dcfg.models, base_dir))
+        configured = _resolve(dcfg.models, base_dir)
+        try:
+            models = load_models(configured)
+        except ParamFileError as exc:
+            raise ConfigError("daemon.models", f"{exc.key}: {exc.reason}") from None
+    sha = file_sha256(configured)
+    info.update(source="config", path=str(configured), sha256=sha, configured_path=str(configured),
+                based_on_sha256=sha)
+    saved = saved_models_path(dcfg, base_dir)
+    if dcfg.load_saved_models and saved.exists():
+        try:
+            saved_models = load_models(saved)
+        except ParamFileError as exc:
+            raise ConfigError("daemon.state_dir",
+                              f"{saved}: the saved models are refused: {exc.reason}. Move the file "
+                              f"away (or delete it) to start from daemon.models ({configured}), or "
+                              f"set daemon.load_saved_models: false") from None
+        based = (saved_models.provenance.get("saved_by_daemon") or {}).get("based_on_sha256")
+        if based == sha:
+            models = saved_models
+            info.update(source="saved", path=str(saved), sha256=file_sha256(saved))
+            log.info("models: the saved models %s (adapted from %s)", saved, configured)
+        else:
+            info["warning"] = (f"saved models {saved} were adapted from another calibration than "
+                               f"daemon.models ({configured}): starting from daemon.models")
+            log.warning(info["warning"])
     return CompositeController.from_config(models, config.get("control"), period_s,
                                            rig_current_limit_a=caps.current_limit_a,
                                            rig_stroke_um=caps.stroke_m * 1e6)
@@ -399,9 +495,20 @@ class Daemon:
     def __init__(self, config: Mapping[str, Any], *, rig: Rig, controller: Any | None = None,
                  controller_factory: Callable[[float, Any], Any] | None = None,
                  notifier: Notifier | None = None, config_path: str | None = None):
+        check_sections(config)
         self.config = dict(config)
         self.config_path = config_path
+        self.base_dir = Path(config_path).resolve().parent if config_path else None
         self.loop_cfg, self.sup_cfg, self.dcfg = load_daemon_config(self.config)
+        self.sec_cfg = load_section(SecurityConfig, self.config.get("security"), "security")
+        from ssgmt_rt.faults import FaultConfig
+
+        self.fault_cfg = load_section(FaultConfig, self.config.get("faults"), "faults")
+        self.debug_rig = None
+        if self.dcfg.allow_debug:      # test-only: faults injected on command (debug_fault)
+            from ssgmt_rt.debug_faults import DebugFaultRig
+
+            rig = self.debug_rig = DebugFaultRig(rig)
         self.rig = rig
         self.controller = controller
         self.controller_factory = controller_factory
@@ -418,6 +525,11 @@ class Daemon:
         self.last_experiment: dict | None = None
         self.requests_served = 0
         self.requests_failed = 0
+        self.requests_forbidden = 0
+        self.keys: KeySet | None = None
+        self.auth: RoleAuthenticator | None = None
+        self.security_warnings: list[str] = []
+        self.models_info: dict = {}
         self.last_sensed_um = math.nan   # the observer's, every tick (also when not running)
         self._term = False
         self.exit_code = 0
@@ -428,10 +540,19 @@ class Daemon:
 
         if "rig" not in config:
             raise ConfigError("rig", "is required (the rig section: driver and its settings)")
-        rig = rig_from_config(config["rig"])
+        check_sections(config)
+        load_daemon_config(config)             # every section checked before the rig is built
         base = Path(config_path).resolve().parent if config_path else None
-        factory = (lambda period_s, caps: build_controller(config, period_s, caps, base))
-        return cls(config, rig=rig, controller_factory=factory, config_path=config_path, **kw)
+        rig = rig_from_config(config["rig"])
+        holder: dict = {}
+
+        def factory(period_s, caps):
+            ctrl = build_controller(config, period_s, caps, base, info=holder)
+            return ctrl
+
+        daemon = cls(config, rig=rig, controller_factory=factory, config_path=config_path, **kw)
+        daemon.models_info = holder             # filled when the controller is built (start)
+        return daemon
 
     # -- setup --------------------------------------------------------------------------------------
     def _refuse_if_running(self) -> None:
@@ -450,9 +571,18 @@ class Daemon:
         raise ConfigError("daemon.command_endpoint",
                           f"another daemon (pid {pid}) is serving {self.command_endpoint}")
 
+    def _check_access(self) -> None:
+        """The access policy, before anything is opened: TCP needs the server key pair (or
+        ``security.insecure: true``, with a warning); IPC paths must fit a socket address."""
+        eps = {"daemon.command_endpoint": self.command_endpoint,
+               "daemon.telemetry_endpoint": self.telemetry_endpoint}
+        sec = self.sec_cfg
+        if any_tcp(eps) and not sec.insecure:
+            self.keys = load_keyset(sec.keys_path(self.base_dir))
+        self.security_warnings = check_endpoints(eps, self.keys, sec.insecure)
+
     def start(self) -> None:
-        runtime_dir(self.dcfg, create=True) if not (self.dcfg.command_endpoint and
-                                                    self.dcfg.telemetry_endpoint) else None
+        self._check_access()
         self._refuse_if_running()
         period = self.loop_cfg.period_s
         caps = self.rig.open(period)
@@ -460,6 +590,8 @@ class Daemon:
             if self.controller_factory is None:
                 raise ConfigError("controller", "no controller given")
             self.controller = self.controller_factory(period, caps)
+            if self.models_info.get("warning"):
+                self.security_warnings.append(self.models_info["warning"])
         ctrl = self.controller
         self.mode_names = tuple(getattr(ctrl, "MODES", None) or getattr(ctrl, "modes", None) or ())
         if self.sup_cfg.stroke_max_um > caps.stroke_m * 1e6 + 1e-9:
@@ -467,7 +599,7 @@ class Daemon:
                               f"must not exceed the rig's stroke {caps.stroke_m * 1e6:g} um, got "
                               f"{self.sup_cfg.stroke_max_um:g}")
         self.capture = TelemetryCapture(period, self.dcfg.telemetry_batch_s, self.dcfg.telemetry_buffers)
-        self.publisher = Publisher(self, self.telemetry_endpoint)
+        self.publisher = Publisher(self, self.telemetry_endpoint, self.keys, self.sec_cfg.insecure)
         self.sup = Supervisor(ctrl, self.sup_cfg, period_s=period,
                               safe_current_a=caps.safe_current_a,
                               current_limit_a=caps.current_limit_a,
@@ -475,14 +607,14 @@ class Daemon:
                               on_event=self.publisher.post_event,
                               on_experiment_done=self._experiment_done)
         # the same tick function as `ssgmt simulate`: the fault monitor, then the supervisor
-        from ssgmt_rt.faults import FaultConfig, FaultMonitor, loop_cause, monitored_tick
+        from ssgmt_rt.faults import FaultMonitor, loop_cause, monitored_tick
 
-        self.monitor = FaultMonitor(load_section(FaultConfig, self.config.get("faults"), "faults"),
-                                    period, capabilities=caps)
+        self.monitor = FaultMonitor(self.fault_cfg, period, capabilities=caps)
         sup = self.sup
         self.loop = loop_from_config(self.loop_cfg, self.rig, monitored_tick(sup, self.monitor),
                                      on_fault=lambda message: sup.fault(loop_cause(message)),
                                      observer=self._make_observer())
+        self.loop.warnings.extend(self.security_warnings)
         self.ctx = zmq.Context()
         if self.loop_cfg.priority > 0:
             # libzmq's I/O thread carries every telemetry frame and command: at real-time priority
@@ -494,26 +626,25 @@ class Daemon:
                 self.ctx.set(zmq.THREAD_PRIORITY, prio)
             except (zmq.ZMQError, AttributeError) as exc:
                 self.loop.warnings.append(f"zmq I/O thread priority not set ({exc})")
+        if self.keys is not None:               # the ZAP handler before any CURVE socket binds
+            self.auth = RoleAuthenticator(self.ctx, self.keys).start()
         self.publisher.start()
         self.publisher.bound.wait(5)
         if self.publisher.error is not None:
-            raise ConfigError("daemon.telemetry_endpoint",
-                              f"cannot bind {self.telemetry_endpoint}: {self.publisher.error}")
+            err = self.publisher.error
+            if isinstance(err, ConfigError):
+                raise err
+            raise ConfigError("daemon.telemetry_endpoint", f"cannot bind {self.telemetry_endpoint}: {err}")
         self.cmd_sock = self.ctx.socket(zmq.ROUTER)
         self.cmd_sock.setsockopt(zmq.LINGER, 0)
         self.cmd_sock.setsockopt(zmq.RCVHWM, 1000)
         self.cmd_sock.setsockopt(zmq.MAXMSGSIZE, 4 * self.dcfg.max_request_bytes)
-        try:
-            self.cmd_sock.bind(self.command_endpoint)
+        try:   # IPC: private directory, 0600/0660 socket; TCP: CURVE server (or plain if insecure)
+            secure_bind(self.cmd_sock, self.command_endpoint, self.keys,
+                        insecure=self.sec_cfg.insecure, key="daemon.command_endpoint")
         except zmq.ZMQError as exc:
             raise ConfigError("daemon.command_endpoint",
                               f"cannot bind {self.command_endpoint}: {exc}") from None
-        for ep in (self.command_endpoint, self.telemetry_endpoint):
-            if ep.startswith("ipc://"):   # owner and group (the service's group) may connect
-                try:
-                    os.chmod(ep[len("ipc://"):], 0o660)
-                except OSError as exc:
-                    log.warning("cannot set the mode of %s: %s", ep, exc)
         sys.setswitchinterval(self.dcfg.switch_interval_s)
         self.loop_thread = threading.Thread(target=self._loop_main, name="ssgmt-loop", daemon=True)
         self.loop_thread.start()
@@ -598,9 +729,21 @@ class Daemon:
                        "config": self.config_path,
                        "stopping": self.shutdown_started is not None,
                        "requests": self.requests_served, "request_errors": self.requests_failed,
+                       "requests_forbidden": self.requests_forbidden,
                        "last_experiment": None if self.last_experiment is None else {
                            "name": self.last_experiment["name"],
                            "ticks": int(len(self.last_experiment["record"]["t_s"]))}},
+            "models": {k: self.models_info.get(k) for k in ("source", "path", "sha256",
+                                                             "configured_path", "based_on_sha256")}
+                      | {"saved_path": str(saved_models_path(self.dcfg, self.base_dir))},
+            "security": {"curve": self.keys is not None, "insecure": self.sec_cfg.insecure,
+                         "warnings": list(self.security_warnings),
+                         "admitted": self.auth.admitted if self.auth else 0,
+                         "denied": self.auth.denied if self.auth else 0},
+            "debug_faults": (None if self.debug_rig is None else
+                             {"injected": self.debug_rig.injected,
+                              "active": self.debug_rig.active is not None,
+                              "log": list(self.debug_rig.log[-10:])}),
         }
 
     def _status_line(self) -> str:
@@ -661,7 +804,7 @@ class Daemon:
         if cmd in ("identify", "calibrate"):
             return self._submit(cmd, **args)
         if cmd == "save_models":
-            return self._save_models(args["path"])
+            return self._save_models(args.get("path"))
         if cmd == "load_models":
             return self._load_models(args["path"])
         if cmd == "shutdown":
@@ -675,15 +818,45 @@ class Daemon:
                 raise ProtocolError("out_of_range", f"debug_stall: seconds must be in (0, 60], "
                                                     f"got {args['seconds']}")
             return self._submit("debug_stall", seconds=float(args["seconds"]))
+        if cmd == "debug_fault":
+            return self._debug_fault(args["fault"])
         raise ProtocolError("not_supported", f"{cmd}: not implemented")
 
-    def _save_models(self, path: str) -> dict:
-        """The controller's models with the adapted Ĝ as the new starting point, written atomically."""
+    def _debug_fault(self, entry: Mapping[str, Any]) -> dict:
+        """Test-only (daemon.allow_debug): play a fault entry (drivers.sim.faults) from the next tick."""
+        if self.debug_rig is None:
+            raise ProtocolError("not_supported", "debug commands are disabled (daemon.allow_debug: false)")
+        check_finite(entry, "debug_fault: fault")
+        entry = dict(entry)
+        delay = entry.pop("delay_s", 0.0)
+        if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not 0 <= delay <= 60:
+            raise ProtocolError("bad_argument", f"debug_fault: fault.delay_s must be a number in [0, 60], "
+                                                f"got {delay!r}")
+        if "t_s" in entry:
+            raise ProtocolError("bad_argument", "debug_fault: give delay_s (from the next tick), not t_s")
+        from drivers.sim.faults import parse_fault
+
+        parse_fault({**entry, "t_s": 0.0}, "fault")      # ConfigError naming the key → bad_argument
+
+        def inject():                        # the loop's thread, between ticks
+            return self.debug_rig.inject(entry, tick=self.loop.tick_index + 1, supervisor=self.sup,
+                                         delay_s=float(delay))
+
+        try:
+            result = self._submit("snapshot", fn=inject)
+        except SupervisorError as exc:
+            raise ProtocolError("bad_argument", f"debug_fault: {exc}") from None
+        self.publisher.post_event("debug_fault", dict(result))
+        return result
+
+    def _save_models(self, path: str | None) -> dict:
+        """The controller's models with the adapted Ĝ as the new starting point, written atomically
+        with a checksum; by default to the saved-models file the daemon starts from."""
         try:
             from ssgmt_rt.control.params import save_models
         except ImportError as exc:
             raise ProtocolError("not_supported", f"save_models: {exc}") from None
-        ctrl = self.sup.controller
+        ctrl = getattr(self.sup.controller, "wrapped", self.sup.controller)
         if getattr(ctrl, "models", None) is None:
             raise ProtocolError("not_supported", "save_models: this controller has no models")
 
@@ -695,15 +868,19 @@ class Daemon:
         import dataclasses
 
         prov = dict(models.provenance)
-        prov["saved_by_daemon"] = {"wall": time.time(), "g_fir": "adapted online"}
-        if g.shape == models.g_fir.shape:
-            models = dataclasses.replace(models, g_fir=g, provenance=prov)
+        prov["saved_by_daemon"] = {"wall": time.time(), "g_fir": "adapted online",
+                                   "based_on_sha256": self.models_info.get("based_on_sha256"),
+                                   "based_on_path": self.models_info.get("configured_path")}
+        models = dataclasses.replace(models, provenance=prov,
+                                     **({"g_fir": g} if g.shape == models.g_fir.shape else {}))
+        target = Path(path).expanduser() if path else saved_models_path(self.dcfg, self.base_dir)
         try:
-            out = save_models(models, path)
+            out = save_models(models, target)
         except OSError as exc:
-            raise ProtocolError("io_error", f"save_models: {path}: {exc.strerror or exc}") from None
-        self.publisher.post_event("models", {"status": "saved", "path": str(out)})
-        return {"path": str(out)}
+            raise ProtocolError("io_error", f"save_models: {target}: {exc.strerror or exc}") from None
+        sha = file_sha256(out)
+        self.publisher.post_event("models", {"status": "saved", "path": str(out), "sha256": sha})
+        return {"path": str(out), "sha256": sha, "default": not path}
 
     def _load_models(self, path: str) -> dict:
         """A new controller from the file (built here, off the loop), swapped in between ticks."""
@@ -713,7 +890,7 @@ class Daemon:
         except ImportError as exc:
             raise ProtocolError("not_supported", f"load_models: {exc}") from None
         old = self.sup.controller
-        if not isinstance(old, CompositeController):
+        if not isinstance(getattr(old, "wrapped", old), CompositeController):
             raise ProtocolError("not_supported", "load_models: only the composite controller loads models")
         try:
             models = load_models(path)
@@ -727,18 +904,31 @@ class Daemon:
             raise ProtocolError("bad_argument", f"load_models: {exc}") from None
         result = self._submit("load_models", controller=new)
         self.controller = new
-        self.publisher.post_event("models", {"status": "loaded", "path": str(path)})
-        return {**result, "path": str(path)}
+        sha = file_sha256(path)
+        based = (models.provenance.get("saved_by_daemon") or {}).get("based_on_sha256") or sha
+        self.models_info.update(source="loaded", path=str(path), sha256=sha, based_on_sha256=based,
+                                configured_path=(self.models_info.get("configured_path")
+                                                 if based == self.models_info.get("based_on_sha256")
+                                                 else str(path)))
+        self.publisher.post_event("models", {"status": "loaded", "path": str(path), "sha256": sha})
+        return {**result, "path": str(path), "sha256": sha}
 
-    def handle(self, frames: list[bytes]) -> list[bytes]:
-        """One request (ROUTER frames) → the reply frames (same envelope)."""
+    def handle(self, frames: list[bytes], role: str | None = OPERATOR, who: str | None = None
+               ) -> list[bytes]:
+        """One request (ROUTER frames) → the reply frames (same envelope). ``role``: the sender's
+        (``security.message_role``); a command the role does not allow is answered ``forbidden``."""
         envelope, payload = frames[:-1], frames[-1]
         rid = None
         self.requests_served += 1
         try:
             rid, cmd, raw = decode_request(payload, self.dcfg.max_request_bytes)
+            authorize(role, cmd, who)
             args = check_args(cmd, raw)
             return envelope + [encode_ok(rid, self._dispatch(cmd, args))]
+        except AccessDenied as exc:
+            self.requests_forbidden += 1
+            log.warning("refused %s", exc)
+            code, message = exc.code, str(exc)
         except ProtocolError as exc:
             if exc.code == "bad_request":
                 rid = request_id_of(payload) if len(payload) <= self.dcfg.max_request_bytes else None
@@ -790,10 +980,12 @@ class Daemon:
             if self.cmd_sock in events:
                 for _ in range(100):
                     try:
-                        frames = self.cmd_sock.recv_multipart(zmq.NOBLOCK)
+                        frames = self.cmd_sock.recv_multipart(zmq.NOBLOCK, copy=False)
                     except zmq.Again:
                         break
-                    reply = self.handle(frames)
+                    role = message_role(frames, curve=self.keys is not None)
+                    who = message_user(frames) if self.keys is not None else None
+                    reply = self.handle([f.bytes for f in frames], role, who)
                     try:
                         self.cmd_sock.send_multipart(reply, zmq.NOBLOCK)
                     except zmq.ZMQError:
@@ -861,6 +1053,9 @@ class Daemon:
             self.publisher.join(2.0)
         if self.cmd_sock is not None:
             self.cmd_sock.close(0)
+        if self.auth is not None:               # after the CURVE sockets, before the context
+            self.auth.stop()
+            self.auth = None
         if self.ctx is not None:
             self.ctx.term()
         if self.command_endpoint.startswith("ipc://"):
@@ -879,6 +1074,9 @@ class Daemon:
             try:
                 self.rig.close()
             finally:
+                if self.auth is not None:
+                    self.auth.stop()
+                    self.auth = None
                 if self.ctx is not None:
                     self.ctx.destroy(0)
             raise

@@ -425,15 +425,17 @@ class FaultMonitor:
 def monitored_tick(supervisor: Any, monitor: "FaultMonitor") -> Callable[[Sample, float], float]:
     """The Loop's tick function used by the daemon and by ``ssgmt simulate`` alike: check the
     sample (and the supervisor's last command and the controller), latch any fault with its reset
-    condition, then let the supervisor compute the command (the safe output once latched)."""
+    condition, then let the supervisor compute the command (the safe output once latched).
+
+    The controller is read from the supervisor every tick (``load_models`` swaps it between ticks),
+    so the weights checked are always those of the controller that computes the command."""
     check = monitor.check
     condition = monitor.condition
     fault = supervisor.fault
     sup_tick = supervisor.tick
-    ctrl = supervisor.controller
 
     def tick(sample: Sample, t_s: float) -> float:
-        cause = check(sample, supervisor.u_a, ctrl)
+        cause = check(sample, supervisor.u_a, supervisor.controller)
         if cause is not None:
             fault(cause, condition(cause))
         return sup_tick(sample, t_s)

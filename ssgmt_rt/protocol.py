@@ -62,6 +62,7 @@ ERROR_CODES = {
     "bad_argument": "a missing, unknown or wrongly typed argument, or a non-finite number",
     "out_of_range": "a value outside its limits (stroke, slew, current window)",
     "illegal_state": "the command is not allowed in the present state (the message names the states that allow it)",
+    "forbidden": "the client's role does not allow this command (observers: ping, status, get_params)",
     "timeout": "the loop did not apply the command in time",
     "not_supported": "the daemon or its controller cannot do this",
     "io_error": "a file could not be read or written",
@@ -102,11 +103,12 @@ COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
                  "f_hi_hz": (NUM, False), "center_a": (NUM, False), "seed": (INT, False)},
     "calibrate": {"duration_s": (NUM, False), "low_a": (NUM, False), "high_a": (NUM, False),
                   "frequency_hz": (NUM, False)},
-    "save_models": {"path": (STR, True)},
+    "save_models": {"path": (STR, False)},        # default: the daemon's saved-models file
     "load_models": {"path": (STR, True)},
     "shutdown": {},
     # test-only (refused unless the daemon's config says daemon.allow_debug: true)
     "debug_stall": {"seconds": (NUM, True)},
+    "debug_fault": {"fault": (MAP, True)},       # a drivers.sim.faults entry, played from the next tick
 }
 
 

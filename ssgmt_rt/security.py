@@ -1,10 +1,13 @@
 """Access control for the daemon's ZeroMQ sockets: private IPC by default, CurveZMQ with two roles
 for TCP.
 
-**IPC** (the default): the sockets live in the service's runtime directory, created (or tightened)
-to 0700 and owned by the daemon's user; each socket file is chmod 0600 right after ``bind``. Who can
-open the file is who can command: there is no role split on IPC (``message_role`` gives
-``operator``).
+**IPC** (the default): the sockets live in the service's runtime directory, owned by the daemon's
+user. It is created 0700, or an existing one is tightened to at most 0750: nobody else, and the
+group at most read + search (systemd's ``RuntimeDirectoryMode=0750`` for the ``ssgmt-rt`` unit,
+group ``ssgmt``). Each socket file is chmod'ed right after ``bind``: 0660 when the directory lets
+its group in (the service: users in group ``ssgmt`` may connect, as the unit and the README say),
+0600 when it does not (a personal runtime directory: only the daemon's user). Who can open the
+file is who can command: there is no role split on IPC (``message_role`` gives ``operator``).
 
 **TCP** only with CurveZMQ (encryption and authentication of the client's key): the daemon has a
 key pair; clients' public keys are allow-listed in one of two roles:
@@ -70,7 +73,7 @@ ROLES = (OBSERVER, OPERATOR)
 ROLE_DIRS = {OPERATOR: "operators", OBSERVER: "observers"}
 #: what an observer may ask on the command socket (read-only)
 OBSERVER_COMMANDS = frozenset({"ping", "status", "get_params"})
-#: the error code of a refused command (to be listed in ssgmt_rt.protocol.ERROR_CODES)
+#: the error code of a refused command (listed in ssgmt_rt.protocol.ERROR_CODES)
 FORBIDDEN = "forbidden"
 FORBIDDEN_DOC = "the client's role does not allow this command (observers: ping, status, get_params)"
 
@@ -102,12 +105,32 @@ class SecurityConfig:
     insecure: bool = field(default=False, metadata=bounds(
         doc="allow TCP endpoints without CurveZMQ (anyone who reaches the port may command): "
             "a warning is logged and published"))
+    client_key: str = field(default="", metadata=bounds(
+        doc="clients (ssgmt status, arm, ...; ssgmt_rt.client): this client's key pair file "
+            "(clients/NAME.key_secret of `ssgmt keys generate`) for TCP endpoints; --key overrides"))
+    server_key: str = field(default="", metadata=bounds(
+        doc="clients: the daemon's public key file; '' = server.key in keys_dir"))
 
     def keys_path(self, base_dir: str | Path | None = None) -> Path:
         if not self.keys_dir:
             return default_keys_dir()
-        p = Path(self.keys_dir).expanduser()
+        return self._resolve(self.keys_dir, base_dir)
+
+    @staticmethod
+    def _resolve(path: str, base_dir: str | Path | None) -> Path:
+        p = Path(path).expanduser()
         return p if p.is_absolute() or base_dir is None else Path(base_dir) / p
+
+    def client_keys(self, base_dir: str | Path | None = None, key_file: str | None = None
+                    ) -> "ClientKeys | None":
+        """The client's CURVE keys (``key_file`` or ``client_key``), or None if neither is set."""
+        f = key_file or self.client_key
+        if not f:
+            return None
+        server = (self._resolve(self.server_key, base_dir) if self.server_key
+                  else self.keys_path(base_dir) / "server.key")
+        return load_client_keyfile(self._resolve(f, base_dir) if not key_file else Path(f).expanduser(),
+                                   server)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -336,6 +359,21 @@ def load_client_keys(keys_dir: str | Path, name: str) -> ClientKeys:
     return ClientKeys(public, secret, server_pub)
 
 
+def load_client_keyfile(secret_file: str | Path, server_public_file: str | Path) -> ClientKeys:
+    """A client's pair from its secret certificate file and the daemon's public key file."""
+    sec = Path(secret_file).expanduser()
+    _check_secret_file(sec, "security.client_key")
+    try:
+        public, secret = zmq.auth.load_certificate(sec)
+    except (OSError, ValueError) as exc:
+        raise ConfigError("security.client_key", f"{sec}: not a zmq certificate: {exc}") from None
+    if not secret:
+        raise ConfigError("security.client_key", f"{sec}: no secret-key in the certificate (give "
+                                                 f"the NAME.key_secret file)")
+    server_pub = _load_public(Path(server_public_file).expanduser(), "security.server_key")
+    return ClientKeys(public, secret, server_pub)
+
+
 # --------------------------------------------------------------------------------------------------
 # Sockets
 # --------------------------------------------------------------------------------------------------
@@ -496,9 +534,14 @@ def check_endpoints(endpoints: Mapping[str, str] | Sequence[str], keys: KeySet |
     return warnings
 
 
+#: the most an existing runtime directory may grant: the owner everything, the group read + search
+RUNTIME_DIR_MAX_MODE = 0o750
+
+
 def prepare_runtime_dir(path: str | Path, key: str = "daemon.runtime_dir") -> Path:
-    """Create the runtime directory 0700 (or tighten ours to 0700); refuse one owned by another
-    user or that is not a directory."""
+    """Create the runtime directory 0700, or tighten ours to at most 0750 (no access for others,
+    no group write: the group read + search of systemd's ``RuntimeDirectoryMode=0750`` is kept);
+    refuse one owned by another user or that is not a directory."""
     d = Path(path)
     try:
         d.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -509,23 +552,32 @@ def prepare_runtime_dir(path: str | Path, key: str = "daemon.runtime_dir") -> Pa
         raise ConfigError(key, f"{d}: not a directory")
     if st.st_uid != os.geteuid():
         raise ConfigError(key, f"{d}: owned by uid {st.st_uid}, not by this user ({os.geteuid()})")
-    if stat.S_IMODE(st.st_mode) != 0o700:
-        os.chmod(d, 0o700)
+    mode = stat.S_IMODE(st.st_mode)
+    want = 0o700 | (mode & RUNTIME_DIR_MAX_MODE & 0o070)
+    if mode != want:
+        log.warning("%s: mode %04o tightened to %04o (sockets are not for other users)", d, mode, want)
+        os.chmod(d, want)
     return d
 
 
+def ipc_socket_mode(directory: str | Path) -> int:
+    """0660 if ``directory`` lets its group in (search permission), else 0600."""
+    return 0o660 if os.stat(directory).st_mode & stat.S_IXGRP else 0o600
+
+
 def bind_ipc(sock: zmq.Socket, endpoint: str, key: str = "daemon.command_endpoint") -> Path:
-    """Bind ``ipc://PATH`` inside a private directory and make the socket file 0600."""
+    """Bind ``ipc://PATH`` inside a private directory; the socket file 0600, or 0660 where the
+    directory lets its group in (:func:`ipc_socket_mode`)."""
     path = Path(endpoint[len("ipc://"):])
     prepare_runtime_dir(path.parent, key)
     sock.bind(endpoint)
-    os.chmod(path, 0o600)
+    os.chmod(path, ipc_socket_mode(path.parent))
     return path
 
 
 def secure_bind(sock: zmq.Socket, endpoint: str, keys: KeySet | None, *, insecure: bool = False,
                 key: str = "daemon.command_endpoint") -> None:
-    """Bind by the policy: IPC private (0700 dir, 0600 socket); TCP as a CURVE server with ``keys``
+    """Bind by the policy: IPC private (:func:`bind_ipc`); TCP as a CURVE server with ``keys``
     (a RoleAuthenticator must already run on the socket's context), or plain if ``insecure``."""
     scheme = _scheme(endpoint)
     if scheme == "ipc":

@@ -177,16 +177,40 @@ def test_authorize_roles():
 
 # -- private IPC -------------------------------------------------------------------------------------------
 
-def test_runtime_dir_is_created_or_tightened_to_0700(tmp_path):
+def test_runtime_dir_is_created_0700_or_tightened_to_at_most_0750(tmp_path):
     d = prepare_runtime_dir(tmp_path / "run" / "ssgmt")
     assert mode(d) == 0o700
-    os.chmod(d, 0o755)
-    prepare_runtime_dir(d)
-    assert mode(d) == 0o700
+    for before, after in ((0o755, 0o750), (0o777, 0o750), (0o770, 0o750), (0o750, 0o750),
+                          (0o711, 0o710), (0o705, 0o700)):
+        os.chmod(d, before)
+        prepare_runtime_dir(d)
+        assert mode(d) == after, (oct(before), oct(mode(d)))
     f = tmp_path / "file"
     f.write_text("")
     with pytest.raises(ConfigError, match=r"^daemon.runtime_dir: .*file: (not a directory|cannot create)"):
         prepare_runtime_dir(f)
+
+
+def test_ipc_socket_is_0660_in_a_0750_service_dir():
+    """systemd's RuntimeDirectoryMode=0750 (group ssgmt): the group may connect, others may not."""
+    import tempfile
+
+    old = os.umask(0o022)
+    ctx = zmq.Context()
+    d = tempfile.mkdtemp(prefix="svc-")          # short: a Unix socket path has ~107 bytes
+    try:
+        os.chmod(d, 0o750)
+        sock = ctx.socket(zmq.ROUTER)
+        sock.linger = 0
+        path = bind_ipc(sock, f"ipc://{d}/command.sock")
+        assert mode(path) == 0o660 and mode(d) == 0o750
+        sock.close()
+    finally:
+        ctx.term()
+        os.umask(old)
+        import shutil
+
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def test_ipc_socket_is_0600_in_a_0700_dir(tmp_path):
