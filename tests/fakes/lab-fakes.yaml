@@ -6,6 +6,7 @@ rig:
   driver: lab
   name: "lab rig on fakes"
   host_paced: true   # the fakes answer each frame at once: simulated time is allowed
+                     # (a host that pauses between frames needs fakes.crio_server --host-paced)
   stroke_m: 95.0e-6
   safe_current_a: 0.0
   crio:
