@@ -31,7 +31,6 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import scipy.signal
 
 from drivers.interface import DemodSettings, LockIn
 from ssgmt_rt.config import ConfigError, bounds, load_section, to_mapping
@@ -103,6 +102,8 @@ def demodulate_signal(v, phase_rad, sample_rate_hz: float, time_constant_s: floa
         zi = np.asarray(zi, dtype=complex)
         if zi.shape != (int(order), 2):
             raise ValueError(f"zi must have shape ({int(order)}, 2) for order {order}, got {zi.shape}")
+    import scipy.signal             # here, not at module level: the rig's hot path never needs it
+
     z = SQRT2 * v * np.exp(-1j * phase_rad)
     out, zf = scipy.signal.sosfilt(sos, z, zi=zi)
     return out.real.copy(), out.imag.copy(), zf

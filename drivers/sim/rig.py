@@ -134,6 +134,8 @@ class SimRig(Rig):
         self._freq_checked = None
         self._ramps: dict[int, list[float]] = {}
         self._block: _Block | None = None
+        self._ph_key: tuple = (None, None, None)
+        self._ph = None
         self._emf_zero = True
         self._eddy = EddyFactorCache()
         self._dphi = 0.0
@@ -236,7 +238,12 @@ class SimRig(Rig):
             blk = self._block_setup()
         rod = plant.small_signal()
         h_s = self._h_per_a * amp.gain_a_per_v * settings.excitation_v if amp.output_on() else 0.0
-        ph = coil_phasor(rod, settings.frequency_hz, h_s, self.config.sensing, self._eddy)
+        ph = self._ph
+        if rod is not self._ph_key[0] or (settings.frequency_hz, h_s) != self._ph_key[1:]:
+            # a pure function of these (the eddy cache answers the same for the same rod), so a
+            # held magnetic state keeps its phasor
+            ph = self._ph = coil_phasor(rod, settings.frequency_hz, h_s, self.config.sensing, self._eddy)
+            self._ph_key = (rod, settings.frequency_hz, h_s)
         # The block is linear in: the carrier phasor, interpolated from the last block's to this
         # one's (Re(e^{j phase_0} (V0 + dV f_k) e^{j k dphi})), the field and magnetisation of each
         # sub-step and the one before the block (the induced voltage N_cs G dPhi/dt with
