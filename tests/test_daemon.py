@@ -7,11 +7,8 @@ the real composite controller is exercised by test_daemon_composite.py.
 
 from __future__ import annotations
 
-import os
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -21,88 +18,10 @@ import numpy as np
 import pytest
 import yaml
 
-from ssgmt_rt.client import Client, DaemonError
-from ssgmt_rt.commands_daemon import load_recording, start_daemon_process, wait_ready
-from ssgmt_rt.config import default_config_path, read_yaml
+from ssgmt_rt.client import DaemonError
+from ssgmt_rt.commands_daemon import load_recording
 
-TESTS = Path(__file__).resolve().parent
-
-
-def _env(extra: dict | None = None) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), env.get("PYTHONPATH", "")])
-    env.pop("NOTIFY_SOCKET", None)
-    env.pop("WATCHDOG_USEC", None)
-    env.update(extra or {})
-    return env
-
-
-def _config(tmp: Path, **daemon) -> dict:
-    cfg = read_yaml(default_config_path("sim.yaml"))          # the shipped simulated rig
-    cfg["loop"] = {"rate_hz": 1000, "wait_policy": "sleep",
-                   "max_consecutive_misses": 1000}             # a shared test machine misses some
-    cfg["supervisor"] = {"stroke_min_um": 0, "stroke_max_um": 90, "bias_current_a": 1.2,
-                         "move_speed_um_per_s": 400}
-    cfg["daemon"] = {"runtime_dir": str(tmp / "run"), "allow_debug": True,
-                     "controller_factory": "standins_loop:laser_pi_factory", **daemon}
-    return cfg
-
-
-class Running:
-    def __init__(self, tmp: Path, env_extra: dict | None = None, **daemon):
-        tmp.mkdir(parents=True, exist_ok=True)
-        self.tmp = tmp
-        self.env = _env(env_extra)
-        self.proc, self.cfg_path = start_daemon_process(_config(tmp, **daemon), tmp, env=self.env)
-        cfg = read_yaml(self.cfg_path)["daemon"]
-        run = Path(cfg["runtime_dir"])
-        self.client = Client(f"ipc://{run}/command.sock", f"ipc://{run}/telemetry.sock", timeout_s=10)
-        wait_ready(self.client, self.proc, 60)
-
-    def cli(self, *args: str, check: bool = True, subprocess_: bool = False):
-        """``ssgmt ARGS --config CFG`` as typed: a new interpreter (``subprocess_``) or, to keep the
-        suite fast (each interpreter imports scipy for the other commands), the same ``main(argv)``
-        in this process. Either way: argv in, exit status and printed text out."""
-        argv = [*args, "--config", str(self.cfg_path)]
-        if subprocess_:
-            r = subprocess.run([sys.executable, "-m", "ssgmt_rt", *argv], capture_output=True,
-                               text=True, timeout=60, env=self.env)
-        else:
-            import contextlib
-            import io
-
-            from ssgmt_rt.cli import main
-
-            out, err = io.StringIO(), io.StringIO()
-            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-                rc = main(argv)
-            r = subprocess.CompletedProcess(["ssgmt", *argv], rc, out.getvalue(), err.getvalue())
-        if check and r.returncode != 0:
-            raise AssertionError(f"ssgmt {' '.join(args)} -> {r.returncode}\n{r.stdout}\n{r.stderr}")
-        return r
-
-    def wait_state(self, state: str, timeout_s: float = 10.0) -> dict:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            st = self.client.status()
-            if st["state"] == state:
-                return st
-            time.sleep(0.05)
-        raise AssertionError(f"state {state!r} not reached: {self.client.status()['state']}")
-
-    def log(self) -> str:
-        return (self.tmp / "daemon.log").read_text()
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self.client.close()
-        return self.proc.returncode
+from daemon_harness import Running
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,225 @@
+"""Fault classes of issue 6 in a real daemon process (``ssgmt run`` on the simulated rig, the stand-in
+PI controller): each fault is injected with the test-only ``debug_fault`` command (gated by
+``daemon.allow_debug``) while the tool is running, and the test reads what a user would — the
+``state`` telemetry (the command written each tick), the ``fault`` event and ``status`` — to assert
+the safe output within the tick, the latched cause, that ``reset`` waits for the cause to go, and
+that the daemon never goes back into motion by itself.
+
+Every class is also run through the shared harness (tests/test_fault_injection.py); here a subset
+runs in the default suite and the rest under ``-m slow``. ``controller.diverged`` needs a
+controller with live weights (the composite's): it is covered by the harness only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from daemon_harness import Running, collect, nodeid, record, state_rows
+from ssgmt_rt.client import DaemonError
+from ssgmt_rt.faults import fault_class
+
+#: kind → (expected class, the entry's parameters, tolerated ticks from the first faulty read to
+#: the latch: 0 where one sample shows it, the class's window otherwise)
+CASES = {
+    "nonfinite": ("sensor.nonfinite", {"duration_s": 0.3}, 0),
+    "lockin_overload": ("lockin.overload", {"duration_s": 0.3}, 0),
+    "io_error": ("rig.io_error", {"duration_s": 0.01}, 0),
+    "over_temperature": ("thermal.over_temperature", {"duration_s": 0.3}, 0),
+    "preload_lost": ("force.preload_lost", {"duration_s": 0.3}, 0),
+    "amp_fault": ("amp.fault", {"duration_s": 0.3}, 0),
+    # the module's daemon latches after loop.max_consecutive_misses = 1000 misses in a row
+    "stall": ("loop.deadline_misses", {"stall_s": 1.3}, 1000),
+    # -m slow
+    "out_of_range": ("sensor.range", {"duration_s": 0.3}, 0),
+    "lockin_unlock": ("lockin.unlocked", {"duration_s": 0.3}, 0),
+    "timeout": ("rig.stale", {"duration_s": 0.3}, 2),
+    "over_current": ("amp.over_current", {"duration_s": 0.3}, 16),
+    "force_overload": ("force.overload", {"duration_s": 0.3}, 0),
+    "stuck": ("sensor.stuck", {"duration_s": 0.3}, 60),
+}
+DEFAULT = ("nonfinite", "lockin_overload", "io_error", "over_temperature", "preload_lost",
+           "amp_fault", "stall")
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    d = Running(tmp_path_factory.mktemp("faults"))
+    yield d
+    d.stop()
+
+
+def to_idle(d: Running) -> None:
+    c = d.client
+    st = c.status()
+    if st["state"] == "fault":
+        end = time.monotonic() + 5
+        while True:
+            try:
+                c.reset()
+                break
+            except DaemonError:
+                if time.monotonic() > end:
+                    raise
+                time.sleep(0.05)
+    elif st["state"] in ("armed", "running"):
+        c.disarm()
+    d.wait_state("idle")
+
+
+def run_case(d: Running, kind: str, request) -> dict:
+    expected, params, window = CASES[kind]
+    c = d.client
+    to_idle(d)
+    c.arm()
+    if kind == "stuck":      # the stuck check needs a command that moves (a frozen R while it does)
+        c.track({"kind": "sine", "amplitude_um": 5, "frequency_hz": 5, "offset_um": 45})
+    else:
+        c.setpoint(45)
+    time.sleep(0.4)
+    st0 = c.status()
+    assert st0["state"] == "running"
+    io_errors0 = st0["loop"]["io_errors"]
+    with c.subscribe(["state", "event"]) as sub:
+        time.sleep(0.2)                                   # the subscription is joined
+        res = c.call("debug_fault", fault={"kind": kind, **params}, timeout_s=10)
+        inject = res["starts_at_tick"]
+
+        def seen_enough(msgs):
+            rows = [m for m in msgs if m["topic"] == "state"]
+            faulted = any(e["kind"] == "fault" for e in msgs if e["topic"] == "event")
+            return faulted and rows and rows[-1]["tick0"] > inject + window + 60
+
+        msgs = collect(sub, seen_enough, timeout_s=10.0)
+    rows = state_rows(msgs)
+    cols, enums = rows["cols"], rows["enums"]
+    tick = cols["tick"].astype(np.int64)
+    states = np.array([enums["state"][int(s)] for s in cols["state"]])
+    cur = cols["current_a"]
+    events = [m for m in msgs if m["topic"] == "event" and m["kind"] == "fault"]
+    assert events, f"no fault event for {kind}"
+    cause = events[0]["cause"]
+    assert fault_class(cause) == expected, cause
+    # before the fault the tool was driven; from the latch on the command is the safe 0 A
+    before = (tick < inject)
+    assert before.any() and np.all(states[before] == "running") and np.all(cur[before] > 0.2)
+    fault_rows = np.flatnonzero(states == "fault")
+    latch_tick = int(tick[fault_rows[0]])              # the first tick whose row shows the fault
+    # ticks whose read failed have no telemetry row: the Loop made the rig safe (rig.safe()) and
+    # latched the fault (on_fault) in that very tick
+    missing = sorted(set(range(inject, latch_tick + 1)) - set(tick.tolist()))
+    st = c.status()
+    if missing:
+        assert missing[0] == inject and expected == "rig.io_error", missing
+        assert st["loop"]["io_errors"] - io_errors0 == len(missing)
+    first = inject if missing else latch_tick
+    assert 0 <= first - inject <= window + 1, (inject, latch_tick)
+    # the command written in the latching tick is already the safe 0 A, and it stays there
+    assert np.all(cur[tick >= latch_tick] == 0.0)
+    assert np.all(states[tick >= latch_tick] == "fault")
+    # the amplifier's output: switched off in that tick, its measured current is 0 A 5 ticks on
+    # (not visible while the rig repeats a stale sample: rig.stale)
+    meas = cols["current_meas_a"]
+    later = np.flatnonzero(tick >= latch_tick + 5)
+    if expected != "rig.stale":
+        assert later.size and np.all(meas[later] == 0.0), meas[tick >= latch_tick][:10]
+    latch_tick = safe_tick = first
+    assert st["state"] == "fault" and st["fault"] == cause and st["output_on"] is False
+    # reset while the cause is still there is refused (for faults that last)
+    refused = None
+    if params.get("duration_s", 0) >= 0.2 and expected != "amp.over_current":
+        with pytest.raises(DaemonError) as ei:
+            c.reset()
+        assert ei.value.code == "illegal_state" and "still present" in ei.value.message
+        refused = ei.value.message
+    # once it has gone, reset → idle, and the daemon stays idle (no motion by itself)
+    end = time.monotonic() + 5
+    while c.status()["debug_faults"]["active"] and time.monotonic() < end:
+        time.sleep(0.02)
+    time.sleep(0.05)
+    c.reset()
+    time.sleep(0.3)
+    st = c.status()
+    assert st["state"] == "idle" and st["fault"] is None and st["output_on"] is False
+    obs = (f"+{latch_tick - inject}: fault latched and command 0 A in that tick"
+           + (f" (rig.safe() by the loop in each of the {len(missing)} failed reads)"
+              if missing else "")
+           + ("; amplifier off" if expected == "rig.stale" else
+              "; amplifier off, measured current 0 A 5 ticks later")
+           + f"; event/status: {cause}; reset "
+           + ("refused while present, " if refused else "")
+           + "accepted after → idle")
+    record("daemon fault", expected, nodeid(request), obs, kind=kind, inject_tick=inject,
+           latch_offset=latch_tick - inject, safe_offset=safe_tick - inject, cause=cause)
+    return {"latch": latch_tick - inject, "safe": safe_tick - inject, "cause": cause}
+
+
+@pytest.mark.parametrize("kind", DEFAULT)
+def test_fault_in_the_daemon_makes_the_output_safe_and_latches(daemon, kind, request):
+    run_case(daemon, kind, request)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", [k for k in CASES if k not in DEFAULT])
+def test_more_faults_in_the_daemon(daemon, kind, request):
+    run_case(daemon, kind, request)
+
+
+def test_debug_fault_is_refused_with_bad_entries_and_unless_enabled(daemon, tmp_path):
+    c = daemon.client
+    for fault, needle in (({"kind": "meteor"}, "fault.kind: unknown fault 'meteor'"),
+                          ({"kind": "nonfinite", "field": "x"}, "fault.field: must be one of"),
+                          ({"kind": "nonfinite", "t_s": 3}, "give delay_s"),
+                          ({"kind": "stall", "stall_s": math.inf}, "must be finite")):
+        with pytest.raises(DaemonError) as ei:
+            c.call("debug_fault", fault=fault)
+        assert ei.value.code == "bad_argument" and needle in ei.value.message, ei.value.message
+    assert c.status()["debug_faults"]["injected"] >= 0
+    # a daemon without allow_debug has no fault wrapper and refuses the command
+    from ssgmt_rt.daemon import Daemon
+    from ssgmt_rt.protocol import encode_request, unpackb
+    from standins_loop import FirstOrderRig, StandinController
+
+    d = Daemon({"daemon": {"runtime_dir": str(tmp_path)}}, rig=FirstOrderRig(),
+               controller=StandinController())
+    assert d.debug_rig is None and isinstance(d.rig, FirstOrderRig)
+    msg = unpackb(d.handle([b"", encode_request("debug_fault", {"fault": {"kind": "stall"}}, 1)])[-1])
+    assert msg["error"]["code"] == "not_supported" and "allow_debug" in msg["error"]["message"]
+
+
+def test_the_fault_monitor_checks_the_controller_that_load_models_swapped_in():
+    """monitored_tick reads supervisor.controller each tick: after a swap the new controller's
+    weights are the ones checked (a diverged replacement is caught at once)."""
+    from drivers.interface import Flag, Sample
+    from ssgmt_rt.faults import FaultMonitor, monitored_tick
+    from ssgmt_rt.supervisor import Supervisor
+
+    class Ctrl:
+        MODES = ("hybrid",)
+        mode = "hybrid"
+
+        def __init__(self, w):
+            self.w = np.array(w, dtype=float)
+
+        def weights_view(self):
+            return (self.w,)
+
+        def set_mode(self, name):
+            pass
+
+        def step(self, s, t):
+            return 0.0
+
+    sup = Supervisor(Ctrl([1.0, 0.5]), period_s=1e-3)
+    tick = monitored_tick(sup, FaultMonitor(period_s=1e-3))
+    s = Sample(t_s=0.0, seq=1, lockin_x_v=0.1, lockin_y_v=0.2, lockin_r_v=0.25, lockin_theta_rad=1.0,
+               current_a=0.0, temperature_c=22.0, force_n=700.0, flags=Flag.AMP_DISABLED)
+    tick(s, 0.0)
+    assert sup.state == "idle"
+    sup.load_models(Ctrl([1e6, 0.0]))                  # idle: the swap is allowed
+    s.seq = 2
+    tick(s, 1e-3)
+    assert sup.state == "fault" and sup.fault_cause.startswith("controller.diverged: ")
