@@ -1,26 +1,36 @@
 """The simulated rig alone, in simulated time: 1 kHz tick, 20 kHz plant (config/sim.yaml).
 
-    python bench/bench_rig.py [--ticks N] [--config FILE]
+    python bench/bench_rig.py [--ticks N] [--config FILE] [--against DIR ...] [--rounds R]
 
 Per command profile (hold, a 3 Hz 20 µm-class sine, a 0.1-100 Hz random current, 45 nm-class
 steps) it prints the median, mean and 99th-percentile wall time of one ``write`` + ``read`` and the
 real-time factor (loop period / mean tick time). The bar for rig + controller together is >= 10x
-real time, i.e. <= 100 µs per tick; the rig should leave the controller's 20-30 µs of room.
+real time, i.e. <= 100 µs per tick; the rig should leave the controller most of that.
 "x real time" is the loop period over the mean wall time per tick; "cpu us" the process CPU time
 per tick.
-The machine is shared with other work: figures are noisy, run twice.
+
+``--against DIR``: the same measurement, side by side in one run, for another source tree (a
+directory holding ``drivers/``, ``ssgmt_rt/`` and ``config/``, e.g. an older commit unpacked with
+``git archive REV drivers ssgmt_rt config | tar -x -C DIR``), each tree in its own fresh process,
+the trees taking turns for ``--rounds`` rounds; each figure is the median over the rounds.
+The machine is shared with other work: figures are noisy (the load average is printed).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from drivers.sim.rig import SimRig
-
 PERIOD_S = 1e-3
+COLUMNS = ("median", "mean", "p99", "cpu")
 
 
 def profiles(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -37,7 +47,7 @@ def profiles(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
     }
 
 
-def bench(rig: SimRig, currents: np.ndarray) -> tuple[np.ndarray, float]:
+def bench(rig, currents: np.ndarray) -> tuple[np.ndarray, float]:
     """Wall time of each tick (µs) and the process CPU time per tick (µs, less sensitive to other
     processes on a shared machine)."""
     out = np.empty(len(currents))
@@ -52,23 +62,85 @@ def bench(rig: SimRig, currents: np.ndarray) -> tuple[np.ndarray, float]:
     return out * 1e-3, cpu_us
 
 
+def measure(ticks: int, config: str | None) -> tuple[object, dict[str, dict[str, float]]]:
+    """The rig and {profile: {median, mean, p99, cpu}} in µs per tick."""
+    from drivers.sim.rig import SimRig
+
+    rig = SimRig.from_file(config)
+    rig.open(PERIOD_S)
+    rig.enable_output(True)
+    bench(rig, np.full(500, 0.5))                       # warm-up (buffers, caches)
+    out = {}
+    for name, cur in profiles(ticks, np.random.default_rng(0)).items():
+        us, cpu = bench(rig, cur)
+        out[name] = {"median": float(np.median(us)), "mean": float(us.mean()),
+                     "p99": float(np.percentile(us, 99)), "cpu": cpu}
+    return rig, out
+
+
+def row(label: str, name: str, f: dict[str, float]) -> str:
+    return (f"{label}{name:22s} {f['median']:10.1f} {f['mean']:9.1f} {f['p99']:8.1f} {f['cpu']:7.1f} "
+            f"{PERIOD_S * 1e6 / f['mean']:12.1f}")
+
+
+def side_by_side(args) -> int:
+    here = Path(__file__).resolve()
+    trees = [("this tree", here.parent.parent)] + [(str(d), Path(d).resolve()) for d in args.against]
+    for label, tree in trees:
+        if not (tree / "drivers" / "sim" / "rig.py").is_file():
+            print(f"bench_rig: {tree} has no drivers/sim/rig.py", file=sys.stderr)
+            return 2
+    runs: dict[str, list[dict]] = {label: [] for label, _ in trees}
+    load0 = os.getloadavg()[0]
+    for _ in range(args.rounds):
+        for label, tree in trees:
+            cmd = [sys.executable, str(here), "--json", "--ticks", str(args.ticks)]
+            if args.config:
+                cmd += ["--config", str(Path(args.config).resolve())]
+            env = dict(os.environ, PYTHONPATH=str(tree))
+            done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
+            if done.returncode != 0:
+                print(done.stderr, file=sys.stderr)
+                return 1
+            runs[label].append(json.loads(done.stdout))
+    load1 = os.getloadavg()[0]
+    print(f"sim rig side by side: {args.ticks} ticks per profile, {args.rounds} rounds (fresh process "
+          f"per tree and round, trees in turn), median over rounds; load average {load0:.1f} -> "
+          f"{load1:.1f} on {os.cpu_count()} cores")
+    width = max(len(label) for label in runs) + 2
+    print(f"{'tree':{width}s}{'profile':22s} {'median us':>10s} {'mean us':>9s} {'p99 us':>8s} "
+          f"{'cpu us':>7s} {'x real time':>12s}")
+    for name in runs[trees[0][0]][0]:
+        for label, rounds in runs.items():
+            f = {c: statistics.median(r[name][c] for r in rounds) for c in COLUMNS}
+            print(row(f"{label:{width}s}", name, f))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=10_000)
     ap.add_argument("--config", default=None)
+    ap.add_argument("--against", action="append", default=[], metavar="DIR",
+                    help="another source tree to measure side by side (repeatable)")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds with --against")
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    rig = SimRig.from_file(args.config)
-    rig.open(PERIOD_S)
-    rig.enable_output(True)
+    if args.ticks < 100 or args.rounds < 1:
+        ap.error("--ticks must be >= 100 and --rounds >= 1")
+    if args.against:
+        return side_by_side(args)
+    rig, out = measure(args.ticks, args.config)
+    if args.json:
+        print(json.dumps(out))
+        return 0
     print(f"sim rig: {rig.config.plant_hz:g} Hz plant, {rig.waveform_hz:g} Sa/s waveform, "
-          f"{PERIOD_S * 1e3:g} ms tick, {args.ticks} ticks per profile")
+          f"{PERIOD_S * 1e3:g} ms tick, {args.ticks} ticks per profile; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"{'profile':22s} {'median us':>10s} {'mean us':>9s} {'p99 us':>8s} {'cpu us':>7s} "
           f"{'x real time':>12s}")
-    bench(rig, np.full(500, 0.5))                       # warm-up (buffers, caches)
-    for name, cur in profiles(args.ticks, np.random.default_rng(0)).items():
-        us, cpu = bench(rig, cur)
-        print(f"{name:22s} {np.median(us):10.1f} {us.mean():9.1f} {np.percentile(us, 99):8.1f} "
-              f"{cpu:7.1f} {PERIOD_S * 1e6 / us.mean():12.1f}")
+    for name, f in out.items():
+        print(row("", name, f))
     return 0
 
 

@@ -436,6 +436,10 @@ class Plant:
         self.state = PlantState(temperature_c=t, ambient_c=t)
         self._area = math.pi * params.ja.rod_radius_m ** 2
         self._small_signal_at = _small_signal_law(params)
+        coil, th = params.coil, params.thermal
+        self._step_consts = (coil.field_efficiency * coil.field_per_a_am, params.ja.c,
+                             params.ja.max_step_am, params.ja.rod_length_m, coil.resistance_ohm,
+                             th.r_th_k_per_w, th.expansion_m_per_k, th.t0_c)
         self._set_temperature_laws()
         h = self.applied_field_am(current_a)
         st = self.state
@@ -569,12 +573,11 @@ class Plant:
             s = self._small
             self._zoh = zoh_second_order(k_t, s.c_m_n_s_per_m, s.m_eff_kg, dt_s)
             self._mech_key = k_t
-        coil = p.coil
-        gain_h = coil.field_efficiency * coil.field_per_a_am
+        gain_h, c, max_step, l_m, r_coil, r_th, expansion, t0 = self._step_consts
         hb = self._h_bias
         lag = self._lag
         lag1 = 1.0 - lag
-        ms, a, k, c, max_step = self._ms, self._a, self._k, p.ja.c, p.ja.max_step_am
+        ms, a, k = self._ms, self._a, self._k
         h0 = h = st.h_am
         h_ja, m_irr, m0 = st.h_ja_am, st.m_irr_am, st.m_am
 
@@ -592,7 +595,7 @@ class Plant:
 
         # magnetisation along it, then the mechanics (exact ZOH per sub-step)
         p11, p12, p21, p22, g1, g2 = self._zoh
-        drive = self._small.k_m_n_per_m * p.ja.rod_length_m * self._lambda / (ms * ms)
+        drive = self._small.k_m_n_per_m * l_m * self._lambda / (ms * ms)
         load = st.load_force_n
         x, v = st.x_m, st.v_m_per_s
         x_sum = 0.0
@@ -633,13 +636,12 @@ class Plant:
             moved = True
         st.h_am, st.h_ja_am, st.m_irr_am, st.m_am = h, h_ja, m_irr, ms_list[-1]
         st.x_m, st.v_m_per_s = x, v
-        th = p.thermal
-        growth = th.expansion_m_per_k * (st.temperature_c - th.t0_c)     # thermal_growth_m()
+        growth = expansion * (st.temperature_c - t0)     # thermal_growth_m()
 
         # thermal state: exact for the block's mean heating power
-        t_eq = st.ambient_c + (i2_sum / n) * coil.resistance_ohm * th.r_th_k_per_w
+        t_eq = st.ambient_c + (i2_sum / n) * r_coil * r_th
         if (n, dt_s) != self._th_key:
-            self._th_decay = math.exp(-n * dt_s / (th.r_th_k_per_w * th.c_th_j_per_k))
+            self._th_decay = math.exp(-n * dt_s / (r_th * p.thermal.c_th_j_per_k))
             self._th_key = (n, dt_s)
         st.temperature_c = t_eq + (st.temperature_c - t_eq) * self._th_decay
         if abs(st.temperature_c - self._t_laws) > 1e-3:
