@@ -9,6 +9,19 @@ calibrated per run and the files are merged (``--merge``).
 
 Per temperature (:func:`calibrate_level`), in this order:
 
+0. **the tare** (:func:`rest_and_zero`): the displacement coordinate is zeroed at each temperature,
+   as a lab zeroes its laser. With the chamber settled, a conditioning cycle takes the rod up to
+   ``rest.top_a`` and down to ``rest.current_a`` (the calibration's lowest current), which puts it
+   on the descending branch after a major excursion: a state that is the same whatever the magnetic
+   history. The reference reading averaged there over ``rest.average_s`` is the level's zero. The
+   same is done again after the experiments: the rod has warmed (i²R) and its rest position has
+   moved with it (≈ −0.6 µm/°C: thermal expansion, which the magnetic self-sensing cannot see, plus
+   the magnetic part), and the zero is interpolated linearly in the thermocouple temperature
+   between the two (:func:`zero_line`). Every laser-derived quantity of the level (GRNN targets, H
+   and H⁻¹, the FIRs, the fit errors) is in that tared coordinate; the zeros, their temperatures,
+   the slope and the rest state are stored in the level's ``fit["tare"]``. The displacement the
+   controller controls is then **the tool's extension above its rest position at the rod's present
+   temperature**; ``ssgmt simulate`` tares the scenario's rig the same way before it scores it;
 1. **quasi-static sweeps and minor loops** over the working current range (laser as truth): the
    compensator's forward H (current → µm) and inverse H⁻¹ (µm → current), fitted directly from
    data, with the rod temperature as a linear covariate; and the self-sensing GRNN (lock-in inputs
@@ -20,6 +33,9 @@ Per temperature (:func:`calibrate_level`), in this order:
    displacement: Ĝ's starting point, the plant's bandwidth, and the sensing chain's delay;
 4. **dynamic-model validation**: current sines at 0.5, 1, 5, 10 Hz predicted by the Hammerstein
    model (forward H then the laser FIR); RRMS per frequency (bar ≤ 1.5 %).
+
+The experiments run first (the random demand of 3. through a provisional H⁻¹ tared at the start
+only), then the end tare, then every fit on the tared records.
 
 :func:`run_calibration` runs them at each temperature and assembles a
 :class:`ssgmt_rt.control.params.ControlModels`; ``ssgmt calibrate --config FILE --out PATH
@@ -47,7 +63,8 @@ from ssgmt_rt.control.hysteresis import PIModel, fit_pi, rrms_pct
 from ssgmt_rt.control.nlms import fir_group_delay_ticks, fir_response, fit_fir, fractional_delay
 from ssgmt_rt.control.params import ControlModels, LevelModels, load_models, merge_models, save_models
 
-__all__ = ["CalibrationConfig", "Record", "run_waveform", "while_holding", "sim_chamber", "calibrate_level",
+__all__ = ["CalibrationConfig", "RestCfg", "Tare", "Record", "run_waveform", "rest_and_zero", "tare_rest_cfg",
+           "zero_line", "while_holding", "sim_chamber", "calibrate_level",
            "run_calibration", "summary", "fit_sensor", "choose_sensor_inputs", "register"]
 
 Progress = Callable[[str, float], None]
@@ -62,15 +79,41 @@ SENSOR_CANDIDATES = (("r",), ("r", "theta"), ("r", "current"), ("r", "theta", "c
 
 
 @dataclass(frozen=True)
+class RestCfg:
+    """The rest state that defines each temperature's displacement zero (the tare).
+
+    A conditioning cycle (ramp to ``top_a``, hold, ramp down to ``current_a``) leaves the rod on the
+    descending branch after a major excursion, whatever its magnetic history; after ``settle_s`` the
+    reference is averaged over ``average_s``. ``current_a`` is the calibration's lowest current
+    (``quasi_static.current_min_a``): from there to the top of the working range there is stroke
+    enough for a 40 ± 20 µm trajectory at 70 °C (from 0 A there is not, by the compliance limit)."""
+
+    top_a: float = 2.4          # below the amplifier's DC compliance (60 V / 22.4 Ω ≈ 2.68 A), also on a +10 % coil
+    current_a: float = -0.45
+    ramp_s: float = field(default=1.0, metadata=bounds(gt=0, le=60))
+    hold_top_s: float = field(default=0.2, metadata=bounds(ge=0, le=60))
+    settle_s: float = field(default=0.5, metadata=bounds(ge=0, le=60))
+    average_s: float = field(default=0.3, metadata=bounds(gt=0, le=60))
+    # the calibration tares at the start and at the end of each temperature: the rod warms during
+    # the experiments, and the two zeros give the rest position's temperature slope, if their
+    # (thermocouple) temperatures differ by at least this much; else the start's zero holds throughout
+    min_span_c: float = field(default=0.3, metadata=bounds(gt=0, le=20))
+
+    def validate(self):
+        if not self.top_a > self.current_a:
+            raise ConfigError("top_a", f"must be > current_a ({self.current_a}), got {self.top_a}")
+
+
+@dataclass(frozen=True)
 class QuasiStaticCfg:
     """Major loops over the working range, then minor loops around several centres."""
 
     current_min_a: float = -0.45
-    current_max_a: float = 2.9          # the cap; see displacement_max_um
+    current_max_a: float = 2.65         # the cap (the DC compliance is ≈ 2.68 A); see displacement_max_um
     # If set, a slow probe ramp first finds the current at which the reference reads this much, and
-    # the sweeps stop there (never above current_max_a): the working stroke is covered at every
-    # temperature (thermal expansion shifts the curve by tens of µm) without wasting the PI model's
-    # operators on a range the trajectories never use.
+    # the sweeps stop there (never above current_max_a, nor where the amplifier's current no longer
+    # follows the command): the working stroke (in the tared coordinate) is covered at every
+    # temperature without wasting the PI model's operators on a range the trajectories never use.
     displacement_max_um: float | None = 72.0
     probe_rate_a_per_s: float = field(default=1.0, metadata=bounds(gt=0))
     frequency_hz: float = field(default=0.2, metadata=bounds(gt=0, le=2))
@@ -157,6 +200,7 @@ class CalibrationConfig:
     # averaged over the period (the simulated laser), 0 for an instantaneous one. The sensing delay
     # is stored relative to the sample instant, which is what the controller aligns the error to.
     reference_lag_ticks: float = field(default=0.5, metadata=bounds(ge=0, le=5))
+    rest: RestCfg = field(default_factory=RestCfg)
     quasi_static: QuasiStaticCfg = field(default_factory=QuasiStaticCfg)
     static: StaticCfg = field(default_factory=StaticCfg)
     frequency_response: FrequencyResponseCfg = field(default_factory=FrequencyResponseCfg)
@@ -221,8 +265,14 @@ def _clock_for(rig: Rig):
 
 
 def run_waveform(rig: Rig, command_a, *, period_s: float, progress: Progress | None = None,
-                 label: str = "", clock=None) -> Record:
+                 label: str = "", clock=None, ref_zero_um: float = 0.0,
+                 probes: Mapping[str, Callable[[], float]] | None = None) -> Record:
     """Play ``command_a`` (one value per tick) through ``rig`` with the loop; record every sample.
+
+    ``ref_zero_um`` is subtracted from the reference reading (the level's tare: the record's
+    ``ref_displacement_m`` is then in the tared coordinate). ``probes`` are extra values read after
+    each sample (name → callable), recorded as columns of the same name (e.g. a simulated rig's
+    true displacement, for scoring).
 
     The rig must be open with its output enabled. A rig fault (RigError) during the run stops the
     experiment with a RuntimeError naming it.
@@ -242,6 +292,12 @@ def run_waveform(rig: Rig, command_a, *, period_s: float, progress: Progress | N
     data = {k: np.full(n, np.nan) for k in _FIELDS}
     flags = np.zeros(n, dtype=np.int64)
     cols = [(data[k], k) for k in _FIELDS]
+    probe_cols = []
+    for name, fn in (probes or {}).items():
+        if name in data:
+            raise ValueError(f"probe name {name!r} clashes with a sample field")
+        data[name] = np.full(n, np.nan)
+        probe_cols.append((data[name], fn))
     faults: list[str] = []
     step = max(1, n // 10)
     cmd_list = cmd.tolist()
@@ -256,6 +312,8 @@ def run_waveform(rig: Rig, command_a, *, period_s: float, progress: Progress | N
         k = state["k"] - 1
         for arr, name in cols:
             arr[k] = getattr(sample, name)
+        for arr, fn in probe_cols:
+            arr[k] = fn()
         flags[k] = int(sample.flags)
         if progress is not None and k % step == step - 1:
             progress(label, (k + 1) / n)
@@ -265,7 +323,84 @@ def run_waveform(rig: Rig, command_a, *, period_s: float, progress: Progress | N
     loop.run(n)
     if faults:
         raise RuntimeError(f"{label}: rig fault during the experiment: {faults[0]}")
+    if ref_zero_um:
+        data["ref_displacement_m"] -= ref_zero_um * 1e-6
     return Record(period_s, cmd, data, flags)
+
+
+# ------------------------------------------------------------------------------------------------
+# The tare: each temperature's displacement zero
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Tare:
+    """The zero of one temperature's displacement coordinate (:func:`rest_and_zero`)."""
+
+    ref_zero_um: float             # mean raw reference reading at the rest state (NaN: no reference)
+    ref_std_um: float              # its standard deviation over the averaging window
+    temperature_c: float           # thermocouple, mean over the window (NaN: none)
+    rest: RestCfg
+    probes: dict = field(default_factory=dict)   # mean of each probe over the window (its own unit)
+
+    def to_dict(self) -> dict:
+        return {"ref_zero_um": self.ref_zero_um, "ref_std_um": self.ref_std_um,
+                "temperature_c": self.temperature_c, "rest": to_mapping(self.rest),
+                "probes": dict(self.probes)}
+
+
+def rest_and_zero(rig: Rig, rest: RestCfg, period_s: float, *, start_a: float = 0.0, end_a: float = 0.0,
+                  probes: Mapping[str, Callable[[], float]] | None = None, label: str = "rest") -> Tare:
+    """Bring the rod to the rest state and take the reference reading there as the zero.
+
+    From ``start_a`` (the present command), ramp to ``rest.top_a``, hold, ramp down to
+    ``rest.current_a`` (the descending branch after a major excursion: the same state whatever the
+    magnetic history), hold ``settle_s``, average the reference (and each of ``probes``, e.g. a
+    simulated rig's true displacement) over ``average_s``, then ramp to ``end_a``.
+    The calibration calls it at each temperature with the chamber settled; ``ssgmt simulate`` calls
+    it before scoring, so that both use the same coordinate. The rig must be open, output enabled.
+    """
+    per = period_s
+
+    def n_of(sec: float) -> int:
+        return max(1, int(round(sec / per)))
+
+    cond = np.concatenate((
+        np.linspace(start_a, rest.top_a, max(2, n_of(rest.ramp_s))),
+        np.full(n_of(rest.hold_top_s) if rest.hold_top_s > 0 else 0, rest.top_a),
+        np.linspace(rest.top_a, rest.current_a, max(2, n_of(rest.ramp_s))),
+        np.full(n_of(rest.settle_s) if rest.settle_s > 0 else 0, rest.current_a)))
+    run_waveform(rig, cond, period_s=per, label=f"{label}: conditioning cycle")
+    rec = run_waveform(rig, np.full(n_of(rest.average_s), rest.current_a), period_s=per,
+                       label=f"{label}: zero", probes=probes)
+    run_waveform(rig, np.linspace(rest.current_a, end_a, max(2, n_of(0.5 * rest.ramp_s))), period_s=per,
+                 label=f"{label} ramp")
+    ref = rec.ref_um
+    good = np.isfinite(ref)
+    zero = float(np.mean(ref[good])) if good.any() else math.nan
+    std = float(np.std(ref[good])) if good.any() else math.nan
+    temp = rec.temperature_c
+    t_mean = float(np.mean(temp[np.isfinite(temp)])) if np.isfinite(temp).any() else math.nan
+    return Tare(zero, std, t_mean, rest, {k: float(np.nanmean(rec.data[k])) for k in (probes or {})})
+
+
+def zero_line(z0_um: float, t0_c: float, z1_um: float, t1_c: float, min_span_c: float) -> tuple[float, float]:
+    """The rest position as a function of temperature from two tares: (slope µm/°C, reference °C).
+
+    zero(T) = z0 + slope·(T − t0). With less than ``min_span_c`` between the two temperatures (or
+    either unknown) the slope is 0 (zero(T) = z0: the drift cannot be told from noise)."""
+    if not (math.isfinite(t0_c) and math.isfinite(t1_c)) or abs(t1_c - t0_c) < min_span_c:
+        return 0.0, t0_c
+    return (z1_um - z0_um) / (t1_c - t0_c), t0_c
+
+
+def tare_rest_cfg(models) -> RestCfg | None:
+    """The rest state a parameter set was tared at (None: a file from before the tare)."""
+    for lv in models.levels:
+        rest = (lv.fit.get("tare") or {}).get("rest")
+        if rest is not None:
+            return load_section(RestCfg, rest, "tare.rest")
+    return None
 
 
 def sim_chamber(rig: Rig) -> Chamber | None:
@@ -332,17 +467,26 @@ def _settle(rig: Rig, current_a: float, cfg: CalibrationConfig, label: str) -> N
     run_waveform(rig, np.full(n, current_a), period_s=cfg.period_s, label=f"{label} settle")
 
 
-def probe_current_for(rig: Rig, q: QuasiStaticCfg, period_s: float, tag: str) -> float:
-    """Ramp up from ``current_min_a`` at ``probe_rate_a_per_s`` until the reference reads
-    ``displacement_max_um`` (or ``current_max_a``); returns that current, then ramps back down."""
+def probe_current_for(rig: Rig, q: QuasiStaticCfg, period_s: float, tag: str, ref_zero_um: float = 0.0) -> float:
+    """Ramp up from ``current_min_a`` at ``probe_rate_a_per_s`` until the reference (less
+    ``ref_zero_um``) reads ``displacement_max_um``, or ``current_max_a``, or the amplifier's current
+    stops following the command (its voltage compliance); returns that current, then ramps back."""
     lo, cap = q.current_min_a, q.current_max_a
     run_waveform(rig, _ramp_to(0.0, lo, period_s), period_s=period_s, label=f"{tag} ramp")
     n = max(2, int(round((cap - lo) / q.probe_rate_a_per_s / period_s)))
     ramp = np.linspace(lo, cap, n)
-    rec = run_waveform(rig, ramp, period_s=period_s, label=f"{tag}: probing the current range")
+    rec = run_waveform(rig, ramp, period_s=period_s, label=f"{tag}: probing the current range",
+                       ref_zero_um=ref_zero_um)
     ref = rec.ref_um
     hit = np.flatnonzero(np.isfinite(ref) & (ref >= q.displacement_max_um))
     hi = float(rec.applied_a()[hit[0]]) if hit.size else cap
+    # where the monitor departs from the command by more than 1 % (+10 mA), the amplifier is at its
+    # compliance: a model fitted against the command would be wrong there; stay 0.05 A below
+    meas, app = rec.data["current_a"], rec.applied_a()
+    lag = np.flatnonzero(np.isfinite(meas) & (np.abs(meas - app) > 0.01 + 0.01 * np.abs(app)))
+    lag = lag[lag > 1]
+    if lag.size:
+        hi = min(hi, float(app[lag[0]]) - 0.05)
     back = np.flatnonzero(ramp >= hi)
     top = ramp[back[0]] if back.size else ramp[-1]
     run_waveform(rig, _ramp_to(float(top), lo, period_s, 1.0), period_s=period_s, label=f"{tag} ramp")
@@ -499,28 +643,124 @@ class LevelResult:
 def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None = None,
                     sensor_inputs: tuple[str, ...] | None = None, progress: Progress | None = None,
                     keep_records: bool = False) -> LevelResult:
-    """Run the four experiments at the present temperature and fit that level's models."""
+    """Tare, run the four experiments at the present temperature, tare again, and fit that level's
+    models, all in the tared coordinate (the coil is expected at 0 A on entry, and left there).
+
+    The coordinate: the tool's extension above its rest position at the rod's present temperature.
+    The rod warms during the experiments (i²R), and its rest position moves with it (thermal
+    expansion, which the self-sensing cannot see); the two tares give the rest position at two
+    temperatures, and every sample's reference reading is tared with the zero interpolated linearly
+    at its (smoothed thermocouple) temperature. The experiments run first, the random-demand ones
+    through a provisional H⁻¹ (tared at the start only); the models are then fitted on the tared
+    records."""
     per = cfg.period_s
     tag = f"{ambient_c:g} °C" if ambient_c is not None else "present temperature"
     rng = np.random.default_rng(cfg.seed)
     q = cfg.quasi_static
-    records = {}
+    records: dict[str, Record] = {}
     fit: dict[str, Any] = {}
+
+    # 0. the tare at the start: this temperature's displacement zero, at the rest state
+    tare0 = rest_and_zero(rig, cfg.rest, per, label=f"{tag}: rest")
+    if not math.isfinite(tare0.ref_zero_um):
+        raise RuntimeError(f"{tag}: the reference sensor gave no reading at the rest state "
+                           f"({cfg.rest.current_a:g} A after {cfg.rest.top_a:g} A): cannot tare")
+    z0 = tare0.ref_zero_um
+    if progress is not None:
+        progress(f"{tag}: tare (zero {z0:.3f} µm)", 1.0)
 
     # 1. quasi-static sweeps and minor loops (after a probe for the current range, if asked)
     hi_a = q.current_max_a
     if q.displacement_max_um is not None:
-        hi_a = probe_current_for(rig, q, per, tag)
+        hi_a = probe_current_for(rig, q, per, tag, ref_zero_um=z0)
         fit["probe_current_max_a"] = hi_a
     wave = quasi_static_waveform(q, per, hi_a)
     mid = 0.5 * (q.current_min_a + hi_a)
     _settle(rig, mid, cfg, tag)
     run_waveform(rig, _ramp_to(mid, wave[0], per), period_s=per, label=f"{tag} ramp")
-    rec = run_waveform(rig, wave, period_s=per, progress=progress, label=f"{tag}: quasi-static sweeps")
+    rec = run_waveform(rig, wave, period_s=per, progress=progress, label=f"{tag}: quasi-static sweeps",
+                       ref_zero_um=z0)
     records["quasi_static"] = rec
     _check_record(rec, "quasi-static sweeps")
-    i_app, y_ref, temp = rec.applied_a(), rec.ref_um, rec.temperature_c
+    temp = rec.temperature_c
     cov = temp if np.ptp(temp) >= cfg.min_temperature_span_c else None
+    # the provisional H⁻¹ that drives the random-demand experiments (refitted below)
+    inv0 = while_holding(rig, per, float(wave[-1]), lambda: fit_pi(
+        rec.ref_um, rec.applied_a(), m=cfg.pi_m, order=cfg.pi_order, input_unit="um", output_unit="a",
+        cov=cov)).model
+
+    # 2. the paper's static hysteresis experiment
+    sw = static_waveform(cfg.static, per)
+    run_waveform(rig, _ramp_to(wave[-1], sw[0], per), period_s=per, label=f"{tag} ramp")
+    srec = run_waveform(rig, sw, period_s=per, progress=progress, label=f"{tag}: static hysteresis 0.1 Hz",
+                        ref_zero_um=z0)
+    records["static"] = srec
+    _check_record(srec, "static hysteresis")
+
+    # 3. frequency response: random demand through H⁻¹, the paper's band, then the tracking band
+    fr = cfg.frequency_response
+    # H⁻¹'s memory: replay the displacement history since the quasi-static record began
+    _, z_inv = inv0.evaluate(np.concatenate((rec.ref_um, srec.ref_um)))
+    t_ref = float(np.nanmean(temp))
+    skip = int(round(1.0 / per))
+    last = sw[-1]
+    fr_runs = {}
+    for name, f_hi, dur in (("wide", fr.band_max_hz, fr.duration_s),
+                            ("tracking", fr.sensing_band_max_hz, fr.sensing_duration_s)):
+        n = int(round(dur / per))
+        demand = fr.operating_um + band_limited_noise(n, per, fr.band_min_hz, f_hi, fr.rms_um, rng)
+        i_fr, z_inv = inv0.evaluate(demand, z0=z_inv, cov=None if cov is None else np.full(n, t_ref))
+        lim = rig.capabilities().current_limit_a
+        i_fr = np.clip(i_fr, max(q.current_min_a - 0.2, -lim), min(hi_a + 0.2, lim))
+        run_waveform(rig, _ramp_to(last, i_fr[0], per), period_s=per, label=f"{tag} ramp")
+        frec = run_waveform(rig, i_fr, period_s=per, progress=progress,
+                            label=f"{tag}: frequency response 0.1-{f_hi:g} Hz", ref_zero_um=z0)
+        _check_record(frec, "frequency response")
+        frec.data["demand_um"] = demand
+        records[f"frequency_response_{name}"] = frec
+        last = i_fr[-1]
+        fr_runs[name] = frec
+    frec, frec_t = fr_runs["wide"], fr_runs["tracking"]
+
+    # 4. dynamic (Hammerstein) model validation runs: current sines around the operating point
+    centre = float(np.clip(inv0.evaluate(np.array([fr.operating_um]), z0=z_inv)[0][0],
+                           q.current_min_a + cfg.validation.amplitude_a,
+                           hi_a - cfg.validation.amplitude_a))
+    vruns = []
+    for fv in cfg.validation.frequencies_hz:
+        dur = max(cfg.validation.periods / fv, cfg.validation.min_duration_s)
+        t = np.arange(int(round(dur / per))) * per
+        iv = centre + cfg.validation.amplitude_a * np.sin(2 * np.pi * fv * t)
+        lead = _ramp_to(last, iv[0], per)
+        vrec = run_waveform(rig, np.concatenate((lead, iv)), period_s=per, progress=None,
+                            label=f"{tag}: validation {fv:g} Hz", ref_zero_um=z0)
+        _check_record(vrec, f"validation {fv:g} Hz")
+        records[f"validation_{fv:g}"] = vrec
+        last = iv[-1]
+        vruns.append((fv, lead.size, vrec))
+        if progress is not None:
+            progress(f"{tag}: validation", 1.0)
+
+    # 5. the tare at the end, and every record in the final coordinate: zero(T) = z0 + slope (T − T0)
+    tare1 = rest_and_zero(rig, cfg.rest, per, start_a=float(last), end_a=0.0, label=f"{tag}: rest (end)")
+    slope, t0 = zero_line(0.0, tare0.temperature_c, tare1.ref_zero_um - z0, tare1.temperature_c,
+                          cfg.rest.min_span_c)
+    fit["tare"] = {**tare0.to_dict(), "end": tare1.to_dict(), "drift_um": tare1.ref_zero_um - z0,
+                   "zero_slope_um_per_c": slope,
+                   "coordinate": "µm above the rest position at the rod's present temperature: reference "
+                                 "− (ref_zero_um + zero_slope_um_per_c · (T − temperature_c))"}
+    if slope != 0.0:
+        for r in records.values():
+            shift_um = slope * (_smoothed(r.temperature_c, per) - t0)
+            r.data["ref_displacement_m"] = r.data["ref_displacement_m"] - shift_um * 1e-6
+            if "demand_um" in r.data:       # the same current is the final H⁻¹ of demand − shift
+                r.data["demand_um"] = r.data["demand_um"] - shift_um
+    if progress is not None:
+        progress(f"{tag}: tare at the end (drift {tare1.ref_zero_um - z0:+.3f} µm, "
+                 f"{slope:+.3f} µm/°C)", 1.0)
+
+    # 6. the fits (on a real rig while the loop holds 0 A)
+    i_app, y_ref = rec.applied_a(), rec.ref_um
     n_levels = max(1, min(2, len(cfg.temperatures_c)))
     per_level = max(50, cfg.max_centres // n_levels)
 
@@ -538,50 +778,20 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
         return fwd, inv, names, scores, sensor
 
     fwd, inv, sensor_inputs, scores, (net, beta, t_mean, loo) = while_holding(
-        rig, per, float(wave[-1]), fit_compensator_and_sensor)
+        rig, per, 0.0, fit_compensator_and_sensor)
     fit["compensator_forward"] = _fit_summary(fwd)
     fit["compensator_inverse"] = _fit_summary(inv)
     fit["sensor"] = {"inputs": list(sensor_inputs), "centres": net.n_centres, "sigma": net.sigma,
                      "loo_rmse_um": loo, "temp_slope_um_per_c": beta, "subset_loo_rmse_um": scores}
 
-    # 2. the paper's static hysteresis experiment
-    sw = static_waveform(cfg.static, per)
-    run_waveform(rig, _ramp_to(wave[-1], sw[0], per), period_s=per, label=f"{tag} ramp")
-    srec = run_waveform(rig, sw, period_s=per, progress=progress, label=f"{tag}: static hysteresis 0.1 Hz")
-    records["static"] = srec
-    _check_record(srec, "static hysteresis")
     s_cov = srec.temperature_c if np.ptp(srec.temperature_c) >= cfg.min_temperature_span_c else None
-    s_fwd, s_inv = while_holding(rig, per, float(sw[-1]), lambda: (
+    s_fwd, s_inv = while_holding(rig, per, 0.0, lambda: (
         fit_pi(srec.applied_a(), srec.ref_um, m=cfg.pi_m, order=cfg.pi_order, cov=s_cov),
         fit_pi(srec.ref_um, srec.applied_a(), m=cfg.pi_m, order=cfg.pi_order, cov=s_cov)))
     fit["static_forward"] = _fit_summary(s_fwd)
     fit["static_inverse"] = _fit_summary(s_inv)
 
-    # 3. frequency response: random demand through H⁻¹, the paper's band, then the tracking band
-    fr = cfg.frequency_response
-    # H⁻¹'s memory: replay the displacement history since the quasi-static record began
-    _, z_inv = inv.model.evaluate(np.concatenate((y_ref, srec.ref_um)))
-    t_ref = float(np.nanmean(temp))
-    skip = int(round(1.0 / per))
-    last = sw[-1]
-    fr_runs = {}
-    for name, f_hi, dur in (("wide", fr.band_max_hz, fr.duration_s),
-                            ("tracking", fr.sensing_band_max_hz, fr.sensing_duration_s)):
-        n = int(round(dur / per))
-        demand = fr.operating_um + band_limited_noise(n, per, fr.band_min_hz, f_hi, fr.rms_um, rng)
-        i_fr, z_inv = inv.model.evaluate(demand, z0=z_inv, cov=None if cov is None else np.full(n, t_ref))
-        lim = rig.capabilities().current_limit_a
-        i_fr = np.clip(i_fr, max(q.current_min_a - 0.2, -lim), min(hi_a + 0.2, lim))
-        run_waveform(rig, _ramp_to(last, i_fr[0], per), period_s=per, label=f"{tag} ramp")
-        frec = run_waveform(rig, i_fr, period_s=per, progress=progress,
-                            label=f"{tag}: frequency response 0.1-{f_hi:g} Hz")
-        _check_record(frec, "frequency response")
-        frec.data["demand_um"] = demand
-        records[f"frequency_response_{name}"] = frec
-        last = i_fr[-1]
-        fr_runs[name] = (demand, frec)
-    demand, frec = fr_runs["wide"]
-    demand_t, frec_t = fr_runs["tracking"]
+    demand_t = frec_t.data["demand_um"]
 
     def fit_dynamics():
         # The Hammerstein model's linear part: from v = H(current) (the forward model, with its
@@ -600,7 +810,7 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
         sensed_wide = net.predict(frec.features(sensor_inputs)) + beta * (frec.temperature_c - t_mean)
         return g_ref, z_f, sensed, g_sensed, d_ticks + cfg.reference_lag_ticks, gain, sensed_wide
 
-    g_r, z_fwd, y_s, g_s, delay, sens_gain, y_s_wide = while_holding(rig, per, float(last), fit_dynamics)
+    g_r, z_fwd, y_s, g_s, delay, sens_gain, y_s_wide = while_holding(rig, per, 0.0, fit_dynamics)
     f = np.geomspace(max(fr.band_min_hz, 0.1), fr.band_max_hz, 50)
     mag = np.abs(fir_response(g_r.weights, f, per)) / abs(g_r.dc_gain())
     fit["frequency_response"] = {
@@ -615,33 +825,18 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
         "sensed_vs_ref_rms_um_wide_band": float(np.sqrt(np.nanmean((y_s_wide - frec.ref_um)[skip:] ** 2))),
     }
 
-    # 4. dynamic (Hammerstein) model validation: forward H then the laser FIR
-    centre = float(np.clip(inv.model.evaluate(np.array([fr.operating_um]), z0=z_inv)[0][0],
-                           q.current_min_a + cfg.validation.amplitude_a,
-                           hi_a - cfg.validation.amplitude_a))
+    # the dynamic model's validation: forward H then the laser FIR, against the validation runs
     dyn = {}
-    _, z_fwd = fwd.model.evaluate(fr_runs["tracking"][1].applied_a(), z0=z_fwd)
-    for fv in cfg.validation.frequencies_hz:
-        dur = max(cfg.validation.periods / fv, cfg.validation.min_duration_s)
-        t = np.arange(int(round(dur / per))) * per
-        iv = centre + cfg.validation.amplitude_a * np.sin(2 * np.pi * fv * t)
-        lead = _ramp_to(last, iv[0], per)
-        vrec = run_waveform(rig, np.concatenate((lead, iv)), period_s=per, progress=None,
-                            label=f"{tag}: validation {fv:g} Hz")
-        _check_record(vrec, f"validation {fv:g} Hz")
-        records[f"validation_{fv:g}"] = vrec
-        last = iv[-1]
-        i_v = vrec.applied_a()
-        v_pred, z_fwd = fwd.model.evaluate(i_v, z0=z_fwd, cov=None if cov is None else vrec.temperature_c)
+    _, z_fwd = fwd.model.evaluate(frec_t.applied_a(), z0=z_fwd)
+    for fv, n_lead, vrec in vruns:
+        v_pred, z_fwd = fwd.model.evaluate(vrec.applied_a(), z0=z_fwd,
+                                           cov=None if cov is None else vrec.temperature_c)
         y_pred = g_r.predict(v_pred)
-        start = lead.size + int(round(1.0 / fv / per))          # after the first period
+        start = n_lead + int(round(1.0 / fv / per))          # after the first period
         dyn[f"{fv:g}"] = _rrms_and_pp(vrec.ref_um[start:], y_pred[start:])
-        if progress is not None:
-            progress(f"{tag}: validation", 1.0)
     fit["dynamic_model"] = dyn
     fit["temperature_c_mean"] = float(np.nanmean(temp))
     fit["temperature_c_span"] = [float(np.nanmin(temp)), float(np.nanmax(temp))]
-    run_waveform(rig, _ramp_to(last, mid, per), period_s=per, label=f"{tag} ramp")
 
     level = LevelModels(temperature_c=float(np.nanmean(temp)), forward=fwd.model, inverse=inv.model,
                         sensor=net, sensor_temp_slope_um_per_c=beta, ambient_c=ambient_c, fit=fit)
@@ -654,6 +849,17 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
         level = LevelModels(temperature_c=level.temperature_c, forward=fwd.model, inverse=inv.model,
                             sensor=net, sensor_temp_slope_um_per_c=beta, ambient_c=ambient_c, fit=fit)
     return LevelResult(level, g_s.weights, g_r.weights, delay, scores, records if keep_records else {})
+
+
+def _smoothed(temp_c: np.ndarray, period_s: float, window_s: float = 3.0) -> np.ndarray:
+    """A thermocouple record smoothed over ``window_s`` (its 0.1 °C steps would otherwise step the
+    tared reference); NaN-free records only (see _check_record)."""
+    n = int(round(window_s / period_s))
+    if n < 2 or temp_c.size < 2:
+        return temp_c
+    from scipy.ndimage import uniform_filter1d
+
+    return uniform_filter1d(np.asarray(temp_c, dtype=float), size=min(n, temp_c.size), mode="nearest")
 
 
 def _fit_summary(f) -> dict:
@@ -795,10 +1001,17 @@ def summary(models: ControlModels) -> dict:
     """The fit errors that matter, per temperature (JSON-ready)."""
     out = {"temperatures_c": list(models.temperatures_c), "sensor_inputs": list(models.sensor_inputs),
            "sensing_delay_ticks": models.sensing_delay_ticks, "taps": models.taps, "levels": []}
+    rest = tare_rest_cfg(models)
+    out["rest"] = to_mapping(rest) if rest is not None else None
+    out["displacement_coordinate"] = ("µm above the rest position at the present temperature (tared per level)"
+                                      if rest is not None else "as the reference sensor reads (not tared)")
     for lv in models.levels:
         f = lv.fit
         out["levels"].append({
             "temperature_c": lv.temperature_c, "ambient_c": lv.ambient_c,
+            "tare_zero_um": (f.get("tare") or {}).get("ref_zero_um"),
+            "tare_slope_um_per_c": (f.get("tare") or {}).get("zero_slope_um_per_c"),
+            "tare_drift_um": (f.get("tare") or {}).get("drift_um"),
             "static_forward_rrms_pct": f.get("static_forward", {}).get("rrms_pct"),
             "static_inverse_rrms_pct": f.get("static_inverse", {}).get("rrms_pct"),
             "compensator_forward_rrms_pct": f.get("compensator_forward", {}).get("rrms_pct"),
@@ -816,14 +1029,22 @@ def _print_summary(s: dict, out) -> None:
     print(f"calibrated at {', '.join(f'{t:.1f}' for t in s['temperatures_c'])} °C (rod, measured); "
           f"self-sensing inputs {'+'.join(s['sensor_inputs'])}; sensing delay "
           f"{s['sensing_delay_ticks']:.2f} ticks; Ĝ {s['taps']} taps", file=out)
-    hdr = f"{'T °C':>6} {'static fwd':>10} {'static inv':>10} {'comp fwd':>9} {'comp inv':>9} " \
+    rest = s.get("rest")
+    if rest:
+        print(f"displacement coordinate: µm above the rest position at the rod's present temperature (tare: "
+              f"{rest['top_a']:g} A then {rest['current_a']:g} A, reference averaged {rest['average_s']:g} s, "
+              f"at the start and end of each temperature); 'zero' is the raw reference reading at the start, "
+              f"'µm/°C' the rest position's slope", file=out)
+    hdr = f"{'T °C':>6} {'zero µm':>8} {'µm/°C':>6} {'static fwd':>10} {'static inv':>10} {'comp fwd':>9} {'comp inv':>9} " \
           f"{'sense LOO':>10} {'dyn RRMS % (0.5/1/5/10 Hz)':>28} {'gain dB':>14}"
     print(hdr, file=out)
     for lv in s["levels"]:
         dyn = "/".join(f"{v:.2f}" for v in lv["dynamic_model_rrms_pct"].values())
         g = lv["bandwidth_gain_db"]
         gtxt = f"{g[0]:+.2f}..{g[1]:+.2f}" if None not in g else "-"
-        print(f"{lv['temperature_c']:6.1f} {lv['static_forward_rrms_pct']:9.3f}% {lv['static_inverse_rrms_pct']:9.3f}% "
+        z, zs = lv.get("tare_zero_um"), lv.get("tare_slope_um_per_c")
+        ztxt = (f"{z:8.2f}" if z is not None else f"{'-':>8}") + (f" {zs:6.2f}" if zs is not None else f" {'-':>6}")
+        print(f"{lv['temperature_c']:6.1f} {ztxt} {lv['static_forward_rrms_pct']:9.3f}% {lv['static_inverse_rrms_pct']:9.3f}% "
               f"{lv['compensator_forward_rrms_pct']:8.3f}% {lv['compensator_inverse_rrms_pct']:8.3f}% "
               f"{lv['sensor_loo_rmse_um'] * 1e3:7.1f} nm {dyn:>28} {gtxt:>14}", file=out)
 

@@ -6,6 +6,12 @@ machine and the :class:`~ssgmt_rt.loop.Loop`, here against a :class:`~ssgmt_rt.l
 The loop closes on self-sensing only; the rig's *true* displacement (``SimRig.true_displacement_m``,
 free of the excitation's vibration and of any filter delay) is recorded for scoring alone.
 
+The displacement coordinate is the calibration's: the tool's extension above its rest position at
+the present temperature (each calibrated temperature is tared at a rest state, see
+:func:`ssgmt_rt.calibrate.rest_and_zero`). Before arming, the same rest procedure runs on the
+scenario's rig, at the scenario's temperature, through the rig interface and the loop; the true
+displacement there (the reference laser's on a rig without one) is the truth's zero.
+
 Calibration: ``calibration: auto`` runs ``ssgmt calibrate``'s experiments on a fresh unit of the same
 rig (the scenario's seed and spread, or ``calibration_rig``) and caches the parameter file under
 ``$SSGMT_CACHE_DIR`` (default ``~/.cache/ssgmt-rt``), keyed by the rig configuration, the
@@ -27,6 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ssgmt_rt.calibrate import CalibrationConfig, rest_and_zero, tare_rest_cfg, zero_line
 from ssgmt_rt.config import ConfigError, default_config_path, load_section, read_yaml, to_mapping
 from ssgmt_rt.metrics import tracking_metrics
 from ssgmt_rt.scenario import MODES, Scenario, load_scenario
@@ -160,17 +167,15 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
                          ambient_c=scenario.rig.temperature_c)
     # Score against the plant's true displacement where the rig has one, else the reference laser.
     truth = getattr(rig, "true_displacement_m", None)
+    rest_cfg = tare_rest_cfg(models)
+    rest_from = "calibration"
+    if rest_cfg is None:        # a parameter file from before the tare: the configured rest state
+        rest_cfg = load_section(CalibrationConfig, config.get("calibration") or {}, "calibration").rest
+        rest_from = "config (the parameter file has no tare)"
     sup_cfg = load_section(SupervisorConfig, config.get("supervisor") or {}, "supervisor")
     fault_cfg = load_section(FaultConfig, config.get("faults") or {}, "faults")
     ctrl: Any = CompositeController.from_config(models, config.get("control") or {}, period_s)
     ctrl.set_mode(mode)
-    if scenario.faults:
-        from drivers.sim.faults import FaultInjectingRig, inject_controller_faults, parse_faults
-
-        specs = parse_faults(scenario.faults)
-        # a scripted stall or timeout passes in simulated time, not in real time
-        rig = FaultInjectingRig(rig, specs, sleep=lambda s: clock.sleep_until(clock.now_s() + s))
-        ctrl = inject_controller_faults(ctrl, specs)
 
     n_settle = int(round(scenario.settle_s / period_s))
     n_run = int(round(scenario.duration_s / period_s))
@@ -179,12 +184,18 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
     rec = {k: np.full(cap, np.nan) for k in ("t", "d", "x", "y", "u")}
     state = {"i": 0, "on": False}
 
+    rec["temp"] = np.full(cap, np.nan)
+    # the rod's temperature for the truth's zero line: the plant's own where the rig has one
+    rod_c = getattr(rig, "temperature_c", None)
+    rod_c = rod_c if callable(rod_c) else None
+
     def observer(k, t_s, sample, u, late_s, compute_s):
         if state["on"] and state["i"] < cap:
             i = state["i"]
             rec["t"][i] = t_s
             rec["d"][i] = ctrl.last_desired_um
             rec["x"][i] = (truth() if truth is not None else sample.ref_displacement_m) * 1e6
+            rec["temp"][i] = rod_c() if rod_c is not None else sample.temperature_c
             rec["y"][i] = ctrl.last_sensed_um
             rec["u"][i] = u
             state["i"] = i + 1
@@ -192,6 +203,34 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
     caps = rig.open(period_s)
     if hasattr(rig, "settle_thermal"):
         rig.settle_thermal()
+    # the tare, as in the calibration: the rest state, and there the truth's zero (before any fault
+    # injection); again after the run, for the rest position's drift as the rod warms
+    base_rig = rig
+    probes: dict[str, Callable[[], float]] = {}
+    if truth is not None:
+        probes["true_um"] = lambda: truth() * 1e6
+    if rod_c is not None:
+        probes["rod_c"] = rod_c
+    rig.enable_output(True)
+    tare0 = rest_and_zero(rig, rest_cfg, period_s, start_a=caps.safe_current_a, end_a=caps.safe_current_a,
+                          probes=probes, label="simulate: rest")
+    rig.enable_output(False)
+
+    def zero_of(tare) -> tuple[float, float]:
+        z = tare.probes["true_um"] if truth is not None else tare.ref_zero_um
+        return z, tare.probes.get("rod_c", tare.temperature_c)
+
+    z0_um, t0_c = zero_of(tare0)
+    if not math.isfinite(z0_um):
+        raise ConfigError("rig", "the rig has neither a true displacement nor a reference reading at the "
+                                 "rest state: cannot score the scenario")
+    if scenario.faults:
+        from drivers.sim.faults import FaultInjectingRig, inject_controller_faults, parse_faults
+
+        specs = parse_faults(scenario.faults)
+        # a scripted stall or timeout passes in simulated time, not in real time
+        rig = FaultInjectingRig(rig, specs, sleep=lambda s: clock.sleep_until(clock.now_s() + s))
+        ctrl = inject_controller_faults(ctrl, specs)
     sup = Supervisor(ctrl, sup_cfg, period_s=period_s, safe_current_a=caps.safe_current_a,
                      current_limit_a=caps.current_limit_a, enable_output=rig.enable_output)
     monitor = FaultMonitor(fault_cfg, period_s, capabilities=caps)
@@ -217,23 +256,38 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
             if progress:
                 progress(f"{scenario.name or 'scenario'} ({mode})", done / total)
         state["on"] = False
+        wall_run = time.perf_counter() - wall_run0       # sim_speed_x: the scenario's loop alone
         end_state = sup.state
+        tare1 = None
         if end_state == "running":
+            tare1 = rest_and_zero(base_rig, rest_cfg, period_s, start_a=float(sup.u_a),
+                                  end_a=caps.safe_current_a, probes=probes, label="simulate: rest (end)")
             sup.stop()
     finally:
         rig.safe()
         rig.close()
-    wall_run = time.perf_counter() - wall_run0
 
     n = state["i"]
-    r = Recording(t_s=rec["t"][:n], desired_um=rec["d"][:n], true_um=rec["x"][:n], sensed_um=rec["y"][:n],
-                  current_a=rec["u"][:n], track_start_s=track_start_s,
+    # the truth's zero: the rest position at the rod's temperature, linear between the two tares
+    z1_um, t1_c = zero_of(tare1) if tare1 is not None else (z0_um, t0_c)
+    slope, _ = zero_line(z0_um, t0_c, z1_um, t1_c, 0.02 if rod_c is not None else rest_cfg.min_span_c)
+    temp = rec["temp"][:n]
+    zero_um = z0_um + (slope * (temp - t0_c) if slope != 0.0 else 0.0)
+    r = Recording(t_s=rec["t"][:n], desired_um=rec["d"][:n], true_um=rec["x"][:n] - zero_um,
+                  sensed_um=rec["y"][:n], current_a=rec["u"][:n], track_start_s=track_start_s,
                   score_from_s=track_start_s + scenario.score_after_s)
     win = (r.t_s >= r.score_from_s) & (r.t_s < track_start_s + scenario.duration_s)
     if not np.any(win):
         raise ConfigError("score_after_s", "leaves no samples to score")
     m = tracking_metrics(r.desired_um[win], r.true_um[win])
     sensed = tracking_metrics(r.true_um[win], r.sensed_um[win])
+    # the same, with the truth delayed by the calibrated sensing delay (what the controller compares
+    # the sensed value with): the self-sensing's error apart from its lag
+    delay_ticks = float(ctrl.params()["effective"]["sensing_delay_ticks"]) if hasattr(ctrl, "params") \
+        else float(models.sensing_delay_ticks)
+    true_lagged = np.interp(r.t_s - delay_ticks * period_s, r.t_s, r.true_um)
+    win_a = win & (r.t_s - delay_ticks * period_s >= r.t_s[0])
+    sensed_aligned = tracking_metrics(true_lagged[win_a], r.sensed_um[win_a])
     report = {
         "scenario": scenario.name, "mode": mode, "temperature_c": scenario.rig.temperature_c,
         "seed": scenario.rig.seed, "variation": scenario.rig.variation,
@@ -241,7 +295,15 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
         "duration_s": scenario.duration_s, "score_after_s": scenario.score_after_s,
         **m,
         "sensed_rms_err_um": sensed["rms_um"], "sensed_max_abs_err_um": sensed["max_abs_err_um"],
+        "sensed_rms_err_aligned_um": sensed_aligned["rms_um"],
+        "sensed_max_abs_err_aligned_um": sensed_aligned["max_abs_err_um"],
+        "sensing_delay_ticks": delay_ticks,
+        "current_range_a": [float(np.min(r.current_a[win])), float(np.max(r.current_a[win]))],
         "scored_against": "true displacement" if truth is not None else "reference laser",
+        "displacement_coordinate": "µm above the rest position at the scenario temperature",
+        "tare": {"zero_um": z0_um, "rod_temperature_c": t0_c, "end_zero_um": z1_um, "end_rod_temperature_c": t1_c,
+                 "zero_slope_um_per_c": slope, "reference_zero_um": tare0.ref_zero_um,
+                 "rest": to_mapping(rest_cfg), "rest_from": rest_from},
         "rig": str((config.get("rig") or {}).get("driver", "sim")),
         "state_at_end": end_state, "loop": loop.stats.summary(),
         "calibration": {"path": str(cal_path) if cal_path else None, "cached": cal_cached,
@@ -294,7 +356,15 @@ def format_report(rep: dict) -> str:
         f"  tracking (desired vs {rep.get('scored_against', 'true')}): RMS {rep['rms_um']:.3f} µm   RRMS {rep['rrms_pct']:.2f} %   "
         f"NRMSE_pp {rep['nrmse_pp_pct']:.2f} %   max |e| {rep['max_abs_err_um']:.3f} µm",
         f"  self-sensing (sensed vs true): RMS {rep['sensed_rms_err_um']:.3f} µm   "
-        f"max {rep['sensed_max_abs_err_um']:.3f} µm",
+        f"max {rep['sensed_max_abs_err_um']:.3f} µm;   aligned (true delayed "
+        f"{rep['sensing_delay_ticks']:.2f} ticks): RMS {rep['sensed_rms_err_aligned_um']:.3f} µm   "
+        f"max {rep['sensed_max_abs_err_aligned_um']:.3f} µm",
+        f"  displacement: µm above the rest position at the rod's temperature (zero: "
+        f"{rep['tare']['zero_um']:.3f} µm of the {rep.get('scored_against', 'true')} at "
+        f"{rep['tare']['rest']['current_a']:g} A after {rep['tare']['rest']['top_a']:g} A, "
+        f"{rep['tare']['rod_temperature_c']:.2f} °C; {rep['tare']['end_zero_um']:.3f} µm at "
+        f"{rep['tare']['end_rod_temperature_c']:.2f} °C after the run)",
+        f"  drive current {rep['current_range_a'][0]:.3f} .. {rep['current_range_a'][1]:.3f} A while scored",
         f"  simulated {rep['sim_speed_x']:.1f}x faster than real time; state at end: {rep['state_at_end']}"
         + (f" ({rep['fault']})" if rep.get("fault") else ""),
     ]
@@ -353,10 +423,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
         return 0
     print(f"scenario {scenario.name} at {scenario.rig.temperature_c} °C, "
           f"{scenario.trajectory.get('kind')} trajectory (scored after {scenario.score_after_s} s)")
-    print(f"{'mode':<16} {'RMS µm':>8} {'RRMS %':>8} {'NRMSE_pp %':>11} {'max|e| µm':>10} {'sensed RMS µm':>14}")
+    print(f"{'mode':<16} {'RMS µm':>8} {'RRMS %':>8} {'NRMSE_pp %':>11} {'max|e| µm':>10} {'sensed RMS µm':>14} "
+          f"{'aligned µm':>11}")
     for r in rows:
         print(f"{r['mode']:<16} {r['rms_um']:8.3f} {r['rrms_pct']:8.2f} {r['nrmse_pp_pct']:11.2f} "
-              f"{r['max_abs_err_um']:10.3f} {r['sensed_rms_err_um']:14.3f}")
+              f"{r['max_abs_err_um']:10.3f} {r['sensed_rms_err_um']:14.3f} {r['sensed_rms_err_aligned_um']:11.3f}")
     return 0
 
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from drivers.interface import Capabilities, Rig
-from ssgmt_rt.calibrate import (CalibrationConfig, _parse_temperatures, run_calibration, run_waveform,
-                                sim_chamber, summary)
+from ssgmt_rt.calibrate import (CalibrationConfig, RestCfg, _parse_temperatures, rest_and_zero, run_calibration,
+                                run_waveform, sim_chamber, summary, tare_rest_cfg)
 from ssgmt_rt.cli import main
 from ssgmt_rt.config import ConfigError, load_section
 from ssgmt_rt.control.composite import CompositeController
@@ -103,12 +103,76 @@ def test_calibration_on_a_standin_rig_gives_a_working_controller():
     assert models.provenance["rig"] == "stand-in" and "date" in models.provenance
     s = summary(models)
     assert s["levels"][0]["static_forward_rrms_pct"] == fit["static_forward"]["rrms_pct"]
-    plant = StandinPlant()
+    # the level is tared: its zero is the stand-in's reading at the rest state, stored with the state
+    rest = tare_rest_cfg(models)
+    assert rest == RestCfg()
+    fresh = StandinRig()
+    fresh.open(PERIOD)
+    fresh.enable_output(True)
+    zero = rest_and_zero(fresh, rest, PERIOD)
+    assert fit["tare"]["ref_zero_um"] == pytest.approx(zero.ref_zero_um, abs=1e-6)
+    assert abs(zero.ref_zero_um) > 1.0          # the stand-in's rest is not at its raw zero
+    assert s["levels"][0]["tare_zero_um"] == fit["tare"]["ref_zero_um"]
+    assert s["rest"]["current_a"] == rest.current_a
+    # the models are in the tared coordinate: a fresh stand-in tracks in it, scored against its
+    # displacement less the zero taken the same way
+    plant = fresh.plant
     ctrl = CompositeController.from_models(models, PERIOD, mode="hybrid")
     settle(ctrl, plant)
+    out = run(ctrl, plant, SINE, 6.0)
     # the stand-in's laser is instantaneous: the 0.5-tick reference lag of the default config
     # makes a small phase error, well inside 1 %
-    assert rrms(run(ctrl, plant, SINE, 6.0)) < 1.0
+    assert rrms(out - [0.0, zero.ref_zero_um, 0.0, 0.0]) < 1.0
+    assert rrms(out) > 5.0                      # in the raw coordinate it would be off by the zero
+
+
+def test_rest_state_is_the_same_whatever_the_magnetic_history():
+    """The tare's rest state (descending branch after a major excursion) wipes out the history."""
+    zeros = []
+    for history in (np.zeros(10), np.linspace(0.0, 1.7, 400), np.linspace(0.0, -0.4, 300),
+                    1.0 + 0.6 * np.sin(np.linspace(0, 6 * np.pi, 1500))):
+        rig = StandinRig()
+        rig.open(PERIOD)
+        rig.enable_output(True)
+        run_waveform(rig, history, period_s=PERIOD)
+        zeros.append(rest_and_zero(rig, RestCfg(), PERIOD, start_a=float(history[-1])).ref_zero_um)
+    assert np.ptp(zeros) < 1e-6
+    # ... where the readings at the same current without the conditioning cycle differ
+    direct = []
+    for history in (np.linspace(0.0, 1.7, 400), np.linspace(0.0, -0.4, 300)):
+        rig = StandinRig()
+        rig.open(PERIOD)
+        rig.enable_output(True)
+        rec = run_waveform(rig, np.concatenate((history, np.linspace(history[-1], -0.45, 200),
+                                                np.full(300, -0.45))), period_s=PERIOD)
+        direct.append(rec.ref_um[-1])
+    assert abs(direct[0] - direct[1]) > 0.1
+
+
+def test_rest_and_zero_on_the_simulated_rig_with_the_true_displacement_as_a_probe():
+    from drivers.sim.rig import SimRig
+    from ssgmt_rt.config import default_config_path, read_yaml
+
+    section = dict(read_yaml(default_config_path())["rig"])
+    section.pop("driver", None)
+    out = []
+    for history_a in (0.0, 1.8):
+        rig = SimRig.from_config(section, "rig")
+        rig.open(PERIOD)
+        rig.enable_output(True)
+        run_waveform(rig, np.linspace(0.0, history_a, 300), period_s=PERIOD)
+        tare = rest_and_zero(rig, RestCfg(), PERIOD, start_a=history_a,
+                             probes={"true": lambda: rig.true_displacement_m() * 1e6})
+        out.append(tare)
+    a, b = out
+    assert abs(a.ref_zero_um - b.ref_zero_um) < 0.05          # reproducible (laser noise 10 nm)
+    assert a.probes["true"] == pytest.approx(a.ref_zero_um, abs=0.02)
+    assert a.ref_std_um < 0.05 and a.temperature_c == pytest.approx(22.0, abs=0.5)
+
+
+def test_rest_config_errors_name_the_key():
+    with pytest.raises(ConfigError, match="rest.top_a"):
+        quick(rest={"top_a": -1.0})
 
 
 def test_several_temperatures_need_a_chamber():

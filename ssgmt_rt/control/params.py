@@ -8,7 +8,10 @@ Contents (:class:`ControlModels`):
 - ``levels``: one :class:`LevelModels` per calibrated temperature (sorted by the *measured* rod
   temperature, not the chamber setpoint): the static hysteresis forward H (current → µm) and
   inverse H⁻¹ (µm → current, identified directly from data), the GRNN self-sensing network and its
-  local temperature slope, and that level's fit errors.
+  local temperature slope, and that level's fit errors. Displacements are in the level's tared
+  coordinate (µm above the rest position at the rod's present temperature); ``fit["tare"]`` holds
+  the zero (raw reference µm, its temperature and slope) and the rest state
+  (``ssgmt_rt.calibrate.RestCfg``) it was taken at.
 - ``g_fir``: the K-tap FIR Ĝ from the compensated command (µm) to the *sensed* displacement (µm),
   the online NLMS's starting point; ``g_fir_ref``: the same against the laser (the plant's own
   bandwidth, for reports); ``sensing_delay_ticks``: the self-sensing chain's low-frequency group
