@@ -35,17 +35,50 @@ EXTRA = {"sine3hz_31c_between": 2.0, "sine3hz_22c_spread10": 2.0}
 COMPARE = ["sine3hz_22c", "sweep_22c", "sine3hz_70c"]
 
 
+def calibration_section(models_cache: dict) -> list[str]:
+    """The calibrations behind the tables: fit errors and tares per temperature."""
+    from ssgmt_rt.calibrate import summary
+
+    out = ["## The calibrations behind these figures", "",
+           "`calibration: auto` calibrates the scenario's unit once (cached): the same experiments as "
+           "`ssgmt calibrate --out FILE` (whose summary prints these columns) on the simulated rig of "
+           "`config/sim.yaml` with the unit's seed and spread. Bars: static PI fit RRMS ≤ 1 % (forward and "
+           "inverse), dynamic model RRMS ≤ 1.5 % at 0.5–10 Hz. *zero* is the raw laser reading at the "
+           "rest state at the start of the temperature, *slope* the rest position's drift with the rod "
+           "temperature measured between the start and end tares.", ""]
+    for key, models in models_cache.items():
+        s = summary(models)
+        _, seed, variation = key
+        what = f"seed {seed}, spread ±{100 * variation:.0f} %" if variation else f"nominal unit, seed {seed}"
+        cmd = ("`ssgmt calibrate --out models.npz`" if (seed, variation) == (1, 0.0)
+               else f"`ssgmt calibrate --out models.npz` with `rig: {{seed: {seed}, variation: {variation:g}}}`")
+        out += [f"{what} ({cmd}); wall time {models.provenance.get('wall_s', float('nan')):.0f} s on this "
+                f"machine (loaded, shared)", "",
+                "| T °C (rod) | zero µm | slope µm/°C | static fwd % | static inv % | "
+                "dynamic RRMS % 0.5/1/5/10 Hz | self-sensing LOO nm | gain dB to 100 Hz |",
+                "|---|---|---|---|---|---|---|---|"]
+        for lv in s["levels"]:
+            dyn = "/".join(f"{v:.2f}" for v in lv["dynamic_model_rrms_pct"].values())
+            g = lv["bandwidth_gain_db"]
+            out.append(f"| {lv['temperature_c']:.1f} | {lv['tare_zero_um']:.2f} | {lv['tare_slope_um_per_c']:.3f} | "
+                       f"{lv['static_forward_rrms_pct']:.3f} | {lv['static_inverse_rrms_pct']:.3f} | {dyn} | "
+                       f"{1e3 * lv['sensor_loo_rmse_um']:.0f} | {g[0]:+.2f}..{g[1]:+.2f} |")
+        out.append("")
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--stdout", action="store_true")
     args = ap.parse_args()
     scen_dir = ROOT / "config" / "scenarios"
     t0 = time.perf_counter()
-    models_cache: dict[str, object] = {}
+    models_cache: dict[tuple, object] = {}
 
     def run(name: str, mode: str | None = None) -> dict:
         sc = load_scenario(scen_dir / f"{name}.yaml")
-        key = repr((sc.calibration, sc.calibration_rig or (sc.rig.seed, sc.rig.variation)))
+        unit = sc.calibration_rig or sc.rig
+        key = (sc.calibration, unit.seed, unit.variation)
         rep, _ = run_scenario(sc, mode=mode, models=models_cache.get(key))
         if key not in models_cache and rep["calibration"]["path"]:
             models_cache[key] = load_models(rep["calibration"]["path"])
@@ -61,17 +94,28 @@ def main() -> int:
            "GRNN); definitions in `../shared/spec/targets.md`. Bars: RRMS ≤ 1.0 % and NRMSE_pp ≤ "
            "1.0 % for every Table 3 row; ≤ 2.0 % between calibrated temperatures and on a unit with "
            "±10 % spread.", "",
+           "Displacements are the tool's extension above its rest position at the rod's present "
+           "temperature (README, *Displacement coordinate*): the calibration tares the laser at a rest "
+           "state (2.4 A, then −0.45 A) at each temperature, and the scenario tares the true "
+           "displacement the same way before (and after) the run. The trajectories are the paper's "
+           "20 µm amplitude on a 40 µm offset at every temperature. *sensed RMS err* is sensed vs true; "
+           "*aligned* is the same with the truth delayed by the calibrated sensing delay (≈ 2 ticks, "
+           "which the controller allows for), i.e. the self-sensing's error apart from its lag. "
+           "*current* is the drive current's range over the scoring window (the amplifier's DC "
+           "compliance is 60 V / 22.4 Ω ≈ 2.68 A).", "",
            "## Table 3, hybrid mode (the paper's controller)", "",
            "| scenario | T °C | RMS µm | RRMS % | NRMSE_pp % | max abs err µm | sensed RMS err µm | "
-           "paper RMS µm | paper RRMS % | bar met | command |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "aligned µm | current A | paper RMS µm | paper RRMS % | bar met | command |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name in TABLE3:
         r = run(name)
         kind = r["trajectory"]["kind"]
         paper = PAPER.get((kind, int(r["temperature_c"])), (float("nan"), float("nan")))
         ok = r["rrms_pct"] <= 1.0 and r["nrmse_pp_pct"] <= 1.0
+        cur = r["current_range_a"]
         out.append(f"| {name} | {r['temperature_c']:g} | {r['rms_um']:.3f} | {r['rrms_pct']:.2f} | "
                    f"{r['nrmse_pp_pct']:.2f} | {r['max_abs_err_um']:.3f} | {r['sensed_rms_err_um']:.3f} | "
+                   f"{r['sensed_rms_err_aligned_um']:.3f} | {cur[0]:.2f}..{cur[1]:.2f} | "
                    f"{paper[0]:.3f} | {paper[1]:.2f} | {'yes' if ok else '**no**'} | "
                    f"`ssgmt simulate config/scenarios/{name}.yaml` |")
     out += ["", "## Robustness", "",
@@ -87,13 +131,15 @@ def main() -> int:
     out += ["", "## Every mode beside the others", ""]
     for name in COMPARE:
         out += [f"`ssgmt compare config/scenarios/{name}.yaml`", "",
-                "| mode | RMS µm | RRMS % | NRMSE_pp % | max abs err µm | sensed RMS err µm |",
-                "|---|---|---|---|---|---|"]
+                "| mode | RMS µm | RRMS % | NRMSE_pp % | max abs err µm | sensed RMS err µm | aligned µm |",
+                "|---|---|---|---|---|---|---|"]
         for mode in MODES:
             r = run(name, mode)
             out.append(f"| {mode} | {r['rms_um']:.3f} | {r['rrms_pct']:.2f} | {r['nrmse_pp_pct']:.2f} | "
-                       f"{r['max_abs_err_um']:.3f} | {r['sensed_rms_err_um']:.3f} |")
+                       f"{r['max_abs_err_um']:.3f} | {r['sensed_rms_err_um']:.3f} | "
+                       f"{r['sensed_rms_err_aligned_um']:.3f} |")
         out.append("")
+    out += calibration_section(models_cache)
     text = "\n".join(out) + "\n"
     if args.stdout:
         print(text)
