@@ -1,6 +1,7 @@
 """The simulated rig alone, in simulated time: 1 kHz tick, 20 kHz plant (config/sim.yaml).
 
     python bench/bench_rig.py [--ticks N] [--config FILE] [--against DIR ...] [--rounds R]
+    python bench/bench_rig.py --parts [PROFILE] [--ticks N]
 
 Per command profile (hold, a 3 Hz 20 µm-class sine, a 0.1-100 Hz random current, 45 nm-class
 steps) it prints the median, mean and 99th-percentile wall time of one ``write`` + ``read`` and the
@@ -13,6 +14,7 @@ per tick.
 directory holding ``drivers/``, ``ssgmt_rt/`` and ``config/``, e.g. an older commit unpacked with
 ``git archive REV drivers ssgmt_rt config | tar -x -C DIR``), each tree in its own fresh process,
 the trees taking turns for ``--rounds`` rounds; each figure is the median over the rounds.
+``--parts``: the CPU time of each device model inside the running tick, for one profile.
 The machine is shared with other work: figures are noisy (the load average is printed).
 """
 
@@ -78,6 +80,59 @@ def measure(ticks: int, config: str | None) -> tuple[object, dict[str, dict[str,
     return rig, out
 
 
+def parts(ticks: int, config: str | None, profile: str) -> None:
+    """Where a tick goes: each device model's call timed (process CPU time) inside the running rig,
+    so with the caches as the whole tick leaves them. Each timer costs ~0.3 µs, which the total
+    includes and the parts do not."""
+    from drivers.sim import rig as rig_module
+    from drivers.sim.rig import SimRig
+
+    rig = SimRig.from_file(config)
+    rig.open(PERIOD_S)
+    rig.enable_output(True)
+    spent: dict[str, int] = {}
+    clock = time.process_time_ns
+
+    def timed(owner, attr: str, label: str) -> None:
+        fn = getattr(owner, attr)
+        spent.setdefault(label, 0)
+
+        def wrapper(*a, **kw):
+            t0 = clock()
+            out = fn(*a, **kw)
+            spent[label] += clock() - t0
+            return out
+        setattr(owner, attr, wrapper)
+
+    timed(rig.amplifier, "step_values", "amplifier (drivers/sim/amplifier.py)")
+    timed(rig.plant, "step", "plant (drivers/sim/plant.py)")
+    timed(rig_module, "coil_phasor", "sensing phasor (drivers/sim/sensing.py)")
+    timed(rig.lockin, "demodulate_linear", "lock-in (drivers/sim/lockin.py)")
+    sensors = "reference sensors (drivers/sim/sensors.py)"
+    timed(rig.thermocouple, "step", sensors)
+    timed(rig.force_sensor, "measure", sensors)
+    timed(rig.laser, "measure", sensors)
+    cur = profiles(ticks + 500, np.random.default_rng(0))[profile].tolist()
+    write, read = rig.write, rig.read
+    for c in cur[:500]:
+        write(c)
+        read()
+    for label in spent:
+        spent[label] = 0
+    t0 = clock()
+    for c in cur[500:]:
+        write(c)
+        read()
+    total = (clock() - t0) / ticks / 1e3
+    print(f"sim rig, profile {profile!r}: process CPU us per tick over {ticks} ticks; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    for label, ns in sorted(spent.items(), key=lambda kv: -kv[1]):
+        print(f"  {label:44s} {ns / ticks / 1e3:6.1f}")
+    rest = total - sum(spent.values()) / ticks / 1e3
+    print(f"  {'the rest of write() + read() and the timers':44s} {rest:6.1f}")
+    print(f"  {'total':44s} {total:6.1f}")
+
+
 def row(label: str, name: str, f: dict[str, float]) -> str:
     return (f"{label}{name:22s} {f['median']:10.1f} {f['mean']:9.1f} {f['p99']:8.1f} {f['cpu']:7.1f} "
             f"{PERIOD_S * 1e6 / f['mean']:12.1f}")
@@ -124,10 +179,17 @@ def main(argv=None) -> int:
     ap.add_argument("--against", action="append", default=[], metavar="DIR",
                     help="another source tree to measure side by side (repeatable)")
     ap.add_argument("--rounds", type=int, default=3, help="rounds with --against")
+    ap.add_argument("--parts", metavar="PROFILE", nargs="?", const="sine 3 Hz 0.4 A",
+                    help="time each device model inside the tick for one profile (default the sine)")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.ticks < 100 or args.rounds < 1:
         ap.error("--ticks must be >= 100 and --rounds >= 1")
+    if args.parts is not None:
+        if args.parts not in profiles(100, np.random.default_rng(0)):
+            ap.error(f"--parts: unknown profile {args.parts!r}")
+        parts(args.ticks, args.config, args.parts)
+        return 0
     if args.against:
         return side_by_side(args)
     rig, out = measure(args.ticks, args.config)

@@ -7,6 +7,13 @@ One ``read()`` advances the whole rig by exactly one loop period with the last `
     mechanics, thermal) ─► sensing-coil waveform (phasor carrier + slow induced voltage) ─► lock-in
     (noise, overload, demodulation) ─► reference sensors (laser, thermocouple, force) ─► Sample
 
+The sensing-coil block is linear in a few numbers per tick (the phasor at the block's two ends,
+the field and magnetisation of each sub-step, the coil noise), so it is never formed sample by
+sample: the rig hands the lock-in fixed waveforms and those numbers
+(:meth:`~drivers.sim.lockin.LockInEmulator.demodulate_linear`), which folds noise, mixer and filter
+into one small matrix product, and forms the block only when it could overload the input
+(tests/test_sim_fastpaths.py checks it against the synthesized waveform and the plain demodulator).
+
 The lock-in's excitation is summed into the amplifier input in the lab; here the amplifier's
 150 kHz bandwidth makes the excitation current ideal (``gain * excitation_v * cos(phase)``), so it
 enters through the phasor model only and the amplifier emulator runs on the slow command. (Its
