@@ -2,6 +2,7 @@
 
     python bench/bench_rig.py [--ticks N] [--config FILE] [--against DIR ...] [--rounds R]
     python bench/bench_rig.py --parts [PROFILE] [--ticks N]
+    python bench/bench_rig.py --same-as DIR [--ticks N]
 
 Per command profile (hold, a 3 Hz 20 µm-class sine, a 0.1-100 Hz random current, 45 nm-class
 steps) it prints the median, mean and 99th-percentile wall time of one ``write`` + ``read`` and the
@@ -15,6 +16,8 @@ directory holding ``drivers/``, ``ssgmt_rt/`` and ``config/``, e.g. an older com
 ``git archive REV drivers ssgmt_rt config | tar -x -C DIR``), each tree in its own fresh process,
 the trees taking turns for ``--rounds`` rounds; each figure is the median over the rounds.
 ``--parts``: the CPU time of each device model inside the running tick, for one profile.
+``--same-as DIR``: not a timing: every Sample field of a set of runs (four configurations x the
+profiles) in this tree and in DIR, and how many runs are bit-identical field by field.
 The machine is shared with other work: figures are noisy (the load average is printed).
 """
 
@@ -133,6 +136,70 @@ def parts(ticks: int, config: str | None, profile: str) -> None:
     print(f"  {'total':44s} {total:6.1f}")
 
 
+#: The runs --same-as compares: configuration variants of config/sim.yaml x every profile.
+VARIANTS = ("default", "variation 0.1 seed 3", "uncompensated coil + coil noise", "no ramp, 40 °C")
+
+
+def sample_runs(ticks: int) -> dict[str, list[list[float]]]:
+    """Every Sample field (and the true displacement and temperature) of each variant x profile
+    run, with a load step at the middle and a 2.5 A step (overload with the uncompensated coil)
+    near the end."""
+    from dataclasses import astuple, replace
+
+    from drivers.sim.rig import SimRig, load_sim_config
+
+    cfg = load_sim_config()
+    variants = dict(zip(VARIANTS, (
+        cfg, replace(cfg, variation=0.1, seed=3),
+        replace(cfg, sensing=replace(cfg.sensing, drive_coupling=1.0, noise_v_per_rthz=1e-7)),
+        replace(cfg, command_ramp=False, ambient_c=40.0))))
+    out = {}
+    for vname, c in variants.items():
+        for pname, cur in profiles(ticks, np.random.default_rng(0)).items():
+            rig = SimRig(c)
+            rig.open(PERIOD_S)
+            rig.enable_output(True)
+            rows = []
+            for k, i in enumerate(cur.tolist()):
+                if k == ticks // 2:
+                    rig.set_load_force_n(20.0)
+                rig.write(i if k < ticks - ticks // 15 else 2.5)
+                rows.append([float(v) for v in astuple(rig.read())]
+                            + [rig.true_displacement_m(), rig.temperature_c()])
+            out[f"{vname} / {pname}"] = rows
+    return out
+
+
+def same_as(args) -> int:
+    from drivers.interface import Sample
+
+    fields = [f for f in Sample.__slots__] + ["true displacement", "rod temperature"]
+    here = Path(__file__).resolve()
+    tree = Path(args.same_as).resolve()
+    done = subprocess.run([sys.executable, str(here), "--sample-json", "--ticks", str(args.ticks)],
+                          cwd=tree, env=dict(os.environ, PYTHONPATH=str(tree)),
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        print(done.stderr, file=sys.stderr)
+        return 1
+    theirs = json.loads(done.stdout)
+    ours = sample_runs(args.ticks)
+    print(f"sim rig: this tree against {tree}, {len(ours)} runs of {args.ticks} ticks "
+          f"({len(VARIANTS)} configurations x {len(ours) // len(VARIANTS)} profiles)")
+    print(f"{'field':22s} {'runs bit-identical':>18s} {'max |difference|':>17s}")
+    for j, name in enumerate(fields):
+        same, worst = 0, 0.0
+        for key, rows in ours.items():
+            a = np.array([r[j] for r in rows])
+            b = np.array([r[j] for r in theirs[key]])
+            same += bool(np.array_equal(a, b, equal_nan=True))
+            with np.errstate(invalid="ignore"):
+                d = np.abs(a - b)
+            worst = max(worst, float(np.nanmax(d)) if np.isfinite(d).any() else 0.0)
+        print(f"{name:22s} {same:>11d} of {len(ours):<4d} {worst:17.3g}")
+    return 0
+
+
 def row(label: str, name: str, f: dict[str, float]) -> str:
     return (f"{label}{name:22s} {f['median']:10.1f} {f['mean']:9.1f} {f['p99']:8.1f} {f['cpu']:7.1f} "
             f"{PERIOD_S * 1e6 / f['mean']:12.1f}")
@@ -181,8 +248,16 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="rounds with --against")
     ap.add_argument("--parts", metavar="PROFILE", nargs="?", const="sine 3 Hz 0.4 A",
                     help="time each device model inside the tick for one profile (default the sine)")
+    ap.add_argument("--same-as", metavar="DIR", help="compare every Sample field of a set of runs "
+                    "with another source tree's (are the results unchanged?)")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--sample-json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.sample_json:
+        print(json.dumps(sample_runs(args.ticks)))
+        return 0
+    if args.same_as:
+        return same_as(args)
     if args.ticks < 100 or args.rounds < 1:
         ap.error("--ticks must be >= 100 and --rounds >= 1")
     if args.parts is not None:
