@@ -64,7 +64,7 @@ from ssgmt_rt.control.nlms import fir_group_delay_ticks, fir_response, fit_fir, 
 from ssgmt_rt.control.params import ControlModels, LevelModels, load_models, merge_models, save_models
 
 __all__ = ["CalibrationConfig", "RestCfg", "Tare", "Record", "run_waveform", "rest_and_zero", "tare_rest_cfg",
-           "zero_line", "while_holding", "sim_chamber", "calibrate_level",
+           "zero_line", "reference_zero_um", "while_holding", "sim_chamber", "calibrate_level",
            "run_calibration", "summary", "fit_sensor", "choose_sensor_inputs", "register"]
 
 Progress = Callable[[str, float], None]
@@ -382,6 +382,40 @@ def rest_and_zero(rig: Rig, rest: RestCfg, period_s: float, *, start_a: float = 
     temp = rec.temperature_c
     t_mean = float(np.mean(temp[np.isfinite(temp)])) if np.isfinite(temp).any() else math.nan
     return Tare(zero, std, t_mean, rest, {k: float(np.nanmean(rec.data[k])) for k in (probes or {})})
+
+
+def reference_zero_um(models, temperature_c: float) -> float:
+    """The raw reference reading (µm) at the rest position at ``temperature_c``, from the parameter
+    set's tares: what to subtract from the reference sensor to read it in the models' coordinate.
+
+    Piecewise linear through every level's start and end tares (temperature, zero), extrapolated
+    beyond them with the nearest level's slope. 0.0 for a parameter set without tares (its
+    coordinate is the reference's own). Valid as long as the reference sensor has not been moved
+    since the calibration; otherwise tare again (:func:`rest_and_zero`)."""
+    pts = []
+    slopes = []
+    for lv in models.levels:
+        tare = lv.fit.get("tare") or {}
+        if "ref_zero_um" not in tare or not math.isfinite(tare.get("temperature_c", math.nan)):
+            continue
+        pts.append((tare["temperature_c"], tare["ref_zero_um"]))
+        end = tare.get("end") or {}
+        if math.isfinite(end.get("temperature_c", math.nan)) and tare.get("zero_slope_um_per_c", 0.0) != 0.0:
+            pts.append((end["temperature_c"], end["ref_zero_um"]))
+        slopes.append(float(tare.get("zero_slope_um_per_c", 0.0)))
+    if not pts:
+        return 0.0
+    pts.sort()
+    t = np.array([p[0] for p in pts])
+    z = np.array([p[1] for p in pts])
+    x = float(temperature_c)
+    if not math.isfinite(x):
+        return float(z[0])
+    if x < t[0]:
+        return float(z[0] + slopes[0] * (x - t[0]))
+    if x > t[-1]:
+        return float(z[-1] + slopes[-1] * (x - t[-1]))
+    return float(np.interp(x, t, z))
 
 
 def zero_line(z0_um: float, t0_c: float, z1_um: float, t1_c: float, min_span_c: float) -> tuple[float, float]:

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from drivers.interface import Capabilities, Rig
-from ssgmt_rt.calibrate import (CalibrationConfig, RestCfg, _parse_temperatures, rest_and_zero, run_calibration,
-                                run_waveform, sim_chamber, summary, tare_rest_cfg)
+from ssgmt_rt.calibrate import (CalibrationConfig, RestCfg, _parse_temperatures, reference_zero_um, rest_and_zero,
+                                run_calibration, run_waveform, sim_chamber, summary, tare_rest_cfg, zero_line)
 from ssgmt_rt.cli import main
 from ssgmt_rt.config import ConfigError, load_section
 from ssgmt_rt.control.composite import CompositeController
@@ -168,6 +168,25 @@ def test_rest_and_zero_on_the_simulated_rig_with_the_true_displacement_as_a_prob
     assert abs(a.ref_zero_um - b.ref_zero_um) < 0.05          # reproducible (laser noise 10 nm)
     assert a.probes["true"] == pytest.approx(a.ref_zero_um, abs=0.02)
     assert a.ref_std_um < 0.05 and a.temperature_c == pytest.approx(22.0, abs=0.5)
+
+
+def test_zero_line_and_the_reference_zero_between_levels():
+    assert zero_line(7.0, 22.0, 5.8, 24.0, 0.3) == (pytest.approx(-0.6), 22.0)
+    assert zero_line(7.0, 22.0, 6.9, 22.1, 0.3) == (0.0, 22.0)          # too close: no slope
+    from types import SimpleNamespace as NS
+
+    def level(t0, z0, t1, z1):
+        slope = (z1 - z0) / (t1 - t0)
+        return NS(fit={"tare": {"temperature_c": t0, "ref_zero_um": z0, "zero_slope_um_per_c": slope,
+                                "end": {"temperature_c": t1, "ref_zero_um": z1}}})
+
+    models = NS(levels=(level(22.0, 7.0, 24.0, 5.8), level(40.0, -4.0, 42.0, -5.2)))
+    assert reference_zero_um(models, 22.0) == pytest.approx(7.0)
+    assert reference_zero_um(models, 23.0) == pytest.approx(6.4)                 # within a level
+    assert reference_zero_um(models, 32.0) == pytest.approx(5.8 + (-4.0 - 5.8) * 8 / 16)   # between
+    assert reference_zero_um(models, 20.0) == pytest.approx(7.0 + 1.2)           # the first level's slope
+    assert reference_zero_um(models, 44.0) == pytest.approx(-5.2 - 1.2)
+    assert reference_zero_um(NS(levels=(NS(fit={}),)), 30.0) == 0.0              # not tared: raw coordinate
 
 
 def test_rest_config_errors_name_the_key():
