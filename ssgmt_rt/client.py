@@ -156,13 +156,26 @@ class Client:
         """Send ``cmd`` with ``args``; the result, or DaemonError / DaemonUnavailable."""
         self._check_endpoint()
         rid = next(self._ids)
-        self.sock.send_multipart([b"", encode_request(cmd, args, rid)])
-        return self._wait(rid, cmd, self.timeout_s if timeout_s is None else timeout_s)
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        self._send([b"", encode_request(cmd, args, rid)], cmd, timeout_s)
+        return self._wait(rid, cmd, timeout_s)
+
+    def _send(self, frames: list[bytes], what: str, timeout_s: float) -> None:
+        # a DEALER with no connected peer (the daemon gone, or a CURVE handshake it refused)
+        # blocks in send: wait at most timeout_s
+        self.sock.setsockopt(zmq.SNDTIMEO, max(1, int(timeout_s * 1000)))
+        try:
+            self.sock.send_multipart(frames)
+        except zmq.Again:
+            hint = ("is the daemon running, and is this client's key allow-listed?"
+                    if self.curve is not None else "is the daemon running?")
+            raise DaemonUnavailable(f"cannot send {what!r} to {self.command_endpoint} within "
+                                    f"{timeout_s:g} s ({hint})") from None
 
     def call_raw(self, payload: bytes, timeout_s: float | None = None) -> dict:
         """Send an arbitrary payload frame (tests of malformed input); the decoded reply map."""
         self._check_endpoint()
-        self.sock.send_multipart([b"", payload])
+        self._send([b"", payload], "payload", self.timeout_s if timeout_s is None else timeout_s)
         deadline_ms = int(1000 * (self.timeout_s if timeout_s is None else timeout_s))
         if not self.sock.poll(deadline_ms):
             raise DaemonUnavailable(f"no reply from {self.command_endpoint}")

@@ -578,7 +578,12 @@ class Daemon:
                "daemon.telemetry_endpoint": self.telemetry_endpoint}
         sec = self.sec_cfg
         if any_tcp(eps) and not sec.insecure:
-            self.keys = load_keyset(sec.keys_path(self.base_dir))
+            key, ep = next((k, e) for k, e in eps.items() if e.startswith("tcp://"))
+            try:
+                self.keys = load_keyset(sec.keys_path(self.base_dir))
+            except ConfigError as exc:
+                raise ConfigError(key, f"{ep}: TCP needs CurveZMQ keys, but {exc} — or set "
+                                       f"security.insecure: true to listen without them") from None
         self.security_warnings = check_endpoints(eps, self.keys, sec.insecure)
 
     def start(self) -> None:
