@@ -186,17 +186,20 @@ def same_as(args) -> int:
     ours = sample_runs(args.ticks)
     print(f"sim rig: this tree against {tree}, {len(ours)} runs of {args.ticks} ticks "
           f"({len(VARIANTS)} configurations x {len(ours) // len(VARIANTS)} profiles)")
-    print(f"{'field':22s} {'runs bit-identical':>18s} {'max |difference|':>17s}")
+    print(f"{'field':22s} {'runs bit-identical':>18s} {'max |difference|':>17s}   "
+          f"by configuration: " + ", ".join(VARIANTS))
     for j, name in enumerate(fields):
-        same, worst = 0, 0.0
+        same, worst = 0, dict.fromkeys(VARIANTS, 0.0)
         for key, rows in ours.items():
             a = np.array([r[j] for r in rows])
             b = np.array([r[j] for r in theirs[key]])
             same += bool(np.array_equal(a, b, equal_nan=True))
             with np.errstate(invalid="ignore"):
                 d = np.abs(a - b)
-            worst = max(worst, float(np.nanmax(d)) if np.isfinite(d).any() else 0.0)
-        print(f"{name:22s} {same:>11d} of {len(ours):<4d} {worst:17.3g}")
+            variant = key.split(" / ")[0]
+            worst[variant] = max(worst[variant], float(np.nanmax(d)) if np.isfinite(d).any() else 0.0)
+        by = "" if same == len(ours) else "   " + ", ".join(f"{w:.2g}" for w in worst.values())
+        print(f"{name:22s} {same:>11d} of {len(ours):<4d} {max(worst.values()):17.3g}{by}")
     return 0
 
 
