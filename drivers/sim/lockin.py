@@ -505,9 +505,9 @@ class LockInEmulator(LockIn):
         return self._hot
 
     def _build_fused(self, waveforms: np.ndarray, k_last: int | None):
-        """The real matrix of one linear block in the rotating frame, an input buffer and a result
-        buffer. Input ``[state (Re, Im per section), coef, noise draws]``; result ``[state',
-        (Re, Im of the output sample k_last, in this block's frame)]``. With ``E_i = exp(j i dr)``
+        """The real matrix of one linear block in the rotating frame. Input ``[state (Re, Im per
+        section), coef, noise draws]``; result ``[state', (Re, Im of the output sample k_last, in
+        this block's frame)]``. With ``E_i = exp(j i dr)``
         (dr the reference step per sample) and ``P``/``Q``/``r_k``/``h_k`` the filter's block
         matrices: ``state' = exp(-j n dr) (P state + (Q E) v)``, ``out = r_k state + (h_k E) v``,
         ``v = waveforms @ coef + sigma xi``."""
