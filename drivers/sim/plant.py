@@ -590,8 +590,10 @@ class Plant:
             h = lag * h + lag1 * (hb + gain_h * i)
             append(h)
         path = [h0, *hs]
-        # monotone: never both a rise and a fall between consecutive sub-steps
-        monotone = path == sorted(path) or path == sorted(path, reverse=True)
+        # monotone: never both a rise and a fall between consecutive sub-steps (non-decreasing,
+        # or non-increasing: reversed, non-decreasing)
+        ordered = sorted(path)
+        monotone = path == ordered or path[::-1] == ordered
 
         # magnetisation along it, then the mechanics (exact ZOH per sub-step)
         p11, p12, p21, p22, g1, g2 = self._zoh
