@@ -919,7 +919,11 @@ class Supervisor:
         flags = s.flags
         if flags:
             for flag, what in _FATAL_FLAGS.items():
-                if flags & flag and (flag != Flag.WATCHDOG_TRIPPED or self.output_on):
+                # a tripped watchdog matters with the output on *in this sample* (AMP_DISABLED
+                # clear): the sample of the tick that applies `arm` was taken before the output
+                # came on (a target still tripped after a host crash is re-armed by that tick's
+                # write, the lab rig's REARM)
+                if flags & flag and (flag != Flag.WATCHDOG_TRIPPED or not flags & Flag.AMP_DISABLED):
                     self._latch(what, lambda x, f=flag: bool(x.flags & f))
                     return
             if self.state in (RUNNING, EXPERIMENT) and flags & (Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED):

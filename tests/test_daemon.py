@@ -21,7 +21,7 @@ import yaml
 from ssgmt_rt.client import DaemonError
 from ssgmt_rt.commands_daemon import load_recording
 
-from daemon_harness import Running
+from daemon_harness import Running, nodeid, record
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +138,7 @@ def _events(sub, seconds):
     return out
 
 
-def test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0(daemon):
+def test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0(daemon, request):
     """(Last user of the module's daemon: it ends it.)"""
     c = daemon.client
     c.arm()
@@ -159,6 +159,10 @@ def test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0(daemon):
     assert ("state", None, "off") in kinds
     assert ("shutdown", "output safe, amplifier off", None) in kinds
     assert not Path(c.command_endpoint[len("ipc://"):]).exists()   # sockets removed
+    n_ramp = int(np.count_nonzero((cur > 0) & (cur < cur[0])))
+    record("process", "SIGTERM", nodeid(request),
+           f"exit 0; the command ramped from {cur[0]:.2f} A to 0 A at <= 20 A/s ({n_ramp} ticks); "
+           f"events state → off and `shutdown: output safe, amplifier off`; socket files removed")
 
 
 class NotifySocket:

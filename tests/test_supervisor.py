@@ -171,6 +171,25 @@ def test_amplifier_fault_latches_goes_safe_and_reset_needs_the_cause_gone():
     assert ("fault", {"cause": "amplifier fault", "t_s": pytest.approx(0.3, abs=0.002)}) in b.events
 
 
+def test_a_tripped_watchdog_counts_only_in_samples_with_the_output_on():
+    """After a host crash the target may still be tripped (lab rig: latched until REARM, which the
+    first write after arming sends): the sample of the tick that applies `arm` was read with the
+    output off (AMP_DISABLED) and must not fault; a trip seen with the output on does."""
+    b = Bench(bias_current_a=1.0)
+    b.rig.extra_flags = Flag.WATCHDOG_TRIPPED               # tripped, output off (AMP_DISABLED)
+    b.run(0.01)
+    req = b.sup.submit("arm")                               # applied in the next tick: its sample
+    b.run(0.001)                                            # was read before the output came on
+    req.wait(0)
+    assert b.sup.state == ARMED and b.rig.on
+    b.rig.extra_flags = Flag.NONE                           # the REARM: the target is live
+    b.run(0.05)
+    assert b.sup.state == ARMED
+    b.rig.extra_flags = Flag.WATCHDOG_TRIPPED               # a trip with the output on
+    b.run(0.001)
+    assert b.sup.state == FAULT and b.sup.fault_cause == "amplifier watchdog tripped"
+
+
 @pytest.mark.parametrize("how,cause", [("raise", "controller error"), ("nan", "not finite"),
                                        ("sensor", "lockin_r_v")])
 def test_controller_and_sensor_failures_latch_a_fault(how, cause):
