@@ -662,10 +662,24 @@ class Daemon:
         mode_code = {m: i for i, m in enumerate(self.mode_names)}
         sense_idle = self.dcfg.telemetry_sense_idle
         nan = math.nan
+        from ssgmt_rt.calibrate import reference_zero_um
+
+        # The reference (laser) is published in the models' tared coordinate (README: displacement
+        # coordinate): its zero depends on the rod temperature, so it is refreshed once a second
+        # (and when the controller is swapped), not every tick.
+        zero = {"k": -(1 << 62), "ctrl": None, "um": 0.0}
+
+        def ref_zero_um(k, ctrl, temperature_c):
+            if k - zero["k"] >= 1000 or zero["ctrl"] is not ctrl:
+                models = getattr(ctrl, "models", None)
+                zero["um"] = reference_zero_um(models, temperature_c) if models is not None else 0.0
+                zero["k"], zero["ctrl"] = k, ctrl
+            return zero["um"]
 
         def observer(k, t_s, s, u, late, compute):
             st = sup.state
             ctrl = sup.controller      # read each tick: load_models may swap it
+            ref_um = s.ref_displacement_m * 1e6 - ref_zero_um(k, ctrl, s.temperature_c)
             if st == RUNNING:
                 d = getattr(ctrl, "last_desired_um", nan)
                 y = getattr(ctrl, "last_sensed_um", nan)
@@ -680,7 +694,7 @@ class Daemon:
                         except Exception:
                             y = nan
             daemon.last_sensed_um = y
-            cap.capture((k, t_s, d, y, s.ref_displacement_m * 1e6, d - y, u, s.current_a,
+            cap.capture((k, t_s, d, y, ref_um, d - y, u, s.current_a,
                          s.lockin_r_v, s.lockin_theta_rad, s.temperature_c, s.force_n,
                          late * 1e6, compute * 1e6, int(s.flags), state_code[st],
                          mode_code.get(sup.mode_name, 255)))

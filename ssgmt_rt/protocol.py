@@ -41,7 +41,7 @@ STATE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("t_s", "<f8"),              # loop time
     ("desired_um", "<f8"),
     ("sensed_um", "<f8"),        # self-sensing estimate (the controller's)
-    ("reference_um", "<f8"),     # reference sensor (laser) where the rig has one, else NaN
+    ("reference_um", "<f8"),     # reference sensor (laser) in the models' tared coordinate, else NaN
     ("error_um", "<f8"),         # desired - sensed
     ("current_a", "<f8"),        # current command written to the rig
     ("current_meas_a", "<f8"),   # amplifier current monitor
