@@ -52,7 +52,10 @@ __all__ = ["FORMAT", "VERSION", "ParamFileError", "LevelModels", "ControlModels"
            "load_models", "merge_models"]
 
 FORMAT = "ssgmt-params"
-VERSION = 1
+# Version 2: displacements in the tared coordinate (each level's laser zeroed at its rest position,
+# calibrate.rest_and_zero). A version-1 file holds the untared coordinate: read as version 2 it would
+# be off by the tare (≈ 7 µm at 22 °C), so it is refused, not converted.
+VERSION = 2
 
 
 class ParamFileError(ConfigError):
