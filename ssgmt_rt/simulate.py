@@ -355,7 +355,7 @@ def format_report(rep: dict) -> str:
         f"(scored after {rep['score_after_s']} s)",
         f"  tracking (desired vs {rep.get('scored_against', 'true')}): RMS {rep['rms_um']:.3f} µm   RRMS {rep['rrms_pct']:.2f} %   "
         f"NRMSE_pp {rep['nrmse_pp_pct']:.2f} %   max |e| {rep['max_abs_err_um']:.3f} µm",
-        f"  self-sensing (sensed vs true): RMS {rep['sensed_rms_err_um']:.3f} µm   "
+        f"  self-sensing (sensed vs {rep.get('scored_against', 'true displacement')}): RMS {rep['sensed_rms_err_um']:.3f} µm   "
         f"max {rep['sensed_max_abs_err_um']:.3f} µm;   aligned (true delayed "
         f"{rep['sensing_delay_ticks']:.2f} ticks): RMS {rep['sensed_rms_err_aligned_um']:.3f} µm   "
         f"max {rep['sensed_max_abs_err_aligned_um']:.3f} µm",
