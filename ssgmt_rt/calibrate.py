@@ -56,7 +56,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from drivers.interface import Rig, Sample
+from drivers.interface import Flag, Rig, Sample
 from ssgmt_rt.config import ConfigError, bounds, default_config_path, load_section, read_yaml, to_mapping
 from ssgmt_rt.control.grnn import GRNN, INPUT_FIELDS, _sq_dists, loo_rmse, select_sigma
 from ssgmt_rt.control.hysteresis import PIModel, fit_pi, rrms_pct
@@ -901,7 +901,18 @@ def _fit_summary(f) -> dict:
             "n_samples": f.n_samples}
 
 
+# Flags that mean the plant did not receive the commanded current: a record carrying any of them
+# measured something else than the experiment (a tripped watchdog once turned a stopped plant into
+# models of the wrong sign), so it is refused rather than fitted.
+_REFUSED_FLAGS = Flag.WATCHDOG_TRIPPED | Flag.AMP_DISABLED | Flag.AMP_FAULT | Flag.IO_ERROR
+
+
 def _check_record(rec: Record, what: str) -> None:
+    bad_flags = np.bitwise_and(rec.flags.astype(np.int64), int(_REFUSED_FLAGS))
+    if np.any(bad_flags):
+        i = int(np.flatnonzero(bad_flags)[0])
+        raise RuntimeError(f"{what}: the rig reported {Flag(int(bad_flags[i]))!r} at sample {i} of "
+                           f"{bad_flags.size}: the plant did not follow the command; not fitted")
     ref = rec.ref_um
     bad = ~np.isfinite(ref)
     if bad.mean() > 0.01:

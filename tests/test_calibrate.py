@@ -273,3 +273,23 @@ def test_fits_on_a_real_rig_run_while_the_loop_holds_the_output():
     sim.open(PERIOD)
     reads = sim.plant.seq
     assert while_holding(sim, PERIOD, 0.8, lambda: 7) == 7 and sim.plant.seq == reads
+
+
+def test_a_record_with_a_tripped_watchdog_is_refused_not_fitted():
+    """A record during which the plant did not get its command (watchdog, output off, fault, I/O
+    error) is refused with the flag named; a clean one passes."""
+    import numpy as np
+    import pytest
+
+    from drivers.interface import Flag
+    from ssgmt_rt.calibrate import Record, _check_record
+
+    n = 50
+    data = {"ref_displacement_m": np.full(n, 40e-6), "temperature_c": np.full(n, 22.0)}
+    clean = Record(1e-3, np.zeros(n), dict(data), np.zeros(n, dtype=np.int64))
+    _check_record(clean, "clean")
+    flags = np.zeros(n, dtype=np.int64)
+    flags[30:] = int(Flag.WATCHDOG_TRIPPED)
+    tripped = Record(1e-3, np.zeros(n), dict(data), flags)
+    with pytest.raises(RuntimeError, match="WATCHDOG_TRIPPED.*sample 30"):
+        _check_record(tripped, "frequency response")
