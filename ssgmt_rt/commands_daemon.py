@@ -400,9 +400,11 @@ def start_daemon_process(config: dict, workdir: Path, *, env: dict | None = None
     """Write ``config`` (with a private runtime directory) and start ``ssgmt run`` on it."""
     config = dict(config)
     daemon = dict(config.get("daemon") or {})
-    daemon.setdefault("runtime_dir", str(workdir / "run"))
-    daemon.setdefault("state_dir", str(workdir / "state"))     # saved models stay with this run
-    if daemon.get("models") and config_path is not None:
+    if not daemon.get("runtime_dir"):
+        daemon["runtime_dir"] = str(workdir / "run")
+    if not daemon.get("state_dir"):
+        daemon["state_dir"] = str(workdir / "state")           # saved models stay with this run
+    if daemon.get("models") and daemon["models"] != "auto" and config_path is not None:
         p = Path(daemon["models"]).expanduser()
         if not p.is_absolute():
             daemon["models"] = str((config_path.parent / p).resolve())

@@ -34,8 +34,8 @@ Keys are files in zmq's certificate format (``zmq.auth.create_certificates``), l
 ``ssgmt keys allow FILE.key --role ...`` (a key made elsewhere); ``ssgmt keys list``.
 
 The policy (:func:`check_endpoints`): a TCP endpoint needs the server key pair, or ``security:
-{insecure: true}`` said explicitly — then it is allowed with a warning. Wiring into the daemon, in
-``Daemon.start`` before any bind::
+{insecure: true}`` said explicitly — then it is allowed with a warning. How ``Daemon.start``
+(ssgmt_rt/daemon.py) wires it, before anything is opened or bound::
 
     sec = load_section(SecurityConfig, config.get("security"), "security")
     keys = load_keyset(sec.keys_path()) if any_tcp(endpoints) and not sec.insecure else None
