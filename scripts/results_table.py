@@ -67,6 +67,28 @@ def calibration_section(models_cache: dict) -> list[str]:
     return out
 
 
+def resolution_section() -> list[str]:
+    """The 45 nm staircase with static lock-in settings (bar: self-sensing max error <= 10 nm),
+    with the tracking filter beside it to show the static settings are what resolves the steps."""
+    import json
+    import subprocess
+
+    out = ["## Self-sensing on a 45 nm open-loop staircase (static lock-in settings)", "",
+           "| command | worst level error vs laser nm | RMS nm | vs true nm | steps resolved | bar (≤ 10 nm) |",
+           "|---|---|---|---|---|---|"]
+    for extra in ([], ["--time-constant-s", "0.000273606", "--order", "8"]):
+        cmd = [sys.executable, "-m", "ssgmt_rt", "resolution", "--json", "-q", *extra]
+        r = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT).stdout)
+        s = r["summary"]
+        worst = s["max_abs_err_nm"]
+        shown = "ssgmt resolution" + ("" if not extra else " " + " ".join(extra))
+        print(f"results: {shown}: worst {worst:.2f} nm", file=sys.stderr, flush=True)
+        out.append(f"| `{shown}` | {worst:.2f} | {s['rms_err_nm']:.2f} | {s['max_abs_err_true_nm']:.2f} | "
+                   f"{s['resolved_steps']}/{s['steps']} | {'met' if s['passes'] else '**not met**'} |")
+    return out + ["", "The second row is the tracking filter (TC 0.27 ms, order 8), for contrast: the static "
+                  "settings are what resolve 45 nm steps.", ""]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--stdout", action="store_true")
@@ -139,6 +161,7 @@ def main() -> int:
                        f"{r['max_abs_err_um']:.3f} | {r['sensed_rms_err_um']:.3f} | "
                        f"{r['sensed_rms_err_aligned_um']:.3f} |")
         out.append("")
+    out += resolution_section()
     out += calibration_section(models_cache)
     text = "\n".join(out) + "\n"
     if args.stdout:
