@@ -1,24 +1,34 @@
 #!/usr/bin/env python3
 """Regenerate docs/RELIABILITY.md: every fault class injected into the simulated rig, and what the
-supervisor did about it (ticks to the latch and to the safe output, state, event, reset).
+supervisor did about it (ticks to the latch and to the safe output, state, event, reset); then the
+same classes, the process faults, bad input and access control on real daemon processes.
 
-    python scripts/reliability_table.py                # writes docs/RELIABILITY.md
+    python scripts/reliability_table.py                # writes docs/RELIABILITY.md (~1-2 min)
     python scripts/reliability_table.py --out -        # prints it
+    python scripts/reliability_table.py --no-daemon    # the harness rows only (seconds)
 
 Each row is one ``drivers.sim.faults.run_fault_case`` (the harness tests/test_fault_injection.py
 asserts on): the shipped simulated rig (config/sim.yaml) inside FaultInjectingRig, the Loop on a
 SimClock at 1 kHz, the Supervisor with its default config, a stand-in controller whose command
 wobbles ±0.1 A at 5 Hz around 1.2 A, and the FaultMonitor (default ``faults:``) in front of the
 supervisor. Simulated time: the figures are ticks, deterministic, not wall-clock measurements.
-Rows for what needs the daemon (process faults, bad input over the protocol) are marked TODO.
+
+The daemon-level rows come from running the daemon tests (:data:`DAEMON_TESTS`, slow ones
+included) with ``SSGMT_RELIABILITY_OUT`` set: each test that injects a fault appends what it
+observed (tests/daemon_harness.py ``record``); a test that failed is shown as FAILED.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,34 +44,63 @@ EXTRA_CASES = (
      "amp.over_current", "test_over_current_seen_by_the_current_monitor"),
 )
 
-TODO_ROWS = (
+#: the daemon-level tests that record observations (run by main(), slow ones included)
+DAEMON_TESTS = ("tests/test_daemon_faults.py", "tests/test_daemon_process.py",
+                "tests/test_bad_input.py", "tests/test_daemon_security.py",
+                "tests/test_daemon.py::test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0")
+
+#: the rows every run must fill (section, fault, required behaviour); more rows come as recorded
+REQUIRED = (
     ("process", "SIGTERM", "graceful: output ramped to safe, amplifier off, exit status 0"),
-    ("process", "SIGKILL", "the amplifier's own watchdog (emulated and real) zeroes the output within its time"),
-    ("process", "restart", "starts in idle, reloads its saved models, never resumes motion"),
-    ("process", "corrupt saved models / parameters", "refused with a clear error (atomic write + checksum)"),
+    ("process", "SIGKILL", "the drive's own watchdog takes the output to its safe value within its time"),
+    ("process", "restart after SIGKILL", "starts in idle, output off; never resumes motion"),
+    ("process", "restart", "starts in idle and reloads its saved models"),
+    ("process", "corrupt saved models", "refused with a clear error (atomic write + checksum)"),
     ("process", "client dies mid-request", "the loop is not disturbed"),
-    ("process", "subscriber vanishes or stalls", "the loop is not disturbed; other subscribers lose nothing"),
+    ("process", "subscriber vanishes or stalls", "the loop is not disturbed; a subscriber that keeps up loses nothing"),
     ("process", "flood of commands", "the loop is not disturbed"),
-    ("bad input", "malformed / oversized frames", "error reply, daemon unaffected (hypothesis over the protocol)"),
-    ("bad input", "wrong types, unknown commands and parameters", "error reply naming what was wrong"),
+    ("bad input", "malformed / oversized frames, wrong types, unknown commands and arguments, "
+                  "non-finite numbers (hypothesis)", "an error reply each, the daemon unaffected"),
     ("bad input", "values out of range, non-finite numbers", "error reply, nothing moves"),
-    ("bad input", "invalid configuration file", "refused at start with the key and the reason"),
-    ("bad input", "trajectory file: malformed rows, non-monotonic time, beyond stroke or slew",
-     "refused before motion starts"),
+    ("bad input", "trajectory files: malformed rows, wrong columns, one sample, non-monotonic time, "
+                  "NaN, missing file, beyond stroke, beyond slew", "refused before motion starts"),
+    ("access", "unknown CurveZMQ key / no CURVE at all", "gets nothing"),
+    ("access", "observer key sends a command", "refused; observers get telemetry and status"),
+    ("access", "TCP endpoint without keys", "refused at start unless `security.insecure: true`"),
+    ("access", "TCP with `security.insecure: true`", "allowed, with a warning"),
+    ("access", "IPC endpoints (the default)", "in the runtime directory with restrictive permissions"),
 )
 
-ACCESS_ROWS = (
-    ("unknown CurveZMQ key", "no reply, no telemetry; the client sees HANDSHAKE_FAILED_AUTH",
+ACCESS_UNIT_ROWS = (
+    ("unknown key against a stand-in server", "HANDSHAKE_FAILED_AUTH on the client's monitor socket",
      "tests/test_security.py::test_unknown_key_gets_nothing"),
-    ("observer key sends a command", "error reply `forbidden`, nothing applied; status/ping/telemetry work",
-     "tests/test_security.py::test_operator_commands_and_observer_reads_but_cannot_command"),
-    ("TCP endpoint without keys", "refused at start (ConfigError naming the key) unless `security.insecure: true`, "
-     "then a warning", "tests/test_security.py::test_tcp_without_keys_is_refused_unless_insecure"),
-    ("IPC endpoint", "runtime dir 0700 (created or tightened), socket file 0600",
-     "tests/test_security.py::test_ipc_socket_is_0600_in_a_0700_dir"),
     ("secret key file readable by others", "refused (ConfigError with the chmod to run); `ssgmt keys list` flags it",
      "tests/test_security.py::test_load_keyset_errors_name_the_file"),
+    ("runtime directory modes", "created 0700; an existing one tightened to at most 0750 (group read + search kept)",
+     "tests/test_security.py::test_runtime_dir_is_created_0700_or_tightened_to_at_most_0750"),
 )
+
+
+def run_daemon_tests(tests=DAEMON_TESTS) -> tuple[list[dict], dict[str, str], float]:
+    """Run the daemon tests (slow ones too); (observations, failed test id → message, seconds)."""
+    tmp = Path(tempfile.mkdtemp(prefix="ssgmt-reliability-"))
+    out, junit = tmp / "observations.jsonl", tmp / "junit.xml"
+    env = dict(os.environ, SSGMT_RELIABILITY_OUT=str(out))
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                    "-m", "not hardware", f"--junitxml={junit}", *tests], cwd=ROOT, env=env)
+    elapsed = time.perf_counter() - t0
+    rows = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
+    failed: dict[str, str] = {}
+    if junit.exists():
+        for case in ET.parse(junit).getroot().iter("testcase"):
+            bad = case.find("failure")
+            if bad is None:
+                bad = case.find("error")
+            if bad is not None:
+                path = case.get("classname", "").replace(".", "/") + ".py"
+                failed[f"{path}::{case.get('name')}"] = (bad.get("message") or "")[:200]
+    return rows, failed, elapsed
 
 
 def md(text: object) -> str:
@@ -114,7 +153,90 @@ def config_table() -> list[str]:
     return out
 
 
-def build() -> str:
+def daemon_sections(observations: list[dict] | None, failed: dict[str, str] | None,
+                    elapsed_s: float | None) -> list[str]:
+    """The daemon-level tables from the recorded observations (None: the tests were not run)."""
+    failed = failed or {}
+    obs = observations or []
+
+    def cell_test(t: str) -> str:
+        return f"`{t}`" + (" **FAILED**" if t in failed else "")
+
+    def fill(section: str, fault: str) -> tuple[str, str]:
+        hits = [o for o in obs if o["section"] == section and o["fault"] == fault]
+        if not hits:
+            return ("—", "not run (`python scripts/reliability_table.py` runs the daemon tests)"
+                    if observations is None else "**no observation: the test failed or did not run**")
+        return (", ".join(cell_test(h["test"]) for h in hits), " / ".join(md(h["observed"]) for h in hits))
+
+    out: list[str] = []
+    # fault classes in the daemon process
+    out += ["## Fault classes in a real daemon process", "",
+            "`ssgmt run` on the simulated rig with the tests' stand-in PI controller, running (setpoint",
+            "45 µm; a 5 µm / 5 Hz sine for `sensor.stuck`); each fault injected with the test-only",
+            "`debug_fault` command (`daemon.allow_debug: true`: the rig is wrapped in",
+            "`ssgmt_rt.debug_faults.DebugFaultRig`, which plays one `drivers.sim.faults` entry from the next",
+            "tick). Observed through what a user sees: the `state` telemetry (the command written each",
+            "tick, the state, the amplifier's measured current), the `fault` event and `status`. `+N` counts",
+            "ticks from the first tick whose read the fault touched. Wall-clock time at 1 kHz on a shared",
+            "machine, not simulated; `loop.max_consecutive_misses` is 1000 in these tests, so the stall",
+            "(1.3 s) latches after 1000 misses.", "",
+            "| class | kind | test | observed |", "| --- | --- | --- | --- |"]
+    seen = set()
+    for o in obs:
+        if o["section"] == "daemon fault":
+            seen.add(o["fault"])
+            out.append(f"| `{o['fault']}` | `{o.get('kind', '')}` | {cell_test(o['test'])} | {md(o['observed'])} |")
+    for cls in FAULT_CLASSES:
+        if cls not in seen:
+            why = ("needs a controller with live weights (the composite's); the stand-in PI has none: "
+                   "harness only" if cls == "controller.diverged" else
+                   "not run" if observations is None else "**no observation**")
+            out.append(f"| `{cls}` | — | — | {why} |")
+    out.append("")
+    for section, title, intro in (
+            ("process", "Process faults (issue 6, part 3)",
+             "SIGKILL leaves nothing in the daemon to react: the drive's own watchdog must. The simulated "
+             "rig runs inside the daemon's process and dies with it, so it cannot show this; the lab rig "
+             "can: it runs on the fake cRIO target (tests/fakes/crio_server.py, another process), which "
+             "implements docs/CRIO-FRAMES.md's watchdog rule. The fake evaluates its watchdog when the next "
+             "frame arrives (its physics only advances per frame), so what is observed is the target "
+             "tripped, with the drive AO at its safe 0 V, at the first frame after the watchdog time — "
+             "not the instant the output went safe; that the real target does it on its own clock "
+             "(rule 2) is a property of the LabVIEW side, to be checked on the hardware."),
+            ("bad input", "Bad input (issue 6, part 4)", ""),
+            ("access", "Access control on the real daemon (issue 6, part 5)",
+             "CurveZMQ over tcp://127.0.0.1 with keys made by `ssgmt_rt.security.generate_keys` (what "
+             "`ssgmt keys generate` runs); the CLI used as typed with `--key FILE`.")):
+        out += [f"## {title}", ""]
+        if intro:
+            import textwrap
+
+            out += [*textwrap.wrap(intro, 100), ""]
+        out += ["| fault | required behaviour | test | observed |", "| --- | --- | --- | --- |"]
+        required = [(f, b) for sec, f, b in REQUIRED if sec == section]
+        names = [f for f, _ in required]
+        extra = []
+        for o in obs:
+            if o["section"] == section and o["fault"] not in names and o["fault"] not in extra:
+                extra.append(o["fault"])
+        for f, b in required + [(f, "refused at start with the key and the reason"
+                                 if f.startswith("invalid configuration") else "") for f in extra]:
+            test, seen_text = fill(section, f)
+            out.append(f"| {md(f)} | {md(b)} | {test} | {seen_text} |")
+        if section == "access":
+            out += ["", "Unit level (tests/test_security.py, a stand-in server over real sockets):", "",
+                    "| case | behaviour asserted | test |", "| --- | --- | --- |",
+                    *[f"| {md(c)} | {md(b)} | `{t}` |" for c, b, t in ACCESS_UNIT_ROWS]]
+        out.append("")
+    if elapsed_s is not None:
+        out += [f"(The daemon tests ran in {elapsed_s:.0f} s wall time on a shared 2-core machine; "
+                f"{len(failed)} failed.)", ""]
+    return out
+
+
+def build(observations: list[dict] | None = None, failed: dict[str, str] | None = None,
+          daemon_elapsed_s: float | None = None) -> str:
     t0 = time.perf_counter()
     rows = []
     by_kind = {c["kind"]: c for c in DEFAULT_CASES}
@@ -131,12 +253,17 @@ def build() -> str:
     lines = [
         "# Reliability: faults, bad input, access control",
         "",
-        "Generated by `python scripts/reliability_table.py` (do not edit by hand; rerun it). Each fault row",
+        "Generated by `python scripts/reliability_table.py` (do not edit by hand; rerun it: about a",
+        "minute, it runs the daemon tests). The first table goes through the shared harness in",
+        "simulated time; the tables after it are real daemon processes (`ssgmt run`), each row filled",
+        "by the test named in it with what it observed.",
+        "",
+        "In the first table each fault row",
         "is one `drivers.sim.faults.run_fault_case`: the shipped simulated rig (config/sim.yaml) wrapped in",
         "`FaultInjectingRig`, `Loop` on a `SimClock` at 1 kHz, `Supervisor` (default `supervisor:`), a",
         "stand-in controller whose command wobbles ±0.1 A at 5 Hz around the 1.2 A bias, and",
-        "`FaultMonitor` (default `faults:`) checked before the supervisor's tick, as the daemon will wire",
-        "it. Arm at 0 s, setpoint 45 µm at 0.1 s (running), the fault at 0.2 s. Simulated time: the",
+        "`FaultMonitor` (default `faults:`) checked before the supervisor's tick, as the daemon wires",
+        "it (`ssgmt_rt.faults.monitored_tick`). Arm at 0 s, setpoint 45 µm at 0.1 s (running), the fault at 0.2 s. Simulated time: the",
         "figures are loop ticks (1 ms), deterministic, not wall-clock measurements.",
         "",
         "Columns: **latch** and **safe** count ticks from the first tick whose sample (or read) the fault",
@@ -148,7 +275,7 @@ def build() -> str:
         "latch while the fault was still injected / another 20 ticks after it ended → the state at the",
         "end of the run (it never goes back into motion by itself).",
         "",
-        "## Fault classes (issue 6, part 1)",
+        "## Fault classes through the shared harness (issue 6, part 1)",
         "",
         "| class | injected (drivers/sim/faults.py kind) | test | latch | safe | state | event (latched cause) | reset: while present / after → end |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -175,22 +302,7 @@ def build() -> str:
         "  over-current: no current) count as gone once the output is off: `reset` is then accepted and",
         "  the next `arm` finds the fault again within `faults.lockin_settle_s` or at once.",
         "",
-        "## Process faults and bad input (issue 6, parts 3 and 4)",
-        "",
-        "| kind | fault | required behaviour | test | observed |",
-        "| --- | --- | --- | --- | --- |",
-        *[f"| {k} | {md(f)} | {md(b)} | TODO (needs the daemon, issue 4) | TODO |" for k, f, b in TODO_ROWS],
-        "",
-        "## Access control (issue 6, part 5)",
-        "",
-        "Asserted with real ZeroMQ sockets over tcp://127.0.0.1 against a stand-in ROUTER/PUB server",
-        "that uses `ssgmt_rt.security` (`RoleAuthenticator`, `message_role`, `authorize`); the daemon's",
-        "own sockets are not wired yet.",
-        "",
-        "| case | behaviour asserted | test |",
-        "| --- | --- | --- |",
-        *[f"| {md(c)} | {md(b)} | `{t}` |" for c, b, t in ACCESS_ROWS],
-        "",
+        *daemon_sections(observations, failed, daemon_elapsed_s),
         "## Thresholds (`faults:` section defaults)",
         "",
         *config_table(),
@@ -203,8 +315,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(ROOT / "docs" / "RELIABILITY.md"),
                     help="output file, '-' for stdout (default docs/RELIABILITY.md)")
+    ap.add_argument("--no-daemon", action="store_true",
+                    help="only the harness rows (the daemon-level rows say 'not run')")
     args = ap.parse_args(argv)
-    text = build()
+    if args.no_daemon:
+        text = build()
+    else:
+        obs, failed, elapsed = run_daemon_tests()
+        text = build(obs, failed, elapsed)
+        if failed:
+            print(f"{len(failed)} daemon tests failed: {', '.join(failed)}", file=sys.stderr)
     if args.out == "-":
         sys.stdout.write(text)
     else:

@@ -217,8 +217,9 @@ def test_an_invalid_config_file_is_refused_at_start_with_the_key(tmp_path, name,
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert f"{key}: " in r.stderr and reason in r.stderr, r.stderr
     assert not (tmp_path / "run" / "command.sock").exists()           # nothing was bound
+    line = next(ln for ln in r.stderr.splitlines() if "error:" in ln)
     record("bad input", f"invalid configuration file: {name}", nodeid(request),
-           "exit 2: `" + r.stderr.strip().splitlines()[-1].replace(str(tmp_path), "<tmp>")[:160] + "`")
+           "exit 2: `" + line.replace(str(tmp_path), "<tmp>")[:220] + "`")
 
 
 def test_a_misspelt_section_as_typed_in_a_shell(tmp_path):

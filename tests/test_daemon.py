@@ -159,9 +159,13 @@ def test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0(daemon, reques
     assert ("state", None, "off") in kinds
     assert ("shutdown", "output safe, amplifier off", None) in kinds
     assert not Path(c.command_endpoint[len("ipc://"):]).exists()   # sockets removed
-    n_ramp = int(np.count_nonzero((cur > 0) & (cur < cur[0])))
+    names = states[-1]["enums"]["state"]
+    st_col = np.concatenate([m["cols"]["state"] for m in states])
+    off = np.array([names[int(k)] == "off" for k in st_col])
+    i_off = int(np.argmax(off))
+    n_ramp = int(np.count_nonzero(off & (cur > 0)))
     record("process", "SIGTERM", nodeid(request),
-           f"exit 0; the command ramped from {cur[0]:.2f} A to 0 A at <= 20 A/s ({n_ramp} ticks); "
+           f"exit 0; from {cur[i_off]:.2f} A the command ramped to 0 A at <= 20 A/s in {n_ramp} ticks; "
            f"events state → off and `shutdown: output safe, amplifier off`; socket files removed")
 
 

@@ -202,7 +202,8 @@ def test_restart_is_idle_and_reloads_the_saved_models_and_a_corrupt_file_is_refu
     record("process", "restart", nodeid(request),
            "after save-models and SIGKILL: starts idle, output off, no fault, with the saved models "
            "(same SHA-256)")
-    short = r.stderr.strip().splitlines()[-1].replace(str(tmp_path), "<tmp>")
+    short = (r.stderr.strip().splitlines()[-1].replace(str(tmp_path), "<tmp>")
+             .replace(str(models_file.parent), "<models>"))
     record("process", "corrupt saved models", nodeid(request),
            f"start refused, exit 2: `{short}`; load_models replies "
            f"`bad_argument: {load_msg.replace(str(tmp_path), '<tmp>')}`")

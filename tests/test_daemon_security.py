@@ -119,13 +119,15 @@ def test_tcp_without_keys_is_refused_at_start(tmp_path, request):
                 env=env({"SSGMT_KEYS_DIR": str(tmp_path / "no-keys-here")}))
     assert r.returncode == 2
     assert "daemon.command_endpoint: tcp://127.0.0.1:" in r.stderr and "TCP needs CurveZMQ keys" in r.stderr
+    first = next(ln for ln in r.stderr.splitlines() if "error:" in ln).replace(str(tmp_path), "<tmp>")
     assert not (tmp_path / "run" / "telemetry.sock").exists()       # nothing was bound
     cfg["security"] = {"keys_dir": str(tmp_path / "nokeys")}
     path.write_text(yaml.safe_dump(cfg))
     r = run_cli("run", "--config", str(path), check=False)
     assert r.returncode == 2 and "security.keys_dir: " in r.stderr and "no such key directory" in r.stderr
+    line = next(ln for ln in r.stderr.splitlines() if "error:" in ln).replace(str(tmp_path), "<tmp>")
     record("access", "TCP endpoint without keys", nodeid(request),
-           "`ssgmt run` exits 2: " + r.stderr.strip().splitlines()[-1][:120])
+           f"`ssgmt run` exits 2: `{first}`; with a keys_dir that does not exist: `{line}`")
 
 
 def test_insecure_tcp_starts_with_a_warning_and_ipc_sockets_are_private(tmp_path, request):
