@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     errors: list[str] = []
     report: dict = {}
     try:
-        st0 = wait_ready(client, proc, 180)
+        wait_ready(client, proc, 180)
         keeper = Keeper(client)
         keeper.start()
         time.sleep(0.5)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -28,7 +27,6 @@ from hypothesis import HealthCheck, given, settings
 
 from daemon_harness import Running, nodeid, record, run_cli, sim_config
 from protocol_strategies import check_reply, frames
-from ssgmt_rt.client import DaemonUnavailable
 
 MAX_BYTES = 4096
 

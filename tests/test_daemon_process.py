@@ -17,7 +17,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import socket
 import subprocess
@@ -26,12 +25,11 @@ import threading
 import time
 
 import msgpack
-import numpy as np
 import pytest
 import zmq
 
-from daemon_harness import (TESTS, Running, env, free_port, nodeid, record, run_cli, sim_config)
-from ssgmt_rt.client import Client, DaemonError
+from daemon_harness import Running, env, free_port, nodeid, record, run_cli, sim_config
+from ssgmt_rt.client import DaemonError
 
 # -- SIGKILL: the drive's own watchdog (lab rig on the fake cRIO) ---------------------------------
 
