@@ -135,6 +135,23 @@ class Rig(abc.ABC):
         self.close()
 
 
+class DelegatingRig(Rig):
+    """Base of a rig that wraps another (fault injection, debug hooks): attributes it does not
+    define — the wrapped rig's sim-only controls, ``lockin``, ``amplifier`` — come from ``_rig``."""
+
+    _rig: Rig
+
+    def __getattr__(self, name: str) -> Any:
+        rig = self.__dict__.get("_rig")
+        if rig is None or name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(rig, name)
+
+    @property
+    def wrapped(self) -> Rig:
+        return self._rig
+
+
 # --------------------------------------------------------------------------------------------------
 # Device-level interfaces. Each real adapter (drivers/lab/...) and each emulator (drivers/sim/...)
 # implements one of these, so a rig can be composed from any mix of them.

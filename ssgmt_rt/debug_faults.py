@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any, Mapping
 
-from drivers.interface import Capabilities, Rig, Sample
+from drivers.interface import Capabilities, DelegatingRig, Rig, Sample
 
 
 class _Opened(Rig):
@@ -57,7 +57,7 @@ class _Opened(Rig):
         return self._rig.status()
 
 
-class DebugFaultRig(Rig):
+class DebugFaultRig(DelegatingRig):
     """``DebugFaultRig(rig)``: ``rig``, with faults injected on demand (see the module docstring)."""
 
     def __init__(self, rig: Rig):
@@ -67,15 +67,6 @@ class DebugFaultRig(Rig):
         self.injected = 0
         self.log: list[dict] = []            # one record per injected entry (for status)
 
-    def __getattr__(self, name: str) -> Any:
-        rig = self.__dict__.get("_rig")
-        if rig is None or name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(rig, name)
-
-    @property
-    def wrapped(self) -> Rig:
-        return self._rig
 
     # -- the Rig --------------------------------------------------------------------------------
     def open(self, period_s: float) -> Capabilities:

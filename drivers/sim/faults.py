@@ -62,7 +62,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from drivers.interface import Capabilities, Flag, Rig, RigError, Sample
+from drivers.interface import Capabilities, DelegatingRig, Flag, Rig, RigError, Sample
 from ssgmt_rt.config import ConfigError, bounds, load_section
 
 SAMPLE_FIELDS = ("lockin_x_v", "lockin_y_v", "lockin_r_v", "lockin_theta_rad", "current_a",
@@ -219,7 +219,7 @@ def parse_faults(entries: Iterable[Any] | None, prefix: str = "faults") -> tuple
 # --------------------------------------------------------------------------------------------------
 
 
-class FaultInjectingRig(Rig):
+class FaultInjectingRig(DelegatingRig):
     """``FaultInjectingRig(rig, faults, *, sleep=time.sleep)``: ``rig`` with ``faults`` played on it.
 
     Attributes for tests: ``reads`` (reads so far = the next tick), ``commands`` (per tick, the
@@ -257,17 +257,6 @@ class FaultInjectingRig(Rig):
         self._last: Sample | None = None
         self._write_error: FaultSpec | None = None
         self._runaway: OverCurrent | None = None
-
-    # -- sim-only controls of the wrapped rig ---------------------------------------------------------
-    def __getattr__(self, name: str) -> Any:
-        rig = self.__dict__.get("_rig")
-        if rig is None or name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(rig, name)
-
-    @property
-    def wrapped(self) -> Rig:
-        return self._rig
 
     # -- the Rig ---------------------------------------------------------------------------------------
     def open(self, period_s: float) -> Capabilities:
