@@ -199,11 +199,11 @@ def daemon_sections(observations: list[dict] | None, failed: dict[str, str] | No
              "SIGKILL leaves nothing in the daemon to react: the drive's own watchdog must. The simulated "
              "rig runs inside the daemon's process and dies with it, so it cannot show this; the lab rig "
              "can: it runs on the fake cRIO target (tests/fakes/crio_server.py, another process), which "
-             "implements docs/CRIO-FRAMES.md's watchdog rule. The fake evaluates its watchdog when the next "
-             "frame arrives (its physics only advances per frame), so what is observed is the target "
-             "tripped, with the drive AO at its safe 0 V, at the first frame after the watchdog time — "
-             "not the instant the output went safe; that the real target does it on its own clock "
-             "(rule 2) is a property of the LabVIEW side, to be checked on the hardware."),
+             "implements docs/CRIO-FRAMES.md's watchdog rule on a timer of its own (no frame needed) and "
+             "logs each trip (--trip-log): the time from the daemon's last frame to the trip is measured "
+             "and asserted within the watchdog time + 20 ms (wall clock on a shared machine). That the "
+             "real target does the same on its own clock (rule 2) is a property of the LabVIEW side, "
+             "to be checked on the hardware."),
             ("bad input", "Bad input (issue 6, part 4)", ""),
             ("access", "Access control on the real daemon (issue 6, part 5)",
              "CurveZMQ over tcp://127.0.0.1 with keys made by `ssgmt_rt.security.generate_keys` (what "

@@ -4,9 +4,12 @@
   watchdog. The simulated rig runs inside the daemon's process and dies with it, so it cannot show
   this; the lab rig can: here it runs on the fake cRIO target (tests/fakes/crio_server.py, its own
   process), whose watchdog (docs/CRIO-FRAMES.md, "Watchdog and the safe-output rule") must drive
-  every AO to its safe value once no command frame has come for ``watchdog_ms``. After the kill the
-  test speaks to the target from the daemon's UDP port and finds it tripped, AO at 0 V, and deaf to
-  ENABLE without REARM. Then the daemon restarts: ``idle``, output off, no fault; ``arm`` re-arms.
+  every AO to its safe value once no command frame has come for ``watchdog_ms``, on its own timer.
+  The fake logs each trip (``--trip-log``): the test asserts that it tripped by its timer between
+  ``WATCHDOG_MS`` and ``WATCHDOG_MS + TRIP_TOLERANCE_MS`` after the last frame the killed daemon
+  sent, drive AO to 0 V. Then it speaks to the target from the daemon's UDP port and finds it
+  tripped, AO at 0 V, and deaf to ENABLE without REARM. Then the daemon restarts: ``idle``, output
+  off, no fault; ``arm`` re-arms.
 - Restart and saved models: ``save_models`` → SIGKILL → restart: ``idle``, the saved models loaded
   (same SHA-256); a corrupted saved file is refused at start (exit 2, the file named) and by
   ``load_models``.
@@ -34,6 +37,9 @@ from ssgmt_rt.client import DaemonError
 # -- SIGKILL: the drive's own watchdog (lab rig on the fake cRIO) ---------------------------------
 
 WATCHDOG_MS = 200
+#: how late the fake target's timer may trip after WATCHDOG_MS: it wakes 0.2 ms after the deadline,
+#: the rest is the scheduler of a shared machine (measured ~1-2 ms late under load)
+TRIP_TOLERANCE_MS = 20.0
 
 
 def lab_config(tmp, udp_port: int, local_port: int) -> dict:
@@ -62,6 +68,13 @@ def probe(local_port: int, target_port: int, flags: int, ao_v: float = 1.2):
         s.close()
 
 
+def read_trips(path) -> list[dict]:
+    """The fake target's trip log (fakes.crio_server --trip-log): one record per watchdog trip."""
+    import json
+
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
 def last_row(client) -> dict:
     with client.subscribe(["state"]) as sub:
         m = sub.next(5.0)
@@ -74,7 +87,9 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
     from drivers.lab import crio_udp as fr
     from fakes import LAB_FAKES_CONFIG, start_crio_server
 
-    with start_crio_server(LAB_FAKES_CONFIG, physics="linear", idle_exit_s=30) as port:
+    trip_log = tmp_path / "trips.jsonl"
+    with start_crio_server(LAB_FAKES_CONFIG, "--trip-log", str(trip_log), physics="linear",
+                           idle_exit_s=30) as port:
         local = free_port()
         cfg = lab_config(tmp_path, port, local)
         d = Running(tmp_path, config=cfg)
@@ -89,6 +104,8 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
             row = last_row(c)
             driven_a = float(row["current_meas_a"])
             assert driven_a > 0.3 and not int(row["flags"]) & int(Flag.WATCHDOG_TRIPPED)
+            trips_before = len(read_trips(trip_log))       # e.g. a slow start, before arm re-armed
+            t_before_kill = time.monotonic()
             d.proc.kill()                                  # SIGKILL: no ramp, no goodbye frame
             t_kill = time.monotonic()
             d.proc.wait(10)
@@ -96,6 +113,17 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
         finally:
             d.stop()
         time.sleep(max(0.0, t_kill + 1.5 * WATCHDOG_MS / 1e3 - time.monotonic()))
+        # the target's own timer, with no frame to react to: when did the output go safe?
+        trips = [t for t in read_trips(trip_log)[trips_before:] if t["t_trip_s"] > t_before_kill]
+        assert len(trips) == 1, trips
+        trip = trips[0]
+        assert trip["by"] == "timer" and trip["watchdog_ms"] == WATCHDOG_MS
+        assert trip["t_last_frame_s"] <= t_kill            # the killed daemon's last frame
+        gap_ms = trip["gap_ms"]
+        assert WATCHDOG_MS < gap_ms <= WATCHDOG_MS + TRIP_TOLERANCE_MS, trip
+        assert (trip["t_trip_s"] - t_before_kill) * 1e3 <= WATCHDOG_MS + TRIP_TOLERANCE_MS
+        ao_before_v = trip["ao_before_v"][0]
+        assert ao_before_v > 0.3 and trip["ao_after_v"][0] == 0.0   # driving (1 V/A) → safe 0 V
         f = probe(local, port, fr.CMD_ENABLE)              # ENABLE without REARM
         dt_ms = (time.monotonic() - t_kill) * 1e3
         assert f.status & fr.ST_WATCHDOG_TRIPPED and not f.status & fr.ST_OUTPUT_LIVE
@@ -126,9 +154,12 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
         finally:
             assert d.stop() == 0
     record("process", "SIGKILL", nodeid(request),
-           f"driving {driven_a:.2f} A; killed; {dt_ms:.0f} ms later (watchdog {WATCHDOG_MS} ms) the "
-           f"fake target reports WATCHDOG_TRIPPED, OUTPUT_LIVE clear, drive AO 0 V, and stays so on "
-           f"ENABLE without REARM")
+           f"driving {driven_a:.2f} A; killed; the fake target's own timer tripped {gap_ms:.1f} ms "
+           f"after the daemon's last frame (watchdog {WATCHDOG_MS} ms, asserted <= "
+           f"{WATCHDOG_MS + TRIP_TOLERANCE_MS:g} ms), drive AO {ao_before_v:.2f} V -> 0 V; a frame "
+           f"{dt_ms:.0f} ms after the kill finds WATCHDOG_TRIPPED, OUTPUT_LIVE clear, drive AO 0 V, "
+           f"and it stays so on ENABLE without REARM",
+           trip_gap_ms=gap_ms, watchdog_ms=WATCHDOG_MS, tolerance_ms=TRIP_TOLERANCE_MS)
     record("process", "restart after SIGKILL", nodeid(request),
            "idle, output off, no fault, target still tripped (safe) until `arm` re-arms it")
 

@@ -196,6 +196,48 @@ def test_watchdog_trips_to_safe_output_and_needs_a_rearm():
         io.close()
 
 
+#: how late the fake's timer may trip after the watchdog time: its receive loop wakes 0.2 ms after
+#: the deadline; the rest is the scheduler of a shared machine (the fake runs at the tests' nice)
+TRIP_TOLERANCE_MS = 20.0
+
+
+def read_trips(path) -> list[dict]:
+    import json
+
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_the_fake_target_trips_on_its_own_timer_without_a_frame(tmp_path):
+    """docs/CRIO-FRAMES.md rule 2: no frame for watchdog_ms → the target goes safe on its own clock,
+    without waiting for a frame. The fake logs the trip (--trip-log): by its timer, between
+    watchdog_ms and watchdog_ms + TRIP_TOLERANCE_MS after the last frame, drive AO 1 V → 0 V."""
+    log = tmp_path / "trips.jsonl"
+    with start_crio_server(LAB_FAKES_CONFIG, "--trip-log", str(log)) as port:
+        io = make(port, watchdog_ms=50)
+        io.open()
+        io.set_enabled(True)
+        for _ in range(30):
+            io.send({"drive": 1.0})
+            values, flags, _, _ = io.receive()
+        t_last_reply = time.monotonic()          # the target received the last frame before this
+        assert values["current"] > 0.99 and not flags & Flag.WATCHDOG_TRIPPED
+        assert read_trips(log) == []
+        time.sleep(0.3)                          # no frame at all: nothing for the target to react to
+        trips = read_trips(log)
+        assert len(trips) == 1, trips
+        t = trips[0]
+        assert t["by"] == "timer" and t["watchdog_ms"] == 50
+        assert 50.0 < t["gap_ms"] <= 50.0 + TRIP_TOLERANCE_MS, t
+        assert t["t_last_frame_s"] <= t_last_reply < t["t_trip_s"]
+        assert abs(t["t_trip_s"] - t["t_last_frame_s"] - t["gap_ms"] / 1e3) < 1e-6
+        assert t["ao_before_v"][0] == pytest.approx(1.0) and t["ao_after_v"][0] == 0.0
+        io.send({"drive": 1.0})                  # the next frame finds it tripped, latched
+        _, flags, _, _ = io.receive()
+        assert flags & Flag.WATCHDOG_TRIPPED
+        assert len(read_trips(log)) == 1
+        io.close()
+
+
 def test_disabled_outputs_stay_at_safe_values():
     with start_crio_server() as port:
         io = make(port)

@@ -12,11 +12,19 @@ It plays the LabVIEW side: answers each command frame with one sample frame, kee
 Time is driven by the frames (one command frame = one target period), like the simulated rig, so a
 loop runs on it as fast as the CPU allows. Faults can be injected from the command line.
 
-The watchdog counts wall-clock time between frames, as a real target counts its own clock, unless
-``--host-paced``: then the target's clock is the frames' (one period per frame, as the physics), so
-a host that pauses between frames (a host-paced loop fitting models for seconds in simulated time,
-as ``ssgmt calibrate`` does on a rig whose capabilities say simulated) does not trip it. It goes
-with ``rig.host_paced: true`` in the host's configuration (tests/fakes/lab-fakes.yaml).
+The watchdog counts wall-clock time since the last frame, as a real target counts its own clock,
+and trips **on a timer, without waiting for a frame** (docs/CRIO-FRAMES.md, rule 2): the receive
+loop's socket timeout is the time left to the watchdog deadline (last frame + its ``watchdog_ms``),
+so once no frame has come for ``watchdog_ms`` the target wakes, sets every AO to its safe value and
+latches WATCHDOG_TRIPPED (the plant, which advances per frame, sees the safe AO from the next frame
+on). A frame that arrives late, before the timer fired, trips it just the same. ``--trip-log FILE``
+appends one JSON line per trip (see :meth:`Target.trip`): when it tripped, how long after the last
+frame (``gap_ms``) and the AO before and after, so a test can tell *when* the output went safe
+without any change to the frames. With ``--host-paced`` the target's clock is the frames' (one
+period per frame, as the physics), so a host that pauses between frames (a host-paced loop fitting
+models for seconds in simulated time, as ``ssgmt calibrate`` does on a rig whose capabilities say
+simulated) does not trip it, and there is no timer. It goes with ``rig.host_paced: true`` in the
+host's configuration (tests/fakes/lab-fakes.yaml).
 
 A new host session (a client at a new address) starts the target afresh: protocol state (sequence
 numbers, target time, watchdog, enable) and a fresh plant (at the ambient temperature, magnetically
@@ -29,6 +37,7 @@ Run: ``PYTHONPATH=tests python -m fakes.crio_server --config config/lab-fakes.ya
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import socket
@@ -113,6 +122,9 @@ class Target:
     def __init__(self, physics, outputs: dict[str, ChannelConfig], period_s: float, args):
         self.physics, self.outputs, self.period_us = physics, outputs, int(round(period_s * 1e6))
         self.args = args
+        self.trip_log: str | None = getattr(args, "trip_log", None)
+        self.trips = 0                  # over the server's life (every session)
+        self.client = ""
         self.reset()
 
     def reset(self) -> None:
@@ -134,6 +146,52 @@ class Target:
             ao[ch.slot] = ch.safe_v
         return ao
 
+    # -- the watchdog ------------------------------------------------------------------------------
+    def watchdog_deadline(self) -> float | None:
+        """When (``time.monotonic()``) the watchdog trips if no frame comes before; None when it
+        cannot trip on time: no frame yet this session, already tripped, or host-paced."""
+        if self.args.host_paced or self.tripped or self.last_rx is None:
+            return None
+        return self.last_rx + self.last_wd_ms * 1e-3
+
+    def check_watchdog(self, now: float, by: str) -> bool:
+        """The target's timed check (``by`` "timer": between frames; "frame": as a frame arrives):
+        trip once the gap since the last frame exceeds that frame's watchdog_ms. Host-paced, the
+        gap is one period per frame (the frames are the clock), so only a frame can trip it."""
+        if self.tripped or self.last_rx is None:
+            return False
+        if self.args.host_paced:
+            if by != "frame":
+                return False
+            gap_ms = self.period_us * 1e-3
+        else:
+            gap_ms = (now - self.last_rx) * 1e3
+        if gap_ms > self.last_wd_ms:
+            self.trip(now, gap_ms, by)
+            return True
+        return False
+
+    def trip(self, now: float, gap_ms: float, by: str) -> None:
+        """Every AO to its safe value at once and WATCHDOG_TRIPPED latched; with ``--trip-log``, one
+        JSON line: ``trip`` (count), ``by`` (timer | frame), ``gap_ms`` (time since the last frame
+        at the trip; host-paced: the target-clock gap), ``watchdog_ms`` (the last frame's),
+        ``last_cmd_seq``, ``t_last_frame_s`` and ``t_trip_s`` (``time.monotonic()``, the system's
+        monotonic clock, comparable with another process's), ``ao_before_v``/``ao_after_v``,
+        ``client`` (the session's host address)."""
+        before = list(self.ao_applied)
+        self.tripped = True
+        self.ao_applied = self.safe_ao()
+        self.trips += 1
+        if self.trip_log:
+            rec = {"trip": self.trips, "by": by, "gap_ms": round(gap_ms, 3),
+                   "watchdog_ms": self.last_wd_ms, "last_cmd_seq": self.last_cmd_seq,
+                   "t_last_frame_s": self.last_rx, "t_trip_s": now, "ao_before_v": before,
+                   "ao_after_v": list(self.ao_applied), "host_paced": bool(self.args.host_paced),
+                   "client": self.client}
+            with open(self.trip_log, "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+
+    # -- one frame -----------------------------------------------------------------------------------
     def handle(self, data: bytes, now: float) -> bytes | None:
         try:
             cmd = fr.unpack_command(data)
@@ -143,11 +201,9 @@ class Target:
         self.frames += 1
         a = self.args
         # watchdog: the gap since the previous frame on the target's clock, against that frame's
-        # watchdog_ms (host-paced: the clock is the frames', one period per frame)
-        if self.last_rx is not None:
-            gap_s = self.period_us * 1e-6 if a.host_paced else now - self.last_rx
-            if gap_s * 1e3 > self.last_wd_ms:
-                self.tripped = True
+        # watchdog_ms, if the timer has not tripped it already (a frame that came late but before
+        # the timer fired)
+        self.check_watchdog(now, "frame")
         if self.last_cmd_seq is not None and cmd.seq != ((self.last_cmd_seq + 1) & 0xFFFFFFFF):
             self.pending_status |= fr.ST_CMD_GAP
         self.last_rx, self.last_wd_ms, self.last_cmd_seq = now, cmd.watchdog_ms, cmd.seq
@@ -206,6 +262,9 @@ def main(argv=None) -> int:
     p.add_argument("--host-paced", action="store_true",
                    help="the watchdog counts frames (one period each), not wall-clock time: the host may "
                         "pause between frames (rig.host_paced: true)")
+    p.add_argument("--trip-log", default=None, metavar="FILE",
+                   help="append one JSON line per watchdog trip (when, how long after the last frame, "
+                        "the AO before and after)")
     p.add_argument("--idle-exit-s", type=float, default=120.0, help="exit after this long without frames")
     args = p.parse_args(argv)
 
@@ -219,16 +278,22 @@ def main(argv=None) -> int:
 
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((args.host, args.port))
-    sock.settimeout(0.5)
     print(f"PORT {sock.getsockname()[1]}", flush=True)
     parent = os.getppid()
     client = None
     last = time.monotonic()
     while True:
+        # the target's timed loop: wake at the watchdog deadline if no frame comes before it
+        # (0.2 ms after it, so that the gap has passed; never 0: that is non-blocking mode)
+        deadline = target.watchdog_deadline()
+        wait_s = 0.5 if deadline is None else min(0.5, max(1e-4, deadline - time.monotonic() + 2e-4))
+        sock.settimeout(wait_s)
         try:
             data, addr = sock.recvfrom(256)
         except socket.timeout:
-            if time.monotonic() - last > args.idle_exit_s or os.getppid() != parent:
+            now = time.monotonic()
+            target.check_watchdog(now, "timer")
+            if now - last > args.idle_exit_s or os.getppid() != parent:
                 return 0
             continue
         now = time.monotonic()
@@ -236,6 +301,7 @@ def main(argv=None) -> int:
         if addr != client:          # a new host session: start the target afresh
             client = addr
             target.reset()
+            target.client = f"{addr[0]}:{addr[1]}"
         reply = target.handle(data, now)
         if reply is not None:
             sock.sendto(reply, addr)
