@@ -350,6 +350,15 @@ class FaultMonitor:
             if not n2 <= lim2:
                 return self._diverged("weights", n2)
             return None
+        if type(w) is tuple:                         # the composite's (Ĝ taps, C taps): fast path
+            for k, arr in enumerate(w):
+                if type(arr) is not np.ndarray or arr.ndim != 1:
+                    break
+                n2 = float(arr.dot(arr))
+                if not n2 <= lim2:                   # NaN fails too
+                    return self._diverged(f"weights[{k!r}]", n2)
+            else:
+                return None
         items = w.items() if isinstance(w, dict) else enumerate(w)
         for key, arr in items:
             if isinstance(arr, np.ndarray):

@@ -71,6 +71,31 @@ def test_step_equals_predict_and_far_inputs_are_stable():
     assert np.isfinite(v) and y.min() <= v <= y.max()
 
 
+def test_step_evaluates_a_window_of_centres_and_equals_the_full_sum():
+    """A curve in 2-D with a small σ (as the calibrated self-sensing maps): the tick evaluates only
+    the centres near its input along the sorted axis, and gives the full sum's value, near the
+    centres, between them, off the curve (where the window cannot be trusted and every centre is
+    summed) and outside the window altogether."""
+    rng = np.random.default_rng(7)
+    t = np.sort(rng.uniform(0, 1, 1000))
+    x = np.column_stack([t, np.sin(6 * t) + 0.01 * rng.standard_normal(t.size)])
+    y = 50 * t + 3 * np.cos(9 * t)
+    net = GRNN(x, y, sigma=0.01, input_names=("r", "theta"))
+    s = net.standardise(x)
+    half = net.WINDOW_SIGMA * net.sigma
+    keys = np.sort(s[:, net._w_dim])
+    in_window = np.searchsorted(keys, keys + half) - np.searchsorted(keys, keys - half)
+    assert in_window.max() < 0.2 * t.size                # a window is a small part of the centres
+    near = x[rng.integers(0, t.size, 300)] + 0.3 * net.sigma * net.std * rng.standard_normal((300, 2))
+    off = np.column_stack([rng.uniform(0, 1, 50), rng.uniform(-3, 3, 50)])   # away from the curve
+    outside = np.array([[-0.5, 0.0], [1.5, 0.0], [0.5, 40.0]])
+    xt = np.vstack([near, off, outside])
+    full = net.predict(xt)
+    one = np.array([net.step(row) for row in xt])
+    assert np.allclose(one, full, rtol=0, atol=1e-9 * np.ptp(y))
+    assert np.all(np.isfinite(one))
+
+
 def test_bad_construction_is_refused():
     with pytest.raises(ValueError, match="sigma"):
         GRNN(np.zeros((3, 1)), np.zeros(3), 0.0)

@@ -88,6 +88,7 @@ __all__ = ["MODES", "ControlParams", "CompositeController", "SensorError"]
 
 MODES = ("open_loop", "feedforward", "hybrid", "hybrid_feedback")
 _BAD_FLAGS = Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED | Flag.IO_ERROR
+_BAD_FLAGS_INT = int(_BAD_FLAGS)       # the per-tick test in plain ints (enum operators cost ~0.6 µs)
 
 
 class SensorError(RuntimeError):
@@ -339,7 +340,7 @@ class CompositeController:
 
     def weights_view(self) -> tuple[np.ndarray, np.ndarray]:
         """(Ĝ taps, C taps): live arrays, not copies (for telemetry that copies them itself)."""
-        return self.g_hat.weights, self.c.weights
+        return self.g_hat.taps_view, self.c.taps_view
 
     # ------------------------------------------------------------------ per tick
     def _clamp_d(self, d: float) -> float:
@@ -368,8 +369,9 @@ class CompositeController:
         return y
 
     def _invalid(self, sample: Sample) -> str | None:
-        if sample.flags & _BAD_FLAGS:
-            return f"sample flags {Flag(sample.flags & _BAD_FLAGS)!r}"
+        bad = int(sample.flags) & _BAD_FLAGS_INT
+        if bad:
+            return f"sample flags {Flag(bad)!r}"
         for name in self._fields:
             v = getattr(sample, name)
             if not math.isfinite(v):
@@ -417,7 +419,7 @@ class CompositeController:
             g = self.g_hat
             g.update(y - d_op, adapt=self.p.adapt_g and adapt_ok)
             c = self.c
-            c.adapt(e, g.weights, adapt=self.p.adapt_c and adapt_ok)
+            c.adapt(e, g.taps_view, adapt=self.p.adapt_c and adapt_ok)
             u_ff = d_op + c.output(self._clamp_d(traj.value_um(tt + self._preview_s)) - d_op)
             if mode == "hybrid_feedback":
                 if adapt_ok:

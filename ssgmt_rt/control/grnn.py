@@ -11,10 +11,12 @@ overflows however far x is from the centres.
 zeroed, row i of the weighted average *is* the prediction of y_i from all other centres. A log grid
 locates the minimum, golden-section search on log σ refines it (:func:`select_sigma`).
 
-Centres are capped (:func:`fit_grnn` subsamples to ``max_centres``, default 2000) so that one
-evaluation costs O(N) and fits a 1 kHz tick: :meth:`GRNN.step` is five numpy calls on preallocated
-buffers (one matrix–vector product folds in the centres' norms, one exp, one product gives numerator
-and denominator together).
+Centres are capped (:func:`fit_grnn` subsamples to ``max_centres``, default 2000) and a tick
+evaluates only the centres near its input: :meth:`GRNN.step` sorts the centres along one input
+axis once, finds those within 10 σ along it by bisection, and makes four numpy calls on preallocated
+buffers (one matrix–vector product folds in the centres' norms, a clip, one exp, one product gives
+numerator and denominator together); the centres left out change ŷ by less than ~1e-10 of the
+target range, and the full sum is taken whenever that cannot be guaranteed.
 
 Inputs. Which sample fields feed the network is part of the model (``input_names``), chosen among
 ``r`` (lock-in R, V), ``theta`` (lock-in phase, rad), ``current`` (drive-current monitor, A) and
@@ -29,6 +31,7 @@ temperature levels, while each level's network is dense.
 from __future__ import annotations
 
 import math
+from bisect import bisect_left, bisect_right
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,31 +124,89 @@ class GRNN:
         self._buf = np.empty(n)
         self._out = np.empty(2)
         self._cs = s
+        self._prepare_window(s)
+
+    #: the window's half-width along the sorted input, in σ: a centre outside it has a kernel below
+    #: e^(−W²/2) = e^(−50)
+    WINDOW_SIGMA = 10.0
+    #: the window is trusted when its kernels sum to at least (centres in it) · e^(−20): then its
+    #: nearest centre's log-kernel is ≥ −20 and everything outside adds < N · e^(−30) of it
+    WINDOW_MIN_LOG = -20.0
+
+    def _prepare_window(self, s: np.ndarray) -> None:
+        """The centres sorted along the input that separates them best (the fewest centres within
+        ``WINDOW_SIGMA`` σ of each other along it), with their kernel rows in that order: a tick then
+        evaluates only the centres within the window around its input along that axis."""
+        n, d = s.shape
+        half = self.WINDOW_SIGMA * self.sigma
+        best, best_count = 0, math.inf
+        for k in range(d):
+            col = np.sort(s[:, k])
+            count = float(np.mean(np.searchsorted(col, col + half) - np.searchsorted(col, col - half)))
+            if count < best_count:
+                best, best_count = k, count
+        order = np.argsort(s[:, best], kind="stable")
+        self._w_dim = best
+        self._w_keys = s[order, best].tolist()          # sorted, for bisect
+        self._w_half = half
+        self._w_ct = np.ascontiguousarray(self._ct[:, order].T)      # (N, D + 2): rows slice
+        self._w_y2 = np.ascontiguousarray(self._y2[order])
+        self._w_min_den_per_centre = math.exp(self.WINDOW_MIN_LOG)
 
     # -------------------------------------------------------------- per tick
     def step(self, x) -> float:
-        """ŷ for one raw input vector ``x`` (D,), allocation-free (preallocated buffers).
+        """ŷ for one raw input vector ``x`` (D,), on preallocated buffers.
 
-        Four numpy calls: one product for the log-kernels, a clip, exp, one product for numerator
-        and denominator together. If ``x`` is so far from every centre that all kernels vanish,
-        the exact max-shifted log-sum-exp is used instead (the nearest centre's target).
+        Only the centres within ``WINDOW_SIGMA`` σ of the input along the sorted axis are evaluated
+        (two bisections find them; σ is small, so that is a few dozen of ~1000): one product for their
+        log-kernels, a clip, exp, one product for numerator and denominator together. The window is
+        used only when its kernels sum to at least its size times e^(−20), i.e. its nearest centre
+        has a log-kernel ≥ −20, so the centres left out (log-kernels < −50) change ŷ by less than
+        N·e^(−30) of the target range: the same value as the full sum to ~1e-10. Otherwise (an input
+        away from every centre along the other axes, or outside the window altogether) all centres
+        are evaluated, and if all their kernels vanish the exact max-shifted log-sum-exp is used
+        (the nearest centre's target).
         """
         q = self._q
         d = self._d
         ss = 0.0
+        mean, inv_std = self._mean_l, self._inv_std
+        key = 0.0
+        wd = self._w_dim
         for k in range(d):
             xk = x[k]
             q[k] = xk
-            sk = (xk - self._mean_l[k]) * self._inv_std[k]
+            sk = (xk - mean[k]) * inv_std[k]
+            if k == wd:
+                key = sk
             ss += sk * sk
         q[d + 1] = -self._half_inv2 * ss
+        o = self._out
+        keys = self._w_keys
+        half = self._w_half
+        lo = bisect_left(keys, key - half)
+        hi = bisect_right(keys, key + half, lo)
+        m = hi - lo
+        if m:
+            buf = self._buf[:m]
+            self._w_ct[lo:hi].dot(q, out=buf)
+            # exp's underflow path is ~15x slower than its normal path: clip far-away centres first
+            # (e^-600 ≈ 1e-261 is as good as zero against a kernel near 1).
+            np.maximum(buf, -600.0, out=buf)
+            np.exp(buf, out=buf)
+            buf.dot(self._w_y2[lo:hi], out=o)
+            den = o[1]
+            if den >= m * self._w_min_den_per_centre:
+                return float(o[0] / den)
+        return self._step_all(q)
+
+    def _step_all(self, q: np.ndarray) -> float:
+        """Every centre (the window could not be trusted): the exact sum."""
         buf = self._buf
+        o = self._out
         np.dot(q, self._ct, out=buf)
-        # exp's underflow path is ~15x slower than its normal path: clip far-away centres first
-        # (e^-600 ≈ 1e-261 is as good as zero against a kernel near 1).
         np.maximum(buf, -600.0, out=buf)
         np.exp(buf, out=buf)
-        o = self._out
         np.dot(buf, self._y2, out=o)
         den = o[1]
         if den < 1e-200:                     # no centre within reach: shift by the exact max
