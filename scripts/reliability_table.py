@@ -180,7 +180,9 @@ def daemon_sections(observations: list[dict] | None, failed: dict[str, str] | No
             "tick, the state, the amplifier's measured current), the `fault` event and `status`. `+N` counts",
             "ticks from the first tick whose read the fault touched. Wall-clock time at 1 kHz on a shared",
             "machine, not simulated; `loop.max_consecutive_misses` is 1000 in these tests, so the stall",
-            "(1.3 s) latches after 1000 misses.", "",
+            "(1.3 s) latches after 1000 misses. `controller.diverged` needs live weights: its daemon runs",
+            "the composite controller on a small synthetic parameter file (tests/standins_models.py, no",
+            "calibration), and `controller_diverge` multiplies its Ĝ and C taps by 10⁶ after one step.", "",
             "| class | kind | test | observed |", "| --- | --- | --- | --- |"]
     seen = set()
     for o in obs:
@@ -189,9 +191,7 @@ def daemon_sections(observations: list[dict] | None, failed: dict[str, str] | No
             out.append(f"| `{o['fault']}` | `{o.get('kind', '')}` | {cell_test(o['test'])} | {md(o['observed'])} |")
     for cls in FAULT_CLASSES:
         if cls not in seen:
-            why = ("needs a controller with live weights (the composite's); the stand-in PI has none: "
-                   "harness only" if cls == "controller.diverged" else
-                   "not run" if observations is None else "**no observation**")
+            why = "not run" if observations is None else "**no observation**"
             out.append(f"| `{cls}` | — | — | {why} |")
     out.append("")
     for section, title, intro in (

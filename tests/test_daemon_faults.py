@@ -7,13 +7,20 @@ that the daemon never goes back into motion by itself.
 
 Every class is also run through the shared harness (tests/test_fault_injection.py); here a subset
 runs in the default suite and the rest under ``-m slow``. ``controller.diverged`` needs a
-controller with live weights (the composite's): it is covered by the harness only.
+controller with live weights: its daemon runs the composite controller
+(ssgmt_rt.control.composite) on a small synthetic parameter file (tests/standins_models.py, written
+with ``ssgmt_rt.control.params.save_models``; no calibration), and ``controller_diverge`` (the
+drivers.sim.faults kind, played by DebugFaultRig on the loop's thread) multiplies its live Ĝ and C
+taps by 10⁶ after the step of the injection tick. ``reset`` restores the calibration's weights
+(the controller's ``reset_state``), so it is accepted at once; the test asserts that the weights
+after it are exactly the calibrated start and that the re-armed controller runs without a fault.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -70,8 +77,19 @@ def to_idle(d: Running) -> None:
     d.wait_state("idle")
 
 
-def run_case(d: Running, kind: str, request) -> dict:
-    expected, params, window = CASES[kind]
+#: controller.diverged on the composite daemon: weights × 1e6 after the injection tick's step (the
+#: monitor sees them at the next tick, +1); 50 ms long, so it has ended before the test re-arms
+DIVERGE = ("controller.diverged", {"growth": 1e6, "duration_s": 0.05}, 1)
+
+
+def run_case(d: Running, kind: str, request, *, case: tuple | None = None,
+             at_fault: Callable[[], str] | None = None,
+             after_reset: Callable[[], str] | None = None) -> dict:
+    """Inject ``kind`` (``case``: its CASES entry, by default CASES[kind]) while running, assert and
+    record what the user sees. ``at_fault()`` runs while the fault is latched (before any reset),
+    ``after_reset()`` once the daemon is idle again; each may assert and returns a note for the
+    record."""
+    expected, params, window = case or CASES[kind]
     c = d.client
     to_idle(d)
     c.arm()
@@ -128,6 +146,7 @@ def run_case(d: Running, kind: str, request) -> dict:
         assert later.size and np.all(meas[later] == 0.0), meas[tick >= latch_tick][:10]
     latch_tick = safe_tick = first
     assert st["state"] == "fault" and st["fault"] == cause and st["output_on"] is False
+    fault_note = at_fault() if at_fault is not None else ""
     # reset while the cause is still there is refused (for faults that last)
     refused = None
     if params.get("duration_s", 0) >= 0.2 and expected != "amp.over_current":
@@ -144,14 +163,15 @@ def run_case(d: Running, kind: str, request) -> dict:
     time.sleep(0.3)
     st = c.status()
     assert st["state"] == "idle" and st["fault"] is None and st["output_on"] is False
+    reset_note = after_reset() if after_reset is not None else ""
     obs = (f"+{latch_tick - inject}: fault latched and command 0 A in that tick"
            + (f" (rig.safe() by the loop in each of the {len(missing)} failed reads)"
               if missing else "")
            + ("; amplifier off" if expected == "rig.stale" else
               "; amplifier off, measured current 0 A 5 ticks later")
-           + f"; event/status: {cause}; reset "
+           + f"; event/status: {cause}" + (f"; {fault_note}" if fault_note else "") + "; reset "
            + ("refused while present, " if refused else "")
-           + "accepted after → idle")
+           + "accepted after → idle" + (f"; {reset_note}" if reset_note else ""))
     record("daemon fault", expected, nodeid(request), obs, kind=kind, inject_tick=inject,
            latch_offset=latch_tick - inject, safe_offset=safe_tick - inject, cause=cause)
     return {"latch": latch_tick - inject, "safe": safe_tick - inject, "cause": cause}
@@ -166,6 +186,82 @@ def test_fault_in_the_daemon_makes_the_output_safe_and_latches(daemon, kind, req
 @pytest.mark.parametrize("kind", [k for k in CASES if k not in DEFAULT])
 def test_more_faults_in_the_daemon(daemon, kind, request):
     run_case(daemon, kind, request)
+
+
+# -- controller.diverged: the composite controller's live weights -----------------------------------
+
+def next_weights(d: Running, timeout_s: float = 5.0) -> dict:
+    """The first ``model`` telemetry message after this call (taken after anything the loop has
+    already applied): the controller's weights (``g``, ``c`` taps, biases) as numpy arrays."""
+    with d.client.subscribe(["model"]) as sub:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            m = sub.next(0.2)
+            if m is not None and m["topic"] == "model":
+                return {k: np.asarray(v, dtype=float) for k, v in m["weights"].items()}
+    raise AssertionError("no model telemetry")
+
+
+def weight_norm(w: dict) -> float:
+    return max(float(np.linalg.norm(w["g"])), float(np.linalg.norm(w["c"])))
+
+
+@pytest.fixture(scope="module")
+def composite_daemon(tmp_path_factory):
+    from ssgmt_rt.control.params import save_models
+    from standins_models import tiny_models
+
+    tmp = tmp_path_factory.mktemp("diverge")
+    models = tmp / "tiny.npz"
+    save_models(tiny_models(), models)
+    # the composite controller (no controller_factory) on the file; weights published at 20 Hz
+    d = Running(tmp, models=str(models), controller_factory="", model_hz=20.0)
+    d.calibrated_weights = next_weights(d)          # idle, never run: the calibration's start
+    yield d
+    d.stop()
+
+
+def test_controller_diverged_in_the_daemon_with_live_weights(composite_daemon, request):
+    from ssgmt_rt.faults import FaultConfig
+
+    d = composite_daemon
+    c = d.client
+    start = d.calibrated_weights
+    assert c.status()["models"]["source"] == "config"
+    limit = FaultConfig().max_weight_norm            # the daemon's faults section is the default
+    assert weight_norm(start) < limit
+    seen = {}
+
+    def at_fault() -> str:
+        w = next_weights(d)                          # latched: the bad weights are still there
+        seen["norm"] = weight_norm(w)
+        assert seen["norm"] > limit
+        assert c.status()["state"] == "fault"
+        return f"weights norm {seen['norm']:.3g} (limit {limit:g}) while latched"
+
+    def after_reset() -> str:
+        # reset restored the calibration's weights (reset_state): nothing of the diverged ones
+        w = next_weights(d)
+        for k in start:
+            assert np.array_equal(w[k], start[k]), k
+        time.sleep(0.3)
+        st = c.status()
+        assert st["state"] == "idle" and not st["output_on"]      # no motion by itself
+        # the controller put back in charge by `arm` is the restored one: it runs, no new fault
+        c.arm()
+        c.setpoint(45)
+        time.sleep(0.5)
+        st = c.status()
+        assert st["state"] == "running" and st["fault"] is None, st["fault"]
+        assert weight_norm(next_weights(d)) < limit
+        c.disarm()
+        d.wait_state("idle")
+        return ("reset_state restored the calibration's weights exactly; re-armed, it runs with "
+                "no fault")
+
+    out = run_case(d, "controller_diverge", request, case=DIVERGE, at_fault=at_fault,
+                   after_reset=after_reset)
+    assert out["latch"] == 1 and out["safe"] == 1
 
 
 def test_debug_fault_is_refused_with_bad_entries_and_unless_enabled(daemon, tmp_path):
