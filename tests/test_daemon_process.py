@@ -118,7 +118,9 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
         assert len(trips) == 1, trips
         trip = trips[0]
         assert trip["by"] == "timer" and trip["watchdog_ms"] == WATCHDOG_MS
-        assert trip["t_last_frame_s"] <= t_kill            # the killed daemon's last frame
+        # the killed daemon's last frame (as the fake stamped it on receipt: at most its wake-up
+        # latency after the kill returned)
+        assert trip["t_last_frame_s"] <= t_kill + TRIP_TOLERANCE_MS / 1e3
         gap_ms = trip["gap_ms"]
         assert WATCHDOG_MS < gap_ms <= WATCHDOG_MS + TRIP_TOLERANCE_MS, trip
         assert (trip["t_trip_s"] - t_before_kill) * 1e3 <= WATCHDOG_MS + TRIP_TOLERANCE_MS
@@ -137,11 +139,13 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
             c = d.client
             st = c.status()
             assert st["state"] == "idle" and not st["output_on"] and st["fault"] is None
+            time.sleep(0.3)
+            assert c.status()["state"] == "idle"                     # never back into motion
+            # the fake's plant advances per frame: its current, frozen at the kill, decays over the
+            # first frames of the new daemon (not asserted on the first rows, ~300 frames later)
             row = last_row(c)
             assert int(row["flags"]) & int(Flag.WATCHDOG_TRIPPED)    # still tripped, output safe
             assert abs(float(row["current_meas_a"])) < 0.01
-            time.sleep(0.3)
-            assert c.status()["state"] == "idle"                     # never back into motion
             c.arm()
             time.sleep(0.3)
             st = c.status()
