@@ -113,7 +113,7 @@ def test_simulate_on_the_lab_rig_on_fakes_tracks_the_3hz_sine_quick_calibration(
         # the parameter file just made, in a new host session on the same target
         again = simulate(config, tmp_path, "--calibration", first["calibration"]["path"])
     assert not first["calibration"]["cached"]
-    assert_tracks(first, rrms_pct=1.5)            # measured 0.51 % (docs/LAB.md)
+    assert_tracks(first, rrms_pct=1.5)            # measured 0.29 % (docs/LAB.md)
     # every host session starts the target afresh (protocol and plant): the same figures again
     assert again["rrms_pct"] == pytest.approx(first["rrms_pct"], rel=1e-9)
     assert again["sensed_rms_err_um"] == pytest.approx(first["sensed_rms_err_um"], rel=1e-9)
