@@ -109,7 +109,8 @@ class DebugFaultRig(DelegatingRig):
     def inject(self, entry: Mapping[str, Any], *, tick: int, supervisor: Any, delay_s: float = 0.0) -> dict:
         """Play ``entry`` (``{kind, duration_s?, ...}`` as in a scenario's ``faults:``; its ``t_s`` is
         ``delay_s`` after the next read) from tick ``tick`` on. Raises ConfigError for a bad entry."""
-        from drivers.sim.faults import CONTROLLER_KINDS, FaultInjectingRig, inject_controller_faults, parse_fault
+        from drivers.sim.faults import (CONTROLLER_KINDS, FaultInjectingController, FaultInjectingRig,
+                                        inject_controller_faults, parse_fault)
 
         if self._caps is None:
             raise RuntimeError("the rig is not open")
@@ -119,7 +120,14 @@ class DebugFaultRig(DelegatingRig):
         if spec.kind in CONTROLLER_KINDS:
             # the controller's faults run on loop time: shift the entry to start at this tick
             shifted = parse_fault({**dict(entry), "t_s": tick * period + float(delay_s)}, "fault")
-            supervisor.controller = inject_controller_faults(supervisor.controller, [shifted])
+            ctrl = supervisor.controller
+            # an earlier injection whose entries have all ended is dropped, not wrapped again (the
+            # daemon's load/save of models looks through one wrapper only)
+            now_s = tick * period
+            while isinstance(ctrl, FaultInjectingController) and all(
+                    f.duration_s is not None and f.t_s + f.duration_s <= now_s for f in ctrl.faults):
+                ctrl = ctrl.wrapped
+            supervisor.controller = inject_controller_faults(ctrl, [shifted])
         else:
             if self.active is not None:
                 raise ValueError(f"a {self.active.faults[0].kind!r} fault is still being played")

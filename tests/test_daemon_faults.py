@@ -319,3 +319,29 @@ def test_the_fault_monitor_checks_the_controller_that_load_models_swapped_in():
     s.seq = 2
     tick(s, 1e-3)
     assert sup.state == "fault" and sup.fault_cause.startswith("controller.diverged: ")
+
+
+def test_a_second_controller_injection_replaces_a_finished_wrapper_instead_of_stacking():
+    """DebugFaultRig.inject: a controller entry whose wrapper from an earlier, finished entry is still
+    in place unwraps it first (load/save of models look through one wrapper only); one that is
+    still playing stays wrapped."""
+    from drivers.sim.faults import FaultInjectingController
+    from ssgmt_rt.control.composite import CompositeController
+    from ssgmt_rt.debug_faults import DebugFaultRig
+    from standins_loop import FirstOrderRig
+    from standins_models import tiny_models
+
+    class Sup:
+        controller = CompositeController.from_config(tiny_models(), {}, 1e-3)
+
+    base = Sup.controller
+    rig = DebugFaultRig(FirstOrderRig())
+    rig.open(1e-3)
+    entry = {"kind": "controller_diverge", "duration_s": 0.05, "growth": 2.0}
+    rig.inject(entry, tick=0, supervisor=Sup)
+    first = Sup.controller
+    assert isinstance(first, FaultInjectingController) and first.wrapped is base
+    rig.inject(entry, tick=20, supervisor=Sup)              # the first entry (0-50 ms) still plays
+    assert Sup.controller.wrapped is first
+    rig.inject(entry, tick=200, supervisor=Sup)             # both over: one wrapper around the base
+    assert isinstance(Sup.controller, FaultInjectingController) and Sup.controller.wrapped is base
