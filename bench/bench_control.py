@@ -1,6 +1,6 @@
 """Per-tick cost of the control law: H⁻¹ + NLMS Ĝ + FxNLMS C + GRNN self-sensing (K = 20).
 
-    python bench/bench_control.py [--ticks N] [--centres 2000] [--params FILE]
+    python bench/bench_control.py [--ticks N] [--centres 2000] [--params FILE] [--grnn]
 
 Times ``CompositeController.step(sample, t_s)`` (the whole per-tick law: sample checks, GRNN on
 ``r``+``theta``, trajectory with preview, Ĝ update, C update and output, H⁻¹ of every calibrated
@@ -12,6 +12,10 @@ level, limits) and prints median / 99th percentile / max in µs for:
   ``--centres``/2 each are evaluated (the calibration caps each level at half the total) and three
   H⁻¹ are stepped;
 - the same per mode (feedforward skips the adaptive filters).
+
+With ``--grnn`` (needs ``--params``): ``GRNN.step`` of the first level alone, on inputs near its
+centres, with the window of nearby centres (the product) against summing every centre (the window
+opened to all), taking turns, median of 7 rounds.
 
 Models are synthetic (random centres, a PI model with the paper's 11 operators and order 4, a
 20-tap FIR) unless ``--params`` gives a calibration file. The collector is frozen and disabled
@@ -90,12 +94,48 @@ def time_steps(ctrl, ticks, temperature_c) -> np.ndarray:
     return out * 1e-3
 
 
+def bench_grnn(models: ControlModels, n: int) -> None:
+    """GRNN.step of the first level: the window of nearby centres against every centre."""
+    g = models.levels[0].sensor
+    full = GRNN(g.centres, g.targets, g.sigma, mean=g.mean, std=g.std, input_names=g.input_names)
+    full._w_half = math.inf                  # the window holds every centre: the plain full sum
+    rng = np.random.default_rng(0)
+    xs = g.centres[rng.integers(0, g.n_centres, n)] + rng.normal(0, 2 * g.sigma, (n, g.n_inputs)) * g.std
+    rows = [np.array(x) for x in xs]
+    times: dict[str, list[float]] = {"window": [], "all centres": []}
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        for _ in range(7):
+            for name, net in (("window", g), ("all centres", full)):
+                t0 = time.perf_counter()
+                for x in rows:
+                    net.step(x)
+                times[name].append((time.perf_counter() - t0) / n * 1e6)
+    finally:
+        gc.enable()
+        gc.unfreeze()
+    diff = max(abs(g.step(x) - full.step(x)) for x in rows[:2000])
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; GRNN of the first level: "
+          f"{g.n_centres} centres, {g.n_inputs} inputs, sigma {g.sigma:.4g}; {n} inputs near the centres")
+    for name, v in times.items():
+        print(f"  {name:12s} median {np.median(v):6.2f} us per step (rounds: {', '.join(f'{x:.2f}' for x in v)})")
+    print(f"  largest difference between the two: {diff:.3g} um")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=20_000)
     ap.add_argument("--centres", type=int, default=2000, help="GRNN centres evaluated per tick (total)")
     ap.add_argument("--params", help="a calibration file instead of synthetic models")
+    ap.add_argument("--grnn", action="store_true", help="GRNN.step alone: window vs all centres (--params)")
     args = ap.parse_args()
+    if args.grnn:
+        if not args.params:
+            ap.error("--grnn needs --params FILE (a calibration file)")
+        bench_grnn(load_models(args.params), args.ticks)
+        return
 
     cases = []
     if args.params:

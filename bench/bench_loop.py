@@ -10,7 +10,12 @@ one that is connected and never reads (a stalled subscriber). Over the same ``--
 window, ``cyclictest`` runs one thread at the same interval and scheduling policy (normal
 scheduling at ``--priority 0``, SCHED_FIFO at that priority otherwise; ``-m`` memory locking when
 the loop locks memory). Needs ``cyclictest`` (``apt-get install rt-tests``); without it the loop
-figures are printed alone.
+figures are printed alone. cyclictest holds a PM QoS request of 0 µs (/dev/cpu_dma_latency, its
+``--latency`` default) while it runs, which speeds up every process on the machine; the daemon makes
+the same request itself with ``loop.cpu_latency_us: 0`` (config/sim.yaml), so its figures do not
+depend on cyclictest running beside it. ``--set loop.cpu_latency_us=-1 --no-cyclictest`` measures
+the daemon without any. cyclictest's missed periods are counted as the loop counts its misses: its
+wake-ups an interval late or more, plus the intervals it skipped after them.
 
 Printed: ticks and deadline misses in the window (from the daemon's own counters), wake-up
 lateness p50/p99/max from the per-tick ``late_us`` telemetry column (every tick of the window)
@@ -67,6 +72,25 @@ def bench_config(rate_hz: float, priority: int, policy: str, runtime_dir: Path,
         rig["lockin"] = {**(rig.get("lockin") or {}), "rate_hz": rate_hz}
         cfg["rig"] = rig
     return cfg
+
+
+def apply_override(cfg: dict, item: str) -> None:
+    """``KEY=VALUE`` (dotted key, YAML value) into the config mapping."""
+    import yaml
+
+    key, sep, value = item.partition("=")
+    if not sep or not key:
+        raise SystemExit(f"--set needs KEY=VALUE, got {item!r}")
+    *path, last = key.split(".")
+    node = cfg
+    for k in path:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise SystemExit(f"--set {key}: {k} is not a section")
+    try:
+        node[last] = float(value) if any(c in value for c in ".eE") else int(value)
+    except ValueError:
+        node[last] = yaml.safe_load(value)          # (YAML 1.1 reads 5e-3 as a string: numbers first)
 
 
 class Reader(threading.Thread):
@@ -133,8 +157,17 @@ def run_cyclictest(interval_us: int, duration_s: float, priority: int, lock: boo
         i = int(np.searchsorted(cum, q * total))
         return float(us[min(i, len(us) - 1)])
 
+    # Periods cyclictest missed, counted as the loop counts its misses: a wake-up an interval late
+    # or more, plus the intervals it skipped (after a late wake-up it waits for the next deadline
+    # still ahead: those samples are never taken). The expected count is duration / interval.
+    expected = int(round(duration_s * 1e6 / interval_us))
+    late_ge = int(n[us >= interval_us].sum()) + (int(ov.group(1)) if ov else 0)
+    skipped = max(0, expected - int(total))
     out.update({"samples": int(total), "p50_us": pct(0.5), "p99_us": pct(0.99),
-                "max_us": float(mx.group(1)) if mx else float(us[n > 0].max())})
+                "max_us": float(mx.group(1)) if mx else float(us[n > 0].max()),
+                "expected_samples": expected, "late_ge_interval": late_ge, "skipped": skipped,
+                "missed_periods": late_ge + skipped,
+                "missed_pct": 100.0 * (late_ge + skipped) / max(expected, 1)})
 
 
 def proc_memory_mb(pid: int) -> dict:
@@ -161,6 +194,9 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", default=None, help="work directory to keep (daemon.log, config)")
     ap.add_argument("--models", default="auto", help="parameter file (default: the cached calibration)")
     ap.add_argument("--dump", default=None, help="save the window's per-tick late/compute to this .npz")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key for the daemon (dotted, YAML value), e.g. "
+                         "daemon.switch_interval_s=0.005; repeatable")
     args = ap.parse_args(argv)
 
     work = Path(args.keep or tempfile.mkdtemp(prefix="bench-loop-"))
@@ -168,11 +204,13 @@ def main(argv=None) -> int:
     cfg = bench_config(args.rate, args.priority, args.policy, work / "run", args.lock_memory,
                        args.models)
     cfg = ensure_sim_calibration(cfg, default_config_path("sim.yaml"), "bench_loop")
+    for item in args.set:
+        apply_override(cfg, item)
     print(f"bench_loop: starting the daemon at {args.rate:g} Hz ({work}/daemon.log; a first run "
           f"at a new rate calibrates first)", file=sys.stderr)
     proc, cfg_path = start_daemon_process(cfg, work)
     client = Client(f"ipc://{work}/run/command.sock", f"ipc://{work}/run/telemetry.sock", timeout_s=10)
-    result: dict = {"rate_hz": args.rate, "duration_s": args.duration, "priority": args.priority,
+    result: dict = {"rate_hz": args.rate, "overrides": list(args.set), "duration_s": args.duration, "priority": args.priority,
                     "policy": args.policy, "lock_memory": args.lock_memory}
     try:
         wait_ready(client, proc, timeout_s=3600)
@@ -246,6 +284,9 @@ def main(argv=None) -> int:
     if "p99_us" in c:
         print(f"  cyclictest        p50 {c['p50_us']:7.1f} us  p99 {c['p99_us']:7.1f} us  "
               f"max {c['max_us']:8.1f} us   ({c['cmd']})")
+        print(f"  cyclictest missed periods {c['missed_periods']} of {c['expected_samples']} "
+              f"({c['missed_pct']:.3f} %): {c['late_ge_interval']} wake-ups an interval late or more, "
+              f"{c['skipped']} intervals skipped after them")
     elif c:
         print(f"  cyclictest: {c.get('error')}")
     print(f"  compute           p50 {cu['p50']:7.1f} us  p99 {cu['p99']:7.1f} us  max {cu['max']:8.1f} us")

@@ -34,9 +34,11 @@ Public API (the lead's ``ssgmt simulate`` and the daemon build on it)
   in a row call ``on_fault("...")`` (the supervisor latches a fault). A :class:`RigError` from
   ``read``/``write`` calls ``rig.safe()`` and ``on_fault``; the loop keeps running (safe output) and
   counts ``io_errors``. Any other exception makes the rig safe and propagates.
-- ``RealtimeOptions(priority=0, cpus=(), lock_memory=False, gc_mode="manual", gc_every_ticks=1000)``:
+- ``RealtimeOptions(priority=0, cpus=(), lock_memory=False, gc_mode="manual", gc_every_ticks=1000,
+  cpu_latency_us=-1)``:
   applied by ``run`` in the calling thread: CPU affinity, SCHED_FIFO at ``priority`` (> 0),
-  mlockall(MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT); each one that is not permitted adds a warning to
+  mlockall(MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT), a PM QoS CPU-latency request held while it runs
+  (``cpu_latency_us`` >= 0, :func:`hold_cpu_latency`); each one that is not permitted adds a warning to
   ``Loop.warnings`` (and the log) instead of failing. ``gc_mode``: ``"normal"``; ``"freeze"``
   (gc.freeze() before the loop); ``"manual"`` (freeze, disable the collector in the hot loop and run
   a collection every ``gc_every_ticks`` ticks after the tick's work: the young generation, every
@@ -54,6 +56,7 @@ import gc
 import logging
 import math
 import os
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -125,6 +128,32 @@ def lock_memory() -> str | None:
     hint = (" (raise the memlock limit: LimitMEMLOCK=infinity in the unit, or ulimit -l)"
             if err in (1, 11, 12) else "")
     return f"memory lock: mlockall failed: {os.strerror(err)}{hint}; pages may be swapped out"
+
+
+#: the kernel's PM QoS interface: while a file descriptor holding a request is open, no CPU enters an
+#: idle state whose exit latency exceeds the smallest request (Documentation/power/pm_qos_interface)
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+def hold_cpu_latency(latency_us: int, device: str | None = None) -> tuple[int | None, str | None]:
+    """Ask that idle CPUs wake within ``latency_us`` µs (0: never halt; the idle loop polls), as
+    cyclictest does by default. Returns ``(fd, None)`` — the request holds while ``fd`` is open — or
+    ``(None, warning)`` when it cannot be made. On a virtual machine a halted vCPU costs a VM exit to
+    wake (each thread wake-up, each tick), which is what this removes."""
+    if not (isinstance(latency_us, int) and latency_us >= 0):
+        raise ValueError(f"cpu latency must be an integer >= 0 µs, got {latency_us!r}")
+    device = CPU_LATENCY_DEVICE if device is None else device
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError as exc:
+        return None, (f"cpu latency {latency_us} µs: {device} not writable ({exc.strerror}); idle CPUs "
+                      f"may sleep deeply (root, or a udev rule giving the service's group write access)")
+    try:
+        os.write(fd, struct.pack("i", latency_us))
+    except OSError as exc:
+        os.close(fd)
+        return None, f"cpu latency {latency_us} µs: the request was refused ({exc.strerror})"
+    return fd, None
 
 
 def unlock_memory() -> None:
@@ -366,6 +395,7 @@ class RealtimeOptions:
     lock_memory: bool = False         # mlockall where permitted
     gc_mode: str = "manual"
     gc_every_ticks: int = 1000
+    cpu_latency_us: int = -1          # PM QoS request held while the loop runs (hold_cpu_latency); -1: none
 
 
 @dataclass(frozen=True)
@@ -384,6 +414,10 @@ class LoopConfig:
     gc_mode: str = field(default="manual", metadata=bounds(choices=GC_MODES))
     gc_every_ticks: int = field(default=1000, metadata=bounds(ge=1))
     max_consecutive_misses: int = field(default=10, metadata=bounds(ge=1))
+    cpu_latency_us: int = field(default=-1, metadata=bounds(
+        ge=-1, le=1_000_000, doc="hold a PM QoS CPU-latency request of this many µs while the loop "
+                                 "runs (/dev/cpu_dma_latency; 0 keeps idle CPUs polling, as cyclictest "
+                                 "does); -1 makes none"))
 
     @property
     def period_s(self) -> float:
@@ -397,7 +431,7 @@ class LoopConfig:
 
     def realtime(self) -> RealtimeOptions:
         return RealtimeOptions(self.priority, tuple(self.cpus), self.lock_memory, self.gc_mode,
-                               self.gc_every_ticks)
+                               self.gc_every_ticks, self.cpu_latency_us)
 
     def clock(self) -> RealClock:
         return RealClock(self.wait_policy, self.spin_s, self.timer_slack_ns)
@@ -479,6 +513,12 @@ class Loop:
                 self._warn(w)
             else:
                 saved["locked"] = True
+        if rt.cpu_latency_us >= 0:
+            fd, w = hold_cpu_latency(rt.cpu_latency_us)
+            if w:
+                self._warn(w)
+            else:
+                saved["cpu_latency_fd"] = fd
         if rt.gc_mode in ("freeze", "manual"):
             gc.collect()
             gc.freeze()
@@ -489,6 +529,11 @@ class Loop:
     def _teardown(self, saved: dict) -> None:
         if saved.get("gc_enabled"):
             gc.enable()
+        if "cpu_latency_fd" in saved:
+            try:
+                os.close(saved["cpu_latency_fd"])        # the PM QoS request ends with its fd
+            except OSError:
+                pass
         if "sched" in saved:
             policy, param = saved["sched"]
             try:

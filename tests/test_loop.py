@@ -215,3 +215,45 @@ def test_realtime_priority_applies_or_warns_and_is_restored():
         assert not any("SCHED_FIFO" in w for w in loop.warnings)
     else:
         assert any("not permitted" in w for w in loop.warnings)
+
+
+def test_cpu_latency_request_is_written_held_while_the_loop_runs_and_released(tmp_path, monkeypatch):
+    """loop.cpu_latency_us: the PM QoS request (a binary int32 written to the device) is held by an
+    open file descriptor exactly while ``run`` runs; a device that cannot be opened is a warning."""
+    import struct
+
+    import ssgmt_rt.loop as loop_mod
+
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    monkeypatch.setattr(loop_mod, "CPU_LATENCY_DEVICE", str(dev))
+    held = []
+
+    def tick(s, t):
+        held.append([os.path.realpath(f"/proc/self/fd/{fd}") for fd in os.listdir("/proc/self/fd")])
+        return 0.0
+
+    loop = Loop(FirstOrderRig(), tick, SimClock(), 1e-3, realtime=RealtimeOptions(cpu_latency_us=0))
+    loop.run(3)
+    assert struct.unpack("i", dev.read_bytes()) == (0,)
+    assert len(held) == 3 and all(str(dev) in fds for fds in held)     # open on every tick
+    now = [os.path.realpath(f"/proc/self/fd/{fd}") for fd in os.listdir("/proc/self/fd")]
+    assert str(dev) not in now                                          # released after run
+    assert not loop.warnings
+
+    missing = tmp_path / "no-such-device"
+    monkeypatch.setattr(loop_mod, "CPU_LATENCY_DEVICE", str(missing))
+    loop2 = Loop(FirstOrderRig(), lambda s, t: 0.0, SimClock(), 1e-3,
+                 realtime=RealtimeOptions(cpu_latency_us=10))
+    loop2.run(2)
+    assert any("cpu latency 10 µs" in w and "not writable" in w for w in loop2.warnings)
+    with pytest.raises(ValueError, match="integer >= 0"):
+        loop_mod.hold_cpu_latency(-5)
+
+
+def test_loop_config_cpu_latency_is_bounded_and_passed_on():
+    cfg = load_section(LoopConfig, {"cpu_latency_us": 0}, "loop")
+    assert cfg.realtime().cpu_latency_us == 0
+    assert load_section(LoopConfig, {}, "loop").realtime().cpu_latency_us == -1
+    with pytest.raises(ConfigError, match="loop.cpu_latency_us"):
+        load_section(LoopConfig, {"cpu_latency_us": -2}, "loop")
