@@ -173,25 +173,27 @@ def test_applied_output_that_differs_from_the_command_is_flagged():
         io.close()
 
 
+def send_frames(io, drive: float, n: int = 30):
+    """``n`` command frames with the drive at ``drive``; the last sample's (values, flags)."""
+    for _ in range(n):
+        io.send({"drive": drive})
+        values, flags, _, _ = io.receive()
+    return values, flags
+
+
 def test_watchdog_trips_to_safe_output_and_needs_a_rearm():
     with start_crio_server() as port:
         io = make(port, watchdog_ms=50)
         io.open()
         io.set_enabled(True)
-        for _ in range(30):
-            io.send({"drive": 1.0})
-            values, flags, _, _ = io.receive()
+        values, flags = send_frames(io, 1.0)
         assert values["current"] > 0.99 and not flags & Flag.WATCHDOG_TRIPPED
         time.sleep(0.2)                          # the host stops sending: the target goes safe
-        for _ in range(30):
-            io.send({"drive": 1.0})
-            values, flags, _, _ = io.receive()
+        values, flags = send_frames(io, 1.0)
         assert flags & Flag.WATCHDOG_TRIPPED and values["current"] < 1e-3
         io.set_enabled(False)                    # an explicit re-enable sends REARM
         io.set_enabled(True)
-        for _ in range(30):
-            io.send({"drive": 1.0})
-            values, flags, _, _ = io.receive()
+        values, flags = send_frames(io, 1.0)
         assert not flags & Flag.WATCHDOG_TRIPPED and values["current"] > 0.99
         io.close()
 
@@ -216,9 +218,7 @@ def test_the_fake_target_trips_on_its_own_timer_without_a_frame(tmp_path):
         io = make(port, watchdog_ms=50)
         io.open()
         io.set_enabled(True)
-        for _ in range(30):
-            io.send({"drive": 1.0})
-            values, flags, _, _ = io.receive()
+        values, flags = send_frames(io, 1.0)
         t_last_reply = time.monotonic()          # the target received the last frame before this
         assert values["current"] > 0.99 and not flags & Flag.WATCHDOG_TRIPPED
         assert read_trips(log) == []
