@@ -34,7 +34,6 @@ import argparse
 import json
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -48,7 +47,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ssgmt_rt.client import Client  # noqa: E402
-from ssgmt_rt.commands_daemon import ensure_sim_calibration, start_daemon_process, wait_ready  # noqa: E402
+from ssgmt_rt.commands_daemon import (ensure_sim_calibration, start_daemon_process,  # noqa: E402
+                                      stop_daemon_process, wait_ready)
 from ssgmt_rt.config import default_config_path, read_yaml  # noqa: E402
 
 SINE = {"kind": "sine", "amplitude_um": 20.0, "frequency_hz": 3.0, "offset_um": 40.0}
@@ -261,12 +261,7 @@ def main(argv=None) -> int:
         client.stop()
         time.sleep(0.5)
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_daemon_process(proc)
         client.close()
     result["daemon_exit"] = proc.returncode
     if args.json:

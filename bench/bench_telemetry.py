@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import subprocess
 import sys
 import tempfile
@@ -34,7 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_loop import SINE, bench_config, proc_memory_mb  # noqa: E402
 from ssgmt_rt.client import Client  # noqa: E402
-from ssgmt_rt.commands_daemon import ensure_sim_calibration, start_daemon_process, wait_ready  # noqa: E402
+from ssgmt_rt.commands_daemon import (ensure_sim_calibration, start_daemon_process,  # noqa: E402
+                                      stop_daemon_process, wait_ready)
 
 
 def subscriber_main(endpoint: str, duration_s: float) -> int:
@@ -79,6 +79,9 @@ def main(argv=None) -> int:
     ap.add_argument("--models", default="auto", help="parameter file (default: the cached calibration)")
     ap.add_argument("--subscriber", default=None, help=argparse.SUPPRESS)   # internal: child mode
     args = ap.parse_args(argv)
+    if not args.subscriber and args.duration <= 4.0:
+        ap.error(f"--duration must be above 4 s (the command round trips are timed over all but its "
+                 f"last 3 s), got {args.duration:g}")
     if args.subscriber:
         return subscriber_main(args.subscriber, args.duration)
 
@@ -123,12 +126,7 @@ def main(argv=None) -> int:
         for c in children:
             if c.poll() is None:
                 c.kill()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_daemon_process(proc)
         client.close()
 
     ages = [s["age_ms"] for s in subs if s["age_ms"]]

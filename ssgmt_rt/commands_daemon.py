@@ -395,6 +395,19 @@ def cmd_plot(args) -> int:
 # --------------------------------------------------------------------------------------------------
 
 
+def stop_daemon_process(proc: subprocess.Popen, timeout_s: float = 30.0) -> int | None:
+    """SIGTERM a daemon process still running (it ramps to safe and exits 0), SIGKILL it if it has
+    not exited within ``timeout_s``; returns its exit status."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
+
+
 def start_daemon_process(config: dict, workdir: Path, *, env: dict | None = None,
                          config_path: Path | None = None) -> tuple[subprocess.Popen, Path]:
     """Write ``config`` (with a private runtime directory) and start ``ssgmt run`` on it."""
@@ -512,12 +525,7 @@ def cmd_demo(args) -> int:
     except DaemonError as exc:
         raise _user_error(f"demo: {exc.code}: {exc.message}") from None
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_daemon_process(proc, 15.0)
     data = rec["data"]
     t = data["t_s"]
     t_track = res["starts_at_s"]
