@@ -995,7 +995,16 @@ class Daemon:
         for w in self.loop.warnings:
             self.publisher.post_event("warning", {"message": w})
         while True:
-            events = dict(poller.poll(20))
+            # Sleep until a command arrives or the next periodic duty (watchdog ping, STATUS line),
+            # at most 100 ms (a dead loop is noticed within that); 20 ms while shutting down or
+            # before READY. Every wake-up of this thread takes the GIL from the loop's thread.
+            now = time.monotonic()
+            if self.shutdown_started is not None or not ready_sent:
+                wait_ms = 20
+            else:
+                due = min(next_status, next_wd) if wd_dt is not None else next_status
+                wait_ms = int(min(100.0, max(1.0, (due - now) * 1e3 + 1.0)))
+            events = dict(poller.poll(wait_ms))
             if self.cmd_sock in events:
                 for _ in range(100):
                     try:
