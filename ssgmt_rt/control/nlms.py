@@ -122,7 +122,7 @@ class GHatIdentifier:
     @property
     def weights(self) -> np.ndarray:
         """The FIR taps (a view, without the bias weight)."""
-        return self.nlms.w[: self.taps]
+        return self.taps_view
 
     @property
     def bias_weight(self) -> float:
@@ -186,7 +186,7 @@ class FxNLMSController:
 
     @property
     def weights(self) -> np.ndarray:
-        return self.nlms.w[: self.taps]
+        return self.taps_view
 
     @property
     def bias_weight(self) -> float:
