@@ -8,13 +8,14 @@ the composite controller with the cached calibration, the supervisor) tracking t
 20 um sine in hybrid mode, with two telemetry subscribers: one that reads every state frame and
 one that is connected and never reads (a stalled subscriber). Over the same ``--duration``
 window, ``cyclictest`` runs one thread at the same interval and scheduling policy (normal
-scheduling at ``--priority 0``, SCHED_FIFO at that priority otherwise; ``-m`` memory locking when
-the loop locks memory). Needs ``cyclictest`` (``apt-get install rt-tests``); without it the loop
-figures are printed alone. cyclictest holds a PM QoS request of 0 µs (/dev/cpu_dma_latency, its
-``--latency`` default) while it runs, which speeds up every process on the machine; the daemon makes
-the same request itself with ``loop.cpu_latency_us: 0`` (config/sim.yaml), so its figures do not
-depend on cyclictest running beside it. ``--set loop.cpu_latency_us=-1 --no-cyclictest`` measures
-the daemon without any. cyclictest's missed periods are counted as the loop counts its misses: its
+scheduling at ``--priority 0``, SCHED_FIFO one priority above the loop otherwise, so that the loop
+never delays it; ``-m`` memory locking when the loop locks memory), placed as the loop is: with the
+loop pinned (``loop.cpus``, config/sim.yaml) on the same CPU and without a PM QoS request of its
+own (``--laptop``; the daemon holds one for that CPU), else anywhere with its default global
+request of 0 µs (/dev/cpu_dma_latency), which the daemon then makes too. Needs ``cyclictest``
+(``apt-get install rt-tests``); without it the loop figures are printed alone.
+``--set loop.cpu_latency_us=-1 --no-cyclictest`` measures the daemon without any request.
+cyclictest's missed periods are counted as the loop counts its misses: its
 wake-ups an interval late or more, plus the intervals it skipped after them.
 
 Printed: ticks and deadline misses in the window (from the daemon's own counters), wake-up
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -126,16 +128,35 @@ class Reader(threading.Thread):
                 "compute_us": np.concatenate(self.comp)[sel]}
 
 
+def cyclictest_placement(loop_cfg: dict) -> tuple[list[int], bool]:
+    """Where cyclictest runs beside the daemon, and whether it makes its own PM QoS request: on the
+    loop's CPUs (``loop.cpus``, those this machine has) under the daemon's per-CPU request
+    (``--laptop``: its global request would keep every CPU polling, which the daemon avoids), or,
+    when the loop is not pinned, anywhere with its global request as the daemon makes one."""
+    have = os.sched_getaffinity(0)
+    cpus = sorted(c for c in (loop_cfg.get("cpus") or []) if c in have)
+    pinned = bool(cpus) and len(cpus) < len(have)
+    own_request = not pinned and int(loop_cfg.get("cpu_latency_us", -1)) >= 0
+    return (cpus if pinned else []), own_request
+
+
 def run_cyclictest(interval_us: int, duration_s: float, priority: int, lock: bool,
-                   out: dict) -> None:
+                   out: dict, cpus: list[int] | None = None, own_request: bool = True) -> None:
+    """cyclictest beside the loop. At SCHED_FIFO it runs one priority above the loop, so that the
+    loop never delays it (on a shared CPU the loop's ~0.1 ms ticks would): its figures are the
+    platform's, and the loop bears its preemptions."""
     exe = shutil.which("cyclictest")
     if exe is None:
         out["error"] = "cyclictest not found (apt-get install rt-tests)"
         return
     cmd = [exe, "-t1", f"-i{interval_us}", f"-D{int(round(duration_s))}", "-q", "-h20000"]
-    cmd += [f"-p{priority}"] if priority > 0 else ["--policy=other", "-p0"]
+    cmd += [f"-p{min(priority + 1, 99)}"] if priority > 0 else ["--policy=other", "-p0"]
     if lock:
         cmd.append("-m")
+    if cpus:
+        cmd.append("-a" + ",".join(map(str, cpus)))
+    if not own_request:
+        cmd.append("--laptop")
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60)
     out["cmd"] = " ".join(cmd)
     if r.returncode != 0:
@@ -226,9 +247,10 @@ def main(argv=None) -> int:
         cyc: dict = {}
         th = None
         if not args.no_cyclictest:
+            cyc_cpus, cyc_request = cyclictest_placement(cfg["loop"])
             th = threading.Thread(target=run_cyclictest,
                                   args=(int(round(1e6 / args.rate)), args.duration, args.priority,
-                                        args.lock_memory, cyc))
+                                        args.lock_memory, cyc, cyc_cpus, cyc_request))
             th.start()
         time.sleep(args.duration)
         st1 = client.status()

@@ -98,7 +98,8 @@ loop:
   wait_policy: sleep   # sleep | sleep_spin (spin the last spin_s before each deadline; never at real-time priority)
   priority: 40   # SCHED_FIFO priority of the loop thread (1..99) where permitted (root, LimitRTPRIO=, or rtprio in limits.conf), else a warning and normal scheduling; 0 = normal scheduling
   lock_memory: false   # mlockall where permitted
-  cpu_latency_us: 0   # PM QoS: idle CPUs wake within this many µs while the loop runs (0: they poll instead of halting, as cyclictest does; needs write access to /dev/cpu_dma_latency, else a warning); -1 = no request
+  cpus: [1]   # CPU affinity of the loop thread (the daemon's other threads stay free to run anywhere); [] = any CPU; a CPU the machine lacks is a warning
+  cpu_latency_us: 0   # PM QoS: the loop's CPUs wake from idle within this many µs while it runs (0: they poll instead of halting). Pinned (cpus): only those CPUs, through /sys/devices/system/cpu/cpuN/power/pm_qos_resume_latency_us; unpinned: all CPUs, through /dev/cpu_dma_latency (as cyclictest does). Needs write access (root or systemd/60-ssgmt-rt.rules), else a warning; -1 = no request
   max_consecutive_misses: 100   # a run of missed deadlines this long latches a fault (a shared machine misses some)
 supervisor:
   stroke_min_um: 0.0

@@ -38,7 +38,8 @@ Public API (the lead's ``ssgmt simulate`` and the daemon build on it)
   cpu_latency_us=-1)``:
   applied by ``run`` in the calling thread: CPU affinity, SCHED_FIFO at ``priority`` (> 0),
   mlockall(MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT), a PM QoS CPU-latency request held while it runs
-  (``cpu_latency_us`` >= 0, :func:`hold_cpu_latency`); each one that is not permitted adds a warning to
+  (``cpu_latency_us`` >= 0: on the loop's CPUs only, :func:`hold_cpu_resume_latency`, when it is
+  pinned to fewer than all; else the global :func:`hold_cpu_latency`); each one that is not permitted adds a warning to
   ``Loop.warnings`` (and the log) instead of failing. ``gc_mode``: ``"normal"``; ``"freeze"``
   (gc.freeze() before the loop); ``"manual"`` (freeze, disable the collector in the hot loop and run
   a collection every ``gc_every_ticks`` ticks after the tick's work: the young generation, every
@@ -60,7 +61,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Iterable, Protocol
 
 import numpy as np
 
@@ -156,10 +157,72 @@ def hold_cpu_latency(latency_us: int, device: str | None = None) -> tuple[int | 
     return fd, None
 
 
+#: the per-CPU form (Documentation/ABI/testing/sysfs-devices-power): the CPU's idle states are limited
+#: to those that resume within the value; "n/a" allows none (the idle loop polls), "0" is no constraint
+CPU_RESUME_LATENCY_PATH = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
+
+
+def hold_cpu_resume_latency(cpus: Iterable[int], latency_us: int,
+                            path_fmt: str | None = None) -> tuple[list[tuple[str, str]], list[str]]:
+    """The PM QoS request of :func:`hold_cpu_latency` for ``cpus`` only (the CPUs the loop thread is
+    pinned to), through each CPU's ``pm_qos_resume_latency_us``. Returns ``(restore, warnings)``:
+    ``restore`` lists ``(path, previous value)`` for :func:`release_cpu_resume_latency`.
+
+    Why not always the global request: it keeps *every* CPU polling when idle. On this project's
+    test VM that made the host deschedule the VM (steal time ~1 % and 5-25 ms stalls, several per
+    half minute, in cyclictest as in the daemon); polling only on the loop's CPU removed them
+    (docs/BENCHMARKS.md). Unlike the file descriptor of the global request, a sysfs value outlives a
+    killed process: a value found already set to ours is reported, and reset to "0" (no constraint)
+    on release."""
+    if not (isinstance(latency_us, int) and latency_us >= 0):
+        raise ValueError(f"cpu latency must be an integer >= 0 µs, got {latency_us!r}")
+    fmt = CPU_RESUME_LATENCY_PATH if path_fmt is None else path_fmt
+    want = "n/a" if latency_us == 0 else str(latency_us)
+    restore: list[tuple[str, str]] = []
+    warnings: list[str] = []
+    for cpu in sorted(cpus):
+        path = fmt.format(cpu=cpu)
+        try:
+            with open(path) as f:
+                prev = f.read().strip()
+            with open(path, "w") as f:
+                f.write(want)
+        except OSError as exc:
+            warnings.append(f"cpu latency {latency_us} µs on cpu {cpu}: {path} not writable "
+                            f"({exc.strerror}); its idle states are not limited (root, or the udev "
+                            f"rule systemd/60-ssgmt-rt.rules)")
+            continue
+        if prev == want:
+            warnings.append(f"cpu latency on cpu {cpu}: {path} was already {prev!r} (left by a run "
+                            f"that did not exit cleanly?); it is reset to '0' (no constraint) at exit")
+            prev = "0"
+        restore.append((path, prev))
+    return restore, warnings
+
+
+def release_cpu_resume_latency(restore: list[tuple[str, str]]) -> None:
+    for path, prev in restore:
+        try:
+            with open(path, "w") as f:
+                f.write(prev)
+        except OSError:
+            pass
+
+
 def unlock_memory() -> None:
     munlockall = getattr(_LIBC, "munlockall", None) if _LIBC is not None else None
     if munlockall is not None:
         munlockall()
+
+
+def _pinned_cpus() -> set[int]:
+    """The CPUs the calling thread may run on, if that is fewer than the machine has; else empty."""
+    try:
+        mine = os.sched_getaffinity(0)
+    except (AttributeError, OSError):
+        return set()
+    n = os.cpu_count() or len(mine)
+    return set(mine) if len(mine) < n else set()
 
 
 def _realtime_scheduled() -> bool:
@@ -416,8 +479,10 @@ class LoopConfig:
     max_consecutive_misses: int = field(default=10, metadata=bounds(ge=1))
     cpu_latency_us: int = field(default=-1, metadata=bounds(
         ge=-1, le=1_000_000, doc="hold a PM QoS CPU-latency request of this many µs while the loop "
-                                 "runs (/dev/cpu_dma_latency; 0 keeps idle CPUs polling, as cyclictest "
-                                 "does); -1 makes none"))
+                                 "runs (0: the idle loop polls instead of halting): for the CPUs in "
+                                 "`cpus` when the loop is pinned to fewer than all (sysfs "
+                                 "pm_qos_resume_latency_us), else for all (/dev/cpu_dma_latency, as "
+                                 "cyclictest does); -1 makes none"))
 
     @property
     def period_s(self) -> float:
@@ -514,11 +579,17 @@ class Loop:
             else:
                 saved["locked"] = True
         if rt.cpu_latency_us >= 0:
-            fd, w = hold_cpu_latency(rt.cpu_latency_us)
-            if w:
-                self._warn(w)
+            pinned = _pinned_cpus()
+            if pinned:                 # only the CPUs the loop runs on (hold_cpu_resume_latency)
+                saved["cpu_resume_latency"], ws = hold_cpu_resume_latency(pinned, rt.cpu_latency_us)
+                for w in ws:
+                    self._warn(w)
             else:
-                saved["cpu_latency_fd"] = fd
+                fd, w = hold_cpu_latency(rt.cpu_latency_us)
+                if w:
+                    self._warn(w)
+                else:
+                    saved["cpu_latency_fd"] = fd
         if rt.gc_mode in ("freeze", "manual"):
             gc.collect()
             gc.freeze()
@@ -529,6 +600,7 @@ class Loop:
     def _teardown(self, saved: dict) -> None:
         if saved.get("gc_enabled"):
             gc.enable()
+        release_cpu_resume_latency(saved.get("cpu_resume_latency", []))
         if "cpu_latency_fd" in saved:
             try:
                 os.close(saved["cpu_latency_fd"])        # the PM QoS request ends with its fd

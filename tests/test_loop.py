@@ -251,6 +251,53 @@ def test_cpu_latency_request_is_written_held_while_the_loop_runs_and_released(tm
         loop_mod.hold_cpu_latency(-5)
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to pin the loop to one")
+def test_a_pinned_loop_limits_only_its_own_cpus_and_restores_them(tmp_path, monkeypatch):
+    """With the loop pinned to fewer CPUs than the machine has, the PM QoS request goes to those
+    CPUs' pm_qos_resume_latency_us ("n/a" for 0 µs: poll, never halt), not to the global device
+    (which would keep every CPU polling); the previous values come back after ``run``; a value
+    already ours (a killed run) is reported and reset to no constraint; an unwritable one warns."""
+    import ssgmt_rt.loop as loop_mod
+
+    cpu = sorted(os.sched_getaffinity(0))[-1]
+    other = sorted(os.sched_getaffinity(0))[0]
+    for c in (cpu, other):
+        (tmp_path / f"cpu{c}").write_text("0\n")
+    monkeypatch.setattr(loop_mod, "CPU_RESUME_LATENCY_PATH", str(tmp_path / "cpu{cpu}"))
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    monkeypatch.setattr(loop_mod, "CPU_LATENCY_DEVICE", str(dev))
+    seen = []
+
+    def tick(s, t):
+        seen.append(((tmp_path / f"cpu{cpu}").read_text(), (tmp_path / f"cpu{other}").read_text(),
+                     os.sched_getaffinity(0)))
+        return 0.0
+
+    before = os.sched_getaffinity(0)
+    loop = Loop(FirstOrderRig(), tick, SimClock(), 1e-3,
+                realtime=RealtimeOptions(cpus=(cpu,), cpu_latency_us=0))
+    loop.run(2)
+    assert seen == [("n/a", "0\n", {cpu})] * 2          # only the loop's CPU, while it runs
+    assert dev.read_bytes() == b""                        # the global request was not made
+    assert (tmp_path / f"cpu{cpu}").read_text() == "0"    # restored
+    assert os.sched_getaffinity(0) == before and not loop.warnings
+
+    (tmp_path / f"cpu{cpu}").write_text("25")            # a value left by a killed run at 25 µs
+    seen.clear()
+    loop = Loop(FirstOrderRig(), tick, SimClock(), 1e-3,
+                realtime=RealtimeOptions(cpus=(cpu,), cpu_latency_us=25))
+    loop.run(1)
+    assert seen[0][0] == "25" and (tmp_path / f"cpu{cpu}").read_text() == "0"
+    assert any(f"cpu {cpu}" in w and "already '25'" in w for w in loop.warnings)
+
+    monkeypatch.setattr(loop_mod, "CPU_RESUME_LATENCY_PATH", str(tmp_path / "nodir" / "cpu{cpu}"))
+    loop = Loop(FirstOrderRig(), lambda s, t: 0.0, SimClock(), 1e-3,
+                realtime=RealtimeOptions(cpus=(cpu,), cpu_latency_us=0))
+    loop.run(1)
+    assert any(f"cpu latency 0 µs on cpu {cpu}" in w and "not writable" in w for w in loop.warnings)
+
+
 def test_loop_config_cpu_latency_is_bounded_and_passed_on():
     cfg = load_section(LoopConfig, {"cpu_latency_us": 0}, "loop")
     assert cfg.realtime().cpu_latency_us == 0
