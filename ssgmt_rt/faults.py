@@ -213,6 +213,11 @@ class FaultMonitor:
         self._fields = tuple(fields)
         self._has_t, self._has_f = has_t, has_f
         self._settle_ticks = int(math.ceil(cfg.lockin_settle_s / self.period_s - 1e-9))
+        self._lim2 = cfg.max_weight_norm ** 2
+        # the thresholds of the healthy path, looked up once (the config is frozen)
+        self._limits = (cfg.flag_ticks, cfg.max_current_a, cfg.lockin_r_max_v, cfg.lockin_r_min_v,
+                        cfg.max_temperature_c, cfg.force_min_n, cfg.force_max_n,
+                        cfg.stuck_window_ticks, cfg.max_abs_output_a)
         self._ctrl: Any = None
         self._ctrl_fn: Callable[[], Any] | None = None
         self.reset()
@@ -232,8 +237,15 @@ class FaultMonitor:
         self.cause: str | None = None       # the last cause check() returned
         self.cause_class = ""
 
-    # -- tracking (every tick, every state) --------------------------------------------------------
-    def _track(self, s: Sample, command_a: float) -> None:
+    # -- tracking and the check (every tick, every state) -------------------------------------------
+    def check(self, sample: Sample, command_a: float, controller: Any = None) -> str | None:
+        """The first fault this sample shows, as ``"class: detail"``, or None.
+
+        ``command_a``: the command the loop wrote last (``Supervisor.u_a``); ``controller``: an
+        object with ``weights_view()``/``weights()``, or a callable returning weight arrays.
+        """
+        # tracking first: the runs the checks below look at (stale, flags, stuck, time since on)
+        s = sample
         self.ticks += 1
         flags = int(s.flags)
         if flags & _DISABLED:
@@ -241,19 +253,24 @@ class FaultMonitor:
         else:
             self.on_ticks += 1
         seq = s.seq
-        if flags & _STALE or (self.last_seq > 0 and seq <= self.last_seq):
+        last_seq = self.last_seq
+        if flags & _STALE or (last_seq > 0 and seq <= last_seq):
             self.stale_run += 1
-        else:
+        elif self.stale_run:
             self.stale_run = 0
-        if seq > self.last_seq:
+        if seq > last_seq:
             self.last_seq = seq
-        self.overload_run = self.overload_run + 1 if flags & _OVERLOAD else 0
-        self.unlock_run = self.unlock_run + 1 if flags & _UNLOCKED else 0
+        if flags & (_OVERLOAD | _UNLOCKED):
+            self.overload_run = self.overload_run + 1 if flags & _OVERLOAD else 0
+            self.unlock_run = self.unlock_run + 1 if flags & _UNLOCKED else 0
+        elif self.overload_run or self.unlock_run:
+            self.overload_run = self.unlock_run = 0
         # stuck: the run of ticks R stays within tolerance of the run's first value, and the
         # command's excursion over that run
         r = s.lockin_r_v
         tol = self.config.stuck_tolerance_v
-        if r - self._stuck_ref <= tol and self._stuck_ref - r <= tol:   # False for NaN
+        ref = self._stuck_ref
+        if r - ref <= tol and ref - r <= tol:        # False for NaN
             self.stuck_run += 1
             if command_a < self._cmd_lo:
                 self._cmd_lo = command_a
@@ -263,24 +280,14 @@ class FaultMonitor:
             self._stuck_ref = r
             self.stuck_run = 1
             self._cmd_lo = self._cmd_hi = command_a
-
-    # -- the check ---------------------------------------------------------------------------------
-    def check(self, sample: Sample, command_a: float, controller: Any = None) -> str | None:
-        """The first fault this sample shows, as ``"class: detail"``, or None.
-
-        ``command_a``: the command the loop wrote last (``Supervisor.u_a``); ``controller``: an
-        object with ``weights_view()``/``weights()``, or a callable returning weight arrays.
-        """
-        self._track(sample, command_a)
-        cause = self._find(sample, command_a, controller)
+        cause = self._find(s, command_a, controller, flags)
         if cause is not None:
             self.cause = cause
             self.cause_class = cause.split(":", 1)[0]
         return cause
 
-    def _find(self, s: Sample, command_a: float, controller: Any) -> str | None:
+    def _find(self, s: Sample, command_a: float, controller: Any, flags: int) -> str | None:
         cfg = self.config
-        flags = int(s.flags)
         if flags & _IO_ERROR:
             return "rig.io_error: the sample is flagged IO_ERROR (a transport error while reading it)"
         if self.stale_run >= cfg.stale_ticks:
@@ -301,37 +308,36 @@ class FaultMonitor:
                     return f"sensor.nonfinite: {name} is {v!r}"
                 if range_cause is None:
                     range_cause = f"sensor.range: {name} = {v:.6g} outside [{lo:.6g}, {hi:.6g}]"
-        if self.overload_run >= cfg.flag_ticks:
+        flag_ticks, max_i, r_max, r_min, t_max, f_min, f_max, win, max_out = self._limits
+        if self.overload_run >= flag_ticks:
             return f"lockin.overload: the signal input is overloaded ({self.overload_run} ticks)"
-        if self.unlock_run >= cfg.flag_ticks:
+        if self.unlock_run >= flag_ticks:
             return f"lockin.unlocked: the reference is not locked ({self.unlock_run} ticks)"
         i = s.current_a
-        if i > cfg.max_current_a or -i > cfg.max_current_a:
-            return f"amp.over_current: |current_a| = {abs(i):.4g} A above {cfg.max_current_a:g} A"
+        if i > max_i or -i > max_i:
+            return f"amp.over_current: |current_a| = {abs(i):.4g} A above {max_i:g} A"
         if range_cause is not None:
             return range_cause
         settled = self.on_ticks > self._settle_ticks
-        if r > cfg.lockin_r_max_v or (settled and r < cfg.lockin_r_min_v):
-            return (f"sensor.range: lockin_r_v = {r:.6g} V outside [{cfg.lockin_r_min_v:g}, "
-                    f"{cfg.lockin_r_max_v:g}] V")
-        if self._has_t and s.temperature_c > cfg.max_temperature_c:
+        if r > r_max or (settled and r < r_min):
+            return f"sensor.range: lockin_r_v = {r:.6g} V outside [{r_min:g}, {r_max:g}] V"
+        if self._has_t and s.temperature_c > t_max:
             return (f"thermal.over_temperature: temperature_c = {s.temperature_c:.1f} °C above "
-                    f"{cfg.max_temperature_c:g} °C")
+                    f"{t_max:g} °C")
         if self._has_f:
             f = s.force_n
-            if f < cfg.force_min_n:
-                return f"force.preload_lost: force_n = {f:.1f} N below {cfg.force_min_n:g} N"
-            if f > cfg.force_max_n:
-                return f"force.overload: force_n = {f:.1f} N above {cfg.force_max_n:g} N"
-        win = cfg.stuck_window_ticks
+            if f < f_min:
+                return f"force.preload_lost: force_n = {f:.1f} N below {f_min:g} N"
+            if f > f_max:
+                return f"force.overload: force_n = {f:.1f} N above {f_max:g} N"
         if (win and settled and self.stuck_run >= win
                 and self._cmd_hi - self._cmd_lo >= cfg.stuck_min_command_a):
             return (f"sensor.stuck: lockin_r_v stayed within {cfg.stuck_tolerance_v:g} V of "
                     f"{self._stuck_ref:.6g} V for {self.stuck_run} ticks while the command moved "
                     f"{self._cmd_hi - self._cmd_lo:.3g} A")
-        if not (-cfg.max_abs_output_a <= command_a <= cfg.max_abs_output_a):
+        if not (-max_out <= command_a <= max_out):
             return (f"controller.diverged: the command {command_a!r} A is not finite or beyond "
-                    f"±{cfg.max_abs_output_a:g} A")
+                    f"±{max_out:g} A")
         if controller is not None:
             return self._check_weights(controller)
         return None
@@ -344,21 +350,21 @@ class FaultMonitor:
         if fn is None:
             return None
         w = fn()
-        lim2 = self.config.max_weight_norm ** 2
-        if isinstance(w, np.ndarray):
-            n2 = float(w @ w) if w.ndim == 1 else float(np.vdot(w, w))
-            if not n2 <= lim2:
-                return self._diverged("weights", n2)
-            return None
+        lim2 = self._lim2
         if type(w) is tuple:                         # the composite's (Ĝ taps, C taps): fast path
             for k, arr in enumerate(w):
                 if type(arr) is not np.ndarray or arr.ndim != 1:
                     break
-                n2 = float(arr.dot(arr))
+                n2 = arr.dot(arr)
                 if not n2 <= lim2:                   # NaN fails too
-                    return self._diverged(f"weights[{k!r}]", n2)
+                    return self._diverged(f"weights[{k!r}]", float(n2))
             else:
                 return None
+        elif isinstance(w, np.ndarray):
+            n2 = float(w @ w) if w.ndim == 1 else float(np.vdot(w, w))
+            if not n2 <= lim2:
+                return self._diverged("weights", n2)
+            return None
         items = w.items() if isinstance(w, dict) else enumerate(w)
         for key, arr in items:
             if isinstance(arr, np.ndarray):
