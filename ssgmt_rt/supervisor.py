@@ -945,27 +945,32 @@ class Supervisor:
         if self.debug_stall_s:              # test-only (the daemon gates it behind config)
             stall, self.debug_stall_s = self.debug_stall_s, 0.0
             time.sleep(stall)
-        if self.state not in (FAULT, OFF):
-            self._check_sample(sample)
         st = self.state
-        step = self.period_s
+        if st != FAULT and st != OFF and (sample.flags or (st == RUNNING and
+                                                             not math.isfinite(sample.lockin_r_v))):
+            self._check_sample(sample)     # (a clean sample with a finite R passes it unchanged)
+            st = self.state
         if st == RUNNING:
             try:
                 u = float(self.controller.step(sample, t_s))
             except Exception as exc:
                 self._latch(f"controller error: {type(exc).__name__}: {exc}")
-                return self._ramp(self.safe_current_a, self.cfg.fault_slew_a_per_s * step)
+                return self._ramp(self.safe_current_a, self.cfg.fault_slew_a_per_s * self.period_s)
             if not math.isfinite(u):
                 self._latch(f"controller output not finite: {u!r}")
-                return self._ramp(self.safe_current_a, self.cfg.fault_slew_a_per_s * step)
+                return self._ramp(self.safe_current_a, self.cfg.fault_slew_a_per_s * self.period_s)
             if self.stopping and self.plan is not None and self.plan.done(t_s):
                 self.stopping = False
                 self.plan = None
                 self._set_state(ARMED, "stopped")
                 self.activity = "holding bias"
-            u = min(max(u, self.current_lo_a), self.current_hi_a)
+            if u < self.current_lo_a:          # min(max(u, lo), hi) for the finite u
+                u = self.current_lo_a
+            elif u > self.current_hi_a:
+                u = self.current_hi_a
             self.u_a = u
             return u
+        step = self.period_s
         if st == EXPERIMENT:
             exp = self.experiment
             u = exp.step(sample, t_s)
