@@ -240,10 +240,11 @@ class TelemetryCapture:
             b.n = 0
             b.tick0 = int(row[0])
             b.t_wall0 = time.time()
-        b.rows[b.n] = row
-        b.n += 1
+        n = b.n
+        b.rows[n] = row
+        b.n = n = n + 1
         self.captured_ticks += 1
-        if b.n == self.batch_n:
+        if n == self.batch_n:
             self.ready.append(b)
             self.cur = None
             self.wake.set()
@@ -667,19 +668,19 @@ class Daemon:
         # The reference (laser) is published in the models' tared coordinate (README: displacement
         # coordinate): its zero depends on the rod temperature, so it is refreshed once a second
         # (and when the controller is swapped), not every tick.
-        zero = {"k": -(1 << 62), "ctrl": None, "um": 0.0}
-
-        def ref_zero_um(k, ctrl, temperature_c):
-            if k - zero["k"] >= 1000 or zero["ctrl"] is not ctrl:
-                models = getattr(ctrl, "models", None)
-                zero["um"] = reference_zero_um(models, temperature_c) if models is not None else 0.0
-                zero["k"], zero["ctrl"] = k, ctrl
-            return zero["um"]
+        zero_k = -(1 << 62)
+        zero_ctrl = None
+        zero_um = 0.0
+        capture = cap.capture
 
         def observer(k, t_s, s, u, late, compute):
+            nonlocal zero_k, zero_ctrl, zero_um
             st = sup.state
             ctrl = sup.controller      # read each tick: load_models may swap it
-            ref_um = s.ref_displacement_m * 1e6 - ref_zero_um(k, ctrl, s.temperature_c)
+            if k - zero_k >= 1000 or zero_ctrl is not ctrl:
+                models = getattr(ctrl, "models", None)
+                zero_um = reference_zero_um(models, s.temperature_c) if models is not None else 0.0
+                zero_k, zero_ctrl = k, ctrl
             if st == RUNNING:
                 d = getattr(ctrl, "last_desired_um", nan)
                 y = getattr(ctrl, "last_sensed_um", nan)
@@ -694,10 +695,10 @@ class Daemon:
                         except Exception:
                             y = nan
             daemon.last_sensed_um = y
-            cap.capture((k, t_s, d, y, ref_um, d - y, u, s.current_a,
-                         s.lockin_r_v, s.lockin_theta_rad, s.temperature_c, s.force_n,
-                         late * 1e6, compute * 1e6, int(s.flags), state_code[st],
-                         mode_code.get(sup.mode_name, 255)))
+            capture((k, t_s, d, y, s.ref_displacement_m * 1e6 - zero_um, d - y, u, s.current_a,
+                     s.lockin_r_v, s.lockin_theta_rad, s.temperature_c, s.force_n,
+                     late * 1e6, compute * 1e6, int(s.flags), state_code[st],
+                     mode_code.get(sup.mode_name, 255)))
 
         return observer
 
