@@ -365,10 +365,11 @@ class LoopStats:
         self.ticks += 1
         if late_s < 0.0:
             late_s = 0.0
-        i = int(late_s * self._inv_bin)
-        self.late_hist[i if i < self.n_bins else self.n_bins] += 1
-        j = int(compute_s * self._inv_bin)
-        self.compute_hist[j if j < self.n_bins else self.n_bins] += 1
+        inv_bin, n_bins = self._inv_bin, self.n_bins
+        i = int(late_s * inv_bin)
+        self.late_hist[i if i < n_bins else n_bins] += 1
+        i = int(compute_s * inv_bin)
+        self.compute_hist[i if i < n_bins else n_bins] += 1
         self.late_sum_s += late_s
         self.compute_sum_s += compute_s
         if late_s > self.late_max_s:
@@ -383,7 +384,7 @@ class LoopStats:
             self.last_miss_tick = self.ticks - 1
             self.last_miss_t_s = t_s
             self.last_miss_wall_s = time.time()
-        else:
+        elif self.consecutive_misses:
             self.consecutive_misses = 0
 
     @staticmethod
@@ -639,16 +640,19 @@ class Loop:
         if self._anchor is None or t_now > self._last_deadline_s + period:
             self._anchor = (t_now, self.tick_index)   # (re)start the deadline grid now
         base, k0 = self._anchor                       # else: continue the grid exactly
+        record = stats.record
+        stopped = stop_event.is_set if stop_event is not None else None
+        max_misses = self.max_consecutive_misses
         j = 0
         try:
             while n_ticks is None or j < n_ticks:
-                if stop_event is not None and stop_event.is_set():
+                if stopped is not None and stopped():
                     break
-                deadline = base + (self.tick_index - k0) * period
+                k = self.tick_index
+                deadline = base + (k - k0) * period
                 self._last_deadline_s = deadline
                 clock.sleep_until(deadline)
                 late = now() - deadline
-                k = self.tick_index
                 t_s = k * period
                 c0 = perf()
                 try:
@@ -664,22 +668,22 @@ class Loop:
                 if observer is not None and sample is not None:
                     observer(k, t_s, sample, u, late, compute)
                 missed = now() > deadline + period
-                stats.record(late, compute, missed, t_s)
+                record(late, compute, missed, t_s)
                 if missed:
-                    if (stats.consecutive_misses >= self.max_consecutive_misses
-                            and not self._miss_fault_raised):
+                    if stats.consecutive_misses >= max_misses and not self._miss_fault_raised:
                         self._miss_fault_raised = True
                         self._fault(f"{stats.consecutive_misses} consecutive deadline misses "
-                                    f"(limit {self.max_consecutive_misses}) at t={t_s:.3f} s")
-                else:
+                                    f"(limit {max_misses}) at t={t_s:.3f} s")
+                elif self._miss_fault_raised:
                     self._miss_fault_raised = False
-                self.tick_index = k + 1
+                k += 1
+                self.tick_index = k
                 j += 1
-                if gc_every and self.tick_index % gc_every == 0:
+                if gc_every and k % gc_every == 0:
                     # young generation every gc_every ticks, the middle one every 10th time, the
                     # old one every 100th: cyclic garbage is still freed (the frozen start-up heap
                     # is never scanned), each collection in one tick's slack
-                    n = self.tick_index // gc_every
+                    n = k // gc_every
                     gc.collect(2 if n % 100 == 0 else 1 if n % 10 == 0 else 0)
         except BaseException:
             rig.safe()
