@@ -14,6 +14,9 @@ loop pinned (``loop.cpus``, config/sim.yaml) on the same CPU and without a PM Qo
 own (``--laptop``; the daemon holds one for that CPU), else anywhere with its default global
 request of 0 µs (/dev/cpu_dma_latency), which the daemon then makes too. Needs ``cyclictest``
 (``apt-get install rt-tests``); without it the loop figures are printed alone.
+``--cyclictest-when before`` runs it alone, for the same duration, right before the daemon starts
+(same CPU, same request, set by the bench: needs root): at 5 kHz a cyclictest on the loop's CPU
+preempts the loop every 200 µs and costs it ~30 µs of compute per tick.
 ``--set loop.cpu_latency_us=-1 --no-cyclictest`` measures the daemon without any request.
 cyclictest's missed periods are counted as the loop counts its misses: its
 wake-ups an interval late or more, plus the intervals it skipped after them.
@@ -211,6 +214,11 @@ def main(argv=None) -> int:
     ap.add_argument("--policy", default="sleep", choices=("sleep", "sleep_spin"))
     ap.add_argument("--lock-memory", action="store_true", help="mlockall (and cyclictest -m)")
     ap.add_argument("--no-cyclictest", action="store_true")
+    ap.add_argument("--cyclictest-when", choices=("beside", "before"), default="beside",
+                    help="beside: during the loop's window, on its CPU one priority above it (it "
+                         "preempts the loop every interval, which costs the loop at 5 kHz); before: "
+                         "alone for the same duration right before the daemon starts, on the same "
+                         "CPU under the same PM QoS request (SCHED_FIFO only; needs root)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None, help="work directory to keep (daemon.log, config)")
     ap.add_argument("--models", default="auto", help="parameter file (default: the cached calibration)")
@@ -227,6 +235,17 @@ def main(argv=None) -> int:
     cfg = ensure_sim_calibration(cfg, default_config_path("sim.yaml"), "bench_loop")
     for item in args.set:
         apply_override(cfg, item)
+    cyc: dict = {}
+    if not args.no_cyclictest and args.cyclictest_when == "before":
+        if args.priority <= 0:
+            raise SystemExit("bench_loop: --cyclictest-when before needs --priority > 0")
+        from bench_platform import run_once
+        cyc_cpus, cyc_request = cyclictest_placement(cfg["loop"])
+        print(f"bench_loop: cyclictest alone first, {args.duration:g} s", file=sys.stderr)
+        cyc = run_once("global" if cyc_request else ("this-cpu" if cyc_cpus else "none"),
+                       int(round(args.duration)), cyc_cpus[0] if cyc_cpus else None,
+                       args.priority, int(round(1e6 / args.rate)))
+        cyc["when"] = "before"
     print(f"bench_loop: starting the daemon at {args.rate:g} Hz ({work}/daemon.log; a first run "
           f"at a new rate calibrates first)", file=sys.stderr)
     proc, cfg_path = start_daemon_process(cfg, work)
@@ -244,9 +263,8 @@ def main(argv=None) -> int:
         client.track(SINE, label="bench sine 3 Hz")
         time.sleep(1.5)
         st0 = client.status()
-        cyc: dict = {}
         th = None
-        if not args.no_cyclictest:
+        if not args.no_cyclictest and args.cyclictest_when == "beside":
             cyc_cpus, cyc_request = cyclictest_placement(cfg["loop"])
             th = threading.Thread(target=run_cyclictest,
                                   args=(int(round(1e6 / args.rate)), args.duration, args.priority,
@@ -300,7 +318,8 @@ def main(argv=None) -> int:
     c = r["cyclictest"]
     if "p99_us" in c:
         print(f"  cyclictest        p50 {c['p50_us']:7.1f} us  p99 {c['p99_us']:7.1f} us  "
-              f"max {c['max_us']:8.1f} us   ({c['cmd']})")
+              f"max {c['max_us']:8.1f} us   ({c['cmd']}"
+              + (", alone before the daemon" if c.get("when") == "before" else ", beside it") + ")")
         print(f"  cyclictest missed periods {c['missed_periods']} of {c['expected_samples']} "
               f"({c['missed_pct']:.3f} %): {c['late_ge_interval']} wake-ups an interval late or more, "
               f"{c['skipped']} intervals skipped after them")

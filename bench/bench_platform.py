@@ -40,15 +40,21 @@ def steal_ms() -> float:
     return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
 
 
-def run_once(arrangement: str, duration_s: int, cpu: int, priority: int, interval_us: int) -> dict:
+def run_once(arrangement: str, duration_s: int, cpu: int | None, priority: int,
+             interval_us: int) -> dict:
+    """One cyclictest run under ``arrangement`` (pinned to ``cpu``; None: not pinned, only with
+    ``global`` or ``none``)."""
     exe = shutil.which("cyclictest")
     if exe is None:
         raise SystemExit("bench_platform: cyclictest not found (apt-get install rt-tests)")
-    cmd = [exe, "-t1", f"-p{priority}", f"-i{interval_us}", f"-D{duration_s}", "-q", "-h20000",
-           f"-a{cpu}"]
+    if cpu is None and arrangement == "this-cpu":
+        raise ValueError("the this-cpu arrangement needs a CPU")
+    cmd = [exe, "-t1", f"-p{priority}", f"-i{interval_us}", f"-D{duration_s}", "-q", "-h20000"]
+    if cpu is not None:
+        cmd.append(f"-a{cpu}")
     if arrangement != "global":
         cmd.append("--laptop")
-    path, prev = SYSFS.format(cpu=cpu), None
+    path, prev = SYSFS.format(cpu=cpu if cpu is not None else 0), None
     if arrangement == "this-cpu":
         try:
             with open(path) as f:
@@ -81,11 +87,13 @@ def run_once(arrangement: str, duration_s: int, cpu: int, priority: int, interva
 
     expected = int(round(duration_s * 1e6 / interval_us))
     late_ge = int(n[us >= interval_us].sum()) + overflow
-    missed = late_ge + max(0, expected - total)
+    skipped = max(0, expected - total)
+    missed = late_ge + skipped
     return {"arrangement": arrangement, "cmd": " ".join(cmd), "samples": total,
             "p50_us": pct(0.5), "p90_us": pct(0.9), "p99_us": pct(0.99),
             "max_us": float(mx.group(1)) if mx else float(us[n > 0].max()),
             "ge_1ms": int(n[us >= 1000].sum()) + overflow, "ge_5ms": int(n[us >= 5000].sum()) + overflow,
+            "expected_samples": expected, "late_ge_interval": late_ge, "skipped": skipped,
             "missed_periods": missed, "missed_pct": 100.0 * missed / max(expected, 1),
             "steal_ms": round(s1 - s0, 1)}
 

@@ -301,7 +301,9 @@ class RealClock:
             now = time.monotonic
             while now() < deadline_s:
                 pass
-        else:
+        elif deadline_s > time.monotonic():
+            # not for a deadline already past (a tick that is late runs at once): the call releases
+            # the GIL, and another thread holding it then delays the overdue tick further
             self._sleep_abs(deadline_s)
 
 
