@@ -227,6 +227,7 @@ def test_cpu_latency_request_is_written_held_while_the_loop_runs_and_released(tm
     dev = tmp_path / "cpu_dma_latency"
     dev.write_bytes(b"")
     monkeypatch.setattr(loop_mod, "CPU_LATENCY_DEVICE", str(dev))
+    monkeypatch.setattr(loop_mod, "_pinned_cpus", lambda: set())   # as if free to run on every CPU
     held = []
 
     def tick(s, t):
