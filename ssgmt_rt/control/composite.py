@@ -71,6 +71,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -173,7 +174,9 @@ class CompositeController:
         self._alpha = 0.0
         self._bracket = (0, 0)
         self._fields = tuple(INPUT_FIELDS[n] for n in models.sensor_inputs)
-        self._x = np.zeros(len(self._fields))
+        # the network's inputs of a sample as a tuple of floats, in one call (GRNN.step indexes it)
+        get = operator.attrgetter(*self._fields)
+        self._inputs = get if len(self._fields) > 1 else (lambda sample: (get(sample),))
         self._traj: Trajectory | None = None
         self._traj_t0: float | None = None
         self._d_op = 0.0
@@ -352,10 +355,10 @@ class CompositeController:
 
     def sense_um(self, sample: Sample) -> float:
         """The self-sensing displacement estimate (µm) for ``sample`` (NaN if a used field is bad)."""
-        x = self._x
-        for k, name in enumerate(self._fields):
-            x[k] = getattr(sample, name)
-        t = sample.temperature_c
+        return self._sense(self._inputs(sample), sample.temperature_c)
+
+    def _sense(self, x: tuple, t: float) -> float:
+        """:meth:`sense_um` of the network inputs ``x`` at thermocouple reading ``t``."""
         if t != t:                                   # no thermocouple reading: the first level
             t = self._temps[0] if self.last_temperature_c != self.last_temperature_c else self.last_temperature_c
         self.last_temperature_c = t
@@ -368,12 +371,12 @@ class CompositeController:
         self._bracket = (i, j)
         return y
 
-    def _invalid(self, sample: Sample) -> str | None:
+    def _invalid(self, sample: Sample, x: tuple) -> str | None:
+        """Why ``sample`` (whose network inputs are ``x``) cannot be used, or None."""
         bad = int(sample.flags) & _BAD_FLAGS_INT
         if bad:
             return f"sample flags {Flag(bad)!r}"
-        for name in self._fields:
-            v = getattr(sample, name)
+        for name, v in zip(self._fields, x):
             if not math.isfinite(v):
                 return f"sample.{name} is {v!r}"
         return None
@@ -381,7 +384,10 @@ class CompositeController:
     def step(self, sample: Sample, t_s: float) -> float:
         """One tick: returns the drive-current command (A) for the next period."""
         self.ticks += 1
-        why = self._invalid(sample)
+        x = self._inputs(sample)
+        why = None
+        if int(sample.flags) & _BAD_FLAGS_INT or not math.isfinite(sum(x)):    # (a finite sum
+            why = self._invalid(sample, x)         # may still overflow: _invalid decides)
         if why is not None:
             self.bad_samples += 1
             if self.bad_samples >= self.p.max_bad_samples:
@@ -393,7 +399,7 @@ class CompositeController:
             self.last_current_a = i_hold
             return i_hold
         self.bad_samples = 0
-        y = self.sense_um(sample)
+        y = self._sense(x, sample.temperature_c)
         self.last_sensed_um = y
 
         # trajectory time
@@ -405,8 +411,11 @@ class CompositeController:
         traj = self._traj
         if self._fresh:
             self._fill_previews(tt)
-        d_now = self._clamp_d(traj.value_um(tt))
-        target = self._clamp_d(traj.value_um(tt - self._delay_s))
+        smin, smax = self._smin, self._smax         # _clamp_d, inlined
+        d = traj.value_um(tt)
+        d_now = smin if d < smin else (smax if d > smax else d)
+        d = traj.value_um(tt - self._delay_s)
+        target = smin if d < smin else (smax if d > smax else d)
         e = target - y
         self.last_desired_um = d_now
         self.last_target_um = target
@@ -420,7 +429,8 @@ class CompositeController:
             g.update(y - d_op, adapt=self.p.adapt_g and adapt_ok)
             c = self.c
             c.adapt(e, g.taps_view, adapt=self.p.adapt_c and adapt_ok)
-            u_ff = d_op + c.output(self._clamp_d(traj.value_um(tt + self._preview_s)) - d_op)
+            d = traj.value_um(tt + self._preview_s)
+            u_ff = d_op + c.output((smin if d < smin else (smax if d > smax else d)) - d_op)
             if mode == "hybrid_feedback":
                 if adapt_ok:
                     integ = self._integ + self._ki_dt * e

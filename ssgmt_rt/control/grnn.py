@@ -195,9 +195,9 @@ class GRNN:
             np.maximum(buf, -600.0, out=buf)
             np.exp(buf, out=buf)
             buf.dot(self._w_y2[lo:hi], out=o)
-            den = o[1]
+            num, den = o.tolist()
             if den >= m * self._w_min_den_per_centre:
-                return float(o[0] / den)
+                return num / den
         return self._step_all(q)
 
     def _step_all(self, q: np.ndarray) -> float:
