@@ -256,15 +256,14 @@ class PIModel:
             for w in w_rev:          # Horner
                 p = p * xn + w
         acc = c_out
-        for i in range(len(z)):
-            zi = z[i]
+        for i, (zi, ri, wi) in enumerate(zip(z, r, w_out)):
             if p < zi:
                 zi = p
-            q = p - r[i]
+            q = p - ri
             if q > zi:
                 zi = q
             z[i] = zi
-            acc += w_out[i] * zi
+            acc += wi * zi
         return acc
 
     # ---------------------------------------------------------------- files

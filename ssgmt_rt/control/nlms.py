@@ -90,8 +90,9 @@ class NLMS:
         if self.mu == 0.0:
             return
         g = 2.0 * self.mu * e / (float(x.dot(x)) + self.tau)
-        np.multiply(x, g, out=self._tmp)
-        np.add(self.w, self._tmp, out=self.w)
+        tmp, w = self._tmp, self.w
+        np.multiply(x, g, tmp)                 # positional out: ~0.1 µs less than out=
+        np.add(w, tmp, w)
 
 
 class GHatIdentifier:
@@ -110,6 +111,8 @@ class GHatIdentifier:
         n = self.taps + (1 if bias else 0)
         self._x = np.zeros(n)
         self._x_taps = self._x[: self.taps]       # a view: the regressor proper
+        # the shift of push(), as views made once (the arrays are never reassigned)
+        self._x_shift = (self._x_taps[1:], self._x_taps[:-1])
         if bias:
             self._x[-1] = bias_value
         init = np.concatenate((w, [bias_weight])) if bias else w
@@ -142,9 +145,9 @@ class GHatIdentifier:
         return yh
 
     def push(self, v: float) -> None:
-        x = self._x_taps
-        x[1:] = x[:-1]
-        x[0] = v
+        later, earlier = self._x_shift
+        later[...] = earlier                      # x[1:] = x[:-1]
+        self._x_taps[0] = v
 
     def reset_inputs(self, v: float = 0.0) -> None:
         self._x_taps.fill(v)
@@ -176,6 +179,9 @@ class FxNLMSController:
         self._d_taps = self._d[: self.taps]
         self._f = np.zeros(n)                    # filtered regressor (f⃗ [, bias through Ĝ])
         self._f_taps = self._f[: self.taps]
+        # the shifts of adapt() and output(), as views made once (the arrays are never reassigned)
+        self._d_shift = (self._d_taps[1:], self._d_taps[:-1])
+        self._f_shift = (self._f_taps[1:], self._f_taps[:-1])
         if bias:
             self._d[-1] = bias_value
         init = np.concatenate((w, [bias_weight])) if bias else w
@@ -199,19 +205,20 @@ class FxNLMSController:
         """
         f = float(g_weights.dot(self._d_taps))
         self.last_filtered = f
-        ft = self._f_taps
-        ft[1:] = ft[:-1]
-        ft[0] = f
+        later, earlier = self._f_shift
+        later[...] = earlier                      # f[1:] = f[:-1]
+        self._f_taps[0] = f
         if self.bias:
-            self._f[-1] = self.bias_value * float(g_weights.sum())
+            # g_weights.sum() without the method's Python wrapper (the same reduction)
+            self._f[-1] = self.bias_value * float(np.add.reduce(g_weights, None))
         if adapt:
             self.nlms.update(self._f, e)
 
     def output(self, d_preview: float) -> float:
         """Push d(n + Δ) and return u_ff(n) = w_cᵀ d⃗(n) (+ bias)."""
-        d = self._d_taps
-        d[1:] = d[:-1]
-        d[0] = d_preview
+        later, earlier = self._d_shift
+        later[...] = earlier                      # d[1:] = d[:-1]
+        self._d_taps[0] = d_preview
         return float(self.nlms.w.dot(self._d))
 
     def reset_inputs(self, d: float = 0.0) -> None:
