@@ -85,6 +85,8 @@ class Thermocouple:
         self._junction_c = _finite("thermocouple: initial_c", initial_c)
         self._decay_key: float | None = None
         self._decay = 0.0
+        self._step_q: float | None = None     # the last reading's quantisation step count ...
+        self._step_c = math.nan               # ... and that reading (it changes rarely)
 
     @property
     def junction_c(self) -> float:
@@ -93,7 +95,9 @@ class Thermocouple:
 
     def step(self, true_c: float, dt_s: float) -> float:
         """Advance by ``dt_s`` with the actuator at ``true_c``; returns the quantised reading."""
-        true_c = _finite("thermocouple: true_c", true_c)
+        if not -math.inf < true_c < math.inf:
+            _finite("thermocouple: true_c", true_c)          # raises
+        true_c = float(true_c)
         if dt_s != self._decay_key:             # a new step length: check it (and cache the decay)
             if not (math.isfinite(dt_s) and dt_s >= 0):
                 raise ValueError(f"thermocouple: dt_s must be finite and >= 0, got {dt_s!r}")
@@ -107,7 +111,11 @@ class Thermocouple:
         res = self.params.thermocouple_resolution_c      # reading_c(), inlined
         if res == 0:
             return self._junction_c
-        return round(math.floor(self._junction_c / res + 0.5) * res, 12)
+        q = math.floor(self._junction_c / res + 0.5)
+        if q != self._step_q:                   # a new step: round it (the same value as before)
+            self._step_q = q
+            self._step_c = round(q * res, 12)
+        return self._step_c
 
     def reading_c(self) -> float:
         """The present reading (quantised) without advancing."""
