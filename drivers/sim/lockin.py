@@ -459,12 +459,12 @@ class LockInEmulator(LockIn):
         hot = self._hot
         if hot is None or hot[1] != n or hot[2] != k_last or (hot[0] is not key and hot[0] != key):
             hot = self._enter_fused(waveforms, key, k_last)
-        g, w, res, o2, p = hot[3:]
-        w[o2:o2 + p] = coef
+        g, w, res, o2, w_coef, w_noise, w_state, res_state = hot[3:]
+        w_coef[...] = coef                          # w[o2:o2 + p] = coef (views made once)
         if xi is not None:
-            w[o2 + p:] = xi
+            w_noise[...] = xi                       # w[o2 + p:] = xi
         g.dot(w, out=res)
-        w[:o2] = res[:o2]                           # the filter state, in the rotating frame
+        w_state[...] = res_state                    # the filter state, in the rotating frame
         h, off = self.params.harmonic, self.params.phase_offset_rad
         phase0 = self._phase_rad
         self._phase_rad = (phase0 + n * self._wdt) % (2.0 * math.pi)
@@ -501,7 +501,10 @@ class LockInEmulator(LockIn):
             g = self._build_fused(waveforms, k_last)
             got = mats[k_last] = (g, np.empty(g.shape[0]))
         w[:o2] = state.reshape(-1)
-        self._hot = (key, n, k_last, got[0], w, got[1], o2, p)
+        res = got[1]
+        # (key, n, k_last, matrix, input, result, o2, then views of the input's coefficients,
+        # noise draws and state and of the result's state)
+        self._hot = (key, n, k_last, got[0], w, res, o2, w[o2:o2 + p], w[o2 + p:], w[:o2], res[:o2])
         return self._hot
 
     def _build_fused(self, waveforms: np.ndarray, k_last: int | None):
