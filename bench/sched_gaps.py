@@ -65,15 +65,21 @@ def main(argv=None) -> int:
     on_spans: dict[int, list] = defaultdict(list)
     off_spans: dict[int, list] = defaultdict(list)
     names: dict[int, str] = {}
+    best: dict[int, int] = {}        # the highest priority a thread was seen at (kernel prio, lower)
+
+    def name(pid: int, comm: str, prio: int) -> str:
+        best[pid] = min(prio, best.get(pid, prio))
+        p = best[pid]
+        return f"{comm}[{pid}] " + (f"SCHED_FIFO {99 - p}" if p < 100 else "normal")
     for t, cpu, pcomm, ppid, pprio, pstate, ncomm, npid, nprio in ev:
         rt_prev, rt_next = pprio < 100, nprio < 100     # kernel prio < 100: SCHED_FIFO/RR
         if ppid and (args.comm is None and rt_prev or args.comm and pcomm in args.comm):
-            names[ppid] = f"{pcomm}[{ppid}] prio {99 - pprio}"
+            names[ppid] = name(ppid, pcomm, pprio)
             if ppid in on_since:
                 on_spans[ppid].append((t - on_since.pop(ppid), on_since.get(ppid, t), cpu))
             off_since[ppid] = (t, pstate)
         if npid and (args.comm is None and rt_next or args.comm and ncomm in args.comm):
-            names[npid] = f"{ncomm}[{npid}] prio {99 - nprio}"
+            names[npid] = name(npid, ncomm, nprio)
             on_since[npid] = t
             if npid in off_since:
                 ts, st = off_since.pop(npid)
@@ -81,6 +87,8 @@ def main(argv=None) -> int:
     for pid in sorted(names, key=lambda p: names[p]):
         on = sorted(on_spans[pid], reverse=True)[:args.top]
         off = sorted(off_spans[pid], reverse=True)[:args.top]
+        if not on and not off:
+            continue
         print(f"{names[pid]}:")
         print("  longest on a CPU:  " + ", ".join(f"{d * 1e3:.2f} ms (cpu {c})" for d, _, c in on))
         print("  longest off a CPU: " + ", ".join(f"{d * 1e3:.2f} ms at {s - t0:.3f} s ({st})"
