@@ -1,7 +1,7 @@
 """The daemon's tick in simulated time: what the loop thread of ``ssgmt run`` costs per tick, by part.
 
     python bench/bench_tick.py [--rate 5000] [--ticks N] [--models FILE]
-    python bench/bench_tick.py --against DIR [--against DIR ...] [--rounds R]
+    python bench/bench_tick.py --against DIR [--against DIR ...] [--chunks C] [--rounds R]
     python bench/bench_tick.py --profile [N]
 
 What it builds: the daemon's own objects (:meth:`ssgmt_rt.daemon.Daemon.from_config` on
@@ -25,10 +25,14 @@ without the controller, controller, observer with the telemetry capture, gc); "l
 is the whole tick of the first run less the parts' means (each part's figure includes its
 timer's ~0.1 us, so the bookkeeping is slightly under-counted).
 
-``--against DIR``: the same, side by side in one run, for another source tree (a directory holding
-``drivers/``, ``ssgmt_rt/`` and ``config/``, e.g. ``git archive REV | tar -x -C DIR``), each tree
-in its own fresh process, the trees taking turns for ``--rounds`` rounds; each figure is the median
-over the rounds. Every tree uses the same calibration file (resolved once here).
+``--against DIR``: side by side in one run with another source tree (a directory holding
+``drivers/``, ``ssgmt_rt/`` and ``config/``, e.g. ``git archive REV | tar -x -C DIR``). The whole
+tick: each tree built and started in its own process, then ``--chunks`` chunks of 2000 ticks
+measured per tree, the processes taking turns chunk by chunk (this shared VM's speed drifts by
+tens of per cent within a minute: interleaving puts the drift on both trees alike), with the
+median of the per-chunk ratios. The parts: a fresh process per tree and round, the trees taking
+turns for ``--rounds`` rounds, each figure the median over the rounds. Every tree uses the same
+calibration file (resolved once here).
 ``--profile [N]``: the top N cProfile entries (by own time) of the measured ticks.
 The machine is shared (2 cores): figures are noisy; the load average is printed.
 """
@@ -195,48 +199,105 @@ def build(rate_hz: float, models: str, n_stamps: int, timers: Timers | None = No
     return d, clock
 
 
-def drive(d, clock, n: int, timers: Timers | None = None, profile: cProfile.Profile | None = None):
-    """bench_loop's commands, 2 s of loop time, then ``n`` measured ticks (in chunks; full
-    telemetry batches and events handed back in between, as the publisher thread does)."""
+def start(d, clock) -> None:
+    """bench_loop's commands and 2 s of loop time: the supervisor is then tracking the sine."""
     from ssgmt_rt.control.trajectory import trajectory_from_config
 
     rate = 1.0 / d.loop.period_s
-    cap, pub = d.capture, d.publisher
-
-    def run(ticks: int, measure: bool) -> None:
-        left = ticks
-        while left > 0:
-            k = min(CHUNK_TICKS, left)
-            clock.on = measure
-            if timers is not None:
-                timers.on = measure
-            if profile is not None and measure:
-                profile.enable()
-            d.loop.run(k)
-            if profile is not None and measure:
-                profile.disable()
-            clock.on = False
-            if timers is not None:
-                timers.on = False
-            while cap.ready:
-                cap.release(cap.ready.popleft())
-            pub.events.clear()
-            left -= k
-
     sup = d.sup
     sup.submit("mode", name="hybrid")
     sup.submit("arm")
-    run(int(round(0.5 * rate)), False)
+    run_ticks(d, clock, int(round(0.5 * rate)), False)
     sup.submit("track", trajectory=trajectory_from_config(dict(SINE), "trajectory"),
                label="bench sine 3 Hz")
-    run(int(round(1.5 * rate)), False)
-    if sup.state != "running":
-        raise SystemExit(f"bench_tick: the supervisor is {sup.state!r}, not running "
-                         f"(fault: {sup.fault_cause})")
-    run(n, True)
-    if sup.state != "running":
-        raise SystemExit(f"bench_tick: the supervisor left running: {sup.state!r} "
-                         f"(fault: {sup.fault_cause})")
+    run_ticks(d, clock, int(round(1.5 * rate)), False)
+    check_running(d)
+
+
+def check_running(d) -> None:
+    if d.sup.state != "running":
+        raise SystemExit(f"bench_tick: the supervisor is {d.sup.state!r}, not running "
+                         f"(fault: {d.sup.fault_cause})")
+
+
+def run_ticks(d, clock, ticks: int, measure: bool, timers: Timers | None = None,
+              profile: cProfile.Profile | None = None) -> None:
+    """``ticks`` ticks in chunks; full telemetry batches and events handed back in between, as
+    the publisher thread does. ``measure``: the clock stamps them (and the timers, the profile)."""
+    cap, pub = d.capture, d.publisher
+    left = ticks
+    while left > 0:
+        k = min(CHUNK_TICKS, left)
+        clock.on = measure
+        if timers is not None:
+            timers.on = measure
+        if profile is not None and measure:
+            profile.enable()
+        d.loop.run(k)
+        if profile is not None and measure:
+            profile.disable()
+        clock.on = False
+        if timers is not None:
+            timers.on = False
+        while cap.ready:
+            cap.release(cap.ready.popleft())
+        pub.events.clear()
+        left -= k
+
+
+def drive(d, clock, n: int, timers: Timers | None = None, profile: cProfile.Profile | None = None):
+    """:func:`start`, then ``n`` measured ticks."""
+    start(d, clock)
+    run_ticks(d, clock, n, True, timers, profile)
+    check_running(d)
+
+
+def serve(rate_hz: float, models: str) -> int:
+    """For --against: build, start, print ``ready``, then per ``run`` line on stdin measure one
+    chunk of ticks and print its ticks' wall and CPU µs as one JSON line."""
+    d, clock = build(rate_hz, models, CHUNK_TICKS)
+    gc.collect()
+    start(d, clock)
+    print("ready", flush=True)
+    for line in sys.stdin:
+        if line.strip() != "run":
+            break
+        clock.i = 0
+        run_ticks(d, clock, CHUNK_TICKS, True)
+        check_running(d)
+        wall, cpu, _ = tick_spans(clock, [0])
+        print(json.dumps({"wall": wall.tolist(), "cpu": cpu.tolist()}), flush=True)
+    return 0
+
+
+def interleaved(trees: list[tuple[str, Path]], rate_hz: float, models: str, chunks: int) -> dict:
+    """Every tree in its own process, all built and started, then measured chunk by chunk in
+    turn (the order alternating): the machine's drifts fall on every tree alike."""
+    here = Path(__file__).resolve()
+    procs = {}
+    for label, tree in trees:
+        procs[label] = subprocess.Popen(
+            [sys.executable, str(here), "--serve", "--rate", str(rate_hz), "--models", models],
+            cwd=tree, env=dict(os.environ, PYTHONPATH=str(tree)), stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE, text=True)
+    try:
+        for label, p in procs.items():
+            if p.stdout.readline().strip() != "ready":
+                raise SystemExit(f"bench_tick: {label} did not start (see its stderr)")
+        got: dict[str, list[dict]] = {label: [] for label in procs}
+        order = list(procs)
+        for c in range(chunks):
+            for label in (order if c % 2 == 0 else order[::-1]):
+                p = procs[label]
+                p.stdin.write("run\n")
+                p.stdin.flush()
+                got[label].append(json.loads(p.stdout.readline()))
+    finally:
+        for p in procs.values():
+            if p.stdin:
+                p.stdin.close()
+            p.wait(30)
+    return got
 
 
 def _stats(us: np.ndarray) -> dict[str, float]:
@@ -346,8 +407,11 @@ def side_by_side(args, models: str) -> int:
         if not (tree / "ssgmt_rt" / "daemon.py").is_file():
             print(f"bench_tick: {tree} has no ssgmt_rt/daemon.py", file=sys.stderr)
             return 2
-    runs: dict[str, list[dict]] = {label: [] for label, _ in trees}
     load0 = os.getloadavg()[0]
+    # 1. the whole tick, interleaved chunk by chunk
+    chunks = interleaved(trees, args.rate, models, args.chunks)
+    # 2. the parts, a fresh process per tree and round, trees in turn
+    runs: dict[str, list[dict]] = {label: [] for label, _ in trees}
     for _ in range(args.rounds):
         for label, tree in trees:
             cmd = [sys.executable, str(here), "--json", "--ticks", str(args.ticks),
@@ -359,9 +423,23 @@ def side_by_side(args, models: str) -> int:
                 return 1
             runs[label].append(json.loads(done.stdout))
     load1 = os.getloadavg()[0]
-    print(f"daemon tick side by side at {args.rate:g} Hz: {args.ticks} ticks, {args.rounds} rounds "
-          f"(fresh process per tree and round, trees in turn), median over rounds; models {models}; "
-          f"load average {load0:.1f} -> {load1:.1f} on {os.cpu_count()} cores")
+    print(f"daemon tick side by side at {args.rate:g} Hz, models {models}; load average "
+          f"{load0:.1f} -> {load1:.1f} on {os.cpu_count()} cores")
+    print(f"whole tick: {args.chunks} chunks of {CHUNK_TICKS} ticks per tree, the trees' processes "
+          f"taking turns chunk by chunk")
+    print(f"{'':32s}{'median':>9s}{'mean':>9s}{'p99':>9s}  (us per tick)")
+    for label, got in chunks.items():
+        for what in ("wall", "cpu"):
+            f = _stats(np.concatenate([np.asarray(c[what]) for c in got]))
+            print(f"  {label + ', ' + ('wall' if what == 'wall' else 'thread CPU'):30s}"
+                  f"{f['median']:9.1f}{f['mean']:9.1f}{f['p99']:9.1f}")
+    ours = chunks[trees[0][0]]
+    for label, _ in trees[1:]:
+        ratios = [float(np.median(a["wall"]) / np.median(b["wall"]))
+                  for a, b in zip(ours, chunks[label])]
+        q = np.percentile(ratios, [25, 50, 75])
+        print(f"  this tree / {label}: chunk medians' ratio, median {q[1]:.3f} (quartiles "
+              f"{q[0]:.3f}-{q[2]:.3f})")
 
     def med(rounds, *path):
         vals = []
@@ -372,6 +450,8 @@ def side_by_side(args, models: str) -> int:
             vals.append(v)
         return statistics.median(vals)
 
+    print(f"by part: {args.ticks} ticks, {args.rounds} rounds (fresh process per tree and round, "
+          f"trees in turn), median over rounds")
     print(HEADER)
     for label, rounds in runs.items():
         print(f"{label}:")
@@ -394,7 +474,10 @@ def main(argv=None) -> int:
                     "cached calibration at this rate, made now if missing)")
     ap.add_argument("--against", action="append", default=[], metavar="DIR",
                     help="another source tree to measure side by side (repeatable)")
-    ap.add_argument("--rounds", type=int, default=3, help="rounds with --against")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the parts with --against")
+    ap.add_argument("--chunks", type=int, default=20, help=f"chunks of {CHUNK_TICKS} ticks per "
+                    "tree for the interleaved whole tick with --against")
+    ap.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--profile", type=int, nargs="?", const=30, metavar="N",
                     help="print the top N cProfile entries (default 30)")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
@@ -402,6 +485,8 @@ def main(argv=None) -> int:
     if args.ticks < 100 or args.rounds < 1:
         ap.error("--ticks must be >= 100 and --rounds >= 1")
     models = resolve_models(args.rate, args.models)
+    if args.serve:
+        return serve(args.rate, models)
     if args.profile is not None:
         profile_run(args.rate, models, args.ticks, args.profile)
         return 0
