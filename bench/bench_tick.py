@@ -318,16 +318,12 @@ def tick_spans(clock: StampClock, chunk_starts: list[int]) -> tuple[np.ndarray, 
 
 
 def measure(rate_hz: float, models: str, n: int) -> dict:
-    """{"total": {...}, "cpu": {...}, "parts": {part: {...}}, "bookkeeping": mean µs}."""
-    starts = list(range(0, n, CHUNK_TICKS))
-    d, clock = build(rate_hz, models, n)
-    gc.collect()
-    drive(d, clock, n)
-    wall, cpu, _ = tick_spans(clock, starts)
-    out = {"ticks": int(len(wall)), "total": _stats(wall), "cpu": _stats(cpu),
-           "rrms_check": _tracking(d)}
-    d.rig.close()
+    """{"total": {...}, "cpu": {...}, "parts": {part: {...}}, "bookkeeping": mean µs}. The timed
+    run first, the whole tick second: the first run in a process is the noisier (seen: its median
+    10-40 % above the second's, on either tree)."""
+    from ssgmt_rt import loop as loop_module
 
+    starts = list(range(0, n, CHUNK_TICKS))
     timers = Timers(n)
     d2, clock2 = build(rate_hz, models, n, timers)
     # index the part timers by the stamp count: each stamp starts the tick it times
@@ -338,7 +334,10 @@ def measure(rate_hz: float, models: str, n: int) -> dict:
         timers.tick = clock2.i - 1 if clock2.on else 0
     clock2.sleep_until = sleep_until
     gc.collect()
-    drive(d2, clock2, n, timers)
+    try:
+        drive(d2, clock2, n, timers)
+    finally:
+        loop_module.gc = gc                    # build() timed the loop's collections
     wall2, _, keep = tick_spans(clock2, starts)
     own_ns = timer_cost_ns()
     spent = {p: np.array(timers.spent[p][:len(keep)], dtype=float)[keep] for p in _TIMED}
@@ -347,6 +346,15 @@ def measure(rate_hz: float, models: str, n: int) -> dict:
     # each part less its timer's own reading (a no-op timed alone); gc only where it ran
     parts = {p: _stats(np.maximum(spent[p] - own_ns * (spent[p] > 0), 0.0) * 1e-3) for p in PARTS}
     d2.rig.close()
+    del d2, clock2, timers, spent
+
+    d, clock = build(rate_hz, models, n)
+    gc.collect()
+    drive(d, clock, n)
+    wall, cpu, _ = tick_spans(clock, starts)
+    out = {"ticks": int(len(wall)), "total": _stats(wall), "cpu": _stats(cpu),
+           "rrms_check": _tracking(d)}
+    d.rig.close()
     out["parts"] = parts
     out["timed_total"] = _stats(wall2)
     out["timer_ns"] = own_ns
