@@ -285,12 +285,23 @@ def main(argv=None) -> int:
             np.savez(args.dump, **cols)
         ticks = t1 - t0
         misses = st1["loop"]["overruns"] - st0["loop"]["overruns"]
+        # While catching up after a stall the loop runs overdue ticks back to back: each one takes
+        # the period minus the lateness it recovers. The smaller that cost, the fewer ticks a stall
+        # makes late (about stall / (period - cost)).
+        period_us = 1e6 / args.rate
+        tk = cols["tick"]
+        over = (late[:-1] > 3 * period_us) & (late[1:] > 2 * period_us) & (np.diff(tk) == 1)
+        catch_up = period_us + late[1:][over] - late[:-1][over]
         result.update({
             "ticks": ticks, "misses": misses, "miss_pct": 100.0 * misses / max(ticks, 1),
             "late_us": {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
                         "max": float(late.max())},
             "compute_us": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)),
                            "max": float(comp.max())},
+            "catch_up": {"overdue_ticks": int(over.sum()),
+                         "tick_cost_p50_us": float(np.median(catch_up)) if over.any() else None,
+                         "compute_p50_us": (float(np.median(comp[:-1][over])) if over.any()
+                                            else None)},
             "reader": {"ticks_seen": int(len(cols["tick"])), "seq_gaps": reader.sub.gaps,
                        "lost_ticks": reader.sub.lost_ticks},
             "daemon_dropped_ticks": st1["telemetry"]["ticks_dropped"],
@@ -326,6 +337,10 @@ def main(argv=None) -> int:
     elif c:
         print(f"  cyclictest: {c.get('error')}")
     print(f"  compute           p50 {cu['p50']:7.1f} us  p99 {cu['p99']:7.1f} us  max {cu['max']:8.1f} us")
+    cu = r["catch_up"]
+    if cu["overdue_ticks"]:
+        print(f"  catching up: {cu['overdue_ticks']} overdue ticks run back to back, each taking "
+              f"p50 {cu['tick_cost_p50_us']:.1f} us (compute {cu['compute_p50_us']:.1f} us of it)")
     rd = r["reader"]
     print(f"  subscriber that reads: {rd['ticks_seen']} ticks, {rd['seq_gaps']} sequence gaps, "
           f"{rd['lost_ticks']} ticks lost; stalled subscriber: daemon dropped "
