@@ -458,6 +458,8 @@ def side_by_side(args, models: str) -> int:
             vals.append(v)
         return statistics.median(vals)
 
+    if not args.rounds:
+        return 0
     print(f"by part: {args.ticks} ticks, {args.rounds} rounds (fresh process per tree and round, "
           f"trees in turn), median over rounds")
     print(HEADER)
@@ -490,8 +492,9 @@ def main(argv=None) -> int:
                     help="print the top N cProfile entries (default 30)")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.ticks < 100 or args.rounds < 1:
-        ap.error("--ticks must be >= 100 and --rounds >= 1")
+    if args.ticks < 100 or args.rounds < 0 or args.chunks < 1:
+        ap.error("--ticks must be >= 100, --rounds >= 0 (0: with --against, the whole tick only) "
+                 "and --chunks >= 1")
     models = resolve_models(args.rate, args.models)
     if args.serve:
         return serve(args.rate, models)
