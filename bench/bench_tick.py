@@ -353,7 +353,7 @@ def measure(rate_hz: float, models: str, n: int) -> dict:
     drive(d, clock, n)
     wall, cpu, _ = tick_spans(clock, starts)
     out = {"ticks": int(len(wall)), "total": _stats(wall), "cpu": _stats(cpu),
-           "rrms_check": _tracking(d)}
+           "last_tick": _tracking(d)}
     d.rig.close()
     out["parts"] = parts
     out["timed_total"] = _stats(wall2)
@@ -471,7 +471,7 @@ def side_by_side(args, models: str) -> int:
                          for p in PARTS},
                "bookkeeping": med(rounds, "bookkeeping")}
         print_result("", agg, args.rate)
-        checks = {json.dumps(r["rrms_check"], sort_keys=True) for r in rounds}
+        checks = {json.dumps(r["last_tick"], sort_keys=True) for r in rounds}
         print(f"  controller at the last tick: {' / '.join(sorted(checks))}")
     return 0
 
