@@ -168,7 +168,8 @@ def build(rate_hz: float, models: str, n_stamps: int, timers: Timers | None = No
     from ssgmt_rt.loop import loop_from_config
     from ssgmt_rt.supervisor import Supervisor
 
-    cfg = daemon_config(rate_hz, Path(tempfile.mkdtemp(prefix="bench-tick-")), models)
+    # the runtime directory is only named (no socket is bound): nothing is created there
+    cfg = daemon_config(rate_hz, Path(tempfile.gettempdir()) / "bench-tick-no-sockets", models)
     d = Daemon.from_config(cfg)
     period = d.loop_cfg.period_s
     caps = d.rig.open(period)
