@@ -199,13 +199,14 @@ N_COLS = len(COLUMN_NAMES)
 
 
 class _Batch:
-    __slots__ = ("rows", "n", "tick0", "t_wall0")
+    __slots__ = ("rows", "n", "tick0", "t_wall0", "frames")
 
     def __init__(self, size: int):
         self.rows: list[tuple | None] = [None] * size   # the loop stores row tuples (no conversion)
         self.n = 0
         self.tick0 = 0
         self.t_wall0 = 0.0                               # wall time when the first row was captured
+        self.frames: list[bytes] | None = None           # the encoded state frame, if made already
 
     def columns(self) -> dict[str, np.ndarray]:
         """The publisher's side: rows → float64 columns."""
@@ -218,9 +219,17 @@ class TelemetryCapture:
 
     If the publisher falls behind and every batch is in use, the tick is dropped and counted
     (``dropped_ticks``): the loop never waits.
+
+    ``encoder(batch, seq) -> frames``, when given, encodes a full batch in the loop's thread, right
+    after the tick that filled it (in its slack), so that the publisher thread only sends: it then
+    holds the GIL for a few µs per frame instead of ~30 µs, which at 5 kHz overlapped the next
+    tick's wake-up (docs/BENCHMARKS.md). ``seq`` counts the state frames encoded.
     """
 
-    def __init__(self, period_s: float, batch_s: float, n_buffers: int):
+    def __init__(self, period_s: float, batch_s: float, n_buffers: int,
+                 encoder: Callable[["_Batch", int], list[bytes]] | None = None):
+        self.encoder = encoder
+        self.encoded = 0
         self.batch_n = max(1, int(round(batch_s / period_s)))
         self.free: collections.deque[_Batch] = collections.deque(_Batch(self.batch_n)
                                                                  for _ in range(n_buffers))
@@ -245,19 +254,24 @@ class TelemetryCapture:
         b.n = n = n + 1
         self.captured_ticks += 1
         if n == self.batch_n:
-            self.ready.append(b)
-            self.cur = None
-            self.wake.set()
+            self._hand_over(b)
+
+    def _hand_over(self, b: "_Batch") -> None:
+        if self.encoder is not None:
+            b.frames = self.encoder(b, self.encoded)
+            self.encoded += 1
+        self.ready.append(b)
+        self.cur = None
+        self.wake.set()
 
     def flush(self) -> None:
         """Hand over a partly filled batch (the loop's thread, e.g. when it stops)."""
         b = self.cur
         if b is not None and b.n:
-            self.ready.append(b)
-            self.cur = None
-            self.wake.set()
+            self._hand_over(b)
 
     def release(self, b: _Batch) -> None:
+        b.frames = None
         self.free.append(b)
 
 
@@ -347,9 +361,10 @@ class Publisher(threading.Thread):
                 while cap.ready:
                     b = cap.ready.popleft()
                     try:
-                        cols = b.columns()
-                        frames = encode_state_frame(self.seq["state"], cols, b.n, b.tick0, enums,
-                                                    cap.dropped_ticks, t_wall0=b.t_wall0)
+                        frames = b.frames
+                        if frames is None:
+                            frames = encode_state_frame(self.seq["state"], b.columns(), b.n, b.tick0,
+                                                        enums, cap.dropped_ticks, t_wall0=b.t_wall0)
                     finally:
                         cap.release(b)
                     self._send(sock, "state", frames)
@@ -604,7 +619,14 @@ class Daemon:
             raise ConfigError("supervisor.stroke_max_um",
                               f"must not exceed the rig's stroke {caps.stroke_m * 1e6:g} um, got "
                               f"{self.sup_cfg.stroke_max_um:g}")
-        self.capture = TelemetryCapture(period, self.dcfg.telemetry_batch_s, self.dcfg.telemetry_buffers)
+        enums = {"state": list(STATES), "mode": list(self.mode_names)}
+
+        def encode_batch(b: _Batch, seq: int) -> list[bytes]:     # the loop's thread
+            return encode_state_frame(seq, b.columns(), b.n, b.tick0, enums,
+                                      self.capture.dropped_ticks, t_wall0=b.t_wall0)
+
+        self.capture = TelemetryCapture(period, self.dcfg.telemetry_batch_s, self.dcfg.telemetry_buffers,
+                                        encoder=encode_batch)
         self.publisher = Publisher(self, self.telemetry_endpoint, self.keys, self.sec_cfg.insecure)
         self.sup = Supervisor(ctrl, self.sup_cfg, period_s=period,
                               safe_current_a=caps.safe_current_a,

@@ -113,3 +113,37 @@ def test_any_arguments_are_accepted_only_if_they_fit_the_schema(cmd, args):
     schema = COMMANDS[cmd]
     assert set(out) <= set(schema)
     assert all(k in out for k, (_, req) in schema.items() if req)
+
+
+def test_a_capture_with_an_encoder_hands_over_frames_encoded_in_the_loop_thread():
+    """daemon.TelemetryCapture(encoder=...): a full batch is encoded right where the loop's thread
+    captured its last row, with consecutive state sequence numbers; the publisher gets the frames
+    ready (the batch's rows decode to what was captured); a partial batch is encoded on flush;
+    released batches carry no stale frames."""
+    import threading
+
+    from ssgmt_rt.daemon import COLUMN_NAMES, TelemetryCapture
+    from ssgmt_rt.protocol import decode_frame, encode_state_frame
+
+    threads = []
+
+    def encoder(b, seq):
+        threads.append(threading.get_ident())
+        return encode_state_frame(seq, b.columns(), b.n, b.tick0, {"state": [], "mode": []}, 0,
+                                  t_wall0=b.t_wall0)
+
+    cap = TelemetryCapture(1e-3, 2e-3, 4, encoder=encoder)
+    width = len(COLUMN_NAMES)
+    for k in range(5):
+        cap.capture(tuple(float(k) for _ in range(width)))
+    assert len(cap.ready) == 2 and cap.cur is not None          # two full batches, one row pending
+    assert threads == [threading.get_ident()] * 2
+    cap.flush()
+    batches = [cap.ready.popleft() for _ in range(3)]
+    msgs = [decode_frame(b.frames) for b in batches]
+    assert [m["seq"] for m in msgs] == [0, 1, 2]
+    assert [m["n"] for m in msgs] == [2, 2, 1]
+    assert [list(m["cols"]["tick"]) for m in msgs] == [[0, 1], [2, 3], [4]]
+    for b in batches:
+        cap.release(b)
+    assert all(b.frames is None for b in cap.free)
