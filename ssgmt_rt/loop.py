@@ -389,23 +389,40 @@ class LoopStats:
         elif self.consecutive_misses:
             self.consecutive_misses = 0
 
-    @staticmethod
-    def _percentile(cum: np.ndarray, q: float, bin_s: float, max_s: float) -> float:
-        """From a cumulative histogram (numpy; the reader's thread holds the GIL only briefly)."""
-        total = int(cum[-1]) if len(cum) else 0
-        if total == 0:
-            return 0.0
-        i = int(np.searchsorted(cum, q * total, side="left"))
-        return min((i + 1) * bin_s, max_s)
+    _BLOCK = 100          # bins per block of the two-level percentile search
 
-    def _cum(self, kind: str) -> np.ndarray:
-        hist = self.late_hist if kind == "late" else self.compute_hist
-        return np.cumsum(np.frombuffer(hist, dtype=np.int64))
+    @classmethod
+    def _percentiles(cls, hist: np.ndarray, qs: tuple[float, ...], bin_s: float,
+                     max_s: float) -> list[float]:
+        """The ``qs`` percentiles of a histogram snapshot: each the upper edge of the first bin
+        whose cumulative count reaches ``q`` of the total (capped at the exact maximum). Searched
+        block by block — sums of ``_BLOCK`` bins, then the cumulative counts inside one block —
+        so that the reader (the publisher, at 10 Hz) makes only short numpy calls: a cumulative
+        sum over all 20 000 bins held the GIL for ~50 µs, delaying the loop's wake-up at 5 kHz."""
+        total = int(hist.sum())
+        if total == 0:
+            return [0.0 for _ in qs]
+        blk = cls._BLOCK
+        cum_blocks = np.cumsum(np.add.reduceat(hist, np.arange(0, len(hist), blk)))
+        out = []
+        for q in qs:
+            target = math.ceil(q * total)    # integer counts: the first cumulative >= q·total
+            bi = int(np.searchsorted(cum_blocks, target, side="left"))
+            base = int(cum_blocks[bi - 1]) if bi else 0
+            seg = np.cumsum(hist[bi * blk:(bi + 1) * blk]) + base
+            i = bi * blk + int(np.searchsorted(seg, target, side="left"))
+            out.append(min((i + 1) * bin_s, max_s))
+        return out
+
+    def _snapshot(self, kind: str) -> np.ndarray:
+        """A copy of one histogram (the loop's thread keeps counting into the original)."""
+        return np.frombuffer(self.late_hist if kind == "late" else self.compute_hist,
+                             dtype=np.int64).copy()
 
     def percentile_us(self, kind: str, q: float) -> float:
         """``kind`` "late" or "compute"; ``q`` in [0, 1]."""
         mx = self.late_max_s if kind == "late" else self.compute_max_s
-        return 1e6 * self._percentile(self._cum(kind), q, self.bin_s, mx)
+        return 1e6 * self._percentiles(self._snapshot(kind), (q,), self.bin_s, mx)[0]
 
     def late_histogram_us(self) -> tuple[list[float], list[int]]:
         """(bin lower edges in µs, counts) up to the last non-empty bin (the overflow bin last)."""
@@ -416,11 +433,11 @@ class LoopStats:
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready figures: what ``ssgmt status --json`` shows under ``loop``."""
-        late = self._cum("late")
-        comp = self._cum("compute")
         b = self.bin_s
         lmax, cmax = self.late_max_s, self.compute_max_s
         ticks = self.ticks
+        late50, late99 = self._percentiles(self._snapshot("late"), (0.5, 0.99), b, lmax)
+        comp50, comp99 = self._percentiles(self._snapshot("compute"), (0.5, 0.99), b, cmax)
 
         def us(x: float) -> float:
             return round(1e6 * x, 1)
@@ -436,12 +453,12 @@ class LoopStats:
             "last_miss_t_s": None if math.isnan(self.last_miss_t_s) else self.last_miss_t_s,
             "last_miss_wall_s": None if math.isnan(self.last_miss_wall_s) else self.last_miss_wall_s,
             "io_errors": self.io_errors,
-            "late_us": {"p50": us(self._percentile(late, 0.5, b, lmax)),
-                        "p99": us(self._percentile(late, 0.99, b, lmax)),
+            "late_us": {"p50": us(late50),
+                        "p99": us(late99),
                         "max": us(lmax),
                         "mean": us(self.late_sum_s / ticks) if ticks else 0.0},
-            "compute_us": {"p50": us(self._percentile(comp, 0.5, b, cmax)),
-                           "p99": us(self._percentile(comp, 0.99, b, cmax)),
+            "compute_us": {"p50": us(comp50),
+                           "p99": us(comp99),
                            "max": us(cmax),
                            "mean": us(self.compute_sum_s / ticks) if ticks else 0.0},
         }

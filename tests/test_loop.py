@@ -165,6 +165,34 @@ def test_stats_percentiles_on_known_values():
     assert st.last_miss_t_s == 2.5 and st.misses == 1
 
 
+def test_block_wise_percentiles_equal_a_plain_cumulative_search():
+    """LoopStats._percentiles (sums of 100-bin blocks, then one block) finds the same bin as a
+    cumulative sum over the whole histogram, for sparse and dense histograms, block edges, the
+    overflow bin and q = 0 / 1."""
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    n = 20_001
+    cases = [np.zeros(n, np.int64)]
+    for k in range(40):
+        h = np.zeros(n, np.int64)
+        idx = rng.integers(0, n if k % 3 else 400, size=int(rng.integers(1, 5000)))
+        np.add.at(h, idx, 1)
+        if k % 5 == 0:
+            h[99] += 7; h[100] += 3; h[-1] += 2      # both sides of a block edge, overflow
+        cases.append(h)
+    qs = (0.0, 0.1, 0.5, 0.9, 0.99, 0.999, 1.0)
+    for h in cases:
+        got = LoopStats._percentiles(h, qs, 1e-6, 1.0)
+        cum = np.cumsum(h)
+        if cum[-1] == 0:
+            assert got == [0.0] * len(qs)
+            continue
+        want = [min((int(np.searchsorted(cum, q * cum[-1], side="left")) + 1) * 1e-6, 1.0)
+                for q in qs]
+        assert got == want
+
+
 def test_loop_config_errors_name_the_key():
     with pytest.raises(ConfigError, match=r"loop\.rate_hz: must be >= 100"):
         load_section(LoopConfig, {"rate_hz": 50}, "loop")
