@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from side_by_side import fresh_runs  # noqa: E402  (bench/ is the script's directory)
+
 PERIOD_S = 1e-3
 COLUMNS = ("median", "mean", "p99", "cpu")
 
@@ -215,19 +217,13 @@ def side_by_side(args) -> int:
         if not (tree / "drivers" / "sim" / "rig.py").is_file():
             print(f"bench_rig: {tree} has no drivers/sim/rig.py", file=sys.stderr)
             return 2
-    runs: dict[str, list[dict]] = {label: [] for label, _ in trees}
     load0 = os.getloadavg()[0]
-    for _ in range(args.rounds):
-        for label, tree in trees:
-            cmd = [sys.executable, str(here), "--json", "--ticks", str(args.ticks)]
-            if args.config:
-                cmd += ["--config", str(Path(args.config).resolve())]
-            env = dict(os.environ, PYTHONPATH=str(tree))
-            done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
-            if done.returncode != 0:
-                print(done.stderr, file=sys.stderr)
-                return 1
-            runs[label].append(json.loads(done.stdout))
+    extra = ["--ticks", str(args.ticks)]
+    if args.config:
+        extra += ["--config", str(Path(args.config).resolve())]
+    runs = fresh_runs(here, extra, trees, args.rounds)
+    if runs is None:
+        return 1
     load1 = os.getloadavg()[0]
     print(f"sim rig side by side: {args.ticks} ticks per profile, {args.rounds} rounds (fresh process "
           f"per tree and round, trees in turn), median over rounds; load average {load0:.1f} -> "

@@ -56,6 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
+from side_by_side import fresh_runs  # noqa: E402  (bench/ is the script's directory)
+
 SINE = {"kind": "sine", "amplitude_um": 20.0, "frequency_hz": 3.0, "offset_um": 40.0}
 PARTS = ("rig read", "rig write", "fault monitor", "supervisor (without the controller)",
          "controller", "observer + telemetry capture", "gc")
@@ -163,7 +165,7 @@ class _GcShim:
 def build(rate_hz: float, models: str, n_stamps: int, timers: Timers | None = None):
     """The daemon's loop-thread objects (Daemon.start without sockets and threads)."""
     from ssgmt_rt import loop as loop_module
-    from ssgmt_rt.daemon import Daemon, Publisher, TelemetryCapture
+    from ssgmt_rt.daemon import Daemon, Publisher
     from ssgmt_rt.faults import FaultMonitor, loop_cause, monitored_tick
     from ssgmt_rt.loop import loop_from_config
     from ssgmt_rt.supervisor import Supervisor
@@ -176,7 +178,7 @@ def build(rate_hz: float, models: str, n_stamps: int, timers: Timers | None = No
     d.controller = d.controller_factory(period, caps)
     ctrl = d.controller
     d.mode_names = tuple(getattr(ctrl, "MODES", None) or getattr(ctrl, "modes", None) or ())
-    d.capture = TelemetryCapture(period, d.dcfg.telemetry_batch_s, d.dcfg.telemetry_buffers)
+    d.capture = d._make_capture(period)           # encodes each full batch, as in the daemon
     d.publisher = Publisher(d, d.telemetry_endpoint)          # not started: events queue up
     d.sup = Supervisor(ctrl, d.sup_cfg, period_s=period, safe_current_a=caps.safe_current_a,
                        current_limit_a=caps.current_limit_a, enable_output=d.rig.enable_output,
@@ -420,17 +422,10 @@ def side_by_side(args, models: str) -> int:
     # 1. the whole tick, interleaved chunk by chunk
     chunks = interleaved(trees, args.rate, models, args.chunks)
     # 2. the parts, a fresh process per tree and round, trees in turn
-    runs: dict[str, list[dict]] = {label: [] for label, _ in trees}
-    for _ in range(args.rounds):
-        for label, tree in trees:
-            cmd = [sys.executable, str(here), "--json", "--ticks", str(args.ticks),
-                   "--rate", str(args.rate), "--models", models]
-            env = dict(os.environ, PYTHONPATH=str(tree))
-            done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
-            if done.returncode != 0:
-                print(done.stderr, file=sys.stderr)
-                return 1
-            runs[label].append(json.loads(done.stdout))
+    runs = fresh_runs(here, ["--ticks", str(args.ticks), "--rate", str(args.rate), "--models", models],
+                      trees, args.rounds)
+    if runs is None:
+        return 1
     load1 = os.getloadavg()[0]
     print(f"daemon tick side by side at {args.rate:g} Hz, models {models}; load average "
           f"{load0:.1f} -> {load1:.1f} on {os.cpu_count()} cores")

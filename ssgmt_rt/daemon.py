@@ -619,14 +619,7 @@ class Daemon:
             raise ConfigError("supervisor.stroke_max_um",
                               f"must not exceed the rig's stroke {caps.stroke_m * 1e6:g} um, got "
                               f"{self.sup_cfg.stroke_max_um:g}")
-        enums = {"state": list(STATES), "mode": list(self.mode_names)}
-
-        def encode_batch(b: _Batch, seq: int) -> list[bytes]:     # the loop's thread
-            return encode_state_frame(seq, b.columns(), b.n, b.tick0, enums,
-                                      self.capture.dropped_ticks, t_wall0=b.t_wall0)
-
-        self.capture = TelemetryCapture(period, self.dcfg.telemetry_batch_s, self.dcfg.telemetry_buffers,
-                                        encoder=encode_batch)
+        self.capture = self._make_capture(period)
         self.publisher = Publisher(self, self.telemetry_endpoint, self.keys, self.sec_cfg.insecure)
         self.sup = Supervisor(ctrl, self.sup_cfg, period_s=period,
                               safe_current_a=caps.safe_current_a,
@@ -676,6 +669,19 @@ class Daemon:
         sys.setswitchinterval(self.dcfg.switch_interval_s)
         self.loop_thread = threading.Thread(target=self._loop_main, name="ssgmt-loop", daemon=True)
         self.loop_thread.start()
+
+    def _make_capture(self, period_s: float) -> TelemetryCapture:
+        """The telemetry capture of the loop's thread, which also encodes each full batch (the
+        publisher thread only sends it)."""
+        enums = {"state": list(STATES), "mode": list(self.mode_names)}
+
+        def encode_batch(b: _Batch, seq: int) -> list[bytes]:     # the loop's thread
+            return encode_state_frame(seq, b.columns(), b.n, b.tick0, enums,
+                                      cap.dropped_ticks, t_wall0=b.t_wall0)
+
+        cap = TelemetryCapture(period_s, self.dcfg.telemetry_batch_s, self.dcfg.telemetry_buffers,
+                               encoder=encode_batch)
+        return cap
 
     def _make_observer(self):
         daemon = self
