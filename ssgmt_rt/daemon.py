@@ -699,13 +699,14 @@ class Daemon:
         zero_k = -(1 << 62)
         zero_ctrl = None
         zero_um = 0.0
+        zero_every = max(1, int(round(1.0 / self.loop_cfg.period_s)))     # ticks in a second
         capture = cap.capture
 
         def observer(k, t_s, s, u, late, compute):
             nonlocal zero_k, zero_ctrl, zero_um
             st = sup.state
             ctrl = sup.controller      # read each tick: load_models may swap it
-            if k - zero_k >= 1000 or zero_ctrl is not ctrl:
+            if k - zero_k >= zero_every or zero_ctrl is not ctrl:
                 models = getattr(ctrl, "models", None)
                 zero_um = reference_zero_um(models, s.temperature_c) if models is not None else 0.0
                 zero_k, zero_ctrl = k, ctrl
