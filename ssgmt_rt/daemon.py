@@ -46,11 +46,13 @@ file and what to do). The daemon always starts ``idle``: it never resumes motion
 
 from __future__ import annotations
 
+import array
 import collections
 import logging
 import math
 import os
 import signal
+import struct
 import sys
 import tempfile
 import threading
@@ -198,19 +200,25 @@ COLUMN_NAMES = tuple(name for name, _ in STATE_COLUMNS)
 N_COLS = len(COLUMN_NAMES)
 
 
+_ROW = struct.Struct(f"{N_COLS}d")
+
+
 class _Batch:
-    __slots__ = ("rows", "n", "tick0", "t_wall0", "frames")
+    __slots__ = ("buf", "n", "tick0", "t_wall0", "frames")
 
     def __init__(self, size: int):
-        self.rows: list[tuple | None] = [None] * size   # the loop stores row tuples (no conversion)
+        # rows packed as float64 into a preallocated buffer: no row object stays alive, so the
+        # loop's young-generation collections find almost nothing to traverse (tuples kept in a
+        # list made each one cost ~300 µs at 5 kHz: 1000 ticks of live rows)
+        self.buf = array.array("d", bytes(8 * N_COLS * size))
         self.n = 0
         self.tick0 = 0
         self.t_wall0 = 0.0                               # wall time when the first row was captured
         self.frames: list[bytes] | None = None           # the encoded state frame, if made already
 
     def columns(self) -> dict[str, np.ndarray]:
-        """The publisher's side: rows → float64 columns."""
-        arr = np.array(self.rows[:self.n], dtype=float).reshape(self.n, N_COLS)
+        """Rows → float64 columns: views into the buffer, valid until the batch is released."""
+        arr = np.frombuffer(self.buf, dtype=float, count=self.n * N_COLS).reshape(self.n, N_COLS)
         return {name: arr[:, j] for j, name in enumerate(COLUMN_NAMES)}
 
 
@@ -238,6 +246,10 @@ class TelemetryCapture:
         self.dropped_ticks = 0
         self.captured_ticks = 0
         self.wake = threading.Event()
+        # below this many free batches the loop's thread lets the publisher run (a GIL switch) at
+        # each hand-over: a catch-up after a stall runs ticks back to back without ever sleeping,
+        # and would otherwise outrun the publisher and drop ticks
+        self.low_water = max(1, n_buffers // 4)
 
     def capture(self, row: tuple) -> None:
         b = self.cur
@@ -250,7 +262,7 @@ class TelemetryCapture:
             b.tick0 = int(row[0])
             b.t_wall0 = time.time()
         n = b.n
-        b.rows[n] = row
+        _ROW.pack_into(b.buf, 8 * N_COLS * n, *row)
         b.n = n = n + 1
         self.captured_ticks += 1
         if n == self.batch_n:
@@ -263,6 +275,8 @@ class TelemetryCapture:
         self.ready.append(b)
         self.cur = None
         self.wake.set()
+        if len(self.free) < self.low_water:
+            time.sleep(0)
 
     def flush(self) -> None:
         """Hand over a partly filled batch (the loop's thread, e.g. when it stops)."""
