@@ -238,6 +238,7 @@ class TelemetryCapture:
                  encoder: Callable[["_Batch", int], list[bytes]] | None = None):
         self.encoder = encoder
         self.encoded = 0
+        self.encode_errors = 0
         self.batch_n = max(1, int(round(batch_s / period_s)))
         self.free: collections.deque[_Batch] = collections.deque(_Batch(self.batch_n)
                                                                  for _ in range(n_buffers))
@@ -270,7 +271,11 @@ class TelemetryCapture:
 
     def _hand_over(self, b: "_Batch") -> None:
         if self.encoder is not None:
-            b.frames = self.encoder(b, self.encoded)
+            try:
+                b.frames = self.encoder(b, self.encoded)
+            except Exception:          # never the loop's problem: the publisher encodes it itself
+                b.frames = None
+                self.encode_errors += 1
             self.encoded += 1
         self.ready.append(b)
         self.cur = None
@@ -346,7 +351,7 @@ class Publisher(threading.Thread):
         return {"frames_sent": self.sent_frames, "send_errors": self.send_errors,
                 "ticks_captured": cap.captured_ticks, "ticks_dropped": cap.dropped_ticks,
                 "events_dropped": self.events_dropped, "batch_ticks": cap.batch_n,
-                "seq": dict(self.seq)}
+                "encode_errors": cap.encode_errors, "seq": dict(self.seq)}
 
     def run(self) -> None:
         d = self.d

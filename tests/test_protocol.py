@@ -147,3 +147,11 @@ def test_a_capture_with_an_encoder_hands_over_frames_encoded_in_the_loop_thread(
     for b in batches:
         cap.release(b)
     assert all(b.frames is None for b in cap.free)
+
+    def broken(b, seq):
+        raise ValueError("cannot encode")
+
+    cap = TelemetryCapture(1e-3, 2e-3, 4, encoder=broken)      # the loop's thread must not fail
+    for k in range(2):
+        cap.capture(tuple(float(k) for _ in range(width)))
+    assert len(cap.ready) == 1 and cap.ready[0].frames is None and cap.encode_errors == 1
