@@ -169,9 +169,9 @@ def hold_cpu_resume_latency(cpus: Iterable[int], latency_us: int,
     ``restore`` lists ``(path, previous value)`` for :func:`release_cpu_resume_latency`.
 
     Why not always the global request: it keeps *every* CPU polling when idle. On this project's
-    test VM that made the host deschedule the VM (steal time ~1 % and 5-25 ms stalls, several per
-    half minute, in cyclictest as in the daemon); polling only on the loop's CPU removed them
-    (docs/BENCHMARKS.md). Unlike the file descriptor of the global request, a sysfs value outlives a
+    test VM that made the host deschedule the VM (cyclictest alone: steal 0.7-0.9 % of the time and
+    3-4 stalls of 5 ms or more per half minute; polling only on its CPU: 0-10 ms of steal, 0-1 such
+    stalls; bench/bench_platform.py, docs/BENCHMARKS.md). Unlike the file descriptor of the global request, a sysfs value outlives a
     killed process: a value found already set to ours is reported, and reset to "0" (no constraint)
     on release."""
     if not (isinstance(latency_us, int) and latency_us >= 0):
