@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -55,6 +54,7 @@ from ssgmt_rt.client import Client  # noqa: E402
 from ssgmt_rt.commands_daemon import (ensure_sim_calibration, start_daemon_process,  # noqa: E402
                                       stop_daemon_process, wait_ready)
 from ssgmt_rt.config import default_config_path, read_yaml  # noqa: E402
+from bench_platform import parse_cyclictest, run_once  # noqa: E402  (bench/ is the script's directory)
 
 SINE = {"kind": "sine", "amplitude_um": 20.0, "frequency_hz": 3.0, "offset_um": 40.0}
 
@@ -165,33 +165,7 @@ def run_cyclictest(interval_us: int, duration_s: float, priority: int, lock: boo
     if r.returncode != 0:
         out["error"] = (r.stderr or r.stdout).strip()[-300:]
         return
-    hist = {}
-    for line in r.stdout.splitlines():
-        m = re.match(r"^(\d+)\s+(\d+)\s*$", line)
-        if m:
-            hist[int(m.group(1))] = int(m.group(2))
-    mx = re.search(r"# Max Latencies:\s+(\d+)", r.stdout)
-    ov = re.search(r"# Histogram Overflows:\s+(\d+)", r.stdout)
-    us = np.array(sorted(hist))
-    n = np.array([hist[k] for k in us])
-    total = n.sum() + (int(ov.group(1)) if ov else 0)
-    cum = np.cumsum(n)
-
-    def pct(q):
-        i = int(np.searchsorted(cum, q * total))
-        return float(us[min(i, len(us) - 1)])
-
-    # Periods cyclictest missed, counted as the loop counts its misses: a wake-up an interval late
-    # or more, plus the intervals it skipped (after a late wake-up it waits for the next deadline
-    # still ahead: those samples are never taken). The expected count is duration / interval.
-    expected = int(round(duration_s * 1e6 / interval_us))
-    late_ge = int(n[us >= interval_us].sum()) + (int(ov.group(1)) if ov else 0)
-    skipped = max(0, expected - int(total))
-    out.update({"samples": int(total), "p50_us": pct(0.5), "p99_us": pct(0.99),
-                "max_us": float(mx.group(1)) if mx else float(us[n > 0].max()),
-                "expected_samples": expected, "late_ge_interval": late_ge, "skipped": skipped,
-                "missed_periods": late_ge + skipped,
-                "missed_pct": 100.0 * (late_ge + skipped) / max(expected, 1)})
+    out.update(parse_cyclictest(r.stdout, duration_s, interval_us))
 
 
 def proc_memory_mb(pid: int) -> dict:
@@ -239,7 +213,6 @@ def main(argv=None) -> int:
     if not args.no_cyclictest and args.cyclictest_when == "before":
         if args.priority <= 0:
             raise SystemExit("bench_loop: --cyclictest-when before needs --priority > 0")
-        from bench_platform import run_once
         cyc_cpus, cyc_request = cyclictest_placement(cfg["loop"])
         print(f"bench_loop: cyclictest alone first, {args.duration:g} s", file=sys.stderr)
         cyc = run_once("global" if cyc_request else ("this-cpu" if cyc_cpus else "none"),

@@ -27,11 +27,14 @@ import re
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from ssgmt_rt.loop import hold_cpu_resume_latency, release_cpu_resume_latency  # noqa: E402
+
 ARRANGEMENTS = ("global", "this-cpu", "none")
-SYSFS = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
 
 
 def steal_ms() -> float:
@@ -54,28 +57,31 @@ def run_once(arrangement: str, duration_s: int, cpu: int | None, priority: int,
         cmd.append(f"-a{cpu}")
     if arrangement != "global":
         cmd.append("--laptop")
-    path, prev = SYSFS.format(cpu=cpu if cpu is not None else 0), None
-    if arrangement == "this-cpu":
-        try:
-            with open(path) as f:
-                prev = f.read().strip()
-            with open(path, "w") as f:
-                f.write("n/a")
-        except OSError as exc:
-            raise SystemExit(f"bench_platform: {path}: {exc.strerror} (needs root)") from None
+    restore: list[tuple[str, str]] = []
+    if arrangement == "this-cpu":             # what the daemon does for a pinned loop
+        restore, warnings = hold_cpu_resume_latency([cpu], 0)
+        if not restore:
+            raise SystemExit(f"bench_platform: {'; '.join(warnings)}")
     s0 = steal_ms()
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60)
     finally:
         s1 = steal_ms()
-        if prev is not None:
-            with open(path, "w") as f:
-                f.write(prev if prev != "n/a" else "0")
+        release_cpu_resume_latency(restore)
     if r.returncode != 0:
         raise SystemExit(f"bench_platform: {' '.join(cmd)} failed: {(r.stderr or r.stdout)[-300:]}")
-    hist = {int(a): int(b) for a, b in re.findall(r"^(\d+)\s+(\d+)\s*$", r.stdout, re.M)}
-    ov = re.search(r"# Histogram Overflows:\s+(\d+)", r.stdout)
-    mx = re.search(r"# Max Latencies:\s+(\d+)", r.stdout)
+    return {"arrangement": arrangement, "cmd": " ".join(cmd),
+            **parse_cyclictest(r.stdout, duration_s, interval_us), "steal_ms": round(s1 - s0, 1)}
+
+
+def parse_cyclictest(stdout: str, duration_s: float, interval_us: int) -> dict:
+    """Figures from ``cyclictest -q -h N`` output: latency percentiles (µs), wake-ups ≥ 1 / 5 ms
+    late, and the periods it missed, counted as the loop counts its misses: wake-ups an interval
+    late or more, plus the intervals it skipped after them (it waits for the next deadline still
+    ahead: those samples are never taken; the expected count is duration / interval)."""
+    hist = {int(a): int(b) for a, b in re.findall(r"^(\d+)\s+(\d+)\s*$", stdout, re.M)}
+    ov = re.search(r"# Histogram Overflows:\s+(\d+)", stdout)
+    mx = re.search(r"# Max Latencies:\s+(\d+)", stdout)
     us = np.array(sorted(hist))
     n = np.array([hist[k] for k in us])
     overflow = int(ov.group(1)) if ov else 0
@@ -89,13 +95,11 @@ def run_once(arrangement: str, duration_s: int, cpu: int | None, priority: int,
     late_ge = int(n[us >= interval_us].sum()) + overflow
     skipped = max(0, expected - total)
     missed = late_ge + skipped
-    return {"arrangement": arrangement, "cmd": " ".join(cmd), "samples": total,
-            "p50_us": pct(0.5), "p90_us": pct(0.9), "p99_us": pct(0.99),
+    return {"samples": total, "p50_us": pct(0.5), "p90_us": pct(0.9), "p99_us": pct(0.99),
             "max_us": float(mx.group(1)) if mx else float(us[n > 0].max()),
             "ge_1ms": int(n[us >= 1000].sum()) + overflow, "ge_5ms": int(n[us >= 5000].sum()) + overflow,
             "expected_samples": expected, "late_ge_interval": late_ge, "skipped": skipped,
-            "missed_periods": missed, "missed_pct": 100.0 * missed / max(expected, 1),
-            "steal_ms": round(s1 - s0, 1)}
+            "missed_periods": missed, "missed_pct": 100.0 * missed / max(expected, 1)}
 
 
 def main(argv=None) -> int:
