@@ -155,3 +155,26 @@ def test_a_capture_with_an_encoder_hands_over_frames_encoded_in_the_loop_thread(
     for k in range(2):
         cap.capture(tuple(float(k) for _ in range(width)))
     assert len(cap.ready) == 1 and cap.ready[0].frames is None and cap.encode_errors == 1
+
+
+def test_a_capture_running_low_on_batches_yields_to_the_publisher(monkeypatch):
+    """A catch-up runs ticks back to back without sleeping; once fewer than a quarter of the
+    batches are free, each hand-over yields the GIL (time.sleep(0)) so that the publisher can send
+    and free them; with batches to spare it never does."""
+    import ssgmt_rt.daemon as daemon_mod
+    from ssgmt_rt.daemon import COLUMN_NAMES, TelemetryCapture
+
+    sleeps = []
+    monkeypatch.setattr(daemon_mod.time, "sleep", lambda s: sleeps.append(s))
+    cap = TelemetryCapture(1e-3, 1e-3, 8)            # one tick per batch, 8 batches, low water 2
+    row = tuple(0.0 for _ in COLUMN_NAMES)
+    for _ in range(6):                                # free: 7, 6, ..., 2: never below 2
+        cap.capture(row)
+    assert sleeps == []
+    cap.capture(row)                                  # free 1 < 2: yield
+    cap.capture(row)                                  # free 0: yield
+    assert sleeps == [0, 0]
+    while cap.ready:                                  # the publisher catches up
+        cap.release(cap.ready.popleft())
+    cap.capture(row)
+    assert sleeps == [0, 0]
