@@ -362,16 +362,27 @@ class LoopStats:
         # array('q'): as cheap as a list to bump per tick, and readable as numpy without a copy
         self.late_hist = array.array("q", bytes(8 * (self.n_bins + 1)))
         self.compute_hist = array.array("q", bytes(8 * (self.n_bins + 1)))
+        # the same counts per block of _BLOCK bins, kept by the loop as it counts: the reader's
+        # percentile search starts from these instead of summing 20 000 bins (_percentiles)
+        n_blocks = self.n_bins // self._BLOCK + 1
+        self.late_blocks = array.array("q", bytes(8 * n_blocks))
+        self.compute_blocks = array.array("q", bytes(8 * n_blocks))
 
     def record(self, late_s: float, compute_s: float, missed: bool, t_s: float) -> None:
         self.ticks += 1
         if late_s < 0.0:
             late_s = 0.0
-        inv_bin, n_bins = self._inv_bin, self.n_bins
+        inv_bin, n_bins, blk = self._inv_bin, self.n_bins, self._BLOCK
         i = int(late_s * inv_bin)
-        self.late_hist[i if i < n_bins else n_bins] += 1
+        if i > n_bins:
+            i = n_bins
+        self.late_hist[i] += 1
+        self.late_blocks[i // blk] += 1
         i = int(compute_s * inv_bin)
-        self.compute_hist[i if i < n_bins else n_bins] += 1
+        if i > n_bins:
+            i = n_bins
+        self.compute_hist[i] += 1
+        self.compute_blocks[i // blk] += 1
         self.late_sum_s += late_s
         self.compute_sum_s += compute_s
         if late_s > self.late_max_s:
@@ -393,36 +404,46 @@ class LoopStats:
 
     @classmethod
     def _percentiles(cls, hist: np.ndarray, qs: tuple[float, ...], bin_s: float,
-                     max_s: float) -> list[float]:
-        """The ``qs`` percentiles of a histogram snapshot: each the upper edge of the first bin
-        whose cumulative count reaches ``q`` of the total (capped at the exact maximum). Searched
-        block by block — sums of ``_BLOCK`` bins, then the cumulative counts inside one block —
-        so that the reader (the publisher, at 10 Hz) makes only short numpy calls: a cumulative
-        sum over all 20 000 bins held the GIL for ~50 µs, delaying the loop's wake-up at 5 kHz."""
-        total = int(hist.sum())
-        if total == 0:
-            return [0.0 for _ in qs]
+                     max_s: float, blocks: np.ndarray | None = None) -> list[float]:
+        """The ``qs`` percentiles of a histogram: each the upper edge of the first bin whose
+        cumulative count reaches ``q`` of the total (capped at the exact maximum). Searched block by
+        block — sums of ``_BLOCK`` bins (``blocks``, else summed here), then the cumulative counts
+        inside one block — so that the reader (the publisher, at 10 Hz) makes only short numpy
+        calls on small arrays: a copy and a cumulative sum of all 20 000 bins held the GIL for
+        ~50 µs, delaying the loop's wake-up at 5 kHz. ``hist`` and ``blocks`` may be the live
+        arrays the loop keeps counting into: a tick counted meanwhile moves nothing by more than
+        that one count."""
         blk = cls._BLOCK
-        cum_blocks = np.cumsum(np.add.reduceat(hist, np.arange(0, len(hist), blk)))
+        if blocks is None:
+            blocks = np.add.reduceat(hist, np.arange(0, len(hist), blk))
+        cum_blocks = np.cumsum(blocks)
+        total = int(cum_blocks[-1])
+        if total <= 0:
+            return [0.0 for _ in qs]
+        last = len(cum_blocks) - 1
         out = []
         for q in qs:
             target = math.ceil(q * total)    # integer counts: the first cumulative >= q·total
-            bi = int(np.searchsorted(cum_blocks, target, side="left"))
+            bi = min(int(np.searchsorted(cum_blocks, target, side="left")), last)
             base = int(cum_blocks[bi - 1]) if bi else 0
             seg = np.cumsum(hist[bi * blk:(bi + 1) * blk]) + base
-            i = bi * blk + int(np.searchsorted(seg, target, side="left"))
+            i = bi * blk + min(int(np.searchsorted(seg, target, side="left")), len(seg) - 1)
             out.append(min((i + 1) * bin_s, max_s))
         return out
 
-    def _snapshot(self, kind: str) -> np.ndarray:
-        """A copy of one histogram (the loop's thread keeps counting into the original)."""
-        return np.frombuffer(self.late_hist if kind == "late" else self.compute_hist,
-                             dtype=np.int64).copy()
+    def _live(self, kind: str) -> tuple[np.ndarray, np.ndarray]:
+        """One histogram and its block sums as numpy views (no copy) of the loop's counters."""
+        if kind == "late":
+            return (np.frombuffer(self.late_hist, dtype=np.int64),
+                    np.frombuffer(self.late_blocks, dtype=np.int64))
+        return (np.frombuffer(self.compute_hist, dtype=np.int64),
+                np.frombuffer(self.compute_blocks, dtype=np.int64))
 
     def percentile_us(self, kind: str, q: float) -> float:
         """``kind`` "late" or "compute"; ``q`` in [0, 1]."""
         mx = self.late_max_s if kind == "late" else self.compute_max_s
-        return 1e6 * self._percentiles(self._snapshot(kind), (q,), self.bin_s, mx)[0]
+        hist, blocks = self._live(kind)
+        return 1e6 * self._percentiles(hist, (q,), self.bin_s, mx, blocks)[0]
 
     def late_histogram_us(self) -> tuple[list[float], list[int]]:
         """(bin lower edges in µs, counts) up to the last non-empty bin (the overflow bin last)."""
@@ -436,8 +457,9 @@ class LoopStats:
         b = self.bin_s
         lmax, cmax = self.late_max_s, self.compute_max_s
         ticks = self.ticks
-        late50, late99 = self._percentiles(self._snapshot("late"), (0.5, 0.99), b, lmax)
-        comp50, comp99 = self._percentiles(self._snapshot("compute"), (0.5, 0.99), b, cmax)
+        (lh, lb), (ch, cb) = self._live("late"), self._live("compute")
+        late50, late99 = self._percentiles(lh, (0.5, 0.99), b, lmax, lb)
+        comp50, comp99 = self._percentiles(ch, (0.5, 0.99), b, cmax, cb)
 
         def us(x: float) -> float:
             return round(1e6 * x, 1)

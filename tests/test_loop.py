@@ -193,6 +193,28 @@ def test_block_wise_percentiles_equal_a_plain_cumulative_search():
         assert got == want
 
 
+def test_the_loop_keeps_block_sums_equal_to_its_histogram():
+    """LoopStats.record counts each tick into its bin and into that bin's block, so the summary's
+    percentile search (from the kept blocks, without summing all bins) reports what a search of
+    the whole histogram does, the overflow bin included."""
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    st = LoopStats(2e-4)
+    for late, comp in zip(rng.exponential(30e-6, 5000), rng.normal(60e-6, 20e-6, 5000)):
+        st.record(float(late), abs(float(comp)), False, 0.0)
+    st.record(1.0, 0.5, True, 0.0)                      # both beyond 20 ms: the overflow bins
+    for kind in ("late", "compute"):
+        hist, blocks = st._live(kind)
+        assert blocks.tolist() == np.add.reduceat(hist, np.arange(0, len(hist), st._BLOCK)).tolist()
+        mx = st.late_max_s if kind == "late" else st.compute_max_s
+        qs = (0.0, 0.5, 0.9, 0.99, 1.0)
+        assert st._percentiles(hist, qs, st.bin_s, mx, blocks) == st._percentiles(hist.copy(), qs,
+                                                                                 st.bin_s, mx)
+    s = st.summary()
+    assert s["ticks"] == 5001 and s["late_us"]["max"] == 1e6
+
+
 def test_loop_config_errors_name_the_key():
     with pytest.raises(ConfigError, match=r"loop\.rate_hz: must be >= 100"):
         load_section(LoopConfig, {"rate_hz": 50}, "loop")
