@@ -50,8 +50,12 @@ def rig_class(name: str) -> type[Rig]:
     return getattr(importlib.import_module(module_name), attr)
 
 
-def rig_from_config(config: Mapping[str, Any], prefix: str = "rig") -> Rig:
-    """Build (not open) the rig described by the ``rig:`` section of a configuration."""
+def rig_from_config(config: Mapping[str, Any], prefix: str = "rig", *, realtime: bool = False) -> Rig:
+    """Build (not open) the rig described by the ``rig:`` section of a configuration.
+
+    ``realtime=True`` (the daemon) builds it with the class's ``from_config_realtime`` where it has
+    one: the simulated rig then honours ``rig.process`` (its physics in a process of its own,
+    drivers/sim/process.py), which tools that drive simulated time themselves have no use for."""
     if not isinstance(config, Mapping):
         raise ConfigError(prefix, "must be a mapping with at least 'driver'")
     if "driver" not in config:
@@ -61,4 +65,5 @@ def rig_from_config(config: Mapping[str, Any], prefix: str = "rig") -> Rig:
     if not isinstance(name, str):
         raise ConfigError(f"{prefix}.driver", f"must be a string, got {name!r}")
     cls = rig_class(name)
-    return cls.from_config(section, prefix)
+    factory = getattr(cls, "from_config_realtime", None) if realtime else None
+    return (factory or cls.from_config)(section, prefix)

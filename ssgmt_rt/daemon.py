@@ -111,6 +111,16 @@ class DaemonConfig:
                                          "the GIL while the loop waits for it"))
     max_request_bytes: int = field(default=MAX_REQUEST_BYTES, metadata=bounds(ge=1024))
     allow_debug: bool = False        # test-only commands (debug_stall, debug_fault)
+    cpus: list[int] = field(default_factory=list, metadata=bounds(
+        ge=0, doc="CPU affinity of the daemon's other threads (commands, telemetry, libzmq's I/O) "
+                  "and of the processes it starts, set before any of them exists; the loop thread "
+                  "then pins itself to loop.cpus. Keeping them off the loop's CPU means none of them "
+                  "is preempted there holding the GIL when the loop wakes. [] = any CPU"))
+    cpu_latency_us: int = field(default=-1, metadata=bounds(
+        ge=-1, le=1_000_000, doc="PM QoS request for the CPUs in daemon.cpus while the daemon runs "
+                                 "(as loop.cpu_latency_us for the loop's): its threads then wake "
+                                 "fast to take the GIL while the loop sleeps; needs daemon.cpus; "
+                                 "-1 makes none"))
     aux_priority: int = field(default=-1, metadata=bounds(ge=-1, le=99,
                               doc="SCHED_FIFO priority of the command and publisher threads when "
                                   "the loop runs at real-time priority; -1: loop priority - 10"))
@@ -540,6 +550,7 @@ class Daemon:
 
         self.fault_cfg = load_section(FaultConfig, self.config.get("faults"), "faults")
         self.debug_rig = None
+        self._cpu_latency_restore: list = []     # daemon.cpu_latency_us, released in close()
         if self.dcfg.allow_debug:      # test-only: faults injected on command (debug_fault)
             from ssgmt_rt.debug_faults import DebugFaultRig
 
@@ -578,7 +589,7 @@ class Daemon:
         check_sections(config)
         load_daemon_config(config)             # every section checked before the rig is built
         base = Path(config_path).resolve().parent if config_path else None
-        rig = rig_from_config(config["rig"])
+        rig = rig_from_config(config["rig"], realtime=True)
         holder: dict = {}
 
         def factory(period_s, caps):
@@ -625,6 +636,7 @@ class Daemon:
         self._check_access()
         self._refuse_if_running()
         period = self.loop_cfg.period_s
+        affinity_warnings = self._set_affinity()
         caps = self.rig.open(period)
         if self.controller is None:
             if self.controller_factory is None:
@@ -655,6 +667,8 @@ class Daemon:
                                      on_fault=lambda message: sup.fault(loop_cause(message)),
                                      observer=self._make_observer())
         self.loop.warnings.extend(self.security_warnings)
+        self.loop.warnings.extend(affinity_warnings)
+        self.loop.warnings.extend(str(w) for w in getattr(self.rig, "warnings", None) or ())
         self.ctx = zmq.Context()
         if self.loop_cfg.priority > 0:
             # libzmq's I/O thread carries every telemetry frame and command: at real-time priority
@@ -688,6 +702,25 @@ class Daemon:
         sys.setswitchinterval(self.dcfg.switch_interval_s)
         self.loop_thread = threading.Thread(target=self._loop_main, name="ssgmt-loop", daemon=True)
         self.loop_thread.start()
+
+    def _set_affinity(self) -> list[str]:
+        """daemon.cpus for this (main) thread, before any other thread or process is started: they
+        inherit it; and daemon.cpu_latency_us for those CPUs (released in close()). Warnings."""
+        from ssgmt_rt.loop import hold_cpu_resume_latency
+
+        cpus, latency = self.dcfg.cpus, self.dcfg.cpu_latency_us
+        if not cpus:
+            return (["daemon.cpu_latency_us needs daemon.cpus (the CPUs to hold it for); no request "
+                     "made"] if latency >= 0 else [])
+        warnings = []
+        try:
+            os.sched_setaffinity(0, set(cpus))
+        except (AttributeError, OSError, ValueError) as exc:
+            warnings.append(f"daemon.cpus {list(cpus)}: not applied ({exc})")
+        if latency >= 0:
+            self._cpu_latency_restore, ws = hold_cpu_resume_latency(cpus, latency)
+            warnings += [f"daemon: {w}" for w in ws]
+        return warnings
 
     def _make_capture(self, period_s: float) -> TelemetryCapture:
         """The telemetry capture of the loop's thread, which also encodes each full batch (the
@@ -1142,13 +1175,21 @@ class Daemon:
                         os.unlink(ep[len("ipc://"):])
                     except OSError:
                         pass
+        self._release_cpu_latency()
         self.notifier.close()
+
+    def _release_cpu_latency(self) -> None:
+        from ssgmt_rt.loop import release_cpu_resume_latency
+
+        release_cpu_resume_latency(self._cpu_latency_restore)
+        self._cpu_latency_restore = []
 
     def run(self) -> int:
         try:
             self.start()
         except BaseException:
             try:
+                self._release_cpu_latency()
                 self.rig.close()
             finally:
                 if self.auth is not None:

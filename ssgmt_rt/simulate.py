@@ -45,12 +45,13 @@ Progress = Callable[[str, float], None]
 def _source_digest() -> str:
     """A digest of the code that produces a calibration (sim rig + experiments + control core)."""
     root = Path(__file__).resolve().parent.parent
+    hosting = root / "drivers/sim/process.py"     # runs the rig in a process: never calibrates
     h = hashlib.sha256()
     for sub in ("drivers/sim", "ssgmt_rt/control", "ssgmt_rt/calibrate.py", "ssgmt_rt/loop.py"):
         p = root / sub
         files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
         for f in files:
-            if f.exists():
+            if f.exists() and f != hosting:
                 h.update(f.name.encode())
                 h.update(f.read_bytes())
     return h.hexdigest()[:16]
@@ -67,7 +68,9 @@ def _is_sim(config: dict) -> bool:
 def _sim_rig_config(config: dict, config_path: Path, **overrides: Any):
     from drivers.sim.rig import SimRigConfig
 
-    section = dict(config.get("rig") or {})
+    from drivers.sim.process import split_process_section
+
+    section, _ = split_process_section(config.get("rig"), "rig")   # hosting, not physics
     section.pop("driver", None)
     cfg = load_section(SimRigConfig, section, "rig")
     return replace(cfg, **overrides)

@@ -1,6 +1,7 @@
 """ONE contract suite for drivers.interface.Rig, run unchanged against every rig factory:
 
 * ``sim``: the simulated rig (drivers.sim, config/sim.yaml);
+* ``sim-process``: the same in a process of its own (drivers/sim/process.py, ``rig.process``);
 * ``lab-udp``: the lab rig (drivers.lab) on fakes: a fake cRIO UDP server in another process whose
   physics is the simulated rig, the fake LabOne data server and pyvisa-sim for the BP4610;
 * ``lab-fpga``: the lab rig on the nifpga transport with a fake nifpga session, same physics.
@@ -47,12 +48,15 @@ def _lab_fpga(tmp_path) -> Rig:
     return rig_from_config(cfg)
 
 
-@pytest.fixture(params=["sim", "lab-udp", "lab-fpga"])
+@pytest.fixture(params=["sim", "sim-process", "lab-udp", "lab-fpga"])
 def make_rig(request, tmp_path):
     """A factory of unopened rigs of one kind."""
     kind = request.param
     if kind == "sim":
         return lambda: rig_from_config(read_yaml(SIM_CONFIG)["rig"])
+    if kind == "sim-process":
+        return lambda: rig_from_config({**read_yaml(SIM_CONFIG)["rig"], "process": {"enabled": True}},
+                                       realtime=True)
     if kind == "lab-udp":
         port = request.getfixturevalue("udp_port")
         return lambda: rig_from_config(lab_fakes_config(udp_port=port))

@@ -81,7 +81,9 @@ def load_sim_config(path: str | Path | None = None, **overrides: Any) -> SimRigC
     section = data.get("rig")
     if not isinstance(section, Mapping):
         raise ConfigError(f"{path}: rig", "must be a mapping with driver: sim")
-    section = dict(section)
+    from .process import split_process_section
+
+    section, _ = split_process_section(section, "rig")
     driver = section.pop("driver", "sim")
     if driver != "sim":
         raise ConfigError("rig.driver", f"must be 'sim' for the simulated rig, got {driver!r}")
@@ -153,7 +155,21 @@ class SimRig(Rig):
     # ------------------------------------------------------------------------------ factories
     @classmethod
     def from_config(cls, mapping: Mapping[str, Any] | None, prefix: str = "rig") -> "SimRig":
-        return cls(load_section(SimRigConfig, mapping, prefix))
+        """In-process, whatever ``process`` says (simulated time: the caller drives the rig)."""
+        from .process import split_process_section
+
+        section, _ = split_process_section(mapping, prefix)
+        return cls(load_section(SimRigConfig, section, prefix))
+
+    @classmethod
+    def from_config_realtime(cls, mapping: Mapping[str, Any] | None, prefix: str = "rig") -> Rig:
+        """For the daemon: with ``process.enabled``, the rig in a process of its own
+        (:class:`drivers.sim.process.SimProcessRig`), else in-process."""
+        from .process import SimProcessRig, split_process_section
+
+        section, proc = split_process_section(mapping, prefix)
+        cfg = load_section(SimRigConfig, section, prefix)
+        return SimProcessRig(cfg, proc) if proc.enabled else cls(cfg)
 
     @classmethod
     def from_file(cls, path: str | Path | None = None, **overrides: Any) -> "SimRig":
