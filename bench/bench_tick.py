@@ -245,6 +245,7 @@ def run_ticks(d, clock, ticks: int, measure: bool, timers: Timers | None = None,
         while cap.ready:
             cap.release(cap.ready.popleft())
         pub.events.clear()
+        pub.frames.clear()
         left -= k
 
 

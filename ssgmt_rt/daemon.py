@@ -339,6 +339,15 @@ class Publisher(threading.Thread):
         self.send_errors = 0
         self.events: collections.deque[tuple[str, dict]] = collections.deque(maxlen=10_000)
         self.events_dropped = 0
+        # stats and model frames, encoded by the loop's thread in its slack (Daemon._make_observer)
+        self.frames: collections.deque[tuple[str, list[bytes]]] = collections.deque(maxlen=1000)
+        self.posted = {"stats": 0, "model": 0}
+
+    def post_frame(self, topic: str, frames: list[bytes]) -> None:
+        """A frame encoded elsewhere (the loop's thread) for this thread to send."""
+        self.posted[topic] += 1
+        self.frames.append((topic, frames))
+        self.d.capture.wake.set()
 
     def post_event(self, kind: str, data: dict) -> None:
         if len(self.events) == self.events.maxlen:
@@ -381,8 +390,6 @@ class Publisher(threading.Thread):
             self.post_event("warning", {"message": w})
         cap = d.capture
         enums = {"state": list(STATES), "mode": list(d.mode_names)}
-        next_stats = next_model = time.monotonic()
-        stats_dt, model_dt = 1.0 / d.dcfg.stats_hz, 1.0 / d.dcfg.model_hz
         try:
             while True:
                 cap.wake.wait(0.01)
@@ -402,16 +409,9 @@ class Publisher(threading.Thread):
                     body = {"kind": kind, **{k: v for k, v in data.items() if k != "t_s"}}
                     self._send(sock, "event", encode_frame("event", self.seq["event"],
                                                            data.get("t_s", d.loop_t_s()), body))
-                now = time.monotonic()
-                if now >= next_stats:
-                    next_stats = max(next_stats + stats_dt, now)
-                    body = {"loop": d.loop.stats.summary(), "telemetry": self.counters(),
-                            "state": d.sup.state, "mode": d.sup.mode_name}
-                    self._send(sock, "stats", encode_frame("stats", self.seq["stats"], d.loop_t_s(), body))
-                if now >= next_model:
-                    next_model = max(next_model + model_dt, now)
-                    body = {"weights": _model_snapshot(d.controller), "mode": d.sup.mode_name}
-                    self._send(sock, "model", encode_frame("model", self.seq["model"], d.loop_t_s(), body))
+                while self.frames:
+                    topic, frames = self.frames.popleft()
+                    self._send(sock, topic, frames)
                 if self.stop_event.is_set() and not cap.ready and not self.events:
                     break
         except BaseException as exc:  # pragma: no cover - reported by the main thread
@@ -753,6 +753,31 @@ class Daemon:
         zero_um = 0.0
         zero_every = max(1, int(round(1.0 / self.loop_cfg.period_s)))     # ticks in a second
         capture = cap.capture
+        # The stats (daemon.stats_hz) and model (daemon.model_hz) frames are made here, in the
+        # slack of one tick each, half a batch away from the tick that encodes a state batch: made
+        # by the publisher thread they held the GIL for ~100 µs at a moment the loop did not
+        # choose (at 5 kHz the next tick woke ~150 µs late, 10 times a second; docs/BENCHMARKS.md).
+        # They pause while the loop is stalled, as the state frames do.
+        period = self.loop_cfg.period_s
+        stats_every = max(1, int(round(1.0 / (self.dcfg.stats_hz * period))))
+        model_every = max(1, int(round(1.0 / (self.dcfg.model_hz * period))))
+        stats_phase = cap.batch_n // 2 % stats_every
+        model_phase = (stats_phase + 1) % model_every
+        post = self.publisher.post_frame
+        posted = self.publisher.posted
+
+        def duties(k: int, t_s: float, st: str) -> None:
+            try:
+                if k % stats_every == stats_phase:
+                    body = {"loop": daemon.loop.stats.summary(),
+                            "telemetry": daemon.publisher.counters(), "state": st,
+                            "mode": sup.mode_name}
+                    post("stats", encode_frame("stats", posted["stats"], t_s, body))
+                if k % model_every == model_phase:
+                    body = {"weights": _model_snapshot(sup.controller), "mode": sup.mode_name}
+                    post("model", encode_frame("model", posted["model"], t_s, body))
+            except Exception:          # never the loop's problem: counted, the frame is skipped
+                cap.encode_errors += 1
 
         def observer(k, t_s, s, u, late, compute):
             nonlocal zero_k, zero_ctrl, zero_um
@@ -780,6 +805,8 @@ class Daemon:
                      s.lockin_r_v, s.lockin_theta_rad, s.temperature_c, s.force_n,
                      late * 1e6, compute * 1e6, int(s.flags), state_code[st],
                      mode_code.get(sup.mode_name, 255)))
+            if k % stats_every == stats_phase or k % model_every == model_phase:
+                duties(k, t_s, st)
 
         return observer
 

@@ -138,6 +138,23 @@ def _events(sub, seconds):
     return out
 
 
+def test_stats_and_model_frames_come_at_their_rates_with_the_loops_figures(daemon):
+    """``stats`` at daemon.stats_hz (10 Hz) with the loop's counters, ``model`` at model_hz (1 Hz);
+    both made by the loop's thread (Daemon._make_observer), numbered without a gap."""
+    with daemon.client.subscribe(["stats", "model"]) as sub:
+        msgs = _events(sub, 2.3)
+    stats = [m for m in msgs if m["topic"] == "stats"]
+    models = [m for m in msgs if m["topic"] == "model"]
+    assert 18 <= len(stats) <= 25 and 1 <= len(models) <= 3
+    assert [m["seq"] for m in stats] == list(range(stats[0]["seq"], stats[0]["seq"] + len(stats)))
+    ticks = [m["loop"]["ticks"] for m in stats]
+    assert all(90 <= b - a <= 110 for a, b in zip(ticks, ticks[1:]))      # 1 kHz / 10 Hz
+    last = stats[-1]
+    assert last["loop"]["rate_hz"] == 1000 and last["loop"]["late_us"]["p99"] > 0
+    assert last["telemetry"]["ticks_captured"] > 0 and last["state"] in ("idle", "armed", "running")
+    assert "weights" in models[-1] and models[-1]["t_s"] > 0
+
+
 def test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0(daemon, request):
     """(Last user of the module's daemon: it ends it.)"""
     c = daemon.client
