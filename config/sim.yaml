@@ -15,6 +15,14 @@ rig:
   ambient_c: 22.0
   stroke_m: 9.5e-05   # usable stroke (capabilities)
   command_ramp: true   # the I/O ramps the amplifier command linearly over each period (first-order hold) instead of stepping it: no induced-voltage spike train at the loop rate
+  # The daemon only (`ssgmt simulate` and calibration always run the rig in-process): this rig in a
+  # process of its own, computing each period beside the loop as a real rig's hardware does
+  # (drivers/sim/process.py; README "The simulated rig in a process of its own"). Needs a CPU
+  # that wakes fast (daemon.cpus + daemon.cpu_latency_us): off here, see docs/BENCHMARKS.md.
+  process:
+    enabled: false
+    cpus: [0]   # its CPU affinity ([] = any)
+    priority: 39   # SCHED_FIFO where permitted, below the loop's; it only ever blocks, never spins
   plant:
     coil:
       field_per_a_am: 30700.0   # centre field per ampere of the thick solenoid (A/m per A)
@@ -108,5 +116,7 @@ supervisor:
   max_slew_um_per_s: 20000.0   # steepest trajectory accepted
   current_slew_a_per_s: 20.0   # arm/disarm/stop/shutdown current ramps
 daemon:
+  cpus: []   # CPU affinity of the daemon's other threads and of the processes it starts (e.g. [0]: off the loop's CPU); [] = any
+  cpu_latency_us: -1   # PM QoS for daemon.cpus as loop.cpu_latency_us; -1 = none (on a VM, polling on every CPU invites host stalls)
   runtime_dir: ""   # "" = $RUNTIME_DIRECTORY, /run/ssgmt-rt, $XDG_RUNTIME_DIR/ssgmt-rt or /tmp/ssgmt-rt-UID
   models: auto   # the parameter file of `ssgmt calibrate`; auto = the cached calibration of this simulated rig
