@@ -161,7 +161,6 @@ def test_configuration_selects_it_only_for_the_daemon_and_checks_its_keys():
 def test_hosting_does_not_change_the_calibration_cache_key():
     """rig.process is how the rig is run, not what it is: the daemon on the process rig uses the
     calibration made for the in-process one."""
-    from drivers.sim.rig import SimRig as _S  # noqa: F401
     from ssgmt_rt.simulate import _sim_rig_config
 
     cfg = read_yaml(default_config_path("sim.yaml"))

@@ -68,7 +68,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from drivers.interface import Capabilities, Flag, Rig, RigError, Sample
-from ssgmt_rt.config import ConfigError, bounds, load_section
+from ssgmt_rt.config import bounds, load_section
 
 #: t_s, seq, X, Y, R, theta, current, amplifier voltage, temperature, force, reference, flags
 _SAMPLE = struct.Struct("<dq9dq")
