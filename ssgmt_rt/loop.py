@@ -408,9 +408,9 @@ class LoopStats:
         """The ``qs`` percentiles of a histogram: each the upper edge of the first bin whose
         cumulative count reaches ``q`` of the total (capped at the exact maximum). Searched block by
         block — sums of ``_BLOCK`` bins (``blocks``, else summed here), then the cumulative counts
-        inside one block — so that the reader (the publisher, at 10 Hz) makes only short numpy
-        calls on small arrays: a copy and a cumulative sum of all 20 000 bins held the GIL for
-        ~50 µs, delaying the loop's wake-up at 5 kHz. ``hist`` and ``blocks`` may be the live
+        inside one block — so that a reader (the 10 Hz stats frame in the loop's own thread,
+        ``status`` in the main thread) makes only short numpy calls on small arrays: a copy and a
+        cumulative sum of all 20 000 bins took ~50 µs with the GIL held. ``hist`` and ``blocks`` may be the live
         arrays the loop keeps counting into: a tick counted meanwhile moves nothing by more than
         that one count."""
         blk = cls._BLOCK
