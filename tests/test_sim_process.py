@@ -136,6 +136,22 @@ def test_a_dead_child_is_a_rig_error_that_names_its_exit():
     r.close()
 
 
+def test_the_child_ignores_the_signals_meant_for_the_daemon():
+    """`systemctl stop` sends SIGTERM to every process of the service, Ctrl-C SIGINT to the
+    foreground group: the child keeps serving so that the daemon can still ramp to safe."""
+    r = rig_from_config(sim_section(enabled=True), realtime=True)
+    r.open(PERIOD_S)
+    pid = r.status()["process"]["pid"]
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        os.kill(pid, sig)
+    time.sleep(0.3)
+    assert r._proc.poll() is None
+    r.write(0.2)
+    assert r.read().seq == 1
+    r.close()
+    assert r._proc is None
+
+
 def test_the_child_exits_and_goes_safe_when_its_parent_closes_the_socket():
     r = rig_from_config(sim_section(enabled=True), realtime=True)
     r.open(PERIOD_S)
@@ -217,5 +233,40 @@ def test_daemon_runs_on_the_rig_process_and_sigkill_makes_it_safe(tmp_path):
                 break
             time.sleep(0.05)
         assert "output made safe, amplifier off" in d.log()
+    finally:
+        d.stop()
+
+
+def test_sigterm_to_the_daemon_and_its_rig_process_ramps_to_safe_and_exits_0(tmp_path):
+    """As `systemctl stop` does (SIGTERM to every process of the service): the daemon ramps the
+    output to safe through its rig process, which ignored the signal, and both exit."""
+    from daemon_harness import Running, sim_config
+
+    cfg = sim_config(tmp_path)
+    cfg["rig"]["process"] = {"enabled": True}
+    d = Running(tmp_path, config=cfg)
+    try:
+        (child,) = _children(d.proc.pid)
+        d.cli("arm")
+        d.cli("setpoint", "50")
+        time.sleep(1.0)
+        assert d.client.status()["current_a"] > 0.5
+        with d.client.subscribe(["event"]) as sub:
+            time.sleep(0.2)
+            for pid in (child, d.proc.pid):
+                os.kill(pid, signal.SIGTERM)
+            events = []
+            end = time.monotonic() + 10
+            while time.monotonic() < end and d.proc.poll() is None:
+                m = sub.next(0.1)
+                if m is not None:
+                    events.append(m)
+        assert d.proc.wait(20) == 0
+        assert ("shutdown", "output safe, amplifier off") in [(e["kind"], e.get("status"))
+                                                               for e in events]
+        deadline = time.monotonic() + 10
+        while os.path.exists(f"/proc/{child}") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not os.path.exists(f"/proc/{child}")
     finally:
         d.stop()

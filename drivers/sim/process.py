@@ -42,7 +42,8 @@ and exit. Child → parent: ``c`` pickled result, ``o`` pickled ``(capabilities,
 pickled exception (also for an advance whose ``read`` raised: the page then says so). The parent asks
 one thing at a time — a call waits for an advance under way — so the two channels never race. The
 child exits when the socket closes (the parent died): its rig's ``close`` makes the output safe
-first.
+first. It ignores SIGTERM and SIGINT, which `systemctl stop` and Ctrl-C also send it: the daemon
+still drives it while it ramps the output to safe.
 
 Shared page (little-endian; x86 keeps stores in order, so the sequence number, written last, is
 published after the data): ``[0]`` command sequence int64, ``[8]`` command float64; ``[64]``
@@ -58,6 +59,7 @@ import mmap
 import os
 import pickle
 import select
+import signal
 import socket
 import struct
 import subprocess
@@ -546,6 +548,11 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python -m drivers.sim.process SOCKET_FD MEMFD EVENTFD_CMD EVENTFD_DONE "
               "(started by SimProcessRig)", file=sys.stderr)
         return 2
+    # Ended by its parent (``Q``, or the socket closing), never by a signal meant for the daemon:
+    # `systemctl stop` signals every process of the service's cgroup and Ctrl-C the whole
+    # foreground process group, while the daemon still needs its rig to ramp the output to safe.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     sock_fd, memfd, efd_cmd, efd_done = map(int, argv)
     sock = socket.socket(fileno=sock_fd)
     page = mmap.mmap(memfd, _PAGE)
