@@ -704,8 +704,10 @@ class Daemon:
         self.loop_thread.start()
 
     def _set_affinity(self) -> list[str]:
-        """daemon.cpus for this (main) thread, before any other thread or process is started: they
-        inherit it; and daemon.cpu_latency_us for those CPUs (released in close()). Warnings."""
+        """daemon.cpus for every thread of the process so far — this (main) one and those started
+        at import (OpenBLAS's worker pool) — before the daemon starts its own threads and
+        processes, which inherit it; and daemon.cpu_latency_us for those CPUs (released in
+        close()). Warnings."""
         from ssgmt_rt.loop import hold_cpu_resume_latency
 
         cpus, latency = self.dcfg.cpus, self.dcfg.cpu_latency_us
@@ -714,7 +716,15 @@ class Daemon:
                      "made"] if latency >= 0 else [])
         warnings = []
         try:
-            os.sched_setaffinity(0, set(cpus))
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            tids = [0]
+        try:
+            for tid in tids:
+                try:
+                    os.sched_setaffinity(tid, set(cpus))
+                except ProcessLookupError:      # a thread that ended meanwhile
+                    pass
         except (AttributeError, OSError, ValueError) as exc:
             warnings.append(f"daemon.cpus {list(cpus)}: not applied ({exc})")
         if latency >= 0:

@@ -270,3 +270,31 @@ def test_sigterm_to_the_daemon_and_its_rig_process_ramps_to_safe_and_exits_0(tmp
         assert not os.path.exists(f"/proc/{child}")
     finally:
         d.stop()
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two CPUs")
+def test_daemon_cpus_and_the_rig_process_cpus_are_applied(tmp_path):
+    """daemon.cpus: every thread of the daemon but the loop's runs on them, those started at import
+    (OpenBLAS's pool) too; the loop pins itself to loop.cpus; rig.process.cpus: the child's. A cpu_latency_us without daemon.cpus is a warning."""
+    from daemon_harness import Running, sim_config
+
+    cfg = sim_config(tmp_path, cpus=[0], cpu_latency_us=-1)
+    cfg["loop"]["cpus"] = [1]
+    cfg["rig"]["process"] = {"enabled": True, "cpus": [1]}      # not what it inherits
+    d = Running(tmp_path / "a", config=cfg)
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{d.proc.pid}/task")]
+        masks = [os.sched_getaffinity(t) for t in tids]
+        assert masks.count({1}) == 1                          # the loop thread
+        assert all(m == {0} for m in masks if m != {1}) and len(masks) > 3, masks
+        (child,) = _children(d.proc.pid)
+        assert os.sched_getaffinity(child) == {1}
+    finally:
+        d.stop()
+    cfg = sim_config(tmp_path, cpu_latency_us=0)
+    d = Running(tmp_path / "b", config=cfg)
+    try:
+        warnings = d.client.status()["loop"]["warnings"]
+        assert any("daemon.cpu_latency_us needs daemon.cpus" in w for w in warnings)
+    finally:
+        d.stop()
