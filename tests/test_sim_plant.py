@@ -14,7 +14,7 @@ import scipy.special
 
 from drivers.sim.lockin import demodulate_signal
 from drivers.sim.plant import (
-    VARIED, Plant, PlantParams, inverse_langevin, ja_advance, ja_path, langevin, scaled_at, vary,
+    VARIED, BlockResult, Plant, PlantParams, inverse_langevin, ja_advance, ja_path, langevin, scaled_at, vary,
     zoh_second_order,
 )
 from drivers.sim.rig import load_sim_config
@@ -289,3 +289,172 @@ def test_no_prandtl_ishlinskii_in_the_plant():
     for path in src.glob("*.py"):
         text = path.read_text()
         assert not re.search(r"ssgmt_rt\.control|prandtl|ishlinskii|play_operator", text, re.I), path
+
+
+# ------------------------------------------------------------ the compiled kernels vs plain Python
+def _ja_advance_py(h0, h1, m_irr, ms, a, k, max_step):
+    """ja_advance as plain Python (the code before it was compiled): the reference."""
+    dh = h1 - h0
+    lang = lambda x: x / 3.0 - x ** 3 / 45.0 if -1e-3 < x < 1e-3 else 1.0 / math.tanh(x) - 1.0 / x  # noqa: E731
+    if dh == 0.0:
+        return m_irr, ms * lang(h1 / a)
+    n = int(abs(dh) / max_step) + 1
+    step = dh / n
+    delta = 1.0 if dh > 0 else -1.0
+    ds = abs(step)
+    decay = math.exp(-ds / k)
+    h = h0
+    u0 = ms * lang(h / a)
+    for _ in range(n):
+        h += step
+        x = h / a
+        u1 = ms * ((x / 3.0 - x * x * x / 45.0) if -1e-3 < x < 1e-3 else (1.0 / math.tanh(x) - 1.0 / x))
+        if delta * (u0 - m_irr) > 0.0:
+            gk = (u1 - u0) / ds * k
+            m_irr = u1 - gk + (m_irr - u0 + gk) * decay
+        elif delta * (u1 - m_irr) > 0.0:
+            ds_r = ds * (u1 - m_irr) / (u1 - u0)
+            gk = (u1 - m_irr) / ds_r * k
+            m_irr = u1 - gk + (m_irr - m_irr + gk) * math.exp(-ds_r / k)
+        u0 = u1
+    return m_irr, u0
+
+
+def test_ja_advance_compiled_equals_plain_python(params):
+    """ja_advance is compiled (numba, no fastmath): bit-identical to the same arithmetic in Python,
+    on paths that rise, fall, reverse inside an increment and start saturated."""
+    sc = scaled_at(params, 22.0)
+    rng = np.random.default_rng(7)
+    m_irr, h = 0.0, 0.0
+    for _ in range(300):
+        h1 = float(rng.uniform(-60e3, 90e3)) if rng.random() < 0.3 else h + float(rng.normal(0, 800))
+        got = ja_advance(h, h1, m_irr, sc.ms_am, sc.a_am, sc.k_am, 100.0)
+        want = _ja_advance_py(h, h1, m_irr, sc.ms_am, sc.a_am, sc.k_am, 100.0)
+        assert got == want
+        m_irr, h = got[0], h1
+
+
+def _step_py(plant, current_a, dt_s, ref_keys):
+    """Plant.step as plain Python (the code before its block was compiled): the reference."""
+    p, st = plant.params, plant.state
+    n = len(current_a)
+    if dt_s != ref_keys['dt']:
+        ref_keys['lag'] = math.exp(-dt_s / p.ja.eddy_tau_s) if p.ja.eddy_tau_s > 0 else 0.0
+        ref_keys['dt'] = dt_s
+        ref_keys['mech'] = None
+    k_t = plant._small.k_t_n_per_m
+    if k_t != ref_keys['mech']:
+        s = plant._small
+        ref_keys['zoh'] = zoh_second_order(k_t, s.c_m_n_s_per_m, s.m_eff_kg, dt_s)
+        ref_keys['mech'] = k_t
+    gain_h, c, max_step, l_m, r_coil, r_th, expansion, t0 = plant._step_consts
+    hb = plant._h_bias
+    lag = ref_keys['lag']
+    lag1 = 1.0 - lag
+    ms, a, k = plant._ms, plant._a, plant._k
+    h0 = h = st.h_am
+    h_ja, m_irr, m0 = st.h_ja_am, st.m_irr_am, st.m_am
+
+    # field path: eddy lag of the applied field
+    hs = []
+    append = hs.append
+    i2_sum = 0.0
+    for i in current_a.tolist() if isinstance(current_a, np.ndarray) else current_a:
+        i2_sum += i * i
+        h = lag * h + lag1 * (hb + gain_h * i)
+        append(h)
+    path = [h0, *hs]
+    # monotone: never both a rise and a fall between consecutive sub-steps (non-decreasing,
+    # or non-increasing: reversed, non-decreasing)
+    ordered = sorted(path)
+    monotone = path == ordered or path[::-1] == ordered
+
+    # magnetisation along it, then the mechanics (exact ZOH per sub-step)
+    p11, p12, p21, p22, g1, g2 = ref_keys['zoh']
+    drive = plant._small.k_m_n_per_m * l_m * plant._lambda / (ms * ms)
+    load = st.load_force_n
+    x, v = st.x_m, st.v_m_per_s
+    x_sum = 0.0
+    span = h - h0
+    if monotone and -Plant.H_EPS_AM <= h - h_ja <= Plant.H_EPS_AM:
+        ms_list = [m0] * n                     # the field did not move (enough)
+        moved = h != h0
+        u = drive * m0 * m0 - load
+        for _ in range(n):
+            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+            x_sum += x
+    elif monotone and -Plant.INTERP_MAX_AM <= span <= Plant.INTERP_MAX_AM:
+        m_irr, m_an = _ja_advance_py(h_ja, h, m_irr, ms, a, k, max_step)
+        m1 = c * m_an + (1.0 - c) * m_irr
+        h_ja = h
+        slope = (m1 - m0) / span if span != 0.0 else 0.0
+        ms_list = [m0 + slope * (hj - h0) for hj in hs]
+        for m in ms_list:
+            u = drive * m * m - load
+            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+            x_sum += x
+        ms_list[-1] = m1
+        moved = True
+    else:
+        ms_list = [0.0] * n
+        m = m0
+        eps = Plant.H_EPS_AM
+        for j in range(n):
+            hj = hs[j]
+            if hj - h_ja > eps or h_ja - hj > eps:
+                m_irr, m_an = _ja_advance_py(h_ja, hj, m_irr, ms, a, k, max_step)
+                m = c * m_an + (1.0 - c) * m_irr
+                h_ja = hj
+            ms_list[j] = m
+            u = drive * m * m - load
+            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+            x_sum += x
+        moved = True
+    st.h_am, st.h_ja_am, st.m_irr_am, st.m_am = h, h_ja, m_irr, ms_list[-1]
+    st.x_m, st.v_m_per_s = x, v
+    growth = expansion * (st.temperature_c - t0)     # thermal_growth_m()
+
+    # thermal state: exact for the block's mean heating power
+    t_eq = st.ambient_c + (i2_sum / n) * r_coil * r_th
+    if (n, dt_s) != plant._th_key:
+        plant._th_decay = math.exp(-n * dt_s / (r_th * p.thermal.c_th_j_per_k))
+        plant._th_key = (n, dt_s)
+    st.temperature_c = t_eq + (st.temperature_c - t_eq) * plant._th_decay
+    if abs(st.temperature_c - plant._t_laws) > 1e-3:
+        plant._set_temperature_laws()
+        plant._refresh_magnetisation()
+    elif moved:
+        plant._update_state_field()
+    return BlockResult(hs, ms_list, moved, x_sum / n + growth, x + growth, monotone)
+
+
+def test_plant_step_compiled_equals_plain_python(params):
+    """Plant.step's compiled block: bit-identical to the same arithmetic in plain Python (the code
+    before it was compiled), on blocks that take each of its three paths (held field, monotone and
+    interpolated, per sub-step) and cross the temperature-law refresh."""
+    plant = Plant(params, current_a=1.0)
+    ref = Plant(params, current_a=1.0)
+    keys = {"dt": None, "mech": None}
+    rng = np.random.default_rng(3)
+    dt = 5e-5
+    seen = set()
+    i = 1.0
+    for b in range(600):
+        kind = b % 4
+        if kind == 0:
+            cur = np.full(4, i)                                     # held
+        elif kind == 1:
+            cur = i + np.cumsum(rng.uniform(0, 0.02, 4))            # monotone, small
+        elif kind == 2:
+            cur = i + rng.normal(0, 0.3, 4)                         # reversals: per sub-step
+        else:
+            cur = i + np.linspace(0, float(rng.normal(0, 2.0)), 4)  # monotone, maybe large
+        cur = np.clip(cur, -3.0, 8.0)
+        i = float(cur[-1])
+        got = plant.step(cur, dt)
+        want = _step_py(ref, cur.tolist(), dt, keys)
+        assert tuple(got) == tuple(want)
+        assert plant.state == ref.state
+        seen.add((got.moved, got.monotone, len(set(got.m_am)) > 1))
+    assert plant.state.temperature_c > 22.01         # the laws were refreshed (every 1e-3 K) on the way
+    assert {(False, True, False), (True, True, True), (True, False, True)} <= seen
