@@ -12,9 +12,10 @@ import pytest
 import scipy.signal
 import scipy.special
 
+import drivers.sim.plant as plant_mod
 from drivers.sim.lockin import demodulate_signal
 from drivers.sim.plant import (
-    VARIED, BlockResult, Plant, PlantParams, inverse_langevin, ja_advance, ja_path, langevin, scaled_at, vary,
+    VARIED, Plant, PlantParams, inverse_langevin, ja_advance, ja_path, langevin, scaled_at, vary,
     zoh_second_order,
 )
 from drivers.sim.rig import load_sim_config
@@ -291,152 +292,40 @@ def test_no_prandtl_ishlinskii_in_the_plant():
         assert not re.search(r"ssgmt_rt\.control|prandtl|ishlinskii|play_operator", text, re.I), path
 
 
-# ------------------------------------------------------------ the compiled kernels vs plain Python
-def _ja_advance_py(h0, h1, m_irr, ms, a, k, max_step):
-    """ja_advance as plain Python (the code before it was compiled): the reference."""
-    dh = h1 - h0
-    lang = lambda x: x / 3.0 - x ** 3 / 45.0 if -1e-3 < x < 1e-3 else 1.0 / math.tanh(x) - 1.0 / x  # noqa: E731
-    if dh == 0.0:
-        return m_irr, ms * lang(h1 / a)
-    n = int(abs(dh) / max_step) + 1
-    step = dh / n
-    delta = 1.0 if dh > 0 else -1.0
-    ds = abs(step)
-    decay = math.exp(-ds / k)
-    h = h0
-    u0 = ms * lang(h / a)
-    for _ in range(n):
-        h += step
-        x = h / a
-        u1 = ms * ((x / 3.0 - x * x * x / 45.0) if -1e-3 < x < 1e-3 else (1.0 / math.tanh(x) - 1.0 / x))
-        if delta * (u0 - m_irr) > 0.0:
-            gk = (u1 - u0) / ds * k
-            m_irr = u1 - gk + (m_irr - u0 + gk) * decay
-        elif delta * (u1 - m_irr) > 0.0:
-            ds_r = ds * (u1 - m_irr) / (u1 - u0)
-            gk = (u1 - m_irr) / ds_r * k
-            m_irr = u1 - gk + (m_irr - m_irr + gk) * math.exp(-ds_r / k)
-        u0 = u1
-    return m_irr, u0
+# ------------------------------------------------------------ the C accelerator vs the Python
+def test_the_c_accelerator_is_built():
+    """`pip install` builds drivers/sim/_fast.c (setup.py; optional, so an install without a
+    compiler still succeeds, slower): on this kind of machine it must be there."""
+    assert plant_mod._fast is not None, "drivers.sim._fast not built: pip install -e . again"
+    assert plant_mod.ja_advance is plant_mod._fast.ja_advance
 
 
-def test_ja_advance_compiled_equals_plain_python(params):
-    """ja_advance is compiled (numba, no fastmath): bit-identical to the same arithmetic in Python,
-    on paths that rise, fall, reverse inside an increment and start saturated."""
+def test_ja_advance_and_inverse_langevin_in_c_equal_the_python(params):
+    """The C ja_advance and inverse Langevin: bit-identical to the Python, on paths that rise,
+    fall, reverse inside an increment and start saturated, and from good and bad guesses."""
     sc = scaled_at(params, 22.0)
     rng = np.random.default_rng(7)
     m_irr, h = 0.0, 0.0
     for _ in range(300):
         h1 = float(rng.uniform(-60e3, 90e3)) if rng.random() < 0.3 else h + float(rng.normal(0, 800))
-        got = ja_advance(h, h1, m_irr, sc.ms_am, sc.a_am, sc.k_am, 100.0)
-        want = _ja_advance_py(h, h1, m_irr, sc.ms_am, sc.a_am, sc.k_am, 100.0)
-        assert got == want
+        args = (h, h1, m_irr, sc.ms_am, sc.a_am, sc.k_am, 100.0)
+        got = plant_mod._fast.ja_advance(*args)
+        assert got == plant_mod._ja_advance_py(*args)
         m_irr, h = got[0], h1
+    for y in [*rng.uniform(-0.999999, 0.999999, 200), 0.0, 1e-9, -0.5]:
+        for guess, has in ((0.0, False), (float(rng.normal(0, 5)), True), (1e-4, True)):
+            assert (plant_mod._fast.inverse_langevin(y, guess, has)
+                    == plant_mod._inverse_langevin_py(y, guess, has))
 
 
-def _step_py(plant, current_a, dt_s, ref_keys):
-    """Plant.step as plain Python (the code before its block was compiled): the reference."""
-    p, st = plant.params, plant.state
-    n = len(current_a)
-    if dt_s != ref_keys['dt']:
-        ref_keys['lag'] = math.exp(-dt_s / p.ja.eddy_tau_s) if p.ja.eddy_tau_s > 0 else 0.0
-        ref_keys['dt'] = dt_s
-        ref_keys['mech'] = None
-    k_t = plant._small.k_t_n_per_m
-    if k_t != ref_keys['mech']:
-        s = plant._small
-        ref_keys['zoh'] = zoh_second_order(k_t, s.c_m_n_s_per_m, s.m_eff_kg, dt_s)
-        ref_keys['mech'] = k_t
-    gain_h, c, max_step, l_m, r_coil, r_th, expansion, t0 = plant._step_consts
-    hb = plant._h_bias
-    lag = ref_keys['lag']
-    lag1 = 1.0 - lag
-    ms, a, k = plant._ms, plant._a, plant._k
-    h0 = h = st.h_am
-    h_ja, m_irr, m0 = st.h_ja_am, st.m_irr_am, st.m_am
-
-    # field path: eddy lag of the applied field
-    hs = []
-    append = hs.append
-    i2_sum = 0.0
-    for i in current_a.tolist() if isinstance(current_a, np.ndarray) else current_a:
-        i2_sum += i * i
-        h = lag * h + lag1 * (hb + gain_h * i)
-        append(h)
-    path = [h0, *hs]
-    # monotone: never both a rise and a fall between consecutive sub-steps (non-decreasing,
-    # or non-increasing: reversed, non-decreasing)
-    ordered = sorted(path)
-    monotone = path == ordered or path[::-1] == ordered
-
-    # magnetisation along it, then the mechanics (exact ZOH per sub-step)
-    p11, p12, p21, p22, g1, g2 = ref_keys['zoh']
-    drive = plant._small.k_m_n_per_m * l_m * plant._lambda / (ms * ms)
-    load = st.load_force_n
-    x, v = st.x_m, st.v_m_per_s
-    x_sum = 0.0
-    span = h - h0
-    if monotone and -Plant.H_EPS_AM <= h - h_ja <= Plant.H_EPS_AM:
-        ms_list = [m0] * n                     # the field did not move (enough)
-        moved = h != h0
-        u = drive * m0 * m0 - load
-        for _ in range(n):
-            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
-            x_sum += x
-    elif monotone and -Plant.INTERP_MAX_AM <= span <= Plant.INTERP_MAX_AM:
-        m_irr, m_an = _ja_advance_py(h_ja, h, m_irr, ms, a, k, max_step)
-        m1 = c * m_an + (1.0 - c) * m_irr
-        h_ja = h
-        slope = (m1 - m0) / span if span != 0.0 else 0.0
-        ms_list = [m0 + slope * (hj - h0) for hj in hs]
-        for m in ms_list:
-            u = drive * m * m - load
-            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
-            x_sum += x
-        ms_list[-1] = m1
-        moved = True
-    else:
-        ms_list = [0.0] * n
-        m = m0
-        eps = Plant.H_EPS_AM
-        for j in range(n):
-            hj = hs[j]
-            if hj - h_ja > eps or h_ja - hj > eps:
-                m_irr, m_an = _ja_advance_py(h_ja, hj, m_irr, ms, a, k, max_step)
-                m = c * m_an + (1.0 - c) * m_irr
-                h_ja = hj
-            ms_list[j] = m
-            u = drive * m * m - load
-            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
-            x_sum += x
-        moved = True
-    st.h_am, st.h_ja_am, st.m_irr_am, st.m_am = h, h_ja, m_irr, ms_list[-1]
-    st.x_m, st.v_m_per_s = x, v
-    growth = expansion * (st.temperature_c - t0)     # thermal_growth_m()
-
-    # thermal state: exact for the block's mean heating power
-    t_eq = st.ambient_c + (i2_sum / n) * r_coil * r_th
-    if (n, dt_s) != plant._th_key:
-        plant._th_decay = math.exp(-n * dt_s / (r_th * p.thermal.c_th_j_per_k))
-        plant._th_key = (n, dt_s)
-    st.temperature_c = t_eq + (st.temperature_c - t_eq) * plant._th_decay
-    if abs(st.temperature_c - plant._t_laws) > 1e-3:
-        plant._set_temperature_laws()
-        plant._refresh_magnetisation()
-    elif moved:
-        plant._update_state_field()
-    return BlockResult(hs, ms_list, moved, x_sum / n + growth, x + growth, monotone)
-
-
-def test_plant_step_compiled_equals_plain_python(params):
-    """Plant.step's compiled block: bit-identical to the same arithmetic in plain Python (the code
-    before it was compiled), on blocks that take each of its three paths (held field, monotone and
-    interpolated, per sub-step) and cross the temperature-law refresh."""
+def test_plant_step_in_c_equals_the_python(params):
+    """Plant.step's sub-steps in C: bit-identical to its Python (Plant._step_py) on blocks that take
+    each of the three paths (held field, monotone and interpolated, per sub-step), across the
+    temperature-law refresh, with a load."""
     plant = Plant(params, current_a=1.0)
     ref = Plant(params, current_a=1.0)
-    keys = {"dt": None, "mech": None}
+    plant.set_load_force_n(30.0), ref.set_load_force_n(30.0)
     rng = np.random.default_rng(3)
-    dt = 5e-5
     seen = set()
     i = 1.0
     for b in range(600):
@@ -451,10 +340,40 @@ def test_plant_step_compiled_equals_plain_python(params):
             cur = i + np.linspace(0, float(rng.normal(0, 2.0)), 4)  # monotone, maybe large
         cur = np.clip(cur, -3.0, 8.0)
         i = float(cur[-1])
+        dt = 5e-5 if b < 500 else 2.5e-4                            # and a change of sub-step
         got = plant.step(cur, dt)
-        want = _step_py(ref, cur.tolist(), dt, keys)
+        want = ref._step_py(cur.tolist(), dt)
         assert tuple(got) == tuple(want)
         assert plant.state == ref.state
         seen.add((got.moved, got.monotone, len(set(got.m_am)) > 1))
     assert plant.state.temperature_c > 22.01         # the laws were refreshed (every 1e-3 K) on the way
     assert {(False, True, False), (True, True, True), (True, False, True)} <= seen
+
+
+def test_the_c_block_refuses_arrays_it_cannot_use(params):
+    """Wrong lengths or dtypes get a clear error, never memory out of bounds."""
+    f = plant_mod._fast.block
+    ok = (np.zeros(4), np.zeros(plant_mod._fast.P_N), np.zeros(plant_mod._fast.IO_N), np.zeros(4),
+          np.zeros(4))
+    with pytest.raises(ValueError, match="same length"):
+        f(ok[0], ok[1], ok[2], np.zeros(3), ok[4])
+    with pytest.raises(ValueError, match="fixed lengths"):
+        f(ok[0], np.zeros(3), *ok[2:])
+    with pytest.raises(TypeError, match="float64"):
+        f(np.zeros(4, dtype=np.float32), *ok[1:])
+    with pytest.raises(TypeError):
+        f(*ok[:4])
+
+
+def test_without_the_c_accelerator_the_plant_runs_its_python(params, monkeypatch):
+    """An install without a compiler (no drivers.sim._fast): the plant steps with its Python, to
+    the same result."""
+    with_c = Plant(params, current_a=1.0)
+    currents = [np.full(4, 1.0 + 0.5 * math.sin(k / 7.0)) for k in range(50)]
+    want = [tuple(with_c.step(cur, 5e-5)) for cur in currents]
+    monkeypatch.setattr(plant_mod, "_fast", None)
+    monkeypatch.setattr(plant_mod, "_inverse_langevin", plant_mod._inverse_langevin_py)
+    without = Plant(params, current_a=1.0)
+    assert not hasattr(without, "_par")
+    assert [tuple(without.step(cur, 5e-5)) for cur in currents] == want
+    assert with_c.state == without.state

@@ -38,9 +38,12 @@ import math
 from dataclasses import dataclass, field, fields, replace
 from typing import NamedTuple
 
-from numba import njit
-
 import numpy as np
+
+try:        # the C accelerator (setup.py): the same arithmetic, bit for bit (tests/test_sim_plant.py)
+    from drivers.sim import _fast
+except ImportError:     # not built (no C compiler at install): the Python code below, slower
+    _fast = None
 
 from ssgmt_rt.config import ConfigError, bounds
 
@@ -167,11 +170,6 @@ def vary(params: PlantParams, variation: float, rng: np.random.Generator) -> Pla
 
 
 # ------------------------------------------------------------------------------ Langevin helpers
-# Compiled with numba (eager signatures, cached on disk: compiled or loaded at import, never at a
-# first call inside the loop), no fastmath: the same IEEE arithmetic in the same order as the plain
-# Python they replace, so the same results (tests/test_sim_plant.py checks them against Python
-# references). Callable from Python like the functions they were.
-@njit("float64(float64)", cache=True)
 def langevin(x: float) -> float:
     """L(x) = coth(x) - 1/x (odd, |L| < 1)."""
     if -1e-3 < x < 1e-3:
@@ -179,7 +177,6 @@ def langevin(x: float) -> float:
     return 1.0 / math.tanh(x) - 1.0 / x
 
 
-@njit("float64(float64)", cache=True)
 def langevin_slope(x: float) -> float:
     """L'(x) = 1/x^2 - 1/sinh(x)^2."""
     if -1e-3 < x < 1e-3:
@@ -199,26 +196,27 @@ def inverse_langevin(y: float, guess: float | None = None) -> float:
     return _inverse_langevin(y, 0.0 if guess is None else guess, guess is not None)
 
 
-@njit("float64(float64, float64, boolean)", cache=True)
-def _inverse_langevin(y: float, guess: float, has_guess: bool) -> float:
-    """:func:`inverse_langevin` for ``|y| < 1`` (not checked), ``guess`` used if ``has_guess``."""
+def _inverse_langevin_py(y: float, guess: float, has_guess: bool) -> float:
+    """:func:`inverse_langevin` for ``|y| < 1`` (not checked), from ``guess`` if ``has_guess``:
+    the Python reference of ``_fast.inverse_langevin``."""
     if y == 0.0:
         return 0.0
     sign = 1.0 if y > 0.0 else -1.0
     y = abs(y)
     x = abs(guess) if has_guess and guess * sign > 0.0 else y * (3.0 - y * y) / (1.0 - y * y)
     lo, hi = 0.0, math.inf            # L(lo) < y < L(hi)
+    tanh, sinh = math.tanh, math.sinh
     for _ in range(200):
         # langevin(x) - y and langevin_slope(x), inlined (the same arithmetic)
         if -1e-3 < x < 1e-3:
             f = (x / 3.0 - x * x * x / 45.0) - y
             slope = 1.0 / 3.0 - x * x / 15.0
         else:
-            f = (1.0 / math.tanh(x) - 1.0 / x) - y
+            f = (1.0 / tanh(x) - 1.0 / x) - y
             if x > 350.0 or x < -350.0:
                 slope = 1.0 / (x * x)
             else:
-                sh = math.sinh(x)
+                sh = sinh(x)
                 slope = 1.0 / (x * x) - 1.0 / (sh * sh)
         if f > 0.0:
             hi = x
@@ -234,6 +232,9 @@ def _inverse_langevin(y: float, guess: float, has_guess: bool) -> float:
             break
         x = x_new
     return sign * x
+
+
+_inverse_langevin = _fast.inverse_langevin if _fast is not None else _inverse_langevin_py
 
 
 # ------------------------------------------------------------------------ temperature-scaled laws
@@ -266,23 +267,13 @@ def scaled_at(params: PlantParams, temperature_c: float) -> ThermalScaling:
 
 
 # ---------------------------------------------------------------------------- Jiles–Atherton core
-@njit("float64(float64, float64, float64, float64, float64, float64)", cache=True)
-def _relax(y0: float, u0: float, u1: float, ds: float, k: float, decay: float) -> float:
-    """Exact solution of dy/ds = (u(s) - y)/k over [0, ds] for u linear from u0 to u1."""
-    if ds <= 0.0:
-        return y0
-    gk = (u1 - u0) / ds * k
-    return u1 - gk + (y0 - u0 + gk) * decay
-
-
-@njit("UniTuple(float64, 2)(float64, float64, float64, float64, float64, float64, float64)",
-      cache=True)
-def ja_advance(h0: float, h1: float, m_irr: float, ms: float, a: float, k: float,
-               max_step: float) -> tuple[float, float]:
+def _ja_advance_py(h0: float, h1: float, m_irr: float, ms: float, a: float, k: float,
+                   max_step: float) -> tuple[float, float]:
     """Advance the irreversible magnetisation along the monotone field path h0 → h1 (A/m).
 
     Pure and rate independent: the result depends on (h0, h1, m_irr) and the parameters only.
     Returns ``(M_irr, M_an)`` at h1; the anhysteretic magnetisation is ``ms * L(h / a)``.
+    ``ja_advance`` is this, or ``_fast.ja_advance`` (the same arithmetic in C) where it is built.
     """
     dh = h1 - h0
     if dh == 0.0:
@@ -292,12 +283,13 @@ def ja_advance(h0: float, h1: float, m_irr: float, ms: float, a: float, k: float
     delta = 1.0 if dh > 0 else -1.0
     ds = abs(step)
     decay = math.exp(-ds / k)
+    tanh, exp = math.tanh, math.exp
     h = h0
     u0 = ms * langevin(h / a)
     for _ in range(n):
         h += step
         x = h / a                               # u1 = ms * langevin(h / a), inlined
-        u1 = ms * ((x / 3.0 - x * x * x / 45.0) if -1e-3 < x < 1e-3 else (1.0 / math.tanh(x) - 1.0 / x))
+        u1 = ms * ((x / 3.0 - x * x * x / 45.0) if -1e-3 < x < 1e-3 else (1.0 / tanh(x) - 1.0 / x))
         if delta * (u0 - m_irr) > 0.0:
             # active over the whole increment: exact for M_an linear along the increment
             # (_relax(m_irr, u0, u1, ds, k, decay), inlined)
@@ -306,9 +298,21 @@ def ja_advance(h0: float, h1: float, m_irr: float, ms: float, a: float, k: float
         elif delta * (u1 - m_irr) > 0.0:
             # the clamp releases inside the increment, where M_an reaches M_irr
             ds_r = ds * (u1 - m_irr) / (u1 - u0)
-            m_irr = _relax(m_irr, m_irr, u1, ds_r, k, math.exp(-ds_r / k))
+            m_irr = _relax(m_irr, m_irr, u1, ds_r, k, exp(-ds_r / k))
         u0 = u1
     return m_irr, u0
+
+
+def _relax(y0: float, u0: float, u1: float, ds: float, k: float, decay: float) -> float:
+    """Exact solution of dy/ds = (u(s) - y)/k over [0, ds] for u linear from u0 to u1."""
+    if ds <= 0.0:
+        return y0
+    gk = (u1 - u0) / ds * k
+    return u1 - gk + (y0 - u0 + gk) * decay
+
+
+#: :func:`_ja_advance_py`, or the same arithmetic in C where built (bit-identical)
+ja_advance = _fast.ja_advance if _fast is not None else _ja_advance_py
 
 
 def ja_path(h_path, params: PlantParams, temperature_c: float | None = None,
@@ -389,7 +393,6 @@ def _small_signal_law(params: PlantParams):
     return law
 
 
-@njit("UniTuple(float64, 6)(float64, float64, float64, float64)", cache=True)
 def zoh_second_order(k: float, c: float, m: float, dt: float) -> tuple[float, ...]:
     """Exact zero-order-hold discretisation of m x'' + c x' + k x = u (underdamped):
     returns (p11, p12, p21, p22, g1, g2) with [x, v]' = P [x, v] + g u."""
@@ -405,92 +408,13 @@ def zoh_second_order(k: float, c: float, m: float, dt: float) -> tuple[float, ..
     return p11, p12, p21, p22, (1.0 - p11) / k, -p21 / k
 
 
-# indices of the block kernel's arrays (Plant.step packs and unpacks them)
-# io: the state in, the state out, and what the block produced
+# indices into the C block's arrays (drivers/sim/_fast.c: enum IO_*, P_*): the state in and out, and
+# what the block produced; the laws of the block
 _IO_H, _IO_H_JA, _IO_M_IRR, _IO_M, _IO_X, _IO_V, _IO_X_SUM, _IO_I2_SUM, _IO_MOVED, _IO_MONOTONE = range(10)
-# par: the laws of the block (read only)
-(_P_LAG, _P_HB, _P_GAIN_H, _P_C, _P_MAX_STEP, _P_MS, _P_A, _P_K, _P_K_T, _P_C_M, _P_M_EFF, _P_DT,
- _P_DRIVE, _P_LOAD, _P_EPS, _P_INTERP) = range(16)
-
-
-@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1])", cache=True)
-def _block(current_a, par, io, hs, ms_out):
-    """The sub-steps of :meth:`Plant.step` (field path, magnetisation, mechanics), compiled: the
-    coil current of each sub-step in ``current_a``, the laws in ``par``, the state in and out in
-    ``io`` (with the block's sum of x and of i², whether it moved and whether its field path was
-    monotone), the field and magnetisation of each sub-step into ``hs`` and ``ms_out``."""
-    n = current_a.shape[0]
-    lag = par[_P_LAG]
-    lag1 = 1.0 - lag
-    hb, gain_h, c, max_step = par[_P_HB], par[_P_GAIN_H], par[_P_C], par[_P_MAX_STEP]
-    ms, a, k = par[_P_MS], par[_P_A], par[_P_K]
-    eps, interp = par[_P_EPS], par[_P_INTERP]
-    h0 = h = io[_IO_H]
-    h_ja, m_irr, m0 = io[_IO_H_JA], io[_IO_M_IRR], io[_IO_M]
-
-    # field path: eddy lag of the applied field; monotone: never both a rise and a fall between
-    # consecutive points of [h0, *hs]
-    i2_sum = 0.0
-    rise = fall = False
-    h_last = h0
-    for j in range(n):
-        i = current_a[j]
-        i2_sum += i * i
-        h = lag * h + lag1 * (hb + gain_h * i)
-        hs[j] = h
-        if h > h_last:
-            rise = True
-        elif h < h_last:
-            fall = True
-        h_last = h
-    monotone = not (rise and fall)
-
-    # magnetisation along it, then the mechanics (exact ZOH per sub-step, stiffness from the state
-    # at the block start)
-    p11, p12, p21, p22, g1, g2 = zoh_second_order(par[_P_K_T], par[_P_C_M], par[_P_M_EFF], par[_P_DT])
-    drive = par[_P_DRIVE]
-    load = par[_P_LOAD]
-    x, v = io[_IO_X], io[_IO_V]
-    x_sum = 0.0
-    span = h - h0
-    if monotone and -eps <= h - h_ja <= eps:
-        moved = h != h0                             # the field did not move (enough)
-        u = drive * m0 * m0 - load
-        for j in range(n):
-            ms_out[j] = m0
-            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
-            x_sum += x
-    elif monotone and -interp <= span <= interp:
-        m_irr, m_an = ja_advance(h_ja, h, m_irr, ms, a, k, max_step)
-        m1 = c * m_an + (1.0 - c) * m_irr
-        h_ja = h
-        slope = (m1 - m0) / span if span != 0.0 else 0.0
-        for j in range(n):
-            m = m0 + slope * (hs[j] - h0)
-            ms_out[j] = m
-            u = drive * m * m - load
-            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
-            x_sum += x
-        ms_out[n - 1] = m1
-        moved = True
-    else:
-        m = m0
-        for j in range(n):
-            hj = hs[j]
-            if hj - h_ja > eps or h_ja - hj > eps:
-                m_irr, m_an = ja_advance(h_ja, hj, m_irr, ms, a, k, max_step)
-                m = c * m_an + (1.0 - c) * m_irr
-                h_ja = hj
-            ms_out[j] = m
-            u = drive * m * m - load
-            x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
-            x_sum += x
-        moved = True
-    io[_IO_H], io[_IO_H_JA], io[_IO_M_IRR], io[_IO_M] = h, h_ja, m_irr, ms_out[n - 1]
-    io[_IO_X], io[_IO_V] = x, v
-    io[_IO_X_SUM], io[_IO_I2_SUM] = x_sum, i2_sum
-    io[_IO_MOVED] = 1.0 if moved else 0.0
-    io[_IO_MONOTONE] = 1.0 if monotone else 0.0
+(_P_LAG, _P_HB, _P_GAIN_H, _P_C, _P_MAX_STEP, _P_MS, _P_A, _P_K, _P_P11, _P_P12, _P_P21, _P_P22,
+ _P_G1, _P_G2, _P_DRIVE, _P_LOAD, _P_EPS, _P_INTERP) = range(18)
+if _fast is not None and (_fast.IO_N, _fast.P_N) != (10, 18):
+    raise ImportError("drivers.sim._fast was built from another version of _fast.c: pip install again")
 
 
 # ------------------------------------------------------------------------------------ the plant
@@ -552,15 +476,17 @@ class Plant:
         st.h_am = st.h_ja_am = h
         self._update_state_field()
         st.x_m = self.static_displacement_m() - self.thermal_growth_m()
+        self._mech_key = None
         self._dt_key = None
         self._th_key = None
-        # the block kernel's arrays: the laws (constants filled here, the rest per block) and the
-        # state in/out; the per-sub-step buffers per block length
-        self._par = np.zeros(16)
-        self._par[_P_GAIN_H], self._par[_P_C], self._par[_P_MAX_STEP] = self._step_consts[:3]
-        self._par[_P_EPS], self._par[_P_INTERP] = self.H_EPS_AM, self.INTERP_MAX_AM
-        self._io = np.zeros(10)
-        self._block_bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        if _fast is not None:
+            # the C block's arrays: its laws (the constants set here, the rest per block), the state
+            # in and out, and the per-sub-step buffers of each block length
+            self._par = np.zeros(_fast.P_N)
+            self._par[[_P_GAIN_H, _P_C, _P_MAX_STEP]] = self._step_consts[:3]
+            self._par[_P_EPS], self._par[_P_INTERP] = self.H_EPS_AM, self.INTERP_MAX_AM
+            self._io = np.zeros(_fast.IO_N)
+            self._block_bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     # ------------------------------------------------------------------------------ laws
     def _set_temperature_laws(self) -> None:
@@ -671,7 +597,12 @@ class Plant:
         monotone and spans at most ``INTERP_MAX_AM``: there it is advanced once, to the block's last
         field, and the sub-steps in between take M interpolated linearly in H (the end state is the
         same, since the model is rate independent; the in-block error is far below a nanometre).
+
+        The sub-steps run in C where the accelerator is built (``_fast.block``), else in Python
+        (:meth:`_step_py`); the same arithmetic, bit for bit.
         """
+        if _fast is None:
+            return self._step_py(current_a, dt_s)
         p, st = self.params, self.state
         n = len(current_a)
         bufs = self._block_bufs.get(n)
@@ -682,25 +613,114 @@ class Plant:
         par = self._par
         if dt_s != self._dt_key:
             par[_P_LAG] = math.exp(-dt_s / p.ja.eddy_tau_s) if p.ja.eddy_tau_s > 0 else 0.0
-            par[_P_DT] = self._dt_key = dt_s
+            self._dt_key = dt_s
+            self._mech_key = None
         small = self._small
-        _, _, max_step, l_m, r_coil, r_th, expansion, t0 = self._step_consts
+        k_t = small.k_t_n_per_m
+        if k_t != self._mech_key:
+            par[_P_P11:_P_G2 + 1] = zoh_second_order(k_t, small.c_m_n_s_per_m, small.m_eff_kg, dt_s)
+            self._mech_key = k_t
         ms = self._ms
         par[_P_HB] = self._h_bias
         par[_P_MS] = ms
         par[_P_A] = self._a
         par[_P_K] = self._k
-        par[_P_K_T] = small.k_t_n_per_m
-        par[_P_C_M] = small.c_m_n_s_per_m
-        par[_P_M_EFF] = small.m_eff_kg
-        par[_P_DRIVE] = small.k_m_n_per_m * l_m * self._lambda / (ms * ms)
+        par[_P_DRIVE] = small.k_m_n_per_m * self._step_consts[3] * self._lambda / (ms * ms)
         par[_P_LOAD] = st.load_force_n
         io = self._io
         io[0:6] = (st.h_am, st.h_ja_am, st.m_irr_am, st.m_am, st.x_m, st.v_m_per_s)
-        _block(cur, par, io, hs_a, ms_a)
+        _fast.block(cur, par, io, hs_a, ms_a)
         st.h_am, st.h_ja_am, st.m_irr_am, st.m_am, x, v, x_sum, i2_sum, moved, monotone = io.tolist()
         st.x_m, st.v_m_per_s = x, v
-        moved, monotone = moved != 0.0, monotone != 0.0
+        return self._end_block(n, dt_s, i2_sum, moved != 0.0, hs_a.tolist(), ms_a.tolist(),
+                               x_sum, x, monotone != 0.0)
+
+    def _step_py(self, current_a, dt_s: float) -> BlockResult:
+        """:meth:`step` in Python: the reference of ``_fast.block``, and the plant where it is not
+        built."""
+        p, st = self.params, self.state
+        n = len(current_a)
+        if dt_s != self._dt_key:
+            self._lag = math.exp(-dt_s / p.ja.eddy_tau_s) if p.ja.eddy_tau_s > 0 else 0.0
+            self._dt_key = dt_s
+            self._mech_key = None
+        k_t = self._small.k_t_n_per_m
+        if k_t != self._mech_key:
+            s = self._small
+            self._zoh = zoh_second_order(k_t, s.c_m_n_s_per_m, s.m_eff_kg, dt_s)
+            self._mech_key = k_t
+        gain_h, c, max_step, l_m, r_coil, r_th, expansion, t0 = self._step_consts
+        hb = self._h_bias
+        lag = self._lag
+        lag1 = 1.0 - lag
+        ms, a, k = self._ms, self._a, self._k
+        h0 = h = st.h_am
+        h_ja, m_irr, m0 = st.h_ja_am, st.m_irr_am, st.m_am
+
+        # field path: eddy lag of the applied field
+        hs = []
+        append = hs.append
+        i2_sum = 0.0
+        for i in current_a.tolist() if isinstance(current_a, np.ndarray) else current_a:
+            i2_sum += i * i
+            h = lag * h + lag1 * (hb + gain_h * i)
+            append(h)
+        path = [h0, *hs]
+        # monotone: never both a rise and a fall between consecutive sub-steps (non-decreasing,
+        # or non-increasing: reversed, non-decreasing)
+        ordered = sorted(path)
+        monotone = path == ordered or path[::-1] == ordered
+
+        # magnetisation along it, then the mechanics (exact ZOH per sub-step)
+        p11, p12, p21, p22, g1, g2 = self._zoh
+        drive = self._small.k_m_n_per_m * l_m * self._lambda / (ms * ms)
+        load = st.load_force_n
+        x, v = st.x_m, st.v_m_per_s
+        x_sum = 0.0
+        span = h - h0
+        if monotone and -self.H_EPS_AM <= h - h_ja <= self.H_EPS_AM:
+            ms_list = [m0] * n                     # the field did not move (enough)
+            moved = h != h0
+            u = drive * m0 * m0 - load
+            for _ in range(n):
+                x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+                x_sum += x
+        elif monotone and -self.INTERP_MAX_AM <= span <= self.INTERP_MAX_AM:
+            m_irr, m_an = ja_advance(h_ja, h, m_irr, ms, a, k, max_step)
+            m1 = c * m_an + (1.0 - c) * m_irr
+            h_ja = h
+            slope = (m1 - m0) / span if span != 0.0 else 0.0
+            ms_list = [m0 + slope * (hj - h0) for hj in hs]
+            for m in ms_list:
+                u = drive * m * m - load
+                x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+                x_sum += x
+            ms_list[-1] = m1
+            moved = True
+        else:
+            ms_list = [0.0] * n
+            m = m0
+            eps = self.H_EPS_AM
+            for j in range(n):
+                hj = hs[j]
+                if hj - h_ja > eps or h_ja - hj > eps:
+                    m_irr, m_an = ja_advance(h_ja, hj, m_irr, ms, a, k, max_step)
+                    m = c * m_an + (1.0 - c) * m_irr
+                    h_ja = hj
+                ms_list[j] = m
+                u = drive * m * m - load
+                x, v = p11 * x + p12 * v + g1 * u, p21 * x + p22 * v + g2 * u
+                x_sum += x
+            moved = True
+        st.h_am, st.h_ja_am, st.m_irr_am, st.m_am = h, h_ja, m_irr, ms_list[-1]
+        st.x_m, st.v_m_per_s = x, v
+        return self._end_block(n, dt_s, i2_sum, moved, hs, ms_list, x_sum, x, monotone)
+
+    def _end_block(self, n: int, dt_s: float, i2_sum: float, moved: bool, hs: list, ms_list: list,
+                   x_sum: float, x: float, monotone: bool) -> BlockResult:
+        """After the sub-steps: the thermal state, the temperature laws and the state field."""
+        p, st = self.params, self.state
+        _, _, _, _, r_coil, r_th, expansion, t0 = self._step_consts
         growth = expansion * (st.temperature_c - t0)     # thermal_growth_m()
 
         # thermal state: exact for the block's mean heating power
@@ -714,4 +734,4 @@ class Plant:
             self._refresh_magnetisation()
         elif moved:
             self._update_state_field()
-        return BlockResult(hs_a.tolist(), ms_a.tolist(), moved, x_sum / n + growth, x + growth, monotone)
+        return BlockResult(hs, ms_list, moved, x_sum / n + growth, x + growth, monotone)

@@ -1,0 +1,318 @@
+/* The simulated plant's per-block numerics in C: the same IEEE double arithmetic, in the same
+ * order, as the Python they stand in for (drivers/sim/plant.py: ja_advance, the Langevin
+ * functions, the block of sub-steps of Plant.step), so the same results bit for bit
+ * (tests/test_sim_plant.py runs both). Built by `pip install` (setup.py, optional: without a
+ * compiler the plant runs its Python code, only slower). Built with -ffp-contract=off and without
+ * fast-math: no fused multiply-add, no reassociation. The GIL stays held (the loop's thread must not
+ * hand it to another thread in the middle of a tick).
+ *
+ * Pure: no I/O, no clock, no state of its own; everything goes in and out through the arguments.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+
+/* ------------------------------------------------------------------------------ Langevin */
+static double langevin(double x)
+{
+    if (-1e-3 < x && x < 1e-3)
+        return x / 3.0 - x * x * x / 45.0;
+    return 1.0 / tanh(x) - 1.0 / x;
+}
+
+static double inverse_langevin(double y, double guess, int has_guess)
+{
+    if (y == 0.0)
+        return 0.0;
+    double sign = y > 0.0 ? 1.0 : -1.0;
+    y = fabs(y);
+    double x = (has_guess && guess * sign > 0.0) ? fabs(guess) : y * (3.0 - y * y) / (1.0 - y * y);
+    double lo = 0.0, hi = INFINITY;
+    for (int it = 0; it < 200; it++) {
+        double f, slope;
+        if (-1e-3 < x && x < 1e-3) {
+            f = (x / 3.0 - x * x * x / 45.0) - y;
+            slope = 1.0 / 3.0 - x * x / 15.0;
+        } else {
+            f = (1.0 / tanh(x) - 1.0 / x) - y;
+            if (x > 350.0 || x < -350.0) {
+                slope = 1.0 / (x * x);
+            } else {
+                double sh = sinh(x);
+                slope = 1.0 / (x * x) - 1.0 / (sh * sh);
+            }
+        }
+        if (f > 0.0)
+            hi = x;
+        else if (f < 0.0)
+            lo = x;
+        else
+            break;
+        double x_new = x - f / slope;
+        if (!(lo < x_new && x_new < hi))
+            x_new = hi < INFINITY ? 0.5 * (lo + hi) : 2.0 * x + 1.0;
+        if (fabs(x_new - x) <= 1e-10 * (1.0 + x)) {
+            x = x_new;
+            break;
+        }
+        x = x_new;
+    }
+    return sign * x;
+}
+
+/* ------------------------------------------------------------------------ Jiles–Atherton */
+static double relax(double y0, double u0, double u1, double ds, double k, double decay)
+{
+    if (ds <= 0.0)
+        return y0;
+    double gk = (u1 - u0) / ds * k;
+    return u1 - gk + (y0 - u0 + gk) * decay;
+}
+
+static void ja_advance(double h0, double h1, double m_irr, double ms, double a, double k,
+                       double max_step, double *m_irr_out, double *m_an_out)
+{
+    double dh = h1 - h0;
+    if (dh == 0.0) {
+        *m_irr_out = m_irr;
+        *m_an_out = ms * langevin(h1 / a);
+        return;
+    }
+    /* Python's int() of a positive float: truncation */
+    double nf = floor(fabs(dh) / max_step) + 1.0;
+    long long n = (long long)nf;
+    double step = dh / nf;
+    double delta = dh > 0 ? 1.0 : -1.0;
+    double ds = fabs(step);
+    double decay = exp(-ds / k);
+    double h = h0;
+    double u0 = ms * langevin(h / a);
+    for (long long j = 0; j < n; j++) {
+        h += step;
+        double x = h / a;
+        double u1 = ms * ((-1e-3 < x && x < 1e-3) ? (x / 3.0 - x * x * x / 45.0)
+                                                  : (1.0 / tanh(x) - 1.0 / x));
+        if (delta * (u0 - m_irr) > 0.0) {
+            double gk = (u1 - u0) / ds * k;
+            m_irr = u1 - gk + (m_irr - u0 + gk) * decay;
+        } else if (delta * (u1 - m_irr) > 0.0) {
+            double ds_r = ds * (u1 - m_irr) / (u1 - u0);
+            m_irr = relax(m_irr, m_irr, u1, ds_r, k, exp(-ds_r / k));
+        }
+        u0 = u1;
+    }
+    *m_irr_out = m_irr;
+    *m_an_out = u0;
+}
+
+/* ------------------------------------------------------------------- the block of sub-steps */
+/* Indices: the same as drivers/sim/plant.py's _IO_* and _P_* (checked there at import). */
+enum { IO_H, IO_H_JA, IO_M_IRR, IO_M, IO_X, IO_V, IO_X_SUM, IO_I2_SUM, IO_MOVED, IO_MONOTONE, IO_N };
+enum { P_LAG, P_HB, P_GAIN_H, P_C, P_MAX_STEP, P_MS, P_A, P_K, P_P11, P_P12, P_P21, P_P22, P_G1,
+       P_G2, P_DRIVE, P_LOAD, P_EPS, P_INTERP, P_N };
+
+static void block(const double *cur, Py_ssize_t n, const double *par, double *io, double *hs,
+                  double *ms_out)
+{
+    double lag = par[P_LAG];
+    double lag1 = 1.0 - lag;
+    double hb = par[P_HB], gain_h = par[P_GAIN_H], c = par[P_C], max_step = par[P_MAX_STEP];
+    double ms = par[P_MS], a = par[P_A], k = par[P_K];
+    double eps = par[P_EPS], interp = par[P_INTERP];
+    double h0 = io[IO_H], h = h0;
+    double h_ja = io[IO_H_JA], m_irr = io[IO_M_IRR], m0 = io[IO_M];
+
+    /* field path: eddy lag of the applied field; monotone: never both a rise and a fall between
+     * consecutive points of [h0, *hs] */
+    double i2_sum = 0.0;
+    int rise = 0, fall = 0;
+    double h_last = h0;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        double i = cur[j];
+        i2_sum += i * i;
+        h = lag * h + lag1 * (hb + gain_h * i);
+        hs[j] = h;
+        if (h > h_last)
+            rise = 1;
+        else if (h < h_last)
+            fall = 1;
+        h_last = h;
+    }
+    int monotone = !(rise && fall);
+
+    double p11 = par[P_P11], p12 = par[P_P12], p21 = par[P_P21], p22 = par[P_P22];
+    double g1 = par[P_G1], g2 = par[P_G2];
+    double drive = par[P_DRIVE], load = par[P_LOAD];
+    double x = io[IO_X], v = io[IO_V], xn;
+    double x_sum = 0.0;
+    double span = h - h0;
+    int moved;
+    if (monotone && -eps <= h - h_ja && h - h_ja <= eps) {
+        moved = h != h0;                               /* the field did not move (enough) */
+        double u = drive * m0 * m0 - load;
+        for (Py_ssize_t j = 0; j < n; j++) {
+            ms_out[j] = m0;
+            xn = p11 * x + p12 * v + g1 * u;
+            v = p21 * x + p22 * v + g2 * u;
+            x = xn;
+            x_sum += x;
+        }
+    } else if (monotone && -interp <= span && span <= interp) {
+        double m_an;
+        ja_advance(h_ja, h, m_irr, ms, a, k, max_step, &m_irr, &m_an);
+        double m1 = c * m_an + (1.0 - c) * m_irr;
+        h_ja = h;
+        double slope = span != 0.0 ? (m1 - m0) / span : 0.0;
+        for (Py_ssize_t j = 0; j < n; j++) {
+            double m = m0 + slope * (hs[j] - h0);
+            ms_out[j] = m;
+            double u = drive * m * m - load;
+            xn = p11 * x + p12 * v + g1 * u;
+            v = p21 * x + p22 * v + g2 * u;
+            x = xn;
+            x_sum += x;
+        }
+        ms_out[n - 1] = m1;
+        moved = 1;
+    } else {
+        double m = m0;
+        for (Py_ssize_t j = 0; j < n; j++) {
+            double hj = hs[j];
+            if (hj - h_ja > eps || h_ja - hj > eps) {
+                double m_an;
+                ja_advance(h_ja, hj, m_irr, ms, a, k, max_step, &m_irr, &m_an);
+                m = c * m_an + (1.0 - c) * m_irr;
+                h_ja = hj;
+            }
+            ms_out[j] = m;
+            double u = drive * m * m - load;
+            xn = p11 * x + p12 * v + g1 * u;
+            v = p21 * x + p22 * v + g2 * u;
+            x = xn;
+            x_sum += x;
+        }
+        moved = 1;
+    }
+    io[IO_H] = h;
+    io[IO_H_JA] = h_ja;
+    io[IO_M_IRR] = m_irr;
+    io[IO_M] = ms_out[n - 1];
+    io[IO_X] = x;
+    io[IO_V] = v;
+    io[IO_X_SUM] = x_sum;
+    io[IO_I2_SUM] = i2_sum;
+    io[IO_MOVED] = moved ? 1.0 : 0.0;
+    io[IO_MONOTONE] = monotone ? 1.0 : 0.0;
+}
+
+/* ---------------------------------------------------------------------------- Python glue */
+static int get_f8(PyObject *obj, Py_buffer *view, int writable, const char *name)
+{
+    if (PyObject_GetBuffer(obj, view, (writable ? PyBUF_WRITABLE : 0) | PyBUF_FORMAT | PyBUF_ND
+                           | PyBUF_C_CONTIGUOUS) < 0)
+        return -1;
+    if (view->itemsize != 8 || view->format == NULL || strcmp(view->format, "d") != 0
+        || view->ndim != 1) {
+        PyErr_Format(PyExc_TypeError, "%s: a contiguous 1-d float64 array is needed", name);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *py_block(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    static const char *names[5] = {"current_a", "par", "io", "hs", "ms"};
+    Py_buffer v[5];
+    int got = 0;
+    PyObject *ret = NULL;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "block(current_a, par, io, hs, ms): 5 arguments");
+        return NULL;
+    }
+    for (; got < 5; got++)
+        if (get_f8(args[got], &v[got], got >= 2, names[got]) < 0)
+            goto done;
+    Py_ssize_t n = v[0].shape[0];
+    if (n < 1 || v[3].shape[0] != n || v[4].shape[0] != n || v[1].shape[0] != P_N
+        || v[2].shape[0] != IO_N) {
+        PyErr_SetString(PyExc_ValueError, "block: current_a, hs and ms need the same length >= 1, "
+                                          "par and io their fixed lengths");
+        goto done;
+    }
+    block((const double *)v[0].buf, n, (const double *)v[1].buf, (double *)v[2].buf,
+          (double *)v[3].buf, (double *)v[4].buf);
+    ret = Py_NewRef(Py_None);
+done:
+    for (int j = 0; j < got; j++)
+        PyBuffer_Release(&v[j]);
+    return ret;
+}
+
+static int get_doubles(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t want, double *out,
+                       const char *sig)
+{
+    if (nargs != want) {
+        PyErr_Format(PyExc_TypeError, "%s", sig);
+        return -1;
+    }
+    for (Py_ssize_t j = 0; j < want; j++) {
+        out[j] = PyFloat_AsDouble(args[j]);
+        if (out[j] == -1.0 && PyErr_Occurred())
+            return -1;
+    }
+    return 0;
+}
+
+static PyObject *py_ja_advance(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double d[7], m_irr, m_an;
+    if (get_doubles(args, nargs, 7, d, "ja_advance(h0, h1, m_irr, ms, a, k, max_step)") < 0)
+        return NULL;
+    ja_advance(d[0], d[1], d[2], d[3], d[4], d[5], d[6], &m_irr, &m_an);
+    return Py_BuildValue("(dd)", m_irr, m_an);
+}
+
+static PyObject *py_inverse_langevin(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double d[3];
+    if (get_doubles(args, nargs, 3, d, "inverse_langevin(y, guess, has_guess)") < 0)
+        return NULL;
+    return PyFloat_FromDouble(inverse_langevin(d[0], d[1], d[2] != 0.0));
+}
+
+static PyObject *py_langevin(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double d[1];
+    if (get_doubles(args, nargs, 1, d, "langevin(x)") < 0)
+        return NULL;
+    return PyFloat_FromDouble(langevin(d[0]));
+}
+
+static PyMethodDef methods[] = {
+    {"block", (PyCFunction)(void (*)(void))py_block, METH_FASTCALL,
+     "block(current_a, par, io, hs, ms): the sub-steps of Plant.step (see plant.py)."},
+    {"ja_advance", (PyCFunction)(void (*)(void))py_ja_advance, METH_FASTCALL,
+     "ja_advance(h0, h1, m_irr, ms, a, k, max_step) -> (m_irr, m_an)"},
+    {"inverse_langevin", (PyCFunction)(void (*)(void))py_inverse_langevin, METH_FASTCALL,
+     "inverse_langevin(y, guess, has_guess) -> x with L(x) = y, for |y| < 1 (not checked)"},
+    {"langevin", (PyCFunction)(void (*)(void))py_langevin, METH_FASTCALL, "langevin(x) -> L(x)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_fast",
+    "The simulated plant's per-block numerics in C (see drivers/sim/plant.py).", -1, methods,
+};
+
+PyMODINIT_FUNC PyInit__fast(void)
+{
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL)
+        return NULL;
+    if (PyModule_AddIntConstant(m, "IO_N", IO_N) < 0 || PyModule_AddIntConstant(m, "P_N", P_N) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

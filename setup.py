@@ -1,0 +1,16 @@
+"""The C accelerators (everything else is in pyproject.toml).
+
+``drivers/sim/_fast.c``: the simulated plant's per-block numerics, bit-identical to the Python in
+drivers/sim/plant.py. Optional: where it cannot be built (no C compiler) the install still succeeds
+and the plant runs its Python code, slower (``drivers.sim.plant._fast`` is then None;
+tests/test_sim_plant.py fails on it, so CI notices). -ffp-contract=off: no fused multiply-add, so
+the same rounding as Python's arithmetic.
+"""
+
+from setuptools import Extension, setup
+
+FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math"]
+
+setup(ext_modules=[
+    Extension("drivers.sim._fast", ["drivers/sim/_fast.c"], extra_compile_args=FLAGS, optional=True),
+])
