@@ -3,10 +3,13 @@
 Threads (one process)::
 
     ssgmt-loop       Loop.run(): rig.read → Supervisor.tick → rig.write, and the telemetry capture
-                     (a row into a preallocated batch; full batches go to a bounded hand-off queue)
-    ssgmt-publisher  encodes batches into columnar ``state`` frames and sends them on the PUB socket
-                     (never blocks: SNDHWM per subscriber, NOBLOCK); ``stats`` at ~10 Hz, ``event``,
-                     ``model`` at ~1 Hz; counts what it could not send
+                     (a row into a preallocated batch); in the tick's slack a full batch is encoded
+                     into a columnar ``state`` frame, and the ``stats`` (~10 Hz) and ``model``
+                     (~1 Hz) frames are made; with ``daemon.telemetry_sender: loop`` (default) it
+                     sends them itself when the PUB socket is free (never waits for it), else they
+                     go to a bounded hand-off queue
+    ssgmt-publisher  binds the PUB socket; sends ``event`` frames and whatever the loop handed over
+                     (never blocks: SNDHWM per subscriber, NOBLOCK); counts what it could not send
     main             the ROUTER command socket, signals, sd_notify (READY, WATCHDOG, STATUS, STOPPING)
 
 Commands reach the loop through ``Supervisor.submit`` (applied at the start of the next tick); the
@@ -100,6 +103,11 @@ class DaemonConfig:
                                      doc="ticks per state frame = batch / period"))
     telemetry_buffers: int = field(default=256, metadata=bounds(ge=4, le=100_000))
     telemetry_hwm: int = field(default=2000, metadata=bounds(ge=1, le=10_000_000))
+    telemetry_sender: str = field(default="loop", metadata=bounds(
+        choices=("loop", "publisher"), doc="who sends the frames the loop's thread encodes (state "
+        "batches, stats, model): 'loop' sends them itself, in the tick's slack, when the socket is "
+        "free (the publisher thread then sends only events and what the loop could not); "
+        "'publisher' hands every one to the publisher thread, woken to send it"))
     telemetry_sense_idle: bool = True   # sensed displacement also when not running (costs a GRNN eval)
     stats_hz: float = field(default=10.0, metadata=bounds(gt=0, le=100))
     model_hz: float = field(default=1.0, metadata=bounds(gt=0, le=100))
@@ -245,8 +253,13 @@ class TelemetryCapture:
     """
 
     def __init__(self, period_s: float, batch_s: float, n_buffers: int,
-                 encoder: Callable[["_Batch", int], list[bytes]] | None = None):
+                 encoder: Callable[["_Batch", int], list[bytes]] | None = None,
+                 sender: Callable[[str, list[bytes]], bool] | None = None):
         self.encoder = encoder
+        #: ``sender(topic, frames) -> bool``: sends an encoded batch from the loop's thread, or
+        #: returns False (the socket busy, or frames waiting before it): then it goes to ``ready``
+        self.sender = sender
+        self.sent_direct = 0
         self.encoded = 0
         self.encode_errors = 0
         self.batch_n = max(1, int(round(batch_s / period_s)))
@@ -287,6 +300,14 @@ class TelemetryCapture:
                 b.frames = None
                 self.encode_errors += 1
             self.encoded += 1
+            if b.frames is not None and self.sender is not None and self.sender("state", b.frames):
+                # sent: no thread to wake, no GIL hand-over (the publisher thread would take the
+                # GIL at a moment the loop did not choose: at 5 kHz the next tick's wake-up)
+                self.sent_direct += 1
+                self.cur = None
+                b.frames = None
+                self.free.append(b)
+                return
         self.ready.append(b)
         self.cur = None
         self.wake.set()
@@ -342,6 +363,27 @@ class Publisher(threading.Thread):
         # stats and model frames, encoded by the loop's thread in its slack (Daemon._make_observer)
         self.frames: collections.deque[tuple[str, list[bytes]]] = collections.deque(maxlen=1000)
         self.posted = {"stats": 0, "model": 0}
+        # the PUB socket is used by this thread and (daemon.telemetry_sender: loop) by the loop's
+        # thread, one at a time: whoever holds the lock; the loop's thread never waits for it
+        self.lock = threading.Lock()
+        self.sock: zmq.Socket | None = None
+        self.sent_direct = 0
+
+    def send_direct(self, topic: str, frames: list[bytes]) -> bool:
+        """Send ``frames`` now from the calling (the loop's) thread, or return False without
+        waiting: the socket is in use, not bound (yet, or any more), or frames wait before these
+        (their order must be kept: the state batches handed over, the posted frames)."""
+        lock = self.lock
+        if not lock.acquire(False):
+            return False
+        try:
+            if self.sock is None or self.d.capture.ready or self.frames:
+                return False
+            self._send(self.sock, topic, frames)
+            self.sent_direct += 1
+            return True
+        finally:
+            lock.release()
 
     def post_frame(self, topic: str, frames: list[bytes]) -> None:
         """A frame encoded elsewhere (the loop's thread) for this thread to send."""
@@ -368,6 +410,7 @@ class Publisher(threading.Thread):
     def counters(self) -> dict:
         cap = self.d.capture
         return {"frames_sent": self.sent_frames, "send_errors": self.send_errors,
+                "frames_sent_by_loop": self.sent_direct,
                 "ticks_captured": cap.captured_ticks, "ticks_dropped": cap.dropped_ticks,
                 "events_dropped": self.events_dropped, "batch_ticks": cap.batch_n,
                 "encode_errors": cap.encode_errors, "seq": dict(self.seq)}
@@ -384,6 +427,7 @@ class Publisher(threading.Thread):
             self.error = exc
             self.bound.set()
             return
+        self.sock = sock
         self.bound.set()
         w = _aux_realtime(d.loop_cfg, d.dcfg)
         if w:
@@ -394,31 +438,39 @@ class Publisher(threading.Thread):
             while True:
                 cap.wake.wait(0.01)
                 cap.wake.clear()
-                while cap.ready:
-                    b = cap.ready.popleft()
-                    try:
-                        frames = b.frames
-                        if frames is None:
-                            frames = encode_state_frame(self.seq["state"], b.columns(), b.n, b.tick0,
-                                                        enums, cap.dropped_ticks, t_wall0=b.t_wall0)
-                    finally:
-                        cap.release(b)
-                    self._send(sock, "state", frames)
-                while self.events:
-                    kind, data = self.events.popleft()
-                    body = {"kind": kind, **{k: v for k, v in data.items() if k != "t_s"}}
-                    self._send(sock, "event", encode_frame("event", self.seq["event"],
-                                                           data.get("t_s", d.loop_t_s()), body))
-                while self.frames:
-                    topic, frames = self.frames.popleft()
-                    self._send(sock, topic, frames)
+                with self.lock:
+                    self._send_pending(sock, cap, enums)
                 if self.stop_event.is_set() and not cap.ready and not self.events:
                     break
         except BaseException as exc:  # pragma: no cover - reported by the main thread
             self.error = exc
             log.error("publisher failed: %s", traceback.format_exc())
         finally:
-            sock.close()
+            with self.lock:
+                self.sock = None
+                sock.close()
+
+    def _send_pending(self, sock: zmq.Socket, cap: TelemetryCapture, enums: dict) -> None:
+        """Everything waiting: the state batches handed over, events, the posted frames."""
+        d = self.d
+        while cap.ready:
+            b = cap.ready.popleft()
+            try:
+                frames = b.frames
+                if frames is None:
+                    frames = encode_state_frame(self.seq["state"], b.columns(), b.n, b.tick0,
+                                                enums, cap.dropped_ticks, t_wall0=b.t_wall0)
+            finally:
+                cap.release(b)
+            self._send(sock, "state", frames)
+        while self.events:
+            kind, data = self.events.popleft()
+            body = {"kind": kind, **{k: v for k, v in data.items() if k != "t_s"}}
+            self._send(sock, "event", encode_frame("event", self.seq["event"],
+                                                   data.get("t_s", d.loop_t_s()), body))
+        while self.frames:
+            topic, frames = self.frames.popleft()
+            self._send(sock, topic, frames)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -652,6 +704,8 @@ class Daemon:
                               f"{self.sup_cfg.stroke_max_um:g}")
         self.capture = self._make_capture(period)
         self.publisher = Publisher(self, self.telemetry_endpoint, self.keys, self.sec_cfg.insecure)
+        if self.dcfg.telemetry_sender == "loop":
+            self.capture.sender = self.publisher.send_direct
         self.sup = Supervisor(ctrl, self.sup_cfg, period_s=period,
                               safe_current_a=caps.safe_current_a,
                               current_limit_a=caps.current_limit_a,
@@ -773,8 +827,15 @@ class Daemon:
         model_every = max(1, int(round(1.0 / (self.dcfg.model_hz * period))))
         stats_phase = cap.batch_n // 2 % stats_every
         model_phase = (stats_phase + 1) % model_every
-        post = self.publisher.post_frame
         posted = self.publisher.posted
+        post_frame = self.publisher.post_frame
+        send_direct = self.publisher.send_direct if self.dcfg.telemetry_sender == "loop" else None
+
+        def post(topic: str, frames: list[bytes]) -> None:
+            if send_direct is not None and send_direct(topic, frames):
+                posted[topic] += 1
+            else:
+                post_frame(topic, frames)
 
         def duties(k: int, t_s: float, st: str) -> None:
             try:

@@ -152,6 +152,9 @@ def test_stats_and_model_frames_come_at_their_rates_with_the_loops_figures(daemo
     last = stats[-1]
     assert last["loop"]["rate_hz"] == 1000 and last["loop"]["late_us"]["p99"] > 0
     assert last["telemetry"]["ticks_captured"] > 0 and last["state"] in ("idle", "armed", "running")
+    # daemon.telemetry_sender: loop (the default): the loop's thread sends most frames itself
+    tel = last["telemetry"]
+    assert tel["frames_sent_by_loop"] > tel["frames_sent"] // 2
     assert "weights" in models[-1] and models[-1]["t_s"] > 0
 
 

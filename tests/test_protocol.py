@@ -178,3 +178,96 @@ def test_a_capture_running_low_on_batches_yields_to_the_publisher(monkeypatch):
         cap.release(cap.ready.popleft())
     cap.capture(row)
     assert sleeps == [0, 0]
+
+
+def test_a_capture_with_a_sender_sends_from_the_loop_thread_or_hands_over_in_order():
+    """TelemetryCapture(sender=...) (daemon.telemetry_sender: loop): an encoded batch the sender
+    takes is sent right there and its buffer is free again, nothing handed over, no thread woken;
+    one it refuses (the socket busy) is handed over as before, and the ones after it too, in order,
+    while the publisher has not sent it."""
+    from ssgmt_rt.daemon import COLUMN_NAMES, TelemetryCapture
+    from ssgmt_rt.protocol import decode_frame, encode_state_frame
+
+    sent, busy = [], [False]
+
+    def sender(topic, frames):
+        if busy[0] or cap.ready:            # as Publisher.send_direct: keep the order
+            return False
+        sent.append((topic, decode_frame(frames)["seq"]))
+        return True
+
+    def encoder(b, seq):
+        return encode_state_frame(seq, b.columns(), b.n, b.tick0, {"state": [], "mode": []}, 0)
+
+    cap = TelemetryCapture(1e-3, 2e-3, 4, encoder=encoder, sender=sender)
+    row = tuple(0.0 for _ in COLUMN_NAMES)
+    for _ in range(4):
+        cap.capture(row)
+    assert sent == [("state", 0), ("state", 1)] and cap.sent_direct == 2
+    assert not cap.ready and len(cap.free) == 4 and not cap.wake.is_set()
+    busy[0] = True
+    cap.capture(row), cap.capture(row)                   # refused: handed over, the publisher woken
+    busy[0] = False
+    cap.capture(row), cap.capture(row)                   # not sent ahead of the one waiting
+    assert [decode_frame(b.frames)["seq"] for b in cap.ready] == [2, 3] and cap.wake.is_set()
+    assert sent == [("state", 0), ("state", 1)]
+
+
+def test_publisher_send_direct_uses_the_socket_only_when_free_and_nothing_waits(tmp_path):
+    """Publisher.send_direct on a real PUB socket: sends from the calling thread when the socket is
+    free; returns False at once (never waits) while the publisher thread holds it, while batches or
+    posted frames wait to be sent first, and after the socket closed. Every frame reaches a
+    subscriber, in order."""
+    import threading
+    import types
+
+    import zmq
+
+    from ssgmt_rt.daemon import DaemonConfig, Publisher, TelemetryCapture
+    from ssgmt_rt.loop import LoopConfig
+    from ssgmt_rt.protocol import encode_frame
+
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/t.sock"
+    d = types.SimpleNamespace(ctx=ctx, dcfg=DaemonConfig(), loop_cfg=LoopConfig(),
+                              capture=TelemetryCapture(1e-3, 2e-3, 4), loop_t_s=lambda: 0.0,
+                              mode_names=())
+    pub = Publisher(d, endpoint, insecure=True)
+    assert not pub.send_direct("stats", encode_frame("stats", 0, 0.0, {}))   # not bound yet
+    pub.start()
+    assert pub.bound.wait(5) and pub.error is None
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.setsockopt(zmq.RCVTIMEO, 2000)
+    sub.connect(endpoint)
+    try:
+        while pub.send_direct("stats", encode_frame("stats", 0, 0.0, {})):
+            try:                                       # until the subscription has arrived
+                sub.recv_multipart(zmq.NOBLOCK)
+                break
+            except zmq.Again:
+                threading.Event().wait(0.02)
+        threading.Event().wait(0.1)
+        while sub.poll(0):                             # the warm-up's frames still in flight
+            sub.recv_multipart()
+        pub.lock.acquire()                             # the publisher thread is sending
+        try:
+            assert not pub.send_direct("stats", encode_frame("stats", 1, 0.0, {}))
+        finally:
+            pub.lock.release()
+        pub.frames.append(("model", encode_frame("model", 0, 0.0, {})))     # posted, not yet sent
+        assert not pub.send_direct("stats", encode_frame("stats", 1, 0.0, {}))
+        pub.frames.clear()
+        assert pub.send_direct("stats", encode_frame("stats", 1, 0.0, {"k": 1}))
+        assert pub.send_direct("stats", encode_frame("stats", 2, 0.0, {"k": 2}))
+        from ssgmt_rt.protocol import decode_frame
+        got = [decode_frame(sub.recv_multipart()) for _ in range(2)]
+        assert [(m["seq"], m["k"]) for m in got] == [(1, 1), (2, 2)]
+        assert pub.counters()["frames_sent_by_loop"] == pub.sent_direct >= 3
+    finally:
+        pub.stop_event.set()
+        d.capture.wake.set()
+        pub.join(5)
+        sub.close(0)
+    assert not pub.send_direct("stats", encode_frame("stats", 3, 0.0, {}))   # closed
+    ctx.term()
