@@ -43,17 +43,21 @@ Progress = Callable[[str, float], None]
 
 # ------------------------------------------------------------------------------------ calibration
 def _source_digest() -> str:
-    """A digest of the code that produces a calibration (sim rig + experiments + control core)."""
+    """A digest of the code that produces a calibration (sim rig + experiments + control core):
+    its Python and C sources, and whether the C accelerators are built (the lock-in's product sums
+    in another order there: equal to rounding, not bit for bit)."""
     root = Path(__file__).resolve().parent.parent
     hosting = root / "drivers/sim/process.py"     # runs the rig in a process: never calibrates
     h = hashlib.sha256()
     for sub in ("drivers/sim", "ssgmt_rt/control", "ssgmt_rt/calibrate.py", "ssgmt_rt/loop.py"):
         p = root / sub
-        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
+        files = sorted([*p.rglob("*.py"), *p.rglob("*.c")]) if p.is_dir() else [p]
         for f in files:
             if f.exists() and f != hosting:
                 h.update(f.name.encode())
                 h.update(f.read_bytes())
+    from drivers.sim import lockin
+    h.update(b"accelerated" if lockin._fast is not None else b"python")
     return h.hexdigest()[:16]
 
 

@@ -11,6 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import drivers.sim.lockin as lockinmod
 import drivers.sim.rig as rigmod
 from drivers.interface import DemodSettings
 from drivers.sim.amplifier import AmplifierEmulator, AmplifierParams
@@ -36,7 +37,13 @@ def carrier_and_steps(n: int, dphi: float, ov: int) -> np.ndarray:
     LockInEmulatorParams(harmonic=2, phase_offset_rad=0.4, rate_hz=950.0, order=3),
     LockInEmulatorParams(input_noise_v_per_rthz=0.0, rate_hz=300.0),          # output held between samples
 ], ids=["default", "harmonic-offset-rate950", "quiet-rate300"])
-def test_demodulate_linear_equals_demodulating_the_formed_block(params):
+@pytest.mark.parametrize("impl", ["c", "python"])
+def test_demodulate_linear_equals_demodulating_the_formed_block(params, impl, monkeypatch):
+    """In C (drivers/sim/_fast.c) where built, and in Python."""
+    if impl == "python":
+        monkeypatch.setattr(lockinmod, "_fast", None)
+    else:
+        assert lockinmod._fast is not None
     fast = LockInEmulator(params, FS, np.random.default_rng(5))
     ref = LockInEmulator(params, FS, np.random.default_rng(5))
     rng = np.random.default_rng(1)
@@ -65,6 +72,27 @@ def test_demodulate_linear_equals_demodulating_the_formed_block(params):
         worst = max(worst, abs(out[0] - want[0]), abs(out[1] - want[1]), abs(out[2] - want[2]))
     assert worst < 1e-13
     assert any(ref.demodulate(np.zeros(N), ref.oscillator_phase(N))[:2])   # outputs were not all 0
+
+
+def test_the_output_index_in_c_equals_the_python(monkeypatch):
+    """Which sample of a block the demodulator reports (or none): C and Python agree everywhere,
+    for output rates that divide the sample rate and ones that do not."""
+    li = LockInEmulator(LockInEmulatorParams(rate_hz=950.0), FS, np.random.default_rng(0))
+    cases = []
+    for q in (950.0 / FS, 1000.0 / FS, 5000.0 / FS, 1.0, 0.3, 1 / 3):
+        for n0 in range(0, 3000, 7):
+            for n in (1, 4, 8, 40):
+                li._out_per_sample, li._n_since_rate = q, n0
+                cases.append(li._output_index(n))
+    monkeypatch.setattr(lockinmod, "_fast", None)
+    k = 0
+    for q in (950.0 / FS, 1000.0 / FS, 5000.0 / FS, 1.0, 0.3, 1 / 3):
+        for n0 in range(0, 3000, 7):
+            for n in (1, 4, 8, 40):
+                li._out_per_sample, li._n_since_rate = q, n0
+                assert li._output_index(n) == cases[k], (q, n0, n)
+                k += 1
+    assert None in cases and any(c is not None and c > 0 for c in cases)
 
 
 def test_demodulate_linear_overload_and_bad_blocks_are_checked_on_the_block():
@@ -246,3 +274,16 @@ def test_lockin_reconfigured_mid_run_keeps_the_rig_on_the_fused_path():
         assert out[0].lockin_y_v == pytest.approx(out[1].lockin_y_v, abs=1e-13)
         assert out[0].ref_displacement_m == out[1].ref_displacement_m
     assert isinstance(rigs[0].lockin.settings(), DemodSettings)
+
+
+def test_the_c_fused_block_refuses_arrays_that_do_not_fit():
+    """Shapes that do not fit (w shorter than state + coef + noise, a matrix of the wrong width)
+    get a clear error, never memory out of bounds."""
+    f = lockinmod._fast.fused_block
+    g, w, res, coef, xi = np.zeros((18, 30)), np.zeros(30), np.zeros(18), np.zeros(6), np.zeros(8)
+    assert f(g, w, res, coef, xi, 16, 0.1, 8, 0.01, 1.0, 0.0, True)[0] == pytest.approx(0.18)
+    for bad in ((g, w[:29], res, coef, xi), (np.zeros((18, 29)), w, res, coef, xi),
+                (g, w, res, coef, np.zeros(9)), (g, w, res[:17], coef, xi),
+                (g.astype(np.float32), w, res, coef, xi)):
+        with pytest.raises((ValueError, TypeError)):
+            f(*bad, 16, 0.1, 8, 0.01, 1.0, 0.0, True)

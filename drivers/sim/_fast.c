@@ -1,7 +1,9 @@
-/* The simulated plant's per-block numerics in C: the same IEEE double arithmetic, in the same
+/* The simulated rig's per-tick numerics in C: the same IEEE double arithmetic, in the same
  * order, as the Python they stand in for (drivers/sim/plant.py: ja_advance, the Langevin
- * functions, the block of sub-steps of Plant.step), so the same results bit for bit
- * (tests/test_sim_plant.py runs both). Built by `pip install` (setup.py, optional: without a
+ * functions, the block of sub-steps of Plant.step; drivers/sim/lockin.py: the linear block's
+ * output index, oscillator and output phasor), so the same results bit for bit (tests run both);
+ * the lock-in's matrix-vector product sums in index order, where numpy's BLAS did not (equal to
+ * rounding). Built by `pip install` (setup.py, optional: without a
  * compiler the plant runs its Python code, only slower). Built with -ffp-contract=off and without
  * fast-math: no fused multiply-add, no reassociation. The GIL stays held (the loop's thread must not
  * hand it to another thread in the middle of a tick).
@@ -205,6 +207,43 @@ static void block(const double *cur, Py_ssize_t n, const double *par, double *io
     io[IO_MONOTONE] = monotone ? 1.0 : 0.0;
 }
 
+/* ------------------------------------------------------------- the lock-in's linear block */
+/* Python's float % for a positive divisor (Objects/floatobject.c float_rem) */
+static double py_fmod_pos(double vx, double wx)
+{
+    double mod = fmod(vx, wx);
+    if (mod) {
+        if ((wx < 0) != (mod < 0))
+            mod += wx;
+    } else {
+        mod = copysign(0.0, wx);
+    }
+    return mod;
+}
+
+/* LockInEmulator.demodulate_linear's fused block (drivers/sim/lockin.py): the coefficients and
+ * the noise draws into the input vector w = [state, coef, xi], res = g @ w (rows in index order),
+ * the new filter state back into w, the oscillator advanced; the output sample's phasor turned
+ * back by the block's reference phase, as Python's complex arithmetic does it. */
+static void fused_block(const double *g, Py_ssize_t rows, Py_ssize_t cols, double *w,
+                        double *res, const double *coef, Py_ssize_t p, const double *xi,
+                        Py_ssize_t m, Py_ssize_t o2)
+{
+    for (Py_ssize_t j = 0; j < p; j++)
+        w[o2 + j] = coef[j];
+    for (Py_ssize_t j = 0; j < m; j++)
+        w[o2 + p + j] = xi[j];
+    for (Py_ssize_t r = 0; r < rows; r++) {
+        const double *row = g + r * cols;
+        double acc = 0.0;
+        for (Py_ssize_t c = 0; c < cols; c++)
+            acc += row[c] * w[c];
+        res[r] = acc;
+    }
+    for (Py_ssize_t j = 0; j < o2; j++)
+        w[j] = res[j];
+}
+
 /* ---------------------------------------------------------------------------- Python glue */
 static int get_f8(PyObject *obj, Py_buffer *view, int writable, const char *name)
 {
@@ -247,6 +286,97 @@ done:
     for (int j = 0; j < got; j++)
         PyBuffer_Release(&v[j]);
     return ret;
+}
+
+static PyObject *py_fused_block(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    /* fused_block(g, w, res, coef, xi or None, o2, phase0, n, wdt, h, off, want_out)
+     *   -> (phase1, out_re, out_im)  (out_* 0.0 unless want_out) */
+    if (nargs != 12) {
+        PyErr_SetString(PyExc_TypeError, "fused_block(g, w, res, coef, xi, o2, phase0, n, wdt, h, "
+                                         "off, want_out): 12 arguments");
+        return NULL;
+    }
+    Py_buffer gv, wv, rv, cv, xv;
+    int have_x = args[4] != Py_None;
+    PyObject *ret = NULL;
+    if (PyObject_GetBuffer(args[0], &gv, PyBUF_FORMAT | PyBUF_ND | PyBUF_C_CONTIGUOUS) < 0)
+        return NULL;
+    if (get_f8(args[1], &wv, 1, "w") < 0)
+        goto g_done;
+    if (get_f8(args[2], &rv, 1, "res") < 0)
+        goto w_done;
+    if (get_f8(args[3], &cv, 0, "coef") < 0)
+        goto r_done;
+    if (have_x && get_f8(args[4], &xv, 0, "xi") < 0)
+        goto c_done;
+    Py_ssize_t o2 = PyLong_AsSsize_t(args[5]);
+    double phase0 = PyFloat_AsDouble(args[6]);
+    Py_ssize_t n = PyLong_AsSsize_t(args[7]);
+    double wdt = PyFloat_AsDouble(args[8]), h = PyFloat_AsDouble(args[9]);
+    double off = PyFloat_AsDouble(args[10]);
+    int want = PyObject_IsTrue(args[11]);
+    if (PyErr_Occurred())
+        goto x_done;
+    Py_ssize_t m = have_x ? xv.shape[0] : 0, p = cv.shape[0];
+    if (gv.itemsize != 8 || gv.format == NULL || strcmp(gv.format, "d") != 0 || gv.ndim != 2
+        || gv.shape[1] != wv.shape[0] || gv.shape[0] != rv.shape[0] || o2 < 0
+        || o2 + p + m != wv.shape[0] || rv.shape[0] < o2 + (want ? 2 : 0)) {
+        PyErr_SetString(PyExc_ValueError, "fused_block: g must be a C-contiguous float64 "
+                        "(len(res), len(w)) matrix with len(w) = o2 + len(coef) + len(xi) and "
+                        "len(res) >= o2 (+ 2 for the output)");
+        goto x_done;
+    }
+    const double *r = (const double *)rv.buf;
+    fused_block((const double *)gv.buf, gv.shape[0], gv.shape[1], (double *)wv.buf,
+                (double *)rv.buf, (const double *)cv.buf, p, have_x ? (const double *)xv.buf : NULL,
+                m, o2);
+    double phase1 = py_fmod_pos(phase0 + (double)n * wdt, 2.0 * M_PI);
+    double out_re = 0.0, out_im = 0.0;
+    if (want) {
+        /* complex(r[o2], r[o2 + 1]) * cmath.exp(1j * (h * phase0 + off)) */
+        double t = h * phase0 + off;
+        double c = cos(t), s = sin(t);
+        double a = r[o2], b = r[o2 + 1];
+        out_re = a * c - b * s;
+        out_im = a * s + b * c;
+    }
+    ret = Py_BuildValue("(ddd)", phase1, out_re, out_im);
+x_done:
+    if (have_x)
+        PyBuffer_Release(&xv);
+c_done:
+    PyBuffer_Release(&cv);
+r_done:
+    PyBuffer_Release(&rv);
+w_done:
+    PyBuffer_Release(&wv);
+g_done:
+    PyBuffer_Release(&gv);
+    return ret;
+}
+
+static PyObject *py_output_index(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    /* output_index(n0, n, q) -> k_last or -1: LockInEmulator._output_index */
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "output_index(n0, n, q): 3 arguments");
+        return NULL;
+    }
+    long long n0 = PyLong_AsLongLong(args[0]), n = PyLong_AsLongLong(args[1]);
+    double q = PyFloat_AsDouble(args[2]);
+    if (PyErr_Occurred())
+        return NULL;
+    double m_end = floor((double)(n0 + n) * q + 1e-9);
+    if (m_end > floor((double)n0 * q + 1e-9)) {
+        long long k_last = (long long)ceil(m_end / q - 1e-9) - 1 - n0;
+        if (k_last < 0)
+            k_last = 0;
+        if (k_last > n - 1)
+            k_last = n - 1;
+        return PyLong_FromLongLong(k_last);
+    }
+    return PyLong_FromLong(-1);
 }
 
 static int get_doubles(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t want, double *out,
@@ -297,6 +427,11 @@ static PyMethodDef methods[] = {
     {"inverse_langevin", (PyCFunction)(void (*)(void))py_inverse_langevin, METH_FASTCALL,
      "inverse_langevin(y, guess, has_guess) -> x with L(x) = y, for |y| < 1 (not checked)"},
     {"langevin", (PyCFunction)(void (*)(void))py_langevin, METH_FASTCALL, "langevin(x) -> L(x)"},
+    {"fused_block", (PyCFunction)(void (*)(void))py_fused_block, METH_FASTCALL,
+     "fused_block(g, w, res, coef, xi, o2, phase0, n, wdt, h, off, want_out) -> (phase1, re, im):"
+     " the lock-in's linear block (see lockin.py)."},
+    {"output_index", (PyCFunction)(void (*)(void))py_output_index, METH_FASTCALL,
+     "output_index(n0, n, q) -> the block's output sample or -1 (see lockin.py)."},
     {NULL, NULL, 0, NULL},
 };
 

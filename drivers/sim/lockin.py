@@ -32,6 +32,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+try:        # the C accelerator (setup.py; drivers/sim/_fast.c), else the Python below
+    from drivers.sim import _fast
+except ImportError:
+    _fast = None
+
 from drivers.interface import DemodSettings, LockIn
 from ssgmt_rt.config import ConfigError, bounds, load_section, to_mapping
 
@@ -424,6 +429,9 @@ class LockInEmulator(LockIn):
         floor((k+1) * rate/fs) steps up; the last one inside the block is reported."""
         n0 = self._n_since_rate
         q = self._out_per_sample
+        if _fast is not None:
+            k = _fast.output_index(n0, n, q)
+            return None if k < 0 else k
         m_end = math.floor((n0 + n) * q + 1e-9)
         if m_end > math.floor(n0 * q + 1e-9):
             k_last = math.ceil(m_end / q - 1e-9) - 1 - n0
@@ -459,13 +467,25 @@ class LockInEmulator(LockIn):
         hot = self._hot
         if hot is None or hot[1] != n or hot[2] != k_last or (hot[0] is not key and hot[0] != key):
             hot = self._enter_fused(waveforms, key, k_last)
+        h, off = self.params.harmonic, self.params.phase_offset_rad
+        if _fast is not None:      # the same steps in C (the product summed in index order)
+            g, w, res, o2 = hot[3:7]
+            self._phase_rad, f_re, f_im = _fast.fused_block(
+                g, w, res, coef, xi, o2, self._phase_rad, n, self._wdt, h, off, k_last is not None)
+            self._frame_rad = h * self._phase_rad + off
+            if k_last is not None:
+                self._x_v = SQRT2 * f_re
+                self._y_v = -SQRT2 * f_im
+            self._n_since_rate += n
+            self._overload = False
+            x, y = self._x_v, self._y_v
+            return x, y, math.hypot(x, y), math.atan2(y, x), False
         g, w, res, o2, w_coef, w_noise, w_state, res_state = hot[3:]
         w_coef[...] = coef                          # w[o2:o2 + p] = coef (views made once)
         if xi is not None:
             w_noise[...] = xi                       # w[o2 + p:] = xi
         g.dot(w, out=res)
         w_state[...] = res_state                    # the filter state, in the rotating frame
-        h, off = self.params.harmonic, self.params.phase_offset_rad
         phase0 = self._phase_rad
         self._phase_rad = (phase0 + n * self._wdt) % (2.0 * math.pi)
         self._frame_rad = h * self._phase_rad + off
