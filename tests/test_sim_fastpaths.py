@@ -204,9 +204,16 @@ def reference_amplifier_block(amp, t_s, dt, n, r, l, extra):
     return out_i, out_v
 
 
-def test_amplifier_blocks_are_the_per_substep_rule_exactly():
+@pytest.mark.parametrize("impl", ["c", "python"])
+def test_amplifier_blocks_are_the_per_substep_rule_exactly(impl, monkeypatch):
     """step_values (with its no-limit shortcut) and step give exactly the plain per-sub-step rule:
-    ramps of either sign, through zero, at the limits, slewing, in compliance, watchdog."""
+    ramps of either sign, through zero, at the limits, slewing, in compliance, watchdog; in C
+    (drivers/sim/_fast.c) where built, and in Python."""
+    import drivers.sim.amplifier as ampmod
+    if impl == "python":
+        monkeypatch.setattr(ampmod, "_fast", None)
+    else:
+        assert ampmod._fast is not None
     rng = np.random.default_rng(11)
     fast = AmplifierEmulator(AmplifierParams(watchdog_s=0.0103))
     arr = AmplifierEmulator(AmplifierParams(watchdog_s=0.0103))
@@ -227,11 +234,13 @@ def test_amplifier_blocks_are_the_per_substep_rule_exactly():
         v_from = fast.input_v
         want_i, want_v = reference_amplifier_block(fast, t, dt, n, 22.4, 0.1, extra)
         if k % 2:                                   # the same ramp, described by its fractions
-            il, v_end, fl = fast.step_values(t, dt, n, 22.4, 0.1, ramp=(shape.tolist(), dv))
+            il, v_end, fl = fast.step_values(t, dt, n, 22.4, 0.1,
+                                             ramp=(shape if k % 4 == 1 else shape.tolist(), dv))
         else:
             il, v_end, fl = fast.step_values(t, dt, n, 22.4, 0.1, extra)
         ia, va, fa = arr.step(t, dt, n, 22.4, 0.1, None if extra is None else np.array(extra))
-        assert il == want_i and v_end == want_v[-1] and fast.current_a == want_i[-1]
+        assert list(il) == want_i and v_end == want_v[-1] and fast.current_a == want_i[-1]
+        assert type(fast.current_a) is float
         assert ia.tolist() == want_i and va.tolist() == want_v and fl == fa
         t += n * dt
 
@@ -287,3 +296,14 @@ def test_the_c_fused_block_refuses_arrays_that_do_not_fit():
                 (g.astype(np.float32), w, res, coef, xi)):
         with pytest.raises((ValueError, TypeError)):
             f(*bad, 16, 0.1, 8, 0.01, 1.0, 0.0, True)
+
+
+def test_the_c_amplifier_block_refuses_arrays_that_do_not_fit():
+    f = lockinmod._fast.amp_block
+    scalars = (0.1, 0.9, 1e-3, 1.0, 0.01, 3.0, 60.0, 1.0, 0.5, 0.0, None, 0.0, 5e-5, 0.0, 0.0)
+    assert f(np.zeros(4), np.zeros(4), np.zeros(4), 1, *scalars)[2] == 0
+    for bad in ((np.zeros(4), np.zeros(3), np.zeros(4), 1), (np.zeros(4), None, np.zeros(3), 1),
+                (np.zeros(4), None, None, 2), (np.zeros(0), None, None, 0),
+                (np.zeros(4), None, np.zeros(4), 7)):
+        with pytest.raises(ValueError):
+            f(*bad, *scalars)

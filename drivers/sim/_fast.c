@@ -1,7 +1,7 @@
 /* The simulated rig's per-tick numerics in C: the same IEEE double arithmetic, in the same
  * order, as the Python they stand in for (drivers/sim/plant.py: ja_advance, the Langevin
  * functions, the block of sub-steps of Plant.step; drivers/sim/lockin.py: the linear block's
- * output index, oscillator and output phasor), so the same results bit for bit (tests run both);
+ * output index, oscillator and output phasor; drivers/sim/amplifier.py: the block), so the same results bit for bit (tests run both);
  * the lock-in's matrix-vector product sums in index order, where numpy's BLAS did not (equal to
  * rounding). Built by `pip install` (setup.py, optional: without a
  * compiler the plant runs its Python code, only slower). Built with -ffp-contract=off and without
@@ -244,6 +244,70 @@ static void fused_block(const double *g, Py_ssize_t rows, Py_ssize_t cols, doubl
         w[j] = res[j];
 }
 
+/* ------------------------------------------------------------------- the power amplifier */
+/* AmplifierEmulator._advance's loop (drivers/sim/amplifier.py), output on and no fault: the
+ * target of each sub-step (the input, its ramp or its extra voltage, zeroed where the watchdog
+ * has run out), the bandwidth, slew, current and compliance limits, the exact R-L response. The
+ * Python's fast path (nothing binds) gives the loop's values exactly, so the loop alone here.
+ * Returns the flag bits: 1 current limit, 2 voltage limit, 4 watchdog tripped. */
+enum { EXTRA_NONE = 0, EXTRA_RAMP = 1, EXTRA_VOLTS = 2 };
+
+static int amp_block(double *i_out, double *v_out, Py_ssize_t n, const double *extra, int mode,
+                     double dv, double a, double g, double alpha, double max_di, double ilim,
+                     double vlim, double gain, double v_in, double wd, double last, int has_last,
+                     double t_s, double dt_s, double *i_io, double *v_io)
+{
+    double gv = g * vlim;
+    double i = *i_io, v = *v_io;
+    int hit_i = 0, hit_v = 0, tripped = 0;
+    int watch = wd > 0 && has_last && t_s + (double)(n - 1) * dt_s - last > wd;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        double target;
+        if (mode == EXTRA_RAMP)
+            target = gain * (v_in + extra[k] * dv);
+        else if (mode == EXTRA_VOLTS)
+            target = gain * (v_in + extra[k]);
+        else
+            target = gain * v_in;
+        if (watch && t_s + (double)k * dt_s - last > wd) {
+            target = 0.0;
+            tripped = 1;
+        }
+        if (target > ilim) {
+            target = ilim;
+            hit_i = 1;
+        } else if (target < -ilim) {
+            target = -ilim;
+            hit_i = 1;
+        }
+        double di = alpha == 1.0 ? target - i : (target - i) * alpha;
+        if (di > max_di)
+            di = max_di;
+        else if (di < -max_di)
+            di = -max_di;
+        double want = i + di;
+        double free = a * i;
+        if (want > free + gv) {
+            want = free + gv;
+            v = vlim;
+            hit_v = 1;
+        } else if (want < free - gv) {
+            want = free - gv;
+            v = -vlim;
+            hit_v = 1;
+        } else {
+            v = (want - free) / g;
+        }
+        i = want;
+        i_out[k] = i;
+        if (v_out != NULL)
+            v_out[k] = v;
+    }
+    *i_io = i;
+    *v_io = v;
+    return (hit_i ? 1 : 0) | (hit_v ? 2 : 0) | (tripped ? 4 : 0);
+}
+
 /* ---------------------------------------------------------------------------- Python glue */
 static int get_f8(PyObject *obj, Py_buffer *view, int writable, const char *name)
 {
@@ -379,6 +443,56 @@ static PyObject *py_output_index(PyObject *self, PyObject *const *args, Py_ssize
     return PyLong_FromLong(-1);
 }
 
+static PyObject *py_amp_block(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    /* amp_block(i_out, v_out or None, extra or None, mode, dv, a, g, alpha, max_di, ilim, vlim,
+     *           gain, v_in, wd, last or None, t_s, dt_s, i0, v0) -> (i_end, v_end, flag_bits) */
+    if (nargs != 19) {
+        PyErr_SetString(PyExc_TypeError, "amp_block: 19 arguments");
+        return NULL;
+    }
+    Py_buffer iv, vv, ev;
+    int have_v = args[1] != Py_None, have_e = args[2] != Py_None;
+    PyObject *ret = NULL;
+    if (get_f8(args[0], &iv, 1, "i_out") < 0)
+        return NULL;
+    if (have_v && get_f8(args[1], &vv, 1, "v_out") < 0)
+        goto i_done;
+    if (have_e && get_f8(args[2], &ev, 0, "extra") < 0)
+        goto v_done;
+    long mode = PyLong_AsLong(args[3]);
+    double d[10];                      /* dv, a, g, alpha, max_di, ilim, vlim, gain, v_in, wd */
+    for (int j = 0; j < 10; j++)
+        d[j] = PyFloat_AsDouble(args[4 + j]);
+    int has_last = args[14] != Py_None;
+    double last = has_last ? PyFloat_AsDouble(args[14]) : 0.0;
+    double t_s = PyFloat_AsDouble(args[15]), dt_s = PyFloat_AsDouble(args[16]);
+    double i0 = PyFloat_AsDouble(args[17]), v0 = PyFloat_AsDouble(args[18]);
+    if (PyErr_Occurred())
+        goto e_done;
+    Py_ssize_t n = iv.shape[0];
+    if (n < 1 || (have_v && vv.shape[0] != n) || (mode != EXTRA_NONE && (!have_e || ev.shape[0] != n))
+        || mode < 0 || mode > 2) {
+        PyErr_SetString(PyExc_ValueError, "amp_block: i_out (and v_out, extra) need the same "
+                                          "length >= 1; mode 0, 1 or 2 (1, 2 with extra)");
+        goto e_done;
+    }
+    int bits = amp_block((double *)iv.buf, have_v ? (double *)vv.buf : NULL, n,
+                         have_e ? (const double *)ev.buf : NULL, (int)mode, d[0], d[1], d[2], d[3],
+                         d[4], d[5], d[6], d[7], d[8], d[9], last, has_last, t_s, dt_s,
+                         &i0, &v0);
+    ret = Py_BuildValue("(ddi)", i0, v0, bits);
+e_done:
+    if (have_e)
+        PyBuffer_Release(&ev);
+v_done:
+    if (have_v)
+        PyBuffer_Release(&vv);
+i_done:
+    PyBuffer_Release(&iv);
+    return ret;
+}
+
 static int get_doubles(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t want, double *out,
                        const char *sig)
 {
@@ -430,6 +544,9 @@ static PyMethodDef methods[] = {
     {"fused_block", (PyCFunction)(void (*)(void))py_fused_block, METH_FASTCALL,
      "fused_block(g, w, res, coef, xi, o2, phase0, n, wdt, h, off, want_out) -> (phase1, re, im):"
      " the lock-in's linear block (see lockin.py)."},
+    {"amp_block", (PyCFunction)(void (*)(void))py_amp_block, METH_FASTCALL,
+     "amp_block(i_out, v_out, extra, mode, dv, a, g, alpha, max_di, ilim, vlim, gain, v_in, wd, "
+     "last, t_s, dt_s, i0, v0) -> (i_end, v_end, flag_bits): the amplifier's block (amplifier.py)."},
     {"output_index", (PyCFunction)(void (*)(void))py_output_index, METH_FASTCALL,
      "output_index(n0, n, q) -> the block's output sample or -1 (see lockin.py)."},
     {NULL, NULL, 0, NULL},

@@ -28,6 +28,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+try:        # the C accelerator (setup.py; drivers/sim/_fast.c), else the Python below
+    from drivers.sim import _fast
+except ImportError:
+    _fast = None
+
 from drivers.interface import Flag, PowerAmplifier, RigError
 from ssgmt_rt.config import ConfigError, bounds, load_section, to_mapping
 
@@ -160,8 +165,9 @@ class AmplifierEmulator(PowerAmplifier):
     def step_values(self, t_s: float, dt_s: float, n: int, r_ohm: float, l_h: float, v_extra=None,
                     ramp: tuple | None = None):
         """:meth:`step` for the simulated rig's hot path: ``(i_a, v_end_v, flags)``, the output
-        current of each sub-step as a new list of floats and the output voltage at the end of the
-        block. ``v_extra``: None, or ``n`` values (a list or an array); or ``ramp = (fractions,
+        current of each sub-step and the output voltage at the end of the block. ``i_a``: with the
+        C accelerator the emulator's buffer for this ``n`` (reused by the next call: copy it to keep
+        it), else a new list of floats; :attr:`current_a` is its last value, a float. ``v_extra``: None, or ``n`` values (a list or an array); or ``ramp = (fractions,
         dv)``, the same as ``v_extra = [f * dv for f in fractions]`` (a ramp of the input)."""
         i_list, _, v_end, flags = self._advance(t_s, dt_s, n, r_ohm, l_h, v_extra, False, ramp)
         return i_list, v_end, flags
@@ -183,10 +189,39 @@ class AmplifierEmulator(PowerAmplifier):
         # exact response of the R-L load to a constant voltage v over dt: i' = a i + g v
         a, g, alpha, max_di = self._a, self._g, self._alpha, self._max_di
         ilim, vlim, gain = self.current_limit_a, self.voltage_limit_v, self.gain_a_per_v
+        if _fast is not None:           # the loop below in C (its values: the fast path's too)
+            bufs = self._bufs.get(n)
+            if bufs is None:
+                bufs = self._bufs[n] = (np.empty(n), np.empty(n))
+            i_out, v_out = bufs
+            if ramp is not None:
+                extra, mode, dv = ramp[0], 1, float(ramp[1])
+            elif v_extra is not None:
+                extra, mode, dv = v_extra, 2, 0.0
+            else:
+                extra, mode, dv = None, 0, 0.0
+            if extra is not None and not (type(extra) is np.ndarray and extra.dtype == np.float64):
+                extra = np.asarray(extra, dtype=float)
+            i, v, bits = _fast.amp_block(i_out, v_out if all_v else None, extra, mode, dv, a, g,
+                                         alpha, max_di, ilim, vlim, gain, self._v_in,
+                                         self.params.watchdog_s, self._last_cmd_t, t_s, dt_s,
+                                         self._i_a, self._v_out)
+            self._i_a, self._v_out = i, v
+            flags = Flag.NONE
+            if bits:
+                if bits & 1:
+                    flags |= Flag.AMP_CURRENT_LIMIT
+                if bits & 2:
+                    flags |= Flag.AMP_VOLTAGE_LIMIT
+                if bits & 4:
+                    flags |= Flag.WATCHDOG_TRIPPED
+            return i_out, v_out if all_v else None, v, flags
         gv = g * vlim
         v_in = self._v_in
         if ramp is not None:
             fractions, dv = ramp
+            if isinstance(fractions, np.ndarray):
+                fractions = fractions.tolist()
             targets = [gain * (v_in + f * dv) for f in fractions]
         elif v_extra is None:
             targets = [gain * v_in] * n

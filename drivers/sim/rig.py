@@ -141,7 +141,7 @@ class SimRig(Rig):
         self._emf_m = emf_per_b
         self._v_prev = 0j
         self._freq_checked = None
-        self._ramps: dict[int, list[float]] = {}
+        self._ramps: dict[int, np.ndarray] = {}
         self._block: _Block | None = None
         self._ph_key: tuple = (None, None, None)
         self._ph = None
@@ -323,7 +323,7 @@ class SimRig(Rig):
         self._true_x_m = res.x_end_m
         # positional: t_s, seq, lock-in X, Y, R, theta, current, amplifier voltage, temperature,
         # force, reference displacement, flags
-        s = Sample(t_s, seq, x_v, y_v, r_v, theta, i_a[-1], v_end,
+        s = Sample(t_s, seq, x_v, y_v, r_v, theta, amp.current_a, v_end,
                    self.thermocouple.step(plant.state.temperature_c, self._period_s),
                    self.force_sensor.measure(plant.force_on_sensor_n()),
                    self.laser.measure(res.x_mean_m + vib), flags)
@@ -364,11 +364,13 @@ class SimRig(Rig):
             phase_mean=complex(np.exp(1j * dphi * np.arange(nw)).mean()))
         return self._block
 
-    def _ramp_shape(self, n: int) -> list[float]:
-        """1 - (k+1)/n for the sub-steps k of a period: the command ramp's remaining fraction."""
+    def _ramp_shape(self, n: int) -> np.ndarray:
+        """1 - (k+1)/n for the sub-steps k of a period: the command ramp's remaining fraction
+        (one array per n, read only)."""
         got = self._ramps.get(n)
         if got is None:
-            got = self._ramps[n] = (1.0 - np.arange(1, n + 1, dtype=float) / n).tolist()
+            got = self._ramps[n] = 1.0 - np.arange(1, n + 1, dtype=float) / n
+            got.flags.writeable = False
         return got
 
     def _check_frequency(self) -> None:
