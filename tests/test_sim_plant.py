@@ -345,6 +345,7 @@ def test_plant_step_in_c_equals_the_python(params):
         want = ref._step_py(cur.tolist(), dt)
         assert tuple(got) == tuple(want)
         assert plant.state == ref.state
+        assert plant.small_signal() == ref.small_signal()
         seen.add((got.moved, got.monotone, len(set(got.m_am)) > 1))
     assert plant.state.temperature_c > 22.01         # the laws were refreshed (every 1e-3 K) on the way
     assert {(False, True, False), (True, True, True), (True, False, True)} <= seen

@@ -109,9 +109,12 @@ static void ja_advance(double h0, double h1, double m_irr, double ms, double a, 
 
 /* ------------------------------------------------------------------- the block of sub-steps */
 /* Indices: the same as drivers/sim/plant.py's _IO_* and _P_* (checked there at import). */
-enum { IO_H, IO_H_JA, IO_M_IRR, IO_M, IO_X, IO_V, IO_X_SUM, IO_I2_SUM, IO_MOVED, IO_MONOTONE, IO_N };
+enum { IO_H, IO_H_JA, IO_M_IRR, IO_M, IO_X, IO_V, IO_X_SUM, IO_I2_SUM, IO_MOVED, IO_MONOTONE,
+       IO_T, IO_H_EQ, IO_REFRESH, IO_SMALL_NEW, IO_GROWTH, IO_SMALL, IO_N = IO_SMALL + 11 };
 enum { P_LAG, P_HB, P_GAIN_H, P_C, P_MAX_STEP, P_MS, P_A, P_K, P_P11, P_P12, P_P21, P_P22, P_G1,
-       P_G2, P_DRIVE, P_LOAD, P_EPS, P_INTERP, P_N };
+       P_G2, P_DRIVE, P_LOAD, P_EPS, P_INTERP, P_AMBIENT, P_R_COIL, P_R_TH, P_TH_DECAY, P_T_LAWS,
+       P_EXPANSION, P_T0, P_H_D, P_D_MAX, P_MU_T_H, P_MU_T_EXTRA, P_INV_E_B, P_AREA, P_L_M, P_R_M,
+       P_K_DISC, P_M_EFF, P_Q_M, P_MU0, P_N };
 
 static void block(const double *cur, Py_ssize_t n, const double *par, double *io, double *hs,
                   double *ms_out)
@@ -205,6 +208,50 @@ static void block(const double *cur, Py_ssize_t n, const double *par, double *io
     io[IO_I2_SUM] = i2_sum;
     io[IO_MOVED] = moved ? 1.0 : 0.0;
     io[IO_MONOTONE] = monotone ? 1.0 : 0.0;
+
+    /* Plant._end_block: the thermal state (exact for the block's mean heating power); if the
+     * temperature moved more than 1e-3 K from the laws' the caller refreshes them (IO_REFRESH),
+     * else after a move the state field a L^-1(M/Ms) and the small-signal laws at it (IO_SMALL..:
+     * RodSmallSignal's fields in order) */
+    double t_c = io[IO_T];
+    io[IO_GROWTH] = par[P_EXPANSION] * (t_c - par[P_T0]);
+    double t_eq = par[P_AMBIENT] + (i2_sum / (double)n) * par[P_R_COIL] * par[P_R_TH];
+    t_c = t_eq + (t_c - t_eq) * par[P_TH_DECAY];
+    io[IO_T] = t_c;
+    io[IO_REFRESH] = fabs(t_c - par[P_T_LAWS]) > 1e-3 ? 1.0 : 0.0;
+    io[IO_SMALL_NEW] = 0.0;
+    if (io[IO_REFRESH] == 0.0 && moved) {
+        double y = io[IO_M] / ms;
+        if (y > 1.0 - 1e-12)
+            y = 1.0 - 1e-12;
+        else if (y < -1.0 + 1e-12)
+            y = -1.0 + 1e-12;
+        double h_eq = io[IO_H_EQ];
+        h_eq = a * inverse_langevin(y, h_eq / a, h_eq != 0.0);
+        io[IO_H_EQ] = h_eq;
+        /* _small_signal_law */
+        double q = h_eq / par[P_H_D];
+        double d = par[P_D_MAX] * q * exp(1.0 - (q >= 0.0 ? q : -q));
+        double r = h_eq / par[P_MU_T_H];
+        double mu_t = par[P_MU0] * (1.0 + par[P_MU_T_EXTRA] / (1.0 + r * r));
+        double e_h = 1.0 / (par[P_INV_E_B] + d * d / mu_t);
+        double k_m = e_h * par[P_AREA] / par[P_L_M];
+        double k_t = k_m + par[P_K_DISC];
+        double c_m = sqrt(k_t * par[P_M_EFF]) / par[P_Q_M];
+        double *sm = io + IO_SMALL;
+        sm[0] = h_eq;
+        sm[1] = d;
+        sm[2] = mu_t;
+        sm[3] = e_h;
+        sm[4] = k_m;
+        sm[5] = k_t;
+        sm[6] = par[P_M_EFF];
+        sm[7] = c_m;
+        sm[8] = par[P_AREA];
+        sm[9] = par[P_L_M];
+        sm[10] = par[P_R_M];
+        io[IO_SMALL_NEW] = 1.0;
+    }
 }
 
 /* ------------------------------------------------------------- the lock-in's linear block */

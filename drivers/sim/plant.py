@@ -410,10 +410,15 @@ def zoh_second_order(k: float, c: float, m: float, dt: float) -> tuple[float, ..
 
 # indices into the C block's arrays (drivers/sim/_fast.c: enum IO_*, P_*): the state in and out, and
 # what the block produced; the laws of the block
-_IO_H, _IO_H_JA, _IO_M_IRR, _IO_M, _IO_X, _IO_V, _IO_X_SUM, _IO_I2_SUM, _IO_MOVED, _IO_MONOTONE = range(10)
+(_IO_H, _IO_H_JA, _IO_M_IRR, _IO_M, _IO_X, _IO_V, _IO_X_SUM, _IO_I2_SUM, _IO_MOVED, _IO_MONOTONE,
+ _IO_T, _IO_H_EQ, _IO_REFRESH, _IO_SMALL_NEW, _IO_GROWTH, _IO_SMALL) = range(16)
+_IO_N = _IO_SMALL + 11
 (_P_LAG, _P_HB, _P_GAIN_H, _P_C, _P_MAX_STEP, _P_MS, _P_A, _P_K, _P_P11, _P_P12, _P_P21, _P_P22,
- _P_G1, _P_G2, _P_DRIVE, _P_LOAD, _P_EPS, _P_INTERP) = range(18)
-if _fast is not None and (_fast.IO_N, _fast.P_N) != (10, 18):
+ _P_G1, _P_G2, _P_DRIVE, _P_LOAD, _P_EPS, _P_INTERP, _P_AMBIENT, _P_R_COIL, _P_R_TH, _P_TH_DECAY,
+ _P_T_LAWS, _P_EXPANSION, _P_T0, _P_H_D, _P_D_MAX, _P_MU_T_H, _P_MU_T_EXTRA, _P_INV_E_B, _P_AREA,
+ _P_L_M, _P_R_M, _P_K_DISC, _P_M_EFF, _P_Q_M, _P_MU0) = range(37)
+_P_N = 37
+if _fast is not None and (_fast.IO_N, _fast.P_N) != (_IO_N, _P_N):
     raise ImportError("drivers.sim._fast was built from another version of _fast.c: pip install again")
 
 
@@ -485,6 +490,15 @@ class Plant:
             self._par = np.zeros(_fast.P_N)
             self._par[[_P_GAIN_H, _P_C, _P_MAX_STEP]] = self._step_consts[:3]
             self._par[_P_EPS], self._par[_P_INTERP] = self.H_EPS_AM, self.INTERP_MAX_AM
+            _, _, _, l_m, r_coil, r_th, expansion, t0 = self._step_consts
+            me, mech, ja = params.magnetoelastic, params.mechanics, params.ja
+            self._par[[_P_R_COIL, _P_R_TH, _P_EXPANSION, _P_T0]] = (r_coil, r_th, expansion, t0)
+            # the small-signal laws' constants, as _small_signal_law takes them
+            self._par[[_P_H_D, _P_D_MAX, _P_MU_T_H, _P_MU_T_EXTRA, _P_INV_E_B, _P_AREA, _P_L_M, _P_R_M,
+                       _P_K_DISC, _P_M_EFF, _P_Q_M, _P_MU0]] = (
+                me.h_d_am, me.d_max_m_per_a, me.mu_t_h_am, me.mu_t_extra, 1.0 / me.e_b_pa,
+                math.pi * ja.rod_radius_m * ja.rod_radius_m, ja.rod_length_m, ja.rod_radius_m,
+                mech.k_disc_n_per_m, mech.m_eff_kg, mech.q_m, MU0)
             self._io = np.zeros(_fast.IO_N)
             self._block_bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
@@ -627,13 +641,28 @@ class Plant:
         par[_P_K] = self._k
         par[_P_DRIVE] = small.k_m_n_per_m * self._step_consts[3] * self._lambda / (ms * ms)
         par[_P_LOAD] = st.load_force_n
+        par[_P_AMBIENT] = st.ambient_c
+        par[_P_T_LAWS] = self._t_laws
+        if (n, dt_s) != self._th_key:
+            r_th = self._step_consts[5]
+            par[_P_TH_DECAY] = self._th_decay = math.exp(-n * dt_s / (r_th * p.thermal.c_th_j_per_k))
+            self._th_key = (n, dt_s)
         io = self._io
         io[0:6] = (st.h_am, st.h_ja_am, st.m_irr_am, st.m_am, st.x_m, st.v_m_per_s)
+        io[_IO_T] = st.temperature_c
+        io[_IO_H_EQ] = st.h_eq_am
         _fast.block(cur, par, io, hs_a, ms_a)
-        st.h_am, st.h_ja_am, st.m_irr_am, st.m_am, x, v, x_sum, i2_sum, moved, monotone = io.tolist()
+        (st.h_am, st.h_ja_am, st.m_irr_am, st.m_am, x, v, x_sum, _, moved, monotone, st.temperature_c,
+         h_eq, refresh, small_new, growth) = io[:_IO_SMALL].tolist()
         st.x_m, st.v_m_per_s = x, v
-        return self._end_block(n, dt_s, i2_sum, moved != 0.0, hs_a.tolist(), ms_a.tolist(),
-                               x_sum, x, monotone != 0.0)
+        if refresh:
+            self._set_temperature_laws()
+            self._refresh_magnetisation()
+        elif small_new:
+            st.h_eq_am = h_eq
+            self._small = RodSmallSignal._make(io[_IO_SMALL:].tolist())
+        return BlockResult(hs_a.tolist(), ms_a.tolist(), moved != 0.0, x_sum / n + growth, x + growth,
+                           monotone != 0.0)
 
     def _step_py(self, current_a, dt_s: float) -> BlockResult:
         """:meth:`step` in Python: the reference of ``_fast.block``, and the plant where it is not
