@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from ssgmt_rt.control.hysteresis import (PIModel, bernstein_to_monomial, fit_pi, play, play_step,
-                                         rrms_pct, thresholds)
+from ssgmt_rt.control.hysteresis import (PIModel, bernstein_to_monomial, fit_pi, pack_levels, pi_step,
+                                         pi_step_levels, play, play_step, rrms_pct, thresholds)
 
 
 def test_play_operator_known_sequence():
@@ -79,6 +79,88 @@ def test_step_equals_evaluate():
     ys = np.array([model.step(v, z) for v in u])
     assert np.allclose(ys, y, rtol=0, atol=1e-12)
     assert np.allclose(z, zf, atol=1e-15)
+
+
+def _plain_float_step(model, x, z):
+    """The per-tick step as it was before it was compiled (plain Python floats): the reference."""
+    lo, inv, w_rev, p0, p1, s0, s1, r, w_out, c_out = model._fast
+    xn = (x - lo) * inv
+    if xn < 0.0:
+        p = p0 + s0 * xn
+    elif xn > 1.0:
+        p = p1 + s1 * (xn - 1.0)
+    else:
+        p = 0.0
+        for w in w_rev:
+            p = p * xn + w
+    acc = c_out
+    for i, (zi, ri, wi) in enumerate(zip(z, r, w_out)):
+        if p < zi:
+            zi = p
+        q = p - ri
+        if q > zi:
+            zi = q
+        z[i] = zi
+        acc += wi * zi
+    return acc
+
+
+def test_compiled_step_equals_plain_float_step_and_evaluate_beyond_the_range():
+    """The compiled step, bit for bit the plain-float arithmetic, also outside the fitted input range
+    (the polynomial's linear extrapolation on both sides) and through a NaN input."""
+    model = _known_model()                           # input range 0.4 .. 2.0
+    rng = np.random.default_rng(5)
+    u = np.concatenate((_excitation(np.arange(0, 10, 0.01)), rng.uniform(-1.0, 3.5, 3000),
+                        [1.0, math.nan, 1.5, 0.0, 2.5]))
+    assert (u < 0.4).sum() > 100 and (u > 2.0).sum() > 100
+    z = model.initial_state()
+    assert isinstance(z, np.ndarray) and z.dtype == np.float64 and z.shape == (model.n_operators,)
+    z_ref = [0.0] * model.n_operators
+    ys = []
+    for v in u:
+        y = model.step(v, z)
+        y_ref = _plain_float_step(model, float(v), z_ref)
+        assert y == y_ref or (math.isnan(y) and math.isnan(y_ref))
+        assert z.tolist() == z_ref
+        ys.append(y)
+    ok = np.arange(u.size) < u.size - 5               # the whole-signal reference without the NaN
+    y_all, zf = model.evaluate(u[ok])
+    assert np.allclose(np.array(ys)[ok], y_all, rtol=0, atol=1e-12)
+
+
+def test_step_levels_equals_each_model_stepped_with_its_covariate_and_blend():
+    """Several models of different sizes (padded rows) in one call: each level's output is its own
+    step plus its covariate term, the return value the blend of two of them."""
+    rng = np.random.default_rng(6)
+    models = [_known_model(),
+              PIModel(in_lo=5.0, in_span=80.0, out_lo=-0.2, out_span=2.5, w_p=(0.0, 0.7, 0.3),
+                      r=tuple(thresholds(4)), w_h=(0.6, 0.2, 0.1, 0.05, 0.05), c=0.01),
+              PIModel(in_lo=0.0, in_span=1.0, out_lo=1.0, out_span=-3.0, w_p=(0.1, 0.9),
+                      r=(0.0, 0.5), w_h=(0.8, 0.2))]
+    z, packed = pack_levels(models)
+    assert z.shape == (3, 11) and packed.shape[0] == 3
+    cov = np.array([[0.0, 0.0], [-0.02, 25.0], [0.5, 30.0]])
+    out = np.zeros(3)
+    refs = [m.initial_state() for m in models]
+    for n, x in enumerate(np.concatenate((rng.uniform(-1.0, 3.0, 500), rng.uniform(0.0, 100.0, 500)))):
+        q = 20.0 + 0.01 * n
+        bi, bj, alpha = n % 3, (n + 1) % 3, rng.uniform(-0.5, 1.5)
+        blend = pi_step_levels(x, q, z, packed, cov, out, bi, bj, alpha)
+        expect = [m.step(x, zr) + cov[k, 0] * (q - cov[k, 1]) for k, (m, zr) in enumerate(zip(models, refs))]
+        assert out.tolist() == expect
+        assert blend == expect[bi] + alpha * (expect[bj] - expect[bi])
+        for k, m in enumerate(models):
+            assert z[k, : m.n_operators].tolist() == refs[k].tolist()
+
+
+def test_pi_kernels_are_compiled_at_import():
+    """Explicit signatures (compiled, or loaded from the cache, at import; no compilation on a first
+    call, so none can hit a real-time tick) and an on-disk cache."""
+    for kernel in (pi_step, pi_step_levels):
+        assert len(kernel.signatures) == 1
+        assert type(kernel._cache).__name__ != "NullCache"
+        with pytest.raises(TypeError):                # a new type is refused, not compiled
+            kernel(*([np.zeros(2, dtype=np.float32)] * 9)[: len(kernel.signatures[0])])
 
 
 def test_fit_recovers_known_model():

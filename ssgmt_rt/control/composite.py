@@ -81,6 +81,7 @@ from drivers.interface import Flag, Sample
 from ssgmt_rt.config import ConfigError, bounds, load_section, to_mapping
 
 from .grnn import INPUT_FIELDS, TemperatureTable
+from .hysteresis import pack_levels, pi_step_levels
 from .nlms import FxNLMSController, GHatIdentifier, delayed_inverse_fir, unit_impulse_inverse
 from .params import ControlModels, load_models
 from .trajectory import Hold, Trajectory, TrajectoryLimits, trajectory_from_config, validate
@@ -166,11 +167,16 @@ class CompositeController:
         self._slopes = [lv.sensor_temp_slope_um_per_c if single else 0.0 for lv in models.levels]
         self._temps = [lv.temperature_c for lv in models.levels]
         self._inverse = [lv.inverse for lv in models.levels]
-        self._inv_state = [m.initial_state() for m in self._inverse]
-        self._inv_out = [0.0] * len(self._inverse)
-        # the inverse models' temperature covariate (first covariate, if any): weight, reference
-        self._inv_cov = [(m.cov_weights[0], m.cov_ref[0]) if (m.n_covariates and single) else (0.0, 0.0)
-                         for m in self._inverse]
+        # every level's H⁻¹ in one kernel call (hysteresis.pi_step_levels): row k of these arrays is
+        # level k's play state, packed parameters (padded) and temperature covariate (weight,
+        # reference; the first covariate, if any)
+        n_lv = len(self._inverse)
+        self._inv_z, self._inv_packed = pack_levels(self._inverse)
+        self._inv_cov = np.array([(m.cov_weights[0], m.cov_ref[0]) if (m.n_covariates and single) else (0.0, 0.0)
+                                  for m in self._inverse], dtype=float).reshape(n_lv, 2)
+        #: each level's play state (views of the rows above, as PIModel.initial_state gives them)
+        self._inv_state = [self._inv_z[k, : m.n_operators] for k, m in enumerate(self._inverse)]
+        self._inv_out = np.zeros(n_lv)
         self._alpha = 0.0
         self._bracket = (0, 0)
         self._fields = tuple(INPUT_FIELDS[n] for n in models.sensor_inputs)
@@ -447,24 +453,17 @@ class CompositeController:
             u_ff, sat = self._smax, True
         self.last_ff_um = u_ff
 
-        # H⁻¹ of every level (memory kept consistent), blended in temperature
+        # H⁻¹ of every level (memory kept consistent), blended in temperature, in one compiled call
         inv_in = u_ff if mode != "open_loop" else self._clamp_d(y)
-        states = self._inv_state
-        outs = self._inv_out
-        temp = self.last_temperature_c
-        cov = self._inv_cov
-        for k, model in enumerate(self._inverse):
-            gk, rk = cov[k]
-            outs[k] = model.step(inv_in, states[k]) + gk * (temp - rk)
+        bi, bj = self._bracket
+        i_cmd = pi_step_levels(inv_in, self.last_temperature_c, self._inv_z, self._inv_packed, self._inv_cov,
+                               self._inv_out, bi, bj, self._alpha)
         if mode == "open_loop":
             if self.p.manual_current_a is not None:
                 i_cmd = self.p.manual_current_a
             else:
                 a0, b0 = self.models.open_loop
                 i_cmd = (u_ff - a0) / b0
-        else:
-            bi, bj = self._bracket
-            i_cmd = outs[bi] + self._alpha * (outs[bj] - outs[bi])
 
         # current and slew limits
         if i_cmd < self._cmin:

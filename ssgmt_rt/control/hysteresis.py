@@ -31,6 +31,13 @@ out), as the paper does, not by inverting the forward model.
 
 Whole-signal evaluation (:meth:`PIModel.evaluate`) and per-tick evaluation (:meth:`PIModel.step`,
 state passed in and mutated, no allocation) give identical results; that is tested.
+
+Per tick, :meth:`PIModel.step` is one call of a numba kernel (:func:`pi_step`, compiled with an
+explicit signature at import, or loaded from numba's cache: no JIT pause on a first tick) on the
+model's parameters packed in one float64 array (:attr:`PIModel.packed`), with the same arithmetic in
+the same order as the plain-float code it replaced (so the same results, bit for bit).
+:func:`pi_step_levels` steps several models (the controller's temperature levels) in one call, on
+the arrays :func:`pack_levels` makes.
 """
 
 from __future__ import annotations
@@ -38,13 +45,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
+from numba import float64, int64, types
 from scipy.optimize import least_squares, lsq_linear
 from scipy.special import comb
 
 __all__ = [
     "play",
     "play_step",
+    "pi_step",
+    "pi_step_levels",
+    "pack_levels",
     "thresholds",
     "PIModel",
     "PIFit",
@@ -107,6 +119,74 @@ def play_step(x: float, r, z) -> None:
         z[i] = zi
 
 
+# ------------------------------------------------------------------------------------------------
+# Per-tick kernels (numba, eager: explicit signatures, compiled or loaded from the cache at import)
+# ------------------------------------------------------------------------------------------------
+
+#: layout of :attr:`PIModel.packed`: a header, then the polynomial's weights highest power first
+#: (Horner), then the thresholds and the play weights in output units
+_P_LO, _P_INV, _P_P0, _P_P1, _P_S0, _P_S1, _P_C, _P_NPOLY, _P_NOPS = range(9)
+_P_HEADER = 9
+_RO_ARRAY = types.Array(float64, 1, "A", readonly=True)
+
+
+@numba.njit(float64(float64, float64[:], _RO_ARRAY), cache=True, error_model="numpy")
+def pi_step(x, z, packed):
+    """One sample of the PI model whose parameters are ``packed`` (:attr:`PIModel.packed`): advance
+    the play state ``z`` in place, return the output (without covariates). The arithmetic of the
+    plain-float step it replaces, in the same order."""
+    npoly = int(packed[_P_NPOLY])
+    nops = int(packed[_P_NOPS])
+    xn = (x - packed[_P_LO]) * packed[_P_INV]
+    if xn < 0.0:
+        p = packed[_P_P0] + packed[_P_S0] * xn
+    elif xn > 1.0:
+        p = packed[_P_P1] + packed[_P_S1] * (xn - 1.0)
+    else:
+        p = 0.0
+        for j in range(_P_HEADER, _P_HEADER + npoly):         # Horner
+            p = p * xn + packed[j]
+    acc = packed[_P_C]
+    r0 = _P_HEADER + npoly
+    w0 = r0 + nops
+    for i in range(nops):
+        zi = z[i]
+        if p < zi:
+            zi = p
+        q = p - packed[r0 + i]
+        if q > zi:
+            zi = q
+        z[i] = zi
+        acc += packed[w0 + i] * zi
+    return acc
+
+
+@numba.njit(float64(float64, float64, float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1],
+                    int64, int64, float64), cache=True, error_model="numpy")
+def pi_step_levels(x, q, z, packed, cov, out, bi, bj, alpha):
+    """Every level's model in one call: row k of ``z`` is level k's play state (advanced in place),
+    row k of ``packed`` its :attr:`PIModel.packed` (padded), ``cov[k] = (g, q_ref)`` its covariate
+    term ``g (q − q_ref)``; ``out[k]`` receives level k's output. Returns the blend
+    ``out[bi] + alpha (out[bj] − out[bi])``."""
+    for k in range(z.shape[0]):
+        out[k] = pi_step(x, z[k], packed[k]) + cov[k, 0] * (q - cov[k, 1])
+    return out[bi] + alpha * (out[bj] - out[bi])
+
+
+def pack_levels(models) -> tuple[np.ndarray, np.ndarray]:
+    """For :func:`pi_step_levels`: ``(z, packed)``, the models' initial play states (zeros) and
+    :attr:`PIModel.packed` as the rows of two arrays (padded to the longest; row k of ``z`` holds
+    model k's ``n_operators`` states first)."""
+    models = list(models)
+    if not models:
+        raise ValueError("need at least one model")
+    z = np.zeros((len(models), max(m.n_operators for m in models)))
+    packed = np.zeros((len(models), max(m.packed.size for m in models)))
+    for k, m in enumerate(models):
+        packed[k, : m.packed.size] = m.packed
+    return z, packed
+
+
 def bernstein_to_monomial(beta) -> np.ndarray:
     """Monomial coefficients (ascending powers) of the Bernstein polynomial sum_k beta_k b_{k,l}(x)."""
     beta = np.asarray(beta, dtype=float)
@@ -148,8 +228,9 @@ class PIModel:
     output_unit: str = ""
     cov_weights: tuple[float, ...] = ()      # output units per covariate unit
     cov_ref: tuple[float, ...] = ()
-    # Derived, for the per-tick path (plain floats: faster than numpy for ~10 operators).
+    # Derived: plain floats (poly's extrapolation) and the packed parameters of the per-tick kernel.
     _fast: tuple = field(default=(), init=False, repr=False, compare=False)
+    _packed: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if not (self.in_span > 0 and math.isfinite(self.in_span)):
@@ -176,6 +257,10 @@ class PIModel:
         object.__setattr__(self, "w_h", tuple(float(v) for v in self.w_h))
         object.__setattr__(self, "_fast", (self.in_lo, 1.0 / self.in_span, w_p[::-1], w_p[0], p1,
                                            slope0, slope1, self.r, w_out, c_out))
+        packed = np.array((self.in_lo, 1.0 / self.in_span, w_p[0], p1, slope0, slope1, c_out,
+                           len(w_p), len(self.r)) + w_p[::-1] + self.r + w_out, dtype=float)
+        packed.flags.writeable = False
+        object.__setattr__(self, "_packed", packed)
 
     # ---------------------------------------------------------------- structure
     @property
@@ -196,9 +281,16 @@ class PIModel:
         dp = np.polynomial.polynomial.polyval(xs, np.polynomial.polynomial.polyder(self.w_p))
         return bool(np.all(self.cumulative_weights() * np.sign(self.out_span) > 0) and np.all(dp >= -1e-12))
 
-    def initial_state(self) -> list[float]:
-        """The state before any input (all operators at 0): a list, mutated by :meth:`step`."""
-        return [0.0] * len(self.r)
+    def initial_state(self) -> np.ndarray:
+        """The state before any input (all operators at 0): a float64 array, mutated by :meth:`step`."""
+        return np.zeros(len(self.r))
+
+    @property
+    def packed(self) -> np.ndarray:
+        """The parameters of the per-tick kernels (:func:`pi_step`) in one read-only float64 array:
+        ``[in_lo, 1/in_span, P(0), P(1), P'(0), P'(1), out_lo + out_span c, len(w_p), len(r)]``, then
+        ``w_p`` highest power first, ``r``, ``out_span w_h``."""
+        return self._packed
 
     # ---------------------------------------------------------------- evaluation
     def poly(self, xn):
@@ -239,32 +331,14 @@ class PIModel:
     def __call__(self, x, z0=None, cov=None) -> np.ndarray:
         return self.evaluate(x, z0, cov)[0]
 
-    def step(self, x: float, z: list) -> float:
-        """One sample: advance state ``z`` (a list from :meth:`initial_state`) in place, return y.
+    def step(self, x: float, z: np.ndarray) -> float:
+        """One sample: advance state ``z`` (a float64 array from :meth:`initial_state`) in place, return y.
 
-        Plain float arithmetic, no allocation; equals :meth:`evaluate` sample by sample (at the
-        covariates' reference values: add ``cov_weights[k] * (q_k − cov_ref[k])`` for others).
+        One call of the compiled :func:`pi_step`, no allocation; equals :meth:`evaluate` sample by
+        sample (at the covariates' reference values: add ``cov_weights[k] * (q_k − cov_ref[k])`` for
+        others).
         """
-        lo, inv, w_rev, p0, p1, s0, s1, r, w_out, c_out = self._fast
-        xn = (x - lo) * inv
-        if xn < 0.0:
-            p = p0 + s0 * xn
-        elif xn > 1.0:
-            p = p1 + s1 * (xn - 1.0)
-        else:
-            p = 0.0
-            for w in w_rev:          # Horner
-                p = p * xn + w
-        acc = c_out
-        for i, (zi, ri, wi) in enumerate(zip(z, r, w_out)):
-            if p < zi:
-                zi = p
-            q = p - ri
-            if q > zi:
-                zi = q
-            z[i] = zi
-            acc += wi * zi
-        return acc
+        return pi_step(x, z, self._packed)
 
     # ---------------------------------------------------------------- files
     def to_dict(self) -> dict:
