@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
+from ssgmt_rt.control import nlms as nlms_mod
 from ssgmt_rt.control.nlms import (NLMS, DelayLine, FxNLMSController, GHatIdentifier, delayed_inverse_fir,
-                                   fir_group_delay_ticks, fir_response, fit_fir, unit_impulse_inverse)
+                                   fir_group_delay_ticks, fir_response, fit_fir, hybrid_step, unit_impulse_inverse)
 
 K = 20
 
@@ -178,3 +179,127 @@ def test_fit_fir_rejects_bad_input():
         fit_fir(np.r_[np.zeros(200), np.nan], np.zeros(201), 5)
     with pytest.raises(ValueError, match="DC gain"):
         unit_impulse_inverse(5, 0.0)
+
+
+# ------------------------------------------------------------------ the compiled per-tick kernels
+
+
+class _NumpyFilters:
+    """Ĝ and C of one tick in plain numpy (the code before it was compiled): the reference."""
+
+    def __init__(self, g_w, c_w, mu_g, tau_g, mu_c, tau_c, bias, bias_value):
+        k = g_w.size
+        self.k, self.bias, self.bias_value = k, bias, bias_value
+        self.mu_g, self.tau_g, self.mu_c, self.tau_c = mu_g, tau_g, mu_c, tau_c
+        n = k + (1 if bias else 0)
+        self.gw = np.concatenate((g_w, [0.0])) if bias else g_w.copy()
+        self.cw = np.concatenate((c_w, [0.0])) if bias else c_w.copy()
+        self.gx, self.cd, self.cf = np.zeros(n), np.zeros(n), np.zeros(n)
+        if bias:
+            self.gx[-1] = self.cd[-1] = bias_value
+
+    @staticmethod
+    def _nlms(w, x, mu, tau, e):
+        if mu:
+            w += 2.0 * mu * e / (x.dot(x) + tau) * x
+
+    def tick(self, y, adapt_g, e, adapt_c, d_preview, v):
+        k = self.k
+        yh = float(self.gw.dot(self.gx))
+        if adapt_g:
+            self._nlms(self.gw, self.gx, self.mu_g, self.tau_g, y - yh)
+        f = float(self.gw[:k].dot(self.cd[:k]))
+        self.cf[1:k] = self.cf[: k - 1].copy()
+        self.cf[0] = f
+        if self.bias:
+            self.cf[-1] = self.bias_value * self.gw[:k].sum()
+        if adapt_c:
+            self._nlms(self.cw, self.cf, self.mu_c, self.tau_c, e)
+        self.cd[1:k] = self.cd[: k - 1].copy()
+        self.cd[0] = d_preview
+        u = float(self.cw.dot(self.cd))
+        self.gx[1:k] = self.gx[: k - 1].copy()
+        self.gx[0] = v
+        return yh, f, u
+
+
+def _filter_inputs(n, seed):
+    rng = np.random.default_rng(seed)
+    return (rng.normal(0, 5, n), rng.random(n) < 0.8, rng.normal(0, 1, n), rng.random(n) < 0.8,
+            rng.normal(0, 10, n), rng.normal(0, 10, n))
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_compiled_filters_equal_plain_numpy(bias):
+    """Ĝ's update and push, C's adapt and output (and the bias taps) against the numpy reference, with
+    adaptation switched on and off at random: the same to rounding (the dots' summation order
+    differs from BLAS's)."""
+    rng = np.random.default_rng(11)
+    g0, c0 = _known_fir() + 0.01 * rng.standard_normal(K), 0.1 * rng.standard_normal(K)
+    ref = _NumpyFilters(g0, c0, 0.05, 1.0, 0.02, 0.5, bias, 10.0)
+    g = GHatIdentifier(g0, 0.05, 1.0, bias=bias, bias_value=10.0)
+    c = FxNLMSController(c0, 0.02, 0.5, bias=bias, bias_value=10.0)
+    for y, ag, e, ac, dp, v in zip(*_filter_inputs(3000, 12)):
+        yh_ref, f_ref, u_ref = ref.tick(y, ag, e, ac, dp, v)
+        yh = g.update(y, ag)
+        c.adapt(e, g.taps_view, ac)
+        u = c.output(dp)
+        g.push(v)
+        assert yh == pytest.approx(yh_ref, rel=1e-12, abs=1e-12)
+        assert g.last_error == pytest.approx(y - yh_ref, rel=1e-12, abs=1e-12)
+        assert c.last_filtered == pytest.approx(f_ref, rel=1e-12, abs=1e-12)
+        assert u == pytest.approx(u_ref, rel=1e-12, abs=1e-12)
+    assert np.allclose(g.nlms.w, ref.gw, rtol=1e-12, atol=1e-13)
+    assert np.allclose(c.nlms.w, ref.cw, rtol=1e-12, atol=1e-13)
+    assert np.array_equal(c._d, ref.cd) and np.allclose(c._f, ref.cf, rtol=1e-12, atol=1e-13)
+    assert not np.allclose(g.nlms.w[:K], g0, rtol=0, atol=1e-3)       # (they did adapt)
+    assert not np.allclose(c.weights, c0, rtol=0, atol=1e-3)
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_hybrid_step_equals_the_separate_methods_bit_for_bit(bias):
+    rng = np.random.default_rng(13)
+    g0, c0 = _known_fir(), 0.1 * rng.standard_normal(K)
+    pairs = [(GHatIdentifier(g0, 0.05, 1.0, bias=bias, bias_value=10.0),
+              FxNLMSController(c0, 0.02, 0.5, bias=bias, bias_value=10.0)) for _ in range(2)]
+    (g1, c1), (g2, c2) = pairs
+    for y, ag, e, ac, dp, v in zip(*_filter_inputs(2000, 14)):
+        g1.update(y, ag)
+        c1.adapt(e, g1.taps_view, ac)
+        u1 = c1.output(dp)
+        u2 = hybrid_step(g2, c2, y, ag, e, ac, dp)
+        assert u1 == u2
+        assert (g1.last_prediction, g1.last_error, c1.last_filtered) == \
+            (g2.last_prediction, g2.last_error, c2.last_filtered)
+        g1.push(v)
+        g2.push(v)
+    for a, b in ((g1.nlms.w, g2.nlms.w), (c1.nlms.w, c2.nlms.w), (c1._d, c2._d), (c1._f, c2._f), (g1._x, g2._x)):
+        assert np.array_equal(a, b)
+
+
+def test_compiled_filters_check_lengths_and_mu_zero():
+    f = NLMS(np.ones(3), mu=0.0, tau=1.0)
+    f.update(np.ones(3), 5.0)
+    assert f.w.tolist() == [1.0, 1.0, 1.0]               # μ = 0: no change
+    with pytest.raises(ValueError, match="length"):
+        f.update(np.ones(4), 1.0)
+    with pytest.raises(ValueError, match="length"):
+        f.predict(np.ones(2))
+    c = FxNLMSController(np.zeros(K), 0.01, 1.0)
+    with pytest.raises(ValueError, match="taps"):
+        c.adapt(0.1, np.zeros(K - 1))
+    # a strided (non-contiguous) regressor is fine
+    f = NLMS(np.zeros(3), mu=0.25, tau=1.0)
+    f.update(np.array([1.0, 9.0, 2.0, 9.0, 0.0])[::2], 3.0)
+    assert np.allclose(f.w, 2 * 0.25 * 3.0 * np.array([1.0, 2.0, 0.0]) / 6.0)
+
+
+def test_filter_kernels_are_compiled_at_import():
+    """Explicit signatures (compiled, or loaded from the cache, at import; none compiled on a first
+    call, so no JIT pause can hit a real-time tick), an on-disk cache, a new type refused."""
+    for kernel in (nlms_mod._dot, nlms_mod._nlms_update, nlms_mod._ghat_update, nlms_mod._fx_adapt,
+                   nlms_mod._fx_output, nlms_mod._hybrid):
+        assert len(kernel.signatures) == 1
+        assert type(kernel._cache).__name__ != "NullCache"
+        with pytest.raises(TypeError):
+            kernel(*[np.zeros(2, dtype=np.float32)] * len(kernel.signatures[0]))

@@ -82,7 +82,7 @@ from ssgmt_rt.config import ConfigError, bounds, load_section, to_mapping
 
 from .grnn import INPUT_FIELDS, TemperatureTable
 from .hysteresis import pack_levels, pi_step_levels
-from .nlms import FxNLMSController, GHatIdentifier, delayed_inverse_fir, unit_impulse_inverse
+from .nlms import FxNLMSController, GHatIdentifier, delayed_inverse_fir, hybrid_step, unit_impulse_inverse
 from .params import ControlModels, load_models
 from .trajectory import Hold, Trajectory, TrajectoryLimits, trajectory_from_config, validate
 
@@ -431,12 +431,12 @@ class CompositeController:
         adapt_ok = not self.last_saturated
 
         if mode == "hybrid" or mode == "hybrid_feedback":
-            g = self.g_hat
-            g.update(y - d_op, adapt=self.p.adapt_g and adapt_ok)
-            c = self.c
-            c.adapt(e, g.taps_view, adapt=self.p.adapt_c and adapt_ok)
+            # Ĝ update, C adaptation and C output in one compiled call (nlms.hybrid_step; the
+            # trajectory, a pure function of time, is read first)
             d = traj.value_um(tt + self._preview_s)
-            u_ff = d_op + c.output((smin if d < smin else (smax if d > smax else d)) - d_op)
+            p = self.p
+            u_ff = d_op + hybrid_step(self.g_hat, self.c, y - d_op, p.adapt_g and adapt_ok, e,
+                                      p.adapt_c and adapt_ok, (smin if d < smin else (smax if d > smax else d)) - d_op)
             if mode == "hybrid_feedback":
                 if adapt_ok:
                     integ = self._integ + self._ki_dt * e

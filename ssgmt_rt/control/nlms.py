@@ -14,14 +14,20 @@ an operating point (the caller subtracts it) and optionally carry a *bias tap*, 
 held at ``bias_value`` so the filter can also learn a constant (a DC offset the static inverse
 misses, e.g. thermal expansion between calibrated temperatures).
 
-Per-tick methods use only preallocated numpy buffers and in-place operations.
+Per-tick methods use only preallocated numpy buffers and in-place operations: each is one call of a
+numba kernel (compiled with an explicit signature at import, or loaded from numba's cache, so no JIT
+pause can hit a first tick), and :func:`hybrid_step` does a tick's Ĝ update, C adaptation and C
+output in one call. The kernels' dot products and sums run in index order (numpy's ``dot`` went
+through BLAS, whose summation order differs: results agree to rounding, ~1e-16 relative).
 """
 
 from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
+from numba import boolean, float64, int64, types, void
 
 __all__ = [
     "fractional_delay",
@@ -29,6 +35,7 @@ __all__ = [
     "NLMS",
     "GHatIdentifier",
     "FxNLMSController",
+    "hybrid_step",
     "FirFit",
     "fit_fir",
     "fir_response",
@@ -36,6 +43,91 @@ __all__ = [
     "delayed_inverse_fir",
     "unit_impulse_inverse",
 ]
+
+
+# ------------------------------------------------------------------------------------------------
+# Per-tick kernels (numba, eager: explicit signatures, compiled or loaded from the cache at import)
+# ------------------------------------------------------------------------------------------------
+
+_A = float64[:]
+_JIT = dict(cache=True, error_model="numpy")
+
+
+@numba.njit(float64(_A, _A), **_JIT)
+def _dot(a, b):
+    """Σ a_k b_k in index order (equal lengths checked by the callers)."""
+    acc = 0.0
+    for k in range(a.shape[0]):
+        acc += a[k] * b[k]
+    return acc
+
+
+@numba.njit(void(_A, _A, float64, float64, float64), **_JIT)
+def _nlms_update(w, x, mu, tau, e):
+    """w ← w + x · 2 μ e / (‖x‖² + τ) (nothing when μ = 0)."""
+    n = w.shape[0]
+    if x.shape[0] != n:
+        raise ValueError("NLMS: the regressor and the weights differ in length")
+    if mu == 0.0:
+        return
+    g = 2.0 * mu * e / (_dot(x, x) + tau)
+    for k in range(n):
+        w[k] = w[k] + x[k] * g
+
+
+@numba.njit(types.UniTuple(float64, 2)(_A, _A, float64, float64, float64, boolean), **_JIT)
+def _ghat_update(w, x, y, mu, tau, adapt):
+    """Ĝ's tick: ŷ = wᵀx, e = y − ŷ, NLMS on e if ``adapt``; returns (ŷ, e)."""
+    if x.shape[0] != w.shape[0]:
+        raise ValueError("NLMS: the regressor and the weights differ in length")
+    yh = _dot(w, x)
+    e = y - yh
+    if adapt:
+        _nlms_update(w, x, mu, tau, e)
+    return yh, e
+
+
+@numba.njit(float64(_A, _A, _A, _A, int64, boolean, float64, float64, float64, float64, boolean), **_JIT)
+def _fx_adapt(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
+    """C's adaptation: f = ĝᵀ d⃗(n − 1) pushed into f⃗ (bias entry: bias_value · Σ ĝ), NLMS of w on e
+    with regressor f⃗ if ``adapt``; returns f."""
+    if g_taps.shape[0] != taps:
+        raise ValueError("FxNLMS: Ĝ must have as many taps as C")
+    fv = _dot(g_taps, d[:taps])
+    for k in range(taps - 1, 0, -1):          # f[1:taps] = f[:taps − 1]
+        f[k] = f[k - 1]
+    f[0] = fv
+    if bias:
+        sg = 0.0
+        for k in range(taps):
+            sg += g_taps[k]
+        f[taps] = bias_value * sg
+    if adapt:
+        _nlms_update(w, f, mu, tau, e)
+    return fv
+
+
+@numba.njit(float64(_A, _A, int64, float64), **_JIT)
+def _fx_output(d, w, taps, d_preview):
+    """Push d(n + Δ) into d⃗ and return wᵀ d⃗ (the bias entry included)."""
+    if d.shape[0] != w.shape[0]:
+        raise ValueError("FxNLMS: the regressor and the weights differ in length")
+    for k in range(taps - 1, 0, -1):          # d[1:taps] = d[:taps − 1]
+        d[k] = d[k - 1]
+    d[0] = d_preview
+    return _dot(w, d)
+
+
+@numba.njit(types.UniTuple(float64, 4)(_A, _A, int64, float64, float64, float64, boolean,
+                                       _A, _A, _A, int64, boolean, float64, float64, float64, float64,
+                                       boolean, float64), **_JIT)
+def _hybrid(gx, gw, g_taps, y, mu_g, tau_g, adapt_g, cd, cf, cw, c_taps, bias, bias_value, mu_c, tau_c,
+            e, adapt_c, d_preview):
+    """:func:`hybrid_step`'s kernel: the three kernels above in their per-tick order."""
+    yh, eg = _ghat_update(gw, gx, y, mu_g, tau_g, adapt_g)
+    fv = _fx_adapt(gw[:g_taps], cd, cf, cw, c_taps, bias, bias_value, mu_c, tau_c, e, adapt_c)
+    u = _fx_output(cd, cw, c_taps, d_preview)
+    return yh, eg, fv, u
 
 
 class DelayLine:
@@ -68,11 +160,10 @@ class NLMS:
     ``tau``: regularisation of the normalisation (units of x²).
     """
 
-    __slots__ = ("w", "mu", "tau", "_tmp")
+    __slots__ = ("w", "mu", "tau")
 
     def __init__(self, weights, mu: float, tau: float):
         self.w = np.array(weights, dtype=float).ravel()
-        self._tmp = np.empty_like(self.w)
         self.set_step(mu, tau)
 
     def set_step(self, mu: float, tau: float) -> None:
@@ -84,15 +175,12 @@ class NLMS:
         self.tau = float(tau)
 
     def predict(self, x: np.ndarray) -> float:
-        return float(self.w.dot(x))            # the method: ~0.2 µs less than np.dot per call
+        if x.shape[0] != self.w.shape[0]:
+            raise ValueError("NLMS: the regressor and the weights differ in length")
+        return _dot(self.w, x)
 
     def update(self, x: np.ndarray, e: float) -> None:
-        if self.mu == 0.0:
-            return
-        g = 2.0 * self.mu * e / (float(x.dot(x)) + self.tau)
-        tmp, w = self._tmp, self.w
-        np.multiply(x, g, tmp)                 # positional out: ~0.1 µs less than out=
-        np.add(w, tmp, w)
+        _nlms_update(self.w, x, self.mu, self.tau, e)
 
 
 class GHatIdentifier:
@@ -136,12 +224,10 @@ class GHatIdentifier:
 
     def update(self, y: float, adapt: bool = True) -> float:
         """Predict y(n) from the stored inputs, adapt on the error; returns ŷ(n)."""
-        yh = self.nlms.predict(self._x)
-        e = y - yh
+        nlms = self.nlms
+        yh, e = _ghat_update(nlms.w, self._x, y, nlms.mu, nlms.tau, adapt)
         self.last_prediction = yh
         self.last_error = e
-        if adapt:
-            self.nlms.update(self._x, e)
         return yh
 
     def push(self, v: float) -> None:
@@ -179,9 +265,6 @@ class FxNLMSController:
         self._d_taps = self._d[: self.taps]
         self._f = np.zeros(n)                    # filtered regressor (f⃗ [, bias through Ĝ])
         self._f_taps = self._f[: self.taps]
-        # the shifts of adapt() and output(), as views made once (the arrays are never reassigned)
-        self._d_shift = (self._d_taps[1:], self._d_taps[:-1])
-        self._f_shift = (self._f_taps[1:], self._f_taps[:-1])
         if bias:
             self._d[-1] = bias_value
         init = np.concatenate((w, [bias_weight])) if bias else w
@@ -203,23 +286,13 @@ class FxNLMSController:
 
         ``g_weights`` must have as many taps as C (K for both, as in the paper).
         """
-        f = float(g_weights.dot(self._d_taps))
-        self.last_filtered = f
-        later, earlier = self._f_shift
-        later[...] = earlier                      # f[1:] = f[:-1]
-        self._f_taps[0] = f
-        if self.bias:
-            # g_weights.sum() without the method's Python wrapper (the same reduction)
-            self._f[-1] = self.bias_value * float(np.add.reduce(g_weights, None))
-        if adapt:
-            self.nlms.update(self._f, e)
+        nlms = self.nlms
+        self.last_filtered = _fx_adapt(g_weights, self._d, self._f, nlms.w, self.taps, self.bias,
+                                       self.bias_value, nlms.mu, nlms.tau, e, adapt)
 
     def output(self, d_preview: float) -> float:
         """Push d(n + Δ) and return u_ff(n) = w_cᵀ d⃗(n) (+ bias)."""
-        later, earlier = self._d_shift
-        later[...] = earlier                      # d[1:] = d[:-1]
-        self._d_taps[0] = d_preview
-        return float(self.nlms.w.dot(self._d))
+        return _fx_output(self._d, self.nlms.w, self.taps, d_preview)
 
     def reset_inputs(self, d: float = 0.0) -> None:
         self._d_taps.fill(d)
@@ -227,6 +300,21 @@ class FxNLMSController:
 
     def shift_inputs(self, delta: float) -> None:
         self._d_taps += delta
+
+
+def hybrid_step(g: GHatIdentifier, c: FxNLMSController, y: float, adapt_g: bool, e: float, adapt_c: bool,
+                d_preview: float) -> float:
+    """A hybrid tick's adaptive filters in one compiled call, the same as (and equal, bit for bit, to)::
+
+        g.update(y, adapt_g); c.adapt(e, g.taps_view, adapt_c); return c.output(d_preview)
+    """
+    gn, cn = g.nlms, c.nlms
+    yh, eg, f, u = _hybrid(g._x, gn.w, g.taps, y, gn.mu, gn.tau, adapt_g, c._d, c._f, cn.w, c.taps, c.bias,
+                           c.bias_value, cn.mu, cn.tau, e, adapt_c, d_preview)
+    g.last_prediction = yh
+    g.last_error = eg
+    c.last_filtered = f
+    return u
 
 
 # ------------------------------------------------------------------------------------------------
