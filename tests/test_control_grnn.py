@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ssgmt_rt.control.grnn import GRNN, TemperatureTable, fit_grnn, loo_rmse, select_sigma, _sq_dists
+from ssgmt_rt.control.grnn import GRNN, TemperatureTable, fit_grnn, grnn_window, loo_rmse, select_sigma, _sq_dists
 
 
 def _data(n=1500, noise=0.02, seed=0):
@@ -94,6 +94,82 @@ def test_step_evaluates_a_window_of_centres_and_equals_the_full_sum():
     one = np.array([net.step(row) for row in xt])
     assert np.allclose(one, full, rtol=0, atol=1e-9 * np.ptp(y))
     assert np.all(np.isfinite(one))
+
+
+def _numpy_step(net, x):
+    """The per-tick sum of the code before it was compiled, in numpy over every centre: log-kernels
+    a_i·x + b_i − ‖s(x)‖²/2σ² (the same formula), clipped at −600, max-shifted if all vanish."""
+    s = net.standardise(x)
+    a = net._cs / (net.std * net.sigma ** 2)
+    b = -(a @ net.mean) - 0.5 / net.sigma ** 2 * np.sum(net._cs ** 2, axis=1)
+    lk = a @ np.asarray(x, dtype=float) + b - 0.5 / net.sigma ** 2 * np.dot(s, s)
+    w = np.exp(np.maximum(lk, -600.0))
+    if w.sum() < 1e-200:
+        w = np.exp(np.maximum(lk - lk.max(), -600.0))
+    return float(w @ net.targets / w.sum())
+
+
+@pytest.mark.parametrize("dims", [1, 2, 3])
+def test_compiled_step_equals_numpy_sum_near_off_and_far(dims):
+    """The compiled window kernel against the numpy full sum for 1–3 inputs: near the centres (the
+    window), away from them (the full sum) and far away (the max-shifted log-sum-exp)."""
+    rng = np.random.default_rng(20 + dims)
+    t = np.sort(rng.uniform(0, 1, 600))
+    cols = [t, np.sin(5 * t) + 0.01 * rng.standard_normal(t.size), np.cos(3 * t)][:dims]
+    x = np.column_stack(cols)
+    y = 40 * t + 5 * np.sin(7 * t)
+    net = GRNN(x, y, sigma=0.02, input_names=("r", "theta", "current")[:dims])
+    near = x[rng.integers(0, t.size, 200)] + 0.5 * net.sigma * net.std * rng.standard_normal((200, dims))
+    off = rng.uniform(-2, 3, (50, dims))
+    far = [np.full(dims, 1e3), np.full(dims, -1e4)] + ([np.r_[0.5, np.full(dims - 1, 50.0)]] if dims > 1 else [])
+    far = np.vstack(far)
+    for row in np.vstack([near, off, far]):
+        v = net.step(row)
+        assert v == pytest.approx(_numpy_step(net, row), rel=0, abs=1e-10 * np.ptp(y))
+    for row in far:                                                  # the nearest centre's target
+        nearest = np.argmin(np.sum((net._cs - net.standardise(row)) ** 2, axis=1))
+        assert net.step(row) == pytest.approx(y[nearest], abs=1e-9)
+    assert np.isnan(net.step(np.r_[np.nan, x[0, 1:]]))
+    assert np.isnan(net.step(np.r_[x[0, :-1], np.nan]))
+
+
+def test_window_kernel_evaluates_only_the_window_and_falls_back_to_every_centre():
+    """Centres outside the window are not read when the window is trusted (their targets poisoned
+    with NaN leave the value as it was), and all are read when it is not (an input off the curve)."""
+    rng = np.random.default_rng(8)
+    t = np.sort(rng.uniform(0, 1, 1000))
+    x = np.column_stack([t, np.sin(6 * t) + 0.01 * rng.standard_normal(t.size)])
+    y = 50 * t + 3 * np.cos(9 * t)
+    net = GRNN(x, y, sigma=0.01, input_names=("r", "theta"))
+    d = net.n_inputs
+    keys = net._w_tab[:, d + 3]
+    args = (d, net._w_dim, net._half_inv2)
+    for row in x[rng.integers(0, t.size, 50)]:
+        net._x[:] = row
+        key = net.standardise(row)[net._w_dim]
+        lo, hi = np.searchsorted(keys, key - net._w_half), np.searchsorted(keys, key + net._w_half, "right")
+        assert 0 < hi - lo < 0.2 * t.size
+        poisoned = net._w_tab.copy()
+        poisoned[:lo, d + 2] = np.nan
+        poisoned[hi:, d + 2] = np.nan
+        v = grnn_window(net._v, *args, net._w_tab, net._w_half, net._w_min_den_per_centre)
+        assert grnn_window(net._v, *args, poisoned, net._w_half, net._w_min_den_per_centre) == v
+        # the window opened to every centre: the full sum, the same value to ~1e-10 of the range
+        full = grnn_window(net._v, *args, net._w_tab, np.inf, net._w_min_den_per_centre)
+        assert full == pytest.approx(v, rel=0, abs=1e-10 * np.ptp(y))
+    off = np.array([0.5, 3.0])                              # away from the curve: the window is not trusted
+    net._x[:] = off
+    assert np.isnan(grnn_window(net._v, *args, poisoned, net._w_half, net._w_min_den_per_centre))
+    assert net.step(off) == pytest.approx(net.predict(off[None, :])[0], rel=0, abs=1e-9 * np.ptp(y))
+
+
+def test_grnn_kernel_is_compiled_at_import():
+    """An explicit signature (compiled, or loaded from the cache, at import: no JIT pause on a first
+    tick), an on-disk cache, a new type refused rather than compiled."""
+    assert len(grnn_window.signatures) == 1
+    assert type(grnn_window._cache).__name__ != "NullCache"
+    with pytest.raises(TypeError):
+        grnn_window(*[np.zeros(2, dtype=np.float32)] * 7)
 
 
 def test_bad_construction_is_refused():

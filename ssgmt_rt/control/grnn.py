@@ -13,10 +13,11 @@ locates the minimum, golden-section search on log σ refines it (:func:`select_s
 
 Centres are capped (:func:`fit_grnn` subsamples to ``max_centres``, default 2000) and a tick
 evaluates only the centres near its input: :meth:`GRNN.step` sorts the centres along one input
-axis once, finds those within 10 σ along it by bisection, and makes four numpy calls on preallocated
-buffers (one matrix–vector product folds in the centres' norms, a clip, one exp, one product gives
-numerator and denominator together); the centres left out change ŷ by less than ~1e-10 of the
-target range, and the full sum is taken whenever that cannot be guaranteed.
+axis once, and per tick one compiled kernel (numba, :func:`grnn_window`: explicit signature,
+compiled or loaded from numba's cache at import, so no JIT pause on a first tick) finds those within
+10 σ along it by bisection and sums their kernels (one dot product per centre folds in the centres'
+norms, a clip, exp, numerator and denominator together); the centres left out change ŷ by less than
+~1e-10 of the target range, and the full sum is taken whenever that cannot be guaranteed.
 
 Inputs. Which sample fields feed the network is part of the model (``input_names``), chosen among
 ``r`` (lock-in R, V), ``theta`` (lock-in phase, rad), ``current`` (drive-current monitor, A) and
@@ -31,10 +32,11 @@ temperature levels, while each level's network is dense.
 from __future__ import annotations
 
 import math
-from bisect import bisect_left, bisect_right
 from dataclasses import dataclass
 
+import numba
 import numpy as np
+from numba import float64, int64, types
 
 __all__ = [
     "INPUT_FIELDS",
@@ -54,6 +56,102 @@ INPUT_FIELDS = {
     "x": "lockin_x_v",
     "y": "lockin_y_v",
 }
+
+
+# ------------------------------------------------------------------------------------------------
+# Per-tick kernel (numba, eager: explicit signature, compiled or loaded from the cache at import)
+# ------------------------------------------------------------------------------------------------
+
+#: log-kernels are clipped here before exp: exp's underflow path is slow, and e^-600 ≈ 1e-261 is as
+#: good as zero against a kernel near 1
+_CLIP = -600.0
+_TAB = float64[:, ::1]
+
+
+@numba.njit(float64(_TAB, int64, _TAB, int64, float64), cache=True, error_model="numpy")
+def _log_kernel(tab, i, v, d, q_last):
+    """Centre i's log-kernel: its row [a, b, 1] of ``tab`` times [x, 1, −‖s(x)‖²/2σ²], in index order."""
+    lk = 0.0
+    for k in range(d):
+        lk += tab[i, k] * v[0, k]
+    lk += tab[i, d]
+    lk += tab[i, d + 1] * q_last
+    return lk
+
+
+@numba.njit(types.UniTuple(float64, 2)(_TAB, int64, int64, _TAB, int64, float64, float64, float64),
+            cache=True, error_model="numpy")
+def _kernel_sums(tab, lo, hi, v, d, q_last, shift, e_clip):
+    """(Σ w_i y_i, Σ w_i) over centres lo..hi − 1, w_i = exp(max(log-kernel − shift, −600))."""
+    num = 0.0
+    den = 0.0
+    for i in range(lo, hi):
+        lk = _log_kernel(tab, i, v, d, q_last) - shift
+        # exp(max(lk, −600)): the clipped ones take the constant (no exp at all; NaN goes to exp)
+        w = e_clip if lk <= _CLIP else math.exp(lk)
+        num += w * tab[i, d + 2]
+        den += w
+    return num, den
+
+
+@numba.njit(float64(_TAB, int64, int64, float64, _TAB, float64, float64), cache=True, error_model="numpy")
+def grnn_window(v, d, wd, half_inv2, tab, half, min_den_per_centre):
+    """ŷ for one input: the kernel sum over the centres within ``half`` of it along the sorted axis.
+
+    ``v`` (3, d): the raw input, the inputs' means, 1/std (row 0 is written by the caller);
+    ``d``: inputs; ``wd``: the sorted axis; ``tab`` (N, d + 4), sorted along that axis: per centre
+    its log-kernel row ``[a (d), b, 1]`` (``a·x + b − ‖s(x)‖²/2σ²`` is its exact log-kernel, ≤ 0),
+    its target and its sort key (the standardised input along ``wd``).
+
+    The window (two bisections, as :mod:`bisect`'s) is used when its kernels sum to at least its
+    size times ``min_den_per_centre``; otherwise every centre is summed and, if all their kernels
+    vanish, the exact max-shifted log-sum-exp is taken (the nearest centre's target).
+    """
+    n = tab.shape[0]
+    e_clip = math.exp(_CLIP)
+    ss = 0.0
+    key = 0.0
+    for k in range(d):
+        sk = (v[0, k] - v[1, k]) * v[2, k]
+        if k == wd:
+            key = sk
+        ss += sk * sk
+    q_last = -half_inv2 * ss
+    # lo = bisect_left(keys, key − half), hi = bisect_right(keys, key + half, lo); keys: column d + 3
+    x_lo = key - half
+    lo, hi = 0, n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if tab[mid, d + 3] < x_lo:
+            lo = mid + 1
+        else:
+            hi = mid
+    x_hi = key + half
+    a, hi = lo, n
+    while a < hi:
+        mid = (a + hi) // 2
+        if x_hi < tab[mid, d + 3]:
+            hi = mid
+        else:
+            a = mid + 1
+    m = hi - lo
+    if m:
+        num, den = _kernel_sums(tab, lo, hi, v, d, q_last, 0.0, e_clip)
+        if den >= m * min_den_per_centre:
+            return num / den
+    # every centre (the window could not be trusted): the exact sum
+    num, den = _kernel_sums(tab, 0, n, v, d, q_last, 0.0, e_clip)
+    if den < 1e-200:                 # no centre within reach: shift by the exact max
+        top = -math.inf
+        for i in range(n):
+            lk = _log_kernel(tab, i, v, d, q_last)
+            if lk != lk:             # NaN propagates, as in numpy's max
+                top = lk
+                break
+            if lk > top:
+                top = lk
+        num, den = _kernel_sums(tab, 0, n, v, d, q_last, top, e_clip)
+    return num / den
 
 
 class GRNN:
@@ -104,27 +202,23 @@ class GRNN:
         inv2 = 1.0 / (self.sigma * self.sigma)
         n, d = s.shape
         # With s(x) = (x − m)/std:  −‖s(x) − c_i‖²/2σ² = a_i·x + b_i − ‖s(x)‖²/2σ², where
-        # a_i = c_i/(std σ²) and b_i = −a_i·m − ‖c_i‖²/2σ². One product of [x, 1, −‖s(x)‖²/2σ²]
-        # with the rows [a; b; 1] gives the exact log-kernels (≤ 0; 0 at a centre), so the
+        # a_i = c_i/(std σ²) and b_i = −a_i·m − ‖c_i‖²/2σ². The product of [x, 1, −‖s(x)‖²/2σ²]
+        # with the row [a_i, b_i, 1] gives the exact log-kernels (≤ 0; 0 at a centre), so the
         # log-sum-exp shift is known without a max over the centres.
         a = s / (self.std * self.sigma * self.sigma)
-        self._ct = np.empty((d + 2, n))
-        self._ct[:d] = a.T
-        self._ct[d] = -(a @ self.mean) - 0.5 * inv2 * np.sum(s * s, axis=1)
-        self._ct[d + 1] = 1.0
-        self._y2 = np.empty((n, 2))
-        self._y2[:, 0] = self.targets
-        self._y2[:, 1] = 1.0
-        self._q = np.zeros(d + 2)
-        self._q[d] = 1.0
+        ct = np.empty((d + 2, n))
+        ct[:d] = a.T
+        ct[d] = -(a @ self.mean) - 0.5 * inv2 * np.sum(s * s, axis=1)
+        ct[d + 1] = 1.0
         self._d = d
-        self._inv_std = (1.0 / self.std).tolist()
-        self._mean_l = self.mean.tolist()
         self._half_inv2 = 0.5 * inv2
-        self._buf = np.empty(n)
-        self._out = np.empty(2)
+        # the kernel's input rows: the raw input (written per tick), the means, 1/std
+        self._v = np.empty((3, d))
+        self._v[1] = self.mean
+        self._v[2] = 1.0 / self.std
+        self._x = self._v[0]
         self._cs = s
-        self._prepare_window(s)
+        self._prepare_window(s, ct)
 
     #: the window's half-width along the sorted input, in σ: a centre outside it has a kernel below
     #: e^(−W²/2) = e^(−50)
@@ -133,10 +227,11 @@ class GRNN:
     #: nearest centre's log-kernel is ≥ −20 and everything outside adds < N · e^(−30) of it
     WINDOW_MIN_LOG = -20.0
 
-    def _prepare_window(self, s: np.ndarray) -> None:
+    def _prepare_window(self, s: np.ndarray, ct: np.ndarray) -> None:
         """The centres sorted along the input that separates them best (the fewest centres within
-        ``WINDOW_SIGMA`` σ of each other along it), with their kernel rows in that order: a tick then
-        evaluates only the centres within the window around its input along that axis."""
+        ``WINDOW_SIGMA`` σ of each other along it), with their kernel rows, targets and sort keys in
+        that order (the table of :func:`grnn_window`): a tick then evaluates only the centres within
+        the window around its input along that axis."""
         n, d = s.shape
         half = self.WINDOW_SIGMA * self.sigma
         best, best_count = 0, math.inf
@@ -147,76 +242,33 @@ class GRNN:
                 best, best_count = k, count
         order = np.argsort(s[:, best], kind="stable")
         self._w_dim = best
-        self._w_keys = s[order, best].tolist()          # sorted, for bisect
         self._w_half = half
-        self._w_ct = np.ascontiguousarray(self._ct[:, order].T)      # (N, D + 2): rows slice
-        self._w_y2 = np.ascontiguousarray(self._y2[order])
+        tab = np.empty((n, d + 4))
+        tab[:, : d + 2] = ct[:, order].T
+        tab[:, d + 2] = self.targets[order]
+        tab[:, d + 3] = s[order, best]                   # sorted, for the bisections
+        self._w_tab = tab
         self._w_min_den_per_centre = math.exp(self.WINDOW_MIN_LOG)
 
     # -------------------------------------------------------------- per tick
     def step(self, x) -> float:
-        """ŷ for one raw input vector ``x`` (D,), on preallocated buffers.
+        """ŷ for one raw input vector ``x`` (D,) (any sequence of D numbers), without allocation.
 
-        Only the centres within ``WINDOW_SIGMA`` σ of the input along the sorted axis are evaluated
-        (two bisections find them; σ is small, so that is a few dozen of ~1000): one product for their
-        log-kernels, a clip, exp, one product for numerator and denominator together. The window is
-        used only when its kernels sum to at least its size times e^(−20), i.e. its nearest centre
-        has a log-kernel ≥ −20, so the centres left out (log-kernels < −50) change ŷ by less than
-        N·e^(−30) of the target range: the same value as the full sum to ~1e-10. Otherwise (an input
-        away from every centre along the other axes, or outside the window altogether) all centres
-        are evaluated, and if all their kernels vanish the exact max-shifted log-sum-exp is used
-        (the nearest centre's target).
+        One call of the compiled :func:`grnn_window`: only the centres within ``WINDOW_SIGMA`` σ of
+        the input along the sorted axis are evaluated (two bisections find them; σ is small, so that
+        is a few dozen of ~1000). The window is used only when its kernels sum to at least its size
+        times e^(−20), i.e. its nearest centre has a log-kernel ≥ −20, so the centres left out
+        (log-kernels < −50) change ŷ by less than N·e^(−30) of the target range: the same value as
+        the full sum to ~1e-10. Otherwise (an input away from every centre along the other axes, or
+        outside the window altogether) all centres are evaluated, and if all their kernels vanish
+        the exact max-shifted log-sum-exp is used (the nearest centre's target).
         """
-        q = self._q
+        xv = self._x
         d = self._d
-        ss = 0.0
-        mean, inv_std = self._mean_l, self._inv_std
-        key = 0.0
-        wd = self._w_dim
         for k in range(d):
-            xk = x[k]
-            q[k] = xk
-            sk = (xk - mean[k]) * inv_std[k]
-            if k == wd:
-                key = sk
-            ss += sk * sk
-        q[d + 1] = -self._half_inv2 * ss
-        o = self._out
-        keys = self._w_keys
-        half = self._w_half
-        lo = bisect_left(keys, key - half)
-        hi = bisect_right(keys, key + half, lo)
-        m = hi - lo
-        if m:
-            buf = self._buf[:m]
-            self._w_ct[lo:hi].dot(q, out=buf)
-            # exp's underflow path is ~15x slower than its normal path: clip far-away centres first
-            # (e^-600 ≈ 1e-261 is as good as zero against a kernel near 1).
-            np.maximum(buf, -600.0, out=buf)
-            np.exp(buf, out=buf)
-            buf.dot(self._w_y2[lo:hi], out=o)
-            num, den = o.tolist()
-            if den >= m * self._w_min_den_per_centre:
-                return num / den
-        return self._step_all(q)
-
-    def _step_all(self, q: np.ndarray) -> float:
-        """Every centre (the window could not be trusted): the exact sum."""
-        buf = self._buf
-        o = self._out
-        np.dot(q, self._ct, out=buf)
-        np.maximum(buf, -600.0, out=buf)
-        np.exp(buf, out=buf)
-        np.dot(buf, self._y2, out=o)
-        den = o[1]
-        if den < 1e-200:                     # no centre within reach: shift by the exact max
-            np.dot(q, self._ct, out=buf)
-            np.subtract(buf, buf.max(), out=buf)
-            np.maximum(buf, -600.0, out=buf)
-            np.exp(buf, out=buf)
-            np.dot(buf, self._y2, out=o)
-            den = o[1]
-        return float(o[0] / den)
+            xv[k] = x[k]
+        return grnn_window(self._v, d, self._w_dim, self._half_inv2, self._w_tab, self._w_half,
+                           self._w_min_den_per_centre)
 
     # -------------------------------------------------------------- whole signal
     def predict(self, x, chunk: int = 2048) -> np.ndarray:
