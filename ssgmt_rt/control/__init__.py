@@ -8,4 +8,7 @@
 - :mod:`.composite`: the per-tick composite controller (modes open_loop, feedforward, hybrid,
   hybrid_feedback).
 - :mod:`.params`: the versioned parameter file the calibration writes and the controller loads.
+
+The per-tick numerics (GRNN window, PI step of every level, NLMS Ĝ and FxNLMS C) are numba kernels,
+compiled eagerly (explicit signatures, at import or from numba's on-disk cache) by :mod:`._jit`.
 """

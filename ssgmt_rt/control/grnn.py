@@ -34,9 +34,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from numba import float64, int64, types
+
+from ._jit import kernel
 
 __all__ = [
     "INPUT_FIELDS",
@@ -59,7 +60,7 @@ INPUT_FIELDS = {
 
 
 # ------------------------------------------------------------------------------------------------
-# Per-tick kernel (numba, eager: explicit signature, compiled or loaded from the cache at import)
+# Per-tick kernels (numba, eager and cached: see ._jit)
 # ------------------------------------------------------------------------------------------------
 
 #: log-kernels are clipped here before exp: exp's underflow path is slow, and e^-600 ≈ 1e-261 is as
@@ -68,7 +69,7 @@ _CLIP = -600.0
 _TAB = float64[:, ::1]
 
 
-@numba.njit(float64(_TAB, int64, _TAB, int64, float64), cache=True, error_model="numpy")
+@kernel(float64(_TAB, int64, _TAB, int64, float64))
 def _log_kernel(tab, i, v, d, q_last):
     """Centre i's log-kernel: its row [a, b, 1] of ``tab`` times [x, 1, −‖s(x)‖²/2σ²], in index order."""
     lk = 0.0
@@ -79,8 +80,7 @@ def _log_kernel(tab, i, v, d, q_last):
     return lk
 
 
-@numba.njit(types.UniTuple(float64, 2)(_TAB, int64, int64, _TAB, int64, float64, float64, float64),
-            cache=True, error_model="numpy")
+@kernel(types.UniTuple(float64, 2)(_TAB, int64, int64, _TAB, int64, float64, float64, float64))
 def _kernel_sums(tab, lo, hi, v, d, q_last, shift, e_clip):
     """(Σ w_i y_i, Σ w_i) over centres lo..hi − 1, w_i = exp(max(log-kernel − shift, −600))."""
     num = 0.0
@@ -94,7 +94,7 @@ def _kernel_sums(tab, lo, hi, v, d, q_last, shift, e_clip):
     return num, den
 
 
-@numba.njit(float64(_TAB, int64, int64, float64, _TAB, float64, float64), cache=True, error_model="numpy")
+@kernel(float64(_TAB, int64, int64, float64, _TAB, float64, float64))
 def grnn_window(v, d, wd, half_inv2, tab, half, min_den_per_centre):
     """ŷ for one input: the kernel sum over the centres within ``half`` of it along the sorted axis.
 

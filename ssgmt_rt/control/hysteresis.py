@@ -45,11 +45,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 from numba import float64, int64, types
 from scipy.optimize import least_squares, lsq_linear
 from scipy.special import comb
+
+from ._jit import kernel
 
 __all__ = [
     "play",
@@ -120,7 +121,7 @@ def play_step(x: float, r, z) -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-# Per-tick kernels (numba, eager: explicit signatures, compiled or loaded from the cache at import)
+# Per-tick kernels (numba, eager and cached: see ._jit)
 # ------------------------------------------------------------------------------------------------
 
 #: layout of :attr:`PIModel.packed`: a header, then the polynomial's weights highest power first
@@ -130,7 +131,7 @@ _P_HEADER = 9
 _RO_ARRAY = types.Array(float64, 1, "A", readonly=True)
 
 
-@numba.njit(float64(float64, float64[:], _RO_ARRAY), cache=True, error_model="numpy")
+@kernel(float64(float64, float64[:], _RO_ARRAY))
 def pi_step(x, z, packed):
     """One sample of the PI model whose parameters are ``packed`` (:attr:`PIModel.packed`): advance
     the play state ``z`` in place, return the output (without covariates). The arithmetic of the
@@ -161,8 +162,8 @@ def pi_step(x, z, packed):
     return acc
 
 
-@numba.njit(float64(float64, float64, float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1],
-                    int64, int64, float64), cache=True, error_model="numpy")
+@kernel(float64(float64, float64, float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1],
+                int64, int64, float64))
 def pi_step_levels(x, q, z, packed, cov, out, bi, bj, alpha):
     """Every level's model in one call: row k of ``z`` is level k's play state (advanced in place),
     row k of ``packed`` its :attr:`PIModel.packed` (padded), ``cov[k] = (g, q_ref)`` its covariate

@@ -25,9 +25,10 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 from numba import boolean, float64, int64, types, void
+
+from ._jit import kernel
 
 __all__ = [
     "fractional_delay",
@@ -46,14 +47,13 @@ __all__ = [
 
 
 # ------------------------------------------------------------------------------------------------
-# Per-tick kernels (numba, eager: explicit signatures, compiled or loaded from the cache at import)
+# Per-tick kernels (numba, eager and cached: see ._jit)
 # ------------------------------------------------------------------------------------------------
 
 _A = float64[:]
-_JIT = dict(cache=True, error_model="numpy")
 
 
-@numba.njit(float64(_A, _A), **_JIT)
+@kernel(float64(_A, _A))
 def _dot(a, b):
     """Σ a_k b_k in index order (equal lengths checked by the callers)."""
     acc = 0.0
@@ -62,7 +62,7 @@ def _dot(a, b):
     return acc
 
 
-@numba.njit(void(_A, _A, float64, float64, float64), **_JIT)
+@kernel(void(_A, _A, float64, float64, float64))
 def _nlms_update(w, x, mu, tau, e):
     """w ← w + x · 2 μ e / (‖x‖² + τ) (nothing when μ = 0)."""
     n = w.shape[0]
@@ -75,7 +75,7 @@ def _nlms_update(w, x, mu, tau, e):
         w[k] = w[k] + x[k] * g
 
 
-@numba.njit(types.UniTuple(float64, 2)(_A, _A, float64, float64, float64, boolean), **_JIT)
+@kernel(types.UniTuple(float64, 2)(_A, _A, float64, float64, float64, boolean))
 def _ghat_update(w, x, y, mu, tau, adapt):
     """Ĝ's tick: ŷ = wᵀx, e = y − ŷ, NLMS on e if ``adapt``; returns (ŷ, e)."""
     if x.shape[0] != w.shape[0]:
@@ -87,7 +87,7 @@ def _ghat_update(w, x, y, mu, tau, adapt):
     return yh, e
 
 
-@numba.njit(float64(_A, _A, _A, _A, int64, boolean, float64, float64, float64, float64, boolean), **_JIT)
+@kernel(float64(_A, _A, _A, _A, int64, boolean, float64, float64, float64, float64, boolean))
 def _fx_adapt(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
     """C's adaptation: f = ĝᵀ d⃗(n − 1) pushed into f⃗ (bias entry: bias_value · Σ ĝ), NLMS of w on e
     with regressor f⃗ if ``adapt``; returns f."""
@@ -107,7 +107,7 @@ def _fx_adapt(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
     return fv
 
 
-@numba.njit(float64(_A, _A, int64, float64), **_JIT)
+@kernel(float64(_A, _A, int64, float64))
 def _fx_output(d, w, taps, d_preview):
     """Push d(n + Δ) into d⃗ and return wᵀ d⃗ (the bias entry included)."""
     if d.shape[0] != w.shape[0]:
@@ -118,9 +118,9 @@ def _fx_output(d, w, taps, d_preview):
     return _dot(w, d)
 
 
-@numba.njit(types.UniTuple(float64, 4)(_A, _A, int64, float64, float64, float64, boolean,
-                                       _A, _A, _A, int64, boolean, float64, float64, float64, float64,
-                                       boolean, float64), **_JIT)
+@kernel(types.UniTuple(float64, 4)(_A, _A, int64, float64, float64, float64, boolean,
+                                   _A, _A, _A, int64, boolean, float64, float64, float64, float64,
+                                   boolean, float64))
 def _hybrid(gx, gw, g_taps, y, mu_g, tau_g, adapt_g, cd, cf, cw, c_taps, bias, bias_value, mu_c, tau_c,
             e, adapt_c, d_preview):
     """:func:`hybrid_step`'s kernel: the three kernels above in their per-tick order."""
