@@ -1,6 +1,6 @@
 """Per-tick cost of the control law: H⁻¹ + NLMS Ĝ + FxNLMS C + GRNN self-sensing (K = 20).
 
-    python bench/bench_control.py [--ticks N] [--centres 2000] [--params FILE] [--grnn]
+    python bench/bench_control.py [--ticks N] [--centres 2000] [--params FILE] [--grnn] [--first]
 
 Times ``CompositeController.step(sample, t_s)`` (the whole per-tick law: sample checks, GRNN on
 ``r``+``theta``, trajectory with preview, Ĝ update, C update and output, H⁻¹ of every calibrated
@@ -16,6 +16,10 @@ level, limits) and prints median / 99th percentile / max in µs for:
 With ``--grnn`` (needs ``--params``): ``GRNN.step`` of the first level alone, on inputs near its
 centres, with the window of nearby centres (the product) against summing every centre (the window
 opened to all), taking turns, median of 7 rounds.
+
+With ``--first``: the first ticks of a controller built first thing in the process (3 levels,
+between two), in µs: what the loop's first tick costs (first calls: numba's type resolution of each
+kernel, which the controller's construction does now, numpy's and Python's own first calls).
 
 Models are synthetic (random centres, a PI model with the paper's 11 operators and order 4, a
 20-tap FIR) unless ``--params`` gives a calibration file. The collector is frozen and disabled
@@ -124,13 +128,36 @@ def bench_grnn(models: ControlModels, n: int) -> None:
     print(f"  largest difference between the two: {diff:.3g} um")
 
 
+def first_ticks(centres: int, n: int = 5) -> None:
+    models = synthetic_models([22.0, 40.0, 70.0], centres // 2)
+    t0 = time.perf_counter()
+    ctrl = CompositeController.from_models(models, PERIOD, mode="hybrid")
+    t1 = time.perf_counter()
+    ctrl.set_trajectory({"kind": "sine", "amplitude_um": 20, "frequency_hz": 3, "offset_um": 40})
+    y = 40.0
+    s = Sample(t_s=0.0, seq=0, lockin_x_v=0.3, lockin_y_v=0.1, lockin_r_v=0.36 - 1.9e-3 * y,
+               lockin_theta_rad=0.8 + 6e-3 * y, current_a=0.5, temperature_c=31.0)
+    perf = time.perf_counter_ns
+    out = []
+    for k in range(n):
+        a = perf()
+        ctrl.step(s, k * PERIOD)
+        out.append((perf() - a) * 1e-3)
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; a fresh controller (3 levels, between; "
+          f"built in {(t1 - t0) * 1e3:.1f} ms): first {n} ticks " + ", ".join(f"{v:.1f}" for v in out) + " us")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=20_000)
     ap.add_argument("--centres", type=int, default=2000, help="GRNN centres evaluated per tick (total)")
     ap.add_argument("--params", help="a calibration file instead of synthetic models")
     ap.add_argument("--grnn", action="store_true", help="GRNN.step alone: window vs all centres (--params)")
+    ap.add_argument("--first", action="store_true", help="the first ticks of a fresh controller, first thing")
     args = ap.parse_args()
+    if args.first:
+        first_ticks(args.centres)
+        return
     if args.grnn:
         if not args.params:
             ap.error("--grnn needs --params FILE (a calibration file)")

@@ -301,3 +301,87 @@ def test_per_tick_path_allocates_no_arrays(models):
     finally:
         tracemalloc.stop()
     assert peak < 4096, peak
+
+
+# ------------------------------------------------------------------ the compiled per-tick path
+
+
+def _levels_models(models, n_levels):
+    """``models`` with its inverse given a temperature covariate (one level) or spread over
+    ``n_levels`` calibrated temperatures with different inverses."""
+    import dataclasses
+
+    lv = models.levels[0]
+    if n_levels == 1:
+        inv = dataclasses.replace(lv.inverse, cov_weights=(0.004,), cov_ref=(25.0,))
+        return dataclasses.replace(models, levels=(dataclasses.replace(lv, inverse=inv),))
+    levels = tuple(dataclasses.replace(lv, temperature_c=t, inverse=dataclasses.replace(
+        lv.inverse, out_lo=lv.inverse.out_lo + 0.03 * k, w_h=tuple(w * (1 + 0.02 * k) for w in lv.inverse.w_h)))
+        for k, t in enumerate((22.0, 30.0, 45.0)[:n_levels]))
+    return dataclasses.replace(models, levels=levels)
+
+
+def _run_fixed(ctrl, mode_plan, n=3000):
+    """Closed loop on the stand-in with the thermocouple swept over and beyond the levels and the mode
+    switched on the way; every tick's telemetry."""
+    plant = StandinPlant()
+    ctrl.set_trajectory(SINE)
+    rows = []
+    for k in range(n):
+        if k in mode_plan:
+            ctrl.set_mode(mode_plan[k])
+        plant.temperature_c = 33.0 + 18.0 * math.sin(2 * math.pi * k / n)
+        u = ctrl.step(plant.step(), plant.t)
+        plant.current = u
+        rows.append((u, ctrl.last_sensed_um, ctrl.last_ff_um, ctrl.g_hat.last_prediction, ctrl.c.last_filtered))
+    return np.array(rows), ctrl.weights()
+
+
+@pytest.mark.parametrize("n_levels", [1, 3])
+def test_fused_kernels_equal_the_per_object_methods(models, monkeypatch, n_levels):
+    """The controller's two fused kernel calls (hybrid_step: Ĝ update + C adapt + C output;
+    pi_step_levels: every level's H⁻¹ + covariate + blend) give, bit for bit, what the per-object
+    methods give in the order the controller used them before (each PIModel.step on its own state)."""
+    import ssgmt_rt.control.composite as composite
+
+    m = _levels_models(models, n_levels)
+    plan = {0: "hybrid", 900: "hybrid_feedback", 1600: "feedforward", 2100: "hybrid"}
+    fused, w_fused = _run_fixed(CompositeController.from_models(m, PERIOD), plan)
+
+    ctrl = CompositeController.from_models(m, PERIOD)
+
+    def hybrid(g, c, y, adapt_g, e, adapt_c, d_preview):
+        g.update(y, adapt=adapt_g)
+        c.adapt(e, g.taps_view, adapt=adapt_c)
+        return c.output(d_preview)
+
+    def levels(x, *_):
+        # the pre-fusion loop, from the controller's own attributes (not the kernel's arguments)
+        single = len(ctrl._inverse) == 1
+        outs = []
+        for k, model in enumerate(ctrl._inverse):
+            gk, rk = (model.cov_weights[0], model.cov_ref[0]) if (model.n_covariates and single) else (0.0, 0.0)
+            outs.append(model.step(x, ctrl._inv_state[k]) + gk * (ctrl.last_temperature_c - rk))
+        bi, bj = ctrl._bracket
+        return outs[bi] + ctrl._alpha * (outs[bj] - outs[bi])
+
+    monkeypatch.setattr(composite, "hybrid_step", hybrid)
+    monkeypatch.setattr(composite, "pi_step_levels", levels)
+    ref, w_ref = _run_fixed(ctrl, plan)
+    assert np.array_equal(fused, ref)
+    assert w_fused == w_ref
+    assert np.ptp(fused[:, 0]) > 0.5                          # (a real run: the current moved)
+
+
+def test_warm_up_changes_no_state(models):
+    """The kernels' first calls (numba's type resolution) happen at construction, on scratch copies."""
+    ctrl = CompositeController.from_models(_levels_models(models, 3), PERIOD)
+    _run_fixed(ctrl, {0: "hybrid"}, 300)
+    arrays = lambda: [a.copy() for a in (ctrl.g_hat._x, ctrl.g_hat.nlms.w, ctrl.c._d, ctrl.c._f,  # noqa: E731
+                                         ctrl.c.nlms.w, ctrl._inv_z, ctrl._inv_out)]
+    telemetry = lambda: (ctrl.last_sensed_um, ctrl.last_current_a, ctrl.g_hat.last_prediction,  # noqa: E731
+                         ctrl.g_hat.last_error, ctrl.c.last_filtered)
+    before, tel = arrays(), telemetry()
+    ctrl._warm_up()
+    assert all(np.array_equal(a, b) for a, b in zip(before, arrays()))
+    assert telemetry() == tel

@@ -69,6 +69,7 @@ or unlock) makes the controller hold its last current; ``max_bad_samples`` in a 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import operator
@@ -189,6 +190,7 @@ class CompositeController:
         self._fresh = False
         self._apply_params(params or ControlParams())
         self.reset_state()
+        self._warm_up()
 
     # ------------------------------------------------------------------ construction helpers
     @classmethod
@@ -342,6 +344,21 @@ class CompositeController:
             traj, t0 = self._traj, self._traj_t0
             self._d_op = 0.0
             self._start(traj, t0)
+
+    def _warm_up(self) -> None:
+        """Call every per-tick kernel once on scratch copies (no state of the controller changes).
+
+        numba's dispatcher resolves a kernel's argument types on its first call (a few µs to ~20 µs
+        each, ~150 µs for the first numba call of a process): that belongs here, not in the first
+        tick. The copies have the types the ticks pass (C-contiguous float64 arrays, Python scalars).
+        """
+        g, c = copy.deepcopy(self.g_hat), copy.deepcopy(self.c)
+        hybrid_step(g, c, 0.0, True, 0.0, True, 0.0)
+        c.output(0.0)
+        for net in self._sensors:                  # pure but for the network's input scratch row
+            net.step(tuple(net.centres[0].tolist()))
+        pi_step_levels(0.0, 0.0, self._inv_z.copy(), self._inv_packed, self._inv_cov, self._inv_out.copy(),
+                       0, 0, 0.0)
 
     def weights(self) -> dict:
         return {"g": self.g_hat.weights.tolist(), "c": self.c.weights.tolist(),
