@@ -288,10 +288,13 @@ def test_compiled_filters_check_lengths_and_mu_zero():
     c = FxNLMSController(np.zeros(K), 0.01, 1.0)
     with pytest.raises(ValueError, match="taps"):
         c.adapt(0.1, np.zeros(K - 1))
-    # a strided (non-contiguous) regressor is fine
+    # a strided (non-contiguous) regressor is fine, and so are integers
     f = NLMS(np.zeros(3), mu=0.25, tau=1.0)
     f.update(np.array([1.0, 9.0, 2.0, 9.0, 0.0])[::2], 3.0)
     assert np.allclose(f.w, 2 * 0.25 * 3.0 * np.array([1.0, 2.0, 0.0]) / 6.0)
+    assert f.predict([1, 0, 0]) == f.w[0]
+    f.update(np.array([1, 2, 0]), 3)
+    assert np.allclose(f.w, 2 * 2 * 0.25 * 3.0 * np.array([1.0, 2.0, 0.0]) / 6.0)
 
 
 def test_filter_kernels_are_compiled_at_import():

@@ -175,12 +175,13 @@ class NLMS:
         self.tau = float(tau)
 
     def predict(self, x: np.ndarray) -> float:
-        if x.shape[0] != self.w.shape[0]:
+        x = np.asarray(x, dtype=float)             # (not per tick: Ĝ and C call the kernels directly)
+        if x.shape != self.w.shape:
             raise ValueError("NLMS: the regressor and the weights differ in length")
         return _dot(self.w, x)
 
     def update(self, x: np.ndarray, e: float) -> None:
-        _nlms_update(self.w, x, self.mu, self.tau, e)
+        _nlms_update(self.w, np.asarray(x, dtype=float), self.mu, self.tau, e)
 
 
 class GHatIdentifier:
