@@ -163,6 +163,16 @@ def test_window_kernel_evaluates_only_the_window_and_falls_back_to_every_centre(
     assert net.step(off) == pytest.approx(net.predict(off[None, :])[0], rel=0, abs=1e-9 * np.ptp(y))
 
 
+def test_window_kernel_checks_its_arrays():
+    net = GRNN(np.column_stack([np.linspace(0, 1, 50), np.linspace(1, 0, 50)]), np.arange(50.0), 0.1,
+               input_names=("r", "theta"))
+    args = (net._half_inv2, net._w_tab, net._w_half, net._w_min_den_per_centre)
+    assert np.isfinite(grnn_window(net._v, 2, net._w_dim, *args))
+    for v, d, wd in ((net._v, 3, 0), (net._v, 2, 2), (net._v[:2].copy(), 2, 0), (net._v, 1, 0)):
+        with pytest.raises(ValueError, match="window"):
+            grnn_window(v, d, wd, *args)
+
+
 def test_grnn_kernel_is_compiled_at_import():
     """An explicit signature (compiled, or loaded from the cache, at import: no JIT pause on a first
     tick), an on-disk cache, a new type refused rather than compiled."""

@@ -153,6 +153,20 @@ def test_step_levels_equals_each_model_stepped_with_its_covariate_and_blend():
             assert z[k, : m.n_operators].tolist() == refs[k].tolist()
 
 
+def test_pi_kernels_check_their_arrays():
+    """A state or a table too small for the model is refused (the kernels index without bound checks)."""
+    model = _known_model()
+    with pytest.raises(ValueError, match="too short"):
+        model.step(1.0, np.zeros(model.n_operators - 1))
+    z, packed = pack_levels([model, model])
+    out, cov = np.zeros(2), np.zeros((2, 2))
+    pi_step_levels(1.0, 0.0, z, packed, cov, out, 0, 1, 0.5)
+    for bad in ((z[:1], packed, cov, out, 0, 1), (z, packed, cov, out, 0, 2), (z, packed, cov, out, -1, 0),
+                (z, packed, cov[:, :1].copy(), out, 0, 1), (z, packed, cov, out[:1], 0, 0)):
+        with pytest.raises(ValueError, match="levels"):
+            pi_step_levels(1.0, 0.0, *bad[:4], bad[4], bad[5], 0.5)
+
+
 def test_pi_kernels_are_compiled_at_import():
     """Explicit signatures (compiled, or loaded from the cache, at import; no compilation on a first
     call, so none can hit a real-time tick) and an on-disk cache."""

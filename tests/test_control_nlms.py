@@ -288,6 +288,13 @@ def test_compiled_filters_check_lengths_and_mu_zero():
     c = FxNLMSController(np.zeros(K), 0.01, 1.0)
     with pytest.raises(ValueError, match="taps"):
         c.adapt(0.1, np.zeros(K - 1))
+    d, f, w = np.zeros(K + 1), np.zeros(K + 1), np.zeros(K + 1)
+    with pytest.raises(ValueError, match="length"):           # the kernels index without bound checks
+        nlms_mod._fx_adapt(np.zeros(K), d, f, w, K, False, 1.0, 0.1, 1.0, 0.0, True)
+    with pytest.raises(ValueError, match="length"):
+        nlms_mod._fx_adapt(np.zeros(K), d, f[:K], w, K, True, 1.0, 0.1, 1.0, 0.0, True)
+    with pytest.raises(ValueError, match="length"):
+        nlms_mod._fx_output(d, w, K + 2, 0.0)
     # a strided (non-contiguous) regressor is fine, and so are integers
     f = NLMS(np.zeros(3), mu=0.25, tau=1.0)
     f.update(np.array([1.0, 9.0, 2.0, 9.0, 0.0])[::2], 3.0)

@@ -108,6 +108,8 @@ def grnn_window(v, d, wd, half_inv2, tab, half, min_den_per_centre):
     vanish, the exact max-shifted log-sum-exp is taken (the nearest centre's target).
     """
     n = tab.shape[0]
+    if v.shape[0] != 3 or v.shape[1] != d or tab.shape[1] != d + 4 or not 0 <= wd < d or n < 1:
+        raise ValueError("GRNN window: the input rows or the table do not match the inputs")
     e_clip = math.exp(_CLIP)
     ss = 0.0
     key = 0.0

@@ -138,6 +138,8 @@ def pi_step(x, z, packed):
     plain-float step it replaces, in the same order."""
     npoly = int(packed[_P_NPOLY])
     nops = int(packed[_P_NOPS])
+    if z.shape[0] < nops or packed.shape[0] < _P_HEADER + npoly + 2 * nops:
+        raise ValueError("PI step: the state or the packed parameters are too short for the model")
     xn = (x - packed[_P_LO]) * packed[_P_INV]
     if xn < 0.0:
         p = packed[_P_P0] + packed[_P_S0] * xn
@@ -169,7 +171,11 @@ def pi_step_levels(x, q, z, packed, cov, out, bi, bj, alpha):
     row k of ``packed`` its :attr:`PIModel.packed` (padded), ``cov[k] = (g, q_ref)`` its covariate
     term ``g (q − q_ref)``; ``out[k]`` receives level k's output. Returns the blend
     ``out[bi] + alpha (out[bj] − out[bi])``."""
-    for k in range(z.shape[0]):
+    n = z.shape[0]
+    if packed.shape[0] != n or cov.shape[0] != n or cov.shape[1] != 2 or out.shape[0] != n \
+            or not (0 <= bi < n and 0 <= bj < n):
+        raise ValueError("PI levels: the arrays' rows or the blend's indices do not match the levels")
+    for k in range(n):
         out[k] = pi_step(x, z[k], packed[k]) + cov[k, 0] * (q - cov[k, 1])
     return out[bi] + alpha * (out[bj] - out[bi])
 

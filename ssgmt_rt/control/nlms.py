@@ -93,6 +93,8 @@ def _fx_adapt(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
     with regressor f⃗ if ``adapt``; returns f."""
     if g_taps.shape[0] != taps:
         raise ValueError("FxNLMS: Ĝ must have as many taps as C")
+    if d.shape[0] != w.shape[0] or f.shape[0] != w.shape[0] or w.shape[0] != taps + (1 if bias else 0):
+        raise ValueError("FxNLMS: the regressors, the weights and the taps differ in length")
     fv = _dot(g_taps, d[:taps])
     for k in range(taps - 1, 0, -1):          # f[1:taps] = f[:taps − 1]
         f[k] = f[k - 1]
@@ -110,8 +112,8 @@ def _fx_adapt(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
 @kernel(float64(_A, _A, int64, float64))
 def _fx_output(d, w, taps, d_preview):
     """Push d(n + Δ) into d⃗ and return wᵀ d⃗ (the bias entry included)."""
-    if d.shape[0] != w.shape[0]:
-        raise ValueError("FxNLMS: the regressor and the weights differ in length")
+    if d.shape[0] != w.shape[0] or not 0 < taps <= d.shape[0]:
+        raise ValueError("FxNLMS: the regressor, the weights and the taps differ in length")
     for k in range(taps - 1, 0, -1):          # d[1:taps] = d[:taps − 1]
         d[k] = d[k - 1]
     d[0] = d_preview
