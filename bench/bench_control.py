@@ -18,8 +18,8 @@ centres, with the window of nearby centres (the product) against summing every c
 opened to all), taking turns, median of 7 rounds.
 
 With ``--first``: the first ticks of a controller built first thing in the process (3 levels,
-between two), in µs: what the loop's first tick costs (first calls: numba's type resolution of each
-kernel, which the controller's construction does now, numpy's and Python's own first calls).
+between two), in µs: what the loop's first tick costs (first calls: numpy's and Python's own, and
+the kernels', whose first call loads nothing: they are C, or plain Python).
 
 Models are synthetic (random centres, a PI model with the paper's 11 operators and order 4, a
 20-tap FIR) unless ``--params`` gives a calibration file. The collector is frozen and disabled

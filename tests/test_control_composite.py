@@ -371,17 +371,3 @@ def test_fused_kernels_equal_the_per_object_methods(models, monkeypatch, n_level
     assert np.array_equal(fused, ref)
     assert w_fused == w_ref
     assert np.ptp(fused[:, 0]) > 0.5                          # (a real run: the current moved)
-
-
-def test_warm_up_changes_no_state(models):
-    """The kernels' first calls (numba's type resolution) happen at construction, on scratch copies."""
-    ctrl = CompositeController.from_models(_levels_models(models, 3), PERIOD)
-    _run_fixed(ctrl, {0: "hybrid"}, 300)
-    arrays = lambda: [a.copy() for a in (ctrl.g_hat._x, ctrl.g_hat.nlms.w, ctrl.c._d, ctrl.c._f,  # noqa: E731
-                                         ctrl.c.nlms.w, ctrl._inv_z, ctrl._inv_out)]
-    telemetry = lambda: (ctrl.last_sensed_um, ctrl.last_current_a, ctrl.g_hat.last_prediction,  # noqa: E731
-                         ctrl.g_hat.last_error, ctrl.c.last_filtered)
-    before, tel = arrays(), telemetry()
-    ctrl._warm_up()
-    assert all(np.array_equal(a, b) for a, b in zip(before, arrays()))
-    assert telemetry() == tel

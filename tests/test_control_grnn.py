@@ -173,15 +173,6 @@ def test_window_kernel_checks_its_arrays():
             grnn_window(v, d, wd, *args)
 
 
-def test_grnn_kernel_is_compiled_at_import():
-    """An explicit signature (compiled, or loaded from the cache, at import: no JIT pause on a first
-    tick), an on-disk cache, a new type refused rather than compiled."""
-    assert len(grnn_window.signatures) == 1
-    assert type(grnn_window._cache).__name__ != "NullCache"
-    with pytest.raises(TypeError):
-        grnn_window(*[np.zeros(2, dtype=np.float32)] * 7)
-
-
 def test_bad_construction_is_refused():
     with pytest.raises(ValueError, match="sigma"):
         GRNN(np.zeros((3, 1)), np.zeros(3), 0.0)

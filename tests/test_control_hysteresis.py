@@ -167,16 +167,6 @@ def test_pi_kernels_check_their_arrays():
             pi_step_levels(1.0, 0.0, *bad[:4], bad[4], bad[5], 0.5)
 
 
-def test_pi_kernels_are_compiled_at_import():
-    """Explicit signatures (compiled, or loaded from the cache, at import; no compilation on a first
-    call, so none can hit a real-time tick) and an on-disk cache."""
-    for kernel in (pi_step, pi_step_levels):
-        assert len(kernel.signatures) == 1
-        assert type(kernel._cache).__name__ != "NullCache"
-        with pytest.raises(TypeError):                # a new type is refused, not compiled
-            kernel(*([np.zeros(2, dtype=np.float32)] * 9)[: len(kernel.signatures[0])])
-
-
 def test_fit_recovers_known_model():
     true = _known_model()
     t = np.arange(0, 40, 0.01)

@@ -302,14 +302,3 @@ def test_compiled_filters_check_lengths_and_mu_zero():
     assert f.predict([1, 0, 0]) == f.w[0]
     f.update(np.array([1, 2, 0]), 3)
     assert np.allclose(f.w, 2 * 2 * 0.25 * 3.0 * np.array([1.0, 2.0, 0.0]) / 6.0)
-
-
-def test_filter_kernels_are_compiled_at_import():
-    """Explicit signatures (compiled, or loaded from the cache, at import; none compiled on a first
-    call, so no JIT pause can hit a real-time tick), an on-disk cache, a new type refused."""
-    for kernel in (nlms_mod._dot, nlms_mod._nlms_update, nlms_mod._ghat_update, nlms_mod._fx_adapt,
-                   nlms_mod._fx_output, nlms_mod._hybrid):
-        assert len(kernel.signatures) == 1
-        assert type(kernel._cache).__name__ != "NullCache"
-        with pytest.raises(TypeError):
-            kernel(*[np.zeros(2, dtype=np.float32)] * len(kernel.signatures[0]))

@@ -9,6 +9,7 @@
   hybrid_feedback).
 - :mod:`.params`: the versioned parameter file the calibration writes and the controller loads.
 
-The per-tick numerics (GRNN window, PI step of every level, NLMS Ĝ and FxNLMS C) are numba kernels,
-compiled eagerly (explicit signatures, at import or from numba's on-disk cache) by :mod:`._jit`.
+The per-tick numerics (GRNN window, PI step of every level, NLMS Ĝ and FxNLMS C) are small
+kernels written in Python (the reference) and in C (``_fast.c``, built by ``pip install``; the same
+arithmetic in the same order, bit for bit), which runs where built.
 """

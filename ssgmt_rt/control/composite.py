@@ -69,7 +69,6 @@ or unlock) makes the controller hold its last current; ``max_bad_samples`` in a 
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import operator
@@ -190,7 +189,6 @@ class CompositeController:
         self._fresh = False
         self._apply_params(params or ControlParams())
         self.reset_state()
-        self._warm_up()
 
     # ------------------------------------------------------------------ construction helpers
     @classmethod
@@ -345,21 +343,6 @@ class CompositeController:
             self._d_op = 0.0
             self._start(traj, t0)
 
-    def _warm_up(self) -> None:
-        """Call every per-tick kernel once on scratch copies (no state of the controller changes).
-
-        numba's dispatcher resolves a kernel's argument types on its first call (a few µs to ~20 µs
-        each, ~150 µs for the first numba call of a process): that belongs here, not in the first
-        tick. The copies have the types the ticks pass (C-contiguous float64 arrays, Python scalars).
-        """
-        g, c = copy.deepcopy(self.g_hat), copy.deepcopy(self.c)
-        hybrid_step(g, c, 0.0, True, 0.0, True, 0.0)
-        c.output(0.0)
-        for net in self._sensors:                  # pure but for the network's input scratch row
-            net.step(tuple(net.centres[0].tolist()))
-        pi_step_levels(0.0, 0.0, self._inv_z.copy(), self._inv_packed, self._inv_cov, self._inv_out.copy(),
-                       0, 0, 0.0)
-
     def weights(self) -> dict:
         return {"g": self.g_hat.weights.tolist(), "c": self.c.weights.tolist(),
                 "g_bias": self.g_hat.bias_weight, "c_bias": self.c.bias_weight}
@@ -448,7 +431,7 @@ class CompositeController:
         adapt_ok = not self.last_saturated
 
         if mode == "hybrid" or mode == "hybrid_feedback":
-            # Ĝ update, C adaptation and C output in one compiled call (nlms.hybrid_step; the
+            # Ĝ update, C adaptation and C output in one kernel call (nlms.hybrid_step; the
             # trajectory, a pure function of time, is read first)
             d = traj.value_um(tt + self._preview_s)
             p = self.p
@@ -470,7 +453,7 @@ class CompositeController:
             u_ff, sat = self._smax, True
         self.last_ff_um = u_ff
 
-        # H⁻¹ of every level (memory kept consistent), blended in temperature, in one compiled call
+        # H⁻¹ of every level (memory kept consistent), blended in temperature, in one kernel call
         inv_in = u_ff if mode != "open_loop" else self._clamp_d(y)
         bi, bj = self._bracket
         i_cmd = pi_step_levels(inv_in, self.last_temperature_c, self._inv_z, self._inv_packed, self._inv_cov,

@@ -13,8 +13,7 @@ locates the minimum, golden-section search on log σ refines it (:func:`select_s
 
 Centres are capped (:func:`fit_grnn` subsamples to ``max_centres``, default 2000) and a tick
 evaluates only the centres near its input: :meth:`GRNN.step` sorts the centres along one input
-axis once, and per tick one compiled kernel (numba, :func:`grnn_window`: explicit signature,
-compiled or loaded from numba's cache at import, so no JIT pause on a first tick) finds those within
+axis once, and per tick one kernel (:func:`grnn_window`, in C where built) finds those within
 10 σ along it by bisection and sums their kernels (one dot product per centre folds in the centres'
 norms, a clip, exp, numerator and denominator together); the centres left out change ŷ by less than
 ~1e-10 of the target range, and the full sum is taken whenever that cannot be guaranteed.
@@ -35,9 +34,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import float64, int64, types
 
-from ._jit import kernel
+
+try:        # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else the Python below
+    from ssgmt_rt.control import _fast as _accel
+except ImportError:
+    _accel = None
 
 __all__ = [
     "INPUT_FIELDS",
@@ -60,16 +62,14 @@ INPUT_FIELDS = {
 
 
 # ------------------------------------------------------------------------------------------------
-# Per-tick kernels (numba, eager and cached: see ._jit)
+# Per-tick kernels: in C where built (ssgmt_rt/control/_fast.c, the same arithmetic), else these
 # ------------------------------------------------------------------------------------------------
 
 #: log-kernels are clipped here before exp: exp's underflow path is slow, and e^-600 ≈ 1e-261 is as
 #: good as zero against a kernel near 1
 _CLIP = -600.0
-_TAB = float64[:, ::1]
 
 
-@kernel(float64(_TAB, int64, _TAB, int64, float64))
 def _log_kernel(tab, i, v, d, q_last):
     """Centre i's log-kernel: its row [a, b, 1] of ``tab`` times [x, 1, −‖s(x)‖²/2σ²], in index order."""
     lk = 0.0
@@ -80,7 +80,6 @@ def _log_kernel(tab, i, v, d, q_last):
     return lk
 
 
-@kernel(types.UniTuple(float64, 2)(_TAB, int64, int64, _TAB, int64, float64, float64, float64))
 def _kernel_sums(tab, lo, hi, v, d, q_last, shift, e_clip):
     """(Σ w_i y_i, Σ w_i) over centres lo..hi − 1, w_i = exp(max(log-kernel − shift, −600))."""
     num = 0.0
@@ -94,8 +93,7 @@ def _kernel_sums(tab, lo, hi, v, d, q_last, shift, e_clip):
     return num, den
 
 
-@kernel(float64(_TAB, int64, int64, float64, _TAB, float64, float64))
-def grnn_window(v, d, wd, half_inv2, tab, half, min_den_per_centre):
+def _grnn_window_py(v, d, wd, half_inv2, tab, half, min_den_per_centre):
     """ŷ for one input: the kernel sum over the centres within ``half`` of it along the sorted axis.
 
     ``v`` (3, d): the raw input, the inputs' means, 1/std (row 0 is written by the caller);
@@ -154,6 +152,9 @@ def grnn_window(v, d, wd, half_inv2, tab, half, min_den_per_centre):
                 top = lk
         num, den = _kernel_sums(tab, 0, n, v, d, q_last, top, e_clip)
     return num / den
+
+
+grnn_window = _accel.grnn_window if _accel is not None else _grnn_window_py
 
 
 class GRNN:
@@ -256,7 +257,7 @@ class GRNN:
     def step(self, x) -> float:
         """ŷ for one raw input vector ``x`` (D,) (any sequence of D numbers), without allocation.
 
-        One call of the compiled :func:`grnn_window`: only the centres within ``WINDOW_SIGMA`` σ of
+        One call of :func:`grnn_window`: only the centres within ``WINDOW_SIGMA`` σ of
         the input along the sorted axis are evaluated (two bisections find them; σ is small, so that
         is a few dozen of ~1000). The window is used only when its kernels sum to at least its size
         times e^(−20), i.e. its nearest centre has a log-kernel ≥ −20, so the centres left out

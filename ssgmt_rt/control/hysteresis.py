@@ -32,8 +32,7 @@ out), as the paper does, not by inverting the forward model.
 Whole-signal evaluation (:meth:`PIModel.evaluate`) and per-tick evaluation (:meth:`PIModel.step`,
 state passed in and mutated, no allocation) give identical results; that is tested.
 
-Per tick, :meth:`PIModel.step` is one call of a numba kernel (:func:`pi_step`, compiled with an
-explicit signature at import, or loaded from numba's cache: no JIT pause on a first tick) on the
+Per tick, :meth:`PIModel.step` is one call of a kernel (:func:`pi_step`, in C where built) on the
 model's parameters packed in one float64 array (:attr:`PIModel.packed`), with the same arithmetic in
 the same order as the plain-float code it replaced (so the same results, bit for bit).
 :func:`pi_step_levels` steps several models (the controller's temperature levels) in one call, on
@@ -46,11 +45,14 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import float64, int64, types
 from scipy.optimize import least_squares, lsq_linear
 from scipy.special import comb
 
-from ._jit import kernel
+
+try:        # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else the Python below
+    from ssgmt_rt.control import _fast as _accel
+except ImportError:
+    _accel = None
 
 __all__ = [
     "play",
@@ -121,18 +123,16 @@ def play_step(x: float, r, z) -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-# Per-tick kernels (numba, eager and cached: see ._jit)
+# Per-tick kernels: in C where built (ssgmt_rt/control/_fast.c, the same arithmetic), else these
 # ------------------------------------------------------------------------------------------------
 
 #: layout of :attr:`PIModel.packed`: a header, then the polynomial's weights highest power first
 #: (Horner), then the thresholds and the play weights in output units
 _P_LO, _P_INV, _P_P0, _P_P1, _P_S0, _P_S1, _P_C, _P_NPOLY, _P_NOPS = range(9)
 _P_HEADER = 9
-_RO_ARRAY = types.Array(float64, 1, "A", readonly=True)
 
 
-@kernel(float64(float64, float64[:], _RO_ARRAY))
-def pi_step(x, z, packed):
+def _pi_step_py(x, z, packed):
     """One sample of the PI model whose parameters are ``packed`` (:attr:`PIModel.packed`): advance
     the play state ``z`` in place, return the output (without covariates). The arithmetic of the
     plain-float step it replaces, in the same order."""
@@ -164,9 +164,10 @@ def pi_step(x, z, packed):
     return acc
 
 
-@kernel(float64(float64, float64, float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1],
-                int64, int64, float64))
-def pi_step_levels(x, q, z, packed, cov, out, bi, bj, alpha):
+pi_step = _accel.pi_step if _accel is not None else _pi_step_py
+
+
+def _pi_step_levels_py(x, q, z, packed, cov, out, bi, bj, alpha):
     """Every level's model in one call: row k of ``z`` is level k's play state (advanced in place),
     row k of ``packed`` its :attr:`PIModel.packed` (padded), ``cov[k] = (g, q_ref)`` its covariate
     term ``g (q − q_ref)``; ``out[k]`` receives level k's output. Returns the blend
@@ -178,6 +179,9 @@ def pi_step_levels(x, q, z, packed, cov, out, bi, bj, alpha):
     for k in range(n):
         out[k] = pi_step(x, z[k], packed[k]) + cov[k, 0] * (q - cov[k, 1])
     return out[bi] + alpha * (out[bj] - out[bi])
+
+
+pi_step_levels = _accel.pi_step_levels if _accel is not None else _pi_step_levels_py
 
 
 def pack_levels(models) -> tuple[np.ndarray, np.ndarray]:
@@ -341,7 +345,7 @@ class PIModel:
     def step(self, x: float, z: np.ndarray) -> float:
         """One sample: advance state ``z`` (a float64 array from :meth:`initial_state`) in place, return y.
 
-        One call of the compiled :func:`pi_step`, no allocation; equals :meth:`evaluate` sample by
+        One call of :func:`pi_step`, no allocation; equals :meth:`evaluate` sample by
         sample (at the covariates' reference values: add ``cov_weights[k] * (q_k − cov_ref[k])`` for
         others).
         """

@@ -15,8 +15,7 @@ held at ``bias_value`` so the filter can also learn a constant (a DC offset the 
 misses, e.g. thermal expansion between calibrated temperatures).
 
 Per-tick methods use only preallocated numpy buffers and in-place operations: each is one call of a
-numba kernel (compiled with an explicit signature at import, or loaded from numba's cache, so no JIT
-pause can hit a first tick), and :func:`hybrid_step` does a tick's Ĝ update, C adaptation and C
+kernel (in C where built: ``_fast.c``, the same arithmetic), and :func:`hybrid_step` does a tick's Ĝ update, C adaptation and C
 output in one call. The kernels' dot products and sums run in index order (numpy's ``dot`` went
 through BLAS, whose summation order differs: results agree to rounding, ~1e-16 relative).
 """
@@ -26,9 +25,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import boolean, float64, int64, types, void
 
-from ._jit import kernel
+
+try:        # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else the Python below
+    from ssgmt_rt.control import _fast as _accel
+except ImportError:
+    _accel = None
 
 __all__ = [
     "fractional_delay",
@@ -47,14 +49,12 @@ __all__ = [
 
 
 # ------------------------------------------------------------------------------------------------
-# Per-tick kernels (numba, eager and cached: see ._jit)
+# Per-tick kernels: in C where built (ssgmt_rt/control/_fast.c, the same arithmetic), else these
 # ------------------------------------------------------------------------------------------------
 
-_A = float64[:]
 
 
-@kernel(float64(_A, _A))
-def _dot(a, b):
+def _dot_py(a, b):
     """Σ a_k b_k in index order (equal lengths checked by the callers)."""
     acc = 0.0
     for k in range(a.shape[0]):
@@ -62,8 +62,10 @@ def _dot(a, b):
     return acc
 
 
-@kernel(void(_A, _A, float64, float64, float64))
-def _nlms_update(w, x, mu, tau, e):
+_dot = _accel.dot if _accel is not None else _dot_py
+
+
+def _nlms_update_py(w, x, mu, tau, e):
     """w ← w + x · 2 μ e / (‖x‖² + τ) (nothing when μ = 0)."""
     n = w.shape[0]
     if x.shape[0] != n:
@@ -75,8 +77,10 @@ def _nlms_update(w, x, mu, tau, e):
         w[k] = w[k] + x[k] * g
 
 
-@kernel(types.UniTuple(float64, 2)(_A, _A, float64, float64, float64, boolean))
-def _ghat_update(w, x, y, mu, tau, adapt):
+_nlms_update = _accel.nlms_update if _accel is not None else _nlms_update_py
+
+
+def _ghat_update_py(w, x, y, mu, tau, adapt):
     """Ĝ's tick: ŷ = wᵀx, e = y − ŷ, NLMS on e if ``adapt``; returns (ŷ, e)."""
     if x.shape[0] != w.shape[0]:
         raise ValueError("NLMS: the regressor and the weights differ in length")
@@ -87,8 +91,10 @@ def _ghat_update(w, x, y, mu, tau, adapt):
     return yh, e
 
 
-@kernel(float64(_A, _A, _A, _A, int64, boolean, float64, float64, float64, float64, boolean))
-def _fx_adapt(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
+_ghat_update = _accel.ghat_update if _accel is not None else _ghat_update_py
+
+
+def _fx_adapt_py(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
     """C's adaptation: f = ĝᵀ d⃗(n − 1) pushed into f⃗ (bias entry: bias_value · Σ ĝ), NLMS of w on e
     with regressor f⃗ if ``adapt``; returns f."""
     if g_taps.shape[0] != taps:
@@ -109,8 +115,10 @@ def _fx_adapt(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
     return fv
 
 
-@kernel(float64(_A, _A, int64, float64))
-def _fx_output(d, w, taps, d_preview):
+_fx_adapt = _accel.fx_adapt if _accel is not None else _fx_adapt_py
+
+
+def _fx_output_py(d, w, taps, d_preview):
     """Push d(n + Δ) into d⃗ and return wᵀ d⃗ (the bias entry included)."""
     if d.shape[0] != w.shape[0] or not 0 < taps <= d.shape[0]:
         raise ValueError("FxNLMS: the regressor, the weights and the taps differ in length")
@@ -120,16 +128,19 @@ def _fx_output(d, w, taps, d_preview):
     return _dot(w, d)
 
 
-@kernel(types.UniTuple(float64, 4)(_A, _A, int64, float64, float64, float64, boolean,
-                                   _A, _A, _A, int64, boolean, float64, float64, float64, float64,
-                                   boolean, float64))
-def _hybrid(gx, gw, g_taps, y, mu_g, tau_g, adapt_g, cd, cf, cw, c_taps, bias, bias_value, mu_c, tau_c,
+_fx_output = _accel.fx_output if _accel is not None else _fx_output_py
+
+
+def _hybrid_py(gx, gw, g_taps, y, mu_g, tau_g, adapt_g, cd, cf, cw, c_taps, bias, bias_value, mu_c, tau_c,
             e, adapt_c, d_preview):
     """:func:`hybrid_step`'s kernel: the three kernels above in their per-tick order."""
     yh, eg = _ghat_update(gw, gx, y, mu_g, tau_g, adapt_g)
     fv = _fx_adapt(gw[:g_taps], cd, cf, cw, c_taps, bias, bias_value, mu_c, tau_c, e, adapt_c)
     u = _fx_output(cd, cw, c_taps, d_preview)
     return yh, eg, fv, u
+
+
+_hybrid = _accel.hybrid if _accel is not None else _hybrid_py
 
 
 class DelayLine:
@@ -177,13 +188,13 @@ class NLMS:
         self.tau = float(tau)
 
     def predict(self, x: np.ndarray) -> float:
-        x = np.asarray(x, dtype=float)             # (not per tick: Ĝ and C call the kernels directly)
+        x = np.ascontiguousarray(x, dtype=float)   # (not per tick: Ĝ and C call the kernels directly)
         if x.shape != self.w.shape:
             raise ValueError("NLMS: the regressor and the weights differ in length")
         return _dot(self.w, x)
 
     def update(self, x: np.ndarray, e: float) -> None:
-        _nlms_update(self.w, np.asarray(x, dtype=float), self.mu, self.tau, e)
+        _nlms_update(self.w, np.ascontiguousarray(x, dtype=float), self.mu, self.tau, e)
 
 
 class GHatIdentifier:
@@ -307,7 +318,7 @@ class FxNLMSController:
 
 def hybrid_step(g: GHatIdentifier, c: FxNLMSController, y: float, adapt_g: bool, e: float, adapt_c: bool,
                 d_preview: float) -> float:
-    """A hybrid tick's adaptive filters in one compiled call, the same as (and equal, bit for bit, to)::
+    """A hybrid tick's adaptive filters in one kernel call, the same as (and equal, bit for bit, to)::
 
         g.update(y, adapt_g); c.adapt(e, g.taps_view, adapt_c); return c.output(d_preview)
     """

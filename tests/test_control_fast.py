@@ -1,0 +1,169 @@
+"""The control core's C accelerator (ssgmt_rt/control/_fast.c) against the Python kernels it stands
+beside: bit for bit, on the inputs the controller gives them and on awkward ones; bad arrays get
+errors; and without it the controller runs its Python to the same result."""
+
+import math
+
+import numpy as np
+import pytest
+
+from ssgmt_rt.control import composite, grnn, hysteresis, nlms
+from ssgmt_rt.control.grnn import GRNN
+from ssgmt_rt.control.hysteresis import PIModel, bernstein_to_monomial, pack_levels, thresholds
+
+C = hysteresis._accel
+
+
+def test_the_c_accelerator_is_built_and_used():
+    """`pip install` builds it (setup.py; optional, so CI must notice when it is missing)."""
+    assert C is not None, "ssgmt_rt.control._fast not built: pip install -e . again"
+    assert hysteresis.pi_step is C.pi_step and hysteresis.pi_step_levels is C.pi_step_levels
+    assert nlms._hybrid is C.hybrid and grnn.grnn_window is C.grnn_window
+
+
+def _pi_model(seed, n_ops=11, order=4):
+    rng = np.random.default_rng(seed)
+    beta = np.sort(rng.uniform(0, 1, order + 1))
+    w_h = rng.uniform(0.01, 0.3, n_ops)
+    return PIModel(in_lo=float(rng.uniform(-1, 1)), in_span=float(rng.uniform(1, 5)),
+                   out_lo=float(rng.uniform(-5, 5)), out_span=float(rng.uniform(10, 90)),
+                   w_p=tuple(bernstein_to_monomial(beta)), r=tuple(thresholds(n_ops - 1)),
+                   w_h=tuple(w_h / w_h.sum()))
+
+
+def test_pi_step_and_levels_equal_the_python():
+    models = [_pi_model(1), _pi_model(2, n_ops=7, order=3), _pi_model(3, n_ops=13, order=5)]
+    rng = np.random.default_rng(4)
+    xs = np.concatenate([rng.uniform(-3, 8, 3000), [math.nan, 0.0, 1e9, -1e9]])
+    for m in models:
+        za, zb = m.initial_state(), m.initial_state()
+        for x in xs:
+            a, b = C.pi_step(float(x), za, m.packed), hysteresis._pi_step_py(float(x), zb, m.packed)
+            assert a == b or (math.isnan(a) and math.isnan(b))
+            assert np.array_equal(za, zb, equal_nan=True)
+    za, packed = pack_levels(models)
+    zb = za.copy()
+    cov = np.array([[0.1, 22.0], [0.0, 0.0], [-0.2, 40.0]])
+    oa, ob = np.zeros(3), np.zeros(3)
+    for k, x in enumerate(xs[:-4]):
+        args = (float(x), 20.0 + k * 0.01, cov, k % 3, (k + 1) % 3, 0.37)
+        a = C.pi_step_levels(args[0], args[1], za, packed, cov, oa, *args[3:])
+        b = hysteresis._pi_step_levels_py(args[0], args[1], zb, packed, cov, ob, *args[3:])
+        assert a == b and np.array_equal(oa, ob) and np.array_equal(za, zb)
+
+
+def _filters(bias):
+    rng = np.random.default_rng(5)
+    g = nlms.GHatIdentifier(rng.normal(0, 0.3, 20), mu=0.05, tau=1.0, bias=bias, bias_weight=0.1)
+    c = nlms.FxNLMSController(rng.normal(0, 0.3, 20), mu=0.02, tau=1.0, bias=bias, bias_weight=-0.05)
+    return g, c
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_nlms_kernels_equal_the_python(bias):
+    """Ĝ's update, C's adaptation and output, and the hybrid tick that does all three, for 2000
+    ticks of a signal that saturates the adaptation now and then (adapt off)."""
+    ga, ca = _filters(bias)
+    gb, cb = _filters(bias)
+    rng = np.random.default_rng(6)
+    for k in range(2000):
+        y, e, d = float(rng.normal(0, 5)), float(rng.normal(0, 1)), float(rng.normal(0, 20))
+        adapt_g, adapt_c = k % 7 != 0, k % 11 != 0
+        if k % 2:
+            ra = C.hybrid(ga._x, ga.nlms.w, ga.taps, y, ga.nlms.mu, ga.nlms.tau, adapt_g, ca._d, ca._f,
+                          ca.nlms.w, ca.taps, ca.bias, ca.bias_value, ca.nlms.mu, ca.nlms.tau, e,
+                          adapt_c, d)
+            rb = nlms._hybrid_py(gb._x, gb.nlms.w, gb.taps, y, gb.nlms.mu, gb.nlms.tau, adapt_g, cb._d,
+                                 cb._f, cb.nlms.w, cb.taps, cb.bias, cb.bias_value, cb.nlms.mu,
+                                 cb.nlms.tau, e, adapt_c, d)
+            assert ra == tuple(float(v) for v in rb)
+        else:
+            assert C.ghat_update(ga.nlms.w, ga._x, y, 0.05, 1.0, adapt_g) == tuple(
+                float(v) for v in nlms._ghat_update_py(gb.nlms.w, gb._x, y, 0.05, 1.0, adapt_g))
+            fa = C.fx_adapt(ga.taps_view, ca._d, ca._f, ca.nlms.w, ca.taps, bias, 1.0, 0.02, 1.0, e,
+                            adapt_c)
+            fb = nlms._fx_adapt_py(gb.taps_view, cb._d, cb._f, cb.nlms.w, cb.taps, bias, 1.0, 0.02,
+                                   1.0, e, adapt_c)
+            assert fa == fb
+            assert C.fx_output(ca._d, ca.nlms.w, ca.taps, d) == nlms._fx_output_py(
+                cb._d, cb.nlms.w, cb.taps, d)
+        ga.push(float(rng.normal(0, 3)))
+        gb.push(ga._x_taps[0])
+        for a, b in ((ga.nlms.w, gb.nlms.w), (ca.nlms.w, cb.nlms.w), (ca._d, cb._d), (ca._f, cb._f)):
+            assert np.array_equal(a, b)
+    w, x = np.ones(5), np.arange(5.0)
+    wb = w.copy()
+    C.nlms_update(w, x, 0.1, 1.0, 0.5)
+    nlms._nlms_update_py(wb, x, 0.1, 1.0, 0.5)
+    assert np.array_equal(w, wb) and C.dot(w, x) == nlms._dot_py(w, x)
+
+
+@pytest.mark.parametrize("dims", [1, 2, 3])
+def test_grnn_window_equals_the_python(dims):
+    """Near the centres (the window), off them along the other axes (the full sum) and far away
+    (the max-shifted sum), and NaN inputs."""
+    rng = np.random.default_rng(dims)
+    centres = rng.normal(0, 1, (400, dims)) * np.arange(1, dims + 1)
+    net = GRNN(centres, np.sin(centres[:, 0]) + 0.1 * centres.sum(axis=1), 0.05,
+               input_names=("r", "theta", "temperature")[:dims])
+    args = (net._d, net._w_dim, net._half_inv2, net._w_tab, net._w_half, net._w_min_den_per_centre)
+    inputs = [*centres[:200] + rng.normal(0, 0.01, (200, dims)), *rng.normal(0, 3, (100, dims)),
+              *rng.normal(0, 300, (20, dims)), np.full(dims, math.nan)]
+    for x in inputs:
+        net._x[:] = x
+        a = C.grnn_window(net._v, *args)
+        b = grnn._grnn_window_py(net._v, *args)
+        assert a == b or (math.isnan(a) and math.isnan(b)), x
+
+
+def test_bad_arrays_get_errors_not_memory_out_of_bounds():
+    m = _pi_model(1)
+    z = m.initial_state()
+    with pytest.raises(ValueError, match="too short"):
+        C.pi_step(0.5, z[:5], m.packed)
+    with pytest.raises(TypeError, match="float64"):
+        C.pi_step(0.5, z.astype(np.float32), m.packed)
+    za, packed = pack_levels([m, m])
+    with pytest.raises(ValueError, match="blend"):
+        C.pi_step_levels(0.5, 0.0, za, packed, np.zeros((2, 2)), np.zeros(2), 0, 2, 0.5)
+    with pytest.raises(ValueError, match="differ in length"):
+        C.ghat_update(np.zeros(4), np.zeros(3), 1.0, 0.1, 1.0, True)
+    with pytest.raises(ValueError, match="as many taps"):
+        C.fx_adapt(np.zeros(3), np.zeros(4), np.zeros(4), np.zeros(4), 4, False, 1.0, 0.1, 1.0, 0.0, True)
+    with pytest.raises(ValueError, match="differ in length"):
+        C.fx_output(np.zeros(4), np.zeros(5), 4, 1.0)
+    with pytest.raises(ValueError, match="do not match"):
+        C.grnn_window(np.zeros((3, 2)), 2, 2, 1.0, np.zeros((10, 6)), 1.0, 1e-9)
+    with pytest.raises(TypeError):
+        C.hybrid(np.zeros(3))
+
+
+def test_without_the_c_accelerator_the_controller_runs_its_python(monkeypatch):
+    """The same controller, the same samples: the command and every internal state equal with the
+    C kernels and with the Python ones (as on an install without a compiler)."""
+    from test_control_composite import SINE, StandinPlant, identify
+
+    models = identify()
+    results = []
+    for impl in ("c", "python"):
+        if impl == "python":
+            monkeypatch.setattr(hysteresis, "pi_step", hysteresis._pi_step_py)
+            monkeypatch.setattr(hysteresis, "pi_step_levels", hysteresis._pi_step_levels_py)
+            monkeypatch.setattr(composite, "pi_step_levels", hysteresis._pi_step_levels_py)
+            for name in ("_dot", "_nlms_update", "_ghat_update", "_fx_adapt", "_fx_output", "_hybrid"):
+                monkeypatch.setattr(nlms, name, getattr(nlms, f"{name}_py"))
+            monkeypatch.setattr(grnn, "grnn_window", grnn._grnn_window_py)
+        ctrl = composite.CompositeController(models, period_s=1e-3)
+        ctrl.set_mode("hybrid")
+        plant = StandinPlant()
+        ctrl.set_trajectory(SINE)
+        out = []
+        for _ in range(1500):
+            s = plant.step()
+            u = ctrl.step(s, plant.t)
+            plant.current = u
+            out.append((float(u), float(ctrl.last_sensed_um), float(ctrl.last_error_um)))
+        results.append((out, ctrl.g_hat.weights.copy(), ctrl.c.weights.copy()))
+    (a, ga, ca), (b, gb, cb) = results
+    assert a == b and np.array_equal(ga, gb) and np.array_equal(ca, cb)
+    assert max(abs(r[0]) for r in a) > 0.1                  # it drove the plant
