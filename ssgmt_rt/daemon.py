@@ -76,7 +76,8 @@ from ssgmt_rt.loop import LoopConfig, loop_from_config
 from ssgmt_rt.notify import Notifier
 from ssgmt_rt.protocol import (MAX_REQUEST_BYTES, PROTOCOL_VERSION, STATE_COLUMNS, ProtocolError,
                                array_arg, check_args, check_finite, decode_request, encode_error,
-                               encode_frame, encode_ok, encode_state_frame, request_id_of)
+                               encode_frame, encode_ok, encode_state_frame, encode_state_rows,
+                               request_id_of)
 from ssgmt_rt.security import (OPERATOR, AccessDenied, KeySet, RoleAuthenticator, SecurityConfig,
                                any_tcp, authorize, check_endpoints, load_keyset, message_role,
                                message_user, secure_bind)
@@ -238,6 +239,11 @@ class _Batch:
         """Rows → float64 columns: views into the buffer, valid until the batch is released."""
         arr = np.frombuffer(self.buf, dtype=float, count=self.n * N_COLS).reshape(self.n, N_COLS)
         return {name: arr[:, j] for j, name in enumerate(COLUMN_NAMES)}
+
+    def rows(self) -> np.ndarray:
+        """The rows captured, (n, columns) float64: a view into the buffer, valid until the batch
+        is released."""
+        return np.frombuffer(self.buf, dtype=float, count=self.n * N_COLS).reshape(self.n, N_COLS)
 
 
 class TelemetryCapture:
@@ -436,7 +442,11 @@ class Publisher(threading.Thread):
         enums = {"state": list(STATES), "mode": list(d.mode_names)}
         try:
             while True:
-                cap.wake.wait(0.01)
+                # every producer sets the event after its append (and the stop sets it too), and
+                # it is cleared before the queues are read: no wake-up is lost. The timeout is only a
+                # safety net: each wake-up takes the GIL, and at 10 ms (as it was) those made the
+                # loop wake ~60 µs late every 10 ms once the loop sent its frames itself
+                cap.wake.wait(0.5)
                 cap.wake.clear()
                 with self.lock:
                     self._send_pending(sock, cap, enums)
@@ -792,8 +802,8 @@ class Daemon:
         enums = {"state": list(STATES), "mode": list(self.mode_names)}
 
         def encode_batch(b: _Batch, seq: int) -> list[bytes]:     # the loop's thread
-            return encode_state_frame(seq, b.columns(), b.n, b.tick0, enums,
-                                      cap.dropped_ticks, t_wall0=b.t_wall0)
+            return encode_state_rows(seq, b.rows(), b.tick0, enums, cap.dropped_ticks,
+                                     t_wall0=b.t_wall0)
 
         cap = TelemetryCapture(period_s, self.dcfg.telemetry_batch_s, self.dcfg.telemetry_buffers,
                                encoder=encode_batch)
@@ -818,15 +828,19 @@ class Daemon:
         zero_every = max(1, int(round(1.0 / self.loop_cfg.period_s)))     # ticks in a second
         capture = cap.capture
         # The stats (daemon.stats_hz) and model (daemon.model_hz) frames are made here, in the
-        # slack of one tick each, half a batch away from the tick that encodes a state batch: made
-        # by the publisher thread they held the GIL for ~100 µs at a moment the loop did not
-        # choose (at 5 kHz the next tick woke ~150 µs late, 10 times a second; docs/BENCHMARKS.md).
-        # They pause while the loop is stalled, as the state frames do.
+        # slack of a tick, half a batch away from the tick that encodes a state batch: made by the
+        # publisher thread they held the GIL for ~100 µs at a moment the loop did not choose (at
+        # 5 kHz the next tick woke ~150 µs late, 10 times a second; docs/BENCHMARKS.md). The stats
+        # frame's work is split over two ticks (the loop's summary, then the encoding and the
+        # send), the model frame takes a third: each alone fits a 5 kHz tick's slack, together
+        # they did not (a 10 Hz miss). They pause while the loop is stalled, as the state frames do.
         period = self.loop_cfg.period_s
         stats_every = max(1, int(round(1.0 / (self.dcfg.stats_hz * period))))
         model_every = max(1, int(round(1.0 / (self.dcfg.model_hz * period))))
         stats_phase = cap.batch_n // 2 % stats_every
-        model_phase = (stats_phase + 1) % model_every
+        send_phase = (stats_phase + 1) % stats_every
+        model_phase = (stats_phase + 2) % model_every
+        pending: list = []               # the stats summary made, not yet sent: (summary, t_s)
         posted = self.publisher.posted
         post_frame = self.publisher.post_frame
         send_direct = self.publisher.send_direct if self.dcfg.telemetry_sender == "loop" else None
@@ -839,11 +853,14 @@ class Daemon:
 
         def duties(k: int, t_s: float, st: str) -> None:
             try:
-                if k % stats_every == stats_phase:
-                    body = {"loop": daemon.loop.stats.summary(),
-                            "telemetry": daemon.publisher.counters(), "state": st,
+                ks = k % stats_every
+                if ks == stats_phase:
+                    pending[:] = [(daemon.loop.stats.summary(), t_s)]
+                if ks == send_phase and pending:
+                    summary, t_summary = pending.pop()
+                    body = {"loop": summary, "telemetry": daemon.publisher.counters(), "state": st,
                             "mode": sup.mode_name}
-                    post("stats", encode_frame("stats", posted["stats"], t_s, body))
+                    post("stats", encode_frame("stats", posted["stats"], t_summary, body))
                 if k % model_every == model_phase:
                     body = {"weights": _model_snapshot(sup.controller), "mode": sup.mode_name}
                     post("model", encode_frame("model", posted["model"], t_s, body))
@@ -876,7 +893,8 @@ class Daemon:
                      s.lockin_r_v, s.lockin_theta_rad, s.temperature_c, s.force_n,
                      late * 1e6, compute * 1e6, int(s.flags), state_code[st],
                      mode_code.get(sup.mode_name, 255)))
-            if k % stats_every == stats_phase or k % model_every == model_phase:
+            ks = k % stats_every
+            if ks == stats_phase or ks == send_phase or k % model_every == model_phase:
                 duties(k, t_s, st)
 
         return observer

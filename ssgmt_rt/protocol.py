@@ -28,6 +28,11 @@ import time
 from typing import Any, Mapping
 
 import msgpack
+
+try:        # the state frame's payload in C (setup.py; ssgmt_rt/_wire.c), else numpy and msgpack
+    from ssgmt_rt import _wire
+except ImportError:
+    _wire = None
 import numpy as np
 
 PROTOCOL_VERSION = 1
@@ -274,6 +279,65 @@ def encode_state_frame(seq: int, columns: Mapping[str, np.ndarray], n: int, tick
     return encode_frame("state", seq, t_s, {"n": n, "tick0": tick0, "cols": cols, "dtypes": dtypes,
                                              "enums": enums, "dropped_ticks": dropped_ticks,
                                              "t_wall0": t_wall0}, t_wall)
+
+
+#: per column of STATE_COLUMNS: its index and dtype where it is not float64 (the others are sliced
+#: out of one transposed copy)
+_STATE_NAMES = tuple(name for name, _ in STATE_COLUMNS)
+_STATE_DTYPES = {name: dt for name, dt in STATE_COLUMNS}
+_STATE_OTHER = tuple((j, name, dt) for j, (name, dt) in enumerate(STATE_COLUMNS) if dt != "<f8")
+
+
+def encode_state_rows(seq: int, rows: np.ndarray, tick0: int, enums: Mapping[str, list[str]],
+                      dropped_ticks: int, t_wall: float | None = None,
+                      t_wall0: float | None = None) -> list[bytes]:
+    """:func:`encode_state_frame` of the ticks in ``rows`` ((n, columns) C-contiguous float64, the
+    columns in :data:`STATE_COLUMNS` order): the same bytes. In C where built (``_wire.c``: the
+    loop's thread encodes a batch in a tick's slack, where its caches are cold and the numpy and
+    msgpack path below costs tens of µs; docs/BENCHMARKS.md), else :func:`_encode_state_rows_py`."""
+    if _wire is None:
+        return _encode_state_rows_py(seq, rows, tick0, enums, dropped_ticks, t_wall, t_wall0)
+    n = rows.shape[0]
+    parts = _state_parts(enums)
+    t_s = float(rows[n - 1, 1]) if n else 0.0
+    return [b"state", _wire.state_payload(rows, n, _STATE_CODES, _STATE_PACKED_NAMES, parts, seq,
+                                          time.time() if t_wall is None else t_wall, t_s, tick0,
+                                          dropped_ticks, t_wall0)]
+
+
+def _encode_state_rows_py(seq, rows, tick0, enums, dropped_ticks, t_wall=None, t_wall0=None):
+    """:func:`encode_state_rows` with numpy and msgpack: one transposed copy, a conversion per
+    non-float64 column."""
+    n = rows.shape[0]
+    cols_t = np.ascontiguousarray(rows.T)            # (columns, n): each column contiguous
+    raw = cols_t.tobytes()
+    width = 8 * n
+    cols = {name: raw[j * width:(j + 1) * width] for j, name in enumerate(_STATE_NAMES)}
+    for j, name, dt in _STATE_OTHER:
+        cols[name] = cols_t[j].astype(dt).tobytes()
+    t_s = float(rows[n - 1, 1]) if n else 0.0
+    return encode_frame("state", seq, t_s, {"n": n, "tick0": tick0, "cols": cols,
+                                             "dtypes": _STATE_DTYPES, "enums": enums,
+                                             "dropped_ticks": dropped_ticks, "t_wall0": t_wall0},
+                        t_wall)
+
+
+#: for _wire.state_payload: each column's dtype as a code, its name packed, and the frame's
+#: constant parts between the numbers (the key order of encode_frame and encode_state_frame)
+_STATE_CODES = bytes({"<f8": "d", "<i8": "q", "<f4": "f", "<u4": "I", "u1": "B"}[dt].encode()[0]
+                     for _, dt in STATE_COLUMNS)
+_STATE_PACKED_NAMES = tuple(msgpack.packb(name) for name in _STATE_NAMES)
+_parts_cache: list = [None, None]
+
+
+def _state_parts(enums: Mapping[str, list[str]]) -> tuple[bytes, ...]:
+    if _parts_cache[0] is not enums:
+        k = packb
+        _parts_cache[:] = [enums, (
+            k("v") + k(PROTOCOL_VERSION) + k("topic") + k("state") + k("seq"), k("t_wall"), k("t_s"),
+            k("n"), k("tick0"), k("cols"),
+            k("dtypes") + k(_STATE_DTYPES) + k("enums") + k(enums) + k("dropped_ticks"), k("t_wall0"))]
+    return _parts_cache[1]
 
 
 def decode_frame(frames: list[bytes]) -> dict:

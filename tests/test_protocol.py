@@ -271,3 +271,33 @@ def test_publisher_send_direct_uses_the_socket_only_when_free_and_nothing_waits(
         sub.close(0)
     assert not pub.send_direct("stats", encode_frame("stats", 3, 0.0, {}))   # closed
     ctx.term()
+
+
+@pytest.mark.parametrize("n", [1, 10, 31, 32, 40, 400])
+def test_state_rows_encode_to_the_same_bytes_in_c_and_in_python(n):
+    """encode_state_rows (C, ssgmt_rt/_wire.c) and its numpy/msgpack reference give the bytes of
+    encode_state_frame, for batch sizes across msgpack's bin8/bin16 boundary, small and large
+    sequence numbers and tick counts, and no t_wall0."""
+    import ssgmt_rt.protocol as proto
+    from ssgmt_rt.protocol import _encode_state_rows_py, encode_state_rows
+
+    assert proto._wire is not None, "ssgmt_rt._wire not built: pip install -e . again"
+    rng = np.random.default_rng(n)
+    width = len(STATE_COLUMNS)
+    rows = rng.normal(0, 50, (n, width))
+    rows[:, 0] = np.arange(n) + 123456789012
+    for j, (name, dt) in enumerate(STATE_COLUMNS):
+        if dt in ("<u4", "u1"):
+            rows[:, j] = rng.integers(0, 200, n)
+    rows[0, 2] = math.nan
+    enums = {"state": ["idle", "armed", "running", "fault", "off"], "mode": ["hybrid", "feedforward"]}
+    for seq, dropped, t0 in ((0, 0, 1.5), (2**33, 70000, None), (127, 128, 1e9)):
+        cols = {name: rows[:, j] for j, (name, _) in enumerate(STATE_COLUMNS)}
+        want = encode_state_frame(seq, cols, n, int(rows[0, 0]), enums, dropped, t_wall=12.5,
+                                  t_wall0=t0)
+        assert encode_state_rows(seq, rows, int(rows[0, 0]), enums, dropped, t_wall=12.5,
+                                 t_wall0=t0) == want
+        assert _encode_state_rows_py(seq, rows, int(rows[0, 0]), enums, dropped, t_wall=12.5,
+                                     t_wall0=t0) == want
+    msg = decode_frame(want)
+    assert msg["n"] == n and np.array_equal(msg["cols"]["tick"], rows[:, 0].astype("<i8"))
