@@ -488,6 +488,24 @@ class Publisher(threading.Thread):
 # --------------------------------------------------------------------------------------------------
 
 
+def accelerator_warnings(rig: Any) -> list[str]:
+    """The C accelerators (setup.py) this daemon's per-tick path would use but that are not built:
+    it then runs their Python, to the same results, slower (not measured: the control kernels'
+    Python loops over numpy arrays, slower than the numpy code they replaced)."""
+    from drivers.sim import plant
+    from ssgmt_rt import protocol
+    from ssgmt_rt.control import hysteresis
+
+    missing = [name for name, mod in (("ssgmt_rt.control._fast", hysteresis._accel),
+                                      ("ssgmt_rt._wire", protocol._wire)) if mod is None]
+    if type(rig).__module__.startswith("drivers.sim") and plant._fast is None:
+        missing.insert(0, "drivers.sim._fast")
+    if not missing:
+        return []
+    return [f"C accelerators not built ({', '.join(missing)}): the loop runs their Python code, "
+            f"slower; pip install again where a C compiler and the Python headers are available"]
+
+
 def _aux_realtime(loop_cfg: LoopConfig, dcfg: DaemonConfig) -> str | None:
     """Put the calling (non-loop) thread at a real-time priority below the loop's, so that a thread
     holding the GIL is not preempted by ordinary processes while the loop waits for it."""
@@ -733,6 +751,7 @@ class Daemon:
         self.loop.warnings.extend(self.security_warnings)
         self.loop.warnings.extend(affinity_warnings)
         self.loop.warnings.extend(str(w) for w in getattr(self.rig, "warnings", None) or ())
+        self.loop.warnings.extend(accelerator_warnings(self.rig))
         self.ctx = zmq.Context()
         if self.loop_cfg.priority > 0:
             # libzmq's I/O thread carries every telemetry frame and command: at real-time priority

@@ -262,3 +262,19 @@ def test_debug_commands_are_refused_unless_enabled():
     msg = unpackb(reply[-1])
     assert msg["id"] == 3 and msg["ok"] is False and msg["error"]["code"] == "not_supported"
     assert "allow_debug" in msg["error"]["message"]
+
+
+def test_a_missing_c_accelerator_is_a_warning_naming_it(monkeypatch):
+    """Without a C compiler at install the extensions are not built; the daemon still runs (their
+    Python) and says which are missing, among its loop warnings (status and the event stream)."""
+    import drivers.sim.plant as plant
+    import ssgmt_rt.protocol as protocol
+    from drivers.sim.rig import SimRig
+    from ssgmt_rt.daemon import accelerator_warnings
+
+    assert accelerator_warnings(SimRig()) == []
+    monkeypatch.setattr(plant, "_fast", None)
+    monkeypatch.setattr(protocol, "_wire", None)
+    (w,) = accelerator_warnings(SimRig())
+    assert "drivers.sim._fast" in w and "ssgmt_rt._wire" in w and "control" not in w
+    assert "drivers.sim._fast" not in accelerator_warnings(object())[0]   # not a sim rig

@@ -378,3 +378,16 @@ def test_without_the_c_accelerator_the_plant_runs_its_python(params, monkeypatch
     assert not hasattr(without, "_par")
     assert [tuple(without.step(cur, 5e-5)) for cur in currents] == want
     assert with_c.state == without.state
+
+
+def test_a_plant_stepped_in_c_and_in_python_in_turn_stays_the_same(params):
+    """The C path and the Python path keep their cached laws apart: a plant stepped by either in
+    turn (as a test or a debugging session may) gives what one stepped by the Python alone gives."""
+    mixed = Plant(params, current_a=1.0)
+    ref = Plant(params, current_a=1.0)
+    for k in range(300):
+        cur = [1.0 + 0.6 * math.sin(k / 9.0)] * 4
+        dt = 5e-5 if k < 200 else 1e-4
+        got = mixed.step(cur, dt) if (k // 7) % 2 else mixed._step_py(cur, dt)
+        assert tuple(got) == tuple(ref._step_py(cur, dt))
+    assert mixed.state == ref.state

@@ -116,6 +116,15 @@ enum { P_LAG, P_HB, P_GAIN_H, P_C, P_MAX_STEP, P_MS, P_A, P_K, P_P11, P_P12, P_P
        P_EXPANSION, P_T0, P_H_D, P_D_MAX, P_MU_T_H, P_MU_T_EXTRA, P_INV_E_B, P_AREA, P_L_M, P_R_M,
        P_K_DISC, P_M_EFF, P_Q_M, P_MU0, P_N };
 
+/* one sub-step of the mechanics, the exact ZOH: [x, v] <- P [x, v] + g u (both from the old x, v) */
+static inline void mech_step(double *x, double *v, double *x_sum, double u, const double *zoh)
+{
+    double xn = zoh[0] * *x + zoh[1] * *v + zoh[4] * u;
+    *v = zoh[2] * *x + zoh[3] * *v + zoh[5] * u;
+    *x = xn;
+    *x_sum += xn;
+}
+
 static void block(const double *cur, Py_ssize_t n, const double *par, double *io, double *hs,
                   double *ms_out)
 {
@@ -145,10 +154,9 @@ static void block(const double *cur, Py_ssize_t n, const double *par, double *io
     }
     int monotone = !(rise && fall);
 
-    double p11 = par[P_P11], p12 = par[P_P12], p21 = par[P_P21], p22 = par[P_P22];
-    double g1 = par[P_G1], g2 = par[P_G2];
+    const double *zoh = par + P_P11;                   /* p11, p12, p21, p22, g1, g2 */
     double drive = par[P_DRIVE], load = par[P_LOAD];
-    double x = io[IO_X], v = io[IO_V], xn;
+    double x = io[IO_X], v = io[IO_V];
     double x_sum = 0.0;
     double span = h - h0;
     int moved;
@@ -157,10 +165,7 @@ static void block(const double *cur, Py_ssize_t n, const double *par, double *io
         double u = drive * m0 * m0 - load;
         for (Py_ssize_t j = 0; j < n; j++) {
             ms_out[j] = m0;
-            xn = p11 * x + p12 * v + g1 * u;
-            v = p21 * x + p22 * v + g2 * u;
-            x = xn;
-            x_sum += x;
+            mech_step(&x, &v, &x_sum, u, zoh);
         }
     } else if (monotone && -interp <= span && span <= interp) {
         double m_an;
@@ -172,10 +177,7 @@ static void block(const double *cur, Py_ssize_t n, const double *par, double *io
             double m = m0 + slope * (hs[j] - h0);
             ms_out[j] = m;
             double u = drive * m * m - load;
-            xn = p11 * x + p12 * v + g1 * u;
-            v = p21 * x + p22 * v + g2 * u;
-            x = xn;
-            x_sum += x;
+            mech_step(&x, &v, &x_sum, u, zoh);
         }
         ms_out[n - 1] = m1;
         moved = 1;
@@ -191,10 +193,7 @@ static void block(const double *cur, Py_ssize_t n, const double *par, double *io
             }
             ms_out[j] = m;
             double u = drive * m * m - load;
-            xn = p11 * x + p12 * v + g1 * u;
-            v = p21 * x + p22 * v + g2 * u;
-            x = xn;
-            x_sum += x;
+            mech_step(&x, &v, &x_sum, u, zoh);
         }
         moved = 1;
     }

@@ -484,6 +484,7 @@ class Plant:
         self._mech_key = None
         self._dt_key = None
         self._th_key = None
+        self._c_dt_key = self._c_mech_key = self._c_th_key = None
         if _fast is not None:
             # the C block's arrays: its laws (the constants set here, the rest per block), the state
             # in and out, and the per-sub-step buffers of each block length
@@ -625,15 +626,16 @@ class Plant:
         cur, hs_a, ms_a = bufs
         cur[:] = current_a
         par = self._par
-        if dt_s != self._dt_key:
+        # (keys of their own: _step_py keeps its laws in attributes, these go into par)
+        if dt_s != self._c_dt_key:
             par[_P_LAG] = math.exp(-dt_s / p.ja.eddy_tau_s) if p.ja.eddy_tau_s > 0 else 0.0
-            self._dt_key = dt_s
-            self._mech_key = None
+            self._c_dt_key = dt_s
+            self._c_mech_key = None
         small = self._small
         k_t = small.k_t_n_per_m
-        if k_t != self._mech_key:
+        if k_t != self._c_mech_key:
             par[_P_P11:_P_G2 + 1] = zoh_second_order(k_t, small.c_m_n_s_per_m, small.m_eff_kg, dt_s)
-            self._mech_key = k_t
+            self._c_mech_key = k_t
         ms = self._ms
         par[_P_HB] = self._h_bias
         par[_P_MS] = ms
@@ -643,10 +645,10 @@ class Plant:
         par[_P_LOAD] = st.load_force_n
         par[_P_AMBIENT] = st.ambient_c
         par[_P_T_LAWS] = self._t_laws
-        if (n, dt_s) != self._th_key:
+        if (n, dt_s) != self._c_th_key:
             r_th = self._step_consts[5]
-            par[_P_TH_DECAY] = self._th_decay = math.exp(-n * dt_s / (r_th * p.thermal.c_th_j_per_k))
-            self._th_key = (n, dt_s)
+            par[_P_TH_DECAY] = math.exp(-n * dt_s / (r_th * p.thermal.c_th_j_per_k))
+            self._c_th_key = (n, dt_s)
         io = self._io
         io[0:6] = (st.h_am, st.h_ja_am, st.m_irr_am, st.m_am, st.x_m, st.v_m_per_s)
         io[_IO_T] = st.temperature_c
