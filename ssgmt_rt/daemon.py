@@ -76,8 +76,7 @@ from ssgmt_rt.loop import LoopConfig, loop_from_config
 from ssgmt_rt.notify import Notifier
 from ssgmt_rt.protocol import (MAX_REQUEST_BYTES, PROTOCOL_VERSION, STATE_COLUMNS, ProtocolError,
                                array_arg, check_args, check_finite, decode_request, encode_error,
-                               encode_frame, encode_ok, encode_state_frame, encode_state_rows,
-                               request_id_of)
+                               encode_frame, encode_ok, encode_state_rows, request_id_of)
 from ssgmt_rt.security import (OPERATOR, AccessDenied, KeySet, RoleAuthenticator, SecurityConfig,
                                any_tcp, authorize, check_endpoints, load_keyset, message_role,
                                message_user, secure_bind)
@@ -235,11 +234,6 @@ class _Batch:
         self.t_wall0 = 0.0                               # wall time when the first row was captured
         self.frames: list[bytes] | None = None           # the encoded state frame, if made already
 
-    def columns(self) -> dict[str, np.ndarray]:
-        """Rows → float64 columns: views into the buffer, valid until the batch is released."""
-        arr = np.frombuffer(self.buf, dtype=float, count=self.n * N_COLS).reshape(self.n, N_COLS)
-        return {name: arr[:, j] for j, name in enumerate(COLUMN_NAMES)}
-
     def rows(self) -> np.ndarray:
         """The rows captured, (n, columns) float64: a view into the buffer, valid until the batch
         is released."""
@@ -265,7 +259,6 @@ class TelemetryCapture:
         #: ``sender(topic, frames) -> bool``: sends an encoded batch from the loop's thread, or
         #: returns False (the socket busy, or frames waiting before it): then it goes to ``ready``
         self.sender = sender
-        self.sent_direct = 0
         self.encoded = 0
         self.encode_errors = 0
         self.batch_n = max(1, int(round(batch_s / period_s)))
@@ -309,7 +302,6 @@ class TelemetryCapture:
             if b.frames is not None and self.sender is not None and self.sender("state", b.frames):
                 # sent: no thread to wake, no GIL hand-over (the publisher thread would take the
                 # GIL at a moment the loop did not choose: at 5 kHz the next tick's wake-up)
-                self.sent_direct += 1
                 self.cur = None
                 b.frames = None
                 self.free.append(b)
@@ -468,8 +460,8 @@ class Publisher(threading.Thread):
             try:
                 frames = b.frames
                 if frames is None:
-                    frames = encode_state_frame(self.seq["state"], b.columns(), b.n, b.tick0,
-                                                enums, cap.dropped_ticks, t_wall0=b.t_wall0)
+                    frames = encode_state_rows(self.seq["state"], b.rows(), b.tick0, enums,
+                                               cap.dropped_ticks, t_wall0=b.t_wall0)
             finally:
                 cap.release(b)
             self._send(sock, "state", frames)

@@ -123,14 +123,14 @@ def test_a_capture_with_an_encoder_hands_over_frames_encoded_in_the_loop_thread(
     import threading
 
     from ssgmt_rt.daemon import COLUMN_NAMES, TelemetryCapture
-    from ssgmt_rt.protocol import decode_frame, encode_state_frame
+    from ssgmt_rt.protocol import decode_frame, encode_state_rows
 
     threads = []
 
     def encoder(b, seq):
         threads.append(threading.get_ident())
-        return encode_state_frame(seq, b.columns(), b.n, b.tick0, {"state": [], "mode": []}, 0,
-                                  t_wall0=b.t_wall0)
+        return encode_state_rows(seq, b.rows(), b.tick0, {"state": [], "mode": []}, 0,
+                                 t_wall0=b.t_wall0)
 
     cap = TelemetryCapture(1e-3, 2e-3, 4, encoder=encoder)
     width = len(COLUMN_NAMES)
@@ -186,7 +186,7 @@ def test_a_capture_with_a_sender_sends_from_the_loop_thread_or_hands_over_in_ord
     one it refuses (the socket busy) is handed over as before, and the ones after it too, in order,
     while the publisher has not sent it."""
     from ssgmt_rt.daemon import COLUMN_NAMES, TelemetryCapture
-    from ssgmt_rt.protocol import decode_frame, encode_state_frame
+    from ssgmt_rt.protocol import decode_frame, encode_state_rows
 
     sent, busy = [], [False]
 
@@ -197,13 +197,13 @@ def test_a_capture_with_a_sender_sends_from_the_loop_thread_or_hands_over_in_ord
         return True
 
     def encoder(b, seq):
-        return encode_state_frame(seq, b.columns(), b.n, b.tick0, {"state": [], "mode": []}, 0)
+        return encode_state_rows(seq, b.rows(), b.tick0, {"state": [], "mode": []}, 0)
 
     cap = TelemetryCapture(1e-3, 2e-3, 4, encoder=encoder, sender=sender)
     row = tuple(0.0 for _ in COLUMN_NAMES)
     for _ in range(4):
         cap.capture(row)
-    assert sent == [("state", 0), ("state", 1)] and cap.sent_direct == 2
+    assert sent == [("state", 0), ("state", 1)]
     assert not cap.ready and len(cap.free) == 4 and not cap.wake.is_set()
     busy[0] = True
     cap.capture(row), cap.capture(row)                   # refused: handed over, the publisher woken
