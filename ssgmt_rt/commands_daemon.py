@@ -487,6 +487,46 @@ def ensure_sim_calibration(config: dict, path: Path, who: str = "demo") -> dict:
     return {**config, "daemon": {**(config.get("daemon") or {}), "models": str(cal_path)}}
 
 
+def _once_more_after_a_stall(c, run):
+    """``run()``, and once more if it failed because the daemon latched ``loop.deadline_misses``:
+    a host that stalls the process for ``loop.max_consecutive_misses`` periods (a shared VM does,
+    now and then) makes the loop go safe; that is the machine, not the demo, so say so, ``reset``
+    and run it again. Any other failure, or a second stall, is raised."""
+    from ssgmt_rt.cli import UserError
+    from ssgmt_rt.client import DaemonError
+
+    for attempt in (1, 2):
+        try:
+            return run()
+        except (DaemonError, UserError):
+            st = c.status()
+            cause = str(st.get("fault") or "")
+            if attempt == 2 or st["state"] != "fault" or not cause.startswith("loop.deadline_misses"):
+                raise
+            print(f"demo: the machine stalled the loop ({cause}); the output went safe. "
+                  f"Resetting and running the demo once more", file=sys.stderr)
+            c.reset()
+            _wait_state(c, "idle", 10.0)
+
+
+def _demo_run(c, args, traj: dict) -> tuple[dict, dict]:
+    """One go of the demo on a ready daemon: arm, track, record the telemetry, stop, disarm."""
+    c.mode(args.mode)
+    c.arm()
+    time.sleep(args.settle)
+    with c.subscribe(["state"]) as sub:
+        time.sleep(0.2)
+        res = c.track(traj, label=f"demo sine {args.frequency:g} Hz")
+        print(f"demo: tracking {args.amplitude:g} um at {args.frequency:g} Hz on "
+              f"{args.offset:g} um in {args.mode} mode for {args.duration:g} s", file=sys.stderr)
+        rec = record_telemetry(sub, duration_s=args.duration + res["starts_at_s"] - 0.0)
+    c.stop()
+    _wait_state(c, "armed", 10.0)
+    c.disarm()
+    _wait_state(c, "idle", 10.0)
+    return res, rec
+
+
 def cmd_demo(args) -> int:
     from ssgmt_rt.client import Client, DaemonError
     from ssgmt_rt.metrics import tracking_metrics
@@ -506,19 +546,7 @@ def cmd_demo(args) -> int:
         cmd_ep, tel_ep = endpoints(load_section(DaemonConfig, read_yaml(cfg_path).get("daemon"), "daemon"))
         with Client(cmd_ep, tel_ep, timeout_s=10.0) as c:
             wait_ready(c, proc)
-            c.mode(args.mode)
-            c.arm()
-            time.sleep(args.settle)
-            with c.subscribe(["state"]) as sub:
-                time.sleep(0.2)
-                res = c.track(traj, label=f"demo sine {args.frequency:g} Hz")
-                print(f"demo: tracking {args.amplitude:g} um at {args.frequency:g} Hz on "
-                      f"{args.offset:g} um in {args.mode} mode for {args.duration:g} s", file=sys.stderr)
-                rec = record_telemetry(sub, duration_s=args.duration + res["starts_at_s"] - 0.0)
-            c.stop()
-            _wait_state(c, "armed", 10.0)
-            c.disarm()
-            _wait_state(c, "idle", 10.0)
+            res, rec = _once_more_after_a_stall(c, lambda: _demo_run(c, args, traj))
             final = c.status()
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(30)
