@@ -17,6 +17,9 @@ With ``--grnn`` (needs ``--params``): ``GRNN.step`` of the first level alone, on
 centres, with the window of nearby centres (the product) against summing every centre (the window
 opened to all), taking turns, median of 7 rounds.
 
+With ``--python``: the kernels' Python (numpy) bound instead of the C accelerator, as on an
+install without a compiler.
+
 With ``--first``: the first ticks of a controller built first thing in the process (3 levels,
 between two), in µs: what the loop's first tick costs (first calls: numpy's and Python's own, and
 the kernels', whose first call loads nothing: they are C, or plain Python).
@@ -147,6 +150,18 @@ def first_ticks(centres: int, n: int = 5) -> None:
           f"built in {(t1 - t0) * 1e3:.1f} ms): first {n} ticks " + ", ".join(f"{v:.1f}" for v in out) + " us")
 
 
+def use_python_kernels() -> None:
+    """Bind the control kernels' Python where the C accelerator (ssgmt_rt/control/_fast.c) was
+    bound: what an install without a compiler runs."""
+    from ssgmt_rt.control import composite, grnn, hysteresis, nlms
+
+    hysteresis.pi_step = hysteresis._pi_step_py
+    hysteresis.pi_step_levels = composite.pi_step_levels = hysteresis._pi_step_levels_py
+    for name in ("_dot", "_nlms_update", "_ghat_update", "_fx_adapt", "_fx_output", "_hybrid"):
+        setattr(nlms, name, getattr(nlms, f"{name}_py"))
+    grnn.grnn_window = grnn._grnn_window_py
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=20_000)
@@ -154,7 +169,11 @@ def main() -> None:
     ap.add_argument("--params", help="a calibration file instead of synthetic models")
     ap.add_argument("--grnn", action="store_true", help="GRNN.step alone: window vs all centres (--params)")
     ap.add_argument("--first", action="store_true", help="the first ticks of a fresh controller, first thing")
+    ap.add_argument("--python", action="store_true",
+                    help="the kernels' Python instead of the C accelerator (an install without a compiler)")
     args = ap.parse_args()
+    if args.python:
+        use_python_kernels()
     if args.first:
         first_ticks(args.centres)
         return

@@ -1,6 +1,8 @@
 """The control core's C accelerator (ssgmt_rt/control/_fast.c) against the Python kernels it stands
-beside: bit for bit, on the inputs the controller gives them and on awkward ones; bad arrays get
-errors; and without it the controller runs its Python to the same result."""
+beside: the PI step bit for bit, the NLMS and GRNN kernels to rounding (the Python's numpy dot, exp
+and sums have an order and last bits of their own), on the inputs the controller gives them and on
+awkward ones; bad arrays get errors; and without it the controller runs its Python to the same
+result, to rounding."""
 
 import math
 
@@ -60,12 +62,14 @@ def _filters(bias):
 
 
 @pytest.mark.parametrize("bias", [False, True])
-def test_nlms_kernels_equal_the_python(bias):
+def test_nlms_kernels_equal_the_python_to_rounding(bias):
     """Ĝ's update, C's adaptation and output, and the hybrid tick that does all three, for 2000
-    ticks of a signal that saturates the adaptation now and then (adapt off)."""
+    ticks of a signal that turns the adaptation off now and then; the two sets of filters are
+    compared (to 1e-12) and made equal again each tick, so each tick is checked on its own."""
     ga, ca = _filters(bias)
     gb, cb = _filters(bias)
     rng = np.random.default_rng(6)
+    close = dict(rel=1e-12, abs=1e-12)
     for k in range(2000):
         y, e, d = float(rng.normal(0, 5)), float(rng.normal(0, 1)), float(rng.normal(0, 20))
         adapt_g, adapt_c = k % 7 != 0, k % 11 != 0
@@ -76,32 +80,34 @@ def test_nlms_kernels_equal_the_python(bias):
             rb = nlms._hybrid_py(gb._x, gb.nlms.w, gb.taps, y, gb.nlms.mu, gb.nlms.tau, adapt_g, cb._d,
                                  cb._f, cb.nlms.w, cb.taps, cb.bias, cb.bias_value, cb.nlms.mu,
                                  cb.nlms.tau, e, adapt_c, d)
-            assert ra == tuple(float(v) for v in rb)
+            assert ra == pytest.approx(rb, **close)
         else:
-            assert C.ghat_update(ga.nlms.w, ga._x, y, 0.05, 1.0, adapt_g) == tuple(
-                float(v) for v in nlms._ghat_update_py(gb.nlms.w, gb._x, y, 0.05, 1.0, adapt_g))
+            assert C.ghat_update(ga.nlms.w, ga._x, y, 0.05, 1.0, adapt_g) == pytest.approx(
+                nlms._ghat_update_py(gb.nlms.w, gb._x, y, 0.05, 1.0, adapt_g), **close)
             fa = C.fx_adapt(ga.taps_view, ca._d, ca._f, ca.nlms.w, ca.taps, bias, 1.0, 0.02, 1.0, e,
                             adapt_c)
             fb = nlms._fx_adapt_py(gb.taps_view, cb._d, cb._f, cb.nlms.w, cb.taps, bias, 1.0, 0.02,
                                    1.0, e, adapt_c)
-            assert fa == fb
-            assert C.fx_output(ca._d, ca.nlms.w, ca.taps, d) == nlms._fx_output_py(
-                cb._d, cb.nlms.w, cb.taps, d)
+            assert fa == pytest.approx(fb, **close)
+            assert C.fx_output(ca._d, ca.nlms.w, ca.taps, d) == pytest.approx(
+                nlms._fx_output_py(cb._d, cb.nlms.w, cb.taps, d), **close)
         ga.push(float(rng.normal(0, 3)))
         gb.push(ga._x_taps[0])
-        for a, b in ((ga.nlms.w, gb.nlms.w), (ca.nlms.w, cb.nlms.w), (ca._d, cb._d), (ca._f, cb._f)):
-            assert np.array_equal(a, b)
+        for a, b in ((ga.nlms.w, gb.nlms.w), (ca.nlms.w, cb.nlms.w), (ca._d, cb._d), (ca._f, cb._f),
+                     (ga._x, gb._x)):
+            assert a == pytest.approx(b, **close)
+            b[:] = a
     w, x = np.ones(5), np.arange(5.0)
     wb = w.copy()
     C.nlms_update(w, x, 0.1, 1.0, 0.5)
     nlms._nlms_update_py(wb, x, 0.1, 1.0, 0.5)
-    assert np.array_equal(w, wb) and C.dot(w, x) == nlms._dot_py(w, x)
+    assert np.array_equal(w, wb) and C.dot(w, x) == nlms._dot_py(w, x)     # small integers: exact
 
 
 @pytest.mark.parametrize("dims", [1, 2, 3])
-def test_grnn_window_equals_the_python(dims):
+def test_grnn_window_equals_the_python_to_rounding(dims):
     """Near the centres (the window), off them along the other axes (the full sum) and far away
-    (the max-shifted sum), and NaN inputs."""
+    (the max-shifted sum), and NaN inputs; to 1e-12 of the targets' range."""
     rng = np.random.default_rng(dims)
     centres = rng.normal(0, 1, (400, dims)) * np.arange(1, dims + 1)
     net = GRNN(centres, np.sin(centres[:, 0]) + 0.1 * centres.sum(axis=1), 0.05,
@@ -113,7 +119,7 @@ def test_grnn_window_equals_the_python(dims):
         net._x[:] = x
         a = C.grnn_window(net._v, *args)
         b = grnn._grnn_window_py(net._v, *args)
-        assert a == b or (math.isnan(a) and math.isnan(b)), x
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-12) or (math.isnan(a) and math.isnan(b)), x
 
 
 def test_bad_arrays_get_errors_not_memory_out_of_bounds():
@@ -139,8 +145,9 @@ def test_bad_arrays_get_errors_not_memory_out_of_bounds():
 
 
 def test_without_the_c_accelerator_the_controller_runs_its_python(monkeypatch):
-    """The same controller, the same samples: the command and every internal state equal with the
-    C kernels and with the Python ones (as on an install without a compiler)."""
+    """The same controller, the same samples: the command and the adapted weights with the C
+    kernels and with the Python ones (as on an install without a compiler) agree to 1e-9 after
+    1500 closed-loop ticks."""
     from test_control_composite import SINE, StandinPlant, identify
 
     models = identify()
@@ -165,5 +172,6 @@ def test_without_the_c_accelerator_the_controller_runs_its_python(monkeypatch):
             out.append((float(u), float(ctrl.last_sensed_um), float(ctrl.last_error_um)))
         results.append((out, ctrl.g_hat.weights.copy(), ctrl.c.weights.copy()))
     (a, ga, ca), (b, gb, cb) = results
-    assert a == b and np.array_equal(ga, gb) and np.array_equal(ca, cb)
+    assert np.array(a) == pytest.approx(np.array(b), rel=1e-9, abs=1e-9)
+    assert ga == pytest.approx(gb, rel=1e-9, abs=1e-12) and ca == pytest.approx(cb, rel=1e-9, abs=1e-12)
     assert max(abs(r[0]) for r in a) > 0.1                  # it drove the plant

@@ -10,6 +10,7 @@
 - :mod:`.params`: the versioned parameter file the calibration writes and the controller loads.
 
 The per-tick numerics (GRNN window, PI step of every level, NLMS Ĝ and FxNLMS C) are small
-kernels written in Python (the reference) and in C (``_fast.c``, built by ``pip install``; the same
-arithmetic in the same order, bit for bit), which runs where built.
+kernels written in Python with numpy (the reference) and in C (``_fast.c``, built by ``pip install``;
+the same steps one element at a time: bit for bit for H⁻¹, to rounding for the sums), which runs
+where built.
 """

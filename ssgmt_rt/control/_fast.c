@@ -1,9 +1,10 @@
 /* The control law's per-tick numerics in C: H⁻¹ of every level (hysteresis.py: pi_step,
  * pi_step_levels), NLMS Ĝ and FxNLMS C (nlms.py: _dot, _nlms_update, _ghat_update, _fx_adapt,
- * _fx_output, _hybrid) and the GRNN window (grnn.py: grnn_window). Each is the Python function of
- * the same name (the reference, and what runs where this is not built) in C: the same IEEE double
- * arithmetic in the same order, so the same results bit for bit (tests/test_control_fast.py runs
- * both). Built by `pip install` (setup.py; optional). -ffp-contract=off, no fast-math. The GIL
+ * _fx_output, _hybrid) and the GRNN window (grnn.py: grnn_window). Each does what the Python
+ * function of the same name does (the reference, and what runs where this is not built), one
+ * element at a time in index order: the PI step bit for bit, the NLMS and GRNN kernels to rounding
+ * (the Python uses numpy's dot, exp and sums, whose order and last bits are their own;
+ * tests/test_control_fast.py runs both). Built by `pip install` (setup.py; optional). -ffp-contract=off, no fast-math. The GIL
  * stays held. Pure: no I/O, no clock, no state of its own.
  *
  * Every array's length is checked against what the call needs (a ValueError, never a write past an

@@ -70,27 +70,24 @@ INPUT_FIELDS = {
 _CLIP = -600.0
 
 
-def _log_kernel(tab, i, v, d, q_last):
-    """Centre i's log-kernel: its row [a, b, 1] of ``tab`` times [x, 1, −‖s(x)‖²/2σ²], in index order."""
-    lk = 0.0
-    for k in range(d):
-        lk += tab[i, k] * v[0, k]
-    lk += tab[i, d]
-    lk += tab[i, d + 1] * q_last
+def _log_kernels(t, x, d, q_last):
+    """The log-kernels of the centres in rows ``t`` of the table: each row's [a, b, 1] times
+    [x, 1, −‖s(x)‖²/2σ²], accumulated column by column (each centre's terms in the C's order)."""
+    lk = t[:, 0] * x[0]
+    for k in range(1, d):
+        lk += t[:, k] * x[k]
+    lk += t[:, d]
+    lk += t[:, d + 1] * q_last
     return lk
 
 
-def _kernel_sums(tab, lo, hi, v, d, q_last, shift, e_clip):
-    """(Σ w_i y_i, Σ w_i) over centres lo..hi − 1, w_i = exp(max(log-kernel − shift, −600))."""
-    num = 0.0
-    den = 0.0
-    for i in range(lo, hi):
-        lk = _log_kernel(tab, i, v, d, q_last) - shift
-        # exp(max(lk, −600)): the clipped ones take the constant (no exp at all; NaN goes to exp)
-        w = e_clip if lk <= _CLIP else math.exp(lk)
-        num += w * tab[i, d + 2]
-        den += w
-    return num, den
+def _kernel_sums(t, x, d, q_last, shift):
+    """(Σ w_i y_i, Σ w_i) over the rows ``t``, w_i = exp(max(log-kernel − shift, −600))."""
+    lk = _log_kernels(t, x, d, q_last)
+    lk -= shift
+    np.maximum(lk, _CLIP, out=lk)            # NaN stays NaN
+    np.exp(lk, out=lk)
+    return float(lk.dot(t[:, d + 2])), float(lk.sum())
 
 
 def _grnn_window_py(v, d, wd, half_inv2, tab, half, min_den_per_centre):
@@ -101,57 +98,40 @@ def _grnn_window_py(v, d, wd, half_inv2, tab, half, min_den_per_centre):
     its log-kernel row ``[a (d), b, 1]`` (``a·x + b − ‖s(x)‖²/2σ²`` is its exact log-kernel, ≤ 0),
     its target and its sort key (the standardised input along ``wd``).
 
-    The window (two bisections, as :mod:`bisect`'s) is used when its kernels sum to at least its
-    size times ``min_den_per_centre``; otherwise every centre is summed and, if all their kernels
-    vanish, the exact max-shifted log-sum-exp is taken (the nearest centre's target).
+    The window (two bisections) is used when its kernels sum to at least its size times
+    ``min_den_per_centre``; otherwise every centre is summed and, if all their kernels vanish, the
+    exact max-shifted log-sum-exp is taken (the nearest centre's target).
+
+    In numpy (what runs without the C accelerator, whose ``grnn_window`` does the same steps one
+    centre at a time): numpy's exp and its sums may differ from the C's in the last bits, so the
+    two agree to rounding, not bit for bit (tests/test_control_fast.py).
     """
     n = tab.shape[0]
     if v.shape[0] != 3 or v.shape[1] != d or tab.shape[1] != d + 4 or not 0 <= wd < d or n < 1:
         raise ValueError("GRNN window: the input rows or the table do not match the inputs")
-    e_clip = math.exp(_CLIP)
+    x = v[0]
     ss = 0.0
     key = 0.0
     for k in range(d):
-        sk = (v[0, k] - v[1, k]) * v[2, k]
+        sk = (float(x[k]) - float(v[1, k])) * float(v[2, k])
         if k == wd:
             key = sk
         ss += sk * sk
     q_last = -half_inv2 * ss
-    # lo = bisect_left(keys, key − half), hi = bisect_right(keys, key + half, lo); keys: column d + 3
-    x_lo = key - half
-    lo, hi = 0, n
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if tab[mid, d + 3] < x_lo:
-            lo = mid + 1
-        else:
-            hi = mid
-    x_hi = key + half
-    a, hi = lo, n
-    while a < hi:
-        mid = (a + hi) // 2
-        if x_hi < tab[mid, d + 3]:
-            hi = mid
-        else:
-            a = mid + 1
+    keys = tab[:, d + 3]
+    lo = int(np.searchsorted(keys, key - half, "left"))
+    hi = max(lo, int(np.searchsorted(keys, key + half, "right")))
     m = hi - lo
     if m:
-        num, den = _kernel_sums(tab, lo, hi, v, d, q_last, 0.0, e_clip)
+        num, den = _kernel_sums(tab[lo:hi], x, d, q_last, 0.0)
         if den >= m * min_den_per_centre:
             return num / den
     # every centre (the window could not be trusted): the exact sum
-    num, den = _kernel_sums(tab, 0, n, v, d, q_last, 0.0, e_clip)
+    num, den = _kernel_sums(tab, x, d, q_last, 0.0)
     if den < 1e-200:                 # no centre within reach: shift by the exact max
-        top = -math.inf
-        for i in range(n):
-            lk = _log_kernel(tab, i, v, d, q_last)
-            if lk != lk:             # NaN propagates, as in numpy's max
-                top = lk
-                break
-            if lk > top:
-                top = lk
-        num, den = _kernel_sums(tab, 0, n, v, d, q_last, top, e_clip)
-    return num / den
+        top = float(_log_kernels(tab, x, d, q_last).max())     # NaN propagates
+        num, den = _kernel_sums(tab, x, d, q_last, top)
+    return num / den if den else math.nan
 
 
 grnn_window = _accel.grnn_window if _accel is not None else _grnn_window_py

@@ -134,33 +134,35 @@ _P_HEADER = 9
 
 def _pi_step_py(x, z, packed):
     """One sample of the PI model whose parameters are ``packed`` (:attr:`PIModel.packed`): advance
-    the play state ``z`` in place, return the output (without covariates). The arithmetic of the
-    plain-float step it replaces, in the same order."""
-    npoly = int(packed[_P_NPOLY])
-    nops = int(packed[_P_NOPS])
-    if z.shape[0] < nops or packed.shape[0] < _P_HEADER + npoly + 2 * nops:
+    the play state ``z`` in place, return the output (without covariates). Plain floats (the
+    arrays as lists), the arithmetic of the C's ``pi_step`` in the same order: bit for bit."""
+    pk = packed.tolist()
+    npoly = int(pk[_P_NPOLY])
+    nops = int(pk[_P_NOPS])
+    if z.shape[0] < nops or len(pk) < _P_HEADER + npoly + 2 * nops:
         raise ValueError("PI step: the state or the packed parameters are too short for the model")
-    xn = (x - packed[_P_LO]) * packed[_P_INV]
+    xn = (x - pk[_P_LO]) * pk[_P_INV]
     if xn < 0.0:
-        p = packed[_P_P0] + packed[_P_S0] * xn
+        p = pk[_P_P0] + pk[_P_S0] * xn
     elif xn > 1.0:
-        p = packed[_P_P1] + packed[_P_S1] * (xn - 1.0)
+        p = pk[_P_P1] + pk[_P_S1] * (xn - 1.0)
     else:
         p = 0.0
-        for j in range(_P_HEADER, _P_HEADER + npoly):         # Horner
-            p = p * xn + packed[j]
-    acc = packed[_P_C]
+        for w in pk[_P_HEADER:_P_HEADER + npoly]:         # Horner
+            p = p * xn + w
+    acc = pk[_P_C]
     r0 = _P_HEADER + npoly
-    w0 = r0 + nops
-    for i in range(nops):
-        zi = z[i]
+    zs = z[:nops].tolist()
+    for i, (ri, wi) in enumerate(zip(pk[r0:r0 + nops], pk[r0 + nops:r0 + 2 * nops])):
+        zi = zs[i]
         if p < zi:
             zi = p
-        q = p - packed[r0 + i]
+        q = p - ri
         if q > zi:
             zi = q
-        z[i] = zi
-        acc += packed[w0 + i] * zi
+        zs[i] = zi
+        acc += wi * zi
+    z[:nops] = zs
     return acc
 
 

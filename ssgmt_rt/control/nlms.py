@@ -55,11 +55,9 @@ __all__ = [
 
 
 def _dot_py(a, b):
-    """Σ a_k b_k in index order (equal lengths checked by the callers)."""
-    acc = 0.0
-    for k in range(a.shape[0]):
-        acc += a[k] * b[k]
-    return acc
+    """Σ a_k b_k (equal lengths checked by the callers). numpy's dot, whose BLAS sums in an order
+    of its own: the C (index order) and this agree to rounding, not bit for bit."""
+    return float(a.dot(b))
 
 
 _dot = _accel.dot if _accel is not None else _dot_py
@@ -73,8 +71,7 @@ def _nlms_update_py(w, x, mu, tau, e):
     if mu == 0.0:
         return
     g = 2.0 * mu * e / (_dot(x, x) + tau)
-    for k in range(n):
-        w[k] = w[k] + x[k] * g
+    w += x * g                                # w[k] + x[k] g, element by element
 
 
 _nlms_update = _accel.nlms_update if _accel is not None else _nlms_update_py
@@ -102,14 +99,10 @@ def _fx_adapt_py(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
     if d.shape[0] != w.shape[0] or f.shape[0] != w.shape[0] or w.shape[0] != taps + (1 if bias else 0):
         raise ValueError("FxNLMS: the regressors, the weights and the taps differ in length")
     fv = _dot(g_taps, d[:taps])
-    for k in range(taps - 1, 0, -1):          # f[1:taps] = f[:taps − 1]
-        f[k] = f[k - 1]
+    f[1:taps] = f[:taps - 1].copy()
     f[0] = fv
     if bias:
-        sg = 0.0
-        for k in range(taps):
-            sg += g_taps[k]
-        f[taps] = bias_value * sg
+        f[taps] = bias_value * float(g_taps.sum())
     if adapt:
         _nlms_update(w, f, mu, tau, e)
     return fv
@@ -122,8 +115,7 @@ def _fx_output_py(d, w, taps, d_preview):
     """Push d(n + Δ) into d⃗ and return wᵀ d⃗ (the bias entry included)."""
     if d.shape[0] != w.shape[0] or not 0 < taps <= d.shape[0]:
         raise ValueError("FxNLMS: the regressor, the weights and the taps differ in length")
-    for k in range(taps - 1, 0, -1):          # d[1:taps] = d[:taps − 1]
-        d[k] = d[k - 1]
+    d[1:taps] = d[:taps - 1].copy()
     d[0] = d_preview
     return _dot(w, d)
 
