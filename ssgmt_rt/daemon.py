@@ -259,6 +259,9 @@ class TelemetryCapture:
         #: ``sender(topic, frames) -> bool``: sends an encoded batch from the loop's thread, or
         #: returns False (the socket busy, or frames waiting before it): then it goes to ``ready``
         self.sender = sender
+        #: the state frames' enums (the encoder's, when the daemon made it): one object, so the
+        #: encoder's cache of its packed form holds whichever thread encodes
+        self.enums: dict | None = None
         self.encoded = 0
         self.encode_errors = 0
         self.batch_n = max(1, int(round(batch_s / period_s)))
@@ -431,7 +434,7 @@ class Publisher(threading.Thread):
         if w:
             self.post_event("warning", {"message": w})
         cap = d.capture
-        enums = {"state": list(STATES), "mode": list(d.mode_names)}
+        enums = cap.enums or {"state": list(STATES), "mode": list(d.mode_names)}
         try:
             while True:
                 # every producer sets the event after its append (and the stop sets it too), and
@@ -818,6 +821,7 @@ class Daemon:
 
         cap = TelemetryCapture(period_s, self.dcfg.telemetry_batch_s, self.dcfg.telemetry_buffers,
                                encoder=encode_batch)
+        cap.enums = enums            # the publisher's fallback encodes with the same object
         return cap
 
     def _make_observer(self):
