@@ -185,14 +185,16 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0: normal)")
-    ap.add_argument("--policy", default="sleep", choices=("sleep", "sleep_spin"))
+    ap.add_argument("--policy", default="sleep", choices=("sleep", "sleep_spin", "spin"),
+                    help="loop.wait_policy; spin: never sleep (with --priority 0 only)")
     ap.add_argument("--lock-memory", action="store_true", help="mlockall (and cyclictest -m)")
     ap.add_argument("--no-cyclictest", action="store_true")
     ap.add_argument("--cyclictest-when", choices=("beside", "before"), default="beside",
                     help="beside: during the loop's window, on its CPU one priority above it (it "
                          "preempts the loop every interval, which costs the loop at 5 kHz); before: "
                          "alone for the same duration right before the daemon starts, on the same "
-                         "CPU under the same PM QoS request (SCHED_FIFO only; needs root)")
+                         "CPU under the same PM QoS request and scheduling policy (needs root "
+                         "for the request)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None, help="work directory to keep (daemon.log, config)")
     ap.add_argument("--models", default="auto", help="parameter file (default: the cached calibration)")
@@ -211,8 +213,6 @@ def main(argv=None) -> int:
         apply_override(cfg, item)
     cyc: dict = {}
     if not args.no_cyclictest and args.cyclictest_when == "before":
-        if args.priority <= 0:
-            raise SystemExit("bench_loop: --cyclictest-when before needs --priority > 0")
         cyc_cpus, cyc_request = cyclictest_placement(cfg["loop"])
         print(f"bench_loop: cyclictest alone first, {args.duration:g} s", file=sys.stderr)
         cyc = run_once("global" if cyc_request else ("this-cpu" if cyc_cpus else "none"),

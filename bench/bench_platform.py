@@ -53,6 +53,8 @@ def run_once(arrangement: str, duration_s: int, cpu: int | None, priority: int,
     if cpu is None and arrangement == "this-cpu":
         raise ValueError("the this-cpu arrangement needs a CPU")
     cmd = [exe, "-t1", f"-p{priority}", f"-i{interval_us}", f"-D{duration_s}", "-q", "-h20000"]
+    if priority <= 0:
+        cmd.insert(2, "--policy=other")
     if cpu is not None:
         cmd.append(f"-a{cpu}")
     if arrangement != "global":

@@ -1,6 +1,7 @@
 """Telemetry fan-out and command round trips of the running daemon, in one run on this machine.
 
     python bench/bench_telemetry.py [--subscribers 8] [--duration 30] [--rate 1000] [--json]
+                                    [--priority P] [--policy sleep|sleep_spin|spin] [--set KEY=VALUE]
 
 What it runs: ``ssgmt run`` as a subprocess (simulated rig, composite controller with the cached
 calibration) tracking the 3 Hz / 20 um sine; ``--subscribers`` subscriber *processes* that keep
@@ -31,7 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_loop import SINE, bench_config, proc_memory_mb  # noqa: E402
+from bench_loop import SINE, apply_override, bench_config, proc_memory_mb  # noqa: E402
 from ssgmt_rt.client import Client  # noqa: E402
 from ssgmt_rt.commands_daemon import (ensure_sim_calibration, start_daemon_process,  # noqa: E402
                                       stop_daemon_process, wait_ready)
@@ -74,6 +75,10 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--priority", type=int, default=0)
+    ap.add_argument("--policy", default="sleep", choices=("sleep", "sleep_spin", "spin"),
+                    help="loop.wait_policy (spin: with --priority 0 only)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key for the daemon (dotted, YAML value); repeatable")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None)
     ap.add_argument("--models", default="auto", help="parameter file (default: the cached calibration)")
@@ -87,14 +92,17 @@ def main(argv=None) -> int:
 
     work = Path(args.keep or tempfile.mkdtemp(prefix="bench-telemetry-"))
     work.mkdir(parents=True, exist_ok=True)
-    cfg = bench_config(args.rate, args.priority, "sleep", work / "run", False, args.models)
+    cfg = bench_config(args.rate, args.priority, args.policy, work / "run", False, args.models)
     cfg = ensure_sim_calibration(cfg, ROOT / "config" / "sim.yaml", "bench_telemetry")
+    for item in args.set:
+        apply_override(cfg, item)
     print(f"bench_telemetry: starting the daemon ({work}/daemon.log)", file=sys.stderr)
     proc, _ = start_daemon_process(cfg, work)
     tel = f"ipc://{work}/run/telemetry.sock"
     client = Client(f"ipc://{work}/run/command.sock", tel, timeout_s=10)
     result: dict = {"rate_hz": args.rate, "duration_s": args.duration,
-                    "subscribers": args.subscribers}
+                    "subscribers": args.subscribers, "priority": args.priority,
+                    "policy": args.policy, "overrides": list(args.set)}
     children = []
     try:
         wait_ready(client, proc, timeout_s=3600)
@@ -149,7 +157,8 @@ def main(argv=None) -> int:
         return 0
     r = result
     print(f"telemetry at {r['rate_hz']:g} Hz to {r['subscribers']} subscriber processes for "
-          f"{r['duration_s']:g} s")
+          f"{r['duration_s']:g} s; loop policy {r['policy']}, priority {r['priority']}"
+          + (f", {' '.join(r['overrides'])}" if r["overrides"] else ""))
     for i, s in enumerate(subs):
         a = s["age_ms"] or {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
         print(f"  sub {i}: {s['frames']} frames, {s['ticks']} ticks, lost {s['lost_ticks']} ticks, "

@@ -17,7 +17,9 @@ Public API (the lead's ``ssgmt simulate`` and the daemon build on it)
   (per-thread setup, returns warnings), attribute ``spins: bool``.
 - ``RealClock(policy="sleep_spin", spin_s=150e-6, timer_slack_ns=1)``: CLOCK_MONOTONIC;
   ``"sleep"`` = one absolute-deadline ``clock_nanosleep`` (ctypes; ``time.sleep`` where libc lacks
-  it); ``"sleep_spin"`` = absolute sleep ending ``spin_s`` early, then a busy wait on the clock.
+  it); ``"sleep_spin"`` = absolute sleep ending ``spin_s`` early, then a busy wait on the clock;
+  ``"spin"`` = a busy wait on the clock for the whole of each wait (no timer at all: one core
+  busy; for machines whose timer interrupts come late, as on this project's VM, docs/BENCHMARKS.md).
   ``prepare()`` sets the calling thread's timer slack to ``timer_slack_ns`` (prctl PR_SET_TIMERSLACK).
   Spinning at real-time priority is refused (it can starve the machine): use ``"sleep"`` there.
 - ``SimClock(start_s=0.0)``: ``sleep_until`` jumps simulated time to the deadline; no waiting.
@@ -247,7 +249,7 @@ class Clock(Protocol):
     def prepare(self) -> list[str]: ...
 
 
-WAIT_POLICIES = ("sleep", "sleep_spin")
+WAIT_POLICIES = ("sleep", "sleep_spin", "spin")
 
 
 class RealClock:
@@ -258,6 +260,11 @@ class RealClock:
     ``policy="sleep_spin"``: sleep until ``spin_s`` before the deadline, then poll the clock; costs
     about ``spin_s / period`` of a core and removes most of the timer latency. Never used at
     real-time priority (a spinning SCHED_FIFO thread can starve the machine).
+    ``policy="spin"``: never sleep; poll the clock until the deadline. The loop's core is always
+    busy, and the wake-up depends on no timer interrupt: on a VM whose host delivers them late
+    (milliseconds, several times a second on this project's machine) it is the only way to keep
+    every deadline. Normal scheduling only, like ``sleep_spin``; pin the loop (``loop.cpus``) and
+    keep the daemon's other threads off its CPU (``daemon.cpus``), or they share the core with it.
     """
 
     def __init__(self, policy: str = "sleep_spin", spin_s: float = 150e-6, timer_slack_ns: int = 1):
@@ -267,7 +274,7 @@ class RealClock:
             raise ValueError(f"spin_s must be within [0, 1 ms], got {spin_s!r}")
         self.policy = policy
         self.spin_s = float(spin_s) if policy == "sleep_spin" else 0.0
-        self.spins = policy == "sleep_spin"
+        self.spins = policy != "sleep"
         self.timer_slack_ns = int(timer_slack_ns)
         self._ts = _Timespec()
         self._ts_ref = ctypes.byref(self._ts)
@@ -276,8 +283,8 @@ class RealClock:
     def prepare(self) -> list[str]:
         """Per-thread setup (call in the loop's thread): timer slack; refuse spinning at RT priority."""
         if self.spins and _realtime_scheduled():
-            raise ValueError("wait policy 'sleep_spin' at real-time priority could starve the machine; "
-                             "use 'sleep' with SCHED_FIFO")
+            raise ValueError(f"wait policy {self.policy!r} at real-time priority could starve the "
+                             f"machine; use 'sleep' with SCHED_FIFO")
         warning = set_timer_slack(self.timer_slack_ns)
         return [warning] if warning else []
 
@@ -294,7 +301,11 @@ class RealClock:
             pass
 
     def sleep_until(self, deadline_s: float) -> None:
-        if self.spin_s:
+        if self.policy == "spin":
+            now = time.monotonic
+            while now() < deadline_s:
+                pass
+        elif self.spin_s:
             wake = deadline_s - self.spin_s
             if wake > time.monotonic():
                 self._sleep_abs(wake)
@@ -605,8 +616,9 @@ class Loop:
                 self._warn(f"cpu affinity {list(rt.cpus)}: not applied ({exc})")
         if rt.priority > 0:
             if self.clock.spins:
-                raise ValueError("wait policy 'sleep_spin' at real-time priority could starve the "
-                                 "machine; use 'sleep' with SCHED_FIFO")
+                raise ValueError(f"wait policy {getattr(self.clock, 'policy', 'sleep_spin')!r} at "
+                                 f"real-time priority could starve the machine; use 'sleep' with "
+                                 f"SCHED_FIFO")
             try:
                 saved["sched"] = (os.sched_getscheduler(0), os.sched_getparam(0))
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.priority))

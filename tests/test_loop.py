@@ -220,13 +220,15 @@ def test_loop_config_errors_name_the_key():
         load_section(LoopConfig, {"rate_hz": 50}, "loop")
     with pytest.raises(ConfigError, match=r"loop\.wait_policy: must be 'sleep' at real-time"):
         load_section(LoopConfig, {"priority": 50, "wait_policy": "sleep_spin"}, "loop")
+    with pytest.raises(ConfigError, match=r"loop\.wait_policy: must be 'sleep' at real-time.*'spin'"):
+        load_section(LoopConfig, {"priority": 1, "wait_policy": "spin"}, "loop")
     with pytest.raises(ConfigError, match=r"loop\.wait_policy: must be one of"):
         load_section(LoopConfig, {"wait_policy": "busy"}, "loop")
     cfg = load_section(LoopConfig, {"rate_hz": 5000, "wait_policy": "sleep"}, "loop")
     assert cfg.period_s == pytest.approx(2e-4)
 
 
-@pytest.mark.parametrize("policy", ["sleep", "sleep_spin"])
+@pytest.mark.parametrize("policy", ["sleep", "sleep_spin", "spin"])
 def test_real_clock_holds_the_rate(policy):
     """The loop never runs ahead of its deadlines (a lower bound; timing figures are in bench/)."""
     cfg = load_section(LoopConfig, {"rate_hz": 1000, "wait_policy": policy}, "loop")
@@ -242,13 +244,34 @@ def test_real_clock_holds_the_rate(policy):
     assert sum(stats.late_hist) == 100 and stats.late_max_s >= 0
 
 
-def test_spinning_at_realtime_priority_is_refused():
+@pytest.mark.parametrize("policy", ["sleep_spin", "spin"])
+def test_spinning_at_realtime_priority_is_refused(policy):
     rig = FirstOrderRig()
-    loop = Loop(rig, lambda s, t: 0.0, RealClock("sleep_spin"), 1e-3,
+    loop = Loop(rig, lambda s, t: 0.0, RealClock(policy), 1e-3,
                 realtime=RealtimeOptions(priority=1))
-    with pytest.raises(ValueError, match="starve"):
+    with pytest.raises(ValueError, match=f"'{policy}' at real-time priority could starve"):
         loop.run(1)
     assert rig.reads == 0
+
+
+def test_the_spin_policy_waits_without_any_timer(monkeypatch):
+    """'spin' polls the clock for the whole wait: no clock_nanosleep and no time.sleep, so no timer
+    interrupt is needed to wake it (the reason it exists: a VM that delivers them late)."""
+    import ssgmt_rt.loop as loop_mod
+
+    def no_timer(*a):
+        raise AssertionError("the spin policy slept")
+    monkeypatch.setattr(loop_mod, "_clock_nanosleep", no_timer)
+    monkeypatch.setattr(loop_mod.time, "sleep", no_timer)
+    clock = RealClock("spin")
+    assert clock.spins and clock.spin_s == 0.0
+    t0 = time.monotonic()
+    for k in range(1, 6):
+        clock.sleep_until(t0 + k * 2e-3)
+        assert time.monotonic() >= t0 + k * 2e-3
+    assert time.monotonic() - t0 < 1.0
+    with pytest.raises(AssertionError, match="slept"):   # the patch is live for the other policies
+        RealClock("sleep").sleep_until(time.monotonic() + 1e-3)
 
 
 def test_realtime_priority_applies_or_warns_and_is_restored():
