@@ -36,7 +36,7 @@ class _Normals:
     """Standard normal draws from ``rng`` handed out one at a time, generated ``CHUNK`` at a time
     (numpy's Generator gives the same sequence however the draws are split)."""
 
-    CHUNK = 1024
+    CHUNK = 128   # a refill costs ~3 us; 1024 cost ~22 us warm and made one 5 kHz tick in 1024 miss
 
     def __init__(self, rng: np.random.Generator):
         self.rng = rng
