@@ -64,3 +64,18 @@ rig:
     voltage_limit_v: 60.0    # 22.4 ohm coil: 54 V at 2.4 A
     rated_current_a: 10.0    # catalogue, as remembered (check)
     rated_voltage_v: 60.0
+
+# The daemon's loop on the lab PC (ssgmt_rt/loop.py; README "Timing"). On a PC with a real-time or
+# low-latency kernel, SCHED_FIFO with `sleep` wakes within tens of µs (the unit's LimitRTPRIO= permits
+# it); pin the loop to a core the rest of the system leaves alone (isolcpus=, or daemon.cpus for the
+# daemon's own threads). On a VM whose host delivers timer interrupts late (bench/timer_trace.py tells),
+# `wait_policy: spin` with `priority: 0` keeps the deadlines at the cost of that core.
+loop:
+  rate_hz: 1000.0
+  wait_policy: sleep   # sleep | sleep_spin | spin (never sleeps: a whole core; priority 0 only)
+  priority: 40         # SCHED_FIFO where permitted, else a warning and normal scheduling
+  cpus: []             # e.g. [3]: the loop's core
+  cpu_latency_us: 0    # PM QoS while the loop runs (needs systemd/60-ssgmt-rt.rules); -1 = none
+  max_consecutive_misses: 100
+daemon:
+  cpus: []             # e.g. [0, 1, 2]: the daemon's other threads off the loop's core

@@ -103,7 +103,7 @@ rig:
 # default; these are the ones worth knowing. docs/PROTOCOL.md describes the sockets.
 loop:
   rate_hz: 1000.0   # 100 Hz .. 10 kHz
-  wait_policy: sleep   # sleep | sleep_spin (spin the last spin_s before each deadline; never at real-time priority)
+  wait_policy: sleep   # sleep | sleep_spin (spin the last spin_s before each deadline) | spin (never sleep: no timer, a whole core busy; on this project's VM, whose host delivers timer interrupts late, it keeps the deadlines best: with priority: 0 and daemon.cpus: [0], README "Timing"); spinning is refused at real-time priority
   priority: 40   # SCHED_FIFO priority of the loop thread (1..99) where permitted (root, LimitRTPRIO=, or rtprio in limits.conf), else a warning and normal scheduling; 0 = normal scheduling
   lock_memory: false   # mlockall where permitted
   cpus: [1]   # CPU affinity of the loop thread (the daemon's other threads stay free to run anywhere); [] = any CPU; a CPU the machine lacks is a warning

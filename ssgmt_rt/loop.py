@@ -614,6 +614,10 @@ class Loop:
                 os.sched_setaffinity(0, set(rt.cpus))
             except (AttributeError, OSError, ValueError) as exc:
                 self._warn(f"cpu affinity {list(rt.cpus)}: not applied ({exc})")
+        if getattr(self.clock, "policy", None) == "spin" and not _pinned_cpus():
+            self._warn("wait policy 'spin' keeps a core busy, and the loop is not pinned: it moves "
+                       "between CPUs and shares them with every other thread (set loop.cpus, and "
+                       "daemon.cpus to the others)")
         if rt.priority > 0:
             if self.clock.spins:
                 raise ValueError(f"wait policy {getattr(self.clock, 'policy', 'sleep_spin')!r} at "

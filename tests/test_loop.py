@@ -254,6 +254,24 @@ def test_spinning_at_realtime_priority_is_refused(policy):
     assert rig.reads == 0
 
 
+def test_an_unpinned_spinning_loop_is_warned_about():
+    if len(os.sched_getaffinity(0)) < max(2, os.cpu_count() or 0):
+        pytest.skip("needs two CPUs, and a test process free to run on every CPU")
+    cpu = min(os.sched_getaffinity(0))
+    for cpus, warned in (((), True), ((cpu,), False)):
+        loop = Loop(FirstOrderRig(), lambda s, t: 0.0, RealClock("spin"), 1e-3,
+                    realtime=RealtimeOptions(cpus=cpus))
+        th = threading.Thread(target=loop.run, args=(3,))   # affinity is per thread: not this one
+        th.start()
+        th.join()
+        assert any("'spin' keeps a core busy" in w and "loop.cpus" in w for w in loop.warnings) == warned
+    loop = Loop(FirstOrderRig(), lambda s, t: 0.0, RealClock("sleep"), 1e-3)
+    th = threading.Thread(target=loop.run, args=(3,))
+    th.start()
+    th.join()
+    assert not any("keeps a core busy" in w for w in loop.warnings)
+
+
 def test_the_spin_policy_waits_without_any_timer(monkeypatch):
     """'spin' polls the clock for the whole wait: no clock_nanosleep and no time.sleep, so no timer
     interrupt is needed to wake it (the reason it exists: a VM that delivers them late)."""
