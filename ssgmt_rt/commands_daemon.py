@@ -102,6 +102,12 @@ def cmd_run(args) -> int:
     return Daemon.from_config(config, config_path=str(path)).run()
 
 
+def _wait_row(loop: dict) -> str:
+    """How the loop waits, as configured (a priority that was not permitted shows among the warnings)."""
+    policy, prio = loop.get("wait_policy", "?"), loop.get("priority", 0)
+    return f"{policy}, " + (f"SCHED_FIFO {prio}" if prio else "normal scheduling")
+
+
 def _status_table(st: dict) -> str:
     loop = st["loop"]
     late, comp = loop["late_us"], loop["compute_us"]
@@ -118,6 +124,7 @@ def _status_table(st: dict) -> str:
         ("loop", f"{loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns "
                  f"({frac:.3f} %)" + (f", last at t={last:.3f} s" if last is not None else "")
                  + ("" if loop.get("running", True) else "  NOT RUNNING")),
+        ("wait", _wait_row(loop)),
         ("late", f"p50 {late['p50']:.1f} us  p99 {late['p99']:.1f} us  max {late['max']:.1f} us"),
         ("compute", f"p50 {comp['p50']:.1f} us  p99 {comp['p99']:.1f} us  max {comp['max']:.1f} us"),
         ("telemetry", f"{tel.get('frames_sent', 0)} frames, {tel.get('ticks_dropped', 0)} ticks "

@@ -39,6 +39,9 @@ def test_a_user_session_through_the_cli(daemon):
     assert "overruns" in st["loop"] and st["mode"] == "hybrid"
     table = daemon.cli("status").stdout
     assert "state" in table and "late" in table and "p99" in table
+    wait = next(line for line in table.splitlines() if line.startswith("wait "))
+    assert wait.split(None, 1)[1] == f"{st['loop']['wait_policy']}, " + (
+        f"SCHED_FIFO {st['loop']['priority']}" if st["loop"]["priority"] else "normal scheduling")
 
     r = daemon.cli("setpoint", "40", check=False, subprocess_=True)   # illegal transition
     assert r.returncode == 2
