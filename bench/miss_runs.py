@@ -1,6 +1,7 @@
 """Where a loop run's deadline misses come from, from bench_loop's ``--dump`` files.
 
     python bench/miss_runs.py DUMP.npz [DUMP.npz ...] [--period-us 200] [--phases 10,50,500]
+                              [--window-s 2]
 
 A tick counts as missed here when its wake-up lateness plus its compute exceeded the period (the
 daemon's own counter also includes the observer's time after the compute, so it counts a few more).
@@ -8,7 +9,9 @@ Misses are grouped into runs of consecutive missed ticks: an isolated miss is on
 long run is a stall and the catch-up after it (the loop runs overdue ticks back to back). Per
 phase (tick index modulo N): the median compute and lateness and the miss share of the phases
 with the most misses — a periodic cost (a telemetry batch every 10 ticks at 5 kHz, the 10 Hz
-statistics) shows there.
+statistics) shows there — and how many of the isolated misses fall on phase 0. Per window of
+``--window-s`` seconds of loop time: the busiest windows, and the misses outside the windows that
+hold 100 or more (a host stall cluster).
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ import numpy as np
 RUN_BINS = (1, 2, 5, 20, 100, 1000)
 
 
-def analyse(path: str, period_us: float, phases: list[int], top: int = 4) -> None:
+def analyse(path: str, period_us: float, phases: list[int], top: int = 4,
+            window_s: float = 2.0) -> None:
     d = np.load(path)
     tick, late, comp = d["tick"], d["late_us"], d["compute_us"]
     miss = (late + comp) > period_us
@@ -40,6 +44,19 @@ def analyse(path: str, period_us: float, phases: list[int], top: int = 4) -> Non
             label = f"{lo}" if hi == lo + 1 else (f"{lo}+" if hi is None else f"{lo}-{hi - 1}")
             parts.append(f"{label}: {int(m.sum())} runs, {100 * lens[m].sum() / n_miss:.0f} %")
         print("  misses by run length: " + "; ".join(parts))
+        starts = np.flatnonzero(edges == 1)
+        iso_ticks = tick[starts[lens == 1]]
+        if phases:
+            print(f"  isolated misses: {len(iso_ticks)}; on phase 0 of "
+                  + ", ".join(f"mod {m}: {int((iso_ticks % m == 0).sum())}" for m in phases))
+        win = ((tick - tick[0]) * period_us * 1e-6 // window_s).astype(np.int64)
+        per_win = np.bincount(win[miss], minlength=int(win[-1]) + 1)
+        busiest = np.argsort(per_win)[::-1][:3]
+        outside = int(per_win[per_win < 100].sum())
+        print(f"  per {window_s:g} s window: busiest "
+              + ", ".join(f"{int(per_win[w])} at {w * window_s:g} s" for w in busiest)
+              + f"; outside windows with 100+ misses: {outside} "
+              f"({100 * outside / max(len(tick), 1):.3f} % of ticks)")
     for m in phases:
         ph = tick % m
         med_c = np.array([np.median(comp[ph == p]) for p in range(m)])
@@ -57,10 +74,13 @@ def main(argv=None) -> int:
     ap.add_argument("dumps", nargs="+")
     ap.add_argument("--period-us", type=float, default=200.0)
     ap.add_argument("--phases", default="10,50,500")
+    ap.add_argument("--window-s", type=float, default=2.0)
     args = ap.parse_args(argv)
+    if args.window_s <= 0 or args.period_us <= 0:
+        ap.error("--window-s and --period-us must be positive")
     phases = [int(x) for x in args.phases.split(",") if x]
     for p in args.dumps:
-        analyse(p, args.period_us, phases)
+        analyse(p, args.period_us, phases, window_s=args.window_s)
     return 0
 
 

@@ -39,29 +39,32 @@ def analyse(lines, comm: str = "cyclictest") -> list[dict]:
     """Wake-ups of the ``comm`` thread at a real-time or normal priority from a tracefs text trace:
     one dict per wake-up with ``t_s`` (trace clock), ``cpu``, ``irq_delay_us``, ``sched_delay_us``,
     ``interrupted`` (the task the interrupt came in) and ``prev`` (the task switched out)."""
-    armed: dict[str, int] = {}                 # hrtimer -> softexpires (ns, the timer's clock)
-    fired: dict[int, tuple[float, float, str]] = {}   # cpu -> (trace time, irq delay ns, task)
+    armed: dict[str, tuple[int, int]] = {}     # hrtimer -> (softexpires ns, the arming thread)
+    fired: dict[int, tuple[float, float, str]] = {}   # thread -> (trace time, irq delay ns, task)
     out = []
     for ln in lines:
         m = LINE.match(ln)
         if not m:
             continue
-        task, _pid, cpu_s, ts_s, event, rest = m.groups()
+        task, pid_s, cpu_s, ts_s, event, rest = m.groups()
         cpu, ts = int(cpu_s), float(ts_s)
-        if event == "hrtimer_start" and "function=hrtimer_wakeup" in rest:
+        if event == "hrtimer_start" and task == comm and "function=hrtimer_wakeup" in rest:
+            # armed by the sleeping thread itself; paired with that thread's next switch-in,
+            # on whichever CPU (unpinned, the timer may fire on one and the thread run on another)
             h = re.search(r"hrtimer=(\S+)", rest)
             se = re.search(r"softexpires=(\d+)", rest)
             if h and se:
-                armed[h.group(1)] = int(se.group(1))
+                armed[h.group(1)] = (int(se.group(1)), int(pid_s))
         elif event == "hrtimer_expire_entry" and "function=hrtimer_wakeup" in rest:
             h = re.search(r"hrtimer=(\S+)", rest)
             now = re.search(r"now=(\d+)", rest)
             if h and now and h.group(1) in armed:
-                fired[cpu] = (ts, int(now.group(1)) - armed.pop(h.group(1)), task)
+                soft, pid = armed.pop(h.group(1))
+                fired[pid] = (ts, int(now.group(1)) - soft, task)
         elif event == "sched_switch":
             nxt = re.search(r"prev_comm=(\S+) .*next_comm=(\S+) next_pid=(\d+)", rest)
-            if nxt and nxt.group(2) == comm and cpu in fired:
-                t_irq, irq_ns, interrupted = fired.pop(cpu)
+            if nxt and int(nxt.group(3)) in fired:
+                t_irq, irq_ns, interrupted = fired.pop(int(nxt.group(3)))
                 out.append({"t_s": ts, "cpu": cpu, "pid": int(nxt.group(3)),
                             "irq_delay_us": irq_ns / 1e3, "sched_delay_us": (ts - t_irq) * 1e6,
                             "interrupted": interrupted, "prev": nxt.group(1)})
@@ -87,25 +90,30 @@ def trace_cyclictest(duration_s: int, interval_us: int, priority: int, cpu: int 
     if cpu is not None:
         cmd.append(f"-a{cpu}")
     try:
-        _write(TRACEFS / "tracing_on", "0")
-        _write(TRACEFS / "trace", "")
-        _write(TRACEFS / "buffer_size_kb", "20000")
-        for ev in EVENTS:
-            _write(TRACEFS / "events" / ev / "enable", "1")
-    except OSError as exc:
-        raise SystemExit(f"timer_trace: cannot set up tracing ({exc}); needs root") from exc
-    try:
+        try:
+            _write(TRACEFS / "tracing_on", "0")
+            _write(TRACEFS / "trace", "")
+            _write(TRACEFS / "buffer_size_kb", "20000")
+            for ev in EVENTS:
+                _write(TRACEFS / "events" / ev / "enable", "1")
+        except OSError as exc:
+            raise SystemExit(f"timer_trace: cannot set up tracing ({exc}); needs root") from exc
         _write(TRACEFS / "tracing_on", "1")
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60)
         _write(TRACEFS / "tracing_on", "0")
         if r.returncode != 0:
             raise SystemExit(f"timer_trace: {' '.join(cmd)} failed: {(r.stderr or r.stdout)[-300:]}")
         return (TRACEFS / "trace").read_text().splitlines()
-    finally:
-        _write(TRACEFS / "tracing_on", "0")
-        for ev in EVENTS:
-            _write(TRACEFS / "events" / ev / "enable", "0")
-        _write(TRACEFS / "trace", "")
+    finally:                                   # whatever was enabled, even by a set-up that failed
+        for path in ([TRACEFS / "tracing_on"] + [TRACEFS / "events" / ev / "enable" for ev in EVENTS]):
+            try:
+                _write(path, "0")
+            except OSError:
+                pass
+        try:
+            _write(TRACEFS / "trace", "")
+        except OSError:
+            pass
 
 
 def main(argv=None) -> int:

@@ -56,7 +56,14 @@ def main(argv=None) -> int:
     procs = [mp.Process(target=poll, args=(c, args.duration, args.gap_us * 1e-6, q)) for c in cpus]
     for p in procs:
         p.start()
-    results = dict(q.get() for _ in procs)
+    try:
+        results = dict(q.get(timeout=args.duration + 30) for _ in procs)
+    except Exception:                          # queue.Empty: a poller died
+        for p in procs:
+            p.kill()
+        print(f"vcpu_gaps: a polling process did not report (exit codes "
+              f"{[p.exitcode for p in procs]})", file=sys.stderr)
+        return 1
     for p in procs:
         p.join()
     print(f"{len(cpus)} CPU(s) busy ({args.cpus}) for {args.duration:g} s; gaps longer than "

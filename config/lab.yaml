@@ -66,8 +66,8 @@ rig:
     rated_voltage_v: 60.0
 
 # The daemon's loop on the lab PC (ssgmt_rt/loop.py; README "Timing"). On a PC with a real-time or
-# low-latency kernel, SCHED_FIFO with `sleep` wakes within tens of µs (the unit's LimitRTPRIO= permits
-# it); pin the loop to a core the rest of the system leaves alone (isolcpus=, or daemon.cpus for the
+# low-latency kernel, SCHED_FIFO with `sleep` is the choice (the unit's LimitRTPRIO= permits it; compare
+# with cyclictest, bench/bench_loop.py); pin the loop to a core the rest of the system leaves alone (isolcpus=, or daemon.cpus for the
 # daemon's own threads). On a VM whose host delivers timer interrupts late (bench/timer_trace.py tells),
 # `wait_policy: spin` with `priority: 0` keeps the deadlines at the cost of that core.
 loop:

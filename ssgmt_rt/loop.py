@@ -262,7 +262,7 @@ class RealClock:
     real-time priority (a spinning SCHED_FIFO thread can starve the machine).
     ``policy="spin"``: never sleep; poll the clock until the deadline. The loop's core is always
     busy, and the wake-up depends on no timer interrupt: on a VM whose host delivers them late
-    (0.4-7 ms, about once a second on this project's machine: bench/timer_trace.py) it keeps the
+    (0.5-7.5 ms, about once a second on this project's machine: bench/timer_trace.py) it keeps the
     deadlines a sleep would miss. Normal scheduling only, like ``sleep_spin``; pin the loop (``loop.cpus``) and
     keep the daemon's other threads off its CPU (``daemon.cpus``), or they share the core with it.
     """

@@ -201,7 +201,7 @@ class _NormalStream:
     the draws are split), at a fraction of the per-call cost. Also an upper bound of ``|draw|`` over
     the chunk in hand, for the overload check of :meth:`LockInEmulator.demodulate_linear`."""
 
-    CHUNK = 512   # a refill costs ~10 us; 4096 cost ~50 us warm, a missed 5 kHz tick each 512 (docs/BENCHMARKS.md)
+    CHUNK = 512   # small: a refill is one tick's cost (4096 made every 512th 5 kHz tick miss; docs/BENCHMARKS.md)
 
     def __init__(self, rng: np.random.Generator):
         self.rng = rng

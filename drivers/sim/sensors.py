@@ -36,7 +36,7 @@ class _Normals:
     """Standard normal draws from ``rng`` handed out one at a time, generated ``CHUNK`` at a time
     (numpy's Generator gives the same sequence however the draws are split)."""
 
-    CHUNK = 128   # a refill costs ~3 us; 1024 cost ~22 us warm and made one 5 kHz tick in 1024 miss
+    CHUNK = 128   # small: a refill is one tick's cost (1024 made every 1024th 5 kHz tick miss; docs/BENCHMARKS.md)
 
     def __init__(self, rng: np.random.Generator):
         self.rng = rng
