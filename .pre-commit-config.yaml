@@ -1,6 +1,6 @@
 # Hygiene checks, configured in pyproject.toml ([tool.ruff], [tool.importlinter], [tool.mypy]).
 # Local hooks: they run the tools of the environment (pip install -e '.[dev]'), so the versions
-# are the ones the project pins. Not in .ci/run yet: lint-imports and mypy do not pass today.
+# are the ones the project pins; .ci/run runs the same four.
 #   pre-commit install          # once per clone
 #   pre-commit run --all-files
 repos:
@@ -12,7 +12,7 @@ repos:
         language: system
         types: [python]
       - id: ruff-format
-        name: ruff format (check only; the tree has not been formatted)
+        name: ruff format (check only)
         entry: ruff format --check --diff
         language: system
         types: [python]

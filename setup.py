@@ -13,9 +13,14 @@ from setuptools import Extension, setup
 
 FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math"]
 
-setup(ext_modules=[
-    Extension("drivers.sim._fast", ["drivers/sim/_fast.c"], extra_compile_args=FLAGS, optional=True),
-    Extension("ssgmt_rt.control._fast", ["ssgmt_rt/control/_fast.c"], extra_compile_args=FLAGS,
-              optional=True),
-    Extension("ssgmt_rt.service._wire", ["ssgmt_rt/service/_wire.c"], extra_compile_args=FLAGS, optional=True),
-])
+setup(
+    ext_modules=[
+        Extension("drivers.sim._fast", ["drivers/sim/_fast.c"], extra_compile_args=FLAGS, optional=True),
+        Extension(
+            "ssgmt_rt.control._fast", ["ssgmt_rt/control/_fast.c"], extra_compile_args=FLAGS, optional=True
+        ),
+        Extension(
+            "ssgmt_rt.service._wire", ["ssgmt_rt/service/_wire.c"], extra_compile_args=FLAGS, optional=True
+        ),
+    ]
+)

@@ -59,15 +59,25 @@ def synthetic_models(temps, centres_per_level, taps=20, seed=0) -> ControlModels
         fwd = PIModel(-0.5, 3.0, 5.0 - k, 85.0, w_p, r, w_h, input_unit="a", output_unit="um")
         inv = PIModel(5.0 - k, 85.0, -0.5, 3.0, w_p, r, w_h, input_unit="um", output_unit="a")
         y = rng.uniform(5, 90, centres_per_level)
-        x = np.column_stack((0.36 - 1.9e-3 * y + 1e-3 * rng.standard_normal(y.size),
-                             0.8 + 6e-3 * y + 1e-3 * rng.standard_normal(y.size)))
+        x = np.column_stack(
+            (
+                0.36 - 1.9e-3 * y + 1e-3 * rng.standard_normal(y.size),
+                0.8 + 6e-3 * y + 1e-3 * rng.standard_normal(y.size),
+            )
+        )
         net = GRNN(x, y, 0.01, input_names=("r", "theta"))
         levels.append(LevelModels(temperature_c=float(t), forward=fwd, inverse=inv, sensor=net))
     g = np.zeros(taps)
     g[:4] = [0.1, 0.5, 0.3, 0.1]
-    return ControlModels(levels=tuple(levels), g_fir=g, period_s=PERIOD, sensing_delay_ticks=2.0,
-                         open_loop=(20.0, 30.0), current_range_a=(-0.5, 2.5),
-                         displacement_range_um=(5.0, 90.0))
+    return ControlModels(
+        levels=tuple(levels),
+        g_fir=g,
+        period_s=PERIOD,
+        sensing_delay_ticks=2.0,
+        open_loop=(20.0, 30.0),
+        current_range_a=(-0.5, 2.5),
+        displacement_range_um=(5.0, 90.0),
+    )
 
 
 def time_steps(ctrl, ticks, temperature_c) -> np.ndarray:
@@ -75,10 +85,19 @@ def time_steps(ctrl, ticks, temperature_c) -> np.ndarray:
     samples = []
     for k in range(512):
         y = 40 + 20 * math.sin(2 * math.pi * 3 * k * PERIOD)
-        samples.append(Sample(t_s=k * PERIOD, seq=k, lockin_x_v=0.3, lockin_y_v=0.1,
-                              lockin_r_v=0.36 - 1.9e-3 * y, lockin_theta_rad=0.8 + 6e-3 * y, current_a=0.5,
-                              temperature_c=temperature_c))
-    for k in range(2000):                                  # warm-up (caches, branch history)
+        samples.append(
+            Sample(
+                t_s=k * PERIOD,
+                seq=k,
+                lockin_x_v=0.3,
+                lockin_y_v=0.1,
+                lockin_r_v=0.36 - 1.9e-3 * y,
+                lockin_theta_rad=0.8 + 6e-3 * y,
+                current_a=0.5,
+                temperature_c=temperature_c,
+            )
+        )
+    for k in range(2000):  # warm-up (caches, branch history)
         ctrl.step(samples[k % 512], k * PERIOD)
     out = np.empty(ticks)
     perf = time.perf_counter_ns
@@ -101,7 +120,7 @@ def bench_grnn(models: ControlModels, n: int) -> None:
     """GRNN.step of the first level: the window of nearby centres against every centre."""
     g = models.levels[0].sensor
     full = GRNN(g.centres, g.targets, g.sigma, mean=g.mean, std=g.std, input_names=g.input_names)
-    full._w_half = math.inf                  # the window holds every centre: the plain full sum
+    full._w_half = math.inf  # the window holds every centre: the plain full sum
     rng = np.random.default_rng(0)
     xs = g.centres[rng.integers(0, g.n_centres, n)] + rng.normal(0, 2 * g.sigma, (n, g.n_inputs)) * g.std
     rows = [np.array(x) for x in xs]
@@ -120,10 +139,14 @@ def bench_grnn(models: ControlModels, n: int) -> None:
         gc.enable()
         gc.unfreeze()
     diff = max(abs(g.step(x) - full.step(x)) for x in rows[:2000])
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; GRNN of the first level: "
-          f"{g.n_centres} centres, {g.n_inputs} inputs, sigma {g.sigma:.4g}; {n} inputs near the centres")
+    print(
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; GRNN of the first level: "
+        f"{g.n_centres} centres, {g.n_inputs} inputs, sigma {g.sigma:.4g}; {n} inputs near the centres"
+    )
     for name, v in times.items():
-        print(f"  {name:12s} median {np.median(v):6.2f} us per step (rounds: {', '.join(f'{x:.2f}' for x in v)})")
+        print(
+            f"  {name:12s} median {np.median(v):6.2f} us per step (rounds: {', '.join(f'{x:.2f}' for x in v)})"
+        )
     print(f"  largest difference between the two: {diff:.3g} um")
 
 
@@ -134,16 +157,26 @@ def first_ticks(centres: int, n: int = 5) -> None:
     t1 = time.perf_counter()
     ctrl.set_trajectory({"kind": "sine", "amplitude_um": 20, "frequency_hz": 3, "offset_um": 40})
     y = 40.0
-    s = Sample(t_s=0.0, seq=0, lockin_x_v=0.3, lockin_y_v=0.1, lockin_r_v=0.36 - 1.9e-3 * y,
-               lockin_theta_rad=0.8 + 6e-3 * y, current_a=0.5, temperature_c=31.0)
+    s = Sample(
+        t_s=0.0,
+        seq=0,
+        lockin_x_v=0.3,
+        lockin_y_v=0.1,
+        lockin_r_v=0.36 - 1.9e-3 * y,
+        lockin_theta_rad=0.8 + 6e-3 * y,
+        current_a=0.5,
+        temperature_c=31.0,
+    )
     perf = time.perf_counter_ns
     out = []
     for k in range(n):
         a = perf()
         ctrl.step(s, k * PERIOD)
         out.append((perf() - a) * 1e-3)
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; a fresh controller (3 levels, between; "
-          f"built in {(t1 - t0) * 1e3:.1f} ms): first {n} ticks " + ", ".join(f"{v:.1f}" for v in out) + " us")
+    print(
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; a fresh controller (3 levels, between; "
+        f"built in {(t1 - t0) * 1e3:.1f} ms): first {n} ticks " + ", ".join(f"{v:.1f}" for v in out) + " us"
+    )
 
 
 def use_python_kernels() -> None:
@@ -165,8 +198,11 @@ def main() -> None:
     ap.add_argument("--params", help="a calibration file instead of synthetic models")
     ap.add_argument("--grnn", action="store_true", help="GRNN.step alone: window vs all centres (--params)")
     ap.add_argument("--first", action="store_true", help="the first ticks of a fresh controller, first thing")
-    ap.add_argument("--python", action="store_true",
-                    help="the kernels' Python instead of the C accelerator (an install without a compiler)")
+    ap.add_argument(
+        "--python",
+        action="store_true",
+        help="the kernels' Python instead of the C accelerator (an install without a compiler)",
+    )
     args = ap.parse_args()
     if args.python:
         use_python_kernels()
@@ -199,8 +235,10 @@ def main() -> None:
     for label, models, temp, mode in cases:
         ctrl = CompositeController.from_models(models, PERIOD, mode=mode)
         t = time_steps(ctrl, args.ticks, temp)
-        print(f"{label:48s} {mode:16s} {np.percentile(t, 50):8.1f} {np.percentile(t, 99):8.1f} "
-              f"{t.max():8.1f} {t.mean():8.1f}")
+        print(
+            f"{label:48s} {mode:16s} {np.percentile(t, 50):8.1f} {np.percentile(t, 99):8.1f} "
+            f"{t.max():8.1f} {t.mean():8.1f}"
+        )
 
 
 if __name__ == "__main__":

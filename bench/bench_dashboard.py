@@ -43,8 +43,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_loop import SINE, bench_config  # noqa: E402
 from dashboard_harness import DashboardProcess, chrome, missing_browser  # noqa: E402
 from ssgmt_rt.service.client import Client  # noqa: E402
-from ssgmt_rt.cli.daemon import (ensure_sim_calibration, start_daemon_process,  # noqa: E402
-                                      stop_daemon_process, wait_ready)
+from ssgmt_rt.cli.daemon import (  # noqa: E402
+    ensure_sim_calibration,
+    start_daemon_process,
+    stop_daemon_process,
+    wait_ready,
+)
 
 
 def cpu_s(pid: int) -> float:
@@ -65,9 +69,13 @@ def stalled_websocket(base: str, token: str) -> socket.socket:
     c.close()
     s = socket.create_connection((u.hostname, u.port))
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    s.sendall((f"GET /ws HTTP/1.1\r\nHost: {u.hostname}:{u.port}\r\nUpgrade: websocket\r\n"
-               f"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
-               f"Sec-WebSocket-Version: 13\r\nOrigin: {base}\r\nCookie: {cookie}\r\n\r\n").encode())
+    s.sendall(
+        (
+            f"GET /ws HTTP/1.1\r\nHost: {u.hostname}:{u.port}\r\nUpgrade: websocket\r\n"
+            f"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+            f"Sec-WebSocket-Version: 13\r\nOrigin: {base}\r\nCookie: {cookie}\r\n\r\n"
+        ).encode()
+    )
     head = s.recv(1024)
     assert head.startswith(b"HTTP/1.1 101"), head[:80]
     return s
@@ -111,12 +119,17 @@ def phase(client: Client, duration_s: float) -> dict:
         lost, gaps = sub.lost_ticks, sub.gaps
     st1 = client.status()
     late = np.concatenate(lates) if lates else np.zeros(1)
-    return {"ticks": ticks, "lost_ticks": lost, "seq_gaps": gaps,
-            "misses": st1["loop"]["overruns"] - st0["loop"]["overruns"],
-            "daemon_dropped_ticks": st1["telemetry"]["ticks_dropped"] - st0["telemetry"]["ticks_dropped"],
-            "late_us_p50": round(float(np.percentile(late, 50)), 1),
-            "late_us_p99": round(float(np.percentile(late, 99)), 1),
-            "late_us_max": round(float(late.max()), 1), "fault": st1["fault"]}
+    return {
+        "ticks": ticks,
+        "lost_ticks": lost,
+        "seq_gaps": gaps,
+        "misses": st1["loop"]["overruns"] - st0["loop"]["overruns"],
+        "daemon_dropped_ticks": st1["telemetry"]["ticks_dropped"] - st0["telemetry"]["ticks_dropped"],
+        "late_us_p50": round(float(np.percentile(late, 50)), 1),
+        "late_us_p99": round(float(np.percentile(late, 99)), 1),
+        "late_us_max": round(float(late.max()), 1),
+        "fault": st1["fault"],
+    }
 
 
 def main(argv=None) -> int:
@@ -126,7 +139,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--viewers", choices=("chromium", "websocket"), default="chromium")
-    ap.add_argument("--ws-viewer", default=None, help=argparse.SUPPRESS)   # internal: child mode
+    ap.add_argument("--ws-viewer", default=None, help=argparse.SUPPRESS)  # internal: child mode
     args = ap.parse_args(argv)
     if args.ws_viewer:
         return ws_viewer_main(args.ws_viewer, args.duration)
@@ -141,8 +154,12 @@ def main(argv=None) -> int:
     proc, cfg_path = start_daemon_process(cfg, work, env=env)
     client = Client(f"ipc://{work}/run/command.sock", f"ipc://{work}/run/telemetry.sock", timeout_s=10)
     dash, drivers, stalled = None, [], None
-    result: dict = {"rate_hz": args.rate, "duration_s": args.duration, "browsers": args.browsers,
-                    "viewers": args.viewers}
+    result: dict = {
+        "rate_hz": args.rate,
+        "duration_s": args.duration,
+        "browsers": args.browsers,
+        "viewers": args.viewers,
+    }
     try:
         wait_ready(client, proc, timeout_s=3600)
         client.arm()
@@ -150,7 +167,7 @@ def main(argv=None) -> int:
         client.track(SINE, label="bench sine 3 Hz")
         time.sleep(1.0)
         result["without"] = phase(client, args.duration)
-        dash = DashboardProcess(cfg_path, work, env, nice=10)      # as systemd/ssgmt-dashboard.service
+        dash = DashboardProcess(cfg_path, work, env, nice=10)  # as systemd/ssgmt-dashboard.service
         viewers = []
         if args.viewers == "chromium":
             for i in range(args.browsers):
@@ -158,20 +175,30 @@ def main(argv=None) -> int:
                 d.get(dash.url)
                 drivers.append(d)
         stalled = stalled_websocket(dash.base, dash.token)
-        time.sleep(3.0)                                     # pages loaded, history drawn
-        for d in drivers:                                   # latency from here on
-            d.execute_script("window.ssgmtDashboard && (window.__skip = window.ssgmtDashboard.latency().length)")
+        time.sleep(3.0)  # pages loaded, history drawn
+        for d in drivers:  # latency from here on
+            d.execute_script(
+                "window.ssgmtDashboard && (window.__skip = window.ssgmtDashboard.latency().length)"
+            )
         if args.viewers == "websocket":
-            viewers = [subprocess.Popen([sys.executable, __file__, "--ws-viewer", dash.url,
-                                         "--duration", str(args.duration)], stdout=subprocess.PIPE,
-                                        text=True, env=env) for _ in range(args.browsers)]
+            viewers = [
+                subprocess.Popen(
+                    [sys.executable, __file__, "--ws-viewer", dash.url, "--duration", str(args.duration)],
+                    stdout=subprocess.PIPE,
+                    text=True,
+                    env=env,
+                )
+                for _ in range(args.browsers)
+            ]
         c0, t0 = cpu_s(dash.proc.pid), time.monotonic()
         result["with"] = phase(client, args.duration)
         cpu = (cpu_s(dash.proc.pid) - c0) / (time.monotonic() - t0)
         lat, draw = [], []
         for d in drivers:
-            got = d.execute_script("return [window.ssgmtDashboard.latency().slice(window.__skip || 0),"
-                                   " window.ssgmtDashboard.drawMs(), window.ssgmtDashboard.updates()]")
+            got = d.execute_script(
+                "return [window.ssgmtDashboard.latency().slice(window.__skip || 0),"
+                " window.ssgmtDashboard.drawMs(), window.ssgmtDashboard.updates()]"
+            )
             lat += got[0]
             draw.append(round(got[1], 1))
         for v in viewers:
@@ -182,7 +209,9 @@ def main(argv=None) -> int:
             "latency_ms_p50": round(float(np.percentile(lat_ms, 50)), 1) if lat else None,
             "latency_ms_p99": round(float(np.percentile(lat_ms, 99)), 1) if lat else None,
             "latency_ms_max": round(float(lat_ms.max()), 1) if lat else None,
-            "updates_measured": len(lat), "page_draw_ms": draw}
+            "updates_measured": len(lat),
+            "page_draw_ms": draw,
+        }
         client.stop()
         time.sleep(0.5)
     finally:
@@ -198,14 +227,29 @@ def main(argv=None) -> int:
         print(json.dumps(result, indent=2))
         return 0
     d = result["dashboard"]
-    print(f"dashboard, {args.browsers} viewers ({args.viewers}) + 1 stalled WebSocket, {args.rate:g} Hz, "
-          f"{args.duration:g} s:")
-    print(f"  tick -> browser latency  p50 {d['latency_ms_p50']} ms  p99 {d['latency_ms_p99']} ms  "
-          f"max {d['latency_ms_max']} ms  ({d['updates_measured']} updates)")
-    print(f"  dashboard CPU            {d['cpu_percent_of_one_core']} % of one core; page draw {d['page_draw_ms']} ms")
+    print(
+        f"dashboard, {args.browsers} viewers ({args.viewers}) + 1 stalled WebSocket, {args.rate:g} Hz, "
+        f"{args.duration:g} s:"
+    )
+    print(
+        f"  tick -> browser latency  p50 {d['latency_ms_p50']} ms  p99 {d['latency_ms_p99']} ms  "
+        f"max {d['latency_ms_max']} ms  ({d['updates_measured']} updates)"
+    )
+    print(
+        f"  dashboard CPU            {d['cpu_percent_of_one_core']} % of one core; page draw {d['page_draw_ms']} ms"
+    )
     print(f"  {'daemon':24s} {'without':>12s} {'with':>12s}")
-    for k in ("ticks", "lost_ticks", "seq_gaps", "misses", "daemon_dropped_ticks", "late_us_p50",
-              "late_us_p99", "late_us_max", "fault"):
+    for k in (
+        "ticks",
+        "lost_ticks",
+        "seq_gaps",
+        "misses",
+        "daemon_dropped_ticks",
+        "late_us_p50",
+        "late_us_p99",
+        "late_us_max",
+        "fault",
+    ):
         print(f"  {k:24s} {str(result['without'][k]):>12s} {str(result['with'][k]):>12s}")
     return 0
 

@@ -37,9 +37,21 @@ class Lists:
 
 def per_check_us(controller, ticks: int) -> float:
     m = FaultMonitor(FaultConfig(), 1e-3)
-    samples = [Sample(t_s=k * 1e-3, seq=k + 1, lockin_x_v=0.06, lockin_y_v=0.24,
-                      lockin_r_v=0.25 + 1e-4 * (k % 7), lockin_theta_rad=1.3, current_a=1.2,
-                      amp_voltage_v=27.0, temperature_c=22.0, force_n=700.0) for k in range(1000)]
+    samples = [
+        Sample(
+            t_s=k * 1e-3,
+            seq=k + 1,
+            lockin_x_v=0.06,
+            lockin_y_v=0.24,
+            lockin_r_v=0.25 + 1e-4 * (k % 7),
+            lockin_theta_rad=1.3,
+            current_a=1.2,
+            amp_voltage_v=27.0,
+            temperature_c=22.0,
+            force_n=700.0,
+        )
+        for k in range(1000)
+    ]
     check = m.check
     t0 = time.perf_counter()
     for k in range(ticks):
@@ -54,11 +66,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ticks", type=int, default=200_000)
     args = ap.parse_args(argv)
-    for label, ctrl in (("no controller", None), ("weights_view (2 x 20 taps)", Views()),
-                        ("weights() lists (2 x 20 taps + 2 biases)", Lists())):
+    for label, ctrl in (
+        ("no controller", None),
+        ("weights_view (2 x 20 taps)", Views()),
+        ("weights() lists (2 x 20 taps + 2 biases)", Lists()),
+    ):
         runs = [per_check_us(ctrl, args.ticks) for _ in range(5)]
-        print(f"FaultMonitor.check, {label:<42s} {statistics.median(runs):6.2f} us/tick "
-              f"(min {min(runs):.2f}, max {max(runs):.2f}; {args.ticks} ticks x 5)")
+        print(
+            f"FaultMonitor.check, {label:<42s} {statistics.median(runs):6.2f} us/tick "
+            f"(min {min(runs):.2f}, max {max(runs):.2f}; {args.ticks} ticks x 5)"
+        )
     return 0
 
 

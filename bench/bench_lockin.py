@@ -59,10 +59,12 @@ def main() -> None:
         *_, zi[0] = demodulate_signal(v, phase, FS, 2.74e-4, 8, zi=zi[0])
 
     print(f"{args.ticks} ticks of {N} samples at {FS:g} Sa/s (noisy: shared 2-core machine)")
-    for name, fn in [("lock-in tick (phase + excitation + demodulate)", lockin_tick),
-                     ("lock-in demodulate only", demod_only),
-                     ("amplifier command + step", amp_tick),
-                     ("reference demodulate_signal (sosfilt)", reference)]:
+    for name, fn in [
+        ("lock-in tick (phase + excitation + demodulate)", lockin_tick),
+        ("lock-in demodulate only", demod_only),
+        ("amplifier command + step", amp_tick),
+        ("reference demodulate_signal (sosfilt)", reference),
+    ]:
         us = timed(fn, args.ticks)
         print(f"{name:48s} median {np.median(us):6.1f} us   p99 {np.percentile(us, 99):6.1f} us")
 

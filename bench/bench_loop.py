@@ -50,20 +50,32 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 from ssgmt_rt.service.client import Client  # noqa: E402
-from ssgmt_rt.cli.daemon import (ensure_sim_calibration, start_daemon_process,  # noqa: E402
-                                      stop_daemon_process, wait_ready)
+from ssgmt_rt.cli.daemon import (  # noqa: E402
+    ensure_sim_calibration,
+    start_daemon_process,
+    stop_daemon_process,
+    wait_ready,
+)
 from ssgmt_rt.config import default_config_path, read_yaml  # noqa: E402
 from bench_platform import parse_cyclictest, run_once  # noqa: E402  (bench/ is the script's directory)
 
 SINE = {"kind": "sine", "amplitude_um": 20.0, "frequency_hz": 3.0, "offset_um": 40.0}
 
 
-def bench_config(rate_hz: float, priority: int, policy: str, runtime_dir: Path,
-                 lock_memory: bool, models: str = "auto") -> dict:
+def bench_config(
+    rate_hz: float, priority: int, policy: str, runtime_dir: Path, lock_memory: bool, models: str = "auto"
+) -> dict:
     cfg = read_yaml(default_config_path("sim.yaml"))
     loop = dict(cfg.get("loop") or {})
-    loop.update({"rate_hz": rate_hz, "wait_policy": policy, "priority": priority,
-                 "lock_memory": lock_memory, "max_consecutive_misses": 1_000_000})
+    loop.update(
+        {
+            "rate_hz": rate_hz,
+            "wait_policy": policy,
+            "priority": priority,
+            "lock_memory": lock_memory,
+            "max_consecutive_misses": 1_000_000,
+        }
+    )
     cfg["loop"] = loop
     daemon = dict(cfg.get("daemon") or {})
     daemon.update({"runtime_dir": str(runtime_dir), "models": models})
@@ -94,7 +106,7 @@ def apply_override(cfg: dict, item: str) -> None:
     try:
         node[last] = float(value) if any(c in value for c in ".eE") else int(value)
     except ValueError:
-        node[last] = yaml.safe_load(value)          # (YAML 1.1 reads 5e-3 as a string: numbers first)
+        node[last] = yaml.safe_load(value)  # (YAML 1.1 reads 5e-3 as a string: numbers first)
 
 
 class Reader(threading.Thread):
@@ -126,8 +138,11 @@ class Reader(threading.Thread):
     def columns(self, t0: int, t1: int) -> dict[str, np.ndarray]:
         tick = np.concatenate(self.ticks)
         sel = (tick >= t0) & (tick < t1)
-        return {"tick": tick[sel], "late_us": np.concatenate(self.late)[sel],
-                "compute_us": np.concatenate(self.comp)[sel]}
+        return {
+            "tick": tick[sel],
+            "late_us": np.concatenate(self.late)[sel],
+            "compute_us": np.concatenate(self.comp)[sel],
+        }
 
 
 def cyclictest_placement(loop_cfg: dict) -> tuple[list[int], bool]:
@@ -142,8 +157,15 @@ def cyclictest_placement(loop_cfg: dict) -> tuple[list[int], bool]:
     return (cpus if pinned else []), own_request
 
 
-def run_cyclictest(interval_us: int, duration_s: float, priority: int, lock: bool,
-                   out: dict, cpus: list[int] | None = None, own_request: bool = True) -> None:
+def run_cyclictest(
+    interval_us: int,
+    duration_s: float,
+    priority: int,
+    lock: bool,
+    out: dict,
+    cpus: list[int] | None = None,
+    own_request: bool = True,
+) -> None:
     """cyclictest beside the loop. At SCHED_FIFO it runs one priority above the loop, so that the
     loop never delays it (on a shared CPU the loop's ~0.1 ms ticks would): its figures are the
     platform's, and the loop bears its preemptions."""
@@ -184,29 +206,41 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0: normal)")
-    ap.add_argument("--policy", default="sleep", choices=("sleep", "sleep_spin", "spin"),
-                    help="loop.wait_policy; spin: never sleep (with --priority 0 only)")
+    ap.add_argument(
+        "--policy",
+        default="sleep",
+        choices=("sleep", "sleep_spin", "spin"),
+        help="loop.wait_policy; spin: never sleep (with --priority 0 only)",
+    )
     ap.add_argument("--lock-memory", action="store_true", help="mlockall (and cyclictest -m)")
     ap.add_argument("--no-cyclictest", action="store_true")
-    ap.add_argument("--cyclictest-when", choices=("beside", "before"), default="beside",
-                    help="beside: during the loop's window, on its CPU one priority above it (it "
-                         "preempts the loop every interval, which costs the loop at 5 kHz); before: "
-                         "alone for the same duration right before the daemon starts, on the same "
-                         "CPU under the same PM QoS request and scheduling policy (needs root "
-                         "for the request)")
+    ap.add_argument(
+        "--cyclictest-when",
+        choices=("beside", "before"),
+        default="beside",
+        help="beside: during the loop's window, on its CPU one priority above it (it "
+        "preempts the loop every interval, which costs the loop at 5 kHz); before: "
+        "alone for the same duration right before the daemon starts, on the same "
+        "CPU under the same PM QoS request and scheduling policy (needs root "
+        "for the request)",
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None, help="work directory to keep (daemon.log, config)")
     ap.add_argument("--models", default="auto", help="parameter file (default: the cached calibration)")
     ap.add_argument("--dump", default=None, help="save the window's per-tick late/compute to this .npz")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config key for the daemon (dotted, YAML value), e.g. "
-                         "daemon.switch_interval_s=0.005; repeatable")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key for the daemon (dotted, YAML value), e.g. "
+        "daemon.switch_interval_s=0.005; repeatable",
+    )
     args = ap.parse_args(argv)
 
     work = Path(args.keep or tempfile.mkdtemp(prefix="bench-loop-"))
     work.mkdir(parents=True, exist_ok=True)
-    cfg = bench_config(args.rate, args.priority, args.policy, work / "run", args.lock_memory,
-                       args.models)
+    cfg = bench_config(args.rate, args.priority, args.policy, work / "run", args.lock_memory, args.models)
     cfg = ensure_sim_calibration(cfg, default_config_path("sim.yaml"), "bench_loop")
     for item in args.set:
         apply_override(cfg, item)
@@ -214,16 +248,29 @@ def main(argv=None) -> int:
     if not args.no_cyclictest and args.cyclictest_when == "before":
         cyc_cpus, cyc_request = cyclictest_placement(cfg["loop"])
         print(f"bench_loop: cyclictest alone first, {args.duration:g} s", file=sys.stderr)
-        cyc = run_once("global" if cyc_request else ("this-cpu" if cyc_cpus else "none"),
-                       int(round(args.duration)), cyc_cpus[0] if cyc_cpus else None,
-                       args.priority, int(round(1e6 / args.rate)))
+        cyc = run_once(
+            "global" if cyc_request else ("this-cpu" if cyc_cpus else "none"),
+            int(round(args.duration)),
+            cyc_cpus[0] if cyc_cpus else None,
+            args.priority,
+            int(round(1e6 / args.rate)),
+        )
         cyc["when"] = "before"
-    print(f"bench_loop: starting the daemon at {args.rate:g} Hz ({work}/daemon.log; a first run "
-          f"at a new rate calibrates first)", file=sys.stderr)
+    print(
+        f"bench_loop: starting the daemon at {args.rate:g} Hz ({work}/daemon.log; a first run "
+        f"at a new rate calibrates first)",
+        file=sys.stderr,
+    )
     proc, cfg_path = start_daemon_process(cfg, work)
     client = Client(f"ipc://{work}/run/command.sock", f"ipc://{work}/run/telemetry.sock", timeout_s=10)
-    result: dict = {"rate_hz": args.rate, "overrides": list(args.set), "duration_s": args.duration, "priority": args.priority,
-                    "policy": args.policy, "lock_memory": args.lock_memory}
+    result: dict = {
+        "rate_hz": args.rate,
+        "overrides": list(args.set),
+        "duration_s": args.duration,
+        "priority": args.priority,
+        "policy": args.policy,
+        "lock_memory": args.lock_memory,
+    }
     try:
         wait_ready(client, proc, timeout_s=3600)
         reader = Reader(client)
@@ -238,9 +285,18 @@ def main(argv=None) -> int:
         th = None
         if not args.no_cyclictest and args.cyclictest_when == "beside":
             cyc_cpus, cyc_request = cyclictest_placement(cfg["loop"])
-            th = threading.Thread(target=run_cyclictest,
-                                  args=(int(round(1e6 / args.rate)), args.duration, args.priority,
-                                        args.lock_memory, cyc, cyc_cpus, cyc_request))
+            th = threading.Thread(
+                target=run_cyclictest,
+                args=(
+                    int(round(1e6 / args.rate)),
+                    args.duration,
+                    args.priority,
+                    args.lock_memory,
+                    cyc,
+                    cyc_cpus,
+                    cyc_request,
+                ),
+            )
             th.start()
         time.sleep(args.duration)
         st1 = client.status()
@@ -264,22 +320,39 @@ def main(argv=None) -> int:
         tk = cols["tick"]
         over = (late[:-1] > 3 * period_us) & (late[1:] > 2 * period_us) & (np.diff(tk) == 1)
         catch_up = period_us + late[1:][over] - late[:-1][over]
-        result.update({
-            "ticks": ticks, "misses": misses, "miss_pct": 100.0 * misses / max(ticks, 1),
-            "late_us": {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
-                        "max": float(late.max())},
-            "compute_us": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)),
-                           "max": float(comp.max())},
-            "catch_up": {"overdue_ticks": int(over.sum()),
-                         "tick_cost_p50_us": float(np.median(catch_up)) if over.any() else None,
-                         "compute_p50_us": (float(np.median(comp[:-1][over])) if over.any()
-                                            else None)},
-            "reader": {"ticks_seen": int(len(cols["tick"])), "seq_gaps": reader.sub.gaps,
-                       "lost_ticks": reader.sub.lost_ticks},
-            "daemon_dropped_ticks": st1["telemetry"]["ticks_dropped"],
-            "state_at_end": st1["state"], "fault": st1["fault"],
-            "memory": mem, "warnings": st1["loop"]["warnings"], "cyclictest": cyc,
-        })
+        result.update(
+            {
+                "ticks": ticks,
+                "misses": misses,
+                "miss_pct": 100.0 * misses / max(ticks, 1),
+                "late_us": {
+                    "p50": float(np.percentile(late, 50)),
+                    "p99": float(np.percentile(late, 99)),
+                    "max": float(late.max()),
+                },
+                "compute_us": {
+                    "p50": float(np.percentile(comp, 50)),
+                    "p99": float(np.percentile(comp, 99)),
+                    "max": float(comp.max()),
+                },
+                "catch_up": {
+                    "overdue_ticks": int(over.sum()),
+                    "tick_cost_p50_us": float(np.median(catch_up)) if over.any() else None,
+                    "compute_p50_us": (float(np.median(comp[:-1][over])) if over.any() else None),
+                },
+                "reader": {
+                    "ticks_seen": int(len(cols["tick"])),
+                    "seq_gaps": reader.sub.gaps,
+                    "lost_ticks": reader.sub.lost_ticks,
+                },
+                "daemon_dropped_ticks": st1["telemetry"]["ticks_dropped"],
+                "state_at_end": st1["state"],
+                "fault": st1["fault"],
+                "memory": mem,
+                "warnings": st1["loop"]["warnings"],
+                "cyclictest": cyc,
+            }
+        )
         stalled.close()
         client.stop()
         time.sleep(0.5)
@@ -291,35 +364,50 @@ def main(argv=None) -> int:
         print(json.dumps(result, indent=2))
         return 0
     r = result
-    print(f"loop {r['rate_hz']:g} Hz, {r['duration_s']:g} s, policy {r['policy']}, "
-          f"priority {r['priority']} ({'SCHED_FIFO' if r['priority'] else 'SCHED_OTHER'}), "
-          f"memory lock {'on' if r['lock_memory'] else 'off'}")
-    print(f"  ticks {r['ticks']}, deadline misses {r['misses']} ({r['miss_pct']:.3f} %), "
-          f"state {r['state_at_end']}" + (f", fault {r['fault']}" if r['fault'] else ""))
+    print(
+        f"loop {r['rate_hz']:g} Hz, {r['duration_s']:g} s, policy {r['policy']}, "
+        f"priority {r['priority']} ({'SCHED_FIFO' if r['priority'] else 'SCHED_OTHER'}), "
+        f"memory lock {'on' if r['lock_memory'] else 'off'}"
+    )
+    print(
+        f"  ticks {r['ticks']}, deadline misses {r['misses']} ({r['miss_pct']:.3f} %), "
+        f"state {r['state_at_end']}" + (f", fault {r['fault']}" if r["fault"] else "")
+    )
     lu, cu = r["late_us"], r["compute_us"]
     print(f"  wake-up lateness  p50 {lu['p50']:7.1f} us  p99 {lu['p99']:7.1f} us  max {lu['max']:8.1f} us")
     c = r["cyclictest"]
     if "p99_us" in c:
-        print(f"  cyclictest        p50 {c['p50_us']:7.1f} us  p99 {c['p99_us']:7.1f} us  "
-              f"max {c['max_us']:8.1f} us   ({c['cmd']}"
-              + (", alone before the daemon" if c.get("when") == "before" else ", beside it") + ")")
-        print(f"  cyclictest missed periods {c['missed_periods']} of {c['expected_samples']} "
-              f"({c['missed_pct']:.3f} %): {c['late_ge_interval']} wake-ups an interval late or more, "
-              f"{c['skipped']} intervals skipped after them")
+        print(
+            f"  cyclictest        p50 {c['p50_us']:7.1f} us  p99 {c['p99_us']:7.1f} us  "
+            f"max {c['max_us']:8.1f} us   ({c['cmd']}"
+            + (", alone before the daemon" if c.get("when") == "before" else ", beside it")
+            + ")"
+        )
+        print(
+            f"  cyclictest missed periods {c['missed_periods']} of {c['expected_samples']} "
+            f"({c['missed_pct']:.3f} %): {c['late_ge_interval']} wake-ups an interval late or more, "
+            f"{c['skipped']} intervals skipped after them"
+        )
     elif c:
         print(f"  cyclictest: {c.get('error')}")
     print(f"  compute           p50 {cu['p50']:7.1f} us  p99 {cu['p99']:7.1f} us  max {cu['max']:8.1f} us")
     cu = r["catch_up"]
     if cu["overdue_ticks"]:
-        print(f"  catching up: {cu['overdue_ticks']} overdue ticks run back to back, each taking "
-              f"p50 {cu['tick_cost_p50_us']:.1f} us (compute {cu['compute_p50_us']:.1f} us of it)")
+        print(
+            f"  catching up: {cu['overdue_ticks']} overdue ticks run back to back, each taking "
+            f"p50 {cu['tick_cost_p50_us']:.1f} us (compute {cu['compute_p50_us']:.1f} us of it)"
+        )
     rd = r["reader"]
-    print(f"  subscriber that reads: {rd['ticks_seen']} ticks, {rd['seq_gaps']} sequence gaps, "
-          f"{rd['lost_ticks']} ticks lost; stalled subscriber: daemon dropped "
-          f"{r['daemon_dropped_ticks']} ticks (never waited)")
+    print(
+        f"  subscriber that reads: {rd['ticks_seen']} ticks, {rd['seq_gaps']} sequence gaps, "
+        f"{rd['lost_ticks']} ticks lost; stalled subscriber: daemon dropped "
+        f"{r['daemon_dropped_ticks']} ticks (never waited)"
+    )
     m = r["memory"]
-    print(f"  daemon memory: VmRSS {m.get('vmrss_mb')} MB, peak VmHWM {m.get('vmhwm_mb')} MB; "
-          f"exit status {r['daemon_exit']}")
+    print(
+        f"  daemon memory: VmRSS {m.get('vmrss_mb')} MB, peak VmHWM {m.get('vmhwm_mb')} MB; "
+        f"exit status {r['daemon_exit']}"
+    )
     for w in r["warnings"]:
         print(f"  warning: {w}")
     return 0

@@ -41,8 +41,7 @@ def steal_ms() -> float:
     return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
 
 
-def run_once(arrangement: str, duration_s: int, cpu: int | None, priority: int,
-             interval_us: int) -> dict:
+def run_once(arrangement: str, duration_s: int, cpu: int | None, priority: int, interval_us: int) -> dict:
     """One cyclictest run under ``arrangement`` (pinned to ``cpu``; None: not pinned, only with
     ``global`` or ``none``)."""
     exe = shutil.which("cyclictest")
@@ -58,7 +57,7 @@ def run_once(arrangement: str, duration_s: int, cpu: int | None, priority: int,
     if arrangement != "global":
         cmd.append("--laptop")
     restore: list[tuple[str, str]] = []
-    if arrangement == "this-cpu":             # what the daemon does for a pinned loop
+    if arrangement == "this-cpu":  # what the daemon does for a pinned loop
         restore, warnings = hold_cpu_resume_latency([cpu], 0)
         if not restore:
             raise SystemExit(f"bench_platform: {'; '.join(warnings)}")
@@ -70,8 +69,12 @@ def run_once(arrangement: str, duration_s: int, cpu: int | None, priority: int,
         release_cpu_resume_latency(restore)
     if r.returncode != 0:
         raise SystemExit(f"bench_platform: {' '.join(cmd)} failed: {(r.stderr or r.stdout)[-300:]}")
-    return {"arrangement": arrangement, "cmd": " ".join(cmd),
-            **parse_cyclictest(r.stdout, duration_s, interval_us), "steal_ms": round(s1 - s0, 1)}
+    return {
+        "arrangement": arrangement,
+        "cmd": " ".join(cmd),
+        **parse_cyclictest(r.stdout, duration_s, interval_us),
+        "steal_ms": round(s1 - s0, 1),
+    }
 
 
 def parse_cyclictest(stdout: str, duration_s: float, interval_us: int) -> dict:
@@ -95,11 +98,20 @@ def parse_cyclictest(stdout: str, duration_s: float, interval_us: int) -> dict:
     late_ge = int(n[us >= interval_us].sum()) + overflow
     skipped = max(0, expected - total)
     missed = late_ge + skipped
-    return {"samples": total, "p50_us": pct(0.5), "p90_us": pct(0.9), "p99_us": pct(0.99),
-            "max_us": float(mx.group(1)) if mx else float(us[n > 0].max()),
-            "ge_1ms": int(n[us >= 1000].sum()) + overflow, "ge_5ms": int(n[us >= 5000].sum()) + overflow,
-            "expected_samples": expected, "late_ge_interval": late_ge, "skipped": skipped,
-            "missed_periods": missed, "missed_pct": 100.0 * missed / max(expected, 1)}
+    return {
+        "samples": total,
+        "p50_us": pct(0.5),
+        "p90_us": pct(0.9),
+        "p99_us": pct(0.99),
+        "max_us": float(mx.group(1)) if mx else float(us[n > 0].max()),
+        "ge_1ms": int(n[us >= 1000].sum()) + overflow,
+        "ge_5ms": int(n[us >= 5000].sum()) + overflow,
+        "expected_samples": expected,
+        "late_ge_interval": late_ge,
+        "skipped": skipped,
+        "missed_periods": missed,
+        "missed_pct": 100.0 * missed / max(expected, 1),
+    }
 
 
 def main(argv=None) -> int:
@@ -113,28 +125,38 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.cpu not in os.sched_getaffinity(0):
-        raise SystemExit(f"bench_platform: --cpu {args.cpu}: this machine has CPUs "
-                         f"{sorted(os.sched_getaffinity(0))}")
+        raise SystemExit(
+            f"bench_platform: --cpu {args.cpu}: this machine has CPUs {sorted(os.sched_getaffinity(0))}"
+        )
     order = args.only or list(ARRANGEMENTS)
     runs = []
     for k in range(args.rounds):
         for a in order:
-            print(f"bench_platform: round {k + 1}/{args.rounds}, {a}, {args.duration} s",
-                  file=sys.stderr, flush=True)
+            print(
+                f"bench_platform: round {k + 1}/{args.rounds}, {a}, {args.duration} s",
+                file=sys.stderr,
+                flush=True,
+            )
             r = run_once(a, args.duration, args.cpu, args.priority, args.interval_us)
             r["round"] = k + 1
             runs.append(r)
     if args.json:
         print(json.dumps(runs, indent=2))
         return 0
-    print(f"cyclictest alone, SCHED_FIFO {args.priority}, cpu {args.cpu}, {args.interval_us} us, "
-          f"{args.duration} s per run, {args.rounds} rounds taking turns")
-    print(f"{'round':>5} {'PM QoS':9} {'p50':>5} {'p90':>5} {'p99':>6} {'max':>7} {'>=1ms':>6} "
-          f"{'>=5ms':>6} {'missed %':>9} {'steal ms':>9}")
+    print(
+        f"cyclictest alone, SCHED_FIFO {args.priority}, cpu {args.cpu}, {args.interval_us} us, "
+        f"{args.duration} s per run, {args.rounds} rounds taking turns"
+    )
+    print(
+        f"{'round':>5} {'PM QoS':9} {'p50':>5} {'p90':>5} {'p99':>6} {'max':>7} {'>=1ms':>6} "
+        f"{'>=5ms':>6} {'missed %':>9} {'steal ms':>9}"
+    )
     for r in runs:
-        print(f"{r['round']:5d} {r['arrangement']:9} {r['p50_us']:5.0f} {r['p90_us']:5.0f} "
-              f"{r['p99_us']:6.0f} {r['max_us']:7.0f} {r['ge_1ms']:6d} {r['ge_5ms']:6d} "
-              f"{r['missed_pct']:9.3f} {r['steal_ms']:9.0f}")
+        print(
+            f"{r['round']:5d} {r['arrangement']:9} {r['p50_us']:5.0f} {r['p90_us']:5.0f} "
+            f"{r['p99_us']:6.0f} {r['max_us']:7.0f} {r['ge_1ms']:6d} {r['ge_5ms']:6d} "
+            f"{r['missed_pct']:9.3f} {r['steal_ms']:9.0f}"
+        )
     return 0
 
 

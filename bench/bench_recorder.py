@@ -31,8 +31,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_dashboard import cpu_s, phase  # noqa: E402
 from bench_loop import SINE, bench_config  # noqa: E402
-from ssgmt_rt.cli.daemon import (ensure_sim_calibration, start_daemon_process,  # noqa: E402
-                                 stop_daemon_process, wait_ready)
+from ssgmt_rt.cli.daemon import (  # noqa: E402
+    ensure_sim_calibration,
+    start_daemon_process,
+    stop_daemon_process,
+    wait_ready,
+)
 from ssgmt_rt.service.client import Client  # noqa: E402
 
 
@@ -61,9 +65,24 @@ def main(argv=None) -> int:
         client.stop()
         time.sleep(0.5)
         log = open(work / "recorder.log", "w")
-        rec = subprocess.Popen(["nice", "-n", "5", sys.executable, "-m", "ssgmt_rt", "recorder", "--config",
-                                str(cfg_path), "--dir", str(folder)], stdout=log, stderr=subprocess.STDOUT,
-                               env=env)
+        rec = subprocess.Popen(
+            [
+                "nice",
+                "-n",
+                "5",
+                sys.executable,
+                "-m",
+                "ssgmt_rt",
+                "recorder",
+                "--config",
+                str(cfg_path),
+                "--dir",
+                str(folder),
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
         status_file = work / "run" / "recorder.json"
         end = time.monotonic() + 60
         while not status_file.exists() and time.monotonic() < end:
@@ -82,13 +101,23 @@ def main(argv=None) -> int:
 
         runs = sorted(folder.glob("*-track.h5"))
         with h5py.File(runs[-1], "r") as f:
-            rows, gaps, gap_ticks = int(f["columns/tick"].shape[0]), int(f.attrs["gap_count"]), int(f.attrs["gap_ticks"])
-        result["recorder"] = {"cpu_percent_of_one_core": round(100 * cpu, 1), "run_rows": rows,
-                              "run_gaps": gaps, "run_gap_ticks": gap_ticks,
-                              "run_bytes": runs[-1].stat().st_size,
-                              "bytes_per_tick": round(runs[-1].stat().st_size / max(rows, 1), 1),
-                              "lost_ticks": st["lost_ticks"], "lost_frames": st["lost_frames"],
-                              "max_lag_ms": round(1e3 * st["max_lag_s"], 1), "warning": st["warning"]}
+            rows, gaps, gap_ticks = (
+                int(f["columns/tick"].shape[0]),
+                int(f.attrs["gap_count"]),
+                int(f.attrs["gap_ticks"]),
+            )
+        result["recorder"] = {
+            "cpu_percent_of_one_core": round(100 * cpu, 1),
+            "run_rows": rows,
+            "run_gaps": gaps,
+            "run_gap_ticks": gap_ticks,
+            "run_bytes": runs[-1].stat().st_size,
+            "bytes_per_tick": round(runs[-1].stat().st_size / max(rows, 1), 1),
+            "lost_ticks": st["lost_ticks"],
+            "lost_frames": st["lost_frames"],
+            "max_lag_ms": round(1e3 * st["max_lag_s"], 1),
+            "warning": st["warning"],
+        }
     finally:
         if rec is not None and rec.poll() is None:
             rec.kill()
@@ -99,12 +128,23 @@ def main(argv=None) -> int:
         return 0
     r = result["recorder"]
     print(f"recorder at {args.rate:g} Hz, {args.duration:g} s per phase:")
-    print(f"  recorder CPU   {r['cpu_percent_of_one_core']} % of one core; run file {r['run_rows']} rows, "
-          f"{r['run_gaps']} gaps ({r['run_gap_ticks']} ticks), {r['bytes_per_tick']} B/tick; lost "
-          f"{r['lost_ticks']} ticks / {r['lost_frames']} frames; max lag {r['max_lag_ms']} ms")
+    print(
+        f"  recorder CPU   {r['cpu_percent_of_one_core']} % of one core; run file {r['run_rows']} rows, "
+        f"{r['run_gaps']} gaps ({r['run_gap_ticks']} ticks), {r['bytes_per_tick']} B/tick; lost "
+        f"{r['lost_ticks']} ticks / {r['lost_frames']} frames; max lag {r['max_lag_ms']} ms"
+    )
     print(f"  {'daemon':24s} {'without':>12s} {'with':>12s}")
-    for k in ("ticks", "lost_ticks", "seq_gaps", "misses", "daemon_dropped_ticks", "late_us_p50",
-              "late_us_p99", "late_us_max", "fault"):
+    for k in (
+        "ticks",
+        "lost_ticks",
+        "seq_gaps",
+        "misses",
+        "daemon_dropped_ticks",
+        "late_us_p50",
+        "late_us_p99",
+        "late_us_max",
+        "fault",
+    ):
         print(f"  {k:24s} {str(result['without'][k]):>12s} {str(result['with'][k]):>12s}")
     return 0
 

@@ -76,12 +76,16 @@ def measure(ticks: int, config: str | None) -> tuple[object, dict[str, dict[str,
     rig = SimRig.from_file(config)
     rig.open(PERIOD_S)
     rig.enable_output(True)
-    bench(rig, np.full(500, 0.5))                       # warm-up (buffers, caches)
+    bench(rig, np.full(500, 0.5))  # warm-up (buffers, caches)
     out = {}
     for name, cur in profiles(ticks, np.random.default_rng(0)).items():
         us, cpu = bench(rig, cur)
-        out[name] = {"median": float(np.median(us)), "mean": float(us.mean()),
-                     "p99": float(np.percentile(us, 99)), "cpu": cpu}
+        out[name] = {
+            "median": float(np.median(us)),
+            "mean": float(us.mean()),
+            "p99": float(np.percentile(us, 99)),
+            "cpu": cpu,
+        }
     return rig, out
 
 
@@ -107,6 +111,7 @@ def parts(ticks: int, config: str | None, profile: str) -> None:
             out = fn(*a, **kw)
             spent[label] += clock() - t0
             return out
+
         setattr(owner, attr, wrapper)
 
     timed(rig.amplifier, "step_values", "amplifier (drivers/sim/amplifier.py)")
@@ -129,8 +134,10 @@ def parts(ticks: int, config: str | None, profile: str) -> None:
         write(c)
         read()
     total = (clock() - t0) / ticks / 1e3
-    print(f"sim rig, profile {profile!r}: process CPU us per tick over {ticks} ticks; load average "
-          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(
+        f"sim rig, profile {profile!r}: process CPU us per tick over {ticks} ticks; load average "
+        f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+    )
     for label, ns in sorted(spent.items(), key=lambda kv: -kv[1]):
         print(f"  {label:44s} {ns / ticks / 1e3:6.1f}")
     rest = total - sum(spent.values()) / ticks / 1e3
@@ -151,10 +158,17 @@ def sample_runs(ticks: int) -> dict[str, list[list[float]]]:
     from drivers.sim.rig import SimRig, load_sim_config
 
     cfg = load_sim_config()
-    variants = dict(zip(VARIANTS, (
-        cfg, replace(cfg, variation=0.1, seed=3),
-        replace(cfg, sensing=replace(cfg.sensing, drive_coupling=1.0, noise_v_per_rthz=1e-7)),
-        replace(cfg, command_ramp=False, ambient_c=40.0))))
+    variants = dict(
+        zip(
+            VARIANTS,
+            (
+                cfg,
+                replace(cfg, variation=0.1, seed=3),
+                replace(cfg, sensing=replace(cfg.sensing, drive_coupling=1.0, noise_v_per_rthz=1e-7)),
+                replace(cfg, command_ramp=False, ambient_c=40.0),
+            ),
+        )
+    )
     out = {}
     for vname, c in variants.items():
         for pname, cur in profiles(ticks, np.random.default_rng(0)).items():
@@ -166,8 +180,9 @@ def sample_runs(ticks: int) -> dict[str, list[list[float]]]:
                 if k == ticks // 2:
                     rig.set_load_force_n(20.0)
                 rig.write(i if k < ticks - ticks // 15 else 2.5)
-                rows.append([float(v) for v in astuple(rig.read())]
-                            + [rig.true_displacement_m(), rig.temperature_c()])
+                rows.append(
+                    [float(v) for v in astuple(rig.read())] + [rig.true_displacement_m(), rig.temperature_c()]
+                )
             out[f"{vname} / {pname}"] = rows
     return out
 
@@ -178,18 +193,26 @@ def same_as(args) -> int:
     fields = [f for f in Sample.__slots__] + ["true displacement", "rod temperature"]
     here = Path(__file__).resolve()
     tree = Path(args.same_as).resolve()
-    done = subprocess.run([sys.executable, str(here), "--sample-json", "--ticks", str(args.ticks)],
-                          cwd=tree, env=dict(os.environ, PYTHONPATH=str(tree)),
-                          capture_output=True, text=True)
+    done = subprocess.run(
+        [sys.executable, str(here), "--sample-json", "--ticks", str(args.ticks)],
+        cwd=tree,
+        env=dict(os.environ, PYTHONPATH=str(tree)),
+        capture_output=True,
+        text=True,
+    )
     if done.returncode != 0:
         print(done.stderr, file=sys.stderr)
         return 1
     theirs = json.loads(done.stdout)
     ours = sample_runs(args.ticks)
-    print(f"sim rig: this tree against {tree}, {len(ours)} runs of {args.ticks} ticks "
-          f"({len(VARIANTS)} configurations x {len(ours) // len(VARIANTS)} profiles)")
-    print(f"{'field':22s} {'runs bit-identical':>18s} {'max |difference|':>17s}   "
-          f"by configuration: " + ", ".join(VARIANTS))
+    print(
+        f"sim rig: this tree against {tree}, {len(ours)} runs of {args.ticks} ticks "
+        f"({len(VARIANTS)} configurations x {len(ours) // len(VARIANTS)} profiles)"
+    )
+    print(
+        f"{'field':22s} {'runs bit-identical':>18s} {'max |difference|':>17s}   "
+        f"by configuration: " + ", ".join(VARIANTS)
+    )
     for j, name in enumerate(fields):
         same, worst = 0, dict.fromkeys(VARIANTS, 0.0)
         for key, rows in ours.items():
@@ -206,8 +229,10 @@ def same_as(args) -> int:
 
 
 def row(label: str, name: str, f: dict[str, float]) -> str:
-    return (f"{label}{name:22s} {f['median']:10.1f} {f['mean']:9.1f} {f['p99']:8.1f} {f['cpu']:7.1f} "
-            f"{PERIOD_S * 1e6 / f['mean']:12.1f}")
+    return (
+        f"{label}{name:22s} {f['median']:10.1f} {f['mean']:9.1f} {f['p99']:8.1f} {f['cpu']:7.1f} "
+        f"{PERIOD_S * 1e6 / f['mean']:12.1f}"
+    )
 
 
 def side_by_side(args) -> int:
@@ -225,12 +250,16 @@ def side_by_side(args) -> int:
     if runs is None:
         return 1
     load1 = os.getloadavg()[0]
-    print(f"sim rig side by side: {args.ticks} ticks per profile, {args.rounds} rounds (fresh process "
-          f"per tree and round, trees in turn), median over rounds; load average {load0:.1f} -> "
-          f"{load1:.1f} on {os.cpu_count()} cores")
+    print(
+        f"sim rig side by side: {args.ticks} ticks per profile, {args.rounds} rounds (fresh process "
+        f"per tree and round, trees in turn), median over rounds; load average {load0:.1f} -> "
+        f"{load1:.1f} on {os.cpu_count()} cores"
+    )
     width = max(len(label) for label in runs) + 2
-    print(f"{'tree':{width}s}{'profile':22s} {'median us':>10s} {'mean us':>9s} {'p99 us':>8s} "
-          f"{'cpu us':>7s} {'x real time':>12s}")
+    print(
+        f"{'tree':{width}s}{'profile':22s} {'median us':>10s} {'mean us':>9s} {'p99 us':>8s} "
+        f"{'cpu us':>7s} {'x real time':>12s}"
+    )
     for name in runs[trees[0][0]][0]:
         for label, rounds in runs.items():
             f = {c: statistics.median(r[name][c] for r in rounds) for c in COLUMNS}
@@ -242,13 +271,27 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=10_000)
     ap.add_argument("--config", default=None)
-    ap.add_argument("--against", action="append", default=[], metavar="DIR",
-                    help="another source tree to measure side by side (repeatable)")
+    ap.add_argument(
+        "--against",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="another source tree to measure side by side (repeatable)",
+    )
     ap.add_argument("--rounds", type=int, default=3, help="rounds with --against")
-    ap.add_argument("--parts", metavar="PROFILE", nargs="?", const="sine 3 Hz 0.4 A",
-                    help="time each device model inside the tick for one profile (default the sine)")
-    ap.add_argument("--same-as", metavar="DIR", help="compare every Sample field of a set of runs "
-                    "with another source tree's (are the results unchanged?)")
+    ap.add_argument(
+        "--parts",
+        metavar="PROFILE",
+        nargs="?",
+        const="sine 3 Hz 0.4 A",
+        help="time each device model inside the tick for one profile (default the sine)",
+    )
+    ap.add_argument(
+        "--same-as",
+        metavar="DIR",
+        help="compare every Sample field of a set of runs "
+        "with another source tree's (are the results unchanged?)",
+    )
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--sample-json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -270,11 +313,15 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"sim rig: {rig.config.plant_hz:g} Hz plant, {rig.waveform_hz:g} Sa/s waveform, "
-          f"{PERIOD_S * 1e3:g} ms tick, {args.ticks} ticks per profile; load average "
-          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"{'profile':22s} {'median us':>10s} {'mean us':>9s} {'p99 us':>8s} {'cpu us':>7s} "
-          f"{'x real time':>12s}")
+    print(
+        f"sim rig: {rig.config.plant_hz:g} Hz plant, {rig.waveform_hz:g} Sa/s waveform, "
+        f"{PERIOD_S * 1e3:g} ms tick, {args.ticks} ticks per profile; load average "
+        f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+    )
+    print(
+        f"{'profile':22s} {'median us':>10s} {'mean us':>9s} {'p99 us':>8s} {'cpu us':>7s} "
+        f"{'x real time':>12s}"
+    )
     for name, f in out.items():
         print(row("", name, f))
     return 0

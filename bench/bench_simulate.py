@@ -25,7 +25,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
-CODE = r'''
+CODE = r"""
 import json, sys
 from pathlib import Path
 from ssgmt_rt.control.params import load_models
@@ -38,19 +38,29 @@ except ImportError:        # a tree from before the layers were folders (--again
     run_scenario = importlib.import_module("ssgmt_rt." + "simulate").run_scenario
 rep, _ = run_scenario(load_scenario(Path(sys.argv[1])), models=load_models(sys.argv[2]))
 print(json.dumps({"x": rep["sim_speed_x"], "rrms": rep["rrms_pct"], "c50": rep["loop"]["compute_us"]["p50"]}))
-'''
+"""
 
 
 def cached_calibration(scenario: Path) -> str:
-    out = subprocess.run([sys.executable, "-m", "ssgmt_rt.cli", "simulate", str(scenario), "--json"],
-                         cwd=ROOT, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "ssgmt_rt.cli", "simulate", str(scenario), "--json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return json.loads(out.stdout)["calibration"]["path"]
 
 
 def one_run(tree: Path, scenario: Path, cal: str) -> dict:
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    out = subprocess.run([sys.executable, "-c", CODE, str(scenario.resolve()), cal], cwd=tree, env=env,
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CODE, str(scenario.resolve()), cal],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     if out.returncode:
         raise SystemExit(f"bench_simulate: the run in {tree} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -67,15 +77,20 @@ def main() -> None:
     cal = args.calibration or cached_calibration(scenario)
     trees = [ROOT] + ([Path(args.against).resolve()] if args.against else [])
     res: dict[Path, list[dict]] = {t: [] for t in trees}
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; {scenario.name}, "
-          f"parameter file {cal}", flush=True)
+    print(
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; {scenario.name}, "
+        f"parameter file {cal}",
+        flush=True,
+    )
     for _ in range(args.runs):
         for t in trees:
             res[t].append(one_run(t, scenario, cal))
     for t in trees:
         xs = [r["x"] for r in res[t]]
-        print(f"{str(t):24s} sim_speed_x median {statistics.median(xs):5.2f} (runs {', '.join(f'{x:.2f}' for x in xs)}); "
-              f"compute p50 {statistics.median(r['c50'] for r in res[t]):.0f} us; RRMS {res[t][0]['rrms']:.4f} %")
+        print(
+            f"{str(t):24s} sim_speed_x median {statistics.median(xs):5.2f} (runs {', '.join(f'{x:.2f}' for x in xs)}); "
+            f"compute p50 {statistics.median(r['c50'] for r in res[t]):.0f} us; RRMS {res[t][0]['rrms']:.4f} %"
+        )
     if args.against:
         a, b = (statistics.median(r["x"] for r in res[t]) for t in trees)
         print(f"ratio this tree / against: {a / b:.3f}")

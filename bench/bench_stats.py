@@ -33,8 +33,9 @@ print(json.dumps({"summary_us": summary, "record_us": record, "late_p99_us": st.
 
 
 def measure(tree: Path) -> dict:
-    out = subprocess.run([sys.executable, "-c", _MEASURE, str(tree)], capture_output=True, text=True,
-                         check=True, cwd=tree)
+    out = subprocess.run(
+        [sys.executable, "-c", _MEASURE, str(tree)], capture_output=True, text=True, check=True, cwd=tree
+    )
     return json.loads(out.stdout)
 
 
@@ -51,7 +52,7 @@ def main(argv=None) -> int:
     print("best of 7 x 200 summaries / 7 x 100 000 records per round; median over rounds")
     print(f"{'tree':40s} {'summary us':>11s} {'record us':>10s} {'late p99':>9s}")
     for name, rs in rows.items():
-        med = lambda k: sorted(r[k] for r in rs)[len(rs) // 2]      # noqa: E731
+        med = lambda k: sorted(r[k] for r in rs)[len(rs) // 2]  # noqa: E731
         print(f"{name:40s} {med('summary_us'):11.1f} {med('record_us'):10.3f} {med('late_p99_us'):9.1f}")
     return 0
 

@@ -33,8 +33,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_loop import SINE, apply_override, bench_config, proc_memory_mb  # noqa: E402
 from ssgmt_rt.service.client import Client  # noqa: E402
-from ssgmt_rt.cli.daemon import (ensure_sim_calibration, start_daemon_process,  # noqa: E402
-                                      stop_daemon_process, wait_ready)
+from ssgmt_rt.cli.daemon import (  # noqa: E402
+    ensure_sim_calibration,
+    start_daemon_process,
+    stop_daemon_process,
+    wait_ready,
+)
 
 
 def subscriber_main(endpoint: str, duration_s: float) -> int:
@@ -61,10 +65,25 @@ def subscriber_main(endpoint: str, duration_s: float) -> int:
     sub.close()
     ctx.term()
     a = np.array(ages) * 1e3
-    print(json.dumps({"frames": sub.received, "ticks": ticks, "lost_ticks": sub.lost_ticks,
-                      "seq_gaps": sub.gaps, "first_tick": first, "end_tick": last,
-                      "age_ms": {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-                                 "max": float(a.max())} if a.size else None}))
+    print(
+        json.dumps(
+            {
+                "frames": sub.received,
+                "ticks": ticks,
+                "lost_ticks": sub.lost_ticks,
+                "seq_gaps": sub.gaps,
+                "first_tick": first,
+                "end_tick": last,
+                "age_ms": {
+                    "p50": float(np.percentile(a, 50)),
+                    "p99": float(np.percentile(a, 99)),
+                    "max": float(a.max()),
+                }
+                if a.size
+                else None,
+            }
+        )
+    )
     return 0
 
 
@@ -74,18 +93,29 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--priority", type=int, default=0)
-    ap.add_argument("--policy", default="sleep", choices=("sleep", "sleep_spin", "spin"),
-                    help="loop.wait_policy (spin: with --priority 0 only)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config key for the daemon (dotted, YAML value); repeatable")
+    ap.add_argument(
+        "--policy",
+        default="sleep",
+        choices=("sleep", "sleep_spin", "spin"),
+        help="loop.wait_policy (spin: with --priority 0 only)",
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key for the daemon (dotted, YAML value); repeatable",
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None)
     ap.add_argument("--models", default="auto", help="parameter file (default: the cached calibration)")
-    ap.add_argument("--subscriber", default=None, help=argparse.SUPPRESS)   # internal: child mode
+    ap.add_argument("--subscriber", default=None, help=argparse.SUPPRESS)  # internal: child mode
     args = ap.parse_args(argv)
     if not args.subscriber and args.duration <= 4.0:
-        ap.error(f"--duration must be above 4 s (the command round trips are timed over all but its "
-                 f"last 3 s), got {args.duration:g}")
+        ap.error(
+            f"--duration must be above 4 s (the command round trips are timed over all but its "
+            f"last 3 s), got {args.duration:g}"
+        )
     if args.subscriber:
         return subscriber_main(args.subscriber, args.duration)
 
@@ -99,9 +129,14 @@ def main(argv=None) -> int:
     proc, _ = start_daemon_process(cfg, work)
     tel = f"ipc://{work}/run/telemetry.sock"
     client = Client(f"ipc://{work}/run/command.sock", tel, timeout_s=10)
-    result: dict = {"rate_hz": args.rate, "duration_s": args.duration,
-                    "subscribers": args.subscribers, "priority": args.priority,
-                    "policy": args.policy, "overrides": list(args.set)}
+    result: dict = {
+        "rate_hz": args.rate,
+        "duration_s": args.duration,
+        "subscribers": args.subscribers,
+        "priority": args.priority,
+        "policy": args.policy,
+        "overrides": list(args.set),
+    }
     children = []
     try:
         wait_ready(client, proc, timeout_s=3600)
@@ -110,11 +145,15 @@ def main(argv=None) -> int:
         time.sleep(0.5)
         client.track(SINE, label="bench sine 3 Hz")
         time.sleep(1.0)
-        children = [subprocess.Popen([sys.executable, __file__, "--subscriber", tel,
-                                      "--duration", str(args.duration)],
-                                     stdout=subprocess.PIPE, text=True)
-                    for _ in range(args.subscribers)]
-        time.sleep(1.0)                                   # let them connect
+        children = [
+            subprocess.Popen(
+                [sys.executable, __file__, "--subscriber", tel, "--duration", str(args.duration)],
+                stdout=subprocess.PIPE,
+                text=True,
+            )
+            for _ in range(args.subscribers)
+        ]
+        time.sleep(1.0)  # let them connect
         st0 = client.status()
         rtt = {"ping": [], "mode": []}
         end = time.monotonic() + args.duration - 3.0
@@ -137,39 +176,58 @@ def main(argv=None) -> int:
         client.close()
 
     ages = [s["age_ms"] for s in subs if s["age_ms"]]
-    result.update({
-        "per_subscriber": subs,
-        "lost_ticks_total": sum(s["lost_ticks"] for s in subs),
-        "seq_gaps_total": sum(s["seq_gaps"] for s in subs),
-        "age_ms_p99_worst": max(a["p99"] for a in ages) if ages else None,
-        "age_ms_max_worst": max(a["max"] for a in ages) if ages else None,
-        "rtt_ms": {k: {"n": len(v), "p50": 1e3 * float(np.percentile(v, 50)),
-                       "p99": 1e3 * float(np.percentile(v, 99)), "max": 1e3 * float(np.max(v))}
-                   for k, v in rtt.items()},
-        "loop_misses": st1["loop"]["overruns"] - st0["loop"]["overruns"],
-        "loop_ticks": st1["loop"]["ticks"] - st0["loop"]["ticks"],
-        "daemon_dropped_ticks": st1["telemetry"]["ticks_dropped"],
-        "memory": mem, "daemon_exit": proc.returncode,
-    })
+    result.update(
+        {
+            "per_subscriber": subs,
+            "lost_ticks_total": sum(s["lost_ticks"] for s in subs),
+            "seq_gaps_total": sum(s["seq_gaps"] for s in subs),
+            "age_ms_p99_worst": max(a["p99"] for a in ages) if ages else None,
+            "age_ms_max_worst": max(a["max"] for a in ages) if ages else None,
+            "rtt_ms": {
+                k: {
+                    "n": len(v),
+                    "p50": 1e3 * float(np.percentile(v, 50)),
+                    "p99": 1e3 * float(np.percentile(v, 99)),
+                    "max": 1e3 * float(np.max(v)),
+                }
+                for k, v in rtt.items()
+            },
+            "loop_misses": st1["loop"]["overruns"] - st0["loop"]["overruns"],
+            "loop_ticks": st1["loop"]["ticks"] - st0["loop"]["ticks"],
+            "daemon_dropped_ticks": st1["telemetry"]["ticks_dropped"],
+            "memory": mem,
+            "daemon_exit": proc.returncode,
+        }
+    )
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
     r = result
-    print(f"telemetry at {r['rate_hz']:g} Hz to {r['subscribers']} subscriber processes for "
-          f"{r['duration_s']:g} s; loop policy {r['policy']}, priority {r['priority']}"
-          + (f", {' '.join(r['overrides'])}" if r["overrides"] else ""))
+    print(
+        f"telemetry at {r['rate_hz']:g} Hz to {r['subscribers']} subscriber processes for "
+        f"{r['duration_s']:g} s; loop policy {r['policy']}, priority {r['priority']}"
+        + (f", {' '.join(r['overrides'])}" if r["overrides"] else "")
+    )
     for i, s in enumerate(subs):
         a = s["age_ms"] or {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
-        print(f"  sub {i}: {s['frames']} frames, {s['ticks']} ticks, lost {s['lost_ticks']} ticks, "
-              f"{s['seq_gaps']} seq gaps; tick->subscriber p50 {a['p50']:.2f} ms p99 {a['p99']:.2f} ms "
-              f"max {a['max']:.2f} ms")
-    print(f"  all: lost ticks {r['lost_ticks_total']}, sequence gaps {r['seq_gaps_total']}, worst p99 "
-          f"{r['age_ms_p99_worst']:.2f} ms, worst max {r['age_ms_max_worst']:.2f} ms")
+        print(
+            f"  sub {i}: {s['frames']} frames, {s['ticks']} ticks, lost {s['lost_ticks']} ticks, "
+            f"{s['seq_gaps']} seq gaps; tick->subscriber p50 {a['p50']:.2f} ms p99 {a['p99']:.2f} ms "
+            f"max {a['max']:.2f} ms"
+        )
+    print(
+        f"  all: lost ticks {r['lost_ticks_total']}, sequence gaps {r['seq_gaps_total']}, worst p99 "
+        f"{r['age_ms_p99_worst']:.2f} ms, worst max {r['age_ms_max_worst']:.2f} ms"
+    )
     for k, v in r["rtt_ms"].items():
-        print(f"  command round trip {k:5s} ({v['n']}): p50 {v['p50']:.2f} ms  p99 {v['p99']:.2f} ms  "
-              f"max {v['max']:.2f} ms")
-    print(f"  loop: {r['loop_ticks']} ticks, {r['loop_misses']} deadline misses in the window; daemon "
-          f"hand-off drops {r['daemon_dropped_ticks']}; VmRSS {r['memory'].get('vmrss_mb')} MB")
+        print(
+            f"  command round trip {k:5s} ({v['n']}): p50 {v['p50']:.2f} ms  p99 {v['p99']:.2f} ms  "
+            f"max {v['max']:.2f} ms"
+        )
+    print(
+        f"  loop: {r['loop_ticks']} ticks, {r['loop_misses']} deadline misses in the window; daemon "
+        f"hand-off drops {r['daemon_dropped_ticks']}; VmRSS {r['memory'].get('vmrss_mb')} MB"
+    )
     return 0
 
 

@@ -59,11 +59,25 @@ import numpy as np
 from side_by_side import fresh_runs  # noqa: E402  (bench/ is the script's directory)
 
 SINE = {"kind": "sine", "amplitude_um": 20.0, "frequency_hz": 3.0, "offset_um": 40.0}
-PARTS = ("rig read", "rig write", "fault monitor", "supervisor (without the controller)",
-         "controller", "observer + telemetry capture", "gc")
-_TIMED = ("rig read", "rig write", "fault monitor", "supervisor + controller", "controller",
-          "observer + telemetry capture", "gc")
-CHUNK_TICKS = 2000          # fewer than the capture's buffers hold (256 x 10 ticks at 5 kHz)
+PARTS = (
+    "rig read",
+    "rig write",
+    "fault monitor",
+    "supervisor (without the controller)",
+    "controller",
+    "observer + telemetry capture",
+    "gc",
+)
+_TIMED = (
+    "rig read",
+    "rig write",
+    "fault monitor",
+    "supervisor + controller",
+    "controller",
+    "observer + telemetry capture",
+    "gc",
+)
+CHUNK_TICKS = 2000  # fewer than the capture's buffers hold (256 x 10 ticks at 5 kHz)
 
 
 def daemon_config(rate_hz: float, runtime_dir: Path, models: str = "auto") -> dict:
@@ -73,13 +87,23 @@ def daemon_config(rate_hz: float, runtime_dir: Path, models: str = "auto") -> di
     from ssgmt_rt.config import default_config_path, read_yaml
 
     cfg = read_yaml(default_config_path("sim.yaml"))
-    cfg["loop"] = {**(cfg.get("loop") or {}), "rate_hz": rate_hz, "wait_policy": "sleep",
-                   "priority": 0, "cpus": [], "cpu_latency_us": -1, "lock_memory": False,
-                   "max_consecutive_misses": 1_000_000}
+    cfg["loop"] = {
+        **(cfg.get("loop") or {}),
+        "rate_hz": rate_hz,
+        "wait_policy": "sleep",
+        "priority": 0,
+        "cpus": [],
+        "cpu_latency_us": -1,
+        "lock_memory": False,
+        "max_consecutive_misses": 1_000_000,
+    }
     cfg["daemon"] = {**(cfg.get("daemon") or {}), "runtime_dir": str(runtime_dir), "models": models}
     if abs(rate_hz - 1000.0) > 1e-9:
-        cfg["calibration"] = {**(cfg.get("calibration") or {}), "period_s": 1.0 / rate_hz,
-                              "temperatures_c": [22.0]}
+        cfg["calibration"] = {
+            **(cfg.get("calibration") or {}),
+            "period_s": 1.0 / rate_hz,
+            "temperatures_c": [22.0],
+        }
         rig = dict(cfg["rig"])
         rig["lockin"] = {**(rig.get("lockin") or {}), "rate_hz": rate_hz}
         cfg["rig"] = rig
@@ -145,6 +169,7 @@ class Timers:
             out = fn(*a, **kw)
             acc[self.tick] += clock() - t0
             return out
+
         return timed
 
 
@@ -178,10 +203,10 @@ def build(rate_hz: float, models: str, n_stamps: int, timers: Timers | None = No
     d.controller = d.controller_factory(period, caps)
     ctrl = d.controller
     d.mode_names = tuple(getattr(ctrl, "MODES", None) or getattr(ctrl, "modes", None) or ())
-    d.capture = d._make_capture(period)           # encodes each full batch, as in the daemon
-    d.publisher = Publisher(d, d.telemetry_endpoint)          # not started: events queue up
+    d.capture = d._make_capture(period)  # encodes each full batch, as in the daemon
+    d.publisher = Publisher(d, d.telemetry_endpoint)  # not started: events queue up
 
-    def time_parts(sup, monitor) -> None:         # before the tick takes their methods
+    def time_parts(sup, monitor) -> None:  # before the tick takes their methods
         if timers is not None:
             w = timers.wrap
             d.rig.read = w("rig read", d.rig.read)
@@ -192,12 +217,21 @@ def build(rate_hz: float, models: str, n_stamps: int, timers: Timers | None = No
             loop_module.gc = _GcShim(w("gc", gc.collect))
 
     clock = StampClock(n_stamps)
-    pipe = build_pipeline(d.rig, ctrl, caps, period_s=period, supervisor_config=d.sup_cfg,
-                          fault_config=d.fault_cfg, loop_config=d.loop_cfg, clock=clock,
-                          on_event=d.publisher.post_event, on_experiment_done=d._experiment_done,
-                          on_built=time_parts)
+    pipe = build_pipeline(
+        d.rig,
+        ctrl,
+        caps,
+        period_s=period,
+        supervisor_config=d.sup_cfg,
+        fault_config=d.fault_cfg,
+        loop_config=d.loop_cfg,
+        clock=clock,
+        on_event=d.publisher.post_event,
+        on_experiment_done=d._experiment_done,
+        on_built=time_parts,
+    )
     d.sup, d.monitor, d.loop = pipe.supervisor, pipe.monitor, pipe.loop
-    observer = d._make_observer()                 # it reads the supervisor built just now
+    observer = d._make_observer()  # it reads the supervisor built just now
     if timers is not None:
         observer = timers.wrap("observer + telemetry capture", observer)
     d.loop.observer = observer
@@ -213,20 +247,21 @@ def start(d, clock) -> None:
     sup.submit("mode", name="hybrid")
     sup.submit("arm")
     run_ticks(d, clock, int(round(0.5 * rate)), False)
-    sup.submit("track", trajectory=trajectory_from_config(dict(SINE), "trajectory"),
-               label="bench sine 3 Hz")
+    sup.submit("track", trajectory=trajectory_from_config(dict(SINE), "trajectory"), label="bench sine 3 Hz")
     run_ticks(d, clock, int(round(1.5 * rate)), False)
     check_running(d)
 
 
 def check_running(d) -> None:
     if d.sup.state != "running":
-        raise SystemExit(f"bench_tick: the supervisor is {d.sup.state!r}, not running "
-                         f"(fault: {d.sup.fault_cause})")
+        raise SystemExit(
+            f"bench_tick: the supervisor is {d.sup.state!r}, not running (fault: {d.sup.fault_cause})"
+        )
 
 
-def run_ticks(d, clock, ticks: int, measure: bool, timers: Timers | None = None,
-              profile: cProfile.Profile | None = None) -> None:
+def run_ticks(
+    d, clock, ticks: int, measure: bool, timers: Timers | None = None, profile: cProfile.Profile | None = None
+) -> None:
     """``ticks`` ticks in chunks; full telemetry batches and events handed back in between, as
     the publisher thread does. ``measure``: the clock stamps them (and the timers, the profile)."""
     cap, pub = d.capture, d.publisher
@@ -284,8 +319,12 @@ def interleaved(trees: list[tuple[str, Path]], rate_hz: float, models: str, chun
     for label, tree in trees:
         procs[label] = subprocess.Popen(
             [sys.executable, str(here), "--serve", "--rate", str(rate_hz), "--models", models],
-            cwd=tree, env=dict(os.environ, PYTHONPATH=str(tree)), stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE, text=True)
+            cwd=tree,
+            env=dict(os.environ, PYTHONPATH=str(tree)),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
     try:
         for label, p in procs.items():
             if p.stdout.readline().strip() != "ready":
@@ -293,7 +332,7 @@ def interleaved(trees: list[tuple[str, Path]], rate_hz: float, models: str, chun
         got: dict[str, list[dict]] = {label: [] for label in procs}
         order = list(procs)
         for c in range(chunks):
-            for label in (order if c % 2 == 0 else order[::-1]):
+            for label in order if c % 2 == 0 else order[::-1]:
                 p = procs[label]
                 p.stdin.write("run\n")
                 p.stdin.flush()
@@ -307,17 +346,16 @@ def interleaved(trees: list[tuple[str, Path]], rate_hz: float, models: str, chun
 
 
 def _stats(us: np.ndarray) -> dict[str, float]:
-    return {"median": float(np.median(us)), "mean": float(us.mean()),
-            "p99": float(np.percentile(us, 99))}
+    return {"median": float(np.median(us)), "mean": float(us.mean()), "p99": float(np.percentile(us, 99))}
 
 
 def tick_spans(clock: StampClock, chunk_starts: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Wall and CPU µs of each tick whose start and end stamps fall in the same chunk, and which
     stamps those are (a mask over the stamps but the last)."""
-    wall = np.frombuffer(clock.wall, dtype=np.int64)[:clock.i]
-    cpu = np.frombuffer(clock.cpu, dtype=np.int64)[:clock.i]
+    wall = np.frombuffer(clock.wall, dtype=np.int64)[: clock.i]
+    cpu = np.frombuffer(clock.cpu, dtype=np.int64)[: clock.i]
     keep = np.ones(max(clock.i - 1, 0), dtype=bool)
-    for s in chunk_starts:           # the span from a chunk's last stamp to the next's first
+    for s in chunk_starts:  # the span from a chunk's last stamp to the next's first
         if 0 < s <= len(keep):
             keep[s - 1] = False
     return np.diff(wall)[keep] * 1e-3, np.diff(cpu)[keep] * 1e-3, keep
@@ -338,17 +376,19 @@ def measure(rate_hz: float, models: str, n: int) -> dict:
     def sleep_until(deadline_s: float) -> None:
         orig(deadline_s)
         timers.tick = clock2.i - 1 if clock2.on else 0
+
     clock2.sleep_until = sleep_until
     gc.collect()
     try:
         drive(d2, clock2, n, timers)
     finally:
-        loop_module.gc = gc                    # build() timed the loop's collections
+        loop_module.gc = gc  # build() timed the loop's collections
     wall2, _, keep = tick_spans(clock2, starts)
     own_ns = timer_cost_ns()
-    spent = {p: np.array(timers.spent[p][:len(keep)], dtype=float)[keep] for p in _TIMED}
-    spent["supervisor (without the controller)"] = (spent.pop("supervisor + controller")
-                                                    - spent["controller"] + own_ns)
+    spent = {p: np.array(timers.spent[p][: len(keep)], dtype=float)[keep] for p in _TIMED}
+    spent["supervisor (without the controller)"] = (
+        spent.pop("supervisor + controller") - spent["controller"] + own_ns
+    )
     # each part less its timer's own reading (a no-op timed alone); gc only where it ran
     parts = {p: _stats(np.maximum(spent[p] - own_ns * (spent[p] > 0), 0.0) * 1e-3) for p in PARTS}
     d2.rig.close()
@@ -358,8 +398,7 @@ def measure(rate_hz: float, models: str, n: int) -> dict:
     gc.collect()
     drive(d, clock, n)
     wall, cpu, _ = tick_spans(clock, starts)
-    out = {"ticks": int(len(wall)), "total": _stats(wall), "cpu": _stats(cpu),
-           "last_tick": _tracking(d)}
+    out = {"ticks": int(len(wall)), "total": _stats(wall), "cpu": _stats(cpu), "last_tick": _tracking(d)}
     d.rig.close()
     out["parts"] = parts
     out["timed_total"] = _stats(wall2)
@@ -382,9 +421,11 @@ def timer_cost_ns(n: int = 20_000) -> float:
 def _tracking(d) -> dict:
     """The controller's last figures (a check that both trees ran the same thing)."""
     c = d.sup.controller
-    return {"last_error_um": float(getattr(c, "last_error_um", float("nan"))),
-            "last_current_a": float(getattr(c, "last_current_a", float("nan"))),
-            "tick": int(d.loop.tick_index)}
+    return {
+        "last_error_um": float(getattr(c, "last_error_um", float("nan"))),
+        "last_current_a": float(getattr(c, "last_current_a", float("nan"))),
+        "tick": int(d.loop.tick_index),
+    }
 
 
 def profile_run(rate_hz: float, models: str, n: int, top: int) -> None:
@@ -393,18 +434,24 @@ def profile_run(rate_hz: float, models: str, n: int, top: int) -> None:
     drive(d, clock, n, profile=prof)
     s = io.StringIO()
     pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(top)
-    print(f"bench_tick --profile: {n} ticks at {rate_hz:g} Hz, top {top} by own time "
-          f"(cProfile inflates every call; the ranking matters, not the times)")
+    print(
+        f"bench_tick --profile: {n} ticks at {rate_hz:g} Hz, top {top} by own time "
+        f"(cProfile inflates every call; the ranking matters, not the times)"
+    )
     print(s.getvalue())
 
 
 def print_result(label: str, r: dict, rate_hz: float) -> None:
     period_us = 1e6 / rate_hz
-    print(f"{label}whole tick, wall        {r['total']['median']:8.1f} {r['total']['mean']:8.1f} "
-          f"{r['total']['p99']:8.1f}   ({100 * r['total']['mean'] / period_us:.0f} % of the "
-          f"{period_us:g} us period)")
-    print(f"{label}whole tick, thread CPU  {r['cpu']['median']:8.1f} {r['cpu']['mean']:8.1f} "
-          f"{r['cpu']['p99']:8.1f}")
+    print(
+        f"{label}whole tick, wall        {r['total']['median']:8.1f} {r['total']['mean']:8.1f} "
+        f"{r['total']['p99']:8.1f}   ({100 * r['total']['mean'] / period_us:.0f} % of the "
+        f"{period_us:g} us period)"
+    )
+    print(
+        f"{label}whole tick, thread CPU  {r['cpu']['median']:8.1f} {r['cpu']['mean']:8.1f} "
+        f"{r['cpu']['p99']:8.1f}"
+    )
     for p in PARTS:
         f = r["parts"][p]
         print(f"{label}  {p:36s}  {f['median']:8.1f} {f['mean']:8.1f} {f['p99']:8.1f}")
@@ -425,28 +472,36 @@ def side_by_side(args, models: str) -> int:
     # 1. the whole tick, interleaved chunk by chunk
     chunks = interleaved(trees, args.rate, models, args.chunks)
     # 2. the parts, a fresh process per tree and round, trees in turn
-    runs = fresh_runs(here, ["--ticks", str(args.ticks), "--rate", str(args.rate), "--models", models],
-                      trees, args.rounds)
+    runs = fresh_runs(
+        here, ["--ticks", str(args.ticks), "--rate", str(args.rate), "--models", models], trees, args.rounds
+    )
     if runs is None:
         return 1
     load1 = os.getloadavg()[0]
-    print(f"daemon tick side by side at {args.rate:g} Hz, models {models}; load average "
-          f"{load0:.1f} -> {load1:.1f} on {os.cpu_count()} cores")
-    print(f"whole tick: {args.chunks} chunks of {CHUNK_TICKS} ticks per tree, the trees' processes "
-          f"taking turns chunk by chunk")
+    print(
+        f"daemon tick side by side at {args.rate:g} Hz, models {models}; load average "
+        f"{load0:.1f} -> {load1:.1f} on {os.cpu_count()} cores"
+    )
+    print(
+        f"whole tick: {args.chunks} chunks of {CHUNK_TICKS} ticks per tree, the trees' processes "
+        f"taking turns chunk by chunk"
+    )
     print(f"{'':32s}{'median':>9s}{'mean':>9s}{'p99':>9s}  (us per tick)")
     for label, got in chunks.items():
         for what in ("wall", "cpu"):
             f = _stats(np.concatenate([np.asarray(c[what]) for c in got]))
-            print(f"  {label + ', ' + ('wall' if what == 'wall' else 'thread CPU'):30s}"
-                  f"{f['median']:9.1f}{f['mean']:9.1f}{f['p99']:9.1f}")
+            print(
+                f"  {label + ', ' + ('wall' if what == 'wall' else 'thread CPU'):30s}"
+                f"{f['median']:9.1f}{f['mean']:9.1f}{f['p99']:9.1f}"
+            )
     ours = chunks[trees[0][0]]
     for label, _ in trees[1:]:
-        ratios = [float(np.median(a["wall"]) / np.median(b["wall"]))
-                  for a, b in zip(ours, chunks[label])]
+        ratios = [float(np.median(a["wall"]) / np.median(b["wall"])) for a, b in zip(ours, chunks[label])]
         q = np.percentile(ratios, [25, 50, 75])
-        print(f"  this tree / {label}: chunk medians' ratio, median {q[1]:.3f} (quartiles "
-              f"{q[0]:.3f}-{q[2]:.3f})")
+        print(
+            f"  this tree / {label}: chunk medians' ratio, median {q[1]:.3f} (quartiles "
+            f"{q[0]:.3f}-{q[2]:.3f})"
+        )
 
     def med(rounds, *path):
         vals = []
@@ -459,16 +514,19 @@ def side_by_side(args, models: str) -> int:
 
     if not args.rounds:
         return 0
-    print(f"by part: {args.ticks} ticks, {args.rounds} rounds (fresh process per tree and round, "
-          f"trees in turn), median over rounds")
+    print(
+        f"by part: {args.ticks} ticks, {args.rounds} rounds (fresh process per tree and round, "
+        f"trees in turn), median over rounds"
+    )
     print(HEADER)
     for label, rounds in runs.items():
         print(f"{label}:")
-        agg = {"total": {s: med(rounds, "total", s) for s in ("median", "mean", "p99")},
-               "cpu": {s: med(rounds, "cpu", s) for s in ("median", "mean", "p99")},
-               "parts": {p: {s: med(rounds, "parts", p, s) for s in ("median", "mean", "p99")}
-                         for p in PARTS},
-               "bookkeeping": med(rounds, "bookkeeping")}
+        agg = {
+            "total": {s: med(rounds, "total", s) for s in ("median", "mean", "p99")},
+            "cpu": {s: med(rounds, "cpu", s) for s in ("median", "mean", "p99")},
+            "parts": {p: {s: med(rounds, "parts", p, s) for s in ("median", "mean", "p99")} for p in PARTS},
+            "bookkeeping": med(rounds, "bookkeeping"),
+        }
         print_result("", agg, args.rate)
         checks = {json.dumps(r["last_tick"], sort_keys=True) for r in rounds}
         print(f"  controller at the last tick: {' / '.join(sorted(checks))}")
@@ -479,21 +537,40 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=5000.0, help="loop rate (Hz)")
     ap.add_argument("--ticks", type=int, default=20_000, help="measured ticks")
-    ap.add_argument("--models", default="auto", help="parameter file (default: the daemon's "
-                    "cached calibration at this rate, made now if missing)")
-    ap.add_argument("--against", action="append", default=[], metavar="DIR",
-                    help="another source tree to measure side by side (repeatable)")
+    ap.add_argument(
+        "--models",
+        default="auto",
+        help="parameter file (default: the daemon's cached calibration at this rate, made now if missing)",
+    )
+    ap.add_argument(
+        "--against",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="another source tree to measure side by side (repeatable)",
+    )
     ap.add_argument("--rounds", type=int, default=3, help="rounds of the parts with --against")
-    ap.add_argument("--chunks", type=int, default=20, help=f"chunks of {CHUNK_TICKS} ticks per "
-                    "tree for the interleaved whole tick with --against")
+    ap.add_argument(
+        "--chunks",
+        type=int,
+        default=20,
+        help=f"chunks of {CHUNK_TICKS} ticks per tree for the interleaved whole tick with --against",
+    )
     ap.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--profile", type=int, nargs="?", const=30, metavar="N",
-                    help="print the top N cProfile entries (default 30)")
+    ap.add_argument(
+        "--profile",
+        type=int,
+        nargs="?",
+        const=30,
+        metavar="N",
+        help="print the top N cProfile entries (default 30)",
+    )
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.ticks < 100 or args.rounds < 0 or args.chunks < 1:
-        ap.error("--ticks must be >= 100, --rounds >= 0 (0: with --against, the whole tick only) "
-                 "and --chunks >= 1")
+        ap.error(
+            "--ticks must be >= 100, --rounds >= 0 (0: with --against, the whole tick only) and --chunks >= 1"
+        )
     models = resolve_models(args.rate, args.models)
     if args.serve:
         return serve(args.rate, models)
@@ -506,13 +583,17 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(r))
         return 0
-    print(f"daemon tick at {args.rate:g} Hz in simulated time: {r['ticks']} ticks tracking the 3 Hz "
-          f"20 um sine (hybrid); models {models}; load average {os.getloadavg()[0]:.1f} on "
-          f"{os.cpu_count()} cores")
+    print(
+        f"daemon tick at {args.rate:g} Hz in simulated time: {r['ticks']} ticks tracking the 3 Hz "
+        f"20 um sine (hybrid); models {models}; load average {os.getloadavg()[0]:.1f} on "
+        f"{os.cpu_count()} cores"
+    )
     print(HEADER)
     print_result("", r, args.rate)
-    print(f"  (the timed run's whole tick: mean {r['timed_total']['mean']:.1f} us, the timers' "
-          f"own cost included)")
+    print(
+        f"  (the timed run's whole tick: mean {r['timed_total']['mean']:.1f} us, the timers' "
+        f"own cost included)"
+    )
     return 0
 
 

@@ -24,17 +24,18 @@ import numpy as np
 RUN_BINS = (1, 2, 5, 20, 100, 1000)
 
 
-def analyse(path: str, period_us: float, phases: list[int], top: int = 4,
-            window_s: float = 2.0) -> None:
+def analyse(path: str, period_us: float, phases: list[int], top: int = 4, window_s: float = 2.0) -> None:
     d = np.load(path)
     tick, late, comp = d["tick"], d["late_us"], d["compute_us"]
     miss = (late + comp) > period_us
     n_miss = int(miss.sum())
-    print(f"{path}: {len(tick)} ticks, {n_miss} missed ({100 * n_miss / max(len(tick), 1):.3f} %); "
-          f"compute p50/p90/p99 {np.percentile(comp, 50):.1f}/{np.percentile(comp, 90):.1f}/"
-          f"{np.percentile(comp, 99):.1f} us, late p50/p90/p99 {np.percentile(late, 50):.1f}/"
-          f"{np.percentile(late, 90):.1f}/{np.percentile(late, 99):.1f} us; "
-          f"{int((late > 1000).sum())} ticks woke > 1 ms late")
+    print(
+        f"{path}: {len(tick)} ticks, {n_miss} missed ({100 * n_miss / max(len(tick), 1):.3f} %); "
+        f"compute p50/p90/p99 {np.percentile(comp, 50):.1f}/{np.percentile(comp, 90):.1f}/"
+        f"{np.percentile(comp, 99):.1f} us, late p50/p90/p99 {np.percentile(late, 50):.1f}/"
+        f"{np.percentile(late, 90):.1f}/{np.percentile(late, 99):.1f} us; "
+        f"{int((late > 1000).sum())} ticks woke > 1 ms late"
+    )
     if n_miss:
         edges = np.diff(np.concatenate([[0], miss.astype(np.int8), [0]]))
         lens = np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
@@ -47,26 +48,33 @@ def analyse(path: str, period_us: float, phases: list[int], top: int = 4,
         starts = np.flatnonzero(edges == 1)
         iso_ticks = tick[starts[lens == 1]]
         if phases:
-            print(f"  isolated misses: {len(iso_ticks)}; on phase 0 of "
-                  + ", ".join(f"mod {m}: {int((iso_ticks % m == 0).sum())}" for m in phases))
+            print(
+                f"  isolated misses: {len(iso_ticks)}; on phase 0 of "
+                + ", ".join(f"mod {m}: {int((iso_ticks % m == 0).sum())}" for m in phases)
+            )
         win = ((tick - tick[0]) * period_us * 1e-6 // window_s).astype(np.int64)
         per_win = np.bincount(win[miss], minlength=int(win[-1]) + 1)
         busiest = np.argsort(per_win)[::-1][:3]
         outside = int(per_win[per_win < 100].sum())
-        print(f"  per {window_s:g} s window: busiest "
-              + ", ".join(f"{int(per_win[w])} at {w * window_s:g} s" for w in busiest)
-              + f"; outside windows with 100+ misses: {outside} "
-              f"({100 * outside / max(len(tick), 1):.3f} % of ticks)")
+        print(
+            f"  per {window_s:g} s window: busiest "
+            + ", ".join(f"{int(per_win[w])} at {w * window_s:g} s" for w in busiest)
+            + f"; outside windows with 100+ misses: {outside} "
+            f"({100 * outside / max(len(tick), 1):.3f} % of ticks)"
+        )
     for m in phases:
         ph = tick % m
         med_c = np.array([np.median(comp[ph == p]) for p in range(m)])
         med_l = np.array([np.median(late[ph == p]) for p in range(m)])
         share = np.array([miss[ph == p].mean() for p in range(m)])
         worst = np.argsort(share)[::-1][:top]
-        cells = ", ".join(f"{int(p)}: {100 * share[p]:.0f} % (compute {med_c[p]:.0f}, late "
-                          f"{med_l[p]:.0f})" for p in worst)
-        print(f"  phase mod {m}: typical compute {np.median(med_c):.0f} us, late "
-              f"{np.median(med_l):.0f} us; most missed {cells}")
+        cells = ", ".join(
+            f"{int(p)}: {100 * share[p]:.0f} % (compute {med_c[p]:.0f}, late {med_l[p]:.0f})" for p in worst
+        )
+        print(
+            f"  phase mod {m}: typical compute {np.median(med_c):.0f} us, late "
+            f"{np.median(med_l):.0f} us; most missed {cells}"
+        )
 
 
 def main(argv=None) -> int:

@@ -20,9 +20,11 @@ import re
 import sys
 from collections import defaultdict
 
-SWITCH = re.compile(r"^\s*(\d+)\s+\[(\d+)\]\s+([\d.]+):\s+sched:sched_switch:\s+prev_comm=(.*?) "
-                    r"prev_pid=(\d+) prev_prio=(\d+) prev_state=(\S+) ==> next_comm=(.*?) "
-                    r"next_pid=(\d+) next_prio=(\d+)")
+SWITCH = re.compile(
+    r"^\s*(\d+)\s+\[(\d+)\]\s+([\d.]+):\s+sched:sched_switch:\s+prev_comm=(.*?) "
+    r"prev_pid=(\d+) prev_prio=(\d+) prev_state=(\S+) ==> next_comm=(.*?) "
+    r"next_pid=(\d+) next_prio=(\d+)"
+)
 
 
 def parse(path: str) -> list[tuple]:
@@ -31,11 +33,13 @@ def parse(path: str) -> list[tuple]:
         for line in f:
             m = SWITCH.match(line)
             if m:
-                events.append((float(m[3]), int(m[2]), m[4], int(m[5]), int(m[6]), m[7],
-                               m[8], int(m[9]), int(m[10])))
+                events.append(
+                    (float(m[3]), int(m[2]), m[4], int(m[5]), int(m[6]), m[7], m[8], int(m[9]), int(m[10]))
+                )
     if not events:
-        raise SystemExit(f"sched_gaps: no sched:sched_switch lines in {path} (perf script -F "
-                         f"tid,cpu,time,event,trace)")
+        raise SystemExit(
+            f"sched_gaps: no sched:sched_switch lines in {path} (perf script -F tid,cpu,time,event,trace)"
+        )
     events.sort()
     return events
 
@@ -44,8 +48,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("trace", help="perf script output with sched:sched_switch events")
     ap.add_argument("--top", type=int, default=6)
-    ap.add_argument("--comm", action="append", default=None,
-                    help="threads to report by command name (default: every real-time thread)")
+    ap.add_argument(
+        "--comm",
+        action="append",
+        default=None,
+        help="threads to report by command name (default: every real-time thread)",
+    )
     args = ap.parse_args(argv)
     ev = parse(args.trace)
     t0 = ev[0][0]
@@ -56,23 +64,26 @@ def main(argv=None) -> int:
         by_cpu[e[1]].append(e[0])
     for cpu in sorted(by_cpu):
         t = by_cpu[cpu]
-        gaps = sorted(((t[i + 1] - t[i], t[i]) for i in range(len(t) - 1)), reverse=True)[:args.top]
-        print(f"cpu {cpu}: longest without a switch: "
-              + ", ".join(f"{g * 1e3:.1f} ms at {s - t0:.3f} s" for g, s in gaps))
+        gaps = sorted(((t[i + 1] - t[i], t[i]) for i in range(len(t) - 1)), reverse=True)[: args.top]
+        print(
+            f"cpu {cpu}: longest without a switch: "
+            + ", ".join(f"{g * 1e3:.1f} ms at {s - t0:.3f} s" for g, s in gaps)
+        )
 
     on_since: dict[int, float] = {}
     off_since: dict[int, tuple[float, str]] = {}
     on_spans: dict[int, list] = defaultdict(list)
     off_spans: dict[int, list] = defaultdict(list)
     names: dict[int, str] = {}
-    best: dict[int, int] = {}        # the highest priority a thread was seen at (kernel prio, lower)
+    best: dict[int, int] = {}  # the highest priority a thread was seen at (kernel prio, lower)
 
     def name(pid: int, comm: str, prio: int) -> str:
         best[pid] = min(prio, best.get(pid, prio))
         p = best[pid]
         return f"{comm}[{pid}] " + (f"SCHED_FIFO {99 - p}" if p < 100 else "normal")
+
     for t, cpu, pcomm, ppid, pprio, pstate, ncomm, npid, nprio in ev:
-        rt_prev, rt_next = pprio < 100, nprio < 100     # kernel prio < 100: SCHED_FIFO/RR
+        rt_prev, rt_next = pprio < 100, nprio < 100  # kernel prio < 100: SCHED_FIFO/RR
         if ppid and (args.comm is None and rt_prev or args.comm and pcomm in args.comm):
             names[ppid] = name(ppid, pcomm, pprio)
             if ppid in on_since:
@@ -85,14 +96,16 @@ def main(argv=None) -> int:
                 ts, st = off_since.pop(npid)
                 off_spans[npid].append((t - ts, ts, st))
     for pid in sorted(names, key=lambda p: names[p]):
-        on = sorted(on_spans[pid], reverse=True)[:args.top]
-        off = sorted(off_spans[pid], reverse=True)[:args.top]
+        on = sorted(on_spans[pid], reverse=True)[: args.top]
+        off = sorted(off_spans[pid], reverse=True)[: args.top]
         if not on and not off:
             continue
         print(f"{names[pid]}:")
         print("  longest on a CPU:  " + ", ".join(f"{d * 1e3:.2f} ms (cpu {c})" for d, _, c in on))
-        print("  longest off a CPU: " + ", ".join(f"{d * 1e3:.2f} ms at {s - t0:.3f} s ({st})"
-                                                   for d, s, st in off))
+        print(
+            "  longest off a CPU: "
+            + ", ".join(f"{d * 1e3:.2f} ms at {s - t0:.3f} s ({st})" for d, s, st in off)
+        )
     return 0
 
 

@@ -9,8 +9,9 @@ import sys
 from pathlib import Path
 
 
-def fresh_runs(script: Path, args: list[str], trees: list[tuple[str, Path]],
-               rounds: int) -> dict[str, list[dict]] | None:
+def fresh_runs(
+    script: Path, args: list[str], trees: list[tuple[str, Path]], rounds: int
+) -> dict[str, list[dict]] | None:
     """``python SCRIPT --json ARGS`` in each tree (its directory as cwd and PYTHONPATH), a fresh
     process per tree and round, the trees taking turns for ``rounds`` rounds: each tree's runs,
     their JSON output in order. None, after printing the failed run's stderr, if one fails."""
@@ -18,8 +19,13 @@ def fresh_runs(script: Path, args: list[str], trees: list[tuple[str, Path]],
     for _ in range(rounds):
         for label, tree in trees:
             env = dict(os.environ, PYTHONPATH=str(tree))
-            done = subprocess.run([sys.executable, str(script), "--json", *args], cwd=tree, env=env,
-                                  capture_output=True, text=True)
+            done = subprocess.run(
+                [sys.executable, str(script), "--json", *args],
+                cwd=tree,
+                env=env,
+                capture_output=True,
+                text=True,
+            )
             if done.returncode != 0:
                 print(done.stderr, file=sys.stderr)
                 return None

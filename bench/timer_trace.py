@@ -39,8 +39,8 @@ def analyse(lines, comm: str = "cyclictest") -> list[dict]:
     """Wake-ups of the ``comm`` thread at a real-time or normal priority from a tracefs text trace:
     one dict per wake-up with ``t_s`` (trace clock), ``cpu``, ``irq_delay_us``, ``sched_delay_us``,
     ``interrupted`` (the task the interrupt came in) and ``prev`` (the task switched out)."""
-    armed: dict[str, tuple[int, int]] = {}     # hrtimer -> (softexpires ns, the arming thread)
-    fired: dict[int, tuple[float, float, str]] = {}   # thread -> (trace time, irq delay ns, task)
+    armed: dict[str, tuple[int, int]] = {}  # hrtimer -> (softexpires ns, the arming thread)
+    fired: dict[int, tuple[float, float, str]] = {}  # thread -> (trace time, irq delay ns, task)
     out = []
     for ln in lines:
         m = LINE.match(ln)
@@ -65,10 +65,18 @@ def analyse(lines, comm: str = "cyclictest") -> list[dict]:
             nxt = re.search(r"prev_comm=(\S+) .*next_comm=(\S+) next_pid=(\d+)", rest)
             if nxt and int(nxt.group(3)) in fired:
                 t_irq, irq_ns, interrupted = fired.pop(int(nxt.group(3)))
-                out.append({"t_s": ts, "cpu": cpu, "pid": int(nxt.group(3)),
-                            "irq_delay_us": irq_ns / 1e3, "sched_delay_us": (ts - t_irq) * 1e6,
-                            "interrupted": interrupted, "prev": nxt.group(1)})
-    if out:                                    # the measuring thread: the one woken most often
+                out.append(
+                    {
+                        "t_s": ts,
+                        "cpu": cpu,
+                        "pid": int(nxt.group(3)),
+                        "irq_delay_us": irq_ns / 1e3,
+                        "sched_delay_us": (ts - t_irq) * 1e6,
+                        "interrupted": interrupted,
+                        "prev": nxt.group(1),
+                    }
+                )
+    if out:  # the measuring thread: the one woken most often
         pids, counts = np.unique([x["pid"] for x in out], return_counts=True)
         main_pid = int(pids[np.argmax(counts)])
         out = [x for x in out if x["pid"] == main_pid]
@@ -104,8 +112,8 @@ def trace_cyclictest(duration_s: int, interval_us: int, priority: int, cpu: int 
         if r.returncode != 0:
             raise SystemExit(f"timer_trace: {' '.join(cmd)} failed: {(r.stderr or r.stdout)[-300:]}")
         return (TRACEFS / "trace").read_text().splitlines()
-    finally:                                   # whatever was enabled, even by a set-up that failed
-        for path in ([TRACEFS / "tracing_on"] + [TRACEFS / "events" / ev / "enable" for ev in EVENTS]):
+    finally:  # whatever was enabled, even by a set-up that failed
+        for path in [TRACEFS / "tracing_on"] + [TRACEFS / "events" / ev / "enable" for ev in EVENTS]:
             try:
                 _write(path, "0")
             except OSError:
@@ -129,8 +137,9 @@ def main(argv=None) -> int:
     if args.from_trace:
         lines = Path(args.from_trace).read_text().splitlines()
     else:
-        lines = trace_cyclictest(args.duration, args.interval_us, args.priority,
-                                 None if args.cpu < 0 else args.cpu)
+        lines = trace_cyclictest(
+            args.duration, args.interval_us, args.priority, None if args.cpu < 0 else args.cpu
+        )
         if args.keep_trace:
             Path(args.keep_trace).write_text("\n".join(lines) + "\n")
     w = analyse(lines)
@@ -141,17 +150,23 @@ def main(argv=None) -> int:
     sch = np.array([x["sched_delay_us"] for x in w])
     tot = irq + sch
     late = [x for x, t in zip(w, tot) if t > args.threshold_us]
-    print(f"{len(w)} wake-ups traced; interrupt delay p50 {np.median(irq):.1f} us p99 "
-          f"{np.percentile(irq, 99):.1f} us max {irq.max():.1f} us; scheduling delay p50 "
-          f"{np.median(sch):.1f} us p99 {np.percentile(sch, 99):.1f} us max {sch.max():.1f} us")
+    print(
+        f"{len(w)} wake-ups traced; interrupt delay p50 {np.median(irq):.1f} us p99 "
+        f"{np.percentile(irq, 99):.1f} us max {irq.max():.1f} us; scheduling delay p50 "
+        f"{np.median(sch):.1f} us p99 {np.percentile(sch, 99):.1f} us max {sch.max():.1f} us"
+    )
     print(f"{len(late)} wake-ups later than {args.threshold_us:g} us:")
     print("  t (s, trace clock)  cpu  interrupt delay (us)  scheduling delay (us)  interrupt came in")
     for x in late:
-        print(f"  {x['t_s']:18.4f}  {x['cpu']:3d}  {x['irq_delay_us']:20.1f}  "
-              f"{x['sched_delay_us']:21.1f}  {x['interrupted']}")
+        print(
+            f"  {x['t_s']:18.4f}  {x['cpu']:3d}  {x['irq_delay_us']:20.1f}  "
+            f"{x['sched_delay_us']:21.1f}  {x['interrupted']}"
+        )
     n_irq = sum(1 for x in late if x["irq_delay_us"] > x["sched_delay_us"])
-    print(f"mostly the interrupt's delay: {n_irq} of {len(late)}; mostly the scheduler's: "
-          f"{len(late) - n_irq} of {len(late)}")
+    print(
+        f"mostly the interrupt's delay: {n_irq} of {len(late)}; mostly the scheduler's: "
+        f"{len(late) - n_irq} of {len(late)}"
+    )
     return 0
 
 

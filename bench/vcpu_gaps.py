@@ -58,16 +58,19 @@ def main(argv=None) -> int:
         p.start()
     try:
         results = dict(q.get(timeout=args.duration + 30) for _ in procs)
-    except Exception:                          # queue.Empty: a poller died
+    except Exception:  # queue.Empty: a poller died
         for p in procs:
             p.kill()
-        print(f"vcpu_gaps: a polling process did not report (exit codes "
-              f"{[p.exitcode for p in procs]})", file=sys.stderr)
+        print(
+            f"vcpu_gaps: a polling process did not report (exit codes {[p.exitcode for p in procs]})",
+            file=sys.stderr,
+        )
         return 1
     for p in procs:
         p.join()
-    print(f"{len(cpus)} CPU(s) busy ({args.cpus}) for {args.duration:g} s; gaps longer than "
-          f"{args.gap_us:g} us:")
+    print(
+        f"{len(cpus)} CPU(s) busy ({args.cpus}) for {args.duration:g} s; gaps longer than {args.gap_us:g} us:"
+    )
     nbins = int(args.duration // 5) + 1
     for cpu in cpus:
         gaps = results[cpu]
@@ -76,9 +79,11 @@ def main(argv=None) -> int:
         per_bin = [0] * nbins
         for t, _ in gaps:
             per_bin[min(int(t // 5), nbins - 1)] += 1
-        print(f"  cpu {cpu}: {len(gaps)} gaps, {lost * 1e3:.1f} ms in all "
-              f"({100 * lost / args.duration:.3f} % of the run), longest {longest * 1e3:.2f} ms; "
-              f"per 5 s: {' '.join(map(str, per_bin))}")
+        print(
+            f"  cpu {cpu}: {len(gaps)} gaps, {lost * 1e3:.1f} ms in all "
+            f"({100 * lost / args.duration:.3f} % of the run), longest {longest * 1e3:.2f} ms; "
+            f"per 5 s: {' '.join(map(str, per_bin))}"
+        )
     return 0
 
 

@@ -18,8 +18,16 @@ from typing import Any, Callable, Iterable, Mapping
 from drivers.interface import Capabilities, DelegatingRig, Flag, Rig, RigError, Sample
 from ssgmt_rt.config import ConfigError, bounds, load_section
 
-SAMPLE_FIELDS = ("lockin_x_v", "lockin_y_v", "lockin_r_v", "lockin_theta_rad", "current_a",
-                 "amp_voltage_v", "temperature_c", "force_n")
+SAMPLE_FIELDS = (
+    "lockin_x_v",
+    "lockin_y_v",
+    "lockin_r_v",
+    "lockin_theta_rad",
+    "current_a",
+    "amp_voltage_v",
+    "temperature_c",
+    "force_n",
+)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -42,8 +50,11 @@ class FaultSpec:
         return self.duration_s is None or t_s < self.t_s + self.duration_s - eps
 
     def params(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in dc_fields(self)
-                if f.name not in ("kind", "t_s", "duration_s")}
+        return {
+            f.name: getattr(self, f.name)
+            for f in dc_fields(self)
+            if f.name not in ("kind", "t_s", "duration_s")
+        }
 
 
 @dataclass(frozen=True)
@@ -86,8 +97,10 @@ class Timeout(FaultSpec):
 @dataclass(frozen=True)
 class OverCurrent(FaultSpec):
     current_a: float = field(default=3.0, metadata=bounds(ge=-20, le=20))
-    slew_a_per_s: float | None = field(default=None, metadata=bounds(
-        gt=0, doc="the runaway drifts from the command at this rate; null (default): a step"))
+    slew_a_per_s: float | None = field(
+        default=None,
+        metadata=bounds(gt=0, doc="the runaway drifts from the command at this rate; null (default): a step"),
+    )
 
 
 @dataclass(frozen=True)
@@ -181,19 +194,30 @@ class FaultInjectingRig(DelegatingRig):
     ((tick, index, kind, "start" | "end")), ``controller_faults`` (the entries for the controller).
     """
 
-    def __init__(self, rig: Rig, faults: Iterable[Any] = (), *, sleep: Callable[[float], None] = time.sleep,
-                 prefix: str = "faults"):
+    def __init__(
+        self,
+        rig: Rig,
+        faults: Iterable[Any] = (),
+        *,
+        sleep: Callable[[float], None] = time.sleep,
+        prefix: str = "faults",
+    ):
         self._rig = rig
         specs = parse_faults(faults, prefix)
         self.faults = specs
         self.controller_faults = tuple(f for f in specs if f.kind in CONTROLLER_KINDS)
         self._rig_faults = tuple((i, f) for i, f in enumerate(specs) if f.kind not in CONTROLLER_KINDS)
         for i, f in self._rig_faults:
-            need = {"amp_fault": "amplifier", "preload_lost": "set_load_force_n",
-                    "force_overload": "set_load_force_n"}.get(f.kind)
+            need = {
+                "amp_fault": "amplifier",
+                "preload_lost": "set_load_force_n",
+                "force_overload": "set_load_force_n",
+            }.get(f.kind)
             if need and not hasattr(rig, need):
-                raise ConfigError(f"{prefix}[{i}].kind", f"{f.kind!r} needs a rig with {need} "
-                                                         f"(the simulated rig), got {type(rig).__name__}")
+                raise ConfigError(
+                    f"{prefix}[{i}].kind",
+                    f"{f.kind!r} needs a rig with {need} (the simulated rig), got {type(rig).__name__}",
+                )
         self.sleep = sleep
         self.period_s = 1e-3
         self.reads = 0
@@ -303,7 +327,7 @@ class FaultInjectingRig(DelegatingRig):
             kind = f.kind
             if kind == "io_error":
                 if f.on == "read":
-                    self._rig.read()                 # the rig's time goes on; the data are lost
+                    self._rig.read()  # the rig's time goes on; the data are lost
                     raise RigError(f"fault injection: read failed (io_error since t={f.t_s:g} s)")
                 self._write_error = f
             elif kind == "timeout":
@@ -312,7 +336,7 @@ class FaultInjectingRig(DelegatingRig):
                 stale = True
             elif kind == "over_current":
                 self._runaway = f
-                self._rig.write(self._runaway_a(i, f, t))   # whatever is commanded
+                self._rig.write(self._runaway_a(i, f, t))  # whatever is commanded
         s = self._rig.read()
         if stale and self._last is not None:
             s = self._last.copy()
@@ -351,8 +375,10 @@ class FaultInjectingController:
         specs = parse_faults(faults, prefix)
         self.faults = tuple(f for f in specs if f.kind in CONTROLLER_KINDS)
         if self.faults and not callable(getattr(controller, "weights_view", None)):
-            raise ConfigError(f"{prefix}", f"controller_diverge needs a controller with weights_view(), "
-                                           f"got {type(controller).__name__}")
+            raise ConfigError(
+                f"{prefix}",
+                f"controller_diverge needs a controller with weights_view(), got {type(controller).__name__}",
+            )
 
     def __getattr__(self, name: str) -> Any:
         ctrl = self.__dict__.get("_ctrl")
@@ -369,7 +395,7 @@ class FaultInjectingController:
         for f in self.faults:
             if f.active(t_s):
                 w = self._ctrl.weights_view()
-                for arr in (w if isinstance(w, tuple) else (w,)):
+                for arr in w if isinstance(w, tuple) else (w,):
                     arr *= f.growth
         return u
 

@@ -31,45 +31,58 @@ class Flag(enum.IntFlag):
     """Status flags carried by every sample. Any flag other than NONE deserves the loop's attention."""
 
     NONE = 0
-    LOCKIN_OVERLOAD = 1 << 0     # signal input above its range: R is not trustworthy
-    LOCKIN_UNLOCKED = 1 << 1     # reference/oscillator not locked, or demodulator disabled
-    AMP_FAULT = 1 << 2           # amplifier reports a fault (over-current, over-temperature, ...)
-    AMP_CURRENT_LIMIT = 1 << 3   # output current clipped at the current limit
-    AMP_VOLTAGE_LIMIT = 1 << 4   # output voltage at compliance: the current lags the command
-    AMP_DISABLED = 1 << 5        # output stage off
-    WATCHDOG_TRIPPED = 1 << 6    # amplifier watchdog zeroed the output (no fresh command)
-    STALE = 1 << 7               # this sample repeats old data (no new frame from the I/O)
-    IO_ERROR = 1 << 8            # a transport error occurred while reading this sample
+    LOCKIN_OVERLOAD = 1 << 0  # signal input above its range: R is not trustworthy
+    LOCKIN_UNLOCKED = 1 << 1  # reference/oscillator not locked, or demodulator disabled
+    AMP_FAULT = 1 << 2  # amplifier reports a fault (over-current, over-temperature, ...)
+    AMP_CURRENT_LIMIT = 1 << 3  # output current clipped at the current limit
+    AMP_VOLTAGE_LIMIT = 1 << 4  # output voltage at compliance: the current lags the command
+    AMP_DISABLED = 1 << 5  # output stage off
+    WATCHDOG_TRIPPED = 1 << 6  # amplifier watchdog zeroed the output (no fresh command)
+    STALE = 1 << 7  # this sample repeats old data (no new frame from the I/O)
+    IO_ERROR = 1 << 8  # a transport error occurred while reading this sample
 
 
 @dataclass(slots=True)
 class Sample:
     """One tick's worth of measurements. Fields a rig does not have are NaN (see Capabilities)."""
 
-    t_s: float = 0.0                  # rig time of the sample (monotonic, rig's own clock)
-    seq: int = 0                      # sample counter (gaps mean lost samples)
-    lockin_x_v: float = math.nan      # demodulator X (RMS volts)
-    lockin_y_v: float = math.nan      # demodulator Y (RMS volts)
-    lockin_r_v: float = math.nan      # demodulator R = |X + jY| (RMS volts)
+    t_s: float = 0.0  # rig time of the sample (monotonic, rig's own clock)
+    seq: int = 0  # sample counter (gaps mean lost samples)
+    lockin_x_v: float = math.nan  # demodulator X (RMS volts)
+    lockin_y_v: float = math.nan  # demodulator Y (RMS volts)
+    lockin_r_v: float = math.nan  # demodulator R = |X + jY| (RMS volts)
     lockin_theta_rad: float = math.nan
-    current_a: float = math.nan       # drive-current monitor (amplifier output current)
-    amp_voltage_v: float = math.nan   # amplifier output-voltage monitor
-    temperature_c: float = math.nan   # thermocouple on the actuator
-    force_n: float = math.nan         # force sensor (preload + tool load)
-    ref_displacement_m: float = math.nan   # reference (laser) displacement, where the rig has one
+    current_a: float = math.nan  # drive-current monitor (amplifier output current)
+    amp_voltage_v: float = math.nan  # amplifier output-voltage monitor
+    temperature_c: float = math.nan  # thermocouple on the actuator
+    force_n: float = math.nan  # force sensor (preload + tool load)
+    ref_displacement_m: float = math.nan  # reference (laser) displacement, where the rig has one
     flags: Flag = Flag.NONE
     # The spindle's incremental encoder (Capabilities.has_spindle; NaN and 0 without one).
-    spindle_angle_rad: float = math.nan   # angle from the index mark, [0, 2π), quantised to a count
-    spindle_revs: int = 0                 # index pulses counted (signed: reverse counts down)
-    spindle_speed_hz: float = math.nan    # revolutions per second (signed), from the counts
-    spindle_latch_t_s: float = math.nan   # rig time the angle was latched (t_s minus its latency)
+    spindle_angle_rad: float = math.nan  # angle from the index mark, [0, 2π), quantised to a count
+    spindle_revs: int = 0  # index pulses counted (signed: reverse counts down)
+    spindle_speed_hz: float = math.nan  # revolutions per second (signed), from the counts
+    spindle_latch_t_s: float = math.nan  # rig time the angle was latched (t_s minus its latency)
 
     def copy(self) -> "Sample":
-        return Sample(self.t_s, self.seq, self.lockin_x_v, self.lockin_y_v, self.lockin_r_v,
-                      self.lockin_theta_rad, self.current_a, self.amp_voltage_v,
-                      self.temperature_c, self.force_n, self.ref_displacement_m, self.flags,
-                      self.spindle_angle_rad, self.spindle_revs, self.spindle_speed_hz,
-                      self.spindle_latch_t_s)
+        return Sample(
+            self.t_s,
+            self.seq,
+            self.lockin_x_v,
+            self.lockin_y_v,
+            self.lockin_r_v,
+            self.lockin_theta_rad,
+            self.current_a,
+            self.amp_voltage_v,
+            self.temperature_c,
+            self.force_n,
+            self.ref_displacement_m,
+            self.flags,
+            self.spindle_angle_rad,
+            self.spindle_revs,
+            self.spindle_speed_hz,
+            self.spindle_latch_t_s,
+        )
 
 
 @dataclass(frozen=True)
@@ -77,19 +90,19 @@ class Capabilities:
     """What a rig can do and its hard limits, as reported by the rig itself."""
 
     name: str
-    period_s: float                     # loop period the rig was opened for
+    period_s: float  # loop period the rig was opened for
     simulated: bool
     has_reference_displacement: bool
     has_force: bool
     has_temperature: bool
     has_lockin_phase: bool
-    current_limit_a: float              # |command| the rig accepts (amplifier limit)
-    stroke_m: float                     # usable stroke (for limits)
-    safe_current_a: float = 0.0         # the output the rig goes to when made safe
+    current_limit_a: float  # |command| the rig accepts (amplifier limit)
+    stroke_m: float  # usable stroke (for limits)
+    safe_current_a: float = 0.0  # the output the rig goes to when made safe
     lockin_frequency_hz: float = math.nan
     extras: dict[str, Any] = field(default_factory=dict)
-    has_spindle: bool = False            # the Sample's spindle_* fields are live
-    spindle_counts_per_rev: int = 0      # encoder counts per revolution (the angle's quantum)
+    has_spindle: bool = False  # the Sample's spindle_* fields are live
+    spindle_counts_per_rev: int = 0  # encoder counts per revolution (the angle's quantum)
 
 
 class RigError(RuntimeError):
@@ -194,12 +207,12 @@ class PowerAmplifier(abc.ABC):
 class DemodSettings:
     """Lock-in demodulator and oscillator settings (MFLI node names in comments)."""
 
-    frequency_hz: float = 950.0        # oscs/0/freq
-    time_constant_s: float = 1e-3      # demods/0/timeconstant
-    order: int = 8                     # demods/0/order (1..8)
-    rate_hz: float = 1000.0            # demods/0/rate
-    input_range_v: float = 1.0         # sigins/0/range (peak)
-    excitation_v: float = 0.1          # sigouts/0/amplitudes/N (peak volts)
+    frequency_hz: float = 950.0  # oscs/0/freq
+    time_constant_s: float = 1e-3  # demods/0/timeconstant
+    order: int = 8  # demods/0/order (1..8)
+    rate_hz: float = 1000.0  # demods/0/rate
+    input_range_v: float = 1.0  # sigins/0/range (peak)
+    excitation_v: float = 0.1  # sigouts/0/amplitudes/N (peak volts)
 
 
 class LockIn(abc.ABC):

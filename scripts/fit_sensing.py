@@ -48,13 +48,19 @@ TARGET_FSR_MIN_KAM = 20.0
 
 # (config path, starting value taken from the config, log-scale in the fit)
 FITTED = (
-    ("plant.ja.a_am",), ("plant.ja.k_am",), ("plant.ja.lambda_sat",),
-    ("plant.magnetoelastic.d_max_m_per_a",), ("plant.magnetoelastic.h_d_am",),
-    ("plant.magnetoelastic.mu_t_extra",), ("plant.magnetoelastic.mu_t_h_am",),
-    ("plant.magnetoelastic.e_b_pa",), ("plant.mechanics.q_m",), ("sensing.turns_gain",),
+    ("plant.ja.a_am",),
+    ("plant.ja.k_am",),
+    ("plant.ja.lambda_sat",),
+    ("plant.magnetoelastic.d_max_m_per_a",),
+    ("plant.magnetoelastic.h_d_am",),
+    ("plant.magnetoelastic.mu_t_extra",),
+    ("plant.magnetoelastic.mu_t_h_am",),
+    ("plant.magnetoelastic.e_b_pa",),
+    ("plant.mechanics.q_m",),
+    ("sensing.turns_gain",),
 )
 RISE_MV = 1.0
-PRIOR_WEIGHT = 2.0      # residual per unit of log(value / starting value); a target % is 1
+PRIOR_WEIGHT = 2.0  # residual per unit of log(value / starting value); a target % is 1
 
 
 def _get(cfg, path: str):
@@ -98,17 +104,24 @@ def model_sweep(cfg: SimRigConfig, freq_hz: float = 950.0):
 
 def resonance_hz(cfg: SimRigConfig, rod) -> float:
     hs = excitation_field_am(cfg)
-    res = minimize_scalar(lambda f: -coil_phasor(rod, f, hs, cfg.sensing).r_v,
-                          bounds=(ch.RESONANCE_F_MIN_HZ, ch.RESONANCE_F_MAX_HZ), method="bounded",
-                          options={"xatol": 0.01})
+    res = minimize_scalar(
+        lambda f: -coil_phasor(rod, f, hs, cfg.sensing).r_v,
+        bounds=(ch.RESONANCE_F_MIN_HZ, ch.RESONANCE_F_MAX_HZ),
+        method="bounded",
+        options={"xatol": 0.01},
+    )
     return float(res.x)
 
 
 def model_resonance(cfg: SimRigConfig, h_points_kam=None):
     """Fig. 7 protocol at rest: (H_a kA/m, f_sr Hz)."""
     pts = ch.RESONANCE_H_A_KAM if h_points_kam is None else h_points_kam
-    return np.array([(h, resonance_hz(cfg, plant.small_signal()))
-                     for h, plant in walk(cfg, cfg.plant, ch.RESONANCE_START_KAM, pts)])
+    return np.array(
+        [
+            (h, resonance_hz(cfg, plant.small_signal()))
+            for h, plant in walk(cfg, cfg.plant, ch.RESONANCE_START_KAM, pts)
+        ]
+    )
 
 
 def residuals(theta, cfg0: SimRigConfig, starts):
@@ -125,24 +138,31 @@ def residuals(theta, cfg0: SimRigConfig, starts):
         (r[i1] - TARGET_R_MV[1]) / (0.01 * TARGET_R_MV[1]),
     ]
     # monotone fall of R from 17 to 100 kA/m: penalise any rise
-    rises = np.clip(np.diff(r[i0:i1 + 1]), 0.0, None)
+    rises = np.clip(np.diff(r[i0 : i1 + 1]), 0.0, None)
     res.extend(rises / 1.0)
     # R vs displacement most monotonic at 950 Hz: above the resonance minimum (1000 Hz) the f_sr
     # crossing must show as a local rise of R between 17 and 100 kA/m (at least RISE_MV)
-    r_hi = model_sweep(cfg, 1000.0)[i0:i1 + 1, 2]
+    r_hi = model_sweep(cfg, 1000.0)[i0 : i1 + 1, 2]
     res.append(max(0.0, RISE_MV - float(np.diff(r_hi).max())) / 0.5)
     h0 = TARGET_FSR_MIN_KAM
     fr = model_resonance(cfg, [h0 - 2.0, h0, h0 + 2.0])[:, 1]
-    res.append((fr[1] - TARGET_FSR_HZ) / 5.0)             # 5 Hz per unit
-    res.append((fr[2] - fr[0]) / 1.0)                      # slope zero at the minimum
+    res.append((fr[1] - TARGET_FSR_HZ) / 5.0)  # 5 Hz per unit
+    res.append((fr[2] - fr[0]) / 1.0)  # slope zero at the minimum
     res.extend(PRIOR_WEIGHT * np.asarray(theta))
     return np.asarray(res, dtype=float)
 
 
 def fit(cfg: SimRigConfig, verbose: int = 1):
     starts = [float(_get(cfg, p)) for (p,) in FITTED]
-    sol = least_squares(residuals, np.zeros(len(FITTED)), args=(cfg, starts), x_scale=0.1,
-                        diff_step=1e-4, verbose=verbose, max_nfev=400)
+    sol = least_squares(
+        residuals,
+        np.zeros(len(FITTED)),
+        args=(cfg, starts),
+        x_scale=0.1,
+        diff_step=1e-4,
+        verbose=verbose,
+        max_nfev=400,
+    )
     out = cfg
     for (path,), t, s in zip(FITTED, sol.x, starts):
         out = _set(out, path, s * math.exp(t))
@@ -165,7 +185,7 @@ def update_yaml(path: Path, values: dict[str, float]) -> None:
         if m.group(4) == "":
             stack.append((indent, m.group(2)))
             continue
-        dotted = key[len("rig."):] if key.startswith("rig.") else None
+        dotted = key[len("rig.") :] if key.startswith("rig.") else None
         if dotted in values:
             lines[i] = f"{m.group(1)}{m.group(2)}: {values[dotted]:.6g}{m.group(5) or ''}\n"
             done.add(dotted)

@@ -47,8 +47,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--examples", type=int, default=20000, help="frames to send (default 20000)")
     ap.add_argument("--seed", type=int, default=0, help="hypothesis seed")
-    ap.add_argument("--config", default=None,
-                    help="talk to the daemon of this configuration instead of starting one")
+    ap.add_argument(
+        "--config", default=None, help="talk to the daemon of this configuration instead of starting one"
+    )
     ap.add_argument("--no-cost", action="store_true", help="skip the cost cases")
     args = ap.parse_args(argv)
 
@@ -78,8 +79,9 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
 
     @hyp_seed(args.seed)
-    @settings(max_examples=args.examples, deadline=None, database=None,
-              suppress_health_check=list(HealthCheck))
+    @settings(
+        max_examples=args.examples, deadline=None, database=None, suppress_health_check=list(HealthCheck)
+    )
     @given(payload=frames)
     def fuzz(payload):
         sock.send_multipart([b"", payload])
@@ -113,14 +115,20 @@ def main(argv=None) -> int:
     print(f"{n} frames in {elapsed:.1f} s ({n / max(elapsed, 1e-9):.0f}/s), seed {args.seed}")
     for code, k in codes.most_common():
         print(f"  {code:<16} {k}")
-    healthy = (st["state"] == st0["state"] and st["fault"] is None and st["loop"]["running"]
-               and st["loop"]["ticks"] > st0["loop"]["ticks"]
-               and st["telemetry"]["ticks_dropped"] == st0["telemetry"]["ticks_dropped"])
-    print(f"daemon after: state {st['state']}, fault {st['fault']}, loop ticks "
-          f"+{st['loop']['ticks'] - st0['loop']['ticks']}, overruns "
-          f"+{st['loop']['overruns'] - st0['loop']['overruns']}, telemetry ticks dropped "
-          f"+{st['telemetry']['ticks_dropped'] - st0['telemetry']['ticks_dropped']}, requests "
-          f"+{st['daemon']['requests'] - st0['daemon']['requests']}: {'OK' if healthy else 'DISTURBED'}")
+    healthy = (
+        st["state"] == st0["state"]
+        and st["fault"] is None
+        and st["loop"]["running"]
+        and st["loop"]["ticks"] > st0["loop"]["ticks"]
+        and st["telemetry"]["ticks_dropped"] == st0["telemetry"]["ticks_dropped"]
+    )
+    print(
+        f"daemon after: state {st['state']}, fault {st['fault']}, loop ticks "
+        f"+{st['loop']['ticks'] - st0['loop']['ticks']}, overruns "
+        f"+{st['loop']['overruns'] - st0['loop']['overruns']}, telemetry ticks dropped "
+        f"+{st['telemetry']['ticks_dropped'] - st0['telemetry']['ticks_dropped']}, requests "
+        f"+{st['daemon']['requests'] - st0['daemon']['requests']}: {'OK' if healthy else 'DISTURBED'}"
+    )
     sock.close()
     ctx.term()
     if d is not None:
@@ -168,10 +176,22 @@ def _cost_payloads(max_bytes: int) -> list[tuple[str, list[bytes], bool]]:
         ("v: true", [b"", msgpack.packb({"v": True, "cmd": "ping"})], True),
         ("an envelope of 20 frames", [b"x"] * 20 + [b"", req("ping")], True),
         ("an envelope frame of 100 kB", [b"x" * 100_000, b"", req("ping")], True),
-        ("a multisine of 3000 terms", [b"", req("track", trajectory={
-            "kind": "multisine", "amplitudes_um": [0.0] * n, "frequencies_hz": [1.0] * n})], True),
-        ("200 001 samples", [b"", req("track", trajectory={"kind": "samples", "t_s": t,
-                                                             "d_um": bytes(len(t))})], True),
+        (
+            "a multisine of 3000 terms",
+            [
+                b"",
+                req(
+                    "track",
+                    trajectory={"kind": "multisine", "amplitudes_um": [0.0] * n, "frequencies_hz": [1.0] * n},
+                ),
+            ],
+            True,
+        ),
+        (
+            "200 001 samples",
+            [b"", req("track", trajectory={"kind": "samples", "t_s": t, "d_um": bytes(len(t))})],
+            True,
+        ),
         ("identify for 1e5 s", [b"", req("identify", duration_s=1e5)], True),
         ("identify rms_a -1", [b"", req("identify", rms_a=-1.0)], True),
         ("calibrate at 1e308 Hz", [b"", req("calibrate", frequency_hz=1e308)], True),

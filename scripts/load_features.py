@@ -67,12 +67,18 @@ def main() -> None:
     rig = SimRig.from_file()
     rig.open(1e-3)
     rig.enable_output(True)
-    print(f"load {args.load_n:g} N; per held current: the load's change on each branch and the "
-          f"history's change (desc − asc), noise units in brackets")
-    print(f"{'I A':>5} {'branch':>10} {'ΔR mV':>14} {'Δθ mrad':>14} {'Δx µm':>8} | "
-          f"{'hist ΔR mV':>14} {'hist Δθ mrad':>14} {'hist Δx µm':>10} {'angle°':>7}")
+    print(
+        f"load {args.load_n:g} N; per held current: the load's change on each branch and the "
+        f"history's change (desc − asc), noise units in brackets"
+    )
+    print(
+        f"{'I A':>5} {'branch':>10} {'ΔR mV':>14} {'Δθ mrad':>14} {'Δx µm':>8} | "
+        f"{'hist ΔR mV':>14} {'hist Δθ mrad':>14} {'hist Δx µm':>10} {'angle°':>7}"
+    )
     for c in (float(v) for v in args.currents.split(",")):
-        res = {br: measure(rig, c, br, args.load_n, args.settle, args.avg) for br in ("ascending", "descending")}
+        res = {
+            br: measure(rig, c, br, args.load_n, args.settle, args.avg) for br in ("ascending", "descending")
+        }
         noise = np.maximum(0.5 * (res["ascending"]["noise"] + res["descending"]["noise"]), 1e-12)
         hist = res["descending"]["unloaded"] - res["ascending"]["unloaded"]
         hv = hist[:2] / noise[:2]
@@ -81,9 +87,11 @@ def main() -> None:
             dv = d[:2] / noise[:2]
             cosang = float(np.dot(dv, hv) / (np.linalg.norm(dv) * np.linalg.norm(hv) + 1e-30))
             ang = math.degrees(math.acos(max(-1.0, min(1.0, cosang))))
-            print(f"{c:5.2f} {br:>10} {d[0] * 1e3:7.2f} ({dv[0]:+5.0f}) {d[1] * 1e3:7.2f} ({dv[1]:+5.0f}) "
-                  f"{d[2] * 1e6:8.2f} | {hist[0] * 1e3:7.2f} ({hv[0]:+5.0f}) {hist[1] * 1e3:7.2f} ({hv[1]:+5.0f}) "
-                  f"{hist[2] * 1e6:10.2f} {ang:7.1f}")
+            print(
+                f"{c:5.2f} {br:>10} {d[0] * 1e3:7.2f} ({dv[0]:+5.0f}) {d[1] * 1e3:7.2f} ({dv[1]:+5.0f}) "
+                f"{d[2] * 1e6:8.2f} | {hist[0] * 1e3:7.2f} ({hv[0]:+5.0f}) {hist[1] * 1e3:7.2f} ({hv[1]:+5.0f}) "
+                f"{hist[2] * 1e6:10.2f} {ang:7.1f}"
+            )
     rig.close()
 
 

@@ -36,8 +36,18 @@ DOC = ROOT / "docs" / "PROTOCOL.md"
 COMMAND = "python scripts/protocol_tables.py"
 
 #: key suffix → unit (the project's naming rule: the unit is in the name)
-UNITS = (("_um_per_s", "µm/s"), ("_um", "µm"), ("_us", "µs"), ("_hz", "Hz"), ("_rad", "rad"),
-         ("_a", "A"), ("_s", "s"), ("_n", "N"), ("_c", "°C"), ("_v", "V"))
+UNITS = (
+    ("_um_per_s", "µm/s"),
+    ("_um", "µm"),
+    ("_us", "µs"),
+    ("_hz", "Hz"),
+    ("_rad", "rad"),
+    ("_a", "A"),
+    ("_s", "s"),
+    ("_n", "N"),
+    ("_c", "°C"),
+    ("_v", "V"),
+)
 #: names that are a unit themselves
 UNIT_NAMES = {"um": "µm", "seconds": "s"}
 
@@ -49,14 +59,14 @@ KIND_NOTES = {
     "ramp": "`start_um` until `at_s`, a straight line to `end_um` over `duration_s`, then holds",
     "sine": "`offset_um + amplitude_um · sin(2π · frequency_hz · t + phase_rad)`",
     "sweep": "a chirp from `f0_hz` to `f1_hz` over `duration_s` (required over the protocol: a "
-             "scenario may take its own duration), then on at `f1_hz`",
+    "scenario may take its own duration), then on at `f1_hz`",
     "triangle": "starts at `offset_um`, rising; peaks at `offset_um ± amplitude_um`",
     "multisine": "`offset_um + Σ amplitudes_um[i] · sin(2π · frequencies_hz[i] · t + phases_rad[i])`; "
-                 "the lists of equal length, not empty; `phases_rad` zeros if not given",
+    "the lists of equal length, not empty; `phases_rad` zeros if not given",
     "samples": "`t_s` and `d_um`, or `file`; linear interpolation through (`t_s`, `d_um`), at least 2 samples, `t_s` strictly "
-               "increasing; the first value before, the last after. Over the protocol `t_s` and "
-               "`d_um` are lists of numbers or `bin` of little-endian float64; `file` is refused "
-               "(the daemon reads no client files; scenarios and `ssgmt track samples --file` read it)",
+    "increasing; the first value before, the last after. Over the protocol `t_s` and "
+    "`d_um` are lists of numbers or `bin` of little-endian float64; `file` is refused "
+    "(the daemon reads no client files; scenarios and `ssgmt track samples --file` read it)",
 }
 
 #: meaning per state (ssgmt_rt.runtime.supervisor.STATES) and per mode of the shipped controller
@@ -81,7 +91,7 @@ COLUMN_NOTES = {
     "desired_um": "the desired displacement (NaN when not running)",
     "sensed_um": "self-sensing estimate (also when not running, `daemon.telemetry_sense_idle`; else NaN)",
     "reference_um": "reference sensor (laser) in the models' tared coordinate where the rig has one, "
-                    "else NaN",
+    "else NaN",
     "error_um": "desired − sensed (NaN when not running)",
     "current_a": "current command written to the rig",
     "current_meas_a": "amplifier current monitor",
@@ -114,8 +124,10 @@ def _need(table: dict, names, what: str) -> None:
     missing = [n for n in names if n not in table]
     extra = [n for n in table if n not in names]
     if missing or extra:
-        raise SystemExit(f"protocol_tables: {what}: no note for {missing}, notes without a "
-                         f"counterpart {extra}: update scripts/protocol_tables.py")
+        raise SystemExit(
+            f"protocol_tables: {what}: no note for {missing}, notes without a "
+            f"counterpart {extra}: update scripts/protocol_tables.py"
+        )
 
 
 def commands_block() -> list[str]:
@@ -129,9 +141,13 @@ def commands_block() -> list[str]:
         if spec.get("test_only"):
             states += "; **test only**: `not_supported` unless `daemon.allow_debug: true`"
         out.append(f"| `{cmd}` | {args or '–'} | {roles} | {states} | {md(spec['result'])} |")
-    out += ["", "Arguments (`?`: optional):", "",
-            "| cmd | argument | type | required / default | unit | bounds | meaning |",
-            "| --- | --- | --- | --- | --- | --- | --- |"]
+    out += [
+        "",
+        "Arguments (`?`: optional):",
+        "",
+        "| cmd | argument | type | required / default | unit | bounds | meaning |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for cmd, spec in table.items():
         for key, a in spec["args"].items():
             arg = a["arg"]
@@ -142,8 +158,10 @@ def commands_block() -> list[str]:
             else:
                 d = arg.default
                 need = f"`{d!r}`" if isinstance(d, (int, float)) else md(d)
-            out.append(f"| `{cmd}` | `{key}` | {a['type']} | {need} | {unit_of(key)} | "
-                       f"{md(arg.bounds_text()) or '—'} | {md(arg.doc)} |")
+            out.append(
+                f"| `{cmd}` | `{key}` | {a['type']} | {need} | {unit_of(key)} | "
+                f"{md(arg.bounds_text()) or '—'} | {md(arg.doc)} |"
+            )
     return out
 
 
@@ -152,8 +170,11 @@ def _type_name(tp) -> tuple[str, bool]:
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
         non_none = [a for a in args if a is not type(None)]
-        name, _ = _type_name(non_none[0]) if len(non_none) == 1 else (" or ".join(
-            _type_name(a)[0] for a in non_none), False)
+        name, _ = (
+            _type_name(non_none[0])
+            if len(non_none) == 1
+            else (" or ".join(_type_name(a)[0] for a in non_none), False)
+        )
         return name, type(None) in args
     if origin in (list, tuple):
         return f"list of {_type_name(args[0])[0]}s" if args else "list", False
@@ -165,16 +186,25 @@ def _bounds_of(meta, is_list: bool) -> str:
         return "—"
     if meta.get("choices"):
         return "one of " + ", ".join(f"`{c}`" for c in meta["choices"])
-    bits = [f"{w} {meta[k]:g}" for k, w in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
-            if meta.get(k) is not None]
+    bits = [
+        f"{w} {meta[k]:g}"
+        for k, w in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
+        if meta.get(k) is not None
+    ]
     return ("each " if is_list and bits else "") + ", ".join(bits) if bits else "—"
 
 
 def trajectories_block() -> list[str]:
-    classes = {c.kind: c for c in vars(trajectory).values()
-               if isinstance(c, type) and issubclass(c, trajectory.Trajectory) and c.kind != "base"}
+    classes = {
+        c.kind: c
+        for c in vars(trajectory).values()
+        if isinstance(c, type) and issubclass(c, trajectory.Trajectory) and c.kind != "base"
+    }
     _need(KIND_NOTES, trajectory.KINDS, "trajectory kinds")
-    out = ["| kind | key | type | required / default | unit | bounds |", "| --- | --- | --- | --- | --- | --- |"]
+    out = [
+        "| kind | key | type | required / default | unit | bounds |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     notes = []
     for kind, cfg in trajectory.KIND_CONFIGS.items():
         hints = typing.get_type_hints(cfg)
@@ -187,16 +217,21 @@ def trajectories_block() -> list[str]:
             else:
                 need = f"`{f.default!r}`"
             is_list = name.startswith("list")
-            out.append(f"| `{kind}` | `{f.name}` | {name} | {need} | {unit_of(f.name)} | "
-                       f"{_bounds_of(f.metadata, is_list)} |")
+            out.append(
+                f"| `{kind}` | `{f.name}` | {name} | {need} | {unit_of(f.name)} | "
+                f"{_bounds_of(f.metadata, is_list)} |"
+            )
         checked = "stroke and slew" if classes[kind].continuous else "stroke only"
         notes.append(f"- `{kind}` (checked: {checked}): {KIND_NOTES[kind]}.")
     return out + [""] + notes
 
 
 def errors_block() -> list[str]:
-    return ["| code | meaning |", "| --- | --- |",
-            *[f"| `{code}` | {md(text)} |" for code, text in protocol.ERROR_CODES.items()]]
+    return [
+        "| code | meaning |",
+        "| --- | --- |",
+        *[f"| `{code}` | {md(text)} |" for code, text in protocol.ERROR_CODES.items()],
+    ]
 
 
 def enums_block() -> list[str]:
@@ -205,8 +240,13 @@ def enums_block() -> list[str]:
     out = ["| enum | code | name | meaning |", "| --- | --- | --- | --- |"]
     out += [f"| `state` | {i} | `{s}` | {md(STATE_NOTES[s])} |" for i, s in enumerate(supervisor.STATES)]
     out += [f"| `mode` | {i} | `{m}` | {md(MODE_NOTES[m])} |" for i, m in enumerate(composite.MODES)]
-    out += ["", "`flags` bits (`drivers.interface.Flag`; not in `enums`):", "",
-            "| bit | value | name |", "| --- | --- | --- |"]
+    out += [
+        "",
+        "`flags` bits (`drivers.interface.Flag`; not in `enums`):",
+        "",
+        "| bit | value | name |",
+        "| --- | --- | --- |",
+    ]
     out += [f"| {f.value.bit_length() - 1} | {f.value} | `{f.name}` |" for f in Flag if f.value]
     return out
 
@@ -214,17 +254,25 @@ def enums_block() -> list[str]:
 def columns_block() -> list[str]:
     names = [n for n, _ in protocol.STATE_COLUMNS]
     _need(COLUMN_NOTES, names, "state columns")
-    return ["| column | dtype | unit | |", "| --- | --- | --- | --- |",
-            *[f"| `{n}` | `{dt}` | {unit_of(n)} | {md(COLUMN_NOTES[n])} |" for n, dt in protocol.STATE_COLUMNS]]
+    return [
+        "| column | dtype | unit | |",
+        "| --- | --- | --- | --- |",
+        *[f"| `{n}` | `{dt}` | {unit_of(n)} | {md(COLUMN_NOTES[n])} |" for n, dt in protocol.STATE_COLUMNS],
+    ]
 
 
 BLOCKS = {
-    "commands": (commands_block, "`ssgmt_rt.service.protocol.COMMANDS` and `COMMAND_DOCS`, the supervisor's "
-                                 "states, `ssgmt_rt.service.security.OBSERVER_COMMANDS`"),
+    "commands": (
+        commands_block,
+        "`ssgmt_rt.service.protocol.COMMANDS` and `COMMAND_DOCS`, the supervisor's "
+        "states, `ssgmt_rt.service.security.OBSERVER_COMMANDS`",
+    ),
     "trajectories": (trajectories_block, "`ssgmt_rt.control.trajectory.KIND_CONFIGS`"),
     "errors": (errors_block, "`ssgmt_rt.service.protocol.ERROR_CODES`"),
-    "enums": (enums_block, "`ssgmt_rt.runtime.supervisor.STATES`, `ssgmt_rt.control.composite.MODES`, "
-                           "`drivers.interface.Flag`"),
+    "enums": (
+        enums_block,
+        "`ssgmt_rt.runtime.supervisor.STATES`, `ssgmt_rt.control.composite.MODES`, `drivers.interface.Flag`",
+    ),
     "columns": (columns_block, "`ssgmt_rt.service.protocol.STATE_COLUMNS`"),
 }
 
@@ -233,8 +281,7 @@ def blocks() -> dict[str, str]:
     """Each generated block's text (between its markers)."""
     out = {}
     for name, (fn, source) in BLOCKS.items():
-        out[name] = "\n".join([f"*Generated from {source} by `{COMMAND}`: do not edit by hand.*", "",
-                               *fn()])
+        out[name] = "\n".join([f"*Generated from {source} by `{COMMAND}`: do not edit by hand.*", "", *fn()])
     return out
 
 
@@ -248,8 +295,10 @@ def render(text: str, generated: dict[str, str] | None = None) -> str:
     for name, body in generated.items():
         pat = _pattern(name)
         if len(pat.findall(text)) != 1:
-            raise SystemExit(f"protocol_tables: {DOC.name} needs exactly one '<!-- BEGIN GENERATED: "
-                             f"{name} -->' ... '<!-- END GENERATED: {name} -->' pair")
+            raise SystemExit(
+                f"protocol_tables: {DOC.name} needs exactly one '<!-- BEGIN GENERATED: "
+                f"{name} -->' ... '<!-- END GENERATED: {name} -->' pair"
+            )
         text = pat.sub(lambda m: m.group(1) + "\n" + body + "\n" + m.group(3), text)
     return text
 
@@ -257,8 +306,11 @@ def render(text: str, generated: dict[str, str] | None = None) -> str:
 def stale_blocks(text: str) -> list[str]:
     """The blocks of ``text`` that differ from what the code says now."""
     generated = blocks()
-    return [name for name, body in generated.items()
-            if (m := _pattern(name).search(text)) is None or m.group(2) != f"\n{body}\n"]
+    return [
+        name
+        for name, body in generated.items()
+        if (m := _pattern(name).search(text)) is None or m.group(2) != f"\n{body}\n"
+    ]
 
 
 def main(argv=None) -> int:
@@ -270,14 +322,15 @@ def main(argv=None) -> int:
     text = path.read_text()
     try:
         blocks()
-    except ValueError as exc:           # the code's tables disagree with each other
+    except ValueError as exc:  # the code's tables disagree with each other
         print(f"protocol_tables: {exc}", file=sys.stderr)
         return 2
     if args.check:
         stale = stale_blocks(text)
         if stale:
-            print(f"{path}: generated blocks out of date: {', '.join(stale)}; run `{COMMAND}`",
-                  file=sys.stderr)
+            print(
+                f"{path}: generated blocks out of date: {', '.join(stale)}; run `{COMMAND}`", file=sys.stderr
+            )
             return 1
         return 0
     new = render(text)

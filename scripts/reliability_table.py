@@ -41,57 +41,85 @@ ROOT = Path(__file__).resolve().parent.parent
 TEST_FILE = "tests/unit/drivers/test_fault_injection.py"
 EXTRA_CASES = (
     # over-current as the current monitor reports it
-    ({"t_s": 0.2, "kind": "out_of_range", "field": "current_a", "value": 2.9, "duration_s": 0.05},
-     "amp.over_current", "test_over_current_seen_by_the_current_monitor"),
+    (
+        {"t_s": 0.2, "kind": "out_of_range", "field": "current_a", "value": 2.9, "duration_s": 0.05},
+        "amp.over_current",
+        "test_over_current_seen_by_the_current_monitor",
+    ),
 )
 
 #: the daemon-level tests that record observations (run by main(), slow ones included); the
 #: hostile-pass files (tests/system/test_hostile_*.py) are found by name
-DAEMON_TESTS = ("tests/system/test_daemon_faults.py", "tests/system/test_daemon_process.py",
-                "tests/system/test_bad_input.py", "tests/system/test_daemon_security.py",
-                "tests/system/test_daemon.py::test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0",
-                *sorted(p.relative_to(ROOT).as_posix() for p in ROOT.glob("tests/system/test_hostile_*.py")))
+DAEMON_TESTS = (
+    "tests/system/test_daemon_faults.py",
+    "tests/system/test_daemon_process.py",
+    "tests/system/test_bad_input.py",
+    "tests/system/test_daemon_security.py",
+    "tests/system/test_daemon.py::test_sigterm_ramps_to_safe_disables_the_amplifier_and_exits_0",
+    *sorted(p.relative_to(ROOT).as_posix() for p in ROOT.glob("tests/system/test_hostile_*.py")),
+)
 
 #: the hostile test pass (issue 8): one section per class, what the daemon now does, then the rows
 #: its tests record under that section name
 HOSTILE_SECTIONS = (
-    ("hostile: motion checks", "Motion checks",
-     "A setpoint or a trajectory is checked before anything moves against the stroke and the slew "
-     "limit that apply (the supervisor's intersected with the controller's): every built-in kind from "
-     "its analytic bounds over all time (a multisine by its worst case), at a cost that grows with "
-     "its terms or samples only; a trajectory object of no built-in kind sampled at a quarter of the "
-     "loop period over the whole plan. At run time the supervisor holds every desired value it hands the "
-     "controller, previews included, to the stroke and to the slew limit per tick; a trajectory that "
-     "breaks what it promised latches `trajectory.limit` instead of driving the tool there. Steps "
-     "and staircases, jumps by intent, are followed at the slew limit."),
-    ("hostile: cost bounds", "Cost bounds",
-     "Every request has a bounded cost, and the bound is checked before any work is done: the size "
-     "of a request and of each sample array, the span and number of points a trajectory check may "
-     "take, the length of an experiment. A request beyond a bound is refused at once, naming the "
-     "argument and the bound; none can hold the daemon's command thread or the loop for long."),
-    ("hostile: argument checks", "Argument checks",
-     "Every argument of every command is checked for its type and its bounds before it reaches the "
-     "supervisor (the tables of docs/PROTOCOL.md are generated from the same tables the checks use): "
-     "a value outside them is refused with `bad_argument` or `out_of_range` naming the argument and "
-     "the bound, and nothing changes."),
-    ("hostile: one daemon per configuration", "One daemon per configuration",
-     "A daemon holds an exclusive `flock` on a lock file of its configuration from before it opens "
-     "the rig or binds a socket until it exits; a second daemon on the same configuration is refused "
-     "at start with one line naming the lock and the holder. The kernel drops the lock with the "
-     "process, so a daemon killed with SIGKILL does not keep its successor out."),
-    ("hostile: files and paths", "Files and paths",
-     "The daemon never deletes, replaces or changes the mode of a file or directory it did not "
-     "create: a socket path or runtime directory that is not its own is refused with the path and "
-     "the reason, not taken over; the paths of `save_models` / `load_models` are checked before any "
-     "file is touched."),
-    ("hostile: roles per socket", "Roles per socket",
-     "A request is authorized by the role of the socket (and, over CurveZMQ, the key) it came in on: "
-     "a command the role does not allow is answered `forbidden` and changes nothing, and a role is "
-     "never widened by the transport."),
-    ("hostile: one-line errors", "One-line errors",
-     "Every refusal, of a configuration, a command, a file, a scenario or a sensor value, is one line "
-     "naming the argument or key and the bound it broke: no traceback reaches a user, bad input is "
-     "never answered `internal`, and the daemon keeps running with the output safe."),
+    (
+        "hostile: motion checks",
+        "Motion checks",
+        "A setpoint or a trajectory is checked before anything moves against the stroke and the slew "
+        "limit that apply (the supervisor's intersected with the controller's): every built-in kind from "
+        "its analytic bounds over all time (a multisine by its worst case), at a cost that grows with "
+        "its terms or samples only; a trajectory object of no built-in kind sampled at a quarter of the "
+        "loop period over the whole plan. At run time the supervisor holds every desired value it hands the "
+        "controller, previews included, to the stroke and to the slew limit per tick; a trajectory that "
+        "breaks what it promised latches `trajectory.limit` instead of driving the tool there. Steps "
+        "and staircases, jumps by intent, are followed at the slew limit.",
+    ),
+    (
+        "hostile: cost bounds",
+        "Cost bounds",
+        "Every request has a bounded cost, and the bound is checked before any work is done: the size "
+        "of a request and of each sample array, the span and number of points a trajectory check may "
+        "take, the length of an experiment. A request beyond a bound is refused at once, naming the "
+        "argument and the bound; none can hold the daemon's command thread or the loop for long.",
+    ),
+    (
+        "hostile: argument checks",
+        "Argument checks",
+        "Every argument of every command is checked for its type and its bounds before it reaches the "
+        "supervisor (the tables of docs/PROTOCOL.md are generated from the same tables the checks use): "
+        "a value outside them is refused with `bad_argument` or `out_of_range` naming the argument and "
+        "the bound, and nothing changes.",
+    ),
+    (
+        "hostile: one daemon per configuration",
+        "One daemon per configuration",
+        "A daemon holds an exclusive `flock` on a lock file of its configuration from before it opens "
+        "the rig or binds a socket until it exits; a second daemon on the same configuration is refused "
+        "at start with one line naming the lock and the holder. The kernel drops the lock with the "
+        "process, so a daemon killed with SIGKILL does not keep its successor out.",
+    ),
+    (
+        "hostile: files and paths",
+        "Files and paths",
+        "The daemon never deletes, replaces or changes the mode of a file or directory it did not "
+        "create: a socket path or runtime directory that is not its own is refused with the path and "
+        "the reason, not taken over; the paths of `save_models` / `load_models` are checked before any "
+        "file is touched.",
+    ),
+    (
+        "hostile: roles per socket",
+        "Roles per socket",
+        "A request is authorized by the role of the socket (and, over CurveZMQ, the key) it came in on: "
+        "a command the role does not allow is answered `forbidden` and changes nothing, and a role is "
+        "never widened by the transport.",
+    ),
+    (
+        "hostile: one-line errors",
+        "One-line errors",
+        "Every refusal, of a configuration, a command, a file, a scenario or a sensor value, is one line "
+        "naming the argument or key and the bound it broke: no traceback reaches a user, bad input is "
+        "never answered `internal`, and the daemon keeps running with the output safe.",
+    ),
 )
 
 #: the rows every run must fill (section, fault, required behaviour); more rows come as recorded
@@ -102,13 +130,25 @@ REQUIRED = (
     ("process", "restart", "starts in idle and reloads its saved models"),
     ("process", "corrupt saved models", "refused with a clear error (atomic write + checksum)"),
     ("process", "client dies mid-request", "the loop is not disturbed"),
-    ("process", "subscriber vanishes or stalls", "the loop is not disturbed; a subscriber that keeps up loses nothing"),
+    (
+        "process",
+        "subscriber vanishes or stalls",
+        "the loop is not disturbed; a subscriber that keeps up loses nothing",
+    ),
     ("process", "flood of commands", "the loop is not disturbed"),
-    ("bad input", "malformed / oversized frames, wrong types, unknown commands and arguments, "
-                  "non-finite numbers (hypothesis)", "an error reply each, the daemon unaffected"),
+    (
+        "bad input",
+        "malformed / oversized frames, wrong types, unknown commands and arguments, "
+        "non-finite numbers (hypothesis)",
+        "an error reply each, the daemon unaffected",
+    ),
     ("bad input", "values out of range, non-finite numbers", "error reply, nothing moves"),
-    ("bad input", "trajectory files: malformed rows, wrong columns, one sample, non-monotonic time, "
-                  "NaN, missing file, beyond stroke, beyond slew", "refused before motion starts"),
+    (
+        "bad input",
+        "trajectory files: malformed rows, wrong columns, one sample, non-monotonic time, "
+        "NaN, missing file, beyond stroke, beyond slew",
+        "refused before motion starts",
+    ),
     ("access", "unknown CurveZMQ key / no CURVE at all", "gets nothing"),
     ("access", "observer key sends a command", "refused; observers get telemetry and status"),
     ("access", "TCP endpoint without keys", "refused at start unless `security.insecure: true`"),
@@ -117,12 +157,21 @@ REQUIRED = (
 )
 
 ACCESS_UNIT_ROWS = (
-    ("unknown key against a stand-in server", "HANDSHAKE_FAILED_AUTH on the client's monitor socket",
-     "tests/unit/service/test_security.py::test_unknown_key_gets_nothing"),
-    ("secret key file readable by others", "refused (ConfigError with the chmod to run); `ssgmt keys list` flags it",
-     "tests/unit/service/test_security.py::test_load_keyset_errors_name_the_file"),
-    ("runtime directory modes", "created 0700; an existing one is never chmodded (a group- or world-writable one without the sticky bit, or another user's, is refused)",
-     "tests/unit/service/test_security.py::test_runtime_dir_is_created_0700_and_an_existing_one_is_never_chmodded"),
+    (
+        "unknown key against a stand-in server",
+        "HANDSHAKE_FAILED_AUTH on the client's monitor socket",
+        "tests/unit/service/test_security.py::test_unknown_key_gets_nothing",
+    ),
+    (
+        "secret key file readable by others",
+        "refused (ConfigError with the chmod to run); `ssgmt keys list` flags it",
+        "tests/unit/service/test_security.py::test_load_keyset_errors_name_the_file",
+    ),
+    (
+        "runtime directory modes",
+        "created 0700; an existing one is never chmodded (a group- or world-writable one without the sticky bit, or another user's, is refused)",
+        "tests/unit/service/test_security.py::test_runtime_dir_is_created_0700_and_an_existing_one_is_never_chmodded",
+    ),
 )
 
 
@@ -132,8 +181,22 @@ def run_daemon_tests(tests=DAEMON_TESTS) -> tuple[list[dict], dict[str, str], fl
     out, junit = tmp / "observations.jsonl", tmp / "junit.xml"
     env = dict(os.environ, SSGMT_RELIABILITY_OUT=str(out))
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                    "-m", "not hardware", f"--junitxml={junit}", *tests], cwd=ROOT, env=env)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "-m",
+            "not hardware",
+            f"--junitxml={junit}",
+            *tests,
+        ],
+        cwd=ROOT,
+        env=env,
+    )
     elapsed = time.perf_counter() - t0
     rows = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
     failed: dict[str, str] = {}
@@ -166,8 +229,15 @@ def off(x) -> str:
 
 def reset_cell(r) -> str:
     early = r.reset_while_present
-    early = ("refused" if early and early.startswith("illegal_state") else
-             "—" if early is None else "accepted (see the notes)" if early == "ok" else md(early))
+    early = (
+        "refused"
+        if early and early.startswith("illegal_state")
+        else "—"
+        if early is None
+        else "accepted (see the notes)"
+        if early == "ok"
+        else md(early)
+    )
     late = md(r.reset_after) if r.reset_after else "—"
     return f"{early} / {late}"
 
@@ -175,19 +245,23 @@ def reset_cell(r) -> str:
 def row_for(case, cls, test) -> str:
     try:
         r = run_fault_case(case)
-    except Exception as exc:   # a crash of the simulation is a result too: show it
+    except Exception as exc:  # a crash of the simulation is a result too: show it
         from drivers.injection import parse_fault
 
         spec = parse_fault(case, "case")
-        return (f"| `{cls}` | {params_of(spec)} | `{test}` | — | — | — | **the simulation crashed: "
-                f"{type(exc).__name__}: {md(exc) or 'see the report'}** | — |")
+        return (
+            f"| `{cls}` | {params_of(spec)} | `{test}` | — | — | — | **the simulation crashed: "
+            f"{type(exc).__name__}: {md(exc) or 'see the report'}** | — |"
+        )
     ok = r.cause_class == cls
     state = r.state + ("" if not r.output_on_after else " (output on)")
     cause = md(r.cause) if r.cause else "—"
     flag = "" if ok else " **(expected " + cls + ")**"
-    return (f"| `{cls}` | {params_of(r.spec)} | `{test}` | {off(r.latch_offset)} | "
-            f"{off(r.safe_offset)} | {state}, I = {r.measured_current_a:.3g} A | {cause}{flag} | "
-            f"{reset_cell(r)} → {r.state_end} |")
+    return (
+        f"| `{cls}` | {params_of(r.spec)} | `{test}` | {off(r.latch_offset)} | "
+        f"{off(r.safe_offset)} | {state}, I = {r.measured_current_a:.3g} A | {cause}{flag} | "
+        f"{reset_cell(r)} → {r.state_end} |"
+    )
 
 
 def config_table() -> list[str]:
@@ -198,8 +272,9 @@ def config_table() -> list[str]:
     return out
 
 
-def daemon_sections(observations: list[dict] | None, failed: dict[str, str] | None,
-                    elapsed_s: float | None) -> list[str]:
+def daemon_sections(
+    observations: list[dict] | None, failed: dict[str, str] | None, elapsed_s: float | None
+) -> list[str]:
     """The daemon-level tables from the recorded observations (None: the tests were not run)."""
     failed = failed or {}
     obs = observations or []
@@ -210,49 +285,67 @@ def daemon_sections(observations: list[dict] | None, failed: dict[str, str] | No
     def fill(section: str, fault: str) -> tuple[str, str]:
         hits = [o for o in obs if o["section"] == section and o["fault"] == fault]
         if not hits:
-            return ("—", "not run (`python scripts/reliability_table.py` runs the daemon tests)"
-                    if observations is None else "**no observation: the test failed or did not run**")
+            return (
+                "—",
+                "not run (`python scripts/reliability_table.py` runs the daemon tests)"
+                if observations is None
+                else "**no observation: the test failed or did not run**",
+            )
         return (", ".join(cell_test(h["test"]) for h in hits), " / ".join(md(h["observed"]) for h in hits))
 
     out: list[str] = []
     # fault classes in the daemon process
-    out += ["## Fault classes in a real daemon process", "",
-            "`ssgmt run` on the simulated rig with the tests' stand-in PI controller, running (setpoint",
-            "45 µm; a 5 µm / 5 Hz sine for `sensor.stuck`); each fault injected with the test-only",
-            "`debug_fault` command (`daemon.allow_debug: true`: the rig is wrapped in",
-            "`ssgmt_rt.service.debug_commands.DebugFaultRig`, which plays one `drivers.injection` entry from the next",
-            "tick). Observed through what a user sees: the `state` telemetry (the command written each",
-            "tick, the state, the amplifier's measured current), the `fault` event and `status`. `+N` counts",
-            "ticks from the first tick whose read the fault touched. Wall-clock time at 1 kHz on a shared",
-            "machine, not simulated; `loop.max_consecutive_misses` is 1000 in these tests, so the stall",
-            "(1.3 s) latches after 1000 misses. `controller.diverged` needs live weights: its daemon runs",
-            "the composite controller on a small synthetic parameter file (tests/standins_models.py, no",
-            "calibration), and `controller_diverge` multiplies its Ĝ and C taps by 10⁶ after one step.", "",
-            "| class | kind | test | observed |", "| --- | --- | --- | --- |"]
+    out += [
+        "## Fault classes in a real daemon process",
+        "",
+        "`ssgmt run` on the simulated rig with the tests' stand-in PI controller, running (setpoint",
+        "45 µm; a 5 µm / 5 Hz sine for `sensor.stuck`); each fault injected with the test-only",
+        "`debug_fault` command (`daemon.allow_debug: true`: the rig is wrapped in",
+        "`ssgmt_rt.service.debug_commands.DebugFaultRig`, which plays one `drivers.injection` entry from the next",
+        "tick). Observed through what a user sees: the `state` telemetry (the command written each",
+        "tick, the state, the amplifier's measured current), the `fault` event and `status`. `+N` counts",
+        "ticks from the first tick whose read the fault touched. Wall-clock time at 1 kHz on a shared",
+        "machine, not simulated; `loop.max_consecutive_misses` is 1000 in these tests, so the stall",
+        "(1.3 s) latches after 1000 misses. `controller.diverged` needs live weights: its daemon runs",
+        "the composite controller on a small synthetic parameter file (tests/standins_models.py, no",
+        "calibration), and `controller_diverge` multiplies its Ĝ and C taps by 10⁶ after one step.",
+        "",
+        "| class | kind | test | observed |",
+        "| --- | --- | --- | --- |",
+    ]
     seen = set()
     for o in obs:
         if o["section"] == "daemon fault":
             seen.add(o["fault"])
-            out.append(f"| `{o['fault']}` | `{o.get('kind', '')}` | {cell_test(o['test'])} | {md(o['observed'])} |")
+            out.append(
+                f"| `{o['fault']}` | `{o.get('kind', '')}` | {cell_test(o['test'])} | {md(o['observed'])} |"
+            )
     for cls in FAULT_CLASSES:
         if cls not in seen:
             why = "not run" if observations is None else "**no observation**"
             out.append(f"| `{cls}` | — | — | {why} |")
     out.append("")
     for section, title, intro in (
-            ("process", "Process faults (issue 6, part 3)",
-             "SIGKILL leaves nothing in the daemon to react: the drive's own watchdog must. The simulated "
-             "rig runs inside the daemon's process and dies with it, so it cannot show this; the lab rig "
-             "can: it runs on the fake cRIO target (tests/fakes/crio_server.py, another process), which "
-             "implements docs/CRIO-FRAMES.md's watchdog rule on a timer of its own (no frame needed) and "
-             "logs each trip (--trip-log): the time from the daemon's last frame to the trip is measured "
-             "and asserted within the watchdog time + 20 ms (wall clock on a shared machine). That the "
-             "real target does the same on its own clock (rule 2) is a property of the LabVIEW side, "
-             "to be checked on the hardware."),
-            ("bad input", "Bad input (issue 6, part 4)", ""),
-            ("access", "Access control on the real daemon (issue 6, part 5)",
-             "CurveZMQ over tcp://127.0.0.1 with keys made by `ssgmt_rt.service.security.generate_keys` (what "
-             "`ssgmt keys generate` runs); the CLI used as typed with `--key FILE`.")):
+        (
+            "process",
+            "Process faults (issue 6, part 3)",
+            "SIGKILL leaves nothing in the daemon to react: the drive's own watchdog must. The simulated "
+            "rig runs inside the daemon's process and dies with it, so it cannot show this; the lab rig "
+            "can: it runs on the fake cRIO target (tests/fakes/crio_server.py, another process), which "
+            "implements docs/CRIO-FRAMES.md's watchdog rule on a timer of its own (no frame needed) and "
+            "logs each trip (--trip-log): the time from the daemon's last frame to the trip is measured "
+            "and asserted within the watchdog time + 20 ms (wall clock on a shared machine). That the "
+            "real target does the same on its own clock (rule 2) is a property of the LabVIEW side, "
+            "to be checked on the hardware.",
+        ),
+        ("bad input", "Bad input (issue 6, part 4)", ""),
+        (
+            "access",
+            "Access control on the real daemon (issue 6, part 5)",
+            "CurveZMQ over tcp://127.0.0.1 with keys made by `ssgmt_rt.service.security.generate_keys` (what "
+            "`ssgmt keys generate` runs); the CLI used as typed with `--key FILE`.",
+        ),
+    ):
         out += [f"## {title}", ""]
         if intro:
             import textwrap
@@ -265,19 +358,34 @@ def daemon_sections(observations: list[dict] | None, failed: dict[str, str] | No
         for o in obs:
             if o["section"] == section and o["fault"] not in names and o["fault"] not in extra:
                 extra.append(o["fault"])
-        for f, b in required + [(f, "refused at start with the key and the reason"
-                                 if f.startswith("invalid configuration") else "") for f in extra]:
+        for f, b in required + [
+            (
+                f,
+                "refused at start with the key and the reason"
+                if f.startswith("invalid configuration")
+                else "",
+            )
+            for f in extra
+        ]:
             test, seen_text = fill(section, f)
             out.append(f"| {md(f)} | {md(b)} | {test} | {seen_text} |")
         if section == "access":
-            out += ["", "Unit level (tests/unit/service/test_security.py, a stand-in server over real sockets):", "",
-                    "| case | behaviour asserted | test |", "| --- | --- | --- |",
-                    *[f"| {md(c)} | {md(b)} | `{t}` |" for c, b, t in ACCESS_UNIT_ROWS]]
+            out += [
+                "",
+                "Unit level (tests/unit/service/test_security.py, a stand-in server over real sockets):",
+                "",
+                "| case | behaviour asserted | test |",
+                "| --- | --- | --- |",
+                *[f"| {md(c)} | {md(b)} | `{t}` |" for c, b, t in ACCESS_UNIT_ROWS],
+            ]
         out.append("")
     out += hostile_sections(observations, failed)
     if elapsed_s is not None:
-        out += [f"(The daemon tests ran in {elapsed_s:.0f} s wall time on a shared 2-core machine; "
-                f"{len(failed)} failed.)", ""]
+        out += [
+            f"(The daemon tests ran in {elapsed_s:.0f} s wall time on a shared 2-core machine; "
+            f"{len(failed)} failed.)",
+            "",
+        ]
     return out
 
 
@@ -289,28 +397,46 @@ def hostile_sections(observations: list[dict] | None, failed: dict[str, str] | N
     failed = failed or {}
     out: list[str] = []
     for section, title, text in HOSTILE_SECTIONS:
-        out += [f"## Hostile input: {title.lower()}", "", *textwrap.wrap(text, 100), "",
-                "| case | test | observed |", "| --- | --- | --- |"]
+        out += [
+            f"## Hostile input: {title.lower()}",
+            "",
+            *textwrap.wrap(text, 100),
+            "",
+            "| case | test | observed |",
+            "| --- | --- | --- |",
+        ]
         hits = [o for o in observations or () if o.get("section") == section]
         for o in hits:
             test = f"`{o['test']}`" + (" **FAILED**" if o["test"] in failed else "")
             out.append(f"| {md(o['fault'])} | {test} | {md(o['observed'])} |")
         if not hits:
-            out.append("| — | — | " + ("not run (`python scripts/reliability_table.py` runs the daemon "
-                                         "tests)" if observations is None else
-                                         "**no observation: its tests failed or did not run**") + " |")
+            out.append(
+                "| — | — | "
+                + (
+                    "not run (`python scripts/reliability_table.py` runs the daemon tests)"
+                    if observations is None
+                    else "**no observation: its tests failed or did not run**"
+                )
+                + " |"
+            )
         out.append("")
     return out
 
 
-def build(observations: list[dict] | None = None, failed: dict[str, str] | None = None,
-          daemon_elapsed_s: float | None = None) -> str:
+def build(
+    observations: list[dict] | None = None,
+    failed: dict[str, str] | None = None,
+    daemon_elapsed_s: float | None = None,
+) -> str:
     t0 = time.perf_counter()
     rows = []
     by_kind = {c["kind"]: c for c in DEFAULT_CASES}
     for kind, (_, cls) in FAULT_KINDS.items():
-        test = (f"{TEST_FILE}::test_over_current_runaway_amplifier" if kind == "over_current" else
-                f"{TEST_FILE}::test_fault_class_makes_the_output_safe_latches_and_resets_only_when_gone[{kind}]")
+        test = (
+            f"{TEST_FILE}::test_over_current_runaway_amplifier"
+            if kind == "over_current"
+            else f"{TEST_FILE}::test_fault_class_makes_the_output_safe_latches_and_resets_only_when_gone[{kind}]"
+        )
         rows.append(row_for(by_kind[kind], cls, test))
     for case, cls, test in EXTRA_CASES:
         rows.append(row_for(case, cls, f"{TEST_FILE}::{test}"))
@@ -381,13 +507,20 @@ def build(observations: list[dict] | None = None, failed: dict[str, str] | None 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default=str(ROOT / "docs" / "RELIABILITY.md"),
-                    help="output file, '-' for stdout (default docs/RELIABILITY.md)")
-    ap.add_argument("--no-daemon", action="store_true",
-                    help="only the harness rows (the daemon-level rows say 'not run')")
-    ap.add_argument("--observations", metavar="FILE.jsonl",
-                    help="render the daemon-level rows from this record (one JSON object a line, as "
-                         "tests/daemon_harness.py record writes) instead of running the tests")
+    ap.add_argument(
+        "--out",
+        default=str(ROOT / "docs" / "RELIABILITY.md"),
+        help="output file, '-' for stdout (default docs/RELIABILITY.md)",
+    )
+    ap.add_argument(
+        "--no-daemon", action="store_true", help="only the harness rows (the daemon-level rows say 'not run')"
+    )
+    ap.add_argument(
+        "--observations",
+        metavar="FILE.jsonl",
+        help="render the daemon-level rows from this record (one JSON object a line, as "
+        "tests/daemon_harness.py record writes) instead of running the tests",
+    )
     args = ap.parse_args(argv)
     if args.observations:
         try:

@@ -62,7 +62,7 @@ class Keeper(threading.Thread):
         self.frames = 0
         self.first_tick: int | None = None
         self.last_tick: int | None = None
-        self.worst: list[tuple[float, float, float, str]] = []   # (late_us, t_s, compute_us, state)
+        self.worst: list[tuple[float, float, float, str]] = []  # (late_us, t_s, compute_us, state)
 
     def run(self) -> None:
         while not self.stop_event.is_set():
@@ -74,9 +74,15 @@ class Keeper(threading.Thread):
             cols = m["cols"]
             late = cols["late_us"]
             k = int(late.argmax())
-            if late[k] > 10_000:                                # a tick woke > 10 ms late
-                self.worst.append((float(late[k]), float(cols["t_s"][k]), float(cols["compute_us"][k]),
-                                   m["enums"]["state"][int(cols["state"][k])]))
+            if late[k] > 10_000:  # a tick woke > 10 ms late
+                self.worst.append(
+                    (
+                        float(late[k]),
+                        float(cols["t_s"][k]),
+                        float(cols["compute_us"][k]),
+                        m["enums"]["state"][int(cols["state"][k])],
+                    )
+                )
             if self.first_tick is None:
                 self.first_tick = m["tick0"]
             self.last_tick = m["tick0"] + m["n"] - 1
@@ -86,11 +92,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(ROOT / "config" / "sim.yaml"))
     ap.add_argument("--duration", type=float, default=3600.0, help="seconds (default 3600)")
-    ap.add_argument("--warmup-s", type=float, default=None,
-                    help="memory baseline after this long (default 10 %% of the run, >= 30 s)")
+    ap.add_argument(
+        "--warmup-s",
+        type=float,
+        default=None,
+        help="memory baseline after this long (default 10 %% of the run, >= 30 s)",
+    )
     ap.add_argument("--cycle-s", type=float, default=30.0, help="one command cycle every this long")
-    ap.add_argument("--standin", action="store_true",
-                    help="the tests' stand-in PI controller instead of the composite")
+    ap.add_argument(
+        "--standin", action="store_true", help="the tests' stand-in PI controller instead of the composite"
+    )
     ap.add_argument("--json", default=None, metavar="FILE", help="also write the report here")
     args = ap.parse_args(argv)
 
@@ -104,8 +115,10 @@ def main(argv=None) -> int:
     env.pop("NOTIFY_SOCKET", None)
     if args.standin:
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests"), env.get("PYTHONPATH", "")])
-        config["daemon"] = {**(config.get("daemon") or {}),
-                            "controller_factory": "standins_loop:laser_pi_factory"}
+        config["daemon"] = {
+            **(config.get("daemon") or {}),
+            "controller_factory": "standins_loop:laser_pi_factory",
+        }
         config["supervisor"] = {**(config.get("supervisor") or {}), "bias_current_a": 1.2}
     else:
         config = ensure_sim_calibration(config, cfg_path, "soak")
@@ -126,10 +139,20 @@ def main(argv=None) -> int:
         sup = p["supervisor"]
         lo = max(eff.get("stroke_min_um", sup["stroke_min_um"]), sup["stroke_min_um"])
         hi = min(eff.get("stroke_max_um", sup["stroke_max_um"]), sup["stroke_max_um"])
-        sine = {"kind": "sine", "amplitude_um": 0.3 * (hi - lo), "frequency_hz": 3.0,
-                "offset_um": 0.5 * (lo + hi)}
-        param = next(iter(k for k, v in p["controller"].items()
-                          if isinstance(v, (int, float)) and not isinstance(v, bool)), None)
+        sine = {
+            "kind": "sine",
+            "amplitude_um": 0.3 * (hi - lo),
+            "frequency_hz": 3.0,
+            "offset_um": 0.5 * (lo + hi),
+        }
+        param = next(
+            iter(
+                k
+                for k, v in p["controller"].items()
+                if isinstance(v, (int, float)) and not isinstance(v, bool)
+            ),
+            None,
+        )
         warmup = args.warmup_s if args.warmup_s is not None else max(30.0, 0.1 * args.duration)
         t0 = time.monotonic()
         st_start = client.status()
@@ -149,10 +172,15 @@ def main(argv=None) -> int:
             st_ = client.status()
             if st_["state"] != "fault":
                 return
-            faults.append({"t_s": round(time.monotonic() - t0, 1), "cause": st_["fault"],
-                           "loop_t_s": st_["supervisor"]["t_s"]})
+            faults.append(
+                {
+                    "t_s": round(time.monotonic() - t0, 1),
+                    "cause": st_["fault"],
+                    "loop_t_s": st_["supervisor"]["t_s"],
+                }
+            )
             end = time.monotonic() + 30
-            while time.monotonic() < end:          # reset once the cause is gone
+            while time.monotonic() < end:  # reset once the cause is gone
                 try:
                     client.reset()
                     break
@@ -236,28 +264,50 @@ def main(argv=None) -> int:
         tel, tel0 = st["telemetry"], st_start["telemetry"]
         expected = (keeper.last_tick - keeper.first_tick + 1) if keeper.first_tick is not None else 0
         report = {
-            "duration_s": round(elapsed, 1), "rate_hz": loop["rate_hz"], "cycles": cycles,
-            "commands": commands, "command_errors": errors,
+            "duration_s": round(elapsed, 1),
+            "rate_hz": loop["rate_hz"],
+            "cycles": cycles,
+            "commands": commands,
+            "command_errors": errors,
             "controller": "stand-in PI" if args.standin else "composite",
-            "loop": {"ticks": loop["ticks"] - loop0["ticks"],
-                     "deadline_misses": loop["overruns"] - loop0["overruns"],
-                     "miss_fraction": (loop["overruns"] - loop0["overruns"]) / max(1, loop["ticks"] - loop0["ticks"]),
-                     "longest_miss_run": loop["longest_miss_run"],
-                     "late_us_p99": loop["late_us"]["p99"], "late_us_max": loop["late_us"]["max"],
-                     "compute_us_p99": loop["compute_us"]["p99"], "io_errors": loop["io_errors"],
-                     "warnings": loop["warnings"]},
-            "telemetry": {"ticks_received": keeper.ticks, "ticks_expected": expected,
-                          "lost_ticks": sub.lost_ticks, "seq_gaps": sub.gaps,
-                          "ticks_dropped_by_daemon": tel["ticks_dropped"] - tel0["ticks_dropped"],
-                          "send_errors": tel["send_errors"] - tel0["send_errors"]},
-            "memory": {"rss_start_kb": rss[0][1], "rss_baseline_kb": base, "rss_end_kb": end_kb,
-                       "warmup_s": warmup, "growth_pct": 100.0 * (end_kb - base) / base,
-                       "slope_kb_per_h": slope, "samples": len(rss),
-                       "series_s_kb": [(round(t, 1), kb) for t, kb in rss]},
+            "loop": {
+                "ticks": loop["ticks"] - loop0["ticks"],
+                "deadline_misses": loop["overruns"] - loop0["overruns"],
+                "miss_fraction": (loop["overruns"] - loop0["overruns"])
+                / max(1, loop["ticks"] - loop0["ticks"]),
+                "longest_miss_run": loop["longest_miss_run"],
+                "late_us_p99": loop["late_us"]["p99"],
+                "late_us_max": loop["late_us"]["max"],
+                "compute_us_p99": loop["compute_us"]["p99"],
+                "io_errors": loop["io_errors"],
+                "warnings": loop["warnings"],
+            },
+            "telemetry": {
+                "ticks_received": keeper.ticks,
+                "ticks_expected": expected,
+                "lost_ticks": sub.lost_ticks,
+                "seq_gaps": sub.gaps,
+                "ticks_dropped_by_daemon": tel["ticks_dropped"] - tel0["ticks_dropped"],
+                "send_errors": tel["send_errors"] - tel0["send_errors"],
+            },
+            "memory": {
+                "rss_start_kb": rss[0][1],
+                "rss_baseline_kb": base,
+                "rss_end_kb": end_kb,
+                "warmup_s": warmup,
+                "growth_pct": 100.0 * (end_kb - base) / base,
+                "slope_kb_per_h": slope,
+                "samples": len(rss),
+                "series_s_kb": [(round(t, 1), kb) for t, kb in rss],
+            },
             "cycle_starts_s": cycle_starts,
-            "faults": faults, "state_end": st["state"], "fault_end": st["fault"],
-            "late_ticks_over_10ms": [{"late_us": round(a), "t_s": round(b, 3), "compute_us": round(c),
-                                      "state": d} for a, b, c, d in keeper.worst[:50]],
+            "faults": faults,
+            "state_end": st["state"],
+            "fault_end": st["fault"],
+            "late_ticks_over_10ms": [
+                {"late_us": round(a), "t_s": round(b, 3), "compute_us": round(c), "state": d}
+                for a, b, c, d in keeper.worst[:50]
+            ],
             "track_starts_loop_s": track_starts,
         }
     finally:
@@ -269,33 +319,55 @@ def main(argv=None) -> int:
                 proc.kill()
         client.close()
     report["daemon_exit"] = proc.returncode
-    lost = (report.get("telemetry", {}).get("lost_ticks", 1)
-            + report.get("telemetry", {}).get("ticks_dropped_by_daemon", 1)
-            + max(0, report.get("telemetry", {}).get("ticks_expected", 0)
-                  - report.get("telemetry", {}).get("ticks_received", 0)))
+    lost = (
+        report.get("telemetry", {}).get("lost_ticks", 1)
+        + report.get("telemetry", {}).get("ticks_dropped_by_daemon", 1)
+        + max(
+            0,
+            report.get("telemetry", {}).get("ticks_expected", 0)
+            - report.get("telemetry", {}).get("ticks_received", 0),
+        )
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
     if "loop" in report:
         L, T, M = report["loop"], report["telemetry"], report["memory"]
-        print(f"soak: {report['duration_s']:.0f} s at {L and report['rate_hz']:g} Hz "
-              f"({report['controller']}), {report['cycles']} command cycles, {report['commands']} commands, "
-              f"{len(errors)} errors")
-        print(f"  deadline misses: {L['deadline_misses']} of {L['ticks']} ticks "
-              f"({100 * L['miss_fraction']:.3f} %), longest run {L['longest_miss_run']}; late p99 "
-              f"{L['late_us_p99']:.0f} us, max {L['late_us_max']:.0f} us; compute p99 {L['compute_us_p99']:.0f} us")
-        print(f"  telemetry (subscriber keeping up): {T['ticks_received']} of {T['ticks_expected']} ticks, "
-              f"lost {T['lost_ticks']} (gaps {T['seq_gaps']}), dropped by the daemon {T['ticks_dropped_by_daemon']}")
-        print(f"  memory (VmRSS): {M['rss_start_kb'] / 1024:.1f} MiB at start, {M['rss_baseline_kb'] / 1024:.1f} MiB "
-              f"after {M['warmup_s']:.0f} s, {M['rss_end_kb'] / 1024:.1f} MiB at the end: "
-              f"{M['growth_pct']:+.2f} % ({M['slope_kb_per_h']:+.0f} kB/h fitted)")
+        print(
+            f"soak: {report['duration_s']:.0f} s at {L and report['rate_hz']:g} Hz "
+            f"({report['controller']}), {report['cycles']} command cycles, {report['commands']} commands, "
+            f"{len(errors)} errors"
+        )
+        print(
+            f"  deadline misses: {L['deadline_misses']} of {L['ticks']} ticks "
+            f"({100 * L['miss_fraction']:.3f} %), longest run {L['longest_miss_run']}; late p99 "
+            f"{L['late_us_p99']:.0f} us, max {L['late_us_max']:.0f} us; compute p99 {L['compute_us_p99']:.0f} us"
+        )
+        print(
+            f"  telemetry (subscriber keeping up): {T['ticks_received']} of {T['ticks_expected']} ticks, "
+            f"lost {T['lost_ticks']} (gaps {T['seq_gaps']}), dropped by the daemon {T['ticks_dropped_by_daemon']}"
+        )
+        print(
+            f"  memory (VmRSS): {M['rss_start_kb'] / 1024:.1f} MiB at start, {M['rss_baseline_kb'] / 1024:.1f} MiB "
+            f"after {M['warmup_s']:.0f} s, {M['rss_end_kb'] / 1024:.1f} MiB at the end: "
+            f"{M['growth_pct']:+.2f} % ({M['slope_kb_per_h']:+.0f} kB/h fitted)"
+        )
         worst = report["late_ticks_over_10ms"]
-        print(f"  ticks that woke > 10 ms late: {len(worst)}"
-              + "".join(f"\n    loop t={w['t_s']:.3f} s: {w['late_us'] / 1e3:.1f} ms late, that tick's "
-                        f"compute {w['compute_us']:.0f} us, {w['state']}" for w in worst[:10]))
-        print(f"  faults latched: {len(report['faults'])}"
-              + "".join(f"\n    t={f['t_s']:.0f} s: {f['cause']}" for f in report["faults"]))
-        print(f"  end: state {report['state_end']}, fault {report['fault_end']}; daemon exit status "
-              f"{report['daemon_exit']} (SIGTERM)")
+        print(
+            f"  ticks that woke > 10 ms late: {len(worst)}"
+            + "".join(
+                f"\n    loop t={w['t_s']:.3f} s: {w['late_us'] / 1e3:.1f} ms late, that tick's "
+                f"compute {w['compute_us']:.0f} us, {w['state']}"
+                for w in worst[:10]
+            )
+        )
+        print(
+            f"  faults latched: {len(report['faults'])}"
+            + "".join(f"\n    t={f['t_s']:.0f} s: {f['cause']}" for f in report["faults"])
+        )
+        print(
+            f"  end: state {report['state_end']}, fault {report['fault_end']}; daemon exit status "
+            f"{report['daemon_exit']} (SIGTERM)"
+        )
     for e in errors[:20]:
         print(f"  error: {e}")
     ok = report.get("daemon_exit") == 0 and not errors and lost == 0

@@ -60,21 +60,20 @@ def _join(prefix: str, key: str) -> str:
 
 #: Integers of a configuration are bounded by this magnitude unless the key gives its own bounds
 #: (an integer past it is a typo or an attack, and would overflow a float or a C call later).
-INT_LIMIT = 2 ** 53
+INT_LIMIT = 2**53
 
 
 def short_repr(value: Any, limit: int = 80) -> str:
     """``repr(value)`` cut to ``limit`` characters: an error message stays one short line."""
-    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10 ** 30:
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10**30:
         return f"an integer of {len(str(abs(value)))} digits"
     if isinstance(value, (list, tuple, dict)) and len(value) > 20:
         return f"a {type(value).__name__} of {len(value)} entries"
     r = repr(value)
-    return r if len(r) <= limit else r[:limit - 3] + "..."
+    return r if len(r) <= limit else r[: limit - 3] + "..."
 
 
-def _check_number(value: Any, key: str, want_int: bool, meta: Mapping[str, Any] | None = None
-                  ) -> float | int:
+def _check_number(value: Any, key: str, want_int: bool, meta: Mapping[str, Any] | None = None) -> float | int:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(key, f"must be a number, got {type(value).__name__} {short_repr(value)}")
     if want_int:
@@ -102,8 +101,12 @@ def _check_bounds(value: Any, meta: Mapping[str, Any], key: str) -> None:
         allowed = ", ".join(repr(c) for c in meta["choices"])
         raise ConfigError(key, f"must be one of {allowed}, got {short_repr(value)}")
     # int and float compare exactly in Python: no float() of a huge integer (OverflowError)
-    for name, op, word in (("gt", operator.gt, ">"), ("ge", operator.ge, ">="),
-                           ("lt", operator.lt, "<"), ("le", operator.le, "<=")):
+    for name, op, word in (
+        ("gt", operator.gt, ">"),
+        ("ge", operator.ge, ">="),
+        ("lt", operator.lt, "<"),
+        ("le", operator.le, "<="),
+    ):
         limit = meta.get(name)
         if limit is not None and not op(value, limit):
             raise ConfigError(key, f"must be {word} {limit}, got {short_repr(value)}")
@@ -136,7 +139,7 @@ def _coerce(value: Any, tp: Any, key: str, meta: Mapping[str, Any]) -> Any:
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(key, f"must be a string, got {type(value).__name__} {short_repr(value)}")
-        if "\x00" in value:        # no path, endpoint or name holds one; os calls raise on it
+        if "\x00" in value:  # no path, endpoint or name holds one; os calls raise on it
             raise ConfigError(key, f"must not contain a NUL character, got {short_repr(value)}")
         _check_bounds(value, meta, key)
         return value
@@ -164,8 +167,10 @@ def load_section(cls: type, data: Mapping[str, Any] | None, prefix: str = ""):
     unknown = sorted(set(data) - set(fields), key=str)
     if unknown:
         known = ", ".join(sorted(fields))
-        raise ConfigError(_join(prefix, short_repr(unknown[0], 60) if not isinstance(unknown[0], str)
-                                else unknown[0][:60]), f"unknown key (known keys: {known})")
+        raise ConfigError(
+            _join(prefix, short_repr(unknown[0], 60) if not isinstance(unknown[0], str) else unknown[0][:60]),
+            f"unknown key (known keys: {known})",
+        )
     kwargs = {}
     for name, f in fields.items():
         key = _join(prefix, name)
@@ -185,10 +190,10 @@ def load_section(cls: type, data: Mapping[str, Any] | None, prefix: str = ""):
 
 #: Bounds of a configuration-like file (config, scenario, calibration settings): a real one is a
 #: few kB; these keep a hostile one from taking minutes, gigabytes or the interpreter's stack.
-MAX_YAML_BYTES = 1024 * 1024       # parsing takes ~5 s a MiB: a real config is ~10 kB
-MAX_YAML_DEPTH = 64               # nesting of lists/mappings
-MAX_YAML_ALIAS_NODES = 10_000     # nodes reached again through aliases (*name), all uses together
-_YAML_INT_LIMIT = 2 ** 63         # any integer literal (keys bound theirs further: INT_LIMIT)
+MAX_YAML_BYTES = 1024 * 1024  # parsing takes ~5 s a MiB: a real config is ~10 kB
+MAX_YAML_DEPTH = 64  # nesting of lists/mappings
+MAX_YAML_ALIAS_NODES = 10_000  # nodes reached again through aliases (*name), all uses together
+_YAML_INT_LIMIT = 2**63  # any integer literal (keys bound theirs further: INT_LIMIT)
 
 
 def read_file_bytes(path: str | Path, key: str, max_bytes: int) -> bytes:
@@ -229,16 +234,28 @@ def read_file_bytes(path: str | Path, key: str, max_bytes: int) -> bytes:
 
 def _check_regular(st: os.stat_result, where: str, key: str, max_bytes: int) -> None:
     if not stat.S_ISREG(st.st_mode):
-        what = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
-                else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
-                else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a file")
+        what = (
+            "a directory"
+            if stat.S_ISDIR(st.st_mode)
+            else "a FIFO"
+            if stat.S_ISFIFO(st.st_mode)
+            else "a device"
+            if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
+            else "a socket"
+            if stat.S_ISSOCK(st.st_mode)
+            else "not a file"
+        )
         raise ConfigError(key, f"{where}is {what}, not a regular file")
     if st.st_size > max_bytes:
         raise ConfigError(key, f"{where}{st.st_size} bytes, above the limit of {max_bytes} bytes")
 
 
-_BOMS = ((b"\xff\xfe\x00\x00", "UTF-32"), (b"\x00\x00\xfe\xff", "UTF-32"),
-         (b"\xff\xfe", "UTF-16"), (b"\xfe\xff", "UTF-16"))
+_BOMS = (
+    (b"\xff\xfe\x00\x00", "UTF-32"),
+    (b"\x00\x00\xfe\xff", "UTF-32"),
+    (b"\xff\xfe", "UTF-16"),
+    (b"\xfe\xff", "UTF-16"),
+)
 
 
 def decode_text(data: bytes, path: str | Path, key: str) -> str:
@@ -257,8 +274,11 @@ def decode_text(data: bytes, path: str | Path, key: str) -> str:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
-        raise ConfigError(key, f"{where}is not UTF-8 text (byte 0x{data[exc.start]:02x} at line "
-                               f"{line}; Latin-1 or binary?): save it as UTF-8") from None
+        raise ConfigError(
+            key,
+            f"{where}is not UTF-8 text (byte 0x{data[exc.start]:02x} at line "
+            f"{line}; Latin-1 or binary?): save it as UTF-8",
+        ) from None
 
 
 class _YamlLimit(Exception):
@@ -275,7 +295,7 @@ class SafeLoader(yaml.SafeLoader):
     def __init__(self, stream):
         super().__init__(stream)
         self._depth = 0
-        self._sizes: dict[int, int] = {}    # id(node) -> nodes in it, aliases expanded
+        self._sizes: dict[int, int] = {}  # id(node) -> nodes in it, aliases expanded
         self._alias_nodes = 0
 
     def compose_node(self, parent, index):
@@ -287,8 +307,9 @@ class SafeLoader(yaml.SafeLoader):
                 raise _YamlLimit(f"alias *{event.anchor} refers to a node that contains it", event.start_mark)
             self._alias_nodes += size
             if self._alias_nodes > MAX_YAML_ALIAS_NODES:
-                raise _YamlLimit(f"aliases expand to more than {MAX_YAML_ALIAS_NODES} nodes",
-                                 event.start_mark)
+                raise _YamlLimit(
+                    f"aliases expand to more than {MAX_YAML_ALIAS_NODES} nodes", event.start_mark
+                )
             return node
         self._depth += 1
         if self._depth > MAX_YAML_DEPTH:
@@ -302,8 +323,9 @@ class SafeLoader(yaml.SafeLoader):
         elif isinstance(node, yaml.SequenceNode):
             self._sizes[id(node)] = 1 + sum(self._sizes.get(id(v), 1) for v in node.value)
         else:
-            self._sizes[id(node)] = 1 + sum(self._sizes.get(id(k), 1) + self._sizes.get(id(v), 1)
-                                            for k, v in node.value)
+            self._sizes[id(node)] = 1 + sum(
+                self._sizes.get(id(k), 1) + self._sizes.get(id(v), 1) for k, v in node.value
+            )
         return node
 
     def construct_mapping(self, node, deep=False):
@@ -318,13 +340,15 @@ class SafeLoader(yaml.SafeLoader):
                 except TypeError:
                     continue
                 if first is not key_node:
-                    raise _YamlLimit(f"duplicate key {short_repr(k, 60)} (first at line "
-                                     f"{first.start_mark.line + 1})", key_node.start_mark)
+                    raise _YamlLimit(
+                        f"duplicate key {short_repr(k, 60)} (first at line {first.start_mark.line + 1})",
+                        key_node.start_mark,
+                    )
         return super().construct_mapping(node, deep=deep)
 
     def construct_yaml_int(self, node):
         text = str(node.value).replace("_", "").lstrip("+-")
-        if len(text) > 40:        # int() of thousands of digits is slow, and past 4300 an error
+        if len(text) > 40:  # int() of thousands of digits is slow, and past 4300 an error
             raise _YamlLimit(f"integer of {len(text)} digits: out of range", node.start_mark)
         value = super().construct_yaml_int(node)
         if abs(value) >= _YAML_INT_LIMIT:
@@ -411,7 +435,7 @@ def endpoints_collide(a: str, b: str) -> bool:
     if ka[0] != kb[0]:
         return False
     if ka[0] == "tcp":
-        if ka[1] != kb[1] or ka[1] in ("*", "0", ""):    # an ephemeral port never collides
+        if ka[1] != kb[1] or ka[1] in ("*", "0", ""):  # an ephemeral port never collides
             return False
         return ka[2] == kb[2] or ka[2] in _WILDCARD_HOSTS or kb[2] in _WILDCARD_HOSTS
     return ka == kb
@@ -420,8 +444,10 @@ def endpoints_collide(a: str, b: str) -> bool:
 def check_ipc_endpoint(endpoint: str, key: str) -> None:
     """An ``ipc://`` endpoint must name an absolute path: a relative one would mean the daemon's
     working directory to the daemon and each client's own to the client."""
-    path = endpoint[len("ipc://"):]
+    path = endpoint[len("ipc://") :]
     if path and not path.startswith(("/", "@")):
-        raise ConfigError(key, f"{endpoint}: the socket path must be absolute (a relative one is "
-                               f"resolved against each process's working directory)")
-
+        raise ConfigError(
+            key,
+            f"{endpoint}: the socket path must be absolute (a relative one is "
+            f"resolved against each process's working directory)",
+        )

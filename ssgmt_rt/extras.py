@@ -19,5 +19,6 @@ def require(module: str, extra: str, what: str) -> Any:
         return importlib.import_module(module)
     except ImportError:
         top = module.split(".")[0]
-        raise UserError(f"{what} needs {top}, which is not installed: pip install "
-                        f"'ssgmt-rt[{extra}]'") from None
+        raise UserError(
+            f"{what} needs {top}, which is not installed: pip install 'ssgmt-rt[{extra}]'"
+        ) from None

@@ -42,13 +42,24 @@ def env(extra: dict | None = None) -> dict:
 def sim_config(tmp: Path, **daemon) -> dict:
     """The shipped simulated rig, a 1 kHz loop tolerant of a shared machine, the stand-in PI."""
     cfg = read_yaml(default_config_path("sim.yaml"))
-    cfg["loop"] = {"rate_hz": 1000, "wait_policy": "sleep",
-                   "max_consecutive_misses": 1000}             # a shared test machine misses some
-    cfg["supervisor"] = {"stroke_min_um": 0, "stroke_max_um": 90, "bias_current_a": 1.2,
-                         "move_speed_um_per_s": 400}
-    cfg["daemon"] = {"runtime_dir": str(tmp / "run"), "state_dir": str(tmp / "state"),
-                     "allow_debug": True, "controller_factory": "standins_loop:laser_pi_factory",
-                     **daemon}
+    cfg["loop"] = {
+        "rate_hz": 1000,
+        "wait_policy": "sleep",
+        "max_consecutive_misses": 1000,
+    }  # a shared test machine misses some
+    cfg["supervisor"] = {
+        "stroke_min_um": 0,
+        "stroke_max_um": 90,
+        "bias_current_a": 1.2,
+        "move_speed_um_per_s": 400,
+    }
+    cfg["daemon"] = {
+        "runtime_dir": str(tmp / "run"),
+        "state_dir": str(tmp / "state"),
+        "allow_debug": True,
+        "controller_factory": "standins_loop:laser_pi_factory",
+        **daemon,
+    }
     return cfg
 
 
@@ -64,9 +75,15 @@ class Running:
     """``ssgmt run`` in a subprocess on ``config`` (default :func:`sim_config`); ``client`` talks
     to it over its IPC endpoints (or pass ``client_factory(cfg) -> Client``)."""
 
-    def __init__(self, tmp: Path, env_extra: dict | None = None, config: dict | None = None,
-                 client_factory: Callable[[dict], Client] | None = None, ready_s: float = 60.0,
-                 **daemon):
+    def __init__(
+        self,
+        tmp: Path,
+        env_extra: dict | None = None,
+        config: dict | None = None,
+        client_factory: Callable[[dict], Client] | None = None,
+        ready_s: float = 60.0,
+        **daemon,
+    ):
         tmp.mkdir(parents=True, exist_ok=True)
         self.tmp = tmp
         self.env = env(env_extra)
@@ -77,8 +94,7 @@ class Running:
             self.client = client_factory(cfg)
         else:
             run = Path(cfg["daemon"]["runtime_dir"])
-            self.client = Client(f"ipc://{run}/command.sock", f"ipc://{run}/telemetry.sock",
-                                 timeout_s=10)
+            self.client = Client(f"ipc://{run}/command.sock", f"ipc://{run}/telemetry.sock", timeout_s=10)
         try:
             wait_ready(self.client, self.proc, ready_s)
         except BaseException:
@@ -89,8 +105,9 @@ class Running:
         """``ssgmt ARGS --config CFG`` as typed: a new interpreter (``subprocess_``) or, to keep the
         suite fast (each interpreter imports scipy for the other commands), the same ``main(argv)``
         in this process. Either way: argv in, exit status and printed text out."""
-        return run_cli(*args, "--config", str(self.cfg_path), check=check, subprocess_=subprocess_,
-                       env=self.env)
+        return run_cli(
+            *args, "--config", str(self.cfg_path), check=check, subprocess_=subprocess_, env=self.env
+        )
 
     def wait_state(self, state: str, timeout_s: float = 10.0) -> dict:
         deadline = time.monotonic() + timeout_s
@@ -116,11 +133,21 @@ class Running:
         return self.proc.returncode
 
 
-def run_cli(*argv: str, check: bool = True, subprocess_: bool = False, env: dict | None = None,
-            timeout_s: float = 60.0) -> subprocess.CompletedProcess:
+def run_cli(
+    *argv: str,
+    check: bool = True,
+    subprocess_: bool = False,
+    env: dict | None = None,
+    timeout_s: float = 60.0,
+) -> subprocess.CompletedProcess:
     if subprocess_:
-        r = subprocess.run([sys.executable, "-m", "ssgmt_rt", *argv], capture_output=True,
-                           text=True, timeout=timeout_s, env=env)
+        r = subprocess.run(
+            [sys.executable, "-m", "ssgmt_rt", *argv],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            env=env,
+        )
     else:
         from ssgmt_rt.cli import main
 

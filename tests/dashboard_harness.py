@@ -15,14 +15,30 @@ import yaml
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMEDRIVER = "/usr/bin/chromedriver"
-CHROME_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                "--disable-background-networking", "--disable-component-update", "--disable-sync")
+CHROME_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
 
 
 class DashboardProcess:
-    def __init__(self, cfg_path: Path, workdir: Path, env: dict, *args: str,
-                 dashboard: dict | None = None, ready_s: float = 30.0, nice: int = 0):
-        if dashboard is not None:                 # a dashboard: section in the daemon's config file
+    def __init__(
+        self,
+        cfg_path: Path,
+        workdir: Path,
+        env: dict,
+        *args: str,
+        dashboard: dict | None = None,
+        ready_s: float = 30.0,
+        nice: int = 0,
+    ):
+        if dashboard is not None:  # a dashboard: section in the daemon's config file
             cfg = yaml.safe_load(Path(cfg_path).read_text())
             cfg["dashboard"] = dashboard
             cfg_path = workdir / "dashboard.yaml"
@@ -30,8 +46,12 @@ class DashboardProcess:
         self.log_path = workdir / "dashboard.log"
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "ssgmt_rt", "dashboard", "--config", str(cfg_path), "--port", "0", *args],
-            stdout=subprocess.PIPE, stderr=open(self.log_path, "w"), env=env, text=True,
-            preexec_fn=(lambda: os.nice(nice)) if nice else None)
+            stdout=subprocess.PIPE,
+            stderr=open(self.log_path, "w"),
+            env=env,
+            text=True,
+            preexec_fn=(lambda: os.nice(nice)) if nice else None,
+        )
         end = time.monotonic() + ready_s
         line = ""
         while time.monotonic() < end and self.proc.poll() is None:

@@ -8,16 +8,21 @@ import math
 
 from drivers.interface import Capabilities, Flag, Rig, RigError, Sample
 
-R0_V = 0.35                 # lock-in R at zero displacement
-SENS_V_PER_UM = 1.95e-3     # R falls by this much per µm
-GAIN_UM_PER_A = 40.0        # static gain of the plant
+R0_V = 0.35  # lock-in R at zero displacement
+SENS_V_PER_UM = 1.95e-3  # R falls by this much per µm
+GAIN_UM_PER_A = 40.0  # static gain of the plant
 
 
 class FirstOrderRig(Rig):
     """y' = (gain·i − y)/tau, exact discretisation per read(); R = R0 − sens·y."""
 
-    def __init__(self, tau_s: float = 2e-3, gain_um_per_a: float = GAIN_UM_PER_A,
-                 safe_current_a: float = 0.0, current_limit_a: float = 3.0):
+    def __init__(
+        self,
+        tau_s: float = 2e-3,
+        gain_um_per_a: float = GAIN_UM_PER_A,
+        safe_current_a: float = 0.0,
+        current_limit_a: float = 3.0,
+    ):
         self.tau_s = tau_s
         self.gain = gain_um_per_a
         self.safe_current_a = safe_current_a
@@ -33,7 +38,7 @@ class FirstOrderRig(Rig):
         self.enables: list[bool] = []
         self.safe_calls = 0
         self.closed = False
-        self.fail_reads = 0          # raise RigError on the next n reads
+        self.fail_reads = 0  # raise RigError on the next n reads
         self.extra_flags = Flag.NONE
         self.nan_r = False
 
@@ -42,11 +47,18 @@ class FirstOrderRig(Rig):
         return self.capabilities()
 
     def capabilities(self) -> Capabilities:
-        return Capabilities(name="first-order stand-in", period_s=self.period_s, simulated=True,
-                            has_reference_displacement=True, has_force=False,
-                            has_temperature=False, has_lockin_phase=False,
-                            current_limit_a=self.current_limit_a, stroke_m=100e-6,
-                            safe_current_a=self.safe_current_a)
+        return Capabilities(
+            name="first-order stand-in",
+            period_s=self.period_s,
+            simulated=True,
+            has_reference_displacement=True,
+            has_force=False,
+            has_temperature=False,
+            has_lockin_phase=False,
+            current_limit_a=self.current_limit_a,
+            stroke_m=100e-6,
+            safe_current_a=self.safe_current_a,
+        )
 
     def close(self) -> None:
         self.safe()
@@ -65,9 +77,17 @@ class FirstOrderRig(Rig):
         self.seq += 1
         flags = self.extra_flags | (Flag.NONE if self.on else Flag.AMP_DISABLED)
         r = math.nan if self.nan_r else R0_V - SENS_V_PER_UM * self.y_um
-        return Sample(t_s=self.t_s, seq=self.seq, lockin_x_v=r, lockin_y_v=0.0, lockin_r_v=r,
-                      lockin_theta_rad=0.0, current_a=i, ref_displacement_m=self.y_um * 1e-6,
-                      flags=flags)
+        return Sample(
+            t_s=self.t_s,
+            seq=self.seq,
+            lockin_x_v=r,
+            lockin_y_v=0.0,
+            lockin_r_v=r,
+            lockin_theta_rad=0.0,
+            current_a=i,
+            ref_displacement_m=self.y_um * 1e-6,
+            flags=flags,
+        )
 
     def write(self, current_a: float) -> None:
         self.writes.append(current_a)

@@ -76,7 +76,9 @@ class CommandTable:
             if n.endswith("_set"):
                 fields = [f for _, f, _, _ in string.Formatter().parse(data[n]) if f is not None]
                 if len(fields) != 1:
-                    raise ConfigError(f"{key} ({path}).{n}", f"needs exactly one {{}} placeholder, got {data[n]!r}")
+                    raise ConfigError(
+                        f"{key} ({path}).{n}", f"needs exactly one {{}} placeholder, got {data[n]!r}"
+                    )
         bits = {}
         for b, text in data["status_bits"].items():
             if not isinstance(b, int) or not 0 <= b < 64:
@@ -93,8 +95,8 @@ class Bp4610Config:
     """``rig.amplifier``: how to reach the BP4610 and its ratings."""
 
     resource: str = "ASRL/dev/ttyUSB0::INSTR"
-    visa_library: str = ""            # "" = pyvisa's default; "@py" pyvisa-py; "file.yaml@sim"
-    commands: str | None = None       # command table; default: bp4610-commands.yaml beside the driver
+    visa_library: str = ""  # "" = pyvisa's default; "@py" pyvisa-py; "file.yaml@sim"
+    commands: str | None = None  # command table; default: bp4610-commands.yaml beside the driver
     timeout_s: float = field(default=2.0, metadata=bounds(gt=0, le=60))
     baud_rate: int = field(default=9600, metadata=bounds(gt=0))
     write_termination: str = "\n"
@@ -102,17 +104,21 @@ class Bp4610Config:
     gain_a_per_v: float = field(default=1.0, metadata=bounds(gt=0))
     current_limit_a: float = field(default=3.0, metadata=bounds(gt=0))
     voltage_limit_v: float = field(default=60.0, metadata=bounds(gt=0))
-    rated_current_a: float = field(default=10.0, metadata=bounds(gt=0))   # catalogue, as remembered
+    rated_current_a: float = field(default=10.0, metadata=bounds(gt=0))  # catalogue, as remembered
     rated_voltage_v: float = field(default=60.0, metadata=bounds(gt=0))
     readback_tolerance_rel: float = field(default=1e-3, metadata=bounds(ge=0))
 
     def validate(self) -> None:
         if self.current_limit_a > self.rated_current_a:
-            raise ConfigError("current_limit_a", f"must be <= rated_current_a ({self.rated_current_a}), "
-                              f"got {self.current_limit_a}")
+            raise ConfigError(
+                "current_limit_a",
+                f"must be <= rated_current_a ({self.rated_current_a}), got {self.current_limit_a}",
+            )
         if self.voltage_limit_v > self.rated_voltage_v:
-            raise ConfigError("voltage_limit_v", f"must be <= rated_voltage_v ({self.rated_voltage_v}), "
-                              f"got {self.voltage_limit_v}")
+            raise ConfigError(
+                "voltage_limit_v",
+                f"must be <= rated_voltage_v ({self.rated_voltage_v}), got {self.voltage_limit_v}",
+            )
 
     def command_table(self) -> CommandTable:
         return CommandTable.load(self.commands or DEFAULT_COMMANDS)
@@ -124,11 +130,15 @@ def open_visa_resource(cfg: Bp4610Config):
     try:
         rm = pyvisa.ResourceManager(cfg.visa_library) if cfg.visa_library else pyvisa.ResourceManager()
     except Exception as exc:
-        raise RigError(f"BP4610: no VISA library {cfg.visa_library or '(default)'!r}: {exc} "
-                       "(install NI-VISA, or pyvisa-py and use visa_library '@py')") from None
-    kw: dict[str, Any] = {"read_termination": cfg.read_termination,
-                          "write_termination": cfg.write_termination,
-                          "timeout": int(cfg.timeout_s * 1000)}
+        raise RigError(
+            f"BP4610: no VISA library {cfg.visa_library or '(default)'!r}: {exc} "
+            "(install NI-VISA, or pyvisa-py and use visa_library '@py')"
+        ) from None
+    kw: dict[str, Any] = {
+        "read_termination": cfg.read_termination,
+        "write_termination": cfg.write_termination,
+        "timeout": int(cfg.timeout_s * 1000),
+    }
     if cfg.resource.upper().startswith("ASRL"):
         kw["baud_rate"] = cfg.baud_rate
     try:
@@ -138,8 +148,10 @@ def open_visa_resource(cfg: Bp4610Config):
             rm.close()
         except Exception:
             pass
-        raise RigError(f"BP4610 at {cfg.resource}: cannot open: {exc} (is it connected and powered?)") from None
-    res._ssgmt_rm = rm   # closed with the resource
+        raise RigError(
+            f"BP4610 at {cfg.resource}: cannot open: {exc} (is it connected and powered?)"
+        ) from None
+    res._ssgmt_rm = rm  # closed with the resource
     return res
 
 
@@ -150,7 +162,9 @@ class Bp4610(PowerAmplifier):
     ``close()`` (a pyvisa message-based resource, or a fake); default: :func:`open_visa_resource`.
     """
 
-    def __init__(self, config: Bp4610Config, *, resource_factory: Callable[[Bp4610Config], Any] | None = None):
+    def __init__(
+        self, config: Bp4610Config, *, resource_factory: Callable[[Bp4610Config], Any] | None = None
+    ):
         self.cfg = config
         self.table = config.command_table()
         self._factory = resource_factory or open_visa_resource
@@ -215,11 +229,13 @@ class Bp4610(PowerAmplifier):
         try:
             idn = self._query(self.table.identify)
             if self.table.identity_contains not in idn:
-                raise self._fail(f"wrong identity: {self.table.identify} answered {idn!r}, expected it "
-                                 f"to contain {self.table.identity_contains!r}")
+                raise self._fail(
+                    f"wrong identity: {self.table.identify} answered {idn!r}, expected it "
+                    f"to contain {self.table.identity_contains!r}"
+                )
             self._write(self.table.output_set.format(self.table.output_values["off"]))
             self._write(self.table.clear_status)
-            self.errors()   # drain old errors
+            self.errors()  # drain old errors
         except RigError:
             self.close()
             raise
@@ -246,9 +262,11 @@ class Bp4610(PowerAmplifier):
     # --- PowerAmplifier --------------------------------------------------------------------
 
     def configure(self, *, gain_a_per_v: float, current_limit_a: float, voltage_limit_v: float) -> None:
-        for name, v, rated in (("gain_a_per_v", gain_a_per_v, math.inf),
-                               ("current_limit_a", current_limit_a, self.cfg.rated_current_a),
-                               ("voltage_limit_v", voltage_limit_v, self.cfg.rated_voltage_v)):
+        for name, v, rated in (
+            ("gain_a_per_v", gain_a_per_v, math.inf),
+            ("current_limit_a", current_limit_a, self.cfg.rated_current_a),
+            ("voltage_limit_v", voltage_limit_v, self.cfg.rated_voltage_v),
+        ):
             if not (math.isfinite(v) and 0 < v <= rated):
                 raise self._fail(f"{name} must be in (0, {rated}], got {v!r}")
         t = self.table
@@ -264,14 +282,20 @@ class Bp4610(PowerAmplifier):
         if mode.upper() != t.mode_values["current"].upper():
             raise self._fail(f"mode read back {mode!r}, expected {t.mode_values['current']!r} (current mode)")
         tol = self.cfg.readback_tolerance_rel
-        for what, query, want in (("gain", t.gain_query, gain_a_per_v),
-                                  ("current limit", t.current_limit_query, current_limit_a),
-                                  ("voltage limit", t.voltage_limit_query, voltage_limit_v)):
+        for what, query, want in (
+            ("gain", t.gain_query, gain_a_per_v),
+            ("current limit", t.current_limit_query, current_limit_a),
+            ("voltage limit", t.voltage_limit_query, voltage_limit_v),
+        ):
             have = self._query_float(query)
             if abs(have - want) > tol * abs(want):
                 raise self._fail(f"{what} read back {have!r}, asked {want!r} (tolerance {tol:.1%})")
-        self.applied = {"mode": mode, "gain_a_per_v": gain_a_per_v, "current_limit_a": current_limit_a,
-                        "voltage_limit_v": voltage_limit_v}
+        self.applied = {
+            "mode": mode,
+            "gain_a_per_v": gain_a_per_v,
+            "current_limit_a": current_limit_a,
+            "voltage_limit_v": voltage_limit_v,
+        }
 
     def set_output(self, on: bool) -> None:
         t = self.table
@@ -283,8 +307,10 @@ class Bp4610(PowerAmplifier):
         state = self._read_output()
         if state != bool(on):
             errors = self.errors()
-            raise self._fail(f"output read back {'on' if state else 'off'} after switching "
-                             f"{'on' if on else 'off'}" + (f" ({'; '.join(errors)})" if errors else ""))
+            raise self._fail(
+                f"output read back {'on' if state else 'off'} after switching "
+                f"{'on' if on else 'off'}" + (f" ({'; '.join(errors)})" if errors else "")
+            )
         self._on = state
 
     def _read_output(self) -> bool:
@@ -294,7 +320,9 @@ class Bp4610(PowerAmplifier):
             return True
         if text == t.output_values["off"].upper() or text in ("OFF", "0"):
             return False
-        raise self._fail(f"output state {text!r} is neither {t.output_values['on']!r} nor {t.output_values['off']!r}")
+        raise self._fail(
+            f"output state {text!r} is neither {t.output_values['on']!r} nor {t.output_values['off']!r}"
+        )
 
     def output_on(self) -> bool:
         return self._on

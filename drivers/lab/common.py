@@ -29,15 +29,15 @@ INSTALL_HINT = "pip install 'ssgmt-rt[lab]'"
 
 # Logical input channels the lab rig understands, and the Sample field each one fills.
 INPUT_FIELDS = {
-    "lockin_r": "lockin_r_v",            # MFLI aux output 1 = demod R (volts RMS)
+    "lockin_r": "lockin_r_v",  # MFLI aux output 1 = demod R (volts RMS)
     "lockin_theta": "lockin_theta_rad",  # MFLI aux output 2 = demod theta (optional)
-    "current": "current_a",              # amplifier current monitor
-    "amp_voltage": "amp_voltage_v",      # amplifier voltage monitor
-    "temperature": "temperature_c",      # thermocouple (the target sends degrees C, see docs)
-    "force": "force_n",                  # force sensor
+    "current": "current_a",  # amplifier current monitor
+    "amp_voltage": "amp_voltage_v",  # amplifier voltage monitor
+    "temperature": "temperature_c",  # thermocouple (the target sends degrees C, see docs)
+    "force": "force_n",  # force sensor
     "ref_displacement": "ref_displacement_m",  # laser displacement sensor
 }
-OUTPUT_CHANNELS = ("drive",)             # analog output to the amplifier's external input
+OUTPUT_CHANNELS = ("drive",)  # analog output to the amplifier's external input
 
 
 def require(module: str, package: str, what: str):
@@ -65,8 +65,10 @@ def load_factory(spec: str, key: str, what: str) -> Callable[..., Any]:
     except ImportError as exc:
         if top in ("zhinst", "nifpga", "pyvisa"):
             package = {"zhinst": "zhinst-core", "nifpga": "nifpga", "pyvisa": "pyvisa"}[top]
-            raise RigError(f"{what} needs the Python package {package!r}, which is not installed "
-                           f"({exc}); install the lab extras with: {INSTALL_HINT}") from None
+            raise RigError(
+                f"{what} needs the Python package {package!r}, which is not installed "
+                f"({exc}); install the lab extras with: {INSTALL_HINT}"
+            ) from None
         raise ConfigError(key, f"cannot import module {module_name!r}: {exc}") from None
     try:
         target = getattr(module, attr)
@@ -119,14 +121,16 @@ class EncoderConfig:
     position counter, the counter at the last index pulse and the signed index count together, and
     reports how long before the acquisition that was (docs/CRIO-FRAMES.md, "Encoder")."""
 
-    counts_per_rev: int = field(default=16384, metadata=bounds(
-        ge=4, le=1 << 24, doc="counts per revolution after quadrature decoding"))
+    counts_per_rev: int = field(
+        default=16384,
+        metadata=bounds(ge=4, le=1 << 24, doc="counts per revolution after quadrature decoding"),
+    )
     invert: bool = field(default=False, metadata=bounds(doc="the counter counts down for forward rotation"))
     # FPGA transport: the indicators holding the latched values
-    count_register: str = "Encoder Count"               # I32 position counter (wraps)
-    index_latch_register: str = "Encoder Index Latch"   # I32 position counter at the last index pulse
-    index_count_register: str = "Encoder Index Count"   # I32 index pulses, signed by direction
-    age_register: str = "Encoder Age us"                # U32 from the counter latch to the acquisition
+    count_register: str = "Encoder Count"  # I32 position counter (wraps)
+    index_latch_register: str = "Encoder Index Latch"  # I32 position counter at the last index pulse
+    index_count_register: str = "Encoder Index Count"  # I32 index pulses, signed by direction
+    age_register: str = "Encoder Age us"  # U32 from the counter latch to the acquisition
 
 
 def _wrap32(v: int) -> int:
@@ -150,8 +154,9 @@ class EncoderDecoder:
         self._prev = None
         self._speed_hz = math.nan
 
-    def decode(self, count: int, index_latch: int, index_count: int, age_us: int,
-               t_s: float) -> tuple[float, int, float, float]:
+    def decode(
+        self, count: int, index_latch: int, index_count: int, age_us: int, t_s: float
+    ) -> tuple[float, int, float, float]:
         sg, cpr = self._sign, self.cpr
         angle = ((sg * _wrap32(count - index_latch)) % cpr) * (2.0 * math.pi / cpr)
         latch_t = t_s - age_us * 1e-6
@@ -162,8 +167,9 @@ class EncoderDecoder:
         return angle, sg * _wrap32(index_count), self._speed_hz, latch_t
 
 
-def load_channels(mapping: Mapping[str, Any] | None, prefix: str, allowed: tuple[str, ...] | dict,
-                  need: str) -> dict[str, ChannelConfig]:
+def load_channels(
+    mapping: Mapping[str, Any] | None, prefix: str, allowed: tuple[str, ...] | dict, need: str
+) -> dict[str, ChannelConfig]:
     """A ``{name: ChannelConfig}`` map; names must be in ``allowed``; each needs ``slot``/``register``."""
     if mapping is None:
         mapping = {}
@@ -184,13 +190,18 @@ def load_channels(mapping: Mapping[str, Any] | None, prefix: str, allowed: tuple
         seen: dict[int, str] = {}
         for name, ch in out.items():
             if ch.slot in seen:
-                raise ConfigError(f"{prefix}.{name}.slot", f"slot {ch.slot} is already used by {seen[ch.slot]!r}")
+                raise ConfigError(
+                    f"{prefix}.{name}.slot", f"slot {ch.slot} is already used by {seen[ch.slot]!r}"
+                )
             seen[ch.slot] = name
     return out
 
 
-def scale_inputs(channels: Mapping[str, ChannelConfig], volts: Mapping[str, float],
-                 lockin_names=("lockin_r", "lockin_theta")) -> tuple[dict[str, float], Flag]:
+def scale_inputs(
+    channels: Mapping[str, ChannelConfig],
+    volts: Mapping[str, float],
+    lockin_names=("lockin_r", "lockin_theta"),
+) -> tuple[dict[str, float], Flag]:
     """Volts -> physical units; out-of-window readings become NaN with a flag.
 
     A lock-in channel at its rail means the demodulator output is clipped (LOCKIN_OVERLOAD); any

@@ -48,14 +48,22 @@ class CrioFpgaConfig:
 class CrioFpga(SplitAnalogIO):
     """The cRIO's FPGA through an nifpga Session (``session_factory(bitfile=..., resource=...)``)."""
 
-    def __init__(self, inputs: Mapping[str, ChannelConfig], outputs: Mapping[str, ChannelConfig],
-                 config: CrioFpgaConfig, *, period_s: float = 1e-3, prefix: str = "rig.crio",
-                 session_factory=None, encoder: EncoderConfig | None = None):
+    def __init__(
+        self,
+        inputs: Mapping[str, ChannelConfig],
+        outputs: Mapping[str, ChannelConfig],
+        config: CrioFpgaConfig,
+        *,
+        period_s: float = 1e-3,
+        prefix: str = "rig.crio",
+        session_factory=None,
+        encoder: EncoderConfig | None = None,
+    ):
         self.inputs, self.outputs, self.cfg, self.prefix = dict(inputs), dict(outputs), config, prefix
         self.encoder = encoder
         #: the encoder's latched values of the last read (count, index latch, index count, age_us)
         self.encoder_raw: tuple[int, int, int, int] = (0, 0, 0, 0)
-        self.period_s = period_s   # the FPGA's acquisition period: t_s = sample counter x period
+        self.period_s = period_s  # the FPGA's acquisition period: t_s = sample counter x period
         need = "slot" if config.mode == "fifo" else "register"
         for kind, chans in (("inputs", self.inputs), ("outputs", self.outputs)):
             for name, ch in chans.items():
@@ -95,33 +103,47 @@ class CrioFpga(SplitAnalogIO):
             raise ConfigError(key, f"cannot parse {self.cfg.bitfile}: {exc}") from None
         regs, fifos = bitfile.registers, bitfile.fifos
         c = self.cfg
-        wanted: list[tuple[str, str, bool]] = [   # (config key, register name, must be indicator)
+        wanted: list[tuple[str, str, bool]] = [  # (config key, register name, must be indicator)
             (f"{self.prefix}.fpga.sample_counter", c.sample_counter, True),
             (f"{self.prefix}.fpga.tripped_indicator", c.tripped_indicator, True),
             (f"{self.prefix}.fpga.heartbeat_control", c.heartbeat_control, False),
             (f"{self.prefix}.fpga.watchdog_ms_control", c.watchdog_ms_control, False),
             (f"{self.prefix}.fpga.enable_control", c.enable_control, False),
-            (f"{self.prefix}.fpga.rearm_control", c.rearm_control, False)]
+            (f"{self.prefix}.fpga.rearm_control", c.rearm_control, False),
+        ]
         if self.encoder is not None:
             e = self.encoder
-            wanted += [(f"{self.prefix}.encoder.{k}", getattr(e, k), True)
-                       for k in ("count_register", "index_latch_register", "index_count_register",
-                                 "age_register")]
+            wanted += [
+                (f"{self.prefix}.encoder.{k}", getattr(e, k), True)
+                for k in ("count_register", "index_latch_register", "index_count_register", "age_register")
+            ]
         if c.mode == "registers":
-            wanted += [(f"{self.prefix}.inputs.{n}.register", ch.register, True) for n, ch in self.inputs.items()]
-            wanted += [(f"{self.prefix}.outputs.{n}.register", ch.register, False) for n, ch in self.outputs.items()]
+            wanted += [
+                (f"{self.prefix}.inputs.{n}.register", ch.register, True) for n, ch in self.inputs.items()
+            ]
+            wanted += [
+                (f"{self.prefix}.outputs.{n}.register", ch.register, False) for n, ch in self.outputs.items()
+            ]
         for cfg_key, reg, indicator in wanted:
             if reg not in regs:
-                raise ConfigError(cfg_key, f"register {reg!r} is not in {self.cfg.bitfile} "
-                                  f"(registers: {', '.join(sorted(regs))})")
+                raise ConfigError(
+                    cfg_key,
+                    f"register {reg!r} is not in {self.cfg.bitfile} (registers: {', '.join(sorted(regs))})",
+                )
             if regs[reg].is_indicator != indicator:
                 want, have = ("an indicator", "a control") if indicator else ("a control", "an indicator")
                 raise ConfigError(cfg_key, f"register {reg!r} must be {want}, but the bitfile has {have}")
         if c.mode == "fifo":
-            for cfg_key, fifo in ((f"{self.prefix}.fpga.ai_fifo", c.ai_fifo), (f"{self.prefix}.fpga.ao_fifo", c.ao_fifo)):
+            for cfg_key, fifo in (
+                (f"{self.prefix}.fpga.ai_fifo", c.ai_fifo),
+                (f"{self.prefix}.fpga.ao_fifo", c.ao_fifo),
+            ):
                 if fifo not in fifos:
-                    raise ConfigError(cfg_key, f"DMA FIFO {fifo!r} is not in {self.cfg.bitfile} "
-                                      f"(FIFOs: {', '.join(sorted(fifos)) or 'none'})")
+                    raise ConfigError(
+                        cfg_key,
+                        f"DMA FIFO {fifo!r} is not in {self.cfg.bitfile} "
+                        f"(FIFOs: {', '.join(sorted(fifos)) or 'none'})",
+                    )
         return bitfile
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -131,13 +153,16 @@ class CrioFpga(SplitAnalogIO):
             return
         self.check_bitfile()
         self._nifpga = require("nifpga", "nifpga", "the cRIO FPGA transport")
-        factory = self._factory or load_factory(self.cfg.session_factory, f"{self.prefix}.fpga.session_factory",
-                                                "the cRIO FPGA transport")
+        factory = self._factory or load_factory(
+            self.cfg.session_factory, f"{self.prefix}.fpga.session_factory", "the cRIO FPGA transport"
+        )
         try:
             self._session = factory(bitfile=self.cfg.bitfile, resource=self.cfg.resource)
         except Exception as exc:
-            raise RigError(f"{self.name}: cannot open an FPGA session with {self.cfg.bitfile}: {exc} "
-                           "(NI-RIO installed? resource name right?)") from None
+            raise RigError(
+                f"{self.name}: cannot open an FPGA session with {self.cfg.bitfile}: {exc} "
+                "(NI-RIO installed? resource name right?)"
+            ) from None
         try:
             self._reg(self.cfg.enable_control).write(False)
             self._reg(self.cfg.watchdog_ms_control).write(self.cfg.watchdog_ms)
@@ -147,7 +172,7 @@ class CrioFpga(SplitAnalogIO):
                     fifo = self._session.fifos[f]
                     fifo.configure(self.cfg.fifo_depth)
                     fifo.start()
-                ai = self._session.fifos[self.cfg.ai_fifo]     # drop what the open produced
+                ai = self._session.fifos[self.cfg.ai_fifo]  # drop what the open produced
                 left = ai.read(0, 0).elements_remaining
                 if left:
                     ai.read(left, 0)
@@ -202,8 +227,9 @@ class CrioFpga(SplitAnalogIO):
             block = [0.0] * n
             for name, ch in self.outputs.items():
                 block[ch.slot] = ch.safe_v if safe or not self._enabled else self._ao_v[name]
-            self._fpga_call(f"writing FIFO {c.ao_fifo!r}", self._session.fifos[c.ao_fifo].write,
-                            block, c.timeout_ms)
+            self._fpga_call(
+                f"writing FIFO {c.ao_fifo!r}", self._session.fifos[c.ao_fifo].write, block, c.timeout_ms
+            )
         if self._rearm_pending and self._enabled:
             self._fpga_call("rearm", self._reg(c.rearm_control).write, True)
             self._rearm_pending = False
@@ -238,14 +264,16 @@ class CrioFpga(SplitAnalogIO):
         if self._session is None:
             raise RigError(f"{self.name}: not open")
         if not self._sent_since_receive:
-            self._write_outputs()          # heartbeat
+            self._write_outputs()  # heartbeat
         self._sent_since_receive = False
         c = self.cfg
         self.counters["ticks"] += 1
         flags = Flag.NONE
         if c.mode == "registers":
-            volts = {name: float(self._fpga_call(f"reading {ch.register!r}", self._reg(ch.register).read))
-                     for name, ch in self.inputs.items()}
+            volts = {
+                name: float(self._fpga_call(f"reading {ch.register!r}", self._reg(ch.register).read))
+                for name, ch in self.inputs.items()
+            }
         else:
             n = max(ch.slot for ch in self.inputs.values()) + 1
             fifo = self._session.fifos[c.ai_fifo]
@@ -257,14 +285,16 @@ class CrioFpga(SplitAnalogIO):
                 self.counters["lost"] += 1
                 self._consecutive_lost += 1
                 if self._consecutive_lost > c.max_lost:
-                    raise RigError(f"{self.name}: {self._consecutive_lost} consecutive samples lost "
-                                   f"(FIFO {c.ai_fifo!r} timed out after {c.timeout_ms} ms each; "
-                                   f"limit {c.max_lost})") from None
+                    raise RigError(
+                        f"{self.name}: {self._consecutive_lost} consecutive samples lost "
+                        f"(FIFO {c.ai_fifo!r} timed out after {c.timeout_ms} ms each; "
+                        f"limit {c.max_lost})"
+                    ) from None
                 last = self._last_count or 0
                 return dict(self._last_inputs), Flag.STALE | Flag.IO_ERROR, last, last * self.period_s
             self._consecutive_lost = 0
             data = list(got.data)
-            while got.elements_remaining >= n:      # behind: keep the newest block
+            while got.elements_remaining >= n:  # behind: keep the newest block
                 self.counters["overruns"] += 1
                 got = fifo.read(n, 0)
                 data = list(got.data)
@@ -275,8 +305,10 @@ class CrioFpga(SplitAnalogIO):
             self._consecutive_stale += 1
             flags |= Flag.STALE
             if self._consecutive_stale > c.max_stale:
-                raise RigError(f"{self.name}: stale data: {c.sample_counter!r} stayed at {count} for "
-                               f"{self._consecutive_stale} reads (limit {c.max_stale})")
+                raise RigError(
+                    f"{self.name}: stale data: {c.sample_counter!r} stayed at {count} for "
+                    f"{self._consecutive_stale} reads (limit {c.max_stale})"
+                )
         else:
             self._consecutive_stale = 0
         self._last_count = count
@@ -286,12 +318,19 @@ class CrioFpga(SplitAnalogIO):
             e = self.encoder
             self.encoder_raw = tuple(
                 int(self._fpga_call(f"reading {r!r}", self._reg(r).read))
-                for r in (e.count_register, e.index_latch_register, e.index_count_register, e.age_register))
+                for r in (e.count_register, e.index_latch_register, e.index_count_register, e.age_register)
+            )
         values, range_flags = scale_inputs(self.inputs, volts)
         self._last_inputs = values
         return values, flags | range_flags, count, count * self.period_s
 
     def status(self) -> dict[str, Any]:
-        return {"transport": "fpga", "resource": self.cfg.resource, "bitfile": self.cfg.bitfile,
-                "mode": self.cfg.mode, "enabled": self._enabled, "last_sample_count": self._last_count,
-                **self.counters}
+        return {
+            "transport": "fpga",
+            "resource": self.cfg.resource,
+            "bitfile": self.cfg.bitfile,
+            "mode": self.cfg.mode,
+            "enabled": self._enabled,
+            "last_sample_count": self._last_count,
+            **self.counters,
+        }

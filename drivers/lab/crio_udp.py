@@ -32,29 +32,29 @@ from .common import ChannelConfig, SplitAnalogIO, scale_inputs
 # ----------------------------------------------------------------------------------------------
 # Frame layout (docs/CRIO-FRAMES.md). Big-endian ("network order", LabVIEW's flatten default).
 # ----------------------------------------------------------------------------------------------
-VERSION = 2                 # 2: the sample frame gained the encoder block (72 -> 88 bytes)
+VERSION = 2  # 2: the sample frame gained the encoder block (72 -> 88 bytes)
 N_AO = 4
 N_AI = 8
-CMD_MAGIC = 0x53534743      # b"SSGC"
-SAMPLE_MAGIC = 0x53534753   # b"SSGS"
-CMD_FORMAT = ">IHHIIHH4f"          # magic, version, flags, seq, ack, watchdog_ms, reserved, ao[4]
+CMD_MAGIC = 0x53534743  # b"SSGC"
+SAMPLE_MAGIC = 0x53534753  # b"SSGS"
+CMD_FORMAT = ">IHHIIHH4f"  # magic, version, flags, seq, ack, watchdog_ms, reserved, ao[4]
 # magic, version, status, seq, cmd_seq, t_us, ai[8], ao_applied[4],
 # encoder: count, count at the last index, index count, age (us)
 SAMPLE_FORMAT = ">IHHIIQ8f4fiiiI"
-CMD_SIZE = struct.calcsize(CMD_FORMAT)        # 36
+CMD_SIZE = struct.calcsize(CMD_FORMAT)  # 36
 SAMPLE_SIZE = struct.calcsize(SAMPLE_FORMAT)  # 88
 
 # Command flags (host -> target)
-CMD_ENABLE = 1 << 0   # outputs may follow ao[]; clear: target drives every AO to its safe value
-CMD_REARM = 1 << 1    # leave the tripped state (set only in the first frame after enabling)
+CMD_ENABLE = 1 << 0  # outputs may follow ao[]; clear: target drives every AO to its safe value
+CMD_REARM = 1 << 1  # leave the tripped state (set only in the first frame after enabling)
 
 # Sample status bits (target -> host)
 ST_WATCHDOG_TRIPPED = 1 << 0  # no command frame within watchdog_ms: AO at safe values (latched)
-ST_OUTPUT_LIVE = 1 << 1       # AO follow the commands (enabled, not tripped)
-ST_AI_OVERRANGE = 1 << 2      # a C-series module reported over-range on some AI
-ST_LATE = 1 << 3              # the target's loop overran since the previous sample frame
-ST_CMD_GAP = 1 << 4           # the target saw a gap in the command sequence numbers
-ST_BAD_FRAME = 1 << 5         # the target dropped a malformed command frame since the previous
+ST_OUTPUT_LIVE = 1 << 1  # AO follow the commands (enabled, not tripped)
+ST_AI_OVERRANGE = 1 << 2  # a C-series module reported over-range on some AI
+ST_LATE = 1 << 3  # the target's loop overran since the previous sample frame
+ST_CMD_GAP = 1 << 4  # the target saw a gap in the command sequence numbers
+ST_BAD_FRAME = 1 << 5  # the target dropped a malformed command frame since the previous
 
 assert CMD_SIZE == 36 and SAMPLE_SIZE == 88
 
@@ -76,16 +76,25 @@ class SampleFrame:
     t_us: int
     ai_v: tuple[float, ...]
     ao_v: tuple[float, ...]
-    enc_count: int = 0            # i32 position counter latched for this acquisition (wraps)
-    enc_index_latch: int = 0      # i32 position counter at the last index pulse
-    enc_index_count: int = 0      # i32 index pulses, +1 forward, -1 reverse
-    enc_age_us: int = 0           # u32 from the counter latch to the acquisition (t_us)
+    enc_count: int = 0  # i32 position counter latched for this acquisition (wraps)
+    enc_index_latch: int = 0  # i32 position counter at the last index pulse
+    enc_index_count: int = 0  # i32 index pulses, +1 forward, -1 reverse
+    enc_age_us: int = 0  # u32 from the counter latch to the acquisition (t_us)
 
 
 def pack_command(frame: CommandFrame) -> bytes:
     ao = list(frame.ao_v) + [0.0] * (N_AO - len(frame.ao_v))
-    return struct.pack(CMD_FORMAT, CMD_MAGIC, VERSION, frame.flags, frame.seq & 0xFFFFFFFF,
-                       frame.ack & 0xFFFFFFFF, frame.watchdog_ms, 0, *ao)
+    return struct.pack(
+        CMD_FORMAT,
+        CMD_MAGIC,
+        VERSION,
+        frame.flags,
+        frame.seq & 0xFFFFFFFF,
+        frame.ack & 0xFFFFFFFF,
+        frame.watchdog_ms,
+        0,
+        *ao,
+    )
 
 
 def unpack_command(data: bytes) -> CommandFrame:
@@ -106,10 +115,21 @@ def _i32(v: int) -> int:
 def pack_sample(frame: SampleFrame) -> bytes:
     ai = list(frame.ai_v) + [0.0] * (N_AI - len(frame.ai_v))
     ao = list(frame.ao_v) + [0.0] * (N_AO - len(frame.ao_v))
-    return struct.pack(SAMPLE_FORMAT, SAMPLE_MAGIC, VERSION, frame.status, frame.seq & 0xFFFFFFFF,
-                       frame.cmd_seq & 0xFFFFFFFF, frame.t_us, *ai, *ao, _i32(frame.enc_count),
-                       _i32(frame.enc_index_latch), _i32(frame.enc_index_count),
-                       frame.enc_age_us & 0xFFFFFFFF)
+    return struct.pack(
+        SAMPLE_FORMAT,
+        SAMPLE_MAGIC,
+        VERSION,
+        frame.status,
+        frame.seq & 0xFFFFFFFF,
+        frame.cmd_seq & 0xFFFFFFFF,
+        frame.t_us,
+        *ai,
+        *ao,
+        _i32(frame.enc_count),
+        _i32(frame.enc_index_latch),
+        _i32(frame.enc_index_count),
+        frame.enc_age_us & 0xFFFFFFFF,
+    )
 
 
 def unpack_sample(data: bytes) -> SampleFrame:
@@ -120,8 +140,9 @@ def unpack_sample(data: bytes) -> SampleFrame:
         raise ValueError(f"bad sample magic 0x{magic:08x} (not an SSGMT cRIO I/O server?)")
     if version != VERSION:
         raise ValueError(f"sample frame version {version}, this host speaks {VERSION}")
-    return SampleFrame(status, seq, cmd_seq, t_us, tuple(rest[:N_AI]), tuple(rest[N_AI:N_AI + N_AO]),
-                       *rest[N_AI + N_AO:])
+    return SampleFrame(
+        status, seq, cmd_seq, t_us, tuple(rest[:N_AI]), tuple(rest[N_AI : N_AI + N_AO]), *rest[N_AI + N_AO :]
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -137,19 +158,20 @@ class CrioUdpConfig:
     port: int = field(default=5005, metadata=bounds(ge=1, le=65535))
     local_host: str = "0.0.0.0"
     local_port: int = field(default=0, metadata=bounds(ge=0, le=65535))
-    timeout_s: float = field(default=0.005, metadata=bounds(gt=0, le=10))   # per-tick reply wait
+    timeout_s: float = field(default=0.005, metadata=bounds(gt=0, le=10))  # per-tick reply wait
     open_timeout_s: float = field(default=1.0, metadata=bounds(gt=0, le=60))
     watchdog_ms: int = field(default=20, metadata=bounds(ge=1, le=65535))
-    max_lost: int = field(default=3, metadata=bounds(ge=0))    # consecutive missing replies tolerated
-    max_stale: int = field(default=3, metadata=bounds(ge=0))   # consecutive non-advancing samples
+    max_lost: int = field(default=3, metadata=bounds(ge=0))  # consecutive missing replies tolerated
+    max_stale: int = field(default=3, metadata=bounds(ge=0))  # consecutive non-advancing samples
     ao_tolerance_v: float = field(default=1e-3, metadata=bounds(ge=0))  # applied-vs-commanded
 
 
 class CrioUdp(SplitAnalogIO):
     """The host side of the frame protocol (docs/CRIO-FRAMES.md)."""
 
-    def __init__(self, inputs: Mapping[str, ChannelConfig], outputs: Mapping[str, ChannelConfig],
-                 config: CrioUdpConfig):
+    def __init__(
+        self, inputs: Mapping[str, ChannelConfig], outputs: Mapping[str, ChannelConfig], config: CrioUdpConfig
+    ):
         for name, ch in list(inputs.items()) + list(outputs.items()):
             if ch.slot is None:
                 raise ConfigError(f"rig.crio.inputs.{name}.slot", "is required for the UDP transport")
@@ -176,8 +198,17 @@ class CrioUdp(SplitAnalogIO):
         self._consecutive_stale = 0
         #: the encoder block of the last sample frame (count, index latch, index count, age_us)
         self.encoder_raw: tuple[int, int, int, int] = (0, 0, 0, 0)
-        self.counters = {"sent": 0, "received": 0, "lost": 0, "stale": 0, "late_replies": 0,
-                         "bad_frames": 0, "target_late": 0, "target_cmd_gaps": 0, "ao_mismatch": 0}
+        self.counters = {
+            "sent": 0,
+            "received": 0,
+            "lost": 0,
+            "stale": 0,
+            "late_replies": 0,
+            "bad_frames": 0,
+            "target_late": 0,
+            "target_cmd_gaps": 0,
+            "ao_mismatch": 0,
+        }
 
     @property
     def name(self) -> str:
@@ -212,8 +243,10 @@ class CrioUdp(SplitAnalogIO):
             raise
         if frame is None:
             self.close()
-            raise RigError(f"{self.name}: no reply within {self.cfg.open_timeout_s} s "
-                           "(is the target's I/O server running and reachable?)")
+            raise RigError(
+                f"{self.name}: no reply within {self.cfg.open_timeout_s} s "
+                "(is the target's I/O server running and reachable?)"
+            )
         self._accept(frame)
 
     def close(self) -> None:
@@ -223,8 +256,11 @@ class CrioUdp(SplitAnalogIO):
         self._enabled = False
         self._ao_v = self._safe_ao()
         try:  # best effort: tell the target to go safe now rather than after the watchdog
-            sock.send(pack_command(CommandFrame(self._seq + 1, self._ack, 0, self.cfg.watchdog_ms,
-                                                tuple(self._ao_v))))
+            sock.send(
+                pack_command(
+                    CommandFrame(self._seq + 1, self._ack, 0, self.cfg.watchdog_ms, tuple(self._ao_v))
+                )
+            )
         except OSError:
             pass
         sock.close()
@@ -241,8 +277,9 @@ class CrioUdp(SplitAnalogIO):
         for name, value in outputs.items():
             ch = self.outputs.get(name)
             if ch is None:
-                raise ValueError(f"{self.name}: unknown output channel {name!r} "
-                                 f"(configured: {', '.join(self.outputs)})")
+                raise ValueError(
+                    f"{self.name}: unknown output channel {name!r} (configured: {', '.join(self.outputs)})"
+                )
             v = ch.to_volts(float(value))
             if not math.isfinite(v):
                 raise ValueError(f"{self.name}: output {name!r} must be finite, got {value!r}")
@@ -253,17 +290,24 @@ class CrioUdp(SplitAnalogIO):
     def receive(self) -> tuple[dict[str, float], Flag, int, float]:
         if self._sock is None:
             raise RigError(f"{self.name}: not open")
-        if self._answered:          # heartbeat: every receive answers a fresh command
+        if self._answered:  # heartbeat: every receive answers a fresh command
             self._send_frame()
         frame = self._wait_reply(self.cfg.timeout_s)
         if frame is None:
             self.counters["lost"] += 1
             self._consecutive_lost += 1
             if self._consecutive_lost > self.cfg.max_lost:
-                raise RigError(f"{self.name}: {self._consecutive_lost} consecutive frames lost "
-                               f"(no reply within {self.cfg.timeout_s} s each; limit {self.cfg.max_lost})")
-            self._answered = True   # give up on that one; the next receive sends a fresh frame
-            return dict(self._last_inputs), Flag.STALE | Flag.IO_ERROR, self._last_sample_seq or 0, self._last_t_s
+                raise RigError(
+                    f"{self.name}: {self._consecutive_lost} consecutive frames lost "
+                    f"(no reply within {self.cfg.timeout_s} s each; limit {self.cfg.max_lost})"
+                )
+            self._answered = True  # give up on that one; the next receive sends a fresh frame
+            return (
+                dict(self._last_inputs),
+                Flag.STALE | Flag.IO_ERROR,
+                self._last_sample_seq or 0,
+                self._last_t_s,
+            )
         return self._accept(frame)
 
     def _accept(self, frame: SampleFrame) -> tuple[dict[str, float], Flag, int, float]:
@@ -274,8 +318,10 @@ class CrioUdp(SplitAnalogIO):
             self._consecutive_stale += 1
             flags |= Flag.STALE
             if self._consecutive_stale > self.cfg.max_stale:
-                raise RigError(f"{self.name}: stale data: the target's sample counter stayed at "
-                               f"{frame.seq} for {self._consecutive_stale} frames (limit {self.cfg.max_stale})")
+                raise RigError(
+                    f"{self.name}: stale data: the target's sample counter stayed at "
+                    f"{frame.seq} for {self._consecutive_stale} frames (limit {self.cfg.max_stale})"
+                )
         else:
             self._consecutive_stale = 0
         self._last_sample_seq = frame.seq
@@ -335,8 +381,10 @@ class CrioUdp(SplitAnalogIO):
             except ConnectionRefusedError:
                 # ICMP port unreachable from an earlier send: nothing listens at that port.
                 if self._last_sample_seq is None:
-                    raise RigError(f"{self.name}: connection refused: nothing listens there "
-                                   "(is the target's I/O server running?)") from None
+                    raise RigError(
+                        f"{self.name}: connection refused: nothing listens there "
+                        "(is the target's I/O server running?)"
+                    ) from None
                 continue
             except OSError as exc:
                 raise RigError(f"{self.name}: receive failed: {exc}") from None
@@ -349,11 +397,16 @@ class CrioUdp(SplitAnalogIO):
                 continue
             self.counters["received"] += 1
             if frame.cmd_seq != self._seq:
-                self.counters["late_replies"] += 1   # answer to an older command: skip it
+                self.counters["late_replies"] += 1  # answer to an older command: skip it
                 continue
             self._answered = True
             return frame
 
     def status(self) -> dict[str, Any]:
-        return {"transport": "udp", "target": f"{self.cfg.host}:{self.cfg.port}",
-                "enabled": self._enabled, "last_sample_seq": self._last_sample_seq, **self.counters}
+        return {
+            "transport": "udp",
+            "target": f"{self.cfg.host}:{self.cfg.port}",
+            "enabled": self._enabled,
+            "last_sample_seq": self._last_sample_seq,
+            **self.counters,
+        }

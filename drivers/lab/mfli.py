@@ -25,7 +25,7 @@ from ssgmt_rt.config import ConfigError, bounds
 from ..interface import DemodSettings, LockIn, RigError
 from .common import load_factory
 
-CLOCKBASE_HZ = 60e6   # MFLI timestamp ticks per second (read from /devN/clockbase at connect)
+CLOCKBASE_HZ = 60e6  # MFLI timestamp ticks per second (read from /devN/clockbase at connect)
 
 
 @dataclass(frozen=True)
@@ -40,8 +40,14 @@ class DemodConfig:
     excitation_v: float = field(default=3.3e-3, metadata=bounds(ge=0, le=10.0))
 
     def settings(self) -> DemodSettings:
-        return DemodSettings(self.frequency_hz, self.time_constant_s, self.order, self.rate_hz,
-                             self.input_range_v, self.excitation_v)
+        return DemodSettings(
+            self.frequency_hz,
+            self.time_constant_s,
+            self.order,
+            self.rate_hz,
+            self.input_range_v,
+            self.excitation_v,
+        )
 
 
 @dataclass(frozen=True)
@@ -65,7 +71,7 @@ class AuxOutConfig:
 class MfliConfig:
     """``rig.lockin``: how to reach the MFLI and what to set on it."""
 
-    host: str = "192.168.1.10"       # the MFLI runs its own data server
+    host: str = "192.168.1.10"  # the MFLI runs its own data server
     port: int = field(default=8004, metadata=bounds(ge=1, le=65535))
     api_level: int = field(default=6, metadata=bounds(ge=1, le=6))
     device: str = "dev1234"
@@ -82,8 +88,8 @@ class MfliConfig:
     # read-back tolerances: the instrument rounds to what it can do
     frequency_tolerance_hz: float = field(default=1e-3, metadata=bounds(gt=0))
     time_constant_tolerance_rel: float = field(default=0.05, metadata=bounds(gt=0))
-    rate_tolerance_rel: float = field(default=1.0, metadata=bounds(gt=0))   # rates come in steps
-    range_max_ratio: float = field(default=3.5, metadata=bounds(ge=1))      # next higher range
+    rate_tolerance_rel: float = field(default=1.0, metadata=bounds(gt=0))  # rates come in steps
+    range_max_ratio: float = field(default=3.5, metadata=bounds(ge=1))  # next higher range
     amplitude_tolerance_rel: float = field(default=0.01, metadata=bounds(gt=0))
     max_stale_polls: int = field(default=3, metadata=bounds(ge=0))
 
@@ -134,8 +140,13 @@ class SweepResult:
 class MfliLockIn(LockIn):
     """The MFLI as a :class:`LockIn`. ``daq_factory(host, port, api_level)`` defaults to zhinst."""
 
-    def __init__(self, config: MfliConfig, *, daq_factory: Callable[..., Any] | None = None,
-                 sleep: Callable[[float], None] = time.sleep):
+    def __init__(
+        self,
+        config: MfliConfig,
+        *,
+        daq_factory: Callable[..., Any] | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
         self.cfg = config
         self._factory = daq_factory
         self._sleep = sleep
@@ -157,7 +168,7 @@ class MfliLockIn(LockIn):
     def _call(self, what: str, fn, *args):
         try:
             return fn(*args)
-        except Exception as exc:   # zhinst raises CoreError/TimeoutError (RuntimeError subclasses)
+        except Exception as exc:  # zhinst raises CoreError/TimeoutError (RuntimeError subclasses)
             kind = "timed out" if isinstance(exc, TimeoutError) else "failed"
             raise RigError(f"{self.name}: {what} {kind}: {exc}") from None
 
@@ -167,21 +178,30 @@ class MfliLockIn(LockIn):
         """Connect to the data server and the device; check the identity. Returns it."""
         if self._daq is not None:
             return self._identity
-        factory = self._factory or load_factory(self.cfg.daq_factory, "rig.lockin.daq_factory",
-                                                "the MFLI adapter")
+        factory = self._factory or load_factory(
+            self.cfg.daq_factory, "rig.lockin.daq_factory", "the MFLI adapter"
+        )
         try:
             daq = factory(self.cfg.host, self.cfg.port, self.cfg.api_level)
         except Exception as exc:
-            raise RigError(f"{self.name}: cannot reach the LabOne data server: {exc} "
-                           "(is the MFLI on and its address right?)") from None
+            raise RigError(
+                f"{self.name}: cannot reach the LabOne data server: {exc} "
+                "(is the MFLI on and its address right?)"
+            ) from None
         self._daq = daq
         try:
-            self._call(f"connectDevice({self.dev!r}, {self.cfg.interface!r})", daq.connectDevice,
-                       self.dev, self.cfg.interface)
+            self._call(
+                f"connectDevice({self.dev!r}, {self.cfg.interface!r})",
+                daq.connectDevice,
+                self.dev,
+                self.cfg.interface,
+            )
             devtype = str(self._call("reading features/devtype", daq.getString, self._p("features/devtype")))
             if devtype.strip().upper() != self.cfg.expected_devtype.upper():
-                raise RigError(f"{self.name}: wrong identity: features/devtype is {devtype!r}, "
-                               f"expected {self.cfg.expected_devtype!r}")
+                raise RigError(
+                    f"{self.name}: wrong identity: features/devtype is {devtype!r}, "
+                    f"expected {self.cfg.expected_devtype!r}"
+                )
             serial = str(self._call("reading features/serial", daq.getString, self._p("features/serial")))
             options = str(self._call("reading features/options", daq.getString, self._p("features/options")))
             fw = int(self._call("reading system/fwrevision", daq.getInt, self._p("system/fwrevision")))
@@ -189,8 +209,7 @@ class MfliLockIn(LockIn):
         except RigError:
             self._daq = None
             raise
-        self._identity = {"devtype": devtype, "serial": serial, "options": options.split(),
-                          "fwrevision": fw}
+        self._identity = {"devtype": devtype, "serial": serial, "options": options.split(), "fwrevision": fw}
         return self._identity
 
     # --- configuration ---------------------------------------------------------------------
@@ -218,15 +237,19 @@ class MfliLockIn(LockIn):
             (p(f"sigouts/0/enables/{mix}"), 1),
             (p("sigouts/0/on"), 1),
         ]
-        for aux, select in ((c.auxout_r, 2), (c.auxout_theta, 3)):   # 2 = demod R, 3 = theta
+        for aux, select in ((c.auxout_r, 2), (c.auxout_theta, 3)):  # 2 = demod R, 3 = theta
             if aux is None:
                 continue
             a = f"auxouts/{aux.channel}"
-            items += [(p(f"{a}/outputselect"), select), (p(f"{a}/demodselect"), 0),
-                      (p(f"{a}/preoffset"), 0.0), (p(f"{a}/scale"), float(aux.scale)),
-                      (p(f"{a}/offset"), float(aux.offset_v)),
-                      (p(f"{a}/limitlower"), float(aux.limit_lower_v)),
-                      (p(f"{a}/limitupper"), float(aux.limit_upper_v))]
+            items += [
+                (p(f"{a}/outputselect"), select),
+                (p(f"{a}/demodselect"), 0),
+                (p(f"{a}/preoffset"), 0.0),
+                (p(f"{a}/scale"), float(aux.scale)),
+                (p(f"{a}/offset"), float(aux.offset_v)),
+                (p(f"{a}/limitlower"), float(aux.limit_lower_v)),
+                (p(f"{a}/limitupper"), float(aux.limit_upper_v)),
+            ]
         self._call("set (configuration)", daq.set, items)
         self._call("sync", daq.sync)
         applied = self._verify(items, settings)
@@ -245,8 +268,9 @@ class MfliLockIn(LockIn):
         got = {path: self._read(path, value) for path, value in items}
 
         def fail(path, want, have, rule):
-            raise RigError(f"{self.name}: {path.split('/', 2)[2]}: asked {want!r}, instrument applied "
-                           f"{have!r} ({rule})")
+            raise RigError(
+                f"{self.name}: {path.split('/', 2)[2]}: asked {want!r}, instrument applied {have!r} ({rule})"
+            )
 
         for path, want in items:
             have = got[path]
@@ -275,15 +299,19 @@ class MfliLockIn(LockIn):
                 fail(path, want, have, "must match")
         rng = got[self._p("sigouts/0/range")]
         if asked.excitation_v > rng:
-            raise RigError(f"{self.name}: excitation {asked.excitation_v} V exceeds the applied output "
-                           f"range {rng} V (raise rig.lockin.output_range_v)")
+            raise RigError(
+                f"{self.name}: excitation {asked.excitation_v} V exceeds the applied output "
+                f"range {rng} V (raise rig.lockin.output_range_v)"
+            )
         p = self._p
-        return DemodSettings(frequency_hz=got[p("oscs/0/freq")],
-                             time_constant_s=got[p("demods/0/timeconstant")],
-                             order=got[p("demods/0/order")],
-                             rate_hz=got[p("demods/0/rate")],
-                             input_range_v=got[p("sigins/0/range")],
-                             excitation_v=got[p(f"sigouts/0/amplitudes/{self.cfg.output_mixer_channel}")])
+        return DemodSettings(
+            frequency_hz=got[p("oscs/0/freq")],
+            time_constant_s=got[p("demods/0/timeconstant")],
+            order=got[p("demods/0/order")],
+            rate_hz=got[p("demods/0/rate")],
+            input_range_v=got[p("sigins/0/range")],
+            excitation_v=got[p(f"sigouts/0/amplitudes/{self.cfg.output_mixer_channel}")],
+        )
 
     def settings(self) -> DemodSettings:
         if self._settings is None:
@@ -303,13 +331,17 @@ class MfliLockIn(LockIn):
             y = float(np.asarray(s["y"]).ravel()[-1])
         except (KeyError, IndexError, TypeError, ValueError) as exc:
             raise RigError(f"{self.name}: malformed demod sample ({exc!r})") from None
-        flags = int(self._call("reading status/flags/binary", self._daq.getInt, self._p("status/flags/binary")))
+        flags = int(
+            self._call("reading status/flags/binary", self._daq.getInt, self._p("status/flags/binary"))
+        )
         stale = self._last_ts is not None and ts <= self._last_ts
         self._stale_count = self._stale_count + 1 if stale else 0
         self._last_ts = ts
         if self._stale_count > self.cfg.max_stale_polls:
-            raise RigError(f"{self.name}: stale data: demod timestamp stuck at {ts} for "
-                           f"{self._stale_count} polls (limit {self.cfg.max_stale_polls})")
+            raise RigError(
+                f"{self.name}: stale data: demod timestamp stuck at {ts} for "
+                f"{self._stale_count} polls (limit {self.cfg.max_stale_polls})"
+            )
         if not (math.isfinite(x) and math.isfinite(y)):
             raise RigError(f"{self.name}: demod sample is not finite (x={x}, y={y})")
         return DemodSample(ts / self._clockbase, x, y, bool(flags & 1), stale)
@@ -332,21 +364,27 @@ class MfliLockIn(LockIn):
             self._call(f"unsubscribe({path})", daq.unsubscribe, path)
         block = data.get(path) if isinstance(data, dict) else None
         if not block or len(np.asarray(block.get("timestamp", []))) == 0:
-            raise RigError(f"{self.name}: no demod samples in {duration_s} s (demodulator off, or "
-                           "rate too low?)")
+            raise RigError(
+                f"{self.name}: no demod samples in {duration_s} s (demodulator off, or rate too low?)"
+            )
         ts = np.asarray(block["timestamp"], dtype=np.int64)
         if np.any(np.diff(ts) <= 0):
             raise RigError(f"{self.name}: demod timestamps do not increase (stale or reordered data)")
-        return {"t_s": ts / self._clockbase, "x_v": np.asarray(block["x"], float),
-                "y_v": np.asarray(block["y"], float)}
+        return {
+            "t_s": ts / self._clockbase,
+            "x_v": np.asarray(block["x"], float),
+            "y_v": np.asarray(block["y"], float),
+        }
 
-    def sweep(self, start_hz: float, stop_hz: float, points: int, *, settle_tc: float = 10.0,
-              averages: int = 4) -> SweepResult:
+    def sweep(
+        self, start_hz: float, stop_hz: float, points: int, *, settle_tc: float = 10.0, averages: int = 4
+    ) -> SweepResult:
         """Stepped sweep of the oscillator: at each frequency wait ``settle_tc`` time constants and
         average ``averages`` polled samples. Restores the configured frequency afterwards."""
         if points < 2 or not (0 < start_hz < stop_hz):
-            raise ValueError(f"sweep needs 0 < start_hz < stop_hz and points >= 2, got "
-                             f"{start_hz}, {stop_hz}, {points}")
+            raise ValueError(
+                f"sweep needs 0 < start_hz < stop_hz and points >= 2, got {start_hz}, {stop_hz}, {points}"
+            )
         settings = self.settings()
         path = self._p("oscs/0/freq")
         freqs = np.linspace(start_hz, stop_hz, points)
@@ -395,4 +433,3 @@ class MfliLockIn(LockIn):
             daq.disconnectDevice(self.dev)
         except Exception:
             pass
-

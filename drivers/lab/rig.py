@@ -40,10 +40,10 @@ class CrioConfig:
     transport: str = field(default="udp", metadata=bounds(choices=("udp", "fpga")))
     period_s: float = field(default=1e-3, metadata=bounds(gt=0, le=0.1))
     udp: CrioUdpConfig = field(default_factory=CrioUdpConfig)
-    fpga: dict | None = None          # validated by drivers.lab.crio_fpga.CrioFpgaConfig
+    fpga: dict | None = None  # validated by drivers.lab.crio_fpga.CrioFpgaConfig
     inputs: dict = field(default_factory=dict)
     outputs: dict = field(default_factory=dict)
-    encoder: dict | None = None       # the spindle encoder, validated by common.EncoderConfig (null: none)
+    encoder: dict | None = None  # the spindle encoder, validated by common.EncoderConfig (null: none)
 
 
 @dataclass(frozen=True)
@@ -73,9 +73,16 @@ class LabRig(Rig):
 
     name = "lab"
 
-    def __init__(self, config: LabRigConfig, inputs: dict[str, ChannelConfig],
-                 outputs: dict[str, ChannelConfig], aio: SplitAnalogIO, amplifier: Bp4610,
-                 lockin: MfliLockIn | None, encoder: EncoderConfig | None = None):
+    def __init__(
+        self,
+        config: LabRigConfig,
+        inputs: dict[str, ChannelConfig],
+        outputs: dict[str, ChannelConfig],
+        aio: SplitAnalogIO,
+        amplifier: Bp4610,
+        lockin: MfliLockIn | None,
+        encoder: EncoderConfig | None = None,
+    ):
         self.config = config
         self.inputs, self.outputs = inputs, outputs
         self._has_theta = "lockin_theta" in inputs and "lockin_r" in inputs
@@ -91,41 +98,53 @@ class LabRig(Rig):
     def from_config(cls, mapping: Mapping[str, Any] | None, prefix: str = "rig") -> "LabRig":
         cfg = load_section(LabRigConfig, mapping, prefix)
         c = cfg.crio
-        encoder = (load_section(EncoderConfig, c.encoder, f"{prefix}.crio.encoder")
-                   if c.encoder is not None else None)
+        encoder = (
+            load_section(EncoderConfig, c.encoder, f"{prefix}.crio.encoder")
+            if c.encoder is not None
+            else None
+        )
         need = "slot" if c.transport == "udp" else None
         inputs = load_channels(c.inputs, f"{prefix}.crio.inputs", tuple(INPUT_FIELDS), need or "")
         outputs = load_channels(c.outputs, f"{prefix}.crio.outputs", ("drive",), need or "")
         if "drive" not in outputs:
-            raise ConfigError(f"{prefix}.crio.outputs.drive", "is required (the analog output to the amplifier)")
+            raise ConfigError(
+                f"{prefix}.crio.outputs.drive", "is required (the analog output to the amplifier)"
+            )
         if "lockin_r" not in inputs:
             raise ConfigError(f"{prefix}.crio.inputs.lockin_r", "is required (the self-sensing signal)")
         amp_cfg = cfg.amplifier
         drive = outputs["drive"]
         if abs(drive.v_per_unit * amp_cfg.gain_a_per_v - 1.0) > 1e-6:
-            raise ConfigError(f"{prefix}.crio.outputs.drive.v_per_unit",
-                              f"must be 1 / amplifier.gain_a_per_v = {1.0 / amp_cfg.gain_a_per_v:g} V/A, "
-                              f"got {drive.v_per_unit:g}")
+            raise ConfigError(
+                f"{prefix}.crio.outputs.drive.v_per_unit",
+                f"must be 1 / amplifier.gain_a_per_v = {1.0 / amp_cfg.gain_a_per_v:g} V/A, "
+                f"got {drive.v_per_unit:g}",
+            )
         if abs(drive.to_volts(cfg.safe_current_a) - drive.safe_v) > 1e-9:
-            raise ConfigError(f"{prefix}.crio.outputs.drive.safe_v",
-                              f"must be the volts of safe_current_a ({drive.to_volts(cfg.safe_current_a):g} V), "
-                              f"got {drive.safe_v:g}")
+            raise ConfigError(
+                f"{prefix}.crio.outputs.drive.safe_v",
+                f"must be the volts of safe_current_a ({drive.to_volts(cfg.safe_current_a):g} V), "
+                f"got {drive.safe_v:g}",
+            )
         if abs(cfg.safe_current_a) > amp_cfg.current_limit_a:
-            raise ConfigError(f"{prefix}.safe_current_a", f"must be within ±amplifier.current_limit_a")
+            raise ConfigError(f"{prefix}.safe_current_a", "must be within ±amplifier.current_limit_a")
         if cfg.lockin is not None:
             r, aux = inputs["lockin_r"], cfg.lockin.auxout_r
             if abs(r.v_per_unit - aux.scale) > 1e-9 * abs(aux.scale) or abs(r.offset_v - aux.offset_v) > 1e-9:
-                raise ConfigError(f"{prefix}.crio.inputs.lockin_r",
-                                  f"v_per_unit/offset_v must match lockin.auxout_r scale/offset_v "
-                                  f"({aux.scale:g}, {aux.offset_v:g}), got ({r.v_per_unit:g}, {r.offset_v:g})")
+                raise ConfigError(
+                    f"{prefix}.crio.inputs.lockin_r",
+                    f"v_per_unit/offset_v must match lockin.auxout_r scale/offset_v "
+                    f"({aux.scale:g}, {aux.offset_v:g}), got ({r.v_per_unit:g}, {r.offset_v:g})",
+                )
         if c.transport == "udp":
             aio: SplitAnalogIO = CrioUdp(inputs, outputs, c.udp)
         else:
             from .crio_fpga import CrioFpga, CrioFpgaConfig
 
             fpga_cfg = load_section(CrioFpgaConfig, c.fpga, f"{prefix}.crio.fpga")
-            aio = CrioFpga(inputs, outputs, fpga_cfg, period_s=c.period_s, prefix=f"{prefix}.crio",
-                           encoder=encoder)
+            aio = CrioFpga(
+                inputs, outputs, fpga_cfg, period_s=c.period_s, prefix=f"{prefix}.crio", encoder=encoder
+            )
         amp_cfg = replace(amp_cfg, visa_library=_resolve_visa_library(amp_cfg.visa_library))
         amplifier = Bp4610(amp_cfg)
         lockin = MfliLockIn(cfg.lockin) if cfg.lockin is not None else None
@@ -135,17 +154,25 @@ class LabRig(Rig):
 
     def open(self, period_s: float) -> Capabilities:
         target = self.config.crio.period_s
-        if not (isinstance(period_s, (int, float)) and math.isfinite(period_s)
-                and abs(period_s - target) <= 1e-9 * max(1.0, target)):
-            raise ValueError(f"lab rig: period_s must be the target's loop period rig.crio.period_s = "
-                             f"{target:g} s, got {period_s!r}")
+        if not (
+            isinstance(period_s, (int, float))
+            and math.isfinite(period_s)
+            and abs(period_s - target) <= 1e-9 * max(1.0, target)
+        ):
+            raise ValueError(
+                f"lab rig: period_s must be the target's loop period rig.crio.period_s = "
+                f"{target:g} s, got {period_s!r}"
+            )
         if self._open:
             return self._caps
         try:
             a = self.config.amplifier
             self.amplifier.open()
-            self.amplifier.configure(gain_a_per_v=a.gain_a_per_v, current_limit_a=a.current_limit_a,
-                                     voltage_limit_v=a.voltage_limit_v)
+            self.amplifier.configure(
+                gain_a_per_v=a.gain_a_per_v,
+                current_limit_a=a.current_limit_a,
+                voltage_limit_v=a.voltage_limit_v,
+            )
             applied = None
             if self.lockin is not None:
                 self.lockin.connect()
@@ -159,18 +186,25 @@ class LabRig(Rig):
         if self._encoder is not None:
             self._encoder.reset()
         self._caps = Capabilities(
-            name=self.config.name, period_s=float(period_s), simulated=self.config.host_paced,
+            name=self.config.name,
+            period_s=float(period_s),
+            simulated=self.config.host_paced,
             has_reference_displacement="ref_displacement" in self.inputs,
-            has_force="force" in self.inputs, has_temperature="temperature" in self.inputs,
+            has_force="force" in self.inputs,
+            has_temperature="temperature" in self.inputs,
             has_lockin_phase=self._has_theta,
-            current_limit_a=a.current_limit_a, stroke_m=self.config.stroke_m,
+            current_limit_a=a.current_limit_a,
+            stroke_m=self.config.stroke_m,
             safe_current_a=self.config.safe_current_a,
             lockin_frequency_hz=applied.frequency_hz if applied else math.nan,
-            extras={"transport": self.config.crio.transport,
-                    "amplifier": self.amplifier.identity(),
-                    "lockin": self.lockin.identity() if self.lockin else None},
+            extras={
+                "transport": self.config.crio.transport,
+                "amplifier": self.amplifier.identity(),
+                "lockin": self.lockin.identity() if self.lockin else None,
+            },
             has_spindle=self._encoder is not None,
-            spindle_counts_per_rev=self._encoder.cpr if self._encoder is not None else 0)
+            spindle_counts_per_rev=self._encoder.cpr if self._encoder is not None else 0,
+        )
         return self._caps
 
     def close(self) -> None:
@@ -206,12 +240,13 @@ class LabRig(Rig):
         s = Sample(t_s=t_s, seq=seq, flags=flags)
         for name, value in values.items():
             setattr(s, INPUT_FIELDS[name], value)
-        if self._has_theta:   # X and Y follow from R and θ when both come in
+        if self._has_theta:  # X and Y follow from R and θ when both come in
             s.lockin_x_v = s.lockin_r_v * math.cos(s.lockin_theta_rad)
             s.lockin_y_v = s.lockin_r_v * math.sin(s.lockin_theta_rad)
         if self._encoder is not None:
-            (s.spindle_angle_rad, s.spindle_revs, s.spindle_speed_hz,
-             s.spindle_latch_t_s) = self._encoder.decode(*self.aio.encoder_raw, t_s)
+            (s.spindle_angle_rad, s.spindle_revs, s.spindle_speed_hz, s.spindle_latch_t_s) = (
+                self._encoder.decode(*self.aio.encoder_raw, t_s)
+            )
         return s
 
     def write(self, current_a: float) -> None:
@@ -266,11 +301,17 @@ class LabRig(Rig):
             return [str(exc)]
 
     def status(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"rig": "lab", "name": self.config.name, "open": self._open,
-                               "crio": self.aio.status(),
-                               "amplifier": {"identity": self.amplifier.identity(),
-                                             "on": self.amplifier.output_on(),
-                                             "applied": dict(self.amplifier.applied)}}
+        out: dict[str, Any] = {
+            "rig": "lab",
+            "name": self.config.name,
+            "open": self._open,
+            "crio": self.aio.status(),
+            "amplifier": {
+                "identity": self.amplifier.identity(),
+                "on": self.amplifier.output_on(),
+                "applied": dict(self.amplifier.applied),
+            },
+        }
         if self.lockin is not None:
             try:
                 settings = vars(self.lockin.settings())

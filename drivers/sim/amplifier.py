@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-try:        # the C accelerator (setup.py; drivers/sim/_fast.c), else the Python below
+try:  # the C accelerator (setup.py; drivers/sim/_fast.c), else the Python below
     from drivers.sim import _fast
 except ImportError:
     _fast = None
@@ -32,20 +32,31 @@ class AmplifierParams:
     voltage_limit_v: float = field(default=60.0, metadata=bounds(gt=0, doc="configured voltage compliance"))
     rated_voltage_v: float = field(default=60.0, metadata=bounds(gt=0, doc="rated output voltage"))
     slew_a_per_s: float = field(default=2e4, metadata=bounds(gt=0, doc="current slew limit"))
-    bandwidth_hz: float = field(default=150e3, metadata=bounds(gt=0, doc="first-order small-signal bandwidth"))
+    bandwidth_hz: float = field(
+        default=150e3, metadata=bounds(gt=0, doc="first-order small-signal bandwidth")
+    )
     watchdog_s: float = field(default=0.05, metadata=bounds(ge=0, doc="command watchdog; 0 disables"))
 
     def validate(self) -> None:
         if self.current_limit_a > self.rated_current_a:
-            raise ConfigError("current_limit_a", f"must be <= rated_current_a {self.rated_current_a:g} A, "
-                                                 f"got {self.current_limit_a!r}")
+            raise ConfigError(
+                "current_limit_a",
+                f"must be <= rated_current_a {self.rated_current_a:g} A, got {self.current_limit_a!r}",
+            )
         if self.voltage_limit_v > self.rated_voltage_v:
-            raise ConfigError("voltage_limit_v", f"must be <= rated_voltage_v {self.rated_voltage_v:g} V, "
-                                                 f"got {self.voltage_limit_v!r}")
+            raise ConfigError(
+                "voltage_limit_v",
+                f"must be <= rated_voltage_v {self.rated_voltage_v:g} V, got {self.voltage_limit_v!r}",
+            )
 
 
 def _positive(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not math.isfinite(value)
+        or value <= 0
+    ):
         raise ConfigError(f"amplifier.{name}", f"must be a finite number > 0, got {value!r}")
     return float(value)
 
@@ -58,8 +69,11 @@ class AmplifierEmulator(PowerAmplifier):
         self.params = load_section(AmplifierParams, to_mapping(params), "rig.amplifier")
         self._bufs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._load_key = None
-        self.configure(gain_a_per_v=self.params.gain_a_per_v, current_limit_a=self.params.current_limit_a,
-                       voltage_limit_v=self.params.voltage_limit_v)
+        self.configure(
+            gain_a_per_v=self.params.gain_a_per_v,
+            current_limit_a=self.params.current_limit_a,
+            voltage_limit_v=self.params.voltage_limit_v,
+        )
         self.reset()
 
     # ------------------------------------------------------------------------------ supervision
@@ -71,17 +85,21 @@ class AmplifierEmulator(PowerAmplifier):
         vlim = _positive("voltage_limit_v", voltage_limit_v)
         p = self.params
         if ilim > p.rated_current_a:
-            raise ConfigError("amplifier.current_limit_a",
-                              f"{ilim:g} A is above the rated {p.rated_current_a:g} A")
+            raise ConfigError(
+                "amplifier.current_limit_a", f"{ilim:g} A is above the rated {p.rated_current_a:g} A"
+            )
         if vlim > p.rated_voltage_v:
-            raise ConfigError("amplifier.voltage_limit_v",
-                              f"{vlim:g} V is above the rated {p.rated_voltage_v:g} V")
+            raise ConfigError(
+                "amplifier.voltage_limit_v", f"{vlim:g} V is above the rated {p.rated_voltage_v:g} V"
+            )
         self.gain_a_per_v, self.current_limit_a, self.voltage_limit_v = gain, ilim, vlim
 
     def set_output(self, on: bool) -> None:
         """Output stage on/off. Switching on with an active fault raises RigError (clear it first)."""
         if on and self._faults:
-            raise RigError(f"amplifier: cannot switch the output on with active faults: {'; '.join(self._faults)}")
+            raise RigError(
+                f"amplifier: cannot switch the output on with active faults: {'; '.join(self._faults)}"
+            )
         self._on = bool(on)
 
     def output_on(self) -> bool:
@@ -146,8 +164,16 @@ class AmplifierEmulator(PowerAmplifier):
         v_out[:] = v_list
         return i_out, v_out, flags
 
-    def step_values(self, t_s: float, dt_s: float, n: int, r_ohm: float, l_h: float, v_extra=None,
-                    ramp: tuple | None = None):
+    def step_values(
+        self,
+        t_s: float,
+        dt_s: float,
+        n: int,
+        r_ohm: float,
+        l_h: float,
+        v_extra=None,
+        ramp: tuple | None = None,
+    ):
         """:meth:`step` for the simulated rig's hot path: ``(i_a, v_end_v, flags)``, the output
         current of each sub-step and the output voltage at the end of the block. ``i_a``: with the
         C accelerator the emulator's buffer for this ``n`` (reused by the next call: copy it to keep
@@ -174,7 +200,7 @@ class AmplifierEmulator(PowerAmplifier):
         # exact response of the R-L load to a constant voltage v over dt: i' = a i + g v
         a, g, alpha, max_di = self._a, self._g, self._alpha, self._max_di
         ilim, vlim, gain = self.current_limit_a, self.voltage_limit_v, self.gain_a_per_v
-        if _fast is not None:           # the loop below in C (its values: the fast path's too)
+        if _fast is not None:  # the loop below in C (its values: the fast path's too)
             bufs = self._bufs.get(n)
             if bufs is None:
                 bufs = self._bufs[n] = (np.empty(n), np.empty(n))
@@ -187,10 +213,27 @@ class AmplifierEmulator(PowerAmplifier):
                 extra, mode, dv = None, 0, 0.0
             if extra is not None and not (type(extra) is np.ndarray and extra.dtype == np.float64):
                 extra = np.asarray(extra, dtype=float)
-            i, v, bits = _fast.amp_block(i_out, v_out if all_v else None, extra, mode, dv, a, g,
-                                         alpha, max_di, ilim, vlim, gain, self._v_in,
-                                         self.params.watchdog_s, self._last_cmd_t, t_s, dt_s,
-                                         self._i_a, self._v_out)
+            i, v, bits = _fast.amp_block(
+                i_out,
+                v_out if all_v else None,
+                extra,
+                mode,
+                dv,
+                a,
+                g,
+                alpha,
+                max_di,
+                ilim,
+                vlim,
+                gain,
+                self._v_in,
+                self.params.watchdog_s,
+                self._last_cmd_t,
+                t_s,
+                dt_s,
+                self._i_a,
+                self._v_out,
+            )
             self._i_a, self._v_out = i, v
             flags = Flag.NONE
             if bits:
@@ -233,10 +276,14 @@ class AmplifierEmulator(PowerAmplifier):
             t_hi, t_lo = max(targets), min(targets)
             hi = t_hi if t_hi > i else i
             lo = t_lo if t_lo < i else i
-            if (-ilim <= t_lo and t_hi <= ilim and hi - lo <= max_di
-                    and (hi == lo or (lo > 0.0 and hi <= 2.0 * lo) or (hi < 0.0 and lo >= 2.0 * hi))
-                    and (hi - lo) / g + self._r_eff * (hi if hi > -lo else -lo) < vlim * (1.0 - 1e-9)
-                    and gv > 1e-6 * (hi if hi > -lo else -lo)):
+            if (
+                -ilim <= t_lo
+                and t_hi <= ilim
+                and hi - lo <= max_di
+                and (hi == lo or (lo > 0.0 and hi <= 2.0 * lo) or (hi < 0.0 and lo >= 2.0 * hi))
+                and (hi - lo) / g + self._r_eff * (hi if hi > -lo else -lo) < vlim * (1.0 - 1e-9)
+                and gv > 1e-6 * (hi if hi > -lo else -lo)
+            ):
                 t_end = targets[-1]
                 v_end = (t_end - a * (targets[-2] if n > 1 else i)) / g
                 v_list = [(t - a * tp) / g for t, tp in zip(targets, [i, *targets])] if all_v else None
@@ -281,15 +328,17 @@ class AmplifierEmulator(PowerAmplifier):
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"amplifier step: dt_s must be finite and > 0, got {dt_s!r}")
         if not (r_ohm >= 0 and l_h >= 0 and math.isfinite(r_ohm) and math.isfinite(l_h)) or r_ohm + l_h == 0:
-            raise ValueError(f"amplifier step: load needs r_ohm >= 0, l_h >= 0, not both 0; "
-                             f"got r_ohm={r_ohm!r}, l_h={l_h!r}")
+            raise ValueError(
+                f"amplifier step: load needs r_ohm >= 0, l_h >= 0, not both 0; "
+                f"got r_ohm={r_ohm!r}, l_h={l_h!r}"
+            )
         if l_h > 0:
             a = math.exp(-r_ohm * dt_s / l_h)
             g = (1.0 - a) / r_ohm if r_ohm > 0 else dt_s / l_h
         else:
             a, g = 0.0, 1.0 / r_ohm
         self._a, self._g = a, g
-        self._r_eff = (1.0 - a) / g           # v = (i - i_prev) / g + r_eff i_prev
+        self._r_eff = (1.0 - a) / g  # v = (i - i_prev) / g + r_eff i_prev
         self._alpha = -math.expm1(-2.0 * math.pi * self.params.bandwidth_hz * dt_s)
         self._max_di = self.params.slew_a_per_s * dt_s
         self._load_key = (dt_s, r_ohm, l_h)

@@ -45,8 +45,9 @@ class Harmonic:
     """One spindle harmonic of the force: ``order`` times per revolution, relative amplitude."""
 
     order: int = field(default=1, metadata=bounds(ge=1, le=200, doc="per spindle revolution"))
-    amplitude_rel: float = field(default=0.1, metadata=bounds(
-        ge=0, le=1, doc="amplitude relative to the quasi-static force"))
+    amplitude_rel: float = field(
+        default=0.1, metadata=bounds(ge=0, le=1, doc="amplitude relative to the quasi-static force")
+    )
     phase_deg: float = field(default=0.0, metadata=bounds(ge=-360, le=360))
 
 
@@ -54,25 +55,32 @@ class Harmonic:
 class CuttingConfig:
     """The cutting process (config ``cutting`` in the rig section or in a scenario)."""
 
-    engage_at_s: float = field(default=0.0, metadata=bounds(
-        ge=0, le=3600, doc="time the tool enters the cut (no force before)"))
-    force_n: float = field(default=0.0, metadata=bounds(
-        ge=0, le=5000, doc="constant radial force from engagement"))
+    engage_at_s: float = field(
+        default=0.0, metadata=bounds(ge=0, le=3600, doc="time the tool enters the cut (no force before)")
+    )
+    force_n: float = field(
+        default=0.0, metadata=bounds(ge=0, le=5000, doc="constant radial force from engagement")
+    )
     step_n: float = field(default=0.0, metadata=bounds(ge=-5000, le=5000, doc="force step"))
     step_at_s: float = field(default=0.0, metadata=bounds(ge=0, le=3600))
-    material: str = field(default="none", metadata=bounds(
-        choices=tuple(MATERIALS), doc="preset specific cutting force"))
-    specific_force_n_per_mm2: float = field(default=0.0, metadata=bounds(
-        ge=0, le=10000, doc="k_s; 0 takes the material's"))
-    depth_mm: float = field(default=0.0, metadata=bounds(
-        ge=0, le=10, doc="depth of cut a_p at the engagement position"))
+    material: str = field(
+        default="none", metadata=bounds(choices=tuple(MATERIALS), doc="preset specific cutting force")
+    )
+    specific_force_n_per_mm2: float = field(
+        default=0.0, metadata=bounds(ge=0, le=10000, doc="k_s; 0 takes the material's")
+    )
+    depth_mm: float = field(
+        default=0.0, metadata=bounds(ge=0, le=10, doc="depth of cut a_p at the engagement position")
+    )
     feed_mm_per_rev: float = field(default=0.1, metadata=bounds(gt=0, le=2))
-    radial_ratio: float = field(default=0.4, metadata=bounds(
-        ge=0, le=2, doc="force along the tool axis / main cutting force"))
+    radial_ratio: float = field(
+        default=0.4, metadata=bounds(ge=0, le=2, doc="force along the tool axis / main cutting force")
+    )
     spindle_hz: float = field(default=0.0, metadata=bounds(ge=0, le=1000, doc="revolutions per second"))
     harmonics: tuple[Harmonic, ...] = field(default=())
-    noise_rel: float = field(default=0.0, metadata=bounds(
-        ge=0, le=0.5, doc="RMS of the random relative variation"))
+    noise_rel: float = field(
+        default=0.0, metadata=bounds(ge=0, le=0.5, doc="RMS of the random relative variation")
+    )
     noise_bandwidth_hz: float = field(default=200.0, metadata=bounds(gt=0, le=10000))
     seed: int = field(default=0, metadata=bounds(ge=0))
 
@@ -80,8 +88,7 @@ class CuttingConfig:
         if self.harmonics and self.spindle_hz == 0.0:
             raise ConfigError("spindle_hz", "must be > 0 when harmonics are given")
         if self.depth_mm > 0.0 and self.specific_force() == 0.0:
-            raise ConfigError("material", "a depth of cut needs a material or "
-                                          "specific_force_n_per_mm2 > 0")
+            raise ConfigError("material", "a depth of cut needs a material or specific_force_n_per_mm2 > 0")
 
     def specific_force(self) -> float:
         """k_s (N/mm²): the configured one, else the material's."""
@@ -109,8 +116,10 @@ class CuttingProcess:
         self._xi = 0.0
         self._xi_dt = None
         self._started = False
-        self._harm = [(2.0 * math.pi * h.order * cfg.spindle_hz, h.amplitude_rel,
-                       math.radians(h.phase_deg)) for h in cfg.harmonics]
+        self._harm = [
+            (2.0 * math.pi * h.order * cfg.spindle_hz, h.amplitude_rel, math.radians(h.phase_deg))
+            for h in cfg.harmonics
+        ]
 
     @property
     def engaged(self) -> bool:

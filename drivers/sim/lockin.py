@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-try:        # the C accelerator (setup.py; drivers/sim/_fast.c), else the Python below
+try:  # the C accelerator (setup.py; drivers/sim/_fast.c), else the Python below
     from drivers.sim import _fast
 except ImportError:
     _fast = None
@@ -69,8 +69,7 @@ def demod_sos(sample_rate_hz: float, time_constant_s: float, order: int) -> np.n
     return np.tile([1.0 - p, 0.0, 0.0, 1.0, -p, 0.0], (int(order), 1))
 
 
-def demodulate_signal(v, phase_rad, sample_rate_hz: float, time_constant_s: float, order: int,
-                      zi=None):
+def demodulate_signal(v, phase_rad, sample_rate_hz: float, time_constant_s: float, order: int, zi=None):
     """Demodulate the sampled signal ``v`` (volts) against the reference phase ``phase_rad``.
 
     Returns ``(x_v, y_v, zf)``: per-sample X and Y (RMS volts) and the final filter state, a complex
@@ -80,8 +79,9 @@ def demodulate_signal(v, phase_rad, sample_rate_hz: float, time_constant_s: floa
     v = np.asarray(v, dtype=float)
     phase_rad = np.asarray(phase_rad, dtype=float)
     if v.ndim != 1 or v.shape != phase_rad.shape:
-        raise ValueError(f"v and phase_rad must be 1-D of equal length, got shapes {v.shape} "
-                         f"and {phase_rad.shape}")
+        raise ValueError(
+            f"v and phase_rad must be 1-D of equal length, got shapes {v.shape} and {phase_rad.shape}"
+        )
     sos = demod_sos(sample_rate_hz, time_constant_s, order)
     if zi is None:
         zi = np.zeros((int(order), 2), dtype=complex)
@@ -89,7 +89,7 @@ def demodulate_signal(v, phase_rad, sample_rate_hz: float, time_constant_s: floa
         zi = np.asarray(zi, dtype=complex)
         if zi.shape != (int(order), 2):
             raise ValueError(f"zi must have shape ({int(order)}, 2) for order {order}, got {zi.shape}")
-    import scipy.signal             # here, not at module level: the rig's hot path never needs it
+    import scipy.signal  # here, not at module level: the rig's hot path never needs it
 
     z = SQRT2 * v * np.exp(-1j * phase_rad)
     out, zf = scipy.signal.sosfilt(sos, z, zi=zi)
@@ -141,11 +141,11 @@ class _CascadeFilter:
             powers = [np.eye(n)]
             for _ in range(m):
                 powers.append(a @ powers[-1])
-            h = np.array([(powers[j] @ b)[-1] for j in range(m)])   # impulse response
+            h = np.array([(powers[j] @ b)[-1] for j in range(m)])  # impulse response
             big = np.zeros((m + n, n + m))
             for k in range(m):
                 big[k, :n] = powers[k + 1][-1]
-                big[k, n:n + k + 1] = h[k::-1]
+                big[k, n : n + k + 1] = h[k::-1]
             big[m:, :n] = powers[m]
             for i in range(m):
                 big[m:, n + i] = powers[m - 1 - i] @ b
@@ -166,9 +166,9 @@ class _CascadeFilter:
             m = min(self.CHUNK, nsamp - i)
             big, inp, res = self._matrices(m)
             inp[:n] = self.state
-            inp[n:] = u[i:i + m]
+            inp[n:] = u[i : i + m]
             np.matmul(big, inp, out=res)
-            out[i:i + m] = res[:m]
+            out[i : i + m] = res[:m]
             self.state[:] = res[m:]
             i += m
         return out
@@ -183,7 +183,9 @@ class _NormalStream:
     the draws are split), at a fraction of the per-call cost. Also an upper bound of ``|draw|`` over
     the chunk in hand, for the overload check of :meth:`LockInEmulator.demodulate_linear`."""
 
-    CHUNK = 512   # small: a refill is one tick's cost (4096 made every 512th 5 kHz tick miss; docs/BENCHMARKS.md)
+    CHUNK = (
+        512  # small: a refill is one tick's cost (4096 made every 512th 5 kHz tick miss; docs/BENCHMARKS.md)
+    )
 
     def __init__(self, rng: np.random.Generator):
         self.rng = rng
@@ -200,10 +202,10 @@ class _NormalStream:
             self._abs_max = float(np.abs(self._buf).max())
             i = 0
         self._i = i + n
-        return self._buf[i:i + n], self._abs_max
+        return self._buf[i : i + n], self._abs_max
 
 
-_DEFAULT_TC_S = time_constant_for_bandwidth(175.0, 8)   # ≈ 2.736e-4 s
+_DEFAULT_TC_S = time_constant_for_bandwidth(175.0, 8)  # ≈ 2.736e-4 s
 
 
 @dataclass(frozen=True)
@@ -212,23 +214,36 @@ class LockInEmulatorParams:
     range and the excitation (as on the MFLI), RMS for X/Y."""
 
     frequency_hz: float = field(default=950.0, metadata=bounds(gt=0, doc="oscillator (excitation) frequency"))
-    time_constant_s: float = field(default=_DEFAULT_TC_S, metadata=bounds(
-        gt=0, doc="filter time constant; the default gives f_-3dB = 175 Hz at order 8"))
+    time_constant_s: float = field(
+        default=_DEFAULT_TC_S,
+        metadata=bounds(gt=0, doc="filter time constant; the default gives f_-3dB = 175 Hz at order 8"),
+    )
     order: int = field(default=8, metadata=bounds(ge=1, le=8, doc="filter order (6 dB/oct each)"))
     rate_hz: float = field(default=1000.0, metadata=bounds(gt=0, doc="demodulator output rate"))
-    input_range_v: float = field(default=1.0, metadata=bounds(
-        gt=0, le=INPUT_RANGES_V[-1], doc="signal-input range (peak); snaps up to an MFLI range"))
-    excitation_v: float = field(default=0.1, metadata=bounds(
-        ge=0, le=MAX_EXCITATION_V, doc="signal-output amplitude (peak)"))
-    input_noise_v_per_rthz: float = field(default=9e-6, metadata=bounds(
-        ge=0, doc="white noise density added at the signal input"))
+    input_range_v: float = field(
+        default=1.0,
+        metadata=bounds(
+            gt=0, le=INPUT_RANGES_V[-1], doc="signal-input range (peak); snaps up to an MFLI range"
+        ),
+    )
+    excitation_v: float = field(
+        default=0.1, metadata=bounds(ge=0, le=MAX_EXCITATION_V, doc="signal-output amplitude (peak)")
+    )
+    input_noise_v_per_rthz: float = field(
+        default=9e-6, metadata=bounds(ge=0, doc="white noise density added at the signal input")
+    )
     harmonic: int = field(default=1, metadata=bounds(ge=1, le=1023, doc="demodulate at n x oscillator"))
     phase_offset_rad: float = field(default=0.0, metadata=bounds(doc="reference phase shift"))
 
     def demod_settings(self) -> DemodSettings:
-        return DemodSettings(frequency_hz=self.frequency_hz, time_constant_s=self.time_constant_s,
-                             order=self.order, rate_hz=self.rate_hz,
-                             input_range_v=self.input_range_v, excitation_v=self.excitation_v)
+        return DemodSettings(
+            frequency_hz=self.frequency_hz,
+            time_constant_s=self.time_constant_s,
+            order=self.order,
+            rate_hz=self.rate_hz,
+            input_range_v=self.input_range_v,
+            excitation_v=self.excitation_v,
+        )
 
 
 def snap_input_range(range_v: float) -> float:
@@ -236,8 +251,9 @@ def snap_input_range(range_v: float) -> float:
     for r in INPUT_RANGES_V:
         if range_v <= r * (1 + 1e-9):
             return r
-    raise ConfigError("lockin.input_range_v",
-                      f"must be <= {INPUT_RANGES_V[-1]} V (largest MFLI range), got {range_v!r}")
+    raise ConfigError(
+        "lockin.input_range_v", f"must be <= {INPUT_RANGES_V[-1]} V (largest MFLI range), got {range_v!r}"
+    )
 
 
 class LockInEmulator(LockIn):
@@ -254,22 +270,25 @@ class LockInEmulator(LockIn):
 
     def __init__(self, params: LockInEmulatorParams, sample_rate_hz: float, rng: np.random.Generator):
         self.params = load_section(LockInEmulatorParams, to_mapping(params), "rig.lockin")
-        if not (isinstance(sample_rate_hz, (int, float)) and math.isfinite(sample_rate_hz)
-                and sample_rate_hz > 0):
-            raise ValueError(f"lock-in waveform sample_rate_hz must be finite and > 0, got {sample_rate_hz!r}")
+        if not (
+            isinstance(sample_rate_hz, (int, float)) and math.isfinite(sample_rate_hz) and sample_rate_hz > 0
+        ):
+            raise ValueError(
+                f"lock-in waveform sample_rate_hz must be finite and > 0, got {sample_rate_hz!r}"
+            )
         self.sample_rate_hz = float(sample_rate_hz)
         self.rng = rng
         self._normals = _NormalStream(rng)
         self._settings: DemodSettings | None = None
         self._filter: _CascadeFilter | None = None
-        self._frame_rad: float | None = None   # None: filter state in the lab frame (see _to_lab)
-        self._fused: dict = {}                 # (key, n) -> (input buffer, {k_last: (matrix, result)})
-        self._hot: tuple | None = None         # the block form in use (_enter_fused)
+        self._frame_rad: float | None = None  # None: filter state in the lab frame (see _to_lab)
+        self._fused: dict = {}  # (key, n) -> (input buffer, {k_last: (matrix, result)})
+        self._hot: tuple | None = None  # the block form in use (_enter_fused)
         self._bufs: dict[int, tuple[np.ndarray, ...]] = {}
         self._ramps: dict[int, np.ndarray] = {}
         self._phase_rad = 0.0
-        self._n_since_rate = 0          # waveform samples since the output-rate grid was (re)started
-        self._x_v = self._y_v = 0.0     # held demodulator output
+        self._n_since_rate = 0  # waveform samples since the output-rate grid was (re)started
+        self._x_v = self._y_v = 0.0  # held demodulator output
         self._overload = False
         self.configure(self.params.demod_settings())
 
@@ -284,25 +303,36 @@ class LockInEmulator(LockIn):
             raise ConfigError("lockin.order", f"must be an integer 1..8, got {s.order!r}")
         if not (math.isfinite(s.time_constant_s) and s.time_constant_s > 0):
             raise ConfigError("lockin.time_constant_s", f"must be finite and > 0, got {s.time_constant_s!r}")
-        if not (math.isfinite(s.frequency_hz) and 0 < s.frequency_hz <= MAX_FREQUENCY_HZ
-                and h * s.frequency_hz < nyquist):
-            raise ConfigError("lockin.frequency_hz",
-                              f"must be > 0, <= {MAX_FREQUENCY_HZ:g} Hz and (x harmonic {h}) below the "
-                              f"waveform Nyquist frequency {nyquist:g} Hz, got {s.frequency_hz!r}")
+        if not (
+            math.isfinite(s.frequency_hz)
+            and 0 < s.frequency_hz <= MAX_FREQUENCY_HZ
+            and h * s.frequency_hz < nyquist
+        ):
+            raise ConfigError(
+                "lockin.frequency_hz",
+                f"must be > 0, <= {MAX_FREQUENCY_HZ:g} Hz and (x harmonic {h}) below the "
+                f"waveform Nyquist frequency {nyquist:g} Hz, got {s.frequency_hz!r}",
+            )
         if not (math.isfinite(s.rate_hz) and 0 < s.rate_hz <= self.sample_rate_hz):
-            raise ConfigError("lockin.rate_hz", f"must be > 0 and <= the waveform sample rate "
-                                                f"{self.sample_rate_hz:g} Hz, got {s.rate_hz!r}")
+            raise ConfigError(
+                "lockin.rate_hz",
+                f"must be > 0 and <= the waveform sample rate {self.sample_rate_hz:g} Hz, got {s.rate_hz!r}",
+            )
         if not (math.isfinite(s.input_range_v) and s.input_range_v > 0):
             raise ConfigError("lockin.input_range_v", f"must be finite and > 0, got {s.input_range_v!r}")
         if not (math.isfinite(s.excitation_v) and 0 <= s.excitation_v <= MAX_EXCITATION_V):
-            raise ConfigError("lockin.excitation_v",
-                              f"must be 0..{MAX_EXCITATION_V:g} V peak, got {s.excitation_v!r}")
+            raise ConfigError(
+                "lockin.excitation_v", f"must be 0..{MAX_EXCITATION_V:g} V peak, got {s.excitation_v!r}"
+            )
         applied = replace(s, order=int(s.order), input_range_v=snap_input_range(s.input_range_v))
         self._to_lab()
         self._fused.clear()
         if self._filter is None:
             self._filter = _CascadeFilter(self.sample_rate_hz, applied.time_constant_s, applied.order)
-        elif (applied.time_constant_s, applied.order) != (self._settings.time_constant_s, self._settings.order):
+        elif (applied.time_constant_s, applied.order) != (
+            self._settings.time_constant_s,
+            self._settings.order,
+        ):
             self._filter.set_filter(self.sample_rate_hz, applied.time_constant_s, applied.order)
         if self._settings is None or applied.rate_hz != self._settings.rate_hz:
             self._n_since_rate = 0
@@ -359,8 +389,13 @@ class LockInEmulator(LockIn):
         """
         n = len(v_block)
         if n == 0:
-            return self._x_v, self._y_v, math.hypot(self._x_v, self._y_v), \
-                math.atan2(self._y_v, self._x_v), self._overload
+            return (
+                self._x_v,
+                self._y_v,
+                math.hypot(self._x_v, self._y_v),
+                math.atan2(self._y_v, self._x_v),
+                self._overload,
+            )
         if len(phase_block) != n:
             raise ValueError(f"demodulate: v_block has {n} samples but phase_block {len(phase_block)}")
         vn = self._buffers(n)[0]
@@ -395,7 +430,7 @@ class LockInEmulator(LockIn):
         np.multiply(vn, tmp, out=u[:, 0])
         np.sin(ref, out=tmp)
         np.multiply(vn, tmp, out=u[:, 1])
-        filtered = self._filter.run(u)        # low-passed v cos(ref), v sin(ref)
+        filtered = self._filter.run(u)  # low-passed v cos(ref), v sin(ref)
         k_last = self._output_index(n)
         if k_last is not None:
             self._x_v = SQRT2 * float(filtered[k_last, 0])
@@ -450,10 +485,11 @@ class LockInEmulator(LockIn):
         if hot is None or hot[1] != n or hot[2] != k_last or (hot[0] is not key and hot[0] != key):
             hot = self._enter_fused(waveforms, key, k_last)
         h, off = self.params.harmonic, self.params.phase_offset_rad
-        if _fast is not None:      # the same steps in C (the product summed in index order)
+        if _fast is not None:  # the same steps in C (the product summed in index order)
             g, w, res, o2 = hot[3:7]
             self._phase_rad, f_re, f_im = _fast.fused_block(
-                g, w, res, coef, xi, o2, self._phase_rad, n, self._wdt, h, off, k_last is not None)
+                g, w, res, coef, xi, o2, self._phase_rad, n, self._wdt, h, off, k_last is not None
+            )
             self._frame_rad = h * self._phase_rad + off
             if k_last is not None:
                 self._x_v = SQRT2 * f_re
@@ -463,11 +499,11 @@ class LockInEmulator(LockIn):
             x, y = self._x_v, self._y_v
             return x, y, math.hypot(x, y), math.atan2(y, x), False
         g, w, res, o2, w_coef, w_noise, w_state, res_state = hot[3:]
-        w_coef[...] = coef                          # w[o2:o2 + p] = coef (views made once)
+        w_coef[...] = coef  # w[o2:o2 + p] = coef (views made once)
         if xi is not None:
-            w_noise[...] = xi                       # w[o2 + p:] = xi
+            w_noise[...] = xi  # w[o2 + p:] = xi
         g.dot(w, out=res)
-        w_state[...] = res_state                    # the filter state, in the rotating frame
+        w_state[...] = res_state  # the filter state, in the rotating frame
         phase0 = self._phase_rad
         self._phase_rad = (phase0 + n * self._wdt) % (2.0 * math.pi)
         self._frame_rad = h * self._phase_rad + off
@@ -487,10 +523,10 @@ class LockInEmulator(LockIn):
         n, p = waveforms.shape
         o2 = 2 * self._filter.order
         state = self._filter.state
-        if self._hot is not None:                   # leave the form in use: state back, still rotated
-            state.reshape(-1)[:] = self._hot[4][:self._hot[6]]
+        if self._hot is not None:  # leave the form in use: state back, still rotated
+            state.reshape(-1)[:] = self._hot[4][: self._hot[6]]
             self._hot = None
-        if self._frame_rad is None:                 # into the frame of the next block's reference
+        if self._frame_rad is None:  # into the frame of the next block's reference
             self._frame_rad = self.params.harmonic * self._phase_rad + self.params.phase_offset_rad
             state.view(np.complex128)[:, 0] *= cmath.exp(-1j * self._frame_rad)
         form = self._fused.get((key, n))
@@ -506,7 +542,7 @@ class LockInEmulator(LockIn):
         res = got[1]
         # (key, n, k_last, matrix, input, result, o2, then views of the input's coefficients,
         # noise draws and state and of the result's state)
-        self._hot = (key, n, k_last, got[0], w, res, o2, w[o2:o2 + p], w[o2 + p:], w[:o2], res[:o2])
+        self._hot = (key, n, k_last, got[0], w, res, o2, w[o2 : o2 + p], w[o2 + p :], w[:o2], res[:o2])
         return self._hot
 
     def _build_fused(self, waveforms: np.ndarray, k_last: int | None):
@@ -524,18 +560,18 @@ class LockInEmulator(LockIn):
         rot = cmath.exp(-1j * dr * n)
         rows = [(rot * big[n:, :o], rot * big[n:, o:] * e)]
         if k_last is not None:
-            rows.append((big[k_last:k_last + 1, :o].astype(complex), big[k_last:k_last + 1, o:] * e))
+            rows.append((big[k_last : k_last + 1, :o].astype(complex), big[k_last : k_last + 1, o:] * e))
         sig = self._noise_std_v
         blocks = []
-        for a, qe in rows:                         # complex state map a, complex input map qe
+        for a, qe in rows:  # complex state map a, complex input map qe
             m = a.shape[0]
             real = np.zeros((2 * m, 2 * o + p + (n if sig > 0 else 0)))
-            real[0::2, 0:2 * o:2], real[0::2, 1:2 * o:2] = a.real, -a.imag
-            real[1::2, 0:2 * o:2], real[1::2, 1:2 * o:2] = a.imag, a.real
+            real[0::2, 0 : 2 * o : 2], real[0::2, 1 : 2 * o : 2] = a.real, -a.imag
+            real[1::2, 0 : 2 * o : 2], real[1::2, 1 : 2 * o : 2] = a.imag, a.real
             qw = qe @ waveforms
-            real[0::2, 2 * o:2 * o + p], real[1::2, 2 * o:2 * o + p] = qw.real, qw.imag
+            real[0::2, 2 * o : 2 * o + p], real[1::2, 2 * o : 2 * o + p] = qw.real, qw.imag
             if sig > 0:
-                real[0::2, 2 * o + p:], real[1::2, 2 * o + p:] = sig * qe.real, sig * qe.imag
+                real[0::2, 2 * o + p :], real[1::2, 2 * o + p :] = sig * qe.real, sig * qe.imag
             blocks.append(real)
         return np.ascontiguousarray(np.vstack(blocks))
 
@@ -543,7 +579,7 @@ class LockInEmulator(LockIn):
         """Bring the filter state back from :meth:`demodulate_linear`'s input buffer and rotating
         frame into the filter."""
         if self._hot is not None:
-            self._filter.state.reshape(-1)[:] = self._hot[4][:self._hot[6]]
+            self._filter.state.reshape(-1)[:] = self._hot[4][: self._hot[6]]
             self._hot = None
         if self._frame_rad is not None:
             self._filter.state.view(np.complex128)[:, 0] *= cmath.exp(1j * self._frame_rad)

@@ -9,16 +9,15 @@ The equations: docs/SIM-RIG.md, "The plant" and section 1.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field, fields, replace
 from typing import NamedTuple
 
 import numpy as np
 
-try:        # the C accelerator (setup.py): the same arithmetic, bit for bit (tests/unit/drivers/test_sim_plant.py)
+try:  # the C accelerator (setup.py): the same arithmetic, bit for bit (tests/unit/drivers/test_sim_plant.py)
     from drivers.sim import _fast
-except ImportError:     # not built (no C compiler at install): the Python code below, slower
+except ImportError:  # not built (no C compiler at install): the Python code below, slower
     _fast = None
 
 from ssgmt_rt.config import ConfigError, bounds
@@ -32,16 +31,22 @@ KELVIN = 273.15
 class CoilParams:
     """Drive coil and bias magnets (config ``rig.plant.coil``)."""
 
-    field_per_a_am: float = field(default=30.7e3, metadata=bounds(
-        gt=0, doc="centre field per ampere of the thick solenoid (A/m per A)"))
-    field_efficiency: float = field(default=0.95, metadata=bounds(
-        gt=0, le=1, doc="eta_H: fraction of the centre field that reaches the rod"))
+    field_per_a_am: float = field(
+        default=30.7e3, metadata=bounds(gt=0, doc="centre field per ampere of the thick solenoid (A/m per A)")
+    )
+    field_efficiency: float = field(
+        default=0.95,
+        metadata=bounds(gt=0, le=1, doc="eta_H: fraction of the centre field that reaches the rod"),
+    )
     resistance_ohm: float = field(default=22.4, metadata=bounds(gt=0))
     inductance_h: float = field(default=0.1, metadata=bounds(ge=0, doc="with the rod inside"))
-    h_bias_am: float = field(default=24e3, metadata=bounds(
-        ge=0, doc="bias field of the permanent magnets at t0_c"))
-    h_bias_tempco_per_k: float = field(default=-0.0012, metadata=bounds(
-        gt=-0.01, lt=0.01, doc="relative change of the bias field per kelvin (NdFeB)"))
+    h_bias_am: float = field(
+        default=24e3, metadata=bounds(ge=0, doc="bias field of the permanent magnets at t0_c")
+    )
+    h_bias_tempco_per_k: float = field(
+        default=-0.0012,
+        metadata=bounds(gt=-0.01, lt=0.01, doc="relative change of the bias field per kelvin (NdFeB)"),
+    )
 
 
 @dataclass(frozen=True)
@@ -56,8 +61,10 @@ class JilesAthertonParams:
     rod_length_m: float = field(default=0.1, metadata=bounds(gt=0))
     rod_radius_m: float = field(default=5e-3, metadata=bounds(gt=0))
     eddy_tau_s: float = field(default=40e-6, metadata=bounds(ge=0, doc="eddy-current field lag"))
-    max_step_am: float = field(default=100.0, metadata=bounds(
-        gt=0, le=2000, doc="largest field increment per Jiles–Atherton integration step"))
+    max_step_am: float = field(
+        default=100.0,
+        metadata=bounds(gt=0, le=2000, doc="largest field increment per Jiles–Atherton integration step"),
+    )
 
 
 @dataclass(frozen=True)
@@ -93,8 +100,10 @@ class ThermalParams:
     ms_exponent: float = field(default=0.36, metadata=bounds(gt=0, lt=2))
     r_th_k_per_w: float = field(default=0.3, metadata=bounds(gt=0, doc="rod/coil to ambient"))
     c_th_j_per_k: float = field(default=1000.0, metadata=bounds(gt=0, doc="heat capacity"))
-    expansion_m_per_k: float = field(default=-0.53e-6, metadata=bounds(
-        doc="thermal growth of the stack at the tool: (12 - 17.3) ppm/K x 0.1 m"))
+    expansion_m_per_k: float = field(
+        default=-0.53e-6,
+        metadata=bounds(doc="thermal growth of the stack at the tool: (12 - 17.3) ppm/K x 0.1 m"),
+    )
 
 
 @dataclass(frozen=True)
@@ -102,9 +111,15 @@ class StressParams:
     """How a load (the stress change from the calibrated preload) enters the magnetisation
     (config ``rig.plant.stress``; see docs/SIM-RIG.md for what is assumed)."""
 
-    villari_gain: float = field(default=1.0, metadata=bounds(
-        ge=0, le=3, doc="g in H_sigma = g (sigma/mu0) d(lambda)/dM: 1 = consistent with the strain law "
-                        "(Maxwell relation), 1.5 = the Sablik–Jiles isotropic form, 0 = load-blind rod"))
+    villari_gain: float = field(
+        default=1.0,
+        metadata=bounds(
+            ge=0,
+            le=3,
+            doc="g in H_sigma = g (sigma/mu0) d(lambda)/dM: 1 = consistent with the strain law "
+            "(Maxwell relation), 1.5 = the Sablik–Jiles isotropic form, 0 = load-blind rod",
+        ),
+    )
 
 
 @dataclass(frozen=True)
@@ -126,15 +141,27 @@ class PlantParams:
 #: The parameters a unit-to-unit ``variation`` scales: (section, field). Geometry and the
 #: integration step are not varied.
 VARIED = (
-    ("coil", "field_efficiency"), ("coil", "resistance_ohm"), ("coil", "inductance_h"),
+    ("coil", "field_efficiency"),
+    ("coil", "resistance_ohm"),
+    ("coil", "inductance_h"),
     ("coil", "h_bias_am"),
-    ("ja", "ms_am"), ("ja", "a_am"), ("ja", "k_am"), ("ja", "c"), ("ja", "lambda_sat"),
+    ("ja", "ms_am"),
+    ("ja", "a_am"),
+    ("ja", "k_am"),
+    ("ja", "c"),
+    ("ja", "lambda_sat"),
     ("ja", "eddy_tau_s"),
-    ("magnetoelastic", "d_max_m_per_a"), ("magnetoelastic", "h_d_am"),
-    ("magnetoelastic", "mu_t_extra"), ("magnetoelastic", "e_b_pa"),
-    ("mechanics", "m_eff_kg"), ("mechanics", "q_m"), ("mechanics", "k_disc_n_per_m"),
+    ("magnetoelastic", "d_max_m_per_a"),
+    ("magnetoelastic", "h_d_am"),
+    ("magnetoelastic", "mu_t_extra"),
+    ("magnetoelastic", "e_b_pa"),
+    ("mechanics", "m_eff_kg"),
+    ("mechanics", "q_m"),
+    ("mechanics", "k_disc_n_per_m"),
     ("mechanics", "preload_n"),
-    ("thermal", "r_th_k_per_w"), ("thermal", "c_th_j_per_k"), ("thermal", "expansion_m_per_k"),
+    ("thermal", "r_th_k_per_w"),
+    ("thermal", "c_th_j_per_k"),
+    ("thermal", "expansion_m_per_k"),
 )
 
 
@@ -191,7 +218,7 @@ def _inverse_langevin_py(y: float, guess: float, has_guess: bool) -> float:
     sign = 1.0 if y > 0.0 else -1.0
     y = abs(y)
     x = abs(guess) if has_guess and guess * sign > 0.0 else y * (3.0 - y * y) / (1.0 - y * y)
-    lo, hi = 0.0, math.inf            # L(lo) < y < L(hi)
+    lo, hi = 0.0, math.inf  # L(lo) < y < L(hi)
     tanh, sinh = math.tanh, math.sinh
     for _ in range(200):
         # langevin(x) - y and langevin_slope(x), inlined (the same arithmetic)
@@ -245,7 +272,7 @@ def scaled_at(params: PlantParams, temperature_c: float) -> ThermalScaling:
         raise ValueError(f"rod temperature {temperature_c:.1f} °C at or above the Curie temperature")
     rel = (tc_k - t_k) / (tc_k - t0_k)
     return ThermalScaling(
-        ms_am=ja.ms_am * rel ** th.ms_exponent,
+        ms_am=ja.ms_am * rel**th.ms_exponent,
         a_am=ja.a_am * t_k / t0_k,
         k_am=ja.k_am * rel,
         lambda_sat=ja.lambda_sat * rel,
@@ -254,8 +281,9 @@ def scaled_at(params: PlantParams, temperature_c: float) -> ThermalScaling:
 
 
 # ---------------------------------------------------------------------------- Jiles–Atherton core
-def _ja_advance_py(h0: float, h1: float, m_irr: float, ms: float, a: float, k: float,
-                   max_step: float) -> tuple[float, float]:
+def _ja_advance_py(
+    h0: float, h1: float, m_irr: float, ms: float, a: float, k: float, max_step: float
+) -> tuple[float, float]:
     """Advance the irreversible magnetisation along the monotone field path h0 → h1 (A/m).
 
     Pure and rate independent: the result depends on (h0, h1, m_irr) and the parameters only.
@@ -275,7 +303,7 @@ def _ja_advance_py(h0: float, h1: float, m_irr: float, ms: float, a: float, k: f
     u0 = ms * langevin(h / a)
     for _ in range(n):
         h += step
-        x = h / a                               # u1 = ms * langevin(h / a), inlined
+        x = h / a  # u1 = ms * langevin(h / a), inlined
         u1 = ms * ((x / 3.0 - x * x * x / 45.0) if -1e-3 < x < 1e-3 else (1.0 / tanh(x) - 1.0 / x))
         if delta * (u0 - m_irr) > 0.0:
             # active over the whole increment: exact for M_an linear along the increment
@@ -305,8 +333,18 @@ ja_advance = _fast.ja_advance if _fast is not None else _ja_advance_py
 H_E_TOL_AM = 1e-7
 
 
-def _ja_effective_py(h: float, alpha: float, h_ja: float, m_irr: float, m_guess: float, ms: float,
-                     a: float, k: float, c: float, max_step: float) -> tuple[float, float, float]:
+def _ja_effective_py(
+    h: float,
+    alpha: float,
+    h_ja: float,
+    m_irr: float,
+    m_guess: float,
+    ms: float,
+    a: float,
+    k: float,
+    c: float,
+    max_step: float,
+) -> tuple[float, float, float]:
     """Solve ``H_e = h + alpha M(H_e)`` with ``M(H_e)`` Jiles–Atherton advanced from ``(h_ja, m_irr)``
     along the effective field: bracketed Newton (``|alpha M| <= |alpha| Ms`` bounds the root),
     bisection when a step leaves the bracket. Returns ``(H_e, M_irr, M_an)`` at the last point
@@ -327,7 +365,7 @@ def _ja_effective_py(h: float, alpha: float, h_ja: float, m_irr: float, m_guess:
             lo = x
         else:
             break
-        xa = x / a                                  # langevin_slope(xa), inlined
+        xa = x / a  # langevin_slope(xa), inlined
         if -1e-3 < xa < 1e-3:
             lp = 1.0 / 3.0 - xa * xa / 15.0
         elif xa > 350.0 or xa < -350.0:
@@ -350,8 +388,9 @@ def _ja_effective_py(h: float, alpha: float, h_ja: float, m_irr: float, m_guess:
 _ja_effective = _fast.ja_effective if _fast is not None else _ja_effective_py
 
 
-def ja_path(h_path, params: PlantParams, temperature_c: float | None = None,
-            m_irr0: float = 0.0, h0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def ja_path(
+    h_path, params: PlantParams, temperature_c: float | None = None, m_irr0: float = 0.0, h0: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Quasi-static Jiles–Atherton along a field path (A/m) starting from ``(h0, m_irr0)``
     (default: the demagnetised rod at zero field). Returns ``(M, M_irr)`` at each point of the path.
     Rate independent by construction; the reference for :class:`Plant` and for the calibration."""
@@ -373,16 +412,16 @@ class RodSmallSignal(NamedTuple):
     """The rod's small-signal properties at its present magnetic state (for ΔE and sensing).
     A NamedTuple: built once per tick on the hot path."""
 
-    h_eq_am: float        # the state field a L^-1(M/Ms)
-    d_m_per_a: float      # piezomagnetic coefficient d33
-    mu_t: float           # permeability at constant stress (H/m)
-    e_h_pa: float         # Young's modulus at constant H (ΔE effect)
-    k_m_n_per_m: float    # rod stiffness E^H A_m / l_m
-    k_t_n_per_m: float    # k_m + k_disc
+    h_eq_am: float  # the state field a L^-1(M/Ms)
+    d_m_per_a: float  # piezomagnetic coefficient d33
+    mu_t: float  # permeability at constant stress (H/m)
+    e_h_pa: float  # Young's modulus at constant H (ΔE effect)
+    k_m_n_per_m: float  # rod stiffness E^H A_m / l_m
+    k_t_n_per_m: float  # k_m + k_disc
     m_eff_kg: float
     c_m_n_s_per_m: float  # damping sqrt(k_t M_eff) / Q_m
-    area_m2: float        # rod cross-section A_m
-    length_m: float       # rod length l_m
+    area_m2: float  # rod cross-section A_m
+    length_m: float  # rod length l_m
     radius_m: float
 
 
@@ -399,8 +438,9 @@ def small_signal_at(h_eq_am: float, params: PlantParams) -> RodSmallSignal:
     k_m = e_h * area / ja.rod_length_m
     k_t = k_m + mech.k_disc_n_per_m
     c_m = math.sqrt(k_t * mech.m_eff_kg) / mech.q_m
-    return RodSmallSignal(h, d, mu_t, e_h, k_m, k_t, mech.m_eff_kg, c_m, area, ja.rod_length_m,
-                          ja.rod_radius_m)
+    return RodSmallSignal(
+        h, d, mu_t, e_h, k_m, k_t, mech.m_eff_kg, c_m, area, ja.rod_length_m, ja.rod_radius_m
+    )
 
 
 #: floor of 1 - alpha_s chi in the loaded small-signal laws (a tension that would make it vanish)
@@ -457,17 +497,75 @@ def zoh_second_order(k: float, c: float, m: float, dt: float) -> tuple[float, ..
 
 # indices into the C block's arrays (drivers/sim/_fast.c: enum IO_*, P_*): the state in and out, and
 # what the block produced; the laws of the block
-(_IO_H, _IO_H_JA, _IO_M_IRR, _IO_M, _IO_X, _IO_V, _IO_X_SUM, _IO_I2_SUM, _IO_MOVED, _IO_MONOTONE,
- _IO_T, _IO_H_EQ, _IO_REFRESH, _IO_SMALL_NEW, _IO_GROWTH, _IO_ALPHA, _IO_SMALL) = range(17)
+(
+    _IO_H,
+    _IO_H_JA,
+    _IO_M_IRR,
+    _IO_M,
+    _IO_X,
+    _IO_V,
+    _IO_X_SUM,
+    _IO_I2_SUM,
+    _IO_MOVED,
+    _IO_MONOTONE,
+    _IO_T,
+    _IO_H_EQ,
+    _IO_REFRESH,
+    _IO_SMALL_NEW,
+    _IO_GROWTH,
+    _IO_ALPHA,
+    _IO_SMALL,
+) = range(17)
 _IO_N = _IO_SMALL + 11
-(_P_LAG, _P_HB, _P_GAIN_H, _P_C, _P_MAX_STEP, _P_MS, _P_A, _P_K, _P_P11, _P_P12, _P_P21, _P_P22,
- _P_G1, _P_G2, _P_DRIVE, _P_LOAD, _P_EPS, _P_INTERP, _P_AMBIENT, _P_R_COIL, _P_R_TH, _P_TH_DECAY,
- _P_T_LAWS, _P_EXPANSION, _P_T0, _P_H_D, _P_D_MAX, _P_MU_T_H, _P_MU_T_EXTRA, _P_INV_E_B, _P_AREA,
- _P_L_M, _P_R_M, _P_K_DISC, _P_M_EFF, _P_Q_M, _P_MU0, _P_ALPHA_PER_N, _P_F_MIN, _P_SMALL_ALPHA,
- _P_DEN_MIN) = range(41)
+(
+    _P_LAG,
+    _P_HB,
+    _P_GAIN_H,
+    _P_C,
+    _P_MAX_STEP,
+    _P_MS,
+    _P_A,
+    _P_K,
+    _P_P11,
+    _P_P12,
+    _P_P21,
+    _P_P22,
+    _P_G1,
+    _P_G2,
+    _P_DRIVE,
+    _P_LOAD,
+    _P_EPS,
+    _P_INTERP,
+    _P_AMBIENT,
+    _P_R_COIL,
+    _P_R_TH,
+    _P_TH_DECAY,
+    _P_T_LAWS,
+    _P_EXPANSION,
+    _P_T0,
+    _P_H_D,
+    _P_D_MAX,
+    _P_MU_T_H,
+    _P_MU_T_EXTRA,
+    _P_INV_E_B,
+    _P_AREA,
+    _P_L_M,
+    _P_R_M,
+    _P_K_DISC,
+    _P_M_EFF,
+    _P_Q_M,
+    _P_MU0,
+    _P_ALPHA_PER_N,
+    _P_F_MIN,
+    _P_SMALL_ALPHA,
+    _P_DEN_MIN,
+) = range(41)
 _P_N = 41
 if _fast is not None and (_fast.IO_N, _fast.P_N, getattr(_fast, "H_E_TOL_AM", None)) != (
-        _IO_N, _P_N, H_E_TOL_AM):
+    _IO_N,
+    _P_N,
+    H_E_TOL_AM,
+):
     raise ImportError("drivers.sim._fast was built from another version of _fast.c: pip install again")
 
 
@@ -476,29 +574,30 @@ if _fast is not None and (_fast.IO_N, _fast.P_N, getattr(_fast, "H_E_TOL_AM", No
 class PlantState:
     """Everything that evolves. Copy it (``copy.copy``) to snapshot, assign it back to restore."""
 
-    h_am: float = 0.0           # internal field (after the eddy-current lag)
-    h_ja_am: float = 0.0        # field at which the Jiles–Atherton state was last advanced
+    h_am: float = 0.0  # internal field (after the eddy-current lag)
+    h_ja_am: float = 0.0  # field at which the Jiles–Atherton state was last advanced
     m_irr_am: float = 0.0
     m_am: float = 0.0
-    h_eq_am: float = 0.0        # state field a L^-1(M/Ms)
-    x_m: float = 0.0            # mechanical displacement (rod and tool, without thermal growth)
+    h_eq_am: float = 0.0  # state field a L^-1(M/Ms)
+    x_m: float = 0.0  # mechanical displacement (rod and tool, without thermal growth)
     v_m_per_s: float = 0.0
     temperature_c: float = 22.0  # lumped rod/coil temperature
     ambient_c: float = 22.0
-    load_force_n: float = 0.0   # external (cutting) load, positive pushes the tool back
+    load_force_n: float = 0.0  # external (cutting) load, positive pushes the tool back
 
 
 class BlockResult(NamedTuple):
     """What one block of sub-steps produced (lists have one entry per sub-step). A NamedTuple:
     built once per tick on the hot path."""
 
-    h_am: list[float]           # internal field
-    m_am: list[float]           # magnetisation
-    moved: bool                 # whether H or M changed during the block
-    x_mean_m: float             # mean total displacement over the block (incl. thermal growth)
-    x_end_m: float              # total displacement at the end of the block
-    monotone: bool = True       # H never both rose and fell over the block (from the state before
-                                # it), so neither did M: each sub-step's change is within the total
+    h_am: list[float]  # internal field
+    m_am: list[float]  # magnetisation
+    moved: bool  # whether H or M changed during the block
+    x_mean_m: float  # mean total displacement over the block (incl. thermal growth)
+    x_end_m: float  # total displacement at the end of the block
+    monotone: bool = True  # H never both rose and fell over the block (from the state before
+    # it), so neither did M: each sub-step's change is within the total
+
 
 class Plant:
     """The rod, coil, mechanics and thermal state of one unit. Pure: time enters only as ``dt_s``.
@@ -516,17 +615,24 @@ class Plant:
         self.params = params
         t = params.thermal.t0_c if ambient_c is None else float(ambient_c)
         self.state = PlantState(temperature_c=t, ambient_c=t)
-        self._area = math.pi * params.ja.rod_radius_m ** 2
+        self._area = math.pi * params.ja.rod_radius_m**2
         self._small_signal_at = _small_signal_law(params)
         coil, th = params.coil, params.thermal
-        self._step_consts = (coil.field_efficiency * coil.field_per_a_am, params.ja.c,
-                             params.ja.max_step_am, params.ja.rod_length_m, coil.resistance_ohm,
-                             th.r_th_k_per_w, th.expansion_m_per_k, th.t0_c)
-        self._f_min_n = -params.mechanics.preload_n     # the rod cannot be pulled beyond its preload
-        self._small_alpha = 0.0                          # alpha_s the small-signal laws were taken at
-        self._load_now_n = 0.0                           # the load of the last sub-step
-        self._load_seen_n = 0.0                          # the load the magnetisation has responded to
-        self._stepped = False                            # whether a block has run
+        self._step_consts = (
+            coil.field_efficiency * coil.field_per_a_am,
+            params.ja.c,
+            params.ja.max_step_am,
+            params.ja.rod_length_m,
+            coil.resistance_ohm,
+            th.r_th_k_per_w,
+            th.expansion_m_per_k,
+            th.t0_c,
+        )
+        self._f_min_n = -params.mechanics.preload_n  # the rod cannot be pulled beyond its preload
+        self._small_alpha = 0.0  # alpha_s the small-signal laws were taken at
+        self._load_now_n = 0.0  # the load of the last sub-step
+        self._load_seen_n = 0.0  # the load the magnetisation has responded to
+        self._stepped = False  # whether a block has run
         self._set_temperature_laws()
         h = self.applied_field_am(current_a)
         st = self.state
@@ -549,11 +655,35 @@ class Plant:
             me, mech, ja = params.magnetoelastic, params.mechanics, params.ja
             self._par[[_P_R_COIL, _P_R_TH, _P_EXPANSION, _P_T0]] = (r_coil, r_th, expansion, t0)
             # the small-signal laws' constants, as _small_signal_law takes them
-            self._par[[_P_H_D, _P_D_MAX, _P_MU_T_H, _P_MU_T_EXTRA, _P_INV_E_B, _P_AREA, _P_L_M, _P_R_M,
-                       _P_K_DISC, _P_M_EFF, _P_Q_M, _P_MU0]] = (
-                me.h_d_am, me.d_max_m_per_a, me.mu_t_h_am, me.mu_t_extra, 1.0 / me.e_b_pa,
-                math.pi * ja.rod_radius_m * ja.rod_radius_m, ja.rod_length_m, ja.rod_radius_m,
-                mech.k_disc_n_per_m, mech.m_eff_kg, mech.q_m, MU0)
+            self._par[
+                [
+                    _P_H_D,
+                    _P_D_MAX,
+                    _P_MU_T_H,
+                    _P_MU_T_EXTRA,
+                    _P_INV_E_B,
+                    _P_AREA,
+                    _P_L_M,
+                    _P_R_M,
+                    _P_K_DISC,
+                    _P_M_EFF,
+                    _P_Q_M,
+                    _P_MU0,
+                ]
+            ] = (
+                me.h_d_am,
+                me.d_max_m_per_a,
+                me.mu_t_h_am,
+                me.mu_t_extra,
+                1.0 / me.e_b_pa,
+                math.pi * ja.rod_radius_m * ja.rod_radius_m,
+                ja.rod_length_m,
+                ja.rod_radius_m,
+                mech.k_disc_n_per_m,
+                mech.m_eff_kg,
+                mech.q_m,
+                MU0,
+            )
             self._par[[_P_F_MIN, _P_DEN_MIN]] = (self._f_min_n, STRESS_DEN_MIN)
             self._io = np.zeros(_fast.IO_N)
             self._load_buf: dict[int, np.ndarray] = {}
@@ -566,8 +696,9 @@ class Plant:
         self._lambda, self._h_bias = sc.lambda_sat, sc.h_bias_am
         self._t_laws = self.state.temperature_c
         # alpha_s per newton of load: sigma = -F / A_m, alpha_s = g 2 sigma lambda_sat / (mu0 Ms^2)
-        self._alpha_per_n = -self.params.stress.villari_gain * 2.0 * sc.lambda_sat \
-            / (MU0 * sc.ms_am * sc.ms_am * self._area)
+        self._alpha_per_n = (
+            -self.params.stress.villari_gain * 2.0 * sc.lambda_sat / (MU0 * sc.ms_am * sc.ms_am * self._area)
+        )
 
     def stress_alpha(self, load_n: float) -> float:
         """alpha_s of the effective field H_e = H + alpha_s M under ``load_n`` (0 without a load)."""
@@ -614,8 +745,7 @@ class Plant:
         """Where the tool comes to rest for the present magnetisation, load and temperature."""
         s = self._small
         x_free = self.params.ja.rod_length_m * self.free_strain(self.state.m_am)
-        return (s.k_m_n_per_m * x_free - self.state.load_force_n) / s.k_t_n_per_m \
-            + self.thermal_growth_m()
+        return (s.k_m_n_per_m * x_free - self.state.load_force_n) / s.k_t_n_per_m + self.thermal_growth_m()
 
     def displacement_m(self) -> float:
         """The present total displacement of the tool (mechanics plus thermal growth)."""
@@ -637,7 +767,7 @@ class Plant:
 
     def equilibrium_temperature_c(self, current_rms_a: float) -> float:
         th, coil = self.params.thermal, self.params.coil
-        return self.state.ambient_c + current_rms_a ** 2 * coil.resistance_ohm * th.r_th_k_per_w
+        return self.state.ambient_c + current_rms_a**2 * coil.resistance_ohm * th.r_th_k_per_w
 
     def settle_thermal(self, current_rms_a: float = 0.0) -> None:
         """Jump the thermal state to equilibrium with the ambient at this RMS coil current. The
@@ -656,12 +786,23 @@ class Plant:
         h = self.applied_field_am(current_a)
         alpha = self.stress_alpha(st.load_force_n)
         if alpha == 0.0:
-            st.m_irr_am, m_an = ja_advance(st.h_ja_am, h, st.m_irr_am, self._ms, self._a, self._k,
-                                           p.ja.max_step_am)
+            st.m_irr_am, m_an = ja_advance(
+                st.h_ja_am, h, st.m_irr_am, self._ms, self._a, self._k, p.ja.max_step_am
+            )
             h_e = h
         else:
-            h_e, st.m_irr_am, m_an = _ja_effective(h, alpha, st.h_ja_am, st.m_irr_am, st.m_am,
-                                                   self._ms, self._a, self._k, p.ja.c, p.ja.max_step_am)
+            h_e, st.m_irr_am, m_an = _ja_effective(
+                h,
+                alpha,
+                st.h_ja_am,
+                st.m_irr_am,
+                st.m_am,
+                self._ms,
+                self._a,
+                self._k,
+                p.ja.c,
+                p.ja.max_step_am,
+            )
         st.m_am = p.ja.c * m_an + (1.0 - p.ja.c) * st.m_irr_am
         st.h_am, st.h_ja_am = h, h_e
         self._load_now_n = self._load_seen_n = st.load_force_n
@@ -683,12 +824,23 @@ class Plant:
         f = st.load_force_n
         alpha = self.stress_alpha(f) if f != 0.0 else 0.0
         if alpha == 0.0:
-            st.m_irr_am, m_an = ja_advance(st.h_ja_am, st.h_am, st.m_irr_am, self._ms, self._a,
-                                           self._k, p.ja.max_step_am)
+            st.m_irr_am, m_an = ja_advance(
+                st.h_ja_am, st.h_am, st.m_irr_am, self._ms, self._a, self._k, p.ja.max_step_am
+            )
             h_e = st.h_am
         else:
-            h_e, st.m_irr_am, m_an = _ja_effective(st.h_am, alpha, st.h_ja_am, st.m_irr_am, st.m_am,
-                                                   self._ms, self._a, self._k, p.ja.c, p.ja.max_step_am)
+            h_e, st.m_irr_am, m_an = _ja_effective(
+                st.h_am,
+                alpha,
+                st.h_ja_am,
+                st.m_irr_am,
+                st.m_am,
+                self._ms,
+                self._a,
+                self._k,
+                p.ja.c,
+                p.ja.max_step_am,
+            )
         st.m_am = p.ja.c * m_an + (1.0 - p.ja.c) * st.m_irr_am
         st.h_ja_am = h_e
         self._load_seen_n = f
@@ -700,10 +852,10 @@ class Plant:
             f = self.state.load_force_n
             f0 = self._load_seen_n
             if f != f0:
-                if not self._stepped:       # set before the first step: the initial state
+                if not self._stepped:  # set before the first step: the initial state
                     self._respond_to_held_load()
-                else:                       # a held-load change rises over the block (1 ms at
-                    self._load_seen_n = f   # 1 kHz), as through the tool's ~1 kHz mechanics
+                else:  # a held-load change rises over the block (1 ms at
+                    self._load_seen_n = f  # 1 kHz), as through the tool's ~1 kHz mechanics
                     return [f0 + (f - f0) * ((j + 1) / n) for j in range(n)], f
             return (None if f == 0.0 else [f] * n), f
         loads = load_n.tolist() if isinstance(load_n, np.ndarray) else [float(f) for f in load_n]
@@ -751,7 +903,7 @@ class Plant:
         small = self._small
         k_t = small.k_t_n_per_m
         if k_t != self._c_mech_key:
-            par[_P_P11:_P_G2 + 1] = zoh_second_order(k_t, small.c_m_n_s_per_m, small.m_eff_kg, dt_s)
+            par[_P_P11 : _P_G2 + 1] = zoh_second_order(k_t, small.c_m_n_s_per_m, small.m_eff_kg, dt_s)
             self._c_mech_key = k_t
         ms = self._ms
         par[_P_HB] = self._h_bias
@@ -780,8 +932,24 @@ class Plant:
                 lb = self._load_buf[n] = np.empty(n)
             lb[:] = loads
             _fast.block(cur, par, io, hs_a, ms_a, lb)
-        (st.h_am, st.h_ja_am, st.m_irr_am, st.m_am, x, v, x_sum, _, moved, monotone, st.temperature_c,
-         h_eq, refresh, small_new, growth, alpha_end) = io[:_IO_SMALL].tolist()
+        (
+            st.h_am,
+            st.h_ja_am,
+            st.m_irr_am,
+            st.m_am,
+            x,
+            v,
+            x_sum,
+            _,
+            moved,
+            monotone,
+            st.temperature_c,
+            h_eq,
+            refresh,
+            small_new,
+            growth,
+            alpha_end,
+        ) = io[:_IO_SMALL].tolist()
         st.x_m, st.v_m_per_s = x, v
         self._load_now_n = load_end
         if refresh:
@@ -790,8 +958,9 @@ class Plant:
             st.h_eq_am = h_eq
             self._small = RodSmallSignal._make(io[_IO_SMALL:].tolist())
             self._small_alpha = alpha_end
-        return BlockResult(hs_a.tolist(), ms_a.tolist(), moved != 0.0, x_sum / n + growth, x + growth,
-                           monotone != 0.0)
+        return BlockResult(
+            hs_a.tolist(), ms_a.tolist(), moved != 0.0, x_sum / n + growth, x + growth, monotone != 0.0
+        )
 
     def _refresh_laws(self, load_end_n: float) -> None:
         """After a temperature change: the laws, and the magnetisation and state field under them."""
@@ -853,7 +1022,7 @@ class Plant:
             eps = self.H_EPS_AM
             alpha_per_n, f_min = self._alpha_per_n, self._f_min_n
             moved = h != h0
-            if monotone:                # M follows a monotone field monotonically at a constant load
+            if monotone:  # M follows a monotone field monotonically at a constant load
                 f0 = loads[0]
                 for f in loads:
                     if f != f0:
@@ -880,7 +1049,7 @@ class Plant:
                 x_sum += x
                 alpha_end = al
         elif monotone and -self.H_EPS_AM <= h - h_ja <= self.H_EPS_AM:
-            ms_list = [m0] * n                     # the field did not move (enough)
+            ms_list = [m0] * n  # the field did not move (enough)
             moved = h != h0
             u = drive * m0 * m0 - load
             for _ in range(n):
@@ -916,16 +1085,26 @@ class Plant:
         st.h_am, st.h_ja_am, st.m_irr_am, st.m_am = h, h_ja, m_irr, ms_list[-1]
         st.x_m, st.v_m_per_s = x, v
         self._load_now_n = load_end
-        return self._end_block(n, dt_s, i2_sum, moved, hs, ms_list, x_sum, x, monotone, alpha_end,
-                               load_end)
+        return self._end_block(n, dt_s, i2_sum, moved, hs, ms_list, x_sum, x, monotone, alpha_end, load_end)
 
-    def _end_block(self, n: int, dt_s: float, i2_sum: float, moved: bool, hs: list, ms_list: list,
-                   x_sum: float, x: float, monotone: bool, alpha_end: float = 0.0,
-                   load_end: float = 0.0) -> BlockResult:
+    def _end_block(
+        self,
+        n: int,
+        dt_s: float,
+        i2_sum: float,
+        moved: bool,
+        hs: list,
+        ms_list: list,
+        x_sum: float,
+        x: float,
+        monotone: bool,
+        alpha_end: float = 0.0,
+        load_end: float = 0.0,
+    ) -> BlockResult:
         """After the sub-steps: the thermal state, the temperature laws and the state field."""
         p, st = self.params, self.state
         _, _, _, _, r_coil, r_th, expansion, t0 = self._step_consts
-        growth = expansion * (st.temperature_c - t0)     # thermal_growth_m()
+        growth = expansion * (st.temperature_c - t0)  # thermal_growth_m()
 
         # thermal state: exact for the block's mean heating power
         t_eq = st.ambient_c + (i2_sum / n) * r_coil * r_th

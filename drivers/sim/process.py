@@ -26,6 +26,7 @@ from typing import Any
 
 from drivers.interface import Capabilities, Flag, Rig, RigError, Sample
 from drivers.sim.process_config import ProcessConfig
+
 # the PM QoS request of the rig's own CPUs is the loop's own helper (an explicit ignore_imports
 # entry of the drivers contract in pyproject.toml: realtime.py imports nothing of the runtime)
 from ssgmt_rt.runtime.realtime import hold_cpu_resume_latency, release_cpu_resume_latency
@@ -35,8 +36,8 @@ from ssgmt_rt.runtime.realtime import hold_cpu_resume_latency, release_cpu_resum
 _SAMPLE = struct.Struct("<dq9dqdqdd")
 _F64 = struct.Struct("<d")
 _I64 = struct.Struct("<q")
-_CMD = struct.Struct("<qd")              # at 0: sequence, current
-_DONE = struct.Struct("<qq")             # at 64: sequence, status
+_CMD = struct.Struct("<qd")  # at 0: sequence, current
+_DONE = struct.Struct("<qq")  # at 64: sequence, status
 _CMD_AT, _DONE_AT, _SAMPLE_AT = 0, 64, 80
 _PAGE = 4096
 _MAX_MSG = 1 << 20
@@ -54,10 +55,26 @@ def _gil_holding_write():
 
 
 def _pack_into(buf, s: Sample) -> None:
-    _SAMPLE.pack_into(buf, _SAMPLE_AT, s.t_s, s.seq, s.lockin_x_v, s.lockin_y_v, s.lockin_r_v,
-                      s.lockin_theta_rad, s.current_a, s.amp_voltage_v, s.temperature_c, s.force_n,
-                      s.ref_displacement_m, int(s.flags), s.spindle_angle_rad, s.spindle_revs,
-                      s.spindle_speed_hz, s.spindle_latch_t_s)
+    _SAMPLE.pack_into(
+        buf,
+        _SAMPLE_AT,
+        s.t_s,
+        s.seq,
+        s.lockin_x_v,
+        s.lockin_y_v,
+        s.lockin_r_v,
+        s.lockin_theta_rad,
+        s.current_a,
+        s.amp_voltage_v,
+        s.temperature_c,
+        s.force_n,
+        s.ref_displacement_m,
+        int(s.flags),
+        s.spindle_angle_rad,
+        s.spindle_revs,
+        s.spindle_speed_hz,
+        s.spindle_latch_t_s,
+    )
 
 
 def _unpack_from(buf) -> Sample:
@@ -67,8 +84,9 @@ def _unpack_from(buf) -> Sample:
     ang, spd, lat = v[12], v[14], v[15]
     if ang != ang:
         ang = spd = lat = math.nan
-    return Sample(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], Flag(v[11]),
-                  ang, v[13], spd, lat)
+    return Sample(
+        v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], Flag(v[11]), ang, v[13], spd, lat
+    )
 
 
 class _Remote:
@@ -112,9 +130,9 @@ class SimProcessRig(Rig):
         self._efd_cmd = self._efd_done = -1
         self._caps: Capabilities | None = None
         self._lock = threading.Lock()
-        self._seq = 0                     # advances asked for
-        self._pending = False             # the last one's sample is not collected yet
-        self._stash: Sample | BaseException | None = None   # collected ahead of a call's reply
+        self._seq = 0  # advances asked for
+        self._pending = False  # the last one's sample is not collected yet
+        self._stash: Sample | BaseException | None = None  # collected ahead of a call's reply
         self._broken: str | None = None
         self._wake = _gil_holding_write()
         self._one = _I64.pack(1)
@@ -133,7 +151,11 @@ class SimProcessRig(Rig):
             env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "drivers.sim.process", *map(str, fds)],
-                pass_fds=fds, env=env, stdin=subprocess.DEVNULL, close_fds=True)
+                pass_fds=fds,
+                env=env,
+                stdin=subprocess.DEVNULL,
+                close_fds=True,
+            )
         except BaseException:
             parent.close()
             for fd in (efd_cmd, efd_done):
@@ -236,8 +258,12 @@ class SimProcessRig(Rig):
         if self._sock is None or self._broken:
             self.close()
             self._start()
-        args = {"rig_class": self.rig_class, "config": self.config, "period_s": period_s,
-                "process": self.process}
+        args = {
+            "rig_class": self.rig_class,
+            "config": self.config,
+            "period_s": period_s,
+            "process": self.process,
+        }
         try:
             caps, warnings = self._request(b"O" + pickle.dumps(args), self.process.start_timeout_s)
         except RigError:
@@ -284,7 +310,7 @@ class SimProcessRig(Rig):
             if s is not None:
                 self._stash = None
             else:
-                if not self._pending:            # no write since the last read
+                if not self._pending:  # no write since the last read
                     self._seq += 1
                     self._send(b"R" + _I64.pack(self._seq))
                     self._pending = True
@@ -315,13 +341,16 @@ class SimProcessRig(Rig):
     def safe(self) -> None:
         try:
             self.call((), "safe")
-        except Exception:        # must not raise: a dead child has no output to make safe
+        except Exception:  # must not raise: a dead child has no output to make safe
             pass
 
     def status(self) -> dict[str, Any]:
         st = dict(self.call((), "status"))
-        st["process"] = {"pid": None if self._proc is None else self._proc.pid,
-                         "cpus": list(self.process.cpus), "priority": self.process.priority}
+        st["process"] = {
+            "pid": None if self._proc is None else self._proc.pid,
+            "cpus": list(self.process.cpus),
+            "priority": self.process.priority,
+        }
         return st
 
     # simulation-only controls, as SimRig's
@@ -364,15 +393,18 @@ def _setup_child(proc: ProcessConfig) -> tuple[list[str], list]:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(proc.priority))
         except OSError as exc:
-            warnings.append(f"sim process: real-time priority SCHED_FIFO {proc.priority}: not "
-                            f"permitted ({exc}); running at normal priority")
+            warnings.append(
+                f"sim process: real-time priority SCHED_FIFO {proc.priority}: not "
+                f"permitted ({exc}); running at normal priority"
+            )
     if proc.cpu_latency_us >= 0:
         if proc.cpus:
             restore, ws = hold_cpu_resume_latency(proc.cpus, proc.cpu_latency_us)
             warnings += [f"sim process: {w}" for w in ws]
         else:
-            warnings.append("sim process: cpu_latency_us needs process.cpus (the CPUs to hold it "
-                            "for); no request made")
+            warnings.append(
+                "sim process: cpu_latency_us needs process.cpus (the CPUs to hold it for); no request made"
+            )
     return warnings, restore
 
 
@@ -406,10 +438,10 @@ def serve(sock: socket.socket, page: mmap.mmap, efd_cmd: int, efd_done: int) -> 
         except Exception as exc:
             send(error(exc))
             status = 1
-        _DONE.pack_into(page, _DONE_AT, seq, status)      # published last
+        _DONE.pack_into(page, _DONE_AT, seq, status)  # published last
         os.eventfd_write(efd_done, 1)
         advances += 1
-        if advances % proc.gc_every == 0:                  # in the slack after the sample went out
+        if advances % proc.gc_every == 0:  # in the slack after the sample went out
             n = advances // proc.gc_every
             gc.collect(2 if n % 100 == 0 else 1 if n % 10 == 0 else 0)
 
@@ -423,7 +455,7 @@ def serve(sock: socket.socket, page: mmap.mmap, efd_cmd: int, efd_done: int) -> 
                         try:
                             rig.write(current_a)
                         except Exception:
-                            pass                           # the parent checked it: finite
+                            pass  # the parent checked it: finite
                     advance(seq)
                     continue
                 if fd != sock_fd:
@@ -432,13 +464,17 @@ def serve(sock: socket.socket, page: mmap.mmap, efd_cmd: int, efd_done: int) -> 
                     msg = recv(_MAX_MSG)
                 except OSError:
                     return 1
-                if not msg:                                # the parent is gone
+                if not msg:  # the parent is gone
                     if rig is not None:
                         rig.close()
                         rig = None
-                        print(f"sim process {os.getpid()}: the parent closed the socket without "
-                              f"closing the rig (it died?): output made safe, amplifier off; "
-                              f"exiting", file=sys.stderr, flush=True)
+                        print(
+                            f"sim process {os.getpid()}: the parent closed the socket without "
+                            f"closing the rig (it died?): output made safe, amplifier off; "
+                            f"exiting",
+                            file=sys.stderr,
+                            flush=True,
+                        )
                     return 0
                 kind = msg[:1]
                 if kind == b"R":
@@ -482,15 +518,18 @@ def serve(sock: socket.socket, page: mmap.mmap, efd_cmd: int, efd_done: int) -> 
                 send(reply)
     finally:
         if rig is not None:
-            rig.close()                                    # safe output, amplifier off
+            rig.close()  # safe output, amplifier off
         release_cpu_resume_latency(restore)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 4 or not all(a.isdigit() for a in argv):
-        print("usage: python -m drivers.sim.process SOCKET_FD MEMFD EVENTFD_CMD EVENTFD_DONE "
-              "(started by SimProcessRig)", file=sys.stderr)
+        print(
+            "usage: python -m drivers.sim.process SOCKET_FD MEMFD EVENTFD_CMD EVENTFD_DONE "
+            "(started by SimProcessRig)",
+            file=sys.stderr,
+        )
         return 2
     # Ended by its parent (``Q``, or the socket closing), never by a signal meant for the daemon:
     # `systemctl stop` signals every process of the service's cgroup and Ctrl-C the whole

@@ -38,16 +38,23 @@ class SimRigConfig:
     """The simulated rig (config section ``rig`` with ``driver: sim``)."""
 
     seed: int = field(default=1, metadata=bounds(ge=0, doc="one seed for every random stream"))
-    variation: float = field(default=0.0, metadata=bounds(
-        ge=0, lt=0.5, doc="unit-to-unit spread: each physical parameter x U(1-v, 1+v)"))
+    variation: float = field(
+        default=0.0,
+        metadata=bounds(ge=0, lt=0.5, doc="unit-to-unit spread: each physical parameter x U(1-v, 1+v)"),
+    )
     plant_hz: float = field(default=20000.0, metadata=bounds(ge=1000, le=200000, doc="sub-step rate"))
-    waveform_oversample: int = field(default=2, metadata=bounds(
-        ge=1, le=16, doc="sensing waveform samples per plant sub-step"))
+    waveform_oversample: int = field(
+        default=2, metadata=bounds(ge=1, le=16, doc="sensing waveform samples per plant sub-step")
+    )
     ambient_c: float = field(default=22.0, metadata=bounds(ge=-20, le=150))
     stroke_m: float = field(default=95e-6, metadata=bounds(gt=0, doc="usable stroke (capabilities)"))
-    command_ramp: bool = field(default=True, metadata=bounds(
-        doc="the I/O ramps the amplifier command linearly over each period (first-order hold) "
-            "instead of stepping it: no induced-voltage spike train at the loop rate"))
+    command_ramp: bool = field(
+        default=True,
+        metadata=bounds(
+            doc="the I/O ramps the amplifier command linearly over each period (first-order hold) "
+            "instead of stepping it: no induced-voltage spike train at the loop rate"
+        ),
+    )
     plant: PlantParams = field(default_factory=PlantParams)
     sensing: SensingParams = field(default_factory=SensingParams)
     lockin: LockInEmulatorParams = field(default_factory=LockInEmulatorParams)
@@ -82,7 +89,7 @@ class _Block(NamedTuple):
     waveforms: np.ndarray
     key: tuple
     coef: np.ndarray
-    coil_noise_v: float          # coil noise per waveform sample (RMS), 0 without
+    coil_noise_v: float  # coil noise per waveform sample (RMS), 0 without
     phase_mean: complex
 
 
@@ -95,9 +102,10 @@ class SimRig(Rig):
     def __init__(self, config: SimRigConfig | None = None):
         self.config = SimRigConfig() if config is None else config
         cfg = self.config
-        seeds = np.random.SeedSequence(cfg.seed).spawn(6)    # the first five as before the spindle
+        seeds = np.random.SeedSequence(cfg.seed).spawn(6)  # the first five as before the spindle
         rng_unit, rng_lockin, rng_coil, rng_laser, rng_force, rng_spindle = (
-            np.random.default_rng(s) for s in seeds)
+            np.random.default_rng(s) for s in seeds
+        )
         params = vary(cfg.plant, cfg.variation, rng_unit) if cfg.variation > 0 else cfg.plant
         self.plant = Plant(params, cfg.ambient_c, 0.0)
         self.sub_dt_s = 1.0 / cfg.plant_hz
@@ -119,8 +127,7 @@ class SimRig(Rig):
         self._h_per_a = coil.field_efficiency * coil.field_per_a_am
         rod = self.plant.small_signal()
         self._hm_prev = (self.plant.state.h_am, self.plant.state.m_am)
-        emf_per_b = cfg.sensing.turns_gain * cfg.sensing.drive_coupling * MU0 * rod.area_m2 \
-            * cfg.plant_hz
+        emf_per_b = cfg.sensing.turns_gain * cfg.sensing.drive_coupling * MU0 * rod.area_m2 * cfg.plant_hz
         self._emf_h = emf_per_b * (1.0 + cfg.sensing.air_area_ratio)
         self._emf_m = emf_per_b
         self._v_prev = 0j
@@ -148,8 +155,9 @@ class SimRig(Rig):
         return cls(cls.split_config(mapping, prefix)[0])
 
     @classmethod
-    def split_config(cls, mapping: Mapping[str, Any] | None,
-                     prefix: str = "rig") -> tuple[SimRigConfig, ProcessConfig]:
+    def split_config(
+        cls, mapping: Mapping[str, Any] | None, prefix: str = "rig"
+    ) -> tuple[SimRigConfig, ProcessConfig]:
         """The section's rig configuration and its ``process`` entry (where the rig runs: in a
         process of its own, drivers.registry decides), both validated."""
         section, proc = split_process_section(mapping, prefix)
@@ -161,14 +169,20 @@ class SimRig(Rig):
 
     # ------------------------------------------------------------------------------- the Rig
     def open(self, period_s: float = 1e-3) -> Capabilities:
-        if not (isinstance(period_s, (int, float)) and math.isfinite(period_s)
-                and PERIOD_MIN_S - 1e-12 <= period_s <= PERIOD_MAX_S + 1e-12):
-            raise ValueError(f"sim rig: period_s must be in [{PERIOD_MIN_S:g}, {PERIOD_MAX_S:g}] s, "
-                             f"got {period_s!r}")
+        if not (
+            isinstance(period_s, (int, float))
+            and math.isfinite(period_s)
+            and PERIOD_MIN_S - 1e-12 <= period_s <= PERIOD_MAX_S + 1e-12
+        ):
+            raise ValueError(
+                f"sim rig: period_s must be in [{PERIOD_MIN_S:g}, {PERIOD_MAX_S:g}] s, got {period_s!r}"
+            )
         n = round(period_s * self.config.plant_hz)
         if n < 1 or abs(n / self.config.plant_hz - period_s) > 1e-9 * max(1.0, period_s):
-            raise ValueError(f"sim rig: period_s {period_s!r} is not a whole number of plant sub-steps "
-                             f"at plant_hz {self.config.plant_hz:g}")
+            raise ValueError(
+                f"sim rig: period_s {period_s!r} is not a whole number of plant sub-steps "
+                f"at plant_hz {self.config.plant_hz:g}"
+            )
         self._period_s = float(period_s)
         self._n_sub = int(n)
         self._check_frequency()
@@ -177,15 +191,26 @@ class SimRig(Rig):
         self._open = True
         amp = self.amplifier
         self._caps = Capabilities(
-            name=self.name, period_s=self._period_s, simulated=True,
-            has_reference_displacement=True, has_force=True, has_temperature=True,
-            has_lockin_phase=True, current_limit_a=amp.current_limit_a,
-            stroke_m=self.config.stroke_m, safe_current_a=0.0,
+            name=self.name,
+            period_s=self._period_s,
+            simulated=True,
+            has_reference_displacement=True,
+            has_force=True,
+            has_temperature=True,
+            has_lockin_phase=True,
+            current_limit_a=amp.current_limit_a,
+            stroke_m=self.config.stroke_m,
+            safe_current_a=0.0,
             lockin_frequency_hz=self.lockin.settings().frequency_hz,
-            extras={"plant_hz": self.config.plant_hz, "waveform_hz": self.waveform_hz,
-                    "seed": self.config.seed, "variation": self.config.variation},
+            extras={
+                "plant_hz": self.config.plant_hz,
+                "waveform_hz": self.waveform_hz,
+                "seed": self.config.seed,
+                "variation": self.config.variation,
+            },
             has_spindle=self.spindle is not None,
-            spindle_counts_per_rev=self.spindle.cpr if self.spindle is not None else 0)
+            spindle_counts_per_rev=self.spindle.cpr if self.spindle is not None else 0,
+        )
         return self._caps
 
     def close(self) -> None:
@@ -211,18 +236,31 @@ class SimRig(Rig):
         try:
             self.amplifier.command(0.0, self.time_s)
             self.amplifier.set_output(False)
-        except Exception:       # must not raise
+        except Exception:  # must not raise
             pass
 
     def status(self) -> dict[str, Any]:
         st = self.plant.state
-        return {"rig": "sim", "time_s": self.time_s, "seq": self.seq, "open": self._open,
-                "amplifier": {"on": self.amplifier.output_on(), "faults": self.amplifier.faults(),
-                              "current_a": self.amplifier.current_a},
-                "lockin": vars(self.lockin.settings()) if hasattr(self.lockin.settings(), "__dict__")
-                else str(self.lockin.settings()),
-                "plant": {"temperature_c": st.temperature_c, "ambient_c": st.ambient_c,
-                          "load_force_n": st.load_force_n, "h_am": st.h_am}}
+        return {
+            "rig": "sim",
+            "time_s": self.time_s,
+            "seq": self.seq,
+            "open": self._open,
+            "amplifier": {
+                "on": self.amplifier.output_on(),
+                "faults": self.amplifier.faults(),
+                "current_a": self.amplifier.current_a,
+            },
+            "lockin": vars(self.lockin.settings())
+            if hasattr(self.lockin.settings(), "__dict__")
+            else str(self.lockin.settings()),
+            "plant": {
+                "temperature_c": st.temperature_c,
+                "ambient_c": st.ambient_c,
+                "load_force_n": st.load_force_n,
+                "h_am": st.h_am,
+            },
+        }
 
     def read(self) -> Sample:
         """Kept as one function: one tick of the simulated rig in the order the devices act (amplifier, plant, sensing, lock-in, sensors)."""
@@ -237,12 +275,13 @@ class SimRig(Rig):
         if self.config.command_ramp and v_cmd != self._v_ramp_from:
             ramp = (self._ramp_shape(n), self._v_ramp_from - v_cmd)
         self._v_ramp_from = v_cmd
-        i_a, v_end, flags = amp.step_values(self.time_s, dt, n, coil.resistance_ohm, coil.inductance_h,
-                                            ramp=ramp)
+        i_a, v_end, flags = amp.step_values(
+            self.time_s, dt, n, coil.resistance_ohm, coil.inductance_h, ramp=ramp
+        )
         if self._cutting is None:
             res = plant.step(i_a, dt)
             self._load_mean_n = plant.state.load_force_n
-        else:                               # the cutting load of each sub-step, on top of the held one
+        else:  # the cutting load of each sub-step, on top of the held one
             loads = self._cutting.forces_n(self.time_s - self._cut_t0_s, dt, n, self._true_x_m)
             loads += plant.state.load_force_n
             res = plant.step(i_a, dt, loads)
@@ -280,7 +319,7 @@ class SimRig(Rig):
             h_prev, m_prev = self._hm_prev
             self._hm_prev = (hs[-1], ms[-1])
             if self._emf_h != 0.0:
-                coef[0:6 + 2 * n] = [a.real, a.imag, b.real, b.imag, h_prev, *hs, m_prev, *ms]
+                coef[0 : 6 + 2 * n] = [a.real, a.imag, b.real, b.imag, h_prev, *hs, m_prev, *ms]
                 self._emf_zero = False
                 if res.monotone:
                     # each step within the block is within its total change; the first step
@@ -297,10 +336,10 @@ class SimRig(Rig):
         else:
             coef[0:4] = (a.real, a.imag, b.real, b.imag)
             if not self._emf_zero:
-                coef[4:6 + 2 * n] = 0.0
+                coef[4 : 6 + 2 * n] = 0.0
                 self._emf_zero = True
         if blk.coil_noise_v:
-            noise = coef[6 + 2 * n:]
+            noise = coef[6 + 2 * n :]
             self._rng_coil.standard_normal(out=noise)
             noise *= blk.coil_noise_v
             bound += float(np.abs(noise).max())
@@ -317,10 +356,20 @@ class SimRig(Rig):
         self._true_x_m = res.x_end_m
         # positional: t_s, seq, lock-in X, Y, R, theta, current, amplifier voltage, temperature,
         # force, reference displacement, flags
-        s = Sample(t_s, seq, x_v, y_v, r_v, theta, amp.current_a, v_end,
-                   self.thermocouple.step(plant.state.temperature_c, self._period_s),
-                   self.force_sensor.measure(plant.force_on_sensor_n()),
-                   self.laser.measure(res.x_mean_m + vib), flags)
+        s = Sample(
+            t_s,
+            seq,
+            x_v,
+            y_v,
+            r_v,
+            theta,
+            amp.current_a,
+            v_end,
+            self.thermocouple.step(plant.state.temperature_c, self._period_s),
+            self.force_sensor.measure(plant.force_on_sensor_n()),
+            self.laser.measure(res.x_mean_m + vib),
+            flags,
+        )
         if self.spindle is not None:
             enc = self.spindle.read(t_s, self._period_s)
             s.spindle_angle_rad, s.spindle_revs = enc.angle_rad, enc.revs
@@ -346,10 +395,13 @@ class SimRig(Rig):
         k = np.arange(nw, dtype=float)
         frac = np.arange(1, nw + 1, dtype=float) / nw
         c, s = np.cos(k * dphi), np.sin(k * dphi)
-        diff = np.eye(n, n + 1, 1) - np.eye(n, n + 1)          # x_j - x_{j-1}, x_{-1} first
+        diff = np.eye(n, n + 1, 1) - np.eye(n, n + 1)  # x_j - x_{j-1}, x_{-1} first
         per_sample = np.repeat(diff, ov, axis=0)
-        cols = [np.stack([c, -s, frac * c, -frac * s], axis=1),
-                self._emf_h * per_sample, self._emf_m * per_sample]
+        cols = [
+            np.stack([c, -s, frac * c, -frac * s], axis=1),
+            self._emf_h * per_sample,
+            self._emf_m * per_sample,
+        ]
         sens = self.config.sensing
         coil_noise_v = sens.noise_v_per_rthz * math.sqrt(self.waveform_hz / 2.0)
         if coil_noise_v > 0:
@@ -357,9 +409,13 @@ class SimRig(Rig):
         waveforms = np.ascontiguousarray(np.hstack(cols))
         self._emf_zero = True
         self._block = _Block(
-            frequency_hz=f, waveforms=waveforms, key=("sensing-coil", n, ov, dphi, coil_noise_v > 0),
-            coef=np.zeros(waveforms.shape[1]), coil_noise_v=coil_noise_v,
-            phase_mean=complex(np.exp(1j * dphi * np.arange(nw)).mean()))
+            frequency_hz=f,
+            waveforms=waveforms,
+            key=("sensing-coil", n, ov, dphi, coil_noise_v > 0),
+            coef=np.zeros(waveforms.shape[1]),
+            coil_noise_v=coil_noise_v,
+            phase_mean=complex(np.exp(1j * dphi * np.arange(nw)).mean()),
+        )
         return self._block
 
     def _ramp_shape(self, n: int) -> np.ndarray:
@@ -374,9 +430,11 @@ class SimRig(Rig):
     def _check_frequency(self) -> None:
         f = self.lockin.settings().frequency_hz
         if self.waveform_hz / f < MIN_SAMPLES_PER_PERIOD:
-            raise RigError(f"sim rig: lock-in frequency {f:g} Hz leaves fewer than "
-                           f"{MIN_SAMPLES_PER_PERIOD} waveform samples per period at "
-                           f"{self.waveform_hz:g} Sa/s (raise rig.waveform_oversample)")
+            raise RigError(
+                f"sim rig: lock-in frequency {f:g} Hz leaves fewer than "
+                f"{MIN_SAMPLES_PER_PERIOD} waveform samples per period at "
+                f"{self.waveform_hz:g} Sa/s (raise rig.waveform_oversample)"
+            )
         self._freq_checked = f
         self._dphi = 2.0 * math.pi * f / self.waveform_hz
 
@@ -403,8 +461,9 @@ class SimRig(Rig):
             raise ValueError(f"sim rig: load force must be finite, got {force_n!r}")
         self.plant.set_load_force_n(force_n)
 
-    def start_cutting(self, config: CuttingConfig | Mapping[str, Any] | None,
-                      t0_s: float | None = None) -> None:
+    def start_cutting(
+        self, config: CuttingConfig | Mapping[str, Any] | None, t0_s: float | None = None
+    ) -> None:
         """Run a cutting process (:mod:`drivers.sim.cutting`) from now on, its times counted from
         ``t0_s`` (default: now); ``None`` (or a process that exerts no force) stops it."""
         if config is not None and not isinstance(config, CuttingConfig):

@@ -25,17 +25,30 @@ SQRT2 = math.sqrt(2.0)
 class SensingParams:
     """The sensing coil and its preamplifier (config ``rig.sensing``)."""
 
-    turns_gain: float = field(default=781.0, metadata=bounds(
-        gt=0, doc="N_cs x G: sensing-coil turns times preamplifier gain"))
-    air_area_ratio: float = field(default=1.55, metadata=bounds(
-        ge=0, doc="A_air / A_m: the coil's air gap flux area relative to the rod"))
-    conductivity_s_per_m: float = field(default=1.0 / 0.6e-6, metadata=bounds(
-        ge=0, doc="rod conductivity for the eddy-current factor (0 disables it)"))
-    drive_coupling: float = field(default=1.0, metadata=bounds(
-        ge=0, le=1, doc="fraction of the drive-induced (slow) voltage reaching the lock-in: 1 = an "
-                        "uncompensated coil; a compensation winding would lower it"))
-    noise_v_per_rthz: float = field(default=0.0, metadata=bounds(
-        ge=0, doc="coil + preamplifier white noise (the lock-in adds its own input noise)"))
+    turns_gain: float = field(
+        default=781.0, metadata=bounds(gt=0, doc="N_cs x G: sensing-coil turns times preamplifier gain")
+    )
+    air_area_ratio: float = field(
+        default=1.55,
+        metadata=bounds(ge=0, doc="A_air / A_m: the coil's air gap flux area relative to the rod"),
+    )
+    conductivity_s_per_m: float = field(
+        default=1.0 / 0.6e-6,
+        metadata=bounds(ge=0, doc="rod conductivity for the eddy-current factor (0 disables it)"),
+    )
+    drive_coupling: float = field(
+        default=1.0,
+        metadata=bounds(
+            ge=0,
+            le=1,
+            doc="fraction of the drive-induced (slow) voltage reaching the lock-in: 1 = an "
+            "uncompensated coil; a compensation winding would lower it",
+        ),
+    )
+    noise_v_per_rthz: float = field(
+        default=0.0,
+        metadata=bounds(ge=0, doc="coil + preamplifier white noise (the lock-in adds its own input noise)"),
+    )
 
 
 def eddy_factor(omega: float, mu: float, sigma: float, radius_m: float) -> complex:
@@ -50,7 +63,7 @@ def eddy_factor(omega: float, mu: float, sigma: float, radius_m: float) -> compl
     # J1(z)/(z/2) = sum (-q)^n / (n! (n+1)!),  J0(z) = sum (-q)^n / (n!)^2
     num = 0j
     den = 0j
-    term = 1.0 + 0j          # (-q)^n / (n!)^2
+    term = 1.0 + 0j  # (-q)^n / (n!)^2
     for n in range(60):
         den += term
         num += term / (n + 1)
@@ -72,7 +85,7 @@ class EddyFactorCache:
         self._last: tuple = (None, None, None, None)
 
     def __call__(self, omega: float, mu: float, sigma: float, radius_m: float) -> complex:
-        last = self._last                       # the entry used last (one frequency at a time)
+        last = self._last  # the entry used last (one frequency at a time)
         if omega == last[0] and sigma == last[1] and radius_m == last[2]:
             mu_c, eta0, d1, d2 = last[3]
             dm = mu - mu_c
@@ -115,8 +128,9 @@ class Phasor(NamedTuple):
         return cmath.phase(self.v)
 
 
-def coil_phasor(rod: RodSmallSignal, frequency_hz: float, h_s_am: float,
-                params: SensingParams, eddy=eddy_factor) -> Phasor:
+def coil_phasor(
+    rod: RodSmallSignal, frequency_hz: float, h_s_am: float, params: SensingParams, eddy=eddy_factor
+) -> Phasor:
     """The phasor model at the rod's state ``rod`` for an excitation field ``h_s_am`` (peak) at
     ``frequency_hz``. ``eddy``: the eddy-current factor function (an :class:`EddyFactorCache` on
     the hot path)."""
@@ -138,9 +152,14 @@ def flux_per_turn(h_am, m_am, area_m2: float, air_area_ratio: float):
     return MU0 * area_m2 * ((1.0 + air_area_ratio) * h_am + m_am)
 
 
-def synthesize(phase_rad: np.ndarray, v_start: complex, v_end: complex,
-               v_slow: np.ndarray | float = 0.0, noise_v: np.ndarray | None = None,
-               out: np.ndarray | None = None) -> np.ndarray:
+def synthesize(
+    phase_rad: np.ndarray,
+    v_start: complex,
+    v_end: complex,
+    v_slow: np.ndarray | float = 0.0,
+    noise_v: np.ndarray | None = None,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
     """The sensing-coil voltage at the oscillator phases of one block: the carrier
     ``Re(V_k exp(j phase_k))`` with V_k linear from ``v_start`` (just before the block) to ``v_end``
     (its last sample), plus the slow induced voltage ``v_slow`` (per sample or a constant) and
@@ -161,13 +180,13 @@ def synthesize(phase_rad: np.ndarray, v_start: complex, v_end: complex,
         dre, dim = v_end.real - re0, v_end.imag - im0
         np.multiply(frac, dre, out=tmp)
         tmp += re0
-        out *= tmp                                   # (re0 + dre f) cos(phi)
+        out *= tmp  # (re0 + dre f) cos(phi)
         np.multiply(frac, dim, out=tmp)
         tmp += im0
         ph_sin = _scratch(n, 1)
         np.sin(phase_rad, out=ph_sin)
         tmp *= ph_sin
-        out -= tmp                                   # - (im0 + dim f) sin(phi)
+        out -= tmp  # - (im0 + dim f) sin(phi)
     if not (isinstance(v_slow, float) and v_slow == 0.0):
         out += v_slow
     if noise_v is not None:
@@ -184,8 +203,17 @@ class CarrierSynth:
     def __init__(self):
         self._key = None
 
-    def __call__(self, phase0: float, dphi: float, n: int, v_start: complex, v_end: complex,
-                 v_slow=0.0, noise_v=None, repeat: int = 1) -> np.ndarray:
+    def __call__(
+        self,
+        phase0: float,
+        dphi: float,
+        n: int,
+        v_start: complex,
+        v_end: complex,
+        v_slow=0.0,
+        noise_v=None,
+        repeat: int = 1,
+    ) -> np.ndarray:
         """``v_slow``: a constant, or one value per sample, or (``repeat`` > 1) one value per group
         of ``repeat`` consecutive samples."""
         if (n, dphi) != self._key:

@@ -20,12 +20,17 @@ class SensorParams:
     """Reference sensors (config section ``rig.sensors``)."""
 
     laser_noise_m: float = field(default=10e-9, metadata=bounds(ge=0, doc="laser noise (RMS)"))
-    laser_range_m: float = field(default=1e-3, metadata=bounds(
-        gt=0, doc="laser measuring range (± about the reference distance); outside it reads NaN"))
+    laser_range_m: float = field(
+        default=1e-3,
+        metadata=bounds(
+            gt=0, doc="laser measuring range (± about the reference distance); outside it reads NaN"
+        ),
+    )
     force_noise_n: float = field(default=0.05, metadata=bounds(ge=0, doc="force sensor noise (RMS)"))
     thermocouple_tau_s: float = field(default=3.0, metadata=bounds(ge=0, doc="first-order lag; 0 = none"))
-    thermocouple_resolution_c: float = field(default=0.1, metadata=bounds(
-        ge=0, doc="reading quantisation step; 0 = none"))
+    thermocouple_resolution_c: float = field(
+        default=0.1, metadata=bounds(ge=0, doc="reading quantisation step; 0 = none")
+    )
 
 
 def _validated(params: SensorParams) -> SensorParams:
@@ -36,7 +41,9 @@ class _Normals:
     """Standard normal draws from ``rng`` handed out one at a time, generated ``CHUNK`` at a time
     (numpy's Generator gives the same sequence however the draws are split)."""
 
-    CHUNK = 128   # small: a refill is one tick's cost (1024 made every 1024th 5 kHz tick miss; docs/BENCHMARKS.md)
+    CHUNK = (
+        128  # small: a refill is one tick's cost (1024 made every 1024th 5 kHz tick miss; docs/BENCHMARKS.md)
+    )
 
     def __init__(self, rng: np.random.Generator):
         self.rng = rng
@@ -85,8 +92,8 @@ class Thermocouple:
         self._junction_c = _finite("thermocouple: initial_c", initial_c)
         self._decay_key: float | None = None
         self._decay = 0.0
-        self._step_q: float | None = None     # the last reading's quantisation step count ...
-        self._step_c = math.nan               # ... and that reading (it changes rarely)
+        self._step_q: float | None = None  # the last reading's quantisation step count ...
+        self._step_c = math.nan  # ... and that reading (it changes rarely)
 
     @property
     def junction_c(self) -> float:
@@ -96,9 +103,9 @@ class Thermocouple:
     def step(self, true_c: float, dt_s: float) -> float:
         """Advance by ``dt_s`` with the actuator at ``true_c``; returns the quantised reading."""
         if not -math.inf < true_c < math.inf:
-            _finite("thermocouple: true_c", true_c)          # raises
+            _finite("thermocouple: true_c", true_c)  # raises
         true_c = float(true_c)
-        if dt_s != self._decay_key:             # a new step length: check it (and cache the decay)
+        if dt_s != self._decay_key:  # a new step length: check it (and cache the decay)
             if not (math.isfinite(dt_s) and dt_s >= 0):
                 raise ValueError(f"thermocouple: dt_s must be finite and >= 0, got {dt_s!r}")
             tau = self.params.thermocouple_tau_s
@@ -108,11 +115,11 @@ class Thermocouple:
             self._junction_c = true_c + (self._junction_c - true_c) * self._decay
         else:
             self._junction_c = true_c
-        res = self.params.thermocouple_resolution_c      # reading_c(), inlined
+        res = self.params.thermocouple_resolution_c  # reading_c(), inlined
         if res == 0:
             return self._junction_c
         q = math.floor(self._junction_c / res + 0.5)
-        if q != self._step_q:                   # a new step: round it (the same value as before)
+        if q != self._step_q:  # a new step: round it (the same value as before)
             self._step_q = q
             self._step_c = round(q * res, 12)
         return self._step_c

@@ -32,29 +32,52 @@ MAX_RPM = 12000.0
 class SpindleParams:
     """``rig.spindle``: the simulated spindle and encoder (see the module docstring)."""
 
-    enabled: bool = field(default=False, metadata=bounds(
-        doc="the rig has a spindle (Capabilities.has_spindle); off: the spindle_* fields are NaN"))
-    speed_rpm: float = field(default=0.0, metadata=bounds(
-        ge=-MAX_RPM, le=MAX_RPM, doc="speed at t = 0 (negative: reverse)"))
-    ramp_to_rpm: float | None = field(default=None, metadata=bounds(
-        ge=-MAX_RPM, le=MAX_RPM, doc="ramp the speed to this (null: constant speed)"))
+    enabled: bool = field(
+        default=False,
+        metadata=bounds(
+            doc="the rig has a spindle (Capabilities.has_spindle); off: the spindle_* fields are NaN"
+        ),
+    )
+    speed_rpm: float = field(
+        default=0.0, metadata=bounds(ge=-MAX_RPM, le=MAX_RPM, doc="speed at t = 0 (negative: reverse)")
+    )
+    ramp_to_rpm: float | None = field(
+        default=None,
+        metadata=bounds(ge=-MAX_RPM, le=MAX_RPM, doc="ramp the speed to this (null: constant speed)"),
+    )
     ramp_start_s: float = field(default=0.0, metadata=bounds(ge=0, doc="start of the ramp"))
     ramp_duration_s: float = field(default=1.0, metadata=bounds(ge=0, doc="length of the ramp (0: a step)"))
-    wobble_fraction: float = field(default=0.0, metadata=bounds(
-        ge=0, le=0.1, doc="speed wobble amplitude, a fraction of the speed (0.02 = ±2 %)"))
+    wobble_fraction: float = field(
+        default=0.0,
+        metadata=bounds(ge=0, le=0.1, doc="speed wobble amplitude, a fraction of the speed (0.02 = ±2 %)"),
+    )
     wobble_hz: float = field(default=0.5, metadata=bounds(gt=0, le=50, doc="speed wobble frequency"))
-    counts_per_rev: int = field(default=16384, metadata=bounds(
-        ge=4, le=1 << 24, doc="encoder counts per revolution (after quadrature decoding)"))
-    latency_s: float = field(default=1e-3, metadata=bounds(
-        ge=0, le=0.1, doc="from the counter latch to the sample reaching the loop"))
-    initial_angle_rad: float = field(default=0.0, metadata=bounds(
-        ge=0, lt=TWO_PI, doc="spindle angle at t = 0 (the counter is referenced to the index at start)"))
+    counts_per_rev: int = field(
+        default=16384,
+        metadata=bounds(ge=4, le=1 << 24, doc="encoder counts per revolution (after quadrature decoding)"),
+    )
+    latency_s: float = field(
+        default=1e-3,
+        metadata=bounds(ge=0, le=0.1, doc="from the counter latch to the sample reaching the loop"),
+    )
+    initial_angle_rad: float = field(
+        default=0.0,
+        metadata=bounds(
+            ge=0, lt=TWO_PI, doc="spindle angle at t = 0 (the counter is referenced to the index at start)"
+        ),
+    )
 
     def validate(self) -> None:
-        if self.ramp_to_rpm is not None and self.ramp_duration_s == 0.0 and self.ramp_start_s == 0.0 \
-                and self.ramp_to_rpm != self.speed_rpm:
-            raise ConfigError("ramp_duration_s", "must be > 0 for a ramp starting at 0 s "
-                              "(or set speed_rpm to the speed wanted)")
+        if (
+            self.ramp_to_rpm is not None
+            and self.ramp_duration_s == 0.0
+            and self.ramp_start_s == 0.0
+            and self.ramp_to_rpm != self.speed_rpm
+        ):
+            raise ConfigError(
+                "ramp_duration_s",
+                "must be > 0 for a ramp starting at 0 s (or set speed_rpm to the speed wanted)",
+            )
 
 
 @dataclass(frozen=True)
@@ -85,9 +108,9 @@ class SpindleModel:
         self._seg: list[tuple[float, float, float, float]] = [(0.0, params.speed_rpm / 60.0, 0.0, r0)]
         if params.ramp_to_rpm is not None:
             self._ramp(params.ramp_start_s, params.ramp_to_rpm / 60.0, params.ramp_duration_s)
-        self._jump = 0                       # counts added by an injected counter fault
+        self._jump = 0  # counts added by an injected counter fault
         self._index_lost = False
-        self._index_n = math.floor(r0)       # index pulses counted (signed)
+        self._index_n = math.floor(r0)  # index pulses counted (signed)
         self._index_ref = self._index_n * self.cpr
         self._prev_counts: int | None = None
         self.last: EncoderReading | None = None
@@ -136,7 +159,7 @@ class SpindleModel:
     def _ramp(self, t_start: float, to_hz: float, duration_s: float) -> None:
         """From ``t_start`` on: the base speed ramps linearly to ``to_hz`` in ``duration_s``, then holds."""
         i = self._find(t_start)
-        del self._seg[i + 1:], self._t[i + 1:]
+        del self._seg[i + 1 :], self._t[i + 1 :]
         t0, b0, k, r0 = self._seg[i]
         b_start = b0 + k * (t_start - t0)
         r_start = r0 + self._integral(t0, b0, k, t_start)
@@ -178,7 +201,7 @@ class SpindleModel:
         counts = math.floor(revs * cpr) + self._jump
         n = math.floor(revs)
         if n != self._index_n and not self._index_lost:
-            self._index_n = n                       # an index pulse since the last latch
+            self._index_n = n  # an index pulse since the last latch
             self._index_ref = n * cpr + self._jump
         prev = self._prev_counts
         if prev is None:

@@ -25,10 +25,21 @@ class Fired:
     t_wall: float
 
 
-def capture(client, folder: Path, *, trigger: Trigger | None = None, on_event: str | None = None,
-            pre_s: float = 0.2, post_s: float = 0.5, repeat: int = 1, timeout_s: float = math.inf,
-            hwm: int = 500_000, on_file: Callable[[Path], None] | None = None,
-            ready: Callable[[], None] | None = None, clock=time.monotonic) -> list[Path]:
+def capture(
+    client,
+    folder: Path,
+    *,
+    trigger: Trigger | None = None,
+    on_event: str | None = None,
+    pre_s: float = 0.2,
+    post_s: float = 0.5,
+    repeat: int = 1,
+    timeout_s: float = math.inf,
+    hwm: int = 500_000,
+    on_file: Callable[[Path], None] | None = None,
+    ready: Callable[[], None] | None = None,
+    clock=time.monotonic,
+) -> list[Path]:
     """Capture up to ``repeat`` windows (0: until ``timeout_s``); the files written."""
     from ssgmt_rt import __version__
     from ssgmt_rt.service.protocol import STATE_COLUMNS
@@ -41,12 +52,18 @@ def capture(client, folder: Path, *, trigger: Trigger | None = None, on_event: s
         ring = Ring(STATE_COLUMNS, int(math.ceil((pre_s + post_s + 2.0) * rate)))
         pre, post = int(round(pre_s * rate)), int(round(post_s * rate))
         models, rig = st.get("models") or {}, st.get("rig") or {}
-        context = {"package_version": __version__, "git_commit": git_commit(),
-                   "daemon_version": (st.get("daemon") or {}).get("version"),
-                   "config_path": (st.get("daemon") or {}).get("config"),
-                   "models_path": models.get("path"), "models_sha256": models.get("sha256"),
-                   "rig_name": rig.get("name"), "rig": rig, "axis": st.get("axis") or "",
-                   "rate_hz": rate}
+        context = {
+            "package_version": __version__,
+            "git_commit": git_commit(),
+            "daemon_version": (st.get("daemon") or {}).get("version"),
+            "config_path": (st.get("daemon") or {}).get("config"),
+            "models_path": models.get("path"),
+            "models_sha256": models.get("sha256"),
+            "rig_name": rig.get("name"),
+            "rig": rig,
+            "axis": st.get("axis") or "",
+            "rate_hz": rate,
+        }
         edge = EdgeDetector()
         pending: Fired | None = None
         files: list[Path] = []
@@ -84,18 +101,36 @@ def capture(client, folder: Path, *, trigger: Trigger | None = None, on_event: s
                 ticks = win["tick"]
                 lo = int(ticks[0]) if ticks.size else pending.tick
                 hi = int(ticks[-1]) if ticks.size else pending.tick
-                attrs = {"label": pending.why, "trigger": trigger.text if trigger else "",
-                         "on_event": on_event or "", "outcome": "captured",
-                         "trigger_tick": pending.tick, "trigger_t_s": pending.tick * period,
-                         "trigger_wall": pending.t_wall, "trigger_wall_iso": wall_iso(pending.t_wall),
-                         "start_tick": lo, "stop_tick": hi + 1,
-                         "start_wall": pending.t_wall - (pending.tick - lo) * period,
-                         "start_wall_iso": wall_iso(pending.t_wall - (pending.tick - lo) * period),
-                         "pre_s": (pending.tick - lo) * period, "post_s": (hi - pending.tick) * period,
-                         "pre_s_configured": pre_s, "post_s_configured": post_s, **context}
-                path = write_window(folder, "capture", STATE_COLUMNS, win, attrs, enums=enums,
-                                    gaps=[g for g in gaps if lo <= g[0] <= hi], t_wall=pending.t_wall,
-                                    period_s=period)
+                attrs = {
+                    "label": pending.why,
+                    "trigger": trigger.text if trigger else "",
+                    "on_event": on_event or "",
+                    "outcome": "captured",
+                    "trigger_tick": pending.tick,
+                    "trigger_t_s": pending.tick * period,
+                    "trigger_wall": pending.t_wall,
+                    "trigger_wall_iso": wall_iso(pending.t_wall),
+                    "start_tick": lo,
+                    "stop_tick": hi + 1,
+                    "start_wall": pending.t_wall - (pending.tick - lo) * period,
+                    "start_wall_iso": wall_iso(pending.t_wall - (pending.tick - lo) * period),
+                    "pre_s": (pending.tick - lo) * period,
+                    "post_s": (hi - pending.tick) * period,
+                    "pre_s_configured": pre_s,
+                    "post_s_configured": post_s,
+                    **context,
+                }
+                path = write_window(
+                    folder,
+                    "capture",
+                    STATE_COLUMNS,
+                    win,
+                    attrs,
+                    enums=enums,
+                    gaps=[g for g in gaps if lo <= g[0] <= hi],
+                    t_wall=pending.t_wall,
+                    period_s=period,
+                )
                 files.append(path)
                 if on_file is not None:
                     on_file(path)
@@ -103,4 +138,3 @@ def capture(client, folder: Path, *, trigger: Trigger | None = None, on_event: s
         return files
     finally:
         sub.close()
-

@@ -29,12 +29,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 
 from ssgmt_rt.archive.retention import apply_retention
 from ssgmt_rt.archive.ring import Ring
-from ssgmt_rt.archive.runfile import (SUFFIX, ArchiveError, RunWriter, git_commit, new_run_id,
-                                      sha256_file, wall_iso, write_window)
+from ssgmt_rt.archive.runfile import (
+    SUFFIX,
+    ArchiveError,
+    RunWriter,
+    git_commit,
+    new_run_id,
+    sha256_file,
+    wall_iso,
+    write_window,
+)
 from ssgmt_rt.archive.settings import ArchiveConfig, writable_dir
 
 log = logging.getLogger("ssgmt_rt.archive.recorder")
@@ -42,7 +49,7 @@ log = logging.getLogger("ssgmt_rt.archive.recorder")
 ACTIVE = ("running", "experiment")
 EXPERIMENTS = ("identify", "calibrate")
 MAX_CONFIG_BYTES = 1 << 20
-EVENT_LOG = 500                 # events kept for a black box
+EVENT_LOG = 500  # events kept for a black box
 
 
 @dataclass
@@ -76,9 +83,17 @@ def _state_columns():
 
 
 class Recorder:
-    def __init__(self, cfg: ArchiveConfig, folder: Path, client_factory: Callable[[], Any], *,
-                 status_file: Path | None = None, config_path: Path | None = None,
-                 clock=time.monotonic, wall=time.time):
+    def __init__(
+        self,
+        cfg: ArchiveConfig,
+        folder: Path,
+        client_factory: Callable[[], Any],
+        *,
+        status_file: Path | None = None,
+        config_path: Path | None = None,
+        clock=time.monotonic,
+        wall=time.time,
+    ):
         self.cfg = cfg
         self.folder = Path(folder)
         self.client_factory = client_factory
@@ -91,13 +106,13 @@ class Recorder:
         self.rate_hz: float | None = None
         self.ring: Ring | None = None
         self.enums: dict = {}
-        self.run: ActiveRun | None = None             # the open run
-        self.closing: list[ActiveRun] = []            # ended, waiting for their last rows
+        self.run: ActiveRun | None = None  # the open run
+        self.closing: list[ActiveRun] = []  # ended, waiting for their last rows
         self.boxes: list[PendingBox] = []
         self.events: collections.deque = collections.deque(maxlen=EVENT_LOG)
         self.gap_log: collections.deque = collections.deque(maxlen=1000)
         self.last_command: dict | None = None
-        self.last_run: tuple[str, int, int] | None = None     # id, start tick, stop tick
+        self.last_run: tuple[str, int, int] | None = None  # id, start tick, stop tick
         self._joined_state: str | None = None
         self._joined_activity = ""
         self.next_tick: int | None = None
@@ -218,7 +233,9 @@ class Recorder:
             self.lost_ticks += missing
             self.gap_log.append((self.next_tick, missing))
             for run in [*self.closing, *([self.run] if self.run is not None else [])]:
-                if self.next_tick >= run.start_tick and (run.end_tick is None or self.next_tick < run.end_tick):
+                if self.next_tick >= run.start_tick and (
+                    run.end_tick is None or self.next_tick < run.end_tick
+                ):
                     run.writer.add_gap(self.next_tick, missing)
         self.next_tick = tick0 + n
         self.ticks += n
@@ -281,19 +298,25 @@ class Recorder:
             label = str(msg.get("label") or kind)
             run = self.run
             if run is not None and run.start_tick == tick:
-                run.kind, run.label = kind, label            # the state event's run, named
+                run.kind, run.label = kind, label  # the state event's run, named
                 self._set_run_attrs(run, kind=kind, label=label)
             elif run is not None and kind == "setpoint" and run.kind == "setpoint":
-                run.labels.append(label)                     # a further setpoint of the sequence
+                run.labels.append(label)  # a further setpoint of the sequence
             else:
                 if run is not None:
                     self._end_run(tick, "replaced")
                 self._start_run(kind, label, tick)
         elif kind == "fault":
             cause = str(msg.get("cause") or "")
-            self.boxes.append(PendingBox(tick, cause, float(msg.get("t_wall") or self.wall()),
-                                         self.clock() + self.cfg.blackbox_post_s + 5.0,
-                                         self._run_at(tick)))
+            self.boxes.append(
+                PendingBox(
+                    tick,
+                    cause,
+                    float(msg.get("t_wall") or self.wall()),
+                    self.clock() + self.cfg.blackbox_post_s + 5.0,
+                    self._run_at(tick),
+                )
+            )
             if self.run is not None:
                 self._end_run(tick, "fault", cause=cause)
             for run in self.closing:
@@ -332,13 +355,30 @@ class Recorder:
         ctx = self._context()
         by = self.last_command or {}
         started_by = f"{by.get('cmd')} from {by.get('by')}" if by.get("cmd") else ""
-        attrs = {"id": rid, "kind": kind, "label": label, "joined_late": joined,
-                 "start_wall": t_wall, "start_wall_iso": wall_iso(t_wall), "start_tick": tick,
-                 "start_t_s": tick * self.period_s, "rate_hz": self.rate_hz, "started_by": started_by,
-                 "recorder_flush_s": self.cfg.flush_s, **ctx}
+        attrs = {
+            "id": rid,
+            "kind": kind,
+            "label": label,
+            "joined_late": joined,
+            "start_wall": t_wall,
+            "start_wall_iso": wall_iso(t_wall),
+            "start_tick": tick,
+            "start_t_s": tick * self.period_s,
+            "rate_hz": self.rate_hz,
+            "started_by": started_by,
+            "recorder_flush_s": self.cfg.flush_s,
+            **ctx,
+        }
         try:
-            w = RunWriter(self.folder / (rid + SUFFIX), self.columns, attrs, flush_s=self.cfg.flush_s,
-                          enums=self.enums, period_s=self.period_s, clock=lambda: self.clock())
+            w = RunWriter(
+                self.folder / (rid + SUFFIX),
+                self.columns,
+                attrs,
+                flush_s=self.cfg.flush_s,
+                enums=self.enums,
+                period_s=self.period_s,
+                clock=lambda: self.clock(),
+            )
         except ArchiveError as exc:
             self._write_failed(exc)
             return
@@ -384,10 +424,16 @@ class Recorder:
             return
         stop_tick = run.end_tick if run.end_tick is not None else (self.next_tick or run.start_tick)
         t_wall = self.wall()
-        final = {"outcome": outcome or run.outcome or "unknown", "cause": run.cause,
-                 "stop_wall": t_wall, "stop_wall_iso": wall_iso(t_wall), "stop_tick": stop_tick,
-                 "stop_t_s": stop_tick * self.period_s, "ticks_expected": stop_tick - run.start_tick,
-                 "labels": run.labels}
+        final = {
+            "outcome": outcome or run.outcome or "unknown",
+            "cause": run.cause,
+            "stop_wall": t_wall,
+            "stop_wall_iso": wall_iso(t_wall),
+            "stop_tick": stop_tick,
+            "stop_t_s": stop_tick * self.period_s,
+            "ticks_expected": stop_tick - run.start_tick,
+            "labels": run.labels,
+        }
         if self.enums:
             final["enums"] = self.enums
         try:
@@ -398,8 +444,9 @@ class Recorder:
         self.runs_written += 1
         self.last_run = (run.id, run.start_tick, stop_tick)
         self.last_files.append(str(run.writer.path))
-        log.info("run %s: %s, %d rows, %d gaps", run.id, final["outcome"], run.writer.rows,
-                 run.writer.gap_count)
+        log.info(
+            "run %s: %s, %d rows, %d gaps", run.id, final["outcome"], run.writer.rows, run.writer.gap_count
+        )
 
     def _daemon_restarted(self) -> None:
         self.daemon_restarts += 1
@@ -423,44 +470,79 @@ class Recorder:
         lo = int(ticks[0]) if ticks.size else box.fault_tick
         hi = int(ticks[-1]) if ticks.size else box.fault_tick
         gaps = [(f, n) for f, n in self.gap_log if lo <= f <= hi]
-        attrs = {"label": box.cause, "cause": box.cause, "outcome": "fault", "fault_tick": box.fault_tick,
-                 "fault_t_s": box.fault_tick * self.period_s, "fault_wall": box.t_wall,
-                 "fault_wall_iso": wall_iso(box.t_wall), "start_tick": lo, "stop_tick": hi + 1,
-                 "start_wall": box.t_wall - (box.fault_tick - lo) * self.period_s,
-                 "start_wall_iso": wall_iso(box.t_wall - (box.fault_tick - lo) * self.period_s),
-                 "pre_s": (box.fault_tick - lo) * self.period_s, "post_s": (hi - box.fault_tick) * self.period_s,
-                 "pre_s_configured": self.cfg.blackbox_pre_s, "post_s_configured": self.cfg.blackbox_post_s,
-                 "rate_hz": self.rate_hz, "run_id": box.run_id, **self._cached_context()}
+        attrs = {
+            "label": box.cause,
+            "cause": box.cause,
+            "outcome": "fault",
+            "fault_tick": box.fault_tick,
+            "fault_t_s": box.fault_tick * self.period_s,
+            "fault_wall": box.t_wall,
+            "fault_wall_iso": wall_iso(box.t_wall),
+            "start_tick": lo,
+            "stop_tick": hi + 1,
+            "start_wall": box.t_wall - (box.fault_tick - lo) * self.period_s,
+            "start_wall_iso": wall_iso(box.t_wall - (box.fault_tick - lo) * self.period_s),
+            "pre_s": (box.fault_tick - lo) * self.period_s,
+            "post_s": (hi - box.fault_tick) * self.period_s,
+            "pre_s_configured": self.cfg.blackbox_pre_s,
+            "post_s_configured": self.cfg.blackbox_post_s,
+            "rate_hz": self.rate_hz,
+            "run_id": box.run_id,
+            **self._cached_context(),
+        }
         reason = writable_dir(self.folder)
         if reason:
             self._warn(f"archive: black box of {box.cause!r} not written: {reason}")
             self.files_failed += 1
             return
         try:
-            path = write_window(self.folder, "blackbox", self.columns, win, attrs, enums=self.enums,
-                                events=list(self.events), gaps=gaps, t_wall=box.t_wall,
-                                period_s=self.period_s)
+            path = write_window(
+                self.folder,
+                "blackbox",
+                self.columns,
+                win,
+                attrs,
+                enums=self.enums,
+                events=list(self.events),
+                gaps=gaps,
+                t_wall=box.t_wall,
+                period_s=self.period_s,
+            )
         except ArchiveError as exc:
             self.files_failed += 1
             self._warn(f"archive: black box of {box.cause!r} not written: {exc}")
             return
         self.blackboxes_written += 1
         self.last_files.append(str(path))
-        log.warning("black box of %s written to %s (%.2f s before, %.2f s after)", box.cause, path,
-                    attrs["pre_s"], attrs["post_s"])
+        log.warning(
+            "black box of %s written to %s (%.2f s before, %.2f s after)",
+            box.cause,
+            path,
+            attrs["pre_s"],
+            attrs["post_s"],
+        )
 
     # -- context ------------------------------------------------------------------------------------
     def _status_context(self, st: dict) -> dict:
         from ssgmt_rt import __version__
 
         d, m, rig = st.get("daemon") or {}, st.get("models") or {}, st.get("rig") or {}
-        ctx = {"package_version": __version__, "git_commit": git_commit(),
-               "daemon_version": d.get("version"), "daemon_pid": d.get("pid"),
-               "protocol": d.get("protocol"), "telemetry_endpoint": d.get("telemetry_endpoint"),
-               "rig_name": rig.get("name"), "rig_simulated": rig.get("simulated"), "rig": rig,
-               "axis": st.get("axis") or "",
-               "models_source": m.get("source"), "models_path": m.get("path"),
-               "models_sha256": m.get("sha256"), "models_based_on_sha256": m.get("based_on_sha256")}
+        ctx = {
+            "package_version": __version__,
+            "git_commit": git_commit(),
+            "daemon_version": d.get("version"),
+            "daemon_pid": d.get("pid"),
+            "protocol": d.get("protocol"),
+            "telemetry_endpoint": d.get("telemetry_endpoint"),
+            "rig_name": rig.get("name"),
+            "rig_simulated": rig.get("simulated"),
+            "rig": rig,
+            "axis": st.get("axis") or "",
+            "models_source": m.get("source"),
+            "models_path": m.get("path"),
+            "models_sha256": m.get("sha256"),
+            "models_based_on_sha256": m.get("based_on_sha256"),
+        }
         cfg_path = d.get("config") or (str(self.config_path) if self.config_path else "")
         ctx["config_path"] = cfg_path
         text, sha = "", ""
@@ -515,14 +597,15 @@ class Recorder:
         if run is not None:
             run.writer._abandon()
         self.files_failed += 1
-        self._warn(f"archive: recording stopped: {exc} (the recorder goes on; it tries again at "
-                   f"the next run)")
+        self._warn(
+            f"archive: recording stopped: {exc} (the recorder goes on; it tries again at the next run)"
+        )
 
     def tick_housekeeping(self) -> None:
         now = self.clock()
         for run in list(self.closing):
             if now >= run.end_deadline:
-                self._finish_run(run)                 # the end rows never came (a gap): close anyway
+                self._finish_run(run)  # the end rows never came (a gap): close anyway
         for run in [*self.closing, *([self.run] if self.run is not None else [])]:
             try:
                 run.writer.maybe_flush()
@@ -538,8 +621,13 @@ class Recorder:
 
     def retention(self) -> list[Path]:
         protect = [r.writer.path for r in [*self.closing, *([self.run] if self.run else [])]]
-        deleted = apply_retention(self.folder, keep_days=self.cfg.keep_days,
-                                  keep_bytes=self.cfg.keep_gb * 1e9, protect=protect, now=self.wall())
+        deleted = apply_retention(
+            self.folder,
+            keep_days=self.cfg.keep_days,
+            keep_bytes=self.cfg.keep_gb * 1e9,
+            protect=protect,
+            now=self.wall(),
+        )
         self.deleted += len(deleted)
         for p in deleted:
             log.info("retention: deleted %s", p.name)
@@ -547,20 +635,41 @@ class Recorder:
 
     def status(self) -> dict:
         run = self.run
-        return {"pid": os.getpid(), "t_wall": self.wall(), "archive_dir": str(self.folder),
-                "connected": self.rate_hz is not None, "rate_hz": self.rate_hz,
-                "recording": self.warning is None or not self.warning.startswith("archive: recording stopped"),
-                "warning": self.warning, "warnings": list(self.warnings),
-                "run": None if run is None else {"id": run.id, "kind": run.kind, "label": run.label,
-                                                 "path": str(run.writer.path),
-                                                 "rows": run.writer.rows, "gaps": run.writer.gap_count},
-                "frames": self.frames, "ticks": self.ticks, "gaps": self.gaps,
-                "lost_ticks": self.lost_ticks, "lost_frames": self.lost_frames,
-                "lag_s": self.lag_s, "max_lag_s": self.max_lag_s,
-                "daemon_restarts": self.daemon_restarts, "runs_written": self.runs_written,
-                "blackboxes_written": self.blackboxes_written, "files_failed": self.files_failed,
-                "deleted": self.deleted, "last_files": list(self.last_files),
-                "blackbox_s": self.cfg.blackbox_s, "ring_rows": self.ring.count if self.ring else 0}
+        return {
+            "pid": os.getpid(),
+            "t_wall": self.wall(),
+            "archive_dir": str(self.folder),
+            "connected": self.rate_hz is not None,
+            "rate_hz": self.rate_hz,
+            "recording": self.warning is None or not self.warning.startswith("archive: recording stopped"),
+            "warning": self.warning,
+            "warnings": list(self.warnings),
+            "run": None
+            if run is None
+            else {
+                "id": run.id,
+                "kind": run.kind,
+                "label": run.label,
+                "path": str(run.writer.path),
+                "rows": run.writer.rows,
+                "gaps": run.writer.gap_count,
+            },
+            "frames": self.frames,
+            "ticks": self.ticks,
+            "gaps": self.gaps,
+            "lost_ticks": self.lost_ticks,
+            "lost_frames": self.lost_frames,
+            "lag_s": self.lag_s,
+            "max_lag_s": self.max_lag_s,
+            "daemon_restarts": self.daemon_restarts,
+            "runs_written": self.runs_written,
+            "blackboxes_written": self.blackboxes_written,
+            "files_failed": self.files_failed,
+            "deleted": self.deleted,
+            "last_files": list(self.last_files),
+            "blackbox_s": self.cfg.blackbox_s,
+            "ring_rows": self.ring.count if self.ring else 0,
+        }
 
     def _write_status(self, force: bool = False) -> None:
         now = self.clock()
@@ -573,11 +682,19 @@ class Recorder:
             os.replace(tmp, self.status_file)
         except OSError as exc:
             if self.warning is None:
-                self._warn(f"recorder: cannot write its status file {self.status_file}: {exc.strerror or exc}")
+                self._warn(
+                    f"recorder: cannot write its status file {self.status_file}: {exc.strerror or exc}"
+                )
 
 
-def run_recorder(config: dict, cfg: ArchiveConfig, folder: Path, status_file: Path | None,
-                 client_factory: Callable[[], Any], config_path: Path | None = None) -> int:
+def run_recorder(
+    config: dict,
+    cfg: ArchiveConfig,
+    folder: Path,
+    status_file: Path | None,
+    client_factory: Callable[[], Any],
+    config_path: Path | None = None,
+) -> int:
     rec = Recorder(cfg, folder, client_factory, status_file=status_file, config_path=config_path)
 
     def stop(*_):

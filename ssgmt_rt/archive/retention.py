@@ -10,8 +10,14 @@ from typing import Iterable
 from ssgmt_rt.archive.runfile import run_files
 
 
-def apply_retention(folder: str | Path, *, keep_days: float = 0.0, keep_bytes: float = 0.0,
-                    protect: Iterable[str | Path] = (), now: float | None = None) -> list[Path]:
+def apply_retention(
+    folder: str | Path,
+    *,
+    keep_days: float = 0.0,
+    keep_bytes: float = 0.0,
+    protect: Iterable[str | Path] = (),
+    now: float | None = None,
+) -> list[Path]:
     """Delete what the limits say (0: no limit); the deleted paths, oldest first.
 
     Age and order are by the run id (its UTC start time), which a copy or a touch does not change.
@@ -19,11 +25,11 @@ def apply_retention(folder: str | Path, *, keep_days: float = 0.0, keep_bytes: f
     now = time.time() if now is None else now
     keep = {Path(p).resolve() for p in protect}
     files = []
-    for p in run_files(folder):            # sorted by name = by start time
+    for p in run_files(folder):  # sorted by name = by start time
         try:
             files.append((p, p.stat().st_size, _start_wall(p)))
         except OSError:
-            continue                       # gone meanwhile
+            continue  # gone meanwhile
     deleted: list[Path] = []
 
     def delete(p: Path) -> bool:

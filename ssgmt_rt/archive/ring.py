@@ -17,8 +17,8 @@ class Ring:
         if "tick" not in self.dtypes:
             raise ValueError("a ring needs the tick column")
         self.buf = {name: np.zeros(self.capacity, dtype=dt) for name, dt in self.dtypes.items()}
-        self.head = 0          # next slot written
-        self.count = 0         # rows held (<= capacity)
+        self.head = 0  # next slot written
+        self.count = 0  # rows held (<= capacity)
 
     def clear(self) -> None:
         self.head = 0
@@ -29,15 +29,15 @@ class Ring:
         n = len(cols["tick"])
         if n == 0:
             return
-        if n > self.capacity:                    # only the newest fit
-            cols = {k: v[n - self.capacity:] for k, v in cols.items()}
+        if n > self.capacity:  # only the newest fit
+            cols = {k: v[n - self.capacity :] for k, v in cols.items()}
             n = self.capacity
         first = min(n, self.capacity - self.head)
         for name, buf in self.buf.items():
             src = cols[name]
-            buf[self.head:self.head + first] = src[:first]
+            buf[self.head : self.head + first] = src[:first]
             if first < n:
-                buf[:n - first] = src[first:]
+                buf[: n - first] = src[first:]
         self.head = (self.head + n) % self.capacity
         self.count = min(self.capacity, self.count + n)
 

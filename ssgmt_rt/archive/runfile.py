@@ -35,9 +35,18 @@ ID_RE = re.compile(r"^\d{8}T\d{6}\.\d{3}Z-[a-z_]+(-\d+)?$")
 KINDS = ("track", "setpoint", "identify", "calibrate", "experiment", "simulate", "capture", "blackbox")
 
 #: unit of a column from its name's suffix (the project's naming rule), and the factor to SI
-_UNITS = (("_um", "µm", 1e-6), ("_us", "µs", 1e-6), ("_a", "A", 1.0), ("_v", "V", 1.0),
-          ("_rad", "rad", 1.0), ("_c", "°C", 1.0), ("_n", "N", 1.0), ("_s", "s", 1.0),
-          ("_hz", "Hz", 1.0), ("_pct", "%", 0.01))
+_UNITS = (
+    ("_um", "µm", 1e-6),
+    ("_us", "µs", 1e-6),
+    ("_a", "A", 1.0),
+    ("_v", "V", 1.0),
+    ("_rad", "rad", 1.0),
+    ("_c", "°C", 1.0),
+    ("_n", "N", 1.0),
+    ("_s", "s", 1.0),
+    ("_hz", "Hz", 1.0),
+    ("_pct", "%", 0.01),
+)
 
 
 class ArchiveError(Exception):
@@ -99,12 +108,17 @@ def git_commit() -> str:
         commit = ""
         if (root / ".git").exists():
             try:
-                r = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
-                                   text=True, timeout=5)
+                r = subprocess.run(
+                    ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+                )
                 if r.returncode == 0:
                     commit = r.stdout.strip()
-                    dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "-uno"],
-                                           capture_output=True, text=True, timeout=5)
+                    dirty = subprocess.run(
+                        ["git", "-C", str(root), "status", "--porcelain", "-uno"],
+                        capture_output=True,
+                        text=True,
+                        timeout=5,
+                    )
                     if dirty.returncode == 0 and dirty.stdout.strip():
                         commit += "-dirty"
             except (OSError, subprocess.SubprocessError):
@@ -197,10 +211,19 @@ class RunWriter:
     write is an :class:`ArchiveError` naming the file.
     """
 
-    def __init__(self, path: str | Path, columns: Sequence[tuple[str, str]], attrs: Mapping[str, Any],
-                 *, flush_s: float = 1.0, enums: Mapping[str, list] | None = None,
-                 period_s: float | None = None, chunk_rows: int = 4096, compress: bool = False,
-                 clock=time.monotonic):
+    def __init__(
+        self,
+        path: str | Path,
+        columns: Sequence[tuple[str, str]],
+        attrs: Mapping[str, Any],
+        *,
+        flush_s: float = 1.0,
+        enums: Mapping[str, list] | None = None,
+        period_s: float | None = None,
+        chunk_rows: int = 4096,
+        compress: bool = False,
+        clock=time.monotonic,
+    ):
         h5py = h5py_module()
         self.path = Path(path)
         self.flush_s = float(flush_s)
@@ -216,26 +239,31 @@ class RunWriter:
         self.closed = False
         self._last_flush = clock()
         try:
-            self.f = h5py.File(self.path, "w-", locking=False)   # readers do not lock either
+            self.f = h5py.File(self.path, "w-", locking=False)  # readers do not lock either
         except (OSError, ValueError) as exc:
             raise ArchiveError(f"{self.path}: cannot create: {_reason(exc)}") from None
         try:
-            set_attrs(self.f, {"format": FORMAT, "format_version": FORMAT_VERSION, "complete": False,
-                               **attrs})
+            set_attrs(
+                self.f, {"format": FORMAT, "format_version": FORMAT_VERSION, "complete": False, **attrs}
+            )
             g = self.f.create_group("columns")
             kw = {"compression": "gzip", "compression_opts": 4, "shuffle": True} if compress else {}
             for name, dt in self.columns:
-                ds = g.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(chunk_rows,), dtype=dt, **kw)
+                ds = g.create_dataset(
+                    name, shape=(0,), maxshape=(None,), chunks=(chunk_rows,), dtype=dt, **kw
+                )
                 unit, to_si = column_unit(name)
                 ds.attrs["unit"] = unit
                 ds.attrs["to_si"] = to_si
                 if enums and name in enums:
                     ds.attrs["enum_json"] = json.dumps(list(enums[name]))
-            gaps = self.f.create_dataset("gaps", shape=(0, 2), maxshape=(None, 2), chunks=(256, 2),
-                                         dtype="<i8")
+            gaps = self.f.create_dataset(
+                "gaps", shape=(0, 2), maxshape=(None, 2), chunks=(256, 2), dtype="<i8"
+            )
             gaps.attrs["columns"] = "first_tick, n_ticks"
-            self.f.create_dataset("events", shape=(0,), maxshape=(None,), chunks=(64,),
-                                  dtype=h5py.string_dtype("utf-8"))
+            self.f.create_dataset(
+                "events", shape=(0,), maxshape=(None,), chunks=(64,), dtype=h5py.string_dtype("utf-8")
+            )
             self.f.flush()
         except Exception as exc:
             self._abandon()
@@ -284,8 +312,10 @@ class RunWriter:
             return
         need = sum(sum(p.nbytes for p in parts) for parts in self._bufs.values()) + self.MIN_FREE_BYTES
         if st.f_bavail * st.f_frsize < need:
-            raise ArchiveError(f"{self.path}: cannot write: No space left on device "
-                               f"({st.f_bavail * st.f_frsize} bytes free, a flush needs {need})")
+            raise ArchiveError(
+                f"{self.path}: cannot write: No space left on device "
+                f"({st.f_bavail * st.f_frsize} bytes free, a flush needs {need})"
+            )
 
     def flush(self) -> None:
         self._last_flush = self.clock()
@@ -299,7 +329,7 @@ class RunWriter:
                 data = np.concatenate(parts) if len(parts) > 1 else parts[0]
                 ds = self.f["columns"][name]
                 ds.resize((self.rows + data.size,))
-                ds[self.rows:] = data
+                ds[self.rows :] = data
                 n = data.size
                 parts.clear()
             self.rows += n
@@ -326,18 +356,29 @@ class RunWriter:
             self.flush()
             if end_tick is not None and self.rows:
                 ticks = self.f["columns"]["tick"]
-                tail = ticks[max(0, self.rows - 100_000):]
+                tail = ticks[max(0, self.rows - 100_000) :]
                 keep = self.rows - int(np.count_nonzero(tail >= end_tick))
                 if keep < self.rows:
                     for name, _ in self.columns:
                         self.f["columns"][name].resize((keep,))
                     self.rows = keep
                     self.f.attrs["rows"] = np.int64(keep)
-            cols = {name: self.f["columns"][name][...] for name, _ in self.columns
-                    if name in ("tick", "t_s", "error_um", "desired_um", "reference_um", "true_um",
-                                "late_us", "compute_us")}
-            set_attrs(self.f, {"figures": compute_figures(cols, self.period_s), **attrs,
-                               "complete": True})
+            cols = {
+                name: self.f["columns"][name][...]
+                for name, _ in self.columns
+                if name
+                in (
+                    "tick",
+                    "t_s",
+                    "error_um",
+                    "desired_um",
+                    "reference_um",
+                    "true_um",
+                    "late_us",
+                    "compute_us",
+                )
+            }
+            set_attrs(self.f, {"figures": compute_figures(cols, self.period_s), **attrs, "complete": True})
             self.f.close()
         except ArchiveError:
             self._abandon()
@@ -361,17 +402,25 @@ def _reason(exc: BaseException) -> str:
     if isinstance(exc, OSError) and exc.strerror:
         return exc.strerror
     text = " ".join(str(exc).split())
-    m = re.search(r"error message = '([^']*)'", text)          # HDF5's report of a failed write
+    m = re.search(r"error message = '([^']*)'", text)  # HDF5's report of a failed write
     if m:
         return m.group(1)
     return text[:200] or type(exc).__name__
 
 
-def write_window(folder: str | Path, kind: str, columns: Sequence[tuple[str, str]],
-                 cols: Mapping[str, np.ndarray], attrs: Mapping[str, Any], *,
-                 enums: Mapping[str, list] | None = None, events: Iterable[Mapping] = (),
-                 gaps: Iterable[tuple[int, int]] = (), t_wall: float | None = None,
-                 period_s: float | None = None) -> Path:
+def write_window(
+    folder: str | Path,
+    kind: str,
+    columns: Sequence[tuple[str, str]],
+    cols: Mapping[str, np.ndarray],
+    attrs: Mapping[str, Any],
+    *,
+    enums: Mapping[str, list] | None = None,
+    events: Iterable[Mapping] = (),
+    gaps: Iterable[tuple[int, int]] = (),
+    t_wall: float | None = None,
+    period_s: float | None = None,
+) -> Path:
     """A whole window (black box, capture, a simulation) as one run file, made under a temporary
     name and renamed: it appears complete or not at all."""
     folder = Path(folder)
@@ -380,8 +429,15 @@ def write_window(folder: str | Path, kind: str, columns: Sequence[tuple[str, str
     final = folder / (rid + SUFFIX)
     part = folder / (rid + SUFFIX + ".part")
     try:
-        w = RunWriter(part, columns, {"id": rid, "kind": kind, **attrs}, flush_s=math.inf, enums=enums,
-                      period_s=period_s, compress=True)
+        w = RunWriter(
+            part,
+            columns,
+            {"id": rid, "kind": kind, **attrs},
+            flush_s=math.inf,
+            enums=enums,
+            period_s=period_s,
+            compress=True,
+        )
         w.append(cols)
         for first, n in gaps:
             w.add_gap(first, n)
@@ -430,9 +486,11 @@ def load_run(path: str | Path, columns: Iterable[str] | None = None) -> dict[str
     info = run_info(path)
     with open_file(path) as f:
         try:
-            names = list(f["columns"].keys()) if columns is None else [c for c in columns if c in f["columns"]]
+            names = (
+                list(f["columns"].keys()) if columns is None else [c for c in columns if c in f["columns"]]
+            )
             cols, enums = {}, {}
-            n = min((f["columns"][c].shape[0] for c in names), default=0)   # equal unless torn
+            n = min((f["columns"][c].shape[0] for c in names), default=0)  # equal unless torn
             for c in names:
                 ds = f["columns"][c]
                 cols[c] = ds[:n]
@@ -440,7 +498,7 @@ def load_run(path: str | Path, columns: Iterable[str] | None = None) -> dict[str
                     enums[c] = json.loads(ds.attrs["enum_json"])
             gaps = f["gaps"][...] if "gaps" in f else np.empty((0, 2), dtype=np.int64)
             events = []
-            for raw in (f["events"][...] if "events" in f else []):
+            for raw in f["events"][...] if "events" in f else []:
                 text = raw.decode("utf-8", "replace") if isinstance(raw, bytes) else str(raw)
                 try:
                     events.append(json.loads(text))
@@ -456,12 +514,17 @@ def run_files(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         return []
-    return sorted(p for p in folder.iterdir()
-                  if p.suffix == SUFFIX and ID_RE.match(p.stem) and p.is_file())
+    return sorted(p for p in folder.iterdir() if p.suffix == SUFFIX and ID_RE.match(p.stem) and p.is_file())
 
 
-def archive_simulation(folder: str | Path, rec: Any, report: Mapping[str, Any], scenario_path: str | Path,
-                       config_path: str | Path | None, t_wall0: float) -> Path:
+def archive_simulation(
+    folder: str | Path,
+    rec: Any,
+    report: Mapping[str, Any],
+    scenario_path: str | Path,
+    config_path: str | Path | None,
+    t_wall0: float,
+) -> Path:
     """A ``ssgmt simulate`` run (its Recording and report) as a run file of kind ``simulate``."""
     import getpass
 
@@ -475,8 +538,14 @@ def archive_simulation(folder: str | Path, rec: Any, report: Mapping[str, Any], 
         raise ArchiveError(f"--archive: {folder}: cannot create: {_reason(exc)}") from None
     n = len(rec.t_s)
     period = float(rec.t_s[1] - rec.t_s[0]) if n > 1 else 1e-3
-    cols = {"tick": np.arange(n, dtype="<i8"), "t_s": rec.t_s, "desired_um": rec.desired_um,
-            "true_um": rec.true_um, "sensed_um": rec.sensed_um, "current_a": rec.current_a}
+    cols = {
+        "tick": np.arange(n, dtype="<i8"),
+        "t_s": rec.t_s,
+        "desired_um": rec.desired_um,
+        "true_um": rec.true_um,
+        "sensed_um": rec.sensed_um,
+        "current_a": rec.current_a,
+    }
     columns = [(k, "<i8" if k == "tick" else "<f8") for k in cols]
     cfg = Path(config_path) if config_path else default_config_path()
     cal = (report.get("calibration") or {}).get("path")
@@ -485,18 +554,34 @@ def archive_simulation(folder: str | Path, rec: Any, report: Mapping[str, Any], 
         started_by = getpass.getuser()
     except (KeyError, OSError):
         started_by = str(os.getuid())
-    attrs = {"label": f"simulate {report.get('scenario')}",
-             "outcome": "fault" if report.get("state_at_end") == "fault" else "done",
-             "cause": report.get("fault") or "", "scenario": report.get("scenario"),
-             "scenario_path": str(Path(scenario_path).resolve()),
-             "scenario_sha256": sha256_file(scenario_path), "mode": report.get("mode"),
-             "config_path": str(cfg.resolve()), "config_sha256": sha256_file(cfg),
-             "config_yaml": cfg.read_text(errors="replace"),
-             "models_path": cal or "", "models_sha256": sha256_file(cal) if cal else "",
-             "package_version": __version__, "git_commit": git_commit(), "axis": "",
-             "rig_name": report.get("rig"), "rig_simulated": True, "started_by": f"ssgmt simulate by {started_by}",
-             "start_wall": t_wall0, "start_wall_iso": wall_iso(t_wall0), "stop_wall": t_wall1,
-             "stop_wall_iso": wall_iso(t_wall1), "start_tick": 0, "stop_tick": n,
-             "rate_hz": 1.0 / period, "track_start_s": rec.track_start_s, "score_from_s": rec.score_from_s,
-             "report": dict(report)}
+    attrs = {
+        "label": f"simulate {report.get('scenario')}",
+        "outcome": "fault" if report.get("state_at_end") == "fault" else "done",
+        "cause": report.get("fault") or "",
+        "scenario": report.get("scenario"),
+        "scenario_path": str(Path(scenario_path).resolve()),
+        "scenario_sha256": sha256_file(scenario_path),
+        "mode": report.get("mode"),
+        "config_path": str(cfg.resolve()),
+        "config_sha256": sha256_file(cfg),
+        "config_yaml": cfg.read_text(errors="replace"),
+        "models_path": cal or "",
+        "models_sha256": sha256_file(cal) if cal else "",
+        "package_version": __version__,
+        "git_commit": git_commit(),
+        "axis": "",
+        "rig_name": report.get("rig"),
+        "rig_simulated": True,
+        "started_by": f"ssgmt simulate by {started_by}",
+        "start_wall": t_wall0,
+        "start_wall_iso": wall_iso(t_wall0),
+        "stop_wall": t_wall1,
+        "stop_wall_iso": wall_iso(t_wall1),
+        "start_tick": 0,
+        "stop_tick": n,
+        "rate_hz": 1.0 / period,
+        "track_start_s": rec.track_start_s,
+        "score_from_s": rec.score_from_s,
+        "report": dict(report),
+    }
     return write_window(folder, "simulate", columns, cols, attrs, t_wall=t_wall0, period_s=period)

@@ -12,35 +12,76 @@ from ssgmt_rt.config import ConfigError, bounds, load_section
 
 @dataclass(frozen=True)
 class ArchiveConfig:
-    dir: str = field(default="", metadata=bounds(
-        doc="where run files go; '' = <daemon.state_dir>/archive (relative: to the config file)"))
-    flush_s: float = field(default=1.0, metadata=bounds(
-        ge=0.05, le=60, doc="a run file is written and flushed this often: a crash loses at most this"))
-    keep_days: float = field(default=0.0, metadata=bounds(
-        ge=0, le=36500, doc="delete run files older than this many days (0: no age limit)"))
-    keep_gb: float = field(default=0.0, metadata=bounds(
-        ge=0, le=1e6, doc="delete the oldest run files while the archive is above this size (0: none)"))
-    retention_every_s: float = field(default=60.0, metadata=bounds(
-        ge=1, le=86400, doc="how often the recorder applies keep_days / keep_gb"))
-    runs: bool = field(default=True, metadata=bounds(
-        doc="archive every run (track, setpoints, identify, calibrate); false: the black box only"))
-    blackbox_s: float = field(default=8.0, metadata=bounds(
-        ge=1, le=120, doc="full-rate telemetry kept in the recorder's ring (must exceed pre + post + 1 s)"))
-    blackbox_pre_s: float = field(default=3.0, metadata=bounds(
-        gt=0, le=100, doc="black box: seconds before the fault's latch written to its file"))
-    blackbox_post_s: float = field(default=1.0, metadata=bounds(
-        gt=0, le=100, doc="black box: seconds after the latch written to its file"))
-    rcvhwm: int = field(default=500_000, metadata=bounds(
-        ge=1000, le=10_000_000, doc="the recorder's telemetry queue (messages; 500/s at 1 kHz): "
-                                    "what it may fall behind before frames are lost (and counted)"))
-    status_file: str = field(default="", metadata=bounds(
-        doc="the recorder's status (JSON, rewritten every second); '' = <runtime dir>/recorder.json"))
+    dir: str = field(
+        default="",
+        metadata=bounds(
+            doc="where run files go; '' = <daemon.state_dir>/archive (relative: to the config file)"
+        ),
+    )
+    flush_s: float = field(
+        default=1.0,
+        metadata=bounds(
+            ge=0.05, le=60, doc="a run file is written and flushed this often: a crash loses at most this"
+        ),
+    )
+    keep_days: float = field(
+        default=0.0,
+        metadata=bounds(ge=0, le=36500, doc="delete run files older than this many days (0: no age limit)"),
+    )
+    keep_gb: float = field(
+        default=0.0,
+        metadata=bounds(
+            ge=0, le=1e6, doc="delete the oldest run files while the archive is above this size (0: none)"
+        ),
+    )
+    retention_every_s: float = field(
+        default=60.0,
+        metadata=bounds(ge=1, le=86400, doc="how often the recorder applies keep_days / keep_gb"),
+    )
+    runs: bool = field(
+        default=True,
+        metadata=bounds(
+            doc="archive every run (track, setpoints, identify, calibrate); false: the black box only"
+        ),
+    )
+    blackbox_s: float = field(
+        default=8.0,
+        metadata=bounds(
+            ge=1, le=120, doc="full-rate telemetry kept in the recorder's ring (must exceed pre + post + 1 s)"
+        ),
+    )
+    blackbox_pre_s: float = field(
+        default=3.0,
+        metadata=bounds(gt=0, le=100, doc="black box: seconds before the fault's latch written to its file"),
+    )
+    blackbox_post_s: float = field(
+        default=1.0,
+        metadata=bounds(gt=0, le=100, doc="black box: seconds after the latch written to its file"),
+    )
+    rcvhwm: int = field(
+        default=500_000,
+        metadata=bounds(
+            ge=1000,
+            le=10_000_000,
+            doc="the recorder's telemetry queue (messages; 500/s at 1 kHz): "
+            "what it may fall behind before frames are lost (and counted)",
+        ),
+    )
+    status_file: str = field(
+        default="",
+        metadata=bounds(
+            doc="the recorder's status (JSON, rewritten every second); '' = <runtime dir>/recorder.json"
+        ),
+    )
 
     def validate(self) -> None:
         if self.blackbox_pre_s + self.blackbox_post_s + 1.0 > self.blackbox_s:
-            raise ConfigError("blackbox_s", f"must be >= blackbox_pre_s + blackbox_post_s + 1 s "
-                                            f"({self.blackbox_pre_s + self.blackbox_post_s + 1.0:g} s), "
-                                            f"got {self.blackbox_s:g}")
+            raise ConfigError(
+                "blackbox_s",
+                f"must be >= blackbox_pre_s + blackbox_post_s + 1 s "
+                f"({self.blackbox_pre_s + self.blackbox_post_s + 1.0:g} s), "
+                f"got {self.blackbox_s:g}",
+            )
 
 
 def load_archive_config(config: dict) -> ArchiveConfig:

@@ -27,8 +27,8 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-MAX_TRIGGER_CHARS = 1000       # a real trigger is a line
-MAX_DEPTH = 50                 # nesting of parentheses / not
+MAX_TRIGGER_CHARS = 1000  # a real trigger is a line
+MAX_DEPTH = 50  # nesting of parentheses / not
 
 
 class TriggerError(ValueError):
@@ -39,23 +39,32 @@ class TriggerError(ValueError):
         super().__init__(f"position {pos}: {message}")
 
 
-_TOKEN = re.compile(r"""
+_TOKEN = re.compile(
+    r"""
     (?P<ws>\s+)
   | (?P<num>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)
   | (?P<name>[A-Za-z_][A-Za-z0-9_]*)
   | (?P<str>'[^']*'|"[^"]*")
   | (?P<op><=|>=|==|!=|<|>|\+|-|\(|\))
-""", re.VERBOSE)
+""",
+    re.VERBOSE,
+)
 
-COMPARE = {"<": np.less, "<=": np.less_equal, ">": np.greater, ">=": np.greater_equal,
-           "==": np.equal, "!=": np.not_equal}
+COMPARE = {
+    "<": np.less,
+    "<=": np.less_equal,
+    ">": np.greater,
+    ">=": np.greater_equal,
+    "==": np.equal,
+    "!=": np.not_equal,
+}
 KEYWORDS = ("and", "or", "not", "abs")
 ENUM_COLUMNS = ("state", "mode")
 
 
 @dataclass
 class Token:
-    kind: str      # num, name, str, op, end
+    kind: str  # num, name, str, op, end
     text: str
     pos: int
 
@@ -108,8 +117,9 @@ class _Parser:
 
     def need(self, node: Node, kind: str, what: str) -> Node:
         if node[0] != kind:
-            raise TriggerError(node[2], f"{what} needs {'a condition' if kind == 'bool' else 'a number'}, "
-                                        f"got {node[3]!r}")
+            raise TriggerError(
+                node[2], f"{what} needs {'a condition' if kind == 'bool' else 'a number'}, got {node[3]!r}"
+            )
         return node
 
     def nest(self, tok: Token):
@@ -163,20 +173,25 @@ class _Parser:
             self.need(left, "num", f"{op.text!r}")
             self.need(right, "num", f"{op.text!r}")
             fn, a, b = COMPARE[op.text], left[1], right[1]
-            return ("bool", lambda c, e, fn=fn, a=a, b=b: fn(a(c, e), b(c, e)), left[2],
-                    f"{left[3]} {op.text} {right[3]}")
+            return (
+                "bool",
+                lambda c, e, fn=fn, a=a, b=b: fn(a(c, e), b(c, e)),
+                left[2],
+                f"{left[3]} {op.text} {right[3]}",
+            )
         return left
 
     def _enum_compare(self, left: Node, op: Token, right: Node) -> Node:
         col, name = (left, right) if right[0] == "str" else (right, left)
         if op.text not in ("==", "!=") or col[3] not in ENUM_COLUMNS or name[0] != "str":
-            raise TriggerError(op.pos, "a quoted name can only be compared with == or != to "
-                                       f"{' or '.join(ENUM_COLUMNS)}")
+            raise TriggerError(
+                op.pos, f"a quoted name can only be compared with == or != to {' or '.join(ENUM_COLUMNS)}"
+            )
         column, value, eq = col[3], name[3].strip("'\""), op.text == "=="
 
         def ev(c, e, column=column, value=value, eq=eq):
             names = list(e.get(column, []))
-            if value not in names:                   # a name this daemon does not have: never equal
+            if value not in names:  # a name this daemon does not have: never equal
                 hit = np.zeros(len(c[column]), dtype=bool)
             else:
                 hit = np.asarray(c[column]) == names.index(value)
@@ -192,8 +207,11 @@ class _Parser:
             self.need(left, "num", f"{op.text!r}")
             self.need(right, "num", f"{op.text!r}")
             a, b = left[1], right[1]
-            fn = (lambda c, e, a=a, b=b: a(c, e) + b(c, e)) if op.text == "+" else \
-                 (lambda c, e, a=a, b=b: a(c, e) - b(c, e))
+            fn = (
+                (lambda c, e, a=a, b=b: a(c, e) + b(c, e))
+                if op.text == "+"
+                else (lambda c, e, a=a, b=b: a(c, e) - b(c, e))
+            )
             left = ("num", fn, left[2], f"{left[3]} {op.text} {right[3]}")
         return left
 
@@ -254,7 +272,7 @@ class _Parser:
 @dataclass
 class Trigger:
     text: str
-    columns: tuple[str, ...]        # the columns it reads
+    columns: tuple[str, ...]  # the columns it reads
     _fn: Callable
 
     def evaluate(self, cols: Mapping[str, np.ndarray], enums: Mapping[str, list] | None = None) -> np.ndarray:
@@ -279,7 +297,7 @@ class EdgeDetector:
     """The ticks where a condition becomes true (false → true), across frames."""
 
     def __init__(self):
-        self.prev = True        # a condition already true when watching starts does not fire
+        self.prev = True  # a condition already true when watching starts does not fire
 
     def rising(self, mask: np.ndarray) -> np.ndarray:
         if mask.size == 0:

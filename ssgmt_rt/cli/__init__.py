@@ -32,23 +32,27 @@ COMMAND_MODULES = [
 
 # -- argument types: a bad value is argparse's one-line usage error (exit 2), before any work ------
 
-def number(lo: float | None = None, hi: float | None = None, *, integer: bool = False,
-           lo_open: bool = False):
+
+def number(lo: float | None = None, hi: float | None = None, *, integer: bool = False, lo_open: bool = False):
     """An argparse type: a finite number (an integer with ``integer``) within ``[lo, hi]``
     (``(lo, hi]`` with ``lo_open``)."""
+
     def parse(text: str):
         try:
             v = int(text) if integer else float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(
-                f"expected {'an integer' if integer else 'a number'}, got {text[:40]!r}") from None
+                f"expected {'an integer' if integer else 'a number'}, got {text[:40]!r}"
+            ) from None
         if not integer and not math.isfinite(v):
             raise argparse.ArgumentTypeError(f"must be finite, got {text[:40]!r}")
         below = lo is not None and (v <= lo if lo_open else v < lo)
         if below or (hi is not None and v > hi):
             left = "(" if lo_open else "["
-            raise argparse.ArgumentTypeError(f"must be in {left}{lo if lo is not None else '-inf'}, "
-                                             f"{hi if hi is not None else 'inf'}], got {text[:40]}")
+            raise argparse.ArgumentTypeError(
+                f"must be in {left}{lo if lo is not None else '-inf'}, "
+                f"{hi if hi is not None else 'inf'}], got {text[:40]}"
+            )
         return v
 
     parse.__name__ = "integer" if integer else "number"
@@ -58,6 +62,7 @@ def number(lo: float | None = None, hi: float | None = None, *, integer: bool = 
 def input_file(max_bytes: int):
     """An argparse type: an existing regular file of at most ``max_bytes`` (a FIFO, a device such
     as /dev/zero or a directory is refused at once, never opened)."""
+
     def parse(text: str) -> str:
         import stat
 
@@ -68,13 +73,20 @@ def input_file(max_bytes: int):
         except OSError as exc:
             raise argparse.ArgumentTypeError(f"{text}: {exc.strerror or exc}") from None
         if not stat.S_ISREG(st.st_mode):
-            kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
-                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
-                    else "not a regular file")
+            kind = (
+                "a directory"
+                if stat.S_ISDIR(st.st_mode)
+                else "a FIFO"
+                if stat.S_ISFIFO(st.st_mode)
+                else "a device"
+                if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
+                else "not a regular file"
+            )
             raise argparse.ArgumentTypeError(f"{text}: is {kind}, not a regular file")
         if st.st_size > max_bytes:
-            raise argparse.ArgumentTypeError(f"{text}: {st.st_size} bytes, above the limit of "
-                                             f"{max_bytes} bytes")
+            raise argparse.ArgumentTypeError(
+                f"{text}: {st.st_size} bytes, above the limit of {max_bytes} bytes"
+            )
         return text
 
     parse.__name__ = "file"
@@ -84,6 +96,7 @@ def input_file(max_bytes: int):
 def output_file(suffixes: tuple[str, ...] = ()):
     """An argparse type: a file that can be written: its folder exists and is writable, it is
     not a directory, and (with ``suffixes``) its name ends in one of them."""
+
     def parse(text: str) -> str:
         from pathlib import Path
 
@@ -109,9 +122,26 @@ def output_file(suffixes: tuple[str, ...] = ()):
 COMMANDS = {
     "characterize": "ssgmt_rt.cli.experiments",
     "design": "ssgmt_rt.cli.design",
-    **{name: "ssgmt_rt.cli.daemon" for name in (
-        "run", "status", "arm", "disarm", "reset", "setpoint", "track", "stop", "mode", "params",
-        "save-models", "load-models", "telemetry", "plot", "demo")},
+    **{
+        name: "ssgmt_rt.cli.daemon"
+        for name in (
+            "run",
+            "status",
+            "arm",
+            "disarm",
+            "reset",
+            "setpoint",
+            "track",
+            "stop",
+            "mode",
+            "params",
+            "save-models",
+            "load-models",
+            "telemetry",
+            "plot",
+            "demo",
+        )
+    },
     "simulate": "ssgmt_rt.cli.experiments",
     "compare": "ssgmt_rt.cli.experiments",
     "keys": "ssgmt_rt.cli.keys",
@@ -134,8 +164,12 @@ def _first_command(argv: list[str]) -> str | None:
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; with ``argv`` naming a known command only that command's module is imported."""
     parent = argparse.ArgumentParser(add_help=False)
-    parent.add_argument("--config", metavar="FILE", default=None,
-                        help="configuration file (default: config/sim.yaml, the simulated rig)")
+    parent.add_argument(
+        "--config",
+        metavar="FILE",
+        default=None,
+        help="configuration file (default: config/sim.yaml, the simulated rig)",
+    )
     parser = argparse.ArgumentParser(
         prog="ssgmt",
         description="Control software for the self-sensing giant magnetostrictive turning tool.",
@@ -157,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     try:
         args = parser.parse_args(argv)
-    except SystemExit as exc:     # --help, or a usage error (printed): the status, also in-process
+    except SystemExit as exc:  # --help, or a usage error (printed): the status, also in-process
         return exc.code if isinstance(exc.code, int) else 2
     try:
         rc = args.func(args)
@@ -167,15 +201,18 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"ssgmt {args.command}: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:       # stdout closed early (`ssgmt ... | head`): not an error of ours
+    except BrokenPipeError:  # stdout closed early (`ssgmt ... | head`): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
-    except Exception as exc:      # a case no check foresaw: still one line (SSGMT_TRACEBACK=1: all)
+    except Exception as exc:  # a case no check foresaw: still one line (SSGMT_TRACEBACK=1: all)
         if os.environ.get("SSGMT_TRACEBACK"):
             raise
         msg = " ".join(str(exc).split())[:300]
-        print(f"ssgmt {args.command}: error: unexpected {type(exc).__name__}: {msg} (a bug; "
-              f"SSGMT_TRACEBACK=1 shows where)", file=sys.stderr)
+        print(
+            f"ssgmt {args.command}: error: unexpected {type(exc).__name__}: {msg} (a bug; "
+            f"SSGMT_TRACEBACK=1 shows where)",
+            file=sys.stderr,
+        )
         return 1
     return int(rc or 0)
 

@@ -39,8 +39,9 @@ def _client_factory(args, config: dict, path: Path):
     from ssgmt_rt.service.client import Client
 
     def factory():
-        return Client.from_config(config, base_dir=path.resolve().parent, key_file=getattr(args, "key", None),
-                                  timeout_s=5.0)
+        return Client.from_config(
+            config, base_dir=path.resolve().parent, key_file=getattr(args, "key", None), timeout_s=5.0
+        )
 
     return factory
 
@@ -66,22 +67,35 @@ def cmd_recorder(args) -> int:
             print(json.dumps(st, indent=2, sort_keys=True))
         else:
             age = time.time() - float(st.get("t_wall") or 0)
-            print(f"recorder pid {st.get('pid')}  {'recording' if st.get('recording') else 'NOT RECORDING'}"
-                  f"  into {st.get('archive_dir')}  (status {age:.0f} s old)")
+            print(
+                f"recorder pid {st.get('pid')}  {'recording' if st.get('recording') else 'NOT RECORDING'}"
+                f"  into {st.get('archive_dir')}  (status {age:.0f} s old)"
+            )
             if st.get("warning"):
                 print(f"warning: {st['warning']}")
             run = st.get("run")
             print(f"run: {run['id'] + ' (' + str(run['rows']) + ' rows)' if run else 'none'}")
-            for k in ("frames", "ticks", "gaps", "lost_ticks", "lost_frames", "max_lag_s", "runs_written",
-                      "blackboxes_written", "files_failed", "deleted"):
+            for k in (
+                "frames",
+                "ticks",
+                "gaps",
+                "lost_ticks",
+                "lost_frames",
+                "max_lag_s",
+                "runs_written",
+                "blackboxes_written",
+                "files_failed",
+                "deleted",
+            ):
                 print(f"{k}: {st.get(k)}")
         return 0
     try:
         h5py_module()
     except ArchiveError as exc:
         raise _user_error(str(exc)) from None
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
+    )
     log = logging.getLogger("ssgmt_rt.archive.recorder")
 
     def unraisable(u) -> None:
@@ -94,8 +108,9 @@ def cmd_recorder(args) -> int:
         status_file.parent.mkdir(parents=True, exist_ok=True)
     except OSError:
         pass
-    return run_recorder(config, cfg, folder, status_file, _client_factory(args, config, path),
-                        config_path=path.resolve())
+    return run_recorder(
+        config, cfg, folder, status_file, _client_factory(args, config, path), config_path=path.resolve()
+    )
 
 
 # -- runs --------------------------------------------------------------------------------------------
@@ -111,8 +126,10 @@ def parse_when(text: str, key: str) -> float:
     try:
         return datetime.fromisoformat(text.strip()).timestamp()
     except ValueError:
-        raise _user_error(f"{key}: expected an ISO date/time (2025-03-01, 2025-03-01T14:30) or an age "
-                          f"(30m, 2h, 7d), got {text[:40]!r}") from None
+        raise _user_error(
+            f"{key}: expected an ISO date/time (2025-03-01, 2025-03-01T14:30) or an age "
+            f"(30m, 2h, 7d), got {text[:40]!r}"
+        ) from None
 
 
 def _infos(folder: Path) -> list[dict]:
@@ -121,7 +138,9 @@ def _infos(folder: Path) -> list[dict]:
         try:
             out.append(run_info(p))
         except ArchiveError as exc:
-            out.append({"id": p.stem, "path": str(p), "error": str(exc), "kind": "?", "outcome": "unreadable"})
+            out.append(
+                {"id": p.stem, "path": str(p), "error": str(exc), "kind": "?", "outcome": "unreadable"}
+            )
     return out
 
 
@@ -142,12 +161,23 @@ def _matches(info: dict, args) -> bool:
 
 def _summary(info: dict) -> dict:
     fig = info.get("figures") or {}
-    return {"id": info.get("id"), "kind": info.get("kind"), "label": info.get("label"),
-            "outcome": info.get("outcome", ""), "complete": info.get("complete"),
-            "start": info.get("start_wall_iso"), "stop": info.get("stop_wall_iso", ""),
-            "duration_s": fig.get("duration_s"), "rows": info.get("rows"), "gaps": info.get("gap_count"),
-            "gap_ticks": info.get("gap_ticks"), "axis": info.get("axis", ""), "cause": info.get("cause", ""),
-            "path": info.get("path"), **({"error": info["error"]} if "error" in info else {})}
+    return {
+        "id": info.get("id"),
+        "kind": info.get("kind"),
+        "label": info.get("label"),
+        "outcome": info.get("outcome", ""),
+        "complete": info.get("complete"),
+        "start": info.get("start_wall_iso"),
+        "stop": info.get("stop_wall_iso", ""),
+        "duration_s": fig.get("duration_s"),
+        "rows": info.get("rows"),
+        "gaps": info.get("gap_count"),
+        "gap_ticks": info.get("gap_ticks"),
+        "axis": info.get("axis", ""),
+        "cause": info.get("cause", ""),
+        "path": info.get("path"),
+        **({"error": info["error"]} if "error" in info else {}),
+    }
 
 
 def cmd_runs_list(args) -> int:
@@ -159,16 +189,26 @@ def cmd_runs_list(args) -> int:
         print(json.dumps(rows, indent=2, default=str))
         return 0
     if not rows:
-        print(f"no runs in {folder}" + (" matching the filters" if folder.is_dir() else " (no such directory)"))
+        print(
+            f"no runs in {folder}" + (" matching the filters" if folder.is_dir() else " (no such directory)")
+        )
         return 0
     print(f"{'id':<38} {'outcome':<16} {'rows':>8} {'gaps':>5} {'s':>8}  label")
     for r in rows:
         dur = r["duration_s"]
         outcome = r["outcome"] or ("(in progress)" if r["complete"] is False else "")
-        cells = [str(r["id"] or ""), str(outcome), "" if r["rows"] is None else str(r["rows"]),
-                 "" if r["gaps"] is None else str(r["gaps"]), "" if dur is None else f"{dur:.2f}"]
-        print(f"{cells[0]:<38} {cells[1]:<16} {cells[2]:>8} {cells[3]:>5} {cells[4]:>8}  {r['label'] or ''}"
-              + (f"  [{r['cause']}]" if r["cause"] else "") + (f"  {r['error']}" if "error" in r else ""))
+        cells = [
+            str(r["id"] or ""),
+            str(outcome),
+            "" if r["rows"] is None else str(r["rows"]),
+            "" if r["gaps"] is None else str(r["gaps"]),
+            "" if dur is None else f"{dur:.2f}",
+        ]
+        print(
+            f"{cells[0]:<38} {cells[1]:<16} {cells[2]:>8} {cells[3]:>5} {cells[4]:>8}  {r['label'] or ''}"
+            + (f"  [{r['cause']}]" if r["cause"] else "")
+            + (f"  {r['error']}" if "error" in r else "")
+        )
     return 0
 
 
@@ -186,8 +226,10 @@ def resolve_run(folder: Path, ident: str) -> Path:
         return hits[0]
     if not hits:
         raise _user_error(f"no run {ident!r} in {folder} (`ssgmt runs list` shows them)")
-    raise _user_error(f"{ident!r} matches {len(hits)} runs in {folder} (e.g. {hits[0].stem}, {hits[1].stem}): "
-                      f"give more of the id")
+    raise _user_error(
+        f"{ident!r} matches {len(hits)} runs in {folder} (e.g. {hits[0].stem}, {hits[1].stem}): "
+        f"give more of the id"
+    )
 
 
 def _load(path: Path, columns=None) -> dict:
@@ -215,7 +257,10 @@ def cmd_runs_show(args) -> int:
             v = json.dumps(v, sort_keys=True, default=str)
             v = v if len(v) <= 200 else v[:200] + " ... (--json)"
         print(f"{k}: {v}")
-    print(f"gap list: {len(gaps)}" + (": " + ", ".join(f"{int(a)}+{int(b)}" for a, b in gaps[:10]) if len(gaps) else ""))
+    print(
+        f"gap list: {len(gaps)}"
+        + (": " + ", ".join(f"{int(a)}+{int(b)}" for a, b in gaps[:10]) if len(gaps) else "")
+    )
     print(f"events: {len(run['events'])}")
     return 0
 
@@ -265,8 +310,10 @@ def cmd_capture(args) -> int:
     text = args.trigger
     if args.on_state:
         if not re.fullmatch(r"[a-z_]+", args.on_state):
-            raise _user_error(f"--on-state: a state name (idle, armed, running, experiment, fault, off), "
-                              f"got {args.on_state[:40]!r}")
+            raise _user_error(
+                f"--on-state: a state name (idle, armed, running, experiment, fault, off), "
+                f"got {args.on_state[:40]!r}"
+            )
         cond = f"state == '{args.on_state}'"
         text = f"({text}) or {cond}" if text else cond
     trigger = None
@@ -288,15 +335,28 @@ def cmd_capture(args) -> int:
         print(p, flush=True)
 
     def ready() -> None:
-        print(f"capture: waiting for {text or 'event ' + args.on_event} "
-              f"(pre {args.pre:g} s, post {args.post:g} s)", file=sys.stderr, flush=True)
+        print(
+            f"capture: waiting for {text or 'event ' + args.on_event} "
+            f"(pre {args.pre:g} s, post {args.post:g} s)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     try:
         with _client_factory(args, config, path)() as client:
-            files = capture(client, folder, trigger=trigger, on_event=args.on_event, pre_s=args.pre,
-                            post_s=args.post, repeat=args.repeat,
-                            timeout_s=args.timeout if args.timeout is not None else math.inf,
-                            hwm=cfg.rcvhwm, on_file=show, ready=ready)
+            files = capture(
+                client,
+                folder,
+                trigger=trigger,
+                on_event=args.on_event,
+                pre_s=args.pre,
+                post_s=args.post,
+                repeat=args.repeat,
+                timeout_s=args.timeout if args.timeout is not None else math.inf,
+                hwm=cfg.rcvhwm,
+                on_file=show,
+                ready=ready,
+            )
     except DaemonUnavailable as exc:
         raise _user_error(str(exc)) from None
     except DaemonError as exc:
@@ -313,16 +373,25 @@ def register(subparsers, parent) -> None:
     from ssgmt_rt.cli import number, output_file
 
     def add_dir(p):
-        p.add_argument("--dir", default=None, metavar="DIR",
-                       help="the archive directory (default: archive.dir, else <daemon.state_dir>/archive)")
+        p.add_argument(
+            "--dir",
+            default=None,
+            metavar="DIR",
+            help="the archive directory (default: archive.dir, else <daemon.state_dir>/archive)",
+        )
 
-    p = subparsers.add_parser("recorder", parents=[parent],
-                              help="archive every run and keep the black box (a process of its own)")
+    p = subparsers.add_parser(
+        "recorder", parents=[parent], help="archive every run and keep the black box (a process of its own)"
+    )
     add_dir(p)
     p.add_argument("--status", action="store_true", help="print the running recorder's status and exit")
     p.add_argument("--json", action="store_true", help="with --status: as JSON")
-    p.add_argument("--key", default=None, metavar="FILE",
-                   help="CurveZMQ key pair (NAME.key_secret) for TCP endpoints (default: security.client_key)")
+    p.add_argument(
+        "--key",
+        default=None,
+        metavar="FILE",
+        help="CurveZMQ key pair (NAME.key_secret) for TCP endpoints (default: security.client_key)",
+    )
     p.set_defaults(func=cmd_recorder)
 
     p = subparsers.add_parser("runs", parents=[parent], help="the run archive: list, show, plot, export")
@@ -330,10 +399,16 @@ def register(subparsers, parent) -> None:
     sub.required = True
     sp = sub.add_parser("list", parents=[parent], help="the runs, oldest first")
     add_dir(sp)
-    sp.add_argument("--since", default=None, metavar="WHEN", help="started at or after (ISO time, or 2h, 7d ago)")
+    sp.add_argument(
+        "--since", default=None, metavar="WHEN", help="started at or after (ISO time, or 2h, 7d ago)"
+    )
     sp.add_argument("--until", default=None, metavar="WHEN", help="started at or before")
-    sp.add_argument("--kind", default=None, help="track, setpoint, identify, calibrate, simulate, capture, blackbox")
-    sp.add_argument("--outcome", default=None, help="done, stopped, aborted, fault, replaced, shutdown, lost, ...")
+    sp.add_argument(
+        "--kind", default=None, help="track, setpoint, identify, calibrate, simulate, capture, blackbox"
+    )
+    sp.add_argument(
+        "--outcome", default=None, help="done, stopped, aborted, fault, replaced, shutdown, lost, ..."
+    )
     sp.add_argument("--axis", default=None)
     sp.add_argument("--faults", action="store_true", help="black boxes and runs that ended in a fault")
     sp.add_argument("--json", action="store_true")
@@ -356,20 +431,33 @@ def register(subparsers, parent) -> None:
     g.add_argument("--npz", default=None, metavar="FILE", type=output_file((".npz",)))
     sp.set_defaults(func=cmd_runs_export)
 
-    p = subparsers.add_parser("capture", parents=[parent],
-                              help="capture a window around a trigger into the archive")
+    p = subparsers.add_parser(
+        "capture", parents=[parent], help="capture a window around a trigger into the archive"
+    )
     add_dir(p)
-    p.add_argument("--trigger", default=None, metavar="EXPR",
-                   help="e.g. 'abs(error_um) > 0.5 and state == \"running\"' (docs/ARCHIVE.md: the grammar)")
+    p.add_argument(
+        "--trigger",
+        default=None,
+        metavar="EXPR",
+        help="e.g. 'abs(error_um) > 0.5 and state == \"running\"' (docs/ARCHIVE.md: the grammar)",
+    )
     p.add_argument("--on-state", default=None, metavar="NAME", help="trigger when the state becomes NAME")
     p.add_argument("--on-event", default=None, metavar="KIND", help="trigger on an event (fault, mode, ...)")
     p.add_argument("--pre", type=number(0, 60), default=0.2, help="seconds before the trigger (default 0.2)")
     p.add_argument("--post", type=number(0, 60), default=0.5, help="seconds after it (default 0.5)")
-    p.add_argument("--repeat", type=number(0, 10**6, integer=True), default=1,
-                   help="captures before exiting (default 1; 0: until --timeout or Ctrl-C)")
-    p.add_argument("--timeout", type=number(0, 10**7, lo_open=True), default=None,
-                   help="give up after this many seconds (exit 1 if nothing was captured)")
-    p.add_argument("--key", default=None, metavar="FILE",
-                   help="CurveZMQ key pair (NAME.key_secret) for TCP endpoints")
+    p.add_argument(
+        "--repeat",
+        type=number(0, 10**6, integer=True),
+        default=1,
+        help="captures before exiting (default 1; 0: until --timeout or Ctrl-C)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=number(0, 10**7, lo_open=True),
+        default=None,
+        help="give up after this many seconds (exit 1 if nothing was captured)",
+    )
+    p.add_argument(
+        "--key", default=None, metavar="FILE", help="CurveZMQ key pair (NAME.key_secret) for TCP endpoints"
+    )
     p.set_defaults(func=cmd_capture)
-

@@ -53,27 +53,40 @@ def _stderr_progress() -> Progress:
 
 
 def _print_summary(s: dict, out) -> None:
-    print(f"calibrated at {', '.join(f'{t:.1f}' for t in s['temperatures_c'])} °C (rod, measured); "
-          f"self-sensing inputs {'+'.join(s['sensor_inputs'])}; sensing delay "
-          f"{s['sensing_delay_ticks']:.2f} ticks; Ĝ {s['taps']} taps", file=out)
+    print(
+        f"calibrated at {', '.join(f'{t:.1f}' for t in s['temperatures_c'])} °C (rod, measured); "
+        f"self-sensing inputs {'+'.join(s['sensor_inputs'])}; sensing delay "
+        f"{s['sensing_delay_ticks']:.2f} ticks; Ĝ {s['taps']} taps",
+        file=out,
+    )
     rest = s.get("rest")
     if rest:
-        print(f"displacement coordinate: µm above the rest position at the rod's present temperature (tare: "
-              f"{rest['top_a']:g} A then {rest['current_a']:g} A, reference averaged {rest['average_s']:g} s, "
-              f"at the start and end of each temperature); 'zero' is the raw reference reading at the start, "
-              f"'µm/°C' the rest position's slope", file=out)
-    hdr = f"{'T °C':>6} {'zero µm':>8} {'µm/°C':>6} {'static fwd':>10} {'static inv':>10} {'comp fwd':>9} {'comp inv':>9} " \
-          f"{'sense LOO':>10} {'dyn RRMS % (0.5/1/5/10 Hz)':>28} {'gain dB':>14}"
+        print(
+            f"displacement coordinate: µm above the rest position at the rod's present temperature (tare: "
+            f"{rest['top_a']:g} A then {rest['current_a']:g} A, reference averaged {rest['average_s']:g} s, "
+            f"at the start and end of each temperature); 'zero' is the raw reference reading at the start, "
+            f"'µm/°C' the rest position's slope",
+            file=out,
+        )
+    hdr = (
+        f"{'T °C':>6} {'zero µm':>8} {'µm/°C':>6} {'static fwd':>10} {'static inv':>10} {'comp fwd':>9} {'comp inv':>9} "
+        f"{'sense LOO':>10} {'dyn RRMS % (0.5/1/5/10 Hz)':>28} {'gain dB':>14}"
+    )
     print(hdr, file=out)
     for lv in s["levels"]:
         dyn = "/".join(f"{v:.2f}" for v in lv["dynamic_model_rrms_pct"].values())
         g = lv["bandwidth_gain_db"]
         gtxt = f"{g[0]:+.2f}..{g[1]:+.2f}" if None not in g else "-"
         z, zs = lv.get("tare_zero_um"), lv.get("tare_slope_um_per_c")
-        ztxt = (f"{z:8.2f}" if z is not None else f"{'-':>8}") + (f" {zs:6.2f}" if zs is not None else f" {'-':>6}")
-        print(f"{lv['temperature_c']:6.1f} {ztxt} {lv['static_forward_rrms_pct']:9.3f}% {lv['static_inverse_rrms_pct']:9.3f}% "
-              f"{lv['compensator_forward_rrms_pct']:8.3f}% {lv['compensator_inverse_rrms_pct']:8.3f}% "
-              f"{lv['sensor_loo_rmse_um'] * 1e3:7.1f} nm {dyn:>28} {gtxt:>14}", file=out)
+        ztxt = (f"{z:8.2f}" if z is not None else f"{'-':>8}") + (
+            f" {zs:6.2f}" if zs is not None else f" {'-':>6}"
+        )
+        print(
+            f"{lv['temperature_c']:6.1f} {ztxt} {lv['static_forward_rrms_pct']:9.3f}% {lv['static_inverse_rrms_pct']:9.3f}% "
+            f"{lv['compensator_forward_rrms_pct']:8.3f}% {lv['compensator_inverse_rrms_pct']:8.3f}% "
+            f"{lv['sensor_loo_rmse_um'] * 1e3:7.1f} nm {dyn:>28} {gtxt:>14}",
+            file=out,
+        )
 
 
 def cmd_calibrate_load(args: argparse.Namespace) -> int:
@@ -97,10 +110,17 @@ def cmd_calibrate_load(args: argparse.Namespace) -> int:
         raise UserError(f"--merge {args.merge}: {exc}") from None
     save_models(models, args.out)
     out = {"out": str(args.out), "levels": [{"temperature_c": t, **m.fit} for t, m in loads]}
-    print(json.dumps(out) if args.json else "\n".join(
-        f"{t:5.1f} °C: force RMS error {m.fit['force_rms_err_n']:.2f} N, displacement under load "
-        f"{m.fit['disp_rms_err_um']:.3f} µm RMS, compliance {m.compliance_um_per_n[0]:.4f} + "
-        f"{m.compliance_um_per_n[1]:.4f}·i µm/N" for t, m in loads) + f"\nwrote {args.out}")
+    print(
+        json.dumps(out)
+        if args.json
+        else "\n".join(
+            f"{t:5.1f} °C: force RMS error {m.fit['force_rms_err_n']:.2f} N, displacement under load "
+            f"{m.fit['disp_rms_err_um']:.3f} µm RMS, compliance {m.compliance_um_per_n[0]:.4f} + "
+            f"{m.compliance_um_per_n[1]:.4f}·i µm/N"
+            for t, m in loads
+        )
+        + f"\nwrote {args.out}"
+    )
     return 0
 
 
@@ -122,12 +142,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     rig = rig_from_config(cfg_all["rig"], "rig")
     chamber = sim_chamber(rig)
     if len(cal.temperatures_c) > 1 and chamber is None:
-        raise UserError(f"this rig cannot set the chamber temperature: calibrate one temperature per run "
-                        f"(--temperatures T) and merge the files (--merge FILE)")
+        raise UserError(
+            "this rig cannot set the chamber temperature: calibrate one temperature per run "
+            "(--temperatures T) and merge the files (--merge FILE)"
+        )
     progress = None if args.quiet else _stderr_progress()
     t0 = time.perf_counter()
-    models, _ = run_calibration(rig, cal, chamber=chamber, progress=progress,
-                                rig_name=str(cfg_all["rig"].get("driver", "")))
+    models, _ = run_calibration(
+        rig, cal, chamber=chamber, progress=progress, rig_name=str(cfg_all["rig"].get("driver", ""))
+    )
     if base is not None:
         try:
             models = merge_models(base, models)
@@ -147,21 +170,34 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def register(subparsers, parent) -> None:
     p = subparsers.add_parser(
-        "calibrate", parents=[parent],
+        "calibrate",
+        parents=[parent],
         help="identify the hysteresis, dynamics and self-sensing models and write a parameter file",
         description="Run the identification and calibration experiments (quasi-static sweeps and minor "
-                    "loops, the paper's static hysteresis test, the 0.1-100 Hz frequency response, "
-                    "dynamic-model validation) at each temperature and write the parameter file. On the "
-                    "simulated rig this runs in simulated time and sets the simulated chamber; on a real "
-                    "rig calibrate one temperature per run and combine them with --merge.")
+        "loops, the paper's static hysteresis test, the 0.1-100 Hz frequency response, "
+        "dynamic-model validation) at each temperature and write the parameter file. On the "
+        "simulated rig this runs in simulated time and sets the simulated chamber; on a real "
+        "rig calibrate one temperature per run and combine them with --merge.",
+    )
     p.add_argument("--out", required=True, metavar="PATH", help="parameter file to write (.npz)")
-    p.add_argument("--temperatures", metavar="LIST", default=None,
-                   help="ambient temperatures in °C, comma separated (default 22,40,70)")
-    p.add_argument("--merge", metavar="FILE", default=None,
-                   help="an existing parameter file whose other temperatures are kept")
-    p.add_argument("--load", action="store_true",
-                   help="only the load calibration (force and displacement under load), added to "
-                        "the levels of --merge FILE")
+    p.add_argument(
+        "--temperatures",
+        metavar="LIST",
+        default=None,
+        help="ambient temperatures in °C, comma separated (default 22,40,70)",
+    )
+    p.add_argument(
+        "--merge",
+        metavar="FILE",
+        default=None,
+        help="an existing parameter file whose other temperatures are kept",
+    )
+    p.add_argument(
+        "--load",
+        action="store_true",
+        help="only the load calibration (force and displacement under load), added to "
+        "the levels of --merge FILE",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_calibrate)

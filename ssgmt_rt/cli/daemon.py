@@ -21,8 +21,7 @@ import numpy as np
 import yaml
 
 from ssgmt_rt.config import ConfigError, default_config_path, parse_yaml, read_yaml
-from ssgmt_rt.service.recording import (MAX_RECORDING_BYTES, load_recording, plot_recording,
-                                        save_recording)
+from ssgmt_rt.service.recording import MAX_RECORDING_BYTES, load_recording, plot_recording, save_recording
 
 
 def _user_error(msg: str) -> Exception:
@@ -40,8 +39,12 @@ def _client(args, timeout_s: float | None = None):
     from ssgmt_rt.service.client import Client
 
     config, path = _config(args)
-    return Client.from_config(config, base_dir=path.resolve().parent, key_file=getattr(args, "key", None),
-                              timeout_s=timeout_s or getattr(args, "timeout", 5.0))
+    return Client.from_config(
+        config,
+        base_dir=path.resolve().parent,
+        key_file=getattr(args, "key", None),
+        timeout_s=timeout_s or getattr(args, "timeout", 5.0),
+    )
 
 
 def _call(args, cmd: str, **kw) -> Any:
@@ -81,7 +84,7 @@ def _parse_kv(items: list[str], what: str) -> dict:
         try:
             out[key] = parse_yaml(value, key=f"{what} {key}")
         except ConfigError as exc:
-            if "refused:" in str(exc):        # depth, aliases, integer range: not just a string
+            if "refused:" in str(exc):  # depth, aliases, integer range: not just a string
                 raise _user_error(str(exc)) from None
             out[key] = value
     return out
@@ -97,8 +100,11 @@ def cmd_run(args) -> int:
 
     from ssgmt_rt.service.daemon import Daemon
 
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
     config, path = _config(args)
     if args.runtime_dir:
         config.setdefault("daemon", {})
@@ -108,7 +114,7 @@ def cmd_run(args) -> int:
 
 def _auto_models(*args, **kw):
     """daemon.models: auto: the simulated rig's cached calibration of `ssgmt simulate`."""
-    from ssgmt_rt.experiments.simulate import auto_calibration   # over a second: only when needed
+    from ssgmt_rt.experiments.simulate import auto_calibration  # over a second: only when needed
 
     return auto_calibration(*args, **kw)
 
@@ -132,16 +138,26 @@ def _status_table(st: dict) -> str:
         ("output", f"{'on' if st.get('output_on') else 'off'}, {st.get('current_a', math.nan):.4f} A"),
         ("desired", "-" if st.get("desired_um") is None else f"{st['desired_um']:.3f} um"),
         ("sensed", "-" if st.get("sensed_um") is None else f"{st['sensed_um']:.3f} um"),
-        ("loop", f"{loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns "
-                 f"({frac:.3f} %)" + (f", last at t={last:.3f} s" if last is not None else "")
-                 + ("" if loop.get("running", True) else "  NOT RUNNING")),
+        (
+            "loop",
+            f"{loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns "
+            f"({frac:.3f} %)"
+            + (f", last at t={last:.3f} s" if last is not None else "")
+            + ("" if loop.get("running", True) else "  NOT RUNNING"),
+        ),
         ("wait", _wait_row(loop)),
         ("late", f"p50 {late['p50']:.1f} us  p99 {late['p99']:.1f} us  max {late['max']:.1f} us"),
         ("compute", f"p50 {comp['p50']:.1f} us  p99 {comp['p99']:.1f} us  max {comp['max']:.1f} us"),
-        ("telemetry", f"{tel.get('frames_sent', 0)} frames, {tel.get('ticks_dropped', 0)} ticks "
-                      f"dropped, {tel.get('batch_ticks', 0)} ticks/frame"),
-        ("rig", f"{st.get('rig', {}).get('name', '?')}"
-                + (" (simulated)" if st.get("rig", {}).get("simulated") else "")),
+        (
+            "telemetry",
+            f"{tel.get('frames_sent', 0)} frames, {tel.get('ticks_dropped', 0)} ticks "
+            f"dropped, {tel.get('batch_ticks', 0)} ticks/frame",
+        ),
+        (
+            "rig",
+            f"{st.get('rig', {}).get('name', '?')}"
+            + (" (simulated)" if st.get("rig", {}).get("simulated") else ""),
+        ),
         ("daemon", f"pid {d.get('pid')}, up {d.get('uptime_s', 0):.1f} s, protocol {d.get('protocol')}"),
         ("commands", d.get("command_endpoint", "")),
         ("telemetry", d.get("telemetry_endpoint", "")),
@@ -179,7 +195,7 @@ def cmd_track(args) -> int:
             raise _user_error("track: --file goes with the 'samples' kind")
         from ssgmt_rt.control.trajectory import trajectory_from_config
 
-        try:   # read and check the file here; upload the samples (the daemon reads no client files)
+        try:  # read and check the file here; upload the samples (the daemon reads no client files)
             traj = trajectory_from_config({"kind": "samples", "file": args.file}, "track")
         except ConfigError as exc:
             raise _user_error(str(exc).replace("track.file:", "track --file:", 1)) from None
@@ -207,8 +223,9 @@ def start_time(text: str) -> float:
                     raise argparse.ArgumentTypeError(f"{text[:40]!r}: give the time zone (e.g. +00:00)")
                 v = t.timestamp()
     except (ValueError, OverflowError):
-        raise argparse.ArgumentTypeError(f"expected Unix seconds, an ISO 8601 time or +SECONDS, got "
-                                         f"{text[:40]!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected Unix seconds, an ISO 8601 time or +SECONDS, got {text[:40]!r}"
+        ) from None
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"must be finite, got {text[:40]!r}")
     return v
@@ -225,8 +242,9 @@ def _check_request_size(args, cmd: str, kw: dict, what: str) -> None:
     limit = load_section(DaemonConfig, config.get("daemon"), "daemon").max_request_bytes
     size = len(encode_request(cmd, kw, 0))
     if size > limit:
-        raise _user_error(f"{what}: the request would be {size} bytes, above daemon.max_request_bytes "
-                          f"= {limit} of {path}")
+        raise _user_error(
+            f"{what}: the request would be {size} bytes, above daemon.max_request_bytes = {limit} of {path}"
+        )
 
 
 def cmd_save_models(args) -> int:
@@ -266,15 +284,23 @@ def cmd_params(args) -> int:
 # telemetry / plot
 # --------------------------------------------------------------------------------------------------
 
-TABLE_COLS = (("t_s", "t s", "{:9.3f}"), ("state", "state", "{:>10}"), ("mode", "mode", "{:>15}"),
-              ("desired_um", "desired", "{:8.3f}"), ("sensed_um", "sensed", "{:8.3f}"),
-              ("reference_um", "ref", "{:8.3f}"), ("error_um", "error", "{:8.3f}"),
-              ("current_a", "I A", "{:7.4f}"), ("lockin_r_v", "R V", "{:7.4f}"),
-              ("temperature_c", "T C", "{:6.2f}"), ("late_us", "late us", "{:7.1f}"))
+TABLE_COLS = (
+    ("t_s", "t s", "{:9.3f}"),
+    ("state", "state", "{:>10}"),
+    ("mode", "mode", "{:>15}"),
+    ("desired_um", "desired", "{:8.3f}"),
+    ("sensed_um", "sensed", "{:8.3f}"),
+    ("reference_um", "ref", "{:8.3f}"),
+    ("error_um", "error", "{:8.3f}"),
+    ("current_a", "I A", "{:7.4f}"),
+    ("lockin_r_v", "R V", "{:7.4f}"),
+    ("temperature_c", "T C", "{:6.2f}"),
+    ("late_us", "late us", "{:7.1f}"),
+)
 
 
 MAX_SAMPLES_UPLOAD_BYTES = 64 << 20  # a `track --file` of (t_s, d_um) rows
-MAX_KEY_FILE_BYTES = 64 << 10        # a CurveZMQ certificate is ~300 B
+MAX_KEY_FILE_BYTES = 64 << 10  # a CurveZMQ certificate is ~300 B
 
 
 def _table_header() -> str:
@@ -292,8 +318,15 @@ def _table_row(row: dict, enums: dict) -> str:
     return " ".join(vals)
 
 
-def record_telemetry(sub, *, duration_s: float | None = None, count: int | None = None,
-                     on_row=None, every: int = 1, idle_timeout_s: float = 5.0) -> dict:
+def record_telemetry(
+    sub,
+    *,
+    duration_s: float | None = None,
+    count: int | None = None,
+    on_row=None,
+    every: int = 1,
+    idle_timeout_s: float = 5.0,
+) -> dict:
     """Collect state frames into arrays until ``duration_s`` (loop time) or ``count`` ticks."""
     chunks: dict[str, list[np.ndarray]] = {}
     enums: dict[str, list[str]] = {}
@@ -303,8 +336,7 @@ def record_telemetry(sub, *, duration_s: float | None = None, count: int | None 
     while True:
         msg = sub.next(idle_timeout_s)
         if msg is None:
-            raise _user_error(f"telemetry: no state frame within {idle_timeout_s:g} s "
-                              f"(is the loop running?)")
+            raise _user_error(f"telemetry: no state frame within {idle_timeout_s:g} s (is the loop running?)")
         if msg["topic"] != "state":
             continue
         frames += 1
@@ -330,8 +362,14 @@ def record_telemetry(sub, *, duration_s: float | None = None, count: int | None 
         if (count is not None and n_total >= count) or (duration_s is not None and take < n):
             break
     data = {k: np.concatenate(v) if v else np.empty(0) for k, v in chunks.items()}
-    return {"data": data, "enums": enums, "ticks": n_total, "frames": frames,
-            "gaps": sub.gaps, "lost_ticks": sub.lost_ticks}
+    return {
+        "data": data,
+        "enums": enums,
+        "ticks": n_total,
+        "frames": frames,
+        "gaps": sub.gaps,
+        "lost_ticks": sub.lost_ticks,
+    }
 
 
 def cmd_telemetry(args) -> int:
@@ -347,20 +385,26 @@ def cmd_telemetry(args) -> int:
                     print(_table_header())
                 on_row = (lambda row, enums: print(_table_row(row, enums), flush=True)) if table else None
                 every = args.every or 100
-                rec = record_telemetry(sub, duration_s=args.duration, count=args.count,
-                                       on_row=on_row, every=every)
+                rec = record_telemetry(
+                    sub, duration_s=args.duration, count=args.count, on_row=on_row, every=every
+                )
     except DaemonUnavailable as exc:
         raise _user_error(str(exc)) from None
     if args.record:
         save_recording(args.record, rec["data"], rec["enums"])
-    summary = {"ticks": rec["ticks"], "frames": rec["frames"], "gaps": rec["gaps"],
-               "lost_ticks": rec["lost_ticks"], "file": args.record}
+    summary = {
+        "ticks": rec["ticks"],
+        "frames": rec["frames"],
+        "gaps": rec["gaps"],
+        "lost_ticks": rec["lost_ticks"],
+        "file": args.record,
+    }
     print("telemetry: " + "  ".join(f"{k}={v}" for k, v in summary.items()), file=sys.stderr)
     return 0
 
 
 def cmd_plot(args) -> int:
-    if Path(args.file).suffix == ".h5":                # a run file of the archive (ssgmt runs)
+    if Path(args.file).suffix == ".h5":  # a run file of the archive (ssgmt runs)
         from ssgmt_rt.cli.archive import plot_data
 
         data = plot_data(Path(args.file))
@@ -369,8 +413,9 @@ def cmd_plot(args) -> int:
         data, _ = load_recording(args.file)
         missing = [k for k in ("t_s", "desired_um", "late_us") if k not in data]
     if missing:
-        raise _user_error(f"plot: {args.file} lacks column {missing[0]!r} (record it with "
-                          f"`ssgmt telemetry --record`)")
+        raise _user_error(
+            f"plot: {args.file} lacks column {missing[0]!r} (record it with `ssgmt telemetry --record`)"
+        )
     out = args.out or str(Path(args.file).with_suffix(".png"))
     print(plot_recording(data, out, title=Path(args.file).name))
     return 0
@@ -394,15 +439,16 @@ def stop_daemon_process(proc: subprocess.Popen, timeout_s: float = 30.0) -> int 
     return proc.returncode
 
 
-def start_daemon_process(config: dict, workdir: Path, *, env: dict | None = None,
-                         config_path: Path | None = None) -> tuple[subprocess.Popen, Path]:
+def start_daemon_process(
+    config: dict, workdir: Path, *, env: dict | None = None, config_path: Path | None = None
+) -> tuple[subprocess.Popen, Path]:
     """Write ``config`` (with a private runtime directory) and start ``ssgmt run`` on it."""
     config = dict(config)
     daemon = dict(config.get("daemon") or {})
     if not daemon.get("runtime_dir"):
         daemon["runtime_dir"] = str(workdir / "run")
     if not daemon.get("state_dir"):
-        daemon["state_dir"] = str(workdir / "state")           # saved models stay with this run
+        daemon["state_dir"] = str(workdir / "state")  # saved models stay with this run
     if daemon.get("models") and daemon["models"] != "auto" and config_path is not None:
         p = Path(daemon["models"]).expanduser()
         if not p.is_absolute():
@@ -411,8 +457,12 @@ def start_daemon_process(config: dict, workdir: Path, *, env: dict | None = None
     path = workdir / "daemon.yaml"
     path.write_text(yaml.safe_dump(config, sort_keys=False))
     log = open(workdir / "daemon.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "ssgmt_rt", "run", "--config", str(path)],
-                            stdout=log, stderr=subprocess.STDOUT, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ssgmt_rt", "run", "--config", str(path)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
     return proc, path
 
 
@@ -460,14 +510,22 @@ def ensure_sim_calibration(config: dict, path: Path, who: str = "demo") -> dict:
 
     def progress(what: str, frac: float) -> None:
         if what != last[0] or frac >= 1.0:
-            print(f"\r{who}: calibrating the simulated rig (once; cached): {what} "
-                  f"{100 * frac:3.0f} %   ", end="", file=sys.stderr, flush=True)
+            print(
+                f"\r{who}: calibrating the simulated rig (once; cached): {what} {100 * frac:3.0f} %   ",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
             last[0] = what
 
     t0 = time.monotonic()
-    _, cal_path, cached = auto_calibration(config, path, seed=int(rig.get("seed", 1)),
-                                           variation=float(rig.get("variation", 0.0)),
-                                           progress=progress)
+    _, cal_path, cached = auto_calibration(
+        config,
+        path,
+        seed=int(rig.get("seed", 1)),
+        variation=float(rig.get("variation", 0.0)),
+        progress=progress,
+    )
     if not cached:
         print(f"\n{who}: calibrated in {time.monotonic() - t0:.0f} s -> {cal_path}", file=sys.stderr)
     return {**config, "daemon": {**(config.get("daemon") or {}), "models": str(cal_path)}}
@@ -489,8 +547,11 @@ def _once_more_after_a_stall(c, run):
             cause = str(st.get("fault") or "")
             if attempt == 2 or st["state"] != "fault" or not cause.startswith("loop.deadline_misses"):
                 raise
-            print(f"demo: the machine stalled the loop ({cause}); the output went safe. "
-                  f"Resetting and running the demo once more", file=sys.stderr)
+            print(
+                f"demo: the machine stalled the loop ({cause}); the output went safe. "
+                f"Resetting and running the demo once more",
+                file=sys.stderr,
+            )
             c.reset()
             _wait_state(c, "idle", 10.0)
 
@@ -503,8 +564,11 @@ def _demo_run(c, args, traj: dict) -> tuple[dict, dict]:
     with c.subscribe(["state"]) as sub:
         time.sleep(0.2)
         res = c.track(traj, label=f"demo sine {args.frequency:g} Hz")
-        print(f"demo: tracking {args.amplitude:g} um at {args.frequency:g} Hz on "
-              f"{args.offset:g} um in {args.mode} mode for {args.duration:g} s", file=sys.stderr)
+        print(
+            f"demo: tracking {args.amplitude:g} um at {args.frequency:g} Hz on "
+            f"{args.offset:g} um in {args.mode} mode for {args.duration:g} s",
+            file=sys.stderr,
+        )
         rec = record_telemetry(sub, duration_s=args.duration + res["starts_at_s"] - 0.0)
     c.stop()
     _wait_state(c, "armed", 10.0)
@@ -520,8 +584,12 @@ def cmd_demo(args) -> int:
     config, path = _config(args)
     config = ensure_sim_calibration(config, path)
     workdir = Path(tempfile.mkdtemp(prefix="ssgmt-demo-"))
-    traj = {"kind": "sine", "amplitude_um": args.amplitude, "frequency_hz": args.frequency,
-            "offset_um": args.offset}
+    traj = {
+        "kind": "sine",
+        "amplitude_um": args.amplitude,
+        "frequency_hz": args.frequency,
+        "offset_um": args.offset,
+    }
     print(f"demo: starting the daemon on the simulated rig ({workdir}/daemon.log)", file=sys.stderr)
     proc, cfg_path = start_daemon_process(config, workdir, config_path=path)
     cmd_ep = tel_ep = None
@@ -543,15 +611,22 @@ def cmd_demo(args) -> int:
     data = rec["data"]
     t = data["t_s"]
     t_track = res["starts_at_s"]
-    win = (t >= t_track + args.score_after) & np.isfinite(data["desired_um"]) & np.isfinite(data["reference_um"])
+    win = (
+        (t >= t_track + args.score_after)
+        & np.isfinite(data["desired_um"])
+        & np.isfinite(data["reference_um"])
+    )
     if win.sum() < 10:
         raise _user_error("demo: too few scored ticks (was the tracking window shorter than score_after?)")
     m = tracking_metrics(data["desired_um"][win], data["reference_um"][win])
     ms = tracking_metrics(data["reference_um"][win], data["sensed_um"][win])
     loop = final["loop"]
     report = {
-        "trajectory": traj, "mode": args.mode, "scored_s": float(win.sum() * (t[1] - t[0])),
-        "tracking_vs_laser": m, "sensed_vs_laser_rms_um": ms["rms_um"],
+        "trajectory": traj,
+        "mode": args.mode,
+        "scored_s": float(win.sum() * (t[1] - t[0])),
+        "tracking_vs_laser": m,
+        "sensed_vs_laser_rms_um": ms["rms_um"],
         "telemetry": {"ticks": rec["ticks"], "gaps": rec["gaps"], "lost_ticks": rec["lost_ticks"]},
         "loop": {k: loop[k] for k in ("rate_hz", "ticks", "overruns", "late_us", "compute_us")},
         "daemon_exit": rc,
@@ -561,14 +636,20 @@ def cmd_demo(args) -> int:
     if args.json:
         print(json.dumps(report, indent=2, default=float))
     else:
-        print(f"sine {args.amplitude:g} um {args.frequency:g} Hz on {args.offset:g} um, {args.mode}, "
-              f"scored after {args.score_after:g} s of tracking ({report['scored_s']:.1f} s):")
-        print(f"  tracking error vs laser: RMS {m['rms_um']:.3f} um, RRMS {m['rrms_pct']:.2f} %, "
-              f"NRMSE_pp {m['nrmse_pp_pct']:.2f} %, max {m['max_abs_err_um']:.3f} um")
+        print(
+            f"sine {args.amplitude:g} um {args.frequency:g} Hz on {args.offset:g} um, {args.mode}, "
+            f"scored after {args.score_after:g} s of tracking ({report['scored_s']:.1f} s):"
+        )
+        print(
+            f"  tracking error vs laser: RMS {m['rms_um']:.3f} um, RRMS {m['rrms_pct']:.2f} %, "
+            f"NRMSE_pp {m['nrmse_pp_pct']:.2f} %, max {m['max_abs_err_um']:.3f} um"
+        )
         print(f"  self-sensing vs laser:   RMS {ms['rms_um']:.3f} um")
         print(f"  telemetry: {rec['ticks']} ticks, {rec['gaps']} gaps, {rec['lost_ticks']} lost")
-        print(f"  loop: {loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns, "
-              f"late p99 {loop['late_us']['p99']:.1f} us, compute p99 {loop['compute_us']['p99']:.1f} us")
+        print(
+            f"  loop: {loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns, "
+            f"late p99 {loop['late_us']['p99']:.1f} us, compute p99 {loop['compute_us']['p99']:.1f} us"
+        )
         print(f"  daemon stopped (SIGTERM), exit status {rc}")
     return 0 if rc == 0 else 1
 
@@ -591,9 +672,11 @@ def secret_key_file(text: str) -> str:
     except ConfigError as exc:
         raise argparse.ArgumentTypeError(exc.reason) from None
     if not re.search(rb"^\s*secret-key\s*=", raw, re.MULTILINE):
-        hint = (" it is a public key: give the pair's NAME.key_secret"
-                if re.search(rb"^\s*public-key\s*=", raw, re.MULTILINE) else
-                " not a CurveZMQ certificate (ssgmt keys generate NAME writes NAME.key_secret)")
+        hint = (
+            " it is a public key: give the pair's NAME.key_secret"
+            if re.search(rb"^\s*public-key\s*=", raw, re.MULTILINE)
+            else " not a CurveZMQ certificate (ssgmt keys generate NAME writes NAME.key_secret)"
+        )
         raise argparse.ArgumentTypeError(f"{text}: no secret key in it;{hint}")
     return text
 
@@ -612,11 +695,20 @@ def register(subparsers, parent) -> None:
     def client_parser(name: str, help_: str, func) -> argparse.ArgumentParser:
         sp = subparsers.add_parser(name, parents=[parent], help=help_)
         sp.add_argument("--json", action="store_true", help="print the reply as JSON")
-        sp.add_argument("--timeout", type=number(0, 3600, lo_open=True), default=5.0,
-                        help="seconds to wait for the daemon (at most 3600)")
-        sp.add_argument("--key", default=None, metavar="FILE", type=secret_key_file,
-                        help="CurveZMQ key pair of this client (NAME.key_secret) for TCP endpoints "
-                             "(default: security.client_key of the configuration)")
+        sp.add_argument(
+            "--timeout",
+            type=number(0, 3600, lo_open=True),
+            default=5.0,
+            help="seconds to wait for the daemon (at most 3600)",
+        )
+        sp.add_argument(
+            "--key",
+            default=None,
+            metavar="FILE",
+            type=secret_key_file,
+            help="CurveZMQ key pair of this client (NAME.key_secret) for TCP endpoints "
+            "(default: security.client_key of the configuration)",
+        )
         sp.set_defaults(func=func)
         return sp
 
@@ -626,57 +718,95 @@ def register(subparsers, parent) -> None:
     client_parser("reset", "fault -> idle, once the cause is gone", _simple("reset"))
     sp = client_parser("setpoint", "move to a displacement (um), slew-limited", cmd_setpoint)
     sp.add_argument("um", type=number(), help="desired displacement in um")
-    sp = client_parser("track", "follow a trajectory: KIND key=value ... "
-                                "(e.g. sine amplitude_um=20 frequency_hz=3 offset_um=40)", cmd_track)
+    sp = client_parser(
+        "track",
+        "follow a trajectory: KIND key=value ... (e.g. sine amplitude_um=20 frequency_hz=3 offset_um=40)",
+        cmd_track,
+    )
     sp.add_argument("kind", help="hold, step, staircase, ramp, sine, sweep, triangle, multisine, samples")
     sp.add_argument("values", nargs="*", metavar="KEY=VALUE")
-    sp.add_argument("--file", default=None, type=input_file(MAX_SAMPLES_UPLOAD_BYTES),
-                    help="samples: a .csv/.txt/.npy of (t_s, d_um), uploaded")
-    sp.add_argument("--start-at", type=start_time, default=None, metavar="TIME",
-                    help="the trajectory's time 0 at this wall-clock time (Unix s, ISO 8601 with zone, "
-                         "or +S from now); the move onto it is made first. Clocks: docs/FLEET.md")
+    sp.add_argument(
+        "--file",
+        default=None,
+        type=input_file(MAX_SAMPLES_UPLOAD_BYTES),
+        help="samples: a .csv/.txt/.npy of (t_s, d_um), uploaded",
+    )
+    sp.add_argument(
+        "--start-at",
+        type=start_time,
+        default=None,
+        metavar="TIME",
+        help="the trajectory's time 0 at this wall-clock time (Unix s, ISO 8601 with zone, "
+        "or +S from now); the move onto it is made first. Clocks: docs/FLEET.md",
+    )
     client_parser("stop", "running -> armed: back to the rest point, hold the bias", _simple("stop"))
     sp = client_parser("mode", "open_loop, feedforward, hybrid or hybrid_feedback", cmd_mode)
     sp.add_argument("name")
     sp = client_parser("params", "show the parameters, or set KEY=VALUE ...", cmd_params)
     sp.add_argument("values", nargs="*", metavar="KEY=VALUE")
-    sp = client_parser("save-models", "save the controller's models (with the adapted G) atomically; "
-                                      "the daemon starts from them after a restart", cmd_save_models)
-    sp.add_argument("path", nargs="?", default=None,
-                    help="a file on the daemon's machine; relative: in daemon.state_dir; its directory "
-                         "must exist; only a parameter file is replaced (default: "
-                         "<daemon.state_dir>/models.npz)")
-    sp = client_parser("load-models", "swap in the models of a parameter file (idle or armed)",
-                       cmd_load_models)
+    sp = client_parser(
+        "save-models",
+        "save the controller's models (with the adapted G) atomically; "
+        "the daemon starts from them after a restart",
+        cmd_save_models,
+    )
+    sp.add_argument(
+        "path",
+        nargs="?",
+        default=None,
+        help="a file on the daemon's machine; relative: in daemon.state_dir; its directory "
+        "must exist; only a parameter file is replaced (default: "
+        "<daemon.state_dir>/models.npz)",
+    )
+    sp = client_parser(
+        "load-models", "swap in the models of a parameter file (idle or armed)", cmd_load_models
+    )
     sp.add_argument("path", help="a parameter file on the daemon's machine")
     sp = client_parser("telemetry", "tail the per-tick state as a table, or record it", cmd_telemetry)
     sp.add_argument("--count", type=count, default=None, help="stop after N ticks")
     sp.add_argument("--duration", type=seconds, default=None, help="stop after S seconds of loop time")
-    sp.add_argument("--record", default=None, metavar="FILE", type=output_file((".csv", ".npz")),
-                    help="write the ticks to FILE (.csv or .npz)")
+    sp.add_argument(
+        "--record",
+        default=None,
+        metavar="FILE",
+        type=output_file((".csv", ".npz")),
+        help="write the ticks to FILE (.csv or .npz)",
+    )
     sp.add_argument("--every", type=count, default=None, help="print every Nth tick (default 100)")
     sp.add_argument("--show", action="store_true", help="print the table also while recording")
 
     p = subparsers.add_parser("plot", parents=[parent], help="a recording to PNG: tracking, error, timing")
-    p.add_argument("file", type=input_file(MAX_RECORDING_BYTES),
-                   help="a recording of `ssgmt telemetry --record` (.csv or .npz) or a run file (.h5)")
-    p.add_argument("--out", default=None, type=output_file(),
-                   help="PNG path (default: beside the recording)")
+    p.add_argument(
+        "file",
+        type=input_file(MAX_RECORDING_BYTES),
+        help="a recording of `ssgmt telemetry --record` (.csv or .npz) or a run file (.h5)",
+    )
+    p.add_argument("--out", default=None, type=output_file(), help="PNG path (default: beside the recording)")
     p.set_defaults(func=cmd_plot)
 
-    p = subparsers.add_parser("demo", parents=[parent],
-                              help="start the daemon on the simulated rig, track the paper's 3 Hz sine, "
-                                   "print the tracking figures, stop it")
-    p.add_argument("--duration", type=number(0, 3600, lo_open=True), default=8.0,
-                   help="seconds of tracking (default 8)")
-    p.add_argument("--score-after", type=number(0, 3600), default=3.0,
-                   help="seconds before scoring (default 3)")
+    p = subparsers.add_parser(
+        "demo",
+        parents=[parent],
+        help="start the daemon on the simulated rig, track the paper's 3 Hz sine, "
+        "print the tracking figures, stop it",
+    )
+    p.add_argument(
+        "--duration", type=number(0, 3600, lo_open=True), default=8.0, help="seconds of tracking (default 8)"
+    )
+    p.add_argument(
+        "--score-after", type=number(0, 3600), default=3.0, help="seconds before scoring (default 3)"
+    )
     p.add_argument("--settle", type=number(0, 60), default=0.5, help="seconds armed before tracking")
     p.add_argument("--amplitude", type=number(), default=20.0)
     p.add_argument("--frequency", type=number(0, 10000, lo_open=True), default=3.0)
     p.add_argument("--offset", type=number(), default=40.0)
     p.add_argument("--mode", default="hybrid")
-    p.add_argument("--record", default=None, metavar="FILE", type=output_file((".csv", ".npz")),
-                   help="also save the telemetry (.csv/.npz)")
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="FILE",
+        type=output_file((".csv", ".npz")),
+        help="also save the telemetry (.csv/.npz)",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

@@ -44,7 +44,12 @@ OBJECTIVE_DISPLAY = {
 QUANTITY_DISPLAY = {
     "n_ca": ("N_ca, drive-coil turns (eq. 1)", "", 1.0, ".0f"),
     "coil_field_per_amp_am_per_a": ("coil centre field per ampere, SI", "kA/m/A", 1e-3, ".3f"),
-    "coil_field_per_amp_eq2_printed_am_per_a": ("  same, eqs. 2-3 as printed (CGS form)", "kA/m/A", 1e-3, ".3f"),
+    "coil_field_per_amp_eq2_printed_am_per_a": (
+        "  same, eqs. 2-3 as printed (CGS form)",
+        "kA/m/A",
+        1e-3,
+        ".3f",
+    ),
     "coil_peak_field_am": ("coil centre field at peak current", "kA/m", 1e-3, ".2f"),
     "leakage_inductance_h": ("L_leak, leakage inductance", "mH", 1e3, ".3f"),
     "leakage_energy_j": ("W_cl, leakage energy at I_c (eq. 5)", "mJ", 1e3, ".3f"),
@@ -83,49 +88,86 @@ _CONSTRAINT_UNITS = {"m": ("mm", 1e3), "A/m": ("kA/m", 1e-3), "A/mm^2": ("A/mm^2
 def register(subparsers, parent) -> None:
     """Add ``design evaluate`` and ``design optimize``. ``parent`` is not used: its --config help
     names the rig's file, while here --config is the design assumptions."""
-    p = subparsers.add_parser("design", help="the structural design model of the paper (section 3)",
-                              description="The paper's magnetic-circuit design model and its "
-                                          "multi-objective optimisation (docs/DESIGN.md).")
+    p = subparsers.add_parser(
+        "design",
+        help="the structural design model of the paper (section 3)",
+        description="The paper's magnetic-circuit design model and its "
+        "multi-objective optimisation (docs/DESIGN.md).",
+    )
     sub = p.add_subparsers(dest="design_command", metavar="ACTION")
     sub.required = True
 
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--config", metavar="FILE", default=None,
-                        help=f"design assumptions, a YAML file with a 'design:' section "
-                             f"(default: {default_config_path('design.yaml')})")
+    common.add_argument(
+        "--config",
+        metavar="FILE",
+        default=None,
+        help=f"design assumptions, a YAML file with a 'design:' section "
+        f"(default: {default_config_path('design.yaml')})",
+    )
     common.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    common.add_argument("--sensing-turns", choices=("maximize", "minimize"), default=None,
-                        help="override the sense of N_cs (eq. 22 maximises it, the text says keep it small)")
+    common.add_argument(
+        "--sensing-turns",
+        choices=("maximize", "minimize"),
+        default=None,
+        help="override the sense of N_cs (eq. 22 maximises it, the text says keep it small)",
+    )
 
-    ev = sub.add_parser("evaluate", parents=[common], help="every objective and constraint of one design",
-                        description="Evaluate one parameter set: every intermediate quantity, the six "
-                                    "objectives of eq. 22 and each constraint with its margin. "
-                                    "Lengths in mm; unspecified ones come from --preset.")
-    ev.add_argument("--preset", choices=sorted(PRESETS), default="selected",
-                    help="Table 1's 'selected' (built) design or the optimiser's 'optimum' (default: selected)")
+    ev = sub.add_parser(
+        "evaluate",
+        parents=[common],
+        help="every objective and constraint of one design",
+        description="Evaluate one parameter set: every intermediate quantity, the six "
+        "objectives of eq. 22 and each constraint with its margin. "
+        "Lengths in mm; unspecified ones come from --preset.",
+    )
+    ev.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="selected",
+        help="Table 1's 'selected' (built) design or the optimiser's 'optimum' (default: selected)",
+    )
     for name in PARAMETER_NAMES:
-        ev.add_argument(f"--{name.replace('_', '-')}-mm", dest=name, type=float, default=None,
-                        metavar="MM", help=f"{name} in mm")
+        ev.add_argument(
+            f"--{name.replace('_', '-')}-mm",
+            dest=name,
+            type=float,
+            default=None,
+            metavar="MM",
+            help=f"{name} in mm",
+        )
     ev.set_defaults(func=cmd_evaluate, command="design evaluate")
 
-    op = sub.add_parser("optimize", parents=[common], help="Pareto front and weighted-sum particle swarm",
-                        description="Pareto front of the six objectives under the constraints "
-                                    "(pymoo NSGA-III) and the weighted-sum optimum (pymoo PSO), "
-                                    "compared with Table 1. Defaults from the config's optimizer section.")
+    op = sub.add_parser(
+        "optimize",
+        parents=[common],
+        help="Pareto front and weighted-sum particle swarm",
+        description="Pareto front of the six objectives under the constraints "
+        "(pymoo NSGA-III) and the weighted-sum optimum (pymoo PSO), "
+        "compared with Table 1. Defaults from the config's optimizer section.",
+    )
     op.add_argument("--seed", type=int, default=None, help="random seed (same seed, same front)")
     op.add_argument("--population", type=int, default=None, help="NSGA-III population")
     op.add_argument("--generations", type=int, default=None, help="NSGA-III generations")
     op.add_argument("--swarm", type=int, default=None, help="PSO swarm size")
     op.add_argument("--iterations", type=int, default=None, help="PSO iterations")
     op.add_argument("--plot", metavar="FILE.png", default=None, help="write a picture of the front")
-    op.add_argument("--front-csv", metavar="FILE", default=None,
-                    help="write the front (parameters in mm, objectives in SI) as CSV")
-    op.add_argument("--no-check", action="store_true",
-                    help="skip the search for designs dominating Table 1's (two more swarms)")
+    op.add_argument(
+        "--front-csv",
+        metavar="FILE",
+        default=None,
+        help="write the front (parameters in mm, objectives in SI) as CSV",
+    )
+    op.add_argument(
+        "--no-check",
+        action="store_true",
+        help="skip the search for designs dominating Table 1's (two more swarms)",
+    )
     op.set_defaults(func=cmd_optimize, command="design optimize")
 
 
 # --------------------------------------------------------------------------------------------------
+
 
 def _config(args) -> DesignConfig:
     from ssgmt_rt.cli import UserError
@@ -134,8 +176,9 @@ def _config(args) -> DesignConfig:
     if args.sensing_turns is not None:
         import dataclasses
 
-        cfg = dataclasses.replace(cfg, objectives=dataclasses.replace(cfg.objectives,
-                                                                      sensing_turns=args.sensing_turns))
+        cfg = dataclasses.replace(
+            cfg, objectives=dataclasses.replace(cfg.objectives, sensing_turns=args.sensing_turns)
+        )
     if cfg.objectives.sensing_turns not in ("maximize", "minimize"):  # pragma: no cover - loader checks
         raise UserError(f"bad sensing_turns {cfg.objectives.sensing_turns!r}")
     return cfg
@@ -151,9 +194,19 @@ def evaluation_to_json(ev: Evaluation) -> dict:
         "params_mm": {k: float(f"{float(v):.12g}") for k, v in ev.params.as_mm().items()},
         "objectives": {n: {"value": float(ev.objectives[n]), "sense": ev.senses[n]} for n in OBJECTIVE_NAMES},
         "quantities": {k: float(v) for k, v in ev.quantities.items()},
-        "constraints": [{"name": c.name, "value": float(c.value), "limit": float(c.limit), "kind": c.kind,
-                         "unit": c.unit, "violation": float(c.violation), "ok": bool(c.satisfied),
-                         "doc": c.doc} for c in ev.constraints],
+        "constraints": [
+            {
+                "name": c.name,
+                "value": float(c.value),
+                "limit": float(c.limit),
+                "kind": c.kind,
+                "unit": c.unit,
+                "violation": float(c.violation),
+                "ok": bool(c.satisfied),
+                "doc": c.doc,
+            }
+            for c in ev.constraints
+        ],
         "feasible": bool(ev.feasible),
     }
 
@@ -180,8 +233,10 @@ def format_evaluation(ev: Evaluation, source: str) -> str:
         op = ">=" if c.kind == "min" else "<="
         status = "ok" if c.satisfied else "VIOLATED"
         margin = -float(c.violation) * 100
-        lines.append(f"  {c.name:<22} {float(c.value) * factor:>10.4g} {op} {float(c.limit) * factor:<10.4g} "
-                     f"{unit:<7} {status:<8} (margin {margin:+.1f} %)")
+        lines.append(
+            f"  {c.name:<22} {float(c.value) * factor:>10.4g} {op} {float(c.limit) * factor:<10.4g} "
+            f"{unit:<7} {status:<8} (margin {margin:+.1f} %)"
+        )
     lines.append("")
     lines.append(f"feasible: {'yes' if ev.feasible else 'no'}")
     return "\n".join(lines)
@@ -210,9 +265,11 @@ def cmd_evaluate(args) -> int:
 
 # --------------------------------------------------------------------------------------------------
 
+
 def _progress(stage: str):
     def report(msg: str) -> None:
         print(f"[design optimize] {stage} {msg}", file=sys.stderr, flush=True)
+
     return report
 
 
@@ -225,7 +282,7 @@ def _positive(name: str, value: int, minimum: int) -> int:
 
 
 def cmd_optimize(args) -> int:
-    require("pymoo", "design", "design optimize")      # the [design] extra, before any work
+    require("pymoo", "design", "design optimize")  # the [design] extra, before any work
     from ssgmt_rt.design.optimize import (
         DesignObjectives,
         add_designs,
@@ -237,8 +294,12 @@ def cmd_optimize(args) -> int:
     cfg = _config(args)
     o = cfg.optimizer
     seed = o.seed if args.seed is None else args.seed
-    population = _positive("population", o.pareto_population if args.population is None else args.population, 8)
-    generations = _positive("generations", o.pareto_generations if args.generations is None else args.generations, 1)
+    population = _positive(
+        "population", o.pareto_population if args.population is None else args.population, 8
+    )
+    generations = _positive(
+        "generations", o.pareto_generations if args.generations is None else args.generations, 1
+    )
     swarm = _positive("swarm", o.pso_swarm if args.swarm is None else args.swarm, 4)
     iterations = _positive("iterations", o.pso_iterations if args.iterations is None else args.iterations, 1)
 
@@ -254,7 +315,9 @@ def cmd_optimize(args) -> int:
     checks = {}
     if not args.no_check:
         for name, point in PRESETS.items():
-            checks[name] = improve_on(obj, point, swarm, iterations, seed, _progress(f"dominance of Table 1 {name}"))
+            checks[name] = improve_on(
+                obj, point, swarm, iterations, seed, _progress(f"dominance of Table 1 {name}")
+            )
     t3 = time.perf_counter()
     n_nsga = len(front)
     front = add_designs(obj, front, np.vstack([best.x_m] + [c.x_m for c in checks.values()]))
@@ -264,9 +327,11 @@ def cmd_optimize(args) -> int:
     if args.plot:
         from ssgmt_rt.design.plot import plot_front
 
-        marked = {"Table 1 selected": (_vector(TABLE1_SELECTED_MM), "tab:red"),
-                  "Table 1 optimum": (_vector(TABLE1_OPTIMUM_MM), "tab:orange"),
-                  "weighted-sum PSO": (best.x_m, "tab:blue")}
+        marked = {
+            "Table 1 selected": (_vector(TABLE1_SELECTED_MM), "tab:red"),
+            "Table 1 optimum": (_vector(TABLE1_OPTIMUM_MM), "tab:orange"),
+            "weighted-sum PSO": (best.x_m, "tab:blue"),
+        }
         try:
             plot_front(args.plot, obj, front, marked)
         except OSError as exc:
@@ -278,8 +343,11 @@ def cmd_optimize(args) -> int:
     if args.json:
         print(json.dumps(_optimize_json(obj, front, best, checks, seed, timing), indent=2))
     else:
-        print(_optimize_text(obj, front, n_nsga, best, checks, seed, population, generations, swarm,
-                             iterations, timing))
+        print(
+            _optimize_text(
+                obj, front, n_nsga, best, checks, seed, population, generations, swarm, iterations, timing
+            )
+        )
         if args.plot:
             print(f"plot: {args.plot}")
         if args.front_csv:
@@ -326,77 +394,111 @@ def _optimize_json(obj, front, best, checks, seed, timing) -> dict:
         "senses": obj.senses,
         "weights": dict(zip(OBJECTIVE_NAMES, obj.weights.tolist())),
         "reference_mm": obj.reference_mm,
-        "front": {"n": len(front), "n_evaluations": front.n_evaluations,
-                  "params_mm": (front.x_m * 1e3).tolist(), "objectives": front.objectives.tolist(),
-                  "objective_names": list(OBJECTIVE_NAMES), "param_names": list(PARAMETER_NAMES)},
-        "weighted_sum": {"params_mm": dict(zip(PARAMETER_NAMES, (best.x_m * 1e3).tolist())),
-                         "objectives": dict(zip(OBJECTIVE_NAMES, best.objectives.tolist())),
-                         "J": best.weighted_sum, "feasible": best.feasible,
-                         "n_evaluations": best.n_evaluations},
-        "table1": {name: {"params_mm": PRESETS[name],
-                          "dominated": c.worst_gain > 0 and c.feasible,
-                          "worst_gain": c.worst_gain,
-                          "gains": dict(zip(OBJECTIVE_NAMES, c.gains.tolist())),
-                          "dominating_params_mm": dict(zip(PARAMETER_NAMES, (c.x_m * 1e3).tolist()))}
-                   for name, c in checks.items()},
+        "front": {
+            "n": len(front),
+            "n_evaluations": front.n_evaluations,
+            "params_mm": (front.x_m * 1e3).tolist(),
+            "objectives": front.objectives.tolist(),
+            "objective_names": list(OBJECTIVE_NAMES),
+            "param_names": list(PARAMETER_NAMES),
+        },
+        "weighted_sum": {
+            "params_mm": dict(zip(PARAMETER_NAMES, (best.x_m * 1e3).tolist())),
+            "objectives": dict(zip(OBJECTIVE_NAMES, best.objectives.tolist())),
+            "J": best.weighted_sum,
+            "feasible": best.feasible,
+            "n_evaluations": best.n_evaluations,
+        },
+        "table1": {
+            name: {
+                "params_mm": PRESETS[name],
+                "dominated": c.worst_gain > 0 and c.feasible,
+                "worst_gain": c.worst_gain,
+                "gains": dict(zip(OBJECTIVE_NAMES, c.gains.tolist())),
+                "dominating_params_mm": dict(zip(PARAMETER_NAMES, (c.x_m * 1e3).tolist())),
+            }
+            for name, c in checks.items()
+        },
         "timing_s": timing,
     }
 
 
-def _optimize_text(obj, front, n_nsga, best, checks, seed, population, generations, swarm, iterations,
-                   timing) -> str:
+def _optimize_text(
+    obj, front, n_nsga, best, checks, seed, population, generations, swarm, iterations, timing
+) -> str:
     lines = []
     w = ", ".join(f"{n} {v:g}" for n, v in zip(OBJECTIVE_NAMES, obj.weights))
-    lines.append(f"seed {seed}; N_cs is {obj.senses['n_cs']}d; objectives normalised by Table 1 selected; "
-                 f"weights: {w}")
+    lines.append(
+        f"seed {seed}; N_cs is {obj.senses['n_cs']}d; objectives normalised by Table 1 selected; weights: {w}"
+    )
     lines.append("")
-    lines.append(f"Pareto front (NSGA-III, population {population}, {generations} generations, "
-                 f"{front.n_evaluations} evaluations, {timing['pareto_s']:.1f} s): {len(front)} feasible "
-                 f"non-dominated designs (NSGA-III's {n_nsga}, merged with the swarms' results below)")
+    lines.append(
+        f"Pareto front (NSGA-III, population {population}, {generations} generations, "
+        f"{front.n_evaluations} evaluations, {timing['pareto_s']:.1f} s): {len(front)} feasible "
+        f"non-dominated designs (NSGA-III's {n_nsga}, merged with the swarms' results below)"
+    )
     if len(front):
         lines.append(f"  {'':<8} {'min':>9} {'max':>9}")
         for i, n in enumerate(PARAMETER_NAMES):
-            lines.append(f"  {n + ' mm':<8} {front.x_m[:, i].min() * 1e3:>9.3f} {front.x_m[:, i].max() * 1e3:>9.3f}")
+            lines.append(
+                f"  {n + ' mm':<8} {front.x_m[:, i].min() * 1e3:>9.3f} {front.x_m[:, i].max() * 1e3:>9.3f}"
+            )
         for i, n in enumerate(OBJECTIVE_NAMES):
             _, unit, factor, fmt = OBJECTIVE_DISPLAY[n]
             lo, hi = front.objectives[:, i].min() * factor, front.objectives[:, i].max() * factor
             lines.append(f"  {n:<8} {lo:>9.4g} {hi:>9.4g} {unit}")
         j = obj.weighted(front.normalised)
         k = int(np.argmin(j))
-        lines.append(f"  best weighted sum on the front: J = {j[k]:+.4f} at "
-                     + " ".join(f"{n} {v * 1e3:.3f}" for n, v in zip(PARAMETER_NAMES, front.x_m[k])))
+        lines.append(
+            f"  best weighted sum on the front: J = {j[k]:+.4f} at "
+            + " ".join(f"{n} {v * 1e3:.3f}" for n, v in zip(PARAMETER_NAMES, front.x_m[k]))
+        )
     lines.append("")
     state = "feasible" if best.feasible else "INFEASIBLE"
-    lines.append(f"weighted-sum optimum (PSO, swarm {swarm}, {iterations} iterations, {best.n_evaluations} "
-                 f"evaluations, {timing['pso_s']:.1f} s): J = {best.weighted_sum:+.4f}, {state}")
+    lines.append(
+        f"weighted-sum optimum (PSO, swarm {swarm}, {iterations} iterations, {best.n_evaluations} "
+        f"evaluations, {timing['pso_s']:.1f} s): J = {best.weighted_sum:+.4f}, {state}"
+    )
     lines.append(f"  {'mm':<8} {'PSO':>9} {'Table1 opt':>11} {'diff':>8} {'selected':>9}")
     for i, n in enumerate(PARAMETER_NAMES):
         v = best.x_m[i] * 1e3
-        lines.append(f"  {n:<8} {v:>9.3f} {TABLE1_OPTIMUM_MM[n]:>11g} "
-                     f"{(v - TABLE1_OPTIMUM_MM[n]) / TABLE1_OPTIMUM_MM[n] * 100:>+7.1f}% {TABLE1_SELECTED_MM[n]:>9g}")
+        lines.append(
+            f"  {n:<8} {v:>9.3f} {TABLE1_OPTIMUM_MM[n]:>11g} "
+            f"{(v - TABLE1_OPTIMUM_MM[n]) / TABLE1_OPTIMUM_MM[n] * 100:>+7.1f}% {TABLE1_SELECTED_MM[n]:>9g}"
+        )
     ev_opt = evaluate(DesignParams.from_mm(TABLE1_OPTIMUM_MM), obj.config)
     ev_sel = evaluate(DesignParams.from_mm(TABLE1_SELECTED_MM), obj.config)
     lines.append(f"  {'':<8} {'PSO':>9} {'Table1 opt':>11} {'':>8} {'selected':>9}")
     for i, n in enumerate(OBJECTIVE_NAMES):
         _, unit, factor, fmt = OBJECTIVE_DISPLAY[n]
-        lines.append(f"  {n:<8} {best.objectives[i] * factor:>9.4g} {float(ev_opt.objectives[n]) * factor:>11.4g} "
-                     f"{'':>8} {float(ev_sel.objectives[n]) * factor:>9.4g} {unit}")
-    j_opt, j_sel = (float(obj.weighted(obj.normalised(_vector(p)[None, :])[0])[0])
-                    for p in (TABLE1_OPTIMUM_MM, TABLE1_SELECTED_MM))
+        lines.append(
+            f"  {n:<8} {best.objectives[i] * factor:>9.4g} {float(ev_opt.objectives[n]) * factor:>11.4g} "
+            f"{'':>8} {float(ev_sel.objectives[n]) * factor:>9.4g} {unit}"
+        )
+    j_opt, j_sel = (
+        float(obj.weighted(obj.normalised(_vector(p)[None, :])[0])[0])
+        for p in (TABLE1_OPTIMUM_MM, TABLE1_SELECTED_MM)
+    )
     lines.append(f"  J: PSO {best.weighted_sum:+.4f}, Table 1 optimum {j_opt:+.4f}, selected {j_sel:+.4f}")
     if checks:
         lines.append("")
-        lines.append(f"is Table 1 Pareto-optimal here? (search for a design better in all six objectives, "
-                     f"{timing['checks_s']:.1f} s)")
+        lines.append(
+            f"is Table 1 Pareto-optimal here? (search for a design better in all six objectives, "
+            f"{timing['checks_s']:.1f} s)"
+        )
         for name, c in checks.items():
             if c.feasible and c.worst_gain > 0:
                 verdict = f"dominated: every objective at least {c.worst_gain * 100:.2f} % better at"
             else:
                 verdict = f"not dominated (best uniform gain {c.worst_gain * 100:+.2f} %) nearest"
-            lines.append(f"  {name:<9} {verdict} "
-                         + " ".join(f"{n} {v * 1e3:.3f}" for n, v in zip(PARAMETER_NAMES, c.x_m)))
-            lines.append("            gains: " + ", ".join(f"{n} {g * 100:+.1f} %"
-                                                         for n, g in zip(OBJECTIVE_NAMES, c.gains)))
+            lines.append(
+                f"  {name:<9} {verdict} "
+                + " ".join(f"{n} {v * 1e3:.3f}" for n, v in zip(PARAMETER_NAMES, c.x_m))
+            )
+            lines.append(
+                "            gains: "
+                + ", ".join(f"{n} {g * 100:+.1f} %" for n, g in zip(OBJECTIVE_NAMES, c.gains))
+            )
     return "\n".join(lines)
 
 

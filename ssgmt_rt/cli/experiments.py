@@ -28,10 +28,14 @@ def register(sub, parent) -> None:
 
 # -- characterize -----------------------------------------------------------------------------------
 
+
 def _register_characterize(subparsers, parent) -> None:
-    p = subparsers.add_parser("characterize", parents=[parent],
-                              help="run the paper's rig experiments on the simulated rig",
-                              description=characterize.__doc__.split("\n\n")[0])
+    p = subparsers.add_parser(
+        "characterize",
+        parents=[parent],
+        help="run the paper's rig experiments on the simulated rig",
+        description=characterize.__doc__.split("\n\n")[0],
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="DIR", default=None, help="write PNG figures into DIR")
     p.set_defaults(func=cmd_characterize)
@@ -53,6 +57,7 @@ def cmd_characterize(args) -> int:
 
 
 # -- simulate, compare ------------------------------------------------------------------------------
+
 
 def _progress_printer(prefix: str) -> simulate.Progress:
     last = {"label": None, "t": 0.0}
@@ -104,32 +109,46 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"scenario": scenario.name, "modes": rows}))
         return 0
-    print(f"scenario {scenario.name} at {scenario.rig.temperature_c} °C, "
-          f"{scenario.trajectory.get('kind')} trajectory (scored after {scenario.score_after_s} s)")
-    print(f"{'mode':<16} {'RMS µm':>8} {'RRMS %':>8} {'NRMSE_pp %':>11} {'max|e| µm':>10} {'sensed RMS µm':>14} "
-          f"{'aligned µm':>11}")
+    print(
+        f"scenario {scenario.name} at {scenario.rig.temperature_c} °C, "
+        f"{scenario.trajectory.get('kind')} trajectory (scored after {scenario.score_after_s} s)"
+    )
+    print(
+        f"{'mode':<16} {'RMS µm':>8} {'RRMS %':>8} {'NRMSE_pp %':>11} {'max|e| µm':>10} {'sensed RMS µm':>14} "
+        f"{'aligned µm':>11}"
+    )
     for r in rows:
-        print(f"{r['mode']:<16} {r['rms_um']:8.3f} {r['rrms_pct']:8.2f} {r['nrmse_pp_pct']:11.2f} "
-              f"{r['max_abs_err_um']:10.3f} {r['sensed_rms_err_um']:14.3f} {r['sensed_rms_err_aligned_um']:11.3f}")
+        print(
+            f"{r['mode']:<16} {r['rms_um']:8.3f} {r['rrms_pct']:8.2f} {r['nrmse_pp_pct']:11.2f} "
+            f"{r['max_abs_err_um']:10.3f} {r['sensed_rms_err_um']:14.3f} {r['sensed_rms_err_aligned_um']:11.3f}"
+        )
     return 0
 
 
 def _register_simulate(sub, parent) -> None:
-    p = sub.add_parser("simulate", parents=[parent],
-                       help="run a scenario on the simulated rig in simulated time and score it")
+    p = sub.add_parser(
+        "simulate",
+        parents=[parent],
+        help="run a scenario on the simulated rig in simulated time and score it",
+    )
     p.add_argument("scenario", help="scenario YAML (see config/scenarios/)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
-    p.add_argument("--plot", metavar="PNG", type=output_file(),
-                   help="draw desired vs true vs sensed and the error")
+    p.add_argument(
+        "--plot", metavar="PNG", type=output_file(), help="draw desired vs true vs sensed and the error"
+    )
     p.add_argument("--mode", choices=MODES, help="override the scenario's mode")
-    p.add_argument("--calibration", metavar="FILE", type=input_file(1 << 30),
-                   help="use this parameter file (not auto)")
+    p.add_argument(
+        "--calibration", metavar="FILE", type=input_file(1 << 30), help="use this parameter file (not auto)"
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
-    p.add_argument("--archive", metavar="DIR", default=None,
-                   help="also write the run to the archive in DIR (a run file, `ssgmt runs`)")
+    p.add_argument(
+        "--archive",
+        metavar="DIR",
+        default=None,
+        help="also write the run to the archive in DIR (a run file, `ssgmt runs`)",
+    )
     p.set_defaults(func=cmd_simulate)
-    c = sub.add_parser("compare", parents=[parent],
-                       help="run a scenario in every mode and print one table")
+    c = sub.add_parser("compare", parents=[parent], help="run a scenario in every mode and print one table")
     c.add_argument("scenario")
     c.add_argument("--json", action="store_true")
     c.add_argument("-q", "--quiet", action="store_true")
@@ -138,16 +157,24 @@ def _register_simulate(sub, parent) -> None:
 
 # -- resolution ------------------------------------------------------------------------------------
 
+
 def _register_resolution(subparsers, parent) -> None:
-    p = subparsers.add_parser("resolution", parents=[parent],
-                              help="self-sensing vs laser on a 45 nm open-loop staircase (Fig. 9)",
-                              description=resolution.__doc__.split("\n\n")[0])
+    p = subparsers.add_parser(
+        "resolution",
+        parents=[parent],
+        help="self-sensing vs laser on a 45 nm open-loop staircase (Fig. 9)",
+        description=resolution.__doc__.split("\n\n")[0],
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="PNG", default=None, help="draw the staircase and the errors")
     p.add_argument("--seed", type=int, default=None, help="simulated rig only: override rig.seed")
-    p.add_argument("--time-constant-s", type=float, default=None,
-                   help="override resolution.lockin.time_constant_s (settle_s then follows: at "
-                        "least 10 TC, unless the file sets it)")
+    p.add_argument(
+        "--time-constant-s",
+        type=float,
+        default=None,
+        help="override resolution.lockin.time_constant_s (settle_s then follows: at "
+        "least 10 TC, unless the file sets it)",
+    )
     p.add_argument("--order", type=int, default=None, help="override resolution.lockin.order")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_resolution)

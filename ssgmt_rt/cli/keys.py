@@ -15,8 +15,15 @@ import json
 from pathlib import Path
 
 from ssgmt_rt.config import ConfigError, load_section, read_yaml
-from ssgmt_rt.service.security import (OBSERVER, ROLES, SERVER, SecurityConfig, allow_key, generate_keys,
-                               list_keys)
+from ssgmt_rt.service.security import (
+    OBSERVER,
+    ROLES,
+    SERVER,
+    SecurityConfig,
+    allow_key,
+    generate_keys,
+    list_keys,
+)
 
 
 def keys_dir_of(args) -> Path:
@@ -32,17 +39,26 @@ def keys_dir_of(args) -> Path:
 def register(subparsers, parent) -> None:
     from ssgmt_rt.cli import input_file
 
-    p = subparsers.add_parser("keys", help="CurveZMQ keys for TCP access (roles)",
-                              description=__doc__.split("\n\n")[0])
+    p = subparsers.add_parser(
+        "keys", help="CurveZMQ keys for TCP access (roles)", description=__doc__.split("\n\n")[0]
+    )
     sub = p.add_subparsers(dest="keys_command", metavar="ACTION")
     sub.required = True
-    dir_help = "key directory (default: security.keys_dir of --config, $SSGMT_KEYS_DIR, ~/.config/ssgmt-rt/keys)"
+    dir_help = (
+        "key directory (default: security.keys_dir of --config, $SSGMT_KEYS_DIR, ~/.config/ssgmt-rt/keys)"
+    )
 
-    g = sub.add_parser("generate", parents=[parent], help="make a key pair (the server's, or a client's in a role)")
+    g = sub.add_parser(
+        "generate", parents=[parent], help="make a key pair (the server's, or a client's in a role)"
+    )
     g.add_argument("name", help="'server' (with --role server) or the client's name")
     g.add_argument("--dir", default=None, help=dir_help)
-    g.add_argument("--role", default=OBSERVER, choices=ROLES + (SERVER,),
-                   help="observer (telemetry, status: the default), operator (commands), or server")
+    g.add_argument(
+        "--role",
+        default=OBSERVER,
+        choices=ROLES + (SERVER,),
+        help="observer (telemetry, status: the default), operator (commands), or server",
+    )
     g.add_argument("--force", action="store_true", help="replace existing files")
     g.set_defaults(func=run_generate)
 
@@ -64,7 +80,7 @@ def run_generate(args) -> int:
     d = keys_dir_of(args)
     role = args.role
     if args.name == "server" and role == OBSERVER:
-        role = SERVER                          # `ssgmt keys generate server`
+        role = SERVER  # `ssgmt keys generate server`
     k = generate_keys(args.name, d, role, force=args.force)
     if k.role == SERVER:
         print(f"generated the server key pair in {d}")
@@ -92,9 +108,21 @@ def run_list(args) -> int:
         raise ConfigError("--dir", f"{d}: no such key directory (ssgmt keys generate server --dir {d})")
     entries = list_keys(d)
     if args.json:
-        print(json.dumps([{"role": e.role, "name": e.name, "public_key": e.public_key,
-                           "path": str(e.path), "secret": e.secret, "problem": e.problem}
-                          for e in entries]))
+        print(
+            json.dumps(
+                [
+                    {
+                        "role": e.role,
+                        "name": e.name,
+                        "public_key": e.public_key,
+                        "path": str(e.path),
+                        "secret": e.secret,
+                        "problem": e.problem,
+                    }
+                    for e in entries
+                ]
+            )
+        )
         return 0
     print(f"keys in {d}")
     if not entries:

@@ -57,15 +57,17 @@ def cmd_opcua(args) -> int:
     from ssgmt_rt.config import ConfigError, read_file_bytes
     from ssgmt_rt.opcua.server import Bridge
 
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
     if not args.verbose:
         logging.getLogger("asyncua").setLevel(logging.ERROR)
     users = load_users(users_path) if users_path is not None else {}
     certs = {}
     for name, entry in cfg.user_certificates.items():
-        raw = read_file_bytes(_path(base, entry["certificate"]), f"opcua.user_certificates.{name}",
-                              1 << 20)
+        raw = read_file_bytes(_path(base, entry["certificate"]), f"opcua.user_certificates.{name}", 1 << 20)
         if raw.lstrip().startswith(b"-----BEGIN"):
             from cryptography import x509
             from cryptography.hazmat.primitives.serialization import Encoding
@@ -94,12 +96,23 @@ def cmd_opcua(args) -> int:
 def register(subparsers, parent) -> None:
     from ssgmt_rt.cli import input_file
 
-    p = subparsers.add_parser("opcua", help="an OPC UA server over the axes of a fleet file "
-                                            "(pip install 'ssgmt-rt[opcua]'; docs/OPCUA.md)")
-    p.add_argument("--fleet", default=None, metavar="FILE", type=input_file(1 << 20),
-                   help="the fleet file with its opcua: section (default: config/fleet.yaml)")
-    p.add_argument("--add-user", default=None, metavar="NAME",
-                   help="add (or replace) a password user in opcua.users_file, then exit")
+    p = subparsers.add_parser(
+        "opcua",
+        help="an OPC UA server over the axes of a fleet file (pip install 'ssgmt-rt[opcua]'; docs/OPCUA.md)",
+    )
+    p.add_argument(
+        "--fleet",
+        default=None,
+        metavar="FILE",
+        type=input_file(1 << 20),
+        help="the fleet file with its opcua: section (default: config/fleet.yaml)",
+    )
+    p.add_argument(
+        "--add-user",
+        default=None,
+        metavar="NAME",
+        help="add (or replace) a password user in opcua.users_file, then exit",
+    )
     p.add_argument("--role", choices=("observer", "operator"), default=None)
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     p.set_defaults(func=cmd_opcua)

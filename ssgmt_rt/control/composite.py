@@ -32,7 +32,7 @@ __all__ = ["MODES", "ControlParams", "CompositeController", "SensorError"]
 MODES = ("open_loop", "feedforward", "hybrid", "hybrid_feedback")
 COORDINATES = ("tared", "absolute")
 _BAD_FLAGS = Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED | Flag.IO_ERROR
-_BAD_FLAGS_INT = int(_BAD_FLAGS)       # the per-tick test in plain ints (enum operators cost ~0.6 µs)
+_BAD_FLAGS_INT = int(_BAD_FLAGS)  # the per-tick test in plain ints (enum operators cost ~0.6 µs)
 
 
 class SensorError(RuntimeError):
@@ -54,7 +54,7 @@ class ControlParams:
     tau_c_um2: float = field(default=1.0, metadata=bounds(gt=0))
     adapt_g: bool = True
     adapt_c: bool = True
-    bias_tap: bool = True                      # C and Ĝ learn a constant (operating-point handling)
+    bias_tap: bool = True  # C and Ĝ learn a constant (operating-point handling)
     bias_value_um: float = field(default=10.0, metadata=bounds(gt=0))
     c_init: str = field(default="inverse", metadata=bounds(choices=("inverse", "impulse")))
     # feedback term of hybrid_feedback (µm of H⁻¹ input per µm of error; per second)
@@ -68,7 +68,7 @@ class ControlParams:
     stroke_min_um: float | None = None
     stroke_max_um: float | None = None
     max_trajectory_slew_um_per_s: float = field(default=5000.0, metadata=bounds(gt=0))
-    manual_current_a: float | None = None      # open_loop: command this current
+    manual_current_a: float | None = None  # open_loop: command this current
     sensing_delay_ticks: float | None = field(default=None, metadata=bounds(ge=0, le=50))
     max_bad_samples: int = field(default=5, metadata=bounds(ge=1))
     # displacement coordinate: "tared" (above the rest position at the present temperature) or
@@ -81,22 +81,33 @@ class ControlParams:
     # the load (control/force.py, where the parameter file has a load model): its estimate
     # corrects the sensed displacement and goes forward through the calibrated compliance
     load_compensation: bool = True
-    force_in_loop: bool = False                # a lab dynamometer's force (sample.force_n) instead
+    force_in_loop: bool = False  # a lab dynamometer's force (sample.force_n) instead
     load_gate_n: float = field(default=10.0, metadata=bounds(gt=0, le=1000))
     force_filter_s: float = field(default=0.002, metadata=bounds(ge=0, le=1))
 
     def validate(self) -> None:
-        if self.current_min_a is not None and self.current_max_a is not None \
-                and not self.current_max_a > self.current_min_a:
-            raise ConfigError("current_max_a", f"must be > current_min_a ({self.current_min_a}), "
-                                               f"got {self.current_max_a}")
-        if self.stroke_min_um is not None and self.stroke_max_um is not None \
-                and not self.stroke_max_um > self.stroke_min_um:
-            raise ConfigError("stroke_max_um", f"must be > stroke_min_um ({self.stroke_min_um}), "
-                                               f"got {self.stroke_max_um}")
+        if (
+            self.current_min_a is not None
+            and self.current_max_a is not None
+            and not self.current_max_a > self.current_min_a
+        ):
+            raise ConfigError(
+                "current_max_a", f"must be > current_min_a ({self.current_min_a}), got {self.current_max_a}"
+            )
+        if (
+            self.stroke_min_um is not None
+            and self.stroke_max_um is not None
+            and not self.stroke_max_um > self.stroke_min_um
+        ):
+            raise ConfigError(
+                "stroke_max_um", f"must be > stroke_min_um ({self.stroke_min_um}), got {self.stroke_max_um}"
+            )
         if self.thermal_fault_c < self.thermal_extrapolate_c:
-            raise ConfigError("thermal_fault_c", f"must be >= thermal_extrapolate_c "
-                                                 f"({self.thermal_extrapolate_c}), got {self.thermal_fault_c}")
+            raise ConfigError(
+                "thermal_fault_c",
+                f"must be >= thermal_extrapolate_c "
+                f"({self.thermal_extrapolate_c}), got {self.thermal_fault_c}",
+            )
 
 
 class CompositeController:
@@ -104,13 +115,23 @@ class CompositeController:
 
     MODES = MODES
 
-    def __init__(self, models: ControlModels, params: ControlParams | None = None, period_s: float = 1e-3, *,
-                 rig_current_limit_a: float | None = None, rig_stroke_um: float | None = None):
+    def __init__(
+        self,
+        models: ControlModels,
+        params: ControlParams | None = None,
+        period_s: float = 1e-3,
+        *,
+        rig_current_limit_a: float | None = None,
+        rig_stroke_um: float | None = None,
+    ):
         if not (period_s > 0 and math.isfinite(period_s)):
             raise ValueError(f"period_s must be > 0, got {period_s}")
         if abs(models.period_s - period_s) > 1e-9:
-            raise ConfigError("period_s", f"the models were calibrated at a {models.period_s * 1e3:g} ms "
-                                          f"period, the loop runs at {period_s * 1e3:g} ms: re-calibrate")
+            raise ConfigError(
+                "period_s",
+                f"the models were calibrated at a {models.period_s * 1e3:g} ms "
+                f"period, the loop runs at {period_s * 1e3:g} ms: re-calibrate",
+            )
         self.models = models
         self.period_s = float(period_s)
         self._rig_current_limit_a = rig_current_limit_a
@@ -130,8 +151,13 @@ class CompositeController:
         # reference; the first covariate, if any)
         n_lv = len(self._inverse)
         self._inv_z, self._inv_packed = pack_levels(self._inverse)
-        self._inv_cov = np.array([(m.cov_weights[0], m.cov_ref[0]) if (m.n_covariates and single) else (0.0, 0.0)
-                                  for m in self._inverse], dtype=float).reshape(n_lv, 2)
+        self._inv_cov = np.array(
+            [
+                (m.cov_weights[0], m.cov_ref[0]) if (m.n_covariates and single) else (0.0, 0.0)
+                for m in self._inverse
+            ],
+            dtype=float,
+        ).reshape(n_lv, 2)
         #: each level's play state (views of the rows above, as PIModel.initial_state gives them)
         self._inv_state = [self._inv_z[k, : m.n_operators] for k, m in enumerate(self._inverse)]
         self._inv_out = np.zeros(n_lv)
@@ -145,11 +171,12 @@ class CompositeController:
         self._traj_t0: float | None = None
         self._d_op = 0.0
         self._fresh = False
-        self._o = 0.0                       # absolute − tared coordinate at the last temperature
+        self._o = 0.0  # absolute − tared coordinate at the last temperature
         self._loads = [lv.load for lv in models.levels]
-        self._has_load = all(m is not None for m in self._loads) and \
-            len({m.input_names for m in self._loads}) == 1
-        if self._has_load:                  # the load model's inputs of a sample, in one call
+        self._has_load = (
+            all(m is not None for m in self._loads) and len({m.input_names for m in self._loads}) == 1
+        )
+        if self._has_load:  # the load model's inputs of a sample, in one call
             lget = operator.attrgetter(*(INPUT_FIELDS[n] for n in self._loads[0].input_names))
             self._load_inputs = lget if len(self._loads[0].input_names) > 1 else (lambda s: (lget(s),))
         self._thermal: ThermalCoordinate | None = None
@@ -158,9 +185,15 @@ class CompositeController:
 
     # ------------------------------------------------------------------ construction helpers
     @classmethod
-    def from_models(cls, models: ControlModels, period_s: float = 1e-3, *,
-                    rig_current_limit_a: float | None = None, rig_stroke_um: float | None = None,
-                    **params: Any) -> "CompositeController":
+    def from_models(
+        cls,
+        models: ControlModels,
+        period_s: float = 1e-3,
+        *,
+        rig_current_limit_a: float | None = None,
+        rig_stroke_um: float | None = None,
+        **params: Any,
+    ) -> "CompositeController":
         p = load_section(ControlParams, params, "control")
         return cls(models, p, period_s, rig_current_limit_a=rig_current_limit_a, rig_stroke_um=rig_stroke_um)
 
@@ -169,8 +202,14 @@ class CompositeController:
         return cls.from_models(load_models(path), period_s, **kw)
 
     @classmethod
-    def from_config(cls, models: ControlModels, mapping: Mapping[str, Any] | None, period_s: float = 1e-3,
-                    prefix: str = "control", **kw: Any) -> "CompositeController":
+    def from_config(
+        cls,
+        models: ControlModels,
+        mapping: Mapping[str, Any] | None,
+        period_s: float = 1e-3,
+        prefix: str = "control",
+        **kw: Any,
+    ) -> "CompositeController":
         """From a ``control:`` configuration section (ConfigError naming ``prefix.key``)."""
         return cls(models, load_section(ControlParams, mapping, prefix), period_s, **kw)
 
@@ -196,17 +235,24 @@ class CompositeController:
         thermal: ThermalCoordinate | None = None
         if p.coordinate == "absolute":
             try:
-                thermal = ThermalCoordinate.from_models(m, reference_c=p.reference_temperature_c,
-                                                        extrapolate_c=p.thermal_extrapolate_c,
-                                                        fault_c=p.thermal_fault_c)
+                thermal = ThermalCoordinate.from_models(
+                    m,
+                    reference_c=p.reference_temperature_c,
+                    extrapolate_c=p.thermal_extrapolate_c,
+                    fault_c=p.thermal_fault_c,
+                )
             except ValueError as exc:
                 raise ConfigError("control.reference_temperature_c", str(exc)) from None
             if thermal is None:
-                raise ConfigError("control.coordinate", "absolute needs a parameter file with the "
-                                                        "rest positions (tares): re-run ssgmt calibrate")
+                raise ConfigError(
+                    "control.coordinate",
+                    "absolute needs a parameter file with the rest positions (tares): re-run ssgmt calibrate",
+                )
         if p.force_in_loop and not self._has_load:
-            raise ConfigError("control.force_in_loop", "needs a parameter file with a load calibration "
-                                                       "(ssgmt calibrate --load --merge FILE)")
+            raise ConfigError(
+                "control.force_in_loop",
+                "needs a parameter file with a load calibration (ssgmt calibrate --load --merge FILE)",
+            )
         self._thermal = thermal
         if thermal is None:
             self._o = 0.0
@@ -214,7 +260,10 @@ class CompositeController:
         self.mode = p.mode
         self._load_on = self._has_load and p.load_compensation
         if self._has_load:
-            sig = [float((m.fit or {}).get("force_rms_err_unloaded_n") or p.load_gate_n / 3.0) for m in self._loads]
+            sig = [
+                float((m.fit or {}).get("force_rms_err_unloaded_n") or p.load_gate_n / 3.0)
+                for m in self._loads
+            ]
             self._gate_lo = [2.0 * s_ for s_ in sig]
             self._gate_hi = [max(p.load_gate_n, 4.0 * s_) for s_ in sig]
         self._load_w = 0.0
@@ -227,16 +276,24 @@ class CompositeController:
         self._preview_s = p.preview_ticks * self.period_s
         self._ff_preview_s = p.ff_preview_ticks * self.period_s
         self._ki_dt = p.ki_per_s * self.period_s
-        self.limits = TrajectoryLimits(self._smin + self._o, self._smax + self._o,
-                                       p.max_trajectory_slew_um_per_s,
-                                       slew_key="control.max_trajectory_slew_um_per_s")
+        self.limits = TrajectoryLimits(
+            self._smin + self._o,
+            self._smax + self._o,
+            p.max_trajectory_slew_um_per_s,
+            slew_key="control.max_trajectory_slew_um_per_s",
+        )
 
     def params(self) -> dict:
         out = to_mapping(self.p)
-        out["effective"] = {"current_min_a": self._cmin, "current_max_a": self._cmax,
-                            "stroke_min_um": self._smin, "stroke_max_um": self._smax,
-                            "sensing_delay_ticks": self._delay, "load_model": self._has_load,
-                            "coordinate_offset_um": self._o}
+        out["effective"] = {
+            "current_min_a": self._cmin,
+            "current_max_a": self._cmax,
+            "stroke_min_um": self._smin,
+            "stroke_max_um": self._smax,
+            "sensing_delay_ticks": self._delay,
+            "load_model": self._has_load,
+            "coordinate_offset_um": self._o,
+        }
         if self._thermal is not None:
             out["effective"]["thermal_range_c"] = list(self._thermal.range_c)
         return out
@@ -258,8 +315,13 @@ class CompositeController:
         g.set_step(new.mu_g, new.tau_g_um2)
         c.set_step(new.mu_c, new.tau_c_um2)
         # C's and Ĝ's start depends on these: begin again from the calibrated filters
-        if (new.bias_tap, new.bias_value_um, new.c_init, new.preview_ticks, new.sensing_delay_ticks) != \
-                (old.bias_tap, old.bias_value_um, old.c_init, old.preview_ticks, old.sensing_delay_ticks):
+        if (new.bias_tap, new.bias_value_um, new.c_init, new.preview_ticks, new.sensing_delay_ticks) != (
+            old.bias_tap,
+            old.bias_value_um,
+            old.c_init,
+            old.preview_ticks,
+            old.sensing_delay_ticks,
+        ):
             self.reset_state()
         return self.params()
 
@@ -273,8 +335,13 @@ class CompositeController:
         self._integ = 0.0
 
     # ------------------------------------------------------------------ trajectory
-    def set_trajectory(self, traj: Trajectory | Mapping[str, Any] | None, start_s: float | None = None,
-                       *, default_duration_s: float | None = None) -> None:
+    def set_trajectory(
+        self,
+        traj: Trajectory | Mapping[str, Any] | None,
+        start_s: float | None = None,
+        *,
+        default_duration_s: float | None = None,
+    ) -> None:
         """Validate and start ``traj`` (a Trajectory or a mapping); ``None`` holds the sensed position."""
         if traj is None:
             self._traj = None
@@ -295,7 +362,7 @@ class CompositeController:
         self._d_op = new_op
         self._traj = traj
         self._traj_t0 = start_s
-        self._fresh = True          # the first step fills C's past previews (it knows the time then)
+        self._fresh = True  # the first step fills C's past previews (it knows the time then)
 
     def _fill_previews(self, tt: float) -> None:
         """C's regressor as if the trajectory had been running (a smooth start at trajectory time tt)."""
@@ -317,8 +384,13 @@ class CompositeController:
         self.g_hat = GHatIdentifier(m.g_fir, p.mu_g, p.tau_g_um2, bias=p.bias_tap, bias_value=p.bias_value_um)
         dc = float(m.g_fir.sum())
         if p.c_init == "inverse":
-            w0 = delayed_inverse_fir(m.g_fir, k, p.preview_ticks + self._delay, period_s=self.period_s,
-                                     band_hz=min(100.0, 0.2 / self.period_s))
+            w0 = delayed_inverse_fir(
+                m.g_fir,
+                k,
+                p.preview_ticks + self._delay,
+                period_s=self.period_s,
+                band_hz=min(100.0, 0.2 / self.period_s),
+            )
         else:
             w0 = unit_impulse_inverse(k, dc if abs(dc) > 1e-6 else 1.0)
         self.c = FxNLMSController(w0, p.mu_c, p.tau_c_um2, bias=p.bias_tap, bias_value=p.bias_value_um)
@@ -333,10 +405,10 @@ class CompositeController:
         self.last_current_a = math.nan
         self.last_temperature_c = math.nan
         self.last_saturated = False
-        self.last_force_n = 0.0            # self-sensed load, filtered (N); 0 without a load model
-        self.last_force_used_n = 0.0       # the load fed forward (the dynamometer's with force_in_loop)
+        self.last_force_n = 0.0  # self-sensed load, filtered (N); 0 without a load model
+        self.last_force_used_n = 0.0  # the load fed forward (the dynamometer's with force_in_loop)
         self.last_thermal_state = "ok"
-        self.thermal_warnings = 0          # ticks in the "warning" band
+        self.thermal_warnings = 0  # ticks in the "warning" band
         self.bad_samples = 0
         self.ticks = 0
         if self._traj is not None:
@@ -345,8 +417,12 @@ class CompositeController:
             self._start(traj, t0)
 
     def weights(self) -> dict:
-        return {"g": self.g_hat.weights.tolist(), "c": self.c.weights.tolist(),
-                "g_bias": self.g_hat.bias_weight, "c_bias": self.c.bias_weight}
+        return {
+            "g": self.g_hat.weights.tolist(),
+            "c": self.c.weights.tolist(),
+            "g_bias": self.g_hat.bias_weight,
+            "c_bias": self.c.bias_weight,
+        }
 
     def weights_view(self) -> tuple[np.ndarray, np.ndarray]:
         """(Ĝ taps, C taps): live arrays, not copies (for telemetry that copies them itself)."""
@@ -384,20 +460,24 @@ class CompositeController:
         self.last_thermal_state = state
         if state == "fault":
             lo, hi = th.range_c
-            raise SensorError(f"controller: rod temperature {t:.1f} °C is more than thermal_fault_c "
-                              f"{th.fault_c:g} °C outside the calibrated {lo:.1f}..{hi:.1f} °C: the "
-                              f"absolute coordinate cannot be extrapolated that far")
+            raise SensorError(
+                f"controller: rod temperature {t:.1f} °C is more than thermal_fault_c "
+                f"{th.fault_c:g} °C outside the calibrated {lo:.1f}..{hi:.1f} °C: the "
+                f"absolute coordinate cannot be extrapolated that far"
+            )
         if state == "warning":
             self.thermal_warnings += 1
         o = th.offset_um(t)
         if o != self._o:
             self._o = o
-            self.limits = TrajectoryLimits(self._smin + o, self._smax + o, self.p.max_trajectory_slew_um_per_s)
+            self.limits = TrajectoryLimits(
+                self._smin + o, self._smax + o, self.p.max_trajectory_slew_um_per_s
+            )
 
     def _load_step(self, sample: Sample, y: float) -> float:
         """The load estimate of this tick (filtered into last_force_n); returns the corrected y."""
         xl = self._load_inputs(sample)
-        if not math.isfinite(sum(xl)):             # a bad input: the last estimate holds
+        if not math.isfinite(sum(xl)):  # a bad input: the last estimate holds
             return y
         i, j = self._bracket
         a = self._alpha
@@ -418,8 +498,12 @@ class CompositeController:
 
     def _sense(self, x: tuple, t: float) -> float:
         """:meth:`sense_um` of the network inputs ``x`` at thermocouple reading ``t``."""
-        if t != t:                                   # no thermocouple reading: the first level
-            t = self._temps[0] if self.last_temperature_c != self.last_temperature_c else self.last_temperature_c
+        if t != t:  # no thermocouple reading: the first level
+            t = (
+                self._temps[0]
+                if self.last_temperature_c != self.last_temperature_c
+                else self.last_temperature_c
+            )
         self.last_temperature_c = t
         i, j, a = self._table.bracket(t)
         y = self._sensors[i].step(x) + self._slopes[i] * (t - self._temps[i])
@@ -445,14 +529,14 @@ class CompositeController:
         self.ticks += 1
         x = self._inputs(sample)
         why = None
-        if int(sample.flags) & _BAD_FLAGS_INT or not math.isfinite(sum(x)):    # (a finite sum
-            why = self._invalid(sample, x)         # may still overflow: _invalid decides)
+        if int(sample.flags) & _BAD_FLAGS_INT or not math.isfinite(sum(x)):  # (a finite sum
+            why = self._invalid(sample, x)  # may still overflow: _invalid decides)
         if why is not None:
             self.bad_samples += 1
             if self.bad_samples >= self.p.max_bad_samples:
                 raise SensorError(f"controller: {self.bad_samples} invalid samples in a row ({why})")
             i_hold = self._last_i
-            if i_hold != i_hold:                     # nothing commanded yet: what the amplifier gives
+            if i_hold != i_hold:  # nothing commanded yet: what the amplifier gives
                 i_hold = sample.current_a if math.isfinite(sample.current_a) else 0.0
                 i_hold = min(max(i_hold, self._cmin), self._cmax)
             self.last_current_a = i_hold
@@ -476,7 +560,7 @@ class CompositeController:
         if self._fresh:
             self._fill_previews(tt)
         o = self._o
-        smin, smax = self._smin + o, self._smax + o     # _clamp_d, inlined
+        smin, smax = self._smin + o, self._smax + o  # _clamp_d, inlined
         d = traj.value_um(tt)
         d_now = smin if d < smin else (smax if d > smax else d)
         d = traj.value_um(tt - self._delay_s)
@@ -494,8 +578,15 @@ class CompositeController:
             # trajectory, a pure function of time, is read first)
             d = traj.value_um(tt + self._preview_s)
             p = self.p
-            u_ff = d_op + hybrid_step(self.g_hat, self.c, y - d_op, p.adapt_g and adapt_ok, e,
-                                      p.adapt_c and adapt_ok, (smin if d < smin else (smax if d > smax else d)) - d_op)
+            u_ff = d_op + hybrid_step(
+                self.g_hat,
+                self.c,
+                y - d_op,
+                p.adapt_g and adapt_ok,
+                e,
+                p.adapt_c and adapt_ok,
+                (smin if d < smin else (smax if d > smax else d)) - d_op,
+            )
             if mode == "hybrid_feedback":
                 if adapt_ok:
                     integ = self._integ + self._ki_dt * e
@@ -516,7 +607,7 @@ class CompositeController:
         # its input in the tared coordinate, plus the load's yield through the calibrated compliance
         inv_in = (u_ff if mode != "open_loop" else self._clamp_d(y)) - o
         if self._load_on and mode != "open_loop":
-            f_use = self.last_force_n * self._load_w     # below the gate, noise more than load
+            f_use = self.last_force_n * self._load_w  # below the gate, noise more than load
             if self.p.force_in_loop:
                 f_use = self._dynamometer_n(sample, y - o, f_use)
             self.last_force_used_n = f_use
@@ -524,8 +615,17 @@ class CompositeController:
             lm = self._loads[self._bracket[0]]
             inv_in += lm.compliance(i_prev if i_prev == i_prev else 0.0) * f_use
         bi, bj = self._bracket
-        i_cmd = pi_step_levels(inv_in, self.last_temperature_c, self._inv_z, self._inv_packed, self._inv_cov,
-                               self._inv_out, bi, bj, self._alpha)
+        i_cmd = pi_step_levels(
+            inv_in,
+            self.last_temperature_c,
+            self._inv_z,
+            self._inv_packed,
+            self._inv_cov,
+            self._inv_out,
+            bi,
+            bj,
+            self._alpha,
+        )
         if mode == "open_loop":
             if self.p.manual_current_a is not None:
                 i_cmd = self.p.manual_current_a
@@ -539,7 +639,7 @@ class CompositeController:
         elif i_cmd > self._cmax:
             i_cmd, sat = self._cmax, True
         last = self._last_i
-        if last != last:                 # first tick: slew from what the amplifier gives now
+        if last != last:  # first tick: slew from what the amplifier gives now
             last = sample.current_a
         if last == last:
             dmax = self._dslew
@@ -557,4 +657,3 @@ class CompositeController:
             self.g_hat.push(u_ff - d_op)
             self.c.output(self._clamp_d(traj.value_um(tt + self._preview_s)) - d_op)
         return i_cmd
-

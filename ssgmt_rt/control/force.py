@@ -59,7 +59,7 @@ def design_matrix(z: np.ndarray, exps: np.ndarray) -> np.ndarray:
         col = z[:, k]
         for j, p in enumerate(exps[:, k]):
             if p:
-                out[:, j] *= col ** p
+                out[:, j] *= col**p
     return out
 
 
@@ -79,11 +79,11 @@ class LoadModel:
     force_coef: tuple[float, ...]
     disp_coef: tuple[float, ...]
     compliance_um_per_n: tuple[float, float] = (0.0, 0.0)
-    force_zero: tuple[float, float] = (math.nan, 0.0)    # force cell: f0 (N), k_sensor (N/µm)
-    force_range_n: tuple[float, float] = (0.0, 0.0)       # the loads the calibration covered
+    force_zero: tuple[float, float] = (math.nan, 0.0)  # force cell: f0 (N), k_sensor (N/µm)
+    force_range_n: tuple[float, float] = (0.0, 0.0)  # the loads the calibration covered
     fit: dict = field(default_factory=dict)
 
-    if TYPE_CHECKING:        # derived in __post_init__ (not fields: not saved, not compared)
+    if TYPE_CHECKING:  # derived in __post_init__ (not fields: not saved, not compared)
         _exps: ClassVar[np.ndarray]
         _mean: ClassVar[np.ndarray]
         _inv_std: ClassVar[np.ndarray]
@@ -117,8 +117,11 @@ class LoadModel:
         object.__setattr__(self, "_exps", exps)
         object.__setattr__(self, "_mean", np.asarray(self.mean, dtype=float))
         object.__setattr__(self, "_inv_std", 1.0 / np.asarray(self.std, dtype=float))
-        object.__setattr__(self, "_coef", np.stack((np.asarray(self.force_coef, dtype=float),
-                                                   np.asarray(self.disp_coef, dtype=float))))
+        object.__setattr__(
+            self,
+            "_coef",
+            np.stack((np.asarray(self.force_coef, dtype=float), np.asarray(self.disp_coef, dtype=float))),
+        )
         # the per-tick chain: term j = term parent(j) · z[var(j)] (exponent rows by total degree)
         rows = {tuple(r): j for j, r in enumerate(exps.tolist())}
         chain = []
@@ -168,7 +171,9 @@ class LoadModel:
 
     def predict(self, x) -> tuple[np.ndarray, np.ndarray]:
         """(F̂, Δx̂) of inputs (n, k)."""
-        z = np.clip((np.atleast_2d(np.asarray(x, dtype=float)) - self._mean) * self._inv_std, -Z_CLAMP, Z_CLAMP)
+        z = np.clip(
+            (np.atleast_2d(np.asarray(x, dtype=float)) - self._mean) * self._inv_std, -Z_CLAMP, Z_CLAMP
+        )
         a = design_matrix(z, self._exps) @ self._coef.T
         return self._bounded(a[:, 0], a[:, 1])
 
@@ -177,18 +182,30 @@ class LoadModel:
         return c0 + c1 * current_a
 
     def to_dict(self) -> dict:
-        return {"input_names": list(self.input_names), "mean": list(self.mean), "std": list(self.std),
-                "degree": self.degree, "force_coef": list(self.force_coef), "disp_coef": list(self.disp_coef),
-                "compliance_um_per_n": list(self.compliance_um_per_n), "force_zero": list(self.force_zero),
-                "force_range_n": list(self.force_range_n), "fit": self.fit}
+        return {
+            "input_names": list(self.input_names),
+            "mean": list(self.mean),
+            "std": list(self.std),
+            "degree": self.degree,
+            "force_coef": list(self.force_coef),
+            "disp_coef": list(self.disp_coef),
+            "compliance_um_per_n": list(self.compliance_um_per_n),
+            "force_zero": list(self.force_zero),
+            "force_range_n": list(self.force_range_n),
+            "fit": self.fit,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> "LoadModel":
-        return cls(input_names=tuple(str(n) for n in d["input_names"]),
-                   mean=tuple(float(v) for v in d["mean"]), std=tuple(float(v) for v in d["std"]),
-                   degree=int(d["degree"]), force_coef=tuple(float(v) for v in d["force_coef"]),
-                   disp_coef=tuple(float(v) for v in d["disp_coef"]),
-                   compliance_um_per_n=_pair(d.get("compliance_um_per_n", (0.0, 0.0))),
-                   force_zero=_pair(d.get("force_zero", (math.nan, 0.0))),
-                   force_range_n=_pair(d.get("force_range_n", (0.0, 0.0))),
-                   fit=dict(d.get("fit", {})))
+        return cls(
+            input_names=tuple(str(n) for n in d["input_names"]),
+            mean=tuple(float(v) for v in d["mean"]),
+            std=tuple(float(v) for v in d["std"]),
+            degree=int(d["degree"]),
+            force_coef=tuple(float(v) for v in d["force_coef"]),
+            disp_coef=tuple(float(v) for v in d["disp_coef"]),
+            compliance_um_per_n=_pair(d.get("compliance_um_per_n", (0.0, 0.0))),
+            force_zero=_pair(d.get("force_zero", (math.nan, 0.0))),
+            force_range_n=_pair(d.get("force_range_n", (0.0, 0.0))),
+            fit=dict(d.get("fit", {})),
+        )

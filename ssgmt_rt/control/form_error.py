@@ -28,7 +28,7 @@ class RevolutionError:
     pv_um: float
     rms_um: float
     mean_um: float
-    harmonics_um: tuple[float, ...]     # amplitude of harmonic 1, 2, … per revolution
+    harmonics_um: tuple[float, ...]  # amplitude of harmonic 1, 2, … per revolution
 
 
 def harmonic_amplitudes(theta_rad, error, n_harmonics: int) -> np.ndarray:
@@ -43,18 +43,18 @@ def harmonic_amplitudes(theta_rad, error, n_harmonics: int) -> np.ndarray:
     k = np.arange(1, n_fit + 1)
     a = np.column_stack([np.ones_like(th), np.cos(np.outer(th, k)), np.sin(np.outer(th, k))])
     coef, *_ = np.linalg.lstsq(a, e, rcond=None)
-    out[:n_fit] = np.hypot(coef[1:1 + n_fit], coef[1 + n_fit:])
+    out[:n_fit] = np.hypot(coef[1 : 1 + n_fit], coef[1 + n_fit :])
     return out
 
 
 def _figures(e_m: np.ndarray) -> tuple[float, float, float]:
     mean = float(e_m.mean())
-    return (float(e_m.max() - e_m.min()) * 1e6, float(np.sqrt(np.mean((e_m - mean) ** 2))) * 1e6,
-            mean * 1e6)
+    return (float(e_m.max() - e_m.min()) * 1e6, float(np.sqrt(np.mean((e_m - mean) ** 2))) * 1e6, mean * 1e6)
 
 
-def per_revolution(revolutions, actual_m, reference_m, *, n_harmonics: int = 8,
-                   min_samples: int = 8) -> list[RevolutionError]:
+def per_revolution(
+    revolutions, actual_m, reference_m, *, n_harmonics: int = 8, min_samples: int = 8
+) -> list[RevolutionError]:
     """The form error of each whole revolution in the record. A revolution counts when it has at
     least ``min_samples`` samples spread over all of it (the record's partial first and last
     revolutions drop out)."""
@@ -73,8 +73,9 @@ def per_revolution(revolutions, actual_m, reference_m, *, n_harmonics: int = 8,
     return out
 
 
-def form_error(revolutions, actual_m, reference_m, *, score_revs=None, n_harmonics: int = 8,
-               min_samples: int = 8) -> dict:
+def form_error(
+    revolutions, actual_m, reference_m, *, score_revs=None, n_harmonics: int = 8, min_samples: int = 8
+) -> dict:
     """The ``form_error`` figures of a record: ``per_revolution`` (list of dicts) and, over the
     scored revolutions (``score_revs``: revolution numbers to score, e.g. ``range(5, 25)``; None =
     every whole one), ``pv_um``, ``rms_um``, ``mean_um``, ``worst_rev_pv_um``, ``harmonics_um`` and
@@ -88,22 +89,35 @@ def form_error(revolutions, actual_m, reference_m, *, score_revs=None, n_harmoni
         want = {int(r) for r in score_revs}
         missing = sorted(want - set(whole))
         if missing:
-            raise ValueError(f"score_revs: revolution(s) {missing[:5]} not whole in the record "
-                             f"(whole: {whole[0] if whole else '-'} .. {whole[-1] if whole else '-'})")
+            raise ValueError(
+                f"score_revs: revolution(s) {missing[:5]} not whole in the record "
+                f"(whole: {whole[0] if whole else '-'} .. {whole[-1] if whole else '-'})"
+            )
         scored = sorted(want)
-    result: dict = {"per_revolution": [asdict(r) | {"harmonics_um": list(r.harmonics_um)} for r in revs],
-                    "scored_revs": list(scored)}
+    result: dict = {
+        "per_revolution": [asdict(r) | {"harmonics_um": list(r.harmonics_um)} for r in revs],
+        "scored_revs": list(scored),
+    }
     if not scored:
-        result.update(pv_um=math.nan, rms_um=math.nan, mean_um=math.nan, worst_rev_pv_um=math.nan,
-                      harmonics_um=[math.nan] * n_harmonics)
+        result.update(
+            pv_um=math.nan,
+            rms_um=math.nan,
+            mean_um=math.nan,
+            worst_rev_pv_um=math.nan,
+            harmonics_um=[math.nan] * n_harmonics,
+        )
         return result
     sel = np.isin(np.floor(rev).astype(np.int64), scored)
     pv, rms, mean = _figures(e[sel])
     harm = harmonic_amplitudes(TWO_PI * rev[sel], e[sel], n_harmonics) * 1e6
     by_rev = {r.rev: r for r in revs}
-    result.update(pv_um=pv, rms_um=rms, mean_um=mean,
-                  worst_rev_pv_um=max(by_rev[r].pv_um for r in scored),
-                  harmonics_um=[float(h) for h in harm])
+    result.update(
+        pv_um=pv,
+        rms_um=rms,
+        mean_um=mean,
+        worst_rev_pv_um=max(by_rev[r].pv_um for r in scored),
+        harmonics_um=[float(h) for h in harm],
+    )
     return result
 
 
@@ -112,7 +126,8 @@ def _check(revolutions, actual_m, reference_m) -> tuple[np.ndarray, np.ndarray]:
     act = np.asarray(actual_m, dtype=float).ravel()
     ref = np.asarray(reference_m, dtype=float).ravel()
     if not rev.size == act.size == ref.size:
-        raise ValueError(f"revolutions, actual_m, reference_m: lengths differ ({rev.size}, {act.size}, "
-                         f"{ref.size})")
+        raise ValueError(
+            f"revolutions, actual_m, reference_m: lengths differ ({rev.size}, {act.size}, {ref.size})"
+        )
     ok = np.isfinite(rev) & np.isfinite(act) & np.isfinite(ref)
     return rev[ok], act[ok] - ref[ok]

@@ -16,7 +16,7 @@ import numpy as np
 
 
 _accel: Any
-try:        # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else the Python below
+try:  # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else the Python below
     from ssgmt_rt.control import _fast as _accel
 except ImportError:
     _accel = None
@@ -65,7 +65,7 @@ def _kernel_sums(t, x, d, q_last, shift):
     """(Σ w_i y_i, Σ w_i) over the rows ``t``, w_i = exp(max(log-kernel − shift, −600))."""
     lk = _log_kernels(t, x, d, q_last)
     lk -= shift
-    np.maximum(lk, _CLIP, out=lk)            # NaN stays NaN
+    np.maximum(lk, _CLIP, out=lk)  # NaN stays NaN
     np.exp(lk, out=lk)
     return float(lk.dot(t[:, d + 2])), float(lk.sum())
 
@@ -108,8 +108,8 @@ def _grnn_window_py(v, d, wd, half_inv2, tab, half, min_den_per_centre):
             return num / den
     # every centre (the window could not be trusted): the exact sum
     num, den = _kernel_sums(tab, x, d, q_last, 0.0)
-    if den < 1e-200:                 # no centre within reach: shift by the exact max
-        top = float(_log_kernels(tab, x, d, q_last).max())     # NaN propagates
+    if den < 1e-200:  # no centre within reach: shift by the exact max
+        top = float(_log_kernels(tab, x, d, q_last).max())  # NaN propagates
         num, den = _kernel_sums(tab, x, d, q_last, top)
     return num / den if den else math.nan
 
@@ -120,8 +120,9 @@ grnn_window = _accel.grnn_window if _accel is not None else _grnn_window_py
 class GRNN:
     """A fitted network. ``centres``: raw inputs (N, D); ``targets`` (N,); ``sigma`` (standardised)."""
 
-    def __init__(self, centres, targets, sigma: float, *, mean=None, std=None,
-                 input_names: tuple[str, ...] = ("r",)):
+    def __init__(
+        self, centres, targets, sigma: float, *, mean=None, std=None, input_names: tuple[str, ...] = ("r",)
+    ):
         c = np.asarray(centres, dtype=float)
         if c.ndim == 1:
             c = c[:, None]
@@ -161,7 +162,7 @@ class GRNN:
         return (np.asarray(x, dtype=float) - self.mean) / self.std
 
     def _prepare(self) -> None:
-        s = self.standardise(self.centres)                    # (N, D)
+        s = self.standardise(self.centres)  # (N, D)
         inv2 = 1.0 / (self.sigma * self.sigma)
         n, d = s.shape
         # With s(x) = (x − m)/std:  −‖s(x) − c_i‖²/2σ² = a_i·x + b_i − ‖s(x)‖²/2σ², where
@@ -209,7 +210,7 @@ class GRNN:
         tab = np.empty((n, d + 4))
         tab[:, : d + 2] = ct[:, order].T
         tab[:, d + 2] = self.targets[order]
-        tab[:, d + 3] = s[order, best]                   # sorted, for the bisections
+        tab[:, d + 3] = s[order, best]  # sorted, for the bisections
         self._w_tab = tab
         self._w_min_den_per_centre = math.exp(self.WINDOW_MIN_LOG)
 
@@ -230,8 +231,9 @@ class GRNN:
         d = self._d
         for k in range(d):
             xv[k] = x[k]
-        return grnn_window(self._v, d, self._w_dim, self._half_inv2, self._w_tab, self._w_half,
-                           self._w_min_den_per_centre)
+        return grnn_window(
+            self._v, d, self._w_dim, self._half_inv2, self._w_tab, self._w_half, self._w_min_den_per_centre
+        )
 
     # -------------------------------------------------------------- whole signal
     def predict(self, x, chunk: int = 2048) -> np.ndarray:
@@ -247,23 +249,35 @@ class GRNN:
         c2 = np.sum(c * c, axis=1)
         inv2 = 1.0 / (self.sigma * self.sigma)
         for a in range(0, x.shape[0], chunk):
-            sb = s[a: a + chunk]
+            sb = s[a : a + chunk]
             d2 = np.sum(sb * sb, axis=1)[:, None] - 2.0 * sb @ c.T + c2[None, :]
             logit = -0.5 * inv2 * np.maximum(d2, 0.0)
             logit -= logit.max(axis=1, keepdims=True)
             np.maximum(logit, -600.0, out=logit)
             w = np.exp(logit)
-            out[a: a + chunk] = (w @ self.targets) / w.sum(axis=1)
+            out[a : a + chunk] = (w @ self.targets) / w.sum(axis=1)
         return out
 
     def to_dict(self) -> dict:
-        return {"centres": self.centres, "targets": self.targets, "sigma": self.sigma,
-                "mean": self.mean, "std": self.std, "input_names": list(self.input_names)}
+        return {
+            "centres": self.centres,
+            "targets": self.targets,
+            "sigma": self.sigma,
+            "mean": self.mean,
+            "std": self.std,
+            "input_names": list(self.input_names),
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> "GRNN":
-        return cls(d["centres"], d["targets"], float(d["sigma"]), mean=d["mean"], std=d["std"],
-                   input_names=tuple(str(n) for n in d["input_names"]))
+        return cls(
+            d["centres"],
+            d["targets"],
+            float(d["sigma"]),
+            mean=d["mean"],
+            std=d["std"],
+            input_names=tuple(str(n) for n in d["input_names"]),
+        )
 
 
 def _sq_dists(s: np.ndarray) -> np.ndarray:
@@ -282,7 +296,7 @@ def loo_rmse(d2: np.ndarray, y: np.ndarray, sigma: float) -> float:
     logit = d2 * (-0.5 / (sigma * sigma))
     np.fill_diagonal(logit, -np.inf)
     logit -= logit.max(axis=1, keepdims=True)
-    np.maximum(logit, -600.0, out=logit)      # also maps the −inf diagonal to e^-600 ≈ 0
+    np.maximum(logit, -600.0, out=logit)  # also maps the −inf diagonal to e^-600 ≈ 0
     np.exp(logit, out=logit)
     pred = (logit @ y) / logit.sum(axis=1)
     e = pred - y
@@ -313,15 +327,16 @@ class _LooKernel:
     def rmse(self, sigma: float) -> float:
         w = self.w
         np.multiply(self.d, np.float32(-0.5 / (sigma * sigma)), out=w)
-        np.maximum(w, np.float32(-80.0), out=w)          # float32 exp: stay clear of denormals
+        np.maximum(w, np.float32(-80.0), out=w)  # float32 exp: stay clear of denormals
         np.exp(w, out=w)
         pred = (w @ self.y) / w.sum(axis=1)
         e = pred.astype(np.float64) - self.y64
         return float(np.sqrt(np.dot(e, e) / e.size))
 
 
-def select_sigma(s: np.ndarray, y: np.ndarray, *, lo: float = 1e-3, hi: float = 3.0, n_grid: int = 24,
-                 tol: float = 0.01) -> SigmaSearch:
+def select_sigma(
+    s: np.ndarray, y: np.ndarray, *, lo: float = 1e-3, hi: float = 3.0, n_grid: int = 24, tol: float = 0.01
+) -> SigmaSearch:
     """σ minimising the closed-form LOO error: log grid over [lo, hi], then golden section on log σ.
 
     ``s``: standardised inputs (N, D); ``tol``: tolerance on log σ of the golden-section stage.
@@ -353,14 +368,21 @@ def select_sigma(s: np.ndarray, y: np.ndarray, *, lo: float = 1e-3, hi: float = 
             d = a + gr * (b - a)
             fd = f(d)
     best_ls, best_f = (c, fc) if fc < fd else (d, fd)
-    if errs[i] < best_f:                     # the grid point itself (edge of the grid)
+    if errs[i] < best_f:  # the grid point itself (edge of the grid)
         best_ls = math.log(grid[i])
     sigma = math.exp(best_ls)
     return SigmaSearch(sigma, loo_rmse(d2, y, sigma), tuple(grid.tolist()), tuple(errs.tolist()))
 
 
-def fit_grnn(x, y, *, input_names: tuple[str, ...] = ("r",), max_centres: int = 2000,
-             sigma: float | None = None, seed: int = 0) -> tuple[GRNN, SigmaSearch | None]:
+def fit_grnn(
+    x,
+    y,
+    *,
+    input_names: tuple[str, ...] = ("r",),
+    max_centres: int = 2000,
+    sigma: float | None = None,
+    seed: int = 0,
+) -> tuple[GRNN, SigmaSearch | None]:
     """Fit a GRNN to inputs ``x`` (M, D) and targets ``y`` (M,).
 
     Samples are thinned to at most ``max_centres`` (evenly by index: calibration records are time
@@ -419,7 +441,7 @@ class TemperatureTable:
     def bracket(self, temperature_c: float) -> tuple[int, int, float]:
         t = self.temperatures_c
         n = len(t)
-        if n == 1 or temperature_c != temperature_c:      # one level, or NaN: the first level
+        if n == 1 or temperature_c != temperature_c:  # one level, or NaN: the first level
             return 0, 0, 0.0
         if temperature_c <= t[0]:
             x = max(temperature_c, t[0] - self.extrapolate_c)

@@ -19,7 +19,7 @@ from scipy.special import comb
 
 
 _accel: Any
-try:        # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else the Python below
+try:  # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else the Python below
     from ssgmt_rt.control import _fast as _accel
 except ImportError:
     _accel = None
@@ -118,12 +118,12 @@ def _pi_step_py(x, z, packed):
         p = pk[_P_P1] + pk[_P_S1] * (xn - 1.0)
     else:
         p = 0.0
-        for w in pk[_P_HEADER:_P_HEADER + npoly]:         # Horner
+        for w in pk[_P_HEADER : _P_HEADER + npoly]:  # Horner
             p = p * xn + w
     acc = pk[_P_C]
     r0 = _P_HEADER + npoly
     zs = z[:nops].tolist()
-    for i, (ri, wi) in enumerate(zip(pk[r0:r0 + nops], pk[r0 + nops:r0 + 2 * nops])):
+    for i, (ri, wi) in enumerate(zip(pk[r0 : r0 + nops], pk[r0 + nops : r0 + 2 * nops])):
         zi = zs[i]
         if p < zi:
             zi = p
@@ -145,8 +145,13 @@ def _pi_step_levels_py(x, q, z, packed, cov, out, bi, bj, alpha):
     term ``g (q − q_ref)``; ``out[k]`` receives level k's output. Returns the blend
     ``out[bi] + alpha (out[bj] − out[bi])``."""
     n = z.shape[0]
-    if packed.shape[0] != n or cov.shape[0] != n or cov.shape[1] != 2 or out.shape[0] != n \
-            or not (0 <= bi < n and 0 <= bj < n):
+    if (
+        packed.shape[0] != n
+        or cov.shape[0] != n
+        or cov.shape[1] != 2
+        or out.shape[0] != n
+        or not (0 <= bi < n and 0 <= bj < n)
+    ):
         raise ValueError("PI levels: the arrays' rows or the blend's indices do not match the levels")
     for k in range(n):
         out[k] = pi_step(x, z[k], packed[k]) + cov[k, 0] * (q - cov[k, 1])
@@ -209,7 +214,7 @@ class PIModel:
     c: float = 0.0
     input_unit: str = ""
     output_unit: str = ""
-    cov_weights: tuple[float, ...] = ()      # output units per covariate unit
+    cov_weights: tuple[float, ...] = ()  # output units per covariate unit
     cov_ref: tuple[float, ...] = ()
     # Derived: plain floats (poly's extrapolation) and the packed parameters of the per-tick kernel.
     _fast: tuple = field(default=(), init=False, repr=False, compare=False)
@@ -238,10 +243,18 @@ class PIModel:
         object.__setattr__(self, "w_p", w_p)
         object.__setattr__(self, "r", tuple(float(v) for v in self.r))
         object.__setattr__(self, "w_h", tuple(float(v) for v in self.w_h))
-        object.__setattr__(self, "_fast", (self.in_lo, 1.0 / self.in_span, w_p[::-1], w_p[0], p1,
-                                           slope0, slope1, self.r, w_out, c_out))
-        packed = np.array((self.in_lo, 1.0 / self.in_span, w_p[0], p1, slope0, slope1, c_out,
-                           len(w_p), len(self.r)) + w_p[::-1] + self.r + w_out, dtype=float)
+        object.__setattr__(
+            self,
+            "_fast",
+            (self.in_lo, 1.0 / self.in_span, w_p[::-1], w_p[0], p1, slope0, slope1, self.r, w_out, c_out),
+        )
+        packed = np.array(
+            (self.in_lo, 1.0 / self.in_span, w_p[0], p1, slope0, slope1, c_out, len(w_p), len(self.r))
+            + w_p[::-1]
+            + self.r
+            + w_out,
+            dtype=float,
+        )
         packed.flags.writeable = False
         object.__setattr__(self, "_packed", packed)
 
@@ -273,7 +286,7 @@ class PIModel:
         """The parameters of the per-tick kernels (:func:`pi_step`) in one read-only float64 array:
         ``[in_lo, 1/in_span, P(0), P(1), P'(0), P'(1), out_lo + out_span c, len(w_p), len(r)]``, then
         ``w_p`` highest power first, ``r``, ``out_span w_h``."""
-        assert self._packed is not None        # set in __post_init__
+        assert self._packed is not None  # set in __post_init__
         return self._packed
 
     # ---------------------------------------------------------------- evaluation
@@ -326,19 +339,37 @@ class PIModel:
 
     # ---------------------------------------------------------------- files
     def to_dict(self) -> dict:
-        return {"in_lo": self.in_lo, "in_span": self.in_span, "out_lo": self.out_lo,
-                "out_span": self.out_span, "w_p": list(self.w_p), "r": list(self.r),
-                "w_h": list(self.w_h), "c": self.c, "input_unit": self.input_unit,
-                "output_unit": self.output_unit, "cov_weights": list(self.cov_weights),
-                "cov_ref": list(self.cov_ref)}
+        return {
+            "in_lo": self.in_lo,
+            "in_span": self.in_span,
+            "out_lo": self.out_lo,
+            "out_span": self.out_span,
+            "w_p": list(self.w_p),
+            "r": list(self.r),
+            "w_h": list(self.w_h),
+            "c": self.c,
+            "input_unit": self.input_unit,
+            "output_unit": self.output_unit,
+            "cov_weights": list(self.cov_weights),
+            "cov_ref": list(self.cov_ref),
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> "PIModel":
-        return cls(in_lo=float(d["in_lo"]), in_span=float(d["in_span"]), out_lo=float(d["out_lo"]),
-                   out_span=float(d["out_span"]), w_p=tuple(d["w_p"]), r=tuple(d["r"]),
-                   w_h=tuple(d["w_h"]), c=float(d.get("c", 0.0)),
-                   input_unit=str(d.get("input_unit", "")), output_unit=str(d.get("output_unit", "")),
-                   cov_weights=tuple(d.get("cov_weights", ())), cov_ref=tuple(d.get("cov_ref", ())))
+        return cls(
+            in_lo=float(d["in_lo"]),
+            in_span=float(d["in_span"]),
+            out_lo=float(d["out_lo"]),
+            out_span=float(d["out_span"]),
+            w_p=tuple(d["w_p"]),
+            r=tuple(d["r"]),
+            w_h=tuple(d["w_h"]),
+            c=float(d.get("c", 0.0)),
+            input_unit=str(d.get("input_unit", "")),
+            output_unit=str(d.get("output_unit", "")),
+            cov_weights=tuple(d.get("cov_weights", ())),
+            cov_ref=tuple(d.get("cov_ref", ())),
+        )
 
 
 @dataclass(frozen=True)
@@ -346,9 +377,9 @@ class PIFit:
     """The result of :func:`fit_pi`: the model and its fit errors on the fitted samples."""
 
     model: PIModel
-    rrms_pct: float          # 100·RMS(e)/RMS(y) (targets.md)
-    nrmse_pp_pct: float      # 100·RMS(e)/(max y − min y)
-    rms: float               # RMS(e) in output units
+    rrms_pct: float  # 100·RMS(e)/RMS(y) (targets.md)
+    nrmse_pp_pct: float  # 100·RMS(e)/(max y − min y)
+    rms: float  # RMS(e) in output units
     max_abs: float
     n_samples: int
 
@@ -370,9 +401,19 @@ def _bernstein_beta(a: np.ndarray, order: int) -> np.ndarray:
     return np.concatenate(([0.0], np.cumsum(inc)))
 
 
-def fit_pi(x, y, *, m: int = 10, order: int = 4, min_cumulative: float = 1e-4,
-           skip_warmup: bool = True, max_samples: int = 4000, input_unit: str = "",
-           output_unit: str = "", cov=None) -> PIFit:
+def fit_pi(
+    x,
+    y,
+    *,
+    m: int = 10,
+    order: int = 4,
+    min_cumulative: float = 1e-4,
+    skip_warmup: bool = True,
+    max_samples: int = 4000,
+    input_unit: str = "",
+    output_unit: str = "",
+    cov=None,
+) -> PIFit:
     """Identify a monotone polynomial-input PI model y ≈ H[x] from samples.
 
     ``m``: index of the last operator (m + 1 operators, thresholds i/(m+1)); ``order``: polynomial
@@ -432,7 +473,7 @@ def fit_pi(x, y, *, m: int = 10, order: int = 4, min_cumulative: float = 1e-4,
     # a light ridge on the covariate weights keeps them ~0 when the covariate carries no information
     ridge = np.zeros((n_cov, m + 2 + n_cov))
     if n_cov:
-        ridge[:, m + 2:] = 1e-3 * np.sqrt(idx.size) * np.eye(n_cov) / out_span
+        ridge[:, m + 2 :] = 1e-3 * np.sqrt(idx.size) * np.eye(n_cov) / out_span
 
     def design(beta):
         p = np.polynomial.polynomial.polyval(xn, bernstein_to_monomial(beta))
@@ -459,18 +500,33 @@ def fit_pi(x, y, *, m: int = 10, order: int = 4, min_cumulative: float = 1e-4,
         a_best = a0
     beta = _bernstein_beta(a_best, order)
     sol, _ = inner(beta)
-    s = sol[1: m + 2]
+    s = sol[1 : m + 2]
     w_h = np.diff(np.concatenate(([0.0], s)))
     # covariate weights back to output units per covariate unit
-    g_cov = sol[m + 2:] / q_scale if n_cov else np.zeros(0)
-    model = PIModel(in_lo=in_lo, in_span=in_span, out_lo=out_lo, out_span=out_span,
-                    w_p=tuple(bernstein_to_monomial(beta)), r=tuple(r), w_h=tuple(w_h), c=float(sol[0]),
-                    input_unit=input_unit, output_unit=output_unit, cov_weights=tuple(g_cov),
-                    cov_ref=tuple(q_ref))
+    g_cov = sol[m + 2 :] / q_scale if n_cov else np.zeros(0)
+    model = PIModel(
+        in_lo=in_lo,
+        in_span=in_span,
+        out_lo=out_lo,
+        out_span=out_span,
+        w_p=tuple(bernstein_to_monomial(beta)),
+        r=tuple(r),
+        w_h=tuple(w_h),
+        c=float(sol[0]),
+        input_unit=input_unit,
+        output_unit=output_unit,
+        cov_weights=tuple(g_cov),
+        cov_ref=tuple(q_ref),
+    )
     y_hat = model(x, cov=(q_ref + qc) if n_cov else None)
     e = (y - y_hat)[start:]
     yy = y[start:]
     rms = float(np.sqrt(np.mean(e * e)))
-    return PIFit(model=model, rrms_pct=float(100 * rms / np.sqrt(np.mean(yy * yy))),
-                 nrmse_pp_pct=float(100 * rms / (yy.max() - yy.min())), rms=rms,
-                 max_abs=float(np.max(np.abs(e))), n_samples=int(x.size - start))
+    return PIFit(
+        model=model,
+        rrms_pct=float(100 * rms / np.sqrt(np.mean(yy * yy))),
+        nrmse_pp_pct=float(100 * rms / (yy.max() - yy.min())),
+        rms=rms,
+        max_abs=float(np.max(np.abs(e))),
+        n_samples=int(x.size - start),
+    )

@@ -30,7 +30,7 @@ import numpy as np
 
 
 _accel: Any
-try:        # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else the Python below
+try:  # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else the Python below
     from ssgmt_rt.control import _fast as _accel
 except ImportError:
     _accel = None
@@ -56,7 +56,6 @@ __all__ = [
 # ------------------------------------------------------------------------------------------------
 
 
-
 def _dot_py(a, b):
     """Σ a_k b_k (equal lengths checked by the callers). numpy's dot, whose BLAS sums in an order
     of its own: the C (index order) and this agree to rounding, not bit for bit."""
@@ -74,7 +73,7 @@ def _nlms_update_py(w, x, mu, tau, e):
     if mu == 0.0:
         return
     g = 2.0 * mu * e / (_dot(x, x) + tau)
-    w += x * g                                # w[k] + x[k] g, element by element
+    w += x * g  # w[k] + x[k] g, element by element
 
 
 _nlms_update = _accel.nlms_update if _accel is not None else _nlms_update_py
@@ -102,7 +101,7 @@ def _fx_adapt_py(g_taps, d, f, w, taps, bias, bias_value, mu, tau, e, adapt):
     if d.shape[0] != w.shape[0] or f.shape[0] != w.shape[0] or w.shape[0] != taps + (1 if bias else 0):
         raise ValueError("FxNLMS: the regressors, the weights and the taps differ in length")
     fv = _dot(g_taps, d[:taps])
-    f[1:taps] = f[:taps - 1].copy()
+    f[1:taps] = f[: taps - 1].copy()
     f[0] = fv
     if bias:
         f[taps] = bias_value * float(g_taps.sum())
@@ -118,7 +117,7 @@ def _fx_output_py(d, w, taps, d_preview):
     """Push d(n + Δ) into d⃗ and return wᵀ d⃗ (the bias entry included)."""
     if d.shape[0] != w.shape[0] or not 0 < taps <= d.shape[0]:
         raise ValueError("FxNLMS: the regressor, the weights and the taps differ in length")
-    d[1:taps] = d[:taps - 1].copy()
+    d[1:taps] = d[: taps - 1].copy()
     d[0] = d_preview
     return _dot(w, d)
 
@@ -126,8 +125,26 @@ def _fx_output_py(d, w, taps, d_preview):
 _fx_output = _accel.fx_output if _accel is not None else _fx_output_py
 
 
-def _hybrid_py(gx, gw, g_taps, y, mu_g, tau_g, adapt_g, cd, cf, cw, c_taps, bias, bias_value, mu_c, tau_c,
-            e, adapt_c, d_preview):
+def _hybrid_py(
+    gx,
+    gw,
+    g_taps,
+    y,
+    mu_g,
+    tau_g,
+    adapt_g,
+    cd,
+    cf,
+    cw,
+    c_taps,
+    bias,
+    bias_value,
+    mu_c,
+    tau_c,
+    e,
+    adapt_c,
+    d_preview,
+):
     """:func:`hybrid_step`'s kernel: the three kernels above in their per-tick order."""
     yh, eg = _ghat_update(gw, gx, y, mu_g, tau_g, adapt_g)
     fv = _fx_adapt(gw[:g_taps], cd, cf, cw, c_taps, bias, bias_value, mu_c, tau_c, e, adapt_c)
@@ -183,7 +200,7 @@ class NLMS:
         self.tau = float(tau)
 
     def predict(self, x: np.ndarray) -> float:
-        x = np.ascontiguousarray(x, dtype=float)   # (not per tick: Ĝ and C call the kernels directly)
+        x = np.ascontiguousarray(x, dtype=float)  # (not per tick: Ĝ and C call the kernels directly)
         if x.shape != self.w.shape:
             raise ValueError("NLMS: the regressor and the weights differ in length")
         return _dot(self.w, x)
@@ -200,14 +217,22 @@ class GHatIdentifier:
     whose weight starts at ``bias_weight``.
     """
 
-    def __init__(self, weights, mu: float = 0.05, tau: float = 1.0, *, bias: bool = False,
-                 bias_value: float = 1.0, bias_weight: float = 0.0):
+    def __init__(
+        self,
+        weights,
+        mu: float = 0.05,
+        tau: float = 1.0,
+        *,
+        bias: bool = False,
+        bias_value: float = 1.0,
+        bias_weight: float = 0.0,
+    ):
         w = np.asarray(weights, dtype=float).ravel()
         self.taps = w.size
         self.bias = bool(bias)
         n = self.taps + (1 if bias else 0)
         self._x = np.zeros(n)
-        self._x_taps = self._x[: self.taps]       # a view: the regressor proper
+        self._x_taps = self._x[: self.taps]  # a view: the regressor proper
         # the shift of push(), as views made once (the arrays are never reassigned)
         self._x_shift = (self._x_taps[1:], self._x_taps[:-1])
         if bias:
@@ -241,7 +266,7 @@ class GHatIdentifier:
 
     def push(self, v: float) -> None:
         later, earlier = self._x_shift
-        later[...] = earlier                      # x[1:] = x[:-1]
+        later[...] = earlier  # x[1:] = x[:-1]
         self._x_taps[0] = v
 
     def reset_inputs(self, v: float = 0.0) -> None:
@@ -263,16 +288,24 @@ class FxNLMSController:
     Per tick: :meth:`adapt` (with this tick's error and Ĝ taps), *then* :meth:`output`.
     """
 
-    def __init__(self, weights, mu: float = 0.01, tau: float = 1.0, *, bias: bool = False,
-                 bias_value: float = 1.0, bias_weight: float = 0.0):
+    def __init__(
+        self,
+        weights,
+        mu: float = 0.01,
+        tau: float = 1.0,
+        *,
+        bias: bool = False,
+        bias_value: float = 1.0,
+        bias_weight: float = 0.0,
+    ):
         w = np.asarray(weights, dtype=float).ravel()
         self.taps = w.size
         self.bias = bool(bias)
         self.bias_value = float(bias_value)
         n = self.taps + (1 if bias else 0)
-        self._d = np.zeros(n)                    # regressor of the output (d⃗ [, bias])
+        self._d = np.zeros(n)  # regressor of the output (d⃗ [, bias])
         self._d_taps = self._d[: self.taps]
-        self._f = np.zeros(n)                    # filtered regressor (f⃗ [, bias through Ĝ])
+        self._f = np.zeros(n)  # filtered regressor (f⃗ [, bias through Ĝ])
         self._f_taps = self._f[: self.taps]
         if bias:
             self._d[-1] = bias_value
@@ -296,8 +329,19 @@ class FxNLMSController:
         ``g_weights`` must have as many taps as C (K for both, as in the paper).
         """
         nlms = self.nlms
-        self.last_filtered = _fx_adapt(g_weights, self._d, self._f, nlms.w, self.taps, self.bias,
-                                       self.bias_value, nlms.mu, nlms.tau, e, adapt)
+        self.last_filtered = _fx_adapt(
+            g_weights,
+            self._d,
+            self._f,
+            nlms.w,
+            self.taps,
+            self.bias,
+            self.bias_value,
+            nlms.mu,
+            nlms.tau,
+            e,
+            adapt,
+        )
 
     def output(self, d_preview: float) -> float:
         """Push d(n + Δ) and return u_ff(n) = w_cᵀ d⃗(n) (+ bias)."""
@@ -311,15 +355,34 @@ class FxNLMSController:
         self._d_taps += delta
 
 
-def hybrid_step(g: GHatIdentifier, c: FxNLMSController, y: float, adapt_g: bool, e: float, adapt_c: bool,
-                d_preview: float) -> float:
+def hybrid_step(
+    g: GHatIdentifier, c: FxNLMSController, y: float, adapt_g: bool, e: float, adapt_c: bool, d_preview: float
+) -> float:
     """A hybrid tick's adaptive filters in one kernel call, the same as (and equal, bit for bit, to)::
 
-        g.update(y, adapt_g); c.adapt(e, g.taps_view, adapt_c); return c.output(d_preview)
+    g.update(y, adapt_g); c.adapt(e, g.taps_view, adapt_c); return c.output(d_preview)
     """
     gn, cn = g.nlms, c.nlms
-    yh, eg, f, u = _hybrid(g._x, gn.w, g.taps, y, gn.mu, gn.tau, adapt_g, c._d, c._f, cn.w, c.taps, c.bias,
-                           c.bias_value, cn.mu, cn.tau, e, adapt_c, d_preview)
+    yh, eg, f, u = _hybrid(
+        g._x,
+        gn.w,
+        g.taps,
+        y,
+        gn.mu,
+        gn.tau,
+        adapt_g,
+        c._d,
+        c._f,
+        cn.w,
+        c.taps,
+        c.bias,
+        c.bias_value,
+        cn.mu,
+        cn.tau,
+        e,
+        adapt_c,
+        d_preview,
+    )
     g.last_prediction = yh
     g.last_error = eg
     c.last_filtered = f
@@ -356,8 +419,16 @@ class FirFit:
         return self.y_mean + self.bias + y
 
 
-def fit_fir(u, y, taps: int = 20, *, delay: int = 1, ridge: float = 0.0, ridge_growth: float = 1.0,
-            skip: int | None = None) -> FirFit:
+def fit_fir(
+    u,
+    y,
+    taps: int = 20,
+    *,
+    delay: int = 1,
+    ridge: float = 0.0,
+    ridge_growth: float = 1.0,
+    skip: int | None = None,
+) -> FirFit:
     """Least-squares K-tap FIR from input ``u`` to output ``y`` (tick convention: tap k ↔ u(n−delay−k)).
 
     Means are removed first (the operating point) and a constant is fitted beside the taps.
@@ -384,7 +455,7 @@ def fit_fir(u, y, taps: int = 20, *, delay: int = 1, ridge: float = 0.0, ridge_g
     a_mat = np.empty((n, taps + 1))
     for k in range(taps):
         start = taps - 1 - k
-        a_mat[:, k] = pad[start: start + n]
+        a_mat[:, k] = pad[start : start + n]
     a_mat[:, taps] = 1.0
     a_fit = a_mat[skip:]
     y_fit = (y - y_mean)[skip:]
@@ -399,8 +470,9 @@ def fit_fir(u, y, taps: int = 20, *, delay: int = 1, ridge: float = 0.0, ridge_g
     e = (y - y_hat)[skip:]
     rms = float(np.sqrt(np.mean(e * e)))
     yy = y[skip:]
-    return FirFit(sol[:taps], delay, u_mean, y_mean, sol[taps], 100 * rms / np.sqrt(np.mean(yy * yy)),
-                  rms, n - skip)
+    return FirFit(
+        sol[:taps], delay, u_mean, y_mean, sol[taps], 100 * rms / np.sqrt(np.mean(yy * yy)), rms, n - skip
+    )
 
 
 def fir_response(weights, freqs_hz, period_s: float, delay: int = 1) -> np.ndarray:
@@ -431,9 +503,17 @@ def unit_impulse_inverse(taps: int, dc_gain: float, at: int = 0) -> np.ndarray:
     return w
 
 
-def delayed_inverse_fir(g_weights, taps: int, total_delay_ticks: float, *, period_s: float = 1e-3,
-                        band_hz: float = 100.0, g_delay: int = 1, ridge: float = 1e-3,
-                        n_freq: int = 400) -> np.ndarray:
+def delayed_inverse_fir(
+    g_weights,
+    taps: int,
+    total_delay_ticks: float,
+    *,
+    period_s: float = 1e-3,
+    band_hz: float = 100.0,
+    g_delay: int = 1,
+    ridge: float = 1e-3,
+    n_freq: int = 400,
+) -> np.ndarray:
     """Least-squares delayed inverse: C with Ĝ(ω) C(ω) ≈ e^{−jω D T} over 0..band_hz.
 
     With preview Δ the controller is fed d(n + Δ); if y is to equal d delayed by D_s (the sensing
@@ -444,7 +524,7 @@ def delayed_inverse_fir(g_weights, taps: int, total_delay_ticks: float, *, perio
     f = np.linspace(0.0, band_hz, n_freq)
     g = fir_response(g_weights, f, period_s, g_delay)
     k = np.arange(taps)
-    basis = np.exp(-2j * np.pi * np.outer(f, k) * period_s)        # C(ω) = basis @ c
+    basis = np.exp(-2j * np.pi * np.outer(f, k) * period_s)  # C(ω) = basis @ c
     a_c = g[:, None] * basis
     target = np.exp(-2j * np.pi * f * total_delay_ticks * period_s)
     a_mat = np.vstack((a_c.real, a_c.imag))
@@ -456,7 +536,9 @@ def delayed_inverse_fir(g_weights, taps: int, total_delay_ticks: float, *, perio
     return sol
 
 
-def fractional_delay(reference, delayed, *, max_ticks: float = 10.0, step: float = 0.05) -> tuple[float, float]:
+def fractional_delay(
+    reference, delayed, *, max_ticks: float = 10.0, step: float = 0.05
+) -> tuple[float, float]:
     """The delay D (ticks, fractional) and gain b minimising ‖delayed(n) − a − b·reference(n − D)‖.
 
     ``reference(n − D)`` is linearly interpolated (fine for signals well below the Nyquist rate).

@@ -84,21 +84,32 @@ class Profile:
         return math.inf if per_hz <= 0.0 else slew_limit_um_per_s * 1e-6 / per_hz
 
 
-def feasibility_cause(profile: Profile, speed_hz: float, *, stroke_min_um: float, stroke_max_um: float,
-                      slew_limit_um_per_s: float, offset_um: float = 0.0) -> str | None:
+def feasibility_cause(
+    profile: Profile,
+    speed_hz: float,
+    *,
+    stroke_min_um: float,
+    stroke_max_um: float,
+    slew_limit_um_per_s: float,
+    offset_um: float = 0.0,
+) -> str | None:
     """Why ``profile`` (shifted by ``offset_um``, the depth of its zero in the stroke) cannot be cut
     at ``speed_hz``, or None. Stroke does not depend on the speed; slew does, and the message names
     the speed at which the profile becomes feasible."""
     lo, hi = profile.depth_bounds_m()
     lo_um, hi_um = lo * 1e6 + offset_um, hi * 1e6 + offset_um
     if lo_um < stroke_min_um or hi_um > stroke_max_um:
-        return (f"profile depth {lo_um:.3g} .. {hi_um:.3g} um leaves the stroke "
-                f"[{stroke_min_um:g}, {stroke_max_um:g}] um at any speed")
+        return (
+            f"profile depth {lo_um:.3g} .. {hi_um:.3g} um leaves the stroke "
+            f"[{stroke_min_um:g}, {stroke_max_um:g}] um at any speed"
+        )
     slew_um = profile.max_speed_m_per_s(speed_hz) * 1e6
     if slew_um > slew_limit_um_per_s:
         f = profile.max_feasible_speed_hz(slew_limit_um_per_s)
-        return (f"profile needs {slew_um:.4g} um/s at {abs(speed_hz) * 60:.0f} rpm, above the slew "
-                f"limit {slew_limit_um_per_s:g} um/s: feasible up to {f * 60:.0f} rpm ({f:.3g} Hz)")
+        return (
+            f"profile needs {slew_um:.4g} um/s at {abs(speed_hz) * 60:.0f} rpm, above the slew "
+            f"limit {slew_limit_um_per_s:g} um/s: feasible up to {f * 60:.0f} rpm ({f:.3g} Hz)"
+        )
     return None
 
 
@@ -110,10 +121,10 @@ def _spline_bounds(spl: CubicSpline) -> tuple[float, float, float]:
     xs = np.concatenate([x, d1.roots(extrapolate=False)])
     xs = xs[np.isfinite(xs)]
     vals = spl(xs)
-    xs2 = np.concatenate([x, d2.roots(extrapolate=False)])      # |r'| peaks where r'' = 0 or at knots
+    xs2 = np.concatenate([x, d2.roots(extrapolate=False)])  # |r'| peaks where r'' = 0 or at knots
     xs2 = xs2[np.isfinite(xs2)]
     slopes = np.abs(d1(xs2))
-    eps = 1e-12 * float(np.abs(vals).max())           # rounding: a bound is never inside the truth
+    eps = 1e-12 * float(np.abs(vals).max())  # rounding: a bound is never inside the truth
     return float(vals.min()) - eps, float(vals.max()) + eps, float(slopes.max()) * (1.0 + 1e-12)
 
 
@@ -127,8 +138,9 @@ def _periodic_spline(theta_rad, values, what: str) -> CubicSpline:
     if not (np.all(np.isfinite(th)) and np.all(np.isfinite(y))):
         raise ProfileError(f"{what}: angles and depths must be finite")
     if th[0] < 0.0 or th[-1] >= TWO_PI or np.any(np.diff(th) <= 0.0):
-        raise ProfileError(f"{what}: angles must increase strictly within [0, 2π) rad, got "
-                           f"{th[0]:.6g} .. {th[-1]:.6g}")
+        raise ProfileError(
+            f"{what}: angles must increase strictly within [0, 2π) rad, got {th[0]:.6g} .. {th[-1]:.6g}"
+        )
     x = np.append(th, th[0] + TWO_PI)
     yy = np.concatenate([y, y[:1]], axis=0)
     return CubicSpline(x, yy, bc_type="periodic", axis=0)
@@ -144,9 +156,16 @@ class HarmonicProfile(Profile):
             try:
                 n, a, ph = h
             except (TypeError, ValueError):
-                raise ProfileError(f"harmonics[{i}]: must be (order, amplitude_m, phase_rad), got {h!r}") from None
-            if isinstance(n, bool) or not isinstance(n, (int, np.integer)) and not (
-                    isinstance(n, float) and n.is_integer()) or int(n) < 1 or int(n) > 1000:
+                raise ProfileError(
+                    f"harmonics[{i}]: must be (order, amplitude_m, phase_rad), got {h!r}"
+                ) from None
+            if (
+                isinstance(n, bool)
+                or not isinstance(n, (int, np.integer))
+                and not (isinstance(n, float) and n.is_integer())
+                or int(n) < 1
+                or int(n) > 1000
+            ):
                 raise ProfileError(f"harmonics[{i}].order: must be an integer in [1, 1000], got {n!r}")
             for name, v in (("amplitude_m", a), ("phase_rad", ph)):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -186,7 +205,7 @@ class HarmonicProfile(Profile):
         """(min, max) of the d-th derivative: exact for one harmonic, else a dense grid widened by
         ½ max|f''| (π/N)² (an extremum has zero slope and lies within π/N of a grid point), so
         never inside the true range; clipped to the triangle bound."""
-        w = np.abs(self._a) * self._n ** d
+        w = np.abs(self._a) * self._n**d
         if len(self.terms) == 1:
             c = self.offset_m if d == 0 else 0.0
             return c - float(w[0]), c + float(w[0])
@@ -243,21 +262,24 @@ class SurfaceProfile(Profile):
         if z.ndim != 1 or z.size < 2 or not np.all(np.isfinite(z)) or np.any(np.diff(z) <= 0.0):
             raise ProfileError("z_grid_m: must be at least 2 finite positions, strictly increasing")
         if r.ndim != 2 or r.shape[0] != z.size:
-            raise ProfileError(f"depths_m: must be {z.size} rows (one per z) of one depth per angle, "
-                               f"got shape {r.shape}")
+            raise ProfileError(
+                f"depths_m: must be {z.size} rows (one per z) of one depth per angle, got shape {r.shape}"
+            )
         if not (math.isfinite(feed_per_rev_m) and feed_per_rev_m >= 0.0):
             raise ProfileError(f"feed_per_rev_m: must be >= 0, got {feed_per_rev_m!r}")
-        self._spl = _periodic_spline(angles_rad, r.T, "surface")      # rows in θ, one column per z
+        self._spl = _periodic_spline(angles_rad, r.T, "surface")  # rows in θ, one column per z
         self.z_grid_m = z
         self.feed_per_rev_m = float(feed_per_rev_m)
         self.z0_m = float(z[0] if z0_m is None else z0_m)
         rows = [_spline_bounds(_periodic_spline(angles_rad, r[j], "surface")) for j in range(z.size)]
-        self._lo = min(b[0] for b in rows)      # linear in z: the extremes lie on the rows
+        self._lo = min(b[0] for b in rows)  # linear in z: the extremes lie on the rows
         self._hi = max(b[1] for b in rows)
         self._slope = max(b[2] for b in rows)
         dz = np.diff(z)
-        diffs = [_spline_bounds(_periodic_spline(angles_rad, (r[j + 1] - r[j]) / dz[j], "surface"))
-                 for j in range(z.size - 1)]
+        diffs = [
+            _spline_bounds(_periodic_spline(angles_rad, (r[j + 1] - r[j]) / dz[j], "surface"))
+            for j in range(z.size - 1)
+        ]
         self._slope_z = max(max(-b[0], b[1]) for b in diffs)
 
     def revolutions_span(self) -> float:
@@ -270,7 +292,7 @@ class SurfaceProfile(Profile):
         return self.z0_m + self.feed_per_rev_m * np.asarray(revolutions, dtype=float)
 
     def _rows(self, theta_rad, d: int) -> np.ndarray:
-        return self._spl(np.mod(theta_rad, TWO_PI), d)          # shape (..., nz)
+        return self._spl(np.mod(theta_rad, TWO_PI), d)  # shape (..., nz)
 
     def _blend(self, vals: np.ndarray, z_m) -> np.ndarray:
         z = np.clip(np.asarray(z_m, dtype=float), self.z_grid_m[0], self.z_grid_m[-1])

@@ -17,7 +17,7 @@ import numpy as np
 
 from ssgmt_rt.config import to_mapping
 
-if TYPE_CHECKING:       # the annotation only: the daemon imports this module without the model code
+if TYPE_CHECKING:  # the annotation only: the daemon imports this module without the model code
     from ssgmt_rt.control.params import ControlModels
 
 
@@ -25,16 +25,20 @@ if TYPE_CHECKING:       # the annotation only: the daemon imports this module wi
 class Tare:
     """The zero of one temperature's displacement coordinate (``rest_and_zero``)."""
 
-    ref_zero_um: float             # mean raw reference reading at the rest state (NaN: no reference)
-    ref_std_um: float              # its standard deviation over the averaging window
-    temperature_c: float           # thermocouple, mean over the window (NaN: none)
-    rest: Any                      # the rest state it was taken at (a dataclass: calibrate's RestCfg)
-    probes: dict = field(default_factory=dict)   # mean of each probe over the window (its own unit)
+    ref_zero_um: float  # mean raw reference reading at the rest state (NaN: no reference)
+    ref_std_um: float  # its standard deviation over the averaging window
+    temperature_c: float  # thermocouple, mean over the window (NaN: none)
+    rest: Any  # the rest state it was taken at (a dataclass: calibrate's RestCfg)
+    probes: dict = field(default_factory=dict)  # mean of each probe over the window (its own unit)
 
     def to_dict(self) -> dict:
-        return {"ref_zero_um": self.ref_zero_um, "ref_std_um": self.ref_std_um,
-                "temperature_c": self.temperature_c, "rest": to_mapping(self.rest),
-                "probes": dict(self.probes)}
+        return {
+            "ref_zero_um": self.ref_zero_um,
+            "ref_std_um": self.ref_std_um,
+            "temperature_c": self.temperature_c,
+            "rest": to_mapping(self.rest),
+            "probes": dict(self.probes),
+        }
 
 
 def reference_zero_um(models: ControlModels, temperature_c: float) -> float:

@@ -35,19 +35,32 @@ TWO_PI = 2.0 * math.pi
 class AngleEstimatorParams:
     """The estimator and the spindle supervision (a ``spindle`` section where a caller configures it)."""
 
-    counts_per_rev: int = field(default=16384, metadata=bounds(
-        ge=4, le=1 << 24, doc="encoder counts per revolution (Capabilities.spindle_counts_per_rev)"))
+    counts_per_rev: int = field(
+        default=16384,
+        metadata=bounds(
+            ge=4, le=1 << 24, doc="encoder counts per revolution (Capabilities.spindle_counts_per_rev)"
+        ),
+    )
     window: int = field(default=32, metadata=bounds(ge=3, le=1024, doc="readings in the fit"))
-    order: int = field(default=2, metadata=bounds(
-        choices=(1, 2), doc="1: constant speed over the window; 2: constant acceleration"))
-    min_speed_hz: float = field(default=0.5, metadata=bounds(
-        ge=0, doc="below this |speed| (rev/s) the spindle counts as stopped"))
-    direction: int = field(default=1, metadata=bounds(
-        choices=(1, -1), doc="the expected sense of rotation (the sign of the speed)"))
-    index_timeout_revs: float = field(default=1.5, metadata=bounds(
-        gt=1, le=100, doc="no index pulse over this many revolutions is an encoder loss"))
-    jump_counts: int = field(default=64, metadata=bounds(
-        ge=1, doc="a reading this many counts from the prediction is an encoder jump"))
+    order: int = field(
+        default=2,
+        metadata=bounds(choices=(1, 2), doc="1: constant speed over the window; 2: constant acceleration"),
+    )
+    min_speed_hz: float = field(
+        default=0.5, metadata=bounds(ge=0, doc="below this |speed| (rev/s) the spindle counts as stopped")
+    )
+    direction: int = field(
+        default=1,
+        metadata=bounds(choices=(1, -1), doc="the expected sense of rotation (the sign of the speed)"),
+    )
+    index_timeout_revs: float = field(
+        default=1.5,
+        metadata=bounds(gt=1, le=100, doc="no index pulse over this many revolutions is an encoder loss"),
+    )
+    jump_counts: int = field(
+        default=64,
+        metadata=bounds(ge=1, doc="a reading this many counts from the prediction is an encoder jump"),
+    )
 
     def validate(self) -> None:
         if self.window < self.order + 2:
@@ -84,7 +97,7 @@ class AngleEstimator:
         """Forget the readings and the latched fault (after the spindle runs again)."""
         self._t: deque[float] = deque(maxlen=self.p.window)
         self._th: deque[float] = deque(maxlen=self.p.window)
-        self._coef: np.ndarray | None = None     # fit in (t - t_ref, theta - theta_ref)
+        self._coef: np.ndarray | None = None  # fit in (t - t_ref, theta - theta_ref)
         self._dt, self._even = math.nan, 0
         self._pinv: np.ndarray | None = None
         self._pinv_dt = math.nan
@@ -109,8 +122,8 @@ class AngleEstimator:
             self._latch(f"spindle encoder: no angle (angle {angle_rad!r}, latch time {latch_t_s!r})")
             return math.nan
         if self._t and latch_t_s <= self._t[-1]:
-            return self._th[-1]                       # a repeated (stale) reading: nothing new
-        meas = angle_rad + 0.5 * self.q_rad           # the middle of the count the floor gave
+            return self._th[-1]  # a repeated (stale) reading: nothing new
+        meas = angle_rad + 0.5 * self.q_rad  # the middle of the count the floor gave
         if self._t:
             guess = self.predict(latch_t_s)
             theta = guess + wrap_pi(meas - guess)
@@ -118,8 +131,10 @@ class AngleEstimator:
                 res = (theta - guess) / self.q_rad
                 self.last_residual_counts = res
                 if abs(res) > self.p.jump_counts:
-                    self._latch(f"spindle encoder: reading {res:+.0f} counts from the prediction "
-                                f"(limit jump_counts {self.p.jump_counts})")
+                    self._latch(
+                        f"spindle encoder: reading {res:+.0f} counts from the prediction "
+                        f"(limit jump_counts {self.p.jump_counts})"
+                    )
                     return math.nan
         else:
             theta = meas + (TWO_PI * revs if revs is not None else 0.0)
@@ -142,15 +157,20 @@ class AngleEstimator:
         if revs is None:
             return
         if self._revs is None or revs != self._revs:
-            if self._revs is not None and abs(revs - self._revs) > 1 + abs(theta - self._th_at_index) / TWO_PI:
+            if (
+                self._revs is not None
+                and abs(revs - self._revs) > 1 + abs(theta - self._th_at_index) / TWO_PI
+            ):
                 self._latch(f"spindle encoder: index count jumped from {self._revs} to {revs}")
             self._revs = revs
             self._th_at_index = theta
             return
         travel = abs(theta - self._th_at_index) / TWO_PI
         if travel > self.p.index_timeout_revs:
-            self._latch(f"spindle encoder: no index pulse for {travel:.2f} revolutions "
-                        f"(limit index_timeout_revs {self.p.index_timeout_revs:g})")
+            self._latch(
+                f"spindle encoder: no index pulse for {travel:.2f} revolutions "
+                f"(limit index_timeout_revs {self.p.index_timeout_revs:g})"
+            )
 
     def _latch(self, cause: str) -> None:
         if self.fault is None:
@@ -159,7 +179,7 @@ class AngleEstimator:
     def _fit(self) -> None:
         n = len(self._t)
         self._t_ref, self._th_ref = self._t[-1], self._th[-1]
-        if n >= 2:      # the readings are evenly spaced if each step equals the one before
+        if n >= 2:  # the readings are evenly spaced if each step equals the one before
             dt = self._t[-1] - self._t[-2]
             self._even = self._even + 1 if abs(dt - self._dt) <= 1e-6 * dt else 1
             self._dt = dt
@@ -168,7 +188,7 @@ class AngleEstimator:
             return
         y = np.fromiter(self._th, float, n) - self._th_ref
         if n == self.p.window and self._even >= n - 1:
-            if not abs(self._pinv_dt - self._dt) <= 1e-6 * self._dt:   # evenly spaced: a fixed matrix
+            if not abs(self._pinv_dt - self._dt) <= 1e-6 * self._dt:  # evenly spaced: a fixed matrix
                 self._pinv = self._solver(-self._dt * np.arange(n - 1, -1, -1.0), self.p.order)
                 self._pinv_dt = self._dt
             assert self._pinv is not None
@@ -181,7 +201,7 @@ class AngleEstimator:
     def _solver(t: np.ndarray, order: int) -> np.ndarray:
         """The least-squares matrix taking the angles at times ``t`` (the last 0) to the
         polynomial's coefficients in seconds, highest power first."""
-        scale = -t[0] if t[0] < 0 else 1.0           # fit in t / span for conditioning
+        scale = -t[0] if t[0] < 0 else 1.0  # fit in t / span for conditioning
         pinv = np.linalg.pinv(np.vander(t / scale, order + 1))
         return pinv / (scale ** np.arange(order, -1, -1))[:, None]
 
@@ -193,7 +213,7 @@ class AngleEstimator:
                 return math.nan
             return self._th[-1]
         d, acc = t_s - self._t_ref, 0.0
-        for c in self._coef:                          # Horner, highest power first
+        for c in self._coef:  # Horner, highest power first
             acc = acc * d + float(c)
         return self._th_ref + acc
 

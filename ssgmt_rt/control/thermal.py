@@ -37,14 +37,18 @@ class ThermalCoordinate:
             if not (math.isfinite(t) and math.isfinite(z) and math.isfinite(s)):
                 raise ValueError(f"thermal coordinate: non-finite rest position ({t}, {z}, {s})")
         if not (0 <= extrapolate_c <= fault_c):
-            raise ValueError(f"thermal coordinate: need 0 <= extrapolate_c ({extrapolate_c}) <= fault_c ({fault_c})")
+            raise ValueError(
+                f"thermal coordinate: need 0 <= extrapolate_c ({extrapolate_c}) <= fault_c ({fault_c})"
+            )
         self.points = tuple(pts)
         self.t_lo, self.t_hi = pts[0][0], pts[-1][0]
         self.extrapolate_c = float(extrapolate_c)
         self.fault_c = float(fault_c)
         if not (self.t_lo - extrapolate_c <= reference_c <= self.t_hi + extrapolate_c):
-            raise ValueError(f"reference_temperature_c {reference_c} is outside the calibrated range "
-                             f"{self.t_lo:.1f}..{self.t_hi:.1f} °C (± {extrapolate_c:g} °C)")
+            raise ValueError(
+                f"reference_temperature_c {reference_c} is outside the calibrated range "
+                f"{self.t_lo:.1f}..{self.t_hi:.1f} °C (± {extrapolate_c:g} °C)"
+            )
         self.reference_c = float(reference_c)
         self._z_ref = self.zero_um(self.reference_c)
 
@@ -56,8 +60,13 @@ class ThermalCoordinate:
             tare = (lv.fit or {}).get("tare") or {}
             if "ref_zero_um" not in tare:
                 return None
-            pts.append((tare.get("temperature_c", lv.temperature_c), tare["ref_zero_um"],
-                        tare.get("zero_slope_um_per_c", 0.0)))
+            pts.append(
+                (
+                    tare.get("temperature_c", lv.temperature_c),
+                    tare["ref_zero_um"],
+                    tare.get("zero_slope_um_per_c", 0.0),
+                )
+            )
         return cls(pts, **kw)
 
     @property
@@ -88,7 +97,7 @@ class ThermalCoordinate:
         for (t0, z0, _), (t1, z1, _) in zip(pts, pts[1:]):
             if t <= t1:
                 return z0 + (z1 - z0) * (t - t0) / (t1 - t0)
-        return pts[-1][1]           # not reached
+        return pts[-1][1]  # not reached
 
     def offset_um(self, temperature_c: float) -> float:
         """x_abs − x_tared at this temperature."""

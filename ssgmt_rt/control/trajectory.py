@@ -43,9 +43,9 @@ class Trajectory:
     """Base class. Subclasses implement ``value_um`` and ``values_um``."""
 
     kind = "base"
-    continuous = True               # False for kinds with intended jumps (step, staircase)
-    analytic = False                # True: range_um / max_slew_um_per_s are analytic bounds, not sampled
-    range_note = ""                 # how a bound that is not exact is made (said in a refusal)
+    continuous = True  # False for kinds with intended jumps (step, staircase)
+    analytic = False  # True: range_um / max_slew_um_per_s are analytic bounds, not sampled
+    range_note = ""  # how a bound that is not exact is made (said in a refusal)
     slew_note = ""
 
     def __init__(self, spec: Mapping[str, Any] | None = None):
@@ -108,8 +108,9 @@ class Step(Trajectory):
     continuous = False
 
     def __init__(self, initial_um: float, final_um: float, at_s: float = 0.0, spec=None):
-        super().__init__(spec or {"kind": "step", "initial_um": initial_um, "final_um": final_um,
-                                  "at_s": at_s})
+        super().__init__(
+            spec or {"kind": "step", "initial_um": initial_um, "final_um": final_um, "at_s": at_s}
+        )
         self.initial, self.final, self.at = float(initial_um), float(final_um), float(at_s)
 
     def value_um(self, t_s: float) -> float:
@@ -127,7 +128,7 @@ class Step(Trajectory):
         return self.at
 
     def max_slew_um_per_s(self, horizon_s: float) -> float:
-        return math.inf if self.final != self.initial else 0.0     # a jump (shaped by whoever follows it)
+        return math.inf if self.final != self.initial else 0.0  # a jump (shaped by whoever follows it)
 
     def range_um(self, horizon_s: float) -> tuple[float, float]:
         return min(self.initial, self.final), max(self.initial, self.final)
@@ -139,9 +140,22 @@ class Staircase(Trajectory):
     continuous = False
 
     def __init__(self, start_um: float, step_um: float, dwell_s: float, n_steps: int, spec=None):
-        super().__init__(spec or {"kind": "staircase", "start_um": start_um, "step_um": step_um,
-                                  "dwell_s": dwell_s, "n_steps": n_steps})
-        self.start, self.step, self.dwell, self.n = float(start_um), float(step_um), float(dwell_s), int(n_steps)
+        super().__init__(
+            spec
+            or {
+                "kind": "staircase",
+                "start_um": start_um,
+                "step_um": step_um,
+                "dwell_s": dwell_s,
+                "n_steps": n_steps,
+            }
+        )
+        self.start, self.step, self.dwell, self.n = (
+            float(start_um),
+            float(step_um),
+            float(dwell_s),
+            int(n_steps),
+        )
 
     def value_um(self, t_s: float) -> float:
         k = int(t_s // self.dwell) if t_s > 0 else 0
@@ -161,7 +175,7 @@ class Staircase(Trajectory):
         return self.dwell * (self.n + 1)
 
     def max_slew_um_per_s(self, horizon_s: float) -> float:
-        return math.inf if self.step != 0.0 else 0.0                # jumps (shaped by whoever follows them)
+        return math.inf if self.step != 0.0 else 0.0  # jumps (shaped by whoever follows them)
 
     def range_um(self, horizon_s: float) -> tuple[float, float]:
         a, b = self.start, self.start + self.step * self.n
@@ -173,9 +187,22 @@ class Ramp(Trajectory):
     analytic = True
 
     def __init__(self, start_um: float, end_um: float, duration_s: float, at_s: float = 0.0, spec=None):
-        super().__init__(spec or {"kind": "ramp", "start_um": start_um, "end_um": end_um,
-                                  "duration_s": duration_s, "at_s": at_s})
-        self.start, self.end, self.dur, self.at = float(start_um), float(end_um), float(duration_s), float(at_s)
+        super().__init__(
+            spec
+            or {
+                "kind": "ramp",
+                "start_um": start_um,
+                "end_um": end_um,
+                "duration_s": duration_s,
+                "at_s": at_s,
+            }
+        )
+        self.start, self.end, self.dur, self.at = (
+            float(start_um),
+            float(end_um),
+            float(duration_s),
+            float(at_s),
+        )
         self._rate = (self.end - self.start) / self.dur
 
     def value_um(self, t_s: float) -> float:
@@ -208,11 +235,30 @@ class Sine(Trajectory):
     kind = "sine"
     analytic = True
 
-    def __init__(self, amplitude_um: float, frequency_hz: float, offset_um: float = 0.0,
-                 phase_rad: float = 0.0, spec=None):
-        super().__init__(spec or {"kind": "sine", "amplitude_um": amplitude_um, "frequency_hz": frequency_hz,
-                                  "offset_um": offset_um, "phase_rad": phase_rad})
-        self.a, self.f, self.off, self.ph = float(amplitude_um), float(frequency_hz), float(offset_um), float(phase_rad)
+    def __init__(
+        self,
+        amplitude_um: float,
+        frequency_hz: float,
+        offset_um: float = 0.0,
+        phase_rad: float = 0.0,
+        spec=None,
+    ):
+        super().__init__(
+            spec
+            or {
+                "kind": "sine",
+                "amplitude_um": amplitude_um,
+                "frequency_hz": frequency_hz,
+                "offset_um": offset_um,
+                "phase_rad": phase_rad,
+            }
+        )
+        self.a, self.f, self.off, self.ph = (
+            float(amplitude_um),
+            float(frequency_hz),
+            float(offset_um),
+            float(phase_rad),
+        )
         self._w = TWO_PI * self.f
 
     def value_um(self, t_s: float) -> float:
@@ -239,11 +285,28 @@ class Sweep(Trajectory):
     kind = "sweep"
     analytic = True
 
-    def __init__(self, amplitude_um: float, f0_hz: float, f1_hz: float, duration_s: float,
-                 offset_um: float = 0.0, method: str = "linear", spec=None):
-        super().__init__(spec or {"kind": "sweep", "amplitude_um": amplitude_um, "f0_hz": f0_hz,
-                                  "f1_hz": f1_hz, "duration_s": duration_s, "offset_um": offset_um,
-                                  "method": method})
+    def __init__(
+        self,
+        amplitude_um: float,
+        f0_hz: float,
+        f1_hz: float,
+        duration_s: float,
+        offset_um: float = 0.0,
+        method: str = "linear",
+        spec=None,
+    ):
+        super().__init__(
+            spec
+            or {
+                "kind": "sweep",
+                "amplitude_um": amplitude_um,
+                "f0_hz": f0_hz,
+                "f1_hz": f1_hz,
+                "duration_s": duration_s,
+                "offset_um": offset_um,
+                "method": method,
+            }
+        )
         self.a, self.f0, self.f1 = float(amplitude_um), float(f0_hz), float(f1_hz)
         self.dur, self.off, self.method = float(duration_s), float(offset_um), method
         if method not in ("linear", "log"):
@@ -290,7 +353,7 @@ class Sweep(Trajectory):
         return abs(self.a) * TWO_PI * max(self.f0, self.f1)
 
     def range_um(self, horizon_s: float) -> tuple[float, float]:
-        return self.off - abs(self.a), self.off + abs(self.a)      # reached: it runs on at f1
+        return self.off - abs(self.a), self.off + abs(self.a)  # reached: it runs on at f1
 
 
 class Triangle(Trajectory):
@@ -298,8 +361,15 @@ class Triangle(Trajectory):
     analytic = True
 
     def __init__(self, amplitude_um: float, frequency_hz: float, offset_um: float = 0.0, spec=None):
-        super().__init__(spec or {"kind": "triangle", "amplitude_um": amplitude_um,
-                                  "frequency_hz": frequency_hz, "offset_um": offset_um})
+        super().__init__(
+            spec
+            or {
+                "kind": "triangle",
+                "amplitude_um": amplitude_um,
+                "frequency_hz": frequency_hz,
+                "offset_um": offset_um,
+            }
+        )
         self.a, self.f, self.off = float(amplitude_um), float(frequency_hz), float(offset_um)
 
     def value_um(self, t_s: float) -> float:
@@ -336,8 +406,16 @@ class MultiSine(Trajectory):
         ph = [0.0] * len(a) if phases_rad is None else [float(v) for v in phases_rad]
         if not (len(a) == len(f) == len(ph)) or not a:
             raise ValueError("amplitudes, frequencies and phases must be non-empty and of equal length")
-        super().__init__(spec or {"kind": "multisine", "amplitudes_um": a, "frequencies_hz": f,
-                                  "phases_rad": ph, "offset_um": offset_um})
+        super().__init__(
+            spec
+            or {
+                "kind": "multisine",
+                "amplitudes_um": a,
+                "frequencies_hz": f,
+                "phases_rad": ph,
+                "offset_um": offset_um,
+            }
+        )
         self.terms = tuple(zip(a, [TWO_PI * v for v in f], ph))
         self.off = float(offset_um)
         self._a = np.array(a)[:, None]
@@ -360,10 +438,10 @@ class MultiSine(Trajectory):
         return self.off
 
     def max_slew_um_per_s(self, horizon_s: float) -> float:
-        return float(sum(abs(a) * w for a, w, _ in self.terms))   # the worst case (slew_note)
+        return float(sum(abs(a) * w for a, w, _ in self.terms))  # the worst case (slew_note)
 
     def range_um(self, horizon_s: float) -> tuple[float, float]:
-        s = float(sum(abs(a) for a, _, _ in self.terms))           # the worst case (range_note)
+        s = float(sum(abs(a) for a, _, _ in self.terms))  # the worst case (range_note)
         return self.off - s, self.off + s
 
 
@@ -388,8 +466,9 @@ class Samples(Trajectory):
         nonmono = np.flatnonzero(dt <= 0)
         if nonmono.size:
             i = int(nonmono[0]) + 1
-            raise ValueError(f"{where}time must increase strictly; sample {i} has t={t[i]} "
-                             f"after t={t[i - 1]}")
+            raise ValueError(
+                f"{where}time must increase strictly; sample {i} has t={t[i]} after t={t[i - 1]}"
+            )
         super().__init__(spec or {"kind": "samples", "n": int(t.size)})
         self.t, self.d = t, d
         self._tl, self._dl = t.tolist(), d.tolist()
@@ -430,7 +509,6 @@ class Samples(Trajectory):
 # ------------------------------------------------------------------------------------------------
 # Building from configuration
 # ------------------------------------------------------------------------------------------------
-
 
 
 @dataclass(frozen=True)
@@ -503,9 +581,17 @@ class _SamplesCfg:
 
 KINDS = ("hold", "step", "staircase", "ramp", "sine", "sweep", "triangle", "multisine", "samples")
 #: kind → the dataclass of its keys (types, defaults, bounds: docs/PROTOCOL.md's table of kinds)
-KIND_CONFIGS = {"hold": _HoldCfg, "step": _StepCfg, "staircase": _StaircaseCfg, "ramp": _RampCfg,
-                "sine": _SineCfg, "sweep": _SweepCfg, "triangle": _TriangleCfg,
-                "multisine": _MultiSineCfg, "samples": _SamplesCfg}
+KIND_CONFIGS = {
+    "hold": _HoldCfg,
+    "step": _StepCfg,
+    "staircase": _StaircaseCfg,
+    "ramp": _RampCfg,
+    "sine": _SineCfg,
+    "sweep": _SweepCfg,
+    "triangle": _TriangleCfg,
+    "multisine": _MultiSineCfg,
+    "samples": _SamplesCfg,
+}
 assert tuple(KIND_CONFIGS) == KINDS
 
 # Count bounds, checked before anything is built: a multisine is evaluated term by term every tick
@@ -528,13 +614,17 @@ def _read_samples_file(path: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
 
     if not path.exists():
         raise ConfigError(key, f"no such file: {path}")
-    raw = read_file_bytes(path, key, MAX_SAMPLES_FILE_BYTES)   # regular files only: no FIFO hangs
+    raw = read_file_bytes(path, key, MAX_SAMPLES_FILE_BYTES)  # regular files only: no FIFO hangs
     try:
         if path.suffix == ".npy":
             arr = np.load(io.BytesIO(raw), allow_pickle=False)
         else:
-            arr = np.loadtxt(io.StringIO(decode_text(raw, path, key)),
-                             delimiter="," if path.suffix == ".csv" else None, comments="#", ndmin=2)
+            arr = np.loadtxt(
+                io.StringIO(decode_text(raw, path, key)),
+                delimiter="," if path.suffix == ".csv" else None,
+                comments="#",
+                ndmin=2,
+            )
     except (OSError, ValueError, EOFError) as exc:
         raise ConfigError(key, f"cannot read {path}: {' '.join(str(exc).split())[:200]}") from None
     if arr.ndim != 2 or arr.shape[1] != 2:
@@ -544,9 +634,13 @@ def _read_samples_file(path: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
     return arr[:, 0], arr[:, 1]
 
 
-def trajectory_from_config(mapping: Mapping[str, Any], prefix: str = "trajectory", *,
-                           default_duration_s: float | None = None, base_dir: str | Path | None = None
-                           ) -> Trajectory:
+def trajectory_from_config(
+    mapping: Mapping[str, Any],
+    prefix: str = "trajectory",
+    *,
+    default_duration_s: float | None = None,
+    base_dir: str | Path | None = None,
+) -> Trajectory:
     """Build a trajectory from ``{kind: ..., ...}``; errors are ConfigError naming ``prefix.key``.
 
     ``default_duration_s``: the sweep time when a sweep gives none (e.g. the scenario's duration).
@@ -597,17 +691,23 @@ def trajectory_from_config(mapping: Mapping[str, Any], prefix: str = "trajectory
         if n == 0:
             raise ConfigError(f"{prefix}.amplitudes_um", "must not be empty")
         if len(c.frequencies_hz) != n:
-            raise ConfigError(f"{prefix}.frequencies_hz", f"has {len(c.frequencies_hz)} entries, "
-                                                          f"amplitudes_um has {n}")
+            raise ConfigError(
+                f"{prefix}.frequencies_hz", f"has {len(c.frequencies_hz)} entries, amplitudes_um has {n}"
+            )
         if c.phases_rad is not None and len(c.phases_rad) != n:
-            raise ConfigError(f"{prefix}.phases_rad", f"has {len(c.phases_rad)} entries, amplitudes_um has {n}")
+            raise ConfigError(
+                f"{prefix}.phases_rad", f"has {len(c.phases_rad)} entries, amplitudes_um has {n}"
+            )
         return MultiSine(c.amplitudes_um, c.frequencies_hz, c.phases_rad, c.offset_um, spec)
     # samples
     for name in ("t_s", "d_um"):
         _check_count(rest, name, prefix, MAX_SAMPLES, "samples")
     # float64 arrays (the daemon's decoded bins) bypass the per-value coercion of load_section
-    arrays = {k: rest.pop(k) for k in ("t_s", "d_um")
-              if isinstance(rest.get(k), np.ndarray) and rest[k].dtype == np.float64}
+    arrays = {
+        k: rest.pop(k)
+        for k in ("t_s", "d_um")
+        if isinstance(rest.get(k), np.ndarray) and rest[k].dtype == np.float64
+    }
     c = load_section(_SamplesCfg, {**rest, **{k: [] for k in arrays}}, prefix)
     if arrays:
         c = _SamplesCfg(**{"t_s": c.t_s, "d_um": c.d_um, "file": c.file, **arrays})
@@ -640,7 +740,7 @@ class TrajectoryLimits:
     min_um: float = 0.0
     max_um: float = 95.0
     max_slew_um_per_s: float = 20000.0
-    slew_key: str = ""              # the configuration key of max_slew_um_per_s (named in refusals)
+    slew_key: str = ""  # the configuration key of max_slew_um_per_s (named in refusals)
 
     def validate(self):
         if not self.max_um > self.min_um:
@@ -649,8 +749,9 @@ class TrajectoryLimits:
             raise ConfigError("max_slew_um_per_s", f"must be > 0, got {self.max_slew_um_per_s}")
 
 
-def validate(traj: Trajectory, limits: TrajectoryLimits, horizon_s: float | None = None,
-             key: str = "trajectory") -> None:
+def validate(
+    traj: Trajectory, limits: TrajectoryLimits, horizon_s: float | None = None, key: str = "trajectory"
+) -> None:
     """Raise ConfigError (naming ``key``) if ``traj`` leaves the stroke or exceeds the slew limit.
 
     ``horizon_s``: how far ahead a kind without analytic bounds is sampled (default: its duration,
@@ -662,16 +763,22 @@ def validate(traj: Trajectory, limits: TrajectoryLimits, horizon_s: float | None
     h = max(h, 1e-3)
     lo, hi = traj.range_um(h)
 
-    def num(v: float, fmt: str) -> str:        # 1e300 as such, not as 300 digits
+    def num(v: float, fmt: str) -> str:  # 1e300 as such, not as 300 digits
         return format(v, fmt) if abs(v) < 1e9 else f"{v:.4g}"
 
     note = f" ({traj.range_note})" if traj.range_note else ""
     if not (lo >= limits.min_um - 1e-9 and hi <= limits.max_um + 1e-9):
-        raise ConfigError(key, f"{traj.kind} trajectory spans {num(lo, '.3f')}..{num(hi, '.3f')} µm{note}, "
-                               f"outside the stroke {limits.min_um:g}..{limits.max_um:g} µm")
+        raise ConfigError(
+            key,
+            f"{traj.kind} trajectory spans {num(lo, '.3f')}..{num(hi, '.3f')} µm{note}, "
+            f"outside the stroke {limits.min_um:g}..{limits.max_um:g} µm",
+        )
     if traj.continuous:
         slew = traj.max_slew_um_per_s(h)
         note = f" ({traj.slew_note})" if traj.slew_note else ""
         if not slew <= limits.max_slew_um_per_s * (1 + 1e-9):
-            raise ConfigError(key, f"{traj.kind} trajectory needs a slew rate of {num(slew, '.1f')} µm/s{note}, "
-                                   f"above the limit {limits.max_slew_um_per_s:g} µm/s")
+            raise ConfigError(
+                key,
+                f"{traj.kind} trajectory needs a slew rate of {num(slew, '.1f')} µm/s{note}, "
+                f"above the limit {limits.max_slew_um_per_s:g} µm/s",
+            )

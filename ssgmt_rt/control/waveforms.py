@@ -51,13 +51,15 @@ def ramp_to(start_a: float, end_a: float, period_s: float, duration_s: float = 0
     return np.linspace(start_a, end_a, n)
 
 
-def quasi_static_waveform(q: QuasiStaticShape, period_s: float, current_max_a: float | None = None) -> np.ndarray:
+def quasi_static_waveform(
+    q: QuasiStaticShape, period_s: float, current_max_a: float | None = None
+) -> np.ndarray:
     """Major loops over the working range (from ``current_min_a`` to ``current_max_a``, or the given
     cap), then minor loops of each amplitude around each centre, then back down to the bottom."""
     lo, hi = q.current_min_a, (q.current_max_a if current_max_a is None else current_max_a)
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     t = np.arange(int(round(q.major_loops / q.frequency_hz / period_s))) * period_s
-    parts = [mid - half * np.cos(2 * np.pi * q.frequency_hz * t)]          # starts at lo
+    parts = [mid - half * np.cos(2 * np.pi * q.frequency_hz * t)]  # starts at lo
     cur = lo
     for c in q.minor_centres:
         centre = lo + c * (hi - lo)
@@ -79,8 +81,9 @@ def static_waveform(s: StaticShape, period_s: float) -> np.ndarray:
     return mid - half * np.cos(2 * np.pi * s.frequency_hz * t)
 
 
-def band_limited_noise(n: int, period_s: float, f_lo: float, f_hi: float, rms: float,
-                       rng: np.random.Generator) -> np.ndarray:
+def band_limited_noise(
+    n: int, period_s: float, f_lo: float, f_hi: float, rms: float, rng: np.random.Generator
+) -> np.ndarray:
     """Gaussian noise with a flat spectrum between f_lo and f_hi (FFT shaping), scaled to ``rms``."""
     spec = np.fft.rfft(rng.standard_normal(n))
     f = np.fft.rfftfreq(n, period_s)

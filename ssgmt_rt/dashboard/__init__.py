@@ -15,12 +15,16 @@ from pathlib import Path
 
 
 def register(subparsers, parent) -> None:
-    p = subparsers.add_parser("dashboard", parents=[parent],
-                              help="live view in the browser (needs the [dashboard] extra)",
-                              description=__doc__.split("\n\n")[0])
+    p = subparsers.add_parser(
+        "dashboard",
+        parents=[parent],
+        help="live view in the browser (needs the [dashboard] extra)",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("--port", type=int, default=None, help="TCP port (default: dashboard.port, 8750; 0 = any)")
-    p.add_argument("--bind", default=None, metavar="ADDR",
-                   help="listen address (default: dashboard.bind, 127.0.0.1)")
+    p.add_argument(
+        "--bind", default=None, metavar="ADDR", help="listen address (default: dashboard.bind, 127.0.0.1)"
+    )
     p.add_argument("--certfile", default=None, help="TLS certificate (PEM): serve https")
     p.add_argument("--keyfile", default=None, help="TLS private key (PEM)")
     p.set_defaults(func=cmd_dashboard)
@@ -50,7 +54,9 @@ def cmd_dashboard(args) -> int:
     try:
         import aiohttp  # noqa: F401
     except ImportError:
-        raise _user_error("needs aiohttp, which is not installed: pip install 'ssgmt-rt[dashboard]'") from None
+        raise _user_error(
+            "needs aiohttp, which is not installed: pip install 'ssgmt-rt[dashboard]'"
+        ) from None
     from ssgmt_rt.config import default_config_path, read_yaml
     from ssgmt_rt.dashboard.run import serve
 
@@ -58,4 +64,3 @@ def cmd_dashboard(args) -> int:
     config = read_yaml(path)
     cfg = load_settings(config, args)
     return serve(config, cfg, base_dir=path.resolve().parent)
-

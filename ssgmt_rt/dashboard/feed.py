@@ -21,8 +21,20 @@ from typing import Any, Callable
 import numpy as np
 
 #: the columns plotted, as min/max envelopes
-TRACES = ("desired_um", "sensed_um", "reference_um", "error_um", "current_a", "current_meas_a",
-          "lockin_r_v", "lockin_theta_rad", "temperature_c", "force_n", "late_us", "compute_us")
+TRACES = (
+    "desired_um",
+    "sensed_um",
+    "reference_um",
+    "error_um",
+    "current_a",
+    "current_meas_a",
+    "lockin_r_v",
+    "lockin_theta_rad",
+    "temperature_c",
+    "force_n",
+    "late_us",
+    "compute_us",
+)
 #: histogram bins (µs) of the per-tick lateness and compute time: log-spaced, 1 µs .. 100 ms
 HIST_EDGES_US = np.logspace(0, 5, 61)
 EVENTS_KEPT = 200
@@ -44,16 +56,23 @@ class Envelope:
         self.columns = columns
         self._t = np.empty(0)
         self._v = {c: np.empty(0) for c in columns}
-        self._last_key: int | None = None      # the last bucket emitted
+        self._last_key: int | None = None  # the last bucket emitted
 
     def push(self, t_s: np.ndarray, cols: dict[str, np.ndarray]) -> dict[str, Any]:
         """Add samples (loop time ascending); the buckets that closed: ``{t_s, min, max}`` with
         ``t_s`` the bucket's start and None where a column had no finite value (or a gap)."""
         t = np.concatenate([self._t, np.asarray(t_s, dtype=float)])
-        vals = {c: np.concatenate([self._v[c], np.asarray(cols[c], dtype=float) if c in cols
-                                   else np.full(len(t_s), np.nan)]) for c in self.columns}
-        out: dict[str, Any] = {"t_s": [], "min": {c: [] for c in self.columns},
-                               "max": {c: [] for c in self.columns}}
+        vals = {
+            c: np.concatenate(
+                [self._v[c], np.asarray(cols[c], dtype=float) if c in cols else np.full(len(t_s), np.nan)]
+            )
+            for c in self.columns
+        }
+        out: dict[str, Any] = {
+            "t_s": [],
+            "min": {c: [] for c in self.columns},
+            "max": {c: [] for c in self.columns},
+        }
         if t.size == 0:
             return out
         keys = np.floor(t / self.bucket_s + 1e-9).astype(np.int64)
@@ -69,8 +88,7 @@ class Envelope:
             mins = {c: np.fmin.reduceat(vals[c][:closed], starts) for c in self.columns}
             maxs = {c: np.fmax.reduceat(vals[c][:closed], starts) for c in self.columns}
         # a missing bucket (ticks lost, or a stalled loop) becomes one empty bucket: a visible hole
-        prev = np.concatenate([[self._last_key if self._last_key is not None else bkeys[0] - 1],
-                               bkeys[:-1]])
+        prev = np.concatenate([[self._last_key if self._last_key is not None else bkeys[0] - 1], bkeys[:-1]])
         hole = (bkeys - prev) > 1
         if hole.any():
             idx = np.flatnonzero(hole)
@@ -121,25 +139,26 @@ class Feed:
         self.history_s = history_s
         self.envelope = Envelope(bucket_s)
         self._lock = threading.Lock()
-        self._frames: list[dict] = []            # state frames since the last update
+        self._frames: list[dict] = []  # state frames since the last update
         self._events: list[dict] = []
         self._stats: dict | None = None
         self._model: dict | None = None
-        self._ring: collections.deque = collections.deque()   # full-rate state frames, history_s
+        self._ring: collections.deque = collections.deque()  # full-rate state frames, history_s
         self.enums: dict = {}
         self.events: collections.deque = collections.deque(maxlen=EVENTS_KEPT)
-        self.history: collections.deque = collections.deque()   # past updates' buckets
+        self.history: collections.deque = collections.deque()  # past updates' buckets
         self.last_stats: dict | None = None
         self.last_model: dict | None = None
-        self.status: dict | None = None          # the daemon's status (polled by the server)
+        self.status: dict | None = None  # the daemon's status (polled by the server)
         self.state: str | None = None
         self.mode: str | None = None
-        self.hist = {"edges_us": HIST_EDGES_US.tolist(),
-                     "late_us": np.zeros(len(HIST_EDGES_US) + 1, dtype=np.int64),
-                     "compute_us": np.zeros(len(HIST_EDGES_US) + 1, dtype=np.int64)}
-        self.losses = {"seq_gaps": 0, "seq_lost": 0, "lost_ticks": 0, "daemon_dropped_ticks": 0,
-                       "frames": 0}
-        self.t_wall_last: float | None = None     # capture time of the newest tick sent
+        self.hist = {
+            "edges_us": HIST_EDGES_US.tolist(),
+            "late_us": np.zeros(len(HIST_EDGES_US) + 1, dtype=np.int64),
+            "compute_us": np.zeros(len(HIST_EDGES_US) + 1, dtype=np.int64),
+        }
+        self.losses = {"seq_gaps": 0, "seq_lost": 0, "lost_ticks": 0, "daemon_dropped_ticks": 0, "frames": 0}
+        self.t_wall_last: float | None = None  # capture time of the newest tick sent
         self.updates = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -158,7 +177,7 @@ class Feed:
     def _run(self) -> None:
         try:
             sub = self._subscribe()
-        except Exception as exc:          # e.g. bad keys: shown on the page, the server keeps going
+        except Exception as exc:  # e.g. bad keys: shown on the page, the server keeps going
             self.reader_error = f"{type(exc).__name__}: {exc}"
             return
         try:
@@ -205,21 +224,29 @@ class Feed:
         self.updates += 1
         if frames:
             self.enums = frames[-1].get("enums") or self.enums
-            cols = {c: np.concatenate([f["cols"][c] for f in frames if c in f["cols"]])
-                    for c in frames[-1]["cols"]}
+            cols = {
+                c: np.concatenate([f["cols"][c] for f in frames if c in f["cols"]])
+                for c in frames[-1]["cols"]
+            }
             env = self.envelope.push(cols["t_s"], cols)
             if env["t_s"]:
                 upd["buckets"] = env
                 self.history.append(env)
                 t_end = env["t_s"][-1]
-                while self.history and self.history[0]["t_s"] and \
-                        self.history[0]["t_s"][-1] < t_end - self.history_s:
+                while (
+                    self.history
+                    and self.history[0]["t_s"]
+                    and self.history[0]["t_s"][-1] < t_end - self.history_s
+                ):
                     self.history.popleft()
             self.state = self._name("state", cols["state"][-1]) if "state" in cols else self.state
             self.mode = self._name("mode", cols["mode"][-1]) if "mode" in cols else self.mode
             last = frames[-1]
-            period = (float(cols["t_s"][-1] - cols["t_s"][0]) / (len(cols["t_s"]) - 1)
-                      if len(cols["t_s"]) > 1 else 0.0)
+            period = (
+                float(cols["t_s"][-1] - cols["t_s"][0]) / (len(cols["t_s"]) - 1)
+                if len(cols["t_s"]) > 1
+                else 0.0
+            )
             t_wall_newest = float(last.get("t_wall0", 0.0)) + period * (int(last["n"]) - 1)
             if env["t_s"]:
                 # the newest tick this update carries: the last of its last closed bucket
@@ -245,7 +272,7 @@ class Feed:
         if model is not None:
             self.last_model = model
             upd["model"] = model
-        if frames and self.updates % 5 == 1:          # histograms at a fifth of the update rate
+        if frames and self.updates % 5 == 1:  # histograms at a fifth of the update rate
             upd["hist"] = self.hist_json()
         if self.reader_error:
             upd["reader_error"] = self.reader_error
@@ -257,8 +284,11 @@ class Feed:
         return names[code] if 0 <= code < len(names) else str(code)
 
     def hist_json(self) -> dict:
-        return {"edges_us": self.hist["edges_us"], "late_us": self.hist["late_us"].tolist(),
-                "compute_us": self.hist["compute_us"].tolist()}
+        return {
+            "edges_us": self.hist["edges_us"],
+            "late_us": self.hist["late_us"].tolist(),
+            "compute_us": self.hist["compute_us"].tolist(),
+        }
 
     def snapshot(self) -> dict:
         """What a browser that just connected gets: the kept buckets, events and latest frames."""
@@ -268,18 +298,31 @@ class Feed:
             for c in TRACES:
                 mins[c].extend(env["min"][c])
                 maxs[c].extend(env["max"][c])
-        return {"type": "hello", "bucket_s": self.bucket_s, "history_s": self.history_s,
-                "traces": list(TRACES), "buckets": {"t_s": t, "min": mins, "max": maxs},
-                "events": list(self.events), "stats": self.last_stats, "model": self.last_model,
-                "hist": self.hist_json(), "state": self.state, "mode": self.mode,
-                "status": self.status, "losses": dict(self.losses)}
+        return {
+            "type": "hello",
+            "bucket_s": self.bucket_s,
+            "history_s": self.history_s,
+            "traces": list(TRACES),
+            "buckets": {"t_s": t, "min": mins, "max": maxs},
+            "events": list(self.events),
+            "stats": self.last_stats,
+            "model": self.last_model,
+            "hist": self.hist_json(),
+            "state": self.state,
+            "mode": self.mode,
+            "status": self.status,
+            "losses": dict(self.losses),
+        }
 
     def window(self, t0_s: float, t1_s: float) -> tuple[dict[str, np.ndarray], dict]:
         """The full-rate state columns with ``t0_s <= t_s <= t1_s`` (as ``ssgmt telemetry
         --record`` writes them) and the enums."""
         with self._lock:
-            frames = [f for f in self._ring
-                      if float(f["cols"]["t_s"][-1]) >= t0_s and float(f["cols"]["t_s"][0]) <= t1_s]
+            frames = [
+                f
+                for f in self._ring
+                if float(f["cols"]["t_s"][-1]) >= t0_s and float(f["cols"]["t_s"][0]) <= t1_s
+            ]
             enums = dict(frames[-1].get("enums") or {}) if frames else dict(self.enums)
         if not frames:
             return {}, enums
@@ -293,4 +336,3 @@ class Feed:
             if not self._ring:
                 return None
             return float(self._ring[0]["cols"]["t_s"][0]), float(self._ring[-1]["cols"]["t_s"][-1])
-

@@ -42,15 +42,18 @@ def connection(config: dict, cfg: DashboardConfig, base_dir: Path | None):
         key = str(resolve(cfg.key, base_dir)) if cfg.key else None
         curve = sec.client_keys(base_dir, key)
         if curve is None and not sec.insecure:
-            raise ConfigError("dashboard.key", "the daemon's endpoints are TCP (CurveZMQ): give the "
-                                               "dashboard a key pair file (`ssgmt keys generate "
-                                               "dashboard --role observer`), or set security.client_key")
+            raise ConfigError(
+                "dashboard.key",
+                "the daemon's endpoints are TCP (CurveZMQ): give the "
+                "dashboard a key pair file (`ssgmt keys generate "
+                "dashboard --role observer`), or set security.client_key",
+            )
         role = None
         if curve is not None:
             try:
                 role = load_keyset(sec.keys_path(base_dir)).role_of(curve.public)
             except (ConfigError, OSError, ValueError):
-                role = None              # the daemon's key directory is not ours to read: it decides
+                role = None  # the daemon's key directory is not ours to read: it decides
         elif sec.insecure:
             role = "operator (TCP without CurveZMQ: security.insecure)"
 
@@ -71,22 +74,36 @@ def ssl_context(cfg: DashboardConfig, base_dir: Path | None) -> ssl.SSLContext |
     return ctx
 
 
-def build(config: dict, cfg: DashboardConfig, base_dir: Path | None = None, token: str | None = None,
-          status_interval_s: float = 1.0) -> tuple[Dashboard, Feed, Commander]:
+def build(
+    config: dict,
+    cfg: DashboardConfig,
+    base_dir: Path | None = None,
+    token: str | None = None,
+    status_interval_s: float = 1.0,
+) -> tuple[Dashboard, Feed, Commander]:
     """Everything but the listening socket (tests use aiohttp's test server on ``.app``)."""
     warnings = check_access(cfg)
     factory, role = connection(config, cfg, base_dir)
     scenarios = scenarios_of(cfg, base_dir)
+
     def subscribe():
         client = factory()
         sub = client.subscribe(["state", "stats", "event", "model"])
-        sub.owner = client                     # closed with the subscription
+        sub.owner = client  # closed with the subscription
         return sub
 
     feed = Feed(subscribe, bucket_s=cfg.bucket_s, history_s=cfg.history_s)
     commander = Commander(factory)
-    dash = Dashboard(cfg, feed, commander, token or secrets.token_urlsafe(24), scenarios=scenarios,
-                     role=role, warnings=warnings, status_interval_s=status_interval_s)
+    dash = Dashboard(
+        cfg,
+        feed,
+        commander,
+        token or secrets.token_urlsafe(24),
+        scenarios=scenarios,
+        role=role,
+        warnings=warnings,
+        status_interval_s=status_interval_s,
+    )
     return dash, feed, commander
 
 
@@ -98,8 +115,9 @@ def url_of(cfg: DashboardConfig, port: int, token: str) -> str:
 
 
 def serve(config: dict, cfg: DashboardConfig, base_dir: Path | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     ctx = ssl_context(cfg, base_dir)
     dash, feed, commander = build(config, cfg, base_dir)
     for w in dash.warnings:
@@ -107,21 +125,29 @@ def serve(config: dict, cfg: DashboardConfig, base_dir: Path | None = None) -> i
     return asyncio.run(_serve(dash, feed, commander, cfg, ctx))
 
 
-async def _serve(dash: Dashboard, feed: Feed, commander: Commander, cfg: DashboardConfig,
-                 ctx: ssl.SSLContext | None) -> int:
-    runner = web.AppRunner(dash.app, access_log=None)     # an access log would record the token
+async def _serve(
+    dash: Dashboard, feed: Feed, commander: Commander, cfg: DashboardConfig, ctx: ssl.SSLContext | None
+) -> int:
+    runner = web.AppRunner(dash.app, access_log=None)  # an access log would record the token
     await runner.setup()
     site = web.TCPSite(runner, cfg.bind, cfg.port, ssl_context=ctx)
     try:
         await site.start()
     except OSError as exc:
         await runner.cleanup()
-        raise ConfigError("dashboard.port", f"cannot listen on {cfg.bind}:{cfg.port}: "
-                                            f"{exc.strerror or exc}") from None
+        raise ConfigError(
+            "dashboard.port", f"cannot listen on {cfg.bind}:{cfg.port}: {exc.strerror or exc}"
+        ) from None
     port = site._server.sockets[0].getsockname()[1]
     print(f"ssgmt dashboard: {url_of(cfg, port, dash.token)}", flush=True)
-    log.info("serving on %s:%d (%s, commands %s, role %s)", cfg.bind, port,
-             "https" if ctx else "http", "allowed" if cfg.allow_commands else "off", dash.role)
+    log.info(
+        "serving on %s:%d (%s, commands %s, role %s)",
+        cfg.bind,
+        port,
+        "https" if ctx else "http",
+        "allowed" if cfg.allow_commands else "off",
+        dash.role,
+    )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -39,18 +39,30 @@ from ssgmt_rt.dashboard.settings import DashboardConfig, is_loopback
 log = logging.getLogger("ssgmt_rt.dashboard")
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
-STATIC_FILES = {"index.html": "text/html", "app.js": "text/javascript", "style.css": "text/css",
-                "uPlot.iife.min.js": "text/javascript", "uPlot.min.css": "text/css"}
-CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
-       "connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; "
-       "frame-ancestors 'none'")
+STATIC_FILES = {
+    "index.html": "text/html",
+    "app.js": "text/javascript",
+    "style.css": "text/css",
+    "uPlot.iife.min.js": "text/javascript",
+    "uPlot.min.css": "text/css",
+}
+CSP = (
+    "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
+    "connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; "
+    "frame-ancestors 'none'"
+)
 COOKIE = "ssgmt_dashboard"
 CSRF_HEADER = "X-CSRF-Token"
 MAX_SESSIONS = 64
 ACTIONS = ("arm", "disarm", "stop", "reset", "setpoint", "track")
-MOTION = ("arm", "setpoint", "track")          # these need {"confirm": true}
-HTTP_OF_CODE = {"forbidden": 403, "illegal_state": 409, "timeout": 504, "unavailable": 503,
-                "not_supported": 501}
+MOTION = ("arm", "setpoint", "track")  # these need {"confirm": true}
+HTTP_OF_CODE = {
+    "forbidden": 403,
+    "illegal_state": 409,
+    "timeout": 504,
+    "unavailable": 503,
+    "not_supported": 501,
+}
 
 
 class DashboardClient(Client):
@@ -124,19 +136,34 @@ def dumps(obj: Any) -> str:
 
 def _status_summary(st: dict) -> dict:
     loop = st.get("loop") or {}
-    return {"state": st.get("state"), "mode": st.get("mode"), "activity": st.get("activity"),
-            "fault": st.get("fault"), "output_on": st.get("output_on"),
-            "rate_hz": loop.get("rate_hz"), "warnings": loop.get("warnings"),
-            "rig": (st.get("rig") or {}).get("name"),
-            "simulated": (st.get("rig") or {}).get("simulated"),
-            "pid": (st.get("daemon") or {}).get("pid"),
-            "curve": (st.get("security") or {}).get("curve")}
+    return {
+        "state": st.get("state"),
+        "mode": st.get("mode"),
+        "activity": st.get("activity"),
+        "fault": st.get("fault"),
+        "output_on": st.get("output_on"),
+        "rate_hz": loop.get("rate_hz"),
+        "warnings": loop.get("warnings"),
+        "rig": (st.get("rig") or {}).get("name"),
+        "simulated": (st.get("rig") or {}).get("simulated"),
+        "pid": (st.get("daemon") or {}).get("pid"),
+        "curve": (st.get("security") or {}).get("curve"),
+    }
 
 
 class Dashboard:
-    def __init__(self, cfg: DashboardConfig, feed: Feed, commander: Commander | None, token: str, *,
-                 scenarios: dict[str, Path] | None = None, role: str | None = None,
-                 warnings: list[str] | None = None, status_interval_s: float = 1.0):
+    def __init__(
+        self,
+        cfg: DashboardConfig,
+        feed: Feed,
+        commander: Commander | None,
+        token: str,
+        *,
+        scenarios: dict[str, Path] | None = None,
+        role: str | None = None,
+        warnings: list[str] | None = None,
+        status_interval_s: float = 1.0,
+    ):
         self.cfg = cfg
         self.feed = feed
         self.commander = commander
@@ -188,7 +215,7 @@ class Dashboard:
             due += period
             await asyncio.sleep(max(0.0, due - loop.time()))
             if loop.time() - due > period:
-                due = loop.time()                  # fell behind: skip, never burst
+                due = loop.time()  # fell behind: skip, never burst
             upd = self.feed.take_update()
             if self._status_fresh:
                 upd["status"] = self.feed.status
@@ -206,7 +233,7 @@ class Dashboard:
                 self.feed.status = _status_summary(st)
             except (DaemonUnavailable, DaemonError) as exc:
                 self.feed.status = {"error": str(exc)}
-            except Exception as exc:          # e.g. a key the daemon refuses: shown, not fatal
+            except Exception as exc:  # e.g. a key the daemon refuses: shown, not fatal
                 self.feed.status = {"error": f"{type(exc).__name__}: {exc}"}
             self._status_fresh = True
             await asyncio.sleep(self.status_interval_s)
@@ -225,8 +252,11 @@ class Dashboard:
     def _check_host(self, request: web.Request) -> None:
         # DNS rebinding: on a loopback bind only a loopback Host is ours
         if is_loopback(self.cfg.bind):
-            host = (request.host or "").rsplit(":", 1)[0] if not (request.host or "").startswith("[") \
+            host = (
+                (request.host or "").rsplit(":", 1)[0]
+                if not (request.host or "").startswith("[")
                 else (request.host or "").split("]")[0] + "]"
+            )
             if not is_loopback(host):
                 raise _error(403, "forbidden", f"Host {request.host!r} is not this dashboard's (loopback)")
 
@@ -246,8 +276,9 @@ class Dashboard:
         if s is None:
             if "token" in request.query:
                 raise _error(403, "forbidden", "wrong token (use the URL `ssgmt dashboard` printed)")
-            raise _error(401, "unauthorized", "no session: open the URL with the token that "
-                                              "`ssgmt dashboard` printed")
+            raise _error(
+                401, "unauthorized", "no session: open the URL with the token that `ssgmt dashboard` printed"
+            )
         return s
 
     def _new_session(self, request: web.Request) -> Session:
@@ -267,8 +298,7 @@ class Dashboard:
                 raise _error(403, "forbidden", "wrong token (use the URL `ssgmt dashboard` printed)")
             s = self._new_session(request)
             resp = web.Response(status=303, headers={"Location": "/"})
-            resp.set_cookie(COOKIE, s.sid, httponly=True, samesite="Strict", secure=self.cfg.tls,
-                            path="/")
+            resp.set_cookie(COOKIE, s.sid, httponly=True, samesite="Strict", secure=self.cfg.tls, path="/")
             return resp
         self._require(request)
         return self._file("index.html")
@@ -281,24 +311,34 @@ class Dashboard:
         return self._file(name)
 
     def _file(self, name: str) -> web.Response:
-        return web.Response(body=(STATIC_DIR / name).read_bytes(),
-                            content_type=STATIC_FILES[name], charset="utf-8")
+        return web.Response(
+            body=(STATIC_DIR / name).read_bytes(), content_type=STATIC_FILES[name], charset="utf-8"
+        )
 
     # -- telemetry --------------------------------------------------------------------------------------
     async def websocket(self, request: web.Request) -> web.StreamResponse:
         s = self._require(request)
         self._check_origin(request)
         if len(self.browsers) >= self.cfg.max_browsers:
-            raise _error(503, "unavailable", f"{len(self.browsers)} browsers connected "
-                                             f"(dashboard.max_browsers = {self.cfg.max_browsers})")
+            raise _error(
+                503,
+                "unavailable",
+                f"{len(self.browsers)} browsers connected (dashboard.max_browsers = {self.cfg.max_browsers})",
+            )
         ws = web.WebSocketResponse(heartbeat=30.0, max_msg_size=4096)
         await ws.prepare(request)
         q = BrowserQueue(self.cfg.queue_updates)
         hello = self.feed.snapshot()
-        hello.update(controls=self.controls, csrf=s.csrf, role=self.role,
-                     scenarios=sorted(self.scenarios), warnings=self.warnings,
-                     update_hz=self.cfg.update_hz, queue_updates=self.cfg.queue_updates,
-                     motion=list(MOTION))
+        hello.update(
+            controls=self.controls,
+            csrf=s.csrf,
+            role=self.role,
+            scenarios=sorted(self.scenarios),
+            warnings=self.warnings,
+            update_hz=self.cfg.update_hz,
+            queue_updates=self.cfg.queue_updates,
+            motion=list(MOTION),
+        )
         await ws.send_str(dumps(hello))
         self.browsers.add(q)
         self.sockets.add(ws)
@@ -306,7 +346,7 @@ class Dashboard:
         try:
             async for msg in ws:
                 if msg.type == WSMsgType.ERROR:
-                    break                            # the page sends nothing the server acts on
+                    break  # the page sends nothing the server acts on
         finally:
             self.browsers.discard(q)
             self.sockets.discard(ws)
@@ -337,7 +377,9 @@ class Dashboard:
             if not math.isfinite(args[key]):
                 raise _error(400, "bad_argument", f"{key}: must be finite, got {q[key]!r}")
         if args["t1_s"] <= args["t0_s"]:
-            raise _error(400, "out_of_range", f"t1_s: must be > t0_s ({args['t0_s']:g}), got {args['t1_s']:g}")
+            raise _error(
+                400, "out_of_range", f"t1_s: must be > t0_s ({args['t0_s']:g}), got {args['t1_s']:g}"
+            )
         fmt = q.get("format", "npz")
         if fmt not in ("npz", "csv"):
             raise _error(400, "bad_argument", f"format: must be one of 'npz', 'csv', got {fmt!r}")
@@ -345,8 +387,12 @@ class Dashboard:
         if not data or not len(data.get("t_s", ())):
             kept = self.feed.kept_range()
             where = f"kept: {kept[0]:.3f} .. {kept[1]:.3f} s" if kept else "nothing kept yet"
-            raise _error(404, "not_found", f"no ticks in [{args['t0_s']:g}, {args['t1_s']:g}] s "
-                                           f"({where}; dashboard.history_s = {self.cfg.history_s:g})")
+            raise _error(
+                404,
+                "not_found",
+                f"no ticks in [{args['t0_s']:g}, {args['t1_s']:g}] s "
+                f"({where}; dashboard.history_s = {self.cfg.history_s:g})",
+            )
         from ssgmt_rt.service.recording import save_recording
 
         name = f"ssgmt-dashboard-{args['t0_s']:.3f}-{args['t1_s']:.3f}.{fmt}"
@@ -354,8 +400,11 @@ class Dashboard:
             path = Path(tmp) / name
             save_recording(path, data, enums)
             body = path.read_bytes()
-        return web.Response(body=body, content_type="application/octet-stream",
-                            headers={"Content-Disposition": f'attachment; filename="{name}"'})
+        return web.Response(
+            body=body,
+            content_type="application/octet-stream",
+            headers={"Content-Disposition": f'attachment; filename="{name}"'},
+        )
 
     # -- commands ---------------------------------------------------------------------------------------
     async def command(self, request: web.Request) -> web.StreamResponse:
@@ -388,8 +437,11 @@ class Dashboard:
         elif name == "track":
             scen = body.get("scenario")
             if scen not in self.scenarios:
-                raise _error(400, "bad_argument", f"scenario: {scen!r} is not one of "
-                                                  f"{', '.join(sorted(self.scenarios)) or '(none)'}")
+                raise _error(
+                    400,
+                    "bad_argument",
+                    f"scenario: {scen!r} is not one of {', '.join(sorted(self.scenarios)) or '(none)'}",
+                )
             from ssgmt_rt.config import ConfigError
             from ssgmt_rt.experiments.scenario import load_scenario
 
@@ -405,18 +457,29 @@ class Dashboard:
             rid, result = await self.commander.call(name, **args)
         except DaemonError as exc:
             log.warning("%s by %s: refused: %s: %s", label, who, exc.code, exc.message)
-            return web.json_response({"ok": False, "error": {"code": exc.code, "message": exc.message}},
-                                     status=HTTP_OF_CODE.get(exc.code, 400), dumps=dumps)
+            return web.json_response(
+                {"ok": False, "error": {"code": exc.code, "message": exc.message}},
+                status=HTTP_OF_CODE.get(exc.code, 400),
+                dumps=dumps,
+            )
         except DaemonUnavailable as exc:
             log.warning("%s by %s: no daemon: %s", label, who, exc)
-            return web.json_response({"ok": False, "error": {"code": "unavailable", "message": str(exc)}},
-                                     status=503, dumps=dumps)
+            return web.json_response(
+                {"ok": False, "error": {"code": "unavailable", "message": str(exc)}}, status=503, dumps=dumps
+            )
         log.info("%s by %s: done (request %s)", label, who, rid)
         return web.json_response({"ok": True, "result": result, "request": rid}, dumps=dumps)
 
 
 def _error(status: int, code: str, message: str) -> web.HTTPException:
-    cls = {400: web.HTTPBadRequest, 401: web.HTTPUnauthorized, 403: web.HTTPForbidden,
-           404: web.HTTPNotFound, 503: web.HTTPServiceUnavailable}[status]
-    return cls(text=dumps({"ok": False, "error": {"code": code, "message": message}}),
-               content_type="application/json")
+    cls = {
+        400: web.HTTPBadRequest,
+        401: web.HTTPUnauthorized,
+        403: web.HTTPForbidden,
+        404: web.HTTPNotFound,
+        503: web.HTTPServiceUnavailable,
+    }[status]
+    return cls(
+        text=dumps({"ok": False, "error": {"code": code, "message": message}}),
+        content_type="application/json",
+    )

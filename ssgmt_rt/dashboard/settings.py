@@ -22,24 +22,50 @@ class DashboardConfig:
     port: int = field(default=8750, metadata=bounds(ge=0, le=65535, doc="TCP port; 0 = any free port"))
     certfile: str = field(default="", metadata=bounds(doc="TLS certificate (PEM); needs keyfile"))
     keyfile: str = field(default="", metadata=bounds(doc="TLS private key (PEM); needs certfile"))
-    insecure: bool = field(default=False, metadata=bounds(
-        doc="allow a non-loopback bind without TLS (the token travels in clear): a warning"))
-    key: str = field(default="", metadata=bounds(
-        doc="CurveZMQ key pair file of the dashboard (TCP endpoints); '' = security.client_key. "
-            "Give it an observer key unless it must command"))
-    allow_commands: bool = field(default=False, metadata=bounds(
-        doc="show operator controls (arm, disarm, stop, reset, setpoint, track a scenario); the "
-            "daemon still refuses them to an observer key"))
-    update_hz: float = field(default=25.0, metadata=bounds(ge=20, le=30, doc="updates per second to each browser"))
-    bucket_s: float = field(default=0.01, metadata=bounds(
-        ge=0.004, le=1.0, doc="min/max envelope bucket: a trace sends 2 / bucket_s values per second"))
-    history_s: float = field(default=60.0, metadata=bounds(
-        ge=1, le=600, doc="time kept for a new browser and for saving a window (full rate)"))
-    queue_updates: int = field(default=50, metadata=bounds(
-        ge=1, le=10000, doc="per browser: updates queued before the oldest is dropped (counted)"))
+    insecure: bool = field(
+        default=False,
+        metadata=bounds(doc="allow a non-loopback bind without TLS (the token travels in clear): a warning"),
+    )
+    key: str = field(
+        default="",
+        metadata=bounds(
+            doc="CurveZMQ key pair file of the dashboard (TCP endpoints); '' = security.client_key. "
+            "Give it an observer key unless it must command"
+        ),
+    )
+    allow_commands: bool = field(
+        default=False,
+        metadata=bounds(
+            doc="show operator controls (arm, disarm, stop, reset, setpoint, track a scenario); the "
+            "daemon still refuses them to an observer key"
+        ),
+    )
+    update_hz: float = field(
+        default=25.0, metadata=bounds(ge=20, le=30, doc="updates per second to each browser")
+    )
+    bucket_s: float = field(
+        default=0.01,
+        metadata=bounds(
+            ge=0.004, le=1.0, doc="min/max envelope bucket: a trace sends 2 / bucket_s values per second"
+        ),
+    )
+    history_s: float = field(
+        default=60.0,
+        metadata=bounds(ge=1, le=600, doc="time kept for a new browser and for saving a window (full rate)"),
+    )
+    queue_updates: int = field(
+        default=50,
+        metadata=bounds(
+            ge=1, le=10000, doc="per browser: updates queued before the oldest is dropped (counted)"
+        ),
+    )
     max_browsers: int = field(default=20, metadata=bounds(ge=1, le=1000, doc="open WebSockets at most"))
-    scenarios_dir: str = field(default="", metadata=bounds(
-        doc="scenario files the operator may track by name; '' = the shipped config/scenarios"))
+    scenarios_dir: str = field(
+        default="",
+        metadata=bounds(
+            doc="scenario files the operator may track by name; '' = the shipped config/scenarios"
+        ),
+    )
 
     def validate(self) -> None:
         if bool(self.certfile) != bool(self.keyfile):
@@ -57,7 +83,7 @@ def is_loopback(host: str) -> bool:
     try:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
-        return False         # a host name: treated as reachable from elsewhere
+        return False  # a host name: treated as reachable from elsewhere
 
 
 def check_access(cfg: DashboardConfig, prefix: str = "dashboard") -> list[str]:
@@ -67,11 +93,16 @@ def check_access(cfg: DashboardConfig, prefix: str = "dashboard") -> list[str]:
     if cfg.tls:
         return []
     if cfg.insecure:
-        return [f"{prefix}.bind: {cfg.bind} is not loopback and the page is served without TLS "
-                f"({prefix}.insecure: true): the token and the telemetry travel in clear"]
-    raise ConfigError(f"{prefix}.bind", f"{cfg.bind} is not loopback: needs TLS ({prefix}.certfile "
-                                        f"and {prefix}.keyfile, or --certfile/--keyfile), or "
-                                        f"{prefix}.insecure: true")
+        return [
+            f"{prefix}.bind: {cfg.bind} is not loopback and the page is served without TLS "
+            f"({prefix}.insecure: true): the token and the telemetry travel in clear"
+        ]
+    raise ConfigError(
+        f"{prefix}.bind",
+        f"{cfg.bind} is not loopback: needs TLS ({prefix}.certfile "
+        f"and {prefix}.keyfile, or --certfile/--keyfile), or "
+        f"{prefix}.insecure: true",
+    )
 
 
 def resolve(path: str, base_dir: Path | None) -> Path:

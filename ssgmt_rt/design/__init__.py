@@ -18,5 +18,14 @@ from ssgmt_rt.design.assumptions import (
 )
 from ssgmt_rt.design.model import DesignParams, Evaluation, evaluate
 
-__all__ = ["Assumptions", "DesignConfig", "DesignParams", "Evaluation", "TABLE1_BOUNDS_MM",
-           "TABLE1_OPTIMUM_MM", "TABLE1_SELECTED_MM", "evaluate", "load_design_config"]
+__all__ = [
+    "Assumptions",
+    "DesignConfig",
+    "DesignParams",
+    "Evaluation",
+    "TABLE1_BOUNDS_MM",
+    "TABLE1_OPTIMUM_MM",
+    "TABLE1_SELECTED_MM",
+    "evaluate",
+    "load_design_config",
+]

@@ -36,16 +36,17 @@ MU0 = 4e-7 * math.pi  # H/m (the pre-2019 exact value; the difference is 1e-10)
 # The parameter set
 # --------------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class DesignParams:
     """The six optimised parameters, metres (floats or equal-shaped arrays)."""
 
-    r_m_m: float      # GMM rod radius
-    r_ca2_m: float    # drive-coil outer radius
-    l_ca_m: float     # drive-coil length
-    d_ca_m: float     # drive-wire diameter (the paper says "radius"; 3261 turns needs diameter)
-    l_cs_m: float     # sensing-coil length
-    t_y_m: float      # end-yoke thickness
+    r_m_m: float  # GMM rod radius
+    r_ca2_m: float  # drive-coil outer radius
+    l_ca_m: float  # drive-coil length
+    d_ca_m: float  # drive-wire diameter (the paper says "radius"; 3261 turns needs diameter)
+    l_cs_m: float  # sensing-coil length
+    t_y_m: float  # end-yoke thickness
 
     @classmethod
     def from_mm(cls, values: Mapping[str, float]) -> "DesignParams":
@@ -71,13 +72,16 @@ class DesignParams:
             if not np.all(np.isfinite(v)) or np.any(v <= 0):
                 raise ValueError(f"{n} must be a positive finite length, got {v * 1e3} mm")
         if np.any(np.asarray(self.r_ca2_m) <= np.asarray(self.r_m_m) + gap_m):
-            raise ValueError(f"r_ca2 ({np.asarray(self.r_ca2_m) * 1e3} mm) must exceed the coil "
-                             f"inner radius r_m + gap ({(np.asarray(self.r_m_m) + gap_m) * 1e3} mm)")
+            raise ValueError(
+                f"r_ca2 ({np.asarray(self.r_ca2_m) * 1e3} mm) must exceed the coil "
+                f"inner radius r_m + gap ({(np.asarray(self.r_m_m) + gap_m) * 1e3} mm)"
+            )
 
 
 # --------------------------------------------------------------------------------------------------
 # Drive coil (eqs. 1-10)
 # --------------------------------------------------------------------------------------------------
+
 
 def coil_turns(l_m, r_in_m, r_out_m, wire_d_m, eta_axial=1.05, eta_radial=1.15):
     """Eq. 1: N = l (r_out - r_in) / (eta1 eta2 d^2), d the wire diameter. Table 1: 3261."""
@@ -101,8 +105,11 @@ def coil_centre_field_per_amp_printed(turns, l_m, r_in_m, r_out_m):
     """Eqs. 2-3 exactly as printed, G N I sqrt(pi (a+1) / (l r1 (a-1))), read as SI (for comparison)."""
     alpha = r_out_m / r_in_m
     beta = l_m / (2 * r_in_m)
-    g = 0.2 * np.sqrt(2 * np.pi * beta / (alpha**2 - 1)) * np.log(
-        (alpha + np.sqrt(alpha**2 + beta**2)) / (1 + np.sqrt(1 + beta**2)))
+    g = (
+        0.2
+        * np.sqrt(2 * np.pi * beta / (alpha**2 - 1))
+        * np.log((alpha + np.sqrt(alpha**2 + beta**2)) / (1 + np.sqrt(1 + beta**2)))
+    )
     return g * turns * np.sqrt(np.pi * (alpha + 1) / (l_m * r_in_m * (alpha - 1)))
 
 
@@ -116,8 +123,9 @@ def leakage_inductance(turns, l_m, rod_r_m, r_in_m, r_out_m):
     derivation it abbreviates. Table 1: 10.4 mH.
     """
     alpha = r_out_m / r_in_m
-    return MU0 * np.pi * turns**2 / l_m * (
-        (r_in_m**2 - rod_r_m**2) + r_in_m**2 * (alpha - 1) * (alpha + 3) / 6)
+    return (
+        MU0 * np.pi * turns**2 / l_m * ((r_in_m**2 - rod_r_m**2) + r_in_m**2 * (alpha - 1) * (alpha + 3) / 6)
+    )
 
 
 def leakage_energy(inductance_h, current_a):
@@ -192,6 +200,7 @@ def leakage_reactive_power(w_leak_j, frequency_hz):
 # Magnetic circuit and yoke (eqs. 11-14)
 # --------------------------------------------------------------------------------------------------
 
+
 def end_yoke_reluctance(rod_r_m, outer_r_m, t_y_m, yoke_mu_r):
     """One end yoke, flux entering at the rod (r_m) and spreading radially to r_ca2, 1/H:
 
@@ -212,8 +221,9 @@ def rod_reluctance(rod_length_m, rod_r_m, rod_mu_r):
 def circuit_flux(mmf_a, rod_length_m, rod_r_m, outer_r_m, t_y_m, rod_mu_r, yoke_mu_r):
     """Flux of the series circuit rod + two end yokes driven by ``mmf_a``, Wb (air leakage and the
     return path through the magnets ignored, as the paper does)."""
-    total = (rod_reluctance(rod_length_m, rod_r_m, rod_mu_r)
-             + 2 * end_yoke_reluctance(rod_r_m, outer_r_m, t_y_m, yoke_mu_r))
+    total = rod_reluctance(rod_length_m, rod_r_m, rod_mu_r) + 2 * end_yoke_reluctance(
+        rod_r_m, outer_r_m, t_y_m, yoke_mu_r
+    )
     return mmf_a / total
 
 
@@ -237,8 +247,15 @@ def yoke_eddy_loss(flux_peak_wb, rod_r_m, outer_r_m, t_y_m, frequency_hz, resist
     depth; at 10 Hz with mu_r 5000 that is 0.7 mm for the printed rho (1.6 mm for real permalloy), so
     for t_y = 1.5-3 mm it overstates the loss. It is kept as the paper's loss index.
     """
-    return (2 * np.pi * t_y_m * frequency_hz**2 * flux_peak_wb**2 * np.log(outer_r_m / rod_r_m)
-            / (12 * resistivity_ohm_m))
+    return (
+        2
+        * np.pi
+        * t_y_m
+        * frequency_hz**2
+        * flux_peak_wb**2
+        * np.log(outer_r_m / rod_r_m)
+        / (12 * resistivity_ohm_m)
+    )
 
 
 def yoke_peak_flux_density(flux_wb, rod_r_m, t_y_m):
@@ -249,6 +266,7 @@ def yoke_peak_flux_density(flux_wb, rod_r_m, t_y_m):
 # --------------------------------------------------------------------------------------------------
 # Rod: magnetisation, stroke, stiffness (eq. 16)
 # --------------------------------------------------------------------------------------------------
+
 
 def langevin(x):
     """L(x) = coth x - 1/x, with the series x/3 near 0."""
@@ -282,6 +300,7 @@ def natural_frequency(stiffness_n_per_m, mass_kg):
 # Sensing coil (eq. 15) and masses (eqs. 17-21)
 # --------------------------------------------------------------------------------------------------
 
+
 def sensing_turns(l_cs_m, wire_d_m, eta_axial=1.05, eta_radial=1.15):
     """Eq. 15 with one layer (r_cs2 - r_cs1 = d_cs): N_cs = l_cs / (eta1 eta2 d_cs). 20 mm, 0.1 mm: 166."""
     return coil_turns(l_cs_m, 0.0, wire_d_m, wire_d_m, eta_axial, eta_radial)
@@ -310,6 +329,7 @@ def end_yoke_mass(outer_r_m, magnet_thickness_m, t_y_m, density_kg_m3):
 # The whole model
 # --------------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Constraint:
     """One requirement: ``value`` must be >= ``limit`` (kind "min") or <= it (kind "max")."""
@@ -317,7 +337,7 @@ class Constraint:
     name: str
     value: object
     limit: object
-    kind: str        # "min" or "max"
+    kind: str  # "min" or "max"
     unit: str
     doc: str
 
@@ -336,10 +356,10 @@ class Constraint:
 @dataclass(frozen=True)
 class Evaluation:
     params: DesignParams
-    quantities: dict          # name -> value (SI, unit in the name)
-    objectives: dict          # the six of eq. 22, OBJECTIVE_NAMES
-    senses: dict              # objective -> "maximize" / "minimize"
-    constraints: tuple        # of Constraint
+    quantities: dict  # name -> value (SI, unit in the name)
+    objectives: dict  # the six of eq. 22, OBJECTIVE_NAMES
+    senses: dict  # objective -> "maximize" / "minimize"
+    constraints: tuple  # of Constraint
 
     @property
     def feasible(self):
@@ -376,19 +396,34 @@ def evaluate(params: DesignParams, config: DesignConfig | None = None) -> Evalua
     p_ch = heating_power(i_c, r_ac)
     q_cl = leakage_reactive_power(w_cl, f_c)
     w_ca = p_ch + q_cl
-    q.update(n_ca=n_ca, coil_field_per_amp_am_per_a=h_per_a,
-             coil_field_per_amp_eq2_printed_am_per_a=coil_centre_field_per_amp_printed(n_ca, l_ca, r1, r2),
-             coil_peak_field_am=h_per_a * i_pk,
-             leakage_inductance_h=l_leak, leakage_energy_j=w_cl, leakage_reactive_power_var=q_cl,
-             wire_length_m=l_w, r_dc_ohm=r_dc, r_dc_eq7_printed_ohm=dc_resistance_printed(n_ca, l_ca, r1, r2, rho_cu),
-             skin_depth_m=skin_depth(f_c, rho_cu), r_ac_ohm=r_ac,
-             r_ac_eq8_printed_ohm=ac_resistance_printed(l_w, d_ca, f_c, rho_cu),
-             heating_power_w=p_ch, wire_current_density_a_per_mm2=i_pk / (np.pi * d_ca**2 / 4) * 1e-6,
-             coil_voltage_at_peak_current_v=i_pk * r_dc)
+    q.update(
+        n_ca=n_ca,
+        coil_field_per_amp_am_per_a=h_per_a,
+        coil_field_per_amp_eq2_printed_am_per_a=coil_centre_field_per_amp_printed(n_ca, l_ca, r1, r2),
+        coil_peak_field_am=h_per_a * i_pk,
+        leakage_inductance_h=l_leak,
+        leakage_energy_j=w_cl,
+        leakage_reactive_power_var=q_cl,
+        wire_length_m=l_w,
+        r_dc_ohm=r_dc,
+        r_dc_eq7_printed_ohm=dc_resistance_printed(n_ca, l_ca, r1, r2, rho_cu),
+        skin_depth_m=skin_depth(f_c, rho_cu),
+        r_ac_ohm=r_ac,
+        r_ac_eq8_printed_ohm=ac_resistance_printed(l_w, d_ca, f_c, rho_cu),
+        heating_power_w=p_ch,
+        wire_current_density_a_per_mm2=i_pk / (np.pi * d_ca**2 / 4) * 1e-6,
+        coil_voltage_at_peak_current_v=i_pk * r_dc,
+    )
 
     # magnetic circuit: operating point, magnets alone, short-time peak
-    circuit = dict(rod_length_m=l_m, rod_r_m=r_m, outer_r_m=r2, t_y_m=t_y,
-                   rod_mu_r=a.rod_relative_permeability, yoke_mu_r=a.yoke_relative_permeability)
+    circuit = dict(
+        rod_length_m=l_m,
+        rod_r_m=r_m,
+        outer_r_m=r2,
+        t_y_m=t_y,
+        rod_mu_r=a.rod_relative_permeability,
+        yoke_mu_r=a.yoke_relative_permeability,
+    )
     mmf_magnet = a.magnet_field_a_per_m * l_ca
     h_bias = rod_field(mmf_magnet, **circuit)
     h_rod = rod_field(n_ca * i_c + mmf_magnet, **circuit)
@@ -399,14 +434,29 @@ def evaluate(params: DesignParams, config: DesignConfig | None = None) -> Evalua
     b_yoke = yoke_peak_flux_density(phi_peak, r_m, t_y)
     phi_ac = circuit_flux(n_ca * i_c, **circuit)
     w_yl = yoke_eddy_loss(phi_ac, r_m, r2, t_y, f_c, a.yoke_resistivity_ohm_m)
-    q.update(bias_field_am=h_bias, rod_field_am=h_rod, rod_peak_field_am=h_peak,
-             yoke_peak_flux_density_t=b_yoke, yoke_ac_flux_wb=phi_ac, yoke_eddy_loss_w=w_yl)
+    q.update(
+        bias_field_am=h_bias,
+        rod_field_am=h_rod,
+        rod_peak_field_am=h_peak,
+        yoke_peak_flux_density_t=b_yoke,
+        yoke_ac_flux_wb=phi_ac,
+        yoke_eddy_loss_w=w_yl,
+    )
 
     # rod: stroke and stiffness
     k_m = rod_stiffness(a.rod_youngs_modulus_pa, r_m, l_m)
     k_total = k_m + a.disc_spring_stiffness_n_per_m
-    stroke = free_stroke(h_peak, l_m, a.rod_saturation_magnetisation_a_per_m, a.rod_anhysteretic_a_per_m,
-                         a.rod_saturation_strain) * k_m / k_total
+    stroke = (
+        free_stroke(
+            h_peak,
+            l_m,
+            a.rod_saturation_magnetisation_a_per_m,
+            a.rod_anhysteretic_a_per_m,
+            a.rod_saturation_strain,
+        )
+        * k_m
+        / k_total
+    )
     q.update(rod_stiffness_n_per_m=k_m, total_stiffness_n_per_m=k_total, stroke_m=stroke)
 
     # sensing coil and masses
@@ -418,12 +468,25 @@ def evaluate(params: DesignParams, config: DesignConfig | None = None) -> Evalua
     m_y = end_yoke_mass(r2, a.magnet_thickness_m, t_y, a.yoke_density_kg_m3)
     m_total = m_m + m_ca + m_cs + 2 * m_y
     f_m = natural_frequency(k_total, m_total + a.payload_mass_kg)
-    q.update(n_cs=n_cs, sensing_area_m2=np.pi * r_m**2, rod_mass_kg=m_m, drive_coil_mass_kg=m_ca,
-             sensing_coil_mass_kg=m_cs, end_yoke_mass_kg=m_y, total_mass_kg=m_total,
-             natural_frequency_hz=f_m)
+    q.update(
+        n_cs=n_cs,
+        sensing_area_m2=np.pi * r_m**2,
+        rod_mass_kg=m_m,
+        drive_coil_mass_kg=m_ca,
+        sensing_coil_mass_kg=m_cs,
+        end_yoke_mass_kg=m_y,
+        total_mass_kg=m_total,
+        natural_frequency_hz=f_m,
+    )
 
-    objectives = {"h_rod_am": h_rod, "n_cs": n_cs, "f_m_hz": f_m, "w_ca_w": w_ca,
-                  "w_yl_w": w_yl, "m_kg": m_total}
+    objectives = {
+        "h_rod_am": h_rod,
+        "n_cs": n_cs,
+        "f_m_hz": f_m,
+        "w_ca_w": w_ca,
+        "w_yl_w": w_yl,
+        "m_kg": m_total,
+    }
     assert tuple(objectives) == OBJECTIVE_NAMES
 
     lo, hi = box.lower_m(), box.upper_m()
@@ -434,15 +497,39 @@ def evaluate(params: DesignParams, config: DesignConfig | None = None) -> Evalua
         constraints.append(Constraint(f"{name}_max", v, hi[i], "max", "m", f"{name} within its bounds"))
     constraints += [
         Constraint("coil_longer_than_rod", l_ca, l_m, "min", "m", "l_ca >= l_m (field uniformity)"),
-        Constraint("coil_peak_field", h_per_a * i_pk, req.min_coil_field_a_per_m, "min", "A/m",
-                   "short-time coil centre field at peak_current_a"),
-        Constraint("bias_field", h_bias, req.min_bias_field_a_per_m, "min", "A/m",
-                   "field of the magnets alone on the rod"),
+        Constraint(
+            "coil_peak_field",
+            h_per_a * i_pk,
+            req.min_coil_field_a_per_m,
+            "min",
+            "A/m",
+            "short-time coil centre field at peak_current_a",
+        ),
+        Constraint(
+            "bias_field",
+            h_bias,
+            req.min_bias_field_a_per_m,
+            "min",
+            "A/m",
+            "field of the magnets alone on the rod",
+        ),
         Constraint("stroke", stroke, req.min_stroke_m, "min", "m", "output stroke at peak field"),
-        Constraint("wire_current_density", q["wire_current_density_a_per_mm2"],
-                   a.max_current_density_a_per_mm2, "max", "A/mm^2", "drive wire at peak_current_a"),
-        Constraint("yoke_saturation", b_yoke, a.yoke_saturation_t, "max", "T",
-                   "end-yoke flux density at peak field"),
+        Constraint(
+            "wire_current_density",
+            q["wire_current_density_a_per_mm2"],
+            a.max_current_density_a_per_mm2,
+            "max",
+            "A/mm^2",
+            "drive wire at peak_current_a",
+        ),
+        Constraint(
+            "yoke_saturation", b_yoke, a.yoke_saturation_t, "max", "T", "end-yoke flux density at peak field"
+        ),
     ]
-    return Evaluation(params=p, quantities=q, objectives=objectives,
-                      senses=objective_senses(config.objectives), constraints=tuple(constraints))
+    return Evaluation(
+        params=p,
+        quantities=q,
+        objectives=objectives,
+        senses=objective_senses(config.objectives),
+        constraints=tuple(constraints),
+    )

@@ -67,8 +67,9 @@ class DesignObjectives:
         """F (n, 6), minimised and normalised, and G (n, n_constraints) for designs ``x`` (n, 6), metres."""
         ev = evaluate(DesignParams.from_vector(x), self.config)
         f = np.column_stack([np.broadcast_to(ev.objectives[n], len(x)) for n in OBJECTIVE_NAMES])
-        g = np.column_stack([np.broadcast_to(c.violation, len(x)) for c in ev.constraints
-                             if c.name in self.constraint_names])
+        g = np.column_stack(
+            [np.broadcast_to(c.violation, len(x)) for c in ev.constraints if c.name in self.constraint_names]
+        )
         return self.sign * (f / self.scale - 1.0), g
 
     def weighted(self, f_normalised: np.ndarray) -> np.ndarray:
@@ -85,8 +86,13 @@ class _DesignProblem(Problem):
     def __init__(self, obj: DesignObjectives, scalar=None):
         self.obj = obj
         self.scalar = scalar
-        super().__init__(n_var=len(PARAMETER_NAMES), n_obj=len(OBJECTIVE_NAMES) if scalar is None else 1,
-                         n_ieq_constr=len(obj.constraint_names), xl=obj.lower, xu=obj.upper)
+        super().__init__(
+            n_var=len(PARAMETER_NAMES),
+            n_obj=len(OBJECTIVE_NAMES) if scalar is None else 1,
+            n_ieq_constr=len(obj.constraint_names),
+            xl=obj.lower,
+            xu=obj.upper,
+        )
 
     def _evaluate(self, x, out, *args, **kwargs):
         f, g = self.obj.normalised(x)
@@ -122,9 +128,9 @@ class ParetoFront:
 
 @dataclass(frozen=True)
 class SwarmResult:
-    x_m: np.ndarray            # (6,) best design, metres
-    objectives: np.ndarray     # (6,) its objectives in their units
-    weighted_sum: float        # J at the best design (0 = the reference design)
+    x_m: np.ndarray  # (6,) best design, metres
+    objectives: np.ndarray  # (6,) its objectives in their units
+    weighted_sum: float  # J at the best design (0 = the reference design)
     feasible: bool
     n_evaluations: int
     seed: int
@@ -140,6 +146,7 @@ def _reference_directions(population: int) -> np.ndarray:
 
 def _n_das_dennis(n_obj: int, partitions: int) -> int:
     from math import comb
+
     return comb(partitions + n_obj - 1, n_obj - 1)
 
 
@@ -147,7 +154,7 @@ def _dominates(f_a: np.ndarray, f_b: np.ndarray) -> np.ndarray:
     """(len(a), len(b)) bool: row i of ``f_a`` dominates row j of ``f_b`` (all minimised)."""
     le = np.ones((len(f_a), len(f_b)), dtype=bool)
     lt = np.zeros((len(f_a), len(f_b)), dtype=bool)
-    for k in range(f_a.shape[1]):      # one objective at a time: much faster than reducing a short axis
+    for k in range(f_a.shape[1]):  # one objective at a time: much faster than reducing a short axis
         a, b = f_a[:, k, None], f_b[None, :, k]
         le &= a <= b
         lt |= a < b
@@ -172,7 +179,7 @@ def merge_non_dominated(x_a: np.ndarray, f_a: np.ndarray, x_new: np.ndarray, f_n
         keep &= ~np.any(_dominates(f_a, f_new), axis=0)
         keep &= ~np.any(_equal(f_a, f_new), axis=0)
     same = _equal(f_new, f_new)
-    keep &= ~np.any(np.tril(same, k=-1), axis=1)      # a later copy of an earlier new point
+    keep &= ~np.any(np.tril(same, k=-1), axis=1)  # a later copy of an earlier new point
     x_new, f_new = x_new[keep], f_new[keep]
     if not len(x_a):
         return x_new, f_new
@@ -207,8 +214,9 @@ class _Both(Callback):
             cb.notify(algorithm)
 
 
-def pareto_front(obj: DesignObjectives, population: int, generations: int, seed: int,
-                 progress: Progress = _quiet) -> ParetoFront:
+def pareto_front(
+    obj: DesignObjectives, population: int, generations: int, seed: int, progress: Progress = _quiet
+) -> ParetoFront:
     """The Pareto front of the six objectives under the constraints: NSGA-III, keeping every feasible
     non-dominated design it evaluates (an external archive: with six objectives the final population
     alone is a sparse sample of the front)."""
@@ -221,14 +229,20 @@ def pareto_front(obj: DesignObjectives, population: int, generations: int, seed:
         return f"{int(np.sum(cv <= 0))} of {len(cv)} feasible, archive {len(archive.x)}"
 
     report = _Report(generations, max(1, generations // 10), progress, describe)
-    res = minimize(problem, algorithm, ("n_gen", generations), seed=seed, verbose=False,
-                   callback=_Both(archive, report))
+    res = minimize(
+        problem, algorithm, ("n_gen", generations), seed=seed, verbose=False, callback=_Both(archive, report)
+    )
     x, f = archive.x, archive.f
     if len(x):
         order = np.lexsort(x.T[::-1])
         x, f = x[order], f[order]
-    return ParetoFront(x_m=x, objectives=obj.physical(f), normalised=f,
-                       n_evaluations=int(res.algorithm.evaluator.n_eval), seed=seed)
+    return ParetoFront(
+        x_m=x,
+        objectives=obj.physical(f),
+        normalised=f,
+        n_evaluations=int(res.algorithm.evaluator.n_eval),
+        seed=seed,
+    )
 
 
 def add_designs(obj: DesignObjectives, front: ParetoFront, x_m: np.ndarray) -> ParetoFront:
@@ -240,12 +254,14 @@ def add_designs(obj: DesignObjectives, front: ParetoFront, x_m: np.ndarray) -> P
     x, fn = merge_non_dominated(front.x_m, front.normalised, x_m[ok], f[ok])
     order = np.lexsort(x.T[::-1])
     x, fn = x[order], fn[order]
-    return ParetoFront(x_m=x, objectives=obj.physical(fn), normalised=fn,
-                       n_evaluations=front.n_evaluations, seed=front.seed)
+    return ParetoFront(
+        x_m=x, objectives=obj.physical(fn), normalised=fn, n_evaluations=front.n_evaluations, seed=front.seed
+    )
 
 
-def _swarm(obj: DesignObjectives, scalar, swarm: int, iterations: int, seed: int, progress: Progress,
-           label: str):
+def _swarm(
+    obj: DesignObjectives, scalar, swarm: int, iterations: int, seed: int, progress: Progress, label: str
+):
     problem = _DesignProblem(obj, scalar)
 
     def describe(alg):
@@ -253,19 +269,27 @@ def _swarm(obj: DesignObjectives, scalar, swarm: int, iterations: int, seed: int
         state = "feasible" if best.CV[0] <= 0 else f"infeasible (CV {best.CV[0]:.3g})"
         return f"best {label} = {best.F[0]:+.5f}, {state}"
 
-    res = minimize(problem, PSO(pop_size=swarm), ("n_gen", iterations), seed=seed, verbose=False,
-                   callback=_Report(iterations, max(1, iterations // 10), progress, describe))
+    res = minimize(
+        problem,
+        PSO(pop_size=swarm),
+        ("n_gen", iterations),
+        seed=seed,
+        verbose=False,
+        callback=_Report(iterations, max(1, iterations // 10), progress, describe),
+    )
     best = res.opt[0]
     return np.array(best.X), float(best.F[0]), bool(best.CV[0] <= 0), int(res.algorithm.evaluator.n_eval)
 
 
-def weighted_swarm(obj: DesignObjectives, swarm: int, iterations: int, seed: int,
-                   progress: Progress = _quiet) -> SwarmResult:
+def weighted_swarm(
+    obj: DesignObjectives, swarm: int, iterations: int, seed: int, progress: Progress = _quiet
+) -> SwarmResult:
     """Minimise the weighted sum J with pymoo's particle swarm (constraints feasibility-first)."""
     x, j, ok, n = _swarm(obj, obj.weighted, swarm, iterations, seed, progress, "J")
     f, _ = obj.normalised(x[None, :])
-    return SwarmResult(x_m=x, objectives=obj.physical(f)[0], weighted_sum=j, feasible=ok,
-                       n_evaluations=n, seed=seed)
+    return SwarmResult(
+        x_m=x, objectives=obj.physical(f)[0], weighted_sum=j, feasible=ok, n_evaluations=n, seed=seed
+    )
 
 
 @dataclass(frozen=True)
@@ -277,13 +301,19 @@ class Improvement:
     point_mm: dict
     x_m: np.ndarray
     objectives: np.ndarray
-    gains: np.ndarray          # per objective, (F_i(point) - F_i(x*)), fraction of the reference value
+    gains: np.ndarray  # per objective, (F_i(point) - F_i(x*)), fraction of the reference value
     worst_gain: float
     feasible: bool
 
 
-def improve_on(obj: DesignObjectives, point_mm: Mapping[str, float], swarm: int, iterations: int,
-               seed: int, progress: Progress = _quiet) -> Improvement:
+def improve_on(
+    obj: DesignObjectives,
+    point_mm: Mapping[str, float],
+    swarm: int,
+    iterations: int,
+    seed: int,
+    progress: Progress = _quiet,
+) -> Improvement:
     """Is ``point_mm`` Pareto-optimal? Search for a feasible design better in all six objectives."""
     target, _ = obj.normalised(np.array([[point_mm[n] * 1e-3 for n in PARAMETER_NAMES]]))
 
@@ -293,8 +323,14 @@ def improve_on(obj: DesignObjectives, point_mm: Mapping[str, float], swarm: int,
     x, _, ok, _ = _swarm(obj, chebyshev, swarm, iterations, seed, progress, "max loss")
     f, _ = obj.normalised(x[None, :])
     gains = (target - f)[0]
-    return Improvement(point_mm=dict(point_mm), x_m=x, objectives=obj.physical(f)[0], gains=gains,
-                       worst_gain=float(gains.min()), feasible=ok)
+    return Improvement(
+        point_mm=dict(point_mm),
+        x_m=x,
+        objectives=obj.physical(f)[0],
+        gains=gains,
+        worst_gain=float(gains.min()),
+        feasible=ok,
+    )
 
 
 def dominating_count(front: ParetoFront, f_normalised: np.ndarray) -> int:

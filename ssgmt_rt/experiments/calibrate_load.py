@@ -32,8 +32,15 @@ from ssgmt_rt.config import ConfigError, UserError, bounds, load_section
 from ssgmt_rt.control.force import LoadModel, design_matrix, exponents
 from ssgmt_rt.control.waveforms import band_limited_noise
 
-__all__ = ["LoadCalCfg", "sim_loader", "load_experiment", "fit_load_model", "calibrate_load_level",
-           "maybe_calibrate_load", "run_load_calibration"]
+__all__ = [
+    "LoadCalCfg",
+    "sim_loader",
+    "load_experiment",
+    "fit_load_model",
+    "calibrate_load_level",
+    "maybe_calibrate_load",
+    "run_load_calibration",
+]
 
 Progress = Callable[[str, float], None]
 
@@ -65,7 +72,9 @@ class LoadCalCfg:
 
         for k, name in enumerate(self.extra_inputs):
             if name not in INPUT_FIELDS or name == "temperature":
-                raise ConfigError(f"extra_inputs[{k}]", f"unknown input {name!r} (one of r, theta, current, x, y)")
+                raise ConfigError(
+                    f"extra_inputs[{k}]", f"unknown input {name!r} (one of r, theta, current, x, y)"
+                )
         if "current" not in self.extra_inputs:
             raise ConfigError("extra_inputs", f"must include current, got {self.extra_inputs}")
 
@@ -88,8 +97,8 @@ def load_schedule(cfg: LoadCalCfg, period_s: float, rng: np.random.Generator) ->
         m = min(seg, n0 + n1 - k0)
         new = 0.0 if rng.random() < cfg.zero_fraction else float(rng.uniform(0.0, cfg.max_load_n))
         r = min(m, nr if s % 4 else seg)
-        out[k0:k0 + m] = new
-        out[k0:k0 + r] = np.linspace(prev, new, r + 1)[1:]
+        out[k0 : k0 + m] = new
+        out[k0 : k0 + r] = np.linspace(prev, new, r + 1)[1:]
         prev = new
     return np.round(out, 2)
 
@@ -104,8 +113,16 @@ def demand_um(cfg: LoadCalCfg, n: int, period_s: float, rng: np.random.Generator
     return d
 
 
-def load_experiment(rig: Rig, level, cfg: LoadCalCfg, period_s: float, *, loader=None,
-                    progress: Progress | None = None, label: str = "load") -> dict[str, np.ndarray]:
+def load_experiment(
+    rig: Rig,
+    level,
+    cfg: LoadCalCfg,
+    period_s: float,
+    *,
+    loader=None,
+    progress: Progress | None = None,
+    label: str = "load",
+) -> dict[str, np.ndarray]:
     """Play the demand through ``level``'s H⁻¹ with the load schedule; returns the record's columns
     (current, lock-in fields, temperature, force cell, reference µm, commanded load)."""
     from ssgmt_rt.runtime.loop import Loop, SimClock, RealClock
@@ -113,23 +130,36 @@ def load_experiment(rig: Rig, level, cfg: LoadCalCfg, period_s: float, *, loader
     rng = np.random.default_rng(cfg.seed)
     loads = load_schedule(cfg, period_s, rng)
     n = loads.size
-    cmd = np.asarray(level.inverse(demand_um(cfg, n, period_s, rng) + cfg.demand_um_per_n * loads), dtype=float)
+    cmd = np.asarray(
+        level.inverse(demand_um(cfg, n, period_s, rng) + cfg.demand_um_per_n * loads), dtype=float
+    )
     lim = rig.capabilities().current_limit_a
     cmd = np.clip(cmd, -0.95 * lim, 0.95 * lim)
-    n_end = int(round(0.5 / period_s))           # unloaded, back to 0 A at the end
+    n_end = int(round(0.5 / period_s))  # unloaded, back to 0 A at the end
     cmd = np.concatenate((cmd, np.linspace(cmd[-1], 0.0, n_end)))
     loads = np.concatenate((loads, np.zeros(n_end)))
     n = loads.size
-    names = ("current_a", "lockin_r_v", "lockin_theta_rad", "lockin_x_v", "lockin_y_v", "temperature_c",
-             "force_n", "ref_displacement_m")
+    names = (
+        "current_a",
+        "lockin_r_v",
+        "lockin_theta_rad",
+        "lockin_x_v",
+        "lockin_y_v",
+        "temperature_c",
+        "force_n",
+        "ref_displacement_m",
+    )
     data = {k: np.full(n, np.nan) for k in names}
     data["load_cmd_n"] = loads
     faults: list[str] = []
     state = {"k": 0, "held": None}
     step = max(1, n // 10)
     if loader is None:
-        print(f"{label}: no loader on this rig: keep the tool unloaded for {cfg.unloaded_s:g} s, then "
-              f"vary the load up to {cfg.max_load_n:g} N (docs/LAB.md)", file=sys.stderr)
+        print(
+            f"{label}: no loader on this rig: keep the tool unloaded for {cfg.unloaded_s:g} s, then "
+            f"vary the load up to {cfg.max_load_n:g} N (docs/LAB.md)",
+            file=sys.stderr,
+        )
 
     def tick(sample: Sample, t_s: float) -> float:
         k = state["k"]
@@ -158,8 +188,9 @@ def load_experiment(rig: Rig, level, cfg: LoadCalCfg, period_s: float, *, loader
     return data
 
 
-def fit_load_model(data: dict[str, np.ndarray], level, cfg: LoadCalCfg, period_s: float,
-                   delay_ticks: float) -> LoadModel:
+def fit_load_model(
+    data: dict[str, np.ndarray], level, cfg: LoadCalCfg, period_s: float, delay_ticks: float
+) -> LoadModel:
     """Fit the level's :class:`LoadModel` to a load experiment's record (see the module docstring)."""
     tare = (level.fit or {}).get("tare") or {}
     z0 = float(tare.get("ref_zero_um", 0.0))
@@ -187,7 +218,7 @@ def fit_load_model(data: dict[str, np.ndarray], level, cfg: LoadCalCfg, period_s
     # features of sample k against the truth d ticks earlier (the lock-in's lag)
     fk, xk, ff = feats[d:], x[: n - d], f_ref[: n - d]
     ok = np.all(np.isfinite(fk), axis=1) & np.isfinite(xk) & np.isfinite(ff)
-    ok[: skip] = False
+    ok[:skip] = False
     fk, xk, ff = fk[ok], xk[ok], ff[ok]
     if fk.shape[0] < 1000:
         raise RuntimeError(f"load calibration: only {fk.shape[0]} usable samples")
@@ -201,7 +232,9 @@ def fit_load_model(data: dict[str, np.ndarray], level, cfg: LoadCalCfg, period_s
     scale = np.sqrt(np.mean(a * a, axis=0))
     an = a / scale
     ata = an.T @ an
-    coef = np.linalg.solve(ata + cfg.ridge * a.shape[0] * np.eye(ata.shape[0]), an.T @ targets) / scale[:, None]
+    coef = (
+        np.linalg.solve(ata + cfg.ridge * a.shape[0] * np.eye(ata.shape[0]), an.T @ targets) / scale[:, None]
+    )
     pred = a @ coef
     # compliance: the forward model's unloaded displacement less the true one, against F and F·i
     i_applied = np.concatenate(([data["command_a"][0]], data["command_a"][:-1]))
@@ -211,21 +244,42 @@ def fit_load_model(data: dict[str, np.ndarray], level, cfg: LoadCalCfg, period_s
     b, c0, c1 = np.linalg.lstsq(m, x_fwd - xk, rcond=None)[0]
     e_f = pred[:, 0] - ff
     loaded = ff > 5.0
-    fit = {"force_rms_err_n": float(np.sqrt(np.mean(e_f ** 2))),
-           "force_rms_err_unloaded_n": float(np.sqrt(np.mean(e_f[~loaded] ** 2))) if np.any(~loaded) else None,
-           "disp_rms_err_um": float(np.sqrt(np.mean((y_grnn + pred[:, 1] - xk) ** 2))),
-           "grnn_rms_err_loaded_um": float(np.sqrt(np.mean((y_grnn - xk)[loaded] ** 2))) if np.any(loaded) else None,
-           "compliance_offset_um": float(b), "samples": int(fk.shape[0]), "delay_ticks": d,
-           "force_zero_fit": {"f0_n": float(f0), "k_n_per_um": float(k_s)}}
-    return LoadModel(input_names=names, mean=tuple(map(float, mean)), std=tuple(map(float, std)),
-                     degree=cfg.degree, force_coef=tuple(map(float, coef[:, 0])),
-                     disp_coef=tuple(map(float, coef[:, 1])), compliance_um_per_n=(float(c0), float(c1)),
-                     force_zero=(float(f0), float(k_s)),
-                     force_range_n=(float(np.min(ff)), float(np.max(ff))), fit=fit)
+    fit = {
+        "force_rms_err_n": float(np.sqrt(np.mean(e_f**2))),
+        "force_rms_err_unloaded_n": float(np.sqrt(np.mean(e_f[~loaded] ** 2))) if np.any(~loaded) else None,
+        "disp_rms_err_um": float(np.sqrt(np.mean((y_grnn + pred[:, 1] - xk) ** 2))),
+        "grnn_rms_err_loaded_um": float(np.sqrt(np.mean((y_grnn - xk)[loaded] ** 2)))
+        if np.any(loaded)
+        else None,
+        "compliance_offset_um": float(b),
+        "samples": int(fk.shape[0]),
+        "delay_ticks": d,
+        "force_zero_fit": {"f0_n": float(f0), "k_n_per_um": float(k_s)},
+    }
+    return LoadModel(
+        input_names=names,
+        mean=tuple(map(float, mean)),
+        std=tuple(map(float, std)),
+        degree=cfg.degree,
+        force_coef=tuple(map(float, coef[:, 0])),
+        disp_coef=tuple(map(float, coef[:, 1])),
+        compliance_um_per_n=(float(c0), float(c1)),
+        force_zero=(float(f0), float(k_s)),
+        force_range_n=(float(np.min(ff)), float(np.max(ff))),
+        fit=fit,
+    )
 
 
-def calibrate_load_level(rig: Rig, level, cfg: LoadCalCfg, period_s: float, delay_ticks: float, *,
-                         progress: Progress | None = None, label: str = "load"):
+def calibrate_load_level(
+    rig: Rig,
+    level,
+    cfg: LoadCalCfg,
+    period_s: float,
+    delay_ticks: float,
+    *,
+    progress: Progress | None = None,
+    label: str = "load",
+):
     """Run the load experiment at the present temperature and return ``level`` with its load model."""
     data = load_experiment(rig, level, cfg, period_s, loader=sim_loader(rig), progress=progress, label=label)
     return replace(level, load=fit_load_model(data, level, cfg, period_s, delay_ticks))
@@ -242,15 +296,25 @@ def maybe_calibrate_load(rig: Rig, cal_cfg, res, progress: Progress | None = Non
         res.level.fit["load"] = "skipped: the rig has no force cell"
         return res
     if sim_loader(rig) is None:
-        res.level.fit["load"] = "skipped: run ssgmt calibrate --load --merge FILE with a person loading the tool"
+        res.level.fit["load"] = (
+            "skipped: run ssgmt calibrate --load --merge FILE with a person loading the tool"
+        )
         return res
-    level = calibrate_load_level(rig, res.level, cfg, cal_cfg.period_s, res.delay_ticks, progress=progress,
-                                 label=f"{res.level.temperature_c:.0f} °C: load")
+    level = calibrate_load_level(
+        rig,
+        res.level,
+        cfg,
+        cal_cfg.period_s,
+        res.delay_ticks,
+        progress=progress,
+        label=f"{res.level.temperature_c:.0f} °C: load",
+    )
     return replace(res, level=level)
 
 
-def run_load_calibration(rig: Rig, base, rest_cfg, cfg: LoadCalCfg, *, chamber=None,
-                         progress: Progress | None = None) -> list[tuple[float, LoadModel]]:
+def run_load_calibration(
+    rig: Rig, base, rest_cfg, cfg: LoadCalCfg, *, chamber=None, progress: Progress | None = None
+) -> list[tuple[float, LoadModel]]:
     """The load experiment at each of ``base``'s temperatures the rig can set (without a chamber:
     the level nearest the present temperature), after a rest and tare; returns (°C, model) pairs.
     The rig is made safe and closed at the end, also on failure."""
@@ -270,8 +334,15 @@ def run_load_calibration(rig: Rig, base, rest_cfg, cfg: LoadCalCfg, *, chamber=N
             t_now = rig.read().temperature_c
             level = lv if lv is not None else min(base.levels, key=lambda v: abs(v.temperature_c - t_now))
             rest_and_zero(rig, rest_cfg, base.period_s, label="load: rest")
-            done = calibrate_load_level(rig, level, cfg, base.period_s, base.sensing_delay_ticks,
-                                        progress=progress, label=f"{level.temperature_c:.0f} °C: load")
+            done = calibrate_load_level(
+                rig,
+                level,
+                cfg,
+                base.period_s,
+                base.sensing_delay_ticks,
+                progress=progress,
+                label=f"{level.temperature_c:.0f} °C: load",
+            )
             loads.append((level.temperature_c, done.load))
     finally:
         rig.safe()

@@ -23,8 +23,25 @@ from ssgmt_rt.extras import require
 # ---- experiment protocols (shared with scripts/fit_sensing.py, which calibrates to them) ----
 #: Fig. 8: from the bias point down to SWEEP_START_KAM, then up through these H_a (kA/m)
 SWEEP_START_KAM = 2.0
-SWEEP_H_A_KAM = (2.0, 5.0, 8.0, 11.0, 14.0, 17.0, 20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0, 70.0,
-                 80.0, 90.0, 100.0)
+SWEEP_H_A_KAM = (
+    2.0,
+    5.0,
+    8.0,
+    11.0,
+    14.0,
+    17.0,
+    20.0,
+    25.0,
+    30.0,
+    35.0,
+    40.0,
+    50.0,
+    60.0,
+    70.0,
+    80.0,
+    90.0,
+    100.0,
+)
 SWEEP_TARGET_KAM = (17.0, 100.0)
 SWEEP_FREQUENCIES_HZ = (850.0, 900.0, 950.0, 1000.0, 1050.0)
 #: Fig. 7: from the bias point down to RESONANCE_START_KAM, then up through these H_a (kA/m)
@@ -81,8 +98,8 @@ def fir_fit(u, y, taps: int = FIR_TAPS) -> np.ndarray:
     y = _detrend(np.asarray(y, float))
     if len(u) != len(y) or len(u) < 10 * taps:
         raise ValueError(f"fir_fit: need equal-length records of at least {10 * taps} samples")
-    windows = np.lib.stride_tricks.sliding_window_view(u, taps)[:, ::-1]   # row n: u[n+taps-1-k]
-    h, *_ = np.linalg.lstsq(windows, y[taps - 1:], rcond=None)
+    windows = np.lib.stride_tricks.sliding_window_view(u, taps)[:, ::-1]  # row n: u[n+taps-1-k]
+    h, *_ = np.linalg.lstsq(windows, y[taps - 1 :], rcond=None)
     return h
 
 
@@ -115,10 +132,10 @@ def loop_width(current, x, inner: float = 0.8) -> float:
     k_lo, k_hi = int(np.argmin(i)), int(np.argmax(i))
     if k_lo < k_hi:
         rise = slice(k_lo, k_hi + 1)
-        fall = np.r_[k_hi:len(i), 0:k_lo + 1]
+        fall = np.r_[k_hi : len(i), 0 : k_lo + 1]
     else:
         fall = slice(k_hi, k_lo + 1)
-        rise = np.r_[k_lo:len(i), 0:k_hi + 1]
+        rise = np.r_[k_lo : len(i), 0 : k_hi + 1]
     lo, hi = i[k_lo], i[k_hi]
     mid, half = 0.5 * (lo + hi), 0.5 * inner * (hi - lo)
     grid = np.linspace(mid - half, mid + half, 101)
@@ -149,17 +166,20 @@ class Bench:
     def __init__(self, rig):
         self.rig = rig
         self.current_a = 0.0
-        self.overloads = 0          # samples flagged LOCKIN_OVERLOAD so far
+        self.overloads = 0  # samples flagged LOCKIN_OVERLOAD so far
 
     def run(self, currents) -> dict[str, np.ndarray]:
         """Write each current for one tick; returns arrays of the samples read."""
         rig = self.rig
         n = len(currents)
-        out = {k: np.empty(n) for k in ("t_s", "current_a", "x_m", "r_v", "theta_rad", "temperature_c",
-                                        "true_x_m")}
+        out = {
+            k: np.empty(n)
+            for k in ("t_s", "current_a", "x_m", "r_v", "theta_rad", "temperature_c", "true_x_m")
+        }
         overload = 0
-        t, cur, xl, rv, th, tc, tx = (out[k] for k in ("t_s", "current_a", "x_m", "r_v", "theta_rad",
-                                                       "temperature_c", "true_x_m"))
+        t, cur, xl, rv, th, tc, tx = (
+            out[k] for k in ("t_s", "current_a", "x_m", "r_v", "theta_rad", "temperature_c", "true_x_m")
+        )
         for k, c in enumerate(currents):
             c = float(c)
             rig.write(c)
@@ -186,7 +206,7 @@ class Bench:
         return self.rig.plant.current_for_field_a(h_a_kam * 1e3)
 
     def ramp_to_field(self, h_a_kam: float, rate_kam_per_s: float = RAMP_KAM_PER_S):
-        per_a = self.field_current(1.0) - self.field_current(0.0)        # A per kA/m
+        per_a = self.field_current(1.0) - self.field_current(0.0)  # A per kA/m
         return self.ramp_to(self.field_current(h_a_kam), rate_kam_per_s * abs(per_a))
 
     def set_frequency(self, f_hz: float) -> None:
@@ -205,7 +225,7 @@ class Bench:
 def _mean(rec, key, last_s=None) -> float:
     v = rec[key]
     if last_s is not None:
-        v = v[-max(1, round(last_s / TICK_S)):]
+        v = v[-max(1, round(last_s / TICK_S)) :]
     return float(np.mean(v))
 
 
@@ -231,12 +251,16 @@ def experiment_sweep(bench: Bench) -> dict:
         x_um.append(float(np.mean(xs)) * 1e6)
     bench.set_frequency(950.0)
     span = {str(int(f)): monotonic_span(x_um, rows[f]) for f in SWEEP_FREQUENCIES_HZ}
-    return {"h_a_kam": list(SWEEP_H_A_KAM), "displacement_um": x_um, "r_mv": rows[950.0],
-            "theta_rad": theta,
-            "r_mv_by_frequency": {str(int(f)): rows[f] for f in SWEEP_FREQUENCIES_HZ},
-            "monotonic_span_um": span,
-            "most_monotonic_hz": float(max(SWEEP_FREQUENCIES_HZ, key=lambda f: span[str(int(f))])),
-            "sensitivity_mv_per_um": _sensitivity(x_um, rows[950.0])}
+    return {
+        "h_a_kam": list(SWEEP_H_A_KAM),
+        "displacement_um": x_um,
+        "r_mv": rows[950.0],
+        "theta_rad": theta,
+        "r_mv_by_frequency": {str(int(f)): rows[f] for f in SWEEP_FREQUENCIES_HZ},
+        "monotonic_span_um": span,
+        "most_monotonic_hz": float(max(SWEEP_FREQUENCIES_HZ, key=lambda f: span[str(int(f))])),
+        "sensitivity_mv_per_um": _sensitivity(x_um, rows[950.0]),
+    }
 
 
 def _sensitivity(x_um, r_mv) -> float:
@@ -258,8 +282,7 @@ def experiment_stroke(bench: Bench) -> dict:
 
 def experiment_resonance(bench: Bench) -> dict:
     """Fig. 7: R against f_s at rising H_a; f_sr where R peaks."""
-    freqs = np.arange(RESONANCE_F_MIN_HZ, RESONANCE_F_MAX_HZ + 0.5 * RESONANCE_F_STEP_HZ,
-                      RESONANCE_F_STEP_HZ)
+    freqs = np.arange(RESONANCE_F_MIN_HZ, RESONANCE_F_MAX_HZ + 0.5 * RESONANCE_F_STEP_HZ, RESONANCE_F_STEP_HZ)
     bench.ramp_to_field(RESONANCE_START_KAM)
     curves, f_sr, inside = [], [], []
     for h in RESONANCE_H_A_KAM:
@@ -276,9 +299,15 @@ def experiment_resonance(bench: Bench) -> dict:
         inside.append(ok)
     bench.set_frequency(950.0)
     k = int(np.argmin(f_sr))
-    return {"h_a_kam": list(RESONANCE_H_A_KAM), "f_sr_hz": f_sr, "inside_sweep": inside,
-            "min_f_sr_hz": f_sr[k], "min_at_h_a_kam": RESONANCE_H_A_KAM[k],
-            "frequency_hz": freqs.tolist(), "r_mv": curves}
+    return {
+        "h_a_kam": list(RESONANCE_H_A_KAM),
+        "f_sr_hz": f_sr,
+        "inside_sweep": inside,
+        "min_f_sr_hz": f_sr[k],
+        "min_at_h_a_kam": RESONANCE_H_A_KAM[k],
+        "frequency_hz": freqs.tolist(),
+        "r_mv": curves,
+    }
 
 
 def experiment_staircase(bench: Bench) -> dict:
@@ -294,7 +323,7 @@ def experiment_staircase(bench: Bench) -> dict:
     bench.ramp_to_field(STAIRCASE_H_A_KAM, 5.0)
     rec1 = bench.hold(0.2)
     i1, x1 = bench.current_a, _mean(rec1, "x_m", 0.1)
-    slope = (x1 - x0) / (i1 - i0)                       # m per A
+    slope = (x1 - x0) / (i1 - i0)  # m per A
     di = STAIRCASE_STEP_NM * 1e-9 / slope
     rig.settle_thermal()
     bench.hold(0.2)
@@ -317,15 +346,26 @@ def experiment_staircase(bench: Bench) -> dict:
     px, pr = np.asarray(plateaus_x), np.asarray(plateaus_r)
     a, b = np.polyfit(pr, px, 1)
     sensed = a * pr + b
-    resolved = bool(np.all(laser_steps > 2.0 * noise_nm)
-                    and np.all(np.abs(laser_steps - STAIRCASE_STEP_NM) < 0.5 * STAIRCASE_STEP_NM))
+    resolved = bool(
+        np.all(laser_steps > 2.0 * noise_nm)
+        and np.all(np.abs(laser_steps - STAIRCASE_STEP_NM) < 0.5 * STAIRCASE_STEP_NM)
+    )
     t = np.concatenate(t_trace)
-    return {"step_nm": STAIRCASE_STEP_NM, "h_a_kam": STAIRCASE_H_A_KAM, "step_current_ma": di * 1e3,
-            "laser_step_nm": laser_steps.tolist(), "r_step_uv": r_steps.tolist(),
-            "laser_noise_nm": noise_nm, "resolved": resolved,
-            "sensed_max_error_nm": float(np.max(np.abs(sensed - px)) * 1e9),
-            "trace": {"t_s": (t - t[0]).tolist(), "x_um": (np.concatenate(x_trace) * 1e6).tolist(),
-                      "r_mv": (np.concatenate(r_trace) * 1e3).tolist()}}
+    return {
+        "step_nm": STAIRCASE_STEP_NM,
+        "h_a_kam": STAIRCASE_H_A_KAM,
+        "step_current_ma": di * 1e3,
+        "laser_step_nm": laser_steps.tolist(),
+        "r_step_uv": r_steps.tolist(),
+        "laser_noise_nm": noise_nm,
+        "resolved": resolved,
+        "sensed_max_error_nm": float(np.max(np.abs(sensed - px)) * 1e9),
+        "trace": {
+            "t_s": (t - t[0]).tolist(),
+            "x_um": (np.concatenate(x_trace) * 1e6).tolist(),
+            "r_mv": (np.concatenate(r_trace) * 1e3).tolist(),
+        },
+    }
 
 
 def random_current(n: int, rms_a: float, band_hz, rng: np.random.Generator) -> np.ndarray:
@@ -342,14 +382,21 @@ def experiment_bandwidth(bench: Bench, seed: int) -> dict:
     rig = bench.rig
     rng = np.random.default_rng([seed, 10])
     freqs = np.logspace(math.log10(BANDWIDTH_BAND_HZ[0]), math.log10(BANDWIDTH_BAND_HZ[1]), 61)
-    out = {"temperature_c": list(BANDWIDTH_TEMPERATURES_C), "flat_to_hz": [], "sensed_flat_to_hz": [],
-           "dc_gain_um_per_a": [], "frequency_hz": freqs.tolist(), "gain_db": [], "sensed_gain_db": []}
+    out = {
+        "temperature_c": list(BANDWIDTH_TEMPERATURES_C),
+        "flat_to_hz": [],
+        "sensed_flat_to_hz": [],
+        "dc_gain_um_per_a": [],
+        "frequency_hz": freqs.tolist(),
+        "gain_db": [],
+        "sensed_gain_db": [],
+    }
     n = round(BANDWIDTH_RECORD_S / TICK_S)
     for temp in BANDWIDTH_TEMPERATURES_C:
         rig.set_ambient_c(temp)
         bench.ramp_to_field(BANDWIDTH_H_A_KAM)
         rig.settle_thermal()
-        i0 = bench.field_current(BANDWIDTH_H_A_KAM)          # the bias field at this temperature
+        i0 = bench.field_current(BANDWIDTH_H_A_KAM)  # the bias field at this temperature
         bench.ramp_to(i0, 1.0)
         bench.hold(0.3)
         rec = bench.run(i0 + random_current(n, BANDWIDTH_CURRENT_RMS_A, BANDWIDTH_BAND_HZ, rng))
@@ -375,9 +422,9 @@ def experiment_loops(bench: Bench) -> dict:
     i_bias = bench.field_current(LOOP_H_A_KAM)
     lo, hi = i_bias + LOOP_CURRENT_A[0], i_bias + LOOP_CURRENT_A[1]
     mid, amp = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    rig.settle_thermal(math.sqrt(mid ** 2 + 0.5 * amp ** 2))
+    rig.settle_thermal(math.sqrt(mid**2 + 0.5 * amp**2))
     saved = rig.lockin.settings()
-    bench.set_input_range(LOOP_INPUT_RANGE_V)       # the coil's induced voltage reaches ~2 V at 10 Hz
+    bench.set_input_range(LOOP_INPUT_RANGE_V)  # the coil's induced voltage reaches ~2 V at 10 Hz
     bench.ramp_to(lo, 1.0)
 
     def cycles(f_hz, n_cycles):
@@ -387,8 +434,7 @@ def experiment_loops(bench: Bench) -> dict:
     # static calibration of R → displacement on a 0.1 Hz cycle (against the laser)
     cal = cycles(LOOP_CALIBRATION_HZ, 1)
     coef = np.polyfit(cal["r_v"], cal["x_m"], 3)
-    out = {"frequency_hz": list(LOOP_FREQUENCIES_HZ), "width_um": [], "laser_width_um": [],
-           "loops": []}
+    out = {"frequency_hz": list(LOOP_FREQUENCIES_HZ), "width_um": [], "laser_width_um": [], "loops": []}
     for f in LOOP_FREQUENCIES_HZ:
         rec = cycles(f, 2)
         last = slice(len(rec["t_s"]) // 2, None)
@@ -396,8 +442,13 @@ def experiment_loops(bench: Bench) -> dict:
         x_s = np.polyval(coef, rec["r_v"][last])
         out["width_um"].append(loop_width(i, x_s) * 1e6)
         out["laser_width_um"].append(loop_width(i, x_l) * 1e6)
-        out["loops"].append({"current_a": i[::5].tolist(), "sensed_um": (x_s[::5] * 1e6).tolist(),
-                             "laser_um": (x_l[::5] * 1e6).tolist()})
+        out["loops"].append(
+            {
+                "current_a": i[::5].tolist(),
+                "sensed_um": (x_s[::5] * 1e6).tolist(),
+                "laser_um": (x_l[::5] * 1e6).tolist(),
+            }
+        )
     bench.ramp_to(i_bias, 1.0)
     rig.lockin.configure(saved)
     return out
@@ -413,12 +464,14 @@ def characterize(config_path=None, progress=print_progress) -> dict:
     bench.hold(0.1)
     result: dict = {}
     wall = time.perf_counter()
-    steps = (("sweep_950hz", lambda: experiment_sweep(bench)),
-             ("stroke", lambda: experiment_stroke(bench)),
-             ("resonance", lambda: experiment_resonance(bench)),
-             ("staircase", lambda: experiment_staircase(bench)),
-             ("bandwidth", lambda: experiment_bandwidth(bench, rig.config.seed)),
-             ("loop_width", lambda: experiment_loops(bench)))
+    steps = (
+        ("sweep_950hz", lambda: experiment_sweep(bench)),
+        ("stroke", lambda: experiment_stroke(bench)),
+        ("resonance", lambda: experiment_resonance(bench)),
+        ("staircase", lambda: experiment_staircase(bench)),
+        ("bandwidth", lambda: experiment_bandwidth(bench, rig.config.seed)),
+        ("loop_width", lambda: experiment_loops(bench)),
+    )
     for name, fn in steps:
         t0, w0, o0 = rig.time_s, time.perf_counter(), bench.overloads
         result[name] = fn()
@@ -433,8 +486,9 @@ def characterize(config_path=None, progress=print_progress) -> dict:
 
 # ------------------------------------------------------------------------------------ output
 def format_report(res: dict) -> str:
-    sw, rs, st, bw, lw, sk = (res[k] for k in ("sweep_950hz", "resonance", "staircase", "bandwidth",
-                                               "loop_width", "stroke"))
+    sw, rs, st, bw, lw, sk = (
+        res[k] for k in ("sweep_950hz", "resonance", "staircase", "bandwidth", "loop_width", "stroke")
+    )
     i17, i100 = (sw["h_a_kam"].index(h) for h in SWEEP_TARGET_KAM)
     lines = [
         "SSGMT simulated rig: characterisation (paper section 5.2-5.3)",
@@ -445,8 +499,8 @@ def format_report(res: dict) -> str:
         f"  lock-in R    17 -> 100 kA/m   {sw['r_mv'][i17]:6.1f} -> {sw['r_mv'][i100]:6.1f} mV"
         "   345.6 -> 185.7 mV",
         f"  sensitivity                   {sw['sensitivity_mv_per_um']:6.2f} mV/um          1.95 mV/um",
-        "  monotonic span of R vs x:     " + ", ".join(
-            f"{f} Hz {v:.0f} um" for f, v in sw["monotonic_span_um"].items())
+        "  monotonic span of R vs x:     "
+        + ", ".join(f"{f} Hz {v:.0f} um" for f, v in sw["monotonic_span_um"].items())
         + f"  (most: {sw['most_monotonic_hz']:.0f} Hz)",
         "",
         "  H_a kA/m   x um    R mV @850   900    950   1000   1050",
@@ -457,25 +511,37 @@ def format_report(res: dict) -> str:
     lines += ["", "Fig. 7  self-sensing resonance f_sr (f_s swept 750-1250 Hz, H_s = 100 A/m)"]
     for h, f, ok in zip(rs["h_a_kam"], rs["f_sr_hz"], rs["inside_sweep"]):
         lines.append(f"  H_a {h:6.1f} kA/m   f_sr {f:7.1f} Hz" + ("" if ok else "  (at the sweep end)"))
-    lines.append(f"  minimum {rs['min_f_sr_hz']:.1f} Hz at H_a = {rs['min_at_h_a_kam']:.0f} kA/m"
-                 "   (target: near 20 kA/m at ~950 Hz)")
-    lines += ["", f"Fig. 9  open-loop staircase at {st['h_a_kam']:.0f} kA/m, {st['step_nm']:.0f} nm steps "
-              f"({st['step_current_ma']:.3f} mA each)",
-              "  laser steps nm  " + " ".join(f"{v:5.1f}" for v in st["laser_step_nm"]),
-              "  R steps uV      " + " ".join(f"{v:5.1f}" for v in st["r_step_uv"]),
-              f"  laser noise {st['laser_noise_nm']:.1f} nm RMS; resolved: {st['resolved']}; self-sensing "
-              f"(linear in R) max error {st['sensed_max_error_nm']:.1f} nm",
-              "", "Fig. 10 small-signal bandwidth (20-tap FIR, 0.1-100 Hz random current)"]
-    for t, f, fs_, g in zip(bw["temperature_c"], bw["flat_to_hz"], bw["sensed_flat_to_hz"],
-                            bw["dc_gain_um_per_a"]):
-        lines.append(f"  {t:4.0f} °C   flat (±3 dB) to {f:5.1f} Hz (laser), {fs_:5.1f} Hz (R);"
-                     f" gain {g:6.1f} um/A")
+    lines.append(
+        f"  minimum {rs['min_f_sr_hz']:.1f} Hz at H_a = {rs['min_at_h_a_kam']:.0f} kA/m"
+        "   (target: near 20 kA/m at ~950 Hz)"
+    )
+    lines += [
+        "",
+        f"Fig. 9  open-loop staircase at {st['h_a_kam']:.0f} kA/m, {st['step_nm']:.0f} nm steps "
+        f"({st['step_current_ma']:.3f} mA each)",
+        "  laser steps nm  " + " ".join(f"{v:5.1f}" for v in st["laser_step_nm"]),
+        "  R steps uV      " + " ".join(f"{v:5.1f}" for v in st["r_step_uv"]),
+        f"  laser noise {st['laser_noise_nm']:.1f} nm RMS; resolved: {st['resolved']}; self-sensing "
+        f"(linear in R) max error {st['sensed_max_error_nm']:.1f} nm",
+        "",
+        "Fig. 10 small-signal bandwidth (20-tap FIR, 0.1-100 Hz random current)",
+    ]
+    for t, f, fs_, g in zip(
+        bw["temperature_c"], bw["flat_to_hz"], bw["sensed_flat_to_hz"], bw["dc_gain_um_per_a"]
+    ):
+        lines.append(
+            f"  {t:4.0f} °C   flat (±3 dB) to {f:5.1f} Hz (laser), {fs_:5.1f} Hz (R); gain {g:6.1f} um/A"
+        )
     lines += ["", "Fig. 12 hysteresis loop width (0.4-2 A above 25 kA/m)"]
     for f, w, wl in zip(lw["frequency_hz"], lw["width_um"], lw["laser_width_um"]):
         lines.append(f"  {f:5.1f} Hz   sensed {w:6.2f} um   laser {wl:6.2f} um")
-    lines += ["", f"Stroke  {sk['displacement_um']:.1f} um at {sk['max_current_a']:.2f} A "
-              f"(H_a {sk['h_a_kam']:.0f} kA/m), from the unmagnetised rod   (target >= 95 um)",
-              "", f"{res['simulated_s']:.1f} s simulated in {res['wall_s']:.1f} s (seed {res['seed']})"]
+    lines += [
+        "",
+        f"Stroke  {sk['displacement_um']:.1f} um at {sk['max_current_a']:.2f} A "
+        f"(H_a {sk['h_a_kam']:.0f} kA/m), from the unmagnetised rod   (target >= 95 um)",
+        "",
+        f"{res['simulated_s']:.1f} s simulated in {res['wall_s']:.1f} s (seed {res['seed']})",
+    ]
     return "\n".join(lines)
 
 
@@ -524,7 +590,7 @@ def write_plots(res: dict, directory) -> list[Path]:
     bw = res["bandwidth"]
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for t, g, gs in zip(bw["temperature_c"], bw["gain_db"], bw["sensed_gain_db"]):
-        line, = ax.semilogx(bw["frequency_hz"], g, label=f"{t:.0f} °C laser")
+        (line,) = ax.semilogx(bw["frequency_hz"], g, label=f"{t:.0f} °C laser")
         ax.semilogx(bw["frequency_hz"], gs, ls="--", color=line.get_color(), label=f"{t:.0f} °C R")
     ax.axhline(-3, color="grey", lw=0.5)
     ax.axhline(3, color="grey", lw=0.5)

@@ -14,8 +14,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from drivers.injection import (FAULT_KINDS, FaultInjectingRig, FaultSpec, inject_controller_faults,
-                               parse_fault)
+from drivers.injection import FAULT_KINDS, FaultInjectingRig, FaultSpec, inject_controller_faults, parse_fault
 from drivers.interface import Rig, Sample
 from drivers.sim.rig import SimRig
 from ssgmt_rt.runtime.fault_detection import RESET_CLEARS, FaultConfig, fault_class
@@ -92,17 +91,17 @@ class CaseResult:
     spec: FaultSpec
     expected_class: str
     inject_tick: int
-    latch_tick: int | None              # the tick after which the supervisor was in fault
-    safe_tick: int | None               # first tick >= inject whose command in force was the safe one
-    state: str                          # supervisor state right after the latch
-    cause: str | None                   # the latched cause
-    event: dict | None                  # the "fault" event the supervisor published
-    output_on_after: bool               # the supervisor's amplifier switch after its first tick in fault
-    measured_current_a: float           # the amplifier's output current 5 ticks after the latch
-    reset_while_present: str | None     # how a reset fared while the cause was there ("ok" or the
-                                        # error); None: not tried (no duration, or reset clears it)
-    reset_after: str | None             # the state after a reset once the cause was gone (or the error)
-    state_end: str                      # the state at the end of the run
+    latch_tick: int | None  # the tick after which the supervisor was in fault
+    safe_tick: int | None  # first tick >= inject whose command in force was the safe one
+    state: str  # supervisor state right after the latch
+    cause: str | None  # the latched cause
+    event: dict | None  # the "fault" event the supervisor published
+    output_on_after: bool  # the supervisor's amplifier switch after its first tick in fault
+    measured_current_a: float  # the amplifier's output current 5 ticks after the latch
+    reset_while_present: str | None  # how a reset fared while the cause was there ("ok" or the
+    # error); None: not tried (no duration, or reset clears it)
+    reset_after: str | None  # the state after a reset once the cause was gone (or the error)
+    state_end: str  # the state at the end of the run
     safe_current_a: float = 0.0
     commands: list[float] = field(default_factory=list, repr=False)
     states: list[str] = field(default_factory=list, repr=False)
@@ -120,10 +119,18 @@ class CaseResult:
         return fault_class(self.cause or "")
 
 
-def run_fault_case(fault: Mapping[str, Any] | FaultSpec, *, period_s: float = 1e-3,
-                   setpoint_at_s: float = 0.1, setpoint_um: float = 45.0, post_s: float = 0.1,
-                   rig_factory: Callable[[], Rig] | None = None, monitor_config: Any = None,
-                   supervisor_config: Any = None, try_reset: bool = True) -> CaseResult:
+def run_fault_case(
+    fault: Mapping[str, Any] | FaultSpec,
+    *,
+    period_s: float = 1e-3,
+    setpoint_at_s: float = 0.1,
+    setpoint_um: float = 45.0,
+    post_s: float = 0.1,
+    rig_factory: Callable[[], Rig] | None = None,
+    monitor_config: Any = None,
+    supervisor_config: Any = None,
+    try_reset: bool = True,
+) -> CaseResult:
     """Run one fault on the simulated rig under the supervisor and report what happened.
 
     Timeline: arm at 0 (bias ramp), ``setpoint(setpoint_um)`` at ``setpoint_at_s`` (running; the
@@ -141,35 +148,59 @@ def run_fault_case(fault: Mapping[str, Any] | FaultSpec, *, period_s: float = 1e
     rig = FaultInjectingRig(inner, [spec], sleep=lambda s: clock.sleep_until(clock.now_s() + s))
     caps = rig.open(period_s)
     events: list[tuple[str, dict]] = []
-    case = _Case(spec, expected, period_s, setpoint_at_s, setpoint_um, post_s, try_reset,
-                 getattr(inner, "amplifier", None))
-    pipe = build_pipeline(rig, inject_controller_faults(WobbleController(), [spec]), caps,
-                          period_s=period_s, supervisor_config=supervisor_config,
-                          fault_config=monitor_config or FaultConfig(), clock=clock,
-                          on_event=lambda k, d: events.append((k, d)),
-                          wrap_tick=case.wrap, on_loop_fault=case.loop_fault)
+    case = _Case(
+        spec,
+        expected,
+        period_s,
+        setpoint_at_s,
+        setpoint_um,
+        post_s,
+        try_reset,
+        getattr(inner, "amplifier", None),
+    )
+    pipe = build_pipeline(
+        rig,
+        inject_controller_faults(WobbleController(), [spec]),
+        caps,
+        period_s=period_s,
+        supervisor_config=supervisor_config,
+        fault_config=monitor_config or FaultConfig(),
+        clock=clock,
+        on_event=lambda k, d: events.append((k, d)),
+        wrap_tick=case.wrap,
+        on_loop_fault=case.loop_fault,
+    )
     case.sup, case.loop = pipe.supervisor, pipe.loop
     pipe.supervisor.arm()
     pipe.loop.run(case.n_total)
     rig.close()
-    return case.result(rig.commands, caps.safe_current_a,
-                       next((d for kind, d in events if kind == "fault"), None))
+    return case.result(
+        rig.commands, caps.safe_current_a, next((d for kind, d in events if kind == "fault"), None)
+    )
 
 
 class _Case:
     """run_fault_case's bookkeeping around the pipeline's tick: the setpoint, the latch, the
     measured current and the two resets, each at its tick."""
 
-    def __init__(self, spec: FaultSpec, expected: str, period_s: float, setpoint_at_s: float,
-                 setpoint_um: float, post_s: float, try_reset: bool, amp: Any):
+    def __init__(
+        self,
+        spec: FaultSpec,
+        expected: str,
+        period_s: float,
+        setpoint_at_s: float,
+        setpoint_um: float,
+        post_s: float,
+        try_reset: bool,
+        amp: Any,
+    ):
         self.spec, self.expected, self.period_s = spec, expected, period_s
         self.setpoint_um, self.try_reset, self.amp = setpoint_um, try_reset, amp
         self.inject_tick = self.ticks(spec.t_s)
         self.end_tick = self.ticks(spec.t_s + spec.duration_s) if spec.duration_s is not None else None
         self.early_ok = try_reset and expected not in RESET_CLEARS and self.end_tick is not None
         self.setpoint_tick = self.ticks(setpoint_at_s)
-        self.n_total = self.ticks(max(spec.t_s + (spec.duration_s or 0.0), spec.t_s + 0.1)
-                                  + 0.03 + post_s)
+        self.n_total = self.ticks(max(spec.t_s + (spec.duration_s or 0.0), spec.t_s + 0.1) + 0.03 + post_s)
         self.latch: int | None = None
         self.late_tick: int | None = None
         self.early: Request | None = None
@@ -179,7 +210,7 @@ class _Case:
         self.cause: str | None = None
         self.output_on: bool | None = None
         self.states: dict[int, str] = {}
-        self.sup: Any = None               # set once the pipeline is built
+        self.sup: Any = None  # set once the pipeline is built
         self.loop: Any = None
 
     def ticks(self, t_s: float) -> int:
@@ -195,6 +226,7 @@ class _Case:
 
     def wrap(self, monitored: TickFn) -> TickFn:
         """The pipeline's tick with the case's actions before it and its records after it."""
+
         def tick(sample: Sample, t_s: float) -> float:
             sup = self.sup
             k = int(round(t_s / self.period_s))
@@ -204,6 +236,7 @@ class _Case:
             self.states[k] = sup.state
             self.after_tick(k)
             return u
+
         return tick
 
     def after_tick(self, k: int) -> None:
@@ -212,7 +245,7 @@ class _Case:
             if sup.state == FAULT:
                 self.on_latch(k, True)
             return
-        if self.output_on is None:             # latched by the loop: the first tick after it
+        if self.output_on is None:  # latched by the loop: the first tick after it
             self.output_on = sup.output_on
         if k == self.latch + 5:
             if self.amp is not None:
@@ -232,15 +265,25 @@ class _Case:
         late = _outcome(self.late)
         if late == "ok" and self.late_tick is not None:
             late = self.states.get(self.late_tick + 1, sup.state)
-        safe_tick = next((k for k in range(self.inject_tick, len(commands)) if commands[k] == safe),
-                         None)
-        return CaseResult(spec=self.spec, expected_class=self.expected,
-                          inject_tick=self.inject_tick, latch_tick=self.latch, safe_tick=safe_tick,
-                          state=self.state or sup.state, cause=self.cause, event=event,
-                          output_on_after=bool(self.output_on), measured_current_a=self.measured,
-                          reset_while_present=_outcome(self.early), reset_after=late,
-                          state_end=sup.state, safe_current_a=safe, commands=list(commands),
-                          states=[self.states.get(k, "") for k in range(len(commands))])
+        safe_tick = next((k for k in range(self.inject_tick, len(commands)) if commands[k] == safe), None)
+        return CaseResult(
+            spec=self.spec,
+            expected_class=self.expected,
+            inject_tick=self.inject_tick,
+            latch_tick=self.latch,
+            safe_tick=safe_tick,
+            state=self.state or sup.state,
+            cause=self.cause,
+            event=event,
+            output_on_after=bool(self.output_on),
+            measured_current_a=self.measured,
+            reset_while_present=_outcome(self.early),
+            reset_after=late,
+            state_end=sup.state,
+            safe_current_a=safe,
+            commands=list(commands),
+            states=[self.states.get(k, "") for k in range(len(commands))],
+        )
 
 
 def _outcome(req: Request | None) -> str | None:

@@ -46,8 +46,11 @@ class ThermalProfile:
             raise ConfigError("ambient", f"must be a list of [t_s, ambient_c] pairs, got {self.ambient!r}")
         last = -1.0
         for k, pt in enumerate(self.ambient):
-            if not (isinstance(pt, (list, tuple)) and len(pt) == 2
-                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pt)):
+            if not (
+                isinstance(pt, (list, tuple))
+                and len(pt) == 2
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pt)
+            ):
                 raise ConfigError(f"ambient[{k}]", f"must be a pair [t_s, ambient_c], got {pt!r}")
             t, c = float(pt[0]), float(pt[1])
             if not (0 <= t <= 36000):
@@ -83,14 +86,15 @@ class Scenario:
     settle_s: float = field(default=0.5, metadata=bounds(ge=0, le=60))
     faults: list = field(default_factory=list)
     cutting: dict | None = None
-    thermal: ThermalProfile = field(default_factory=ThermalProfile)     # (not Optional: errors keep their key)
-    control: dict = field(default_factory=dict)     # control: entries over the config's (coordinate, ...)
+    thermal: ThermalProfile = field(default_factory=ThermalProfile)  # (not Optional: errors keep their key)
+    control: dict = field(default_factory=dict)  # control: entries over the config's (coordinate, ...)
     name: str = ""
 
     def validate(self) -> None:
         if self.score_after_s >= self.duration_s:
-            raise ConfigError("score_after_s",
-                              f"must be < duration_s ({self.duration_s}), got {self.score_after_s}")
+            raise ConfigError(
+                "score_after_s", f"must be < duration_s ({self.duration_s}), got {self.score_after_s}"
+            )
         if "kind" not in self.trajectory:
             raise ConfigError("trajectory.kind", "is required")
 
@@ -102,7 +106,7 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
     data.update(overrides or {})
     data.setdefault("name", path.stem)
     scenario = load_section(Scenario, data, "")
-    if scenario.cutting is not None:        # checked now: a bad entry names its key before any run
+    if scenario.cutting is not None:  # checked now: a bad entry names its key before any run
         load_section(CuttingConfig, scenario.cutting, "cutting")
     if scenario.control:
         from ssgmt_rt.control.composite import ControlParams
@@ -115,15 +119,16 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
         scenario = Scenario(**{**scenario.__dict__, "calibration": str(cal)})
     traj = dict(scenario.trajectory)
     if traj.get("kind") == "samples" and isinstance(traj.get("file"), str):
-        f = Path(traj["file"]).expanduser()         # as the calibration: from the scenario's folder
+        f = Path(traj["file"]).expanduser()  # as the calibration: from the scenario's folder
         traj["file"] = str(f if f.is_absolute() else (path.parent / f).resolve())
     scenario = Scenario(**{**scenario.__dict__, "trajectory": traj})
-    scenario_trajectory(scenario)                 # a bad trajectory is refused here, before any run
+    scenario_trajectory(scenario)  # a bad trajectory is refused here, before any run
     return scenario
 
 
 def scenario_trajectory(scenario: Scenario):
     """The scenario's trajectory (a sweep without its own ``duration_s`` sweeps over the
     scenario's); ConfigError naming ``trajectory.<key>``."""
-    return trajectory_from_config(dict(scenario.trajectory), "trajectory",
-                                  default_duration_s=scenario.duration_s)
+    return trajectory_from_config(
+        dict(scenario.trajectory), "trajectory", default_duration_s=scenario.duration_s
+    )

@@ -64,8 +64,13 @@ def _source_digest() -> str:
     # where the rig runs (in a process of its own or not): never the calibration's business
     hosting = {root / "drivers/sim/process.py", root / "drivers/sim/process_config.py"}
     h = hashlib.sha256()
-    for sub in ("drivers/sim", "ssgmt_rt/control", "ssgmt_rt/experiments/calibrate",
-                "ssgmt_rt/experiments/calibrate_load.py", "ssgmt_rt/runtime/loop.py"):
+    for sub in (
+        "drivers/sim",
+        "ssgmt_rt/control",
+        "ssgmt_rt/experiments/calibrate",
+        "ssgmt_rt/experiments/calibrate_load.py",
+        "ssgmt_rt/runtime/loop.py",
+    ):
         p = root / sub
         files = sorted([*p.rglob("*.py"), *p.rglob("*.c")]) if p.is_dir() else [p]
         for f in files:
@@ -85,14 +90,21 @@ def _is_sim(config: dict) -> bool:
 
 
 def _sim_rig_config(config: dict, config_path: Path, **overrides: Any):
-    section, _ = split_process_section(config.get("rig"), "rig")   # hosting, not physics
+    section, _ = split_process_section(config.get("rig"), "rig")  # hosting, not physics
     section.pop("driver", None)
     cfg = load_section(SimRigConfig, section, "rig")
     return replace(cfg, **overrides)
 
 
-def build_rig(config: dict, config_path: Path, *, seed: int, variation: float,
-              ambient_c: float | None = None, time_compression: float = 1.0):
+def build_rig(
+    config: dict,
+    config_path: Path,
+    *,
+    seed: int,
+    variation: float,
+    ambient_c: float | None = None,
+    time_compression: float = 1.0,
+):
     """The rig of ``config``. The scenario's ``rig:`` entries (seed, spread, chamber temperature)
     shape the simulated rig; any other rig (the lab rig, on fakes or real) is built as configured.
     ``time_compression`` divides the rod's heat capacity and the thermocouple's lag (thermal time
@@ -102,15 +114,20 @@ def build_rig(config: dict, config_path: Path, *, seed: int, variation: float,
         cfg = _sim_rig_config(config, config_path, seed=seed, variation=variation, **extra)
         if time_compression != 1.0:
             th, se = cfg.plant.thermal, cfg.sensors
-            cfg = replace(cfg, plant=replace(cfg.plant, thermal=replace(
-                th, c_th_j_per_k=th.c_th_j_per_k / time_compression)),
-                sensors=replace(se, thermocouple_tau_s=se.thermocouple_tau_s / time_compression))
+            cfg = replace(
+                cfg,
+                plant=replace(
+                    cfg.plant, thermal=replace(th, c_th_j_per_k=th.c_th_j_per_k / time_compression)
+                ),
+                sensors=replace(se, thermocouple_tau_s=se.thermocouple_tau_s / time_compression),
+            )
         return SimRig(cfg)
     return rig_from_config(config["rig"], "rig")
 
 
-def auto_calibration(config: dict, config_path: Path, *, seed: int, variation: float,
-                     progress: Progress | None = None) -> tuple[Any, Path, bool]:
+def auto_calibration(
+    config: dict, config_path: Path, *, seed: int, variation: float, progress: Progress | None = None
+) -> tuple[Any, Path, bool]:
     """The parameter set for this unit: from the cache, or calibrated now (then cached).
     Returns (models, path, from_cache). A rig without a chamber is calibrated at one temperature."""
     rig = build_rig(config, config_path, seed=seed, variation=variation)
@@ -121,8 +138,17 @@ def auto_calibration(config: dict, config_path: Path, *, seed: int, variation: f
         cal_section["temperatures_c"] = cal_section["temperatures_c"][:1]
     cal_cfg = load_section(CalibrationConfig, cal_section, "calibration")
     rig_doc = to_mapping(rig.config) if hasattr(rig, "config") else config.get("rig")
-    key_doc = json.dumps({"rig": rig_doc, "seed": seed, "variation": variation, "cal": to_mapping(cal_cfg),
-                          "code": _source_digest()}, sort_keys=True, default=str)
+    key_doc = json.dumps(
+        {
+            "rig": rig_doc,
+            "seed": seed,
+            "variation": variation,
+            "cal": to_mapping(cal_cfg),
+            "code": _source_digest(),
+        },
+        sort_keys=True,
+        default=str,
+    )
     key = hashlib.sha256(key_doc.encode()).hexdigest()[:20]
     path = cache_dir() / f"cal-{key}.npz"
     if path.exists():
@@ -130,8 +156,13 @@ def auto_calibration(config: dict, config_path: Path, *, seed: int, variation: f
             return load_models(path), path, True
         except ParamFileError as exc:  # a corrupt cache entry is recalibrated, not trusted
             print(f"simulate: ignoring cached calibration: {exc}", file=sys.stderr)
-    models, _ = run_calibration(rig, cal_cfg, chamber=chamber, progress=progress,
-                                rig_name=str((config.get("rig") or {}).get("driver", "sim")))
+    models, _ = run_calibration(
+        rig,
+        cal_cfg,
+        chamber=chamber,
+        progress=progress,
+        rig_name=str((config.get("rig") or {}).get("driver", "sim")),
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     save_models(models, path)
     return models, path, False
@@ -149,10 +180,10 @@ class Recording:
     current_a: np.ndarray
     track_start_s: float
     score_from_s: float
-    load_n: np.ndarray | None = None          # applied load (the simulated rig's), N
-    force_est_n: np.ndarray | None = None     # the controller's self-sensed load, N
-    rod_c: np.ndarray | None = None           # the rod's temperature, °C
-    true_abs_um: np.ndarray | None = None     # true tool tip, absolute coordinate (µm)
+    load_n: np.ndarray | None = None  # applied load (the simulated rig's), N
+    force_est_n: np.ndarray | None = None  # the controller's self-sensed load, N
+    rod_c: np.ndarray | None = None  # the rod's temperature, °C
+    true_abs_um: np.ndarray | None = None  # true tool tip, absolute coordinate (µm)
 
 
 def check_scenario_trajectory(scenario: Scenario, sup_cfg: Any) -> Any:
@@ -164,8 +195,14 @@ def check_scenario_trajectory(scenario: Scenario, sup_cfg: Any) -> Any:
     return traj
 
 
-def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: str | None = None,
-                 models: Any = None, progress: Progress | None = None) -> tuple[dict, Recording]:
+def run_scenario(
+    scenario: Scenario,
+    config_path: Path | None = None,
+    *,
+    mode: str | None = None,
+    models: Any = None,
+    progress: Progress | None = None,
+) -> tuple[dict, Recording]:
     """Run one scenario; returns (report, recording). ``models`` skips the calibration step.
 
     The steps: the trajectory checked against the supervisor's limits, the models (calibrated,
@@ -177,20 +214,25 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
     mode = mode or scenario.mode
     period_s = 1.0 / scenario.loop_hz
     sup_cfg = load_section(SupervisorConfig, config.get("supervisor") or {}, "supervisor")
-    traj = check_scenario_trajectory(scenario, sup_cfg)    # before minutes of calibration
+    traj = check_scenario_trajectory(scenario, sup_cfg)  # before minutes of calibration
     wall0 = time.perf_counter()
     models, cal_path, cal_cached = scenario_models(scenario, config, config_path, models, progress)
     wall_cal = time.perf_counter() - wall0
 
     clock = SimClock()
     thermal = scenario.thermal
-    rig: Any = build_rig(config, config_path, seed=scenario.rig.seed, variation=scenario.rig.variation,
-                         ambient_c=scenario.rig.temperature_c,
-                         time_compression=thermal.time_compression)
+    rig: Any = build_rig(
+        config,
+        config_path,
+        seed=scenario.rig.seed,
+        variation=scenario.rig.variation,
+        ambient_c=scenario.rig.temperature_c,
+        time_compression=thermal.time_compression,
+    )
     truth = Truth.of(rig)
     rest_cfg = tare_rest_cfg(models)
     rest_from = "calibration"
-    if rest_cfg is None:        # a parameter file from before the tare: the configured rest state
+    if rest_cfg is None:  # a parameter file from before the tare: the configured rest state
         rest_cfg = load_section(CalibrationConfig, config.get("calibration") or {}, "calibration").rest
         rest_from = "config (the parameter file has no tare)"
     fault_cfg = load_section(FaultConfig, config.get("faults") or {}, "faults")
@@ -216,31 +258,63 @@ def run_scenario(scenario: Scenario, config_path: Path | None = None, *, mode: s
         rig = FaultInjectingRig(rig, specs, sleep=lambda s: clock.sleep_until(clock.now_s() + s))
         ctrl = inject_controller_faults(ctrl, specs)
         recorder.ctrl = ctrl
-    pipe = build_pipeline(rig, ctrl, caps, period_s=period_s, supervisor_config=sup_cfg,
-                          fault_config=fault_cfg, clock=clock, observer=recorder.observer)
+    pipe = build_pipeline(
+        rig,
+        ctrl,
+        caps,
+        period_s=period_s,
+        supervisor_config=sup_cfg,
+        fault_config=fault_cfg,
+        clock=clock,
+        observer=recorder.observer,
+    )
     sup, loop = pipe.supervisor, pipe.loop
     wall_run0 = time.perf_counter()
     tare1 = None
     try:
-        track_start_s, total = _track(scenario, mode, pipe, traj, recorder, n_settle, n_run, period_s,
-                                      progress, base_rig)
-        wall_run = time.perf_counter() - wall_run0       # sim_speed_x: the scenario's loop alone
+        track_start_s, total = _track(
+            scenario, mode, pipe, traj, recorder, n_settle, n_run, period_s, progress, base_rig
+        )
+        wall_run = time.perf_counter() - wall_run0  # sim_speed_x: the scenario's loop alone
         end_state = sup.state
         if scenario.cutting is not None:
-            base_rig.start_cutting(None)            # out of the cut for the end tare
+            base_rig.start_cutting(None)  # out of the cut for the end tare
         if end_state == "running":
-            tare1 = rest_and_zero(base_rig, rest_cfg, period_s, start_a=float(sup.u_a),
-                                  end_a=caps.safe_current_a, probes=truth.probes,
-                                  label="simulate: rest (end)")
+            tare1 = rest_and_zero(
+                base_rig,
+                rest_cfg,
+                period_s,
+                start_a=float(sup.u_a),
+                end_a=caps.safe_current_a,
+                probes=truth.probes,
+                label="simulate: rest (end)",
+            )
             sup.stop()
     finally:
         rig.safe()
         rig.close()
 
     r, zero = _recording(recorder, truth, tare0, tare1, rest_cfg, track_start_s, scenario, ctrl, base_rig)
-    report = scenario_report(scenario, mode, config, r, ctrl, models, truth, zero, tare0, rest_cfg,
-                             rest_from, end_state, loop, cal_path, cal_cached, wall_cal,
-                             (n_settle + total) * period_s, wall_run)
+    report = scenario_report(
+        scenario,
+        mode,
+        config,
+        r,
+        ctrl,
+        models,
+        truth,
+        zero,
+        tare0,
+        rest_cfg,
+        rest_from,
+        end_state,
+        loop,
+        cal_path,
+        cal_cached,
+        wall_cal,
+        (n_settle + total) * period_s,
+        wall_run,
+    )
     if end_state == "fault":
         report["fault"] = sup.status().get("fault")
     return report, r
@@ -254,18 +328,29 @@ def _open_and_tare(rig: Any, rest_cfg: Any, period_s: float, truth: "Truth") -> 
     if hasattr(rig, "settle_thermal"):
         rig.settle_thermal()
     rig.enable_output(True)
-    tare0 = rest_and_zero(rig, rest_cfg, period_s, start_a=caps.safe_current_a, end_a=caps.safe_current_a,
-                          probes=truth.probes, label="simulate: rest")
+    tare0 = rest_and_zero(
+        rig,
+        rest_cfg,
+        period_s,
+        start_a=caps.safe_current_a,
+        end_a=caps.safe_current_a,
+        probes=truth.probes,
+        label="simulate: rest",
+    )
     rig.enable_output(False)
     z0_um, _ = truth.zero_of(tare0)
     if not math.isfinite(z0_um):
-        raise ConfigError("rig", "the rig has neither a true displacement nor a reference reading at the "
-                                 "rest state: cannot score the scenario")
+        raise ConfigError(
+            "rig",
+            "the rig has neither a true displacement nor a reference reading at the "
+            "rest state: cannot score the scenario",
+        )
     return caps, tare0
 
 
-def scenario_models(scenario: Scenario, config: dict, config_path: Path, models: Any,
-                    progress: Progress | None) -> tuple[Any, Path | None, bool]:
+def scenario_models(
+    scenario: Scenario, config: dict, config_path: Path, models: Any, progress: Progress | None
+) -> tuple[Any, Path | None, bool]:
     """The scenario's models: ``models`` if given, else calibrated (``auto``, cached) or loaded
     from the scenario's file. Returns (models, path or None, from the cache)."""
     if models is not None:
@@ -274,8 +359,7 @@ def scenario_models(scenario: Scenario, config: dict, config_path: Path, models:
         cr = scenario.calibration_rig
         seed = cr.seed if cr else scenario.rig.seed
         variation = cr.variation if cr else scenario.rig.variation
-        return auto_calibration(config, config_path, seed=seed, variation=variation,
-                                progress=progress)
+        return auto_calibration(config, config_path, seed=seed, variation=variation, progress=progress)
     cal_path = Path(scenario.calibration)
     return load_models(cal_path), cal_path, False
 
@@ -321,10 +405,9 @@ class _Recorder:
         self.rec = {k: np.full(cap, np.nan) for k in ("t", "d", "x", "y", "u", "temp", "load", "fest")}
         self.i = 0
         self.on = False
-        self.load_of = None       # the applied load (the simulated rig's ``applied_load_n``), if any
+        self.load_of = None  # the applied load (the simulated rig's ``applied_load_n``), if any
 
-    def observer(self, k: int, t_s: float, sample: Any, u: float, late_s: float,
-                 compute_s: float) -> None:
+    def observer(self, k: int, t_s: float, sample: Any, u: float, late_s: float, compute_s: float) -> None:
         if self.on and self.i < self.cap:
             i, rec, ctrl = self.i, self.rec, self.ctrl
             truth, rod_c = self.truth.true_m, self.truth.rod_c
@@ -339,8 +422,18 @@ class _Recorder:
             self.i = i + 1
 
 
-def _track(scenario: Scenario, mode: str, pipe: Any, traj: Any, recorder: _Recorder, n_settle: int,
-           n_run: int, period_s: float, progress: Progress | None, base_rig: Any) -> tuple[float, int]:
+def _track(
+    scenario: Scenario,
+    mode: str,
+    pipe: Any,
+    traj: Any,
+    recorder: _Recorder,
+    n_settle: int,
+    n_run: int,
+    period_s: float,
+    progress: Progress | None,
+    base_rig: Any,
+) -> tuple[float, int]:
     """Arm, settle, track ``traj``: the move to its first value, then the scenario's duration,
     recorded, with the scenario's ambient profile set on ``base_rig`` (the rig before any fault
     injection). Returns (loop time the trajectory began, ticks run after the settle)."""
@@ -349,7 +442,7 @@ def _track(scenario: Scenario, mode: str, pipe: Any, traj: Any, recorder: _Recor
     loop.run(n_settle)
     try:
         sup.track(traj)
-    except (OutOfRange, BadArgument) as exc:   # the controller's own limits, narrower
+    except (OutOfRange, BadArgument) as exc:  # the controller's own limits, narrower
         raise ConfigError("trajectory", str(exc)) from None
     plan = sup.controller.trajectory
     track_start_s = float(getattr(plan, "t1_s", loop_time(loop, period_s)))
@@ -373,16 +466,24 @@ def _track(scenario: Scenario, mode: str, pipe: Any, traj: Any, recorder: _Recor
     return track_start_s, total
 
 
-def _recording(recorder: _Recorder, truth: Truth, tare0: Any, tare1: Any, rest_cfg: Any,
-               track_start_s: float, scenario: Scenario, ctrl: Any, base_rig: Any) -> tuple[Recording, dict]:
+def _recording(
+    recorder: _Recorder,
+    truth: Truth,
+    tare0: Any,
+    tare1: Any,
+    rest_cfg: Any,
+    track_start_s: float,
+    scenario: Scenario,
+    ctrl: Any,
+    base_rig: Any,
+) -> tuple[Recording, dict]:
     """The recording with the truth in the controller's coordinate: tared, its zero is the rest
     position at the rod's temperature, linear between the two tares; absolute, the rest position at
     the reference temperature. Returns it and that zero line (with the coordinate)."""
     n, rec = recorder.i, recorder.rec
     z0_um, t0_c = truth.zero_of(tare0)
     z1_um, t1_c = truth.zero_of(tare1) if tare1 is not None else (z0_um, t0_c)
-    slope, _ = zero_line(z0_um, t0_c, z1_um, t1_c,
-                         0.02 if truth.rod_c is not None else rest_cfg.min_span_c)
+    slope, _ = zero_line(z0_um, t0_c, z1_um, t1_c, 0.02 if truth.rod_c is not None else rest_cfg.min_span_c)
     temp = rec["temp"][:n]
     zero_um = z0_um + (slope * (temp - t0_c) if slope != 0.0 else 0.0)
     # the absolute coordinate's zero: the true rest position at the reference temperature (the
@@ -391,19 +492,50 @@ def _recording(recorder: _Recorder, truth: Truth, tare0: Any, tare1: Any, rest_c
     ref_c = float(getattr(ctrl, "p", None).reference_temperature_c) if hasattr(ctrl, "p") else 22.0
     z_ref_um = z0_um + (slope * (ref_c - t0_c) if slope != 0.0 else _growth_um(base_rig, ref_c - t0_c))
     coordinate = getattr(getattr(ctrl, "p", None), "coordinate", "tared")
-    r = Recording(t_s=rec["t"][:n], desired_um=rec["d"][:n],
-                  true_um=(rec["x"][:n] - zero_um) if coordinate == "tared" else rec["x"][:n] - z_ref_um,
-                  sensed_um=rec["y"][:n], current_a=rec["u"][:n], track_start_s=track_start_s,
-                  score_from_s=track_start_s + scenario.score_after_s, load_n=rec["load"][:n],
-                  force_est_n=rec["fest"][:n], rod_c=temp, true_abs_um=rec["x"][:n] - z_ref_um)
-    return r, {"z0_um": z0_um, "t0_c": t0_c, "z1_um": z1_um, "t1_c": t1_c, "slope": slope,
-               "coordinate": coordinate, "reference_c": ref_c}
+    r = Recording(
+        t_s=rec["t"][:n],
+        desired_um=rec["d"][:n],
+        true_um=(rec["x"][:n] - zero_um) if coordinate == "tared" else rec["x"][:n] - z_ref_um,
+        sensed_um=rec["y"][:n],
+        current_a=rec["u"][:n],
+        track_start_s=track_start_s,
+        score_from_s=track_start_s + scenario.score_after_s,
+        load_n=rec["load"][:n],
+        force_est_n=rec["fest"][:n],
+        rod_c=temp,
+        true_abs_um=rec["x"][:n] - z_ref_um,
+    )
+    return r, {
+        "z0_um": z0_um,
+        "t0_c": t0_c,
+        "z1_um": z1_um,
+        "t1_c": t1_c,
+        "slope": slope,
+        "coordinate": coordinate,
+        "reference_c": ref_c,
+    }
 
 
-def scenario_report(scenario: Scenario, mode: str, config: dict, r: Recording, ctrl: Any,
-                    models: Any, truth: Truth, zero: dict, tare0: Any, rest_cfg: Any,
-                    rest_from: str, end_state: str, loop: Any, cal_path: Path | None,
-                    cal_cached: bool, wall_cal: float, sim_s: float, wall_run: float) -> dict:
+def scenario_report(
+    scenario: Scenario,
+    mode: str,
+    config: dict,
+    r: Recording,
+    ctrl: Any,
+    models: Any,
+    truth: Truth,
+    zero: dict,
+    tare0: Any,
+    rest_cfg: Any,
+    rest_from: str,
+    end_state: str,
+    loop: Any,
+    cal_path: Path | None,
+    cal_cached: bool,
+    wall_cal: float,
+    sim_s: float,
+    wall_run: float,
+) -> dict:
     """The scenario's report: tracking (desired vs the truth) and self-sensing (sensed vs the
     truth, also with the truth delayed by the calibrated sensing delay) in the scored window, and
     the machinist's figures (:func:`machining_figures`)."""
@@ -416,38 +548,63 @@ def scenario_report(scenario: Scenario, mode: str, config: dict, r: Recording, c
     sensed = tracking_metrics(r.true_um[win], r.sensed_um[win])
     # the same, with the truth delayed by the calibrated sensing delay (what the controller compares
     # the sensed value with): the self-sensing's error apart from its lag
-    delay_ticks = float(ctrl.params()["effective"]["sensing_delay_ticks"]) if hasattr(ctrl, "params") \
+    delay_ticks = (
+        float(ctrl.params()["effective"]["sensing_delay_ticks"])
+        if hasattr(ctrl, "params")
         else float(models.sensing_delay_ticks)
+    )
     true_lagged = np.interp(r.t_s - delay_ticks * period_s, r.t_s, r.true_um)
     win_a = win & (r.t_s - delay_ticks * period_s >= r.t_s[0])
     sensed_aligned = tracking_metrics(true_lagged[win_a], r.sensed_um[win_a])
     z0_um, t0_c, z1_um, t1_c, slope = (zero[k] for k in ("z0_um", "t0_c", "z1_um", "t1_c", "slope"))
     report = {
-        "scenario": scenario.name, "mode": mode, "temperature_c": scenario.rig.temperature_c,
-        "seed": scenario.rig.seed, "variation": scenario.rig.variation,
-        "trajectory": dict(scenario.trajectory), "loop_hz": scenario.loop_hz,
-        "duration_s": scenario.duration_s, "score_after_s": scenario.score_after_s,
+        "scenario": scenario.name,
+        "mode": mode,
+        "temperature_c": scenario.rig.temperature_c,
+        "seed": scenario.rig.seed,
+        "variation": scenario.rig.variation,
+        "trajectory": dict(scenario.trajectory),
+        "loop_hz": scenario.loop_hz,
+        "duration_s": scenario.duration_s,
+        "score_after_s": scenario.score_after_s,
         **m,
-        "sensed_rms_err_um": sensed["rms_um"], "sensed_max_abs_err_um": sensed["max_abs_err_um"],
+        "sensed_rms_err_um": sensed["rms_um"],
+        "sensed_max_abs_err_um": sensed["max_abs_err_um"],
         "sensed_rms_err_aligned_um": sensed_aligned["rms_um"],
         "sensed_max_abs_err_aligned_um": sensed_aligned["max_abs_err_um"],
         "sensing_delay_ticks": delay_ticks,
         "current_range_a": [float(np.min(r.current_a[win])), float(np.max(r.current_a[win]))],
         "scored_against": "true displacement" if truth.true_m is not None else "reference laser",
         "displacement_coordinate": "µm above the rest position at the scenario temperature",
-        "tare": {"zero_um": z0_um, "rod_temperature_c": t0_c, "end_zero_um": z1_um, "end_rod_temperature_c": t1_c,
-                 "zero_slope_um_per_c": slope, "reference_zero_um": tare0.ref_zero_um,
-                 "rest": to_mapping(rest_cfg), "rest_from": rest_from},
+        "tare": {
+            "zero_um": z0_um,
+            "rod_temperature_c": t0_c,
+            "end_zero_um": z1_um,
+            "end_rod_temperature_c": t1_c,
+            "zero_slope_um_per_c": slope,
+            "reference_zero_um": tare0.ref_zero_um,
+            "rest": to_mapping(rest_cfg),
+            "rest_from": rest_from,
+        },
         "rig": str((config.get("rig") or {}).get("driver", "sim")),
-        "state_at_end": end_state, "loop": loop.stats.summary(),
-        "calibration": {"path": str(cal_path) if cal_path else None, "cached": cal_cached,
-                        "wall_s": round(wall_cal, 2)},
+        "state_at_end": end_state,
+        "loop": loop.stats.summary(),
+        "calibration": {
+            "path": str(cal_path) if cal_path else None,
+            "cached": cal_cached,
+            "wall_s": round(wall_cal, 2),
+        },
         "sim_speed_x": sim_s / wall_run if wall_run > 0 else math.inf,
     }
     coordinate, ref_c, thermal = zero["coordinate"], zero["reference_c"], scenario.thermal
-    report.update(machining_figures(r, win, delay_ticks * period_s, dict(scenario.trajectory), coordinate, ref_c))
-    report["displacement_coordinate"] = ("µm above the rest position at the scenario temperature" if coordinate == "tared"
-                                         else f"absolute: the tool tip, zero at the rest position at {ref_c:g} °C")
+    report.update(
+        machining_figures(r, win, delay_ticks * period_s, dict(scenario.trajectory), coordinate, ref_c)
+    )
+    report["displacement_coordinate"] = (
+        "µm above the rest position at the scenario temperature"
+        if coordinate == "tared"
+        else f"absolute: the tool tip, zero at the rest position at {ref_c:g} °C"
+    )
     if thermal.time_compression != 1.0 or thermal.ambient:
         report["thermal_time_compression"] = thermal.time_compression
         report["ambient_profile"] = [list(p) for p in thermal.ambient]
@@ -464,18 +621,23 @@ def _growth_um(rig: Any, delta_c: float) -> float:
     return float(plant.params.thermal.expansion_m_per_k) * delta_c * 1e6
 
 
-def machining_figures(r: Recording, win: np.ndarray, delay_s: float, trajectory: dict, coordinate: str,
-                      reference_c: float) -> dict:
+def machining_figures(
+    r: Recording, win: np.ndarray, delay_s: float, trajectory: dict, coordinate: str, reference_c: float
+) -> dict:
     """What a machinist reads: the true tool tip in the absolute coordinate (error, drift), the load
     applied and the self-sensed load's error, and the recovery after a load step."""
     t = r.t_s
     out: dict[str, Any] = {}
     e_abs = r.true_abs_um[win] - r.desired_um[win]
-    if coordinate == "tared":        # the tared demand, read as a tool-tip position at the reference
+    if coordinate == "tared":  # the tared demand, read as a tool-tip position at the reference
         e_abs = e_abs + 0.0
     m_abs = tracking_metrics(r.desired_um[win], r.true_abs_um[win])
-    out["absolute"] = {"rms_um": m_abs["rms_um"], "rrms_pct": m_abs["rrms_pct"],
-                       "max_abs_err_um": m_abs["max_abs_err_um"], "reference_temperature_c": reference_c}
+    out["absolute"] = {
+        "rms_um": m_abs["rms_um"],
+        "rrms_pct": m_abs["rrms_pct"],
+        "max_abs_err_um": m_abs["max_abs_err_um"],
+        "reference_temperature_c": reference_c,
+    }
     # drift: the spread of the error's mean over each trajectory period (1 s without a period)
     f = trajectory.get("frequency_hz")
     per = 1.0 / float(f) if isinstance(f, (int, float)) and f > 0 else 1.0
@@ -490,8 +652,12 @@ def machining_figures(r: Recording, win: np.ndarray, delay_s: float, trajectory:
     load = r.load_n
     if load is not None and np.any(np.isfinite(load[win])):
         lw = load[win]
-        out["load_n"] = {"min": float(np.min(lw)), "max": float(np.max(lw)), "rms": float(np.sqrt(np.mean(lw * lw))),
-                         "mean": float(np.mean(lw))}
+        out["load_n"] = {
+            "min": float(np.min(lw)),
+            "max": float(np.max(lw)),
+            "rms": float(np.sqrt(np.mean(lw * lw))),
+            "mean": float(np.mean(lw)),
+        }
         if np.max(np.abs(lw)) > 0.5:
             # the self-sensed load against the applied one delayed by the sensing delay
             lag = np.interp(t - delay_s, t, load)
@@ -505,7 +671,8 @@ def machining_figures(r: Recording, win: np.ndarray, delay_s: float, trajectory:
                     "rms_err_n": float(np.sqrt(np.mean(fe[settled] ** 2))),
                     "mean_err_n": float(np.mean(fe[settled])),
                     "rms_err_pct_of_load_rms": float(100 * np.sqrt(np.mean(fe[settled] ** 2)) / rms_load),
-                    "from_s": float(start + 0.1 - r.track_start_s)}
+                    "from_s": float(start + 0.1 - r.track_start_s),
+                }
             # a step: the largest tick-to-tick rise of the held load inside the window
             d = np.diff(load)
             j = int(np.argmax(d))
@@ -515,14 +682,18 @@ def machining_figures(r: Recording, win: np.ndarray, delay_s: float, trajectory:
                 n_hold = max(1, int(round(0.1 / (t[1] - t[0]))))
                 rec_ms = math.nan
                 for q in range(j + 1, min(t.size - n_hold, j + 1 + 10 * n_hold)):
-                    if np.all(e[q:q + n_hold] <= 0.5):
+                    if np.all(e[q : q + n_hold] <= 0.5):
                         rec_ms = float((t[q] - t[j]) * 1e3)
                         break
                 after = (t > t[j]) & (t <= t[j] + 0.5)
                 late = (t > t[j] + 0.02) & (t <= t[j] + 0.12)
-                out["step"] = {"at_s": float(t[j + 1] - r.track_start_s), "size_n": float(load[min(j + 10, t.size - 1)] - load[j]),
-                               "recovery_ms": rec_ms, "max_err_um": float(np.max(e[after])),
-                               "max_err_20_120ms_um": float(np.max(e[late])) if np.any(late) else math.nan}
+                out["step"] = {
+                    "at_s": float(t[j + 1] - r.track_start_s),
+                    "size_n": float(load[min(j + 10, t.size - 1)] - load[j]),
+                    "recovery_ms": rec_ms,
+                    "max_err_um": float(np.max(e[after])),
+                    "max_err_20_120ms_um": float(np.max(e[late])) if np.any(late) else math.nan,
+                }
     return out
 
 
@@ -534,17 +705,21 @@ def loop_time(loop: Any, period_s: float) -> float:
 def plot_recording(r: Recording, report: dict, path: str | Path) -> None:
     plt = require("matplotlib.pyplot", "plot", "simulate --plot")  # the [plot] extra
 
-    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(10, 8.5), sharex=True,
-                                        gridspec_kw={"height_ratios": [2, 1, 1]})
+    fig, (ax1, ax2, ax3) = plt.subplots(
+        3, 1, figsize=(10, 8.5), sharex=True, gridspec_kw={"height_ratios": [2, 1, 1]}
+    )
     t = r.t_s - r.track_start_s
     ax1.plot(t, r.desired_um, "k-", lw=1.2, label="desired")
     ax1.plot(t, r.true_um, "C0-", lw=0.9, label="true (simulated plant)")
     ax1.plot(t, r.sensed_um, "C1--", lw=0.8, label="sensed (lock-in → GRNN)")
     ax1.set_ylabel("displacement (µm)")
     ax1.legend(loc="upper right", fontsize=8)
-    ax1.set_title(f"{report['scenario']}: {report['mode']} at {report['temperature_c']} °C — "
-                  f"RMS {report['rms_um']:.3f} µm, RRMS {report['rrms_pct']:.2f} %, "
-                  f"NRMSE_pp {report['nrmse_pp_pct']:.2f} %", fontsize=9)
+    ax1.set_title(
+        f"{report['scenario']}: {report['mode']} at {report['temperature_c']} °C — "
+        f"RMS {report['rms_um']:.3f} µm, RRMS {report['rrms_pct']:.2f} %, "
+        f"NRMSE_pp {report['nrmse_pp_pct']:.2f} %",
+        fontsize=9,
+    )
     ax2.plot(t, r.desired_um - r.true_um, "C3-", lw=0.8, label="desired − true")
     ax2.plot(t, r.sensed_um - r.true_um, "C2-", lw=0.6, alpha=0.7, label="sensed − true")
     ax2.axvspan(t[0], r.score_from_s - r.track_start_s, color="0.9", label="not scored")
@@ -595,16 +770,22 @@ def format_report(rep: dict) -> str:
         lines.append(f"  load applied: {ld['min']:.1f} .. {ld['max']:.1f} N, RMS {ld['rms']:.1f} N")
     if "force_estimate" in rep:
         fe = rep["force_estimate"]
-        lines.append(f"  self-sensed load: RMS error {fe['rms_err_n']:.2f} N ({fe['rms_err_pct_of_load_rms']:.1f} % of "
-                     f"the load's RMS), mean {fe['mean_err_n']:+.2f} N")
+        lines.append(
+            f"  self-sensed load: RMS error {fe['rms_err_n']:.2f} N ({fe['rms_err_pct_of_load_rms']:.1f} % of "
+            f"the load's RMS), mean {fe['mean_err_n']:+.2f} N"
+        )
     if "step" in rep:
         st = rep["step"]
-        lines.append(f"  load step {st['size_n']:.0f} N at {st['at_s']:.2f} s: within 0.5 µm (for 100 ms) after "
-                     f"{st['recovery_ms']:.0f} ms; max error {st['max_err_um']:.2f} µm, "
-                     f"{st['max_err_20_120ms_um']:.2f} µm from 20 to 120 ms")
+        lines.append(
+            f"  load step {st['size_n']:.0f} N at {st['at_s']:.2f} s: within 0.5 µm (for 100 ms) after "
+            f"{st['recovery_ms']:.0f} ms; max error {st['max_err_um']:.2f} µm, "
+            f"{st['max_err_20_120ms_um']:.2f} µm from 20 to 120 ms"
+        )
     if rep.get("thermal_time_compression", 1.0) != 1.0:
-        lines.append(f"  thermal time compressed {rep['thermal_time_compression']:g}x (heat capacity and "
-                     f"thermocouple lag)")
+        lines.append(
+            f"  thermal time compressed {rep['thermal_time_compression']:g}x (heat capacity and "
+            f"thermocouple lag)"
+        )
     cal = rep["calibration"]
     if cal["path"]:
         how = "cached" if cal["cached"] else f"made in {cal['wall_s']} s"

@@ -27,7 +27,7 @@ from typing import Any, Mapping
 
 from ssgmt_rt.config import ConfigError, bounds, default_config_path, load_section, read_yaml
 
-AXIS_RE = re.compile(r"[a-z][a-z0-9_-]{0,15}")       # as daemon.axis
+AXIS_RE = re.compile(r"[a-z][a-z0-9_-]{0,15}")  # as daemon.axis
 MAX_AXES = 64
 SECTIONS = ("axes", "timeout_s", "interlock", "opcua")
 
@@ -45,13 +45,18 @@ class AxisEntry:
     telemetry_endpoint: str = ""
     key: str = field(default="", metadata=bounds(doc="this client's CurveZMQ pair (NAME.key_secret)"))
     server_key: str = field(default="", metadata=bounds(doc="the daemon's public key file"))
-    observer_key: str = field(default="", metadata=bounds(
-        doc="a read-only pair for the OPC UA bridge's status and telemetry connection"))
+    observer_key: str = field(
+        default="",
+        metadata=bounds(doc="a read-only pair for the OPC UA bridge's status and telemetry connection"),
+    )
 
     def validate(self) -> None:
         if bool(self.config) == bool(self.command_endpoint):
-            raise ConfigError("config", "give either config (a daemon configuration file) or "
-                                        "command_endpoint (with telemetry_endpoint), not both")
+            raise ConfigError(
+                "config",
+                "give either config (a daemon configuration file) or "
+                "command_endpoint (with telemetry_endpoint), not both",
+            )
         for k in ("command_endpoint", "telemetry_endpoint"):
             ep = getattr(self, k)
             if ep and not ep.startswith(("ipc://", "tcp://")):
@@ -64,10 +69,13 @@ class AxisEntry:
 class InterlockConfig:
     """``interlock:``: the optional rule run by ``ssgmt fleet interlock``."""
 
-    action: str = field(default="stop", metadata=bounds(
-        choices=("stop", "disarm"), doc="what the other axes get when one faults"))
-    on_unavailable: bool = field(default=True, metadata=bounds(
-        doc="an axis whose daemon stops answering counts as a fault"))
+    action: str = field(
+        default="stop",
+        metadata=bounds(choices=("stop", "disarm"), doc="what the other axes get when one faults"),
+    )
+    on_unavailable: bool = field(
+        default=True, metadata=bounds(doc="an axis whose daemon stops answering counts as a fault")
+    )
     poll_s: float = field(default=0.1, metadata=bounds(ge=0.01, le=10, doc="status poll period"))
 
 
@@ -78,8 +86,8 @@ class Axis:
     name: str
     command_endpoint: str
     telemetry_endpoint: str
-    curve: Any = None               # ClientKeys for TCP (operator's, or whatever `key` is)
-    observer_curve: Any = None      # ClientKeys of observer_key (else None: use `curve`)
+    curve: Any = None  # ClientKeys for TCP (operator's, or whatever `key` is)
+    observer_curve: Any = None  # ClientKeys of observer_key (else None: use `curve`)
     source: str = ""
 
     def client(self, timeout_s: float = 3.0, observer: bool = False, context=None):
@@ -87,9 +95,13 @@ class Axis:
 
         curve = (self.observer_curve or self.curve) if observer else self.curve
         tcp = self.command_endpoint.startswith("tcp://")
-        return Client(self.command_endpoint, self.telemetry_endpoint, timeout_s=timeout_s,
-                      curve=curve if tcp or self.telemetry_endpoint.startswith("tcp://") else None,
-                      context=context)
+        return Client(
+            self.command_endpoint,
+            self.telemetry_endpoint,
+            timeout_s=timeout_s,
+            curve=curve if tcp or self.telemetry_endpoint.startswith("tcp://") else None,
+            context=context,
+        )
 
 
 @dataclass(frozen=True)
@@ -106,8 +118,7 @@ class Fleet:
         out = []
         for n in names:
             if n not in self.axes:
-                raise ConfigError("--axis", f"{n!r} is not in {self.path} (axes: "
-                                            f"{', '.join(self.axes)})")
+                raise ConfigError("--axis", f"{n!r} is not in {self.path} (axes: {', '.join(self.axes)})")
             if self.axes[n] not in out:
                 out.append(self.axes[n])
         return out
@@ -131,14 +142,21 @@ def _resolve_axis(name: str, entry: AxisEntry, base: Path) -> Axis:
         cmd, tel = endpoints(dcfg)
         sec = load_section(SecurityConfig, cfg.get("security"), f"{cfg_path}: security")
         if dcfg.axis != name:
-            raise ConfigError(f"{key}.config", f"{cfg_path} names its axis {dcfg.axis!r} "
-                                               f"(daemon.axis), not {name!r}")
+            raise ConfigError(
+                f"{key}.config", f"{cfg_path} names its axis {dcfg.axis!r} (daemon.axis), not {name!r}"
+            )
         if entry.key or sec.client_key:
             curve = sec.client_keys(cfg_path.parent, str(_path(base, entry.key)) if entry.key else None)
         source = str(cfg_path)
-        server = (_path(base, entry.server_key) if entry.server_key else
-                  (sec._resolve(sec.server_key, cfg_path.parent) if sec.server_key
-                   else sec.keys_path(cfg_path.parent) / "server.key"))
+        server = (
+            _path(base, entry.server_key)
+            if entry.server_key
+            else (
+                sec._resolve(sec.server_key, cfg_path.parent)
+                if sec.server_key
+                else sec.keys_path(cfg_path.parent) / "server.key"
+            )
+        )
     else:
         cmd, tel = entry.command_endpoint, entry.telemetry_endpoint
         source = cmd
@@ -148,10 +166,9 @@ def _resolve_axis(name: str, entry: AxisEntry, base: Path) -> Axis:
         if entry.key:
             curve = _keys(load_client_keyfile, _path(base, entry.key), server, f"{key}.key")
     if entry.observer_key:
-        observer = _keys(load_client_keyfile, _path(base, entry.observer_key), server,
-                         f"{key}.observer_key")
+        observer = _keys(load_client_keyfile, _path(base, entry.observer_key), server, f"{key}.observer_key")
     if (cmd.startswith("tcp://") or tel.startswith("tcp://")) and curve is None and observer is None:
-        pass        # an insecure TCP daemon (security.insecure on its side): allowed, as `ssgmt status`
+        pass  # an insecure TCP daemon (security.insecure on its side): allowed, as `ssgmt status`
     return Axis(name, cmd, tel, curve, observer, source)
 
 
@@ -171,8 +188,9 @@ def load_fleet(path: str | Path | None = None, data: Mapping[str, Any] | None = 
             raise ConfigError(str(k)[:60], f"unknown key of the fleet file {p} (keys: {', '.join(SECTIONS)})")
     axes_raw = raw.get("axes")
     if not isinstance(axes_raw, Mapping) or not axes_raw:
-        raise ConfigError("axes", f"{p}: must be a mapping of axis name -> its daemon, with at "
-                                  f"least one axis")
+        raise ConfigError(
+            "axes", f"{p}: must be a mapping of axis name -> its daemon, with at least one axis"
+        )
     if len(axes_raw) > MAX_AXES:
         raise ConfigError("axes", f"{len(axes_raw)} axes, at most {MAX_AXES}")
     timeout = raw.get("timeout_s", 3.0)
@@ -186,8 +204,10 @@ def load_fleet(path: str | Path | None = None, data: Mapping[str, Any] | None = 
             raise ConfigError(f"axes.{str(name)[:40]}", f"an axis name must match {AXIS_RE.pattern}")
         ax = _resolve_axis(name, load_section(AxisEntry, entry, f"axes.{name}"), base)
         if ax.command_endpoint in seen:
-            raise ConfigError(f"axes.{name}", f"same command endpoint {ax.command_endpoint} as axis "
-                                              f"{seen[ax.command_endpoint]!r}")
+            raise ConfigError(
+                f"axes.{name}",
+                f"same command endpoint {ax.command_endpoint} as axis {seen[ax.command_endpoint]!r}",
+            )
         seen[ax.command_endpoint] = name
         axes[name] = ax
     interlock = load_section(InterlockConfig, raw.get("interlock"), "interlock")

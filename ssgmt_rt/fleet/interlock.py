@@ -36,7 +36,7 @@ class Interlock:
         self.fleet = fleet
         self.axes = axes
         self.cfg = fleet.interlock
-        self.tripped: dict[str, str] = {}        # axis → why, while it is not healthy again
+        self.tripped: dict[str, str] = {}  # axis → why, while it is not healthy again
         self.states: dict[str, str] = {}
         self.trips = 0
 
@@ -59,8 +59,9 @@ class Interlock:
             _say(f"  {o.axis}: " + (f"{o.result}" if o.ok else f"{o.code}: {o.error}"))
 
     def poll(self) -> None:
-        for o in on_axes(self.axes, lambda c, ax: c.status(), min(self.fleet.timeout_s, 2.0),
-                         verify=False, observer=True):
+        for o in on_axes(
+            self.axes, lambda c, ax: c.status(), min(self.fleet.timeout_s, 2.0), verify=False, observer=True
+        ):
             if not o.ok:
                 if self.cfg.on_unavailable:
                     self.trip(o.axis, f"{o.code} ({o.error})")
@@ -83,8 +84,10 @@ class Interlock:
                 s = c.subscribe(["event"])
                 subs[s.sock] = (ax.name, s)
                 poller.register(s.sock, zmq.POLLIN)
-            _say(f"watching {', '.join(a.name for a in self.axes)}; a fault on one: "
-                 f"{self.cfg.action} the others")
+            _say(
+                f"watching {', '.join(a.name for a in self.axes)}; a fault on one: "
+                f"{self.cfg.action} the others"
+            )
             end = None if duration_s is None else time.monotonic() + duration_s
             next_poll = 0.0
             while not stop.is_set() and (end is None or time.monotonic() < end):
@@ -110,6 +113,5 @@ def run_interlock(fleet: Fleet, axes: list[Axis], duration_s: float | None = Non
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
     if len(axes) < 2:
-        print("ssgmt fleet interlock: note: one axis only: there is no other axis to stop",
-              file=sys.stderr)
+        print("ssgmt fleet interlock: note: one axis only: there is no other axis to stop", file=sys.stderr)
     return Interlock(fleet, axes).run(stop, duration_s)

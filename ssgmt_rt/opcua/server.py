@@ -44,11 +44,16 @@ MEASURED = {
 COUNTERS = {"Ticks": "ticks", "Overruns": "overruns", "TicksDropped": "ticks_dropped"}
 TEXTS = {"State": "state", "Mode": "mode", "FaultCause": "fault"}
 #: MachineryItemState (OPC 40001-1) from the daemon's state
-ITEM_STATE = {"idle": "NotExecuting", "armed": "NotExecuting", "running": "Executing",
-              "experiment": "Executing", "fault": "OutOfService", "stopping": "NotExecuting"}
+ITEM_STATE = {
+    "idle": "NotExecuting",
+    "armed": "NotExecuting",
+    "running": "Executing",
+    "experiment": "Executing",
+    "fault": "OutOfService",
+    "stopping": "NotExecuting",
+}
 
-_caller_role: contextvars.ContextVar[str | None] = contextvars.ContextVar("ssgmt_opcua_role",
-                                                                           default=None)
+_caller_role: contextvars.ContextVar[str | None] = contextvars.ContextVar("ssgmt_opcua_role", default=None)
 
 
 def unece_id(code: str) -> int:
@@ -93,12 +98,13 @@ class Feeder(threading.Thread):
                         row = {k: float(v[-1]) for k, v in m["cols"].items()}
                 st = client.status()
                 if st.get("axis") != self.axis.name:
-                    raise DaemonUnavailable(f"miswired: the daemon at {self.axis.command_endpoint} "
-                                            f"is axis {st.get('axis')!r}")
+                    raise DaemonUnavailable(
+                        f"miswired: the daemon at {self.axis.command_endpoint} is axis {st.get('axis')!r}"
+                    )
                 snap = Snapshot(True, _values(st, row), "")
             except (DaemonUnavailable, DaemonError, OSError) as exc:
                 snap = Snapshot(False, self.snapshot.values, str(exc)[:300])
-                if client is not None:        # a fresh connection next time: no stale requests
+                if client is not None:  # a fresh connection next time: no stale requests
                     client.close()
                 client = sub = None
                 row = {}
@@ -116,14 +122,22 @@ def _values(st: dict, row: dict) -> dict:
     def num(v):
         return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else math.nan
 
-    return {"state": st.get("state", ""), "mode": st.get("mode", ""), "fault": st.get("fault") or "",
-            "desired_um": num(st.get("desired_um")), "sensed_um": num(st.get("sensed_um")),
-            "temperature_c": num(row.get("temperature_c")), "force_n": num(row.get("force_n")),
-            "current_a": num(st.get("current_a")), "rate_hz": num(loop.get("rate_hz")),
-            "late_p99_us": num(loop.get("late_us", {}).get("p99")),
-            "compute_p99_us": num(loop.get("compute_us", {}).get("p99")),
-            "ticks": int(loop.get("ticks", 0)), "overruns": int(loop.get("overruns", 0)),
-            "ticks_dropped": int(tel.get("ticks_dropped", 0))}
+    return {
+        "state": st.get("state", ""),
+        "mode": st.get("mode", ""),
+        "fault": st.get("fault") or "",
+        "desired_um": num(st.get("desired_um")),
+        "sensed_um": num(st.get("sensed_um")),
+        "temperature_c": num(row.get("temperature_c")),
+        "force_n": num(row.get("force_n")),
+        "current_a": num(st.get("current_a")),
+        "rate_hz": num(loop.get("rate_hz")),
+        "late_p99_us": num(loop.get("late_us", {}).get("p99")),
+        "compute_p99_us": num(loop.get("compute_us", {}).get("p99")),
+        "ticks": int(loop.get("ticks", 0)),
+        "overruns": int(loop.get("overruns", 0)),
+        "ticks_dropped": int(tel.get("ticks_dropped", 0)),
+    }
 
 
 def _ruleset(motion_methods: set):
@@ -133,7 +147,8 @@ def _ruleset(motion_methods: set):
     from asyncua.ua.ua_binary import struct_from_binary as from_binary
 
     allowed = {ua.NodeId(t) for t in USER_TYPES} - {
-        ua.NodeId(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary)}
+        ua.NodeId(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary)
+    }
     call = ua.NodeId(ua.ObjectIds.CallRequest_Encoding_DefaultBinary)
 
     class RoleRuleset(PermissionRuleset):
@@ -157,8 +172,11 @@ def ensure_certificate(folder: Path, app_uri: str) -> tuple[Path, Path]:
     from cryptography.hazmat.primitives.serialization import Encoding
     from cryptography.x509.oid import ExtendedKeyUsageOID
 
-    from asyncua.crypto.cert_gen import (dump_private_key_as_pem, generate_private_key,
-                                         generate_self_signed_app_certificate)
+    from asyncua.crypto.cert_gen import (
+        dump_private_key_as_pem,
+        generate_private_key,
+        generate_self_signed_app_certificate,
+    )
 
     folder.mkdir(parents=True, exist_ok=True, mode=0o700)
     cert, key = folder / "server-cert.der", folder / "server-key.pem"
@@ -167,9 +185,13 @@ def ensure_certificate(folder: Path, app_uri: str) -> tuple[Path, Path]:
     host = socket.gethostname()
     pk = generate_private_key()
     c = generate_self_signed_app_certificate(
-        pk, app_uri, {"organizationName": "ssgmt-rt"},
+        pk,
+        app_uri,
+        {"organizationName": "ssgmt-rt"},
         [x509.UniformResourceIdentifier(app_uri), x509.DNSName(host), x509.DNSName("localhost")],
-        extended=[ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH], days=3650)
+        extended=[ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH],
+        days=3650,
+    )
     fd = os.open(key, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "wb") as fh:
         fh.write(dump_private_key_as_pem(pk))
@@ -184,8 +206,9 @@ class Bridge:
         self.cfg = cfg
         self.users = users
         self.user_certs = user_certs
-        self.feeders = {name: Feeder(ax, 1.0 / cfg.rate_hz, cfg.status_timeout_s)
-                        for name, ax in fleet.axes.items()}
+        self.feeders = {
+            name: Feeder(ax, 1.0 / cfg.rate_hz, cfg.status_timeout_s) for name, ax in fleet.axes.items()
+        }
         self.nodes: dict[str, dict[str, Any]] = {}
         self.motion_methods: set = set()
         self.server = None
@@ -194,14 +217,12 @@ class Bridge:
         from asyncua import Server, ua
 
         cfg = self.cfg
-        server = Server(user_manager=make_user_manager(self.users, self.user_certs,
-                                                       cfg.allow_anonymous))
+        server = Server(user_manager=make_user_manager(self.users, self.user_certs, cfg.allow_anonymous))
         await server.init()
         server.set_endpoint(cfg.endpoint)
         server.set_server_name(cfg.server_name)
         await server.set_application_uri(cfg.application_uri)
-        cert, key = ensure_certificate(cfg.state_path(self.fleet.path.resolve().parent),
-                                       cfg.application_uri)
+        cert, key = ensure_certificate(cfg.state_path(self.fleet.path.resolve().parent), cfg.application_uri)
         await server.load_certificate(str(cert))
         await server.load_private_key(str(key))
         policies = [ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt]
@@ -217,11 +238,16 @@ class Bridge:
         ident = await tool.add_object(idx, "Identification")
         from ssgmt_rt import __version__
 
-        for name, value in (("Manufacturer", cfg.manufacturer), ("Model", cfg.model),
-                            ("SerialNumber", cfg.serial_number), ("SoftwareRevision", __version__),
-                            ("ProductInstanceUri", cfg.application_uri)):
-            await ident.add_property(idx, name, ua.LocalizedText(value) if name in ("Manufacturer", "Model")
-                                     else value)
+        for name, value in (
+            ("Manufacturer", cfg.manufacturer),
+            ("Model", cfg.model),
+            ("SerialNumber", cfg.serial_number),
+            ("SoftwareRevision", __version__),
+            ("ProductInstanceUri", cfg.application_uri),
+        ):
+            await ident.add_property(
+                idx, name, ua.LocalizedText(value) if name in ("Manufacturer", "Model") else value
+            )
         axes = await tool.add_folder(idx, "Axes")
         for name, ax in self.fleet.axes.items():
             self.nodes[name] = await self._axis(server, idx, axes, ax)
@@ -237,40 +263,55 @@ class Bridge:
         await ident.add_property(idx, "ComponentName", ua.LocalizedText(f"axis {ax.name}"))
         await ident.add_property(idx, "CommandEndpoint", ax.command_endpoint)
         sm = await obj.add_object(idx, "MachineryItemState")
-        n: dict[str, Any] = {"CurrentState": await sm.add_variable(
-            idx, "CurrentState", ua.LocalizedText("NotAvailable"))}
+        n: dict[str, Any] = {
+            "CurrentState": await sm.add_variable(idx, "CurrentState", ua.LocalizedText("NotAvailable"))
+        }
         n["Available"] = await obj.add_variable(idx, "Available", False)
         for var in TEXTS:
             n[var] = await obj.add_variable(idx, var, "", ua.VariantType.String)
         for var, (_, code, shown) in MEASURED.items():
             v = await obj.add_variable(idx, var, math.nan, ua.VariantType.Double)
-            await v.add_property(ua.NodeId(f"{ax.name}.{var}.EngineeringUnits", idx), ua.QualifiedName("EngineeringUnits", 0), ua.EUInformation(
-                NamespaceUri=UNECE, UnitId=unece_id(code), DisplayName=ua.LocalizedText(shown),
-                Description=ua.LocalizedText(shown)))
+            await v.add_property(
+                ua.NodeId(f"{ax.name}.{var}.EngineeringUnits", idx),
+                ua.QualifiedName("EngineeringUnits", 0),
+                ua.EUInformation(
+                    NamespaceUri=UNECE,
+                    UnitId=unece_id(code),
+                    DisplayName=ua.LocalizedText(shown),
+                    Description=ua.LocalizedText(shown),
+                ),
+            )
             n[var] = v
         for var in COUNTERS:
             n[var] = await obj.add_variable(idx, var, 0, ua.VariantType.UInt64)
-        n["LastCommandResult"] = await obj.add_variable(idx, "LastCommandResult", "",
-                                                        ua.VariantType.String)
+        n["LastCommandResult"] = await obj.add_variable(idx, "LastCommandResult", "", ua.VariantType.String)
         for mname, cmd in (("Arm", "arm"), ("Disarm", "disarm"), ("Stop", "stop"), ("Reset", "reset")):
             m = await obj.add_method(idx, mname, self._method(ax, cmd, None), [], [ua.VariantType.String])
             self.motion_methods.add(m.nodeid)
-        m = await obj.add_method(idx, "SetSetpoint", self._method(ax, "setpoint", "um"),
-                                 [ua.VariantType.Double], [ua.VariantType.String])
+        m = await obj.add_method(
+            idx,
+            "SetSetpoint",
+            self._method(ax, "setpoint", "um"),
+            [ua.VariantType.Double],
+            [ua.VariantType.String],
+        )
         self.motion_methods.add(m.nodeid)
-        m = await obj.add_method(idx, "SetMode", self._method(ax, "mode", "name"),
-                                 [ua.VariantType.String], [ua.VariantType.String])
+        m = await obj.add_method(
+            idx, "SetMode", self._method(ax, "mode", "name"), [ua.VariantType.String], [ua.VariantType.String]
+        )
         self.motion_methods.add(m.nodeid)
         return n
 
     def _method(self, ax: Axis, cmd: str, arg: str | None):
         from asyncua import ua
 
-        codes = {"forbidden": ua.StatusCodes.BadUserAccessDenied,
-                 "illegal_state": ua.StatusCodes.BadInvalidState,
-                 "out_of_range": ua.StatusCodes.BadOutOfRange,
-                 "bad_argument": ua.StatusCodes.BadInvalidArgument,
-                 "timeout": ua.StatusCodes.BadTimeout}
+        codes = {
+            "forbidden": ua.StatusCodes.BadUserAccessDenied,
+            "illegal_state": ua.StatusCodes.BadInvalidState,
+            "out_of_range": ua.StatusCodes.BadOutOfRange,
+            "bad_argument": ua.StatusCodes.BadInvalidArgument,
+            "timeout": ua.StatusCodes.BadTimeout,
+        }
 
         async def call(parent, *inputs):
             role = _caller_role.get()
@@ -279,8 +320,7 @@ class Bridge:
                 if len(inputs) != 1:
                     return ua.StatusCode(ua.StatusCodes.BadArgumentsMissing)
                 args[arg] = inputs[0].Value if isinstance(inputs[0], ua.Variant) else inputs[0]
-            ok, text, code = await asyncio.to_thread(self._run, ax, cmd, args,
-                                                     observer=role != OPERATOR)
+            ok, text, code = await asyncio.to_thread(self._run, ax, cmd, args, observer=role != OPERATOR)
             await self.nodes[ax.name]["LastCommandResult"].write_value(f"{cmd}: {text}"[:500])
             if not ok:
                 log.warning("%s %s: %s", ax.name, cmd, text)
@@ -305,8 +345,11 @@ class Bridge:
 
         bad = ua.StatusCode(ua.StatusCodes.BadCommunicationError)
         good = ua.StatusCode(ua.StatusCodes.Good)
-        kinds = {**{k: ua.VariantType.String for k in TEXTS}, **{k: ua.VariantType.Double for k in MEASURED},
-                 **{k: ua.VariantType.UInt64 for k in COUNTERS}}
+        kinds = {
+            **{k: ua.VariantType.String for k in TEXTS},
+            **{k: ua.VariantType.Double for k in MEASURED},
+            **{k: ua.VariantType.UInt64 for k in COUNTERS},
+        }
         sources = {**TEXTS, **{k: s for k, (s, _, _) in MEASURED.items()}, **COUNTERS}
         while True:
             for name, f in self.feeders.items():
@@ -320,10 +363,12 @@ class Bridge:
                 for var, src in sources.items():
                     v = snap.values.get(src)
                     if v is None:
-                        v = "" if kinds[var] == ua.VariantType.String else (
-                            0 if kinds[var] == ua.VariantType.UInt64 else math.nan)
-                    dv = ua.DataValue(ua.Variant(v, kinds[var]), StatusCode=status,
-                                      SourceTimestamp=None)
+                        v = (
+                            ""
+                            if kinds[var] == ua.VariantType.String
+                            else (0 if kinds[var] == ua.VariantType.UInt64 else math.nan)
+                        )
+                    dv = ua.DataValue(ua.Variant(v, kinds[var]), StatusCode=status, SourceTimestamp=None)
                     await self.server.write_attribute_value(n[var].nodeid, dv)
             await asyncio.sleep(1.0 / self.cfg.rate_hz)
 
@@ -332,9 +377,11 @@ class Bridge:
         for f in self.feeders.values():
             f.start()
         async with self.server:
-            print(f"ssgmt opcua: serving {', '.join(self.fleet.axes)} at {self.cfg.endpoint} "
-                  f"(Basic256Sha256 SignAndEncrypt{', and None: insecure' if self.cfg.insecure else ''})",
-                  flush=True)
+            print(
+                f"ssgmt opcua: serving {', '.join(self.fleet.axes)} at {self.cfg.endpoint} "
+                f"(Basic256Sha256 SignAndEncrypt{', and None: insecure' if self.cfg.insecure else ''})",
+                flush=True,
+            )
             if ready is not None:
                 ready()
             pub = asyncio.create_task(self._publish())

@@ -45,8 +45,11 @@ def check_password(password: str, stored: str) -> bool:
 def load_users(path: Path) -> dict[str, dict]:
     data = read_yaml(path) if path.exists() else {}
     for name, entry in data.items():
-        if (not isinstance(entry, dict) or entry.get("role") not in (OBSERVER, OPERATOR)
-                or not isinstance(entry.get("password"), str)):
+        if (
+            not isinstance(entry, dict)
+            or entry.get("role") not in (OBSERVER, OPERATOR)
+            or not isinstance(entry.get("password"), str)
+        ):
             raise ConfigError(f"{path}: {name}", "must be {role: observer|operator, password: HASH}")
     return data
 
@@ -63,12 +66,13 @@ def add_user(path: Path, name: str, role: str, password: str) -> None:
 
 @dataclass(frozen=True)
 class Identity:
-    role: str            # observer | operator | anonymous
+    role: str  # observer | operator | anonymous
     name: str
 
 
-def make_user_manager(users: dict[str, dict], certificates: dict[str, tuple[str, bytes]],
-                      allow_anonymous: bool):
+def make_user_manager(
+    users: dict[str, dict], certificates: dict[str, tuple[str, bytes]], allow_anonymous: bool
+):
     """An asyncua user manager: password users, certificate users (DER bytes), anonymous."""
     from asyncua.crypto.permission_rules import User, UserRole
 
@@ -77,12 +81,17 @@ def make_user_manager(users: dict[str, dict], certificates: dict[str, tuple[str,
 
     def user(role: str, name: str):
         u = RoleUser(role=UserRole.User if role != ANONYMOUS else UserRole.Anonymous, name=name)
-        u.ssgmt_role = role               # what the ruleset and the methods act on
+        u.ssgmt_role = role  # what the ruleset and the methods act on
         return u
 
     class Manager:
-        def get_user(self, iserver: Any, username: str | None = None, password: str | None = None,
-                     certificate: Any = None):
+        def get_user(
+            self,
+            iserver: Any,
+            username: str | None = None,
+            password: str | None = None,
+            certificate: Any = None,
+        ):
             if username is not None:
                 entry = users.get(username)
                 if entry is None or not check_password(password or "", entry["password"]):

@@ -51,7 +51,7 @@ _IO_ERROR, _STALE = int(Flag.IO_ERROR), int(Flag.STALE)
 _OVERLOAD, _UNLOCKED = int(Flag.LOCKIN_OVERLOAD), int(Flag.LOCKIN_UNLOCKED)
 _AMP_FAULT, _WATCHDOG, _DISABLED = int(Flag.AMP_FAULT), int(Flag.WATCHDOG_TRIPPED), int(Flag.AMP_DISABLED)
 
-_BIG = 1e300          # "any finite value" bound: inf and NaN fail ``-_BIG <= v <= _BIG``
+_BIG = 1e300  # "any finite value" bound: inf and NaN fail ``-_BIG <= v <= _BIG``
 _THETA_LIM = math.pi + 1e-9
 
 
@@ -67,7 +67,7 @@ def loop_cause(message: str) -> str:
     if fault_class(message):
         return message
     if message.startswith("rig I/O error"):
-        detail = message[len("rig I/O error"):].lstrip(": ")
+        detail = message[len("rig I/O error") :].lstrip(": ")
         return f"rig.io_error: {detail or message}"
     if "deadline" in message:
         return f"loop.deadline_misses: {message}"
@@ -80,56 +80,107 @@ class FaultConfig:
     (config/sim.yaml) and the paper's operating range (bias ≈ 1.2 A, R ≈ 185–345 mV, preload ≈
     630 N, 22–70 °C); the lab's values belong in its configuration file."""
 
-    lockin_r_min_v: float = field(default=0.02, metadata=bounds(
-        ge=0, doc="lowest plausible R while the output is on (V RMS)"))
-    lockin_r_max_v: float = field(default=0.75, metadata=bounds(
-        gt=0, doc="highest plausible R while the output is on (V RMS; ~ the 1 V peak input range)"))
-    lockin_settle_s: float = field(default=0.05, metadata=bounds(
-        ge=0, le=10, doc="R range and stuck checks start this long after the output is switched on"))
-    temperature_sensor_min_c: float = field(default=-20.0, metadata=bounds(
-        ge=-273.15, doc="a thermocouple reading below this is a broken sensor (sensor.range)"))
-    temperature_sensor_max_c: float = field(default=250.0, metadata=bounds(
-        le=2000, doc="a thermocouple reading above this is a broken sensor (sensor.range)"))
-    max_temperature_c: float = field(default=85.0, metadata=bounds(
-        doc="over-temperature above this (the paper's chamber runs to 70 °C)"))
-    temperature_hysteresis_c: float = field(default=5.0, metadata=bounds(
-        ge=0, doc="the over-temperature is gone only below max_temperature_c minus this"))
-    max_current_a: float = field(default=2.6, metadata=bounds(
-        gt=0, doc="|measured current| above this is over-current: just above the supervisor's "
-                  "current window (2.5 A); the 22.4 ohm coil at the 60 V compliance takes 2.68 A"))
+    lockin_r_min_v: float = field(
+        default=0.02, metadata=bounds(ge=0, doc="lowest plausible R while the output is on (V RMS)")
+    )
+    lockin_r_max_v: float = field(
+        default=0.75,
+        metadata=bounds(
+            gt=0, doc="highest plausible R while the output is on (V RMS; ~ the 1 V peak input range)"
+        ),
+    )
+    lockin_settle_s: float = field(
+        default=0.05,
+        metadata=bounds(
+            ge=0, le=10, doc="R range and stuck checks start this long after the output is switched on"
+        ),
+    )
+    temperature_sensor_min_c: float = field(
+        default=-20.0,
+        metadata=bounds(
+            ge=-273.15, doc="a thermocouple reading below this is a broken sensor (sensor.range)"
+        ),
+    )
+    temperature_sensor_max_c: float = field(
+        default=250.0,
+        metadata=bounds(le=2000, doc="a thermocouple reading above this is a broken sensor (sensor.range)"),
+    )
+    max_temperature_c: float = field(
+        default=85.0, metadata=bounds(doc="over-temperature above this (the paper's chamber runs to 70 °C)")
+    )
+    temperature_hysteresis_c: float = field(
+        default=5.0,
+        metadata=bounds(ge=0, doc="the over-temperature is gone only below max_temperature_c minus this"),
+    )
+    max_current_a: float = field(
+        default=2.6,
+        metadata=bounds(
+            gt=0,
+            doc="|measured current| above this is over-current: just above the supervisor's "
+            "current window (2.5 A); the 22.4 ohm coil at the 60 V compliance takes 2.68 A",
+        ),
+    )
     force_min_n: float = field(default=300.0, metadata=bounds(doc="preload lost below this (N)"))
     force_max_n: float = field(default=1500.0, metadata=bounds(doc="overload above this (N)"))
-    stuck_window_ticks: int = field(default=50, metadata=bounds(
-        ge=0, doc="R frozen this many ticks while the command moves is a stuck signal; 0 disables"))
-    stuck_tolerance_v: float = field(default=1e-5, metadata=bounds(
-        ge=0, doc="R within this of one value counts as frozen (below one ADC step of the R channel)"))
-    stuck_min_command_a: float = field(default=0.02, metadata=bounds(
-        gt=0, doc="the command must have moved at least this much over the frozen run"))
+    stuck_window_ticks: int = field(
+        default=50,
+        metadata=bounds(
+            ge=0, doc="R frozen this many ticks while the command moves is a stuck signal; 0 disables"
+        ),
+    )
+    stuck_tolerance_v: float = field(
+        default=1e-5,
+        metadata=bounds(
+            ge=0, doc="R within this of one value counts as frozen (below one ADC step of the R channel)"
+        ),
+    )
+    stuck_min_command_a: float = field(
+        default=0.02,
+        metadata=bounds(gt=0, doc="the command must have moved at least this much over the frozen run"),
+    )
     stale_ticks: int = field(default=3, metadata=bounds(ge=1, doc="stale samples in a row"))
-    flag_ticks: int = field(default=1, metadata=bounds(
-        ge=1, doc="lock-in overload/unlock flags in a row before it is a fault"))
-    max_weight_norm: float = field(default=1e3, metadata=bounds(
-        gt=0, doc="Euclidean norm bound of each controller weight vector (dimensionless taps)"))
-    max_abs_output_a: float = field(default=10.0, metadata=bounds(
-        gt=0, doc="bound of the command the loop writes (the amplifier's rating)"))
+    flag_ticks: int = field(
+        default=1, metadata=bounds(ge=1, doc="lock-in overload/unlock flags in a row before it is a fault")
+    )
+    max_weight_norm: float = field(
+        default=1e3,
+        metadata=bounds(
+            gt=0, doc="Euclidean norm bound of each controller weight vector (dimensionless taps)"
+        ),
+    )
+    max_abs_output_a: float = field(
+        default=10.0,
+        metadata=bounds(gt=0, doc="bound of the command the loop writes (the amplifier's rating)"),
+    )
 
     def validate(self) -> None:
         if self.lockin_r_max_v <= self.lockin_r_min_v:
-            raise ConfigError("lockin_r_max_v", f"must be > lockin_r_min_v ({self.lockin_r_min_v}), "
-                                                f"got {self.lockin_r_max_v}")
+            raise ConfigError(
+                "lockin_r_max_v",
+                f"must be > lockin_r_min_v ({self.lockin_r_min_v}), got {self.lockin_r_max_v}",
+            )
         if self.temperature_sensor_max_c <= self.temperature_sensor_min_c:
-            raise ConfigError("temperature_sensor_max_c", f"must be > temperature_sensor_min_c "
-                              f"({self.temperature_sensor_min_c}), got {self.temperature_sensor_max_c}")
+            raise ConfigError(
+                "temperature_sensor_max_c",
+                f"must be > temperature_sensor_min_c "
+                f"({self.temperature_sensor_min_c}), got {self.temperature_sensor_max_c}",
+            )
         if not (self.temperature_sensor_min_c < self.max_temperature_c < self.temperature_sensor_max_c):
-            raise ConfigError("max_temperature_c", f"must be within the sensor's range "
-                              f"({self.temperature_sensor_min_c}, {self.temperature_sensor_max_c}) °C, "
-                              f"got {self.max_temperature_c}")
+            raise ConfigError(
+                "max_temperature_c",
+                f"must be within the sensor's range "
+                f"({self.temperature_sensor_min_c}, {self.temperature_sensor_max_c}) °C, "
+                f"got {self.max_temperature_c}",
+            )
         if self.max_temperature_c - self.temperature_hysteresis_c <= self.temperature_sensor_min_c:
-            raise ConfigError("temperature_hysteresis_c", f"leaves no reset window above "
-                              f"temperature_sensor_min_c, got {self.temperature_hysteresis_c}")
+            raise ConfigError(
+                "temperature_hysteresis_c",
+                f"leaves no reset window above temperature_sensor_min_c, got {self.temperature_hysteresis_c}",
+            )
         if self.force_max_n <= self.force_min_n:
-            raise ConfigError("force_max_n", f"must be > force_min_n ({self.force_min_n}), "
-                                             f"got {self.force_max_n}")
+            raise ConfigError(
+                "force_max_n", f"must be > force_min_n ({self.force_min_n}), got {self.force_max_n}"
+            )
 
 
 def _weights_accessor(controller: Controller | Callable[[], Any] | None) -> Callable[[], Any] | None:
@@ -155,8 +206,13 @@ class FaultMonitor:
     field is checked.
     """
 
-    def __init__(self, config: FaultConfig | None = None, period_s: float = 1e-3, *,
-                 capabilities: Capabilities | None = None):
+    def __init__(
+        self,
+        config: FaultConfig | None = None,
+        period_s: float = 1e-3,
+        *,
+        capabilities: Capabilities | None = None,
+    ):
         if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"fault monitor: period_s must be a positive number, got {period_s!r}")
         self.config = cfg = config or FaultConfig()
@@ -168,8 +224,11 @@ class FaultMonitor:
         # A rig without the lock-in's phase (the lab rig: R alone on an analog input) has no X/Y/θ.
         fields: list[tuple[str, float, float]] = [("current_a", -_BIG, _BIG)]
         if has_th:
-            fields += [("lockin_x_v", -_BIG, _BIG), ("lockin_y_v", -_BIG, _BIG),
-                       ("lockin_theta_rad", -_THETA_LIM, _THETA_LIM)]
+            fields += [
+                ("lockin_x_v", -_BIG, _BIG),
+                ("lockin_y_v", -_BIG, _BIG),
+                ("lockin_theta_rad", -_THETA_LIM, _THETA_LIM),
+            ]
         if has_t:
             fields.append(("temperature_c", cfg.temperature_sensor_min_c, cfg.temperature_sensor_max_c))
         if has_f:
@@ -177,11 +236,19 @@ class FaultMonitor:
         self._fields = tuple(fields)
         self._has_t, self._has_f = has_t, has_f
         self._settle_ticks = int(math.ceil(cfg.lockin_settle_s / self.period_s - 1e-9))
-        self._lim2 = cfg.max_weight_norm ** 2
+        self._lim2 = cfg.max_weight_norm**2
         # the thresholds of the healthy path, looked up once (the config is frozen)
-        self._limits = (cfg.flag_ticks, cfg.max_current_a, cfg.lockin_r_max_v, cfg.lockin_r_min_v,
-                        cfg.max_temperature_c, cfg.force_min_n, cfg.force_max_n,
-                        cfg.stuck_window_ticks, cfg.max_abs_output_a)
+        self._limits = (
+            cfg.flag_ticks,
+            cfg.max_current_a,
+            cfg.lockin_r_max_v,
+            cfg.lockin_r_min_v,
+            cfg.max_temperature_c,
+            cfg.force_min_n,
+            cfg.force_max_n,
+            cfg.stuck_window_ticks,
+            cfg.max_abs_output_a,
+        )
         self._ctrl: Controller | Callable[[], Any] | None = None
         self._ctrl_fn: Callable[[], Any] | None = None
         self.reset()
@@ -189,7 +256,7 @@ class FaultMonitor:
     def reset(self) -> None:
         """Forget the tracked history (stuck run, stale run, flag runs, time since output on)."""
         self.ticks = 0
-        self.on_ticks = 0               # ticks since the amplifier output came on (0: off)
+        self.on_ticks = 0  # ticks since the amplifier output came on (0: off)
         self.last_seq = -1
         self.stale_run = 0
         self.overload_run = 0
@@ -198,12 +265,13 @@ class FaultMonitor:
         self.stuck_run = 0
         self._cmd_lo = math.inf
         self._cmd_hi = -math.inf
-        self.cause: str | None = None       # the last cause check() returned
+        self.cause: str | None = None  # the last cause check() returned
         self.cause_class = ""
 
     # -- tracking and the check (every tick, every state) -------------------------------------------
-    def check(self, sample: Sample, command_a: float,
-              controller: Controller | Callable[[], Any] | None = None) -> str | None:
+    def check(
+        self, sample: Sample, command_a: float, controller: Controller | Callable[[], Any] | None = None
+    ) -> str | None:
         """The first fault this sample shows, as ``"class: detail"``, or None.
 
         ``command_a``: the command the loop wrote last (``Supervisor.u_a``); ``controller``: an
@@ -235,7 +303,7 @@ class FaultMonitor:
         r = s.lockin_r_v
         tol = self.config.stuck_tolerance_v
         ref = self._stuck_ref
-        if r - ref <= tol and ref - r <= tol:        # False for NaN
+        if r - ref <= tol and ref - r <= tol:  # False for NaN
             self.stuck_run += 1
             if command_a < self._cmd_lo:
                 self._cmd_lo = command_a
@@ -251,15 +319,17 @@ class FaultMonitor:
             self.cause_class = cause.split(":", 1)[0]
         return cause
 
-    def _find(self, s: Sample, command_a: float, controller: Controller | Callable[[], Any] | None,
-              flags: int) -> str | None:
+    def _find(
+        self, s: Sample, command_a: float, controller: Controller | Callable[[], Any] | None, flags: int
+    ) -> str | None:
         cfg = self.config
         if flags & _IO_ERROR:
             return "rig.io_error: the sample is flagged IO_ERROR (a transport error while reading it)"
         if self.stale_run >= cfg.stale_ticks:
-            return (f"rig.stale: {self.stale_run} stale samples in a row (limit {cfg.stale_ticks}; "
-                    f"seq {s.seq})")
-        if flags & _AMP_FAULT:               # before the lock-in: a trip overloads its input
+            return (
+                f"rig.stale: {self.stale_run} stale samples in a row (limit {cfg.stale_ticks}; seq {s.seq})"
+            )
+        if flags & _AMP_FAULT:  # before the lock-in: a trip overloads its input
             return "amp.fault: the amplifier reports a fault (AMP_FAULT)"
         if flags & _WATCHDOG and not flags & _DISABLED:
             return "amp.fault: the amplifier's watchdog zeroed the output with the output on"
@@ -288,22 +358,26 @@ class FaultMonitor:
         if r > r_max or (settled and r < r_min):
             return f"sensor.range: lockin_r_v = {r:.6g} V outside [{r_min:g}, {r_max:g}] V"
         if self._has_t and s.temperature_c > t_max:
-            return (f"thermal.over_temperature: temperature_c = {s.temperature_c:.1f} °C above "
-                    f"{t_max:g} °C")
+            return f"thermal.over_temperature: temperature_c = {s.temperature_c:.1f} °C above {t_max:g} °C"
         if self._has_f:
             f = s.force_n
             if f < f_min:
                 return f"force.preload_lost: force_n = {f:.1f} N below {f_min:g} N"
             if f > f_max:
                 return f"force.overload: force_n = {f:.1f} N above {f_max:g} N"
-        if (win and settled and self.stuck_run >= win
-                and self._cmd_hi - self._cmd_lo >= cfg.stuck_min_command_a):
-            return (f"sensor.stuck: lockin_r_v stayed within {cfg.stuck_tolerance_v:g} V of "
-                    f"{self._stuck_ref:.6g} V for {self.stuck_run} ticks while the command moved "
-                    f"{self._cmd_hi - self._cmd_lo:.3g} A")
+        if (
+            win
+            and settled
+            and self.stuck_run >= win
+            and self._cmd_hi - self._cmd_lo >= cfg.stuck_min_command_a
+        ):
+            return (
+                f"sensor.stuck: lockin_r_v stayed within {cfg.stuck_tolerance_v:g} V of "
+                f"{self._stuck_ref:.6g} V for {self.stuck_run} ticks while the command moved "
+                f"{self._cmd_hi - self._cmd_lo:.3g} A"
+            )
         if not (-max_out <= command_a <= max_out):
-            return (f"controller.diverged: the command {command_a!r} A is not finite or beyond "
-                    f"±{max_out:g} A")
+            return f"controller.diverged: the command {command_a!r} A is not finite or beyond ±{max_out:g} A"
         if controller is not None:
             return self._check_weights(controller)
         return None
@@ -317,12 +391,12 @@ class FaultMonitor:
             return None
         w = fn()
         lim2 = self._lim2
-        if type(w) is tuple:                         # the composite's (Ĝ taps, C taps): fast path
+        if type(w) is tuple:  # the composite's (Ĝ taps, C taps): fast path
             for k, arr in enumerate(w):
                 if type(arr) is not np.ndarray or arr.ndim != 1:
                     break
                 n2 = arr.dot(arr)
-                if not n2 <= lim2:                   # NaN fails too
+                if not n2 <= lim2:  # NaN fails too
                     return self._diverged(f"weights[{k!r}]", float(n2))
             else:
                 return None
@@ -340,14 +414,16 @@ class FaultMonitor:
             else:
                 a = np.asarray(arr, dtype=float).ravel()
                 n2 = float(a @ a)
-            if not n2 <= lim2:                       # NaN fails too
+            if not n2 <= lim2:  # NaN fails too
                 return self._diverged(f"weights[{key!r}]", n2)
         return None
 
     def _diverged(self, what: str, n2: float) -> str:
         norm = math.sqrt(n2) if n2 == n2 else n2
-        return (f"controller.diverged: {what} norm {norm:.4g} is not finite or above "
-                f"{self.config.max_weight_norm:g}")
+        return (
+            f"controller.diverged: {what} norm {norm:.4g} is not finite or above "
+            f"{self.config.max_weight_norm:g}"
+        )
 
     # -- is the cause still there? -------------------------------------------------------------------
     def present(self, cls: str, s: Sample) -> bool:
@@ -368,7 +444,8 @@ class FaultMonitor:
             return bool(flags & Flag.LOCKIN_UNLOCKED)
         if cls == "amp.fault":
             return bool(flags & Flag.AMP_FAULT) or bool(
-                flags & Flag.WATCHDOG_TRIPPED and not flags & Flag.AMP_DISABLED)
+                flags & Flag.WATCHDOG_TRIPPED and not flags & Flag.AMP_DISABLED
+            )
         if cls == "amp.over_current":
             return not abs(s.current_a) <= cfg.max_current_a
         if cls == "sensor.range":
@@ -418,7 +495,7 @@ def monitored_tick(supervisor: Supervisor, monitor: FaultMonitor) -> Callable[[S
     def tick(sample: Sample, t_s: float) -> float:
         cause = check(sample, supervisor.u_a, supervisor.controller)
         if cause is not None:
-            supervisor.t_s = t_s          # the events of the latch carry this tick's time
+            supervisor.t_s = t_s  # the events of the latch carry this tick's time
             fault(cause, condition(cause))
         return sup_tick(sample, t_s)
 

@@ -34,8 +34,15 @@ import numpy as np
 
 from drivers.interface import Rig, RigError, Sample
 from ssgmt_rt.config import ConfigError, bounds
-from ssgmt_rt.runtime.realtime import (GC_MODES, LIBC, RealtimeOptions, realtime_scheduled,
-                                       apply_realtime, restore_realtime, set_timer_slack)
+from ssgmt_rt.runtime.realtime import (
+    GC_MODES,
+    LIBC,
+    RealtimeOptions,
+    realtime_scheduled,
+    apply_realtime,
+    restore_realtime,
+    set_timer_slack,
+)
 
 log = logging.getLogger("ssgmt_rt.runtime.loop")
 
@@ -56,10 +63,8 @@ class _Timespec(ctypes.Structure):
 
 _clock_nanosleep = getattr(LIBC, "clock_nanosleep", None) if LIBC is not None else None
 if _clock_nanosleep is not None:
-    _clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec),
-                                 ctypes.c_void_p]
+    _clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.c_void_p]
     _clock_nanosleep.restype = ctypes.c_int
-
 
 
 class Clock(Protocol):
@@ -106,8 +111,10 @@ class RealClock:
     def prepare(self) -> list[str]:
         """Per-thread setup (call in the loop's thread): timer slack; refuse spinning at RT priority."""
         if self.spins and realtime_scheduled():
-            raise ValueError(f"wait policy {self.policy!r} at real-time priority could starve the "
-                             f"machine; use 'sleep' with SCHED_FIFO")
+            raise ValueError(
+                f"wait policy {self.policy!r} at real-time priority could starve the "
+                f"machine; use 'sleep' with SCHED_FIFO"
+            )
         warning = set_timer_slack(self.timer_slack_ns)
         return [warning] if warning else []
 
@@ -186,8 +193,8 @@ class LoopStats:
         self.consecutive_misses = 0
         self.longest_miss_run = 0
         self.last_miss_tick = -1
-        self.last_miss_t_s = math.nan        # loop time of the last miss
-        self.last_miss_wall_s = math.nan     # time.time() of the last miss
+        self.last_miss_t_s = math.nan  # loop time of the last miss
+        self.last_miss_wall_s = math.nan  # time.time() of the last miss
         self.io_errors = 0
         self.late_max_s = 0.0
         self.compute_max_s = 0.0
@@ -234,11 +241,17 @@ class LoopStats:
         elif self.consecutive_misses:
             self.consecutive_misses = 0
 
-    _BLOCK = 100          # bins per block of the two-level percentile search
+    _BLOCK = 100  # bins per block of the two-level percentile search
 
     @classmethod
-    def _percentiles(cls, hist: np.ndarray, qs: tuple[float, ...], bin_s: float,
-                     max_s: float, blocks: np.ndarray | None = None) -> list[float]:
+    def _percentiles(
+        cls,
+        hist: np.ndarray,
+        qs: tuple[float, ...],
+        bin_s: float,
+        max_s: float,
+        blocks: np.ndarray | None = None,
+    ) -> list[float]:
         """The ``qs`` percentiles of a histogram: each the upper edge of the first bin whose
         cumulative count reaches ``q`` of the total (capped at the exact maximum). Searched block by
         block — sums of ``_BLOCK`` bins (``blocks``, else summed here), then the cumulative counts
@@ -257,10 +270,10 @@ class LoopStats:
         last = len(cum_blocks) - 1
         out = []
         for q in qs:
-            target = math.ceil(q * total)    # integer counts: the first cumulative >= q·total
+            target = math.ceil(q * total)  # integer counts: the first cumulative >= q·total
             bi = min(int(np.searchsorted(cum_blocks, target, side="left")), last)
             base = int(cum_blocks[bi - 1]) if bi else 0
-            seg = np.cumsum(hist[bi * blk:(bi + 1) * blk]) + base
+            seg = np.cumsum(hist[bi * blk : (bi + 1) * blk]) + base
             i = bi * blk + min(int(np.searchsorted(seg, target, side="left")), len(seg) - 1)
             out.append(min((i + 1) * bin_s, max_s))
         return out
@@ -268,10 +281,14 @@ class LoopStats:
     def _live(self, kind: str) -> tuple[np.ndarray, np.ndarray]:
         """One histogram and its block sums as numpy views (no copy) of the loop's counters."""
         if kind == "late":
-            return (np.frombuffer(self.late_hist, dtype=np.int64),
-                    np.frombuffer(self.late_blocks, dtype=np.int64))
-        return (np.frombuffer(self.compute_hist, dtype=np.int64),
-                np.frombuffer(self.compute_blocks, dtype=np.int64))
+            return (
+                np.frombuffer(self.late_hist, dtype=np.int64),
+                np.frombuffer(self.late_blocks, dtype=np.int64),
+            )
+        return (
+            np.frombuffer(self.compute_hist, dtype=np.int64),
+            np.frombuffer(self.compute_blocks, dtype=np.int64),
+        )
 
     def percentile_us(self, kind: str, q: float) -> float:
         """``kind`` "late" or "compute"; ``q`` in [0, 1]."""
@@ -309,14 +326,18 @@ class LoopStats:
             "last_miss_t_s": None if math.isnan(self.last_miss_t_s) else self.last_miss_t_s,
             "last_miss_wall_s": None if math.isnan(self.last_miss_wall_s) else self.last_miss_wall_s,
             "io_errors": self.io_errors,
-            "late_us": {"p50": us(late50),
-                        "p99": us(late99),
-                        "max": us(lmax),
-                        "mean": us(self.late_sum_s / ticks) if ticks else 0.0},
-            "compute_us": {"p50": us(comp50),
-                           "p99": us(comp99),
-                           "max": us(cmax),
-                           "mean": us(self.compute_sum_s / ticks) if ticks else 0.0},
+            "late_us": {
+                "p50": us(late50),
+                "p99": us(late99),
+                "max": us(lmax),
+                "mean": us(self.late_sum_s / ticks) if ticks else 0.0,
+            },
+            "compute_us": {
+                "p50": us(comp50),
+                "p99": us(comp99),
+                "max": us(cmax),
+                "mean": us(self.compute_sum_s / ticks) if ticks else 0.0,
+            },
         }
 
 
@@ -329,43 +350,57 @@ class LoopStats:
 class LoopConfig:
     """The ``loop:`` section of a configuration file."""
 
-    rate_hz: float = field(default=1000.0, metadata=bounds(ge=RATE_MIN_HZ, le=RATE_MAX_HZ,
-                                                           doc="loop rate"))
+    rate_hz: float = field(default=1000.0, metadata=bounds(ge=RATE_MIN_HZ, le=RATE_MAX_HZ, doc="loop rate"))
     wait_policy: str = field(default="sleep_spin", metadata=bounds(choices=WAIT_POLICIES))
     spin_s: float = field(default=150e-6, metadata=bounds(ge=0.0, le=1e-3))
     timer_slack_ns: int = field(default=1, metadata=bounds(ge=1, le=1_000_000))
-    priority: int = field(default=0, metadata=bounds(ge=0, le=99,
-                                                     doc="SCHED_FIFO priority; 0 = normal"))
+    priority: int = field(default=0, metadata=bounds(ge=0, le=99, doc="SCHED_FIFO priority; 0 = normal"))
     cpus: list[int] = field(default_factory=list, metadata=bounds(ge=0))
     lock_memory: bool = False
     gc_mode: str = field(default="manual", metadata=bounds(choices=GC_MODES))
     gc_every_ticks: int = field(default=1000, metadata=bounds(ge=1))
     max_consecutive_misses: int = field(default=10, metadata=bounds(ge=1))
-    cpu_latency_us: int = field(default=-1, metadata=bounds(
-        ge=-1, le=1_000_000, doc="hold a PM QoS CPU-latency request of this many µs while the loop "
-                                 "runs (0: the idle loop polls instead of halting): for the CPUs in "
-                                 "`cpus` when the loop is pinned to fewer than all (sysfs "
-                                 "pm_qos_resume_latency_us), else for all (/dev/cpu_dma_latency, as "
-                                 "cyclictest does); -1 makes none"))
+    cpu_latency_us: int = field(
+        default=-1,
+        metadata=bounds(
+            ge=-1,
+            le=1_000_000,
+            doc="hold a PM QoS CPU-latency request of this many µs while the loop "
+            "runs (0: the idle loop polls instead of halting): for the CPUs in "
+            "`cpus` when the loop is pinned to fewer than all (sysfs "
+            "pm_qos_resume_latency_us), else for all (/dev/cpu_dma_latency, as "
+            "cyclictest does); -1 makes none",
+        ),
+    )
 
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
 
     def validate(self) -> None:
-        n_cpus = os.cpu_count() or 1          # a larger number overflows, or fails, in sched_setaffinity
+        n_cpus = os.cpu_count() or 1  # a larger number overflows, or fails, in sched_setaffinity
         for i, cpu in enumerate(self.cpus):
             if cpu >= n_cpus:
-                raise ConfigError(f"cpus[{i}]", f"must be < {n_cpus} (this machine has CPUs "
-                                                f"0..{n_cpus - 1}), got {cpu}")
+                raise ConfigError(
+                    f"cpus[{i}]", f"must be < {n_cpus} (this machine has CPUs 0..{n_cpus - 1}), got {cpu}"
+                )
         if self.priority > 0 and self.wait_policy != "sleep":
-            raise ConfigError("wait_policy", f"must be 'sleep' at real-time priority (priority "
-                                             f"{self.priority}): spinning at SCHED_FIFO can starve "
-                                             f"the machine, got {self.wait_policy!r}")
+            raise ConfigError(
+                "wait_policy",
+                f"must be 'sleep' at real-time priority (priority "
+                f"{self.priority}): spinning at SCHED_FIFO can starve "
+                f"the machine, got {self.wait_policy!r}",
+            )
 
     def realtime(self) -> RealtimeOptions:
-        return RealtimeOptions(self.priority, tuple(self.cpus), self.lock_memory, self.gc_mode,
-                               self.gc_every_ticks, self.cpu_latency_us)
+        return RealtimeOptions(
+            self.priority,
+            tuple(self.cpus),
+            self.lock_memory,
+            self.gc_mode,
+            self.gc_every_ticks,
+            self.cpu_latency_us,
+        )
 
     def clock(self) -> RealClock:
         return RealClock(self.wait_policy, self.spin_s, self.timer_slack_ns)
@@ -382,15 +417,24 @@ Observer = Callable[[int, float, Sample, float, float, float], None]
 class Loop:
     """Read → tick_fn → write at a fixed period against ``clock``; measures itself every tick."""
 
-    def __init__(self, rig: Rig, tick_fn: TickFn, clock: Clock, period_s: float, *,
-                 max_consecutive_misses: int = 10,
-                 on_fault: Callable[[str], None] | None = None,
-                 observer: Observer | None = None,
-                 realtime: RealtimeOptions | None = None):
+    def __init__(
+        self,
+        rig: Rig,
+        tick_fn: TickFn,
+        clock: Clock,
+        period_s: float,
+        *,
+        max_consecutive_misses: int = 10,
+        on_fault: Callable[[str], None] | None = None,
+        observer: Observer | None = None,
+        realtime: RealtimeOptions | None = None,
+    ):
         rate = 1.0 / period_s if period_s > 0 else math.inf
         if not (RATE_MIN_HZ * (1 - 1e-9) <= rate <= RATE_MAX_HZ * (1 + 1e-9)):
-            raise ValueError(f"loop rate must be within {RATE_MIN_HZ:g}-{RATE_MAX_HZ:g} Hz, "
-                             f"got period_s={period_s!r} ({rate:g} Hz)")
+            raise ValueError(
+                f"loop rate must be within {RATE_MIN_HZ:g}-{RATE_MAX_HZ:g} Hz, "
+                f"got period_s={period_s!r} ({rate:g} Hz)"
+            )
         if max_consecutive_misses < 1:
             raise ValueError(f"max_consecutive_misses must be >= 1, got {max_consecutive_misses}")
         self.rig = rig
@@ -402,7 +446,7 @@ class Loop:
         self.observer = observer
         self.realtime = realtime or RealtimeOptions(gc_mode="normal")
         self.stats = LoopStats(self.period_s)
-        self.tick_index = 0            # ticks run so far (across run() calls)
+        self.tick_index = 0  # ticks run so far (across run() calls)
         self.warnings: list[str] = []
         self.running = False
         self._miss_fault_raised = False
@@ -456,8 +500,8 @@ class Loop:
         gc_every = self.realtime.gc_every_ticks if self.realtime.gc_mode == "manual" else 0
         t_now = now()
         if self._anchor is None or t_now > self._last_deadline_s + period:
-            self._anchor = (t_now, self.tick_index)   # (re)start the deadline grid now
-        base, k0 = self._anchor                       # else: continue the grid exactly
+            self._anchor = (t_now, self.tick_index)  # (re)start the deadline grid now
+        base, k0 = self._anchor  # else: continue the grid exactly
         record = stats.record
         stopped = stop_event.is_set if stop_event is not None else None
         max_misses = self.max_consecutive_misses
@@ -490,8 +534,10 @@ class Loop:
                 if missed:
                     if stats.consecutive_misses >= max_misses and not self._miss_fault_raised:
                         self._miss_fault_raised = True
-                        self._fault(f"{stats.consecutive_misses} consecutive deadline misses "
-                                    f"(limit {max_misses}) at t={t_s:.3f} s")
+                        self._fault(
+                            f"{stats.consecutive_misses} consecutive deadline misses "
+                            f"(limit {max_misses}) at t={t_s:.3f} s"
+                        )
                 elif self._miss_fault_raised:
                     self._miss_fault_raised = False
                 k += 1
@@ -512,9 +558,16 @@ class Loop:
         return stats
 
 
-def loop_from_config(cfg: LoopConfig, rig: Rig, tick_fn: TickFn, clock: Clock | None = None,
-                     **kwargs) -> Loop:
+def loop_from_config(
+    cfg: LoopConfig, rig: Rig, tick_fn: TickFn, clock: Clock | None = None, **kwargs
+) -> Loop:
     """A Loop as the ``loop:`` section describes it (RealClock by default)."""
-    return Loop(rig, tick_fn, clock if clock is not None else cfg.clock(), cfg.period_s,
-                max_consecutive_misses=cfg.max_consecutive_misses,
-                realtime=cfg.realtime(), **kwargs)
+    return Loop(
+        rig,
+        tick_fn,
+        clock if clock is not None else cfg.clock(),
+        cfg.period_s,
+        max_consecutive_misses=cfg.max_consecutive_misses,
+        realtime=cfg.realtime(),
+        **kwargs,
+    )

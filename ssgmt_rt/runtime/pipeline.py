@@ -33,18 +33,23 @@ class Pipeline:
     tick: TickFn
 
 
-def build_pipeline(rig: Rig, controller: Controller, capabilities: Capabilities, *,
-                   period_s: float,
-                   supervisor_config: SupervisorConfig | None = None,
-                   fault_config: FaultConfig | None = None,
-                   loop_config: LoopConfig | None = None,
-                   clock: Clock | None = None,
-                   observer: Observer | None = None,
-                   on_event: Callable[[str, dict], None] | None = None,
-                   on_experiment_done: Callable[[str, dict, dict], None] | None = None,
-                   wrap_tick: TickWrapper | None = None,
-                   on_loop_fault: Callable[[str], None] | None = None,
-                   on_built: Callable[[Supervisor, FaultMonitor], None] | None = None) -> Pipeline:
+def build_pipeline(
+    rig: Rig,
+    controller: Controller,
+    capabilities: Capabilities,
+    *,
+    period_s: float,
+    supervisor_config: SupervisorConfig | None = None,
+    fault_config: FaultConfig | None = None,
+    loop_config: LoopConfig | None = None,
+    clock: Clock | None = None,
+    observer: Observer | None = None,
+    on_event: Callable[[str, dict], None] | None = None,
+    on_experiment_done: Callable[[str, dict, dict], None] | None = None,
+    wrap_tick: TickWrapper | None = None,
+    on_loop_fault: Callable[[str], None] | None = None,
+    on_built: Callable[[Supervisor, FaultMonitor], None] | None = None,
+) -> Pipeline:
     """Wire an opened ``rig`` (its ``capabilities``) and ``controller`` into a Loop.
 
     The fault monitor checks each sample before the supervisor's tick, so the command written in
@@ -55,11 +60,16 @@ def build_pipeline(rig: Rig, controller: Controller, capabilities: Capabilities,
     on ``clock``. ``on_built(supervisor, monitor)`` runs before the tick takes their methods
     (bench/bench_tick.py times them there).
     """
-    sup = Supervisor(controller, supervisor_config or SupervisorConfig(), period_s=period_s,
-                     safe_current_a=capabilities.safe_current_a,
-                     current_limit_a=capabilities.current_limit_a,
-                     enable_output=rig.enable_output, on_event=on_event,
-                     on_experiment_done=on_experiment_done)
+    sup = Supervisor(
+        controller,
+        supervisor_config or SupervisorConfig(),
+        period_s=period_s,
+        safe_current_a=capabilities.safe_current_a,
+        current_limit_a=capabilities.current_limit_a,
+        enable_output=rig.enable_output,
+        on_event=on_event,
+        on_experiment_done=on_experiment_done,
+    )
     monitor = FaultMonitor(fault_config or FaultConfig(), period_s, capabilities=capabilities)
     if on_built is not None:
         on_built(sup, monitor)
@@ -73,11 +83,9 @@ def build_pipeline(rig: Rig, controller: Controller, capabilities: Capabilities,
             on_loop_fault(message)
 
     if loop_config is not None:
-        loop = loop_from_config(loop_config, rig, tick, clock=clock, on_fault=on_fault,
-                                observer=observer)
+        loop = loop_from_config(loop_config, rig, tick, clock=clock, on_fault=on_fault, observer=observer)
     else:
         if clock is None:
             raise ValueError("build_pipeline: give a clock or a loop_config")
         loop = Loop(rig, tick, clock, period_s, on_fault=on_fault, observer=observer)
-    return Pipeline(rig=rig, capabilities=capabilities, supervisor=sup, monitor=monitor, loop=loop,
-                    tick=tick)
+    return Pipeline(rig=rig, capabilities=capabilities, supervisor=sup, monitor=monitor, loop=loop, tick=tick)

@@ -18,6 +18,7 @@ from drivers.interface import Sample
 from ssgmt_rt.control.trajectory import Trajectory
 from ssgmt_rt.control.waveforms import band_limited_noise
 
+
 class SupervisorError(Exception):
     """A command was refused. ``code`` is the protocol's error code."""
 
@@ -41,7 +42,7 @@ class BadArgument(SupervisorError):
 # --------------------------------------------------------------------------------------------------
 
 
-_STROKE_TOL_UM = 1e-6    # a move may start this far outside the stroke (Supervisor._start_um)
+_STROKE_TOL_UM = 1e-6  # a move may start this far outside the stroke (Supervisor._start_um)
 
 
 def trajectory_duration_s(traj: Any) -> float:
@@ -80,9 +81,18 @@ class Plan(Trajectory):
 
     kind = "plan"
 
-    def __init__(self, t0_s: float, start_um: float, end_um: float, move_speed_um_per_s: float,
-                 traj: Any = None, label: str = "setpoint", checked: dict | None = None,
-                 guard: tuple[float, float, float] | None = None, start_s: float | None = None):
+    def __init__(
+        self,
+        t0_s: float,
+        start_um: float,
+        end_um: float,
+        move_speed_um_per_s: float,
+        traj: Any = None,
+        label: str = "setpoint",
+        checked: dict | None = None,
+        guard: tuple[float, float, float] | None = None,
+        start_s: float | None = None,
+    ):
         super().__init__({"kind": "plan", "label": label})
         self.t0_s = float(t0_s)
         self.start_um = float(start_um)
@@ -147,7 +157,7 @@ class Plan(Trajectory):
         if not self._guard:
             return self.raw_um(t_s)
         if t_s == self._at_t:
-            return self._at_v                  # this tick's desired value (advance)
+            return self._at_v  # this tick's desired value (advance)
         return self._guarded(self.raw_um(t_s), t_s)
 
     def _guarded(self, v: float, t_s: float) -> float:
@@ -162,7 +172,7 @@ class Plan(Trajectory):
             v = lo
         elif v > hi:
             v = hi
-        elif v != v:                           # NaN: hold
+        elif v != v:  # NaN: hold
             v = self._at_v
         return v
 
@@ -170,7 +180,7 @@ class Plan(Trajectory):
         """The tick at ``t_s``: fix its desired value (guarded) as what later values are held to.
         Returns why the unguarded value broke the limits (the caller latches ``trajectory.limit``),
         or None; a step/staircase edge followed at the slew limit is not a break."""
-        raw = self.raw_um(t_s)                 # evaluated once: the guard clamps this value
+        raw = self.raw_um(t_s)  # evaluated once: the guard clamps this value
         dt, prev = t_s - self._at_t, self._at_v
         if not self._guard:
             v = raw
@@ -185,19 +195,23 @@ class Plan(Trajectory):
         if raw != raw:
             return f"{self.label}: the desired value is not finite at t = {t_s:.6g} s"
         if not (self._g_lo <= raw <= self._g_hi):
-            return (f"{self.label}: the desired value {raw:.6g} um at t = {t_s:.6g} s is beyond the "
-                    f"stroke [{lo:g}, {hi:g}] um")
+            return (
+                f"{self.label}: the desired value {raw:.6g} um at t = {t_s:.6g} s is beyond the "
+                f"stroke [{lo:g}, {hi:g}] um"
+            )
         if not self.continuous:
             return None
-        return (f"{self.label}: the desired value steps {raw - prev:+.6g} um in {dt:.6g} s at "
-                f"t = {t_s:.6g} s, above the slew limit {slew:g} um/s ({slew * dt:.6g} um)")
+        return (
+            f"{self.label}: the desired value steps {raw - prev:+.6g} um in {dt:.6g} s at "
+            f"t = {t_s:.6g} s, above the slew limit {slew:g} um/s ({slew * dt:.6g} um)"
+        )
 
     def raw_um(self, t_s: float) -> float:
         """The plan without the run-time guard."""
         if t_s < self.t1_s:
             if t_s <= self.t0_s:
                 return self.start_um
-            if t_s >= self.move_end_s:         # moved, waiting for start_s
+            if t_s >= self.move_end_s:  # moved, waiting for start_s
                 return self.end_um
             x = (t_s - self.t0_s) / self.move_s
             return self.start_um + (self.end_um - self.start_um) * 0.5 * (1.0 - math.cos(math.pi * x))
@@ -229,13 +243,21 @@ class Plan(Trajectory):
     def done(self, t_s: float) -> bool:
         return t_s >= self.t_end_s
 
+
 # --------------------------------------------------------------------------------------------------
 # Checks before motion
 # --------------------------------------------------------------------------------------------------
 
 
-def check_trajectory(traj: Any, limits: tuple[float, float, float], *, period_s: float,
-                     horizon_s: float, slew_key: str, chunk: int = 8192) -> dict:
+def check_trajectory(
+    traj: Any,
+    limits: tuple[float, float, float],
+    *,
+    period_s: float,
+    horizon_s: float,
+    slew_key: str,
+    chunk: int = 8192,
+) -> dict:
     """Refuse a trajectory beyond the stroke or steeper than the slew limit (before motion).
 
     The control core's kinds (``analytic``): their analytic bounds over all time, O(terms) or
@@ -256,11 +278,10 @@ def check_trajectory(traj: Any, limits: tuple[float, float, float], *, period_s:
     if not callable(getattr(traj, "value_um", None)):
         raise BadArgument(f"a trajectory needs value_um(t_s), got {type(traj).__name__}")
     if isinstance(traj, Trajectory) and getattr(traj, "analytic", False):
-        return _check_analytic(traj, limits, period_s=period_s, horizon_s=horizon_s,
-                               slew_key=slew_key)
+        return _check_analytic(traj, limits, period_s=period_s, horizon_s=horizon_s, slew_key=slew_key)
     dur = trajectory_duration_s(traj)
     horizon = min(dur, horizon_s) if dur > 0 else 0.0
-    dt = period_s / 4           # finer than the loop
+    dt = period_s / 4  # finer than the loop
     n = int(horizon / dt) + 1
     if n > 2_000_000:
         dt = horizon / 2_000_000
@@ -281,8 +302,9 @@ def check_trajectory(traj: Any, limits: tuple[float, float, float], *, period_s:
         bad = (v < lo) | (v > hi)
         if bad.any():
             i = int(np.argmax(bad))
-            raise OutOfRange(f"trajectory reaches {v[i]:.6g} um at t = {t[i]:.6g} s, beyond "
-                             f"the stroke [{lo:g}, {hi:g}] um")
+            raise OutOfRange(
+                f"trajectory reaches {v[i]:.6g} um at t = {t[i]:.6g} s, beyond the stroke [{lo:g}, {hi:g}] um"
+            )
         vmin, vmax = min(vmin, float(v.min())), max(vmax, float(v.max()))
         if check_slew:
             tt = np.concatenate([tail_t, t])
@@ -292,15 +314,19 @@ def check_trajectory(traj: Any, limits: tuple[float, float, float], *, period_s:
                 i = int(np.argmax(slope))
                 smax = max(smax, float(slope[i]))
                 if slope[i] > max_slew:
-                    raise OutOfRange(f"trajectory slews at {slope[i]:.6g} um/s at t = "
-                                     f"{tt[i]:.6g} s, above the limit {max_slew:g} um/s "
-                                     f"({slew_key})")
+                    raise OutOfRange(
+                        f"trajectory slews at {slope[i]:.6g} um/s at t = "
+                        f"{tt[i]:.6g} s, above the limit {max_slew:g} um/s "
+                        f"({slew_key})"
+                    )
             tail_t, tail_v = tt[-1:], vv[-1:]
-        time.sleep(0)                # let the loop's thread have the GIL
+        time.sleep(0)  # let the loop's thread have the GIL
     return {"min_um": vmin, "max_um": vmax, "max_slew_um_per_s": smax if check_slew else max_slew}
 
-def _check_analytic(traj: Trajectory, limits: tuple[float, float, float], *, period_s: float,
-                    horizon_s: float, slew_key: str) -> dict:
+
+def _check_analytic(
+    traj: Trajectory, limits: tuple[float, float, float], *, period_s: float, horizon_s: float, slew_key: str
+) -> dict:
     lo, hi, max_slew = limits
     dur = trajectory_duration_s(traj)
     horizon = min(dur, horizon_s) if dur > 0 else period_s
@@ -310,17 +336,21 @@ def _check_analytic(traj: Trajectory, limits: tuple[float, float, float], *, per
     if not (math.isfinite(vmin) and math.isfinite(vmax)):
         raise BadArgument(f"trajectory ({kind}) is not finite: it spans {vmin:g}..{vmax:g} um")
     if not (vmin >= lo - 1e-9 and vmax <= hi + 1e-9):
-        raise OutOfRange(f"trajectory ({kind}) spans {vmin:.6g}..{vmax:.6g} um{note}, beyond the "
-                         f"stroke [{lo:g}, {hi:g}] um")
-    if not traj.continuous:                  # edges followed at the slew limit (the Plan)
+        raise OutOfRange(
+            f"trajectory ({kind}) spans {vmin:.6g}..{vmax:.6g} um{note}, beyond the "
+            f"stroke [{lo:g}, {hi:g}] um"
+        )
+    if not traj.continuous:  # edges followed at the slew limit (the Plan)
         return {"min_um": vmin, "max_um": vmax, "max_slew_um_per_s": max_slew}
     slew = float(traj.max_slew_um_per_s(horizon))
     note = f" ({traj.slew_note})" if getattr(traj, "slew_note", "") else ""
     if not slew <= max_slew * (1 + 1e-9):
         p = period_s
-        raise OutOfRange(f"trajectory ({kind}) slews at {slew:.6g} um/s{note}, above the limit "
-                         f"{max_slew:g} um/s ({slew_key}: {max_slew * p:.4g} um "
-                         f"per {p * 1e3:g} ms tick)")
+        raise OutOfRange(
+            f"trajectory ({kind}) slews at {slew:.6g} um/s{note}, above the limit "
+            f"{max_slew:g} um/s ({slew_key}: {max_slew * p:.4g} um "
+            f"per {p * 1e3:g} ms tick)"
+        )
     return {"min_um": vmin, "max_um": vmax, "max_slew_um_per_s": slew}
 
 
@@ -337,11 +367,27 @@ class Experiment:
     current_meas_a) is handed to ``on_experiment_done(name, record, meta)`` when it ends.
     """
 
-    FIELDS = ("t_s", "current_a", "current_meas_a", "lockin_x_v", "lockin_y_v", "lockin_r_v",
-              "lockin_theta_rad", "temperature_c", "force_n", "ref_displacement_m")
+    FIELDS = (
+        "t_s",
+        "current_a",
+        "current_meas_a",
+        "lockin_x_v",
+        "lockin_y_v",
+        "lockin_r_v",
+        "lockin_theta_rad",
+        "temperature_c",
+        "force_n",
+        "ref_displacement_m",
+    )
 
-    def __init__(self, name: str, program: Callable[[float], float], duration_s: float,
-                 period_s: float, meta: dict | None = None):
+    def __init__(
+        self,
+        name: str,
+        program: Callable[[float], float],
+        duration_s: float,
+        period_s: float,
+        meta: dict | None = None,
+    ):
         if not (duration_s > 0 and math.isfinite(duration_s)):
             raise BadArgument(f"{name}: duration_s must be a positive finite number, got {duration_s!r}")
         self.name = name
@@ -392,8 +438,15 @@ def sine_current_program(low_a: float, high_a: float, frequency_hz: float) -> Ca
     return lambda t: mid - amp * math.cos(w * t)
 
 
-def random_current_program(center_a: float, rms_a: float, f_lo_hz: float, f_hi_hz: float,
-                           duration_s: float, period_s: float, seed: int = 0) -> Callable[[float], float]:
+def random_current_program(
+    center_a: float,
+    rms_a: float,
+    f_lo_hz: float,
+    f_hi_hz: float,
+    duration_s: float,
+    period_s: float,
+    seed: int = 0,
+) -> Callable[[float], float]:
     """Band-limited random current (flat spectrum f_lo..f_hi, the calibration's own generator),
     precomputed at the loop period."""
 
@@ -408,8 +461,9 @@ def random_current_program(center_a: float, rms_a: float, f_lo_hz: float, f_hi_h
     return program
 
 
-def identify_experiment(kw: dict, *, period_s: float, bias_current_a: float,
-                        current_window_a: tuple[float, float], max_s: float) -> Experiment:
+def identify_experiment(
+    kw: dict, *, period_s: float, bias_current_a: float, current_window_a: tuple[float, float], max_s: float
+) -> Experiment:
     """``identify``'s run from its arguments (``duration_s``, ``rms_a``, ``f_lo_hz``, ``f_hi_hz``,
     ``seed``, ``center_a``: default the bias point): band-limited random current, every bound
     checked before the programme is built (its cost is its length)."""
@@ -420,24 +474,25 @@ def identify_experiment(kw: dict, *, period_s: float, bias_current_a: float,
     seed = kw.pop("seed", 0)
     center = kw.pop("center_a", bias_current_a)
     _no_extra(kind, kw)
-    nums = {"duration_s": dur, "rms_a": rms, "f_lo_hz": f_lo, "f_hi_hz": f_hi,
-            "center_a": center}
+    nums = {"duration_s": dur, "rms_a": rms, "f_lo_hz": f_lo, "f_hi_hz": f_hi, "center_a": center}
     _check_numbers(kind, nums)
     _check_duration(kind, dur, max_s)
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 64:
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**64:
         raise OutOfRange(f"identify: seed must be an integer in [0, 2**64), got {seed!r}")
     if not rms > 0:
         raise OutOfRange(f"identify: rms_a must be > 0, got {rms}")
     if not (0 < f_lo < f_hi <= 0.5 / p):
-        raise OutOfRange(f"identify: need 0 < f_lo_hz < f_hi_hz <= {0.5 / p:g} Hz "
-                         f"(Nyquist), got {f_lo}, {f_hi}")
+        raise OutOfRange(
+            f"identify: need 0 < f_lo_hz < f_hi_hz <= {0.5 / p:g} Hz (Nyquist), got {f_lo}, {f_hi}"
+        )
     _check_current_window(kind, center - 4 * rms, center + 4 * rms, current_window_a)
     prog = random_current_program(center, rms, f_lo, f_hi, dur, p, int(seed))
     return Experiment(kind, prog, dur, p, {**nums, "seed": seed})
 
 
-def calibrate_experiment(kw: dict, *, period_s: float, current_window_a: tuple[float, float],
-                         max_s: float) -> Experiment:
+def calibrate_experiment(
+    kw: dict, *, period_s: float, current_window_a: tuple[float, float], max_s: float
+) -> Experiment:
     """``calibrate``'s run from its arguments (``duration_s``, ``low_a``, ``high_a``,
     ``frequency_hz``): the quasi-static sine, every bound checked first."""
     kind, p = "calibrate", period_s
@@ -448,10 +503,11 @@ def calibrate_experiment(kw: dict, *, period_s: float, current_window_a: tuple[f
     nums = {"duration_s": dur, "low_a": low, "high_a": high, "frequency_hz": f}
     _check_numbers(kind, nums)
     _check_duration(kind, dur, max_s)
-    f_max = 0.05 / p                 # at least 20 ticks a cycle: the quasi-static loop
+    f_max = 0.05 / p  # at least 20 ticks a cycle: the quasi-static loop
     if not 0 < f <= f_max:
-        raise OutOfRange(f"{kind}: frequency_hz must be in (0, {f_max:g}] Hz (20 ticks a cycle "
-                         f"at the loop rate), got {f}")
+        raise OutOfRange(
+            f"{kind}: frequency_hz must be in (0, {f_max:g}] Hz (20 ticks a cycle at the loop rate), got {f}"
+        )
     if not (low < high):
         raise OutOfRange(f"{kind}: low_a must be < high_a, got {low}, {high}")
     _check_current_window(kind, low, high, current_window_a)
@@ -473,11 +529,14 @@ def _check_numbers(kind: str, nums: dict) -> None:
 
 def _check_duration(kind: str, duration_s: float, max_s: float) -> None:
     if duration_s > max_s:
-        raise OutOfRange(f"{kind}: duration_s must be <= {max_s:g} s "
-                         f"(supervisor.experiment_max_s), got {duration_s:g}")
+        raise OutOfRange(
+            f"{kind}: duration_s must be <= {max_s:g} s (supervisor.experiment_max_s), got {duration_s:g}"
+        )
 
 
 def _check_current_window(kind: str, lo: float, hi: float, window_a: tuple[float, float]) -> None:
     if lo < window_a[0] or hi > window_a[1]:
-        raise OutOfRange(f"{kind}: current {lo:.3g}..{hi:.3g} A is outside the allowed "
-                         f"[{window_a[0]:g}, {window_a[1]:g}] A")
+        raise OutOfRange(
+            f"{kind}: current {lo:.3g}..{hi:.3g} A is outside the allowed "
+            f"[{window_a[0]:g}, {window_a[1]:g}] A"
+        )

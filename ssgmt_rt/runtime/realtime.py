@@ -54,8 +54,11 @@ def lock_memory() -> str | None:
         if mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
             return None
         err = ctypes.get_errno()
-    hint = (" (raise the memlock limit: LimitMEMLOCK=infinity in the unit, or ulimit -l)"
-            if err in (1, 11, 12) else "")
+    hint = (
+        " (raise the memlock limit: LimitMEMLOCK=infinity in the unit, or ulimit -l)"
+        if err in (1, 11, 12)
+        else ""
+    )
     return f"memory lock: mlockall failed: {os.strerror(err)}{hint}; pages may be swapped out"
 
 
@@ -75,8 +78,10 @@ def hold_cpu_latency(latency_us: int, device: str | None = None) -> tuple[int | 
     try:
         fd = os.open(device, os.O_WRONLY)
     except OSError as exc:
-        return None, (f"cpu latency {latency_us} µs: {device} not writable ({exc.strerror}); idle CPUs "
-                      f"may sleep deeply (root, or a udev rule giving the service's group write access)")
+        return None, (
+            f"cpu latency {latency_us} µs: {device} not writable ({exc.strerror}); idle CPUs "
+            f"may sleep deeply (root, or a udev rule giving the service's group write access)"
+        )
     try:
         os.write(fd, struct.pack("i", latency_us))
     except OSError as exc:
@@ -90,8 +95,9 @@ def hold_cpu_latency(latency_us: int, device: str | None = None) -> tuple[int | 
 CPU_RESUME_LATENCY_PATH = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
 
 
-def hold_cpu_resume_latency(cpus: Iterable[int], latency_us: int,
-                            path_fmt: str | None = None) -> tuple[list[tuple[str, str]], list[str]]:
+def hold_cpu_resume_latency(
+    cpus: Iterable[int], latency_us: int, path_fmt: str | None = None
+) -> tuple[list[tuple[str, str]], list[str]]:
     """The PM QoS request of :func:`hold_cpu_latency` for ``cpus`` only (the CPUs the loop thread is
     pinned to), through each CPU's ``pm_qos_resume_latency_us``. Returns ``(restore, warnings)``:
     ``restore`` lists ``(path, previous value)`` for :func:`release_cpu_resume_latency`.
@@ -114,13 +120,17 @@ def hold_cpu_resume_latency(cpus: Iterable[int], latency_us: int,
             with open(path, "w") as f:
                 f.write(want)
         except OSError as exc:
-            warnings.append(f"cpu latency {latency_us} µs on cpu {cpu}: {path} not writable "
-                            f"({exc.strerror}); its idle states are not limited (root, or the udev "
-                            f"rule systemd/60-ssgmt-rt.rules)")
+            warnings.append(
+                f"cpu latency {latency_us} µs on cpu {cpu}: {path} not writable "
+                f"({exc.strerror}); its idle states are not limited (root, or the udev "
+                f"rule systemd/60-ssgmt-rt.rules)"
+            )
             continue
         if prev == want:
-            warnings.append(f"cpu latency on cpu {cpu}: {path} was already {prev!r} (left by a run "
-                            f"that did not exit cleanly?); it is reset to '0' (no constraint) at exit")
+            warnings.append(
+                f"cpu latency on cpu {cpu}: {path} was already {prev!r} (left by a run "
+                f"that did not exit cleanly?); it is reset to '0' (no constraint) at exit"
+            )
             prev = "0"
         restore.append((path, prev))
     return restore, warnings
@@ -167,12 +177,12 @@ class RealtimeOptions:
     (gc.freeze() before the loop); ``manual`` (freeze, the collector off in the hot loop and a
     collection every ``gc_every_ticks`` ticks in the tick's slack)."""
 
-    priority: int = 0                 # SCHED_FIFO priority 1..99; 0 keeps normal scheduling
-    cpus: tuple[int, ...] = ()        # CPU affinity of the loop thread; () leaves it alone
-    lock_memory: bool = False         # mlockall where permitted
+    priority: int = 0  # SCHED_FIFO priority 1..99; 0 keeps normal scheduling
+    cpus: tuple[int, ...] = ()  # CPU affinity of the loop thread; () leaves it alone
+    lock_memory: bool = False  # mlockall where permitted
     gc_mode: str = "manual"
     gc_every_ticks: int = 1000
-    cpu_latency_us: int = -1          # PM QoS request held while the loop runs (hold_cpu_latency); -1: none
+    cpu_latency_us: int = -1  # PM QoS request held while the loop runs (hold_cpu_latency); -1: none
 
 
 def apply_realtime(rt: RealtimeOptions, clock: Any, warn: Callable[[str], None]) -> dict[str, Any]:
@@ -187,21 +197,27 @@ def apply_realtime(rt: RealtimeOptions, clock: Any, warn: Callable[[str], None])
         except (AttributeError, OSError, ValueError, OverflowError) as exc:
             warn(f"cpu affinity {list(rt.cpus)}: not applied ({exc})")
     if getattr(clock, "policy", None) == "spin" and not _pinned_cpus():
-        warn("wait policy 'spin' keeps a core busy, and the loop is not pinned: it moves "
-                        "between CPUs and shares them with every other thread (set loop.cpus, and "
-                        "daemon.cpus to the others)")
+        warn(
+            "wait policy 'spin' keeps a core busy, and the loop is not pinned: it moves "
+            "between CPUs and shares them with every other thread (set loop.cpus, and "
+            "daemon.cpus to the others)"
+        )
     if rt.priority > 0:
         if clock.spins:
-            raise ValueError(f"wait policy {getattr(clock, 'policy', 'sleep_spin')!r} at "
-                             f"real-time priority could starve the machine; use 'sleep' with "
-                             f"SCHED_FIFO")
+            raise ValueError(
+                f"wait policy {getattr(clock, 'policy', 'sleep_spin')!r} at "
+                f"real-time priority could starve the machine; use 'sleep' with "
+                f"SCHED_FIFO"
+            )
         try:
             saved["sched"] = (os.sched_getscheduler(0), os.sched_getparam(0))
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.priority))
         except (AttributeError, OSError) as exc:
             saved.pop("sched", None)
-            warn(f"real-time priority SCHED_FIFO {rt.priority}: not permitted ({exc}); "
-                            f"running at normal priority (LimitRTPRIO= in the unit, or CAP_SYS_NICE)")
+            warn(
+                f"real-time priority SCHED_FIFO {rt.priority}: not permitted ({exc}); "
+                f"running at normal priority (LimitRTPRIO= in the unit, or CAP_SYS_NICE)"
+            )
     if rt.lock_memory:
         w = lock_memory()
         if w:
@@ -210,7 +226,7 @@ def apply_realtime(rt: RealtimeOptions, clock: Any, warn: Callable[[str], None])
             saved["locked"] = True
     if rt.cpu_latency_us >= 0:
         pinned = _pinned_cpus()
-        if pinned:                 # only the CPUs the loop runs on (hold_cpu_resume_latency)
+        if pinned:  # only the CPUs the loop runs on (hold_cpu_resume_latency)
             saved["cpu_resume_latency"], ws = hold_cpu_resume_latency(pinned, rt.cpu_latency_us)
             for w in ws:
                 warn(w)
@@ -228,7 +244,7 @@ def restore_realtime(saved: dict[str, Any]) -> None:
     release_cpu_resume_latency(saved.get("cpu_resume_latency", []))
     if "cpu_latency_fd" in saved:
         try:
-            os.close(saved["cpu_latency_fd"])        # the PM QoS request ends with its fd
+            os.close(saved["cpu_latency_fd"])  # the PM QoS request ends with its fd
         except OSError:
             pass
     if "sched" in saved:

@@ -19,10 +19,19 @@ from drivers.interface import Flag, Sample
 from ssgmt_rt.config import ConfigError, bounds
 from ssgmt_rt.control.trajectory import trajectory_from_config
 from ssgmt_rt.runtime.controller import Controller, suggest_bias_current_a
+
 # the refusals are re-exported: the service and the tests take them from here with the states
-from ssgmt_rt.runtime.plans import (BadArgument, Experiment, IllegalState, OutOfRange, Plan,
-                                    SupervisorError, calibrate_experiment, check_trajectory,
-                                    identify_experiment)
+from ssgmt_rt.runtime.plans import (
+    BadArgument,
+    Experiment,
+    IllegalState,
+    OutOfRange,
+    Plan,
+    SupervisorError,
+    calibrate_experiment,
+    check_trajectory,
+    identify_experiment,
+)
 
 IDLE, ARMED, RUNNING, EXPERIMENT, FAULT, OFF = "idle", "armed", "running", "experiment", "fault", "off"
 STATES = (IDLE, ARMED, RUNNING, EXPERIMENT, FAULT, OFF)
@@ -34,40 +43,60 @@ class SupervisorConfig:
 
     stroke_min_um: float = field(default=0.0, metadata=bounds(ge=-1000, le=1000))
     stroke_max_um: float = field(default=90.0, metadata=bounds(ge=-1000, le=1000))
-    move_speed_um_per_s: float = field(default=200.0, metadata=bounds(gt=0, le=1e6,
-                                       doc="peak speed of setpoint moves and transitions"))
-    max_slew_um_per_s: float = field(default=20000.0, metadata=bounds(gt=0, le=1e7,
-                                     doc="steepest trajectory accepted"))
+    move_speed_um_per_s: float = field(
+        default=200.0, metadata=bounds(gt=0, le=1e6, doc="peak speed of setpoint moves and transitions")
+    )
+    max_slew_um_per_s: float = field(
+        default=20000.0, metadata=bounds(gt=0, le=1e7, doc="steepest trajectory accepted")
+    )
     # the armed state's current; None: the controller's suggestion (bias_current_a(), e.g. from its
     # model at the middle of its stroke), else the middle of the current window
     bias_current_a: float | None = field(default=None, metadata=bounds(ge=-20, le=20))
     current_min_a: float = field(default=-2.5, metadata=bounds(ge=-20, le=20))
     current_max_a: float = field(default=2.5, metadata=bounds(ge=-20, le=20))
-    current_slew_a_per_s: float = field(default=20.0, metadata=bounds(gt=0, le=1e6,
-                                        doc="arm/disarm/stop/shutdown current ramps"))
-    fault_slew_a_per_s: float = field(default=2000.0, metadata=bounds(gt=0, le=1e7,
-                                      doc="ramp to safe on a fault (the coil cannot jump)"))
-    rest_um: float | None = None       # where `stop` returns; None: where running began
-    validate_horizon_s: float = field(default=120.0, metadata=bounds(gt=0, le=86400,
-                                      doc="how far an endless trajectory is checked"))
-    experiment_max_s: float = field(default=120.0, metadata=bounds(gt=0, le=3600,
-                                    doc="longest identify/calibrate run accepted (its programme "
-                                        "and record are built before it starts: 80 B a tick)"))
+    current_slew_a_per_s: float = field(
+        default=20.0, metadata=bounds(gt=0, le=1e6, doc="arm/disarm/stop/shutdown current ramps")
+    )
+    fault_slew_a_per_s: float = field(
+        default=2000.0, metadata=bounds(gt=0, le=1e7, doc="ramp to safe on a fault (the coil cannot jump)")
+    )
+    rest_um: float | None = None  # where `stop` returns; None: where running began
+    validate_horizon_s: float = field(
+        default=120.0, metadata=bounds(gt=0, le=86400, doc="how far an endless trajectory is checked")
+    )
+    experiment_max_s: float = field(
+        default=120.0,
+        metadata=bounds(
+            gt=0,
+            le=3600,
+            doc="longest identify/calibrate run accepted (its programme "
+            "and record are built before it starts: 80 B a tick)",
+        ),
+    )
 
     def validate(self) -> None:
         if self.stroke_max_um <= self.stroke_min_um:
-            raise ConfigError("stroke_max_um", f"must be > stroke_min_um ({self.stroke_min_um}), "
-                                               f"got {self.stroke_max_um}")
+            raise ConfigError(
+                "stroke_max_um", f"must be > stroke_min_um ({self.stroke_min_um}), got {self.stroke_max_um}"
+            )
         if self.current_max_a <= self.current_min_a:
-            raise ConfigError("current_max_a", f"must be > current_min_a ({self.current_min_a}), "
-                                               f"got {self.current_max_a}")
+            raise ConfigError(
+                "current_max_a", f"must be > current_min_a ({self.current_min_a}), got {self.current_max_a}"
+            )
         if self.bias_current_a is not None and not (
-                self.current_min_a <= self.bias_current_a <= self.current_max_a):
-            raise ConfigError("bias_current_a", f"must be within [current_min_a, current_max_a] = "
-                              f"[{self.current_min_a}, {self.current_max_a}], got {self.bias_current_a}")
+            self.current_min_a <= self.bias_current_a <= self.current_max_a
+        ):
+            raise ConfigError(
+                "bias_current_a",
+                f"must be within [current_min_a, current_max_a] = "
+                f"[{self.current_min_a}, {self.current_max_a}], got {self.bias_current_a}",
+            )
         if self.rest_um is not None and not (self.stroke_min_um <= self.rest_um <= self.stroke_max_um):
-            raise ConfigError("rest_um", f"must be within the stroke [{self.stroke_min_um}, "
-                                         f"{self.stroke_max_um}] um, got {self.rest_um}")
+            raise ConfigError(
+                "rest_um",
+                f"must be within the stroke [{self.stroke_min_um}, "
+                f"{self.stroke_max_um}] um, got {self.rest_um}",
+            )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -87,7 +116,7 @@ class Request:
         self.error: BaseException | None = None
         self._done = threading.Event()
         self._lock = threading.Lock()
-        self._state = "queued"          # queued → started | cancelled
+        self._state = "queued"  # queued → started | cancelled
 
     def take(self) -> bool:
         """The loop's thread: claim the request for applying (False if it was cancelled)."""
@@ -115,8 +144,9 @@ class Request:
 
     def wait(self, timeout_s: float | None = None) -> Any:
         if not self._done.wait(timeout_s):
-            raise TimeoutError(f"command {self.name!r} not applied within {timeout_s} s "
-                               f"(is the loop running?)")
+            raise TimeoutError(
+                f"command {self.name!r} not applied within {timeout_s} s (is the loop running?)"
+            )
         if self.error is not None:
             raise self.error
         return self.result
@@ -141,8 +171,11 @@ _ALLOWED = {
 }
 
 _SENSOR_FIELDS = ("lockin_r_v",)
-_FATAL_FLAGS = {Flag.AMP_FAULT: "amplifier fault", Flag.IO_ERROR: "rig I/O error",
-                Flag.WATCHDOG_TRIPPED: "amplifier watchdog tripped"}
+_FATAL_FLAGS = {
+    Flag.AMP_FAULT: "amplifier fault",
+    Flag.IO_ERROR: "rig I/O error",
+    Flag.WATCHDOG_TRIPPED: "amplifier watchdog tripped",
+}
 
 
 def _flag_raised(flag: Flag) -> Callable[[Sample], bool]:
@@ -153,11 +186,18 @@ def _flag_raised(flag: Flag) -> Callable[[Sample], bool]:
 class Supervisor:
     """See the module docstring."""
 
-    def __init__(self, controller: Controller, config: SupervisorConfig | None = None, *, period_s: float,
-                 safe_current_a: float = 0.0, current_limit_a: float = math.inf,
-                 enable_output: Callable[[bool], None] | None = None,
-                 on_event: Callable[[str, dict], None] | None = None,
-                 on_experiment_done: Callable[[str, dict, dict], None] | None = None):
+    def __init__(
+        self,
+        controller: Controller,
+        config: SupervisorConfig | None = None,
+        *,
+        period_s: float,
+        safe_current_a: float = 0.0,
+        current_limit_a: float = math.inf,
+        enable_output: Callable[[bool], None] | None = None,
+        on_event: Callable[[str, dict], None] | None = None,
+        on_experiment_done: Callable[[str, dict, dict], None] | None = None,
+    ):
         self.cfg = config or SupervisorConfig()
         self.controller = controller
         self.period_s = float(period_s)
@@ -183,7 +223,7 @@ class Supervisor:
         self._fault_condition: Callable[[Sample], bool] | None = None
         self.finished = False
         self.output_on = False
-        self.u_a = self.safe_current_a   # last command
+        self.u_a = self.safe_current_a  # last command
         self.t_s = 0.0
         self.plan: Plan | None = None
         self.stopping = False
@@ -212,8 +252,7 @@ class Supervisor:
         if allowed is not None and self.state not in allowed:
             states = ", ".join(allowed)
             extra = f" (fault: {self.fault_cause})" if self.state == FAULT else ""
-            raise IllegalState(f"{command} is allowed in state {states}; the state is "
-                               f"{self.state}{extra}")
+            raise IllegalState(f"{command} is allowed in state {states}; the state is {self.state}{extra}")
 
     # -- thread-safe hand-off --------------------------------------------------------------------------
     def submit(self, command: str, /, **kwargs) -> Request:
@@ -304,9 +343,14 @@ class Supervisor:
     def check_trajectory(self, traj: Any, chunk: int = 8192) -> dict:
         """Refuse a trajectory beyond the stroke or steeper than the slew limit, before motion
         (plans.check_trajectory against :meth:`limits`); returns the bounds found."""
-        return check_trajectory(traj, self.limits(), period_s=self.period_s,
-                                horizon_s=self.cfg.validate_horizon_s, slew_key=self._slew_key(),
-                                chunk=chunk)
+        return check_trajectory(
+            traj,
+            self.limits(),
+            period_s=self.period_s,
+            horizon_s=self.cfg.validate_horizon_s,
+            slew_key=self._slew_key(),
+            chunk=chunk,
+        )
 
     def limits(self) -> tuple[float, float, float]:
         """(stroke min, stroke max, slew) in µm, µm/s: the supervisor's config intersected with the
@@ -327,8 +371,9 @@ class Supervisor:
             return getattr(lim, "slew_key", "") or "the controller's slew limit"
         return "supervisor.max_slew_um_per_s"
 
-    def _prepare_track(self, trajectory: Any, label: str = "trajectory",
-                       start_s: float | None = None) -> dict:
+    def _prepare_track(
+        self, trajectory: Any, label: str = "trajectory", start_s: float | None = None
+    ) -> dict:
         if isinstance(trajectory, Mapping):
             try:
                 trajectory = trajectory_from_config(trajectory, "trajectory")
@@ -350,17 +395,27 @@ class Supervisor:
         return {"name": name}
 
     def _prepare_identify(self, **kw) -> dict:
-        self._require("identify")          # the state before the programme is built
-        return {"experiment": identify_experiment(
-            kw, period_s=self.period_s, bias_current_a=self.bias_current_a,
-            current_window_a=(self.current_lo_a, self.current_hi_a),
-            max_s=self.cfg.experiment_max_s)}
+        self._require("identify")  # the state before the programme is built
+        return {
+            "experiment": identify_experiment(
+                kw,
+                period_s=self.period_s,
+                bias_current_a=self.bias_current_a,
+                current_window_a=(self.current_lo_a, self.current_hi_a),
+                max_s=self.cfg.experiment_max_s,
+            )
+        }
 
     def _prepare_calibrate(self, **kw) -> dict:
         self._require("calibrate")
-        return {"experiment": calibrate_experiment(
-            kw, period_s=self.period_s, current_window_a=(self.current_lo_a, self.current_hi_a),
-            max_s=self.cfg.experiment_max_s)}
+        return {
+            "experiment": calibrate_experiment(
+                kw,
+                period_s=self.period_s,
+                current_window_a=(self.current_lo_a, self.current_hi_a),
+                max_s=self.cfg.experiment_max_s,
+            )
+        }
 
     # -- command application (the loop's thread) ----------------------------------------------------------
     def _enable(self, on: bool) -> None:
@@ -422,7 +477,7 @@ class Supervisor:
 
     def _hand_plan(self, plan: Plan) -> None:
         try:
-            self.controller.set_trajectory(plan, start_s=0.0)   # the plan runs on loop time
+            self.controller.set_trajectory(plan, start_s=0.0)  # the plan runs on loop time
         except (ValueError, TypeError) as exc:
             raise OutOfRange(f"{plan.label}: the controller refused it: {exc}") from None
 
@@ -440,30 +495,43 @@ class Supervisor:
         start = self._sensed_now_um()
         lo, hi, _ = self.limits()
         if not (lo - 1e-6 <= start <= hi + 1e-6):
-            raise OutOfRange(f"the tool is at {start:.4g} um, outside the stroke [{lo:.4g}, {hi:.4g}] "
-                             f"um the controller allows: a move cannot start there (bias point "
-                             f"{self.bias_current_a:.3g} A; check supervisor.bias_current_a and the "
-                             f"calibrated range)")
+            raise OutOfRange(
+                f"the tool is at {start:.4g} um, outside the stroke [{lo:.4g}, {hi:.4g}] "
+                f"um the controller allows: a move cannot start there (bias point "
+                f"{self.bias_current_a:.3g} A; check supervisor.bias_current_a and the "
+                f"calibrated range)"
+            )
         return start
 
-    def _plan(self, start_um: float, end_um: float, traj: Any, label: str,
-              checked: dict | None = None, start_s: float | None = None) -> Plan:
+    def _plan(
+        self,
+        start_um: float,
+        end_um: float,
+        traj: Any,
+        label: str,
+        checked: dict | None = None,
+        start_s: float | None = None,
+    ) -> Plan:
         """A Plan from now, guarded by the limits; its moves at most as fast as the slew limit."""
         lim = self.limits()
         speed = min(self.cfg.move_speed_um_per_s, lim[2])
-        return Plan(self.t_s, start_um, end_um, speed, traj, label, checked, guard=lim,
-                    start_s=start_s)
+        return Plan(self.t_s, start_um, end_um, speed, traj, label, checked, guard=lim, start_s=start_s)
 
     def _apply_setpoint(self, um: float):
         self._require("setpoint")
         start = self._start_um()
         plan = self._plan(start, um, None, f"setpoint {um:g} um")
         self._start_plan(plan)
-        self._event("setpoint", label=plan.label, um=um)       # a run's start also while running
+        self._event("setpoint", label=plan.label, um=um)  # a run's start also while running
         return {"state": self.state, "from_um": start, "to_um": um, "move_s": plan.move_s}
 
-    def _apply_track(self, trajectory: Any, label: str = "trajectory", checked: dict | None = None,
-                     start_s: float | None = None):
+    def _apply_track(
+        self,
+        trajectory: Any,
+        label: str = "trajectory",
+        checked: dict | None = None,
+        start_s: float | None = None,
+    ):
         """``start_s``: the loop time at which the trajectory's time 0 falls (coordinated starts);
         the move onto its first value must fit before it."""
         self._require("track")
@@ -471,13 +539,19 @@ class Supervisor:
         first = float(trajectory.value_um(0.0))
         plan = self._plan(start, first, trajectory, label, checked, start_s=start_s)
         if start_s is not None and start_s < plan.move_end_s:
-            raise OutOfRange(f"track: the start is {start_s - self.t_s:.3f} s away, but the move onto "
-                             f"the trajectory ({start:.4g} -> {first:.4g} um) takes {plan.move_s:.3f} s "
-                             f"at supervisor.move_speed_um_per_s: start later")
+            raise OutOfRange(
+                f"track: the start is {start_s - self.t_s:.3f} s away, but the move onto "
+                f"the trajectory ({start:.4g} -> {first:.4g} um) takes {plan.move_s:.3f} s "
+                f"at supervisor.move_speed_um_per_s: start later"
+            )
         self._start_plan(plan)
         self._event("track", label=label)
-        return {"state": self.state, "from_um": start, "starts_at_s": plan.t1_s,
-                "duration_s": plan.traj_duration_s if math.isfinite(plan.traj_duration_s) else None}
+        return {
+            "state": self.state,
+            "from_um": start,
+            "starts_at_s": plan.t1_s,
+            "duration_s": plan.traj_duration_s if math.isfinite(plan.traj_duration_s) else None,
+        }
 
     def _apply_stop(self):
         self._require("stop")
@@ -518,10 +592,8 @@ class Supervisor:
         self.experiment = experiment
         self._set_state(EXPERIMENT, experiment.name)
         self.activity = f"{experiment.name} 0 %"
-        self._event("experiment", name=experiment.name, status="started",
-                    duration_s=experiment.duration_s)
-        return {"state": self.state, "experiment": experiment.name,
-                "duration_s": experiment.duration_s}
+        self._event("experiment", name=experiment.name, status="started", duration_s=experiment.duration_s)
+        return {"state": self.state, "experiment": experiment.name, "duration_s": experiment.duration_s}
 
     def _apply_identify(self, experiment: Experiment):
         return self._apply_experiment(experiment)
@@ -582,15 +654,18 @@ class Supervisor:
                     self._latch(what, _flag_raised(flag))
                     return
             if self.state in (RUNNING, EXPERIMENT) and flags & (Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED):
-                self._latch(f"lock-in {'overload' if flags & Flag.LOCKIN_OVERLOAD else 'unlocked'}: "
-                            f"the sensed displacement is not trustworthy",
-                            lambda x: bool(x.flags & (Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED)))
+                self._latch(
+                    f"lock-in {'overload' if flags & Flag.LOCKIN_OVERLOAD else 'unlocked'}: "
+                    f"the sensed displacement is not trustworthy",
+                    lambda x: bool(x.flags & (Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED)),
+                )
                 return
         if self.state == RUNNING:
             r = s.lockin_r_v
             if not math.isfinite(r):
-                self._latch(f"sensor value not finite: lockin_r_v = {r!r}",
-                            lambda x: not math.isfinite(x.lockin_r_v))
+                self._latch(
+                    f"sensor value not finite: lockin_r_v = {r!r}", lambda x: not math.isfinite(x.lockin_r_v)
+                )
 
     def tick(self, sample: Sample, t_s: float) -> float:
         """The Loop's tick function: apply queued commands, check the sample, then the command of
@@ -599,13 +674,16 @@ class Supervisor:
         self.last_sample = sample
         if self._queue:
             self._drain()
-        if self.debug_stall_s:              # test-only (the daemon gates it behind config)
+        if self.debug_stall_s:  # test-only (the daemon gates it behind config)
             stall, self.debug_stall_s = self.debug_stall_s, 0.0
             time.sleep(stall)
         st = self.state
-        if st != FAULT and st != OFF and (sample.flags or (st == RUNNING and
-                                                             not math.isfinite(sample.lockin_r_v))):
-            self._check_sample(sample)     # (a clean sample with a finite R passes it unchanged)
+        if (
+            st != FAULT
+            and st != OFF
+            and (sample.flags or (st == RUNNING and not math.isfinite(sample.lockin_r_v)))
+        ):
+            self._check_sample(sample)  # (a clean sample with a finite R passes it unchanged)
             st = self.state
         if st == RUNNING:
             return self._tick_running(sample, t_s)
@@ -624,7 +702,7 @@ class Supervisor:
         plan = self.plan
         if plan is not None:
             try:
-                broke = plan.advance(t_s)    # the desired value of this tick, held to the limits
+                broke = plan.advance(t_s)  # the desired value of this tick, held to the limits
             except Exception as exc:
                 broke = f"{plan.label}: {type(exc).__name__}: {exc}"
             if broke is not None:
@@ -640,7 +718,7 @@ class Supervisor:
             self.plan = None
             self._set_state(ARMED, "stopped")
             self.activity = "holding bias"
-        if u < self.current_lo_a:          # min(max(u, lo), hi) for the finite u
+        if u < self.current_lo_a:  # min(max(u, lo), hi) for the finite u
             u = self.current_lo_a
         elif u > self.current_hi_a:
             u = self.current_hi_a
@@ -649,7 +727,7 @@ class Supervisor:
 
     def _tick_experiment(self, sample: Sample, t_s: float) -> float:
         exp = self.experiment
-        assert exp is not None              # the EXPERIMENT state holds one
+        assert exp is not None  # the EXPERIMENT state holds one
         u = exp.step(sample, t_s)
         if not math.isfinite(u):
             return self._fault_ramp(f"{exp.name}: programme output not finite")
@@ -694,8 +772,10 @@ class Supervisor:
     def get_params(self) -> dict:
         p = getattr(self.controller, "params", None)
         ctrl = p() if callable(p) else (dict(p) if isinstance(p, dict) else {})
-        return {"controller": ctrl,
-                "supervisor": {k: getattr(self.cfg, k) for k in self.cfg.__dataclass_fields__}}
+        return {
+            "controller": ctrl,
+            "supervisor": {k: getattr(self.cfg, k) for k in self.cfg.__dataclass_fields__},
+        }
 
     def desired_um(self) -> float:
         plan = self.plan
@@ -713,9 +793,9 @@ class Supervisor:
             "desired_um": _json_float(self.desired_um()),
             "t_s": self.t_s,
             "experiment": None if exp is None else {"name": exp.name, "progress": exp.progress},
-            "plan": None if self.plan is None else {"label": self.plan.label,
-                                                     "t0_s": self.plan.t0_s,
-                                                     "span_s": _json_float(self.plan.span_s)},
+            "plan": None
+            if self.plan is None
+            else {"label": self.plan.label, "t0_s": self.plan.t0_s, "span_s": _json_float(self.plan.span_s)},
             "commands_applied": self.commands_applied,
         }
 
@@ -724,5 +804,19 @@ def _json_float(x: float) -> float | None:
     return float(x) if isinstance(x, (int, float)) and math.isfinite(x) else None
 
 
-_COMMANDS = ("arm", "disarm", "reset", "setpoint", "track", "stop", "mode", "set_params",
-             "identify", "calibrate", "load_models", "shutdown", "snapshot", "debug_stall")
+_COMMANDS = (
+    "arm",
+    "disarm",
+    "reset",
+    "setpoint",
+    "track",
+    "stop",
+    "mode",
+    "set_params",
+    "identify",
+    "calibrate",
+    "load_models",
+    "shutdown",
+    "snapshot",
+    "debug_stall",
+)

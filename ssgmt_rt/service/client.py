@@ -14,7 +14,7 @@ from typing import Any, Iterable, Mapping
 
 import zmq
 
-from ssgmt_rt.service.protocol import (PROTOCOL_VERSION, TOPICS, decode_frame, encode_request, unpackb)
+from ssgmt_rt.service.protocol import PROTOCOL_VERSION, TOPICS, decode_frame, encode_request, unpackb
 
 
 class DaemonError(Exception):
@@ -31,8 +31,7 @@ class DaemonUnavailable(Exception):
 
 
 class Subscription:
-    def __init__(self, ctx: zmq.Context, endpoint: str, topics: Iterable[str], hwm: int,
-                 curve: Any = None):
+    def __init__(self, ctx: zmq.Context, endpoint: str, topics: Iterable[str], hwm: int, curve: Any = None):
         self.sock = ctx.socket(zmq.SUB)
         self.sock.setsockopt(zmq.RCVHWM, hwm)
         self.sock.setsockopt(zmq.LINGER, 0)
@@ -47,10 +46,10 @@ class Subscription:
                 raise ValueError(f"unknown topic {t!r} (topics: {', '.join(TOPICS)})")
             self.sock.setsockopt(zmq.SUBSCRIBE, t.encode())
         self.last_seq: dict[str, int] = {}
-        self.gaps = 0            # discontinuities in any topic's sequence numbers
-        self.lost = 0            # messages missing across those gaps
+        self.gaps = 0  # discontinuities in any topic's sequence numbers
+        self.lost = 0  # messages missing across those gaps
         self.next_tick: int | None = None
-        self.lost_ticks = 0      # ticks missing between consecutive state frames
+        self.lost_ticks = 0  # ticks missing between consecutive state frames
         self.received = 0
 
     def _account(self, msg: dict) -> None:
@@ -91,8 +90,15 @@ class Subscription:
 
 
 class Client:
-    def __init__(self, command_endpoint: str, telemetry_endpoint: str | None = None, *,
-                 timeout_s: float = 5.0, context: zmq.Context | None = None, curve: Any = None):
+    def __init__(
+        self,
+        command_endpoint: str,
+        telemetry_endpoint: str | None = None,
+        *,
+        timeout_s: float = 5.0,
+        context: zmq.Context | None = None,
+        curve: Any = None,
+    ):
         self.command_endpoint = command_endpoint
         self.telemetry_endpoint = telemetry_endpoint
         self.timeout_s = timeout_s
@@ -101,7 +107,7 @@ class Client:
         self.ctx = context or zmq.Context()
         self.sock = self.ctx.socket(zmq.DEALER)
         self.sock.setsockopt(zmq.LINGER, 0)
-        if curve is not None and command_endpoint.startswith("tcp://"):   # CURVE on TCP only
+        if curve is not None and command_endpoint.startswith("tcp://"):  # CURVE on TCP only
             from ssgmt_rt.service.security import make_curve_client
 
             make_curve_client(self.sock, curve)
@@ -109,8 +115,13 @@ class Client:
         self._ids = itertools.count(1)
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any], base_dir: str | os.PathLike | None = None,
-                    key_file: str | None = None, **kw) -> "Client":
+    def from_config(
+        cls,
+        config: Mapping[str, Any],
+        base_dir: str | os.PathLike | None = None,
+        key_file: str | None = None,
+        **kw,
+    ) -> "Client":
         """The endpoints of the config's ``daemon:`` section; for a TCP endpoint the CurveZMQ keys
         of ``key_file`` (else ``security.client_key``), relative paths from ``base_dir``."""
         from ssgmt_rt.config import load_section
@@ -121,14 +132,15 @@ class Client:
         sec = load_section(SecurityConfig, config.get("security"), "security")
         curve = kw.pop("curve", None)
         if curve is None and (key_file or any_tcp([cmd, tel])):
-            curve = sec.client_keys(base_dir, key_file)      # None: no key configured (insecure TCP)
+            curve = sec.client_keys(base_dir, key_file)  # None: no key configured (insecure TCP)
         return cls(cmd, tel, curve=curve, **kw)
 
     def _check_endpoint(self) -> None:
         ep = self.command_endpoint
-        if ep.startswith("ipc://") and not Path(ep[len("ipc://"):]).exists():
-            raise DaemonUnavailable(f"no daemon at {ep} (socket file missing: start it with "
-                                    f"`ssgmt run` or the ssgmt-rt service)")
+        if ep.startswith("ipc://") and not Path(ep[len("ipc://") :]).exists():
+            raise DaemonUnavailable(
+                f"no daemon at {ep} (socket file missing: start it with `ssgmt run` or the ssgmt-rt service)"
+            )
 
     def call(self, cmd: str, timeout_s: float | None = None, **args) -> Any:
         """Send ``cmd`` with ``args``; the result, or DaemonError / DaemonUnavailable."""
@@ -145,10 +157,14 @@ class Client:
         try:
             self.sock.send_multipart(frames)
         except zmq.Again:
-            hint = ("is the daemon running, and is this client's key allow-listed?"
-                    if self.curve is not None else "is the daemon running?")
-            raise DaemonUnavailable(f"cannot send {what!r} to {self.command_endpoint} within "
-                                    f"{timeout_s:g} s ({hint})") from None
+            hint = (
+                "is the daemon running, and is this client's key allow-listed?"
+                if self.curve is not None
+                else "is the daemon running?"
+            )
+            raise DaemonUnavailable(
+                f"cannot send {what!r} to {self.command_endpoint} within {timeout_s:g} s ({hint})"
+            ) from None
 
     def call_raw(self, payload: bytes, timeout_s: float | None = None) -> dict:
         """Send an arbitrary payload frame (tests of malformed input); the decoded reply map."""
@@ -166,22 +182,28 @@ class Client:
         while True:
             left = deadline - time.monotonic()
             if left <= 0 or not self.sock.poll(max(1, int(left * 1000))):
-                hint = ("is the daemon running, and is this client's key allow-listed?"
-                        if self.curve is not None else "is the daemon running?")
-                raise DaemonUnavailable(f"no reply to {cmd!r} from {self.command_endpoint} within "
-                                        f"{timeout_s:g} s ({hint})")
+                hint = (
+                    "is the daemon running, and is this client's key allow-listed?"
+                    if self.curve is not None
+                    else "is the daemon running?"
+                )
+                raise DaemonUnavailable(
+                    f"no reply to {cmd!r} from {self.command_endpoint} within {timeout_s:g} s ({hint})"
+                )
             reply = unpackb(self.sock.recv_multipart()[-1])
             if isinstance(reply, dict) and reply.get("id") is None and reply.get("ok") is False:
                 # the daemon could not read the id (e.g. a request above its size limit): the
                 # error is this request's, the one in flight
                 err = reply.get("error") or {}
-                raise DaemonError(str(err.get("code", "bad_request")),
-                                  str(err.get("message", "request refused")))
+                raise DaemonError(
+                    str(err.get("code", "bad_request")), str(err.get("message", "request refused"))
+                )
             if not isinstance(reply, dict) or reply.get("id") != rid:
                 continue  # a late reply to an earlier, timed-out request
             if reply.get("v") != PROTOCOL_VERSION:
-                raise DaemonError("bad_request", f"daemon speaks protocol {reply.get('v')}, "
-                                                 f"this client {PROTOCOL_VERSION}")
+                raise DaemonError(
+                    "bad_request", f"daemon speaks protocol {reply.get('v')}, this client {PROTOCOL_VERSION}"
+                )
             if reply.get("ok"):
                 return reply.get("result")
             err = reply.get("error") or {}
@@ -250,7 +272,7 @@ class Client:
     def close(self) -> None:
         self.sock.close(0)
         if self._own_ctx:
-            self.ctx.destroy(0)   # also closes subscriptions made from this client
+            self.ctx.destroy(0)  # also closes subscriptions made from this client
 
     def __enter__(self) -> "Client":
         return self

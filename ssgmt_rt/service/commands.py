@@ -20,10 +20,10 @@ from ssgmt_rt.runtime.supervisor import SupervisorError
 from ssgmt_rt.service import models as model_policy
 from ssgmt_rt.service.protocol import PROTOCOL_VERSION, ProtocolError, array_arg, check_finite
 
-if TYPE_CHECKING:                  # the daemon imports this module
+if TYPE_CHECKING:  # the daemon imports this module
     from ssgmt_rt.service.daemon import Daemon
 
-Handler = Callable[..., Any]          # handler(daemon, **args) -> the reply's result
+Handler = Callable[..., Any]  # handler(daemon, **args) -> the reply's result
 
 #: the commands still answered while the daemon shuts down
 WHILE_STOPPING = frozenset({"ping", "status", "get_params", "shutdown"})
@@ -32,8 +32,14 @@ DEBUG_DISABLED = "debug commands are disabled (daemon.allow_debug: false)"
 
 
 def ping(d: Daemon) -> dict:
-    return {"pong": True, "protocol": PROTOCOL_VERSION, "version": __version__,
-            "pid": os.getpid(), "t_wall": time.time(), "axis": d.dcfg.axis}
+    return {
+        "pong": True,
+        "protocol": PROTOCOL_VERSION,
+        "version": __version__,
+        "pid": os.getpid(),
+        "t_wall": time.time(),
+        "axis": d.dcfg.axis,
+    }
 
 
 def status(d: Daemon) -> dict:
@@ -42,6 +48,7 @@ def status(d: Daemon) -> dict:
 
 def _transition(name: str) -> Handler:
     """arm, disarm, reset, stop: the supervisor's transition of that name."""
+
     def handler(d: Daemon) -> Any:
         return d._submit(name)
 
@@ -60,24 +67,24 @@ def parse_trajectory(spec: Mapping[str, Any]) -> Trajectory:
     if spec.get("kind") == "samples":
         for key in ("t_s", "d_um"):
             if key in spec:
-                spec[key] = array_arg(spec[key], f"track: trajectory.{key}",
-                                      max_n=MAX_SAMPLES, as_array=True)
+                spec[key] = array_arg(spec[key], f"track: trajectory.{key}", max_n=MAX_SAMPLES, as_array=True)
         if "file" in spec:
-            raise ProtocolError("bad_argument", "track: upload the samples (t_s, d_um), the daemon "
-                                                "does not read client files")
-    check_finite({k: v for k, v in spec.items() if not isinstance(v, np.ndarray)},
-                 "track: trajectory")
+            raise ProtocolError(
+                "bad_argument", "track: upload the samples (t_s, d_um), the daemon does not read client files"
+            )
+    check_finite({k: v for k, v in spec.items() if not isinstance(v, np.ndarray)}, "track: trajectory")
     try:
         return trajectory_from_config(spec, "trajectory")
     except ConfigError as exc:
         raise ProtocolError("bad_argument", f"track: {exc}") from None
 
 
-def track(d: Daemon, *, trajectory: Mapping[str, Any], label: str | None = None,
-          start_at: float | None = None) -> Any:
+def track(
+    d: Daemon, *, trajectory: Mapping[str, Any], label: str | None = None, start_at: float | None = None
+) -> Any:
     traj = parse_trajectory(trajectory)
     label = label or f"track {trajectory.get('kind')}"
-    if start_at is not None:                    # wall clock → loop time, here at the command
+    if start_at is not None:  # wall clock → loop time, here at the command
         return d._submit("track", trajectory=traj, label=label, start_s=d.loop_time_at(start_at))
     return d._submit("track", trajectory=traj, label=label)
 
@@ -98,6 +105,7 @@ def set_params(d: Daemon, *, params: Mapping[str, Any]) -> Any:
 def _experiment(name: str) -> Handler:
     """identify, calibrate: the supervisor's experiment of that name; it applies the defaults of
     the arguments not given (protocol.COMMAND_DOCS), so only those given are passed on."""
+
     def handler(d: Daemon, **settings: Any) -> Any:
         return d._submit(name, **settings)
 
@@ -117,9 +125,9 @@ def save_models(d: Daemon, *, path: str | None = None) -> dict:
 
 def load_models(d: Daemon, *, path: str) -> dict:
     """A new controller from the file (read and built here, off the loop), swapped in between ticks."""
-    new, models, sha = model_policy.controller_from_file(path, d.dcfg.max_models_bytes,
-                                                         d.sup.controller, d.rig.capabilities(),
-                                                         d.loop.period_s)
+    new, models, sha = model_policy.controller_from_file(
+        path, d.dcfg.max_models_bytes, d.sup.controller, d.rig.capabilities(), d.loop.period_s
+    )
     result = d._submit("load_models", controller=new)
     d.controller = new
     model_policy.note_loaded(d.models_info, models, sha, path)
@@ -149,18 +157,18 @@ def debug_fault(d: Daemon, *, fault: Mapping[str, Any]) -> dict:
     entry = dict(fault)
     delay = entry.pop("delay_s", 0.0)
     if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not 0 <= delay <= 60:
-        raise ProtocolError("bad_argument", f"debug_fault: fault.delay_s must be a number in [0, 60], "
-                                            f"got {delay!r}")
+        raise ProtocolError(
+            "bad_argument", f"debug_fault: fault.delay_s must be a number in [0, 60], got {delay!r}"
+        )
     if "t_s" in entry:
         raise ProtocolError("bad_argument", "debug_fault: give delay_s (from the next tick), not t_s")
-    from drivers.injection import parse_fault   # a test-only command: its ~50 ms import only here
+    from drivers.injection import parse_fault  # a test-only command: its ~50 ms import only here
 
-    parse_fault({**entry, "t_s": 0.0}, "fault")      # ConfigError naming the key → bad_argument
+    parse_fault({**entry, "t_s": 0.0}, "fault")  # ConfigError naming the key → bad_argument
     debug_rig = d.debug_rig
 
-    def inject():                        # the loop's thread, between ticks
-        return debug_rig.inject(entry, tick=d.loop.tick_index + 1, supervisor=d.sup,
-                                delay_s=float(delay))
+    def inject():  # the loop's thread, between ticks
+        return debug_rig.inject(entry, tick=d.loop.tick_index + 1, supervisor=d.sup, delay_s=float(delay))
 
     try:
         result = d._submit("snapshot", fn=inject)

@@ -49,17 +49,49 @@ from ssgmt_rt.service.debug_commands import DebugFaultRig
 from ssgmt_rt.service.models import AutoModels, build_controller
 from ssgmt_rt.service import protocol
 from ssgmt_rt.service.notify import Notifier
-from ssgmt_rt.service.protocol import (MAX_ENVELOPE_FRAME_BYTES, MAX_ENVELOPE_FRAMES, PROTOCOL_VERSION,
-                                       ProtocolError, check_args, decode_request, encode_error,
-                                       encode_ok, request_id_of)
-from ssgmt_rt.service.security import (OBSERVER_COMMANDS, OPERATOR, AccessDenied, EndpointLock,
-                                       KeySet, RoleAuthenticator, SecurityConfig, any_tcp,
-                                       authorize, check_endpoints, check_ipc_target,
-                                       command_role_source, file_identity, load_keyset, lock_path,
-                                       message_role, message_user, prepare_runtime_dir,
-                                       remove_if_same, secure_bind)
-from ssgmt_rt.service.settings import (MAX_REPLY_BYTES, MAX_START_AHEAD_S, aux_realtime, check_sections, endpoints,
-                                       load_daemon_config, runtime_dir, saved_models_path)
+from ssgmt_rt.service.protocol import (
+    MAX_ENVELOPE_FRAME_BYTES,
+    MAX_ENVELOPE_FRAMES,
+    PROTOCOL_VERSION,
+    ProtocolError,
+    check_args,
+    decode_request,
+    encode_error,
+    encode_ok,
+    request_id_of,
+)
+from ssgmt_rt.service.security import (
+    OBSERVER_COMMANDS,
+    OPERATOR,
+    AccessDenied,
+    EndpointLock,
+    KeySet,
+    RoleAuthenticator,
+    SecurityConfig,
+    any_tcp,
+    authorize,
+    check_endpoints,
+    check_ipc_target,
+    command_role_source,
+    file_identity,
+    load_keyset,
+    lock_path,
+    message_role,
+    message_user,
+    prepare_runtime_dir,
+    remove_if_same,
+    secure_bind,
+)
+from ssgmt_rt.service.settings import (
+    MAX_REPLY_BYTES,
+    MAX_START_AHEAD_S,
+    aux_realtime,
+    check_sections,
+    endpoints,
+    load_daemon_config,
+    runtime_dir,
+    saved_models_path,
+)
 from ssgmt_rt.service.telemetry import Publisher, TelemetryCapture, make_capture, make_observer
 
 log = logging.getLogger("ssgmt_rt.service.daemon")
@@ -67,50 +99,73 @@ log = logging.getLogger("ssgmt_rt.service.daemon")
 audit = logging.getLogger("ssgmt_rt.service.daemon.commands")
 audit.setLevel(logging.INFO)
 
+
 def accelerator_warnings(rig: Any) -> list[str]:
     """The C accelerators (setup.py) this daemon's per-tick path would use but that are not built:
     it then runs their Python, to the same results, slower (not measured: the control kernels'
     Python loops over numpy arrays, slower than the numpy code they replaced)."""
-    from ssgmt_rt.control import hysteresis     # pulls scipy: at start, not at import
+    from ssgmt_rt.control import hysteresis  # pulls scipy: at start, not at import
 
-    missing = [name for name, mod in (("ssgmt_rt.control._fast", hysteresis._accel),
-                                      ("ssgmt_rt.service._wire", protocol._wire)) if mod is None]
+    missing = [
+        name
+        for name, mod in (
+            ("ssgmt_rt.control._fast", hysteresis._accel),
+            ("ssgmt_rt.service._wire", protocol._wire),
+        )
+        if mod is None
+    ]
     # the simulated plant as loaded in this process with its rig (the registry's choice); the
     # service never imports drivers.sim itself
     plant = sys.modules.get("drivers.sim.plant")
-    if (type(rig).__module__.startswith("drivers.sim") and plant is not None
-            and getattr(plant, "_fast", None) is None):
+    if (
+        type(rig).__module__.startswith("drivers.sim")
+        and plant is not None
+        and getattr(plant, "_fast", None) is None
+    ):
         missing.insert(0, "drivers.sim._fast")
     if not missing:
         return []
-    return [f"C accelerators not built ({', '.join(missing)}): the loop runs their Python code, "
-            f"slower; pip install again where a C compiler and the Python headers are available"]
+    return [
+        f"C accelerators not built ({', '.join(missing)}): the loop runs their Python code, "
+        f"slower; pip install again where a C compiler and the Python headers are available"
+    ]
 
 
 @dataclass
 class _ServeDuties:
     """The main thread's periodic duties: READY once, the watchdog ping, the STATUS line."""
 
-    wd_dt: float | None          # between watchdog pings (half systemd's WatchdogSec), or none
+    wd_dt: float | None  # between watchdog pings (half systemd's WatchdogSec), or none
     status_dt: float
     next_wd: float
     next_status: float
-    wd_ticks: int = -1           # the loop's tick count at the last ping
+    wd_ticks: int = -1  # the loop's tick count at the last ping
     ready_sent: bool = False
 
     @classmethod
     def start(cls, watchdog_s: float | None, status_hz: float) -> "_ServeDuties":
         now = time.monotonic()
-        return cls(wd_dt=(watchdog_s / 2.0) if watchdog_s else None, status_dt=1.0 / status_hz,
-                   next_wd=now, next_status=now + 1.0 / status_hz)
+        return cls(
+            wd_dt=(watchdog_s / 2.0) if watchdog_s else None,
+            status_dt=1.0 / status_hz,
+            next_wd=now,
+            next_status=now + 1.0 / status_hz,
+        )
 
 
 class Daemon:
     """Build with :meth:`from_config` (or inject ``rig``/``controller`` in tests), then :meth:`run`."""
 
-    def __init__(self, config: Mapping[str, Any], *, rig: Rig, controller: Any | None = None,
-                 controller_factory: Callable[[float, Any], Any] | None = None,
-                 notifier: Notifier | None = None, config_path: str | None = None):
+    def __init__(
+        self,
+        config: Mapping[str, Any],
+        *,
+        rig: Rig,
+        controller: Any | None = None,
+        controller_factory: Callable[[float, Any], Any] | None = None,
+        notifier: Notifier | None = None,
+        config_path: str | None = None,
+    ):
         check_sections(config)
         self.config = dict(config)
         self.config_path = config_path
@@ -119,8 +174,8 @@ class Daemon:
         self.sec_cfg = load_section(SecurityConfig, self.config.get("security"), "security")
         self.fault_cfg = load_section(FaultConfig, self.config.get("faults"), "faults")
         self.debug_rig = None
-        self._cpu_latency_restore: list = []     # daemon.cpu_latency_us, released in close()
-        if self.dcfg.allow_debug:      # test-only: faults injected on command (debug_fault)
+        self._cpu_latency_restore: list = []  # daemon.cpu_latency_us, released in close()
+        if self.dcfg.allow_debug:  # test-only: faults injected on command (debug_fault)
             rig = self.debug_rig = DebugFaultRig(rig)
         self.rig = rig
         self.controller = controller
@@ -139,37 +194,42 @@ class Daemon:
         self.requests_served = 0
         self.requests_failed = 0
         self.requests_forbidden = 0
-        self.replies_dropped = 0         # to peers whose reply queue was full
+        self.replies_dropped = 0  # to peers whose reply queue was full
         self.keys: KeySet | None = None
         self.auth: RoleAuthenticator | None = None
-        self._locks: list[EndpointLock] = []        # one daemon per endpoint (_claim_endpoints)
-        self._own_sockets: dict[str, tuple[int, int] | None] = {}   # bound IPC files: (dev, inode)
+        self._locks: list[EndpointLock] = []  # one daemon per endpoint (_claim_endpoints)
+        self._own_sockets: dict[str, tuple[int, int] | None] = {}  # bound IPC files: (dev, inode)
         self.security_warnings: list[str] = []
         self.models_info: dict = {}
-        self.last_sensed_um = math.nan   # the observer's, every tick (also when not running)
+        self.last_sensed_um = math.nan  # the observer's, every tick (also when not running)
         self._term = False
         self.exit_code = 0
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any], config_path: str | None = None, *,
-                    auto_models: AutoModels | None = None, **kw) -> "Daemon":
+    def from_config(
+        cls,
+        config: Mapping[str, Any],
+        config_path: str | None = None,
+        *,
+        auto_models: AutoModels | None = None,
+        **kw,
+    ) -> "Daemon":
         """The daemon of a configuration: its rig (drivers.registry) and, built at start, the
         controller :func:`ssgmt_rt.service.models.build_controller` names; ``auto_models`` gives
         the simulated rig's calibration for ``daemon.models: auto``."""
         if "rig" not in config:
             raise ConfigError("rig", "is required (the rig section: driver and its settings)")
         check_sections(config)
-        load_daemon_config(config)             # every section checked before the rig is built
+        load_daemon_config(config)  # every section checked before the rig is built
         base = Path(config_path).resolve().parent if config_path else None
         rig = rig_from_config(config["rig"], realtime=True)
         holder: dict = {}
 
         def factory(period_s, caps):
-            return build_controller(config, period_s, caps, base, info=holder,
-                                    auto_models=auto_models)
+            return build_controller(config, period_s, caps, base, info=holder, auto_models=auto_models)
 
         daemon = cls(config, rig=rig, controller_factory=factory, config_path=config_path, **kw)
-        daemon.models_info = holder             # filled when the controller is built (start)
+        daemon.models_info = holder  # filled when the controller is built (start)
         return daemon
 
     # -- setup --------------------------------------------------------------------------------------
@@ -178,13 +238,15 @@ class Daemon:
         endpoint (:class:`ssgmt_rt.service.security.EndpointLock`: beside an IPC socket, in the runtime
         directory for TCP), held until :meth:`close`; then the IPC targets are checked (nothing but
         a stale socket is ever replaced)."""
-        eps = (("daemon.command_endpoint", self.command_endpoint),
-               ("daemon.telemetry_endpoint", self.telemetry_endpoint))
+        eps = (
+            ("daemon.command_endpoint", self.command_endpoint),
+            ("daemon.telemetry_endpoint", self.telemetry_endpoint),
+        )
         try:
             for key, ep in eps:
-                if ep.startswith("ipc://"):        # the default endpoints: the runtime dir's fault
+                if ep.startswith("ipc://"):  # the default endpoints: the runtime dir's fault
                     dir_key = key if getattr(self.dcfg, key.split(".")[1]) else "daemon.runtime_dir"
-                    prepare_runtime_dir(Path(ep[len("ipc://"):]).parent, dir_key)
+                    prepare_runtime_dir(Path(ep[len("ipc://") :]).parent, dir_key)
                 path = lock_path(ep, runtime_dir(self.dcfg))
                 if path is None:
                     continue
@@ -193,7 +255,7 @@ class Daemon:
                 self._locks.append(EndpointLock(path, key, ep).acquire())
             for key, ep in eps:
                 if ep.startswith("ipc://"):
-                    check_ipc_target(ep[len("ipc://"):], key)
+                    check_ipc_target(ep[len("ipc://") :], key)
         except BaseException:
             self._release_locks()
             raise
@@ -210,22 +272,27 @@ class Daemon:
 
     def _note_bound(self, endpoint: str) -> None:
         if endpoint.startswith("ipc://"):
-            path = endpoint[len("ipc://"):]
+            path = endpoint[len("ipc://") :]
             self._own_sockets[path] = file_identity(path)
 
     def _check_access(self) -> None:
         """The access policy, before anything is opened: TCP needs the server key pair (or
         ``security.insecure: true``, with a warning); IPC paths must fit a socket address."""
-        eps = {"daemon.command_endpoint": self.command_endpoint,
-               "daemon.telemetry_endpoint": self.telemetry_endpoint}
+        eps = {
+            "daemon.command_endpoint": self.command_endpoint,
+            "daemon.telemetry_endpoint": self.telemetry_endpoint,
+        }
         sec = self.sec_cfg
         if any_tcp(eps) and not sec.insecure:
             key, ep = next((k, e) for k, e in eps.items() if e.startswith("tcp://"))
             try:
                 self.keys = load_keyset(sec.keys_path(self.base_dir))
             except ConfigError as exc:
-                raise ConfigError(key, f"{ep}: TCP needs CurveZMQ keys, but {exc} — or set "
-                                       f"security.insecure: true to listen without them") from None
+                raise ConfigError(
+                    key,
+                    f"{ep}: TCP needs CurveZMQ keys, but {exc} — or set "
+                    f"security.insecure: true to listen without them",
+                ) from None
         self.security_warnings = check_endpoints(eps, self.keys, sec.insecure)
 
     def start(self) -> None:
@@ -261,24 +328,33 @@ class Daemon:
         ctrl = self.controller
         self.mode_names = tuple(getattr(ctrl, "MODES", None) or getattr(ctrl, "modes", None) or ())
         if self.sup_cfg.stroke_max_um > caps.stroke_m * 1e6 + 1e-9:
-            raise ConfigError("supervisor.stroke_max_um",
-                              f"must not exceed the rig's stroke {caps.stroke_m * 1e6:g} um, got "
-                              f"{self.sup_cfg.stroke_max_um:g}")
+            raise ConfigError(
+                "supervisor.stroke_max_um",
+                f"must not exceed the rig's stroke {caps.stroke_m * 1e6:g} um, got "
+                f"{self.sup_cfg.stroke_max_um:g}",
+            )
         self.capture = self._make_capture(period)
         self.publisher = Publisher(self, self.telemetry_endpoint, self.keys, self.sec_cfg.insecure)
         if self.dcfg.telemetry_sender == "loop":
             self.capture.sender = self.publisher.send_direct
-        pipe = build_pipeline(self.rig, ctrl, caps, period_s=period, supervisor_config=self.sup_cfg,
-                              fault_config=self.fault_cfg, loop_config=self.loop_cfg, clock=clock,
-                              on_event=self.publisher.post_event,
-                              on_experiment_done=self._experiment_done)
+        pipe = build_pipeline(
+            self.rig,
+            ctrl,
+            caps,
+            period_s=period,
+            supervisor_config=self.sup_cfg,
+            fault_config=self.fault_cfg,
+            loop_config=self.loop_cfg,
+            clock=clock,
+            on_event=self.publisher.post_event,
+            on_experiment_done=self._experiment_done,
+        )
         self.sup, self.monitor, self.loop = pipe.supervisor, pipe.monitor, pipe.loop
-        self.loop.observer = self._make_observer()    # it reads the supervisor built just now
+        self.loop.observer = self._make_observer()  # it reads the supervisor built just now
 
     def _aux_priority(self) -> int:
         """The real-time priority of the daemon's other threads (daemon.aux_priority)."""
-        return (self.dcfg.aux_priority if self.dcfg.aux_priority >= 0
-                else max(1, self.loop_cfg.priority - 10))
+        return self.dcfg.aux_priority if self.dcfg.aux_priority >= 0 else max(1, self.loop_cfg.priority - 10)
 
     def _open_context(self) -> None:
         """The ZeroMQ context (its I/O thread's priority) and the ZAP handler, before any socket."""
@@ -291,7 +367,7 @@ class Daemon:
                 self.ctx.set(zmq.THREAD_PRIORITY, self._aux_priority())
             except (zmq.ZMQError, AttributeError) as exc:
                 self.loop.warnings.append(f"zmq I/O thread priority not set ({exc})")
-        if self.keys is not None:               # the ZAP handler before any CURVE socket binds
+        if self.keys is not None:  # the ZAP handler before any CURVE socket binds
             self.auth = RoleAuthenticator(self.ctx, self.keys).start()
 
     def _start_publisher(self) -> None:
@@ -316,12 +392,18 @@ class Daemon:
         # mandatory routing makes a full queue an error (counted) instead of a silent drop
         self.cmd_sock.setsockopt(zmq.SNDHWM, max(1, self.dcfg.reply_queue_bytes // MAX_REPLY_BYTES))
         self.cmd_sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
-        try:   # IPC: private directory, 0600/0660 socket; TCP: CURVE server (or plain if insecure)
-            secure_bind(self.cmd_sock, self.command_endpoint, self.keys,
-                        insecure=self.sec_cfg.insecure, key="daemon.command_endpoint")
+        try:  # IPC: private directory, 0600/0660 socket; TCP: CURVE server (or plain if insecure)
+            secure_bind(
+                self.cmd_sock,
+                self.command_endpoint,
+                self.keys,
+                insecure=self.sec_cfg.insecure,
+                key="daemon.command_endpoint",
+            )
         except zmq.ZMQError as exc:
-            raise ConfigError("daemon.command_endpoint",
-                              f"cannot bind {self.command_endpoint}: {exc}") from None
+            raise ConfigError(
+                "daemon.command_endpoint", f"cannot bind {self.command_endpoint}: {exc}"
+            ) from None
         self._note_bound(self.command_endpoint)
 
     def _set_affinity(self) -> list[str]:
@@ -331,8 +413,11 @@ class Daemon:
         close()). Warnings."""
         cpus, latency = self.dcfg.cpus, self.dcfg.cpu_latency_us
         if not cpus:
-            return (["daemon.cpu_latency_us needs daemon.cpus (the CPUs to hold it for); no request "
-                     "made"] if latency >= 0 else [])
+            return (
+                ["daemon.cpu_latency_us needs daemon.cpus (the CPUs to hold it for); no request made"]
+                if latency >= 0
+                else []
+            )
         warnings = []
         try:
             tids = [int(t) for t in os.listdir("/proc/self/task")]
@@ -342,7 +427,7 @@ class Daemon:
             for tid in tids:
                 try:
                     os.sched_setaffinity(tid, set(cpus))
-                except ProcessLookupError:      # a thread that ended meanwhile
+                except ProcessLookupError:  # a thread that ended meanwhile
                     pass
         except (AttributeError, OSError, ValueError) as exc:
             warnings.append(f"daemon.cpus {list(cpus)}: not applied ({exc})")
@@ -374,8 +459,11 @@ class Daemon:
         deadline grid on CLOCK_MONOTONIC: tick k is due at base + (k - k0) period."""
         ahead = t_wall - time.time()
         if not 0 < ahead <= MAX_START_AHEAD_S:
-            raise ProtocolError("out_of_range", f"track: start_at must be in the future, at most "
-                                f"{MAX_START_AHEAD_S:g} s ahead (the daemon's clock), got {ahead:+.3f} s")
+            raise ProtocolError(
+                "out_of_range",
+                f"track: start_at must be in the future, at most "
+                f"{MAX_START_AHEAD_S:g} s ahead (the daemon's clock), got {ahead:+.3f} s",
+            )
         base, k0 = self.loop._anchor or (time.monotonic(), self.loop.tick_index)
         return k0 * self.loop.period_s + (time.monotonic() + ahead - base)
 
@@ -406,38 +494,62 @@ class Daemon:
             "loop": loop,
             "telemetry": self.publisher.counters(),
             "supervisor": sup,
-            "rig": {"name": caps.name, "simulated": caps.simulated,
-                    "current_limit_a": caps.current_limit_a, "stroke_um": caps.stroke_m * 1e6},
-            "daemon": {"pid": os.getpid(), "version": __version__, "protocol": PROTOCOL_VERSION,
-                       "uptime_s": time.time() - self.started_wall,
-                       "command_endpoint": self.command_endpoint,
-                       "telemetry_endpoint": self.telemetry_endpoint,
-                       "config": self.config_path,
-                       "stopping": self.shutdown_started is not None,
-                       "requests": self.requests_served, "request_errors": self.requests_failed,
-                       "requests_forbidden": self.requests_forbidden,
-                       "replies_dropped": self.replies_dropped,
-                       "last_experiment": None if self.last_experiment is None else {
-                           "name": self.last_experiment["name"],
-                           "ticks": int(len(self.last_experiment["record"]["t_s"]))}},
-            "models": {k: self.models_info.get(k) for k in ("source", "path", "sha256",
-                                                             "configured_path", "based_on_sha256")}
-                      | {"saved_path": str(saved_models_path(self.dcfg, self.base_dir))},
-            "security": {"curve": self.keys is not None, "insecure": self.sec_cfg.insecure,
-                         "warnings": list(self.security_warnings),
-                         "admitted": self.auth.admitted if self.auth else 0,
-                         "denied": self.auth.denied if self.auth else 0},
-            "debug_faults": (None if self.debug_rig is None else
-                             {"injected": self.debug_rig.injected,
-                              "active": self.debug_rig.active is not None,
-                              "log": list(self.debug_rig.log[-10:])}),
+            "rig": {
+                "name": caps.name,
+                "simulated": caps.simulated,
+                "current_limit_a": caps.current_limit_a,
+                "stroke_um": caps.stroke_m * 1e6,
+            },
+            "daemon": {
+                "pid": os.getpid(),
+                "version": __version__,
+                "protocol": PROTOCOL_VERSION,
+                "uptime_s": time.time() - self.started_wall,
+                "command_endpoint": self.command_endpoint,
+                "telemetry_endpoint": self.telemetry_endpoint,
+                "config": self.config_path,
+                "stopping": self.shutdown_started is not None,
+                "requests": self.requests_served,
+                "request_errors": self.requests_failed,
+                "requests_forbidden": self.requests_forbidden,
+                "replies_dropped": self.replies_dropped,
+                "last_experiment": None
+                if self.last_experiment is None
+                else {
+                    "name": self.last_experiment["name"],
+                    "ticks": int(len(self.last_experiment["record"]["t_s"])),
+                },
+            },
+            "models": {
+                k: self.models_info.get(k)
+                for k in ("source", "path", "sha256", "configured_path", "based_on_sha256")
+            }
+            | {"saved_path": str(saved_models_path(self.dcfg, self.base_dir))},
+            "security": {
+                "curve": self.keys is not None,
+                "insecure": self.sec_cfg.insecure,
+                "warnings": list(self.security_warnings),
+                "admitted": self.auth.admitted if self.auth else 0,
+                "denied": self.auth.denied if self.auth else 0,
+            },
+            "debug_faults": (
+                None
+                if self.debug_rig is None
+                else {
+                    "injected": self.debug_rig.injected,
+                    "active": self.debug_rig.active is not None,
+                    "log": list(self.debug_rig.log[-10:]),
+                }
+            ),
         }
 
     def _status_line(self) -> str:
         st = self.loop.stats
-        return (f"{self.sup.state} ({self.sup.mode_name}) {1 / self.loop.period_s:.0f} Hz "
-                f"ticks={st.ticks} overruns={st.misses}"
-                + (f" fault: {self.sup.fault_cause}" if self.sup.fault_cause else ""))
+        return (
+            f"{self.sup.state} ({self.sup.mode_name}) {1 / self.loop.period_s:.0f} Hz "
+            f"ticks={st.ticks} overruns={st.misses}"
+            + (f" fault: {self.sup.fault_cause}" if self.sup.fault_cause else "")
+        )
 
     # -- commands -------------------------------------------------------------------------------------
     def _submit(self, name: str, /, **kwargs) -> Any:
@@ -446,26 +558,27 @@ class Daemon:
             return req.wait(self.dcfg.command_timeout_s)
         except TimeoutError:
             if req.cancel():
-                raise ProtocolError("timeout", f"{name}: the loop did not take the command within "
-                                               f"{self.dcfg.command_timeout_s} s (nothing was done)")
+                raise ProtocolError(
+                    "timeout",
+                    f"{name}: the loop did not take the command within "
+                    f"{self.dcfg.command_timeout_s} s (nothing was done)",
+                )
             return req.wait(None)
 
-    def handle(self, frames: list[bytes], role: str | None = OPERATOR, who: str | None = None
-               ) -> list[bytes]:
+    def handle(self, frames: list[bytes], role: str | None = OPERATOR, who: str | None = None) -> list[bytes]:
         """One request (ROUTER frames) → the reply frames (same envelope). ``role``: the sender's
         (``security.message_role``); a command the role does not allow is answered ``forbidden``."""
         envelope, payload = frames[:-1], frames[-1]
         rid = None
         self.requests_served += 1
         try:
-            rid, cmd, raw = decode_request(payload, self.dcfg.max_request_bytes,
-                                           self.dcfg.max_request_items)
+            rid, cmd, raw = decode_request(payload, self.dcfg.max_request_bytes, self.dcfg.max_request_items)
             authorize(role, cmd, who)
             args = check_args(cmd, raw)
-            if cmd not in OBSERVER_COMMANDS:      # who changed what: the key's name on CurveZMQ
+            if cmd not in OBSERVER_COMMANDS:  # who changed what: the key's name on CurveZMQ
                 audit.info("command %s (id %r) from %s", cmd, rid, who or "a local (IPC) client")
                 # who: for the run archive (ssgmt recorder), which sees only the telemetry
-                if getattr(self, "publisher", None) is not None:       # None before start()
+                if getattr(self, "publisher", None) is not None:  # None before start()
                     self.publisher.post_event("command", {"cmd": cmd, "id": rid, "by": who or "local (IPC)"})
             return envelope + [encode_ok(rid, dispatch(self, cmd, args))]
         except AccessDenied as exc:
@@ -474,8 +587,11 @@ class Daemon:
             code, message = exc.code, str(exc)
         except ProtocolError as exc:
             if exc.code == "bad_request":
-                rid = (request_id_of(payload, self.dcfg.max_request_items)
-                       if len(payload) <= self.dcfg.max_request_bytes else None)
+                rid = (
+                    request_id_of(payload, self.dcfg.max_request_items)
+                    if len(payload) <= self.dcfg.max_request_bytes
+                    else None
+                )
             code, message = exc.code, exc.message
         except SupervisorError as exc:
             code, message = exc.code, str(exc)
@@ -496,18 +612,32 @@ class Daemon:
         self.requests_served += 1
         self.requests_failed += 1
         ident = frames[0].bytes if hasattr(frames[0], "bytes") else bytes(frames[0])
-        return [ident, b"", encode_error(None, "bad_request", (
-            f"envelope of {len(sizes)} frames, the largest {max(sizes)} bytes: the limits are "
-            f"{MAX_ENVELOPE_FRAMES} frames of at most {MAX_ENVELOPE_FRAME_BYTES} bytes"))]
+        return [
+            ident,
+            b"",
+            encode_error(
+                None,
+                "bad_request",
+                (
+                    f"envelope of {len(sizes)} frames, the largest {max(sizes)} bytes: the limits are "
+                    f"{MAX_ENVELOPE_FRAMES} frames of at most {MAX_ENVELOPE_FRAME_BYTES} bytes"
+                ),
+            ),
+        ]
 
     def _send_reply(self, reply: list[bytes]) -> None:
         if len(reply[-1]) > MAX_REPLY_BYTES:
-            reply = reply[:-1] + [encode_error(None, "internal", (
-                f"the reply of {len(reply[-1])} bytes exceeds the limit of {MAX_REPLY_BYTES} bytes"))]
+            reply = reply[:-1] + [
+                encode_error(
+                    None,
+                    "internal",
+                    (f"the reply of {len(reply[-1])} bytes exceeds the limit of {MAX_REPLY_BYTES} bytes"),
+                )
+            ]
         try:
             self.cmd_sock.send_multipart(reply, zmq.NOBLOCK)
         except zmq.Again:
-            self.replies_dropped += 1    # the peer's reply queue is full: it does not read
+            self.replies_dropped += 1  # the peer's reply queue is full: it does not read
         except zmq.ZMQError:
             pass  # the peer is gone: nothing to do
 
@@ -585,18 +715,24 @@ class Daemon:
         for w in self.loop.warnings:
             self.publisher.post_event("warning", {"message": w})
         self.notifier.ready(self._status_line())
-        log.info("ready: %s; commands %s, telemetry %s", self._status_line(),
-                 self.command_endpoint, self.telemetry_endpoint)
-        print(f"ssgmt run: ready at {1 / self.loop.period_s:g} Hz; commands "
-              f"{self.command_endpoint}, telemetry {self.telemetry_endpoint}",
-              file=sys.stderr, flush=True)
+        log.info(
+            "ready: %s; commands %s, telemetry %s",
+            self._status_line(),
+            self.command_endpoint,
+            self.telemetry_endpoint,
+        )
+        print(
+            f"ssgmt run: ready at {1 / self.loop.period_s:g} Hz; commands "
+            f"{self.command_endpoint}, telemetry {self.telemetry_endpoint}",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def _notify(self, duty: _ServeDuties, now: float, ticks: int) -> None:
         """The watchdog ping, only if the loop has ticked since the last one; the STATUS line."""
         if duty.wd_dt is not None and now >= duty.next_wd:
             duty.next_wd = now + duty.wd_dt
-            healthy = (ticks != duty.wd_ticks and self.loop_error is None
-                       and self.loop_thread.is_alive())
+            healthy = ticks != duty.wd_ticks and self.loop_error is None and self.loop_thread.is_alive()
             if healthy:
                 self.notifier.watchdog()
             duty.wd_ticks = ticks
@@ -616,8 +752,9 @@ class Daemon:
             if self.sup.finished:
                 return True
             if now - self.shutdown_started > self.dcfg.shutdown_timeout_s:
-                log.error("shutdown: the output did not reach safe within %.1f s",
-                          self.dcfg.shutdown_timeout_s)
+                log.error(
+                    "shutdown: the output did not reach safe within %.1f s", self.dcfg.shutdown_timeout_s
+                )
                 self.exit_code = 1
                 return True
         return False
@@ -644,7 +781,7 @@ class Daemon:
             self.publisher.join(2.0)
         if self.cmd_sock is not None:
             self.cmd_sock.close(0)
-        if self.auth is not None:               # after the CURVE sockets, before the context
+        if self.auth is not None:  # after the CURVE sockets, before the context
             self.auth.stop()
             self.auth = None
         if self.ctx is not None:

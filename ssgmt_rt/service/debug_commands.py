@@ -35,7 +35,7 @@ class _Opened(Rig):
     def open(self, period_s: float) -> Capabilities:
         return self._caps
 
-    def close(self) -> None:            # the daemon closes the real rig itself
+    def close(self) -> None:  # the daemon closes the real rig itself
         pass
 
     def capabilities(self) -> Capabilities:
@@ -63,10 +63,9 @@ class DebugFaultRig(DelegatingRig):
     def __init__(self, rig: Rig):
         self._rig = rig
         self._caps: Capabilities | None = None
-        self.active: Any = None              # the FaultInjectingRig of the entry being played
+        self.active: Any = None  # the FaultInjectingRig of the entry being played
         self.injected = 0
-        self.log: list[dict] = []            # one record per injected entry (for status)
-
+        self.log: list[dict] = []  # one record per injected entry (for status)
 
     # -- the Rig --------------------------------------------------------------------------------
     def open(self, period_s: float) -> Capabilities:
@@ -87,7 +86,7 @@ class DebugFaultRig(DelegatingRig):
         try:
             return fir.read()
         finally:
-            if 0 in fir.ended:               # the entry is over: back to the plain rig
+            if 0 in fir.ended:  # the entry is over: back to the plain rig
                 self.active = None
                 self.log[-1]["ended_read"] = fir.reads - 1
 
@@ -109,8 +108,13 @@ class DebugFaultRig(DelegatingRig):
     def inject(self, entry: Mapping[str, Any], *, tick: int, supervisor: Any, delay_s: float = 0.0) -> dict:
         """Play ``entry`` (``{kind, duration_s?, ...}`` as in a scenario's ``faults:``; its ``t_s`` is
         ``delay_s`` after the next read) from tick ``tick`` on. Raises ConfigError for a bad entry."""
-        from drivers.injection import (CONTROLLER_KINDS, FaultInjectingController, FaultInjectingRig,
-                                        inject_controller_faults, parse_fault)
+        from drivers.injection import (
+            CONTROLLER_KINDS,
+            FaultInjectingController,
+            FaultInjectingRig,
+            inject_controller_faults,
+            parse_fault,
+        )
 
         if self._caps is None:
             raise RuntimeError("the rig is not open")
@@ -125,7 +129,8 @@ class DebugFaultRig(DelegatingRig):
             # daemon's load/save of models looks through one wrapper only)
             now_s = tick * period
             while isinstance(ctrl, FaultInjectingController) and all(
-                    f.duration_s is not None and f.t_s + f.duration_s <= now_s for f in ctrl.faults):
+                f.duration_s is not None and f.t_s + f.duration_s <= now_s for f in ctrl.faults
+            ):
                 ctrl = ctrl.wrapped
             supervisor.controller = inject_controller_faults(ctrl, [shifted])
         else:
@@ -137,5 +142,9 @@ class DebugFaultRig(DelegatingRig):
         self.injected += 1
         self.log.append(record)
         start = tick + int(math.ceil(float(delay_s) / period - 1e-9))
-        return {"kind": spec.kind, "starts_at_tick": start, "params": spec.params(),
-                "duration_s": spec.duration_s}
+        return {
+            "kind": spec.kind,
+            "starts_at_tick": start,
+            "params": spec.params(),
+            "duration_s": spec.duration_s,
+        }

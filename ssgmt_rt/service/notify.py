@@ -29,7 +29,7 @@ class Notifier:
         if usec.isdigit() and int(usec) > 0 and (not pid or pid == str(os.getpid())):
             self.watchdog_s = int(usec) / 1e6
         self._sock: socket.socket | None = None
-        self.sent: list[str] = []          # what was sent (for status and tests)
+        self.sent: list[str] = []  # what was sent (for status and tests)
         self.errors = 0
 
     @property
@@ -53,8 +53,7 @@ class Notifier:
         return True
 
     def ready(self, status: str = "") -> bool:
-        return self.send("READY=1", *([f"STATUS={status}"] if status else []),
-                         f"MAINPID={os.getpid()}")
+        return self.send("READY=1", *([f"STATUS={status}"] if status else []), f"MAINPID={os.getpid()}")
 
     def status(self, text: str) -> bool:
         return self.send(f"STATUS={text}")

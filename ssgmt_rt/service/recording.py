@@ -18,7 +18,8 @@ def _user_error(msg: str) -> Exception:
     return UserError(msg)
 
 
-MAX_RECORDING_BYTES = 1 << 30        # what `ssgmt plot` reads (a recording: 100 B/tick as CSV)
+MAX_RECORDING_BYTES = 1 << 30  # what `ssgmt plot` reads (a recording: 100 B/tick as CSV)
+
 
 def save_recording(path: str | Path, data: dict[str, np.ndarray], enums: dict) -> None:
     path = Path(path)
@@ -28,6 +29,7 @@ def save_recording(path: str | Path, data: dict[str, np.ndarray], enums: dict) -
         _write_recording(path, data, enums)
     except OSError as exc:
         raise _user_error(f"--record: {path}: cannot write: {exc.strerror or exc}") from None
+
 
 def _write_recording(path: Path, data: dict[str, np.ndarray], enums: dict) -> None:
     if path.suffix == ".npz":
@@ -39,8 +41,10 @@ def _write_recording(path: Path, data: dict[str, np.ndarray], enums: dict) -> No
         fh.write(",".join(names) + "\n")
         cols = [data[n] for n in names]
         for i in range(len(cols[0]) if cols else 0):
-            fh.write(",".join(repr(float(c[i])) if c.dtype.kind == "f" else str(int(c[i]))
-                              for c in cols) + "\n")
+            fh.write(
+                ",".join(repr(float(c[i])) if c.dtype.kind == "f" else str(int(c[i])) for c in cols) + "\n"
+            )
+
 
 def load_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     path = Path(path)
@@ -62,13 +66,17 @@ def load_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     except (ValueError, OSError, KeyError, IndexError, json.JSONDecodeError) as exc:
         raise _user_error(f"plot: cannot read {path}: {' '.join(str(exc).split())[:200]}") from None
 
+
 def plot_recording(data: dict[str, np.ndarray], out: str | Path, title: str = "") -> Path:
     plt = require("matplotlib.pyplot", "plot", "plotting a recording")
 
     t = data["t_s"]
     fig, ax = plt.subplots(3, 1, figsize=(9, 9))
-    for key, label in (("desired_um", "desired"), ("sensed_um", "sensed (self-sensing)"),
-                       ("reference_um", "reference (laser)")):
+    for key, label in (
+        ("desired_um", "desired"),
+        ("sensed_um", "sensed (self-sensing)"),
+        ("reference_um", "reference (laser)"),
+    ):
         if key in data and np.isfinite(data[key]).any():
             ax[0].plot(t, data[key], label=label, lw=1)
     ax[0].set_ylabel("displacement (um)")

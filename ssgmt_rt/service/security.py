@@ -36,7 +36,7 @@ OBSERVER_COMMANDS = frozenset({"ping", "status", "get_params"})
 FORBIDDEN = "forbidden"
 FORBIDDEN_DOC = "the client's role does not allow this command (observers: ping, status, get_params)"
 
-IPC_PATH_MAX = 107          # sockaddr_un.sun_path minus the terminating NUL (Linux)
+IPC_PATH_MAX = 107  # sockaddr_un.sun_path minus the terminating NUL (Linux)
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -59,16 +59,29 @@ def default_keys_dir() -> Path:
 class SecurityConfig:
     """The ``security:`` section."""
 
-    keys_dir: str = field(default="", metadata=bounds(
-        doc="key directory (layout in ssgmt_rt.service.security); '' = $SSGMT_KEYS_DIR or ~/.config/ssgmt-rt/keys"))
-    insecure: bool = field(default=False, metadata=bounds(
-        doc="allow TCP endpoints without CurveZMQ (anyone who reaches the port may command): "
-            "a warning is logged and published"))
-    client_key: str = field(default="", metadata=bounds(
-        doc="clients (ssgmt status, arm, ...; ssgmt_rt.service.client): this client's key pair file "
-            "(clients/NAME.key_secret of `ssgmt keys generate`) for TCP endpoints; --key overrides"))
-    server_key: str = field(default="", metadata=bounds(
-        doc="clients: the daemon's public key file; '' = server.key in keys_dir"))
+    keys_dir: str = field(
+        default="",
+        metadata=bounds(
+            doc="key directory (layout in ssgmt_rt.service.security); '' = $SSGMT_KEYS_DIR or ~/.config/ssgmt-rt/keys"
+        ),
+    )
+    insecure: bool = field(
+        default=False,
+        metadata=bounds(
+            doc="allow TCP endpoints without CurveZMQ (anyone who reaches the port may command): "
+            "a warning is logged and published"
+        ),
+    )
+    client_key: str = field(
+        default="",
+        metadata=bounds(
+            doc="clients (ssgmt status, arm, ...; ssgmt_rt.service.client): this client's key pair file "
+            "(clients/NAME.key_secret of `ssgmt keys generate`) for TCP endpoints; --key overrides"
+        ),
+    )
+    server_key: str = field(
+        default="", metadata=bounds(doc="clients: the daemon's public key file; '' = server.key in keys_dir")
+    )
 
     def keys_path(self, base_dir: str | Path | None = None) -> Path:
         if not self.keys_dir:
@@ -80,16 +93,21 @@ class SecurityConfig:
         p = Path(path).expanduser()
         return p if p.is_absolute() or base_dir is None else Path(base_dir) / p
 
-    def client_keys(self, base_dir: str | Path | None = None, key_file: str | None = None
-                    ) -> "ClientKeys | None":
+    def client_keys(
+        self, base_dir: str | Path | None = None, key_file: str | None = None
+    ) -> "ClientKeys | None":
         """The client's CURVE keys (``key_file`` or ``client_key``), or None if neither is set."""
         f = key_file or self.client_key
         if not f:
             return None
-        server = (self._resolve(self.server_key, base_dir) if self.server_key
-                  else self.keys_path(base_dir) / "server.key")
-        return load_client_keyfile(self._resolve(f, base_dir) if not key_file else Path(f).expanduser(),
-                                   server)
+        server = (
+            self._resolve(self.server_key, base_dir)
+            if self.server_key
+            else self.keys_path(base_dir) / "server.key"
+        )
+        return load_client_keyfile(
+            self._resolve(f, base_dir) if not key_file else Path(f).expanduser(), server
+        )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -99,8 +117,11 @@ class SecurityConfig:
 
 def _check_name(name: str) -> str:
     if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise ConfigError("name", f"must be 1-64 characters of letters, digits, '_', '.', '-' "
-                                  f"(starting with a letter or digit), got {name!r}")
+        raise ConfigError(
+            "name",
+            f"must be 1-64 characters of letters, digits, '_', '.', '-' "
+            f"(starting with a letter or digit), got {name!r}",
+        )
     return name
 
 
@@ -121,11 +142,13 @@ def _check_secret_file(path: Path, key: str) -> None:
     if not stat.S_ISREG(st.st_mode):
         raise ConfigError(key, f"{path}: not a regular file")
     if st.st_size <= 1 << 16 and os.access(path, os.R_OK) and b"secret-key" not in path.read_bytes():
-        raise ConfigError(key, f"{path}: no secret key in it (a public key? give the pair's "
-                               f"NAME.key_secret)")
+        raise ConfigError(key, f"{path}: no secret key in it (a public key? give the pair's NAME.key_secret)")
     if st.st_mode & 0o077:
-        raise ConfigError(key, f"{path}: permissions {stat.S_IMODE(st.st_mode):04o} are too open "
-                               f"for a secret key (chmod 600 {path})")
+        raise ConfigError(
+            key,
+            f"{path}: permissions {stat.S_IMODE(st.st_mode):04o} are too open "
+            f"for a secret key (chmod 600 {path})",
+        )
 
 
 def _load_public(path: Path, key: str) -> bytes:
@@ -169,8 +192,7 @@ def load_keyset(keys_dir: str | Path, key: str = "security.keys_dir") -> KeySet:
     """The server pair and allow-lists from ``keys_dir`` (ConfigError naming the file on a problem)."""
     d = Path(keys_dir).expanduser()
     if not d.is_dir():
-        raise ConfigError(key, f"{d}: no such key directory (make one: ssgmt keys generate server "
-                               f"--dir {d})")
+        raise ConfigError(key, f"{d}: no such key directory (make one: ssgmt keys generate server --dir {d})")
     secret_file = d / "server.key_secret"
     if not secret_file.exists():
         raise ConfigError(key, f"{secret_file}: no server key pair (ssgmt keys generate server --dir {d})")
@@ -194,20 +216,24 @@ def load_keyset(keys_dir: str | Path, key: str = "security.keys_dir") -> KeySet:
 
 @dataclass(frozen=True)
 class KeyEntry:
-    role: str               # server | operator | observer | client
+    role: str  # server | operator | observer | client
     name: str
-    public_key: str         # Z85
+    public_key: str  # Z85
     path: Path
-    secret: bool            # the file holds a secret key
-    problem: str = ""       # e.g. permissions too open
+    secret: bool  # the file holds a secret key
+    problem: str = ""  # e.g. permissions too open
 
 
 def list_keys(keys_dir: str | Path) -> list[KeyEntry]:
     """Every key file under ``keys_dir`` (see the layout), with any problem found."""
     d = Path(keys_dir).expanduser()
     out: list[KeyEntry] = []
-    groups = [(SERVER, d, "server"), (OPERATOR, d / "operators", None),
-              (OBSERVER, d / "observers", None), ("client", d / "clients", None)]
+    groups = [
+        (SERVER, d, "server"),
+        (OPERATOR, d / "operators", None),
+        (OBSERVER, d / "observers", None),
+        ("client", d / "clients", None),
+    ]
     for role, folder, only in groups:
         if not folder.is_dir():
             continue
@@ -235,7 +261,7 @@ class GeneratedKey:
     role: str
     public_file: Path
     secret_file: Path
-    allow_file: Path | None     # the copy in operators/ or observers/ (None for the server)
+    allow_file: Path | None  # the copy in operators/ or observers/ (None for the server)
     public_key: str
 
 
@@ -246,7 +272,7 @@ def _write_pair(folder: Path, name: str, metadata: dict, force: bool) -> tuple[P
         for p in (pub, sec):
             if p.exists():
                 raise ConfigError("name", f"{p} exists (use --force to replace it)")
-    old = os.umask(0o077)            # the secret is never readable by others, not even briefly
+    old = os.umask(0o077)  # the secret is never readable by others, not even briefly
     try:
         pub_s, sec_s = zmq.auth.create_certificates(folder, name, metadata=metadata)
     finally:
@@ -256,8 +282,9 @@ def _write_pair(folder: Path, name: str, metadata: dict, force: bool) -> tuple[P
     return Path(pub_s), Path(sec_s)
 
 
-def allow_key(public_file: str | Path, role: str, keys_dir: str | Path, name: str | None = None,
-              force: bool = False) -> Path:
+def allow_key(
+    public_file: str | Path, role: str, keys_dir: str | Path, name: str | None = None, force: bool = False
+) -> Path:
     """Put a client's public key (a zmq certificate made anywhere) on ``role``'s allow-list."""
     if role not in ROLES:
         raise ConfigError("role", f"must be one of {', '.join(ROLES)}, got {role!r}")
@@ -274,9 +301,11 @@ def allow_key(public_file: str | Path, role: str, keys_dir: str | Path, name: st
     if other.exists():
         raise ConfigError("name", f"{name!r} is already allow-listed as another role: {other}")
     tmp = dst.with_suffix(".key.tmp")
-    tmp.write_text("# ZeroMQ CURVE public certificate (allow-list entry, role "
-                   f"{role})\nmetadata\n    name = {name}\n    role = {role}\ncurve\n"
-                   f"    public-key = \"{public.decode()}\"\n")
+    tmp.write_text(
+        "# ZeroMQ CURVE public certificate (allow-list entry, role "
+        f"{role})\nmetadata\n    name = {name}\n    role = {role}\ncurve\n"
+        f'    public-key = "{public.decode()}"\n'
+    )
     os.chmod(tmp, 0o644)
     os.replace(tmp, dst)
     return dst
@@ -330,8 +359,9 @@ def load_client_keyfile(secret_file: str | Path, server_public_file: str | Path)
     except (OSError, ValueError) as exc:
         raise ConfigError("security.client_key", f"{sec}: not a zmq certificate: {exc}") from None
     if not secret:
-        raise ConfigError("security.client_key", f"{sec}: no secret-key in the certificate (give "
-                                                 f"the NAME.key_secret file)")
+        raise ConfigError(
+            "security.client_key", f"{sec}: no secret-key in the certificate (give the NAME.key_secret file)"
+        )
     server_pub = _load_public(Path(server_public_file).expanduser(), "security.server_key")
     return ClientKeys(public, secret, server_pub)
 
@@ -353,7 +383,7 @@ class RoleAuthenticator(ThreadAuthenticator):
         self.keys = keys
         self.denied = 0
         self.admitted = 0
-        self._denied_keys: set[bytes] = set()     # logged once each (a client retries every 100 ms)
+        self._denied_keys: set[bytes] = set()  # logged once each (a client retries every 100 ms)
 
     def start(self) -> "RoleAuthenticator":
         super().start()
@@ -369,8 +399,10 @@ class RoleAuthenticator(ThreadAuthenticator):
             self.denied += 1
             if key not in self._denied_keys and len(self._denied_keys) < 1000:
                 self._denied_keys.add(bytes(key))
-                log.warning("refused a CURVE client with an unknown key %s (logged once per key)",
-                            key.decode(errors="replace"))
+                log.warning(
+                    "refused a CURVE client with an unknown key %s (logged once per key)",
+                    key.decode(errors="replace"),
+                )
         return ok
 
     def curve_user_id(self, client_public_key: bytes) -> str:
@@ -405,7 +437,7 @@ def message_role(frames: Sequence[Any], curve: bool) -> str | None:
     frame = frames[-1]
     get = getattr(frame, "get", None)
     if get is None:
-        return None               # received with copy=True: no metadata: refuse
+        return None  # received with copy=True: no metadata: refuse
     try:
         user = get("User-Id")
     except zmq.ZMQError:
@@ -432,8 +464,10 @@ def authorize(role: str | None, command: str, who: str | None = None) -> None:
     if role == OBSERVER:
         if command in OBSERVER_COMMANDS:
             return
-        raise AccessDenied(f"{command}: needs the operator role; this client ({who or 'observer'}) "
-                           f"is an observer (allowed: {', '.join(sorted(OBSERVER_COMMANDS))})")
+        raise AccessDenied(
+            f"{command}: needs the operator role; this client ({who or 'observer'}) "
+            f"is an observer (allowed: {', '.join(sorted(OBSERVER_COMMANDS))})"
+        )
     raise AccessDenied(f"{command}: the client has no role (unknown key)")
 
 
@@ -451,8 +485,9 @@ def any_tcp(endpoints: Iterable[str] | Mapping[str, str]) -> bool:
     return any(_scheme(e) == "tcp" for e in eps)
 
 
-def check_endpoints(endpoints: Mapping[str, str] | Sequence[str], keys: KeySet | None,
-                    insecure: bool = False) -> list[str]:
+def check_endpoints(
+    endpoints: Mapping[str, str] | Sequence[str], keys: KeySet | None, insecure: bool = False
+) -> list[str]:
     """The access policy. ``endpoints``: config key → endpoint (or a list). Returns warnings.
 
     IPC and inproc are fine (IPC paths must fit a Unix socket address). TCP needs ``keys`` (the
@@ -460,31 +495,43 @@ def check_endpoints(endpoints: Mapping[str, str] | Sequence[str], keys: KeySet |
     then allowed with a warning (also logged). TCP with keys but an empty allow-list is a warning:
     nobody can connect. Any other transport is refused.
     """
-    items = (list(endpoints.items()) if isinstance(endpoints, Mapping)
-             else [(f"endpoints[{i}]", e) for i, e in enumerate(endpoints)])
+    items = (
+        list(endpoints.items())
+        if isinstance(endpoints, Mapping)
+        else [(f"endpoints[{i}]", e) for i, e in enumerate(endpoints)]
+    )
     warnings: list[str] = []
     for key, ep in items:
         if not isinstance(ep, str):
             raise ConfigError(key, f"must be an endpoint string, got {type(ep).__name__} {ep!r}")
         scheme = _scheme(ep)
         if scheme == "ipc":
-            path = ep[len("ipc://"):]
+            path = ep[len("ipc://") :]
             if not path or path.startswith("@"):
-                raise ConfigError(key, f"{ep}: needs a filesystem path (abstract sockets have no "
-                                       f"permissions)")
+                raise ConfigError(
+                    key, f"{ep}: needs a filesystem path (abstract sockets have no permissions)"
+                )
             if len(os.fsencode(path)) > IPC_PATH_MAX:
-                raise ConfigError(key, f"{ep}: the path is {len(os.fsencode(path))} bytes, more than "
-                                       f"a Unix socket allows ({IPC_PATH_MAX}); use a shorter runtime_dir")
+                raise ConfigError(
+                    key,
+                    f"{ep}: the path is {len(os.fsencode(path))} bytes, more than "
+                    f"a Unix socket allows ({IPC_PATH_MAX}); use a shorter runtime_dir",
+                )
         elif scheme == "inproc":
             pass
         elif scheme == "tcp":
             if keys is None:
                 if not insecure:
-                    raise ConfigError(key, f"{ep}: TCP needs CurveZMQ keys (security.keys_dir with a "
-                                           f"server pair: ssgmt keys generate server), or "
-                                           f"security.insecure: true to listen without them")
-                w = (f"{key}: {ep} listens WITHOUT CurveZMQ (security.insecure: true): anyone who "
-                     f"can reach the port can read telemetry and command the tool")
+                    raise ConfigError(
+                        key,
+                        f"{ep}: TCP needs CurveZMQ keys (security.keys_dir with a "
+                        f"server pair: ssgmt keys generate server), or "
+                        f"security.insecure: true to listen without them",
+                    )
+                w = (
+                    f"{key}: {ep} listens WITHOUT CurveZMQ (security.insecure: true): anyone who "
+                    f"can reach the port can read telemetry and command the tool"
+                )
                 log.warning(w)
                 warnings.append(w)
             elif not keys.operators and not keys.observers:
@@ -507,7 +554,7 @@ def prepare_runtime_dir(path: str | Path, key: str = "daemon.runtime_dir") -> Pa
     try:
         d.parent.mkdir(parents=True, exist_ok=True)
         d.mkdir(mode=0o700)
-        os.chmod(d, 0o700)                      # ours: exactly 0700 whatever the umask
+        os.chmod(d, 0o700)  # ours: exactly 0700 whatever the umask
     except FileExistsError:
         pass
     except OSError as exc:
@@ -521,15 +568,24 @@ def prepare_runtime_dir(path: str | Path, key: str = "daemon.runtime_dir") -> Pa
     mode = stat.S_IMODE(st.st_mode)
     if mode & 0o002:
         if not mode & stat.S_ISVTX:
-            raise ConfigError(key, f"{d}: mode {mode:04o} lets other users replace the sockets "
-                                   f"(world-writable without the sticky bit); use a directory only "
-                                   f"this user can write (left unchanged)")
+            raise ConfigError(
+                key,
+                f"{d}: mode {mode:04o} lets other users replace the sockets "
+                f"(world-writable without the sticky bit); use a directory only "
+                f"this user can write (left unchanged)",
+            )
         if st.st_uid not in (0, os.geteuid()):
-            raise ConfigError(key, f"{d}: a shared directory (mode {mode:04o}) owned by uid "
-                                   f"{st.st_uid}, who could replace the sockets; use one of this "
-                                   f"user's (left unchanged)")
-        log.info("%s: a shared directory (mode %04o): the socket files are 0600, the directory "
-                 "is left as it is", d, mode)
+            raise ConfigError(
+                key,
+                f"{d}: a shared directory (mode {mode:04o}) owned by uid "
+                f"{st.st_uid}, who could replace the sockets; use one of this "
+                f"user's (left unchanged)",
+            )
+        log.info(
+            "%s: a shared directory (mode %04o): the socket files are 0600, the directory is left as it is",
+            d,
+            mode,
+        )
     elif st.st_uid != os.geteuid():
         raise ConfigError(key, f"{d}: owned by uid {st.st_uid}, not by this user ({os.geteuid()})")
     return d
@@ -553,11 +609,18 @@ def check_ipc_target(path: str | Path, key: str) -> None:
     except OSError as exc:
         raise ConfigError(key, f"{p}: cannot read: {exc.strerror or exc}") from None
     if not stat.S_ISSOCK(st.st_mode):
-        kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a symbolic link"
-                if stat.S_ISLNK(st.st_mode) else "a regular file" if stat.S_ISREG(st.st_mode)
-                else "not a socket")
-        raise ConfigError(key, f"ipc://{p}: {p} exists and is {kind}; refusing to replace it "
-                               f"(choose another path)")
+        kind = (
+            "a directory"
+            if stat.S_ISDIR(st.st_mode)
+            else "a symbolic link"
+            if stat.S_ISLNK(st.st_mode)
+            else "a regular file"
+            if stat.S_ISREG(st.st_mode)
+            else "not a socket"
+        )
+        raise ConfigError(
+            key, f"ipc://{p}: {p} exists and is {kind}; refusing to replace it (choose another path)"
+        )
     import socket
 
     probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -565,14 +628,16 @@ def check_ipc_target(path: str | Path, key: str) -> None:
         probe.settimeout(1.0)
         probe.connect(str(p))
     except ConnectionRefusedError:
-        return                                  # a stale socket (its daemon is gone): replaced
+        return  # a stale socket (its daemon is gone): replaced
     except OSError as exc:
-        raise ConfigError(key, f"ipc://{p}: an existing socket that cannot be probed "
-                               f"({exc.strerror or exc}); refusing to replace it") from None
+        raise ConfigError(
+            key,
+            f"ipc://{p}: an existing socket that cannot be probed "
+            f"({exc.strerror or exc}); refusing to replace it",
+        ) from None
     finally:
         probe.close()
-    raise ConfigError(key, f"ipc://{p}: another process is listening on this socket; refusing to "
-                           f"replace it")
+    raise ConfigError(key, f"ipc://{p}: another process is listening on this socket; refusing to replace it")
 
 
 def file_identity(path: str | Path) -> tuple[int, int] | None:
@@ -598,7 +663,7 @@ def remove_if_same(path: str | Path, identity: tuple[int, int] | None) -> bool:
 def bind_ipc(sock: zmq.Socket, endpoint: str, key: str = "daemon.command_endpoint") -> Path:
     """Bind ``ipc://PATH`` (:func:`prepare_runtime_dir`, :func:`check_ipc_target`); the socket file
     0600, or 0660 where the directory lets its group in (:func:`ipc_socket_mode`)."""
-    path = Path(endpoint[len("ipc://"):])
+    path = Path(endpoint[len("ipc://") :])
     prepare_runtime_dir(path.parent, key)
     check_ipc_target(path, key)
     sock.bind(endpoint)
@@ -629,9 +694,9 @@ def lock_path(endpoint: str, runtime: str | Path) -> Path | None:
     ``<runtime dir>/tcp-HOST-PORT.lock`` for TCP; None for inproc (private to the process)."""
     scheme = _scheme(endpoint)
     if scheme == "ipc":
-        return Path(endpoint[len("ipc://"):] + ".lock")
+        return Path(endpoint[len("ipc://") :] + ".lock")
     if scheme == "tcp":
-        name = re.sub(r"[^A-Za-z0-9_.-]", "_", endpoint[len("tcp://"):])
+        name = re.sub(r"[^A-Za-z0-9_.-]", "_", endpoint[len("tcp://") :])
         return Path(runtime) / f"tcp-{name}.lock"
     return None
 
@@ -656,25 +721,35 @@ class EndpointLock:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
             except OSError as exc:
-                raise ConfigError(self.key, f"{self.path}: cannot open the lock file: "
-                                            f"{exc.strerror or exc}") from None
+                raise ConfigError(
+                    self.key, f"{self.path}: cannot open the lock file: {exc.strerror or exc}"
+                ) from None
             try:
                 st = os.fstat(fd)
                 head = os.pread(fd, 64, 0)
-                if (not stat.S_ISREG(st.st_mode) or st.st_uid != os.geteuid()
-                        or not _LOCK_CONTENT_RE.match(head)):
-                    raise ConfigError(self.key, f"{self.path}: exists and is not a lock file of "
-                                                f"this daemon; refusing to use it (remove it if "
-                                                f"it is stale)")
+                if (
+                    not stat.S_ISREG(st.st_mode)
+                    or st.st_uid != os.geteuid()
+                    or not _LOCK_CONTENT_RE.match(head)
+                ):
+                    raise ConfigError(
+                        self.key,
+                        f"{self.path}: exists and is not a lock file of "
+                        f"this daemon; refusing to use it (remove it if "
+                        f"it is stale)",
+                    )
                 try:
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 except BlockingIOError:
                     pid = head.strip().decode() or None
-                    raise ConfigError(self.key, f"another daemon{f' (pid {pid})' if pid else ''} "
-                                                f"holds the lock {self.path} on {self.what}: one "
-                                                f"daemon per configuration (stop it first)") from None
+                    raise ConfigError(
+                        self.key,
+                        f"another daemon{f' (pid {pid})' if pid else ''} "
+                        f"holds the lock {self.path} on {self.what}: one "
+                        f"daemon per configuration (stop it first)",
+                    ) from None
                 if file_identity(self.path) != (st.st_dev, st.st_ino):
-                    os.close(fd)                # released and unlinked meanwhile: take the new one
+                    os.close(fd)  # released and unlinked meanwhile: take the new one
                     continue
                 os.ftruncate(fd, 0)
                 os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
@@ -699,8 +774,14 @@ class EndpointLock:
             self.fd = None
 
 
-def secure_bind(sock: zmq.Socket, endpoint: str, keys: KeySet | None, *, insecure: bool = False,
-                key: str = "daemon.command_endpoint") -> None:
+def secure_bind(
+    sock: zmq.Socket,
+    endpoint: str,
+    keys: KeySet | None,
+    *,
+    insecure: bool = False,
+    key: str = "daemon.command_endpoint",
+) -> None:
     """Bind by the policy: IPC private (:func:`bind_ipc`); TCP as a CURVE server with ``keys``
     (a RoleAuthenticator must already run on the socket's context), or plain if ``insecure``."""
     scheme = _scheme(endpoint)

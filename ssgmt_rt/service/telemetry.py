@@ -30,10 +30,10 @@ from ssgmt_rt.service.protocol import STATE_COLUMNS, encode_frame, encode_state_
 from ssgmt_rt.service.security import KeySet, secure_bind
 from ssgmt_rt.service.settings import DaemonConfig, aux_realtime
 
-if TYPE_CHECKING:                  # the daemon imports this module
+if TYPE_CHECKING:  # the daemon imports this module
     from ssgmt_rt.service.daemon import Daemon
 
-log = logging.getLogger("ssgmt_rt.service.daemon")      # the daemon's one log, all threads
+log = logging.getLogger("ssgmt_rt.service.daemon")  # the daemon's one log, all threads
 
 COLUMN_NAMES = tuple(name for name, _ in STATE_COLUMNS)
 N_COLS = len(COLUMN_NAMES)
@@ -52,8 +52,8 @@ class _Batch:
         self.buf = array.array("d", bytes(8 * N_COLS * size))
         self.n = 0
         self.tick0 = 0
-        self.t_wall0 = 0.0                               # wall time when the first row was captured
-        self.frames: list[bytes] | None = None           # the encoded state frame, if made already
+        self.t_wall0 = 0.0  # wall time when the first row was captured
+        self.frames: list[bytes] | None = None  # the encoded state frame, if made already
 
     def rows(self) -> np.ndarray:
         """The rows captured, (n, columns) float64: a view into the buffer, valid until the batch
@@ -73,9 +73,14 @@ class TelemetryCapture:
     tick's wake-up (docs/BENCHMARKS.md). ``seq`` counts the state frames encoded.
     """
 
-    def __init__(self, period_s: float, batch_s: float, n_buffers: int,
-                 encoder: Callable[["_Batch", int], list[bytes]] | None = None,
-                 sender: Callable[[str, list[bytes]], bool] | None = None):
+    def __init__(
+        self,
+        period_s: float,
+        batch_s: float,
+        n_buffers: int,
+        encoder: Callable[["_Batch", int], list[bytes]] | None = None,
+        sender: Callable[[str, list[bytes]], bool] | None = None,
+    ):
         self.encoder = encoder
         #: ``sender(topic, frames) -> bool``: sends an encoded batch from the loop's thread, or
         #: returns False (the socket busy, or frames waiting before it): then it goes to ``ready``
@@ -86,8 +91,9 @@ class TelemetryCapture:
         self.encoded = 0
         self.encode_errors = 0
         self.batch_n = max(1, int(round(batch_s / period_s)))
-        self.free: collections.deque[_Batch] = collections.deque(_Batch(self.batch_n)
-                                                                 for _ in range(n_buffers))
+        self.free: collections.deque[_Batch] = collections.deque(
+            _Batch(self.batch_n) for _ in range(n_buffers)
+        )
         self.ready: collections.deque[_Batch] = collections.deque()
         self.cur: _Batch | None = None
         self.dropped_ticks = 0
@@ -119,7 +125,7 @@ class TelemetryCapture:
         if self.encoder is not None:
             try:
                 b.frames = self.encoder(b, self.encoded)
-            except Exception:          # never the loop's problem: the publisher encodes it itself
+            except Exception:  # never the loop's problem: the publisher encodes it itself
                 b.frames = None
                 self.encode_errors += 1
             self.encoded += 1
@@ -147,12 +153,10 @@ class TelemetryCapture:
         self.free.append(b)
 
 
-
 class Publisher(threading.Thread):
     """The telemetry PUB socket's only user."""
 
-    def __init__(self, daemon: "Daemon", endpoint: str, keys: KeySet | None = None,
-                 insecure: bool = False):
+    def __init__(self, daemon: "Daemon", endpoint: str, keys: KeySet | None = None, insecure: bool = False):
         super().__init__(name="ssgmt-publisher", daemon=True)
         self.d = daemon
         self.endpoint = endpoint
@@ -215,11 +219,17 @@ class Publisher(threading.Thread):
 
     def counters(self) -> dict:
         cap = self.d.capture
-        return {"frames_sent": self.sent_frames, "send_errors": self.send_errors,
-                "frames_sent_by_loop": self.sent_direct,
-                "ticks_captured": cap.captured_ticks, "ticks_dropped": cap.dropped_ticks,
-                "events_dropped": self.events_dropped, "batch_ticks": cap.batch_n,
-                "encode_errors": cap.encode_errors, "seq": dict(self.seq)}
+        return {
+            "frames_sent": self.sent_frames,
+            "send_errors": self.send_errors,
+            "frames_sent_by_loop": self.sent_direct,
+            "ticks_captured": cap.captured_ticks,
+            "ticks_dropped": cap.dropped_ticks,
+            "events_dropped": self.events_dropped,
+            "batch_ticks": cap.batch_n,
+            "encode_errors": cap.encode_errors,
+            "seq": dict(self.seq),
+        }
 
     def run(self) -> None:
         d = self.d
@@ -227,8 +237,9 @@ class Publisher(threading.Thread):
             sock = d.ctx.socket(zmq.PUB)
             sock.setsockopt(zmq.SNDHWM, d.dcfg.telemetry_hwm)
             sock.setsockopt(zmq.LINGER, 200)
-            secure_bind(sock, self.endpoint, self.keys, insecure=self.insecure,
-                        key="daemon.telemetry_endpoint")
+            secure_bind(
+                sock, self.endpoint, self.keys, insecure=self.insecure, key="daemon.telemetry_endpoint"
+            )
         except (zmq.ZMQError, ConfigError) as exc:
             self.error = exc
             self.bound.set()
@@ -268,20 +279,27 @@ class Publisher(threading.Thread):
             try:
                 frames = b.frames
                 if frames is None:
-                    frames = encode_state_rows(self.seq["state"], b.rows(), b.tick0, enums,
-                                               cap.dropped_ticks, t_wall0=b.t_wall0, axis=d.dcfg.axis)
+                    frames = encode_state_rows(
+                        self.seq["state"],
+                        b.rows(),
+                        b.tick0,
+                        enums,
+                        cap.dropped_ticks,
+                        t_wall0=b.t_wall0,
+                        axis=d.dcfg.axis,
+                    )
             finally:
                 cap.release(b)
             self._send(sock, "state", frames)
         while self.events:
             kind, data = self.events.popleft()
             body = {"kind": kind, **{k: v for k, v in data.items() if k != "t_s"}, "axis": d.dcfg.axis}
-            self._send(sock, "event", encode_frame("event", self.seq["event"],
-                                                   data.get("t_s", d.loop_t_s()), body))
+            self._send(
+                sock, "event", encode_frame("event", self.seq["event"], data.get("t_s", d.loop_t_s()), body)
+            )
         while self.frames:
             topic, frames = self.frames.popleft()
             self._send(sock, topic, frames)
-
 
 
 def make_capture(period_s: float, dcfg: DaemonConfig, mode_names: tuple[str, ...]) -> TelemetryCapture:
@@ -290,13 +308,13 @@ def make_capture(period_s: float, dcfg: DaemonConfig, mode_names: tuple[str, ...
     enums = {"state": list(STATES), "mode": list(mode_names)}
     axis = dcfg.axis
 
-    def encode_batch(b: _Batch, seq: int) -> list[bytes]:     # the loop's thread
-        return encode_state_rows(seq, b.rows(), b.tick0, enums, cap.dropped_ticks,
-                                 t_wall0=b.t_wall0, axis=axis)
+    def encode_batch(b: _Batch, seq: int) -> list[bytes]:  # the loop's thread
+        return encode_state_rows(
+            seq, b.rows(), b.tick0, enums, cap.dropped_ticks, t_wall0=b.t_wall0, axis=axis
+        )
 
-    cap = TelemetryCapture(period_s, dcfg.telemetry_batch_s, dcfg.telemetry_buffers,
-                           encoder=encode_batch)
-    cap.enums = enums            # the publisher's fallback encodes with the same object
+    cap = TelemetryCapture(period_s, dcfg.telemetry_batch_s, dcfg.telemetry_buffers, encoder=encode_batch)
+    cap.enums = enums  # the publisher's fallback encodes with the same object
     return cap
 
 
@@ -319,9 +337,13 @@ class FrameSchedule:
         stats_every = max(1, int(round(1.0 / (dcfg.stats_hz * period_s))))
         model_every = max(1, int(round(1.0 / (dcfg.model_hz * period_s))))
         stats_phase = batch_n // 2 % stats_every
-        return cls(stats_every=stats_every, send_phase=(stats_phase + 1) % stats_every,
-                   stats_phase=stats_phase, model_every=model_every,
-                   model_phase=(stats_phase + 2) % model_every)
+        return cls(
+            stats_every=stats_every,
+            send_phase=(stats_phase + 1) % stats_every,
+            stats_phase=stats_phase,
+            model_every=model_every,
+            model_phase=(stats_phase + 2) % model_every,
+        )
 
 
 def _frame_poster(publisher: Publisher, direct: bool) -> Callable[[str, list[bytes]], None]:
@@ -349,7 +371,7 @@ def _frame_duties(daemon: "Daemon", sched: FrameSchedule) -> Callable[[int, floa
     post = _frame_poster(daemon.publisher, daemon.dcfg.telemetry_sender == "loop")
     stats_every, stats_phase, send_phase = sched.stats_every, sched.stats_phase, sched.send_phase
     model_every, model_phase = sched.model_every, sched.model_phase
-    pending: list = []               # the stats summary made, not yet sent: (summary, t_s)
+    pending: list = []  # the stats summary made, not yet sent: (summary, t_s)
 
     def duties(k: int, t_s: float, st: str) -> None:
         try:
@@ -358,14 +380,22 @@ def _frame_duties(daemon: "Daemon", sched: FrameSchedule) -> Callable[[int, floa
                 pending[:] = [(daemon.loop.stats.summary(), t_s)]
             if ks == send_phase and pending:
                 summary, t_summary = pending.pop()
-                body = {"loop": summary, "telemetry": daemon.publisher.counters(), "state": st,
-                        "mode": sup.mode_name, "axis": daemon.dcfg.axis}
+                body = {
+                    "loop": summary,
+                    "telemetry": daemon.publisher.counters(),
+                    "state": st,
+                    "mode": sup.mode_name,
+                    "axis": daemon.dcfg.axis,
+                }
                 post("stats", encode_frame("stats", posted["stats"], t_summary, body))
             if k % model_every == model_phase:
-                body = {"weights": model_snapshot(sup.controller), "mode": sup.mode_name,
-                        "axis": daemon.dcfg.axis}
+                body = {
+                    "weights": model_snapshot(sup.controller),
+                    "mode": sup.mode_name,
+                    "axis": daemon.dcfg.axis,
+                }
                 post("model", encode_frame("model", posted["model"], t_s, body))
-        except Exception:          # never the loop's problem: counted, the frame is skipped
+        except Exception:  # never the loop's problem: counted, the frame is skipped
             cap.encode_errors += 1
 
     return duties
@@ -385,7 +415,7 @@ def make_observer(daemon: "Daemon") -> Observer:
     zero_k = -(1 << 62)
     zero_ctrl = None
     zero_um = 0.0
-    zero_every = max(1, int(round(1.0 / daemon.loop_cfg.period_s)))     # ticks in a second
+    zero_every = max(1, int(round(1.0 / daemon.loop_cfg.period_s)))  # ticks in a second
     capture = daemon.capture.capture
     sched = FrameSchedule.of(daemon.loop_cfg.period_s, daemon.dcfg, daemon.capture.batch_n)
     stats_every, stats_phase, send_phase = sched.stats_every, sched.stats_phase, sched.send_phase
@@ -395,7 +425,7 @@ def make_observer(daemon: "Daemon") -> Observer:
     def observer(k, t_s, s, u, late, compute):
         nonlocal zero_k, zero_ctrl, zero_um
         st = sup.state
-        ctrl = sup.controller      # read each tick: load_models may swap it
+        ctrl = sup.controller  # read each tick: load_models may swap it
         if k - zero_k >= zero_every or zero_ctrl is not ctrl:
             models = getattr(ctrl, "models", None)
             zero_um = reference_zero_um(models, s.temperature_c) if models is not None else 0.0
@@ -414,10 +444,27 @@ def make_observer(daemon: "Daemon") -> Observer:
                     except Exception:
                         y = nan
         daemon.last_sensed_um = y
-        capture((k, t_s, d, y, s.ref_displacement_m * 1e6 - zero_um, d - y, u, s.current_a,
-                 s.lockin_r_v, s.lockin_theta_rad, s.temperature_c, s.force_n,
-                 late * 1e6, compute * 1e6, int(s.flags), state_code[st],
-                 mode_code.get(sup.mode_name, 255)))
+        capture(
+            (
+                k,
+                t_s,
+                d,
+                y,
+                s.ref_displacement_m * 1e6 - zero_um,
+                d - y,
+                u,
+                s.current_a,
+                s.lockin_r_v,
+                s.lockin_theta_rad,
+                s.temperature_c,
+                s.force_n,
+                late * 1e6,
+                compute * 1e6,
+                int(s.flags),
+                state_code[st],
+                mode_code.get(sup.mode_name, 255),
+            )
+        )
         ks = k % stats_every
         if ks == stats_phase or ks == send_phase or k % model_every == model_phase:
             duties(k, t_s, st)

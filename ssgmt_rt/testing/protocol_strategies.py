@@ -10,20 +10,36 @@ from typing import Any
 import msgpack
 from hypothesis import strategies as st
 
-from ssgmt_rt.service.protocol import (COMMANDS, ERROR_CODES, PROTOCOL_VERSION, ProtocolError, check_args,
-                               decode_request)
+from ssgmt_rt.service.protocol import (
+    COMMANDS,
+    ERROR_CODES,
+    PROTOCOL_VERSION,
+    ProtocolError,
+    check_args,
+    decode_request,
+)
 
 #: valid requests of these change what the daemon does (a fuzz run wants it idle and unaffected:
 #: a *valid* request of these is a command, not fuzz); ``mode`` only with a real mode name
 ACTING = ("arm", "shutdown", "debug_stall", "debug_fault")
 MODE_NAMES = ("open_loop", "feedforward", "hybrid", "hybrid_feedback")
 
-_scalars = (st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats()
-            | st.text(max_size=12) | st.binary(max_size=24)
-            | st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -0.0, 2**63, -2**63 - 1]))
-values = st.recursive(_scalars, lambda c: st.lists(c, max_size=4)
-                      | st.dictionaries(st.text(max_size=6) | st.integers(-3, 3), c, max_size=4),
-                      max_leaves=12)
+_scalars = (
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70)
+    | st.floats()
+    | st.text(max_size=12)
+    | st.binary(max_size=24)
+    | st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -0.0, 2**63, -(2**63) - 1])
+)
+values = st.recursive(
+    _scalars,
+    lambda c: (
+        st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6) | st.integers(-3, 3), c, max_size=4)
+    ),
+    max_leaves=12,
+)
 
 
 def pack(obj: Any) -> bytes | None:
@@ -46,8 +62,7 @@ def command_requests(draw) -> bytes | None:
 @st.composite
 def envelopes(draw) -> bytes | None:
     """A map with the request's fields (or others) holding anything."""
-    m = draw(st.dictionaries(st.sampled_from(["v", "id", "cmd", "args", "extra", ""]), values,
-                             max_size=5))
+    m = draw(st.dictionaries(st.sampled_from(["v", "id", "cmd", "args", "extra", ""]), values, max_size=5))
     if draw(st.booleans()):
         m["cmd"] = draw(st.sampled_from(sorted(COMMANDS)) | st.text(max_size=8))
     return pack(m)
@@ -65,7 +80,8 @@ def acting(payload: bytes) -> bool:
 
 #: everything a fuzz run sends: raw bytes, msgpack of anything, request-shaped maps, commands
 frames = (st.binary(max_size=300) | values.map(pack) | envelopes() | command_requests()).filter(
-    lambda b: b is not None and not acting(b))
+    lambda b: b is not None and not acting(b)
+)
 
 
 def expected_id(payload: bytes) -> Any:

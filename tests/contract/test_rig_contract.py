@@ -24,7 +24,7 @@ from drivers.interface import Capabilities, Flag, Rig, RigError, Sample
 from drivers.registry import rig_from_config
 from ssgmt_rt.config import default_config_path, read_yaml
 
-from fakes import LAB_FAKES_CONFIG, lab_fakes_config, start_crio_server
+from fakes import lab_fakes_config, start_crio_server
 
 PERIOD_S = 1e-3
 SPINDLE_RPM = 1500.0
@@ -35,8 +35,12 @@ COUNTS_PER_REV = 16384
 def sim_config(tmp_path_factory):
     """config/sim.yaml with the spindle on."""
     cfg = read_yaml(default_config_path("sim.yaml"))
-    cfg["rig"]["spindle"] = {**cfg["rig"]["spindle"], "enabled": True, "speed_rpm": SPINDLE_RPM,
-                             "counts_per_rev": COUNTS_PER_REV}
+    cfg["rig"]["spindle"] = {
+        **cfg["rig"]["spindle"],
+        "enabled": True,
+        "speed_rpm": SPINDLE_RPM,
+        "counts_per_rev": COUNTS_PER_REV,
+    }
     path = tmp_path_factory.mktemp("contract") / "sim-spindle.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return path
@@ -55,13 +59,16 @@ def _lab_fpga(tmp_path, sim_config) -> Rig:
     from fakes.nifpga_fake import FakeFpgaTarget, install, write_lvbitx
 
     bitfile = write_lvbitx(tmp_path / "ssgmt_io.lvbitx")
-    cfg = lab_fakes_config(fpga_bitfile=bitfile, fpga_resource="RIO-CONTRACT",
-                           encoder_counts_per_rev=COUNTS_PER_REV)
+    cfg = lab_fakes_config(
+        fpga_bitfile=bitfile, fpga_resource="RIO-CONTRACT", encoder_counts_per_rev=COUNTS_PER_REV
+    )
     crio = cfg["crio"]
     inputs = load_channels(crio["inputs"], "rig.crio.inputs", tuple(INPUT_FIELDS), "register")
     outputs = load_channels(crio["outputs"], "rig.crio.outputs", ("drive",), "register")
-    install("RIO-CONTRACT", FakeFpgaTarget(SimPhysics(inputs, outputs, PERIOD_S, str(sim_config)),
-                                           inputs, outputs, PERIOD_S))
+    install(
+        "RIO-CONTRACT",
+        FakeFpgaTarget(SimPhysics(inputs, outputs, PERIOD_S, str(sim_config)), inputs, outputs, PERIOD_S),
+    )
     return rig_from_config(cfg)
 
 
@@ -72,12 +79,12 @@ def make_rig(request, tmp_path, sim_config):
     if kind == "sim":
         return lambda: rig_from_config(read_yaml(sim_config)["rig"])
     if kind == "sim-process":
-        return lambda: rig_from_config({**read_yaml(sim_config)["rig"], "process": {"enabled": True}},
-                                       realtime=True)
+        return lambda: rig_from_config(
+            {**read_yaml(sim_config)["rig"], "process": {"enabled": True}}, realtime=True
+        )
     if kind == "lab-udp":
         port = request.getfixturevalue("udp_port")
-        return lambda: rig_from_config(lab_fakes_config(udp_port=port,
-                                                        encoder_counts_per_rev=COUNTS_PER_REV))
+        return lambda: rig_from_config(lab_fakes_config(udp_port=port, encoder_counts_per_rev=COUNTS_PER_REV))
     return lambda: _lab_fpga(tmp_path, sim_config)
 
 
@@ -124,7 +131,7 @@ def test_read_before_open_is_an_error(make_rig):
 def test_output_stays_off_after_open(rig):
     s = rig.read()
     assert s.flags & Flag.AMP_DISABLED
-    s = run(rig, 1.0, 20)             # commands do nothing while the output is off
+    s = run(rig, 1.0, 20)  # commands do nothing while the output is off
     assert abs(s.current_a) < 1e-3
 
 
@@ -151,7 +158,7 @@ def test_displacement_and_self_sensing_respond_to_the_current(rig):
     lo = run(rig, 0.2, 100)
     hi = run(rig, 1.5, 100)
     assert math.isfinite(lo.lockin_r_v) and lo.lockin_r_v > 0
-    assert abs(hi.lockin_r_v - lo.lockin_r_v) > 1e-3            # R carries the state
+    assert abs(hi.lockin_r_v - lo.lockin_r_v) > 1e-3  # R carries the state
     if caps.has_reference_displacement:
         assert hi.ref_displacement_m - lo.ref_displacement_m > 10e-6
 
@@ -160,10 +167,14 @@ def test_fields_the_rig_claims_are_finite(rig):
     caps = rig.capabilities()
     rig.enable_output(True)
     s = run(rig, 0.5, 20)
-    for claim, value in ((caps.has_force, s.force_n), (caps.has_temperature, s.temperature_c),
-                         (caps.has_reference_displacement, s.ref_displacement_m),
-                         (caps.has_lockin_phase, s.lockin_theta_rad), (True, s.lockin_r_v),
-                         (True, s.current_a)):
+    for claim, value in (
+        (caps.has_force, s.force_n),
+        (caps.has_temperature, s.temperature_c),
+        (caps.has_reference_displacement, s.ref_displacement_m),
+        (caps.has_lockin_phase, s.lockin_theta_rad),
+        (True, s.lockin_r_v),
+        (True, s.current_a),
+    ):
         if claim:
             assert math.isfinite(value)
 
@@ -177,7 +188,7 @@ def test_non_finite_command_is_refused(rig):
 
 def test_safe_goes_to_the_safe_current_and_never_raises(make_rig):
     r = make_rig()
-    r.safe()                          # before open: must not raise
+    r.safe()  # before open: must not raise
     r.open(PERIOD_S)
     try:
         r.enable_output(True)
@@ -226,6 +237,7 @@ def test_status_is_a_mapping(rig):
 
 # --- the spindle (Sample.spindle_*, Capabilities.has_spindle) ----------------------------------
 
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -233,7 +245,7 @@ def _wrap(a: float) -> float:
 def test_spindle_fields_are_live_on_a_rig_with_a_spindle(rig):
     caps = rig.capabilities()
     samples = [rig.read() for _ in range(20)]
-    assert caps.has_spindle                           # every kind here is configured with one
+    assert caps.has_spindle  # every kind here is configured with one
     assert caps.spindle_counts_per_rev == COUNTS_PER_REV
     q = 2.0 * math.pi / caps.spindle_counts_per_rev
     for s in samples[1:]:
@@ -249,13 +261,13 @@ def test_spindle_angle_advances_with_its_speed(rig):
     for a, b in zip(samples[1:], samples[2:]):
         step = _wrap(b.spindle_angle_rad - a.spindle_angle_rad)
         expect = 2.0 * math.pi * b.spindle_speed_hz * (b.spindle_latch_t_s - a.spindle_latch_t_s)
-        assert abs(step - expect) <= 2 * q            # the speed is the count difference
+        assert abs(step - expect) <= 2 * q  # the speed is the count difference
 
 
 def test_spindle_index_counts_each_revolution(rig):
-    samples = [rig.read() for _ in range(130)]       # 3.25 revolutions at 1 500 rpm
+    samples = [rig.read() for _ in range(130)]  # 3.25 revolutions at 1 500 rpm
     wraps = sum(b.spindle_angle_rad < a.spindle_angle_rad for a, b in zip(samples, samples[1:]))
     assert wraps == 3
     assert samples[-1].spindle_revs - samples[0].spindle_revs == wraps
-    for a, b in zip(samples, samples[1:]):            # the index count changes where the angle wraps
+    for a, b in zip(samples, samples[1:]):  # the index count changes where the angle wraps
         assert (b.spindle_revs != a.spindle_revs) == (b.spindle_angle_rad < a.spindle_angle_rad)

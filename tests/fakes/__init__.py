@@ -24,13 +24,28 @@ LAB_FAKES_CONFIG = Path(__file__).resolve().parent / "lab-fakes.yaml"
 
 
 @contextlib.contextmanager
-def start_crio_server(config: str | os.PathLike = LAB_FAKES_CONFIG, *args: str, physics: str = "linear",
-                sim_config: str | os.PathLike | None = None, timeout_s: float = 30.0,
-                idle_exit_s: float = 60.0):
+def start_crio_server(
+    config: str | os.PathLike = LAB_FAKES_CONFIG,
+    *args: str,
+    physics: str = "linear",
+    sim_config: str | os.PathLike | None = None,
+    timeout_s: float = 30.0,
+    idle_exit_s: float = 60.0,
+):
     """Start ``fakes.crio_server`` in a subprocess; yields its UDP port; stops it on exit.
     The server also exits by itself after ``idle_exit_s`` without frames, or when its parent dies."""
-    cmd = [sys.executable, "-m", "fakes.crio_server", "--config", str(config), "--physics", physics,
-           "--idle-exit-s", f"{idle_exit_s:g}", *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "fakes.crio_server",
+        "--config",
+        str(config),
+        "--physics",
+        physics,
+        "--idle-exit-s",
+        f"{idle_exit_s:g}",
+        *args,
+    ]
     if sim_config is not None:
         cmd += ["--sim-config", str(sim_config)]
     env = dict(os.environ)
@@ -55,9 +70,14 @@ def start_crio_server(config: str | os.PathLike = LAB_FAKES_CONFIG, *args: str, 
         proc.stderr.close()
 
 
-def lab_fakes_config(*, udp_port: int | None = None, fpga_bitfile: str | os.PathLike | None = None,
-                     fpga_mode: str = "registers", fpga_resource: str = "RIO-FAKE",
-                     encoder_counts_per_rev: int | None = None) -> dict:
+def lab_fakes_config(
+    *,
+    udp_port: int | None = None,
+    fpga_bitfile: str | os.PathLike | None = None,
+    fpga_mode: str = "registers",
+    fpga_resource: str = "RIO-FAKE",
+    encoder_counts_per_rev: int | None = None,
+) -> dict:
     """The ``rig`` section of lab-fakes.yaml, for the UDP fake (``udp_port``) or the FPGA fake;
     with ``encoder_counts_per_rev``, a spindle encoder on the cRIO (``rig.crio.encoder``)."""
     import copy
@@ -72,9 +92,16 @@ def lab_fakes_config(*, udp_port: int | None = None, fpga_bitfile: str | os.Path
         crio["encoder"] = {"counts_per_rev": int(encoder_counts_per_rev)}
     if fpga_bitfile is not None:
         crio["transport"] = "fpga"
-        crio["fpga"] = {"bitfile": str(fpga_bitfile), "resource": fpga_resource, "mode": fpga_mode,
-                        "session_factory": "fakes.nifpga_fake:FakeSession", "watchdog_ms": 5000,
-                        "ai_fifo": "AI FIFO", "ao_fifo": "AO FIFO", "timeout_ms": 0}
+        crio["fpga"] = {
+            "bitfile": str(fpga_bitfile),
+            "resource": fpga_resource,
+            "mode": fpga_mode,
+            "session_factory": "fakes.nifpga_fake:FakeSession",
+            "watchdog_ms": 5000,
+            "ai_fifo": "AI FIFO",
+            "ao_fifo": "AO FIFO",
+            "timeout_ms": 0,
+        }
         for name, ch in crio["inputs"].items():
             ch["register"] = f"AI{ch['slot']} (V)"
         for name, ch in crio["outputs"].items():

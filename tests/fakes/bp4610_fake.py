@@ -30,6 +30,7 @@ try:
     def _io_error():
         return VisaIOError(_vc.StatusCode.error_io)
 except ImportError:  # pragma: no cover
+
     def _timeout_error():
         return TimeoutError("VI_ERROR_TMO")
 
@@ -49,19 +50,21 @@ class FakeBp4610:
         self.current_limit = 10.5
         self.voltage_limit = 63.0
         self.output = False
-        self.fault_bits = 0          # latched status bits
-        self.fault_cause = False     # the cause is still present
+        self.fault_bits = 0  # latched status bits
+        self.fault_cause = False  # the cause is still present
         self.errors: list[str] = []
         self.writes: list[str] = []
         self.closed = False
         # failure knobs
         self.absent = False
-        self.fail_writes_after: int | None = None   # every write after the Nth fails (link gone)
-        self.fail_next_writes = 0                    # the next N writes fail (a glitch)
+        self.fail_writes_after: int | None = None  # every write after the Nth fails (link gone)
+        self.fail_next_writes = 0  # the next N writes fail (a glitch)
         self.timeout_queries = False
         self.gain_readback_scale = 1.0
-        self._setters = {name: parse_template(getattr(table, name)) for name in
-                         ("mode_set", "gain_set", "current_limit_set", "voltage_limit_set", "output_set")}
+        self._setters = {
+            name: parse_template(getattr(table, name))
+            for name in ("mode_set", "gain_set", "current_limit_set", "voltage_limit_set", "output_set")
+        }
 
     # --- test controls ---------------------------------------------------------------------
 
@@ -77,6 +80,7 @@ class FakeBp4610:
     def factory(self, cfg=None):
         if self.absent:
             from drivers.interface import RigError
+
             raise RigError(f"BP4610 at {getattr(cfg, 'resource', '?')}: cannot open: VI_ERROR_RSRC_NFOUND")
         self.closed = False
         return self
@@ -118,7 +122,7 @@ class FakeBp4610:
         if cmd == t.status_query:
             return str(self.fault_bits)
         self.errors.append('-113,"Undefined header"')
-        raise _timeout_error()   # a real instrument does not answer an unknown query
+        raise _timeout_error()  # a real instrument does not answer an unknown query
 
     def close(self) -> None:
         self.closed = True

@@ -43,7 +43,6 @@ import os
 import socket
 import sys
 import time
-from pathlib import Path
 
 from drivers.lab import crio_udp as fr
 from drivers.lab.common import INPUT_FIELDS, ChannelConfig, load_channels
@@ -59,7 +58,7 @@ class LinearPhysics:
     def __init__(self, inputs: dict[str, ChannelConfig], outputs: dict[str, ChannelConfig], period_s: float):
         self.inputs, self.outputs, self.period_s = inputs, outputs, period_s
         self.current_a = 0.0
-        self.encoder = (0, 0, 0, 0)        # no spindle: the counter block stays 0
+        self.encoder = (0, 0, 0, 0)  # no spindle: the counter block stays 0
 
     def reset(self) -> None:
         self.current_a = 0.0
@@ -70,9 +69,15 @@ class LinearPhysics:
         alpha = 1.0 - math.exp(-self.period_s / self.TAU_S)
         self.current_a += alpha * (cmd - self.current_a)
         x_m = self.GAIN_M_PER_A * self.current_a
-        values = {"lockin_r": 0.35 - 1.6e3 * x_m, "lockin_theta": 0.1, "current": self.current_a,
-                  "amp_voltage": 22.4 * self.current_a, "temperature": 22.0,
-                  "force": 630.0 + 1e6 * x_m, "ref_displacement": x_m}
+        values = {
+            "lockin_r": 0.35 - 1.6e3 * x_m,
+            "lockin_theta": 0.1,
+            "current": self.current_a,
+            "amp_voltage": 22.4 * self.current_a,
+            "temperature": 22.0,
+            "force": 630.0 + 1e6 * x_m,
+            "ref_displacement": x_m,
+        }
         return to_frame_volts(self.inputs, values)
 
 
@@ -125,7 +130,7 @@ def to_frame_volts(inputs: dict[str, ChannelConfig], values: dict[str, float]) -
     ai = [0.0] * fr.N_AI
     for name, ch in inputs.items():
         v = values.get(name, math.nan)
-        ai[ch.slot] = ch.to_volts(v) if math.isfinite(v) else ch.max_v + 1.0   # NaN: out of window
+        ai[ch.slot] = ch.to_volts(v) if math.isfinite(v) else ch.max_v + 1.0  # NaN: out of window
     return ai
 
 
@@ -136,7 +141,7 @@ class Target:
         self.physics, self.outputs, self.period_us = physics, outputs, int(round(period_s * 1e6))
         self.args = args
         self.trip_log: str | None = getattr(args, "trip_log", None)
-        self.trips = 0                  # over the server's life (every session)
+        self.trips = 0  # over the server's life (every session)
         self.client = ""
         self.reset()
 
@@ -197,11 +202,19 @@ class Target:
         self.ao_applied = self.safe_ao()
         self.trips += 1
         if self.trip_log:
-            rec = {"trip": self.trips, "by": by, "gap_ms": round(gap_ms, 3),
-                   "watchdog_ms": self.last_wd_ms, "last_cmd_seq": self.last_cmd_seq,
-                   "t_last_frame_s": self.last_rx, "t_trip_s": now, "ao_before_v": before,
-                   "ao_after_v": list(self.ao_applied), "host_paced": bool(self.args.host_paced),
-                   "client": self.client}
+            rec = {
+                "trip": self.trips,
+                "by": by,
+                "gap_ms": round(gap_ms, 3),
+                "watchdog_ms": self.last_wd_ms,
+                "last_cmd_seq": self.last_cmd_seq,
+                "t_last_frame_s": self.last_rx,
+                "t_trip_s": now,
+                "ao_before_v": before,
+                "ao_after_v": list(self.ao_applied),
+                "host_paced": bool(self.args.host_paced),
+                "client": self.client,
+            }
             with open(self.trip_log, "a") as fh:
                 fh.write(json.dumps(rec) + "\n")
 
@@ -235,8 +248,11 @@ class Target:
             return None
         if a.drop_every and self.frames % a.drop_every == 0:
             return None
-        status = self.pending_status | (fr.ST_WATCHDOG_TRIPPED if self.tripped else 0) \
+        status = (
+            self.pending_status
+            | (fr.ST_WATCHDOG_TRIPPED if self.tripped else 0)
             | (fr.ST_OUTPUT_LIVE if live else 0)
+        )
         self.pending_status = 0
         ai = list(self.ai)
         if a.overrange_slot is not None and self.frames > 1:
@@ -244,8 +260,11 @@ class Target:
         ao = list(self.ao_applied)
         if a.ao_offset_v and live:
             ao = [v + a.ao_offset_v for v in ao]
-        reply = fr.pack_sample(fr.SampleFrame(status, self.seq, cmd.seq, self.seq * self.period_us,
-                                              tuple(ai), tuple(ao), *self.enc))
+        reply = fr.pack_sample(
+            fr.SampleFrame(
+                status, self.seq, cmd.seq, self.seq * self.period_us, tuple(ai), tuple(ao), *self.enc
+            )
+        )
         if a.bad_magic:
             reply = b"XXXX" + reply[4:]
         return reply
@@ -274,12 +293,19 @@ def main(argv=None) -> int:
     p.add_argument("--overrange-slot", type=int, default=None, help="drive this AI slot to 99 V")
     p.add_argument("--ao-offset-v", type=float, default=0.0, help="report applied AO off by this")
     p.add_argument("--bad-magic", action="store_true", help="answer with a wrong magic number")
-    p.add_argument("--host-paced", action="store_true",
-                   help="the watchdog counts frames (one period each), not wall-clock time: the host may "
-                        "pause between frames (rig.host_paced: true)")
-    p.add_argument("--trip-log", default=None, metavar="FILE",
-                   help="append one JSON line per watchdog trip (when, how long after the last frame, "
-                        "the AO before and after)")
+    p.add_argument(
+        "--host-paced",
+        action="store_true",
+        help="the watchdog counts frames (one period each), not wall-clock time: the host may "
+        "pause between frames (rig.host_paced: true)",
+    )
+    p.add_argument(
+        "--trip-log",
+        default=None,
+        metavar="FILE",
+        help="append one JSON line per watchdog trip (when, how long after the last frame, "
+        "the AO before and after)",
+    )
     p.add_argument("--idle-exit-s", type=float, default=120.0, help="exit after this long without frames")
     args = p.parse_args(argv)
 
@@ -313,7 +339,7 @@ def main(argv=None) -> int:
             continue
         now = time.monotonic()
         last = now
-        if addr != client:          # a new host session: start the target afresh
+        if addr != client:  # a new host session: start the target afresh
             client = addr
             target.reset()
             target.client = f"{addr[0]}:{addr[1]}"

@@ -32,6 +32,7 @@ try:  # the real error classes, so the adapter is tested against what it will re
     from zhinst.core.errors import CoreError, NotFoundError, ReadOnlyError
     from zhinst.core.errors import TimeoutError as ZiTimeoutError
 except ImportError:  # pragma: no cover - zhinst-core not installed
+
     class CoreError(RuntimeError):
         pass
 
@@ -43,6 +44,7 @@ except ImportError:  # pragma: no cover - zhinst-core not installed
 
     class ZiTimeoutError(CoreError, TimeoutError):
         pass
+
 
 _REPO = Path(__file__).resolve().parents[2]
 
@@ -81,8 +83,12 @@ def default_source(frequency_hz: float, t_s: float, nodes: dict) -> tuple[float,
 class FakeMfli:
     """The instrument state and its fault knobs."""
 
-    def __init__(self, serial: str = "dev1234", devtype: str = "MFLI",
-                 source: Callable[[float, float, dict], tuple[float, float]] = default_source):
+    def __init__(
+        self,
+        serial: str = "dev1234",
+        devtype: str = "MFLI",
+        source: Callable[[float, float, dict], tuple[float, float]] = default_source,
+    ):
         self.serial = serial.lower()
         self.devtype = devtype
         self.source = source
@@ -90,19 +96,31 @@ class FakeMfli:
         for key, doc in nodedoc().items():
             rel = key.split("/", 2)[2]
             t = doc["Type"]
-            self.nodes[rel] = 0.0 if t == "Double" else "" if t == "String" else 0 if t.startswith("Integer") else None
-        self.nodes.update({"features/devtype": devtype, "features/serial": self.serial[3:],
-                           "features/options": "F5M", "system/fwrevision": 67629,
-                           "clockbase": 60e6, "demods/0/rate": 1674.0, "demods/0/order": 3,
-                           "demods/0/timeconstant": 1e-3, "sigins/0/range": 1.0,
-                           "sigouts/0/range": 1.0, "oscs/0/freq": 100e3})
-        self.ticks = 0                   # clockbase ticks since start (advanced by samples)
+            self.nodes[rel] = (
+                0.0 if t == "Double" else "" if t == "String" else 0 if t.startswith("Integer") else None
+            )
+        self.nodes.update(
+            {
+                "features/devtype": devtype,
+                "features/serial": self.serial[3:],
+                "features/options": "F5M",
+                "system/fwrevision": 67629,
+                "clockbase": 60e6,
+                "demods/0/rate": 1674.0,
+                "demods/0/order": 3,
+                "demods/0/timeconstant": 1e-3,
+                "sigins/0/range": 1.0,
+                "sigouts/0/range": 1.0,
+                "oscs/0/freq": 100e3,
+            }
+        )
+        self.ticks = 0  # clockbase ticks since start (advanced by samples)
         # fault injection
-        self.connect_refused = False     # the data server does not answer
-        self.timeout_nodes: set[str] = set()   # relative paths whose access times out
-        self.freeze_samples = False      # demod timestamps stop advancing (stale data)
+        self.connect_refused = False  # the data server does not answer
+        self.timeout_nodes: set[str] = set()  # relative paths whose access times out
+        self.freeze_samples = False  # demod timestamps stop advancing (stale data)
         self.readback_override: dict[str, Any] = {}  # relative path -> value read back
-        self.calls: list[tuple[str, str]] = []       # (method, relative path), for tests
+        self.calls: list[tuple[str, str]] = []  # (method, relative path), for tests
 
     # behaviour on set
     def apply(self, rel: str, value: Any) -> None:
@@ -134,9 +152,17 @@ class FakeMfli:
         ts = self.ticks - step * np.arange(n - 1, -1, -1, dtype=np.int64)
         f = self.nodes["oscs/0/freq"]
         xy = np.array([self.source(f, t / 60e6, self.nodes) for t in ts]).reshape(n, 2)
-        return {"timestamp": ts, "x": xy[:, 0].copy(), "y": xy[:, 1].copy(),
-                "frequency": np.full(n, f), "phase": np.zeros(n), "dio": np.zeros(n, np.uint32),
-                "trigger": np.zeros(n, np.uint32), "auxin0": np.zeros(n), "auxin1": np.zeros(n)}
+        return {
+            "timestamp": ts,
+            "x": xy[:, 0].copy(),
+            "y": xy[:, 1].copy(),
+            "frequency": np.full(n, f),
+            "phase": np.zeros(n),
+            "dio": np.zeros(n, np.uint32),
+            "trigger": np.zeros(n, np.uint32),
+            "auxin0": np.zeros(n),
+            "auxin1": np.zeros(n),
+        }
 
 
 SERVERS: dict[tuple[str, int], FakeMfli] = {}
@@ -177,7 +203,7 @@ class FakeDAQServer:
         prefix = f"/{self.connected}/"
         if not p.startswith(prefix):
             raise NotFoundError(f"{path}: not a node of the connected device {self.connected}")
-        rel = p[len(prefix):]
+        rel = p[len(prefix) :]
         doc = nodedoc().get("/dev1234/" + rel)
         if doc is None:
             raise NotFoundError(f"{path}: no such node on an MFLI")
@@ -201,8 +227,9 @@ class FakeDAQServer:
                 raise CoreError(f"{path}: {t} node, got {type(value).__name__} {value!r}")
             value = int(value)
             if t == "Integer (enumerated)" and str(value) not in doc.get("Options", {}):
-                raise CoreError(f"{path}: {value} is not one of the options "
-                                f"{sorted(doc.get('Options', {}), key=int)}")
+                raise CoreError(
+                    f"{path}: {value} is not one of the options {sorted(doc.get('Options', {}), key=int)}"
+                )
             return value
         if t == "String":
             if not isinstance(value, str):
@@ -224,8 +251,11 @@ class FakeDAQServer:
         t = doc["Type"]
         if "Read" not in doc["Properties"]:
             raise CoreError(f"{path} is write-only")
-        if (want == "Double" and t != "Double") or (want == "Integer" and not t.startswith("Integer")) \
-                or (want == "String" and t != "String"):
+        if (
+            (want == "Double" and t != "Double")
+            or (want == "Integer" and not t.startswith("Integer"))
+            or (want == "String" and t != "String")
+        ):
             raise CoreError(f"get{want} on {path}, which is {t}")
         self.inst.calls.append(("get", rel))
         return self.inst.read(rel)

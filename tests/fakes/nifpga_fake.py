@@ -29,13 +29,23 @@ ReadValues = namedtuple("ReadValues", ["data", "elements_remaining"])
 # The FPGA VI the lab rig's fpga transport expects (names as in tests/fakes/lab-fakes-fpga.yaml).
 AI_REGISTERS = [f"AI{k} (V)" for k in range(8)]
 AO_REGISTERS = [f"AO{k} (V)" for k in range(4)]
-DEFAULT_REGISTERS = ([(n, "SGL", True) for n in AI_REGISTERS] + [(n, "SGL", False) for n in AO_REGISTERS]
-                     + [("Sample Count", "U32", True), ("Watchdog Tripped", "Boolean", True),
-                        ("Host Heartbeat", "U32", False), ("Watchdog ms", "U16", False),
-                        ("Output Enable", "Boolean", False), ("Rearm", "Boolean", False),
-                        # the spindle encoder's counter (drivers.lab.common.EncoderConfig defaults)
-                        ("Encoder Count", "I32", True), ("Encoder Index Latch", "I32", True),
-                        ("Encoder Index Count", "I32", True), ("Encoder Age us", "U32", True)])
+DEFAULT_REGISTERS = (
+    [(n, "SGL", True) for n in AI_REGISTERS]
+    + [(n, "SGL", False) for n in AO_REGISTERS]
+    + [
+        ("Sample Count", "U32", True),
+        ("Watchdog Tripped", "Boolean", True),
+        ("Host Heartbeat", "U32", False),
+        ("Watchdog ms", "U16", False),
+        ("Output Enable", "Boolean", False),
+        ("Rearm", "Boolean", False),
+        # the spindle encoder's counter (drivers.lab.common.EncoderConfig defaults)
+        ("Encoder Count", "I32", True),
+        ("Encoder Index Latch", "I32", True),
+        ("Encoder Index Count", "I32", True),
+        ("Encoder Age us", "U32", True),
+    ]
+)
 ENCODER_REGISTERS = ("Encoder Count", "Encoder Index Latch", "Encoder Index Count", "Encoder Age us")
 DEFAULT_FIFOS = [("AI FIFO", "SGL"), ("AO FIFO", "SGL")]
 
@@ -45,17 +55,24 @@ def write_lvbitx(path: str | Path, registers=DEFAULT_REGISTERS, fifos=DEFAULT_FI
     regs = []
     for i, (name, tp, indicator) in enumerate(registers):
         inner = f"<{tp}><Name>{escape(name)}</Name></{tp}>"
-        regs.append(f"<Register><Name>{escape(name)}</Name><Indicator>{str(indicator).lower()}</Indicator>"
-                    f"<Datatype>{inner}</Datatype><Offset>{98304 + 4 * i}</Offset>"
-                    f"<Internal>false</Internal><AccessMayTimeout>false</AccessMayTimeout></Register>")
-    chans = [f'<Channel name="{escape(name)}"><Number>{i}</Number><DataType><SubType>{tp}</SubType>'
-             f'</DataType></Channel>' for i, (name, tp) in enumerate(fifos)]
-    xml = ("<?xml version=\"1.0\" encoding=\"UTF-8\"?><Bitfile><SignatureRegister>"
-           "0123456789ABCDEF0123456789ABCDEF</SignatureRegister><Project><CompilationResultsTree>"
-           "<CompilationResults><NiFpga><BaseAddressOnDevice>0</BaseAddressOnDevice>"
-           f"<DmaChannelAllocationList>{''.join(chans)}</DmaChannelAllocationList></NiFpga>"
-           "</CompilationResults></CompilationResultsTree></Project>"
-           f"<VI><RegisterList>{''.join(regs)}</RegisterList></VI></Bitfile>")
+        regs.append(
+            f"<Register><Name>{escape(name)}</Name><Indicator>{str(indicator).lower()}</Indicator>"
+            f"<Datatype>{inner}</Datatype><Offset>{98304 + 4 * i}</Offset>"
+            f"<Internal>false</Internal><AccessMayTimeout>false</AccessMayTimeout></Register>"
+        )
+    chans = [
+        f'<Channel name="{escape(name)}"><Number>{i}</Number><DataType><SubType>{tp}</SubType>'
+        f"</DataType></Channel>"
+        for i, (name, tp) in enumerate(fifos)
+    ]
+    xml = (
+        '<?xml version="1.0" encoding="UTF-8"?><Bitfile><SignatureRegister>'
+        "0123456789ABCDEF0123456789ABCDEF</SignatureRegister><Project><CompilationResultsTree>"
+        "<CompilationResults><NiFpga><BaseAddressOnDevice>0</BaseAddressOnDevice>"
+        f"<DmaChannelAllocationList>{''.join(chans)}</DmaChannelAllocationList></NiFpga>"
+        "</CompilationResults></CompilationResultsTree></Project>"
+        f"<VI><RegisterList>{''.join(regs)}</RegisterList></VI></Bitfile>"
+    )
     path = Path(path)
     path.write_text(xml)
     return path
@@ -73,8 +90,8 @@ class FakeFpgaTarget:
         self.last_beat_t: float | None = None
         self.tripped = False
         # fault knobs
-        self.freeze_after: int | None = None   # sample counter and AI stop (stale)
-        self.drop_fifo_every = 0               # no AI FIFO block every Nth period (lost)
+        self.freeze_after: int | None = None  # sample counter and AI stop (stale)
+        self.drop_fifo_every = 0  # no AI FIFO block every Nth period (lost)
         self.overrange_slot: int | None = None
 
     def reset(self, registers) -> None:
@@ -194,10 +211,11 @@ class FakeFifo:
         self._s._check_open()
         q = self._s.target.ai_fifo
         if number_of_elements and len(q) < number_of_elements:
-            raise nifpga.FifoTimeoutError("NiFpga_ReadFifoSgl",
-                                          ["session", "fifo", "data", "number of elements", "timeout",
-                                           "elements remaining"],
-                                          (0, self.name, None, number_of_elements, timeout_ms, None))
+            raise nifpga.FifoTimeoutError(
+                "NiFpga_ReadFifoSgl",
+                ["session", "fifo", "data", "number of elements", "timeout", "elements remaining"],
+                (0, self.name, None, number_of_elements, timeout_ms, None),
+            )
         data = [q.popleft() for _ in range(number_of_elements)]
         return ReadValues(data, len(q))
 
@@ -215,13 +233,16 @@ class FakeSession:
             bitfile = nifpga.Bitfile(bitfile)
         target = TARGETS.get(resource)
         if target is None:
-            raise nifpga.ResourceNotFoundError("NiFpga_Open", ["bitfile", "signature", "resource",
-                                                               "attribute", "session"],
-                                               (bitfile.filepath, bitfile.signature, resource, 0, None))
+            raise nifpga.ResourceNotFoundError(
+                "NiFpga_Open",
+                ["bitfile", "signature", "resource", "attribute", "session"],
+                (bitfile.filepath, bitfile.signature, resource, 0, None),
+            )
         self.target = target
         self.heartbeat = "Host Heartbeat"
-        self.registers = {name: FakeRegister(self, reg) for name, reg in bitfile.registers.items()
-                          if not reg.is_internal()}
+        self.registers = {
+            name: FakeRegister(self, reg) for name, reg in bitfile.registers.items() if not reg.is_internal()
+        }
         self.fifos = {name: FakeFifo(self, name) for name in bitfile.fifos}
         target.reset(self.registers)
         self._open = True

@@ -1,14 +1,14 @@
 """Run the lab rig on fakes outside the tests.
 
-    PYTHONPATH=tests python -m fakes.serve_lab --out /tmp/lab-on-fakes.yaml
-        starts the fake cRIO (SimRig physics), writes a configuration whose rig section points at it
-        (fake LabOne, pyvisa-sim BP4610) and serves until Ctrl-C; any ``ssgmt ... --config`` that
-        builds its rig with drivers.registry.rig_from_config can then use it (keep PYTHONPATH=tests).
+PYTHONPATH=tests python -m fakes.serve_lab --out /tmp/lab-on-fakes.yaml
+    starts the fake cRIO (SimRig physics), writes a configuration whose rig section points at it
+    (fake LabOne, pyvisa-sim BP4610) and serves until Ctrl-C; any ``ssgmt ... --config`` that
+    builds its rig with drivers.registry.rig_from_config can then use it (keep PYTHONPATH=tests).
 
-    PYTHONPATH=tests python -m fakes.serve_lab --demo [--seconds 3]
-        closes a plain PI loop on the laser displacement through the fakes (a stand-in for the
-        project's controller) tracking 40 + 20 sin(2 pi 3 t) um, and prints the tracking RMS after
-        the first 0.5 s, the same on the SimRig directly, and the mean host time per tick.
+PYTHONPATH=tests python -m fakes.serve_lab --demo [--seconds 3]
+    closes a plain PI loop on the laser displacement through the fakes (a stand-in for the
+    project's controller) tracking 40 + 20 sin(2 pi 3 t) um, and prints the tracking RMS after
+    the first 0.5 s, the same on the SimRig directly, and the mean host time per tick.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def pi_track(rig, seconds: float) -> tuple[float, float]:
     per_tick = (time.perf_counter() - t0) / n
     rig.close()
     err = (d - x)[500:]
-    return float(np.sqrt(np.mean(err ** 2))), per_tick
+    return float(np.sqrt(np.mean(err**2))), per_tick
 
 
 def main(argv=None) -> int:
@@ -62,14 +62,17 @@ def main(argv=None) -> int:
     # calibrate fits between frames in simulated time, which must not trip the target's watchdog.
     # It serves for as long as this process runs; each host session gets a fresh plant.
     fake_args = (LAB_FAKES_CONFIG, "--host-paced")
-    with start_crio_server(*fake_args, physics="sim", sim_config=SIM_CONFIG,
-                           idle_exit_s=60.0 if args.demo else 1e9) as port:
+    with start_crio_server(
+        *fake_args, physics="sim", sim_config=SIM_CONFIG, idle_exit_s=60.0 if args.demo else 1e9
+    ) as port:
         if args.demo:
             rms_lab, tick_lab = pi_track(rig_from_config(lab_fakes_config(udp_port=port)), args.seconds)
             rms_sim, tick_sim = pi_track(rig_from_config(read_yaml(SIM_CONFIG)["rig"]), args.seconds)
             print(f"3 Hz sine, 20 um amplitude, PI on the laser, {args.seconds:g} s (RMS after 0.5 s):")
-            print(f"  lab rig on fakes: RMS {rms_lab * 1e6:.3f} um, {tick_lab * 1e6:.0f} us per tick "
-                  "(UDP round trip + SimRig in the fake)")
+            print(
+                f"  lab rig on fakes: RMS {rms_lab * 1e6:.3f} um, {tick_lab * 1e6:.0f} us per tick "
+                "(UDP round trip + SimRig in the fake)"
+            )
             print(f"  SimRig directly:  RMS {rms_sim * 1e6:.3f} um, {tick_sim * 1e6:.0f} us per tick")
             return 0
         out = args.out or "lab-on-fakes.yaml"

@@ -53,15 +53,16 @@ def roundtrip(sock, payload: bytes, timeout_ms: int = 5000):
     sock.send_multipart([b"", payload])
     assert sock.poll(timeout_ms), f"no reply to {payload[:60]!r}"
     reply = sock.recv_multipart()
-    assert not sock.poll(0)                                       # exactly one reply
+    assert not sock.poll(0)  # exactly one reply
     return msgpack.unpackb(reply[-1], raw=False, strict_map_key=False)
 
 
 COUNT = {"frames": 0, "errors": 0}
 
 
-@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow,
-                                                                   HealthCheck.filter_too_much])
+@settings(
+    max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much]
+)
 @given(payload=frames)
 def test_fuzzed_frames_get_one_well_formed_reply(daemon, raw, payload):
     reply = roundtrip(raw, payload)
@@ -98,13 +99,18 @@ def test_after_the_fuzz_the_daemon_is_idle_unfaulted_and_ticking(daemon, raw, re
     assert st["mode"] == st0["mode"] and st["loop"]["running"]
     assert st["loop"]["ticks"] > st0["loop"]["ticks"]
     assert st["telemetry"]["ticks_dropped"] == 0
-    record("bad input", "malformed / oversized frames, wrong types, unknown commands and arguments, "
-           "non-finite numbers (hypothesis)", nodeid(request).replace(
-               "test_after_the_fuzz_the_daemon_is_idle_unfaulted_and_ticking",
-               "test_fuzzed_frames_get_one_well_formed_reply"),
-           f"{COUNT['frames']} fuzzed frames, each one reply with a documented code (never "
-           f"`internal`), id echoed; oversized → `bad_request`, > 4x the limit → peer dropped; "
-           f"afterwards idle, no fault, ticking, 0 ticks dropped")
+    record(
+        "bad input",
+        "malformed / oversized frames, wrong types, unknown commands and arguments, "
+        "non-finite numbers (hypothesis)",
+        nodeid(request).replace(
+            "test_after_the_fuzz_the_daemon_is_idle_unfaulted_and_ticking",
+            "test_fuzzed_frames_get_one_well_formed_reply",
+        ),
+        f"{COUNT['frames']} fuzzed frames, each one reply with a documented code (never "
+        f"`internal`), id echoed; oversized → `bad_request`, > 4x the limit → peer dropped; "
+        f"afterwards idle, no fault, ticking, 0 ticks dropped",
+    )
 
 
 def test_values_out_of_range_and_non_finite_change_nothing(daemon, request):
@@ -115,35 +121,63 @@ def test_values_out_of_range_and_non_finite_change_nothing(daemon, request):
     try:
         daemon.wait_state("armed")
         applied = c.status()["supervisor"]["commands_applied"]
-        cases = [("setpoint", {"um": 1e4}, "out_of_range"), ("setpoint", {"um": -5.0}, "out_of_range"),
-                 ("setpoint", {"um": float("nan")}, "bad_argument"),
-                 ("setpoint", {"um": float("inf")}, "bad_argument"),
-                 ("track", {"trajectory": {"kind": "sine", "amplitude_um": 80, "frequency_hz": 1,
-                                           "offset_um": 50}}, "out_of_range"),
-                 ("track", {"trajectory": {"kind": "sine", "amplitude_um": 20, "frequency_hz": 500,
-                                           "offset_um": 45}}, "out_of_range"),
-                 ("track", {"trajectory": {"kind": "sine", "amplitude_um": float("nan"),
-                                           "frequency_hz": 1, "offset_um": 45}}, "bad_argument"),
-                 ("identify", {"rms_a": 5.0}, "out_of_range"),
-                 ("identify", {"duration_s": -1.0}, "out_of_range"),
-                 ("calibrate", {"high_a": 50.0}, "out_of_range"),
-                 ("set_params", {"params": {"ki_a_per_um_s": float("inf")}}, "bad_argument")]
+        cases = [
+            ("setpoint", {"um": 1e4}, "out_of_range"),
+            ("setpoint", {"um": -5.0}, "out_of_range"),
+            ("setpoint", {"um": float("nan")}, "bad_argument"),
+            ("setpoint", {"um": float("inf")}, "bad_argument"),
+            (
+                "track",
+                {"trajectory": {"kind": "sine", "amplitude_um": 80, "frequency_hz": 1, "offset_um": 50}},
+                "out_of_range",
+            ),
+            (
+                "track",
+                {"trajectory": {"kind": "sine", "amplitude_um": 20, "frequency_hz": 500, "offset_um": 45}},
+                "out_of_range",
+            ),
+            (
+                "track",
+                {
+                    "trajectory": {
+                        "kind": "sine",
+                        "amplitude_um": float("nan"),
+                        "frequency_hz": 1,
+                        "offset_um": 45,
+                    }
+                },
+                "bad_argument",
+            ),
+            ("identify", {"rms_a": 5.0}, "out_of_range"),
+            ("identify", {"duration_s": -1.0}, "out_of_range"),
+            ("calibrate", {"high_a": 50.0}, "out_of_range"),
+            ("set_params", {"params": {"ki_a_per_um_s": float("inf")}}, "bad_argument"),
+        ]
         for cmd, args, code in cases:
             with pytest.raises(DaemonError) as ei:
                 c.call(cmd, **args)
             assert ei.value.code == code, (cmd, args, ei.value)
         st = c.status()
-        assert st["state"] == "armed" and st["supervisor"]["plan"] is None and st["supervisor"]["commands_applied"] == applied
+        assert (
+            st["state"] == "armed"
+            and st["supervisor"]["plan"] is None
+            and st["supervisor"]["commands_applied"] == applied
+        )
     finally:
         c.disarm()
         daemon.wait_state("idle")
-    record("bad input", "values out of range, non-finite numbers", nodeid(request),
-           f"{len(cases)} requests (setpoints beyond the stroke, NaN/inf, a sine beyond the stroke and "
-           f"one beyond the slew limit, experiments outside the current window): `out_of_range` / "
-           f"`bad_argument`; state armed, no plan, no command applied")
+    record(
+        "bad input",
+        "values out of range, non-finite numbers",
+        nodeid(request),
+        f"{len(cases)} requests (setpoints beyond the stroke, NaN/inf, a sine beyond the stroke and "
+        f"one beyond the slew limit, experiments outside the current window): `out_of_range` / "
+        f"`bad_argument`; state armed, no plan, no command applied",
+    )
 
 
 # -- configuration files -----------------------------------------------------------------------------
+
 
 def _patch(cfg: dict, dotted: str, value) -> dict:
     cfg = yaml.safe_load(yaml.safe_dump(cfg))
@@ -162,23 +196,42 @@ CONFIGS = [
     ("misspelt section", ("supervsior", {"stroke_max_um": 80}), "supervsior", "unknown section"),
     ("unknown key", ("loop.rate_hzz", 1000), "loop.rate_hzz", "unknown key"),
     ("rate too low", ("loop.rate_hz", 50), "loop.rate_hz", "must be >= 100"),
-    ("spinning at real-time priority", ("loop", {"rate_hz": 1000, "wait_policy": "spin",
-                                                 "priority": 40}),
-     "loop.wait_policy", "must be 'sleep' at real-time priority"),
+    (
+        "spinning at real-time priority",
+        ("loop", {"rate_hz": 1000, "wait_policy": "spin", "priority": 40}),
+        "loop.wait_policy",
+        "must be 'sleep' at real-time priority",
+    ),
     ("stroke inverted", ("supervisor.stroke_min_um", 95), "supervisor.stroke_max_um", "must be >"),
-    ("stroke beyond the rig", ("supervisor.stroke_max_um", 200), "supervisor.stroke_max_um",
-     "must not exceed the rig's stroke"),
-    ("bad endpoint", ("daemon.command_endpoint", "udp://1.2.3.4:5"), "daemon.command_endpoint",
-     "must be an ipc://, tcp:// or inproc:// endpoint"),
+    (
+        "stroke beyond the rig",
+        ("supervisor.stroke_max_um", 200),
+        "supervisor.stroke_max_um",
+        "must not exceed the rig's stroke",
+    ),
+    (
+        "bad endpoint",
+        ("daemon.command_endpoint", "udp://1.2.3.4:5"),
+        "daemon.command_endpoint",
+        "must be an ipc://, tcp:// or inproc:// endpoint",
+    ),
     ("wrong type", ("daemon.telemetry_hwm", "lots"), "daemon.telemetry_hwm", "must be a number"),
     ("fault thresholds", ("faults.force_max_n", 100), "faults.force_max_n", "must be > force_min_n"),
     ("plant parameter", ("rig.plant.ja.k_am", -1), "rig.plant.ja.k_am", "must be > 0"),
     ("unknown rig", ("rig.driver", "warp"), "rig.driver", "unknown rig 'warp'"),
     ("security flag", ("security.insecure", "yes"), "security.insecure", "must be"),
-    ("controller factory", ("daemon.controller_factory", "nowhere:nothing"),
-     "daemon.controller_factory", "cannot load"),
-    ("models file", ("daemon", {"controller_factory": "", "models": "missing-cal.npz"}),
-     "daemon.models", "cannot read parameter file"),
+    (
+        "controller factory",
+        ("daemon.controller_factory", "nowhere:nothing"),
+        "daemon.controller_factory",
+        "cannot load",
+    ),
+    (
+        "models file",
+        ("daemon", {"controller_factory": "", "models": "missing-cal.npz"}),
+        "daemon.models",
+        "cannot read parameter file",
+    ),
 ]
 
 
@@ -195,20 +248,22 @@ def _start_in_thread(argv: list[str]):
 
 
 @pytest.mark.parametrize("name,how,key,reason", CONFIGS, ids=[c[0] for c in CONFIGS])
-def test_an_invalid_config_file_is_refused_at_start_with_the_key(tmp_path, name, how, key, reason,
-                                                                 request):
+def test_an_invalid_config_file_is_refused_at_start_with_the_key(tmp_path, name, how, key, reason, request):
     path = tmp_path / "bad.yaml"
     base = sim_config(tmp_path)
     if isinstance(how, str):
-        path.write_text(how[len("text: "):])
+        path.write_text(how[len("text: ") :])
         key = str(path)
     else:
         dotted, value = how
-        cfg = _patch(base, dotted, value) if "." in dotted else {**base, dotted: {
-            **(base.get(dotted) or {}), **value}}
+        cfg = (
+            _patch(base, dotted, value)
+            if "." in dotted
+            else {**base, dotted: {**(base.get(dotted) or {}), **value}}
+        )
         path.write_text(yaml.safe_dump(cfg))
     th, r = _start_in_thread(["run", "--config", str(path)])
-    if th.is_alive():                                  # it started: stop it and fail
+    if th.is_alive():  # it started: stop it and fail
         from ssgmt_rt.service.client import Client
 
         with Client(f"ipc://{tmp_path}/run/command.sock", timeout_s=5) as c:
@@ -217,10 +272,14 @@ def test_an_invalid_config_file_is_refused_at_start_with_the_key(tmp_path, name,
         pytest.fail(f"{name}: the daemon started on a broken configuration")
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert f"{key}: " in r.stderr and reason in r.stderr, r.stderr
-    assert not (tmp_path / "run" / "command.sock").exists()           # nothing was bound
+    assert not (tmp_path / "run" / "command.sock").exists()  # nothing was bound
     line = next(ln for ln in r.stderr.splitlines() if "error:" in ln)
-    record("bad input", f"invalid configuration file: {name}", nodeid(request),
-           "exit 2: `" + line.replace(str(tmp_path), "<tmp>")[:220] + "`")
+    record(
+        "bad input",
+        f"invalid configuration file: {name}",
+        nodeid(request),
+        "exit 2: `" + line.replace(str(tmp_path), "<tmp>")[:220] + "`",
+    )
 
 
 def test_a_misspelt_section_as_typed_in_a_shell(tmp_path):
@@ -270,9 +329,9 @@ def test_bad_trajectory_files_are_refused_before_motion_starts(daemon, tmp_path,
             if m is not None:
                 msgs.append(m)
     states = {e.get("new") for e in msgs if e["topic"] == "event" and e["kind"] == "state"}
-    assert "running" not in states                     # nothing ever moved
+    assert "running" not in states  # nothing ever moved
     cur = np.concatenate([m["cols"]["current_a"] for m in msgs if m["topic"] == "state"])
-    assert np.allclose(cur, 1.2)                       # held at the bias point throughout
+    assert np.allclose(cur, 1.2)  # held at the bias point throughout
     st = c.status()
     assert st["state"] == "armed" and st["supervisor"]["plan"] is None
     # a good file through the same path moves (the refusals were not a broken path)
@@ -283,7 +342,11 @@ def test_bad_trajectory_files_are_refused_before_motion_starts(daemon, tmp_path,
     assert c.status()["state"] == "running"
     c.disarm()
     daemon.wait_state("idle")
-    record("bad input", "trajectory files: malformed rows, wrong columns, one sample, non-monotonic "
-           "time, NaN, missing file, beyond stroke, beyond slew", nodeid(request),
-           f"all {len(TRAJECTORIES)} refused, exit 2 (e.g. `{seen[3]}`; `{seen[7]}`); state armed at "
-           f"the 1.2 A bias throughout, never running; a good file then runs")
+    record(
+        "bad input",
+        "trajectory files: malformed rows, wrong columns, one sample, non-monotonic "
+        "time, NaN, missing file, beyond stroke, beyond slew",
+        nodeid(request),
+        f"all {len(TRAJECTORIES)} refused, exit 2 (e.g. `{seen[3]}`; `{seen[7]}`); state armed at "
+        f"the 1.2 A bias throughout, never running; a good file then runs",
+    )

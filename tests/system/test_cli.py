@@ -25,8 +25,10 @@ def test_command_table_matches_the_modules():
 
 
 def test_a_daemon_command_does_not_import_the_control_core():
-    code = ("import sys; from ssgmt_rt import cli; cli.build_parser(['status']); "
-            "print(sorted(m for m in sys.modules if m.startswith(('scipy', 'ssgmt_rt.control'))))")
+    code = (
+        "import sys; from ssgmt_rt import cli; cli.build_parser(['status']); "
+        "print(sorted(m for m in sys.modules if m.startswith(('scipy', 'ssgmt_rt.control'))))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
@@ -41,8 +43,11 @@ def test_help_lists_every_command():
 def test_user_errors_are_one_line_with_exit_2(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("rig: {driver: sim, seed: -1}\n")
-    out = subprocess.run([sys.executable, "-m", "ssgmt_rt", "characterize", "--config", str(bad)],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "ssgmt_rt", "characterize", "--config", str(bad)],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 2
     assert "rig.seed" in out.stderr and "Traceback" not in out.stderr
 
@@ -84,12 +89,12 @@ def test_the_demo_runs_once_more_after_a_host_stall_but_not_after_another_fault(
         raise DaemonError("illegal_state", "the state is fault")
 
     c = _FakeDaemon(None)
-    with pytest.raises(DaemonError):                   # a second stall: reported, not retried again
+    with pytest.raises(DaemonError):  # a second stall: reported, not retried again
         _once_more_after_a_stall(c, always_stalls)
     assert c.resets == 1
 
     c = _FakeDaemon("sensor.range: lockin_r_v = 9 V outside [0, 2] V")
-    with pytest.raises(DaemonError):                   # any other fault: reported at once
+    with pytest.raises(DaemonError):  # any other fault: reported at once
         _once_more_after_a_stall(c, lambda: (_ for _ in ()).throw(DaemonError("illegal_state", "x")))
     assert c.resets == 0
 
@@ -100,8 +105,9 @@ def test_the_demo_as_a_user_types_it(tmp_path):
     sine, prints the figures, stops the daemon and exits 0 (--json for the figures)."""
     import json
 
-    out = subprocess.run(["ssgmt", "demo", "--json"], capture_output=True, text=True, timeout=900,
-                         cwd=tmp_path)
+    out = subprocess.run(
+        ["ssgmt", "demo", "--json"], capture_output=True, text=True, timeout=900, cwd=tmp_path
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     rep = json.loads(out.stdout)
     assert rep["tracking_vs_laser"]["rrms_pct"] < 1.0

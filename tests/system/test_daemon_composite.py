@@ -12,8 +12,7 @@ import time
 import pytest
 
 from ssgmt_rt.service.client import Client, DaemonError
-from ssgmt_rt.cli.daemon import (ensure_sim_calibration, record_telemetry,
-                                      start_daemon_process, wait_ready)
+from ssgmt_rt.cli.daemon import ensure_sim_calibration, record_telemetry, start_daemon_process, wait_ready
 from ssgmt_rt.config import default_config_path, read_yaml
 from ssgmt_rt.control.params import load_models
 from ssgmt_rt.experiments.metrics import tracking_metrics
@@ -71,7 +70,7 @@ def test_tracks_a_sine_on_self_sensing_and_streams_every_tick(composite):
     d = rec["data"]
     win = d["t_s"] >= d["t_s"][0] + res["starts_at_s"] + 3.0
     m = tracking_metrics(d["desired_um"][win], d["reference_um"][win])
-    assert m["rms_um"] < 1.0, m                      # closed on self-sensing, scored on the laser
+    assert m["rms_um"] < 1.0, m  # closed on self-sensing, scored on the laser
     assert len(model["weights"]["g"]) == models.taps and len(model["weights"]["c"]) > 0
     c.stop()
     _wait(c, "armed")

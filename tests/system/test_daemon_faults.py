@@ -48,8 +48,15 @@ CASES = {
     "force_overload": ("force.overload", {"duration_s": 0.3}, 0),
     "stuck": ("sensor.stuck", {"duration_s": 0.3}, 60),
 }
-DEFAULT = ("nonfinite", "lockin_overload", "io_error", "over_temperature", "preload_lost",
-           "amp_fault", "stall")
+DEFAULT = (
+    "nonfinite",
+    "lockin_overload",
+    "io_error",
+    "over_temperature",
+    "preload_lost",
+    "amp_fault",
+    "stall",
+)
 
 
 @pytest.fixture(scope="module")
@@ -82,9 +89,15 @@ def to_idle(d: Running) -> None:
 DIVERGE = ("controller.diverged", {"growth": 1e6, "duration_s": 0.05}, 1)
 
 
-def run_case(d: Running, kind: str, request, *, case: tuple | None = None,
-             at_fault: Callable[[], str] | None = None,
-             after_reset: Callable[[], str] | None = None) -> dict:
+def run_case(
+    d: Running,
+    kind: str,
+    request,
+    *,
+    case: tuple | None = None,
+    at_fault: Callable[[], str] | None = None,
+    after_reset: Callable[[], str] | None = None,
+) -> dict:
     """Inject ``kind`` (``case``: its CASES entry, by default CASES[kind]) while running, assert and
     record what the user sees. ``at_fault()`` runs while the fault is latched (before any reset),
     ``after_reset()`` once the daemon is idle again; each may assert and returns a note for the
@@ -93,7 +106,7 @@ def run_case(d: Running, kind: str, request, *, case: tuple | None = None,
     c = d.client
     to_idle(d)
     c.arm()
-    if kind == "stuck":      # the stuck check needs a command that moves (a frozen R while it does)
+    if kind == "stuck":  # the stuck check needs a command that moves (a frozen R while it does)
         c.track({"kind": "sine", "amplitude_um": 5, "frequency_hz": 5, "offset_um": 45})
     else:
         c.setpoint(45)
@@ -102,7 +115,7 @@ def run_case(d: Running, kind: str, request, *, case: tuple | None = None,
     assert st0["state"] == "running"
     io_errors0 = st0["loop"]["io_errors"]
     with c.subscribe(["state", "event"]) as sub:
-        time.sleep(0.2)                                   # the subscription is joined
+        time.sleep(0.2)  # the subscription is joined
         res = c.call("debug_fault", fault={"kind": kind, **params}, timeout_s=10)
         inject = res["starts_at_tick"]
 
@@ -122,10 +135,10 @@ def run_case(d: Running, kind: str, request, *, case: tuple | None = None,
     cause = events[0]["cause"]
     assert fault_class(cause) == expected, cause
     # before the fault the tool was driven; from the latch on the command is the safe 0 A
-    before = (tick < inject)
+    before = tick < inject
     assert before.any() and np.all(states[before] == "running") and np.all(cur[before] > 0.2)
     fault_rows = np.flatnonzero(states == "fault")
-    latch_tick = int(tick[fault_rows[0]])              # the first tick whose row shows the fault
+    latch_tick = int(tick[fault_rows[0]])  # the first tick whose row shows the fault
     # ticks whose read failed have no telemetry row: the Loop made the rig safe (rig.safe()) and
     # latched the fault (on_fault) in that very tick
     missing = sorted(set(range(inject, latch_tick + 1)) - set(tick.tolist()))
@@ -164,16 +177,32 @@ def run_case(d: Running, kind: str, request, *, case: tuple | None = None,
     st = c.status()
     assert st["state"] == "idle" and st["fault"] is None and st["output_on"] is False
     reset_note = after_reset() if after_reset is not None else ""
-    obs = (f"+{latch_tick - inject}: fault latched and command 0 A in that tick"
-           + (f" (rig.safe() by the loop in each of the {len(missing)} failed reads)"
-              if missing else "")
-           + ("; amplifier off" if expected == "rig.stale" else
-              "; amplifier off, measured current 0 A 5 ticks later")
-           + f"; event/status: {cause}" + (f"; {fault_note}" if fault_note else "") + "; reset "
-           + ("refused while present, " if refused else "")
-           + "accepted after → idle" + (f"; {reset_note}" if reset_note else ""))
-    record("daemon fault", expected, nodeid(request), obs, kind=kind, inject_tick=inject,
-           latch_offset=latch_tick - inject, safe_offset=safe_tick - inject, cause=cause)
+    obs = (
+        f"+{latch_tick - inject}: fault latched and command 0 A in that tick"
+        + (f" (rig.safe() by the loop in each of the {len(missing)} failed reads)" if missing else "")
+        + (
+            "; amplifier off"
+            if expected == "rig.stale"
+            else "; amplifier off, measured current 0 A 5 ticks later"
+        )
+        + f"; event/status: {cause}"
+        + (f"; {fault_note}" if fault_note else "")
+        + "; reset "
+        + ("refused while present, " if refused else "")
+        + "accepted after → idle"
+        + (f"; {reset_note}" if reset_note else "")
+    )
+    record(
+        "daemon fault",
+        expected,
+        nodeid(request),
+        obs,
+        kind=kind,
+        inject_tick=inject,
+        latch_offset=latch_tick - inject,
+        safe_offset=safe_tick - inject,
+        cause=cause,
+    )
     return {"latch": latch_tick - inject, "safe": safe_tick - inject, "cause": cause}
 
 
@@ -189,6 +218,7 @@ def test_more_faults_in_the_daemon(daemon, kind, request):
 
 
 # -- controller.diverged: the composite controller's live weights -----------------------------------
+
 
 def next_weights(d: Running, timeout_s: float = 5.0) -> dict:
     """The first ``model`` telemetry message after this call (taken after anything the loop has
@@ -216,7 +246,7 @@ def composite_daemon(tmp_path_factory):
     save_models(tiny_models(), models)
     # the composite controller (no controller_factory) on the file; weights published at 20 Hz
     d = Running(tmp, models=str(models), controller_factory="", model_hz=20.0)
-    d.calibrated_weights = next_weights(d)          # idle, never run: the calibration's start
+    d.calibrated_weights = next_weights(d)  # idle, never run: the calibration's start
     yield d
     d.stop()
 
@@ -228,12 +258,12 @@ def test_controller_diverged_in_the_daemon_with_live_weights(composite_daemon, r
     c = d.client
     start = d.calibrated_weights
     assert c.status()["models"]["source"] == "config"
-    limit = FaultConfig().max_weight_norm            # the daemon's faults section is the default
+    limit = FaultConfig().max_weight_norm  # the daemon's faults section is the default
     assert weight_norm(start) < limit
     seen = {}
 
     def at_fault() -> str:
-        w = next_weights(d)                          # latched: the bad weights are still there
+        w = next_weights(d)  # latched: the bad weights are still there
         seen["norm"] = weight_norm(w)
         assert seen["norm"] > limit
         assert c.status()["state"] == "fault"
@@ -246,7 +276,7 @@ def test_controller_diverged_in_the_daemon_with_live_weights(composite_daemon, r
             assert np.array_equal(w[k], start[k]), k
         time.sleep(0.3)
         st = c.status()
-        assert st["state"] == "idle" and not st["output_on"]      # no motion by itself
+        assert st["state"] == "idle" and not st["output_on"]  # no motion by itself
         # the controller put back in charge by `arm` is the restored one: it runs, no new fault
         c.arm()
         c.setpoint(45)
@@ -256,20 +286,20 @@ def test_controller_diverged_in_the_daemon_with_live_weights(composite_daemon, r
         assert weight_norm(next_weights(d)) < limit
         c.disarm()
         d.wait_state("idle")
-        return ("reset_state restored the calibration's weights exactly; re-armed, it runs with "
-                "no fault")
+        return "reset_state restored the calibration's weights exactly; re-armed, it runs with no fault"
 
-    out = run_case(d, "controller_diverge", request, case=DIVERGE, at_fault=at_fault,
-                   after_reset=after_reset)
+    out = run_case(d, "controller_diverge", request, case=DIVERGE, at_fault=at_fault, after_reset=after_reset)
     assert out["latch"] == 1 and out["safe"] == 1
 
 
 def test_debug_fault_is_refused_with_bad_entries_and_unless_enabled(daemon, tmp_path):
     c = daemon.client
-    for fault, needle in (({"kind": "meteor"}, "fault.kind: unknown fault 'meteor'"),
-                          ({"kind": "nonfinite", "field": "x"}, "fault.field: must be one of"),
-                          ({"kind": "nonfinite", "t_s": 3}, "give delay_s"),
-                          ({"kind": "stall", "stall_s": math.inf}, "must be finite")):
+    for fault, needle in (
+        ({"kind": "meteor"}, "fault.kind: unknown fault 'meteor'"),
+        ({"kind": "nonfinite", "field": "x"}, "fault.field: must be one of"),
+        ({"kind": "nonfinite", "t_s": 3}, "give delay_s"),
+        ({"kind": "stall", "stall_s": math.inf}, "must be finite"),
+    ):
         with pytest.raises(DaemonError) as ei:
             c.call("debug_fault", fault=fault)
         assert ei.value.code == "bad_argument" and needle in ei.value.message, ei.value.message
@@ -279,8 +309,9 @@ def test_debug_fault_is_refused_with_bad_entries_and_unless_enabled(daemon, tmp_
     from ssgmt_rt.service.protocol import encode_request, unpackb
     from standins_loop import FirstOrderRig, StandinController
 
-    d = Daemon({"daemon": {"runtime_dir": str(tmp_path)}}, rig=FirstOrderRig(),
-               controller=StandinController())
+    d = Daemon(
+        {"daemon": {"runtime_dir": str(tmp_path)}}, rig=FirstOrderRig(), controller=StandinController()
+    )
     assert d.debug_rig is None and isinstance(d.rig, FirstOrderRig)
     msg = unpackb(d.handle([b"", encode_request("debug_fault", {"fault": {"kind": "stall"}}, 1)])[-1])
     assert msg["error"]["code"] == "not_supported" and "allow_debug" in msg["error"]["message"]
@@ -311,11 +342,21 @@ def test_the_fault_monitor_checks_the_controller_that_load_models_swapped_in():
 
     sup = Supervisor(Ctrl([1.0, 0.5]), period_s=1e-3)
     tick = monitored_tick(sup, FaultMonitor(period_s=1e-3))
-    s = Sample(t_s=0.0, seq=1, lockin_x_v=0.1, lockin_y_v=0.2, lockin_r_v=0.25, lockin_theta_rad=1.0,
-               current_a=0.0, temperature_c=22.0, force_n=700.0, flags=Flag.AMP_DISABLED)
+    s = Sample(
+        t_s=0.0,
+        seq=1,
+        lockin_x_v=0.1,
+        lockin_y_v=0.2,
+        lockin_r_v=0.25,
+        lockin_theta_rad=1.0,
+        current_a=0.0,
+        temperature_c=22.0,
+        force_n=700.0,
+        flags=Flag.AMP_DISABLED,
+    )
     tick(s, 0.0)
     assert sup.state == "idle"
-    sup.load_models(Ctrl([1e6, 0.0]))                  # idle: the swap is allowed
+    sup.load_models(Ctrl([1e6, 0.0]))  # idle: the swap is allowed
     s.seq = 2
     tick(s, 1e-3)
     assert sup.state == "fault" and sup.fault_cause.startswith("controller.diverged: ")
@@ -341,7 +382,7 @@ def test_a_second_controller_injection_replaces_a_finished_wrapper_instead_of_st
     rig.inject(entry, tick=0, supervisor=Sup)
     first = Sup.controller
     assert isinstance(first, FaultInjectingController) and first.wrapped is base
-    rig.inject(entry, tick=20, supervisor=Sup)              # the first entry (0-50 ms) still plays
+    rig.inject(entry, tick=20, supervisor=Sup)  # the first entry (0-50 ms) still plays
     assert Sup.controller.wrapped is first
-    rig.inject(entry, tick=200, supervisor=Sup)             # both over: one wrapper around the base
+    rig.inject(entry, tick=200, supervisor=Sup)  # both over: one wrapper around the base
     assert isinstance(Sup.controller, FaultInjectingController) and Sup.controller.wrapped is base

@@ -46,7 +46,7 @@ def lab_config(tmp, udp_port: int, local_port: int) -> dict:
     from fakes import lab_fakes_config
 
     rig = lab_fakes_config(udp_port=udp_port)
-    rig["host_paced"] = False                      # a real-time target: its watchdog counts time
+    rig["host_paced"] = False  # a real-time target: its watchdog counts time
     rig["crio"]["udp"].update(watchdog_ms=WATCHDOG_MS, local_port=local_port, timeout_s=0.05)
     cfg = sim_config(tmp)
     cfg["rig"] = rig
@@ -88,8 +88,9 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
     from fakes import LAB_FAKES_CONFIG, start_crio_server
 
     trip_log = tmp_path / "trips.jsonl"
-    with start_crio_server(LAB_FAKES_CONFIG, "--trip-log", str(trip_log), physics="linear",
-                           idle_exit_s=30) as port:
+    with start_crio_server(
+        LAB_FAKES_CONFIG, "--trip-log", str(trip_log), physics="linear", idle_exit_s=30
+    ) as port:
         local = free_port()
         cfg = lab_config(tmp_path, port, local)
         d = Running(tmp_path, config=cfg)
@@ -104,9 +105,9 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
             row = last_row(c)
             driven_a = float(row["current_meas_a"])
             assert driven_a > 0.3 and not int(row["flags"]) & int(Flag.WATCHDOG_TRIPPED)
-            trips_before = len(read_trips(trip_log))       # e.g. a slow start, before arm re-armed
+            trips_before = len(read_trips(trip_log))  # e.g. a slow start, before arm re-armed
             t_before_kill = time.monotonic()
-            d.proc.kill()                                  # SIGKILL: no ramp, no goodbye frame
+            d.proc.kill()  # SIGKILL: no ramp, no goodbye frame
             t_kill = time.monotonic()
             d.proc.wait(10)
             assert d.proc.returncode == -signal.SIGKILL
@@ -125,13 +126,13 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
         assert WATCHDOG_MS < gap_ms <= WATCHDOG_MS + TRIP_TOLERANCE_MS, trip
         assert (trip["t_trip_s"] - t_before_kill) * 1e3 <= WATCHDOG_MS + TRIP_TOLERANCE_MS
         ao_before_v = trip["ao_before_v"][0]
-        assert ao_before_v > 0.3 and trip["ao_after_v"][0] == 0.0   # driving (1 V/A) → safe 0 V
-        f = probe(local, port, fr.CMD_ENABLE)              # ENABLE without REARM
+        assert ao_before_v > 0.3 and trip["ao_after_v"][0] == 0.0  # driving (1 V/A) → safe 0 V
+        f = probe(local, port, fr.CMD_ENABLE)  # ENABLE without REARM
         dt_ms = (time.monotonic() - t_kill) * 1e3
         assert f.status & fr.ST_WATCHDOG_TRIPPED and not f.status & fr.ST_OUTPUT_LIVE
-        assert f.ao_v[0] == 0.0                            # AO 0 = the drive, at its safe 0 V
+        assert f.ao_v[0] == 0.0  # AO 0 = the drive, at its safe 0 V
         f2 = probe(local, port, fr.CMD_ENABLE)
-        assert f2.status & fr.ST_WATCHDOG_TRIPPED and f2.ao_v[0] == 0.0   # latched until REARM
+        assert f2.status & fr.ST_WATCHDOG_TRIPPED and f2.ao_v[0] == 0.0  # latched until REARM
 
         # restart on the same target: idle, output off, no fault; arming re-arms the target
         d = Running(tmp_path, config=cfg)
@@ -140,11 +141,11 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
             st = c.status()
             assert st["state"] == "idle" and not st["output_on"] and st["fault"] is None
             time.sleep(0.3)
-            assert c.status()["state"] == "idle"                     # never back into motion
+            assert c.status()["state"] == "idle"  # never back into motion
             # the fake's plant advances per frame: its current, frozen at the kill, decays over the
             # first frames of the new daemon (not asserted on the first rows, ~300 frames later)
             row = last_row(c)
-            assert int(row["flags"]) & int(Flag.WATCHDOG_TRIPPED)    # still tripped, output safe
+            assert int(row["flags"]) & int(Flag.WATCHDOG_TRIPPED)  # still tripped, output safe
             assert abs(float(row["current_meas_a"])) < 0.01
             c.arm()
             time.sleep(0.3)
@@ -152,23 +153,34 @@ def test_sigkill_the_targets_watchdog_makes_the_output_safe_and_restart_is_idle(
             assert st["state"] == "armed" and st["fault"] is None
             row = last_row(c)
             assert not int(row["flags"]) & int(Flag.WATCHDOG_TRIPPED)
-            assert float(row["current_meas_a"]) > 0.5                # live again (bias 1.2 A)
+            assert float(row["current_meas_a"]) > 0.5  # live again (bias 1.2 A)
             c.disarm()
             d.wait_state("idle")
         finally:
             assert d.stop() == 0
-    record("process", "SIGKILL", nodeid(request),
-           f"driving {driven_a:.2f} A; killed; the fake target's own timer tripped {gap_ms:.1f} ms "
-           f"after the daemon's last frame (watchdog {WATCHDOG_MS} ms, asserted <= "
-           f"{WATCHDOG_MS + TRIP_TOLERANCE_MS:g} ms), drive AO {ao_before_v:.2f} V -> 0 V; a frame "
-           f"{dt_ms:.0f} ms after the kill finds WATCHDOG_TRIPPED, OUTPUT_LIVE clear, drive AO 0 V, "
-           f"and it stays so on ENABLE without REARM",
-           trip_gap_ms=gap_ms, watchdog_ms=WATCHDOG_MS, tolerance_ms=TRIP_TOLERANCE_MS)
-    record("process", "restart after SIGKILL", nodeid(request),
-           "idle, output off, no fault, target still tripped (safe) until `arm` re-arms it")
+    record(
+        "process",
+        "SIGKILL",
+        nodeid(request),
+        f"driving {driven_a:.2f} A; killed; the fake target's own timer tripped {gap_ms:.1f} ms "
+        f"after the daemon's last frame (watchdog {WATCHDOG_MS} ms, asserted <= "
+        f"{WATCHDOG_MS + TRIP_TOLERANCE_MS:g} ms), drive AO {ao_before_v:.2f} V -> 0 V; a frame "
+        f"{dt_ms:.0f} ms after the kill finds WATCHDOG_TRIPPED, OUTPUT_LIVE clear, drive AO 0 V, "
+        f"and it stays so on ENABLE without REARM",
+        trip_gap_ms=gap_ms,
+        watchdog_ms=WATCHDOG_MS,
+        tolerance_ms=TRIP_TOLERANCE_MS,
+    )
+    record(
+        "process",
+        "restart after SIGKILL",
+        nodeid(request),
+        "idle, output off, no fault, target still tripped (safe) until `arm` re-arms it",
+    )
 
 
 # -- restart with saved models --------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def models_file(tmp_path_factory):
@@ -186,7 +198,8 @@ def composite_config(tmp, models_file) -> dict:
 
 
 def test_restart_is_idle_and_reloads_the_saved_models_and_a_corrupt_file_is_refused(
-        tmp_path, models_file, request):
+    tmp_path, models_file, request
+):
     from ssgmt_rt.control.params import load_models
     from ssgmt_rt.service.models import file_sha256
 
@@ -195,7 +208,7 @@ def test_restart_is_idle_and_reloads_the_saved_models_and_a_corrupt_file_is_refu
     try:
         st = d.client.status()
         assert st["models"]["source"] == "config" and st["models"]["path"] == str(models_file)
-        r = d.cli("save-models", "--json")                     # as typed: the default file
+        r = d.cli("save-models", "--json")  # as typed: the default file
         saved = tmp_path / "state" / "models.npz"
         assert str(saved) in r.stdout and saved.exists()
         sha = file_sha256(saved)
@@ -207,7 +220,7 @@ def test_restart_is_idle_and_reloads_the_saved_models_and_a_corrupt_file_is_refu
         d.proc.wait(10)
     finally:
         d.stop()
-    d = Running(tmp_path, config=cfg)                           # stale socket files: no matter
+    d = Running(tmp_path, config=cfg)  # stale socket files: no matter
     try:
         st = d.client.status()
         assert st["state"] == "idle" and not st["output_on"] and st["fault"] is None
@@ -226,20 +239,31 @@ def test_restart_is_idle_and_reloads_the_saved_models_and_a_corrupt_file_is_refu
     load_msg = ei.value.message
     # the saved file corrupted: the daemon refuses to start, naming the file and what to do
     saved.write_bytes(bad.read_bytes())
-    r = run_cli("run", "--config", str(tmp_path / "daemon.yaml"), check=False, subprocess_=True,
-                env=env())
+    r = run_cli("run", "--config", str(tmp_path / "daemon.yaml"), check=False, subprocess_=True, env=env())
     assert r.returncode == 2, r.stderr
     assert f"daemon.state_dir: {saved}: the saved models are refused" in r.stderr
-    assert ("checksum mismatch" in r.stderr or "not a readable parameter file" in r.stderr)
+    assert "checksum mismatch" in r.stderr or "not a readable parameter file" in r.stderr
     assert "Move the file away" in r.stderr
-    record("process", "restart", nodeid(request),
-           "after save-models and SIGKILL: starts idle, output off, no fault, with the saved models "
-           "(same SHA-256)")
-    short = (r.stderr.strip().splitlines()[-1].replace(str(tmp_path), "<tmp>")
-             .replace(str(models_file.parent), "<models>"))
-    record("process", "corrupt saved models", nodeid(request),
-           f"start refused, exit 2: `{short}`; load_models replies "
-           f"`bad_argument: {load_msg.replace(str(tmp_path), '<tmp>')}`")
+    record(
+        "process",
+        "restart",
+        nodeid(request),
+        "after save-models and SIGKILL: starts idle, output off, no fault, with the saved models "
+        "(same SHA-256)",
+    )
+    short = (
+        r.stderr.strip()
+        .splitlines()[-1]
+        .replace(str(tmp_path), "<tmp>")
+        .replace(str(models_file.parent), "<models>")
+    )
+    record(
+        "process",
+        "corrupt saved models",
+        nodeid(request),
+        f"start refused, exit 2: `{short}`; load_models replies "
+        f"`bad_argument: {load_msg.replace(str(tmp_path), '<tmp>')}`",
+    )
 
 
 def test_saved_models_of_another_calibration_are_not_used(tmp_path, models_file):
@@ -251,8 +275,7 @@ def test_saved_models_of_another_calibration_are_not_used(tmp_path, models_file)
     save_models(dataclasses.replace(m, provenance={**m.provenance, "note": "another"}), other)
     (tmp_path / "state").mkdir()
     saved = tmp_path / "state" / "models.npz"
-    save_models(dataclasses.replace(m, provenance={"saved_by_daemon": {"based_on_sha256": "0" * 64}}),
-                saved)
+    save_models(dataclasses.replace(m, provenance={"saved_by_daemon": {"based_on_sha256": "0" * 64}}), saved)
     d = Running(tmp_path, config=composite_config(tmp_path, other))
     try:
         st = d.client.status()
@@ -263,6 +286,7 @@ def test_saved_models_of_another_calibration_are_not_used(tmp_path, models_file)
 
 
 # -- clients and subscribers that misbehave, floods -----------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
@@ -326,12 +350,17 @@ def test_misbehaving_clients_and_subscribers_and_floods_do_not_disturb_the_loop(
 
     # 1. clients that die mid-request (a killed process with requests in flight)
     for _ in range(3):
-        p = subprocess.run([sys.executable, "-c", CHILD, "request", c.command_endpoint], env=env(),
-                           timeout=30)
+        p = subprocess.run(
+            [sys.executable, "-c", CHILD, "request", c.command_endpoint], env=env(), timeout=30
+        )
         assert p.returncode == -9
     # 2. subscribers: one killed while subscribed, one that stalls (never reads) with a tiny HWM
-    child = subprocess.Popen([sys.executable, "-c", CHILD, "subscribe", c.telemetry_endpoint],
-                             env=env(), stdout=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD, "subscribe", c.telemetry_endpoint],
+        env=env(),
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert child.stdout.readline().strip() == "subscribed"
     ctx = zmq.Context()
     stalled = ctx.socket(zmq.SUB)
@@ -339,10 +368,20 @@ def test_misbehaving_clients_and_subscribers_and_floods_do_not_disturb_the_loop(
     stalled.setsockopt(zmq.SUBSCRIBE, b"")
     stalled.connect(c.telemetry_endpoint)
     # 3. a flood: 4 clients pipelining 500 requests each (status, ping, invalid, setpoints)
-    payloads = [msgpack.packb({"v": 1, "id": i, "cmd": cmd, "args": args})
-                for i, (cmd, args) in enumerate([("status", {}), ("ping", {}), ("get_params", {}),
-                                                 ("fly", {}), ("setpoint", {"um": "x"}),
-                                                 ("setpoint", {"um": 45.0})] * 84)][:500]
+    payloads = [
+        msgpack.packb({"v": 1, "id": i, "cmd": cmd, "args": args})
+        for i, (cmd, args) in enumerate(
+            [
+                ("status", {}),
+                ("ping", {}),
+                ("get_params", {}),
+                ("fly", {}),
+                ("setpoint", {"um": "x"}),
+                ("setpoint", {"um": 45.0}),
+            ]
+            * 84
+        )
+    ][:500]
     replies = []
 
     def flood():
@@ -363,11 +402,11 @@ def test_misbehaving_clients_and_subscribers_and_floods_do_not_disturb_the_loop(
     for t in flooders:
         t.join(60)
     child.wait(10)
-    time.sleep(1.0)                                   # the stalled subscriber falls far behind
+    time.sleep(1.0)  # the stalled subscriber falls far behind
     from ssgmt_rt.service.protocol import decode_frame
 
     stalled_got, stalled_gaps, last = 0, 0, None
-    while not stalled_gaps and stalled_got < 5000 and stalled.poll(20):   # until its first gap
+    while not stalled_gaps and stalled_got < 5000 and stalled.poll(20):  # until its first gap
         m = decode_frame(stalled.recv_multipart())
         stalled_got += 1
         if m["topic"] == "state":
@@ -379,11 +418,11 @@ def test_misbehaving_clients_and_subscribers_and_floods_do_not_disturb_the_loop(
     st = c.status()
     sub = keeper.finish()
     tel = st["telemetry"]
-    assert replies == [500] * 4                       # every request of the flood answered
+    assert replies == [500] * 4  # every request of the flood answered
     assert st["state"] == "running" and st["fault"] is None and st["loop"]["running"]
-    assert tel["ticks_dropped"] == tel0["ticks_dropped"]     # the loop never waited for telemetry
-    assert sub.lost_ticks == 0 and sub.gaps == 0 and keeper.ticks > 1000   # the keeper lost nothing
-    assert stalled_gaps >= 1                          # the staller was cut off at its HWM, alone
+    assert tel["ticks_dropped"] == tel0["ticks_dropped"]  # the loop never waited for telemetry
+    assert sub.lost_ticks == 0 and sub.gaps == 0 and keeper.ticks > 1000  # the keeper lost nothing
+    assert stalled_gaps >= 1  # the staller was cut off at its HWM, alone
     assert st["daemon"]["requests"] - st0["daemon"]["requests"] >= 4 * 500 + 3 * 50
     ticks = st["loop"]["ticks"] - st0["loop"]["ticks"]
     misses = st["loop"]["overruns"] - st0["loop"]["overruns"]
@@ -391,14 +430,28 @@ def test_misbehaving_clients_and_subscribers_and_floods_do_not_disturb_the_loop(
     daemon.wait_state("armed")
     c.disarm()
     daemon.wait_state("idle")
-    obs = (f"state running, no fault; ticks_dropped +0; a keeping-up subscriber lost 0 of "
-           f"{keeper.ticks} ticks; all 2000 flood requests answered ({misses} overruns in "
-           f"{ticks} ticks meanwhile, a loaded shared machine: not asserted)")
-    record("process", "client dies mid-request", nodeid(request),
-           "3 killed processes with 50 requests in flight each: " + obs)
-    record("process", "subscriber vanishes or stalls", nodeid(request),
-           f"one killed while subscribed, one not reading for seconds (cut off at the HWM: a gap "
-           f"after {stalled_got} messages when it read again): " + obs)
-    record("process", "flood of commands", nodeid(request),
-           "4 clients x 500 pipelined requests (status, ping, get_params, unknown, wrong type, "
-           "setpoint): " + obs)
+    obs = (
+        f"state running, no fault; ticks_dropped +0; a keeping-up subscriber lost 0 of "
+        f"{keeper.ticks} ticks; all 2000 flood requests answered ({misses} overruns in "
+        f"{ticks} ticks meanwhile, a loaded shared machine: not asserted)"
+    )
+    record(
+        "process",
+        "client dies mid-request",
+        nodeid(request),
+        "3 killed processes with 50 requests in flight each: " + obs,
+    )
+    record(
+        "process",
+        "subscriber vanishes or stalls",
+        nodeid(request),
+        f"one killed while subscribed, one not reading for seconds (cut off at the HWM: a gap "
+        f"after {stalled_got} messages when it read again): " + obs,
+    )
+    record(
+        "process",
+        "flood of commands",
+        nodeid(request),
+        "4 clients x 500 pipelined requests (status, ping, get_params, unknown, wrong type, "
+        "setpoint): " + obs,
+    )

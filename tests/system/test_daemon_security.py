@@ -40,23 +40,35 @@ def tcp_daemon(tmp_path_factory):
 
 def test_an_observer_reads_but_cannot_command(tcp_daemon, request):
     d = tcp_daemon
-    bob = Client(d.client.command_endpoint, d.client.telemetry_endpoint, timeout_s=5,
-                 curve=load_client_keys(d.keys, "bob"))
+    bob = Client(
+        d.client.command_endpoint,
+        d.client.telemetry_endpoint,
+        timeout_s=5,
+        curve=load_client_keys(d.keys, "bob"),
+    )
     try:
         st = bob.status()
         assert st["state"] == "idle" and st["security"]["curve"] is True
         assert bob.ping()["pong"] is True and "supervisor" in bob.get_params()
         applied0 = st["supervisor"]["commands_applied"]
-        for cmd, args in (("arm", {}), ("setpoint", {"um": 40}), ("shutdown", {}),
-                          ("set_params", {"params": {"ki_a_per_um_s": 0.1}}), ("debug_stall", {"seconds": 1})):
+        for cmd, args in (
+            ("arm", {}),
+            ("setpoint", {"um": 40}),
+            ("shutdown", {}),
+            ("set_params", {"params": {"ki_a_per_um_s": 0.1}}),
+            ("debug_stall", {"seconds": 1}),
+        ):
             with pytest.raises(DaemonError) as ei:
                 bob.call(cmd, **args)
             assert ei.value.code == "forbidden", ei.value
-            assert f"{cmd}: needs the operator role; this client (observer:bob) is an observer" in ei.value.message
+            assert (
+                f"{cmd}: needs the operator role; this client (observer:bob) is an observer"
+                in ei.value.message
+            )
         st = bob.status()
         assert st["state"] == "idle" and st["supervisor"]["commands_applied"] == applied0
         assert st["daemon"]["requests_forbidden"] >= 5 and st["daemon"]["pid"] == d.proc.pid
-        with bob.subscribe(["state"]) as sub:                  # telemetry is an observer's right
+        with bob.subscribe(["state"]) as sub:  # telemetry is an observer's right
             m = sub.next(5.0)
             assert m is not None and m["topic"] == "state" and m["n"] > 0
         # the CLI as typed, with the observer's key file: status works, arm is refused (exit 2)
@@ -73,17 +85,25 @@ def test_an_observer_reads_but_cannot_command(tcp_daemon, request):
         d.wait_state("idle")
     finally:
         bob.close()
-    record("access", "observer key sends a command", nodeid(request),
-           "reply `forbidden` naming the role; commands_applied unchanged, state idle; status, "
-           "ping, get_params and telemetry served; the operator's key arms")
+    record(
+        "access",
+        "observer key sends a command",
+        nodeid(request),
+        "reply `forbidden` naming the role; commands_applied unchanged, state idle; status, "
+        "ping, get_params and telemetry served; the operator's key arms",
+    )
 
 
 def test_an_unknown_key_gets_nothing(tcp_daemon, request):
     d = tcp_daemon
     server_pub = load_client_keys(d.keys, "alice").server_public
     pub, sec = zmq.curve_keypair()
-    stranger = Client(d.client.command_endpoint, d.client.telemetry_endpoint, timeout_s=1.0,
-                      curve=ClientKeys(pub, sec, server_pub))
+    stranger = Client(
+        d.client.command_endpoint,
+        d.client.telemetry_endpoint,
+        timeout_s=1.0,
+        curve=ClientKeys(pub, sec, server_pub),
+    )
     plain = Client(d.client.command_endpoint, d.client.telemetry_endpoint, timeout_s=0.5)
     try:
         st0 = d.client.status()
@@ -94,16 +114,20 @@ def test_an_unknown_key_gets_nothing(tcp_daemon, request):
         with pytest.raises(DaemonUnavailable):
             stranger.arm()
         with stranger.subscribe(["state", "event", "stats"]) as sub:
-            assert sub.next(1.0) is None                         # not even telemetry
+            assert sub.next(1.0) is None  # not even telemetry
         st = d.client.status()
         assert st["state"] == "idle" and st["security"]["denied"] > denied0
-        assert st["daemon"]["requests"] == served0 + 1           # none of theirs reached the handler
+        assert st["daemon"]["requests"] == served0 + 1  # none of theirs reached the handler
     finally:
         stranger.close()
         plain.close()
-    record("access", "unknown CurveZMQ key / no CURVE at all", nodeid(request),
-           f"no reply and no telemetry (ZAP refused {st['security']['denied'] - denied0} handshakes); "
-           "state idle")
+    record(
+        "access",
+        "unknown CurveZMQ key / no CURVE at all",
+        nodeid(request),
+        f"no reply and no telemetry (ZAP refused {st['security']['denied'] - denied0} handshakes); "
+        "state idle",
+    )
 
 
 def test_tcp_without_keys_is_refused_at_start(tmp_path, request):
@@ -114,30 +138,43 @@ def test_tcp_without_keys_is_refused_at_start(tmp_path, request):
     path.write_text(yaml.safe_dump(cfg))
     from daemon_harness import env
 
-    r = run_cli("run", "--config", str(path), check=False, subprocess_=True,
-                env=env({"SSGMT_KEYS_DIR": str(tmp_path / "no-keys-here")}))
+    r = run_cli(
+        "run",
+        "--config",
+        str(path),
+        check=False,
+        subprocess_=True,
+        env=env({"SSGMT_KEYS_DIR": str(tmp_path / "no-keys-here")}),
+    )
     assert r.returncode == 2
     assert "daemon.command_endpoint: tcp://127.0.0.1:" in r.stderr and "TCP needs CurveZMQ keys" in r.stderr
     first = next(ln for ln in r.stderr.splitlines() if "error:" in ln).replace(str(tmp_path), "<tmp>")
-    assert not (tmp_path / "run" / "telemetry.sock").exists()       # nothing was bound
+    assert not (tmp_path / "run" / "telemetry.sock").exists()  # nothing was bound
     cfg["security"] = {"keys_dir": str(tmp_path / "nokeys")}
     path.write_text(yaml.safe_dump(cfg))
     r = run_cli("run", "--config", str(path), check=False)
     assert r.returncode == 2 and "security.keys_dir: " in r.stderr and "no such key directory" in r.stderr
     line = next(ln for ln in r.stderr.splitlines() if "error:" in ln).replace(str(tmp_path), "<tmp>")
-    record("access", "TCP endpoint without keys", nodeid(request),
-           f"`ssgmt run` exits 2: `{first}`; with a keys_dir that does not exist: `{line}`")
+    record(
+        "access",
+        "TCP endpoint without keys",
+        nodeid(request),
+        f"`ssgmt run` exits 2: `{first}`; with a keys_dir that does not exist: `{line}`",
+    )
 
 
 def test_insecure_tcp_starts_with_a_warning_and_ipc_sockets_are_private(tmp_path, request):
     run = tmp_path / "run"
-    run.mkdir(mode=0o750)                       # as systemd's RuntimeDirectoryMode=0750 makes it
+    run.mkdir(mode=0o750)  # as systemd's RuntimeDirectoryMode=0750 makes it
     os.chmod(run, 0o750)
     cmd = f"tcp://127.0.0.1:{free_port()}"
     cfg = sim_config(tmp_path, command_endpoint=cmd, telemetry_endpoint=f"ipc://{run}/telemetry.sock")
     cfg["security"] = {"insecure": True}
-    d = Running(tmp_path, config=cfg,
-                client_factory=lambda c: Client(cmd, f"ipc://{run}/telemetry.sock", timeout_s=10))
+    d = Running(
+        tmp_path,
+        config=cfg,
+        client_factory=lambda c: Client(cmd, f"ipc://{run}/telemetry.sock", timeout_s=10),
+    )
     try:
         st = d.client.status()
         w = st["security"]["warnings"]
@@ -148,8 +185,12 @@ def test_insecure_tcp_starts_with_a_warning_and_ipc_sockets_are_private(tmp_path
         assert mode(run / "telemetry.sock") == 0o660 and mode(run) == 0o750
     finally:
         d.stop()
-    record("access", "TCP with `security.insecure: true`", nodeid(request),
-           "starts; the warning is logged and shown in status (security.warnings, loop.warnings)")
+    record(
+        "access",
+        "TCP with `security.insecure: true`",
+        nodeid(request),
+        "starts; the warning is logged and shown in status (security.warnings, loop.warnings)",
+    )
 
 
 def test_default_ipc_sockets_are_0600_in_a_0700_runtime_dir(tmp_path, request):
@@ -162,6 +203,10 @@ def test_default_ipc_sockets_are_0600_in_a_0700_runtime_dir(tmp_path, request):
         assert d.client.status()["security"]["curve"] is False
     finally:
         d.stop()
-    record("access", "IPC endpoints (the default)", nodeid(request),
-           "runtime dir created 0700, command.sock and telemetry.sock 0600 (0660 in a 0750 "
-           "service dir: test_insecure_tcp_starts_with_a_warning_and_ipc_sockets_are_private)")
+    record(
+        "access",
+        "IPC endpoints (the default)",
+        nodeid(request),
+        "runtime dir created 0700, command.sock and telemetry.sock 0600 (0660 in a 0750 "
+        "service dir: test_insecure_tcp_starts_with_a_warning_and_ipc_sockets_are_private)",
+    )

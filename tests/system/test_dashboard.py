@@ -43,11 +43,13 @@ def dashboard(tmp: Path, config: dict | None = None, **section):
 
 def run(dash, fn, timeout_s: float = 60.0):
     """``fn(client, origin)`` against ``dash`` served on 127.0.0.1."""
+
     async def main():
         server = TestServer(dash.app, host="127.0.0.1")
         async with TestClient(server) as client:
             origin = f"http://127.0.0.1:{server.port}"
             return await asyncio.wait_for(fn(client, origin), timeout_s)
+
     return asyncio.run(main())
 
 
@@ -114,7 +116,7 @@ def test_envelope_gives_min_max_per_bucket_holds_the_open_one_and_marks_holes():
     tick = np.arange(25)
     a = np.sin(tick * 0.7) * tick
     out = env.push(tick * 1e-3, {"a": a, "b": np.full(25, np.nan)})
-    assert out["t_s"] == pytest.approx([0.0, 0.01])               # 20..24: still open
+    assert out["t_s"] == pytest.approx([0.0, 0.01])  # 20..24: still open
     assert out["min"]["a"] == pytest.approx([a[:10].min(), a[10:20].min()])
     assert out["max"]["a"] == pytest.approx([a[:10].max(), a[10:20].max()])
     assert out["min"]["b"] == [None, None] and out["max"]["b"] == [None, None]
@@ -133,17 +135,33 @@ def test_envelope_gives_min_max_per_bucket_holds_the_open_one_and_marks_holes():
 def _frame(tick0: int, n: int, seq: int, dropped: int = 0) -> dict:
     tick = np.arange(tick0, tick0 + n)
     t = tick * 1e-3
-    cols = {"tick": tick, "t_s": t, "state": np.full(n, 2, np.uint8), "mode": np.full(n, 2, np.uint8),
-            "late_us": np.full(n, 50.0, np.float32), "compute_us": np.full(n, 120.0, np.float32)}
+    cols = {
+        "tick": tick,
+        "t_s": t,
+        "state": np.full(n, 2, np.uint8),
+        "mode": np.full(n, 2, np.uint8),
+        "late_us": np.full(n, 50.0, np.float32),
+        "compute_us": np.full(n, 120.0, np.float32),
+    }
     for c in TRACES:
         cols.setdefault(c, np.sin(2 * np.pi * 3 * t) * 20 + 40)
-    return {"topic": "state", "seq": seq, "tick0": tick0, "n": n, "t_s": float(t[-1]),
-            "t_wall0": 1e9 + tick0 * 1e-3, "dropped_ticks": dropped, "cols": cols,
-            "enums": {"state": ["idle", "armed", "running", "experiment", "fault", "off"],
-                      "mode": ["open_loop", "feedforward", "hybrid", "hybrid_feedback"]}}
+    return {
+        "topic": "state",
+        "seq": seq,
+        "tick0": tick0,
+        "n": n,
+        "t_s": float(t[-1]),
+        "t_wall0": 1e9 + tick0 * 1e-3,
+        "dropped_ticks": dropped,
+        "cols": cols,
+        "enums": {
+            "state": ["idle", "armed", "running", "experiment", "fault", "off"],
+            "mode": ["open_loop", "feedforward", "hybrid", "hybrid_feedback"],
+        },
+    }
 
 
-class _Counted:      # what a Subscription counted (ssgmt_rt.service.client.Subscription)
+class _Counted:  # what a Subscription counted (ssgmt_rt.service.client.Subscription)
     gaps, lost, lost_ticks = 1, 3, 6
 
 
@@ -151,9 +169,9 @@ def test_feed_sends_a_browser_few_points_per_second_yet_keeps_the_extremes():
     feed = Feed(lambda: None, bucket_s=0.01, history_s=60)
     values = {c: 0 for c in TRACES}
     ups = []
-    for i in range(1000):                            # 2 s at 1 kHz in 2 ms frames
+    for i in range(1000):  # 2 s at 1 kHz in 2 ms frames
         feed.ingest(_frame(2 * i, 2, i, dropped=4), _Counted())
-        if i % 20 == 19:                             # 25 updates a second
+        if i % 20 == 19:  # 25 updates a second
             ups.append(feed.take_update())
     for u in ups:
         for c in TRACES:
@@ -163,15 +181,24 @@ def test_feed_sends_a_browser_few_points_per_second_yet_keeps_the_extremes():
     assert all(v <= 2 * 2 / 0.01 for v in values.values()), values
     assert all(v >= 2 * 2 / 0.01 - 4 for v in values.values()), values
     raw = np.sin(2 * np.pi * 3 * np.arange(2000) * 1e-3) * 20 + 40
-    top = max(max(x for x in u["buckets"]["max"]["sensed_um"] if x is not None) for u in ups if "buckets" in u)
-    low = min(min(x for x in u["buckets"]["min"]["sensed_um"] if x is not None) for u in ups if "buckets" in u)
+    top = max(
+        max(x for x in u["buckets"]["max"]["sensed_um"] if x is not None) for u in ups if "buckets" in u
+    )
+    low = min(
+        min(x for x in u["buckets"]["min"]["sensed_um"] if x is not None) for u in ups if "buckets" in u
+    )
     assert top == pytest.approx(raw[:-10].max(), abs=1e-9) and low == pytest.approx(raw.min(), abs=1e-9)
     last = ups[-1]
     assert last["state"] == "running" and last["mode"] == "hybrid"
-    assert last["losses"] == {**last["losses"], "seq_gaps": 1, "seq_lost": 3, "lost_ticks": 6,
-                              "daemon_dropped_ticks": 4}
+    assert last["losses"] == {
+        **last["losses"],
+        "seq_gaps": 1,
+        "seq_lost": 3,
+        "lost_ticks": 6,
+        "daemon_dropped_ticks": 4,
+    }
     assert len(json.dumps(last)) < 20_000
-    data, enums = feed.window(0.5, 0.6)              # the full rate is kept for recordings
+    data, enums = feed.window(0.5, 0.6)  # the full rate is kept for recordings
     assert len(data["t_s"]) == 101 and enums["state"][2] == "running"
 
 
@@ -187,6 +214,7 @@ def test_a_browser_queue_is_bounded_drops_the_oldest_and_counts():
         assert not waiter.done()
         q.put("next")
         assert await asyncio.wait_for(waiter, 1) == "next"
+
     asyncio.run(main())
 
 
@@ -223,9 +251,13 @@ def test_no_token_401_wrong_token_403_token_gives_a_strict_httponly_cookie(tmp_p
         return seen
 
     seen = run(dashboard(tmp_path), check)
-    record("dashboard", "no token / wrong token", nodeid(request),
-           f"page, static files, recording and WebSocket without the cookie: {sorted(set(seen.values()))[0]}; "
-           f"a wrong token: 403; the token: 303 to / with an HttpOnly, SameSite=Strict cookie")
+    record(
+        "dashboard",
+        "no token / wrong token",
+        nodeid(request),
+        f"page, static files, recording and WebSocket without the cookie: {sorted(set(seen.values()))[0]}; "
+        f"a wrong token: 403; the token: 303 to / with an HttpOnly, SameSite=Strict cookie",
+    )
 
 
 def test_websocket_refuses_a_foreign_origin_and_a_foreign_host(tmp_path, request):
@@ -243,9 +275,13 @@ def test_websocket_refuses_a_foreign_origin_and_a_foreign_host(tmp_path, request
         await ws.close()
 
     run(dashboard(tmp_path), check)
-    record("dashboard", "cross-origin WebSocket, DNS rebinding", nodeid(request),
-           "WebSocket with a foreign, missing or other-scheme Origin: 403; a foreign Host on a loopback "
-           "bind: 403; the page's own origin: the hello snapshot")
+    record(
+        "dashboard",
+        "cross-origin WebSocket, DNS rebinding",
+        nodeid(request),
+        "WebSocket with a foreign, missing or other-scheme Origin: 403; a foreign Host on a loopback "
+        "bind: 403; the page's own origin: the hello snapshot",
+    )
 
 
 def test_commands_need_the_csrf_token_the_origin_and_allow_commands(tmp_path):
@@ -257,8 +293,9 @@ def test_commands_need_the_csrf_token_the_origin_and_allow_commands(tmp_path):
         assert r.status == 403 and CSRF_HEADER in (await r.json())["error"]["message"]
         r = await client.post("/api/command/disarm", json={}, headers={CSRF_HEADER: h["csrf"]})
         assert r.status == 403 and "Origin" in (await r.json())["error"]["message"]
-        r = await client.post("/api/command/disarm", json={},
-                              headers={"Origin": origin, CSRF_HEADER: h["csrf"]})
+        r = await client.post(
+            "/api/command/disarm", json={}, headers={"Origin": origin, CSRF_HEADER: h["csrf"]}
+        )
         body = await r.json()
         assert r.status == 403 and "dashboard.allow_commands" in body["error"]["message"]
         r = await client.get("/api/recording?t0_s=abc&t1_s=1")
@@ -276,13 +313,19 @@ def test_bind_rules_and_config_errors_name_the_key(tmp_path, request):
     assert check_access(load_settings({"dashboard": {"bind": "::1"}})) == []
     warn = check_access(load_settings({"dashboard": {"bind": "192.0.2.7", "insecure": True}}))
     assert len(warn) == 1 and "without TLS" in warn[0]
-    assert check_access(load_settings({"dashboard": {"bind": "0.0.0.0", "certfile": "c.pem",
-                                                     "keyfile": "k.pem"}})) == []
-    for section, key, words in (({"certfile": "c.pem"}, "dashboard.keyfile", "required"),
-                                ({"update_hz": 100}, "dashboard.update_hz", "<= 30"),
-                                ({"bucket_s": 0.001}, "dashboard.bucket_s", ">= 0.004"),
-                                ({"queue_updates": 0}, "dashboard.queue_updates", ">= 1"),
-                                ({"colour": "red"}, "dashboard.colour", "unknown key")):
+    assert (
+        check_access(
+            load_settings({"dashboard": {"bind": "0.0.0.0", "certfile": "c.pem", "keyfile": "k.pem"}})
+        )
+        == []
+    )
+    for section, key, words in (
+        ({"certfile": "c.pem"}, "dashboard.keyfile", "required"),
+        ({"update_hz": 100}, "dashboard.update_hz", "<= 30"),
+        ({"bucket_s": 0.001}, "dashboard.bucket_s", ">= 0.004"),
+        ({"queue_updates": 0}, "dashboard.queue_updates", ">= 1"),
+        ({"colour": "red"}, "dashboard.colour", "unknown key"),
+    ):
         with pytest.raises(ConfigError) as exc:
             load_settings({"dashboard": section})
         assert exc.value.key == key and words in exc.value.reason, str(exc.value)
@@ -296,8 +339,10 @@ def test_bind_rules_and_config_errors_name_the_key(tmp_path, request):
 
 
 def test_without_aiohttp_one_line_names_the_extra(tmp_path):
-    code = ("import sys; sys.modules['aiohttp'] = None; from ssgmt_rt.cli import main; "
-            f"sys.exit(main(['dashboard', '--config', {str(tmp_path / 'none.yaml')!r}]))")
+    code = (
+        "import sys; sys.modules['aiohttp'] = None; from ssgmt_rt.cli import main; "
+        f"sys.exit(main(['dashboard', '--config', {str(tmp_path / 'none.yaml')!r}]))"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.count("\n") == 1
     assert "ssgmt dashboard: error: needs aiohttp" in r.stderr and "ssgmt-rt[dashboard]" in r.stderr
@@ -308,7 +353,7 @@ def test_without_aiohttp_one_line_names_the_extra(tmp_path):
 def daemon(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dash-daemon")
     cfg = sim_config(tmp)
-    cfg["loop"]["max_consecutive_misses"] = 20000        # a loaded 2-core machine
+    cfg["loop"]["max_consecutive_misses"] = 20000  # a loaded 2-core machine
     d = Running(tmp, config=cfg)
     yield d
     d.stop()
@@ -321,8 +366,9 @@ def test_live_updates_actions_and_a_saved_window_on_the_daemon(daemon, tmp_path,
     out = {}
 
     async def post(client, origin, csrf, action, **body):
-        r = await client.post(f"/api/command/{action}", json=body,
-                              headers={"Origin": origin, CSRF_HEADER: csrf})
+        r = await client.post(
+            f"/api/command/{action}", json=body, headers={"Origin": origin, CSRF_HEADER: csrf}
+        )
         return r.status, await r.json()
 
     async def check(client, origin):
@@ -332,7 +378,7 @@ def test_live_updates_actions_and_a_saved_window_on_the_daemon(daemon, tmp_path,
         await until(ws, lambda m: m["type"] == "update" and m.get("buckets") and m["state"] == "idle")
         st, body = await post(client, origin, h["csrf"], "arm")
         assert st == 400 and body["error"]["message"].startswith("confirm:")
-        assert d.client.status()["state"] == "idle"                 # nothing was sent
+        assert d.client.status()["state"] == "idle"  # nothing was sent
         st, body = await post(client, origin, h["csrf"], "arm", confirm=True)
         assert st == 200 and body["result"]["state"] == "armed", body
         out["arm_id"] = body["request"]
@@ -346,8 +392,12 @@ def test_live_updates_actions_and_a_saved_window_on_the_daemon(daemon, tmp_path,
         assert st == 200, body
         m = await until(ws, lambda m: m["type"] == "update" and m["state"] == "running")
         t_end = m["buckets"]["t_s"][-1] if m.get("buckets") else None
-        m = await until(ws, lambda m: m["type"] == "update" and m.get("buckets")
-                        and m["buckets"]["t_s"][-1] > (t_end or 0) + 1.0)
+        m = await until(
+            ws,
+            lambda m: (
+                m["type"] == "update" and m.get("buckets") and m["buckets"]["t_s"][-1] > (t_end or 0) + 1.0
+            ),
+        )
         t1 = m["buckets"]["t_s"][-1]
         r = await client.get(f"/api/recording?t0_s={t1 - 1.0}&t1_s={t1}&format=npz")
         assert r.status == 200
@@ -374,8 +424,10 @@ def test_live_updates_actions_and_a_saved_window_on_the_daemon(daemon, tmp_path,
     log = d.log()
     assert f"command arm (id '{out['arm_id']}') from a local (IPC) client" in log
     assert "command track (id 'dashboard:" in log
-    assert any("arm by browser 127.0.0.1" in r.getMessage() and out["arm_id"] in r.getMessage()
-               for r in caplog.records)
+    assert any(
+        "arm by browser 127.0.0.1" in r.getMessage() and out["arm_id"] in r.getMessage()
+        for r in caplog.records
+    )
 
 
 @pytest.fixture(scope="module")
@@ -399,14 +451,15 @@ def tcp_daemon(tmp_path_factory):
     d.stop()
 
 
-def test_an_observer_keyed_dashboard_shows_no_controls_and_the_daemon_refuses_it(tcp_daemon, tmp_path, request):
+def test_an_observer_keyed_dashboard_shows_no_controls_and_the_daemon_refuses_it(
+    tcp_daemon, tmp_path, request
+):
     d = tcp_daemon
     config = read_yaml(d.cfg_path)
-    with pytest.raises(ConfigError) as exc:               # TCP and no key: refused, naming the key
+    with pytest.raises(ConfigError) as exc:  # TCP and no key: refused, naming the key
         dashboard(tmp_path, config)
     assert exc.value.key == "dashboard.key"
-    dash = dashboard(tmp_path, config, key=str(d.keys / "clients" / "dash.key_secret"),
-                     allow_commands=True)
+    dash = dashboard(tmp_path, config, key=str(d.keys / "clients" / "dash.key_secret"), allow_commands=True)
     got = {}
 
     async def check(client, origin):
@@ -415,8 +468,9 @@ def test_an_observer_keyed_dashboard_shows_no_controls_and_the_daemon_refuses_it
         assert h["role"] == "observer" and h["controls"] is False
         m = await until(ws, lambda m: m["type"] == "update" and m.get("buckets"))  # telemetry flows
         assert m["state"] == "idle"
-        r = await client.post("/api/command/arm", json={"confirm": True},
-                              headers={"Origin": origin, CSRF_HEADER: h["csrf"]})
+        r = await client.post(
+            "/api/command/arm", json={"confirm": True}, headers={"Origin": origin, CSRF_HEADER: h["csrf"]}
+        )
         got["status"], got["body"] = r.status, await r.json()
         await ws.close()
 
@@ -424,9 +478,13 @@ def test_an_observer_keyed_dashboard_shows_no_controls_and_the_daemon_refuses_it
     assert got["status"] == 403 and got["body"]["error"]["code"] == "forbidden", got
     assert "observer" in got["body"]["error"]["message"]
     assert d.client.status()["state"] == "idle"
-    record("dashboard", "observer-keyed dashboard commands", nodeid(request),
-           f"the daemon answers `forbidden`: `{got['body']['error']['message']}`; the page shows no "
-           f"controls (role observer)")
+    record(
+        "dashboard",
+        "observer-keyed dashboard commands",
+        nodeid(request),
+        f"the daemon answers `forbidden`: `{got['body']['error']['message']}`; the page shows no "
+        f"controls (role observer)",
+    )
 
 
 def test_the_systemd_unit_runs_after_the_daemon_niced_and_off_the_loops_cpu(tmp_path):
@@ -441,7 +499,7 @@ def test_the_systemd_unit_runs_after_the_daemon_niced_and_off_the_loops_cpu(tmp_
     assert keys["After"] == ["ssgmt-rt.service"] and keys["Nice"] == ["10"]
     assert keys["ExecStart"][0].split()[1] == "dashboard" and keys["User"] == ["ssgmt"]
     lo, hi = map(int, keys["CPUAffinity"][0].split("-"))
-    assert 3 not in range(lo, hi + 1)            # config/lab.yaml's suggested loop core: loop.cpus [3]
+    assert 3 not in range(lo, hi + 1)  # config/lab.yaml's suggested loop core: loop.cpus [3]
     if shutil.which("systemd-analyze"):
         exe = shutil.which("ssgmt") or sys.executable
         copy = tmp_path / unit.name

@@ -45,7 +45,7 @@ def _try(fn) -> bool:
 def stack(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dash-browser")
     cfg = sim_config(tmp / "daemon")
-    cfg["loop"]["max_consecutive_misses"] = 20000    # Chromium starting on a shared 2-core machine
+    cfg["loop"]["max_consecutive_misses"] = 20000  # Chromium starting on a shared 2-core machine
     d = Running(tmp / "daemon", config=cfg)
     dash = DashboardProcess(d.cfg_path, tmp, d.env)
     drv = chrome(tmp / "chrome-profile")
@@ -67,31 +67,35 @@ return d ? {state: $("state").textContent, points: d.points(), updates: d.update
 def test_live_traces_then_the_fault_banner(stack, request):
     d, dash, drv = stack
     c = d.client
-    if c.status()["state"] == "fault":      # a stall of the shared machine, not this test's fault
+    if c.status()["state"] == "fault":  # a stall of the shared machine, not this test's fault
         _wait(lambda: _try(c.reset), 10, "reset of an earlier fault")
     c.arm()
     c.track({"kind": "sine", "amplitude_um": 15, "frequency_hz": 2, "offset_um": 45})
-    drv.get(dash.url)                      # the token URL: exchanged for the cookie, redirected to /
+    drv.get(dash.url)  # the token URL: exchanged for the cookie, redirected to /
     assert "token=" not in drv.current_url
-    probe = lambda: drv.execute_script(PROBE) or {}                  # noqa: E731
+    probe = lambda: drv.execute_script(PROBE) or {}  # noqa: E731
     _wait(lambda: probe().get("state") == "running", 30, "the banner reads running")
     p = _wait(lambda: (lambda p: p if p["points"] > 300 else None)(probe()), 30, "the traces hold data")
     # read-only by default: no operator controls on the page
     assert not p["controls"] and p["readonly"] and not p["banner"]
-    time.sleep(3.0)                        # a few periods of the sine on screen, histograms filled
+    time.sleep(3.0)  # a few periods of the sine on screen, histograms filled
     t0 = time.monotonic()
     c.call("debug_fault", fault={"kind": "over_temperature", "duration_s": 0.3}, timeout_s=10)
-    p = _wait(lambda: (lambda p: p if p["banner"] and p["fault"] else None)(probe()), 15,
-              "the fault banner")
+    p = _wait(lambda: (lambda p: p if p["banner"] and p["fault"] else None)(probe()), 15, "the fault banner")
     seen_s = time.monotonic() - t0
     assert "thermal.over_temperature" in p["fault"] and p["state"] == "fault"
     _wait(lambda: "thermal.over_temperature" in probe()["events"], 5, "the fault event in the log")
-    time.sleep(1.0)                        # the fall to 0 A on screen
+    time.sleep(1.0)  # the fall to 0 A on screen
     SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
     drv.save_screenshot(str(SCREENSHOT))
     # nothing refused by the Content-Security-Policy: the page has no inline script or style
     csp = [e["message"] for e in drv.get_log("browser") if "Content Security Policy" in e["message"]]
     assert csp == []
-    record("dashboard", "fault latched while a browser watches", nodeid(request),
-           f"banner `FAULT LATCHED {p['fault']}` shown {seen_s:.2f} s after the debug_fault command; "
-           f"state reads fault; no CSP violation in the console", banner_s=round(seen_s, 3))
+    record(
+        "dashboard",
+        "fault latched while a browser watches",
+        nodeid(request),
+        f"banner `FAULT LATCHED {p['fault']}` shown {seen_s:.2f} s after the debug_fault command; "
+        f"state reads fault; no CSP violation in the console",
+        banner_s=round(seen_s, 3),
+    )

@@ -29,8 +29,15 @@ def fleet(tmp_path_factory):
         for name in ("x", "z"):
             ds[name] = Running(tmp / name, axis=name)
         path = tmp / "fleet.yaml"
-        path.write_text(yaml.safe_dump({"axes": {n: {"config": str(d.cfg_path)} for n, d in ds.items()},
-                                        "timeout_s": 3, "interlock": {"action": "stop", "poll_s": 0.05}}))
+        path.write_text(
+            yaml.safe_dump(
+                {
+                    "axes": {n: {"config": str(d.cfg_path)} for n, d in ds.items()},
+                    "timeout_s": 3,
+                    "interlock": {"action": "stop", "poll_s": 0.05},
+                }
+            )
+        )
         yield ds, path
     finally:
         for d in ds.values():
@@ -103,10 +110,12 @@ def test_fleet_track_start_at_starts_both_axes_within_2_ms(fleet, request):
     subs = {n: d.client.subscribe(["state"]) for n, d in ds.items()}
     got: dict[str, list] = {}
     try:
-        time.sleep(0.3)                                    # the subscriptions are joined
+        time.sleep(0.3)  # the subscriptions are joined
         t_start = time.time() + 1.5
-        threads = [threading.Thread(target=lambda n=n: got.__setitem__(
-            n, collect(subs[n], lambda m: False, 2.6))) for n in ds]
+        threads = [
+            threading.Thread(target=lambda n=n: got.__setitem__(n, collect(subs[n], lambda m: False, 2.6)))
+            for n in ds
+        ]
         for t in threads:
             t.start()
         r = fleet_cli(path, "track", *SINE, "--start-at", f"{t_start:.6f}", "--json")
@@ -122,9 +131,14 @@ def test_fleet_track_start_at_starts_both_axes_within_2_ms(fleet, request):
     for n, (_, wall) in first.items():
         assert t_start - 1e-3 <= wall <= t_start + 3e-3, (n, wall - t_start)
     assert dt <= 2e-3, first
-    record("fleet", "coordinated start of two axes (track --start-at)", nodeid(request),
-           f"first tick of motion {1e3 * dt:.3f} ms apart; x {1e3 * (first['x'][1] - t_start):+.3f} ms, "
-           f"z {1e3 * (first['z'][1] - t_start):+.3f} ms from start_at", dt_s=dt)
+    record(
+        "fleet",
+        "coordinated start of two axes (track --start-at)",
+        nodeid(request),
+        f"first tick of motion {1e3 * dt:.3f} ms apart; x {1e3 * (first['x'][1] - t_start):+.3f} ms, "
+        f"z {1e3 * (first['z'][1] - t_start):+.3f} ms from start_at",
+        dt_s=dt,
+    )
     r = fleet_cli(path, "stop")
     assert "x     ok" in r.stdout and "z     ok" in r.stdout
     fleet_cli(path, "disarm")
@@ -143,13 +157,15 @@ def test_start_at_in_the_past_or_too_soon_is_refused_naming_the_bound(fleet):
         assert r.returncode == 2 and "--start-at: -1." in r.stderr and "in the future" in r.stderr
         traj = {"kind": "sine", "amplitude_um": 10, "frequency_hz": 2, "offset_um": 80}
         c = ds["x"].client
-        for start_at, words in ((time.time() - 0.5, "start_at must be in the future, at most 3600 s"),
-                                (time.time() + 7200, "at most 3600 s ahead"),
-                                (time.time() + 0.03, "start later")):
+        for start_at, words in (
+            (time.time() - 0.5, "start_at must be in the future, at most 3600 s"),
+            (time.time() + 7200, "at most 3600 s ahead"),
+            (time.time() + 0.03, "start later"),
+        ):
             with pytest.raises(DaemonError) as ei:
                 c.call("track", trajectory=traj, start_at=start_at)
             assert ei.value.code == "out_of_range" and words in ei.value.message, ei.value
-        assert c.status()["state"] == "armed"                       # nothing moved
+        assert c.status()["state"] == "armed"  # nothing moved
         r = run_cli("track", *SINE, "--start-at", "soon", "--config", str(ds["x"].cfg_path), check=False)
         assert r.returncode == 2 and "--start-at: expected Unix seconds" in r.stderr
     finally:
@@ -160,10 +176,17 @@ def test_a_miswired_fleet_file_is_noticed_and_nothing_is_sent(fleet, tmp_path, r
     ds, path = fleet
     to_idle(ds)
     x, z = ds["x"].client, ds["z"].client
-    wrong = tmp_path / "wrong.yaml"                     # the two axes' endpoints swapped
-    wrong.write_text(yaml.safe_dump({"axes": {
-        "x": {"command_endpoint": z.command_endpoint, "telemetry_endpoint": z.telemetry_endpoint},
-        "z": {"command_endpoint": x.command_endpoint, "telemetry_endpoint": x.telemetry_endpoint}}}))
+    wrong = tmp_path / "wrong.yaml"  # the two axes' endpoints swapped
+    wrong.write_text(
+        yaml.safe_dump(
+            {
+                "axes": {
+                    "x": {"command_endpoint": z.command_endpoint, "telemetry_endpoint": z.telemetry_endpoint},
+                    "z": {"command_endpoint": x.command_endpoint, "telemetry_endpoint": x.telemetry_endpoint},
+                }
+            }
+        )
+    )
     r = run_cli("fleet", "arm", "--json", "--fleet", str(wrong), check=False)
     assert r.returncode == 1, r.stdout
     out = json.loads(r.stdout)
@@ -171,13 +194,19 @@ def test_a_miswired_fleet_file_is_noticed_and_nothing_is_sent(fleet, tmp_path, r
         err = out["axes"][name]["error"]
         assert err["code"] == "miswired", err
         assert f"is axis '{other}', the fleet file says '{name}'" in err["message"]
-    assert x.status()["state"] == "idle" and z.status()["state"] == "idle"      # nothing sent
-    record("fleet", "fleet file names the wrong daemon for an axis", nodeid(request),
-           "row `miswired` naming both axis names, nothing sent to it, exit 1")
+    assert x.status()["state"] == "idle" and z.status()["state"] == "idle"  # nothing sent
+    record(
+        "fleet",
+        "fleet file names the wrong daemon for an axis",
+        nodeid(request),
+        "row `miswired` naming both axis names, nothing sent to it, exit 1",
+    )
     bad = tmp_path / "bad.yaml"
     bad.write_text("axes: {X!: {config: a.yaml}}\n")
     r = run_cli("fleet", "status", "--fleet", str(bad), check=False)
-    assert r.returncode == 2 and "axes.X!: an axis name must match" in r.stderr and "Traceback" not in r.stderr
+    assert (
+        r.returncode == 2 and "axes.X!: an axis name must match" in r.stderr and "Traceback" not in r.stderr
+    )
 
 
 def test_interlock_stops_the_other_axis_when_one_faults(fleet, request):
@@ -188,17 +217,21 @@ def test_interlock_stops_the_other_axis_when_one_faults(fleet, request):
         d.client.setpoint(45)
     ds["x"].wait_state("running")
     ds["z"].wait_state("running")
-    proc = subprocess.Popen([sys.executable, "-m", "ssgmt_rt", "fleet", "interlock", "--fleet", str(path),
-                             "--duration", "6"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env())
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ssgmt_rt", "fleet", "interlock", "--fleet", str(path), "--duration", "6"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env(),
+    )
     try:
-        line = proc.stdout.readline()                    # "watching x, z; ..." once subscribed
+        line = proc.stdout.readline()  # "watching x, z; ..." once subscribed
         assert "watching x, z" in line, line + (proc.stderr.read() if proc.poll() is not None else "")
-        time.sleep(0.5)                                  # the subscriptions are joined
+        time.sleep(0.5)  # the subscriptions are joined
         ds["x"].client.call("debug_fault", fault={"kind": "over_temperature", "duration_s": 0.3})
         ds["x"].wait_state("fault", 5)
         try:
-            ds["z"].wait_state("armed", 5)                # stopped: back at rest, holding the bias
+            ds["z"].wait_state("armed", 5)  # stopped: back at rest, holding the bias
         finally:
             proc.send_signal(2)
             out, err = proc.communicate(timeout=20)
@@ -208,9 +241,13 @@ def test_interlock_stops_the_other_axis_when_one_faults(fleet, request):
             proc.kill()
             proc.wait()
     assert "x: fault" in out and "stop on z" in out, out + err
-    record("fleet", "a fault on one axis (interlock running)", nodeid(request),
-           "the interlock process stops the other axis (running -> armed, holding the bias); the "
-           "faulted axis stays latched until reset")
+    record(
+        "fleet",
+        "a fault on one axis (interlock running)",
+        nodeid(request),
+        "the interlock process stops the other axis (running -> armed, holding the bias); the "
+        "faulted axis stays latched until reset",
+    )
     to_idle(ds)
 
 
@@ -231,5 +268,9 @@ def test_one_daemon_stopped_its_row_says_unavailable_and_the_exit_is_non_zero(fl
     r = fleet_cli(path, "arm", "--axis", "x", "--json")
     assert json.loads(r.stdout)["axes"]["x"]["result"]["state"] == "armed"
     ds["x"].client.disarm()
-    record("fleet", "one axis's daemon stopped", nodeid(request),
-           "its row `unavailable` with the reason, the other row intact (state, loop figures), exit 1")
+    record(
+        "fleet",
+        "one axis's daemon stopped",
+        nodeid(request),
+        "its row `unavailable` with the reason, the other row intact (state, loop figures), exit 1",
+    )

@@ -70,8 +70,9 @@ def rss_kb(pid: int) -> int:
     raise AssertionError("no VmRSS")
 
 
-def hostile(d: Running, payload: bytes, envelope: list[bytes] | None = None,
-            expect_reply: bool = True) -> dict | None:
+def hostile(
+    d: Running, payload: bytes, envelope: list[bytes] | None = None, expect_reply: bool = True
+) -> dict | None:
     """Send ``payload`` raw, ask for status meanwhile; check liveness, faults and memory."""
     pid = d.client.status()["daemon"]["pid"]
     raw = Raw(d.client.command_endpoint)
@@ -133,17 +134,21 @@ def armed(d: Running) -> None:
 
 # -- multisine terms ------------------------------------------------------------------------------
 
+
 def test_multisine_term_count_is_bounded_before_it_is_built(daemon, request):
     run_at_40(daemon)
     n = 200_000
-    big = {"kind": "multisine", "amplitudes_um": [1e-3] * n, "frequencies_hz": [1.0] * n,
-           "offset_um": 40.0}
-    msg = refused(hostile(daemon, frame("track", trajectory=big)), "bad_request",
-                  "more than 16384 values")
-    for n in (3000, 65):                      # under the request's value bound: the term bound
+    big = {"kind": "multisine", "amplitudes_um": [1e-3] * n, "frequencies_hz": [1.0] * n, "offset_um": 40.0}
+    msg = refused(hostile(daemon, frame("track", trajectory=big)), "bad_request", "more than 16384 values")
+    for n in (3000, 65):  # under the request's value bound: the term bound
         spec = {**big, "amplitudes_um": [1e-3] * n, "frequencies_hz": [1.0] * n}
-        m = refused(hostile(daemon, frame("track", trajectory=spec)), "bad_argument",
-                    "trajectory.amplitudes_um", f"has {n} terms", "at most 64")
+        m = refused(
+            hostile(daemon, frame("track", trajectory=spec)),
+            "bad_argument",
+            "trajectory.amplitudes_um",
+            f"has {n} terms",
+            "at most 64",
+        )
     # at the bound: accepted, tracked, no fault
     spec = {**big, "amplitudes_um": [1e-3] * 64, "frequencies_hz": [float(k) for k in range(1, 65)]}
     r = hostile(daemon, frame("track", trajectory=spec))
@@ -151,12 +156,17 @@ def test_multisine_term_count_is_bounded_before_it_is_built(daemon, request):
     time.sleep(1.0)
     st = daemon.client.status()
     assert st["state"] == "running" and st["fault"] is None
-    record(SECTION, "track: multisine of 200 000 / 3 000 / 65 terms", nodeid(request),
-           f"refused before anything is built (`{msg}`; `{m}`); 64 terms tracked; status "
-           f"< 0.5 s, no fault, RSS < 200 MB")
+    record(
+        SECTION,
+        "track: multisine of 200 000 / 3 000 / 65 terms",
+        nodeid(request),
+        f"refused before anything is built (`{msg}`; `{m}`); 64 terms tracked; status "
+        f"< 0.5 s, no fault, RSS < 200 MB",
+    )
 
 
 # -- samples --------------------------------------------------------------------------------------
+
 
 def _samples(n: int) -> dict:
     t = np.arange(n) * 1e-3
@@ -166,41 +176,67 @@ def _samples(n: int) -> dict:
 
 def test_a_large_samples_track_is_bounded_and_at_the_bound_tracks_without_a_fault(daemon, request):
     run_at_40(daemon)
-    m1 = refused(hostile(daemon, frame("track", trajectory=_samples(200_001))), "out_of_range",
-                 "trajectory.t_s", "200001 samples", "at most 200000")
-    m2 = refused(hostile(daemon, frame("track", trajectory=_samples(300_000))), "bad_request",
-                 "exceeds the limit of 4194304 bytes")
+    m1 = refused(
+        hostile(daemon, frame("track", trajectory=_samples(200_001))),
+        "out_of_range",
+        "trajectory.t_s",
+        "200001 samples",
+        "at most 200000",
+    )
+    m2 = refused(
+        hostile(daemon, frame("track", trajectory=_samples(300_000))),
+        "bad_request",
+        "exceeds the limit of 4194304 bytes",
+    )
     r = hostile(daemon, frame("track", trajectory=_samples(200_000)))
     assert r["ok"] is True, r
     time.sleep(1.0)
     st = daemon.client.status()
     assert st["state"] == "running" and st["fault"] is None
-    record(SECTION, "track: samples of 200 001 / 300 000 (4.8 MB) / 200 000 values", nodeid(request),
-           f"refused: `{m1}`; `{m2}`; 200 000 samples tracked with status < 0.5 s, no fault, "
-           f"RSS < 200 MB")
+    record(
+        SECTION,
+        "track: samples of 200 001 / 300 000 (4.8 MB) / 200 000 values",
+        nodeid(request),
+        f"refused: `{m1}`; `{m2}`; 200 000 samples tracked with status < 0.5 s, no fault, RSS < 200 MB",
+    )
 
 
 # -- big and deep requests ------------------------------------------------------------------------
 
+
 def test_large_request_values_are_refused_without_decoding_or_formatting_them(daemon, request):
     run_at_40(daemon)
     # 3.6 MB under the byte limit: the value count refuses it before it is decoded
-    m1 = refused(hostile(daemon, frame("setpoint", um=[40.0] * 400_000)), "bad_request",
-                 "more than 16384 values")
+    m1 = refused(
+        hostile(daemon, frame("setpoint", um=[40.0] * 400_000)), "bad_request", "more than 16384 values"
+    )
     # within the value count: decoded, and refused without formatting the whole list
-    m2 = refused(hostile(daemon, frame("setpoint", um=[40.0] * 10_000)), "bad_argument",
-                 "um must be a number", "list of 10000 items")
+    m2 = refused(
+        hostile(daemon, frame("setpoint", um=[40.0] * 10_000)),
+        "bad_argument",
+        "um must be a number",
+        "list of 10000 items",
+    )
     assert len(m2) < 200
     # 12 MiB: over the byte limit, not decoded
-    m3 = refused(hostile(daemon, frame("setpoint", um=[40.0] * ((12 << 20) // 9))), "bad_request",
-                 "exceeds the limit of 4194304 bytes")
+    m3 = refused(
+        hostile(daemon, frame("setpoint", um=[40.0] * ((12 << 20) // 9))),
+        "bad_request",
+        "exceeds the limit of 4194304 bytes",
+    )
     # many small maps
-    m4 = refused(hostile(daemon, frame("set_params", params={f"k{i}": {"a": 1} for i in range(10_000)})),
-                 "bad_request", "more than 16384 values")
+    m4 = refused(
+        hostile(daemon, frame("set_params", params={f"k{i}": {"a": 1} for i in range(10_000)})),
+        "bad_request",
+        "more than 16384 values",
+    )
     assert daemon.client.status()["state"] == "running"
-    record(SECTION, "a list as `um` (3.6 MB, 12 MiB, 10 000 values); 10 000 nested maps",
-           nodeid(request), f"`{m1}`; `{m2}`; `{m3}`; `{m4}`; status < 0.5 s, no fault, "
-           f"RSS < 200 MB")
+    record(
+        SECTION,
+        "a list as `um` (3.6 MB, 12 MiB, 10 000 values); 10 000 nested maps",
+        nodeid(request),
+        f"`{m1}`; `{m2}`; `{m3}`; `{m4}`; status < 0.5 s, no fault, RSS < 200 MB",
+    )
 
 
 def test_envelope_frames_are_bounded(daemon, request):
@@ -209,10 +245,18 @@ def test_envelope_frames_are_bounded(daemon, request):
     big = b"\x00" * (50 << 20)
     hostile(daemon, frame("ping"), envelope=[big, big, big], expect_reply=False)
     # many frames, or one over 255 bytes: refused, the envelope not echoed
-    m1 = refused(hostile(daemon, frame("ping"), envelope=[b"x" * 10] * 20), "bad_request",
-                 "envelope of 22 frames", "8 frames of at most 255 bytes")
-    m2 = refused(hostile(daemon, frame("ping"), envelope=[b"x" * 100_000]), "bad_request",
-                 "100000 bytes", "at most 255 bytes")
+    m1 = refused(
+        hostile(daemon, frame("ping"), envelope=[b"x" * 10] * 20),
+        "bad_request",
+        "envelope of 22 frames",
+        "8 frames of at most 255 bytes",
+    )
+    m2 = refused(
+        hostile(daemon, frame("ping"), envelope=[b"x" * 100_000]),
+        "bad_request",
+        "100000 bytes",
+        "at most 255 bytes",
+    )
     # a sane envelope is still echoed
     raw = Raw(daemon.client.command_endpoint)
     try:
@@ -222,9 +266,13 @@ def test_envelope_frames_are_bounded(daemon, request):
         assert back[:2] == [b"hop", b""] and msgpack.unpackb(back[-1])["ok"] is True
     finally:
         raw.close()
-    record(SECTION, "envelope frames: 3 x 50 MiB, 20 frames, one of 100 kB", nodeid(request),
-           f"50 MiB frames: the peer dropped by ZeroMQ (4 x daemon.max_request_bytes), nothing "
-           f"buffered; `{m1}`; `{m2}`; status < 0.5 s, no fault, RSS < 200 MB")
+    record(
+        SECTION,
+        "envelope frames: 3 x 50 MiB, 20 frames, one of 100 kB",
+        nodeid(request),
+        f"50 MiB frames: the peer dropped by ZeroMQ (4 x daemon.max_request_bytes), nothing "
+        f"buffered; `{m1}`; `{m2}`; status < 0.5 s, no fault, RSS < 200 MB",
+    )
 
 
 def test_a_peer_that_never_reads_holds_a_bounded_reply_queue(daemon, request):
@@ -238,8 +286,7 @@ def test_a_peer_that_never_reads_holds_a_bounded_reply_queue(daemon, request):
         for i in range(2500):
             raw.send(frame("status", i))
         deadline = time.monotonic() + 20
-        while (daemon.client.status()["daemon"]["requests"] < req0 + 2500
-               and time.monotonic() < deadline):
+        while daemon.client.status()["daemon"]["requests"] < req0 + 2500 and time.monotonic() < deadline:
             time.sleep(0.1)
         t0 = time.monotonic()
         st = daemon.client.status()
@@ -251,32 +298,51 @@ def test_a_peer_that_never_reads_holds_a_bounded_reply_queue(daemon, request):
         assert rss < RSS_LIMIT_KB and rss - rss0 < 32 * 1024, (rss0, rss)
     finally:
         raw.close()
-    record(SECTION, "a DEALER that sends 2 500 status requests and never reads", nodeid(request),
-           f"{dropped} replies dropped (its queue: daemon.reply_queue_bytes / 64 KiB replies, "
-           f"1000); "
-           f"RSS {rss0 // 1024} → {rss // 1024} MB; status < 0.5 s, no fault")
+    record(
+        SECTION,
+        "a DEALER that sends 2 500 status requests and never reads",
+        nodeid(request),
+        f"{dropped} replies dropped (its queue: daemon.reply_queue_bytes / 64 KiB replies, "
+        f"1000); "
+        f"RSS {rss0 // 1024} → {rss // 1024} MB; status < 0.5 s, no fault",
+    )
 
 
 # -- experiments ----------------------------------------------------------------------------------
 
+
 def test_experiment_length_is_checked_before_the_programme_is_built(daemon, request):
     daemon.client.call("disarm")
     daemon.wait_state("idle")
-    m1 = refused(hostile(daemon, frame("identify", duration_s=1e5)), "illegal_state",
-                 "identify is allowed in state armed")
+    m1 = refused(
+        hostile(daemon, frame("identify", duration_s=1e5)),
+        "illegal_state",
+        "identify is allowed in state armed",
+    )
     armed(daemon)
-    m2 = refused(hostile(daemon, frame("identify", duration_s=1e5)), "out_of_range",
-                 "duration_s must be <= 120 s", "supervisor.experiment_max_s")
-    m3 = refused(hostile(daemon, frame("calibrate", duration_s=3600.0)), "out_of_range",
-                 "calibrate: duration_s must be <= 120 s")
+    m2 = refused(
+        hostile(daemon, frame("identify", duration_s=1e5)),
+        "out_of_range",
+        "duration_s must be <= 120 s",
+        "supervisor.experiment_max_s",
+    )
+    m3 = refused(
+        hostile(daemon, frame("calibrate", duration_s=3600.0)),
+        "out_of_range",
+        "calibrate: duration_s must be <= 120 s",
+    )
     st = daemon.client.status()
     assert st["state"] == "armed" and st["fault"] is None
-    record(SECTION, "identify duration_s 1e5 (idle, armed); calibrate 3600 s", nodeid(request),
-           f"`{m1}`; `{m2}`; `{m3}`: at once, nothing built; status < 0.5 s, no fault, "
-           f"RSS < 200 MB")
+    record(
+        SECTION,
+        "identify duration_s 1e5 (idle, armed); calibrate 3600 s",
+        nodeid(request),
+        f"`{m1}`; `{m2}`; `{m3}`: at once, nothing built; status < 0.5 s, no fault, RSS < 200 MB",
+    )
 
 
 # -- model files ----------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def composite(tmp_path_factory):
@@ -289,12 +355,12 @@ def composite(tmp_path_factory):
     save_models(fitted, models)
     _tiny_arrays(fitted)
     files = _model_files(tmp / "files")  # made before the daemon starts: the 10^7 taps and the
-    cfg = hostile_config(tmp, models=str(models), controller_factory="")   # bomb take CPU time
+    cfg = hostile_config(tmp, models=str(models), controller_factory="")  # bomb take CPU time
     d = Running(tmp, config=cfg)
     d.models_file = models
     d.files = files
     yield d
-    assert d.stop() == 0          # SIGTERM still works after every hostile load
+    assert d.stop() == 0  # SIGTERM still works after every hostile load
 
 
 def test_load_models_reads_regular_files_only_with_a_size_cap(composite, tmp_path, request):
@@ -303,22 +369,28 @@ def test_load_models_reads_regular_files_only_with_a_size_cap(composite, tmp_pat
     os.mkfifo(fifo)
     big = tmp_path / "big.npz"
     with open(big, "wb") as fh:
-        fh.truncate(20 << 20)             # sparse: 20 MiB of zeros
+        fh.truncate(20 << 20)  # sparse: 20 MiB of zeros
     msgs = {}
-    for name, path, words in (("/dev/zero", "/dev/zero", ("not a regular file",)),
-                              ("a FIFO", str(fifo), ("not a regular file",)),
-                              ("a directory", str(tmp_path), ("not a regular file",)),
-                              ("a 20 MiB file", str(big), ("exceeds the limit of 16777216 bytes",
-                                                           "daemon.max_models_bytes"))):
-        msgs[name] = refused(hostile(d, frame("load_models", path=path)), "bad_argument",
-                             "load_models", path, *words)
+    for name, path, words in (
+        ("/dev/zero", "/dev/zero", ("not a regular file",)),
+        ("a FIFO", str(fifo), ("not a regular file",)),
+        ("a directory", str(tmp_path), ("not a regular file",)),
+        ("a 20 MiB file", str(big), ("exceeds the limit of 16777216 bytes", "daemon.max_models_bytes")),
+    ):
+        msgs[name] = refused(
+            hostile(d, frame("load_models", path=path)), "bad_argument", "load_models", path, *words
+        )
     st = d.client.status()
     assert st["models"]["path"] == str(d.models_file) and st["state"] == "idle"
-    record(SECTION, "load-models /dev/zero, a FIFO, a directory, a 20 MiB file", nodeid(request),
-           "refused at once (opened without blocking, fstat: regular files only, size cap "
-           "daemon.max_models_bytes): " + "; ".join(f"`{m.replace(str(tmp_path), '<tmp>')}`"
-                                                     for m in msgs.values())
-           + "; status < 0.5 s, RSS < 200 MB, SIGTERM afterwards exits 0")
+    record(
+        SECTION,
+        "load-models /dev/zero, a FIFO, a directory, a 20 MiB file",
+        nodeid(request),
+        "refused at once (opened without blocking, fstat: regular files only, size cap "
+        "daemon.max_models_bytes): "
+        + "; ".join(f"`{m.replace(str(tmp_path), '<tmp>')}`" for m in msgs.values())
+        + "; status < 0.5 s, RSS < 200 MB, SIGTERM afterwards exits 0",
+    )
 
 
 def _model_files(folder: Path) -> dict[str, Path]:
@@ -329,18 +401,19 @@ def _model_files(folder: Path) -> dict[str, Path]:
     with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         with zf.open("g_fir.npy", "w", force_zip64=True) as fh:
             chunk = b"\x00" * (1 << 20)
-            for _ in range(64):            # 64 MiB of zeros, ~64 kB compressed
+            for _ in range(64):  # 64 MiB of zeros, ~64 kB compressed
                 fh.write(chunk)
-    liar = folder / "liar.npz"             # a small entry whose header claims 10^10 values
+    liar = folder / "liar.npz"  # a small entry whose header claims 10^10 values
     with zipfile.ZipFile(liar, "w") as zf:
-        zf.writestr("g_fir.npy", io_header((10 ** 10,)) + b"\x00" * 64)
+        zf.writestr("g_fir.npy", io_header((10**10,)) + b"\x00" * 64)
     files = {"bomb": bomb, "liar": liar}
     for name, edit, compressed in (
-            ("NaN taps", lambda a: a["g_fir"].__setitem__(3, np.nan), False),
-            ("an inf GRNN centre", lambda a: a["level0.sensor.centres"].__setitem__(0, np.inf), False),
-            ("10^7 taps", lambda a: a.__setitem__("g_fir", np.zeros(10 ** 7)), True),
-            ("2 000 taps", lambda a: a.__setitem__("g_fir", np.zeros(2000)), False),
-            ("fine", lambda a: None, False)):
+        ("NaN taps", lambda a: a["g_fir"].__setitem__(3, np.nan), False),
+        ("an inf GRNN centre", lambda a: a["level0.sensor.centres"].__setitem__(0, np.inf), False),
+        ("10^7 taps", lambda a: a.__setitem__("g_fir", np.zeros(10**7)), True),
+        ("2 000 taps", lambda a: a.__setitem__("g_fir", np.zeros(2000)), False),
+        ("fine", lambda a: None, False),
+    ):
         files[name] = _checksummed(folder / f"{name.replace(' ', '_')}.npz", edit, compressed)
     return files
 
@@ -350,24 +423,28 @@ def test_load_models_checks_entry_sizes_before_decompressing(composite, request)
     bomb, liar = d.files["bomb"], d.files["liar"]
     tmp_path = bomb.parent
     assert bomb.stat().st_size < 256 << 10
-    m1 = refused(hostile(d, frame("load_models", path=str(bomb))), "bad_argument",
-                 "once decompressed exceed the limit of 16777216 bytes")
+    m1 = refused(
+        hostile(d, frame("load_models", path=str(bomb))),
+        "bad_argument",
+        "once decompressed exceed the limit of 16777216 bytes",
+    )
     # refused before the array is allocated
-    m2 = refused(hostile(d, frame("load_models", path=str(liar))), "bad_argument",
-                 "entry 'g_fir'", "claims")
+    m2 = refused(hostile(d, frame("load_models", path=str(liar))), "bad_argument", "entry 'g_fir'", "claims")
     assert d.client.status()["models"]["path"] == str(d.models_file)
-    record(SECTION, "load-models: a 64 kB zip bomb (a 64 MiB entry); an entry whose header claims "
-           "10^10 values", nodeid(request),
-           f"`{m1.replace(str(tmp_path), '<tmp>')}`; `{m2.replace(str(tmp_path), '<tmp>')}`; "
-           f"status < 0.5 s, RSS < 200 MB")
+    record(
+        SECTION,
+        "load-models: a 64 kB zip bomb (a 64 MiB entry); an entry whose header claims 10^10 values",
+        nodeid(request),
+        f"`{m1.replace(str(tmp_path), '<tmp>')}`; `{m2.replace(str(tmp_path), '<tmp>')}`; "
+        f"status < 0.5 s, RSS < 200 MB",
+    )
 
 
 def io_header(shape: tuple) -> bytes:
     import io
 
     buf = io.BytesIO()
-    np.lib.format.write_array_header_1_0(buf, {"descr": "<f8", "fortran_order": False,
-                                               "shape": shape})
+    np.lib.format.write_array_header_1_0(buf, {"descr": "<f8", "fortran_order": False, "shape": shape})
     return buf.getvalue()
 
 
@@ -409,16 +486,21 @@ def test_model_contents_are_checked_argument_by_argument(composite, request):
     msgs = {}
     for name, words in cases.items():
         path = d.files[name]
-        msgs[name] = refused(hostile(d, frame("load_models", path=str(path))), "bad_argument",
-                             "load_models", str(path), *words)
+        msgs[name] = refused(
+            hostile(d, frame("load_models", path=str(path))), "bad_argument", "load_models", str(path), *words
+        )
     assert d.client.status()["models"]["path"] == str(d.models_file)
     # the same file unedited loads
     ok = d.files["fine"]
     r = hostile(d, frame("load_models", path=str(ok)))
     assert r["ok"] is True, r
     assert d.client.status()["models"]["path"] == str(ok)
-    record("hostile: argument checks", "load-models: checksummed files with NaN taps, an inf "
-           "GRNN centre, 10^7 taps (compressed), 2 000 taps", nodeid(request),
-           "`bad_argument`, the model kept: " + "; ".join(
-               f"`{m.replace(str(tmp_path), '<tmp>')}`" for m in msgs.values())
-           + "; the unedited file loads")
+    record(
+        "hostile: argument checks",
+        "load-models: checksummed files with NaN taps, an inf "
+        "GRNN centre, 10^7 taps (compressed), 2 000 taps",
+        nodeid(request),
+        "`bad_argument`, the model kept: "
+        + "; ".join(f"`{m.replace(str(tmp_path), '<tmp>')}`" for m in msgs.values())
+        + "; the unedited file loads",
+    )

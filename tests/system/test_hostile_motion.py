@@ -21,8 +21,7 @@ from daemon_harness import Running, nodeid, record, sim_config
 from drivers.interface import Sample
 from ssgmt_rt.control.trajectory import MultiSine, Trajectory, trajectory_from_config
 from ssgmt_rt.runtime.fault_detection import fault_class
-from ssgmt_rt.runtime.supervisor import (ARMED, FAULT, IDLE, RUNNING, OutOfRange, Supervisor,
-                                         SupervisorConfig)
+from ssgmt_rt.runtime.supervisor import ARMED, FAULT, IDLE, RUNNING, OutOfRange, Supervisor, SupervisorConfig
 from ssgmt_rt.service.client import DaemonError
 
 SECTION = "hostile: motion checks"
@@ -66,12 +65,19 @@ class Rig:
         self.T = period_s
         self.ctrl = Recorder(sensed_um)
         self.events = []
-        self.sup = Supervisor(self.ctrl, SupervisorConfig(stroke_min_um=0.0, stroke_max_um=stroke_max_um,
-                                                          max_slew_um_per_s=SLEW,
-                                                          move_speed_um_per_s=move_speed_um_per_s,
-                                                          bias_current_a=1.0),
-                              period_s=period_s, current_limit_a=3.0,
-                              on_event=lambda k, d: self.events.append((k, d)))
+        self.sup = Supervisor(
+            self.ctrl,
+            SupervisorConfig(
+                stroke_min_um=0.0,
+                stroke_max_um=stroke_max_um,
+                max_slew_um_per_s=SLEW,
+                move_speed_um_per_s=move_speed_um_per_s,
+                bias_current_a=1.0,
+            ),
+            period_s=period_s,
+            current_limit_a=3.0,
+            on_event=lambda k, d: self.events.append((k, d)),
+        )
         self.k = 0
         self.currents = []
         self.sup.arm()
@@ -88,45 +94,72 @@ class Rig:
 
 
 def step_bound(T):
-    return SLEW * T * (1 + 1e-8) + 1e-8      # limit x tick period (rounding of k T and the values)
+    return SLEW * T * (1 + 1e-8) + 1e-8  # limit x tick period (rounding of k T and the values)
 
 
 # -- the examples of the issue, and variants: refused before anything moves -------------------------
 
 EXAMPLES = [
     # a ramp shorter than the old check's window: 30 um in one tick
-    ("ramp 40 -> 70 um in 0.1 ms", {"kind": "ramp", "start_um": 40, "end_um": 70, "duration_s": 1e-4},
-     "trajectory (ramp) slews at 300000 um/s, above the limit 20000 um/s"),
-    ("samples 0,40 / 0.0001,70", {"kind": "samples", "t_s": [0, 1e-4], "d_um": [40, 70]},
-     "trajectory (samples) slews at 300000 um/s, above the limit 20000 um/s"),
+    (
+        "ramp 40 -> 70 um in 0.1 ms",
+        {"kind": "ramp", "start_um": 40, "end_um": 70, "duration_s": 1e-4},
+        "trajectory (ramp) slews at 300000 um/s, above the limit 20000 um/s",
+    ),
+    (
+        "samples 0,40 / 0.0001,70",
+        {"kind": "samples", "t_s": [0, 1e-4], "d_um": [40, 70]},
+        "trajectory (samples) slews at 300000 um/s, above the limit 20000 um/s",
+    ),
     # frequencies that alias on a grid of T/4 (and on the tick grid)
-    ("45 um sine at 4000 Hz", {"kind": "sine", "amplitude_um": 45, "frequency_hz": 4000, "offset_um": 40},
-     "trajectory (sine) spans -5..85 um, beyond the stroke [0, 72] um"),
-    ("30 um sine at 4001 Hz", {"kind": "sine", "amplitude_um": 30, "frequency_hz": 4001, "offset_um": 40},
-     "trajectory (sine) slews at 754171 um/s, above the limit 20000 um/s"),
+    (
+        "45 um sine at 4000 Hz",
+        {"kind": "sine", "amplitude_um": 45, "frequency_hz": 4000, "offset_um": 40},
+        "trajectory (sine) spans -5..85 um, beyond the stroke [0, 72] um",
+    ),
+    (
+        "30 um sine at 4001 Hz",
+        {"kind": "sine", "amplitude_um": 30, "frequency_hz": 4001, "offset_um": 40},
+        "trajectory (sine) slews at 754171 um/s, above the limit 20000 um/s",
+    ),
     # variants: a ramp inside a hold, a triangle, a multisine and a sweep on aliasing frequencies
-    ("ramp at_s 0.5, 20 um in 0.5 ms", {"kind": "ramp", "start_um": 30, "end_um": 50, "duration_s": 5e-4,
-                                        "at_s": 0.5},
-     "trajectory (ramp) slews at 40000 um/s, above the limit 20000 um/s"),
-    ("triangle 20 um at 1000 Hz", {"kind": "triangle", "amplitude_um": 20, "frequency_hz": 1000,
-                                   "offset_um": 40},
-     "trajectory (triangle) slews at 80000 um/s, above the limit 20000 um/s"),
-    ("multisine 1000 + 2000 Hz", {"kind": "multisine", "amplitudes_um": [20, 20],
-                                  "frequencies_hz": [1000, 2000], "offset_um": 40},
-     "trajectory (multisine) spans 0..80 um (the worst case: offset_um ± Σ|amplitudes_um|), beyond the "
-     "stroke [0, 72] um"),
-    ("multisine 2 x 4 um at 1000 Hz", {"kind": "multisine", "amplitudes_um": [4, 4],
-                                       "frequencies_hz": [1000, 1000], "offset_um": 40},
-     "trajectory (multisine) slews at 50265.5 um/s (the worst case: Σ 2π frequencies_hz × "
-     "|amplitudes_um|), above the limit 20000 um/s"),
-    ("sweep 1 -> 4000 Hz", {"kind": "sweep", "amplitude_um": 5, "f0_hz": 1, "f1_hz": 4000, "offset_um": 40,
-                            "duration_s": 0.002},
-     "trajectory (sweep) slews at 125664 um/s, above the limit 20000 um/s"),
-    ("samples: a 25 um spike of 0.2 ms inside a slow file",
-     {"kind": "samples", "t_s": [0, 0.5, 0.5002, 0.5004, 1.0], "d_um": [40, 41, 66, 41, 40]},
-     "trajectory (samples) slews at 125000 um/s, above the limit 20000 um/s"),
-    ("step beyond the stroke", {"kind": "step", "initial_um": 40, "final_um": 80, "at_s": 0.1},
-     "trajectory (step) spans 40..80 um, beyond the stroke [0, 72] um"),
+    (
+        "ramp at_s 0.5, 20 um in 0.5 ms",
+        {"kind": "ramp", "start_um": 30, "end_um": 50, "duration_s": 5e-4, "at_s": 0.5},
+        "trajectory (ramp) slews at 40000 um/s, above the limit 20000 um/s",
+    ),
+    (
+        "triangle 20 um at 1000 Hz",
+        {"kind": "triangle", "amplitude_um": 20, "frequency_hz": 1000, "offset_um": 40},
+        "trajectory (triangle) slews at 80000 um/s, above the limit 20000 um/s",
+    ),
+    (
+        "multisine 1000 + 2000 Hz",
+        {"kind": "multisine", "amplitudes_um": [20, 20], "frequencies_hz": [1000, 2000], "offset_um": 40},
+        "trajectory (multisine) spans 0..80 um (the worst case: offset_um ± Σ|amplitudes_um|), beyond the "
+        "stroke [0, 72] um",
+    ),
+    (
+        "multisine 2 x 4 um at 1000 Hz",
+        {"kind": "multisine", "amplitudes_um": [4, 4], "frequencies_hz": [1000, 1000], "offset_um": 40},
+        "trajectory (multisine) slews at 50265.5 um/s (the worst case: Σ 2π frequencies_hz × "
+        "|amplitudes_um|), above the limit 20000 um/s",
+    ),
+    (
+        "sweep 1 -> 4000 Hz",
+        {"kind": "sweep", "amplitude_um": 5, "f0_hz": 1, "f1_hz": 4000, "offset_um": 40, "duration_s": 0.002},
+        "trajectory (sweep) slews at 125664 um/s, above the limit 20000 um/s",
+    ),
+    (
+        "samples: a 25 um spike of 0.2 ms inside a slow file",
+        {"kind": "samples", "t_s": [0, 0.5, 0.5002, 0.5004, 1.0], "d_um": [40, 41, 66, 41, 40]},
+        "trajectory (samples) slews at 125000 um/s, above the limit 20000 um/s",
+    ),
+    (
+        "step beyond the stroke",
+        {"kind": "step", "initial_um": 40, "final_um": 80, "at_s": 0.1},
+        "trajectory (step) spans 40..80 um, beyond the stroke [0, 72] um",
+    ),
 ]
 
 
@@ -138,7 +171,7 @@ def test_the_examples_are_refused_with_the_argument_and_the_bound(name, spec, me
     assert str(exc.value).startswith(message), str(exc.value)
     assert r.sup.state == ARMED and r.sup.plan is None and r.sup.fault_cause is None
     r.run(5)
-    assert r.ctrl.handed == []                              # nothing was ever handed on
+    assert r.ctrl.handed == []  # nothing was ever handed on
 
 
 def test_a_samples_file_shorter_than_a_tick_is_refused(tmp_path):
@@ -146,8 +179,11 @@ def test_a_samples_file_shorter_than_a_tick_is_refused(tmp_path):
     f.write_text("0,40\n0.0001,70\n")
     traj = trajectory_from_config({"kind": "samples", "file": str(f)})
     r = Rig()
-    with pytest.raises(OutOfRange, match=r"^trajectory \(samples\) slews at 300000 um/s, above the limit "
-                                         r"20000 um/s \(supervisor.max_slew_um_per_s: 20 um per 1 ms tick\)"):
+    with pytest.raises(
+        OutOfRange,
+        match=r"^trajectory \(samples\) slews at 300000 um/s, above the limit "
+        r"20000 um/s \(supervisor.max_slew_um_per_s: 20 um per 1 ms tick\)",
+    ):
         r.sup.track(traj)
     assert r.sup.state == ARMED
 
@@ -166,16 +202,29 @@ def test_the_check_costs_terms_not_terms_times_a_grid():
             return super().values_um(t_s)
 
     r = Rig()
-    traj = Counted([0.1] * 64, [2.0 + k for k in range(64)], offset_um=40.0)   # endless, 64 terms
+    traj = Counted([0.1] * 64, [2.0 + k for k in range(64)], offset_um=40.0)  # endless, 64 terms
     r.sup.track(traj)
-    assert sum(calls) <= 2                  # the move's end point (value_um(0)), no 120 s grid
+    assert sum(calls) <= 2  # the move's end point (value_um(0)), no 120 s grid
     assert r.sup.state == RUNNING
 
 
 # -- the property: whatever is accepted hands the controller a limited desired value per tick -------
 
-ALIASING_HZ = [250.0, 500.0, 999.0, 1000.0, 1001.0, 2000.0, 2500.0, 3999.0, 4000.0, 4001.0, 8000.0,
-               10000.0, 1e4 / 3]
+ALIASING_HZ = [
+    250.0,
+    500.0,
+    999.0,
+    1000.0,
+    1001.0,
+    2000.0,
+    2500.0,
+    3999.0,
+    4000.0,
+    4001.0,
+    8000.0,
+    10000.0,
+    1e4 / 3,
+]
 freq = st.one_of(st.floats(0.01, 12000.0), st.sampled_from(ALIASING_HZ))
 amp = st.one_of(st.floats(-40.0, 40.0), st.floats(-3.0, 3.0), st.floats(-0.5, 0.5))
 pos = st.floats(-5.0, 80.0)
@@ -183,27 +232,83 @@ dur = st.one_of(st.floats(1e-6, 0.3), st.floats(1e-6, 2e-3))
 
 SPEC = st.one_of(
     st.builds(lambda v: {"kind": "hold", "value_um": v}, pos),
-    st.builds(lambda a, b, t: {"kind": "step", "initial_um": a, "final_um": b, "at_s": t}, pos, pos,
-              st.floats(0.0, 0.2)),
-    st.builds(lambda a, s, d, n: {"kind": "staircase", "start_um": a, "step_um": s, "dwell_s": d, "n_steps": n},
-              pos, st.floats(-30.0, 30.0), st.floats(1e-4, 0.05), st.integers(1, 6)),
-    st.builds(lambda a, b, d, t: {"kind": "ramp", "start_um": a, "end_um": b, "duration_s": d, "at_s": t},
-              pos, pos, dur, st.floats(0.0, 0.1)),
-    st.builds(lambda a, f, o, p: {"kind": "sine", "amplitude_um": a, "frequency_hz": f, "offset_um": o,
-                                  "phase_rad": p}, amp, freq, pos, st.floats(-7.0, 7.0)),
-    st.builds(lambda a, f0, f1, o, d, m: {"kind": "sweep", "amplitude_um": a, "f0_hz": f0, "f1_hz": f1,
-                                          "offset_um": o, "duration_s": d, "method": m},
-              amp, freq, freq, pos, dur, st.sampled_from(["linear", "log"])),
-    st.builds(lambda a, f, o: {"kind": "triangle", "amplitude_um": a, "frequency_hz": f, "offset_um": o},
-              amp, freq, pos),
-    st.builds(lambda terms, o: {"kind": "multisine", "amplitudes_um": [t[0] for t in terms],
-                                "frequencies_hz": [t[1] for t in terms],
-                                "phases_rad": [t[2] for t in terms], "offset_um": o},
-              st.lists(st.tuples(amp, freq, st.floats(-7.0, 7.0)), min_size=1, max_size=4), pos),
-    st.builds(lambda pts: {"kind": "samples", "t_s": list(np.cumsum([p[0] for p in pts]) - pts[0][0]),
-                           "d_um": [p[1] for p in pts]},
-              st.lists(st.tuples(st.one_of(st.floats(1e-6, 1e-3), st.floats(1e-3, 0.05)), pos),
-                       min_size=2, max_size=25)),
+    st.builds(
+        lambda a, b, t: {"kind": "step", "initial_um": a, "final_um": b, "at_s": t},
+        pos,
+        pos,
+        st.floats(0.0, 0.2),
+    ),
+    st.builds(
+        lambda a, s, d, n: {"kind": "staircase", "start_um": a, "step_um": s, "dwell_s": d, "n_steps": n},
+        pos,
+        st.floats(-30.0, 30.0),
+        st.floats(1e-4, 0.05),
+        st.integers(1, 6),
+    ),
+    st.builds(
+        lambda a, b, d, t: {"kind": "ramp", "start_um": a, "end_um": b, "duration_s": d, "at_s": t},
+        pos,
+        pos,
+        dur,
+        st.floats(0.0, 0.1),
+    ),
+    st.builds(
+        lambda a, f, o, p: {
+            "kind": "sine",
+            "amplitude_um": a,
+            "frequency_hz": f,
+            "offset_um": o,
+            "phase_rad": p,
+        },
+        amp,
+        freq,
+        pos,
+        st.floats(-7.0, 7.0),
+    ),
+    st.builds(
+        lambda a, f0, f1, o, d, m: {
+            "kind": "sweep",
+            "amplitude_um": a,
+            "f0_hz": f0,
+            "f1_hz": f1,
+            "offset_um": o,
+            "duration_s": d,
+            "method": m,
+        },
+        amp,
+        freq,
+        freq,
+        pos,
+        dur,
+        st.sampled_from(["linear", "log"]),
+    ),
+    st.builds(
+        lambda a, f, o: {"kind": "triangle", "amplitude_um": a, "frequency_hz": f, "offset_um": o},
+        amp,
+        freq,
+        pos,
+    ),
+    st.builds(
+        lambda terms, o: {
+            "kind": "multisine",
+            "amplitudes_um": [t[0] for t in terms],
+            "frequencies_hz": [t[1] for t in terms],
+            "phases_rad": [t[2] for t in terms],
+            "offset_um": o,
+        },
+        st.lists(st.tuples(amp, freq, st.floats(-7.0, 7.0)), min_size=1, max_size=4),
+        pos,
+    ),
+    st.builds(
+        lambda pts: {
+            "kind": "samples",
+            "t_s": list(np.cumsum([p[0] for p in pts]) - pts[0][0]),
+            "d_um": [p[1] for p in pts],
+        },
+        st.lists(
+            st.tuples(st.one_of(st.floats(1e-6, 1e-3), st.floats(1e-3, 0.05)), pos), min_size=2, max_size=25
+        ),
+    ),
 )
 
 
@@ -220,7 +325,7 @@ def test_no_accepted_trajectory_steps_above_the_slew_limit_or_leaves_the_stroke(
     plan = r.sup.plan
     span_s = plan.span_s if math.isfinite(plan.span_s) else 0.3
     r.run(min(int(span_s / period_s) + 60, 800))
-    assert r.sup.state == RUNNING, (r.sup.fault_cause, spec)      # an accepted one never breaks
+    assert r.sup.state == RUNNING, (r.sup.fault_cause, spec)  # an accepted one never breaks
     d = np.array([v for _, v in r.ctrl.handed])
     assert np.all((d >= -1e-6) & (d <= 72.0 + 1e-6)), spec
     assert np.all(r.steps() <= step_bound(period_s)), (float(r.steps().max()), spec)
@@ -236,19 +341,24 @@ def test_step_and_staircase_edges_are_followed_at_the_slew_limit(request):
     r.run(40)
     d = np.array([v for _, v in r.ctrl.handed])
     assert r.sup.state == RUNNING
-    assert np.max(r.steps()) == pytest.approx(20.0)          # 20 um per 1 ms tick, not 30 at once
+    assert np.max(r.steps()) == pytest.approx(20.0)  # 20 um per 1 ms tick, not 30 at once
     assert list(d[np.flatnonzero(np.diff(d)) + 1]) == [pytest.approx(60.0), 70.0]
     r2 = Rig(move_speed_um_per_s=SLEW)
     r2.sup.track({"kind": "staircase", "start_um": 10, "step_um": 25, "dwell_s": 0.005, "n_steps": 2})
     r2.run(40)
     assert r2.sup.state == RUNNING and np.max(r2.steps()) <= step_bound(1e-3)
     assert r2.ctrl.handed[-1][1] == pytest.approx(60.0)
-    record(SECTION, "a step of 30 um and a staircase of 25 um steps (jumps by intent)", nodeid(request),
-           "accepted; the desired value handed on ramps at the slew limit, at most 20 um per 1 ms tick, "
-           "no fault")
+    record(
+        SECTION,
+        "a step of 30 um and a staircase of 25 um steps (jumps by intent)",
+        nodeid(request),
+        "accepted; the desired value handed on ramps at the slew limit, at most 20 um per 1 ms tick, "
+        "no fault",
+    )
 
 
 # -- the run-time guard: trajectories that lie about their bounds ------------------------------------
+
 
 class Liar(Trajectory):
     """Promises 30..50 um and 100 um/s (its analytic bounds), then does ``lie(t)`` from t = 0.05 s."""
@@ -288,7 +398,7 @@ LIES = [
 @pytest.mark.parametrize("name,lie,detail", LIES, ids=[x[0] for x in LIES])
 def test_a_lying_trajectory_is_held_to_the_limits_and_latches_a_fault(name, lie, detail, request):
     r = Rig(stroke_max_um=72.0)
-    r.sup.track(Liar(lie))                 # its promises pass the check
+    r.sup.track(Liar(lie))  # its promises pass the check
     r.run(120)
     assert r.sup.state == FAULT
     cause = r.sup.fault_cause
@@ -298,12 +408,16 @@ def test_a_lying_trajectory_is_held_to_the_limits_and_latches_a_fault(name, lie,
     assert np.all(np.isfinite(d)) and np.all((d >= 0.0) & (d <= 72.0 + 1e-6))
     assert np.all(r.steps() <= step_bound(1e-3))
     u = np.array(r.currents[-60:])
-    assert u[-1] == 0.0                    # the output went to the safe current (ramped)
-    r.sup.reset()                          # the cause went with the trajectory
+    assert u[-1] == 0.0  # the output went to the safe current (ramped)
+    r.sup.reset()  # the cause went with the trajectory
     assert r.sup.state == IDLE
-    record(SECTION, f"a trajectory that passes the check then {name}", nodeid(request),
-           f"fault `{cause}`; the controller was handed at most {float(r.steps().max()):.3g} um "
-           f"per tick, within [0, 72] um; output ramped to 0 A; reset → idle")
+    record(
+        SECTION,
+        f"a trajectory that passes the check then {name}",
+        nodeid(request),
+        f"fault `{cause}`; the controller was handed at most {float(r.steps().max()):.3g} um "
+        f"per tick, within [0, 72] um; output ramped to 0 A; reset → idle",
+    )
 
 
 class DuckLiar:
@@ -328,10 +442,11 @@ def test_an_object_that_changes_after_the_check_is_caught_at_run_time():
     r.run(3)
     assert r.sup.state == FAULT and r.sup.fault_cause.startswith("trajectory.limit: ")
     assert "steps +21 um" in r.sup.fault_cause
-    assert max(v for _, v in r.ctrl.handed) == 40.0         # the jump was never handed on
+    assert max(v for _, v in r.ctrl.handed) == 40.0  # the jump was never handed on
 
 
 # -- over the real protocol ---------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
@@ -366,7 +481,9 @@ def test_the_examples_are_refused_over_the_protocol_and_nothing_moves(daemon, tm
             m = sub.next(0.05)
             if m is not None:
                 msgs.append(m)
-    assert st_["state"] == "armed" and st_["supervisor"]["fault"] is None and st_["supervisor"]["plan"] is None
+    assert (
+        st_["state"] == "armed" and st_["supervisor"]["fault"] is None and st_["supervisor"]["plan"] is None
+    )
     kinds = {(e["kind"], e.get("new")) for e in msgs if e["topic"] == "event"}
     assert ("state", "running") not in kinds and not any(k == "fault" for k, _ in kinds)
     # the same path takes a legal trajectory (the refusals were not a broken path)
@@ -374,7 +491,11 @@ def test_the_examples_are_refused_over_the_protocol_and_nothing_moves(daemon, tm
     assert c.status()["state"] == "running"
     c.disarm()
     daemon.wait_state("idle")
-    record(SECTION, "trajectories that bypassed the pre-motion checks: a 0.1 ms ramp, a 0.1 ms samples "
-           "file, sines at 4000 / 4001 Hz (aliasing)", nodeid(request),
-           f"all 5 refused out_of_range naming the bound (e.g. `{seen[0]}`; `{seen[2]}`); no fault, "
-           f"never running; status answers; a legal sine then runs")
+    record(
+        SECTION,
+        "trajectories that bypassed the pre-motion checks: a 0.1 ms ramp, a 0.1 ms samples "
+        "file, sines at 4000 / 4001 Hz (aliasing)",
+        nodeid(request),
+        f"all 5 refused out_of_range naming the bound (e.g. `{seen[0]}`; `{seen[2]}`); no fault, "
+        f"never running; status answers; a legal sine then runs",
+    )

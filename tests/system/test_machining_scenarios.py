@@ -34,7 +34,11 @@ BAD = [
     ("thermal: {time_compression: 0.5}", "thermal.time_compression", ">= 1"),
     ("thermal: {ambient: 22}", "thermal.ambient", "list"),
     ("control: {coordinate: polar}", "control.coordinate", "one of"),
-    ("control: {thermal_extrapolate_c: 9, thermal_fault_c: 3}", "control.thermal_fault_c", ">= thermal_extrapolate_c"),
+    (
+        "control: {thermal_extrapolate_c: 9, thermal_fault_c: 3}",
+        "control.thermal_fault_c",
+        ">= thermal_extrapolate_c",
+    ),
 ]
 
 
@@ -56,13 +60,19 @@ def test_ssgmt_simulate_refuses_them_in_one_line(tmp_path, body, key, bound):
     env_cache = {"SSGMT_CACHE_DIR": str(tmp_path / "cache")}
     import os
 
-    p = subprocess.run(_ssgmt() + ["simulate", str(scen), "--json"], capture_output=True, text=True,
-                       env={**os.environ, **env_cache}, timeout=120, cwd=tmp_path)
+    p = subprocess.run(
+        _ssgmt() + ["simulate", str(scen), "--json"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env_cache},
+        timeout=120,
+        cwd=tmp_path,
+    )
     assert p.returncode == 2, (p.stdout, p.stderr)
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
     assert f"error: {key}:" in lines[0] and bound in lines[0], lines[0]
-    assert not (tmp_path / "cache").exists()              # refused before any calibration
+    assert not (tmp_path / "cache").exists()  # refused before any calibration
 
 
 # ------------------------------------------------------------------------------------------ slow

@@ -47,30 +47,73 @@ def bench(tmp_path_factory):
             ds[n] = start_axis(tmp / n, n, keys, cmd, tel)
         port = free_port()
         fleet = tmp / "fleet.yaml"
-        fleet.write_text(yaml.safe_dump({
-            "axes": {n: {"command_endpoint": cmd, "telemetry_endpoint": tel,
-                         "key": str(keys / "clients" / "cell.key_secret"),
-                         "observer_key": str(keys / "clients" / "hmi.key_secret"),
-                         "server_key": str(keys / "server.key")} for n, (cmd, tel) in eps.items()},
-            "timeout_s": 3,
-            "opcua": {"endpoint": f"opc.tcp://127.0.0.1:{port}/ssgmt/", "rate_hz": 10,
-                      "users_file": "users.yaml", "state_dir": str(tmp / "opcua-state"),
-                      "allow_anonymous": True}}))
-        for user, (role, pw) in PASSWORDS.items():        # as a user types it (password on stdin)
-            r = subprocess.run([sys.executable, "-m", "ssgmt_rt", "opcua", "--fleet", str(fleet),
-                                "--add-user", user, "--role", role], input=pw + "\n", text=True,
-                               capture_output=True, env=env(), timeout=60)
+        fleet.write_text(
+            yaml.safe_dump(
+                {
+                    "axes": {
+                        n: {
+                            "command_endpoint": cmd,
+                            "telemetry_endpoint": tel,
+                            "key": str(keys / "clients" / "cell.key_secret"),
+                            "observer_key": str(keys / "clients" / "hmi.key_secret"),
+                            "server_key": str(keys / "server.key"),
+                        }
+                        for n, (cmd, tel) in eps.items()
+                    },
+                    "timeout_s": 3,
+                    "opcua": {
+                        "endpoint": f"opc.tcp://127.0.0.1:{port}/ssgmt/",
+                        "rate_hz": 10,
+                        "users_file": "users.yaml",
+                        "state_dir": str(tmp / "opcua-state"),
+                        "allow_anonymous": True,
+                    },
+                }
+            )
+        )
+        for user, (role, pw) in PASSWORDS.items():  # as a user types it (password on stdin)
+            r = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "ssgmt_rt",
+                    "opcua",
+                    "--fleet",
+                    str(fleet),
+                    "--add-user",
+                    user,
+                    "--role",
+                    role,
+                ],
+                input=pw + "\n",
+                text=True,
+                capture_output=True,
+                env=env(),
+                timeout=60,
+            )
             assert r.returncode == 0, r.stderr
         s0 = ds["x"].client.status()["loop"]
-        time.sleep(2.0)                                   # a window without the bridge
+        time.sleep(2.0)  # a window without the bridge
         loop_before = {"x": (s0, ds["x"].client.status()["loop"])}
-        proc = subprocess.Popen([sys.executable, "-m", "ssgmt_rt", "opcua", "--fleet", str(fleet)],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ssgmt_rt", "opcua", "--fleet", str(fleet)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env(),
+        )
         line = proc.stdout.readline()
         assert "serving x, z" in line, line + (proc.stderr.read() if proc.poll() is not None else "")
-        yield {"ds": ds, "url": f"opc.tcp://127.0.0.1:{port}/ssgmt/", "tmp": tmp, "keys": keys,
-               "eps": eps, "proc": proc, "loop_before": loop_before,
-               "client_cert": _client_cert(tmp)}
+        yield {
+            "ds": ds,
+            "url": f"opc.tcp://127.0.0.1:{port}/ssgmt/",
+            "tmp": tmp,
+            "keys": keys,
+            "eps": eps,
+            "proc": proc,
+            "loop_before": loop_before,
+            "client_cert": _client_cert(tmp),
+        }
     finally:
         if proc is not None and proc.poll() is None:
             proc.terminate()
@@ -88,8 +131,16 @@ def _client_cert(tmp: Path) -> tuple[Path, Path]:
     from asyncua.crypto.cert_gen import setup_self_signed_certificate
 
     key, cert = tmp / "client-key.pem", tmp / "client-cert.der"
-    asyncio.run(setup_self_signed_certificate(key, cert, "urn:ssgmt-test:client", "localhost",
-                                              [ExtendedKeyUsageOID.CLIENT_AUTH], {"commonName": "t"}))
+    asyncio.run(
+        setup_self_signed_certificate(
+            key,
+            cert,
+            "urn:ssgmt-test:client",
+            "localhost",
+            [ExtendedKeyUsageOID.CLIENT_AUTH],
+            {"commonName": "t"},
+        )
+    )
     return cert, key
 
 
@@ -101,15 +152,18 @@ async def _connect(bench, user: str | None = None, secure: bool = True) -> Clien
         c.set_password(PASSWORDS[user][1])
     if secure:
         cert, key = bench["client_cert"]
-        await c.set_security(SecurityPolicyBasic256Sha256, str(cert), str(key),
-                             mode=ua.MessageSecurityMode.SignAndEncrypt)
+        await c.set_security(
+            SecurityPolicyBasic256Sha256, str(cert), str(key), mode=ua.MessageSecurityMode.SignAndEncrypt
+        )
     await c.connect()
     return c
 
 
 async def _axis(c: Client, name: str):
     idx = await c.get_namespace_index("urn:ssgmt-rt")
-    return await c.nodes.objects.get_child([f"{idx}:Machines", f"{idx}:SSGMT", f"{idx}:Axes", f"{idx}:{name}"]), idx
+    return await c.nodes.objects.get_child(
+        [f"{idx}:Machines", f"{idx}:SSGMT", f"{idx}:Axes", f"{idx}:{name}"]
+    ), idx
 
 
 def to_idle(ds) -> None:
@@ -138,23 +192,30 @@ def run(coro):
 
 def test_browse_read_and_engineering_units(bench):
     to_idle(bench["ds"])
+
     async def go():
-        c = await _connect(bench)                       # anonymous, signed and encrypted
+        c = await _connect(bench)  # anonymous, signed and encrypted
         try:
             idx = await c.get_namespace_index("urn:ssgmt-rt")
             axes = await c.nodes.objects.get_child([f"{idx}:Machines", f"{idx}:SSGMT", f"{idx}:Axes"])
             names = sorted(await names_of(axes))
-            ident = await c.nodes.objects.get_child([f"{idx}:Machines", f"{idx}:SSGMT", f"{idx}:Identification"])
+            ident = await c.nodes.objects.get_child(
+                [f"{idx}:Machines", f"{idx}:SSGMT", f"{idx}:Identification"]
+            )
             props = await names_of(ident)
             x, _ = await _axis(c, "x")
             children = await names_of(x)
             sensed = await x.get_child(f"{idx}:SensedDisplacement")
             eu = await (await sensed.get_child("0:EngineeringUnits")).read_value()
-            temp_eu = await (await (await x.get_child(f"{idx}:Temperature")).get_child("0:EngineeringUnits")).read_value()
+            temp_eu = await (
+                await (await x.get_child(f"{idx}:Temperature")).get_child("0:EngineeringUnits")
+            ).read_value()
             await asyncio.sleep(0.5)
             state = await (await x.get_child(f"{idx}:State")).read_value()
             avail = await (await x.get_child(f"{idx}:Available")).read_value()
-            item = await (await x.get_child([f"{idx}:MachineryItemState", f"{idx}:CurrentState"])).read_value()
+            item = await (
+                await x.get_child([f"{idx}:MachineryItemState", f"{idx}:CurrentState"])
+            ).read_value()
             return names, props, children, eu, temp_eu, state, avail, item
         finally:
             await c.disconnect()
@@ -162,9 +223,28 @@ def test_browse_read_and_engineering_units(bench):
     names, props, children, eu, temp_eu, state, avail, item = run(go())
     assert names == ["x", "z"]
     assert {"Manufacturer", "Model", "SerialNumber", "SoftwareRevision", "ProductInstanceUri"} <= props
-    assert {"State", "Mode", "FaultCause", "Setpoint", "SensedDisplacement", "DesiredDisplacement",
-            "Temperature", "Force", "LoopRate", "LatenessP99", "Ticks", "Overruns", "Arm", "Disarm",
-            "Stop", "Reset", "SetSetpoint", "SetMode", "Available", "MachineryItemState"} <= children
+    assert {
+        "State",
+        "Mode",
+        "FaultCause",
+        "Setpoint",
+        "SensedDisplacement",
+        "DesiredDisplacement",
+        "Temperature",
+        "Force",
+        "LoopRate",
+        "LatenessP99",
+        "Ticks",
+        "Overruns",
+        "Arm",
+        "Disarm",
+        "Stop",
+        "Reset",
+        "SetSetpoint",
+        "SetMode",
+        "Available",
+        "MachineryItemState",
+    } <= children
     assert eu.UnitId == (ord("4") << 8 | ord("H")) and eu.DisplayName.Text == "µm"
     assert temp_eu.DisplayName.Text == "°C"
     assert state == "idle" and avail is True and item.Text == "NotExecuting"
@@ -197,7 +277,7 @@ def test_a_subscription_sees_sensed_displacement_change_at_the_configured_rate(b
     n = len(h.times)
     rate = (n - 1) / (h.times[-1] - h.times[0])
     assert n >= 15 and len(set(h.values)) >= 10, (n, h.values)
-    assert 5 <= rate <= 14, rate                       # opcua.rate_hz: 10 (a liveness bound)
+    assert 5 <= rate <= 14, rate  # opcua.rate_hz: 10 (a liveness bound)
 
 
 def test_an_operator_arms_and_moves_the_daemon(bench, request):
@@ -219,7 +299,11 @@ def test_an_operator_arms_and_moves_the_daemon(bench, request):
     end = time.monotonic() + 10
     while time.monotonic() < end:
         st = ds["x"].client.status()
-        if st["desired_um"] is not None and abs(st["desired_um"] - 45) < 1e-6 and abs(st["sensed_um"] - 45) < 2:
+        if (
+            st["desired_um"] is not None
+            and abs(st["desired_um"] - 45) < 1e-6
+            and abs(st["sensed_um"] - 45) < 2
+        ):
             break
         time.sleep(0.1)
     assert st["state"] == "running" and abs(st["sensed_um"] - 45) < 2, st
@@ -228,8 +312,12 @@ def test_an_operator_arms_and_moves_the_daemon(bench, request):
     ds["x"].wait_state("armed")
     ds["x"].client.disarm()
     ds["x"].wait_state("idle")
-    record("opcua", "an OPC UA operator calls Arm and SetSetpoint", nodeid(request),
-           "the daemon arms and moves to the setpoint (sensed within 2 um); the other axis untouched")
+    record(
+        "opcua",
+        "an OPC UA operator calls Arm and SetSetpoint",
+        nodeid(request),
+        "the daemon arms and moves to the setpoint (sensed within 2 um); the other axis untouched",
+    )
 
 
 @pytest.mark.parametrize("user", ["bob", None])
@@ -243,13 +331,16 @@ def test_an_observer_or_anonymous_call_is_refused_with_bad_user_access_denied(be
         try:
             x, idx = await _axis(c, "x")
             errors = []
-            for m, args in (("Arm", ()), ("SetSetpoint", (ua.Variant(40.0, ua.VariantType.Double),)),
-                            ("SetMode", (ua.Variant("open_loop", ua.VariantType.String),))):
+            for m, args in (
+                ("Arm", ()),
+                ("SetSetpoint", (ua.Variant(40.0, ua.VariantType.Double),)),
+                ("SetMode", (ua.Variant("open_loop", ua.VariantType.String),)),
+            ):
                 try:
                     await x.call_method(f"{idx}:{m}", *args)
                 except ua.UaStatusCodeError as exc:
                     errors.append(type(exc).__name__)
-            value = await (await x.get_child(f"{idx}:State")).read_value()     # reading is allowed
+            value = await (await x.get_child(f"{idx}:State")).read_value()  # reading is allowed
             return errors, value
         finally:
             await c.disconnect()
@@ -258,8 +349,12 @@ def test_an_observer_or_anonymous_call_is_refused_with_bad_user_access_denied(be
     assert errors == ["BadUserAccessDenied"] * 3 and value == "idle"
     st = ds["x"].client.status()
     assert st["state"] == "idle" and st["supervisor"]["commands_applied"] == applied0
-    record("opcua", f"{'an observer' if user else 'an anonymous'} OPC UA session calls Arm/SetSetpoint/SetMode",
-           nodeid(request), "BadUserAccessDenied, nothing reaches the daemon; reads still served")
+    record(
+        "opcua",
+        f"{'an observer' if user else 'an anonymous'} OPC UA session calls Arm/SetSetpoint/SetMode",
+        nodeid(request),
+        "BadUserAccessDenied, nothing reaches the daemon; reads still served",
+    )
 
 
 def test_a_connection_without_the_security_policy_is_refused(bench, request):
@@ -273,8 +368,12 @@ def test_a_connection_without_the_security_policy_is_refused(bench, request):
 
     refused = run(go())
     assert refused is not None and "SecurityPolicy" in refused, refused
-    record("opcua", "a client without Basic256Sha256 SignAndEncrypt", nodeid(request),
-           f"refused by the server ({refused[:80]}); opcua.insecure: false")
+    record(
+        "opcua",
+        "a client without Basic256Sha256 SignAndEncrypt",
+        nodeid(request),
+        f"refused by the server ({refused[:80]}); opcua.insecure: false",
+    )
 
 
 def test_a_killed_daemon_shows_unavailable_and_comes_back(bench, request):
@@ -282,13 +381,15 @@ def test_a_killed_daemon_shows_unavailable_and_comes_back(bench, request):
     s0, s1 = bench["loop_before"]["x"]
     s2 = ds["x"].client.status()["loop"]
 
-    def missed(a, b):                   # the fraction of ticks that overran, between two statuses
+    def missed(a, b):  # the fraction of ticks that overran, between two statuses
         return (b["overruns"] - a["overruns"]) / max(1, b["ticks"] - a["ticks"])
 
     async def read(c, name):
         ax, idx = await _axis(c, name)
         avail = await (await ax.get_child(f"{idx}:Available")).read_value()
-        dv = await (await ax.get_child(f"{idx}:SensedDisplacement")).read_data_value(raise_on_bad_status=False)
+        dv = await (await ax.get_child(f"{idx}:SensedDisplacement")).read_data_value(
+            raise_on_bad_status=False
+        )
         item = await (await ax.get_child([f"{idx}:MachineryItemState", f"{idx}:CurrentState"])).read_value()
         return avail, dv.StatusCode, item.Text
 
@@ -320,8 +421,14 @@ def test_a_killed_daemon_shows_unavailable_and_comes_back(bench, request):
     assert down[0] is False and not down[1].is_good() and down[2] == "NotAvailable", down
     assert x_meanwhile[0] is True and x_meanwhile[1].is_good(), x_meanwhile
     assert up[0] is True and up[1].is_good() and up[2] == "NotExecuting", up
-    record("opcua", "the daemon of an axis killed (SIGKILL) under the bridge", nodeid(request),
-           "Available false, CurrentState NotAvailable, its variables' StatusCode Bad; the other axis "
-           "Good; all back when the daemon is restarted",
-           overrun_fraction_without_bridge=missed(s0, s1), overrun_fraction_with_bridge=missed(s1, s2),
-           ticks_without_bridge=s1["ticks"] - s0["ticks"], ticks_with_bridge=s2["ticks"] - s1["ticks"])
+    record(
+        "opcua",
+        "the daemon of an axis killed (SIGKILL) under the bridge",
+        nodeid(request),
+        "Available false, CurrentState NotAvailable, its variables' StatusCode Bad; the other axis "
+        "Good; all back when the daemon is restarted",
+        overrun_fraction_without_bridge=missed(s0, s1),
+        overrun_fraction_with_bridge=missed(s1, s2),
+        ticks_without_bridge=s1["ticks"] - s0["ticks"],
+        ticks_with_bridge=s2["ticks"] - s1["ticks"],
+    )

@@ -32,8 +32,10 @@ def _tables():
 def test_the_generated_tables_of_the_document_are_what_the_code_says():
     pt = _tables()
     stale = pt.stale_blocks(DOC.read_text())
-    assert not stale, (f"docs/PROTOCOL.md: the generated tables {', '.join(stale)} differ from the code; "
-                       f"run `python scripts/protocol_tables.py` and commit the result")
+    assert not stale, (
+        f"docs/PROTOCOL.md: the generated tables {', '.join(stale)} differ from the code; "
+        f"run `python scripts/protocol_tables.py` and commit the result"
+    )
 
 
 def test_a_change_to_a_code_table_makes_its_block_stale(monkeypatch):
@@ -42,9 +44,11 @@ def test_a_change_to_a_code_table_makes_its_block_stale(monkeypatch):
     monkeypatch.setitem(protocol.ERROR_CODES, "new_code", "a code the document does not list")
     assert pt.stale_blocks(text) == ["errors"]
     monkeypatch.delitem(protocol.ERROR_CODES, "new_code")
-    monkeypatch.setitem(protocol.COMMANDS, "setpoint", {"um": (protocol.NUM, True), "x": (protocol.NUM, False)})
+    monkeypatch.setitem(
+        protocol.COMMANDS, "setpoint", {"um": (protocol.NUM, True), "x": (protocol.NUM, False)}
+    )
     with pytest.raises(ValueError, match="setpoint.*'x'"):
-        pt.stale_blocks(text)            # an argument without its meaning is refused, not rendered
+        pt.stale_blocks(text)  # an argument without its meaning is refused, not rendered
     monkeypatch.setitem(protocol.COMMANDS, "setpoint", {"um": (protocol.STR, True)})
     assert pt.stale_blocks(text) == ["commands"]
     monkeypatch.undo()
@@ -63,7 +67,7 @@ def test_the_script_checks_and_rewrites_only_its_blocks(tmp_path):
     r = subprocess.run([*script, "--check"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "enums" in r.stderr and "python scripts/protocol_tables.py" in r.stderr
     subprocess.run(script, check=True, capture_output=True, timeout=60)
-    assert doc.read_text() == text.replace("## Versioning", "## Versions", 1)   # prose left alone
+    assert doc.read_text() == text.replace("## Versioning", "## Versions", 1)  # prose left alone
 
 
 def test_static_argument_bounds_of_the_table_are_enforced():
@@ -72,7 +76,7 @@ def test_static_argument_bounds_of_the_table_are_enforced():
         for key, arg in doc.get("args", {}).items():
             cases = []
             if arg.gt is not None:
-                cases.append((arg.gt, arg.gt + 1e-3))          # (refused, accepted)
+                cases.append((arg.gt, arg.gt + 1e-3))  # (refused, accepted)
             if arg.le is not None:
                 cases.append((arg.le + 1e-3, arg.le))
             for refused, accepted in cases:
@@ -81,15 +85,16 @@ def test_static_argument_bounds_of_the_table_are_enforced():
                 assert exc.value.code == "out_of_range" and key in exc.value.message
                 assert check_args(cmd, {key: accepted})[key] == accepted
                 checked += 1
-    assert checked >= 4         # identify and calibrate duration_s, debug_stall seconds (two bounds)
+    assert checked >= 4  # identify and calibrate duration_s, debug_stall seconds (two bounds)
 
 
 def test_the_documented_defaults_of_the_experiments_are_the_supervisors():
     from standins_loop import StandinController
 
-    sup = Supervisor(StandinController(), SupervisorConfig(bias_current_a=1.1), period_s=1e-3,
-                     current_limit_a=3.0)
-    sup.arm()                                   # the experiments are allowed in armed only
+    sup = Supervisor(
+        StandinController(), SupervisorConfig(bias_current_a=1.1), period_s=1e-3, current_limit_a=3.0
+    )
+    sup.arm()  # the experiments are allowed in armed only
     for cmd in ("identify", "calibrate"):
         meta = sup.submit(cmd).kwargs["experiment"].meta
         for key, arg in COMMAND_DOCS[cmd]["args"].items():

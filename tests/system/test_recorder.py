@@ -46,9 +46,12 @@ class Recorder:
         self.status_file = Path(d.config["daemon"]["runtime_dir"]) / "recorder.json"
         self.status_file.unlink(missing_ok=True)
         self.log = open(d.tmp / f"recorder-{folder.name}.log", "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "ssgmt_rt", "recorder", "--config",
-                                      str(d.cfg_path), "--dir", str(folder)],
-                                     stdout=self.log, stderr=subprocess.STDOUT, env=d.env)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "ssgmt_rt", "recorder", "--config", str(d.cfg_path), "--dir", str(folder)],
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            env=d.env,
+        )
         wait_for(lambda: self.status().get("connected"), 30, "the recorder to connect")
 
     def status(self) -> dict:
@@ -123,21 +126,22 @@ def complete_run(folder: Path, kind: str = "track"):
     return wait_for(done, 15, f"a complete {kind} run file in {folder}")
 
 
-def test_a_run_is_archived_whole_with_its_context_and_plots_as_its_recording(daemon, tmp_path, monkeypatch,
-                                                                             request):
+def test_a_run_is_archived_whole_with_its_context_and_plots_as_its_recording(
+    daemon, tmp_path, monkeypatch, request
+):
     d = daemon
     rec = Recorder(d, tmp_path / "runs")
     try:
         to_running(d)
         time.sleep(0.5)
         npz = tmp_path / "rec.npz"
-        d.cli("telemetry", "--record", str(npz), "--duration", "1")     # a recording inside the run
+        d.cli("telemetry", "--record", str(npz), "--duration", "1")  # a recording inside the run
         time.sleep(0.3)
         park(d)
         path = complete_run(rec.folder)
     finally:
         assert rec.stop() == 0, rec.text()
-    with h5py.File(path, "r") as f:                                       # any HDF5 reader
+    with h5py.File(path, "r") as f:  # any HDF5 reader
         a = dict(f.attrs)
         tick = f["columns/tick"][...]
         assert f["columns/error_um"].attrs["unit"] == "µm" and f["columns/current_a"].attrs["unit"] == "A"
@@ -145,7 +149,7 @@ def test_a_run_is_archived_whole_with_its_context_and_plots_as_its_recording(dae
         events = [json.loads(e) for e in f["events"][...]]
     span = int(a["stop_tick"] - a["start_tick"])
     assert tick[0] == a["start_tick"] and tick[-1] < a["stop_tick"]
-    assert tick.size + int(gaps[:, 1].sum() if gaps.size else 0) == span     # every tick, or listed
+    assert tick.size + int(gaps[:, 1].sum() if gaps.size else 0) == span  # every tick, or listed
     assert np.all(np.diff(tick) >= 1) and (np.all(np.diff(tick) == 1) or gaps.size)
     assert a["complete"] and a["kind"] == "track" and a["label"] == "track sine" and a["outcome"] == "stopped"
     cfg_bytes = d.cfg_path.read_bytes()
@@ -161,8 +165,10 @@ def test_a_run_is_archived_whole_with_its_context_and_plots_as_its_recording(dae
     # the CLI finds it
     rows = json.loads(d.cli("runs", "list", "--dir", str(rec.folder), "--kind", "track", "--json").stdout)
     assert [r["id"] for r in rows] == [path.stem] and rows[0]["outcome"] == "stopped"
-    assert json.loads(d.cli("runs", "list", "--dir", str(rec.folder), "--outcome", "fault",
-                            "--json").stdout) == []
+    assert (
+        json.loads(d.cli("runs", "list", "--dir", str(rec.folder), "--outcome", "fault", "--json").stdout)
+        == []
+    )
     shown = d.cli("runs", "show", path.stem[:20], "--dir", str(rec.folder)).stdout
     assert f"id: {path.stem}" in shown and "config_sha256: " in shown
 
@@ -172,8 +178,13 @@ def test_a_run_is_archived_whole_with_its_context_and_plots_as_its_recording(dae
     drawn: list[dict] = []
 
     def capture(fig, *args, **kw):
-        drawn.append({(i, ln.get_label()): (np.asarray(ln.get_xdata(), float), np.asarray(ln.get_ydata(), float))
-                      for i, ax in enumerate(fig.axes) for ln in ax.get_lines()})
+        drawn.append(
+            {
+                (i, ln.get_label()): (np.asarray(ln.get_xdata(), float), np.asarray(ln.get_ydata(), float))
+                for i, ax in enumerate(fig.axes)
+                for ln in ax.get_lines()
+            }
+        )
 
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", capture)
     d.cli("plot", str(npz), "--out", str(tmp_path / "rec.png"))
@@ -187,9 +198,15 @@ def test_a_run_is_archived_whole_with_its_context_and_plots_as_its_recording(dae
         assert x.size > 900 and np.all(at < rx.size) and np.array_equal(rx[at], x), key
         np.testing.assert_array_equal(ry[at], y, err_msg=str(key))
         np.testing.assert_array_equal(from_plot_h5[key][1], ry)
-    record(SECTION, "a run while the recorder subscribes", nodeid(request), f"{tick.size} rows, "
-           f"{len(gaps)} gaps, ticks {tick[0]}..{tick[-1]} of [{a['start_tick']}, {a['stop_tick']})",
-           rows=int(tick.size), gaps=int(len(gaps)))
+    record(
+        SECTION,
+        "a run while the recorder subscribes",
+        nodeid(request),
+        f"{tick.size} rows, "
+        f"{len(gaps)} gaps, ticks {tick[0]}..{tick[-1]} of [{a['start_tick']}, {a['stop_tick']})",
+        rows=int(tick.size),
+        gaps=int(len(gaps)),
+    )
 
 
 def test_a_latched_fault_leaves_a_black_box_with_its_cause(daemon, tmp_path, request):
@@ -197,12 +214,15 @@ def test_a_latched_fault_leaves_a_black_box_with_its_cause(daemon, tmp_path, req
     rec = Recorder(d, tmp_path / "bb")
     try:
         to_running(d)
-        time.sleep(3.0)                                  # the ring holds more than the pre window
+        time.sleep(3.0)  # the ring holds more than the pre window
         res = d.client.call("debug_fault", fault={"kind": "over_temperature", "duration_s": 0.5})
         box = wait_for(lambda: files_of(rec.folder, "blackbox"), 15, "a black box")[0]
-        run = complete_run(rec.folder)                   # the run it ended, outcome fault
-        status = wait_for(lambda: (lambda s: s if s.get("blackboxes_written") else None)(rec.status()),
-                          5, "the status to count the black box")
+        run = complete_run(rec.folder)  # the run it ended, outcome fault
+        status = wait_for(
+            lambda: (lambda s: s if s.get("blackboxes_written") else None)(rec.status()),
+            5,
+            "the status to count the black box",
+        )
     finally:
         assert rec.stop() == 0, rec.text()
     with h5py.File(box, "r") as f:
@@ -218,22 +238,47 @@ def test_a_latched_fault_leaves_a_black_box_with_its_cause(daemon, tmp_path, req
     assert a["cause"].startswith("thermal.over_temperature:") and a["kind"] == "blackbox"
     assert a["run_id"] == run.stem
     assert any(e["kind"] == "fault" and e["cause"] == a["cause"] for e in events)
-    assert any(e.get("starts_at_tick") == res["starts_at_tick"] for e in events)   # the injection
+    assert any(e.get("starts_at_tick") == res["starts_at_tick"] for e in events)  # the injection
     with h5py.File(run, "r") as f:
         assert f.attrs["outcome"] == "fault" and f.attrs["cause"] == a["cause"]
     faults = json.loads(d.cli("runs", "list", "--dir", str(rec.folder), "--faults", "--json").stdout)
     assert {r["id"] for r in faults} == {box.stem, run.stem}
     assert status["blackboxes_written"] == 1
-    record(SECTION, "fault latched (debug_fault over_temperature)", nodeid(request),
-           f"black box {before:.2f} s before / {after:.2f} s after the latch, cause in its attributes",
-           before_s=before, after_s=after)
+    record(
+        SECTION,
+        "fault latched (debug_fault over_temperature)",
+        nodeid(request),
+        f"black box {before:.2f} s before / {after:.2f} s after the latch, cause in its attributes",
+        before_s=before,
+        after_s=after,
+    )
 
 
 def _capture(d: Running, folder: Path, timeout_s: float) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "ssgmt_rt", "capture", "--config", str(d.cfg_path),
-                             "--dir", str(folder), "--trigger", "abs(error_um) > 10 and state == 'running'",
-                             "--pre", "0.2", "--post", "0.5", "--timeout", str(timeout_s)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=d.env)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ssgmt_rt",
+            "capture",
+            "--config",
+            str(d.cfg_path),
+            "--dir",
+            str(folder),
+            "--trigger",
+            "abs(error_um) > 10 and state == 'running'",
+            "--pre",
+            "0.2",
+            "--post",
+            "0.5",
+            "--timeout",
+            str(timeout_s),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=d.env,
+    )
 
 
 def _wait_line(stream, needle: str, timeout_s: float) -> str:
@@ -252,7 +297,7 @@ def test_a_trigger_on_error_fires_on_an_injected_load_and_not_on_a_clean_run(dae
     d = daemon
     folder = tmp_path / "cap"
     to_running(d)
-    time.sleep(1.0)                                      # past the move to the sine's start
+    time.sleep(1.0)  # past the move to the sine's start
     clean = _capture(d, folder, 3)
     out, err = clean.communicate(timeout=60)
     assert clean.returncode == 1 and "no trigger within 3 s" in err and out == "", err
@@ -275,12 +320,16 @@ def test_a_trigger_on_error_fires_on_an_injected_load_and_not_on_a_clean_run(dae
         e = np.abs(f["columns/error_um"][...])
     trig = int(a["trigger_tick"])
     assert trig >= res["starts_at_tick"] and a["trigger"] == "abs(error_um) > 10 and state == 'running'"
-    assert e[tick == trig][0] > 10 and np.all(e[tick < trig] <= 10)       # the tick it became true
+    assert e[tick == trig][0] > 10 and np.all(e[tick < trig] <= 10)  # the tick it became true
     assert trig - tick[0] == 200 and tick[-1] - trig == 500
-    assert d.client.status()["state"] == "running"                        # a load, not a fault
-    record(SECTION, "trigger abs(error_um) > 10 on a 300 N load step", nodeid(request),
-           f"fired {(trig - res['starts_at_tick'])} ticks after the load; none in 3 s of clean tracking",
-           delay_ticks=trig - res["starts_at_tick"])
+    assert d.client.status()["state"] == "running"  # a load, not a fault
+    record(
+        SECTION,
+        "trigger abs(error_um) > 10 on a 300 N load step",
+        nodeid(request),
+        f"fired {(trig - res['starts_at_tick'])} ticks after the load; none in 3 s of clean tracking",
+        delay_ticks=trig - res["starts_at_tick"],
+    )
 
 
 def test_sigkill_of_the_recorder_leaves_a_readable_file_up_to_the_last_flush(daemon, tmp_path, request):
@@ -306,16 +355,21 @@ def test_sigkill_of_the_recorder_leaves_a_readable_file_up_to_the_last_flush(dae
     behind = tick_at_kill - int(tick[-1])
     # at most one flush interval (500 ticks) plus the recorder's lag and the status round trip
     assert 0 <= behind <= FLUSH_S * 1000 + 250, behind
-    record(SECTION, "SIGKILL of the recorder mid-run", nodeid(request),
-           f"the file opens; it ends {behind} ticks before the kill (flush every {FLUSH_S:g} s)",
-           behind_ticks=behind)
+    record(
+        SECTION,
+        "SIGKILL of the recorder mid-run",
+        nodeid(request),
+        f"the file opens; it ends {behind} ticks before the kill (flush every {FLUSH_S:g} s)",
+        behind_ticks=behind,
+    )
 
 
 @contextmanager
 def tmpfs(path: Path, options: str):
     path.mkdir(parents=True, exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True,
-                       text=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True, text=True
+    )
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
     try:
@@ -324,24 +378,31 @@ def tmpfs(path: Path, options: str):
         subprocess.run(["umount", "-l", str(path)], capture_output=True)
 
 
-@pytest.mark.parametrize("case, options, needle", [
-    ("read-only", "ro,size=1m", "Read-only file system"),
-    ("full", "size=1200k", "No space left on device"),     # room for ~2 s of rows
-])
+@pytest.mark.parametrize(
+    "case, options, needle",
+    [
+        ("read-only", "ro,size=1m", "Read-only file system"),
+        ("full", "size=1200k", "No space left on device"),  # room for ~2 s of rows
+    ],
+)
 def test_a_read_only_or_full_archive_stops_recording_with_a_warning_and_nothing_stops(
-        daemon, tmp_path, request, case, options, needle):
+    daemon, tmp_path, request, case, options, needle
+):
     d = daemon
     with tmpfs(tmp_path / case, options) as folder:
         rec = Recorder(d, folder)
         try:
             ticks0 = d.client.status()["loop"]["ticks"]
             to_running(d)
-            st = wait_for(lambda: (lambda s: s if s.get("recording") is False else None)(rec.status()),
-                          20, f"the recorder to report the {case} archive")
+            st = wait_for(
+                lambda: (lambda s: s if s.get("recording") is False else None)(rec.status()),
+                20,
+                f"the recorder to report the {case} archive",
+            )
             assert needle in st["warning"] and "recording stopped" in st["warning"], st["warning"]
             time.sleep(1.2)
             frames = rec.status()["frames"]
-            assert rec.proc.poll() is None and frames > 0            # it goes on receiving
+            assert rec.proc.poll() is None and frames > 0  # it goes on receiving
             daemon_st = d.client.status()
             assert daemon_st["state"] == "running" and daemon_st["loop"]["ticks"] > ticks0 + 1000
             park(d)
@@ -349,25 +410,31 @@ def test_a_read_only_or_full_archive_stops_recording_with_a_warning_and_nothing_
             code = rec.stop()
         assert code == 0, rec.text()
         assert "Traceback" not in rec.text() and needle in rec.text()
-        if case == "full":                               # what fitted is readable, up to the last flush
+        if case == "full":  # what fitted is readable, up to the last flush
             (path,) = folder.glob("*-track.h5")
             with h5py.File(path, "r") as f:
                 tick = f["columns/tick"][...]
                 assert tick.size > 500 and np.all(np.diff(tick) >= 1) and not f.attrs["complete"]
-    record(SECTION, f"{case} archive directory", nodeid(request),
-           f"recording stopped with a warning ({needle}); the recorder and the loop go on")
+    record(
+        SECTION,
+        f"{case} archive directory",
+        nodeid(request),
+        f"recording stopped with a warning ({needle}); the recorder and the loop go on",
+    )
 
 
-@pytest.mark.slow       # its first run calibrates the simulated rig (minutes)
+@pytest.mark.slow  # its first run calibrates the simulated rig (minutes)
 def test_ssgmt_simulate_archive_writes_a_run_file_with_its_scenario_and_report(tmp_path):
     from daemon_harness import run_cli
 
     scen = tmp_path / "short.yaml"
     # the rig of config/scenarios/sine3hz_22c.yaml: its calibration is cached by the other tests
-    scen.write_text("rig: {temperature_c: 22, seed: 1, variation: 0.0}\nloop_hz: 1000\nmode: hybrid\n"
-                    "calibration: auto\n"
-                    "trajectory: {kind: sine, amplitude_um: 20, frequency_hz: 3, offset_um: 40}\n"
-                    "duration_s: 2\nscore_after_s: 1\n")
+    scen.write_text(
+        "rig: {temperature_c: 22, seed: 1, variation: 0.0}\nloop_hz: 1000\nmode: hybrid\n"
+        "calibration: auto\n"
+        "trajectory: {kind: sine, amplitude_um: 20, frequency_hz: 3, offset_um: 40}\n"
+        "duration_s: 2\nscore_after_s: 1\n"
+    )
     folder = tmp_path / "sim-archive"
     r = run_cli("simulate", str(scen), "--archive", str(folder), "--json", "-q")
     report = json.loads(r.stdout)
@@ -411,6 +478,12 @@ def test_a_ten_minute_run_at_1khz_is_archived_every_tick_present_or_listed(daemo
     lost = int(gaps[:, 1].sum()) if gaps.size else 0
     assert tick.size + lost == a["stop_tick"] - a["start_tick"] and tick.size >= 600_000 - lost
     assert lost == st["lost_ticks"] or st["lost_ticks"] >= lost
-    record(SECTION, "a 10-minute run at 1 kHz", nodeid(request),
-           f"{tick.size} rows, {len(gaps)} gaps ({lost} ticks), {path.stat().st_size / 1e6:.0f} MB",
-           rows=int(tick.size), gaps=int(len(gaps)), lost_ticks=lost)
+    record(
+        SECTION,
+        "a 10-minute run at 1 kHz",
+        nodeid(request),
+        f"{tick.size} rows, {len(gaps)} gaps ({lost} ticks), {path.stat().st_size / 1e6:.0f} MB",
+        rows=int(tick.size),
+        gaps=int(len(gaps)),
+        lost_ticks=lost,
+    )

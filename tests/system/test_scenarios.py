@@ -27,10 +27,29 @@ from ssgmt_rt.experiments.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "config" / "scenarios"
-TABLE3 = ["sine2hz_22c", "sine2hz_40c", "sine2hz_70c", "sine3hz_22c", "sine3hz_40c", "sine3hz_70c",
-          "sweep_22c", "sweep_40c", "sweep_70c"]
-REPORT_KEYS = {"rms_um", "rrms_pct", "nrmse_pp_pct", "max_abs_err_um", "sensed_rms_err_um",
-               "sensed_rms_err_aligned_um", "mode", "temperature_c", "duration_s", "sim_speed_x"}
+TABLE3 = [
+    "sine2hz_22c",
+    "sine2hz_40c",
+    "sine2hz_70c",
+    "sine3hz_22c",
+    "sine3hz_40c",
+    "sine3hz_70c",
+    "sweep_22c",
+    "sweep_40c",
+    "sweep_70c",
+]
+REPORT_KEYS = {
+    "rms_um",
+    "rrms_pct",
+    "nrmse_pp_pct",
+    "max_abs_err_um",
+    "sensed_rms_err_um",
+    "sensed_rms_err_aligned_um",
+    "mode",
+    "temperature_c",
+    "duration_s",
+    "sim_speed_x",
+}
 
 
 def _calibrate(tmp_path_factory, seed, variation):
@@ -71,14 +90,14 @@ def test_calibration_bars_at_every_temperature(nominal_models):
         for f_hz, v in dyn.items():
             assert v["rrms_pct"] <= 1.5, (t, f_hz)
         fr = fit["frequency_response"]
-        assert -1.0 < fr["ref_gain_db_min"] and fr["ref_gain_db_max"] < 1.0, t      # flat to 100 Hz
+        assert -1.0 < fr["ref_gain_db_min"] and fr["ref_gain_db_max"] < 1.0, t  # flat to 100 Hz
         # the tare: zeroed at the rest state at the start and the end; the rod warmed in between and
         # its rest position moved with it (thermal expansion plus the magnetic part, ≈ −0.6 µm/°C)
         tare = fit["tare"]
         assert tare["end"]["temperature_c"] > tare["temperature_c"] + 0.3, t
         assert -0.9 < tare["zero_slope_um_per_c"] < -0.3, t
     zeros = [lv.fit["tare"]["ref_zero_um"] for lv in models.levels]
-    assert zeros[0] > zeros[1] > zeros[2] and zeros[0] - zeros[2] > 20     # ≈ −25 µm from 22 to 70 °C
+    assert zeros[0] > zeros[1] > zeros[2] and zeros[0] - zeros[2] > 20  # ≈ −25 µm from 22 to 70 °C
     assert 1.0 < models.sensing_delay_ticks < 4.0
 
 
@@ -114,8 +133,14 @@ QUICK_CALIBRATION = {
     "temperatures_c": [22.0],
     "settle_s": 0.2,
     "max_centres": 400,
-    "quasi_static": {"frequency_hz": 0.5, "major_loops": 1, "minor_centres": [0.3, 0.6],
-                     "minor_amplitudes": [0.2], "minor_frequency_hz": 1.0, "minor_loops": 1},
+    "quasi_static": {
+        "frequency_hz": 0.5,
+        "major_loops": 1,
+        "minor_centres": [0.3, 0.6],
+        "minor_amplitudes": [0.2],
+        "minor_frequency_hz": 1.0,
+        "minor_loops": 1,
+    },
     "static": {"frequency_hz": 0.5, "periods": 1},
     "frequency_response": {"duration_s": 4.0, "sensing_duration_s": 4.0},
     "validation": {"frequencies_hz": [1.0, 5.0], "min_duration_s": 1.0},
@@ -133,13 +158,21 @@ def test_ssgmt_simulate_as_a_user_types_it(tmp_path):
     cfg = tmp_path / "quick.yaml"
     cfg.write_text(yaml.safe_dump(config))
     scen = tmp_path / "short.yaml"
-    scen.write_text("rig: {temperature_c: 22, seed: 3, variation: 0.0}\nloop_hz: 1000\nmode: hybrid\n"
-                    "calibration: auto\n"
-                    "trajectory: {kind: sine, amplitude_um: 20, frequency_hz: 3, offset_um: 40}\n"
-                    "duration_s: 4\nscore_after_s: 2\n")
+    scen.write_text(
+        "rig: {temperature_c: 22, seed: 3, variation: 0.0}\nloop_hz: 1000\nmode: hybrid\n"
+        "calibration: auto\n"
+        "trajectory: {kind: sine, amplitude_um: 20, frequency_hz: 3, offset_um: 40}\n"
+        "duration_s: 4\nscore_after_s: 2\n"
+    )
     env = {**os.environ, "SSGMT_CACHE_DIR": str(tmp_path / "cache")}
-    p = subprocess.run(_ssgmt() + ["simulate", str(scen), "--config", str(cfg), "--json"],
-                       capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)
+    p = subprocess.run(
+        _ssgmt() + ["simulate", str(scen), "--config", str(cfg), "--json"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     report = json.loads(p.stdout)
     assert REPORT_KEYS <= set(report)
@@ -154,4 +187,4 @@ def test_ssgmt_simulate_as_a_user_types_it(tmp_path):
     # scored in the tared coordinate: the truth's zero is the rest position at 22 °C
     tare = report["tare"]
     assert tare["rest"]["current_a"] == -0.45 and np.isfinite(tare["zero_um"])
-    assert "progress" not in p.stdout and "simulate:" in p.stderr          # progress on stderr only
+    assert "progress" not in p.stdout and "simulate:" in p.stderr  # progress on stderr only

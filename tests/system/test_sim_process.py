@@ -47,8 +47,11 @@ def drive(rig, n: int, *, extra=None) -> list:
         out.append(rig.read())
         if extra is not None:
             extra(rig, k)
-        rig.write(1.2 + 0.4 * math.sin(2 * math.pi * 3.0 * k * PERIOD_S)
-                  + 0.01 * math.sin(2 * math.pi * 170.0 * k * PERIOD_S))
+        rig.write(
+            1.2
+            + 0.4 * math.sin(2 * math.pi * 3.0 * k * PERIOD_S)
+            + 0.01 * math.sin(2 * math.pi * 170.0 * k * PERIOD_S)
+        )
     return out
 
 
@@ -57,7 +60,7 @@ def test_same_samples_bit_for_bit_as_the_in_process_rig(pair):
     caps_a, caps_b = a.open(PERIOD_S), b.open(PERIOD_S)
     assert caps_a == caps_b
 
-    def tick_calls(rig, k):                 # what a supervisor and a fault do within a tick
+    def tick_calls(rig, k):  # what a supervisor and a fault do within a tick
         if k == 5:
             rig.enable_output(True)
         if k == 900:
@@ -70,7 +73,7 @@ def test_same_samples_bit_for_bit_as_the_in_process_rig(pair):
             rig.enable_output(True)
 
     sa, sb = drive(a, 2000, extra=tick_calls), drive(b, 2000, extra=tick_calls)
-    assert sa == sb                                   # every field of every sample, exactly
+    assert sa == sb  # every field of every sample, exactly
     assert any(s.flags & Flag.AMP_FAULT for s in sb[1500:1512])
     assert sb[-1].current_a > 0.5 and sb[-1].lockin_r_v > 0
     assert b.status()["amplifier"]["on"] and b.status()["process"]["pid"] > 0
@@ -90,14 +93,14 @@ def test_calls_after_the_write_take_effect_one_period_later(pair):
         r.write(1.0)
         r.read()
         r.write(1.0)
-    a.enable_output(False)          # in-process: this period already has the output off
-    b.enable_output(False)          # the process: the period under way had it on
+    a.enable_output(False)  # in-process: this period already has the output off
+    b.enable_output(False)  # the process: the period under way had it on
     sa, sb = a.read(), b.read()
     assert sa.flags & Flag.AMP_DISABLED and not sb.flags & Flag.AMP_DISABLED
     b.write(1.0)
     assert b.read().flags & Flag.AMP_DISABLED
-    b.write(2.0)                    # the advance starts with 2.0 ...
-    b.write(0.5)                    # ... this one is the command of the period after
+    b.write(2.0)  # the advance starts with 2.0 ...
+    b.write(0.5)  # ... this one is the command of the period after
     assert b.read().t_s == pytest.approx(sb.t_s + 2 * PERIOD_S)
 
 
@@ -105,20 +108,20 @@ def test_errors_cross_the_process_boundary():
     r = rig_from_config(sim_section(enabled=True), realtime=True)
     with pytest.raises(RigError, match="capabilities"):
         r.capabilities()
-    with pytest.raises(ValueError, match="period_s"):            # the child's SimRig refuses it
+    with pytest.raises(ValueError, match="period_s"):  # the child's SimRig refuses it
         r.open(0.123456)
-    r.open(PERIOD_S)                                             # the same child, now open
+    r.open(PERIOD_S)  # the same child, now open
     with pytest.raises(ValueError, match="finite current"):
         r.write(math.nan)
     with pytest.raises(ValueError, match="ambient_c"):
         r.set_ambient_c(1e6)
     r.write(0.1)
-    assert r.read().seq == 1                                     # still in step
+    assert r.read().seq == 1  # still in step
     r.close()
-    r.close()                                                    # idempotent
+    r.close()  # idempotent
     with pytest.raises(RigError):
         r.read()
-    r.safe()                                                     # never raises
+    r.safe()  # never raises
 
 
 def test_a_dead_child_is_a_rig_error_that_names_its_exit():
@@ -156,7 +159,7 @@ def test_the_child_exits_and_goes_safe_when_its_parent_closes_the_socket():
     r = rig_from_config(sim_section(enabled=True), realtime=True)
     r.open(PERIOD_S)
     proc = r._proc
-    r._sock.close()                          # as when the parent dies: the child sees EOF
+    r._sock.close()  # as when the parent dies: the child sees EOF
     assert proc.wait(10) == 0
     r._sock = None
     r.close()
@@ -164,14 +167,14 @@ def test_the_child_exits_and_goes_safe_when_its_parent_closes_the_socket():
 
 def test_configuration_selects_it_only_for_the_daemon_and_checks_its_keys():
     sec = sim_section(enabled=True, cpus=[0], priority=0, timeout_s=0.5)
-    assert isinstance(rig_from_config(sec), SimRig)              # simulated time: in-process
+    assert isinstance(rig_from_config(sec), SimRig)  # simulated time: in-process
     assert isinstance(rig_from_config(sim_section(enabled=False), realtime=True), SimRig)
     with pytest.raises(ConfigError, match=r"rig\.process\.bogus"):
         rig_from_config(sim_section(bogus=1), realtime=True)
     with pytest.raises(ConfigError, match=r"rig\.process\.timeout_s"):
         rig_from_config(sim_section(enabled=True, timeout_s=-1), realtime=True)
     with pytest.raises(ConfigError, match=r"rig\.process\.bogus"):
-        rig_from_config(sim_section(bogus=1))                    # checked either way
+        rig_from_config(sim_section(bogus=1))  # checked either way
 
 
 def test_hosting_does_not_change_the_calibration_cache_key():
@@ -219,7 +222,7 @@ def test_daemon_runs_on_the_rig_process_and_sigkill_makes_it_safe(tmp_path):
         data, _ = load_recording(rec)
         assert np.all(np.diff(data["tick"].astype(np.int64)) == 1)
         assert np.corrcoef(data["desired_um"], data["reference_um"])[0, 1] > 0.6
-        assert np.nanmax(data["current_meas_a"]) > 0.1            # the child's amplifier drives
+        assert np.nanmax(data["current_meas_a"]) > 0.1  # the child's amplifier drives
 
         d.proc.send_signal(signal.SIGKILL)
         d.proc.wait(10)
@@ -262,8 +265,7 @@ def test_sigterm_to_the_daemon_and_its_rig_process_ramps_to_safe_and_exits_0(tmp
                 if m is not None:
                     events.append(m)
         assert d.proc.wait(20) == 0
-        assert ("shutdown", "output safe, amplifier off") in [(e["kind"], e.get("status"))
-                                                               for e in events]
+        assert ("shutdown", "output safe, amplifier off") in [(e["kind"], e.get("status")) for e in events]
         deadline = time.monotonic() + 10
         while os.path.exists(f"/proc/{child}") and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -280,12 +282,12 @@ def test_daemon_cpus_and_the_rig_process_cpus_are_applied(tmp_path):
 
     cfg = sim_config(tmp_path, cpus=[0], cpu_latency_us=-1)
     cfg["loop"]["cpus"] = [1]
-    cfg["rig"]["process"] = {"enabled": True, "cpus": [1]}      # not what it inherits
+    cfg["rig"]["process"] = {"enabled": True, "cpus": [1]}  # not what it inherits
     d = Running(tmp_path / "a", config=cfg)
     try:
         tids = [int(t) for t in os.listdir(f"/proc/{d.proc.pid}/task")]
         masks = [os.sched_getaffinity(t) for t in tids]
-        assert masks.count({1}) == 1                          # the loop thread
+        assert masks.count({1}) == 1  # the loop thread
         assert all(m == {0} for m in masks if m != {1}) and len(masks) > 3, masks
         (child,) = _children(d.proc.pid)
         assert os.sched_getaffinity(child) == {1}

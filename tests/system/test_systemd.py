@@ -48,7 +48,7 @@ def test_unit_declares_notify_watchdog_restart_runtime_dir_and_limits():
     assert s["Service.LimitMEMLOCK"] == ["infinity"]
     assert int(s["Service.LimitRTPRIO"][0]) >= 50
     assert s["Service.NoNewPrivileges"] == ["yes"] and s["Service.ProtectSystem"] == ["strict"]
-    assert s["Service.RestrictRealtime"] == ["no"]          # real time is the point
+    assert s["Service.RestrictRealtime"] == ["no"]  # real time is the point
 
 
 def test_exec_start_is_a_command_of_the_cli():
@@ -63,17 +63,20 @@ def test_exec_start_is_a_command_of_the_cli():
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
 def test_systemd_analyze_verify_accepts_the_unit(tmp_path):
     path = _installed_copy(tmp_path)
-    r = subprocess.run(["systemd-analyze", "verify", str(path)], capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(["systemd-analyze", "verify", str(path)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert "ssgmt-rt.service" not in r.stderr, r.stderr     # no warnings about our unit
+    assert "ssgmt-rt.service" not in r.stderr, r.stderr  # no warnings about our unit
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
 def test_hardening_exposure_is_low(tmp_path):
     path = _installed_copy(tmp_path)
-    r = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(path)],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        ["systemd-analyze", "security", "--offline=yes", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     if "--offline" in r.stderr and r.returncode != 0:
         pytest.skip("this systemd-analyze has no --offline")
     m = re.search(r"Overall exposure level for \S+: ([0-9.]+)", r.stdout + r.stderr)
@@ -84,15 +87,14 @@ def test_hardening_exposure_is_low(tmp_path):
 def test_notifier_speaks_the_sd_notify_protocol(tmp_path):
     from ssgmt_rt.service.notify import Notifier
 
-    assert not Notifier({}).enabled and Notifier({}).ready("x") is False      # no socket: no-op
+    assert not Notifier({}).enabled and Notifier({}).ready("x") is False  # no socket: no-op
     n = Notifier({"NOTIFY_SOCKET": "@ssgmt-test", "WATCHDOG_USEC": "500000", "WATCHDOG_PID": "1"})
-    assert n.address == "\0ssgmt-test" and n.watchdog_s is None             # not our pid
+    assert n.address == "\0ssgmt-test" and n.watchdog_s is None  # not our pid
     path = tmp_path / "n.sock"
     rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     rx.bind(str(path))
     rx.settimeout(1)
-    n = Notifier({"NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "400000",
-                  "WATCHDOG_PID": str(os.getpid())})
+    n = Notifier({"NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "400000", "WATCHDOG_PID": str(os.getpid())})
     assert n.watchdog_s == 0.4
     assert n.ready("running") and n.watchdog() and n.stopping("bye")
     got = [rx.recv(4096).decode() for _ in range(3)]
@@ -116,8 +118,12 @@ def test_the_template_unit_is_the_single_unit_per_axis():
     assert t["Service.ExecStart"] == ["/opt/ssgmt-rt/bin/ssgmt run --config /etc/ssgmt-rt/%i.yaml"]
     assert t["Service.RuntimeDirectory"] == ["ssgmt-rt/%i"] and t["Service.StateDirectory"] == ["ssgmt-rt/%i"]
     differ = {k for k in set(single) | set(t) if single.get(k) != t.get(k)}
-    assert differ == {"Unit.Description", "Service.ExecStart", "Service.RuntimeDirectory",
-                      "Service.StateDirectory"}, differ
+    assert differ == {
+        "Unit.Description",
+        "Service.ExecStart",
+        "Service.RuntimeDirectory",
+        "Service.StateDirectory",
+    }, differ
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
@@ -125,7 +131,11 @@ def test_systemd_analyze_verify_accepts_the_template_instantiated(tmp_path):
     exe = shutil.which("ssgmt") or sys.executable
     path = tmp_path / "ssgmt-rt@.service"
     path.write_text(TEMPLATE.read_text().replace("/opt/ssgmt-rt/bin/ssgmt", exe))
-    r = subprocess.run(["systemd-analyze", "verify", f"{path}:ssgmt-rt@x.service"], capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run(
+        ["systemd-analyze", "verify", f"{path}:ssgmt-rt@x.service"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
-    assert "ssgmt-rt@" not in r.stderr, r.stderr            # no warning about the instance x
+    assert "ssgmt-rt@" not in r.stderr, r.stderr  # no warning about the instance x

@@ -24,7 +24,7 @@ class RestCfg:
     (``quasi_static.current_min_a``): from there to the top of the working range there is stroke
     enough for a 40 ± 20 µm trajectory at 70 °C (from 0 A there is not, by the compliance limit)."""
 
-    top_a: float = 2.4          # below the amplifier's DC compliance (60 V / 22.4 Ω ≈ 2.68 A), also on a +10 % coil
+    top_a: float = 2.4  # below the amplifier's DC compliance (60 V / 22.4 Ω ≈ 2.68 A), also on a +10 % coil
     current_a: float = -0.45
     ramp_s: float = field(default=1.0, metadata=bounds(gt=0, le=60))
     hold_top_s: float = field(default=0.2, metadata=bounds(ge=0, le=60))
@@ -45,7 +45,7 @@ class QuasiStaticCfg:
     """Major loops over the working range, then minor loops around several centres."""
 
     current_min_a: float = -0.45
-    current_max_a: float = 2.65         # the cap (the DC compliance is ≈ 2.68 A); see displacement_max_um
+    current_max_a: float = 2.65  # the cap (the DC compliance is ≈ 2.68 A); see displacement_max_um
     # If set, a slow probe ramp first finds the current at which the reference reads this much, and
     # the sweeps stop there (never above current_max_a, nor where the amplifier's current no longer
     # follows the command): the working stroke (in the tared coordinate) is covered at every
@@ -54,8 +54,10 @@ class QuasiStaticCfg:
     probe_rate_a_per_s: float = field(default=1.0, metadata=bounds(gt=0))
     frequency_hz: float = field(default=0.2, metadata=bounds(gt=0, le=2))
     major_loops: int = field(default=2, metadata=bounds(ge=1))
-    minor_centres: list[float] = field(default_factory=lambda: [0.15, 0.3, 0.45, 0.6, 0.75, 0.9])  # of the range
-    minor_amplitudes: list[float] = field(default_factory=lambda: [0.25, 0.12])                  # of the range
+    minor_centres: list[float] = field(
+        default_factory=lambda: [0.15, 0.3, 0.45, 0.6, 0.75, 0.9]
+    )  # of the range
+    minor_amplitudes: list[float] = field(default_factory=lambda: [0.25, 0.12])  # of the range
     minor_frequency_hz: float = field(default=0.5, metadata=bounds(gt=0, le=10))
     minor_loops: int = field(default=2, metadata=bounds(ge=1))
 
@@ -92,7 +94,7 @@ class FrequencyResponseCfg:
     that land near the carrier once the command is updated at the loop rate: the self-sensing is
     only trusted in the band it is used in."""
 
-    operating_um: float = 40.0          # demand offset (the trajectories' operating point)
+    operating_um: float = 40.0  # demand offset (the trajectories' operating point)
     rms_um: float = field(default=3.0, metadata=bounds(gt=0))
     band_min_hz: float = field(default=0.1, metadata=bounds(gt=0))
     band_max_hz: float = field(default=100.0, metadata=bounds(gt=0))
@@ -112,8 +114,7 @@ class FrequencyResponseCfg:
 
 @dataclass(frozen=True)
 class ValidationCfg:
-    frequencies_hz: list[float] = field(default_factory=lambda: [0.5, 1.0, 5.0, 10.0],
-                                        metadata=bounds(gt=0))
+    frequencies_hz: list[float] = field(default_factory=lambda: [0.5, 1.0, 5.0, 10.0], metadata=bounds(gt=0))
     amplitude_a: float = field(default=0.35, metadata=bounds(gt=0))
     periods: int = field(default=3, metadata=bounds(ge=2))
     min_duration_s: float = field(default=2.0, metadata=bounds(gt=0))
@@ -121,13 +122,14 @@ class ValidationCfg:
 
 @dataclass(frozen=True)
 class CalibrationConfig:
-    temperatures_c: list[float] = field(default_factory=lambda: [22.0, 40.0, 70.0],
-                                        metadata=bounds(ge=-20, le=150))
+    temperatures_c: list[float] = field(
+        default_factory=lambda: [22.0, 40.0, 70.0], metadata=bounds(ge=-20, le=150)
+    )
     period_s: float = field(default=1e-3, metadata=bounds(ge=1e-4, le=1e-2))
     settle_s: float = field(default=1.0, metadata=bounds(ge=0))
     pi_m: int = field(default=10, metadata=bounds(ge=1, le=40))
     pi_order: int = field(default=4, metadata=bounds(ge=1, le=8))
-    sensor_inputs: list[str] | None = None          # None: chosen by leave-one-out error
+    sensor_inputs: list[str] | None = None  # None: chosen by leave-one-out error
     max_centres: int = field(default=2000, metadata=bounds(ge=50, le=20000))
     # within one level the temperature enters the models linearly only if the record spans at
     # least this much (a thermocouple with 0.1 °C resolution over a few tenths says nothing)
@@ -142,7 +144,7 @@ class CalibrationConfig:
     frequency_response: FrequencyResponseCfg = field(default_factory=FrequencyResponseCfg)
     validation: ValidationCfg = field(default_factory=ValidationCfg)
     seed: int = field(default=0, metadata=bounds(ge=0))
-    load: dict = field(default_factory=dict)        # calibrate_load.LoadCalCfg, checked there
+    load: dict = field(default_factory=dict)  # calibrate_load.LoadCalCfg, checked there
 
     def validate(self):
         if not self.temperatures_c:
@@ -150,8 +152,9 @@ class CalibrationConfig:
         if self.sensor_inputs is not None:
             for i, name in enumerate(self.sensor_inputs):
                 if name not in INPUT_FIELDS or name == "temperature":
-                    raise ConfigError(f"sensor_inputs[{i}]", f"unknown input {name!r} (one of r, theta, "
-                                                             f"current, x, y)")
+                    raise ConfigError(
+                        f"sensor_inputs[{i}]", f"unknown input {name!r} (one of r, theta, current, x, y)"
+                    )
 
 
 def tare_rest_cfg(models: ControlModels) -> RestCfg | None:

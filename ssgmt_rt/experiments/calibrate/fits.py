@@ -32,14 +32,23 @@ def rrms_and_pp(ref, est) -> dict:
     ref = np.asarray(ref, dtype=float)
     e = ref - np.asarray(est, dtype=float)
     rms = float(np.sqrt(np.mean(e * e)))
-    return {"rrms_pct": rrms_pct(ref, est), "nrmse_pp_pct": float(100 * rms / (ref.max() - ref.min())),
-            "rms": rms, "max_abs": float(np.max(np.abs(e)))}
+    return {
+        "rrms_pct": rrms_pct(ref, est),
+        "nrmse_pp_pct": float(100 * rms / (ref.max() - ref.min())),
+        "rms": rms,
+        "max_abs": float(np.max(np.abs(e))),
+    }
 
 
 def fit_summary(f) -> dict:
     """The error figures of a PI fit (JSON-ready)."""
-    return {"rrms_pct": f.rrms_pct, "nrmse_pp_pct": f.nrmse_pp_pct, "rms": f.rms, "max_abs": f.max_abs,
-            "n_samples": f.n_samples}
+    return {
+        "rrms_pct": f.rrms_pct,
+        "nrmse_pp_pct": f.nrmse_pp_pct,
+        "rms": f.rms,
+        "max_abs": f.max_abs,
+        "n_samples": f.n_samples,
+    }
 
 
 def _loo_predictions(s: np.ndarray, targets: np.ndarray, sigma: float) -> np.ndarray:
@@ -65,8 +74,15 @@ def _thin(n: int, max_n: int, rng: np.random.Generator) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 
 
-def fit_sensor(features: np.ndarray, ref_um: np.ndarray, temp_c: np.ndarray, names, max_centres: int,
-               seed: int = 0, min_span_c: float = 1.0):
+def fit_sensor(
+    features: np.ndarray,
+    ref_um: np.ndarray,
+    temp_c: np.ndarray,
+    names,
+    max_centres: int,
+    seed: int = 0,
+    min_span_c: float = 1.0,
+):
     """GRNN with a local temperature slope: ŷ = GRNN(x) + β (T − T̄).
 
     β by Robinson's double residual: the LOO kernel smoothers of y and T given x leave residuals
@@ -109,8 +125,9 @@ def choose_sensor_inputs(rec: Record, max_centres: int, seed: int = 0) -> tuple[
         good = np.all(np.isfinite(feats), axis=1) & np.isfinite(ref)
         if good.sum() < 50:
             continue
-        _, _, _, loo = fit_sensor(feats, ref, rec.temperature_c, names, min(max_centres, 800), seed,
-                                  min_span_c=np.inf)
+        _, _, _, loo = fit_sensor(
+            feats, ref, rec.temperature_c, names, min(max_centres, 800), seed, min_span_c=np.inf
+        )
         scores[names] = loo
     if not scores:
         raise RuntimeError("self-sensing calibration: no usable lock-in samples (all NaN)")
@@ -125,18 +142,19 @@ def choose_sensor_inputs(rec: Record, max_centres: int, seed: int = 0) -> tuple[
 
 
 class CompensatorFit(NamedTuple):
-    forward: Any                 # PIFit of H (current → µm)
-    inverse: Any                 # PIFit of H⁻¹ (µm → current)
+    forward: Any  # PIFit of H (current → µm)
+    inverse: Any  # PIFit of H⁻¹ (µm → current)
     sensor_inputs: tuple[str, ...]
-    subset_scores: dict          # LOO error per input subset (empty when the inputs were given)
+    subset_scores: dict  # LOO error per input subset (empty when the inputs were given)
     sensor: GRNN
     sensor_slope_um_per_c: float
     sensor_temperature_c: float  # the GRNN's temperature reference (its data's mean)
     sensor_loo_rmse_um: float
 
 
-def fit_compensator_and_sensor(recs: LevelRecords, cfg: CalibrationConfig,
-                               sensor_inputs: tuple[str, ...] | None) -> CompensatorFit:
+def fit_compensator_and_sensor(
+    recs: LevelRecords, cfg: CalibrationConfig, sensor_inputs: tuple[str, ...] | None
+) -> CompensatorFit:
     """H and H⁻¹ on the quasi-static sweeps, and the self-sensing GRNN on the same record (its inputs
     ``sensor_inputs``, else the configured ones, else chosen by leave-one-out error)."""
     rec, cov = recs.quasi_static, recs.temperature_cov
@@ -151,31 +169,41 @@ def fit_compensator_and_sensor(recs: LevelRecords, cfg: CalibrationConfig,
             names = tuple(cfg.sensor_inputs)
         else:
             names, scores = choose_sensor_inputs(rec, cfg.max_centres, cfg.seed)
-    net, beta, t_mean, loo = fit_sensor(rec.features(names), y_ref, rec.temperature_c, names, max_centres,
-                                        cfg.seed, min_span_c=cfg.min_temperature_span_c)
+    net, beta, t_mean, loo = fit_sensor(
+        rec.features(names),
+        y_ref,
+        rec.temperature_c,
+        names,
+        max_centres,
+        cfg.seed,
+        min_span_c=cfg.min_temperature_span_c,
+    )
     return CompensatorFit(fwd, inv, names, scores, net, beta, t_mean, loo)
 
 
 def fit_static_models(rec: Record, cfg: CalibrationConfig) -> tuple[Any, Any]:
     """The paper's static hysteresis models: forward and inverse PI fits on the 0.1 Hz record."""
     cov = rec.temperature_c if np.ptp(rec.temperature_c) >= cfg.min_temperature_span_c else None
-    return (fit_pi(rec.applied_a(), rec.ref_um, m=cfg.pi_m, order=cfg.pi_order, cov=cov),
-            fit_pi(rec.ref_um, rec.applied_a(), m=cfg.pi_m, order=cfg.pi_order, cov=cov))
+    return (
+        fit_pi(rec.applied_a(), rec.ref_um, m=cfg.pi_m, order=cfg.pi_order, cov=cov),
+        fit_pi(rec.ref_um, rec.applied_a(), m=cfg.pi_m, order=cfg.pi_order, cov=cov),
+    )
 
 
 class DynamicsFit(NamedTuple):
-    fir_ref: Any                 # FIR from v = H(current) to the laser (the Hammerstein model's linear part)
-    forward_state: Any           # H's memory at the end of the wide-band record
-    sensed_um: np.ndarray        # the GRNN's estimate over the tracking-band record
-    fir_sensed: Any              # FIR from the demand to the sensed displacement (Ĝ's start)
-    delay_ticks: float           # the sensing delay relative to the sample instant
+    fir_ref: Any  # FIR from v = H(current) to the laser (the Hammerstein model's linear part)
+    forward_state: Any  # H's memory at the end of the wide-band record
+    sensed_um: np.ndarray  # the GRNN's estimate over the tracking-band record
+    fir_sensed: Any  # FIR from the demand to the sensed displacement (Ĝ's start)
+    delay_ticks: float  # the sensing delay relative to the sample instant
     sensing_gain: float
-    sensed_wide_um: np.ndarray   # the GRNN's estimate over the wide-band record
+    sensed_wide_um: np.ndarray  # the GRNN's estimate over the wide-band record
 
 
 def _sensed_um(comp: CompensatorFit, rec: Record) -> np.ndarray:
-    return (comp.sensor.predict(rec.features(comp.sensor_inputs))
-            + comp.sensor_slope_um_per_c * (rec.temperature_c - comp.sensor_temperature_c))
+    return comp.sensor.predict(rec.features(comp.sensor_inputs)) + comp.sensor_slope_um_per_c * (
+        rec.temperature_c - comp.sensor_temperature_c
+    )
 
 
 def fit_dynamics(recs: LevelRecords, comp: CompensatorFit, cfg: CalibrationConfig) -> DynamicsFit:
@@ -188,18 +216,30 @@ def fit_dynamics(recs: LevelRecords, comp: CompensatorFit, cfg: CalibrationConfi
     fr_cfg, cov = cfg.frequency_response, recs.temperature_cov
     wide, tracking = recs.frequency_response_wide, recs.frequency_response_tracking
     skip = int(round(1.0 / cfg.period_s))
-    _, z_f = comp.forward.model.evaluate(np.concatenate((recs.quasi_static.applied_a(), recs.static.applied_a())))
-    v_wide, z_f = comp.forward.model.evaluate(wide.applied_a(), z0=z_f, cov=None if cov is None else wide.temperature_c)
-    fir_ref = fit_fir(v_wide, wide.ref_um, fr_cfg.taps, skip=skip, ridge=fr_cfg.ridge,
-                      ridge_growth=fr_cfg.ridge_growth)
+    _, z_f = comp.forward.model.evaluate(
+        np.concatenate((recs.quasi_static.applied_a(), recs.static.applied_a()))
+    )
+    v_wide, z_f = comp.forward.model.evaluate(
+        wide.applied_a(), z0=z_f, cov=None if cov is None else wide.temperature_c
+    )
+    fir_ref = fit_fir(
+        v_wide, wide.ref_um, fr_cfg.taps, skip=skip, ridge=fr_cfg.ridge, ridge_growth=fr_cfg.ridge_growth
+    )
     sensed = _sensed_um(comp, tracking)
     # what the loop sees: from the demand (the input of H⁻¹) to the sensed displacement
-    fir_sensed = fit_fir(tracking.data["demand_um"], sensed, fr_cfg.taps, skip=skip, ridge=fr_cfg.ridge,
-                         ridge_growth=fr_cfg.ridge_growth)
+    fir_sensed = fit_fir(
+        tracking.data["demand_um"],
+        sensed,
+        fr_cfg.taps,
+        skip=skip,
+        ridge=fr_cfg.ridge,
+        ridge_growth=fr_cfg.ridge_growth,
+    )
     # the sensing chain's delay relative to the laser, measured directly between the two records
     d_ticks, gain = fractional_delay(tracking.ref_um[skip:], sensed[skip:])
-    return DynamicsFit(fir_ref, z_f, sensed, fir_sensed, d_ticks + cfg.reference_lag_ticks, gain,
-                       _sensed_um(comp, wide))
+    return DynamicsFit(
+        fir_ref, z_f, sensed, fir_sensed, d_ticks + cfg.reference_lag_ticks, gain, _sensed_um(comp, wide)
+    )
 
 
 def frequency_response_summary(recs: LevelRecords, dyn: DynamicsFit, cfg: CalibrationConfig) -> dict:
@@ -211,44 +251,68 @@ def frequency_response_summary(recs: LevelRecords, dyn: DynamicsFit, cfg: Calibr
     mag = np.abs(fir_response(fir_ref.weights, f, per)) / abs(fir_ref.dc_gain())
     tracking_ref, wide_ref = recs.frequency_response_tracking.ref_um, recs.frequency_response_wide.ref_um
     return {
-        "fir_ref_rrms_pct": fir_ref.rrms_pct, "fir_sensed_rrms_pct": fir_sensed.rrms_pct,
-        "dc_gain_ref": fir_ref.dc_gain(), "dc_gain_sensed": fir_sensed.dc_gain(),
-        "sensing_delay_ticks": dyn.delay_ticks, "sensing_gain": dyn.sensing_gain,
+        "fir_ref_rrms_pct": fir_ref.rrms_pct,
+        "fir_sensed_rrms_pct": fir_sensed.rrms_pct,
+        "dc_gain_ref": fir_ref.dc_gain(),
+        "dc_gain_sensed": fir_sensed.dc_gain(),
+        "sensing_delay_ticks": dyn.delay_ticks,
+        "sensing_gain": dyn.sensing_gain,
         "ref_group_delay_ticks": fir_group_delay_ticks(fir_ref.weights),
         "sensed_group_delay_ticks": fir_group_delay_ticks(fir_sensed.weights),
-        "ref_gain_db_min": float(20 * np.log10(mag.min())), "ref_gain_db_max": float(20 * np.log10(mag.max())),
+        "ref_gain_db_min": float(20 * np.log10(mag.min())),
+        "ref_gain_db_max": float(20 * np.log10(mag.max())),
         "band_hz": [fr_cfg.band_min_hz, fr_cfg.band_max_hz],
         "sensing_band_hz": [fr_cfg.band_min_hz, fr_cfg.sensing_band_max_hz],
         "sensed_vs_ref_rms_um": float(np.sqrt(np.nanmean((dyn.sensed_um - tracking_ref)[skip:] ** 2))),
-        "sensed_vs_ref_rms_um_wide_band": float(np.sqrt(np.nanmean((dyn.sensed_wide_um - wide_ref)[skip:] ** 2))),
+        "sensed_vs_ref_rms_um_wide_band": float(
+            np.sqrt(np.nanmean((dyn.sensed_wide_um - wide_ref)[skip:] ** 2))
+        ),
     }
 
 
-def validate_dynamic_model(recs: LevelRecords, comp: CompensatorFit, dyn: DynamicsFit, period_s: float) -> dict:
+def validate_dynamic_model(
+    recs: LevelRecords, comp: CompensatorFit, dyn: DynamicsFit, period_s: float
+) -> dict:
     """The Hammerstein model (forward H then the laser FIR) against each validation run, after its
     first period: RRMS and errors per frequency."""
     cov = recs.temperature_cov
     out = {}
     _, z_fwd = comp.forward.model.evaluate(recs.frequency_response_tracking.applied_a(), z0=dyn.forward_state)
     for fv, n_lead, vrec in recs.validation:
-        v_pred, z_fwd = comp.forward.model.evaluate(vrec.applied_a(), z0=z_fwd,
-                                                    cov=None if cov is None else vrec.temperature_c)
+        v_pred, z_fwd = comp.forward.model.evaluate(
+            vrec.applied_a(), z0=z_fwd, cov=None if cov is None else vrec.temperature_c
+        )
         y_pred = dyn.fir_ref.predict(v_pred)
-        start = n_lead + int(round(1.0 / fv / period_s))          # after the first period
+        start = n_lead + int(round(1.0 / fv / period_s))  # after the first period
         out[f"{fv:g}"] = rrms_and_pp(vrec.ref_um[start:], y_pred[start:])
     return out
 
 
-def level_models(comp: CompensatorFit, temperature_c: float, ambient_c: float | None, fit: dict) -> LevelModels:
+def level_models(
+    comp: CompensatorFit, temperature_c: float, ambient_c: float | None, fit: dict
+) -> LevelModels:
     """The level's models, with the GRNN's temperature reference moved to the level's temperature
     (the composite reads ŷ = GRNN + β (T − level.temperature_c))."""
     net, beta, t_mean = comp.sensor, comp.sensor_slope_um_per_c, comp.sensor_temperature_c
     if abs(t_mean - temperature_c) > 1e-9 and beta != 0.0:
         shift = beta * (temperature_c - t_mean)
-        net = type(net)(net.centres, net.targets + shift, net.sigma, mean=net.mean, std=net.std,
-                        input_names=net.input_names)
-    return LevelModels(temperature_c=temperature_c, forward=comp.forward.model, inverse=comp.inverse.model,
-                       sensor=net, sensor_temp_slope_um_per_c=beta, ambient_c=ambient_c, fit=fit)
+        net = type(net)(
+            net.centres,
+            net.targets + shift,
+            net.sigma,
+            mean=net.mean,
+            std=net.std,
+            input_names=net.input_names,
+        )
+    return LevelModels(
+        temperature_c=temperature_c,
+        forward=comp.forward.model,
+        inverse=comp.inverse.model,
+        sensor=net,
+        sensor_temp_slope_um_per_c=beta,
+        ambient_c=ambient_c,
+        fit=fit,
+    )
 
 
 def open_loop_line(level: LevelModels) -> tuple[float, float]:
@@ -269,27 +333,40 @@ def open_loop_line(level: LevelModels) -> tuple[float, float]:
 
 def summary(models: ControlModels) -> dict:
     """The fit errors that matter, per temperature (JSON-ready)."""
-    out = {"temperatures_c": list(models.temperatures_c), "sensor_inputs": list(models.sensor_inputs),
-           "sensing_delay_ticks": models.sensing_delay_ticks, "taps": models.taps, "levels": []}
+    out = {
+        "temperatures_c": list(models.temperatures_c),
+        "sensor_inputs": list(models.sensor_inputs),
+        "sensing_delay_ticks": models.sensing_delay_ticks,
+        "taps": models.taps,
+        "levels": [],
+    }
     rest = tare_rest_cfg(models)
     out["rest"] = to_mapping(rest) if rest is not None else None
-    out["displacement_coordinate"] = ("µm above the rest position at the present temperature (tared per level)"
-                                      if rest is not None else "as the reference sensor reads (not tared)")
+    out["displacement_coordinate"] = (
+        "µm above the rest position at the present temperature (tared per level)"
+        if rest is not None
+        else "as the reference sensor reads (not tared)"
+    )
     for lv in models.levels:
         f = lv.fit
-        out["levels"].append({
-            "temperature_c": lv.temperature_c, "ambient_c": lv.ambient_c,
-            "tare_zero_um": (f.get("tare") or {}).get("ref_zero_um"),
-            "tare_slope_um_per_c": (f.get("tare") or {}).get("zero_slope_um_per_c"),
-            "tare_drift_um": (f.get("tare") or {}).get("drift_um"),
-            "static_forward_rrms_pct": f.get("static_forward", {}).get("rrms_pct"),
-            "static_inverse_rrms_pct": f.get("static_inverse", {}).get("rrms_pct"),
-            "compensator_forward_rrms_pct": f.get("compensator_forward", {}).get("rrms_pct"),
-            "compensator_inverse_rrms_pct": f.get("compensator_inverse", {}).get("rrms_pct"),
-            "sensor_loo_rmse_um": f.get("sensor", {}).get("loo_rmse_um"),
-            "sensor_temp_slope_um_per_c": lv.sensor_temp_slope_um_per_c,
-            "dynamic_model_rrms_pct": {k: v["rrms_pct"] for k, v in f.get("dynamic_model", {}).items()},
-            "bandwidth_gain_db": [f.get("frequency_response", {}).get("ref_gain_db_min"),
-                                  f.get("frequency_response", {}).get("ref_gain_db_max")],
-        })
+        out["levels"].append(
+            {
+                "temperature_c": lv.temperature_c,
+                "ambient_c": lv.ambient_c,
+                "tare_zero_um": (f.get("tare") or {}).get("ref_zero_um"),
+                "tare_slope_um_per_c": (f.get("tare") or {}).get("zero_slope_um_per_c"),
+                "tare_drift_um": (f.get("tare") or {}).get("drift_um"),
+                "static_forward_rrms_pct": f.get("static_forward", {}).get("rrms_pct"),
+                "static_inverse_rrms_pct": f.get("static_inverse", {}).get("rrms_pct"),
+                "compensator_forward_rrms_pct": f.get("compensator_forward", {}).get("rrms_pct"),
+                "compensator_inverse_rrms_pct": f.get("compensator_inverse", {}).get("rrms_pct"),
+                "sensor_loo_rmse_um": f.get("sensor", {}).get("loo_rmse_um"),
+                "sensor_temp_slope_um_per_c": lv.sensor_temp_slope_um_per_c,
+                "dynamic_model_rrms_pct": {k: v["rrms_pct"] for k, v in f.get("dynamic_model", {}).items()},
+                "bandwidth_gain_db": [
+                    f.get("frequency_response", {}).get("ref_gain_db_min"),
+                    f.get("frequency_response", {}).get("ref_gain_db_max"),
+                ],
+            }
+        )
     return out

@@ -45,9 +45,17 @@ def _clock_for(rig: Rig):
     return SimClock() if rig.capabilities().simulated else RealClock()
 
 
-def run_waveform(rig: Rig, command_a, *, period_s: float, progress: Progress | None = None,
-                 label: str = "", clock=None, ref_zero_um: float = 0.0,
-                 probes: Mapping[str, Callable[[], float]] | None = None) -> Record:
+def run_waveform(
+    rig: Rig,
+    command_a,
+    *,
+    period_s: float,
+    progress: Progress | None = None,
+    label: str = "",
+    clock=None,
+    ref_zero_um: float = 0.0,
+    probes: Mapping[str, Callable[[], float]] | None = None,
+) -> Record:
     """Play ``command_a`` (one value per tick) through ``rig`` with the loop; record every sample.
 
     ``ref_zero_um`` is subtracted from the reference reading (the level's tare: the record's
@@ -65,8 +73,10 @@ def run_waveform(rig: Rig, command_a, *, period_s: float, progress: Progress | N
         raise ValueError("command waveform must be finite")
     lim = rig.capabilities().current_limit_a
     if np.max(np.abs(cmd)) > lim:
-        raise ConfigError("calibration", f"{label}: waveform needs {np.max(np.abs(cmd)):.3f} A, above the "
-                                         f"rig's current limit {lim:g} A")
+        raise ConfigError(
+            "calibration",
+            f"{label}: waveform needs {np.max(np.abs(cmd)):.3f} A, above the rig's current limit {lim:g} A",
+        )
     n = cmd.size
     data = {k: np.full(n, np.nan) for k in SAMPLE_FIELDS}
     flags = np.zeros(n, dtype=np.int64)
@@ -97,8 +107,14 @@ def run_waveform(rig: Rig, command_a, *, period_s: float, progress: Progress | N
         if progress is not None and k % step == step - 1:
             progress(label, (k + 1) / n)
 
-    loop = Loop(rig, tick, clock if clock is not None else _clock_for(rig), period_s,
-                on_fault=faults.append, observer=observe)
+    loop = Loop(
+        rig,
+        tick,
+        clock if clock is not None else _clock_for(rig),
+        period_s,
+        on_fault=faults.append,
+        observer=observe,
+    )
     loop.run(n)
     if faults:
         raise RuntimeError(f"{label}: rig fault during the experiment: {faults[0]}")
@@ -107,8 +123,16 @@ def run_waveform(rig: Rig, command_a, *, period_s: float, progress: Progress | N
     return Record(period_s, cmd, data, flags)
 
 
-def rest_and_zero(rig: Rig, rest: RestCfg, period_s: float, *, start_a: float = 0.0, end_a: float = 0.0,
-                  probes: Mapping[str, Callable[[], float]] | None = None, label: str = "rest") -> Tare:
+def rest_and_zero(
+    rig: Rig,
+    rest: RestCfg,
+    period_s: float,
+    *,
+    start_a: float = 0.0,
+    end_a: float = 0.0,
+    probes: Mapping[str, Callable[[], float]] | None = None,
+    label: str = "rest",
+) -> Tare:
     """Bring the rod to the rest state and take the reference reading there as the zero.
 
     From ``start_a`` (the present command), ramp to ``rest.top_a``, hold, ramp down to
@@ -123,16 +147,28 @@ def rest_and_zero(rig: Rig, rest: RestCfg, period_s: float, *, start_a: float = 
     def n_of(sec: float) -> int:
         return max(1, int(round(sec / per)))
 
-    cond = np.concatenate((
-        np.linspace(start_a, rest.top_a, max(2, n_of(rest.ramp_s))),
-        np.full(n_of(rest.hold_top_s) if rest.hold_top_s > 0 else 0, rest.top_a),
-        np.linspace(rest.top_a, rest.current_a, max(2, n_of(rest.ramp_s))),
-        np.full(n_of(rest.settle_s) if rest.settle_s > 0 else 0, rest.current_a)))
+    cond = np.concatenate(
+        (
+            np.linspace(start_a, rest.top_a, max(2, n_of(rest.ramp_s))),
+            np.full(n_of(rest.hold_top_s) if rest.hold_top_s > 0 else 0, rest.top_a),
+            np.linspace(rest.top_a, rest.current_a, max(2, n_of(rest.ramp_s))),
+            np.full(n_of(rest.settle_s) if rest.settle_s > 0 else 0, rest.current_a),
+        )
+    )
     run_waveform(rig, cond, period_s=per, label=f"{label}: conditioning cycle")
-    rec = run_waveform(rig, np.full(n_of(rest.average_s), rest.current_a), period_s=per,
-                       label=f"{label}: zero", probes=probes)
-    run_waveform(rig, np.linspace(rest.current_a, end_a, max(2, n_of(0.5 * rest.ramp_s))), period_s=per,
-                 label=f"{label} ramp")
+    rec = run_waveform(
+        rig,
+        np.full(n_of(rest.average_s), rest.current_a),
+        period_s=per,
+        label=f"{label}: zero",
+        probes=probes,
+    )
+    run_waveform(
+        rig,
+        np.linspace(rest.current_a, end_a, max(2, n_of(0.5 * rest.ramp_s))),
+        period_s=per,
+        label=f"{label} ramp",
+    )
     ref = rec.ref_um
     good = np.isfinite(ref)
     zero = float(np.mean(ref[good])) if good.any() else math.nan
@@ -178,7 +214,7 @@ def while_holding(rig: Rig, period_s: float, current_a: float, fn: Callable[[], 
     def work() -> None:
         try:
             box["value"] = fn()
-        except BaseException as exc:          # re-raised in the caller's thread
+        except BaseException as exc:  # re-raised in the caller's thread
             box["error"] = exc
         finally:
             done.set()
@@ -187,7 +223,8 @@ def while_holding(rig: Rig, period_s: float, current_a: float, fn: Callable[[], 
     worker.start()
     faults: list[str] = []
     Loop(rig, lambda sample, t_s: current_a, RealClock(), period_s, on_fault=faults.append).run(
-        None, stop_event=done)
+        None, stop_event=done
+    )
     worker.join()
     if "error" in box:
         raise box["error"]
@@ -202,7 +239,9 @@ def _settle(rig: Rig, current_a: float, cfg: CalibrationConfig, label: str) -> N
     run_waveform(rig, np.full(n, current_a), period_s=cfg.period_s, label=f"{label} settle")
 
 
-def probe_current_for(rig: Rig, q: QuasiStaticCfg, period_s: float, tag: str, ref_zero_um: float = 0.0) -> float:
+def probe_current_for(
+    rig: Rig, q: QuasiStaticCfg, period_s: float, tag: str, ref_zero_um: float = 0.0
+) -> float:
     """Ramp up from ``current_min_a`` at ``probe_rate_a_per_s`` until the reference (less
     ``ref_zero_um``) reads ``displacement_max_um``, or ``current_max_a``, or the amplifier's current
     stops following the command (its voltage compliance); returns that current, then ramps back."""
@@ -210,8 +249,9 @@ def probe_current_for(rig: Rig, q: QuasiStaticCfg, period_s: float, tag: str, re
     run_waveform(rig, ramp_to(0.0, lo, period_s), period_s=period_s, label=f"{tag} ramp")
     n = max(2, int(round((cap - lo) / q.probe_rate_a_per_s / period_s)))
     ramp = np.linspace(lo, cap, n)
-    rec = run_waveform(rig, ramp, period_s=period_s, label=f"{tag}: probing the current range",
-                       ref_zero_um=ref_zero_um)
+    rec = run_waveform(
+        rig, ramp, period_s=period_s, label=f"{tag}: probing the current range", ref_zero_um=ref_zero_um
+    )
     ref = rec.ref_um
     hit = np.flatnonzero(np.isfinite(ref) & (ref >= q.displacement_max_um))
     hi = float(rec.applied_a()[hit[0]]) if hit.size else cap
@@ -256,9 +296,17 @@ class _LevelExperiments:
     def play(self, command_a: np.ndarray, label: str, what: str, *, show: bool = True) -> Record:
         """Ramp from the last command to this one's start, play it, check the record."""
         per = self.period_s
-        run_waveform(self.rig, ramp_to(self.last_a, command_a[0], per), period_s=per, label=f"{self.tag} ramp")
-        rec = run_waveform(self.rig, command_a, period_s=per, progress=self.progress if show else None,
-                           label=f"{self.tag}: {label}", ref_zero_um=self.zero_um)
+        run_waveform(
+            self.rig, ramp_to(self.last_a, command_a[0], per), period_s=per, label=f"{self.tag} ramp"
+        )
+        rec = run_waveform(
+            self.rig,
+            command_a,
+            period_s=per,
+            progress=self.progress if show else None,
+            label=f"{self.tag}: {label}",
+            ref_zero_um=self.zero_um,
+        )
         check_record(rec, what)
         self.last_a = command_a[-1]
         return rec
@@ -280,30 +328,55 @@ class _LevelExperiments:
     def provisional_inverse(self, sweeps: Record, temperature_cov: np.ndarray | None) -> PIModel:
         """The H⁻¹ that drives the random-demand experiments (refitted on the tared records later)."""
         cfg = self.cfg
-        return while_holding(self.rig, self.period_s, float(self.last_a), lambda: fit_pi(
-            sweeps.ref_um, sweeps.applied_a(), m=cfg.pi_m, order=cfg.pi_order, input_unit="um", output_unit="a",
-            cov=temperature_cov)).model
+        return while_holding(
+            self.rig,
+            self.period_s,
+            float(self.last_a),
+            lambda: fit_pi(
+                sweeps.ref_um,
+                sweeps.applied_a(),
+                m=cfg.pi_m,
+                order=cfg.pi_order,
+                input_unit="um",
+                output_unit="a",
+                cov=temperature_cov,
+            ),
+        ).model
 
     def static(self) -> Record:
         """The paper's static hysteresis experiment (0.1 Hz sine between two currents)."""
-        return self.play(static_waveform(self.cfg.static, self.period_s), "static hysteresis 0.1 Hz",
-                         "static hysteresis")
+        return self.play(
+            static_waveform(self.cfg.static, self.period_s), "static hysteresis 0.1 Hz", "static hysteresis"
+        )
 
-    def frequency_response(self, inverse: PIModel, inverse_state, temperature_c: float,
-                           temperature_cov: np.ndarray | None, current_max_a: float,
-                           rng: np.random.Generator) -> tuple[Record, Record, Any]:
+    def frequency_response(
+        self,
+        inverse: PIModel,
+        inverse_state,
+        temperature_c: float,
+        temperature_cov: np.ndarray | None,
+        current_max_a: float,
+        rng: np.random.Generator,
+    ) -> tuple[Record, Record, Any]:
         """Random demand through H⁻¹ around the operating point, in the paper's band then in the
         tracking band; returns both records and H⁻¹'s memory after them."""
         fr_cfg, sweep_cfg, per = self.cfg.frequency_response, self.cfg.quasi_static, self.period_s
         lim = self.rig.capabilities().current_limit_a
         runs = []
-        for f_hi, dur in ((fr_cfg.band_max_hz, fr_cfg.duration_s),
-                          (fr_cfg.sensing_band_max_hz, fr_cfg.sensing_duration_s)):
+        for f_hi, dur in (
+            (fr_cfg.band_max_hz, fr_cfg.duration_s),
+            (fr_cfg.sensing_band_max_hz, fr_cfg.sensing_duration_s),
+        ):
             n = int(round(dur / per))
-            demand = fr_cfg.operating_um + band_limited_noise(n, per, fr_cfg.band_min_hz, f_hi, fr_cfg.rms_um, rng)
-            current, inverse_state = inverse.evaluate(demand, z0=inverse_state,
-                                                      cov=None if temperature_cov is None else np.full(n, temperature_c))
-            current = np.clip(current, max(sweep_cfg.current_min_a - 0.2, -lim), min(current_max_a + 0.2, lim))
+            demand = fr_cfg.operating_um + band_limited_noise(
+                n, per, fr_cfg.band_min_hz, f_hi, fr_cfg.rms_um, rng
+            )
+            current, inverse_state = inverse.evaluate(
+                demand, z0=inverse_state, cov=None if temperature_cov is None else np.full(n, temperature_c)
+            )
+            current = np.clip(
+                current, max(sweep_cfg.current_min_a - 0.2, -lim), min(current_max_a + 0.2, lim)
+            )
             rec = self.play(current, f"frequency response 0.1-{f_hi:g} Hz", "frequency response")
             rec.data["demand_um"] = demand
             runs.append(rec)
@@ -318,8 +391,14 @@ class _LevelExperiments:
             t = np.arange(int(round(dur / per))) * per
             sine = centre_a + val_cfg.amplitude_a * np.sin(2 * np.pi * fv * t)
             lead = ramp_to(self.last_a, sine[0], per)
-            rec = run_waveform(self.rig, np.concatenate((lead, sine)), period_s=per, progress=None,
-                               label=f"{self.tag}: validation {fv:g} Hz", ref_zero_um=self.zero_um)
+            rec = run_waveform(
+                self.rig,
+                np.concatenate((lead, sine)),
+                period_s=per,
+                progress=None,
+                label=f"{self.tag}: validation {fv:g} Hz",
+                ref_zero_um=self.zero_um,
+            )
             check_record(rec, f"validation {fv:g} Hz")
             self.last_a = sine[-1]
             runs.append((fv, lead.size, rec))
@@ -328,8 +407,9 @@ class _LevelExperiments:
         return runs
 
 
-def _run_experiments(rig: Rig, cfg: CalibrationConfig, tag: str, zero_um: float, fit: dict,
-                     progress: Progress | None) -> LevelRecords:
+def _run_experiments(
+    rig: Rig, cfg: CalibrationConfig, tag: str, zero_um: float, fit: dict, progress: Progress | None
+) -> LevelRecords:
     """The four experiments, the random-demand ones through a provisional H⁻¹ fitted on the sweeps."""
     exp = _LevelExperiments(rig, cfg, tag, zero_um, progress)
     sweeps, current_max_a = exp.quasi_static(fit)
@@ -340,14 +420,25 @@ def _run_experiments(rig: Rig, cfg: CalibrationConfig, tag: str, zero_um: float,
     # H⁻¹'s memory: replay the displacement history since the quasi-static record began
     _, inverse_state = inverse.evaluate(np.concatenate((sweeps.ref_um, static.ref_um)))
     wide, tracking, inverse_state = exp.frequency_response(
-        inverse, inverse_state, float(np.nanmean(temp)), temperature_cov, current_max_a,
-        np.random.default_rng(cfg.seed))
+        inverse,
+        inverse_state,
+        float(np.nanmean(temp)),
+        temperature_cov,
+        current_max_a,
+        np.random.default_rng(cfg.seed),
+    )
     amp = cfg.validation.amplitude_a
-    centre_a = float(np.clip(inverse.evaluate(np.array([cfg.frequency_response.operating_um]), z0=inverse_state)[0][0],
-                             cfg.quasi_static.current_min_a + amp, current_max_a - amp))
+    centre_a = float(
+        np.clip(
+            inverse.evaluate(np.array([cfg.frequency_response.operating_um]), z0=inverse_state)[0][0],
+            cfg.quasi_static.current_min_a + amp,
+            current_max_a - amp,
+        )
+    )
     validation = exp.validation(centre_a)
-    return LevelRecords(sweeps, static, wide, tracking, validation, temperature_cov, current_max_a,
-                        float(exp.last_a))
+    return LevelRecords(
+        sweeps, static, wide, tracking, validation, temperature_cov, current_max_a, float(exp.last_a)
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -358,15 +449,18 @@ def _run_experiments(rig: Rig, cfg: CalibrationConfig, tag: str, zero_um: float,
 def _tare_at_start(rig: Rig, cfg: CalibrationConfig, tag: str, progress: Progress | None) -> Tare:
     tare = rest_and_zero(rig, cfg.rest, cfg.period_s, label=f"{tag}: rest")
     if not math.isfinite(tare.ref_zero_um):
-        raise RuntimeError(f"{tag}: the reference sensor gave no reading at the rest state "
-                           f"({cfg.rest.current_a:g} A after {cfg.rest.top_a:g} A): cannot tare")
+        raise RuntimeError(
+            f"{tag}: the reference sensor gave no reading at the rest state "
+            f"({cfg.rest.current_a:g} A after {cfg.rest.top_a:g} A): cannot tare"
+        )
     if progress is not None:
         progress(f"{tag}: tare (zero {tare.ref_zero_um:.3f} µm)", 1.0)
     return tare
 
 
-def _retare(recs: LevelRecords, start: Tare, end: Tare, cfg: CalibrationConfig, tag: str,
-            progress: Progress | None) -> dict:
+def _retare(
+    recs: LevelRecords, start: Tare, end: Tare, cfg: CalibrationConfig, tag: str, progress: Progress | None
+) -> dict:
     """Every record into the final coordinate, zero(T) = z0 + slope (T − T0) from the two tares;
     returns the level's ``fit["tare"]``."""
     drift_um = end.ref_zero_um - start.ref_zero_um
@@ -375,25 +469,41 @@ def _retare(recs: LevelRecords, start: Tare, end: Tare, cfg: CalibrationConfig, 
         for r in recs.by_name().values():
             shift_um = slope * (_smoothed(r.temperature_c, cfg.period_s) - t0)
             r.data["ref_displacement_m"] = r.data["ref_displacement_m"] - shift_um * 1e-6
-            if "demand_um" in r.data:       # the same current is the final H⁻¹ of demand − shift
+            if "demand_um" in r.data:  # the same current is the final H⁻¹ of demand − shift
                 r.data["demand_um"] = r.data["demand_um"] - shift_um
     if progress is not None:
         progress(f"{tag}: tare at the end (drift {drift_um:+.3f} µm, {slope:+.3f} µm/°C)", 1.0)
-    return {**start.to_dict(), "end": end.to_dict(), "drift_um": drift_um, "zero_slope_um_per_c": slope,
-            "coordinate": "µm above the rest position at the rod's present temperature: reference "
-                          "− (ref_zero_um + zero_slope_um_per_c · (T − temperature_c))"}
+    return {
+        **start.to_dict(),
+        "end": end.to_dict(),
+        "drift_um": drift_um,
+        "zero_slope_um_per_c": slope,
+        "coordinate": "µm above the rest position at the rod's present temperature: reference "
+        "− (ref_zero_um + zero_slope_um_per_c · (T − temperature_c))",
+    }
 
 
-def _fit_level(rig: Rig, cfg: CalibrationConfig, recs: LevelRecords, fit: dict, ambient_c: float | None,
-               sensor_inputs: tuple[str, ...] | None) -> tuple[LevelModels, fits.CompensatorFit, fits.DynamicsFit]:
+def _fit_level(
+    rig: Rig,
+    cfg: CalibrationConfig,
+    recs: LevelRecords,
+    fit: dict,
+    ambient_c: float | None,
+    sensor_inputs: tuple[str, ...] | None,
+) -> tuple[LevelModels, fits.CompensatorFit, fits.DynamicsFit]:
     """Every fit of the level on the tared records (on a real rig while the loop holds 0 A)."""
     per = cfg.period_s
     comp = while_holding(rig, per, 0.0, lambda: fits.fit_compensator_and_sensor(recs, cfg, sensor_inputs))
     fit["compensator_forward"] = fits.fit_summary(comp.forward)
     fit["compensator_inverse"] = fits.fit_summary(comp.inverse)
-    fit["sensor"] = {"inputs": list(comp.sensor_inputs), "centres": comp.sensor.n_centres,
-                     "sigma": comp.sensor.sigma, "loo_rmse_um": comp.sensor_loo_rmse_um,
-                     "temp_slope_um_per_c": comp.sensor_slope_um_per_c, "subset_loo_rmse_um": comp.subset_scores}
+    fit["sensor"] = {
+        "inputs": list(comp.sensor_inputs),
+        "centres": comp.sensor.n_centres,
+        "sigma": comp.sensor.sigma,
+        "loo_rmse_um": comp.sensor_loo_rmse_um,
+        "temp_slope_um_per_c": comp.sensor_slope_um_per_c,
+        "subset_loo_rmse_um": comp.subset_scores,
+    }
     static_fwd, static_inv = while_holding(rig, per, 0.0, lambda: fits.fit_static_models(recs.static, cfg))
     fit["static_forward"] = fits.fit_summary(static_fwd)
     fit["static_inverse"] = fits.fit_summary(static_inv)
@@ -406,9 +516,15 @@ def _fit_level(rig: Rig, cfg: CalibrationConfig, recs: LevelRecords, fit: dict, 
     return fits.level_models(comp, float(np.nanmean(temp)), ambient_c, fit), comp, dyn
 
 
-def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None = None,
-                    sensor_inputs: tuple[str, ...] | None = None, progress: Progress | None = None,
-                    keep_records: bool = False) -> LevelResult:
+def calibrate_level(
+    rig: Rig,
+    cfg: CalibrationConfig,
+    *,
+    ambient_c: float | None = None,
+    sensor_inputs: tuple[str, ...] | None = None,
+    progress: Progress | None = None,
+    keep_records: bool = False,
+) -> LevelResult:
     """Tare, run the four experiments at the present temperature, tare again, and fit that level's
     models, all in the tared coordinate (the coil is expected at 0 A on entry, and left there).
 
@@ -432,11 +548,19 @@ def calibrate_level(rig: Rig, cfg: CalibrationConfig, *, ambient_c: float | None
     fit: dict[str, Any] = {}
     start = _tare_at_start(rig, cfg, tag, progress)
     recs = _run_experiments(rig, cfg, tag, start.ref_zero_um, fit, progress)
-    end = rest_and_zero(rig, cfg.rest, cfg.period_s, start_a=recs.end_a, end_a=0.0, label=f"{tag}: rest (end)")
+    end = rest_and_zero(
+        rig, cfg.rest, cfg.period_s, start_a=recs.end_a, end_a=0.0, label=f"{tag}: rest (end)"
+    )
     fit["tare"] = _retare(recs, start, end, cfg, tag, progress)
     level, comp, dyn = _fit_level(rig, cfg, recs, fit, ambient_c, sensor_inputs)
-    return LevelResult(level, dyn.fir_sensed.weights, dyn.fir_ref.weights, dyn.delay_ticks, comp.subset_scores,
-                       recs.by_name() if keep_records else {})
+    return LevelResult(
+        level,
+        dyn.fir_sensed.weights,
+        dyn.fir_ref.weights,
+        dyn.delay_ticks,
+        comp.subset_scores,
+        recs.by_name() if keep_records else {},
+    )
 
 
 def _smoothed(temp_c: np.ndarray, period_s: float, window_s: float = 3.0) -> np.ndarray:
@@ -453,9 +577,15 @@ def _smoothed(temp_c: np.ndarray, period_s: float, window_s: float = 3.0) -> np.
 # ------------------------------------------------------------------------------------------------
 
 
-def run_calibration(rig: Rig, cfg: CalibrationConfig, *, chamber: Chamber | None = None,
-                    progress: Progress | None = None, rig_name: str = "", keep_records: bool = False
-                    ) -> tuple[ControlModels, list[LevelResult]]:
+def run_calibration(
+    rig: Rig,
+    cfg: CalibrationConfig,
+    *,
+    chamber: Chamber | None = None,
+    progress: Progress | None = None,
+    rig_name: str = "",
+    keep_records: bool = False,
+) -> tuple[ControlModels, list[LevelResult]]:
     """Open the rig, calibrate at each of ``cfg.temperatures_c`` and return the parameter set.
 
     With more than one temperature a ``chamber`` hook is required (see :func:`sim_chamber`).
@@ -463,9 +593,11 @@ def run_calibration(rig: Rig, cfg: CalibrationConfig, *, chamber: Chamber | None
     """
     temps = list(cfg.temperatures_c)
     if len(temps) > 1 and chamber is None:
-        raise ConfigError("calibration.temperatures_c",
-                          f"{len(temps)} temperatures need a temperature chamber this rig cannot set: "
-                          "calibrate one temperature per run (--temperatures T) and merge the files (--merge)")
+        raise ConfigError(
+            "calibration.temperatures_c",
+            f"{len(temps)} temperatures need a temperature chamber this rig cannot set: "
+            "calibrate one temperature per run (--temperatures T) and merge the files (--merge)",
+        )
     t_wall = time.perf_counter()
     caps = rig.open(cfg.period_s)
     results: list[LevelResult] = []
@@ -475,13 +607,20 @@ def run_calibration(rig: Rig, cfg: CalibrationConfig, *, chamber: Chamber | None
         for temp in temps:
             if chamber is not None:
                 # coil at rest, then the chamber (the rod settles to the new ambient)
-                run_waveform(rig, np.zeros(max(2, int(round(0.2 / cfg.period_s)))), period_s=cfg.period_s,
-                             label="rest")
+                run_waveform(
+                    rig, np.zeros(max(2, int(round(0.2 / cfg.period_s)))), period_s=cfg.period_s, label="rest"
+                )
                 chamber(temp)
-            res = calibrate_level(rig, cfg, ambient_c=temp if chamber is not None else None,
-                                  sensor_inputs=inputs, progress=progress, keep_records=keep_records)
+            res = calibrate_level(
+                rig,
+                cfg,
+                ambient_c=temp if chamber is not None else None,
+                sensor_inputs=inputs,
+                progress=progress,
+                keep_records=keep_records,
+            )
             inputs = res.level.sensor.input_names
-            res = maybe_calibrate_load(rig, cfg, res, progress)     # the load experiment, if enabled
+            res = maybe_calibrate_load(rig, cfg, res, progress)  # the load experiment, if enabled
             results.append(res)
     finally:
         rig.safe()
@@ -492,18 +631,29 @@ def run_calibration(rig: Rig, cfg: CalibrationConfig, *, chamber: Chamber | None
     d_lo = min(r.level.inverse.in_lo for r in results)
     d_hi = max(r.level.inverse.in_lo + r.level.inverse.in_span for r in results)
     provenance = {
-        "rig": rig_name or caps.name, "simulated": caps.simulated,
+        "rig": rig_name or caps.name,
+        "simulated": caps.simulated,
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "software": str(__version__), "temperatures_c": [r.level.temperature_c for r in results],
+        "software": str(__version__),
+        "temperatures_c": [r.level.temperature_c for r in results],
         "ambient_c": [r.level.ambient_c for r in results],
-        "experiments": to_mapping(cfg), "wall_s": round(time.perf_counter() - t_wall, 1),
+        "experiments": to_mapping(cfg),
+        "wall_s": round(time.perf_counter() - t_wall, 1),
         "fit": {f"{r.level.temperature_c:.1f}": r.level.fit for r in results},
         "rig_extras": {k: v for k, v in caps.extras.items() if isinstance(v, (int, float, str, bool))},
     }
     models = ControlModels(
-        levels=tuple(r.level for r in results), g_fir=first.g_sensed, period_s=cfg.period_s,
-        sensing_delay_ticks=float(np.mean([r.delay_ticks for r in results])), g_fir_ref=first.g_ref,
-        open_loop=(a, b), current_range_a=(min(r.level.forward.in_lo for r in results),
-                                           max(r.level.forward.in_lo + r.level.forward.in_span for r in results)),
-        displacement_range_um=(d_lo, d_hi), provenance=provenance)
+        levels=tuple(r.level for r in results),
+        g_fir=first.g_sensed,
+        period_s=cfg.period_s,
+        sensing_delay_ticks=float(np.mean([r.delay_ticks for r in results])),
+        g_fir_ref=first.g_ref,
+        open_loop=(a, b),
+        current_range_a=(
+            min(r.level.forward.in_lo for r in results),
+            max(r.level.forward.in_lo + r.level.forward.in_span for r in results),
+        ),
+        displacement_range_um=(d_lo, d_hi),
+        provenance=provenance,
+    )
     return models, results

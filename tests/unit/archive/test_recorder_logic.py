@@ -18,10 +18,14 @@ from ssgmt_rt.service.protocol import STATE_COLUMNS
 pytest.importorskip("h5py")
 
 ENUMS = {"state": ["idle", "armed", "running", "experiment", "fault", "off"], "mode": ["hybrid"]}
-STATUS = {"state": "armed", "activity": "holding bias", "loop": {"rate_hz": 1000.0},
-          "daemon": {"version": "0.1.0", "pid": 1, "config": ""},
-          "models": {"path": "/m.npz", "sha256": "cd" * 32, "source": "config"},
-          "rig": {"name": "sim", "simulated": True}}
+STATUS = {
+    "state": "armed",
+    "activity": "holding bias",
+    "loop": {"rate_hz": 1000.0},
+    "daemon": {"version": "0.1.0", "pid": 1, "config": ""},
+    "models": {"path": "/m.npz", "sha256": "cd" * 32, "source": "config"},
+    "rig": {"name": "sim", "simulated": True},
+}
 
 
 class FakeClient:
@@ -52,14 +56,31 @@ class Feed:
             cols = {name: np.zeros(n, dtype=dt) for name, dt in STATE_COLUMNS}
             cols["tick"], cols["t_s"] = t, t * 1e-3
             cols["error_um"] = t * 1e-3
-            self.rec.handle({"topic": "state", "seq": self.seq["state"], "n": n, "tick0": int(t[0]),
-                             "cols": cols, "enums": ENUMS, "t_wall": 0.0})
+            self.rec.handle(
+                {
+                    "topic": "state",
+                    "seq": self.seq["state"],
+                    "n": n,
+                    "tick0": int(t[0]),
+                    "cols": cols,
+                    "enums": ENUMS,
+                    "t_wall": 0.0,
+                }
+            )
             self.seq["state"] += 1
             self.tick += n
 
     def event(self, kind, tick, **data):
-        self.rec.handle({"topic": "event", "seq": self.seq["event"], "kind": kind, "t_s": tick * 1e-3,
-                         "t_wall": 0.0, **data})
+        self.rec.handle(
+            {
+                "topic": "event",
+                "seq": self.seq["event"],
+                "kind": kind,
+                "t_s": tick * 1e-3,
+                "t_wall": 0.0,
+                **data,
+            }
+        )
         self.seq["event"] += 1
 
 
@@ -71,14 +92,14 @@ def make(tmp_path, **cfg):
 
 def test_runs_are_cut_at_their_events_ticks_and_gaps_are_listed(tmp_path):
     rec, feed = make(tmp_path)
-    feed.frames(1010)                                   # the frames of the start come first
+    feed.frames(1010)  # the frames of the start come first
     feed.event("command", 1000, cmd="track", by="local (IPC)")
     feed.event("state", 1000, old="armed", new="running", why="track sine")
     feed.event("track", 1000, label="track sine")
-    feed.frames(2000, skip=(1500, 1510))                # 10 ticks lost
-    feed.event("track", 2000, label="track step")       # replaces the first; no state change
+    feed.frames(2000, skip=(1500, 1510))  # 10 ticks lost
+    feed.event("track", 2000, label="track step")  # replaces the first; no state change
     feed.frames(2500)
-    feed.event("state", 3000, old="running", new="armed", why="stopped")   # before its frames
+    feed.event("state", 3000, old="running", new="armed", why="stopped")  # before its frames
     assert len(run_files(tmp_path / "archive")) == 2 and rec.runs_written == 1
     feed.frames(3100)
     files = run_files(tmp_path / "archive")
@@ -87,7 +108,9 @@ def test_runs_are_cut_at_their_events_ticks_and_gaps_are_listed(tmp_path):
     assert t1[0] == 1000 and t1[-1] == 1999 and t1.size == 990
     assert first["gaps"].tolist() == [[1500, 10]]
     assert first["info"]["outcome"] == "replaced" and first["info"]["started_by"] == "track from local (IPC)"
-    assert first["info"]["models_sha256"] == "cd" * 32 and first["info"]["params"] == {"controller": {"kp": 1.0}}
+    assert first["info"]["models_sha256"] == "cd" * 32 and first["info"]["params"] == {
+        "controller": {"kp": 1.0}
+    }
     assert t2[0] == 2000 and t2[-1] == 2999 and np.all(np.diff(t2) == 1)
     assert second["info"]["kind"] == "track" and second["info"]["label"] == "track step"
     assert second["info"]["outcome"] == "stopped" and second["gaps"].size == 0
@@ -115,7 +138,7 @@ def test_a_fault_writes_the_black_box_window_with_its_cause(tmp_path):
     feed.event("state", 4000, old="running", new="fault", why="amp.fault: tripped")
     feed.event("fault", 4000, cause="amp.fault: tripped")
     feed.frames(4400)
-    assert rec.blackboxes_written == 0                  # the post window is not complete yet
+    assert rec.blackboxes_written == 0  # the post window is not complete yet
     feed.frames(4600)
     (box,) = run_files(tmp_path / "archive")
     run = load_run(box)
@@ -136,16 +159,16 @@ def test_a_failing_archive_stops_recording_with_a_warning_and_the_recorder_goes_
 
     monkeypatch.setattr(recorder_mod.RunWriter, "flush", full)
     feed.frames(200)
-    rec.clock = lambda: 1e9                              # the flush is due
+    rec.clock = lambda: 1e9  # the flush is due
     rec.tick_housekeeping()
     st = rec.status()
     assert st["recording"] is False and "recording stopped" in st["warning"]
     assert "No space left on device" in st["warning"] and st["run"] is None
-    feed.frames(400)                                      # goes on receiving: the ring fills
+    feed.frames(400)  # goes on receiving: the ring fills
     assert rec.status()["ticks"] == 400 and rec.ring.last_tick == 399
     monkeypatch.undo()
     feed.event("state", 400, old="running", new="armed", why="stopped")
-    feed.event("state", 450, old="armed", new="running", why="track sine")   # the disk has room again
+    feed.event("state", 450, old="armed", new="running", why="track sine")  # the disk has room again
     feed.frames(600)
     feed.event("state", 600, old="running", new="armed", why="stopped")
     feed.frames(620)

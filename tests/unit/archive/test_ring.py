@@ -23,16 +23,16 @@ def test_the_ring_keeps_the_newest_rows_across_the_wrap():
     a = r.all()
     assert a["tick"].tolist() == list(range(14, 24))
     assert np.array_equal(a["error_um"], a["tick"] * 0.5) and a["state"].dtype == np.uint8
-    assert {k: id(v) for k, v in r.buf.items()} == buf_ids        # preallocated, never reallocated
+    assert {k: id(v) for k, v in r.buf.items()} == buf_ids  # preallocated, never reallocated
 
 
 def test_a_window_is_the_rows_in_its_tick_range_and_skips_gaps():
     r = Ring(COLS, 100)
     r.append(rows(0, 10))
-    r.append(rows(15, 20))                                           # ticks 10..14 never came
+    r.append(rows(15, 20))  # ticks 10..14 never came
     w = r.window(8, 17)
     assert w["tick"].tolist() == [8, 9, 15, 16]
-    w["tick"][0] = -1                                                # a copy
+    w["tick"][0] = -1  # a copy
     assert r.window(8, 9)["tick"].tolist() == [8]
 
 

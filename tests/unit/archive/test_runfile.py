@@ -10,8 +10,16 @@ import numpy as np
 import pytest
 
 
-from ssgmt_rt.archive.runfile import (ArchiveError, RunWriter, column_unit, compute_figures,
-                                      load_run, run_files, run_info, write_window)
+from ssgmt_rt.archive.runfile import (
+    ArchiveError,
+    RunWriter,
+    column_unit,
+    compute_figures,
+    load_run,
+    run_files,
+    run_info,
+    write_window,
+)
 from ssgmt_rt.service.protocol import STATE_COLUMNS
 
 h5py = pytest.importorskip("h5py")
@@ -44,9 +52,21 @@ class Clock:
 def test_a_run_file_holds_columns_with_units_gaps_events_and_context(tmp_path):
     clock = Clock()
     path = tmp_path / "r.h5"
-    w = RunWriter(path, STATE_COLUMNS, {"id": "r", "kind": "track", "config": {"loop": {"rate_hz": 1000}},
-                                        "models_sha256": "ab" * 32, "axis": None},
-                  flush_s=1.0, enums=ENUMS, period_s=1e-3, clock=clock)
+    w = RunWriter(
+        path,
+        STATE_COLUMNS,
+        {
+            "id": "r",
+            "kind": "track",
+            "config": {"loop": {"rate_hz": 1000}},
+            "models_sha256": "ab" * 32,
+            "axis": None,
+        },
+        flush_s=1.0,
+        enums=ENUMS,
+        period_s=1e-3,
+        clock=clock,
+    )
     w.append(block(100, 600))
     w.add_gap(600, 5)
     w.append(block(605, 1200))
@@ -56,7 +76,7 @@ def test_a_run_file_holds_columns_with_units_gaps_events_and_context(tmp_path):
     info, cols = run["info"], run["cols"]
     assert info["format"] == "ssgmt-run" and info["complete"] is True and info["outcome"] == "stopped"
     assert info["config"] == {"loop": {"rate_hz": 1000}} and info["models_sha256"] == "ab" * 32
-    assert info["axis"] == ""                                   # None: not known
+    assert info["axis"] == ""  # None: not known
     # rows from tick 1100 on (appended before the end was known) are gone; the gap is listed
     assert cols["tick"][0] == 100 and cols["tick"][-1] == 1099 and info["rows"] == 995
     assert run["gaps"].tolist() == [[600, 5]] and info["gap_count"] == 1 and info["gap_ticks"] == 5
@@ -65,7 +85,7 @@ def test_a_run_file_holds_columns_with_units_gaps_events_and_context(tmp_path):
     fig = info["figures"]
     assert fig["rows"] == 995 and fig["error_rms_um"] == pytest.approx(0.1)
     assert fig["tracking_rms_um"] == pytest.approx(0.1) and fig["overruns"] == 0
-    with h5py.File(path, "r") as f:                            # what any HDF5 reader sees
+    with h5py.File(path, "r") as f:  # what any HDF5 reader sees
         assert f["columns/error_um"].attrs["unit"] == "µm" and f["columns/error_um"].attrs["to_si"] == 1e-6
         assert f["columns/current_a"].attrs["unit"] == "A" and f["columns/late_us"].dtype == np.float32
         assert f["columns/tick"].chunks is not None and f["columns/tick"].maxshape == (None,)
@@ -77,11 +97,11 @@ def test_rows_reach_the_file_at_each_flush_and_a_reader_sees_them_while_it_is_op
     path = tmp_path / "r.h5"
     w = RunWriter(path, STATE_COLUMNS, {"id": "r", "kind": "track"}, flush_s=1.0, clock=clock)
     w.append(block(0, 500))
-    assert not w.maybe_flush()                                 # not yet due: only in memory
+    assert not w.maybe_flush()  # not yet due: only in memory
     assert run_info(path)["rows"] == 0
     clock.t = 1.0
     assert w.maybe_flush()
-    w.append(block(500, 800))                                  # after the flush: not in the file
+    w.append(block(500, 800))  # after the flush: not in the file
     info = run_info(path)
     assert info["rows"] == 500 and info["complete"] is False
     assert load_run(path)["cols"]["tick"].tolist() == list(range(500))
@@ -90,8 +110,16 @@ def test_rows_reach_the_file_at_each_flush_and_a_reader_sees_them_while_it_is_op
 
 
 def test_a_window_appears_whole_or_not_at_all(tmp_path):
-    p = write_window(tmp_path, "blackbox", STATE_COLUMNS, block(0, 3000), {"cause": "amp.fault: x"},
-                     enums=ENUMS, events=[{"kind": "fault", "cause": "amp.fault: x"}], t_wall=1.7e9)
+    p = write_window(
+        tmp_path,
+        "blackbox",
+        STATE_COLUMNS,
+        block(0, 3000),
+        {"cause": "amp.fault: x"},
+        enums=ENUMS,
+        events=[{"kind": "fault", "cause": "amp.fault: x"}],
+        t_wall=1.7e9,
+    )
     assert p.parent == tmp_path and run_files(tmp_path) == [p] and not list(tmp_path.glob("*.part"))
     info = run_info(p)
     assert info["kind"] == "blackbox" and info["cause"] == "amp.fault: x" and info["rows"] == 3000
@@ -123,6 +151,7 @@ def test_a_write_failure_is_an_archive_error_naming_the_file(tmp_path, monkeypat
 def test_units_follow_the_names_suffix_and_figures_skip_nan():
     assert column_unit("sensed_um") == ("µm", 1e-6) and column_unit("force_n") == ("N", 1.0)
     assert column_unit("tick") == ("", 1.0) and column_unit("temperature_c")[0] == "°C"
-    fig = compute_figures({"tick": np.arange(3), "t_s": np.arange(3) * 1e-3,
-                           "error_um": np.array([np.nan, 3.0, -4.0])})
+    fig = compute_figures(
+        {"tick": np.arange(3), "t_s": np.arange(3) * 1e-3, "error_um": np.array([np.nan, 3.0, -4.0])}
+    )
     assert fig["error_max_abs_um"] == 4.0 and fig["error_rms_um"] == pytest.approx(np.sqrt(12.5))

@@ -17,15 +17,21 @@ from ssgmt_rt.control.nlms import fit_fir
 from ssgmt_rt.control.params import ControlModels, LevelModels, load_models, save_models
 
 PERIOD = 1e-3
-G_TRUE = np.array([0.55, 0.35, 0.1])          # taps ↔ 1, 2, 3 ticks of delay (DC gain 1)
-SENSE_DELAY = 2                                # ticks the 'lock-in' lags the displacement
+G_TRUE = np.array([0.55, 0.35, 0.1])  # taps ↔ 1, 2, 3 ticks of delay (DC gain 1)
+SENSE_DELAY = 2  # ticks the 'lock-in' lags the displacement
 
 
 def true_hysteresis(gain=1.0):
     beta = [0.0, 0.2, 0.5, 0.8, 1.0]
-    return PIModel(in_lo=-0.5, in_span=3.0, out_lo=5.0, out_span=85.0 * gain,
-                   w_p=tuple(bernstein_to_monomial(beta)), r=tuple(thresholds(10)),
-                   w_h=(0.55, 0.15, 0.08, 0.06, 0.05, 0.04, 0.03, 0.02, 0.01, 0.005, 0.005))
+    return PIModel(
+        in_lo=-0.5,
+        in_span=3.0,
+        out_lo=5.0,
+        out_span=85.0 * gain,
+        w_p=tuple(bernstein_to_monomial(beta)),
+        r=tuple(thresholds(10)),
+        w_h=(0.55, 0.15, 0.08, 0.06, 0.05, 0.04, 0.03, 0.02, 0.01, 0.005, 0.005),
+    )
 
 
 class StandinPlant:
@@ -45,7 +51,7 @@ class StandinPlant:
 
     @staticmethod
     def r_of(y_um):
-        return 0.36 - 1.9e-3 * y_um - 4e-6 * y_um ** 2
+        return 0.36 - 1.9e-3 * y_um - 4e-6 * y_um**2
 
     def step(self):
         """Advance one period with the last current; return the sample of the period just ended."""
@@ -57,9 +63,17 @@ class StandinPlant:
         self.t += PERIOD
         self.seq += 1
         r = self.r_of(self.y_hist[SENSE_DELAY])
-        return Sample(t_s=self.t, seq=self.seq, lockin_x_v=r, lockin_y_v=0.0, lockin_r_v=r,
-                      lockin_theta_rad=0.0, current_a=self.current, temperature_c=self.temperature_c,
-                      ref_displacement_m=self.y * 1e-6)
+        return Sample(
+            t_s=self.t,
+            seq=self.seq,
+            lockin_x_v=r,
+            lockin_y_v=0.0,
+            lockin_r_v=r,
+            lockin_theta_rad=0.0,
+            current_a=self.current,
+            temperature_c=self.temperature_c,
+            ref_displacement_m=self.y * 1e-6,
+        )
 
 
 def identify(plant_factory=StandinPlant):
@@ -92,11 +106,16 @@ def identify(plant_factory=StandinPlant):
     g = fit_fir(demand, np.array(sensed), 20, ridge=1e-3, ridge_growth=1.5, skip=200)
     level = LevelModels(temperature_c=25.0, forward=fwd, inverse=inv, sensor=net, ambient_c=25.0)
     line = np.polyfit(applied, ys, 1)
-    return ControlModels(levels=(level,), g_fir=g.weights, period_s=PERIOD,
-                         sensing_delay_ticks=float(SENSE_DELAY), open_loop=(float(line[1]), float(line[0])),
-                         current_range_a=(float(cur.min()), float(cur.max())),
-                         displacement_range_um=(float(ys.min()), float(ys.max())),
-                         provenance={"rig": "stand-in"})
+    return ControlModels(
+        levels=(level,),
+        g_fir=g.weights,
+        period_s=PERIOD,
+        sensing_delay_ticks=float(SENSE_DELAY),
+        open_loop=(float(line[1]), float(line[0])),
+        current_range_a=(float(cur.min()), float(cur.max())),
+        displacement_range_um=(float(ys.min()), float(ys.max())),
+        provenance={"rig": "stand-in"},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +145,7 @@ SINE = {"kind": "sine", "amplitude_um": 20, "frequency_hz": 3, "offset_um": 40}
 def rrms(out, skip_s=3.0):
     k = int(skip_s / PERIOD)
     e = out[k:, 0] - out[k:, 1]
-    return 100 * np.sqrt(np.mean(e ** 2)) / np.sqrt(np.mean(out[k:, 0] ** 2))
+    return 100 * np.sqrt(np.mean(e**2)) / np.sqrt(np.mean(out[k:, 0] ** 2))
 
 
 def settle(ctrl, plant, um=40.0, seconds=1.0):
@@ -159,10 +178,10 @@ def test_hybrid_adapts_to_a_plant_that_changed(models):
         out[mode] = rrms(rec, skip_s=8.0)
         w = ctrl.weights()
         if mode == "hybrid":
-            assert w["c_bias"] < -0.1                       # the bias tap took (part of) the offset
-            assert np.max(np.abs(np.array(w["c"]) - c0)) > 1e-3     # and C moved
+            assert w["c_bias"] < -0.1  # the bias tap took (part of) the offset
+            assert np.max(np.abs(np.array(w["c"]) - c0)) > 1e-3  # and C moved
         else:
-            assert w["c_bias"] == 0.0 and np.array_equal(w["c"], c0)   # feedforward adapts nothing
+            assert w["c_bias"] == 0.0 and np.array_equal(w["c"], c0)  # feedforward adapts nothing
     assert out["hybrid"] < 0.5 * out["feedforward"]
 
 
@@ -175,7 +194,7 @@ def test_never_reads_the_reference_sensor(models):
     for k in range(500):
         s = plant.step()
         s2 = s.copy()
-        s2.ref_displacement_m = 1.0 if k % 2 else math.nan      # nonsense: must not matter
+        s2.ref_displacement_m = 1.0 if k % 2 else math.nan  # nonsense: must not matter
         u1 = a.step(s, plant.t)
         u2 = b.step(s2, plant.t)
         assert u1 == u2
@@ -184,8 +203,9 @@ def test_never_reads_the_reference_sensor(models):
 
 def test_current_limits_and_slew(models):
     plant = StandinPlant()
-    ctrl = CompositeController.from_models(models, PERIOD, mode="feedforward", current_max_a=1.0,
-                                           slew_a_per_s=50.0)
+    ctrl = CompositeController.from_models(
+        models, PERIOD, mode="feedforward", current_max_a=1.0, slew_a_per_s=50.0
+    )
     settle(ctrl, plant, 20.0)
     rec = run(ctrl, plant, {"kind": "step", "initial_um": 20, "final_um": 70, "at_s": 0.1}, 1.0)
     cur = rec[:, 3]
@@ -198,7 +218,7 @@ def test_stroke_limit_clamps_the_desired_value(models):
     plant = StandinPlant()
     ctrl = CompositeController.from_models(models, PERIOD, mode="feedforward", stroke_max_um=50.0)
     with pytest.raises(ConfigError, match="stroke"):
-        ctrl.set_trajectory(SINE)                      # 20..60 µm does not fit 50 µm: refused
+        ctrl.set_trajectory(SINE)  # 20..60 µm does not fit 50 µm: refused
     settle(ctrl, plant, 45.0)
     assert ctrl.last_desired_um == pytest.approx(45.0)
     ctrl.set_params(stroke_max_um=44.0)
@@ -238,7 +258,7 @@ def test_bad_samples_hold_then_raise(models):
     last = ctrl.last_current_a
     s = plant.step()
     s.lockin_r_v = math.nan
-    assert ctrl.step(s, plant.t) == last               # held
+    assert ctrl.step(s, plant.t) == last  # held
     s2 = plant.step()
     s2.flags = Flag.LOCKIN_OVERLOAD
     assert ctrl.step(s2, plant.t) == last
@@ -250,8 +270,9 @@ def test_bad_samples_hold_then_raise(models):
 
 def test_manual_current_in_open_loop(models):
     plant = StandinPlant()
-    ctrl = CompositeController.from_models(models, PERIOD, mode="open_loop", manual_current_a=0.7,
-                                           slew_a_per_s=1e6)
+    ctrl = CompositeController.from_models(
+        models, PERIOD, mode="open_loop", manual_current_a=0.7, slew_a_per_s=1e6
+    )
     rec = run(ctrl, plant, {"kind": "hold", "value_um": 30}, 0.1)
     assert np.all(rec[:, 3] == 0.7)
 
@@ -315,9 +336,18 @@ def _levels_models(models, n_levels):
     if n_levels == 1:
         inv = dataclasses.replace(lv.inverse, cov_weights=(0.004,), cov_ref=(25.0,))
         return dataclasses.replace(models, levels=(dataclasses.replace(lv, inverse=inv),))
-    levels = tuple(dataclasses.replace(lv, temperature_c=t, inverse=dataclasses.replace(
-        lv.inverse, out_lo=lv.inverse.out_lo + 0.03 * k, w_h=tuple(w * (1 + 0.02 * k) for w in lv.inverse.w_h)))
-        for k, t in enumerate((22.0, 30.0, 45.0)[:n_levels]))
+    levels = tuple(
+        dataclasses.replace(
+            lv,
+            temperature_c=t,
+            inverse=dataclasses.replace(
+                lv.inverse,
+                out_lo=lv.inverse.out_lo + 0.03 * k,
+                w_h=tuple(w * (1 + 0.02 * k) for w in lv.inverse.w_h),
+            ),
+        )
+        for k, t in enumerate((22.0, 30.0, 45.0)[:n_levels])
+    )
     return dataclasses.replace(models, levels=levels)
 
 
@@ -333,7 +363,9 @@ def _run_fixed(ctrl, mode_plan, n=3000):
         plant.temperature_c = 33.0 + 18.0 * math.sin(2 * math.pi * k / n)
         u = ctrl.step(plant.step(), plant.t)
         plant.current = u
-        rows.append((u, ctrl.last_sensed_um, ctrl.last_ff_um, ctrl.g_hat.last_prediction, ctrl.c.last_filtered))
+        rows.append(
+            (u, ctrl.last_sensed_um, ctrl.last_ff_um, ctrl.g_hat.last_prediction, ctrl.c.last_filtered)
+        )
     return np.array(rows), ctrl.weights()
 
 
@@ -360,7 +392,9 @@ def test_fused_kernels_equal_the_per_object_methods(models, monkeypatch, n_level
         single = len(ctrl._inverse) == 1
         outs = []
         for k, model in enumerate(ctrl._inverse):
-            gk, rk = (model.cov_weights[0], model.cov_ref[0]) if (model.n_covariates and single) else (0.0, 0.0)
+            gk, rk = (
+                (model.cov_weights[0], model.cov_ref[0]) if (model.n_covariates and single) else (0.0, 0.0)
+            )
             outs.append(model.step(x, ctrl._inv_state[k]) + gk * (ctrl.last_temperature_c - rk))
         bi, bj = ctrl._bracket
         return outs[bi] + ctrl._alpha * (outs[bj] - outs[bi])
@@ -370,4 +404,4 @@ def test_fused_kernels_equal_the_per_object_methods(models, monkeypatch, n_level
     ref, w_ref = _run_fixed(ctrl, plan)
     assert np.array_equal(fused, ref)
     assert w_fused == w_ref
-    assert np.ptp(fused[:, 0]) > 0.5                          # (a real run: the current moved)
+    assert np.ptp(fused[:, 0]) > 0.5  # (a real run: the current moved)

@@ -27,10 +27,15 @@ def _pi_model(seed, n_ops=11, order=4):
     rng = np.random.default_rng(seed)
     beta = np.sort(rng.uniform(0, 1, order + 1))
     w_h = rng.uniform(0.01, 0.3, n_ops)
-    return PIModel(in_lo=float(rng.uniform(-1, 1)), in_span=float(rng.uniform(1, 5)),
-                   out_lo=float(rng.uniform(-5, 5)), out_span=float(rng.uniform(10, 90)),
-                   w_p=tuple(bernstein_to_monomial(beta)), r=tuple(thresholds(n_ops - 1)),
-                   w_h=tuple(w_h / w_h.sum()))
+    return PIModel(
+        in_lo=float(rng.uniform(-1, 1)),
+        in_span=float(rng.uniform(1, 5)),
+        out_lo=float(rng.uniform(-5, 5)),
+        out_span=float(rng.uniform(10, 90)),
+        w_p=tuple(bernstein_to_monomial(beta)),
+        r=tuple(thresholds(n_ops - 1)),
+        w_h=tuple(w_h / w_h.sum()),
+    )
 
 
 def test_pi_step_and_levels_equal_the_python():
@@ -74,34 +79,75 @@ def test_nlms_kernels_equal_the_python_to_rounding(bias):
         y, e, d = float(rng.normal(0, 5)), float(rng.normal(0, 1)), float(rng.normal(0, 20))
         adapt_g, adapt_c = k % 7 != 0, k % 11 != 0
         if k % 2:
-            ra = C.hybrid(ga._x, ga.nlms.w, ga.taps, y, ga.nlms.mu, ga.nlms.tau, adapt_g, ca._d, ca._f,
-                          ca.nlms.w, ca.taps, ca.bias, ca.bias_value, ca.nlms.mu, ca.nlms.tau, e,
-                          adapt_c, d)
-            rb = nlms._hybrid_py(gb._x, gb.nlms.w, gb.taps, y, gb.nlms.mu, gb.nlms.tau, adapt_g, cb._d,
-                                 cb._f, cb.nlms.w, cb.taps, cb.bias, cb.bias_value, cb.nlms.mu,
-                                 cb.nlms.tau, e, adapt_c, d)
+            ra = C.hybrid(
+                ga._x,
+                ga.nlms.w,
+                ga.taps,
+                y,
+                ga.nlms.mu,
+                ga.nlms.tau,
+                adapt_g,
+                ca._d,
+                ca._f,
+                ca.nlms.w,
+                ca.taps,
+                ca.bias,
+                ca.bias_value,
+                ca.nlms.mu,
+                ca.nlms.tau,
+                e,
+                adapt_c,
+                d,
+            )
+            rb = nlms._hybrid_py(
+                gb._x,
+                gb.nlms.w,
+                gb.taps,
+                y,
+                gb.nlms.mu,
+                gb.nlms.tau,
+                adapt_g,
+                cb._d,
+                cb._f,
+                cb.nlms.w,
+                cb.taps,
+                cb.bias,
+                cb.bias_value,
+                cb.nlms.mu,
+                cb.nlms.tau,
+                e,
+                adapt_c,
+                d,
+            )
             assert ra == pytest.approx(rb, **close)
         else:
             assert C.ghat_update(ga.nlms.w, ga._x, y, 0.05, 1.0, adapt_g) == pytest.approx(
-                nlms._ghat_update_py(gb.nlms.w, gb._x, y, 0.05, 1.0, adapt_g), **close)
-            fa = C.fx_adapt(ga.taps_view, ca._d, ca._f, ca.nlms.w, ca.taps, bias, 1.0, 0.02, 1.0, e,
-                            adapt_c)
-            fb = nlms._fx_adapt_py(gb.taps_view, cb._d, cb._f, cb.nlms.w, cb.taps, bias, 1.0, 0.02,
-                                   1.0, e, adapt_c)
+                nlms._ghat_update_py(gb.nlms.w, gb._x, y, 0.05, 1.0, adapt_g), **close
+            )
+            fa = C.fx_adapt(ga.taps_view, ca._d, ca._f, ca.nlms.w, ca.taps, bias, 1.0, 0.02, 1.0, e, adapt_c)
+            fb = nlms._fx_adapt_py(
+                gb.taps_view, cb._d, cb._f, cb.nlms.w, cb.taps, bias, 1.0, 0.02, 1.0, e, adapt_c
+            )
             assert fa == pytest.approx(fb, **close)
             assert C.fx_output(ca._d, ca.nlms.w, ca.taps, d) == pytest.approx(
-                nlms._fx_output_py(cb._d, cb.nlms.w, cb.taps, d), **close)
+                nlms._fx_output_py(cb._d, cb.nlms.w, cb.taps, d), **close
+            )
         ga.push(float(rng.normal(0, 3)))
         gb.push(ga._x_taps[0])
-        for a, b in ((ga.nlms.w, gb.nlms.w), (ca.nlms.w, cb.nlms.w), (ca._d, cb._d), (ca._f, cb._f),
-                     (ga._x, gb._x)):
+        for a, b in (
+            (ga.nlms.w, gb.nlms.w),
+            (ca.nlms.w, cb.nlms.w),
+            (ca._d, cb._d),
+            (ca._f, cb._f),
+            (ga._x, gb._x),
+        ):
             assert a == pytest.approx(b, **close)
             b[:] = a
     w, x = np.ones(5), np.arange(5.0)
     wb = w.copy()
     C.nlms_update(w, x, 0.1, 1.0, 0.5)
     nlms._nlms_update_py(wb, x, 0.1, 1.0, 0.5)
-    assert np.array_equal(w, wb) and C.dot(w, x) == nlms._dot_py(w, x)     # small integers: exact
+    assert np.array_equal(w, wb) and C.dot(w, x) == nlms._dot_py(w, x)  # small integers: exact
 
 
 @pytest.mark.parametrize("dims", [1, 2, 3])
@@ -110,11 +156,19 @@ def test_grnn_window_equals_the_python_to_rounding(dims):
     (the max-shifted sum), and NaN inputs; to 1e-12 of the targets' range."""
     rng = np.random.default_rng(dims)
     centres = rng.normal(0, 1, (400, dims)) * np.arange(1, dims + 1)
-    net = GRNN(centres, np.sin(centres[:, 0]) + 0.1 * centres.sum(axis=1), 0.05,
-               input_names=("r", "theta", "temperature")[:dims])
+    net = GRNN(
+        centres,
+        np.sin(centres[:, 0]) + 0.1 * centres.sum(axis=1),
+        0.05,
+        input_names=("r", "theta", "temperature")[:dims],
+    )
     args = (net._d, net._w_dim, net._half_inv2, net._w_tab, net._w_half, net._w_min_den_per_centre)
-    inputs = [*centres[:200] + rng.normal(0, 0.01, (200, dims)), *rng.normal(0, 3, (100, dims)),
-              *rng.normal(0, 300, (20, dims)), np.full(dims, math.nan)]
+    inputs = [
+        *centres[:200] + rng.normal(0, 0.01, (200, dims)),
+        *rng.normal(0, 3, (100, dims)),
+        *rng.normal(0, 300, (20, dims)),
+        np.full(dims, math.nan),
+    ]
     for x in inputs:
         net._x[:] = x
         a = C.grnn_window(net._v, *args)
@@ -174,4 +228,4 @@ def test_without_the_c_accelerator_the_controller_runs_its_python(monkeypatch):
     (a, ga, ca), (b, gb, cb) = results
     assert np.array(a) == pytest.approx(np.array(b), rel=1e-9, abs=1e-9)
     assert ga == pytest.approx(gb, rel=1e-9, abs=1e-12) and ca == pytest.approx(cb, rel=1e-9, abs=1e-12)
-    assert max(abs(r[0]) for r in a) > 0.1                  # it drove the plant
+    assert max(abs(r[0]) for r in a) > 0.1  # it drove the plant

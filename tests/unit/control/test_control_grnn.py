@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from ssgmt_rt.control.grnn import GRNN, TemperatureTable, fit_grnn, grnn_window, loo_rmse, select_sigma, _sq_dists
+from ssgmt_rt.control.grnn import (
+    GRNN,
+    TemperatureTable,
+    fit_grnn,
+    grnn_window,
+    loo_rmse,
+    select_sigma,
+    _sq_dists,
+)
 
 
 def _data(n=1500, noise=0.02, seed=0):
@@ -20,7 +28,7 @@ def test_loo_closed_form_matches_explicit_leave_one_out():
     for i in range(y.size):
         keep = np.arange(y.size) != i
         g = GRNN(s[keep], y[keep], sigma, mean=[0.0], std=[1.0])
-        explicit.append(g.predict(s[i:i + 1])[0] - y[i])
+        explicit.append(g.predict(s[i : i + 1])[0] - y[i])
     assert loo_rmse(_sq_dists(s), y, sigma) == pytest.approx(np.sqrt(np.mean(np.square(explicit))), rel=1e-9)
 
 
@@ -31,7 +39,7 @@ def test_loo_sigma_on_known_function():
     grid = np.array(search.grid_sigma)
     errs = np.array(search.grid_rmse)
     # the refined minimum is no worse than every grid point and sits between its neighbours
-    assert search.loo_rmse <= errs.min() * (1 + 1e-4)   # (the grid runs in float32)
+    assert search.loo_rmse <= errs.min() * (1 + 1e-4)  # (the grid runs in float32)
     i = int(np.argmin(errs))
     assert grid[max(i - 1, 0)] <= search.sigma <= grid[min(i + 1, grid.size - 1)]
     # too small and too large σ are both worse (a real interior minimum)
@@ -45,10 +53,10 @@ def test_loo_sigma_on_known_function():
 def test_fit_and_predict_known_function():
     x, y = _data(5000)
     net, search = fit_grnn(x, y, max_centres=2000)
-    assert net.n_centres == 2000                 # capped
+    assert net.n_centres == 2000  # capped
     xt = np.linspace(0.05, 0.95, 200)
     err = net.predict(xt) - np.sin(2 * np.pi * xt)
-    assert np.sqrt(np.mean(err ** 2)) < 0.02
+    assert np.sqrt(np.mean(err**2)) < 0.02
     assert search is not None and search.sigma > 0
 
 
@@ -85,9 +93,9 @@ def test_step_evaluates_a_window_of_centres_and_equals_the_full_sum():
     half = net.WINDOW_SIGMA * net.sigma
     keys = np.sort(s[:, net._w_dim])
     in_window = np.searchsorted(keys, keys + half) - np.searchsorted(keys, keys - half)
-    assert in_window.max() < 0.2 * t.size                # a window is a small part of the centres
+    assert in_window.max() < 0.2 * t.size  # a window is a small part of the centres
     near = x[rng.integers(0, t.size, 300)] + 0.3 * net.sigma * net.std * rng.standard_normal((300, 2))
-    off = np.column_stack([rng.uniform(0, 1, 50), rng.uniform(-3, 3, 50)])   # away from the curve
+    off = np.column_stack([rng.uniform(0, 1, 50), rng.uniform(-3, 3, 50)])  # away from the curve
     outside = np.array([[-0.5, 0.0], [1.5, 0.0], [0.5, 40.0]])
     xt = np.vstack([near, off, outside])
     full = net.predict(xt)
@@ -100,9 +108,9 @@ def _numpy_step(net, x):
     """The per-tick sum of the code before it was compiled, in numpy over every centre: log-kernels
     a_i·x + b_i − ‖s(x)‖²/2σ² (the same formula), clipped at −600, max-shifted if all vanish."""
     s = net.standardise(x)
-    a = net._cs / (net.std * net.sigma ** 2)
-    b = -(a @ net.mean) - 0.5 / net.sigma ** 2 * np.sum(net._cs ** 2, axis=1)
-    lk = a @ np.asarray(x, dtype=float) + b - 0.5 / net.sigma ** 2 * np.dot(s, s)
+    a = net._cs / (net.std * net.sigma**2)
+    b = -(a @ net.mean) - 0.5 / net.sigma**2 * np.sum(net._cs**2, axis=1)
+    lk = a @ np.asarray(x, dtype=float) + b - 0.5 / net.sigma**2 * np.dot(s, s)
     w = np.exp(np.maximum(lk, -600.0))
     if w.sum() < 1e-200:
         w = np.exp(np.maximum(lk - lk.max(), -600.0))
@@ -121,12 +129,14 @@ def test_compiled_step_equals_numpy_sum_near_off_and_far(dims):
     net = GRNN(x, y, sigma=0.02, input_names=("r", "theta", "current")[:dims])
     near = x[rng.integers(0, t.size, 200)] + 0.5 * net.sigma * net.std * rng.standard_normal((200, dims))
     off = rng.uniform(-2, 3, (50, dims))
-    far = [np.full(dims, 1e3), np.full(dims, -1e4)] + ([np.r_[0.5, np.full(dims - 1, 50.0)]] if dims > 1 else [])
+    far = [np.full(dims, 1e3), np.full(dims, -1e4)] + (
+        [np.r_[0.5, np.full(dims - 1, 50.0)]] if dims > 1 else []
+    )
     far = np.vstack(far)
     for row in np.vstack([near, off, far]):
         v = net.step(row)
         assert v == pytest.approx(_numpy_step(net, row), rel=0, abs=1e-10 * np.ptp(y))
-    for row in far:                                                  # the nearest centre's target
+    for row in far:  # the nearest centre's target
         nearest = np.argmin(np.sum((net._cs - net.standardise(row)) ** 2, axis=1))
         assert net.step(row) == pytest.approx(y[nearest], abs=1e-9)
     assert np.isnan(net.step(np.r_[np.nan, x[0, 1:]]))
@@ -157,15 +167,19 @@ def test_window_kernel_evaluates_only_the_window_and_falls_back_to_every_centre(
         # the window opened to every centre: the full sum, the same value to ~1e-10 of the range
         full = grnn_window(net._v, *args, net._w_tab, np.inf, net._w_min_den_per_centre)
         assert full == pytest.approx(v, rel=0, abs=1e-10 * np.ptp(y))
-    off = np.array([0.5, 3.0])                              # away from the curve: the window is not trusted
+    off = np.array([0.5, 3.0])  # away from the curve: the window is not trusted
     net._x[:] = off
     assert np.isnan(grnn_window(net._v, *args, poisoned, net._w_half, net._w_min_den_per_centre))
     assert net.step(off) == pytest.approx(net.predict(off[None, :])[0], rel=0, abs=1e-9 * np.ptp(y))
 
 
 def test_window_kernel_checks_its_arrays():
-    net = GRNN(np.column_stack([np.linspace(0, 1, 50), np.linspace(1, 0, 50)]), np.arange(50.0), 0.1,
-               input_names=("r", "theta"))
+    net = GRNN(
+        np.column_stack([np.linspace(0, 1, 50), np.linspace(1, 0, 50)]),
+        np.arange(50.0),
+        0.1,
+        input_names=("r", "theta"),
+    )
     args = (net._half_inv2, net._w_tab, net._w_half, net._w_min_den_per_centre)
     assert np.isfinite(grnn_window(net._v, 2, net._w_dim, *args))
     for v, d, wd in ((net._v, 3, 0), (net._v, 2, 2), (net._v[:2].copy(), 2, 0), (net._v, 1, 0)):
@@ -203,7 +217,7 @@ def test_temperature_table_bracket():
     assert (i, j) == (0, 1) and a == pytest.approx(-0.1)
     assert tab.bracket(0.0)[2] == pytest.approx(-5.0 / 18.0)
     i, j, a = tab.bracket(73.0)
-    assert (i, j) == (2, 1) and a == pytest.approx(-0.1)      # out_2 + 0.1 (out_2 - out_1)
+    assert (i, j) == (2, 1) and a == pytest.approx(-0.1)  # out_2 + 0.1 (out_2 - out_1)
     assert tab.bracket(float("nan")) == (0, 0, 0.0)
     assert TemperatureTable([30.0]).bracket(60.0) == (0, 0, 0.0)
     with pytest.raises(ValueError):

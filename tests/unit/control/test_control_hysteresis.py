@@ -5,8 +5,17 @@ import math
 import numpy as np
 import pytest
 
-from ssgmt_rt.control.hysteresis import (PIModel, bernstein_to_monomial, fit_pi, pack_levels, pi_step,
-                                         pi_step_levels, play, play_step, rrms_pct, thresholds)
+from ssgmt_rt.control.hysteresis import (
+    PIModel,
+    bernstein_to_monomial,
+    fit_pi,
+    pack_levels,
+    pi_step_levels,
+    play,
+    play_step,
+    rrms_pct,
+    thresholds,
+)
 
 
 def test_play_operator_known_sequence():
@@ -25,8 +34,8 @@ def test_play_zero_threshold_is_identity_and_negative_start():
     assert np.array_equal(z[:, 0], x)
     # z(0) = max(-1 - 0.5, min(-1, 0)) = -1 (the spec's initial condition)
     assert z[0, 1] == -1.0
-    assert z[1, 1] == 1.5          # rising: x - r
-    assert z[2, 1] == -3.0         # falling below the state: follows x
+    assert z[1, 1] == 1.5  # rising: x - r
+    assert z[2, 1] == -3.0  # falling below the state: follows x
 
 
 def test_play_blockwise_equals_whole_signal():
@@ -55,15 +64,21 @@ def test_bernstein_conversion_matches_definition():
     beta = [0.0, 0.2, 0.7, 1.0]
     w = bernstein_to_monomial(beta)
     x = np.linspace(0, 1, 11)
-    b = sum(bk * math.comb(3, k) * x ** k * (1 - x) ** (3 - k) for k, bk in enumerate(beta))
+    b = sum(bk * math.comb(3, k) * x**k * (1 - x) ** (3 - k) for k, bk in enumerate(beta))
     assert np.allclose(np.polynomial.polynomial.polyval(x, w), b)
 
 
 def _known_model():
     beta = [0.0, 0.15, 0.45, 0.8, 1.0]
-    return PIModel(in_lo=0.4, in_span=1.6, out_lo=10.0, out_span=80.0,
-                   w_p=tuple(bernstein_to_monomial(beta)), r=tuple(thresholds(10)),
-                   w_h=(0.5, 0.2, 0.1, 0.08, 0.05, 0.04, 0.03, 0.02, 0.01, 0.01, 0.01))
+    return PIModel(
+        in_lo=0.4,
+        in_span=1.6,
+        out_lo=10.0,
+        out_span=80.0,
+        w_p=tuple(bernstein_to_monomial(beta)),
+        r=tuple(thresholds(10)),
+        w_h=(0.5, 0.2, 0.1, 0.08, 0.05, 0.04, 0.03, 0.02, 0.01, 0.01, 0.01),
+    )
 
 
 def _excitation(t):
@@ -108,10 +123,11 @@ def _plain_float_step(model, x, z):
 def test_compiled_step_equals_plain_float_step_and_evaluate_beyond_the_range():
     """The compiled step, bit for bit the plain-float arithmetic, also outside the fitted input range
     (the polynomial's linear extrapolation on both sides) and through a NaN input."""
-    model = _known_model()                           # input range 0.4 .. 2.0
+    model = _known_model()  # input range 0.4 .. 2.0
     rng = np.random.default_rng(5)
-    u = np.concatenate((_excitation(np.arange(0, 10, 0.01)), rng.uniform(-1.0, 3.5, 3000),
-                        [1.0, math.nan, 1.5, 0.0, 2.5]))
+    u = np.concatenate(
+        (_excitation(np.arange(0, 10, 0.01)), rng.uniform(-1.0, 3.5, 3000), [1.0, math.nan, 1.5, 0.0, 2.5])
+    )
     assert (u < 0.4).sum() > 100 and (u > 2.0).sum() > 100
     z = model.initial_state()
     assert isinstance(z, np.ndarray) and z.dtype == np.float64 and z.shape == (model.n_operators,)
@@ -123,7 +139,7 @@ def test_compiled_step_equals_plain_float_step_and_evaluate_beyond_the_range():
         assert y == y_ref or (math.isnan(y) and math.isnan(y_ref))
         assert z.tolist() == z_ref
         ys.append(y)
-    ok = np.arange(u.size) < u.size - 5               # the whole-signal reference without the NaN
+    ok = np.arange(u.size) < u.size - 5  # the whole-signal reference without the NaN
     y_all, zf = model.evaluate(u[ok])
     assert np.allclose(np.array(ys)[ok], y_all, rtol=0, atol=1e-12)
 
@@ -132,11 +148,22 @@ def test_step_levels_equals_each_model_stepped_with_its_covariate_and_blend():
     """Several models of different sizes (padded rows) in one call: each level's output is its own
     step plus its covariate term, the return value the blend of two of them."""
     rng = np.random.default_rng(6)
-    models = [_known_model(),
-              PIModel(in_lo=5.0, in_span=80.0, out_lo=-0.2, out_span=2.5, w_p=(0.0, 0.7, 0.3),
-                      r=tuple(thresholds(4)), w_h=(0.6, 0.2, 0.1, 0.05, 0.05), c=0.01),
-              PIModel(in_lo=0.0, in_span=1.0, out_lo=1.0, out_span=-3.0, w_p=(0.1, 0.9),
-                      r=(0.0, 0.5), w_h=(0.8, 0.2))]
+    models = [
+        _known_model(),
+        PIModel(
+            in_lo=5.0,
+            in_span=80.0,
+            out_lo=-0.2,
+            out_span=2.5,
+            w_p=(0.0, 0.7, 0.3),
+            r=tuple(thresholds(4)),
+            w_h=(0.6, 0.2, 0.1, 0.05, 0.05),
+            c=0.01,
+        ),
+        PIModel(
+            in_lo=0.0, in_span=1.0, out_lo=1.0, out_span=-3.0, w_p=(0.1, 0.9), r=(0.0, 0.5), w_h=(0.8, 0.2)
+        ),
+    ]
     z, packed = pack_levels(models)
     assert z.shape == (3, 11) and packed.shape[0] == 3
     cov = np.array([[0.0, 0.0], [-0.02, 25.0], [0.5, 30.0]])
@@ -161,8 +188,13 @@ def test_pi_kernels_check_their_arrays():
     z, packed = pack_levels([model, model])
     out, cov = np.zeros(2), np.zeros((2, 2))
     pi_step_levels(1.0, 0.0, z, packed, cov, out, 0, 1, 0.5)
-    for bad in ((z[:1], packed, cov, out, 0, 1), (z, packed, cov, out, 0, 2), (z, packed, cov, out, -1, 0),
-                (z, packed, cov[:, :1].copy(), out, 0, 1), (z, packed, cov, out[:1], 0, 0)):
+    for bad in (
+        (z[:1], packed, cov, out, 0, 1),
+        (z, packed, cov, out, 0, 2),
+        (z, packed, cov, out, -1, 0),
+        (z, packed, cov[:, :1].copy(), out, 0, 1),
+        (z, packed, cov, out[:1], 0, 0),
+    ):
         with pytest.raises(ValueError, match="levels"):
             pi_step_levels(1.0, 0.0, *bad[:4], bad[4], bad[5], 0.5)
 
@@ -176,7 +208,7 @@ def test_fit_recovers_known_model():
     assert fit.model.is_monotone()
     # validated on a different input (not the fitted one): a chirp-like sweep of the range
     tv = np.arange(0, 30, 0.01)
-    uv = 1.2 + 0.75 * np.sin(2 * np.pi * (0.05 * tv + 0.004 * tv ** 2))
+    uv = 1.2 + 0.75 * np.sin(2 * np.pi * (0.05 * tv + 0.004 * tv**2))
     assert rrms_pct(true(uv), fit.model(uv)) < 0.2
     # the polynomial shape is recovered (normalised input is the same: same input range)
     assert np.allclose(fit.model.w_p, true.w_p, atol=0.1)
@@ -187,13 +219,15 @@ def test_inverse_identified_from_data_compensates():
     t = np.arange(0, 40, 0.01)
     u = _excitation(t)
     y = true(u)
-    inv = fit_pi(y, u).model                     # displacement in, current out
+    inv = fit_pi(y, u).model  # displacement in, current out
     assert inv.is_monotone()
     # drive the true hysteresis through the inverse: the output follows the demand. Both start
     # with a sweep of the whole range (PI operators remember their start state until wiped out).
     tv = np.arange(0, 30, 0.01)
     warm = 50 + 40 * np.sin(2 * np.pi * 0.2 * tv[:1000])
-    d = np.concatenate((warm, 50 + 30 * np.sin(2 * np.pi * 0.2 * tv) * (0.7 + 0.3 * np.sin(2 * np.pi * 0.05 * tv))))
+    d = np.concatenate(
+        (warm, 50 + 30 * np.sin(2 * np.pi * 0.2 * tv) * (0.7 + 0.3 * np.sin(2 * np.pi * 0.05 * tv)))
+    )
     y_comp = true(inv(d))
     steady = np.arange(d.size) >= 1000
     assert rrms_pct(d[steady], y_comp[steady]) < 1.5
@@ -208,7 +242,7 @@ def test_monotone_even_on_noisy_data():
     rng = np.random.default_rng(3)
     t = np.arange(0, 40, 0.01)
     u = _excitation(t)
-    y = true(u) + rng.standard_normal(u.size) * 2.0      # heavy noise
+    y = true(u) + rng.standard_normal(u.size) * 2.0  # heavy noise
     inv = fit_pi(y, u).model
     assert np.all(inv.cumulative_weights() > 0)
     assert inv.is_monotone()
@@ -239,14 +273,14 @@ def test_fit_with_temperature_covariate():
     true = _known_model()
     t = np.arange(0, 40, 0.01)
     u = _excitation(t)
-    temp = 25.0 + 2.0 * t / t[-1]                      # a slow thermal drift during the record
-    y = true(u) - 0.53 * (temp - 25.0)                 # thermal expansion, µm/K
+    temp = 25.0 + 2.0 * t / t[-1]  # a slow thermal drift during the record
+    y = true(u) - 0.53 * (temp - 25.0)  # thermal expansion, µm/K
     fit = fit_pi(u, y, cov=temp)
     assert fit.model.cov_weights[0] == pytest.approx(-0.53, abs=0.06)
     assert fit.rrms_pct < 0.1
     # evaluated at another temperature the covariate term shifts the output ...
     y_hot = fit.model(u, cov=np.full(u.size, 30.0))
-    y_ref = fit.model(u)                               # at the reference (mean) temperature
+    y_ref = fit.model(u)  # at the reference (mean) temperature
     assert np.allclose(y_hot - y_ref, -0.53 * (30.0 - fit.model.cov_ref[0]), atol=0.2)
     # ... which a model without the covariate cannot do (it fits the drift into its memory instead)
     plain = fit_pi(u, y).model

@@ -4,8 +4,18 @@ import numpy as np
 import pytest
 
 from ssgmt_rt.control import nlms as nlms_mod
-from ssgmt_rt.control.nlms import (NLMS, DelayLine, FxNLMSController, GHatIdentifier, delayed_inverse_fir,
-                                   fir_group_delay_ticks, fir_response, fit_fir, hybrid_step, unit_impulse_inverse)
+from ssgmt_rt.control.nlms import (
+    NLMS,
+    DelayLine,
+    FxNLMSController,
+    GHatIdentifier,
+    delayed_inverse_fir,
+    fir_group_delay_ticks,
+    fir_response,
+    fit_fir,
+    hybrid_step,
+    unit_impulse_inverse,
+)
 
 K = 20
 
@@ -23,7 +33,7 @@ def _plant(g, v):
 
 def _known_fir():
     g = np.zeros(K)
-    g[:5] = [0.45, 0.3, 0.15, 0.07, 0.03]     # DC gain 1, minimum phase
+    g[:5] = [0.45, 0.3, 0.15, 0.07, 0.03]  # DC gain 1, minimum phase
     return g
 
 
@@ -66,7 +76,7 @@ def test_nlms_bias_tap_learns_offset():
     g = _known_fir()
     rng = np.random.default_rng(2)
     v = rng.standard_normal(6000)
-    y = _plant(g, v) + 2.5                       # an operating-point offset the taps cannot explain
+    y = _plant(g, v) + 2.5  # an operating-point offset the taps cannot explain
     with_bias = GHatIdentifier(np.zeros(K), mu=0.1, tau=1e-3, bias=True, bias_value=1.0)
     without = GHatIdentifier(np.zeros(K), mu=0.1, tau=1e-3)
     for n in range(v.size):
@@ -93,7 +103,7 @@ def test_offline_fir_fit_recovers_taps_and_offset():
 
 def test_fir_response_of_a_delay():
     w = np.zeros(4)
-    w[1] = 1.0                                   # total delay 2 ticks with the 1-tick convention
+    w[1] = 1.0  # total delay 2 ticks with the 1-tick convention
     h = fir_response(w, [0.0, 100.0], 1e-3)
     assert h[0] == pytest.approx(1.0)
     assert np.angle(h[1]) == pytest.approx(-2 * np.pi * 100 * 2e-3)
@@ -122,7 +132,7 @@ def test_fxnlms_inverts_known_minimum_phase_system():
     w0 = 0.7 * unit_impulse_inverse(K, g.sum())
     ctrl = FxNLMSController(w0, mu=0.05, tau=1e-3)
     errs = _track(ctrl, g, g, d, preview, 30000)
-    rms = lambda e: float(np.sqrt(np.mean(e ** 2)))  # noqa: E731
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
     untrained = _track(FxNLMSController(w0, mu=0.0, tau=1e-3), g, g, d, preview, 3000)
     assert rms(errs[-3000:]) < 0.01 * rms(untrained[-1000:])
     # C has learned G's inverse delayed by Δ: the cascade is ≈ z^-Δ over the excited band
@@ -225,8 +235,14 @@ class _NumpyFilters:
 
 def _filter_inputs(n, seed):
     rng = np.random.default_rng(seed)
-    return (rng.normal(0, 5, n), rng.random(n) < 0.8, rng.normal(0, 1, n), rng.random(n) < 0.8,
-            rng.normal(0, 10, n), rng.normal(0, 10, n))
+    return (
+        rng.normal(0, 5, n),
+        rng.random(n) < 0.8,
+        rng.normal(0, 1, n),
+        rng.random(n) < 0.8,
+        rng.normal(0, 10, n),
+        rng.normal(0, 10, n),
+    )
 
 
 @pytest.mark.parametrize("bias", [False, True])
@@ -252,7 +268,7 @@ def test_compiled_filters_equal_plain_numpy(bias):
     assert np.allclose(g.nlms.w, ref.gw, rtol=1e-12, atol=1e-13)
     assert np.allclose(c.nlms.w, ref.cw, rtol=1e-12, atol=1e-13)
     assert np.array_equal(c._d, ref.cd) and np.allclose(c._f, ref.cf, rtol=1e-12, atol=1e-13)
-    assert not np.allclose(g.nlms.w[:K], g0, rtol=0, atol=1e-3)       # (they did adapt)
+    assert not np.allclose(g.nlms.w[:K], g0, rtol=0, atol=1e-3)  # (they did adapt)
     assert not np.allclose(c.weights, c0, rtol=0, atol=1e-3)
 
 
@@ -260,8 +276,13 @@ def test_compiled_filters_equal_plain_numpy(bias):
 def test_hybrid_step_equals_the_separate_methods_bit_for_bit(bias):
     rng = np.random.default_rng(13)
     g0, c0 = _known_fir(), 0.1 * rng.standard_normal(K)
-    pairs = [(GHatIdentifier(g0, 0.05, 1.0, bias=bias, bias_value=10.0),
-              FxNLMSController(c0, 0.02, 0.5, bias=bias, bias_value=10.0)) for _ in range(2)]
+    pairs = [
+        (
+            GHatIdentifier(g0, 0.05, 1.0, bias=bias, bias_value=10.0),
+            FxNLMSController(c0, 0.02, 0.5, bias=bias, bias_value=10.0),
+        )
+        for _ in range(2)
+    ]
     (g1, c1), (g2, c2) = pairs
     for y, ag, e, ac, dp, v in zip(*_filter_inputs(2000, 14)):
         g1.update(y, ag)
@@ -269,18 +290,27 @@ def test_hybrid_step_equals_the_separate_methods_bit_for_bit(bias):
         u1 = c1.output(dp)
         u2 = hybrid_step(g2, c2, y, ag, e, ac, dp)
         assert u1 == u2
-        assert (g1.last_prediction, g1.last_error, c1.last_filtered) == \
-            (g2.last_prediction, g2.last_error, c2.last_filtered)
+        assert (g1.last_prediction, g1.last_error, c1.last_filtered) == (
+            g2.last_prediction,
+            g2.last_error,
+            c2.last_filtered,
+        )
         g1.push(v)
         g2.push(v)
-    for a, b in ((g1.nlms.w, g2.nlms.w), (c1.nlms.w, c2.nlms.w), (c1._d, c2._d), (c1._f, c2._f), (g1._x, g2._x)):
+    for a, b in (
+        (g1.nlms.w, g2.nlms.w),
+        (c1.nlms.w, c2.nlms.w),
+        (c1._d, c2._d),
+        (c1._f, c2._f),
+        (g1._x, g2._x),
+    ):
         assert np.array_equal(a, b)
 
 
 def test_compiled_filters_check_lengths_and_mu_zero():
     f = NLMS(np.ones(3), mu=0.0, tau=1.0)
     f.update(np.ones(3), 5.0)
-    assert f.w.tolist() == [1.0, 1.0, 1.0]               # μ = 0: no change
+    assert f.w.tolist() == [1.0, 1.0, 1.0]  # μ = 0: no change
     with pytest.raises(ValueError, match="length"):
         f.update(np.ones(4), 1.0)
     with pytest.raises(ValueError, match="length"):
@@ -289,7 +319,7 @@ def test_compiled_filters_check_lengths_and_mu_zero():
     with pytest.raises(ValueError, match="taps"):
         c.adapt(0.1, np.zeros(K - 1))
     d, f, w = np.zeros(K + 1), np.zeros(K + 1), np.zeros(K + 1)
-    with pytest.raises(ValueError, match="length"):           # the kernels index without bound checks
+    with pytest.raises(ValueError, match="length"):  # the kernels index without bound checks
         nlms_mod._fx_adapt(np.zeros(K), d, f, w, K, False, 1.0, 0.1, 1.0, 0.0, True)
     with pytest.raises(ValueError, match="length"):
         nlms_mod._fx_adapt(np.zeros(K), d, f[:K], w, K, True, 1.0, 0.1, 1.0, 0.0, True)

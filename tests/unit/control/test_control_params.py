@@ -52,7 +52,7 @@ def test_edited_entry_fails_the_checksum(models, tmp_path):
     path = save_models(models, tmp_path / "cal.npz")
     with np.load(path) as npz:
         arrays = {k: npz[k] for k in npz.files}
-    arrays["g_fir"] = arrays["g_fir"] * 1.01                # a valid zip, an edited model
+    arrays["g_fir"] = arrays["g_fir"] * 1.01  # a valid zip, an edited model
     edited = tmp_path / "edited.npz"
     with open(edited, "wb") as fh:
         np.savez(fh, **arrays)
@@ -74,8 +74,11 @@ def test_not_a_parameter_file(tmp_path):
 
 def test_merge_adds_and_replaces_levels(models):
     lv = models.levels[0]
-    hot = dataclasses.replace(models, levels=(dataclasses.replace(lv, temperature_c=40.0),),
-                              provenance={"rig": "stand-in", "run": 2})
+    hot = dataclasses.replace(
+        models,
+        levels=(dataclasses.replace(lv, temperature_c=40.0),),
+        provenance={"rig": "stand-in", "run": 2},
+    )
     merged = merge_models(models, hot)
     assert merged.temperatures_c == (25.0, 40.0)
     assert merged.provenance["history"][0]["rig"] == "stand-in"

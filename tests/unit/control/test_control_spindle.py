@@ -35,18 +35,21 @@ def run(ticks: int, est: AngleEstimator | None = None, preview: int = 4, skip: i
 
 def test_the_issues_bar_at_1500_rpm_16384_counts_1_ms_latency():
     worst, raw, est, _ = run(1500, speed_rpm=1500.0, counts_per_rev=16384, latency_s=1e-3)
-    assert raw > 8.9                              # uncompensated: 25 rev/s x 1 ms = 9 degrees behind
-    assert worst < 0.02                           # predicted, at this tick and the next three
+    assert raw > 8.9  # uncompensated: 25 rev/s x 1 ms = 9 degrees behind
+    assert worst < 0.02  # predicted, at this tick and the next three
     assert est.speed_hz == pytest.approx(25.0, rel=2e-4)
     assert est.check() is None
 
 
-@pytest.mark.parametrize("spindle, bound_deg", [
-    ({"speed_rpm": 1234.567, "latency_s": 2e-3}, 0.02),           # a speed off the count grid
-    ({"speed_rpm": 1500.0, "wobble_fraction": 0.02, "wobble_hz": 0.5}, 0.03),
-    ({"speed_rpm": 1425.0, "ramp_to_rpm": 1575.0, "ramp_start_s": 0.3, "ramp_duration_s": 1.0}, 0.05),
-    ({"speed_rpm": -600.0}, 0.02),                                 # reverse, with direction -1
-])
+@pytest.mark.parametrize(
+    "spindle, bound_deg",
+    [
+        ({"speed_rpm": 1234.567, "latency_s": 2e-3}, 0.02),  # a speed off the count grid
+        ({"speed_rpm": 1500.0, "wobble_fraction": 0.02, "wobble_hz": 0.5}, 0.03),
+        ({"speed_rpm": 1425.0, "ramp_to_rpm": 1575.0, "ramp_start_s": 0.3, "ramp_duration_s": 1.0}, 0.05),
+        ({"speed_rpm": -600.0}, 0.02),  # reverse, with direction -1
+    ],
+)
 def test_prediction_through_speed_changes(spindle, bound_deg):
     direction = -1 if spindle["speed_rpm"] < 0 else 1
     est = AngleEstimator(AngleEstimatorParams(direction=direction))
@@ -56,7 +59,7 @@ def test_prediction_through_speed_changes(spindle, bound_deg):
 
 
 def test_unwrap_follows_many_revolutions_and_matches_the_index_count():
-    _, _, est, m = run(2000, speed_rpm=3000.0)                    # 100 revolutions
+    _, _, est, m = run(2000, speed_rpm=3000.0)  # 100 revolutions
     t = 2000 * P
     assert est.revolutions(t) == pytest.approx(m.revolutions(t), abs=1e-5)
     assert math.floor(est.revolutions(t - 1e-3)) == m.last.revs
@@ -74,7 +77,7 @@ def test_a_stopped_spindle_is_a_cause():
         causes.append(est.check())
     assert causes[150] is None
     assert causes[-1].startswith("spindle stopped: speed") and "min_speed_hz 0.5" in causes[-1]
-    assert est.fault is None                      # not an encoder fault: clears when it runs again
+    assert est.fault is None  # not an encoder fault: clears when it runs again
 
 
 def test_a_reversed_spindle_is_a_cause():

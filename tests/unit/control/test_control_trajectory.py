@@ -15,8 +15,15 @@ SPECS = [
     {"kind": "ramp", "start_um": 0, "end_um": 40, "duration_s": 2, "at_s": 0.5},
     {"kind": "sine", "amplitude_um": 20, "frequency_hz": 3, "offset_um": 40},
     {"kind": "sweep", "amplitude_um": 20, "f0_hz": 0.1, "f1_hz": 5, "offset_um": 40, "duration_s": 10},
-    {"kind": "sweep", "amplitude_um": 20, "f0_hz": 0.1, "f1_hz": 5, "offset_um": 40, "duration_s": 10,
-     "method": "log"},
+    {
+        "kind": "sweep",
+        "amplitude_um": 20,
+        "f0_hz": 0.1,
+        "f1_hz": 5,
+        "offset_um": 40,
+        "duration_s": 10,
+        "method": "log",
+    },
     {"kind": "triangle", "amplitude_um": 20, "frequency_hz": 2, "offset_um": 40},
     {"kind": "multisine", "amplitudes_um": [5, 3], "frequencies_hz": [1, 7], "offset_um": 40},
     {"kind": "samples", "t_s": [0, 1, 2], "d_um": [10, 20, 15]},
@@ -38,10 +45,12 @@ def test_known_values():
     assert sine.operating_point_um == 40.0
     tri = trajectory_from_config(SPECS[7])
     assert tri.value_um(0.0) == pytest.approx(40.0)
-    assert tri.value_um(0.125) == pytest.approx(60.0)     # quarter period of 2 Hz
+    assert tri.value_um(0.125) == pytest.approx(60.0)  # quarter period of 2 Hz
     assert tri.value_um(0.375) == pytest.approx(20.0)
     ramp = trajectory_from_config(SPECS[3])
-    assert ramp.value_um(0.0) == 0.0 and ramp.value_um(1.5) == pytest.approx(20.0) and ramp.value_um(9) == 40.0
+    assert (
+        ramp.value_um(0.0) == 0.0 and ramp.value_um(1.5) == pytest.approx(20.0) and ramp.value_um(9) == 40.0
+    )
     stairs = trajectory_from_config(SPECS[2])
     assert stairs.value_um(1.2) == pytest.approx(10.09)
     assert stairs.value_um(100) == pytest.approx(10 + 8 * 0.045)
@@ -65,23 +74,36 @@ def test_sweep_instantaneous_frequency():
     assert abs(lin.value_um(10.0) - lin.value_um(10.0 + 1e-6)) < 1e-3
 
 
-@pytest.mark.parametrize("spec, key, words", [
-    ({"kind": "sine", "amplitude_um": 20, "frequency_hz": -3}, "trajectory.frequency_hz", "> 0"),
-    ({"kind": "sine", "amplitude": 20, "frequency_hz": 3}, "trajectory.amplitude", "unknown key"),
-    ({"kind": "sine", "frequency_hz": 3}, "trajectory.amplitude_um", "required"),
-    ({"kind": "spiral"}, "trajectory.kind", "unknown kind"),
-    ({"amplitude_um": 3}, "trajectory.kind", "required"),
-    ({"kind": "sweep", "amplitude_um": 1, "f0_hz": 1, "f1_hz": 2}, "trajectory.duration_s", "required"),
-    ({"kind": "sweep", "amplitude_um": 1, "f0_hz": 1, "f1_hz": 2, "duration_s": 5, "method": "cubic"},
-     "trajectory.method", "one of"),
-    ({"kind": "multisine", "amplitudes_um": [1], "frequencies_hz": [1, 2]}, "trajectory.frequencies_hz",
-     "entries"),
-    ({"kind": "samples", "t_s": [0, 1, 1], "d_um": [1, 2, 3]}, "trajectory.t_s", "increase"),
-    ({"kind": "samples", "t_s": [0, 1, 2], "d_um": [1, float("nan"), 3]}, "trajectory.d_um", "finite"),
-    ({"kind": "samples", "t_s": [0, 1], "d_um": [1, 2, 3]}, "trajectory.t_s", "2 times but 3"),
-    ({"kind": "samples", "t_s": [0, 1]}, "trajectory.d_um", "required"),
-    ({"kind": "staircase", "start_um": 1, "step_um": 1, "dwell_s": 0, "n_steps": 3}, "trajectory.dwell_s", "> 0"),
-])
+@pytest.mark.parametrize(
+    "spec, key, words",
+    [
+        ({"kind": "sine", "amplitude_um": 20, "frequency_hz": -3}, "trajectory.frequency_hz", "> 0"),
+        ({"kind": "sine", "amplitude": 20, "frequency_hz": 3}, "trajectory.amplitude", "unknown key"),
+        ({"kind": "sine", "frequency_hz": 3}, "trajectory.amplitude_um", "required"),
+        ({"kind": "spiral"}, "trajectory.kind", "unknown kind"),
+        ({"amplitude_um": 3}, "trajectory.kind", "required"),
+        ({"kind": "sweep", "amplitude_um": 1, "f0_hz": 1, "f1_hz": 2}, "trajectory.duration_s", "required"),
+        (
+            {"kind": "sweep", "amplitude_um": 1, "f0_hz": 1, "f1_hz": 2, "duration_s": 5, "method": "cubic"},
+            "trajectory.method",
+            "one of",
+        ),
+        (
+            {"kind": "multisine", "amplitudes_um": [1], "frequencies_hz": [1, 2]},
+            "trajectory.frequencies_hz",
+            "entries",
+        ),
+        ({"kind": "samples", "t_s": [0, 1, 1], "d_um": [1, 2, 3]}, "trajectory.t_s", "increase"),
+        ({"kind": "samples", "t_s": [0, 1, 2], "d_um": [1, float("nan"), 3]}, "trajectory.d_um", "finite"),
+        ({"kind": "samples", "t_s": [0, 1], "d_um": [1, 2, 3]}, "trajectory.t_s", "2 times but 3"),
+        ({"kind": "samples", "t_s": [0, 1]}, "trajectory.d_um", "required"),
+        (
+            {"kind": "staircase", "start_um": 1, "step_um": 1, "dwell_s": 0, "n_steps": 3},
+            "trajectory.dwell_s",
+            "> 0",
+        ),
+    ],
+)
 def test_config_errors_name_the_key(spec, key, words):
     with pytest.raises(ConfigError) as exc:
         trajectory_from_config(spec)
@@ -90,17 +112,25 @@ def test_config_errors_name_the_key(spec, key, words):
 
 
 def test_sweep_takes_scenario_duration():
-    tr = trajectory_from_config({"kind": "sweep", "amplitude_um": 20, "f0_hz": 0.1, "f1_hz": 5, "offset_um": 40},
-                                default_duration_s=12.0)
+    tr = trajectory_from_config(
+        {"kind": "sweep", "amplitude_um": 20, "f0_hz": 0.1, "f1_hz": 5, "offset_um": 40},
+        default_duration_s=12.0,
+    )
     assert tr.duration_s == 12.0
 
 
 def test_validation_stroke_and_slew():
     lim = TrajectoryLimits(min_um=0, max_um=95, max_slew_um_per_s=1000)
     with pytest.raises(ConfigError, match="outside the stroke"):
-        validate(trajectory_from_config({"kind": "sine", "amplitude_um": 60, "frequency_hz": 1, "offset_um": 40}), lim)
+        validate(
+            trajectory_from_config({"kind": "sine", "amplitude_um": 60, "frequency_hz": 1, "offset_um": 40}),
+            lim,
+        )
     with pytest.raises(ConfigError, match="slew"):
-        validate(trajectory_from_config({"kind": "sine", "amplitude_um": 20, "frequency_hz": 10, "offset_um": 40}), lim)
+        validate(
+            trajectory_from_config({"kind": "sine", "amplitude_um": 20, "frequency_hz": 10, "offset_um": 40}),
+            lim,
+        )
     samples = trajectory_from_config({"kind": "samples", "t_s": [0, 0.001, 1], "d_um": [10, 12, 12]})
     with pytest.raises(ConfigError, match="2000.0 µm/s"):
         validate(samples, lim)

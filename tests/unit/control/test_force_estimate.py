@@ -37,11 +37,18 @@ class LoadedStandin(StandinPlant):
         self.f_hist = [self.load_n] + self.f_hist[:-1]
         self.free_hist = [free] + self.free_hist[:-1]
         r = self.r_of(self.free_hist[SENSE_DELAY])
-        return Sample(t_s=s.t_s, seq=s.seq, lockin_x_v=r, lockin_y_v=0.0, lockin_r_v=r,
-                      lockin_theta_rad=THETA_RAD_PER_N * self.f_hist[SENSE_DELAY], current_a=s.current_a,
-                      temperature_c=s.temperature_c,
-                      force_n=PRELOAD_N + K_DISC_N_PER_UM * self.y + self.load_n,
-                      ref_displacement_m=self.y * 1e-6)
+        return Sample(
+            t_s=s.t_s,
+            seq=s.seq,
+            lockin_x_v=r,
+            lockin_y_v=0.0,
+            lockin_r_v=r,
+            lockin_theta_rad=THETA_RAD_PER_N * self.f_hist[SENSE_DELAY],
+            current_a=s.current_a,
+            temperature_c=s.temperature_c,
+            force_n=PRELOAD_N + K_DISC_N_PER_UM * self.y + self.load_n,
+            ref_displacement_m=self.y * 1e-6,
+        )
 
 
 CFG = LoadCalCfg(unloaded_s=4.0, loaded_s=30.0, max_load_n=300.0, degree=3, demand_noise_um=1.0)
@@ -138,7 +145,7 @@ def test_parameter_file_keeps_the_load_model_and_old_files_still_load(loaded_mod
     f1, dx1 = back.step((0.3, 0.02, 0.8))
     f0, dx0 = lm.step((0.3, 0.02, 0.8))
     assert (f1, dx1) == (f0, dx0)
-    save_models(models, tmp_path / "old.npz")          # a file without a load calibration
+    save_models(models, tmp_path / "old.npz")  # a file without a load calibration
     assert load_models(tmp_path / "old.npz").levels[0].load is None
 
 
@@ -150,8 +157,14 @@ def test_attach_refuses_a_load_model_far_from_every_level(loaded_models):
 
 def test_load_model_refuses_inconsistent_coefficients():
     with pytest.raises(ValueError, match="force_coef needs"):
-        LoadModel(input_names=("r", "current"), mean=(0.0, 0.0), std=(1.0, 1.0), degree=2,
-                  force_coef=(0.0,) * 3, disp_coef=(0.0,) * 6)
+        LoadModel(
+            input_names=("r", "current"),
+            mean=(0.0, 0.0),
+            std=(1.0, 1.0),
+            degree=2,
+            force_coef=(0.0,) * 3,
+            disp_coef=(0.0,) * 6,
+        )
 
 
 def test_bad_load_calibration_settings_name_the_key():
@@ -168,7 +181,7 @@ def test_bad_load_calibration_settings_name_the_key():
 def test_per_tick_step_equals_the_vectorised_prediction(loaded_models):
     _, _, lm = loaded_models
     rng = np.random.default_rng(1)
-    x = np.array(lm.mean) + np.array(lm.std) * rng.standard_normal((100, 3)) * 3.0   # some beyond the clamp
+    x = np.array(lm.mean) + np.array(lm.std) * rng.standard_normal((100, 3)) * 3.0  # some beyond the clamp
     f, dx = lm.predict(x)
     ticks = np.array([lm.step(tuple(row)) for row in x])
     assert np.allclose(ticks[:, 0], f, rtol=0, atol=1e-9) and np.allclose(ticks[:, 1], dx, rtol=0, atol=1e-9)

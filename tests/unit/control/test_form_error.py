@@ -30,7 +30,7 @@ def test_a_perfect_cut_has_no_form_error():
     ref = oval.at_revolutions(rev)
     fe = form_error(rev, ref, ref)
     assert fe["pv_um"] == 0.0 and fe["rms_um"] == 0.0
-    assert fe["scored_revs"] == list(range(1, 10))          # the partial first and last drop out
+    assert fe["scored_revs"] == list(range(1, 10))  # the partial first and last drop out
 
 
 def test_pv_rms_and_harmonics_of_a_known_error():
@@ -40,8 +40,8 @@ def test_pv_rms_and_harmonics_of_a_known_error():
     # a 0.4 um 3rd-harmonic error and a 0.1 um 1st, plus a 2 um size offset
     err = 0.4e-6 * np.cos(3 * TWO_PI * rev + 0.2) + 0.1e-6 * np.sin(TWO_PI * rev) + 2e-6
     fe = form_error(rev, ref + err, ref, n_harmonics=5)
-    assert fe["mean_um"] == pytest.approx(2.0, abs=1e-9)      # size, not form
-    assert fe["rms_um"] == pytest.approx(math.sqrt(0.4 ** 2 / 2 + 0.1 ** 2 / 2), rel=1e-6)
+    assert fe["mean_um"] == pytest.approx(2.0, abs=1e-9)  # size, not form
+    assert fe["rms_um"] == pytest.approx(math.sqrt(0.4**2 / 2 + 0.1**2 / 2), rel=1e-6)
     assert fe["harmonics_um"][:4] == pytest.approx([0.1, 0.0, 0.4, 0.0], abs=1e-9)
     dense = np.linspace(0, 1, 100001)
     true_pv = np.ptp(0.4 * np.cos(3 * TWO_PI * dense + 0.2) + 0.1 * np.sin(TWO_PI * dense))
@@ -61,7 +61,7 @@ def test_uneven_angles_still_give_the_harmonics():
 
 def test_each_revolution_is_scored_on_its_own():
     rev = record(revs_total=21.0, start=0.0)
-    shrink = 1.0 / (1.0 + np.floor(rev))                     # learning: error falls per revolution
+    shrink = 1.0 / (1.0 + np.floor(rev))  # learning: error falls per revolution
     err = 1e-6 * shrink * np.cos(2 * TWO_PI * rev)
     per = {r.rev: r for r in per_revolution(rev, err, np.zeros_like(err))}
     assert per[2].pv_um == pytest.approx(2.0 / 3.0, rel=1e-3)
@@ -71,7 +71,7 @@ def test_each_revolution_is_scored_on_its_own():
 
 def test_chosen_revolutions_are_scored_and_the_worst_named():
     rev = record(revs_total=12.0, start=0.0)
-    amp = np.where(np.floor(rev) < 4, 2e-6, 0.2e-6)         # the run-in is excluded by score_revs
+    amp = np.where(np.floor(rev) < 4, 2e-6, 0.2e-6)  # the run-in is excluded by score_revs
     err = amp * np.cos(2 * TWO_PI * rev)
     fe = form_error(rev, err, np.zeros_like(err), score_revs=range(5, 11))
     assert fe["scored_revs"] == [5, 6, 7, 8, 9, 10]
@@ -79,7 +79,7 @@ def test_chosen_revolutions_are_scored_and_the_worst_named():
     assert fe["worst_rev_pv_um"] == pytest.approx(0.4, rel=1e-3)
     everything = form_error(rev, err, np.zeros_like(err))
     assert everything["pv_um"] == pytest.approx(4.0, rel=1e-3)
-    json.dumps(fe)                                            # JSON-ready for `simulate --json`
+    json.dumps(fe)  # JSON-ready for `simulate --json`
 
 
 def test_bad_records_are_named():

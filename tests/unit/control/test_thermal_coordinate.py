@@ -27,9 +27,21 @@ def test_offset_interpolates_the_rest_positions_and_is_zero_at_the_reference():
     assert th.offset_um(12.0) == th.offset_um(17.0) == pytest.approx(-0.61 * -5.0)
 
 
-@pytest.mark.parametrize("t, state", [(22.0, "ok"), (55.0, "ok"), (70.0, "ok"), (74.9, "extrapolating"),
-                                      (18.0, "extrapolating"), (76.0, "warning"), (10.0, "warning"),
-                                      (85.5, "fault"), (6.0, "fault"), (float("nan"), "fault")])
+@pytest.mark.parametrize(
+    "t, state",
+    [
+        (22.0, "ok"),
+        (55.0, "ok"),
+        (70.0, "ok"),
+        (74.9, "extrapolating"),
+        (18.0, "extrapolating"),
+        (76.0, "warning"),
+        (10.0, "warning"),
+        (85.5, "fault"),
+        (6.0, "fault"),
+        (float("nan"), "fault"),
+    ],
+)
 def test_states_around_the_calibrated_range(t, state):
     th = ThermalCoordinate(POINTS, reference_c=22.0, extrapolate_c=5.0, fault_c=15.0)
     assert th.state(t) == state
@@ -58,8 +70,9 @@ def run_hold(ctrl, plant, seconds, temperature_c):
 
 def test_absolute_coordinate_moves_the_tared_demand_and_the_stroke(models):
     tared = CompositeController.from_models(models, PERIOD, mode="hybrid")
-    ctrl = CompositeController.from_models(models, PERIOD, mode="hybrid", coordinate="absolute",
-                                           reference_temperature_c=25.0)
+    ctrl = CompositeController.from_models(
+        models, PERIOD, mode="hybrid", coordinate="absolute", reference_temperature_c=25.0
+    )
     lo, hi = ctrl.limits.min_um, ctrl.limits.max_um
     # the stand-in's thermocouple reads 28 °C: 3 K above the reference, the stack 1.8 µm shorter
     plant = StandinPlant(temperature_c=28.0)
@@ -74,9 +87,15 @@ def test_absolute_coordinate_moves_the_tared_demand_and_the_stroke(models):
 
 
 def test_extrapolation_warns_then_faults_past_the_limit(models):
-    ctrl = CompositeController.from_models(models, PERIOD, mode="hybrid", coordinate="absolute",
-                                           reference_temperature_c=25.0, thermal_extrapolate_c=3.0,
-                                           thermal_fault_c=8.0)
+    ctrl = CompositeController.from_models(
+        models,
+        PERIOD,
+        mode="hybrid",
+        coordinate="absolute",
+        reference_temperature_c=25.0,
+        thermal_extrapolate_c=3.0,
+        thermal_fault_c=8.0,
+    )
     plant = StandinPlant(temperature_c=27.0)
     ctrl.set_trajectory({"kind": "hold", "value_um": 40.0})
     run_hold(ctrl, plant, 0.2, 27.0)

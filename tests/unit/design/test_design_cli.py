@@ -2,7 +2,6 @@
 
 import json
 
-import pytest
 
 from ssgmt_rt.cli import COMMAND_MODULES, main
 
@@ -70,7 +69,9 @@ def test_optimize_same_seed_same_front_progress_on_stderr(capsys):
 
 def test_optimize_text_plot_and_csv(capsys, tmp_path):
     png, csv = tmp_path / "front.png", tmp_path / "front.csv"
-    rc, out, _ = run(capsys, "design", "optimize", "--seed", "1", "--plot", str(png), "--front-csv", str(csv), *SMALL)
+    rc, out, _ = run(
+        capsys, "design", "optimize", "--seed", "1", "--plot", str(png), "--front-csv", str(csv), *SMALL
+    )
     assert rc == 0
     assert "Pareto front" in out and "weighted-sum optimum" in out and "is Table 1 Pareto-optimal" in out
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000

@@ -30,6 +30,7 @@ def selected():
 
 # ---- hand values for the selected design ------------------------------------------------------
 
+
 def test_turns_of_the_selected_design_are_3261():
     n = selected().quantities["n_ca"]
     # 0.105 * 0.006 / (1.05 * 1.15 * 0.4e-3^2) = 3260.87
@@ -42,7 +43,8 @@ def test_centre_field_is_30_7_kA_per_m_per_amp():
     assert q["coil_field_per_amp_am_per_a"] == pytest.approx(30.7e3, rel=2e-3)
     # the printed Fabry form (eqs. 2-3) is the CGS one: exactly 4 pi / 10 larger
     assert q["coil_field_per_amp_eq2_printed_am_per_a"] / q["coil_field_per_amp_am_per_a"] == pytest.approx(
-        4 * math.pi / 10, rel=1e-12)
+        4 * math.pi / 10, rel=1e-12
+    )
 
 
 def test_thick_solenoid_field_tends_to_n_over_l_for_a_long_thin_coil():
@@ -53,19 +55,20 @@ def test_thick_solenoid_field_tends_to_n_over_l_for_a_long_thin_coil():
 
 def test_resistance_from_wire_length_is_22_4_ohm_and_eq7_as_printed_misses_eta():
     q = selected().quantities
-    assert q["wire_length_m"] == pytest.approx(163.9, abs=0.05)       # 3260.87 pi (5 + 11) mm
-    assert q["r_dc_ohm"] == pytest.approx(22.43, abs=0.01)            # 1.72e-8 * 163.9 / (pi 0.2e-3^2)
+    assert q["wire_length_m"] == pytest.approx(163.9, abs=0.05)  # 3260.87 pi (5 + 11) mm
+    assert q["r_dc_ohm"] == pytest.approx(22.43, abs=0.01)  # 1.72e-8 * 163.9 / (pi 0.2e-3^2)
     assert q["r_dc_eq7_printed_ohm"] == pytest.approx(18.58, abs=0.01)
     assert q["r_dc_ohm"] / q["r_dc_eq7_printed_ohm"] == pytest.approx(1.05 * 1.15, rel=1e-12)
 
 
 def test_masses_by_hand():
     q = selected().quantities
-    assert q["rod_mass_kg"] == pytest.approx(9250 * math.pi * 5e-3**2 * 0.1, rel=1e-12)   # 72.6 g
+    assert q["rod_mass_kg"] == pytest.approx(9250 * math.pi * 5e-3**2 * 0.1, rel=1e-12)  # 72.6 g
     # copper = density x wire length x wire cross-section (the /4 of the corrected eq. 19)
     assert q["drive_coil_mass_kg"] == pytest.approx(8960 * 163.909 * math.pi * 0.2e-3**2, rel=1e-5)
     assert q["end_yoke_mass_kg"] == pytest.approx(
-        8700 * (math.pi * 11e-3**2 + 4 * 11e-3 * (11e-3 + 3e-3)) * 2e-3, rel=1e-12)
+        8700 * (math.pi * 11e-3**2 + 4 * 11e-3 * (11e-3 + 3e-3)) * 2e-3, rel=1e-12
+    )
     total = q["rod_mass_kg"] + q["drive_coil_mass_kg"] + q["sensing_coil_mass_kg"] + 2 * q["end_yoke_mass_kg"]
     assert q["total_mass_kg"] == pytest.approx(total, rel=1e-12)
 
@@ -82,7 +85,9 @@ def test_natural_frequency_for_a_stated_mass_and_stiffness():
     q = selected().quantities
     k = 30e9 * math.pi * R_M**2 / 0.1 + 1e6
     assert q["total_stiffness_n_per_m"] == pytest.approx(k, rel=1e-12)
-    assert q["natural_frequency_hz"] == pytest.approx(math.sqrt(k / q["total_mass_kg"]) / (2 * math.pi), rel=1e-12)
+    assert q["natural_frequency_hz"] == pytest.approx(
+        math.sqrt(k / q["total_mass_kg"]) / (2 * math.pi), rel=1e-12
+    )
 
 
 def test_payload_mass_lowers_the_natural_frequency():
@@ -95,15 +100,23 @@ def test_payload_mass_lowers_the_natural_frequency():
 
 # ---- re-derived formulas against numerical integrals --------------------------------------------
 
+
 def test_leakage_inductance_equals_the_field_energy_outside_the_rod():
     n, l, r_m, r1, r2 = 3000.0, 0.1, 4e-3, 4.5e-3, 10e-3
-    h0 = n / l   # per ampere
+    h0 = n / l  # per ampere
 
     def h(r):
         return h0 if r < r1 else h0 * (r2 - r) / (r2 - r1)
 
-    energy = 0.5 * m.MU0 * l * (integrate.quad(lambda r: h(r) ** 2 * 2 * math.pi * r, r_m, r1)[0]
-                                + integrate.quad(lambda r: h(r) ** 2 * 2 * math.pi * r, r1, r2)[0])
+    energy = (
+        0.5
+        * m.MU0
+        * l
+        * (
+            integrate.quad(lambda r: h(r) ** 2 * 2 * math.pi * r, r_m, r1)[0]
+            + integrate.quad(lambda r: h(r) ** 2 * 2 * math.pi * r, r1, r2)[0]
+        )
+    )
     assert m.leakage_inductance(n, l, r_m, r1, r2) == pytest.approx(2 * energy, rel=1e-9)
 
 
@@ -160,6 +173,7 @@ def test_array_evaluation_matches_one_by_one():
 
 # ---- constraints ---------------------------------------------------------------------------------
 
+
 def violated(ev):
     return {c.name for c in ev.constraints if not bool(c.satisfied)}
 
@@ -169,10 +183,17 @@ def test_both_table1_designs_are_feasible_under_the_default_assumptions():
     assert bool(evaluate(DesignParams.from_mm(TABLE1_OPTIMUM_MM)).feasible)
 
 
-@pytest.mark.parametrize("name, value, constraint", [
-    ("r_m", 3.9, "r_m_min"), ("r_ca2", 15.5, "r_ca2_max"), ("l_ca", 99.0, "l_ca_min"),
-    ("d_ca", 0.55, "d_ca_max"), ("l_cs", 26.0, "l_cs_max"), ("t_y", 1.4, "t_y_min"),
-])
+@pytest.mark.parametrize(
+    "name, value, constraint",
+    [
+        ("r_m", 3.9, "r_m_min"),
+        ("r_ca2", 15.5, "r_ca2_max"),
+        ("l_ca", 99.0, "l_ca_min"),
+        ("d_ca", 0.55, "d_ca_max"),
+        ("l_cs", 26.0, "l_cs_max"),
+        ("t_y", 1.4, "t_y_min"),
+    ],
+)
 def test_a_design_outside_the_bounds_is_rejected(name, value, constraint):
     ev = evaluate(DesignParams.from_mm(dict(TABLE1_SELECTED_MM, **{name: value})))
     assert constraint in violated(ev)
@@ -180,17 +201,21 @@ def test_a_design_outside_the_bounds_is_rejected(name, value, constraint):
 
 
 def test_a_design_below_100_kA_per_m_is_rejected():
-    ev = evaluate(DesignParams.from_mm(dict(TABLE1_SELECTED_MM, d_ca=0.45)))   # fewer turns
+    ev = evaluate(DesignParams.from_mm(dict(TABLE1_SELECTED_MM, d_ca=0.45)))  # fewer turns
     assert ev.quantities["coil_peak_field_am"] < 100e3
     assert "coil_peak_field" in violated(ev)
     assert not bool(ev.feasible)
     # and the same design with enough short-time current passes that constraint
     cfg = DesignConfig(assumptions=Assumptions(peak_current_a=4.5))
-    assert "coil_peak_field" not in violated(evaluate(DesignParams.from_mm(dict(TABLE1_SELECTED_MM, d_ca=0.45)), cfg))
+    assert "coil_peak_field" not in violated(
+        evaluate(DesignParams.from_mm(dict(TABLE1_SELECTED_MM, d_ca=0.45)), cfg)
+    )
 
 
 def test_thin_wire_exceeds_current_density_and_thin_yoke_saturates():
-    assert "wire_current_density" in violated(evaluate(DesignParams.from_mm(dict(TABLE1_SELECTED_MM, d_ca=0.3))))
+    assert "wire_current_density" in violated(
+        evaluate(DesignParams.from_mm(dict(TABLE1_SELECTED_MM, d_ca=0.3)))
+    )
     cfg = DesignConfig(assumptions=Assumptions(yoke_saturation_t=1.0))
     assert "yoke_saturation" in violated(evaluate(DesignParams.from_mm(TABLE1_SELECTED_MM), cfg))
 
@@ -211,6 +236,7 @@ def test_unphysical_parameters_are_refused_with_the_name():
 
 
 # ---- the assumptions file ------------------------------------------------------------------------
+
 
 def test_shipped_design_yaml_states_exactly_the_documented_defaults():
     assert load_design_config() == DesignConfig()
@@ -236,6 +262,10 @@ def test_config_errors_name_the_key():
     with pytest.raises(ConfigError, match=r"design\.objectives\.sensing_turns"):
         design_config_from_mapping({"objectives": {"sensing_turns": "more"}})
     with pytest.raises(ConfigError, match=r"design\.objectives\.weights"):
-        design_config_from_mapping({"objectives": {"weights": {k: 0 for k in
-                                                               ("h_rod_am", "n_cs", "f_m_hz", "w_ca_w",
-                                                                "w_yl_w", "m_kg")}}})
+        design_config_from_mapping(
+            {
+                "objectives": {
+                    "weights": {k: 0 for k in ("h_rod_am", "n_cs", "f_m_hz", "w_ca_w", "w_yl_w", "m_kg")}
+                }
+            }
+        )

@@ -82,15 +82,19 @@ def test_every_normalised_objective_is_zero_at_the_reference(sense):
     g, _ = o.normalised(np.array([[other[n] * 1e-3 for n in PARAMETER_NAMES]]))
     ev2 = evaluate(DesignParams.from_mm(other))
     assert g[0, 5] == pytest.approx(float(ev2.objectives["m_kg"] / ev.objectives["m_kg"]) - 1) and g[0, 5] > 0
-    n_cs_change = float(ev2.objectives["n_cs"] / ev.objectives["n_cs"]) - 1          # +10 %
+    n_cs_change = float(ev2.objectives["n_cs"] / ev.objectives["n_cs"]) - 1  # +10 %
     assert g[0, 1] == pytest.approx(-n_cs_change if sense == "maximize" else n_cs_change)
 
 
 def test_sense_of_sensing_turns_moves_l_cs_to_the_other_bound():
     i = PARAMETER_NAMES.index("l_cs")
     hi = weighted_swarm(DesignObjectives(DesignConfig()), swarm=16, iterations=40, seed=2)
-    lo = weighted_swarm(DesignObjectives(DesignConfig(objectives=Objectives(sensing_turns="minimize"))),
-                        swarm=16, iterations=40, seed=2)
+    lo = weighted_swarm(
+        DesignObjectives(DesignConfig(objectives=Objectives(sensing_turns="minimize"))),
+        swarm=16,
+        iterations=40,
+        seed=2,
+    )
     assert hi.x_m[i] == pytest.approx(25e-3, abs=0.2e-3)
     assert lo.x_m[i] == pytest.approx(18e-3, abs=0.2e-3)
 
@@ -111,7 +115,7 @@ def test_dominance_check_finds_a_better_design_for_a_poor_one_and_none_for_an_op
 
 def test_add_designs_merges_only_feasible_non_dominated_points(obj, front):
     best = weighted_swarm(obj, swarm=16, iterations=40, seed=2)
-    infeasible = np.array([[R * 1e-3 for R in (5, 11, 105, 0.45, 20, 2)]])    # below 100 kA/m
+    infeasible = np.array([[R * 1e-3 for R in (5, 11, 105, 0.45, 20, 2)]])  # below 100 kA/m
     merged = add_designs(obj, front, np.vstack([best.x_m, infeasible[0]]))
     assert any(np.array_equal(row, best.x_m) for row in merged.x_m)
     assert not any(np.array_equal(row, infeasible[0]) for row in merged.x_m)
@@ -128,8 +132,10 @@ def _brute_non_dominated(f):
 
 
 @settings(max_examples=60, deadline=None)
-@given(arrays(np.float64, st.tuples(st.integers(1, 30), st.just(3)), elements=st.integers(0, 4).map(float)),
-       st.integers(0, 30))
+@given(
+    arrays(np.float64, st.tuples(st.integers(1, 30), st.just(3)), elements=st.integers(0, 4).map(float)),
+    st.integers(0, 30),
+)
 def test_incremental_merge_equals_brute_force_non_dominated_set(f, split):
     split = min(split, len(f))
     x = np.arange(len(f), dtype=float)[:, None]
@@ -137,4 +143,4 @@ def test_incremental_merge_equals_brute_force_non_dominated_set(f, split):
     xa, fa = merge_non_dominated(xa, fa, x[split:], f[split:])
     assert {tuple(r) for r in fa} == _brute_non_dominated(f)
     assert len(fa) == len({tuple(r) for r in fa})
-    np.testing.assert_array_equal(f[xa[:, 0].astype(int)], fa)      # x travels with its f
+    np.testing.assert_array_equal(f[xa[:, 0].astype(int)], fa)  # x travels with its f

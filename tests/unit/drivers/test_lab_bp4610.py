@@ -16,8 +16,11 @@ pytest.importorskip("pyvisa_sim")
 
 
 def sim_config(**kw) -> Bp4610Config:
-    return load_section(Bp4610Config, {"resource": "ASRL1::INSTR", "visa_library": f"{SIM_YAML}@sim",
-                                       "timeout_s": 0.2, **kw}, "rig.amplifier")
+    return load_section(
+        Bp4610Config,
+        {"resource": "ASRL1::INSTR", "visa_library": f"{SIM_YAML}@sim", "timeout_s": 0.2, **kw},
+        "rig.amplifier",
+    )
 
 
 def fake_amp(**kw):
@@ -27,6 +30,7 @@ def fake_amp(**kw):
 
 
 # --- pyvisa-sim: the real pyvisa stack -----------------------------------------------------
+
 
 def test_pyvisa_sim_configure_reads_back_and_switches_output():
     amp = Bp4610(sim_config())
@@ -63,6 +67,7 @@ def test_pyvisa_sim_absent_resource():
 
 # --- the stateful fake ------------------------------------------------------------------------
 
+
 def test_fault_latches_switches_off_and_blocks_output_until_cleared():
     amp, fake = fake_amp()
     amp.open()
@@ -75,7 +80,7 @@ def test_fault_latches_switches_off_and_blocks_output_until_cleared():
     assert not fake.output and not amp.output_on()
     with pytest.raises(RigError, match="active faults.*over-temperature"):
         amp.set_output(True)
-    assert amp.clear_faults() != []          # cause still present: the latch holds
+    assert amp.clear_faults() != []  # cause still present: the latch holds
     fake.clear_fault()
     assert amp.clear_faults() == []
     amp.set_output(True)
@@ -89,7 +94,7 @@ def test_mode_cannot_change_while_output_on_so_configure_switches_off_first():
     amp.open()
     amp.configure(gain_a_per_v=1.0, current_limit_a=3.0, voltage_limit_v=60.0)
     amp.set_output(True)
-    fake.write(fake.t.mode_set.format("CV"))             # what a careless client would do
+    fake.write(fake.t.mode_set.format("CV"))  # what a careless client would do
     assert fake.mode == "CC" and "Settings conflict" in fake.errors[-1]
     fake.errors.clear()
     amp.configure(gain_a_per_v=2.0, current_limit_a=3.0, voltage_limit_v=60.0)
@@ -128,7 +133,7 @@ def test_failed_write_switches_output_off():
     amp.open()
     amp.configure(gain_a_per_v=1.0, current_limit_a=3.0, voltage_limit_v=60.0)
     amp.set_output(True)
-    fake.fail_next_writes = 1           # one write fails: the adapter's next act is output off
+    fake.fail_next_writes = 1  # one write fails: the adapter's next act is output off
     with pytest.raises(RigError, match="write .* failed.*output switched off"):
         amp.set_output(True)
     assert not amp.output_on() and not fake.output
@@ -176,12 +181,24 @@ def test_pyvisa_sim_answers_every_command_of_the_table():
     t = CommandTable.load(DEFAULT_COMMANDS)
     rm = pyvisa.ResourceManager(f"{SIM_YAML}@sim")
     r = rm.open_resource("ASRL1::INSTR", read_termination="\n", write_termination="\n", timeout=200)
-    for q in (t.identify, t.mode_query, t.gain_query, t.current_limit_query, t.voltage_limit_query,
-              t.output_query, t.status_query):
+    for q in (
+        t.identify,
+        t.mode_query,
+        t.gain_query,
+        t.current_limit_query,
+        t.voltage_limit_query,
+        t.output_query,
+        t.status_query,
+    ):
         assert r.query(q) != "", q
-    for cmd in (t.clear_status, t.mode_set.format(t.mode_values["current"]), t.gain_set.format(0.5),
-                t.current_limit_set.format(2.0), t.voltage_limit_set.format(30.0),
-                t.output_set.format(t.output_values["on"])):
+    for cmd in (
+        t.clear_status,
+        t.mode_set.format(t.mode_values["current"]),
+        t.gain_set.format(0.5),
+        t.current_limit_set.format(2.0),
+        t.voltage_limit_set.format(30.0),
+        t.output_set.format(t.output_values["on"]),
+    ):
         r.write(cmd)
         assert r.query(t.error_query).startswith(t.no_error_prefix), cmd
     rm.close()

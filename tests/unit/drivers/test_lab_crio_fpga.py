@@ -17,7 +17,13 @@ from ssgmt_rt.config import ConfigError, load_section
 
 from fakes import lab_fakes_config
 from fakes.crio_server import LinearPhysics
-from fakes.nifpga_fake import DEFAULT_FIFOS, DEFAULT_REGISTERS, FakeFpgaTarget, FakeSession, install, write_lvbitx
+from fakes.nifpga_fake import (
+    DEFAULT_FIFOS,
+    DEFAULT_REGISTERS,
+    FakeFpgaTarget,
+    install,
+    write_lvbitx,
+)
 
 
 @pytest.fixture
@@ -51,8 +57,8 @@ def test_exchange(bitfile, mode):
         values, flags, seq, t_s = io.receive()
     assert flags == Flag.NONE
     assert values["current"] == pytest.approx(1.0 - math.exp(-20 / 2), rel=1e-5)
-    assert seq == 21 and t_s == pytest.approx(21e-3)   # open wrote the safe outputs: one period
-    _, _, seq2, _ = io.receive()          # heartbeat without a send: a fresh sample
+    assert seq == 21 and t_s == pytest.approx(21e-3)  # open wrote the safe outputs: one period
+    _, _, seq2, _ = io.receive()  # heartbeat without a send: a fresh sample
     assert seq2 == 22
     io.close()
     assert target.values["Output Enable"] is False and target.values["AO0 (V)"] == 0.0
@@ -62,7 +68,9 @@ def test_names_are_checked_against_the_bitfile(tmp_path):
     regs = [r for r in DEFAULT_REGISTERS if r[0] != "AI4 (V)"]
     bf = write_lvbitx(tmp_path / "other.lvbitx", registers=regs)
     io, _ = make(bf)
-    with pytest.raises(ConfigError, match=r"rig.crio.inputs.current.register: register 'AI4 \(V\)' is not in"):
+    with pytest.raises(
+        ConfigError, match=r"rig.crio.inputs.current.register: register 'AI4 \(V\)' is not in"
+    ):
         io.open()
     regs = [(n, t, (not ind) if n == "Host Heartbeat" else ind) for n, t, ind in DEFAULT_REGISTERS]
     bf = write_lvbitx(tmp_path / "dir.lvbitx", registers=regs)

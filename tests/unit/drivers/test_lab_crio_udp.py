@@ -24,48 +24,78 @@ OUTPUTS = load_channels(CFG["outputs"], "rig.crio.outputs", ("drive",), "slot")
 
 
 def make(port: int, **kw) -> CrioUdp:
-    udp = {"host": "127.0.0.1", "port": port, "local_host": "127.0.0.1", "timeout_s": 0.2,
-           "open_timeout_s": 5.0, "watchdog_ms": 5000, **kw}
+    udp = {
+        "host": "127.0.0.1",
+        "port": port,
+        "local_host": "127.0.0.1",
+        "timeout_s": 0.2,
+        "open_timeout_s": 5.0,
+        "watchdog_ms": 5000,
+        **kw,
+    }
     return CrioUdp(INPUTS, OUTPUTS, load_section(CrioUdpConfig, udp, "rig.crio.udp"))
 
 
 # --- the frame layout, byte by byte (what the LabVIEW side is built from) -------------------
 
+
 def test_command_frame_layout():
-    data = fr.pack_command(fr.CommandFrame(seq=0x01020304, ack=0x0A0B0C0D, flags=fr.CMD_ENABLE | fr.CMD_REARM,
-                                           watchdog_ms=20, ao_v=(1.5, -2.0)))
+    data = fr.pack_command(
+        fr.CommandFrame(
+            seq=0x01020304,
+            ack=0x0A0B0C0D,
+            flags=fr.CMD_ENABLE | fr.CMD_REARM,
+            watchdog_ms=20,
+            ao_v=(1.5, -2.0),
+        )
+    )
     assert len(data) == 36
     assert data[0:4] == b"SSGC"
-    assert data[4:6] == b"\x00\x02"                  # version 2, big-endian
-    assert data[6:8] == b"\x00\x03"                  # ENABLE | REARM
-    assert data[8:12] == b"\x01\x02\x03\x04"         # seq
-    assert data[12:16] == b"\x0a\x0b\x0c\x0d"        # ack
-    assert data[16:18] == b"\x00\x14"                # watchdog 20 ms
+    assert data[4:6] == b"\x00\x02"  # version 2, big-endian
+    assert data[6:8] == b"\x00\x03"  # ENABLE | REARM
+    assert data[8:12] == b"\x01\x02\x03\x04"  # seq
+    assert data[12:16] == b"\x0a\x0b\x0c\x0d"  # ack
+    assert data[16:18] == b"\x00\x14"  # watchdog 20 ms
     assert data[18:20] == b"\x00\x00"
     assert data[20:24] == struct.pack(">f", 1.5) and data[24:28] == struct.pack(">f", -2.0)
-    assert data[28:36] == bytes(8)                   # unused AO are 0.0
+    assert data[28:36] == bytes(8)  # unused AO are 0.0
     assert fr.unpack_command(data).seq == 0x01020304
 
 
 def test_sample_frame_layout():
     ai = tuple(float(i) for i in range(8))
-    data = fr.pack_sample(fr.SampleFrame(status=fr.ST_OUTPUT_LIVE | fr.ST_WATCHDOG_TRIPPED, seq=7, cmd_seq=9,
-                                         t_us=0x0102030405060708, ai_v=ai, ao_v=(0.25, 0, 0, 0),
-                                         enc_count=-2, enc_index_latch=0x01020304, enc_index_count=-1,
-                                         enc_age_us=250))
+    data = fr.pack_sample(
+        fr.SampleFrame(
+            status=fr.ST_OUTPUT_LIVE | fr.ST_WATCHDOG_TRIPPED,
+            seq=7,
+            cmd_seq=9,
+            t_us=0x0102030405060708,
+            ai_v=ai,
+            ao_v=(0.25, 0, 0, 0),
+            enc_count=-2,
+            enc_index_latch=0x01020304,
+            enc_index_count=-1,
+            enc_age_us=250,
+        )
+    )
     assert len(data) == 88
     assert data[0:4] == b"SSGS" and data[4:6] == b"\x00\x02" and data[6:8] == b"\x00\x03"
     assert data[8:12] == b"\x00\x00\x00\x07" and data[12:16] == b"\x00\x00\x00\x09"
-    assert data[16:24] == bytes(range(1, 9))         # u64 t_us
-    assert data[24 + 4 * 3:24 + 4 * 4] == struct.pack(">f", 3.0)
+    assert data[16:24] == bytes(range(1, 9))  # u64 t_us
+    assert data[24 + 4 * 3 : 24 + 4 * 4] == struct.pack(">f", 3.0)
     assert data[56:60] == struct.pack(">f", 0.25)
-    assert data[72:76] == b"\xff\xff\xff\xfe"          # i32 encoder count
-    assert data[76:80] == b"\x01\x02\x03\x04"          # i32 count at the last index pulse
-    assert data[80:84] == b"\xff\xff\xff\xff"          # i32 index count (-1: one reverse pass)
-    assert data[84:88] == b"\x00\x00\x00\xfa"          # u32 latch age 250 us
+    assert data[72:76] == b"\xff\xff\xff\xfe"  # i32 encoder count
+    assert data[76:80] == b"\x01\x02\x03\x04"  # i32 count at the last index pulse
+    assert data[80:84] == b"\xff\xff\xff\xff"  # i32 index count (-1: one reverse pass)
+    assert data[84:88] == b"\x00\x00\x00\xfa"  # u32 latch age 250 us
     back = fr.unpack_sample(data)
     assert back.ai_v == ai and back.t_us == 0x0102030405060708
-    assert (back.enc_count, back.enc_index_latch, back.enc_index_count, back.enc_age_us) == (-2, 0x01020304, -1, 250)
+    assert (back.enc_count, back.enc_index_latch, back.enc_index_count, back.enc_age_us) == (
+        -2,
+        0x01020304,
+        -1,
+        250,
+    )
     with pytest.raises(ValueError, match="88 bytes"):
         fr.unpack_sample(data[:-1])
     with pytest.raises(ValueError, match="bad sample magic"):
@@ -76,11 +106,16 @@ def test_channel_map_must_fit_the_frame():
     bad = load_channels({"lockin_r": {"slot": 8}}, "rig.crio.inputs", tuple(INPUT_FIELDS), "slot")
     with pytest.raises(ConfigError, match=r"rig.crio.inputs.lockin_r.slot: must be < 8"):
         CrioUdp(bad, OUTPUTS, CrioUdpConfig())
-    with pytest.raises(ConfigError, match=r"rig.crio.inputs.force.slot: slot 0 is already used by 'lockin_r'"):
-        load_channels({"lockin_r": {"slot": 0}, "force": {"slot": 0}}, "rig.crio.inputs", tuple(INPUT_FIELDS), "slot")
+    with pytest.raises(
+        ConfigError, match=r"rig.crio.inputs.force.slot: slot 0 is already used by 'lockin_r'"
+    ):
+        load_channels(
+            {"lockin_r": {"slot": 0}, "force": {"slot": 0}}, "rig.crio.inputs", tuple(INPUT_FIELDS), "slot"
+        )
 
 
 # --- against the fake target --------------------------------------------------------------
+
 
 def test_exchange_scales_and_counts():
     with start_crio_server() as port:
@@ -106,7 +141,7 @@ def test_target_absent_is_a_fast_clear_error():
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
-    s.close()                                  # nothing listens there now
+    s.close()  # nothing listens there now
     io = make(port, open_timeout_s=2.0)
     t0 = time.monotonic()
     with pytest.raises(RigError, match=r"cRIO UDP 127.0.0.1:\d+: (connection refused|no reply)"):
@@ -146,7 +181,9 @@ def test_stale_data_is_flagged_then_fatal():
         io = make(port, max_stale=2)
         io.open()
         got = []
-        with pytest.raises(RigError, match=r"stale data: the target's sample counter stayed at 3 for 3 frames"):
+        with pytest.raises(
+            RigError, match=r"stale data: the target's sample counter stayed at 3 for 3 frames"
+        ):
             for _ in range(10):
                 io.send({"drive": 0.0})
                 got.append(io.receive())
@@ -195,10 +232,10 @@ def test_watchdog_trips_to_safe_output_and_needs_a_rearm():
         io.set_enabled(True)
         values, flags = send_frames(io, 1.0)
         assert values["current"] > 0.99 and not flags & Flag.WATCHDOG_TRIPPED
-        time.sleep(0.2)                          # the host stops sending: the target goes safe
+        time.sleep(0.2)  # the host stops sending: the target goes safe
         values, flags = send_frames(io, 1.0)
         assert flags & Flag.WATCHDOG_TRIPPED and values["current"] < 1e-3
-        io.set_enabled(False)                    # an explicit re-enable sends REARM
+        io.set_enabled(False)  # an explicit re-enable sends REARM
         io.set_enabled(True)
         values, flags = send_frames(io, 1.0)
         assert not flags & Flag.WATCHDOG_TRIPPED and values["current"] > 0.99
@@ -226,10 +263,10 @@ def test_the_fake_target_trips_on_its_own_timer_without_a_frame(tmp_path):
         io.open()
         io.set_enabled(True)
         values, flags = send_frames(io, 1.0)
-        t_last_reply = time.monotonic()          # the target received the last frame before this
+        t_last_reply = time.monotonic()  # the target received the last frame before this
         assert values["current"] > 0.99 and not flags & Flag.WATCHDOG_TRIPPED
         assert read_trips(log) == []
-        time.sleep(0.3)                          # no frame at all: nothing for the target to react to
+        time.sleep(0.3)  # no frame at all: nothing for the target to react to
         trips = read_trips(log)
         assert len(trips) == 1, trips
         t = trips[0]
@@ -238,7 +275,7 @@ def test_the_fake_target_trips_on_its_own_timer_without_a_frame(tmp_path):
         assert t["t_last_frame_s"] <= t_last_reply < t["t_trip_s"]
         assert abs(t["t_trip_s"] - t["t_last_frame_s"] - t["gap_ms"] / 1e3) < 1e-6
         assert t["ao_before_v"][0] == pytest.approx(1.0) and t["ao_after_v"][0] == 0.0
-        io.send({"drive": 1.0})                  # the next frame finds it tripped, latched
+        io.send({"drive": 1.0})  # the next frame finds it tripped, latched
         _, flags, _, _ = io.receive()
         assert flags & Flag.WATCHDOG_TRIPPED
         assert len(read_trips(log)) == 1

@@ -42,11 +42,11 @@ def test_configure_applies_and_reads_back_everything(inst):
     n = inst.nodes
     assert n["oscs/0/freq"] == 950.0 and n["demods/0/enable"] == 1 and n["sigouts/0/on"] == 1
     assert n["sigouts/0/amplitudes/1"] == pytest.approx(3.3e-3) and n["sigouts/0/enables/1"] == 1
-    assert n["auxouts/0/outputselect"] == 2 and n["auxouts/0/scale"] == 10.0      # R to the cRIO
-    assert n["auxouts/1/outputselect"] == 3                                      # theta
+    assert n["auxouts/0/outputselect"] == 2 and n["auxouts/0/scale"] == 10.0  # R to the cRIO
+    assert n["auxouts/1/outputselect"] == 3  # theta
     assert lock.settings() == got
     lock.close()
-    assert inst.nodes["sigouts/0/on"] == 0        # excitation off on close
+    assert inst.nodes["sigouts/0/on"] == 0  # excitation off on close
 
 
 def test_input_range_rounds_up_and_is_reported(inst):
@@ -92,7 +92,7 @@ def test_frequency_sweep_finds_the_resonance(inst):
     sweep = lock.sweep(750.0, 1250.0, 21)
     assert sweep.peak_hz == 950.0
     assert sweep.r_v.max() == pytest.approx(0.35, rel=1e-6)
-    assert inst.nodes["oscs/0/freq"] == 950.0       # restored
+    assert inst.nodes["oscs/0/freq"] == 950.0  # restored
 
 
 def test_device_absent():

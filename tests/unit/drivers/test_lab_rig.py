@@ -38,7 +38,7 @@ def test_lab_rig_on_fakes_reproduces_the_simulated_rig(sim_port):
     sim = rig_from_config(read_yaml(SIM_CONFIG)["rig"])
     lab.open(1e-3)
     sim.open(1e-3)
-    sim.read()                       # the lab rig's open handshake is one target period
+    sim.read()  # the lab rig's open handshake is one target period
     try:
         a, b = lab.read(), sim.read()
         lab.enable_output(True)
@@ -52,7 +52,7 @@ def test_lab_rig_on_fakes_reproduces_the_simulated_rig(sim_port):
             for f in FIELDS:
                 x, y = getattr(a, f), getattr(b, f)
                 worst[f] = max(worst[f], abs(x - y) / max(abs(y), 1e-12))
-        assert max(worst.values()) < 1e-5, worst      # float32 in the frame: ~6e-8 relative
+        assert max(worst.values()) < 1e-5, worst  # float32 in the frame: ~6e-8 relative
         # X/Y do not travel the analog path: the rig derives them from R and θ
         assert a.lockin_x_v == pytest.approx(b.lockin_x_v, rel=1e-4, abs=1e-7)
         assert a.lockin_y_v == pytest.approx(b.lockin_y_v, rel=1e-4, abs=1e-6)
@@ -76,19 +76,19 @@ def track(rig, n: int = 1500) -> tuple[float, np.ndarray]:
     for k in range(n):
         e = d[k] - s.ref_displacement_m
         integ += e
-        u = float(np.clip(0.4 + 1e4 * e + 1e4 * integ, -1.5, 2.5))   # hysteresis: it needs u < 0
+        u = float(np.clip(0.4 + 1e4 * e + 1e4 * integ, -1.5, 2.5))  # hysteresis: it needs u < 0
         rig.write(u)
         s = rig.read()
         x[k] = s.ref_displacement_m
     rig.close()
     err = d[500:] - x[500:]
-    return float(np.sqrt(np.mean(err ** 2))), x
+    return float(np.sqrt(np.mean(err**2))), x
 
 
 def test_a_loop_closes_through_the_fakes_like_on_the_simulated_rig(sim_port):
     rms_lab, x_lab = track(rig_from_config(lab_fakes_config(udp_port=sim_port)))
     rms_sim, x_sim = track(rig_from_config(read_yaml(SIM_CONFIG)["rig"]))
-    assert rms_lab < 1e-6, rms_lab                    # it tracks (on the laser, not self-sensing)
+    assert rms_lab < 1e-6, rms_lab  # it tracks (on the laser, not self-sensing)
     assert rms_lab == pytest.approx(rms_sim, rel=0.05)
 
 
@@ -158,11 +158,15 @@ def test_shipped_lab_config_is_valid():
 def test_cross_checks_name_the_key():
     cfg = lab_fakes_config(udp_port=1)
     cfg["crio"]["outputs"]["drive"]["v_per_unit"] = 2.0
-    with pytest.raises(ConfigError, match=r"rig.crio.outputs.drive.v_per_unit: must be 1 / amplifier.gain_a_per_v"):
+    with pytest.raises(
+        ConfigError, match=r"rig.crio.outputs.drive.v_per_unit: must be 1 / amplifier.gain_a_per_v"
+    ):
         rig_from_config(cfg)
     cfg = lab_fakes_config(udp_port=1)
     cfg["crio"]["inputs"]["lockin_r"]["v_per_unit"] = 1.0
-    with pytest.raises(ConfigError, match=r"rig.crio.inputs.lockin_r: v_per_unit/offset_v must match lockin.auxout_r"):
+    with pytest.raises(
+        ConfigError, match=r"rig.crio.inputs.lockin_r: v_per_unit/offset_v must match lockin.auxout_r"
+    ):
         rig_from_config(cfg)
     cfg = lab_fakes_config(udp_port=1)
     del cfg["crio"]["inputs"]["lockin_r"]

@@ -9,8 +9,8 @@ from drivers.interface import Flag, RigError
 from drivers.sim.amplifier import AmplifierEmulator, AmplifierParams
 from ssgmt_rt.config import ConfigError, load_section
 
-DT = 5e-5          # 20 kHz sub-steps
-N = 20             # one 1 ms tick
+DT = 5e-5  # 20 kHz sub-steps
+N = 20  # one 1 ms tick
 R_COIL, L_COIL = 22.4, 0.1
 
 
@@ -63,8 +63,9 @@ def test_voltage_compliance_limits_di_dt_into_the_coil():
     t = (np.arange(len(i)) + 1) * DT
     t_star = -(L_COIL / R_COIL) * math.log(1 - 2.0 * R_COIL / 60.0)
     binding = t < t_star - DT
-    np.testing.assert_allclose(i[binding], 60 / R_COIL * (1 - np.exp(-R_COIL * t[binding] / L_COIL)),
-                               rtol=1e-9)
+    np.testing.assert_allclose(
+        i[binding], 60 / R_COIL * (1 - np.exp(-R_COIL * t[binding] / L_COIL)), rtol=1e-9
+    )
     assert np.all(v[binding] == 60.0)
     assert (i[1] - i[0]) / DT == pytest.approx(60.0 / L_COIL, rel=0.02)
     assert Flag.AMP_VOLTAGE_LIMIT in flags[0]
@@ -76,19 +77,19 @@ def test_voltage_compliance_limits_di_dt_into_the_coil():
 
 def test_compliance_caps_the_steady_current_into_a_large_resistance():
     a = amp()
-    i, v, flags = run(a, 3.0, 3, r_ohm=30.0, l_h=0.0)      # 3 A x 30 ohm = 90 V > 60 V
+    i, v, flags = run(a, 3.0, 3, r_ohm=30.0, l_h=0.0)  # 3 A x 30 ohm = 90 V > 60 V
     assert i[-1] == pytest.approx(2.0, rel=1e-12)
     assert v[-1] == 60.0
     assert Flag.AMP_VOLTAGE_LIMIT in flags[-1]
 
 
 def test_slew_limit():
-    a = amp(slew_a_per_s=1000.0)                          # 0.05 A per 50 us sub-step
+    a = amp(slew_a_per_s=1000.0)  # 0.05 A per 50 us sub-step
     i, v, flags = run(a, 2.0, 3, r_ohm=1.0)
     np.testing.assert_allclose(i[:39], 0.05 * np.arange(1, 40), rtol=1e-9)
-    assert i[-1] == pytest.approx(2.0, rel=1e-12)          # reached after 40 sub-steps = 2 ms
+    assert i[-1] == pytest.approx(2.0, rel=1e-12)  # reached after 40 sub-steps = 2 ms
     i, v, flags = run(a, -1.0, 2, r_ohm=1.0, t0=0.003)
-    assert i[0] == pytest.approx(2.0 - 0.05, rel=1e-9)     # slews down the same way
+    assert i[0] == pytest.approx(2.0 - 0.05, rel=1e-9)  # slews down the same way
 
 
 def test_first_order_bandwidth():
@@ -123,7 +124,7 @@ def test_watchdog_zeroes_the_output_without_commands_and_recovers():
     a = amp(watchdog_s=0.05)
     a.command(1.0, 0.0)
     currents, flags = [], []
-    for k in range(100):                     # 100 ms, no further command
+    for k in range(100):  # 100 ms, no further command
         i, v, f = a.step(k * N * DT, DT, N, 1.0, 0.0)
         currents.append(i[-1])
         flags.append(f)
@@ -134,7 +135,7 @@ def test_watchdog_zeroes_the_output_without_commands_and_recovers():
     assert Flag.WATCHDOG_TRIPPED in flags[50]
     assert np.all(currents[52:] == 0.0)
     assert all(Flag.WATCHDOG_TRIPPED in f for f in flags[51:])
-    a.command(0.7, 0.1)                      # a fresh command: back at once
+    a.command(0.7, 0.1)  # a fresh command: back at once
     i, v, f = a.step(0.1, DT, N, 1.0, 0.0)
     assert i[-1] == pytest.approx(0.7)
     assert Flag.WATCHDOG_TRIPPED not in f
@@ -157,12 +158,15 @@ def test_watchdog_zero_disables():
     assert i[-1] == pytest.approx(1.0) and f == Flag.NONE
 
 
-@pytest.mark.parametrize("kw,key", [
-    ({"current_limit_a": 12.0}, "amplifier.current_limit_a"),
-    ({"voltage_limit_v": 70.0}, "amplifier.voltage_limit_v"),
-    ({"gain_a_per_v": -1.0}, "amplifier.gain_a_per_v"),
-    ({"current_limit_a": math.nan}, "amplifier.current_limit_a"),
-])
+@pytest.mark.parametrize(
+    "kw,key",
+    [
+        ({"current_limit_a": 12.0}, "amplifier.current_limit_a"),
+        ({"voltage_limit_v": 70.0}, "amplifier.voltage_limit_v"),
+        ({"gain_a_per_v": -1.0}, "amplifier.gain_a_per_v"),
+        ({"current_limit_a": math.nan}, "amplifier.current_limit_a"),
+    ],
+)
 def test_configure_above_ratings_refused(kw, key):
     a = amp()
     args = dict(gain_a_per_v=1.0, current_limit_a=3.0, voltage_limit_v=60.0) | kw
@@ -170,7 +174,7 @@ def test_configure_above_ratings_refused(kw, key):
         a.configure(**args)
     assert exc.value.key == key
     assert (a.gain_a_per_v, a.current_limit_a, a.voltage_limit_v) == (1.0, 3.0, 60.0)
-    a.configure(gain_a_per_v=2.0, current_limit_a=10.0, voltage_limit_v=60.0)   # at the rating: fine
+    a.configure(gain_a_per_v=2.0, current_limit_a=10.0, voltage_limit_v=60.0)  # at the rating: fine
     assert a.current_limit_a == 10.0
 
 

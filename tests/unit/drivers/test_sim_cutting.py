@@ -38,7 +38,7 @@ def test_constant_and_stepped_force():
 
 def test_depth_force_is_specific_force_times_chip_area_and_grows_as_the_tool_pushes_in():
     cfg = config(material="steel", depth_mm=0.5, feed_mm_per_rev=0.1, radial_ratio=0.4)
-    main_n = MATERIALS["steel"] * 0.5 * 0.1                  # k_s a_p f: ~100 N for steel finishing
+    main_n = MATERIALS["steel"] * 0.5 * 0.1  # k_s a_p f: ~100 N for steel finishing
     assert 90.0 < main_n < 120.0
     proc = CuttingProcess(cfg)
     x0 = 40e-6
@@ -57,6 +57,7 @@ def test_depth_follows_the_true_tool_position_in_the_rig():
     cfg = load_sim_config()
     cut = config(material="steel", depth_mm=0.5, feed_mm_per_rev=0.1, engage_at_s=0.05)
     from dataclasses import replace
+
     rig = SimRig(replace(cfg, cutting=cut))
     rig.open(1e-3)
     rig.enable_output(True)
@@ -86,13 +87,15 @@ def spectrum(f, fs):
 
 
 def test_spindle_harmonics_at_their_frequencies():
-    cfg = config(force_n=100.0, spindle_hz=25.0,
-                 harmonics=[{"order": 2, "amplitude_rel": 0.2}, {"order": 10, "amplitude_rel": 0.05,
-                                                                    "phase_deg": 30}])
+    cfg = config(
+        force_n=100.0,
+        spindle_hz=25.0,
+        harmonics=[{"order": 2, "amplitude_rel": 0.2}, {"order": 10, "amplitude_rel": 0.05, "phase_deg": 30}],
+    )
     f = run(CuttingProcess(cfg), 2.0)
     freq, amp = spectrum(f, 1 / DT)
     near = (abs(freq - 50.0) < 3) | (abs(freq - 250.0) < 3)
-    assert amp[~near].max() < 0.01 * amp.max()          # nothing else
+    assert amp[~near].max() < 0.01 * amp.max()  # nothing else
     assert amp[np.argmin(abs(freq - 50.0))] == pytest.approx(20.0, rel=0.05)
     assert amp[np.argmin(abs(freq - 250.0))] == pytest.approx(5.0, rel=0.05)
     assert f.mean() == pytest.approx(100.0, rel=1e-3)
@@ -102,27 +105,29 @@ def test_random_variation_is_seeded_with_its_rms_and_bandwidth():
     cfg = config(force_n=100.0, noise_rel=0.05, noise_bandwidth_hz=100.0, seed=3)
     a, b = run(CuttingProcess(cfg), 4.0), run(CuttingProcess(cfg), 4.0)
     assert np.array_equal(a, b)
-    other = run(CuttingProcess(config(force_n=100.0, noise_rel=0.05, noise_bandwidth_hz=100.0,
-                                      seed=4)), 4.0)
+    other = run(CuttingProcess(config(force_n=100.0, noise_rel=0.05, noise_bandwidth_hz=100.0, seed=4)), 4.0)
     assert not np.array_equal(a, other)
     assert np.std(a / 100.0) == pytest.approx(0.05, rel=0.15)
     freq, amp = spectrum(a, 1 / DT)
     low = np.mean(amp[(freq > 5) & (freq < 30)] ** 2)
     high = np.mean(amp[(freq > 1000) & (freq < 2000)] ** 2)
-    assert high < low / 50              # a first-order roll-off above 100 Hz
+    assert high < low / 50  # a first-order roll-off above 100 Hz
 
 
-@pytest.mark.parametrize("entry, key, bound", [
-    ({"force_n": -5.0}, "cutting.force_n", ">= 0"),
-    ({"depth_mm": 11.0}, "cutting.depth_mm", "<= 10"),
-    ({"feed_mm_per_rev": 0.0}, "cutting.feed_mm_per_rev", "> 0"),
-    ({"material": "wood"}, "cutting.material", "must be one of"),
-    ({"noise_rel": 0.9}, "cutting.noise_rel", "<= 0.5"),
-    ({"harmonics": [{"order": 0}], "spindle_hz": 10.0}, "cutting.harmonics[0].order", ">= 1"),
-    ({"harmonics": [{"order": 2}]}, "cutting.spindle_hz", "> 0 when harmonics"),
-    ({"depth_mm": 0.5}, "cutting.material", "needs a material"),
-    ({"speed": 3}, "cutting.speed", "unknown key"),
-])
+@pytest.mark.parametrize(
+    "entry, key, bound",
+    [
+        ({"force_n": -5.0}, "cutting.force_n", ">= 0"),
+        ({"depth_mm": 11.0}, "cutting.depth_mm", "<= 10"),
+        ({"feed_mm_per_rev": 0.0}, "cutting.feed_mm_per_rev", "> 0"),
+        ({"material": "wood"}, "cutting.material", "must be one of"),
+        ({"noise_rel": 0.9}, "cutting.noise_rel", "<= 0.5"),
+        ({"harmonics": [{"order": 0}], "spindle_hz": 10.0}, "cutting.harmonics[0].order", ">= 1"),
+        ({"harmonics": [{"order": 2}]}, "cutting.spindle_hz", "> 0 when harmonics"),
+        ({"depth_mm": 0.5}, "cutting.material", "needs a material"),
+        ({"speed": 3}, "cutting.speed", "unknown key"),
+    ],
+)
 def test_bad_cutting_config_is_refused_naming_the_key_and_bound(entry, key, bound):
     with pytest.raises(ConfigError) as exc:
         config(**entry)
@@ -132,9 +137,13 @@ def test_bad_cutting_config_is_refused_naming_the_key_and_bound(entry, key, boun
 def test_without_a_cutting_process_the_rig_is_unchanged():
     """A configured-but-inactive process, or one not yet engaged, leaves the rig bit for bit."""
     from dataclasses import replace
+
     cfg = load_sim_config()
-    rigs = [SimRig(cfg), SimRig(replace(cfg, cutting=config(force_n=80.0, engage_at_s=0.2))),
-            SimRig(replace(cfg, cutting=config(material="steel")))]
+    rigs = [
+        SimRig(cfg),
+        SimRig(replace(cfg, cutting=config(force_n=80.0, engage_at_s=0.2))),
+        SimRig(replace(cfg, cutting=config(material="steel"))),
+    ]
     reads = []
     for rig in rigs:
         rig.open(1e-3)
@@ -145,7 +154,7 @@ def test_without_a_cutting_process_the_rig_is_unchanged():
             out.append(dataclasses.astuple(rig.read()))
         reads.append(out)
     assert reads[0][:199] == reads[1][:199] and reads[0] == reads[2]
-    assert reads[1][250][9] > reads[0][250][9] + 70.0      # force_n: the cut engaged at 0.2 s
+    assert reads[1][250][9] > reads[0][250][9] + 70.0  # force_n: the cut engaged at 0.2 s
 
 
 def test_a_bad_cutting_section_in_a_scenario_is_one_line_naming_the_key(tmp_path):
@@ -153,11 +162,19 @@ def test_a_bad_cutting_section_in_a_scenario_is_one_line_naming_the_key(tmp_path
     import os
     import subprocess
     import sys
+
     bad = tmp_path / "bad.yaml"
-    bad.write_text("trajectory: {kind: sine, amplitude_um: 20, frequency_hz: 3, offset_um: 40}\n"
-                   "cutting: {material: steel, depth_mm: 12}\n")
-    proc = subprocess.run([sys.executable, "-m", "ssgmt_rt", "simulate", str(bad)], capture_output=True,
-                          text=True, timeout=120, env={**os.environ, "SSGMT_CACHE_DIR": str(tmp_path)})
+    bad.write_text(
+        "trajectory: {kind: sine, amplitude_um: 20, frequency_hz: 3, offset_um: 40}\n"
+        "cutting: {material: steel, depth_mm: 12}\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "ssgmt_rt", "simulate", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "SSGMT_CACHE_DIR": str(tmp_path)},
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip() == "ssgmt simulate: error: cutting.depth_mm: must be <= 10, got 12.0"
 
@@ -165,9 +182,15 @@ def test_a_bad_cutting_section_in_a_scenario_is_one_line_naming_the_key(tmp_path
 def test_the_scenario_files_parse():
     from pathlib import Path
     from ssgmt_rt.experiments.scenario import load_scenario
+
     root = Path(__file__).resolve().parents[3] / "config" / "scenarios"
-    for name in ("load100_step_3hz", "load300_step_3hz", "cut_al_finish_3hz", "cut_steel_finish_3hz",
-                 "load_periodic_2x10x_3hz"):
+    for name in (
+        "load100_step_3hz",
+        "load300_step_3hz",
+        "cut_al_finish_3hz",
+        "cut_steel_finish_3hz",
+        "load_periodic_2x10x_3hz",
+    ):
         sc = load_scenario(root / f"{name}.yaml")
         cut = load_section(CuttingConfig, sc.cutting, "cutting")
         assert cut.active and sc.trajectory["frequency_hz"] == 3 and sc.mode == "hybrid"

@@ -32,11 +32,15 @@ def carrier_and_steps(n: int, dphi: float, ov: int) -> np.ndarray:
     return np.column_stack([c, -s, f * c, -f * s, np.repeat(np.eye(n // ov), ov, axis=0)])
 
 
-@pytest.mark.parametrize("params", [
-    LockInEmulatorParams(),                                                    # rig defaults, noise on
-    LockInEmulatorParams(harmonic=2, phase_offset_rad=0.4, rate_hz=950.0, order=3),
-    LockInEmulatorParams(input_noise_v_per_rthz=0.0, rate_hz=300.0),          # output held between samples
-], ids=["default", "harmonic-offset-rate950", "quiet-rate300"])
+@pytest.mark.parametrize(
+    "params",
+    [
+        LockInEmulatorParams(),  # rig defaults, noise on
+        LockInEmulatorParams(harmonic=2, phase_offset_rad=0.4, rate_hz=950.0, order=3),
+        LockInEmulatorParams(input_noise_v_per_rthz=0.0, rate_hz=300.0),  # output held between samples
+    ],
+    ids=["default", "harmonic-offset-rate950", "quiet-rate300"],
+)
 @pytest.mark.parametrize("impl", ["c", "python"])
 def test_demodulate_linear_equals_demodulating_the_formed_block(params, impl, monkeypatch):
     """In C (drivers/sim/_fast.c) where built, and in Python."""
@@ -49,7 +53,7 @@ def test_demodulate_linear_equals_demodulating_the_formed_block(params, impl, mo
     rng = np.random.default_rng(1)
     worst = 0.0
     for blk in range(1200):
-        if blk == 600:          # settings change mid-run: new frequency, time constant and order
+        if blk == 600:  # settings change mid-run: new frequency, time constant and order
             for li in (fast, ref):
                 li.configure(replace(li.settings(), frequency_hz=1100.0, time_constant_s=2e-4, order=4))
         f_hz = fast.settings().frequency_hz
@@ -59,10 +63,10 @@ def test_demodulate_linear_equals_demodulating_the_formed_block(params, impl, mo
         a, b = v0 * rot, (v1 - v0) * rot
         slow = 0.02 * rng.standard_normal(N // 2)
         if blk % 300 == 7:
-            slow *= 100.0       # over the 1 V range: overload, clipped
+            slow *= 100.0  # over the 1 V range: overload, clipped
         coef = np.concatenate([[a.real, a.imag, b.real, b.imag], slow])
         bound = max(abs(v0), abs(v1)) + np.abs(slow).max()
-        if blk % 97 == 3:       # the plain path now and then: the filter state must carry over
+        if blk % 97 == 3:  # the plain path now and then: the filter state must carry over
             out = fast.demodulate(w @ coef, fast.oscillator_phase(N))
         else:
             out = fast.demodulate_linear(w, ("test", N, f_hz), coef, bound)
@@ -71,7 +75,7 @@ def test_demodulate_linear_equals_demodulating_the_formed_block(params, impl, mo
         assert fast.next_phase_rad() == ref.next_phase_rad()
         worst = max(worst, abs(out[0] - want[0]), abs(out[1] - want[1]), abs(out[2] - want[2]))
     assert worst < 1e-13
-    assert any(ref.demodulate(np.zeros(N), ref.oscillator_phase(N))[:2])   # outputs were not all 0
+    assert any(ref.demodulate(np.zeros(N), ref.oscillator_phase(N))[:2])  # outputs were not all 0
 
 
 def test_the_output_index_in_c_equals_the_python(monkeypatch):
@@ -99,7 +103,7 @@ def test_demodulate_linear_overload_and_bad_blocks_are_checked_on_the_block():
     li = LockInEmulator(LockInEmulatorParams(), FS, np.random.default_rng(0))
     w = carrier_and_steps(N, 2 * math.pi * 950.0 / FS, 2)
     coef = np.zeros(w.shape[1])
-    coef[0] = 1.3                                   # a 1.3 V carrier on the 1 V range
+    coef[0] = 1.3  # a 1.3 V carrier on the 1 V range
     assert li.demodulate_linear(w, "k", coef, 1.3)[4] is True
     coef[0] = 0.5
     assert li.demodulate_linear(w, "k", coef, 0.5)[4] is False
@@ -113,7 +117,7 @@ def test_lockin_noise_is_the_same_draws_as_one_draw_per_block():
     li = LockInEmulator(replace(params, order=1, time_constant_s=1e-9), FS, np.random.default_rng(9))
     rng = np.random.default_rng(9)
     sigma = params.input_noise_v_per_rthz * math.sqrt(FS / 2)
-    for _ in range(300):        # an all-pass-like filter: X tracks the last noisy sample's mixing
+    for _ in range(300):  # an all-pass-like filter: X tracks the last noisy sample's mixing
         ph = li.oscillator_phase(N)
         x = li.demodulate(np.zeros(N), ph)[0]
         noise = sigma * rng.standard_normal(N)
@@ -155,9 +159,9 @@ def test_rig_block_is_the_synthesized_sensing_waveform(monkeypatch):
     flux_prev = flux_per_turn(st.h_am, st.m_am, area, sens.air_area_ratio)
     v_prev = 0j
     t = np.arange(400) * 1e-3
-    currents = 0.6 + 0.4 * np.sin(2 * math.pi * 20 * t) + 0.3 * (t > 0.3)      # turns and a step
+    currents = 0.6 + 0.4 * np.sin(2 * math.pi * 20 * t) + 0.3 * (t > 0.3)  # turns and a step
     for k, c in enumerate(currents):
-        if k == 200:            # a chamber jump: M moves at a held field before the next block
+        if k == 200:  # a chamber jump: M moves at a held field before the next block
             rig.set_ambient_c(45.0)
             rig.settle_thermal()
         rig.write(float(c))
@@ -167,7 +171,7 @@ def test_rig_block_is_the_synthesized_sensing_waveform(monkeypatch):
         flux = flux_per_turn(np.array(res.h_am), np.array(res.m_am), area, sens.air_area_ratio)
         emf = sens.turns_gain * sens.drive_coupling * cfg.plant_hz * np.diff(np.r_[flux_prev, flux])
         want = synthesize(phase0 + np.arange(n * ov) * dphi, v_prev, ph.v, np.repeat(emf, ov))
-        noise = v_block - want                       # what is left is the coil noise
+        noise = v_block - want  # what is left is the coil noise
         sigma = sens.noise_v_per_rthz * math.sqrt(rig.waveform_hz / 2)
         assert np.max(np.abs(noise)) < 6 * sigma
         assert np.max(np.abs(v_block)) <= bound
@@ -210,6 +214,7 @@ def test_amplifier_blocks_are_the_per_substep_rule_exactly(impl, monkeypatch):
     ramps of either sign, through zero, at the limits, slewing, in compliance, watchdog; in C
     (drivers/sim/_fast.c) where built, and in Python."""
     import drivers.sim.amplifier as ampmod
+
     if impl == "python":
         monkeypatch.setattr(ampmod, "_fast", None)
     else:
@@ -224,18 +229,25 @@ def test_amplifier_blocks_are_the_per_substep_rule_exactly(impl, monkeypatch):
     v_from = 0.0
     for k in range(3000):
         phase = k // 100
-        if phase % 7 != 6:                         # every 7th stretch: no commands (watchdog)
-            v = [0.8 + 0.4 * math.sin(k * 0.02), 0.01 * math.sin(k * 0.3), 2.95, -2.0,
-                 rng.uniform(-3.5, 3.5), 1e-3 * k % 0.5][phase % 6]
+        if phase % 7 != 6:  # every 7th stretch: no commands (watchdog)
+            v = [
+                0.8 + 0.4 * math.sin(k * 0.02),
+                0.01 * math.sin(k * 0.3),
+                2.95,
+                -2.0,
+                rng.uniform(-3.5, 3.5),
+                1e-3 * k % 0.5,
+            ][phase % 6]
             for x in (fast, arr):
                 x.command(v, t)
         dv = v_from - fast.input_v
         extra = (shape * dv).tolist() if k % 4 else None
         v_from = fast.input_v
         want_i, want_v = reference_amplifier_block(fast, t, dt, n, 22.4, 0.1, extra)
-        if k % 2:                                   # the same ramp, described by its fractions
-            il, v_end, fl = fast.step_values(t, dt, n, 22.4, 0.1,
-                                             ramp=(shape if k % 4 == 1 else shape.tolist(), dv))
+        if k % 2:  # the same ramp, described by its fractions
+            il, v_end, fl = fast.step_values(
+                t, dt, n, 22.4, 0.1, ramp=(shape if k % 4 == 1 else shape.tolist(), dv)
+            )
         else:
             il, v_end, fl = fast.step_values(t, dt, n, 22.4, 0.1, extra)
         ia, va, fa = arr.step(t, dt, n, 22.4, 0.1, None if extra is None else np.array(extra))
@@ -273,8 +285,7 @@ def test_lockin_reconfigured_mid_run_keeps_the_rig_on_the_fused_path():
     for k in range(300):
         if k == 150:
             for r in rigs:
-                r.lockin.configure(replace(r.lockin.settings(), frequency_hz=1250.0,
-                                           time_constant_s=3e-4))
+                r.lockin.configure(replace(r.lockin.settings(), frequency_hz=1250.0, time_constant_s=3e-4))
         out = []
         for r in rigs:
             r.write(0.5 + 0.1 * math.sin(k * 0.05))
@@ -291,9 +302,13 @@ def test_the_c_fused_block_refuses_arrays_that_do_not_fit():
     f = lockinmod._fast.fused_block
     g, w, res, coef, xi = np.zeros((18, 30)), np.zeros(30), np.zeros(18), np.zeros(6), np.zeros(8)
     assert f(g, w, res, coef, xi, 16, 0.1, 8, 0.01, 1.0, 0.0, True)[0] == pytest.approx(0.18)
-    for bad in ((g, w[:29], res, coef, xi), (np.zeros((18, 29)), w, res, coef, xi),
-                (g, w, res, coef, np.zeros(9)), (g, w, res[:17], coef, xi),
-                (g.astype(np.float32), w, res, coef, xi)):
+    for bad in (
+        (g, w[:29], res, coef, xi),
+        (np.zeros((18, 29)), w, res, coef, xi),
+        (g, w, res, coef, np.zeros(9)),
+        (g, w, res[:17], coef, xi),
+        (g.astype(np.float32), w, res, coef, xi),
+    ):
         with pytest.raises((ValueError, TypeError)):
             f(*bad, 16, 0.1, 8, 0.01, 1.0, 0.0, True)
 
@@ -302,8 +317,12 @@ def test_the_c_amplifier_block_refuses_arrays_that_do_not_fit():
     f = lockinmod._fast.amp_block
     scalars = (0.1, 0.9, 1e-3, 1.0, 0.01, 3.0, 60.0, 1.0, 0.5, 0.0, None, 0.0, 5e-5, 0.0, 0.0)
     assert f(np.zeros(4), np.zeros(4), np.zeros(4), 1, *scalars)[2] == 0
-    for bad in ((np.zeros(4), np.zeros(3), np.zeros(4), 1), (np.zeros(4), None, np.zeros(3), 1),
-                (np.zeros(4), None, None, 2), (np.zeros(0), None, None, 0),
-                (np.zeros(4), None, np.zeros(4), 7)):
+    for bad in (
+        (np.zeros(4), np.zeros(3), np.zeros(4), 1),
+        (np.zeros(4), None, np.zeros(3), 1),
+        (np.zeros(4), None, None, 2),
+        (np.zeros(0), None, None, 0),
+        (np.zeros(4), None, np.zeros(4), 7),
+    ):
         with pytest.raises(ValueError):
             f(*bad, *scalars)

@@ -17,8 +17,8 @@ from drivers.sim.lockin import (
 )
 from ssgmt_rt.config import ConfigError, load_section
 
-FS = 20_000.0     # waveform sample rate (the plant's sub-step rate)
-BLOCK = 20        # samples per 1 ms tick
+FS = 20_000.0  # waveform sample rate (the plant's sub-step rate)
+BLOCK = 20  # samples per 1 ms tick
 
 
 def quiet(**kw):
@@ -64,12 +64,12 @@ def test_carrier_gives_amplitude_and_phase(amp_v, theta_rad):
 def test_carrier_with_input_noise_and_settling():
     li = LockInEmulator(LockInEmulatorParams(), FS, np.random.default_rng(1))
     out = run_blocks(li, lambda ph, k0: SQRT2 * 0.2 * np.cos(ph + 0.3), 100)
-    assert out[0][2] < 0.15                     # not settled after 1 ms at 175 Hz bandwidth ...
-    r = np.array([o[2] for o in out[20:]])      # ... but settled after 20 ms
+    assert out[0][2] < 0.15  # not settled after 1 ms at 175 Hz bandwidth ...
+    r = np.array([o[2] for o in out[20:]])  # ... but settled after 20 ms
     theta = np.array([o[3] for o in out[20:]])
     assert np.mean(r) == pytest.approx(0.2, rel=2e-3)
     assert np.mean(theta) == pytest.approx(0.3, abs=2e-3)
-    assert np.std(r) > 0                        # the noise is there
+    assert np.std(r) > 0  # the noise is there
 
 
 def test_loopback_of_signal_output_demodulates_to_zero_phase():
@@ -85,7 +85,7 @@ def test_harmonic_and_phase_offset():
     out = run_blocks(li, lambda ph, k0: SQRT2 * 0.1 * np.cos(2 * ph + 1.0), 50)
     _, _, r, theta, _ = out[-1]
     assert r == pytest.approx(0.1, rel=1e-4)
-    assert theta == pytest.approx(1.0 - 0.4, abs=1e-4)   # MFLI: the shift is on the reference
+    assert theta == pytest.approx(1.0 - 0.4, abs=1e-4)  # MFLI: the shift is on the reference
 
 
 def test_demodulate_signal_block_by_block_equals_whole():
@@ -120,7 +120,7 @@ def test_emulator_filter_equals_whole_signal_reference(order):
     for m in sizes:
         ph = li.oscillator_phase(m)
         ph_all.append(ph)
-        x, y, *_ = li.demodulate(v_all[k:k + m], ph)
+        x, y, *_ = li.demodulate(v_all[k : k + m], ph)
         k += m
         got.append((k - 1, x, y))
     x_ref, y_ref, _ = demodulate_signal(v_all, np.concatenate(ph_all), FS, tc, order)
@@ -136,7 +136,7 @@ def test_measured_bandwidth_matches_formula(order):
     li = LockInEmulator(quiet(time_constant_s=tc, order=order), FS, np.random.default_rng(0))
     f3 = li.bandwidth_hz()
     amp, depth = 0.2, 0.3
-    n_blocks = 1100                     # 1.1 s; the first 0.1 s is discarded as settling
+    n_blocks = 1100  # 1.1 s; the first 0.1 s is discarded as settling
     dt = 1 / FS
 
     def am(ph, k0):
@@ -145,9 +145,10 @@ def test_measured_bandwidth_matches_formula(order):
 
     out = run_blocks(li, am, n_blocks)
     x = np.array([o[0] for o in out])[100:]
-    t_out = ((np.arange(n_blocks) + 1) * BLOCK - 1)[100:] * dt    # output = value at the block end
-    basis = np.column_stack([np.ones_like(t_out), np.cos(2 * math.pi * f3 * t_out),
-                             np.sin(2 * math.pi * f3 * t_out)])
+    t_out = ((np.arange(n_blocks) + 1) * BLOCK - 1)[100:] * dt  # output = value at the block end
+    basis = np.column_stack(
+        [np.ones_like(t_out), np.cos(2 * math.pi * f3 * t_out), np.sin(2 * math.pi * f3 * t_out)]
+    )
     coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
     gain = math.hypot(coef[1], coef[2]) / (amp * depth)
     assert coef[0] == pytest.approx(amp, rel=1e-3)
@@ -161,7 +162,7 @@ def test_output_rate_holds_between_output_samples():
     r = np.array([o[2] for o in out])
     changes = np.flatnonzero(np.diff(r) != 0) + 1
     np.testing.assert_array_equal(changes, [9, 19, 29, 39, 49, 59])  # a new output every 10 ms
-    assert r[8] == 0.0 and r[9] > 0                               # first output sample at 10 ms
+    assert r[8] == 0.0 and r[9] > 0  # first output sample at 10 ms
 
 
 def test_overload_flag_and_clipping():
@@ -172,10 +173,10 @@ def test_overload_flag_and_clipping():
     assert r_ok == pytest.approx(0.9 / SQRT2, rel=1e-4)
     out = run_blocks(li, lambda ph, k0: 1.2 * np.cos(ph), 40)
     assert all(o[4] for o in out)
-    assert out[-1][2] < 1.2 / SQRT2 * 0.97       # clipped at the range: R reads low
+    assert out[-1][2] < 1.2 / SQRT2 * 0.97  # clipped at the range: R reads low
     assert li.poll()[2] is True
     out = run_blocks(li, lambda ph, k0: 0.5 * np.cos(ph), 1)
-    assert out[-1][4] is False                   # per block, not latched
+    assert out[-1][4] is False  # per block, not latched
 
 
 def test_input_range_snaps_up_to_mfli_ranges():
@@ -198,7 +199,7 @@ def test_frequency_change_keeps_phase_continuous():
     ph2 = li.oscillator_phase(20)
     w2 = 2 * math.pi * 1200 / FS
     step = (ph2[0] - ph1[-1]) % (2 * math.pi)
-    assert step == pytest.approx(w1, abs=1e-12)          # no jump: the old frequency up to the change
+    assert step == pytest.approx(w1, abs=1e-12)  # no jump: the old frequency up to the change
     np.testing.assert_allclose(np.diff(ph2), w2, rtol=1e-12)
     # and the excitation waveform itself is continuous across the change
     e = np.concatenate([li.excitation_v(ph1), li.excitation_v(ph2)])
@@ -212,11 +213,23 @@ def test_phase_stays_wrapped_over_long_runs():
     assert 0 <= ph[0] < 2 * math.pi
 
 
-@pytest.mark.parametrize("field,value", [
-    ("order", 0), ("order", 9), ("order", 2.5), ("time_constant_s", 0.0), ("time_constant_s", -1e-3),
-    ("time_constant_s", math.nan), ("frequency_hz", 0.0), ("frequency_hz", 12_000.0),
-    ("rate_hz", 0.0), ("rate_hz", 1e6), ("excitation_v", -0.1), ("excitation_v", 11.0),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("order", 0),
+        ("order", 9),
+        ("order", 2.5),
+        ("time_constant_s", 0.0),
+        ("time_constant_s", -1e-3),
+        ("time_constant_s", math.nan),
+        ("frequency_hz", 0.0),
+        ("frequency_hz", 12_000.0),
+        ("rate_hz", 0.0),
+        ("rate_hz", 1e6),
+        ("excitation_v", -0.1),
+        ("excitation_v", 11.0),
+    ],
+)
 def test_invalid_settings_raise_config_error_naming_the_field(field, value):
     li = LockInEmulator(quiet(), FS, np.random.default_rng(0))
     before = li.settings()
@@ -249,18 +262,20 @@ def test_input_noise_level_and_determinism():
 
     runs = []
     for _ in range(2):
-        li = LockInEmulator(LockInEmulatorParams(input_noise_v_per_rthz=density), FS,
-                            np.random.default_rng(42))
+        li = LockInEmulator(
+            LockInEmulatorParams(input_noise_v_per_rthz=density), FS, np.random.default_rng(42)
+        )
         runs.append(np.array([o[:2] for o in run_blocks(li, zeros, n_blocks)]))
-    np.testing.assert_array_equal(runs[0], runs[1])          # same seed, same numbers
+    np.testing.assert_array_equal(runs[0], runs[1])  # same seed, same numbers
     x = runs[0][50:, 0]
     # X = sqrt(2) LP(n cos): variance = sigma^2 * sum(h^2), sigma^2 = density^2 * fs/2
     tc, order = LockInEmulatorParams().time_constant_s, 8
     impulse = np.zeros(4000)
     impulse[0] = 1.0
     import scipy.signal
+
     h = scipy.signal.sosfilt(demod_sos(FS, tc, order), impulse)
-    expected = density * math.sqrt(FS / 2) * math.sqrt(np.sum(h ** 2))
+    expected = density * math.sqrt(FS / 2) * math.sqrt(np.sum(h**2))
     assert np.std(x) == pytest.approx(expected, rel=0.1)
 
 

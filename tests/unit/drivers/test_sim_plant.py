@@ -15,7 +15,15 @@ import scipy.special
 import drivers.sim.plant as plant_mod
 from drivers.sim.lockin import demodulate_signal
 from drivers.sim.plant import (
-    VARIED, Plant, PlantParams, inverse_langevin, ja_advance, ja_path, langevin, scaled_at, vary,
+    VARIED,
+    Plant,
+    PlantParams,
+    inverse_langevin,
+    ja_advance,
+    ja_path,
+    langevin,
+    scaled_at,
+    vary,
     zoh_second_order,
 )
 from drivers.sim.rig import load_sim_config
@@ -67,13 +75,13 @@ def test_inverse_langevin_rejects_saturation():
 def test_ja_is_hysteretic_and_branches_differ(params):
     path = triangle(-60e3, 60e3, 2, 400)
     m, _ = ja_path(path, params)
-    last = slice(len(path) // 2, None)           # second cycle
+    last = slice(len(path) // 2, None)  # second cycle
     h, mm = path[last], m[last]
     up = mm[: len(h) // 2]
-    down = mm[len(h) // 2:]
+    down = mm[len(h) // 2 :]
     m_up0 = np.interp(0.0, h[: len(h) // 2], up)
-    m_down0 = np.interp(0.0, h[len(h) // 2:][::-1], down[::-1])
-    assert m_down0 - m_up0 > 0.02 * params.ja.ms_am      # remanence on both sides: a real loop
+    m_down0 = np.interp(0.0, h[len(h) // 2 :][::-1], down[::-1])
+    assert m_down0 - m_up0 > 0.02 * params.ja.ms_am  # remanence on both sides: a real loop
 
 
 def test_ja_rate_independent_same_path_any_sampling(params):
@@ -89,21 +97,21 @@ def test_ja_rate_independent_same_path_any_sampling(params):
 
 
 def test_ja_converges_as_the_field_increment_shrinks(params):
-    path = triangle(10e3, 60e3, 2, 3)             # long legs: the increment sets the accuracy
+    path = triangle(10e3, 60e3, 2, 3)  # long legs: the increment sets the accuracy
     finals = []
     for step in (1000.0, 100.0, 10.0, 1.0):
         p = replace(params, ja=replace(params.ja, max_step_am=step))
         finals.append(ja_path(path, p)[0][-1])
     errors = [abs(f - finals[-1]) for f in finals[:-1]]
     assert errors[0] > errors[1] > errors[2]
-    assert errors[1] < 1e-4 * params.ja.ms_am         # the configured 100 A/m is converged
+    assert errors[1] < 1e-4 * params.ja.ms_am  # the configured 100 A/m is converged
 
 
 def test_ja_irreversible_part_frozen_after_reversal(params):
     sc = scaled_at(params, params.thermal.t0_c)
     mi, _ = ja_advance(0.0, 40e3, 0.0, sc.ms_am, sc.a_am, sc.k_am, 100.0)
     mi_back, _ = ja_advance(40e3, 39e3, mi, sc.ms_am, sc.a_am, sc.k_am, 100.0)
-    assert mi_back == mi                            # a small reversal moves only the reversible part
+    assert mi_back == mi  # a small reversal moves only the reversible part
     mi_far, _ = ja_advance(40e3, 10e3, mi, sc.ms_am, sc.a_am, sc.k_am, 100.0)
     assert mi_far < mi
 
@@ -111,8 +119,9 @@ def test_ja_irreversible_part_frozen_after_reversal(params):
 def test_plant_rate_independent_through_its_substeps(params):
     """The whole plant (eddy lag off) driven through the same current cycle slowly and 8x faster
     ends in the same magnetic state (heating suppressed: it would differ with the duration)."""
-    p = replace(params, ja=replace(params.ja, eddy_tau_s=0.0),
-                thermal=replace(params.thermal, c_th_j_per_k=1e15))
+    p = replace(
+        params, ja=replace(params.ja, eddy_tau_s=0.0), thermal=replace(params.thermal, c_th_j_per_k=1e15)
+    )
     finals = []
     for ticks in (400, 3200):
         plant = Plant(p)
@@ -140,7 +149,7 @@ def test_step_settles_to_the_static_displacement(params):
         plant.step(np.full(20, 1.0), 5e-5)
     assert plant.displacement_m() == pytest.approx(plant.static_displacement_m(), abs=1e-10)
     x_free = params.ja.rod_length_m * plant.free_strain(plant.state.m_am)
-    assert plant.displacement_m() < x_free                # the disc spring takes its share
+    assert plant.displacement_m() < x_free  # the disc spring takes its share
 
 
 def test_load_force_compresses_by_f_over_k(params):
@@ -157,7 +166,7 @@ def test_load_force_compresses_by_f_over_k(params):
 def test_temperature_laws_at_70c(params):
     s0 = scaled_at(params, params.thermal.t0_c)
     s70 = scaled_at(params, 70.0)
-    assert s70.ms_am / s0.ms_am == pytest.approx(0.95, abs=0.005)          # Ms -5 %
+    assert s70.ms_am / s0.ms_am == pytest.approx(0.95, abs=0.005)  # Ms -5 %
     assert s70.lambda_sat / s0.lambda_sat == pytest.approx(0.87, abs=0.005)  # lambda_sat -13 %
     assert s70.a_am > s0.a_am and s70.k_am < s0.k_am
     assert s70.h_bias_am / s0.h_bias_am == pytest.approx(1 - 0.0012 * 48, rel=1e-9)
@@ -168,7 +177,7 @@ def test_thermal_state_relaxes_with_rc_and_settles_to_i2r(params):
     th, coil = params.thermal, params.coil
     tau = th.r_th_k_per_w * th.c_th_j_per_k
     t_eq = 22.0 + 1.0 * coil.resistance_ohm * th.r_th_k_per_w
-    for _ in range(1000):                                  # 1 s at 1 A
+    for _ in range(1000):  # 1 s at 1 A
         plant.step(np.full(20, 1.0), 5e-5)
     expect = t_eq + (22.0 - t_eq) * math.exp(-1.0 / tau)
     assert plant.state.temperature_c == pytest.approx(expect, abs=1e-9)
@@ -226,18 +235,19 @@ def test_the_magnetic_state_drives_the_signal(params):
         out = []
         for h in h_points:
             plant.move_quasi_static(plant.current_for_field_a(h))
-            out.append((plant.displacement_m(), coil_phasor(plant.small_signal(), 950.0, hs,
-                                                            cfg.sensing).r_v))
+            out.append(
+                (plant.displacement_m(), coil_phasor(plant.small_signal(), 950.0, hs, cfg.sensing).r_v)
+            )
         return np.array(out)
 
     up = run(np.linspace(15e3, 90e3, 76))
     down = run(np.r_[np.linspace(15e3, 90e3, 76), np.linspace(90e3, 30e3, 61)])[76:]
-    r_up_at_50 = up[35, 1]                                 # H_a = 50 kA/m rising
-    r_down_at_50 = down[40, 1]                             # H_a = 50 kA/m falling
+    r_up_at_50 = up[35, 1]  # H_a = 50 kA/m rising
+    r_down_at_50 = down[40, 1]  # H_a = 50 kA/m falling
     assert abs(r_up_at_50 - r_down_at_50) > 1e-3
     order = np.argsort(up[:, 0])
     r_from_up = np.interp(down[:, 0], up[order, 0], up[order, 1])
-    assert np.max(np.abs(r_from_up - down[:, 1])) < 2e-4   # < 0.2 mV: same R(x) curve
+    assert np.max(np.abs(r_from_up - down[:, 1])) < 2e-4  # < 0.2 mV: same R(x) curve
 
 
 def test_phasor_without_rod_is_the_air_coil():
@@ -246,7 +256,7 @@ def test_phasor_without_rod_is_the_air_coil():
     rod = RodSmallSignal(0.0, 0.0, 4e-7 * math.pi, 50e9, 3.9e7, 4.0e7, 0.49, 1000.0, 7.85e-5, 0.1, 5e-3)
     p = SensingParams(turns_gain=100.0, air_area_ratio=1.0, conductivity_s_per_m=0.0)
     ph = coil_phasor(rod, 1000.0, 50.0, p)
-    flux = 4e-7 * math.pi * 2 * 7.85e-5 * 50.0          # mu0 (A_m + A_air) H_s
+    flux = 4e-7 * math.pi * 2 * 7.85e-5 * 50.0  # mu0 (A_m + A_air) H_s
     assert ph.r_v == pytest.approx(2 * math.pi * 1000.0 * 100.0 * flux / math.sqrt(2), rel=1e-12)
     assert ph.theta_rad == pytest.approx(math.pi / 2)
     assert ph.x == 0
@@ -278,8 +288,9 @@ def test_carrier_synth_equals_the_reference_synthesis():
         np.testing.assert_allclose(synth(phase0, dphi, 40, v0, v1, slow), ref, rtol=0, atol=1e-12)
         per_pair = slow[::2]
         ref2 = synthesize(phase, v0, v1, np.repeat(per_pair, 2))
-        np.testing.assert_allclose(synth(phase0, dphi, 40, v0, v1, per_pair, repeat=2), ref2,
-                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(
+            synth(phase0, dphi, 40, v0, v1, per_pair, repeat=2), ref2, rtol=0, atol=1e-12
+        )
         phase0 = (phase0 + 40 * dphi) % (2 * math.pi)
 
 
@@ -314,8 +325,9 @@ def test_ja_advance_and_inverse_langevin_in_c_equal_the_python(params):
         m_irr, h = got[0], h1
     for y in [*rng.uniform(-0.999999, 0.999999, 200), 0.0, 1e-9, -0.5]:
         for guess, has in ((0.0, False), (float(rng.normal(0, 5)), True), (1e-4, True)):
-            assert (plant_mod._fast.inverse_langevin(y, guess, has)
-                    == plant_mod._inverse_langevin_py(y, guess, has))
+            assert plant_mod._fast.inverse_langevin(y, guess, has) == plant_mod._inverse_langevin_py(
+                y, guess, has
+            )
 
 
 def test_plant_step_in_c_equals_the_python(params):
@@ -331,31 +343,36 @@ def test_plant_step_in_c_equals_the_python(params):
     for b in range(600):
         kind = b % 4
         if kind == 0:
-            cur = np.full(4, i)                                     # held
+            cur = np.full(4, i)  # held
         elif kind == 1:
-            cur = i + np.cumsum(rng.uniform(0, 0.02, 4))            # monotone, small
+            cur = i + np.cumsum(rng.uniform(0, 0.02, 4))  # monotone, small
         elif kind == 2:
-            cur = i + rng.normal(0, 0.3, 4)                         # reversals: per sub-step
+            cur = i + rng.normal(0, 0.3, 4)  # reversals: per sub-step
         else:
             cur = i + np.linspace(0, float(rng.normal(0, 2.0)), 4)  # monotone, maybe large
         cur = np.clip(cur, -3.0, 8.0)
         i = float(cur[-1])
-        dt = 5e-5 if b < 500 else 2.5e-4                            # and a change of sub-step
+        dt = 5e-5 if b < 500 else 2.5e-4  # and a change of sub-step
         got = plant.step(cur, dt)
         want = ref._step_py(cur.tolist(), dt)
         assert tuple(got) == tuple(want)
         assert plant.state == ref.state
         assert plant.small_signal() == ref.small_signal()
         seen.add((got.moved, got.monotone, len(set(got.m_am)) > 1))
-    assert plant.state.temperature_c > 22.01         # the laws were refreshed (every 1e-3 K) on the way
+    assert plant.state.temperature_c > 22.01  # the laws were refreshed (every 1e-3 K) on the way
     assert {(False, True, False), (True, True, True), (True, False, True)} <= seen
 
 
 def test_the_c_block_refuses_arrays_it_cannot_use(params):
     """Wrong lengths or dtypes get a clear error, never memory out of bounds."""
     f = plant_mod._fast.block
-    ok = (np.zeros(4), np.zeros(plant_mod._fast.P_N), np.zeros(plant_mod._fast.IO_N), np.zeros(4),
-          np.zeros(4))
+    ok = (
+        np.zeros(4),
+        np.zeros(plant_mod._fast.P_N),
+        np.zeros(plant_mod._fast.IO_N),
+        np.zeros(4),
+        np.zeros(4),
+    )
     with pytest.raises(ValueError, match="same length"):
         f(ok[0], ok[1], ok[2], np.zeros(3), ok[4])
     with pytest.raises(ValueError, match="fixed lengths"):

@@ -13,7 +13,7 @@ import drivers.sim.plant as plant_mod
 from drivers.sim.plant import Plant
 from drivers.sim.rig import SimRig, load_sim_config
 
-AREA_M2 = math.pi * 5e-3 ** 2
+AREA_M2 = math.pi * 5e-3**2
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,7 @@ def test_strain_against_field_at_several_prestresses_has_the_published_shape(cfg
     """Terfenol-D makers' curves at rising prestress: less strain at low field, the steep region
     and saturation pushed to higher fields, the curves closing up towards saturation."""
     fields = np.linspace(0.0, 200e3, 81)
-    loads = (0.0, 300.0, 600.0)             # + 0, 3.8, 7.6 MPa on the calibrated ~8 MPa
+    loads = (0.0, 300.0, 600.0)  # + 0, 3.8, 7.6 MPa on the calibrated ~8 MPa
     curves = [strain_curve(cfg.plant, f, fields) for f in loads]
     i15, i30 = np.searchsorted(fields, 15e3), np.searchsorted(fields, 30e3)
     for lo, hi in zip(curves, curves[1:]):
@@ -52,11 +52,11 @@ def test_strain_against_field_at_several_prestresses_has_the_published_shape(cfg
     def field_for(curve, frac):
         return float(np.interp(frac * ref_top, curve, fields))
 
-    for frac in (0.3, 0.5, 0.8):            # the field to reach a strain rises with the prestress
+    for frac in (0.3, 0.5, 0.8):  # the field to reach a strain rises with the prestress
         got = [field_for(c, frac) for c in curves]
         assert got[0] + 2e3 < got[1] < got[2] - 2e3, (frac, got)
     gaps = [curves[0][k] - curves[2][k] for k in (i30, -1)]
-    assert gaps[1] < 0.5 * gaps[0]          # the curves close up towards saturation
+    assert gaps[1] < 0.5 * gaps[0]  # the curves close up towards saturation
 
 
 def test_magnetisation_at_constant_field_falls_with_compression(cfg):
@@ -90,7 +90,7 @@ def lockin_r_step(cfg, h_am, load_n):
     def r_v(ticks):
         out = []
         for _ in range(ticks):
-            rig.write(i_a)                  # every tick: the amplifier's watchdog
+            rig.write(i_a)  # every tick: the amplifier's watchdog
             out.append(rig.read().lockin_r_v)
         return np.array(out[-200:])
 
@@ -121,8 +121,7 @@ def test_without_a_load_the_plant_is_bit_identical_whatever_the_stress_law(cfg):
     """Zero load: the unloaded paths, whatever the Villari gain and whether loads are passed as
     zeros per sub-step or not at all."""
     rng = np.random.default_rng(4)
-    blocks = [(1.0 + 0.8 * math.sin(k / 11.0) + rng.normal(0, 0.05, 20), np.zeros(20))
-              for k in range(300)]
+    blocks = [(1.0 + 0.8 * math.sin(k / 11.0) + rng.normal(0, 0.05, 20), np.zeros(20)) for k in range(300)]
     ref = Plant(with_gain(cfg, 0.0).plant, current_a=1.0)
     want = run_blocks(ref, blocks, False)
     for gain, with_loads in ((1.0, False), (1.0, True), (2.5, True)):
@@ -145,7 +144,8 @@ def test_the_load_compresses_and_releases_through_the_magnetisation(cfg):
     assert plant.state.m_am < m0
     assert x0 - plant.displacement_m() > 1.2 * 100.0 / k_t
     assert plant.force_on_sensor_n() == pytest.approx(
-        cfg.plant.mechanics.preload_n + cfg.plant.mechanics.k_disc_n_per_m * plant.state.x_m + 100.0)
+        cfg.plant.mechanics.preload_n + cfg.plant.mechanics.k_disc_n_per_m * plant.state.x_m + 100.0
+    )
     plant.set_load_force_n(0.0)
     for _ in range(200):
         plant.step(np.full(20, 0.7), 5e-5)
@@ -165,7 +165,7 @@ def test_ja_effective_in_c_equals_the_python(cfg):
         assert got == plant_mod._ja_effective_py(*args)
         x, mi, man = got
         m_model = cfg.plant.ja.c * man + (1 - cfg.plant.ja.c) * mi
-        assert abs(x - h - alpha * m_model) < 1e-3          # the fixed point H_e = H + alpha M
+        assert abs(x - h - alpha * m_model) < 1e-3  # the fixed point H_e = H + alpha M
         h_ja, m_irr, m = x, mi, m_model
 
 
@@ -184,7 +184,7 @@ def test_plant_step_under_varying_loads_in_c_equals_the_python(cfg, monkeypatch)
         kind = b % 5
         loads = None
         if kind == 0:
-            loads = 80.0 + 40.0 * np.sin(np.arange(4) + b) + rng.normal(0, 5, 4)    # cutting-like
+            loads = 80.0 + 40.0 * np.sin(np.arange(4) + b) + rng.normal(0, 5, 4)  # cutting-like
         elif kind == 1:
             load = float(rng.choice([0.0, 100.0, 300.0, -900.0, 1500.0]))
             plant.set_load_force_n(load)

@@ -64,7 +64,7 @@ def test_read_before_open_and_after_close_raise(cfg):
         rig.read()
     rig.open(1e-3)
     rig.close()
-    rig.close()                                   # idempotent
+    rig.close()  # idempotent
     with pytest.raises(RigError):
         rig.read()
 
@@ -100,18 +100,18 @@ def test_variation_draws_a_different_unit_per_seed(cfg):
 
 def test_lockin_reads_the_sensing_coil_at_the_operating_point(cfg):
     s = run(opened(cfg), [0.0] * 100)[-1]
-    assert 0.25 < s.lockin_r_v < 0.45                      # hundreds of mV, as in the paper
+    assert 0.25 < s.lockin_r_v < 0.45  # hundreds of mV, as in the paper
     assert s.lockin_r_v == pytest.approx(math.hypot(s.lockin_x_v, s.lockin_y_v))
     assert s.flags == Flag.NONE
 
 
 def test_output_off_means_no_excitation_and_no_current(cfg):
     rig = SimRig(cfg)
-    rig.open(1e-3)                                         # output stays off after open
+    rig.open(1e-3)  # output stays off after open
     s = run(rig, [1.0] * 50)[-1]
     assert s.flags & Flag.AMP_DISABLED
     assert s.current_a == 0.0
-    assert s.lockin_r_v < 1e-3                             # noise only
+    assert s.lockin_r_v < 1e-3  # noise only
 
 
 def test_watchdog_zeroes_the_output_without_fresh_commands(cfg):
@@ -119,7 +119,7 @@ def test_watchdog_zeroes_the_output_without_fresh_commands(cfg):
     run(rig, [1.0] * 20)
     flags = Flag.NONE
     for _ in range(int(cfg.amplifier.watchdog_s / 1e-3) + 20):
-        s = rig.read()                                     # no write
+        s = rig.read()  # no write
         flags |= s.flags
     assert flags & Flag.WATCHDOG_TRIPPED
     assert abs(s.current_a) < 1e-3
@@ -145,7 +145,7 @@ def test_ambient_and_settle_thermal(cfg):
     s = run(rig, [0.0] * 50)[-1]
     assert s.temperature_c == pytest.approx(70.0, abs=0.06)
     assert rig.temperature_c() == pytest.approx(70.0)
-    assert s.ref_displacement_m < x22.ref_displacement_m - 15e-6      # thermal contraction
+    assert s.ref_displacement_m < x22.ref_displacement_m - 15e-6  # thermal contraction
     with pytest.raises(ValueError, match="ambient_c"):
         rig.set_ambient_c(500.0)
 
@@ -176,21 +176,24 @@ def test_true_displacement_has_no_carrier_and_laser_has_noise(cfg):
 
 
 def test_lockin_frequency_needs_twenty_samples_per_period(cfg):
-    rig = opened(cfg, waveform_oversample=1)                # 20 kSa/s: 1250 Hz has only 16
+    rig = opened(cfg, waveform_oversample=1)  # 20 kSa/s: 1250 Hz has only 16
     rig.lockin.configure(replace(rig.lockin.settings(), frequency_hz=1250.0))
     with pytest.raises(RigError, match="20 waveform samples"):
         rig.read()
 
 
-@pytest.mark.parametrize("key, value, expect", [
-    ("plant", {"ja": {"k_am": -1.0}}, "rig.plant.ja.k_am"),
-    ("plant", {"ja": {"kk": 1.0}}, "rig.plant.ja.kk"),
-    ("lockin", {"order": 9}, "rig.lockin.order"),
-    ("sensing", {"drive_coupling": 2.0}, "rig.sensing.drive_coupling"),
-    ("amplifier", {"current_limit_a": 20.0}, "rig.amplifier"),
-    ("variation", 0.7, "rig.variation"),
-    ("plant_hz", "fast", "rig.plant_hz"),
-])
+@pytest.mark.parametrize(
+    "key, value, expect",
+    [
+        ("plant", {"ja": {"k_am": -1.0}}, "rig.plant.ja.k_am"),
+        ("plant", {"ja": {"kk": 1.0}}, "rig.plant.ja.kk"),
+        ("lockin", {"order": 9}, "rig.lockin.order"),
+        ("sensing", {"drive_coupling": 2.0}, "rig.sensing.drive_coupling"),
+        ("amplifier", {"current_limit_a": 20.0}, "rig.amplifier"),
+        ("variation", 0.7, "rig.variation"),
+        ("plant_hz", "fast", "rig.plant_hz"),
+    ],
+)
 def test_config_errors_name_the_key(key, value, expect):
     section = dict(read_yaml(default_config_path())["rig"])
     section.pop("driver")

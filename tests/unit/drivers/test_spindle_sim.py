@@ -36,7 +36,7 @@ def test_angle_is_the_true_angle_at_the_latch_floored_to_a_count():
         r = m.read(t, P)
         true = m.angle_rad(t - 1e-3)
         err = (true - r.angle_rad) % TWO_PI
-        assert 0.0 <= err < q + 1e-12                       # floor quantisation: 0 .. 1 count behind
+        assert 0.0 <= err < q + 1e-12  # floor quantisation: 0 .. 1 count behind
         assert r.latch_t_s == pytest.approx(t - 1e-3)
         assert r.angle_rad / q == pytest.approx(round(r.angle_rad / q), abs=1e-9)
 
@@ -49,7 +49,7 @@ def test_latency_shifts_the_angle_by_speed_times_latency():
 
 
 def test_index_counts_whole_revolutions_forward_and_reverse():
-    m = model(speed_rpm=3000.0)                               # 50 rev/s: 0.05 rev per tick
+    m = model(speed_rpm=3000.0)  # 50 rev/s: 0.05 rev per tick
     revs = [m.read(k * P, P).revs for k in range(1, 101)]
     assert revs[-1] == math.floor(m.revolutions(0.1 - 1e-3)) == 4
     assert all(b - a in (0, 1) for a, b in zip(revs, revs[1:]))
@@ -61,7 +61,7 @@ def test_index_counts_whole_revolutions_forward_and_reverse():
 def test_speed_is_the_count_difference_over_a_period():
     m = model(speed_rpm=1500.0, counts_per_rev=16384)
     speeds = [m.read(k * P, P).speed_hz for k in range(1, 51)]
-    quantum = 1.0 / (16384 * P)                               # one count per period
+    quantum = 1.0 / (16384 * P)  # one count per period
     assert all(abs(s - 25.0) <= quantum + 1e-9 for s in speeds)
     assert np.mean(speeds) == pytest.approx(25.0, abs=quantum / 10)
 
@@ -84,7 +84,9 @@ def test_wobble_is_seeded_bounded_and_integrated_exactly():
     sa = np.array([a.speed_hz(x) for x in t])
     assert np.array_equal(sa, [b.speed_hz(x) for x in t])
     assert not np.array_equal(sa, [c.speed_hz(x) for x in t])
-    assert sa.max() == pytest.approx(25.0 * 1.03, rel=2e-3) and sa.min() == pytest.approx(25.0 * 0.97, rel=2e-3)
+    assert sa.max() == pytest.approx(25.0 * 1.03, rel=2e-3) and sa.min() == pytest.approx(
+        25.0 * 0.97, rel=2e-3
+    )
     # the closed-form angle against a fine trapezoid of the speed
     tt = np.linspace(0.0, 0.7, 70001)
     v = np.array([a.speed_hz(x) for x in tt])
@@ -98,7 +100,7 @@ def test_set_speed_stops_the_spindle_and_the_angle_stays_continuous():
     assert m.revolutions(0.5) == pytest.approx(r_before, abs=1e-12)
     assert m.speed_hz(0.55) == pytest.approx(10.0)
     assert m.speed_hz(0.7) == 0.0
-    assert m.revolutions(1.0) == pytest.approx(r_before + 1.0, abs=1e-12)   # 20 -> 0 rev/s in 0.1 s
+    assert m.revolutions(1.0) == pytest.approx(r_before + 1.0, abs=1e-12)  # 20 -> 0 rev/s in 0.1 s
     with pytest.raises(ValueError, match="rpm must be within"):
         m.set_speed_rpm(1.0, 1e6)
 
@@ -112,7 +114,7 @@ def test_encoder_faults_a_count_jump_and_a_lost_index():
     assert step == pytest.approx(TWO_PI * (0.025 + 100 / 16384), abs=2 * TWO_PI / 16384)
     m.set_index_lost(True)
     revs = {m.read(k * P, P).revs for k in range(12, 200)}
-    assert revs == {b.revs}                                    # no index pulse counted any more
+    assert revs == {b.revs}  # no index pulse counted any more
 
 
 def test_the_rig_carries_the_spindle_and_its_controls():
@@ -150,18 +152,24 @@ def test_the_spindle_leaves_the_plant_bit_for_bit():
         for rig in (plain, spun):
             rig.write(0.5 + 0.01 * k)
         a, b = plain.read(), spun.read()
-        assert (a.lockin_r_v, a.current_a, a.ref_displacement_m) == (b.lockin_r_v, b.current_a,
-                                                                     b.ref_displacement_m)
+        assert (a.lockin_r_v, a.current_a, a.ref_displacement_m) == (
+            b.lockin_r_v,
+            b.current_a,
+            b.ref_displacement_m,
+        )
 
 
-@pytest.mark.parametrize("key, value, expect", [
-    ("speed_rpm", 20000.0, "rig.spindle.speed_rpm: must be <= 12000"),
-    ("counts_per_rev", 2, "rig.spindle.counts_per_rev: must be >= 4"),
-    ("latency_s", -1e-3, "rig.spindle.latency_s: must be >= 0"),
-    ("wobble_fraction", 0.5, "rig.spindle.wobble_fraction: must be <= 0.1"),
-    ("ramp_to_rpm", "fast", "rig.spindle.ramp_to_rpm: must be a number"),
-    ("speed_rmp", 100.0, "rig.spindle.speed_rmp: unknown key"),
-])
+@pytest.mark.parametrize(
+    "key, value, expect",
+    [
+        ("speed_rpm", 20000.0, "rig.spindle.speed_rpm: must be <= 12000"),
+        ("counts_per_rev", 2, "rig.spindle.counts_per_rev: must be >= 4"),
+        ("latency_s", -1e-3, "rig.spindle.latency_s: must be >= 0"),
+        ("wobble_fraction", 0.5, "rig.spindle.wobble_fraction: must be <= 0.1"),
+        ("ramp_to_rpm", "fast", "rig.spindle.ramp_to_rpm: must be a number"),
+        ("speed_rmp", 100.0, "rig.spindle.speed_rmp: unknown key"),
+    ],
+)
 def test_bad_spindle_config_names_the_key_and_the_bound(key, value, expect):
     with pytest.raises(ConfigError) as err:
         load_section(SpindleParams, {"enabled": True, key: value}, "rig.spindle")

@@ -32,16 +32,24 @@ class StandinRig(Rig):
     def _set_ambient(self, t):
         self.ambient_calls.append(t)
         self.plant.temperature_c = t
-        self.plant.offset = -0.5 * (t - 25.0)        # thermal expansion
+        self.plant.offset = -0.5 * (t - 25.0)  # thermal expansion
 
     def open(self, period_s):
         self.opened = True
         return self.capabilities()
 
     def capabilities(self):
-        return Capabilities(name="stand-in", period_s=PERIOD, simulated=True, has_reference_displacement=True,
-                            has_force=False, has_temperature=True, has_lockin_phase=True,
-                            current_limit_a=3.0, stroke_m=95e-6)
+        return Capabilities(
+            name="stand-in",
+            period_s=PERIOD,
+            simulated=True,
+            has_reference_displacement=True,
+            has_force=False,
+            has_temperature=True,
+            has_lockin_phase=True,
+            current_limit_a=3.0,
+            stroke_m=95e-6,
+        )
 
     def close(self):
         self.closed = True
@@ -61,9 +69,17 @@ class StandinRig(Rig):
 
 QUICK = {
     "settle_s": 0.2,
-    "quasi_static": {"current_min_a": -0.5, "current_max_a": 2.5, "displacement_max_um": None,
-                     "frequency_hz": 0.5, "major_loops": 2, "minor_centres": [0.3, 0.6],
-                     "minor_amplitudes": [0.2], "minor_frequency_hz": 1.0, "minor_loops": 2},
+    "quasi_static": {
+        "current_min_a": -0.5,
+        "current_max_a": 2.5,
+        "displacement_max_um": None,
+        "frequency_hz": 0.5,
+        "major_loops": 2,
+        "minor_centres": [0.3, 0.6],
+        "minor_amplitudes": [0.2],
+        "minor_frequency_hz": 1.0,
+        "minor_loops": 2,
+    },
     "static": {"frequency_hz": 0.5, "periods": 2},
     "frequency_response": {"duration_s": 4.0, "sensing_duration_s": 4.0},
     "validation": {"frequencies_hz": [1.0, 5.0], "min_duration_s": 1.0},
@@ -97,7 +113,7 @@ def test_calibration_on_a_standin_rig_gives_a_working_controller():
     models, results = run_calibration(rig, quick(temperatures_c=[25.0]), rig_name="stand-in")
     assert rig.closed
     assert models.temperatures_c[0] == pytest.approx(25.0)
-    assert models.sensing_delay_ticks == pytest.approx(2.5, abs=0.3)   # 2 ticks + the reference lag
+    assert models.sensing_delay_ticks == pytest.approx(2.5, abs=0.3)  # 2 ticks + the reference lag
     fit = models.levels[0].fit
     assert fit["static_forward"]["rrms_pct"] < 1.0
     assert fit["static_inverse"]["rrms_pct"] < 1.0
@@ -113,7 +129,7 @@ def test_calibration_on_a_standin_rig_gives_a_working_controller():
     fresh.enable_output(True)
     zero = rest_and_zero(fresh, rest, PERIOD)
     assert fit["tare"]["ref_zero_um"] == pytest.approx(zero.ref_zero_um, abs=1e-6)
-    assert abs(zero.ref_zero_um) > 1.0          # the stand-in's rest is not at its raw zero
+    assert abs(zero.ref_zero_um) > 1.0  # the stand-in's rest is not at its raw zero
     assert s["levels"][0]["tare_zero_um"] == fit["tare"]["ref_zero_um"]
     assert s["rest"]["current_a"] == rest.current_a
     # the models are in the tared coordinate: a fresh stand-in tracks in it, scored against its
@@ -125,14 +141,18 @@ def test_calibration_on_a_standin_rig_gives_a_working_controller():
     # the stand-in's laser is instantaneous: the 0.5-tick reference lag of the default config
     # makes a small phase error, well inside 1 %
     assert rrms(out - [0.0, zero.ref_zero_um, 0.0, 0.0]) < 1.0
-    assert rrms(out) > 5.0                      # in the raw coordinate it would be off by the zero
+    assert rrms(out) > 5.0  # in the raw coordinate it would be off by the zero
 
 
 def test_rest_state_is_the_same_whatever_the_magnetic_history():
     """The tare's rest state (descending branch after a major excursion) wipes out the history."""
     zeros = []
-    for history in (np.zeros(10), np.linspace(0.0, 1.7, 400), np.linspace(0.0, -0.4, 300),
-                    1.0 + 0.6 * np.sin(np.linspace(0, 6 * np.pi, 1500))):
+    for history in (
+        np.zeros(10),
+        np.linspace(0.0, 1.7, 400),
+        np.linspace(0.0, -0.4, 300),
+        1.0 + 0.6 * np.sin(np.linspace(0, 6 * np.pi, 1500)),
+    ):
         rig = StandinRig()
         rig.open(PERIOD)
         rig.enable_output(True)
@@ -145,8 +165,11 @@ def test_rest_state_is_the_same_whatever_the_magnetic_history():
         rig = StandinRig()
         rig.open(PERIOD)
         rig.enable_output(True)
-        rec = run_waveform(rig, np.concatenate((history, np.linspace(history[-1], -0.45, 200),
-                                                np.full(300, -0.45))), period_s=PERIOD)
+        rec = run_waveform(
+            rig,
+            np.concatenate((history, np.linspace(history[-1], -0.45, 200), np.full(300, -0.45))),
+            period_s=PERIOD,
+        )
         direct.append(rec.ref_um[-1])
     assert abs(direct[0] - direct[1]) > 0.1
 
@@ -163,11 +186,16 @@ def test_rest_and_zero_on_the_simulated_rig_with_the_true_displacement_as_a_prob
         rig.open(PERIOD)
         rig.enable_output(True)
         run_waveform(rig, np.linspace(0.0, history_a, 300), period_s=PERIOD)
-        tare = rest_and_zero(rig, RestCfg(), PERIOD, start_a=history_a,
-                             probes={"true": lambda: rig.true_displacement_m() * 1e6})
+        tare = rest_and_zero(
+            rig,
+            RestCfg(),
+            PERIOD,
+            start_a=history_a,
+            probes={"true": lambda: rig.true_displacement_m() * 1e6},
+        )
         out.append(tare)
     a, b = out
-    assert abs(a.ref_zero_um - b.ref_zero_um) < 0.05          # reproducible (laser noise 10 nm)
+    assert abs(a.ref_zero_um - b.ref_zero_um) < 0.05  # reproducible (laser noise 10 nm)
     assert a.probes["true"] == pytest.approx(a.ref_zero_um, abs=0.02)
     assert a.ref_std_um < 0.05 and a.temperature_c == pytest.approx(22.0, abs=0.5)
 
@@ -186,8 +214,9 @@ def test_chamber_hook_sets_each_temperature():
     rig = StandinRig(chamber=True)
     chamber = sim_chamber(rig)
     assert chamber is not None and sim_chamber(StandinRig()) is None
-    models, _ = run_calibration(rig, quick(temperatures_c=[22.0, 40.0], sensor_inputs=["r"], max_centres=300),
-                                chamber=chamber)
+    models, _ = run_calibration(
+        rig, quick(temperatures_c=[22.0, 40.0], sensor_inputs=["r"], max_centres=300), chamber=chamber
+    )
     assert rig.ambient_calls == [22.0, 40.0]
     assert models.temperatures_c == (22.0, 40.0)
     assert [lv.ambient_c for lv in models.levels] == [22.0, 40.0]
@@ -195,8 +224,12 @@ def test_chamber_hook_sets_each_temperature():
 
 def test_parse_temperatures():
     assert _parse_temperatures("70, 22,40") == [22.0, 40.0, 70.0]
-    for bad, words in (("22,x", "not a number"), ("22,22", "repeated"), ("", "no temperature"),
-                       ("500", "outside")):
+    for bad, words in (
+        ("22,x", "not a number"),
+        ("22,22", "repeated"),
+        ("", "no temperature"),
+        ("500", "outside"),
+    ):
         with pytest.raises(ConfigError, match=words):
             _parse_temperatures(bad)
 
@@ -222,6 +255,7 @@ class RealTimeStandin(StandinRig):
 
     def capabilities(self):
         import dataclasses
+
         return dataclasses.replace(super().capabilities(), simulated=False)
 
     def write(self, current_a):

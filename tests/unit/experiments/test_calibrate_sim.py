@@ -39,7 +39,7 @@ def test_static_and_dynamic_model_bars(calibration):
     for f_hz, v in fit["dynamic_model"].items():
         assert v["rrms_pct"] <= 1.5, f_hz
     fr = fit["frequency_response"]
-    assert -1.0 < fr["ref_gain_db_min"] and fr["ref_gain_db_max"] < 1.0      # flat to 100 Hz
+    assert -1.0 < fr["ref_gain_db_min"] and fr["ref_gain_db_max"] < 1.0  # flat to 100 Hz
     assert 1.0 < models.sensing_delay_ticks < 4.0
 
 

@@ -37,8 +37,8 @@ def test_sweep_r_345_6_to_185_7_mv_falling_monotonically(result):
     assert at(sw, 17.0, "r_mv") == pytest.approx(345.6, rel=0.05)
     assert at(sw, 100.0, "r_mv") == pytest.approx(185.7, rel=0.05)
     i0, i1 = sw["h_a_kam"].index(17.0), sw["h_a_kam"].index(100.0)
-    r = np.asarray(sw["r_mv"][i0:i1 + 1])
-    x = np.asarray(sw["displacement_um"][i0:i1 + 1])
+    r = np.asarray(sw["r_mv"][i0 : i1 + 1])
+    x = np.asarray(sw["displacement_um"][i0 : i1 + 1])
     assert np.all(np.diff(r) < 0) and np.all(np.diff(x) > 0)
     assert sw["sensitivity_mv_per_um"] == pytest.approx(1.95, rel=0.05)
 
@@ -56,7 +56,7 @@ def test_resonance_falls_then_rises_with_minimum_near_20kam_at_950hz(result):
     k = int(np.argmin(f))
     assert 15.0 <= rs["h_a_kam"][k] <= 25.0
     assert rs["min_f_sr_hz"] == pytest.approx(950.0, abs=25.0)
-    assert f[0] > f[k] + 20 and f[-1] > f[k] + 100                   # falls, then rises
+    assert f[0] > f[k] + 20 and f[-1] > f[k] + 100  # falls, then rises
     assert all(rs["inside_sweep"][: k + 3])
 
 
@@ -75,7 +75,7 @@ def test_flat_response_to_100hz_at_22_40_70c(result):
     assert bw["temperature_c"] == [22.0, 40.0, 70.0]
     assert all(f >= 100.0 for f in bw["flat_to_hz"])
     assert all(f >= 100.0 for f in bw["sensed_flat_to_hz"])
-    assert bw["dc_gain_um_per_a"][2] < bw["dc_gain_um_per_a"][0]       # weaker when hot
+    assert bw["dc_gain_um_per_a"][2] < bw["dc_gain_um_per_a"][0]  # weaker when hot
 
 
 def test_loop_width_grows_with_frequency(result):
@@ -84,7 +84,7 @@ def test_loop_width_grows_with_frequency(result):
     w = np.asarray(lw["width_um"])
     assert np.all(np.diff(w) > 0)
     assert w[-1] > 2 * w[0]
-    assert lw["laser_width_um"][0] > 0.3                              # the rod is hysteretic
+    assert lw["laser_width_um"][0] > 0.3  # the rod is hysteretic
 
 
 def test_stroke_at_least_95um(result):
@@ -142,12 +142,12 @@ def test_fir_fit_recovers_a_known_filter():
     h = np.r_[0.5, 0.3, 0.1, np.zeros(17)]
     u = rng.standard_normal(5000)
     y = np.convolve(u, h)[:5000]
-    np.testing.assert_allclose(ch.fir_fit(u, y), h, atol=1e-5)   # detrending costs a little
+    np.testing.assert_allclose(ch.fir_fit(u, y), h, atol=1e-5)  # detrending costs a little
 
 
 def test_flat_to_hz_finds_the_first_3db_departure():
     f = np.logspace(-1, 2, 31)
-    g = 1.0 / np.sqrt(1.0 + (f / 20.0) ** 2)            # -3 dB at 20 Hz
+    g = 1.0 / np.sqrt(1.0 + (f / 20.0) ** 2)  # -3 dB at 20 Hz
     flat = ch.flat_to_hz(f, g)
     assert 15.0 < flat <= 20.0
     assert ch.flat_to_hz(f, np.ones_like(f)) == 100.0
@@ -156,7 +156,7 @@ def test_flat_to_hz_finds_the_first_3db_departure():
 def test_loop_width_of_a_known_loop():
     t = np.linspace(0, 2 * math.pi, 2001)[:-1]
     i = np.cos(t)
-    x = 3.0 * np.cos(t) + 0.5 * np.sin(t)               # width 2 * 0.5 at the middle
+    x = 3.0 * np.cos(t) + 0.5 * np.sin(t)  # width 2 * 0.5 at the middle
     assert ch.loop_width(i, x) == pytest.approx(1.0, rel=1e-3)
     assert ch.loop_width(i, 3.0 * i) == pytest.approx(0.0, abs=1e-9)
 

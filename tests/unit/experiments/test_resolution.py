@@ -22,12 +22,18 @@ import yaml
 
 from drivers.sim.lockin import demod_sos
 from drivers.sim.rig import SimRig
-from ssgmt_rt.experiments import resolution as res_mod
 from ssgmt_rt.cli import main
 from ssgmt_rt.config import ConfigError, default_config_path
 from ssgmt_rt.experiments.resolution import (
-    ResolutionConfig, enbw_hz, fit_local_polynomial, load_config, lockin_filter, plateau_stats,
-    run_resolution, score_staircase, zero_field_current,
+    ResolutionConfig,
+    enbw_hz,
+    fit_local_polynomial,
+    load_config,
+    lockin_filter,
+    plateau_stats,
+    run_resolution,
+    score_staircase,
+    zero_field_current,
 )
 
 #: The rig's tracking filter (config/sim.yaml: 8th order, -3 dB at 175 Hz).
@@ -44,7 +50,7 @@ def test_enbw_is_the_integral_of_the_filter_power_gain(order):
     f = np.linspace(0.0, 2000.0 / tc, 2_000_001)
     gain2 = (1.0 + (2 * np.pi * f * tc) ** 2) ** (-order)
     assert enbw_hz(tc, order) == pytest.approx(scipy.integrate.trapezoid(gain2, f), rel=1e-3)
-    assert enbw_hz(0.1, 1) == pytest.approx(2.5)          # 1/(4 TC)
+    assert enbw_hz(0.1, 1) == pytest.approx(2.5)  # 1/(4 TC)
 
 
 def test_lockin_filter_is_the_demodulator_filter_and_starts_at_rest():
@@ -86,7 +92,7 @@ def test_fit_local_polynomial_recovers_a_known_map():
     np.testing.assert_allclose(quad.predict(u), y, atol=1e-15)
     np.testing.assert_allclose(quad.gradient(), [2e-8 / u[:, 0].std(), -3e-8 / u[:, 1].std()], rtol=1e-6)
     lin = fit_local_polynomial(u, y, 1, ("x", "y"))
-    assert np.std(lin.predict(u) - y) > 1e-9          # the curvature is not linear
+    assert np.std(lin.predict(u) - y) > 1e-9  # the curvature is not linear
     with pytest.raises(ValueError, match="does not vary"):
         fit_local_polynomial(np.column_stack([u[:, 0], np.ones(5000)]), y)
     with pytest.raises(ValueError, match="finite"):
@@ -112,9 +118,13 @@ def _levels(n=6, step=45e-9, sensed_noise=2e-9, offsets=None, sensed_step=None, 
         true = 18e-6 + k * step
         s_true = 18e-6 + k * (step if sensed_step is None else sensed_step)
         off = 0.0 if offsets is None else offsets[k]
-        out.append({"laser_m": true + 10e-9 * rng.standard_normal(5000),
-                    "sensed_m": s_true + off + sensed_noise * rng.standard_normal(5000),
-                    "true_m": np.full(5000, true)})
+        out.append(
+            {
+                "laser_m": true + 10e-9 * rng.standard_normal(5000),
+                "sensed_m": s_true + off + sensed_noise * rng.standard_normal(5000),
+                "true_m": np.full(5000, true),
+            }
+        )
     return out
 
 
@@ -194,8 +204,9 @@ def static_run():
 def tracking_run(static_run):
     """Everything as in static_run (same unit, same operating current) but the tracking filter."""
     rig = _open_rig()
-    cfg = load_config({**SHORT, "lockin": TRACKING,
-                       "operating_current_a": static_run[0]["operating_point"]["current_a"]})
+    cfg = load_config(
+        {**SHORT, "lockin": TRACKING, "operating_current_a": static_run[0]["operating_point"]["current_a"]}
+    )
     return run_resolution(rig, cfg)
 
 
@@ -234,7 +245,7 @@ def test_operating_point_found_from_the_laser_is_20_kam(static_run):
     assert op["current_a"] == pytest.approx(rig.plant.current_for_field_a(20e3), abs=2e-3)
     assert op["zero_field_current_a"] == pytest.approx(rig.plant.current_for_field_a(0.0), abs=2e-3)
     f, r = op["branch_minima_a"]
-    assert f < op["zero_field_current_a"] < r          # falling minimum at -Hc, rising at +Hc
+    assert f < op["zero_field_current_a"] < r  # falling minimum at -Hc, rising at +Hc
 
 
 def test_calibration_uses_x_and_y_and_beats_r_alone(static_run):
@@ -270,29 +281,55 @@ def _config_file(tmp_path, section):
 
 def test_cli_json_and_plot(tmp_path, capsys):
     # a tiny protocol: the command's plumbing, not the bar
-    path = _config_file(tmp_path, {"operating_current_a": -0.137, "steps": 1, "average_s": 0.5,
-                                   "calibration_cycles": 1, "calibration_period_s": 2.0})
+    path = _config_file(
+        tmp_path,
+        {
+            "operating_current_a": -0.137,
+            "steps": 1,
+            "average_s": 0.5,
+            "calibration_cycles": 1,
+            "calibration_period_s": 2.0,
+        },
+    )
     png = tmp_path / "stair.png"
     assert main(["resolution", "--config", str(path), "--json", "-q", "--plot", str(png)]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out["summary"]) >= {"max_abs_err_nm", "rms_err_nm", "max_abs_err_true_nm", "all_resolved",
-                                   "passes"}
+    assert set(out["summary"]) >= {
+        "max_abs_err_nm",
+        "rms_err_nm",
+        "max_abs_err_true_nm",
+        "all_resolved",
+        "passes",
+    }
     assert len(out["staircase"]["plateaus"]) == 2 and "trace" not in out
     assert out["config"]["steps"] == 1
     assert png.stat().st_size > 10_000
 
 
 def test_cli_text_report(tmp_path, capsys):
-    path = _config_file(tmp_path, {"operating_current_a": -0.137, "steps": 1, "average_s": 0.5,
-                                   "calibration_cycles": 1, "calibration_period_s": 2.0})
+    path = _config_file(
+        tmp_path,
+        {
+            "operating_current_a": -0.137,
+            "steps": 1,
+            "average_s": 0.5,
+            "calibration_cycles": 1,
+            "calibration_period_s": 2.0,
+        },
+    )
     assert main(["resolution", "--config", str(path), "-q"]) == 0
     text = capsys.readouterr().out
     assert "sensed vs laser: max |err|" in text and "steps resolved" in text
 
 
-@pytest.mark.parametrize("section, key", [({"stepz": 3}, "resolution.stepz"),
-                                          ([1, 2], "resolution: must be a mapping"),
-                                          ({"lockin": {"order": 0}}, "resolution.lockin.order")])
+@pytest.mark.parametrize(
+    "section, key",
+    [
+        ({"stepz": 3}, "resolution.stepz"),
+        ([1, 2], "resolution: must be a mapping"),
+        ({"lockin": {"order": 0}}, "resolution.lockin.order"),
+    ],
+)
 def test_cli_bad_config_is_one_line_naming_the_key(tmp_path, capsys, section, key):
     path = _config_file(tmp_path, section)
     assert main(["resolution", "--config", str(path)]) == 2

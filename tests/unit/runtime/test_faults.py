@@ -10,16 +10,33 @@ import pytest
 
 from drivers.interface import Capabilities, Flag, Sample
 from ssgmt_rt.config import ConfigError, load_section
-from ssgmt_rt.runtime.fault_detection import (FAULT_CLASSES, RESET_CLEARS, FaultConfig, FaultMonitor, fault_class,
-                             loop_cause)
+from ssgmt_rt.runtime.fault_detection import (
+    FAULT_CLASSES,
+    RESET_CLEARS,
+    FaultConfig,
+    FaultMonitor,
+    fault_class,
+    loop_cause,
+)
 
 P = 1e-3
 
 
 def healthy(seq: int, r: float = 0.25, current_a: float = 1.2, **kw) -> Sample:
-    s = Sample(t_s=seq * P, seq=seq, lockin_x_v=0.06, lockin_y_v=0.24, lockin_r_v=r,
-               lockin_theta_rad=1.3, current_a=current_a, amp_voltage_v=27.0, temperature_c=22.0,
-               force_n=706.0, ref_displacement_m=math.nan, flags=Flag.NONE)
+    s = Sample(
+        t_s=seq * P,
+        seq=seq,
+        lockin_x_v=0.06,
+        lockin_y_v=0.24,
+        lockin_r_v=r,
+        lockin_theta_rad=1.3,
+        current_a=current_a,
+        amp_voltage_v=27.0,
+        temperature_c=22.0,
+        force_n=706.0,
+        ref_displacement_m=math.nan,
+        flags=Flag.NONE,
+    )
     for k, v in kw.items():
         setattr(s, k, v)
     return s
@@ -64,8 +81,9 @@ def test_healthy_stream_raises_nothing():
     assert f.m.cleared(healthy(1))
 
 
-@pytest.mark.parametrize("field", ["lockin_r_v", "lockin_x_v", "current_a", "temperature_c", "force_n",
-                                   "lockin_theta_rad"])
+@pytest.mark.parametrize(
+    "field", ["lockin_r_v", "lockin_x_v", "current_a", "temperature_c", "force_n", "lockin_theta_rad"]
+)
 def test_nonfinite_names_the_field_and_holds_while_present(field):
     f = Feed()
     f.run(100)
@@ -85,9 +103,17 @@ def test_inf_is_nonfinite_too():
 
 
 def test_fields_the_rig_lacks_are_not_checked():
-    caps = Capabilities(name="x", period_s=P, simulated=True, has_reference_displacement=False,
-                        has_force=False, has_temperature=False, has_lockin_phase=False,
-                        current_limit_a=3.0, stroke_m=1e-4)
+    caps = Capabilities(
+        name="x",
+        period_s=P,
+        simulated=True,
+        has_reference_displacement=False,
+        has_force=False,
+        has_temperature=False,
+        has_lockin_phase=False,
+        current_limit_a=3.0,
+        stroke_m=1e-4,
+    )
     f = Feed(FaultMonitor(FaultConfig(), P, capabilities=caps))
     cause, _ = f.run(200, temperature_c=math.nan, force_n=math.nan, lockin_theta_rad=math.nan)
     assert cause is None
@@ -138,7 +164,7 @@ def test_stuck_needs_a_frozen_r_and_a_moving_command():
     assert i == cfg.stuck_window_ticks
     cond = f2.m.condition(cause)
     assert cond(s)
-    _, s = f2.tick(r=frozen + 1e-3)       # alive again
+    _, s = f2.tick(r=frozen + 1e-3)  # alive again
     assert not cond(s)
 
 
@@ -149,10 +175,15 @@ def test_stuck_zero_window_disables_it():
     assert cause is None
 
 
-@pytest.mark.parametrize("flag,cls", [(Flag.LOCKIN_OVERLOAD, "lockin.overload"),
-                                      (Flag.LOCKIN_UNLOCKED, "lockin.unlocked"),
-                                      (Flag.AMP_FAULT, "amp.fault"),
-                                      (Flag.IO_ERROR, "rig.io_error")])
+@pytest.mark.parametrize(
+    "flag,cls",
+    [
+        (Flag.LOCKIN_OVERLOAD, "lockin.overload"),
+        (Flag.LOCKIN_UNLOCKED, "lockin.unlocked"),
+        (Flag.AMP_FAULT, "amp.fault"),
+        (Flag.IO_ERROR, "rig.io_error"),
+    ],
+)
 def test_flags(flag, cls):
     f = Feed()
     f.run(60)
@@ -217,7 +248,7 @@ def test_over_temperature_with_hysteresis():
     cause, _ = f.tick(temperature_c=86.0)
     assert cause == "thermal.over_temperature: temperature_c = 86.0 °C above 85 °C"
     cond = f.m.condition(cause)
-    assert cond(healthy(1, temperature_c=84.0))        # within the hysteresis: still present
+    assert cond(healthy(1, temperature_c=84.0))  # within the hysteresis: still present
     assert not cond(healthy(1, temperature_c=79.0))
 
 
@@ -246,7 +277,7 @@ def test_controller_divergence_from_weights_view():
     ctrl.c[1] = 2e3
     cause, s = f.tick(controller=ctrl)
     assert cause.startswith("controller.diverged: weights[1] norm 2000")
-    assert f.m.condition(cause) is None           # reset restores the controller's state
+    assert f.m.condition(cause) is None  # reset restores the controller's state
     ctrl.c[1] = math.nan
     assert fault_class(f.tick(controller=ctrl)[0]) == "controller.diverged"
 

@@ -32,9 +32,9 @@ def test_one_read_tick_write_per_period_in_simulated_time():
     loop, rig, clock, calls = make()
     stats = loop.run(50)
     assert stats.ticks == 50 and rig.reads == 50 and len(rig.writes) == 50
-    assert [c[0] for c in calls] == list(range(1, 51))           # one read per tick, in order
+    assert [c[0] for c in calls] == list(range(1, 51))  # one read per tick, in order
     assert [round(c[1], 9) for c in calls] == [round(k * 1e-3, 9) for k in range(50)]
-    assert all(abs(c[2] - c[1]) < 1e-12 for c in calls)          # sim clock sits at the deadline
+    assert all(abs(c[2] - c[1]) < 1e-12 for c in calls)  # sim clock sits at the deadline
     assert rig.writes == [0.5 + 0.001 * k for k in range(1, 51)]  # tick_fn's output is written
     assert stats.misses == 0 and stats.late_max_s == 0.0
 
@@ -68,22 +68,21 @@ def test_overruns_are_counted_and_a_run_of_them_is_a_fault():
 
     def tick(s, t):
         clock = holder["clock"]
-        if 10 <= s.seq < 16:                       # six ticks that take 1.5 periods each
+        if 10 <= s.seq < 16:  # six ticks that take 1.5 periods each
             clock.sleep_until(clock.now_s() + 1.5e-3)
         return 0.0
 
     loop, rig, clock, _ = make(tick, max_consecutive_misses=4, on_fault=faults.append)
     holder["clock"] = clock
     stats = loop.run(40)
-    assert stats.ticks == 40 and rig.reads == 40          # nothing skipped
+    assert stats.ticks == 40 and rig.reads == 40  # nothing skipped
     assert stats.misses >= 6
     assert stats.longest_miss_run >= 6
     assert stats.last_miss_tick >= 14
     assert len(faults) == 1 and "consecutive deadline misses" in faults[0]
-    assert stats.late_max_s > 0.4e-3                      # the overdue ticks woke late
+    assert stats.late_max_s > 0.4e-3  # the overdue ticks woke late
     s = stats.summary()
-    assert s["overruns"] == stats.misses and s["last_miss_t_s"] == pytest.approx(
-        stats.last_miss_tick * 1e-3)
+    assert s["overruns"] == stats.misses and s["last_miss_t_s"] == pytest.approx(stats.last_miss_tick * 1e-3)
 
 
 def test_isolated_misses_do_not_fault():
@@ -108,7 +107,7 @@ def test_rig_error_makes_safe_faults_and_keeps_running():
     stats = loop.run(10)
     assert stats.ticks == 10 and stats.io_errors == 2
     assert rig.safe_calls == 2 and len(faults) == 2 and "timed out" in faults[0]
-    assert len(calls) == 8                                # tick_fn not called without a sample
+    assert len(calls) == 8  # tick_fn not called without a sample
 
 
 def test_other_exceptions_make_the_rig_safe_and_propagate():
@@ -132,8 +131,10 @@ def test_observer_sees_every_tick():
 
 def test_manual_gc_is_disabled_in_the_hot_loop_and_restored():
     states = []
-    loop, _, _, _ = make(lambda s, t: states.append(gc.isenabled()) or 0.0,
-                         realtime=RealtimeOptions(gc_mode="manual", gc_every_ticks=3))
+    loop, _, _, _ = make(
+        lambda s, t: states.append(gc.isenabled()) or 0.0,
+        realtime=RealtimeOptions(gc_mode="manual", gc_every_ticks=3),
+    )
     assert gc.isenabled()
     loop.run(7)
     assert states == [False] * 7 and gc.isenabled()
@@ -150,17 +151,17 @@ def test_rate_outside_the_accepted_range_is_refused():
 
 def test_stats_percentiles_on_known_values():
     st = LoopStats(1e-3)
-    for i in range(1, 101):                      # lateness 1..100 µs (in the middle of bins)
+    for i in range(1, 101):  # lateness 1..100 µs (in the middle of bins)
         st.record((i - 0.5) * 1e-6, 10.5e-6, False, 0.0)
     s = st.summary()
     assert s["ticks"] == 100 and s["overruns"] == 0
     assert s["late_us"]["p50"] == pytest.approx(50.0)
     assert s["late_us"]["p99"] == pytest.approx(99.0)
     assert s["late_us"]["max"] == pytest.approx(99.5)
-    assert s["compute_us"]["p50"] == pytest.approx(10.5)    # capped at the exact max
+    assert s["compute_us"]["p50"] == pytest.approx(10.5)  # capped at the exact max
     edges, counts = st.late_histogram_us()
     assert sum(counts) == 100 and len(edges) == 100
-    st.record(1.0, 1.0, True, 2.5)                       # beyond the histogram: overflow bin
+    st.record(1.0, 1.0, True, 2.5)  # beyond the histogram: overflow bin
     assert st.summary()["late_us"]["max"] == pytest.approx(1e6)
     assert st.last_miss_t_s == 2.5 and st.misses == 1
 
@@ -179,7 +180,9 @@ def test_block_wise_percentiles_equal_a_plain_cumulative_search():
         idx = rng.integers(0, n if k % 3 else 400, size=int(rng.integers(1, 5000)))
         np.add.at(h, idx, 1)
         if k % 5 == 0:
-            h[99] += 7; h[100] += 3; h[-1] += 2      # both sides of a block edge, overflow
+            h[99] += 7
+            h[100] += 3
+            h[-1] += 2  # both sides of a block edge, overflow
         cases.append(h)
     qs = (0.0, 0.1, 0.5, 0.9, 0.99, 0.999, 1.0)
     for h in cases:
@@ -188,8 +191,7 @@ def test_block_wise_percentiles_equal_a_plain_cumulative_search():
         if cum[-1] == 0:
             assert got == [0.0] * len(qs)
             continue
-        want = [min((int(np.searchsorted(cum, q * cum[-1], side="left")) + 1) * 1e-6, 1.0)
-                for q in qs]
+        want = [min((int(np.searchsorted(cum, q * cum[-1], side="left")) + 1) * 1e-6, 1.0) for q in qs]
         assert got == want
 
 
@@ -203,14 +205,15 @@ def test_the_loop_keeps_block_sums_equal_to_its_histogram():
     st = LoopStats(2e-4)
     for late, comp in zip(rng.exponential(30e-6, 5000), rng.normal(60e-6, 20e-6, 5000)):
         st.record(float(late), abs(float(comp)), False, 0.0)
-    st.record(1.0, 0.5, True, 0.0)                      # both beyond 20 ms: the overflow bins
+    st.record(1.0, 0.5, True, 0.0)  # both beyond 20 ms: the overflow bins
     for kind in ("late", "compute"):
         hist, blocks = st._live(kind)
         assert blocks.tolist() == np.add.reduceat(hist, np.arange(0, len(hist), st._BLOCK)).tolist()
         mx = st.late_max_s if kind == "late" else st.compute_max_s
         qs = (0.0, 0.5, 0.9, 0.99, 1.0)
-        assert st._percentiles(hist, qs, st.bin_s, mx, blocks) == st._percentiles(hist.copy(), qs,
-                                                                                 st.bin_s, mx)
+        assert st._percentiles(hist, qs, st.bin_s, mx, blocks) == st._percentiles(
+            hist.copy(), qs, st.bin_s, mx
+        )
     s = st.summary()
     assert s["ticks"] == 5001 and s["late_us"]["max"] == 1e6
 
@@ -247,8 +250,7 @@ def test_real_clock_holds_the_rate(policy):
 @pytest.mark.parametrize("policy", ["sleep_spin", "spin"])
 def test_spinning_at_realtime_priority_is_refused(policy):
     rig = FirstOrderRig()
-    loop = Loop(rig, lambda s, t: 0.0, RealClock(policy), 1e-3,
-                realtime=RealtimeOptions(priority=1))
+    loop = Loop(rig, lambda s, t: 0.0, RealClock(policy), 1e-3, realtime=RealtimeOptions(priority=1))
     with pytest.raises(ValueError, match=f"'{policy}' at real-time priority could starve"):
         loop.run(1)
     assert rig.reads == 0
@@ -259,9 +261,10 @@ def test_an_unpinned_spinning_loop_is_warned_about():
         pytest.skip("needs two CPUs, and a test process free to run on every CPU")
     cpu = min(os.sched_getaffinity(0))
     for cpus, warned in (((), True), ((cpu,), False)):
-        loop = Loop(FirstOrderRig(), lambda s, t: 0.0, RealClock("spin"), 1e-3,
-                    realtime=RealtimeOptions(cpus=cpus))
-        th = threading.Thread(target=loop.run, args=(3,))   # affinity is per thread: not this one
+        loop = Loop(
+            FirstOrderRig(), lambda s, t: 0.0, RealClock("spin"), 1e-3, realtime=RealtimeOptions(cpus=cpus)
+        )
+        th = threading.Thread(target=loop.run, args=(3,))  # affinity is per thread: not this one
         th.start()
         th.join()
         assert any("'spin' keeps a core busy" in w and "loop.cpus" in w for w in loop.warnings) == warned
@@ -279,6 +282,7 @@ def test_the_spin_policy_waits_without_any_timer(monkeypatch):
 
     def no_timer(*a):
         raise AssertionError("the spin policy slept")
+
     monkeypatch.setattr(loop_mod, "_clock_nanosleep", no_timer)
     monkeypatch.setattr(loop_mod.time, "sleep", no_timer)
     clock = RealClock("spin")
@@ -288,7 +292,7 @@ def test_the_spin_policy_waits_without_any_timer(monkeypatch):
         clock.sleep_until(t0 + k * 2e-3)
         assert time.monotonic() >= t0 + k * 2e-3
     assert time.monotonic() - t0 < 1.0
-    with pytest.raises(AssertionError, match="slept"):   # the patch is live for the other policies
+    with pytest.raises(AssertionError, match="slept"):  # the patch is live for the other policies
         RealClock("sleep").sleep_until(time.monotonic() + 1e-3)
 
 
@@ -296,8 +300,13 @@ def test_realtime_priority_applies_or_warns_and_is_restored():
     """SCHED_FIFO in the loop's thread where permitted, else a clear warning; never silent."""
     seen = []
     rig = FirstOrderRig()
-    loop = Loop(rig, lambda s, t: seen.append(os.sched_getscheduler(0)) or 0.0,
-                RealClock("sleep"), 1e-3, realtime=RealtimeOptions(priority=1, cpus=(0,)))
+    loop = Loop(
+        rig,
+        lambda s, t: seen.append(os.sched_getscheduler(0)) or 0.0,
+        RealClock("sleep"),
+        1e-3,
+        realtime=RealtimeOptions(priority=1, cpus=(0,)),
+    )
     th = threading.Thread(target=loop.run, args=(5,))
     th.start()
     th.join(5)
@@ -318,7 +327,7 @@ def test_cpu_latency_request_is_written_held_while_the_loop_runs_and_released(tm
     dev = tmp_path / "cpu_dma_latency"
     dev.write_bytes(b"")
     monkeypatch.setattr(realtime_mod, "CPU_LATENCY_DEVICE", str(dev))
-    monkeypatch.setattr(realtime_mod, "_pinned_cpus", lambda: set())   # as if free to run on every CPU
+    monkeypatch.setattr(realtime_mod, "_pinned_cpus", lambda: set())  # as if free to run on every CPU
     held = []
 
     def tick(s, t):
@@ -328,15 +337,16 @@ def test_cpu_latency_request_is_written_held_while_the_loop_runs_and_released(tm
     loop = Loop(FirstOrderRig(), tick, SimClock(), 1e-3, realtime=RealtimeOptions(cpu_latency_us=0))
     loop.run(3)
     assert struct.unpack("i", dev.read_bytes()) == (0,)
-    assert len(held) == 3 and all(str(dev) in fds for fds in held)     # open on every tick
+    assert len(held) == 3 and all(str(dev) in fds for fds in held)  # open on every tick
     now = [os.path.realpath(f"/proc/self/fd/{fd}") for fd in os.listdir("/proc/self/fd")]
-    assert str(dev) not in now                                          # released after run
+    assert str(dev) not in now  # released after run
     assert not loop.warnings
 
     missing = tmp_path / "no-such-device"
     monkeypatch.setattr(realtime_mod, "CPU_LATENCY_DEVICE", str(missing))
-    loop2 = Loop(FirstOrderRig(), lambda s, t: 0.0, SimClock(), 1e-3,
-                 realtime=RealtimeOptions(cpu_latency_us=10))
+    loop2 = Loop(
+        FirstOrderRig(), lambda s, t: 0.0, SimClock(), 1e-3, realtime=RealtimeOptions(cpu_latency_us=10)
+    )
     loop2.run(2)
     assert any("cpu latency 10 µs" in w and "not writable" in w for w in loop2.warnings)
     with pytest.raises(ValueError, match="integer >= 0"):
@@ -362,30 +372,42 @@ def test_a_pinned_loop_limits_only_its_own_cpus_and_restores_them(tmp_path, monk
     seen = []
 
     def tick(s, t):
-        seen.append(((tmp_path / f"cpu{cpu}").read_text(), (tmp_path / f"cpu{other}").read_text(),
-                     os.sched_getaffinity(0)))
+        seen.append(
+            (
+                (tmp_path / f"cpu{cpu}").read_text(),
+                (tmp_path / f"cpu{other}").read_text(),
+                os.sched_getaffinity(0),
+            )
+        )
         return 0.0
 
     before = os.sched_getaffinity(0)
-    loop = Loop(FirstOrderRig(), tick, SimClock(), 1e-3,
-                realtime=RealtimeOptions(cpus=(cpu,), cpu_latency_us=0))
+    loop = Loop(
+        FirstOrderRig(), tick, SimClock(), 1e-3, realtime=RealtimeOptions(cpus=(cpu,), cpu_latency_us=0)
+    )
     loop.run(2)
-    assert seen == [("n/a", "0\n", {cpu})] * 2          # only the loop's CPU, while it runs
-    assert dev.read_bytes() == b""                        # the global request was not made
-    assert (tmp_path / f"cpu{cpu}").read_text() == "0"    # restored
+    assert seen == [("n/a", "0\n", {cpu})] * 2  # only the loop's CPU, while it runs
+    assert dev.read_bytes() == b""  # the global request was not made
+    assert (tmp_path / f"cpu{cpu}").read_text() == "0"  # restored
     assert os.sched_getaffinity(0) == before and not loop.warnings
 
-    (tmp_path / f"cpu{cpu}").write_text("25")            # a value left by a killed run at 25 µs
+    (tmp_path / f"cpu{cpu}").write_text("25")  # a value left by a killed run at 25 µs
     seen.clear()
-    loop = Loop(FirstOrderRig(), tick, SimClock(), 1e-3,
-                realtime=RealtimeOptions(cpus=(cpu,), cpu_latency_us=25))
+    loop = Loop(
+        FirstOrderRig(), tick, SimClock(), 1e-3, realtime=RealtimeOptions(cpus=(cpu,), cpu_latency_us=25)
+    )
     loop.run(1)
     assert seen[0][0] == "25" and (tmp_path / f"cpu{cpu}").read_text() == "0"
     assert any(f"cpu {cpu}" in w and "already '25'" in w for w in loop.warnings)
 
     monkeypatch.setattr(realtime_mod, "CPU_RESUME_LATENCY_PATH", str(tmp_path / "nodir" / "cpu{cpu}"))
-    loop = Loop(FirstOrderRig(), lambda s, t: 0.0, SimClock(), 1e-3,
-                realtime=RealtimeOptions(cpus=(cpu,), cpu_latency_us=0))
+    loop = Loop(
+        FirstOrderRig(),
+        lambda s, t: 0.0,
+        SimClock(),
+        1e-3,
+        realtime=RealtimeOptions(cpus=(cpu,), cpu_latency_us=0),
+    )
     loop.run(1)
     assert any(f"cpu latency 0 µs on cpu {cpu}" in w and "not writable" in w for w in loop.warnings)
 

@@ -11,8 +11,19 @@ from drivers.interface import Flag
 from ssgmt_rt.config import ConfigError, load_section
 from ssgmt_rt.runtime.loop import Loop, SimClock
 from ssgmt_rt.runtime.plans import Plan
-from ssgmt_rt.runtime.supervisor import (ARMED, EXPERIMENT, FAULT, IDLE, OFF, RUNNING, BadArgument,
-                                 IllegalState, OutOfRange, Supervisor, SupervisorConfig)
+from ssgmt_rt.runtime.supervisor import (
+    ARMED,
+    EXPERIMENT,
+    FAULT,
+    IDLE,
+    OFF,
+    RUNNING,
+    BadArgument,
+    IllegalState,
+    OutOfRange,
+    Supervisor,
+    SupervisorConfig,
+)
 from standins_loop import FirstOrderRig, SineTrajectory, StandinController
 
 DT = 1e-3
@@ -27,15 +38,27 @@ class Bench:
         self.ctrl = StandinController(DT)
         self.events = []
         self.experiments = []
-        self.sup = Supervisor(self.ctrl, SupervisorConfig(**cfg), period_s=DT,
-                              safe_current_a=0.0, current_limit_a=3.0,
-                              enable_output=self.rig.enable_output,
-                              on_event=lambda k, d: self.events.append((k, d)),
-                              on_experiment_done=lambda n, r, m: self.experiments.append((n, r, m)))
+        self.sup = Supervisor(
+            self.ctrl,
+            SupervisorConfig(**cfg),
+            period_s=DT,
+            safe_current_a=0.0,
+            current_limit_a=3.0,
+            enable_output=self.rig.enable_output,
+            on_event=lambda k, d: self.events.append((k, d)),
+            on_experiment_done=lambda n, r, m: self.experiments.append((n, r, m)),
+        )
         self.log = []
-        self.loop = Loop(self.rig, self.sup.tick, SimClock(), DT, on_fault=self.sup.fault,
-                         observer=lambda k, t, s, u, late, c: self.log.append(
-                             (t, u, s.ref_displacement_m * 1e6, self.sup.desired_um(), self.sup.state)))
+        self.loop = Loop(
+            self.rig,
+            self.sup.tick,
+            SimClock(),
+            DT,
+            on_fault=self.sup.fault,
+            observer=lambda k, t, s, u, late, c: self.log.append(
+                (t, u, s.ref_displacement_m * 1e6, self.sup.desired_um(), self.sup.state)
+            ),
+        )
 
     def run(self, seconds):
         self.loop.run(int(round(seconds / DT)))
@@ -69,9 +92,9 @@ def test_arm_ramps_to_the_bias_current_at_the_configured_slew():
     assert b.rig.on and b.rig.enables == [True]
     b.run(0.1)
     u = np.array(b.rig.writes)
-    assert np.max(np.diff(u)) <= 20.0 * DT + 1e-12          # never faster than the slew
+    assert np.max(np.diff(u)) <= 20.0 * DT + 1e-12  # never faster than the slew
     assert u[10] == pytest.approx(11 * 20.0 * DT)
-    assert u[-1] == pytest.approx(1.0)                      # reached the bias point (50 ms)
+    assert u[-1] == pytest.approx(1.0)  # reached the bias point (50 ms)
 
 
 def test_setpoint_beyond_the_stroke_is_refused_and_nothing_moves():
@@ -99,10 +122,10 @@ def test_setpoint_is_a_smooth_slew_limited_move_from_where_the_tool_is():
     assert res["move_s"] == pytest.approx(math.pi / 2 * abs(60 - res["from_um"]) / 200.0)
     b.run(0.5)
     d = b.column(3, n0)
-    assert np.max(np.abs(np.diff(d))) / DT <= 200.0 * 1.001        # peak speed = move speed
-    assert d[0] == pytest.approx(res["from_um"], abs=0.3)          # no step at the start
+    assert np.max(np.abs(np.diff(d))) / DT <= 200.0 * 1.001  # peak speed = move speed
+    assert d[0] == pytest.approx(res["from_um"], abs=0.3)  # no step at the start
     assert d[-1] == pytest.approx(60.0)
-    assert b.column(2)[-1] == pytest.approx(60.0, abs=0.5)         # the plant got there
+    assert b.column(2)[-1] == pytest.approx(60.0, abs=0.5)  # the plant got there
 
 
 def test_track_validates_then_follows_the_trajectory_after_a_move():
@@ -123,7 +146,7 @@ def test_track_validates_then_follows_the_trajectory_after_a_move():
     inside = (t >= start) & (t < start + 1.0)
     expect = np.array([traj.value_um(x - start) for x in t[inside]])
     assert np.allclose(d[inside], expect, atol=1e-9)
-    assert d[-1] == pytest.approx(traj.value_um(1.0))              # holds the last value
+    assert d[-1] == pytest.approx(traj.value_um(1.0))  # holds the last value
     assert b.sup.state == RUNNING
 
 
@@ -157,7 +180,7 @@ def test_amplifier_fault_latches_goes_safe_and_reset_needs_the_cause_gone():
     b.rig.extra_flags = Flag.AMP_FAULT
     b.run(0.001)
     assert b.sup.state == FAULT and b.sup.fault_cause == "amplifier fault"
-    b.run(0.01)                                  # 2 A / 500 A/s = 4 ms to safe
+    b.run(0.01)  # 2 A / 500 A/s = 4 ms to safe
     assert b.rig.writes[-1] == 0.0 and not b.rig.on
     with pytest.raises(IllegalState, match="still present"):
         b.sup.reset()
@@ -165,10 +188,10 @@ def test_amplifier_fault_latches_goes_safe_and_reset_needs_the_cause_gone():
         b.sup.arm()
     b.rig.extra_flags = Flag.NONE
     b.run(0.01)
-    assert b.sup.state == FAULT                  # latched: the cause going away is not enough
+    assert b.sup.state == FAULT  # latched: the cause going away is not enough
     b.sup.reset()
     b.run(0.1)
-    assert b.sup.state == IDLE and set(b.rig.writes[-50:]) == {0.0}   # no motion by itself
+    assert b.sup.state == IDLE and set(b.rig.writes[-50:]) == {0.0}  # no motion by itself
     assert ("fault", {"cause": "amplifier fault", "t_s": pytest.approx(0.3, abs=0.002)}) in b.events
 
 
@@ -177,22 +200,23 @@ def test_a_tripped_watchdog_counts_only_in_samples_with_the_output_on():
     first write after arming sends): the sample of the tick that applies `arm` was read with the
     output off (AMP_DISABLED) and must not fault; a trip seen with the output on does."""
     b = Bench(bias_current_a=1.0)
-    b.rig.extra_flags = Flag.WATCHDOG_TRIPPED               # tripped, output off (AMP_DISABLED)
+    b.rig.extra_flags = Flag.WATCHDOG_TRIPPED  # tripped, output off (AMP_DISABLED)
     b.run(0.01)
-    req = b.sup.submit("arm")                               # applied in the next tick: its sample
-    b.run(0.001)                                            # was read before the output came on
+    req = b.sup.submit("arm")  # applied in the next tick: its sample
+    b.run(0.001)  # was read before the output came on
     req.wait(0)
     assert b.sup.state == ARMED and b.rig.on
-    b.rig.extra_flags = Flag.NONE                           # the REARM: the target is live
+    b.rig.extra_flags = Flag.NONE  # the REARM: the target is live
     b.run(0.05)
     assert b.sup.state == ARMED
-    b.rig.extra_flags = Flag.WATCHDOG_TRIPPED               # a trip with the output on
+    b.rig.extra_flags = Flag.WATCHDOG_TRIPPED  # a trip with the output on
     b.run(0.001)
     assert b.sup.state == FAULT and b.sup.fault_cause == "amplifier watchdog tripped"
 
 
-@pytest.mark.parametrize("how,cause", [("raise", "controller error"), ("nan", "not finite"),
-                                       ("sensor", "lockin_r_v")])
+@pytest.mark.parametrize(
+    "how,cause", [("raise", "controller error"), ("nan", "not finite"), ("sensor", "lockin_r_v")]
+)
 def test_controller_and_sensor_failures_latch_a_fault(how, cause):
     b = Bench()
     b.sup.arm()
@@ -236,7 +260,7 @@ def test_submit_from_another_thread_is_applied_at_the_next_tick():
     bad = b.sup.submit("setpoint", um=40.0)
     b.sup.submit("disarm")
     with pytest.raises(OutOfRange):
-        b.sup.submit("setpoint", um=1e4)              # stateless checks fail in the caller
+        b.sup.submit("setpoint", um=1e4)  # stateless checks fail in the caller
     b.run(0.001)
     assert bad.wait(1.0)["state"] == RUNNING and b.sup.state == IDLE
     late = b.sup.submit("stop")
@@ -278,7 +302,7 @@ def test_identify_is_a_supervised_run_with_a_record():
     assert b.sup.state == EXPERIMENT
     b.run(0.25)
     assert b.sup.state == ARMED
-    (name, rec, meta), = b.experiments
+    ((name, rec, meta),) = b.experiments
     assert name == "identify" and len(rec["t_s"]) == 200
     assert np.all(np.isfinite(rec["current_a"])) and np.std(rec["current_a"]) == pytest.approx(0.1, rel=0.3)
     assert np.allclose(rec["current_meas_a"][1:], rec["current_a"][:-1])  # the rig got each command
@@ -298,7 +322,7 @@ def test_shutdown_ramps_to_safe_then_finishes():
     b.run(0.2)
     assert b.sup.finished and not b.rig.on and b.rig.writes[-1] == 0.0
     u = np.array(b.rig.writes[-200:])
-    assert np.max(np.abs(np.diff(u))) <= 20.0 * DT + 1e-9                # ramped, not dropped
+    assert np.max(np.abs(np.diff(u))) <= 20.0 * DT + 1e-9  # ramped, not dropped
 
 
 def test_plan_vectorised_equals_scalar():
@@ -327,7 +351,7 @@ def test_track_accepts_a_mapping_and_names_bad_keys():
 
 
 def test_a_move_cannot_start_outside_the_stroke():
-    b = Bench(bias_current_a=2.4, stroke_max_um=80.0)     # 2.4 A holds the stand-in at 96 um
+    b = Bench(bias_current_a=2.4, stroke_max_um=80.0)  # 2.4 A holds the stand-in at 96 um
     b.sup.arm()
     b.run(0.3)
     with pytest.raises(OutOfRange, match=r"the tool is at 9\d(\.\d+)? um, outside the stroke \[0, 80\]"):
@@ -340,11 +364,13 @@ def test_bias_point_from_the_controller_or_the_middle_of_the_window():
 
     class WithModels(StandinController):
         class models:
-            open_loop = (10.0, 40.0)             # d = 10 + 40 i
+            open_loop = (10.0, 40.0)  # d = 10 + 40 i
+
         class limits:
             min_um, max_um = 10.0, 90.0
 
     assert suggest_bias_current_a(WithModels()) == pytest.approx(1.0)
     assert Supervisor(WithModels(), period_s=DT).bias_current_a == pytest.approx(1.0)
-    assert Supervisor(StandinController(), SupervisorConfig(current_min_a=0.0, current_max_a=2.0),
-                      period_s=DT).bias_current_a == pytest.approx(1.0)
+    assert Supervisor(
+        StandinController(), SupervisorConfig(current_min_a=0.0, current_max_a=2.0), period_s=DT
+    ).bias_current_a == pytest.approx(1.0)

@@ -19,7 +19,7 @@ def test_every_protocol_command_has_a_handler_taking_its_arguments():
     default (identify and calibrate pass theirs on to the supervisor as given)."""
     assert set(COMMAND_HANDLERS) == set(COMMANDS)
     for name, handler in COMMAND_HANDLERS.items():
-        params = list(inspect.signature(handler).parameters.values())[1:]     # after the daemon
+        params = list(inspect.signature(handler).parameters.values())[1:]  # after the daemon
         if any(p.kind is p.VAR_KEYWORD for p in params):
             assert name in ("identify", "calibrate"), name
             continue
@@ -32,8 +32,11 @@ def test_every_protocol_command_has_a_handler_taking_its_arguments():
 
 def test_dispatch_calls_the_handler_with_the_arguments_and_refuses_while_stopping():
     submitted = []
-    d = types.SimpleNamespace(shutdown_started=None, dcfg=types.SimpleNamespace(axis="z"),
-                              _submit=lambda name, **kw: submitted.append((name, kw)) or {"ok": 1})
+    d = types.SimpleNamespace(
+        shutdown_started=None,
+        dcfg=types.SimpleNamespace(axis="z"),
+        _submit=lambda name, **kw: submitted.append((name, kw)) or {"ok": 1},
+    )
     assert dispatch(d, "setpoint", {"um": 5.0}) == {"ok": 1}
     dispatch(d, "identify", {"duration_s": 2.0})
     dispatch(d, "arm", {})
@@ -60,6 +63,7 @@ def test_models_auto_without_a_calibration_provider_is_refused_naming_the_key():
         raise ConfigError("calibration", "stop here")
 
     with pytest.raises(ConfigError, match="stop here"):
-        build_controller({"daemon": {"models": "auto"}, "rig": {"seed": 7}}, 1e-3, caps,
-                         auto_models=auto_models)
+        build_controller(
+            {"daemon": {"models": "auto"}, "rig": {"seed": 7}}, 1e-3, caps, auto_models=auto_models
+        )
     assert calls == [(7, 0.0)]

@@ -9,7 +9,6 @@ import logging
 import os
 import stat
 import threading
-import time
 
 import pytest
 import zmq
@@ -19,11 +18,27 @@ from zmq.utils.monitor import recv_monitor_message
 from ssgmt_rt.cli import main as cli_main
 from ssgmt_rt.config import ConfigError
 from ssgmt_rt.service.protocol import decode_request, encode_error, encode_ok, encode_request, unpackb
-from ssgmt_rt.service.security import (FORBIDDEN, OBSERVER, OBSERVER_COMMANDS, OPERATOR, AccessDenied,
-                               KeySet, RoleAuthenticator, SecurityConfig, allow_key, authorize,
-                               bind_ipc, check_endpoints, generate_keys, list_keys, load_client_keys,
-                               load_keyset, make_curve_client, message_role, prepare_runtime_dir,
-                               secure_bind)
+from ssgmt_rt.service.security import (
+    FORBIDDEN,
+    OBSERVER,
+    OBSERVER_COMMANDS,
+    OPERATOR,
+    AccessDenied,
+    KeySet,
+    RoleAuthenticator,
+    SecurityConfig,
+    allow_key,
+    authorize,
+    bind_ipc,
+    check_endpoints,
+    generate_keys,
+    load_client_keys,
+    load_keyset,
+    make_curve_client,
+    message_role,
+    prepare_runtime_dir,
+    secure_bind,
+)
 
 
 def mode(p) -> int:
@@ -41,12 +56,16 @@ def keys_dir(tmp_path):
 
 # -- keys -----------------------------------------------------------------------------------------------
 
+
 def test_generated_files_are_zmq_certificates_with_private_secrets(keys_dir):
     pub, sec = zmq.auth.load_certificate(keys_dir / "server.key_secret")
     assert len(pub) == 40 and len(sec) == 40
     assert zmq.auth.load_certificate(keys_dir / "server.key") == (pub, None)
-    for p in (keys_dir / "server.key_secret", keys_dir / "clients/alice.key_secret",
-              keys_dir / "clients/bob.key_secret"):
+    for p in (
+        keys_dir / "server.key_secret",
+        keys_dir / "clients/alice.key_secret",
+        keys_dir / "clients/bob.key_secret",
+    ):
         assert mode(p) == 0o600
     assert mode(keys_dir) == 0o700 and mode(keys_dir / "clients") == 0o700
     alice = zmq.auth.load_certificate(keys_dir / "clients/alice.key")[0]
@@ -113,7 +132,7 @@ def test_cli_generate_and_list(tmp_path, capsys):
     assert ("operator", "op1", False) in roles and ("server", "server", True) in roles
     assert ("client", "op1", True) in roles and all(r["problem"] == "" for r in rows)
     os.chmod(d / "clients/op1.key_secret", 0o640)
-    assert cli_main(["keys", "list", "--dir", str(d)]) == 1          # a problem is flagged
+    assert cli_main(["keys", "list", "--dir", str(d)]) == 1  # a problem is flagged
     assert "too open" in capsys.readouterr().out
     assert cli_main(["keys", "generate", "op1", "--role", "operator", "--dir", str(d)]) == 2
     assert "exists (use --force" in capsys.readouterr().err
@@ -131,11 +150,17 @@ def test_cli_keys_dir_from_the_config(tmp_path, capsys):
 
 # -- policy -----------------------------------------------------------------------------------------------
 
+
 def test_tcp_without_keys_is_refused_unless_insecure(caplog, keys_dir):
-    eps = {"daemon.command_endpoint": "ipc:///run/ssgmt-rt/command.sock",
-           "daemon.telemetry_endpoint": "tcp://0.0.0.0:5556"}
-    with pytest.raises(ConfigError, match=r"^daemon.telemetry_endpoint: tcp://0.0.0.0:5556: TCP needs "
-                                          r"CurveZMQ keys"):
+    eps = {
+        "daemon.command_endpoint": "ipc:///run/ssgmt-rt/command.sock",
+        "daemon.telemetry_endpoint": "tcp://0.0.0.0:5556",
+    }
+    with pytest.raises(
+        ConfigError,
+        match=r"^daemon.telemetry_endpoint: tcp://0.0.0.0:5556: TCP needs "
+        r"CurveZMQ keys",
+    ):
         check_endpoints(eps, None)
     with caplog.at_level(logging.WARNING, logger="ssgmt_rt.service.security"):
         warnings = check_endpoints(eps, None, insecure=True)
@@ -147,11 +172,14 @@ def test_tcp_without_keys_is_refused_unless_insecure(caplog, keys_dir):
     assert check_endpoints(["ipc:///tmp/a.sock", "inproc://x"], None) == []
 
 
-@pytest.mark.parametrize("ep,message", [
-    ("udp://1.2.3.4:5", r"must be an ipc://, tcp:// or inproc:// endpoint"),
-    ("ipc://@abstract", r"abstract sockets have no permissions"),
-    ("ipc:///" + "x" * 120, r"more than a Unix socket allows"),
-])
+@pytest.mark.parametrize(
+    "ep,message",
+    [
+        ("udp://1.2.3.4:5", r"must be an ipc://, tcp:// or inproc:// endpoint"),
+        ("ipc://@abstract", r"abstract sockets have no permissions"),
+        ("ipc:///" + "x" * 120, r"more than a Unix socket allows"),
+    ],
+)
 def test_bad_endpoints(ep, message):
     with pytest.raises(ConfigError, match=message):
         check_endpoints({"daemon.command_endpoint": ep}, None)
@@ -176,6 +204,7 @@ def test_authorize_roles():
 
 
 # -- private IPC -------------------------------------------------------------------------------------------
+
 
 def test_runtime_dir_is_created_0700_and_an_existing_one_is_never_chmodded(tmp_path):
     d = prepare_runtime_dir(tmp_path / "run" / "ssgmt")
@@ -202,7 +231,7 @@ def test_ipc_socket_is_0660_in_a_0750_service_dir():
 
     old = os.umask(0o022)
     ctx = zmq.Context()
-    d = tempfile.mkdtemp(prefix="svc-")          # short: a Unix socket path has ~107 bytes
+    d = tempfile.mkdtemp(prefix="svc-")  # short: a Unix socket path has ~107 bytes
     try:
         os.chmod(d, 0o750)
         sock = ctx.socket(zmq.ROUTER)
@@ -244,6 +273,7 @@ def test_ipc_socket_is_0600_in_a_0700_dir(tmp_path):
 
 
 # -- CurveZMQ over tcp://127.0.0.1 with a stand-in server ---------------------------------------------------
+
 
 class StandInServer:
     """A ROUTER command socket and a PUB telemetry socket, CURVE servers behind RoleAuthenticator;
@@ -338,7 +368,7 @@ def test_operator_commands_and_observer_reads_but_cannot_command(server, cctx, k
     reply = call(obs, "arm")
     assert reply["ok"] is False and reply["error"]["code"] == FORBIDDEN
     assert "arm: needs the operator role" in reply["error"]["message"]
-    assert server.applied == ["arm", "status", "ping"]          # the observer's arm never applied
+    assert server.applied == ["arm", "status", "ping"]  # the observer's arm never applied
     # the observer gets telemetry
     sub = client(cctx, server.tel_ep, load_client_keys(keys_dir, "bob"), zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"state")
@@ -359,15 +389,16 @@ def test_unknown_key_gets_nothing(server, cctx, keys_dir):
     assert mon.poll(2000) and recv_monitor_message(mon)["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH
     sub = client(cctx, server.tel_ep, stranger, zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"")
-    assert not sub.poll(500)                                     # not even telemetry
+    assert not sub.poll(500)  # not even telemetry
     assert server.applied == []
     assert server.auth.denied >= 2
     # a client without CURVE at all gets nothing either
     plain = client(cctx, server.cmd_ep)
     assert call(plain, "status", timeout_ms=300) is None
     # and the right server key matters: a client expecting another server is not served
-    wrong = ClientKeys(*zmq.auth.load_certificate(keys_dir / "clients/alice.key_secret"),
-                       zmq.curve_keypair()[0])
+    wrong = ClientKeys(
+        *zmq.auth.load_certificate(keys_dir / "clients/alice.key_secret"), zmq.curve_keypair()[0]
+    )
     assert call(client(cctx, server.cmd_ep, wrong), "status", timeout_ms=300) is None
     assert server.applied == []
 
