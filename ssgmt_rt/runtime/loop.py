@@ -44,6 +44,11 @@ from ssgmt_rt.runtime.realtime import (
     set_timer_slack,
 )
 
+try:  # the deadline waits in C with the GIL released (setup.py); the Python waits below otherwise
+    from ssgmt_rt.runtime import _wait  # type: ignore[attr-defined]
+except ImportError:  # pragma: no cover - no C compiler at install
+    _wait = None
+
 log = logging.getLogger("ssgmt_rt.runtime.loop")
 
 RATE_MIN_HZ = 100.0
@@ -93,20 +98,51 @@ class RealClock:
     (0.5-7.5 ms, about once a second on this project's machine: bench/timer_trace.py) it keeps the
     deadlines a sleep would miss. Normal scheduling only, like ``sleep_spin``; pin the loop (``loop.cpus``) and
     keep the daemon's other threads off its CPU (``daemon.cpus``), or they share the core with it.
+
+    The waits are C (``runtime/_wait.c``) where it is built: they release the GIL while they
+    sleep or poll, so the daemon's other threads run meanwhile; the spinning ones take it back
+    ``grab_s`` before the deadline.
     """
 
-    def __init__(self, policy: str = "sleep_spin", spin_s: float = 150e-6, timer_slack_ns: int = 1):
+    def __init__(
+        self,
+        policy: str = "sleep_spin",
+        spin_s: float = 150e-6,
+        timer_slack_ns: int = 1,
+        grab_s: float = 30e-6,
+    ):
         if policy not in WAIT_POLICIES:
             raise ValueError(f"wait policy must be one of {', '.join(WAIT_POLICIES)}, got {policy!r}")
         if not (0.0 <= spin_s <= 1e-3):
             raise ValueError(f"spin_s must be within [0, 1 ms], got {spin_s!r}")
+        if not (0.0 <= grab_s <= 1e-3):
+            raise ValueError(f"grab_s must be within [0, 1 ms], got {grab_s!r}")
         self.policy = policy
         self.spin_s = float(spin_s) if policy == "sleep_spin" else 0.0
         self.spins = policy != "sleep"
         self.timer_slack_ns = int(timer_slack_ns)
+        #: the spinning waits take the GIL back this long before the deadline (the C wait): a
+        #: thread holding it then delays the wait's end, not the tick
+        self.grab_s = float(grab_s)
         self._ts = _Timespec()
         self._ts_ref = ctypes.byref(self._ts)
         self.now_s = time.monotonic  # CLOCK_MONOTONIC on Linux, the clock clock_nanosleep uses
+        #: the C wait releases the GIL while it waits (None: the Python waits, which hold it
+        #: while they poll)
+        self.native = _wait is not None
+        self._wait = self._wait_fn()
+
+    def _wait_fn(self) -> Callable[[float], None]:
+        if _wait is None:
+            return self._sleep_until_py
+        grab = self.grab_s
+        if self.policy == "spin":
+            spin_until = _wait.spin_until
+            return lambda deadline_s: spin_until(deadline_s, grab)
+        if self.spin_s:
+            sleep_spin_until, spin = _wait.sleep_spin_until, self.spin_s
+            return lambda deadline_s: sleep_spin_until(deadline_s, spin, grab)
+        return _wait.sleep_until
 
     def prepare(self) -> list[str]:
         """Per-thread setup (call in the loop's thread): timer slack; refuse spinning at RT priority."""
@@ -131,6 +167,10 @@ class RealClock:
             pass
 
     def sleep_until(self, deadline_s: float) -> None:
+        self._wait(deadline_s)
+
+    def _sleep_until_py(self, deadline_s: float) -> None:
+        """The waits without the C module: the spinning ones hold the GIL while they poll."""
         if self.policy == "spin":
             now = time.monotonic
             while now() < deadline_s:

@@ -285,6 +285,7 @@ def test_the_spin_policy_waits_without_any_timer(monkeypatch):
 
     monkeypatch.setattr(loop_mod, "_clock_nanosleep", no_timer)
     monkeypatch.setattr(loop_mod.time, "sleep", no_timer)
+    monkeypatch.setattr(loop_mod, "_wait", None)  # the Python waits (the C ones: below)
     clock = RealClock("spin")
     assert clock.spins and clock.spin_s == 0.0
     t0 = time.monotonic()
@@ -294,6 +295,72 @@ def test_the_spin_policy_waits_without_any_timer(monkeypatch):
     assert time.monotonic() - t0 < 1.0
     with pytest.raises(AssertionError, match="slept"):  # the patch is live for the other policies
         RealClock("sleep").sleep_until(time.monotonic() + 1e-3)
+
+
+def _native_wait():
+    import ssgmt_rt.runtime.loop as loop_mod
+
+    if loop_mod._wait is None:
+        pytest.fail("ssgmt_rt.runtime._wait is not built (python setup.py build_ext --inplace)")
+    return loop_mod._wait
+
+
+@pytest.mark.parametrize("policy", ["sleep", "sleep_spin", "spin"])
+def test_the_c_wait_returns_at_or_after_the_deadline(policy):
+    _native_wait()
+    clock = RealClock(policy)
+    assert clock.native
+    t0 = time.monotonic()
+    for k in range(1, 21):
+        deadline = t0 + k * 1e-3
+        clock.sleep_until(deadline)
+        assert time.monotonic() >= deadline
+    past = time.monotonic() - 1.0
+    clock.sleep_until(past)  # a deadline already past returns at once
+    assert time.monotonic() - t0 < 5.0
+
+
+@pytest.mark.parametrize("policy", ["sleep_spin", "spin"])
+def test_other_threads_progress_while_the_c_wait_spins(policy):
+    """The spinning wait releases the GIL: a Python thread counting meanwhile gets to count while
+    the loop's thread waits 0.2 s. With the Python busy-wait, which holds the GIL (the switch
+    interval raised to 1 s here, so that only a release hands it over), it does not."""
+    import sys
+
+    _native_wait()
+    counter = [0]
+    stop = threading.Event()
+
+    def count():
+        while not stop.is_set():
+            counter[0] += 1
+
+    def progress(clock):
+        counter[0] = 0
+        stop.clear()
+        th = threading.Thread(target=count)
+        old = sys.getswitchinterval()
+        sys.setswitchinterval(1.0)  # the GIL changes hands only when its holder lets it go
+        try:
+            th.start()
+            time.sleep(0.01)  # the counter is running
+            start = counter[0]
+            t0 = time.monotonic()
+            clock.sleep_until(t0 + 0.2)
+            during = counter[0] - start
+        finally:
+            sys.setswitchinterval(old)
+            stop.set()
+            th.join()
+        return during
+
+    import ssgmt_rt.runtime.loop as loop_mod
+
+    assert progress(RealClock(policy)) > 10_000
+    if policy == "spin":  # (the Python sleep_spin releases the GIL in its sleep as well)
+        py = RealClock(policy)
+        py._wait = py._sleep_until_py  # the Python busy-wait, which holds the GIL
+        assert loop_mod._wait is not None and progress(py) < 10_000
 
 
 def test_realtime_priority_applies_or_warns_and_is_restored():
