@@ -1,7 +1,7 @@
 """The daemon's loop timing, side by side with cyclictest (rt-tests), in one run on this machine.
 
     python bench/bench_loop.py [--rate 1000] [--duration 60] [--priority 0] [--policy sleep]
-                               [--json] [--keep DIR]
+                               [--subscribers 1] [--json] [--keep DIR]
 
 What it runs: ``ssgmt run`` as a subprocess (the product: the simulated rig of config/sim.yaml,
 the composite controller with the cached calibration, the supervisor) tracking the paper's 3 Hz,
@@ -145,6 +145,20 @@ class Reader(threading.Thread):
         }
 
 
+class Counter(threading.Thread):
+    """One more subscriber that keeps up: it only counts (Client.subscribe checks every frame's
+    sequence number and tick range for what it lost)."""
+
+    def __init__(self, client: Client):
+        super().__init__(daemon=True)
+        self.sub = client.subscribe(["state"])
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            self.sub.next(0.2)
+
+
 def cyclictest_placement(loop_cfg: dict) -> tuple[list[int], bool]:
     """Where cyclictest runs beside the daemon, and whether it makes its own PM QoS request: on the
     loop's CPUs (``loop.cpus``, those this machine has) under the daemon's per-CPU request
@@ -213,6 +227,12 @@ def main(argv=None) -> int:
         help="loop.wait_policy; spin: never sleep (with --priority 0 only)",
     )
     ap.add_argument("--lock-memory", action="store_true", help="mlockall (and cyclictest -m)")
+    ap.add_argument(
+        "--subscribers",
+        type=int,
+        default=1,
+        help="subscribers that keep up (the first measures; each counts what it lost)",
+    )
     ap.add_argument("--no-cyclictest", action="store_true")
     ap.add_argument(
         "--cyclictest-when",
@@ -275,6 +295,9 @@ def main(argv=None) -> int:
         wait_ready(client, proc, timeout_s=3600)
         reader = Reader(client)
         reader.start()
+        others = [Counter(client) for _ in range(max(0, args.subscribers - 1))]
+        for o in others:
+            o.start()
         stalled = client.subscribe(["state", "stats", "event", "model"], hwm=1000)  # never read
         client.mode("hybrid")
         client.arm()
@@ -306,6 +329,9 @@ def main(argv=None) -> int:
         time.sleep(0.3)
         reader.stop.set()
         reader.join(2)
+        for o in others:
+            o.stop.set()
+            o.join(2)
         t0, t1 = st0["loop"]["ticks"], st1["loop"]["ticks"]
         cols = reader.columns(t0, t1)
         late, comp = cols["late_us"], cols["compute_us"]
@@ -345,6 +371,9 @@ def main(argv=None) -> int:
                     "seq_gaps": reader.sub.gaps,
                     "lost_ticks": reader.sub.lost_ticks,
                 },
+                "subscribers": 1 + len(others),
+                "others_lost_ticks": [o.sub.lost_ticks for o in others],
+                "others_seq_gaps": [o.sub.gaps for o in others],
                 "daemon_dropped_ticks": st1["telemetry"]["ticks_dropped"],
                 "state_at_end": st1["state"],
                 "fault": st1["fault"],
@@ -403,6 +432,11 @@ def main(argv=None) -> int:
         f"{rd['lost_ticks']} ticks lost; stalled subscriber: daemon dropped "
         f"{r['daemon_dropped_ticks']} ticks (never waited)"
     )
+    if r["others_lost_ticks"]:
+        print(
+            f"  {len(r['others_lost_ticks'])} more subscribers that read: ticks lost "
+            f"{r['others_lost_ticks']}, sequence gaps {r['others_seq_gaps']}"
+        )
     m = r["memory"]
     print(
         f"  daemon memory: VmRSS {m.get('vmrss_mb')} MB, peak VmHWM {m.get('vmhwm_mb')} MB; "
