@@ -133,8 +133,9 @@ class Feed:
     """The daemon's telemetry → the page's updates. ``subscribe()`` makes the Subscription (called
     in the reader thread, which owns that socket)."""
 
-    def __init__(self, subscribe: Callable[[], Any], *, bucket_s: float, history_s: float):
+    def __init__(self, subscribe: Callable[[], Any], *, bucket_s: float, history_s: float, axis: str = ""):
         self._subscribe = subscribe
+        self.axis = axis  # the name this daemon is expected to give (daemon.axis); '' = any
         self.bucket_s = bucket_s
         self.history_s = history_s
         self.envelope = Envelope(bucket_s)
@@ -194,6 +195,10 @@ class Feed:
     def ingest(self, msg: dict, sub: Any = None) -> None:
         """One decoded telemetry message (``sub``: the Subscription that counted its sequence)."""
         topic = msg.get("topic")
+        named = msg.get("axis")
+        if self.axis and named is not None and named != self.axis:  # a miswired config or fleet file
+            self.reader_error = f"the telemetry names its axis {named!r}, not {self.axis!r}: dropped"
+            return
         with self._lock:
             if sub is not None:
                 self.losses.update(seq_gaps=sub.gaps, seq_lost=sub.lost, lost_ticks=sub.lost_ticks)

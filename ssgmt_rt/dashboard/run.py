@@ -8,13 +8,15 @@ import secrets
 import signal
 import ssl
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 from aiohttp import web
 
 from ssgmt_rt.config import CONFIG_DIR, ConfigError, load_section
 from ssgmt_rt.dashboard.feed import Feed
-from ssgmt_rt.dashboard.server import Commander, Dashboard, DashboardClient
+from ssgmt_rt.dashboard.server import AxisView, Commander, Dashboard, DashboardClient
 from ssgmt_rt.dashboard.settings import DashboardConfig, check_access, resolve
 
 log = logging.getLogger("ssgmt_rt.dashboard")
@@ -74,37 +76,84 @@ def ssl_context(cfg: DashboardConfig, base_dir: Path | None) -> ssl.SSLContext |
     return ctx
 
 
+@dataclass
+class AxisSource:
+    """Where one axis's daemon is: client factories for its telemetry and its commands, the role."""
+
+    name: str
+    telemetry: Callable[[], DashboardClient]
+    commands: Callable[[], DashboardClient]
+    role: str | None
+
+
+def axis_of_config(config: dict, cfg: DashboardConfig, base_dir: Path | None) -> AxisSource:
+    from ssgmt_rt.service.settings import DaemonConfig
+
+    name = load_section(DaemonConfig, config.get("daemon"), "daemon").axis
+    factory, role = connection(config, cfg, base_dir)
+    return AxisSource(name, factory, factory, role)
+
+
+def axes_of_fleet(fleet) -> list[AxisSource]:
+    """The fleet file's axes: telemetry and status with the observer pair where one is given,
+    commands with ``key`` (the daemon refuses them to an observer key)."""
+
+    def client(ax, observer: bool) -> Callable[[], DashboardClient]:
+        def make() -> DashboardClient:
+            curve = (ax.observer_curve or ax.curve) if observer else ax.curve
+            return DashboardClient(ax.command_endpoint, ax.telemetry_endpoint, timeout_s=5.0, curve=curve)
+
+        return make
+
+    out = []
+    for ax in fleet.axes.values():
+        role = "observer" if ax.curve is None and ax.observer_curve is not None else None
+        out.append(AxisSource(ax.name, client(ax, True), client(ax, False), role))
+    return out
+
+
 def build(
     config: dict,
     cfg: DashboardConfig,
     base_dir: Path | None = None,
     token: str | None = None,
     status_interval_s: float = 1.0,
-) -> tuple[Dashboard, Feed, Commander]:
-    """Everything but the listening socket (tests use aiohttp's test server on ``.app``)."""
+    axes: list[AxisSource] | None = None,
+) -> tuple[Dashboard, list[Feed], list[Commander]]:
+    """Everything but the listening socket (tests use aiohttp's test server on ``.app``).
+    ``axes``: the daemons to watch (default: the one of ``config``)."""
     warnings = check_access(cfg)
-    factory, role = connection(config, cfg, base_dir)
+    if axes is None:
+        axes = [axis_of_config(config, cfg, base_dir)]
+    seen: set[str] = set()
+    for a in axes:
+        if a.name in seen:
+            raise ConfigError("daemon.axis", f"two daemons name their axis {a.name!r}: give each its own")
+        seen.add(a.name)
     scenarios = scenarios_of(cfg, base_dir)
 
-    def subscribe():
-        client = factory()
-        sub = client.subscribe(["state", "stats", "event", "model"])
-        sub.owner = client  # closed with the subscription
-        return sub
+    def subscriber(factory):
+        def subscribe():
+            client = factory()
+            sub = client.subscribe(["state", "stats", "event", "model"])
+            sub.owner = client  # closed with the subscription
+            return sub
 
-    feed = Feed(subscribe, bucket_s=cfg.bucket_s, history_s=cfg.history_s)
-    commander = Commander(factory)
+        return subscribe
+
+    views = []
+    for a in axes:
+        feed = Feed(subscriber(a.telemetry), bucket_s=cfg.bucket_s, history_s=cfg.history_s, axis=a.name)
+        views.append(AxisView(a.name, feed, Commander(a.commands), a.role))
     dash = Dashboard(
         cfg,
-        feed,
-        commander,
+        views,
         token or secrets.token_urlsafe(24),
         scenarios=scenarios,
-        role=role,
         warnings=warnings,
         status_interval_s=status_interval_s,
     )
-    return dash, feed, commander
+    return dash, [v.feed for v in views], [v.commander for v in views]
 
 
 def url_of(cfg: DashboardConfig, port: int, token: str) -> str:
@@ -114,20 +163,20 @@ def url_of(cfg: DashboardConfig, port: int, token: str) -> str:
     return f"{'https' if cfg.tls else 'http'}://{host}:{port}/?token={token}"
 
 
-def serve(config: dict, cfg: DashboardConfig, base_dir: Path | None = None) -> int:
+def serve(
+    config: dict, cfg: DashboardConfig, base_dir: Path | None = None, axes: list[AxisSource] | None = None
+) -> int:
     logging.basicConfig(
         level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     ctx = ssl_context(cfg, base_dir)
-    dash, feed, commander = build(config, cfg, base_dir)
+    dash, _, _ = build(config, cfg, base_dir, axes=axes)
     for w in dash.warnings:
         log.warning(w)
-    return asyncio.run(_serve(dash, feed, commander, cfg, ctx))
+    return asyncio.run(_serve(dash, cfg, ctx))
 
 
-async def _serve(
-    dash: Dashboard, feed: Feed, commander: Commander, cfg: DashboardConfig, ctx: ssl.SSLContext | None
-) -> int:
+async def _serve(dash: Dashboard, cfg: DashboardConfig, ctx: ssl.SSLContext | None) -> int:
     runner = web.AppRunner(dash.app, access_log=None)  # an access log would record the token
     await runner.setup()
     site = web.TCPSite(runner, cfg.bind, cfg.port, ssl_context=ctx)
@@ -141,12 +190,12 @@ async def _serve(
     port = site._server.sockets[0].getsockname()[1]
     print(f"ssgmt dashboard: {url_of(cfg, port, dash.token)}", flush=True)
     log.info(
-        "serving on %s:%d (%s, commands %s, role %s)",
+        "serving on %s:%d (%s, commands %s; axes %s)",
         cfg.bind,
         port,
         "https" if ctx else "http",
         "allowed" if cfg.allow_commands else "off",
-        dash.role,
+        ", ".join(f"{a.name} (role {a.role})" for a in dash.axes.values()),
     )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()

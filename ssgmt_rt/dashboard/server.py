@@ -4,10 +4,14 @@ Routes (every one needs the session cookie; ``/?token=T`` exchanges the printed 
 
     GET  /                      the page (static/index.html)
     GET  /static/NAME           its scripts and styles (a fixed list, shipped in the package)
-    GET  /ws                    WebSocket: a ``hello`` snapshot, then ``update`` at update_hz
-    GET  /api/recording?t0_s=A&t1_s=B&format=npz|csv   the full-rate ticks of that window
-    POST /api/command/NAME      arm | disarm | stop | reset | setpoint | track (a named scenario);
-                                header X-CSRF-Token, body JSON; motion needs {"confirm": true}
+    GET  /ws?axis=X             WebSocket: a ``hello`` snapshot of axis X (default: the first),
+                                then ``update`` at update_hz; each carries every axis's state
+    GET  /api/recording?t0_s=A&t1_s=B&format=npz|csv&axis=X   the full-rate ticks of that window
+    POST /api/command/NAME?axis=X   arm | disarm | stop | reset | setpoint | track (a named
+                                scenario); header X-CSRF-Token, body JSON; motion needs {"confirm": true}
+
+One dashboard may watch several daemons (axes): each has its own feed, command client and status
+poll; a browser watches one at a time (the page's axis picker) and sees the others' states.
 
 No credentials: 401; a wrong token or CSRF token, a foreign Origin or Host: 403. Every response
 carries a Content-Security-Policy that lets the page load and connect to its own origin only.
@@ -151,33 +155,53 @@ def _status_summary(st: dict) -> dict:
     }
 
 
+@dataclass
+class AxisView:
+    """One daemon the dashboard watches: its telemetry feed, its command client and the role its
+    key has there (None: unknown, the daemon decides)."""
+
+    name: str
+    feed: Feed
+    commander: Commander | None
+    role: str | None = None
+    browsers: set = field(default_factory=set)
+    status_fresh: bool = False
+
+    def summary(self) -> dict:
+        st = self.feed.status or {}
+        return {
+            "state": "unavailable" if st.get("error") else (self.feed.state or st.get("state")),
+            "mode": self.feed.mode or st.get("mode"),
+            "fault": st.get("fault"),
+            "error": st.get("error") or self.feed.reader_error,
+        }
+
+
 class Dashboard:
     def __init__(
         self,
         cfg: DashboardConfig,
-        feed: Feed,
-        commander: Commander | None,
+        axes: list[AxisView],
         token: str,
         *,
         scenarios: dict[str, Path] | None = None,
-        role: str | None = None,
         warnings: list[str] | None = None,
         status_interval_s: float = 1.0,
     ):
+        if not axes:
+            raise ValueError("a dashboard needs at least one axis")
         self.cfg = cfg
-        self.feed = feed
-        self.commander = commander
+        self.axes = {a.name: a for a in axes}
+        if len(self.axes) != len(axes):
+            raise ValueError("two axes of the same name")
         self.token = token
         self.scenarios = dict(scenarios or {})
-        self.role = role
         self.warnings = list(warnings or [])
         self.status_interval_s = status_interval_s
         self.sessions: collections.OrderedDict[str, Session] = collections.OrderedDict()
-        self.browsers: set[BrowserQueue] = set()
         self.sockets: set[web.WebSocketResponse] = set()
         self.actions = 0
         self._tasks: list[asyncio.Task] = []
-        self._status_fresh = False
         self.app = web.Application(client_max_size=64 * 1024)
         self.app.on_response_prepare.append(self._headers)
         self.app.router.add_get("/", self.index)
@@ -189,13 +213,35 @@ class Dashboard:
         self.app.on_cleanup.append(self._cleanup)
 
     @property
-    def controls(self) -> bool:
-        return self.cfg.allow_commands and self.role != "observer"
+    def first(self) -> AxisView:
+        return next(iter(self.axes.values()))
+
+    @property
+    def feed(self) -> Feed:
+        """The first axis's feed (a dashboard of one daemon: its only one)."""
+        return self.first.feed
+
+    @property
+    def browsers(self) -> set:
+        return {q for a in self.axes.values() for q in a.browsers}
+
+    def controls(self, axis: AxisView) -> bool:
+        return self.cfg.allow_commands and axis.commander is not None and axis.role != "observer"
+
+    def axis_of(self, request: web.Request) -> AxisView:
+        name = request.query.get("axis")
+        if name is None:
+            return self.first
+        if name not in self.axes:
+            raise _error(404, "not_found", f"axis: {name[:40]!r} is not one of {', '.join(self.axes)}")
+        return self.axes[name]
 
     # -- lifecycle -------------------------------------------------------------------------------------
     async def _start(self, app) -> None:
-        self.feed.start()
-        self._tasks = [asyncio.create_task(self._broadcast()), asyncio.create_task(self._poll_status())]
+        for a in self.axes.values():
+            a.feed.start()
+        self._tasks = [asyncio.create_task(self._broadcast())]
+        self._tasks += [asyncio.create_task(self._poll_status(a)) for a in self.axes.values()]
 
     async def _cleanup(self, app) -> None:
         for t in self._tasks:
@@ -203,9 +249,14 @@ class Dashboard:
         await asyncio.gather(*self._tasks, return_exceptions=True)
         for ws in list(self.sockets):
             await ws.close()
-        await asyncio.get_running_loop().run_in_executor(None, self.feed.stop)
-        if self.commander is not None:
-            self.commander.close()
+        loop = asyncio.get_running_loop()
+        for a in self.axes.values():
+            await loop.run_in_executor(None, a.feed.stop)
+            if a.commander is not None:
+                a.commander.close()
+
+    def axes_summary(self) -> dict:
+        return {name: a.summary() for name, a in self.axes.items()}
 
     async def _broadcast(self) -> None:
         loop = asyncio.get_running_loop()
@@ -216,26 +267,39 @@ class Dashboard:
             await asyncio.sleep(max(0.0, due - loop.time()))
             if loop.time() - due > period:
                 due = loop.time()  # fell behind: skip, never burst
-            upd = self.feed.take_update()
-            if self._status_fresh:
-                upd["status"] = self.feed.status
-                self._status_fresh = False
-            text = dumps(upd)
-            for q in list(self.browsers):
-                q.put(text)
+            summary = self.axes_summary() if len(self.axes) > 1 else None
+            for a in self.axes.values():
+                upd = a.feed.take_update()
+                upd["axis"] = a.name
+                if a.status_fresh:
+                    upd["status"] = a.feed.status
+                    a.status_fresh = False
+                if summary is not None:
+                    upd["axes"] = summary
+                if not a.browsers:
+                    continue
+                upd["t_wall_sent"] = time.time()
+                text = dumps(upd)
+                for q in list(a.browsers):
+                    q.put(text)
 
-    async def _poll_status(self) -> None:
-        if self.commander is None:
+    async def _poll_status(self, axis: AxisView) -> None:
+        if axis.commander is None:
             return
         while True:
             try:
-                _, st = await self.commander.call("status")
-                self.feed.status = _status_summary(st)
+                _, st = await axis.commander.call("status")
+                axis.feed.status = _status_summary(st)
+                named = st.get("axis")
+                if named is not None and named != axis.name:  # a miswired config or fleet file
+                    axis.feed.status = {
+                        "error": f"this daemon names its axis {named!r} (daemon.axis), not {axis.name!r}"
+                    }
             except (DaemonUnavailable, DaemonError) as exc:
-                self.feed.status = {"error": str(exc)}
+                axis.feed.status = {"error": str(exc)}
             except Exception as exc:  # e.g. a key the daemon refuses: shown, not fatal
-                self.feed.status = {"error": f"{type(exc).__name__}: {exc}"}
-            self._status_fresh = True
+                axis.feed.status = {"error": f"{type(exc).__name__}: {exc}"}
+            axis.status_fresh = True
             await asyncio.sleep(self.status_interval_s)
 
     # -- access ----------------------------------------------------------------------------------------
@@ -319,6 +383,7 @@ class Dashboard:
     async def websocket(self, request: web.Request) -> web.StreamResponse:
         s = self._require(request)
         self._check_origin(request)
+        axis = self.axis_of(request)
         if len(self.browsers) >= self.cfg.max_browsers:
             raise _error(
                 503,
@@ -328,11 +393,13 @@ class Dashboard:
         ws = web.WebSocketResponse(heartbeat=30.0, max_msg_size=4096)
         await ws.prepare(request)
         q = BrowserQueue(self.cfg.queue_updates)
-        hello = self.feed.snapshot()
+        hello = axis.feed.snapshot()
         hello.update(
-            controls=self.controls,
+            axis=axis.name,
+            axes=self.axes_summary(),
+            controls=self.controls(axis),
             csrf=s.csrf,
-            role=self.role,
+            role=axis.role,
             scenarios=sorted(self.scenarios),
             warnings=self.warnings,
             update_hz=self.cfg.update_hz,
@@ -340,7 +407,7 @@ class Dashboard:
             motion=list(MOTION),
         )
         await ws.send_str(dumps(hello))
-        self.browsers.add(q)
+        axis.browsers.add(q)
         self.sockets.add(ws)
         sender = asyncio.create_task(self._send(ws, q))
         try:
@@ -348,7 +415,7 @@ class Dashboard:
                 if msg.type == WSMsgType.ERROR:
                     break  # the page sends nothing the server acts on
         finally:
-            self.browsers.discard(q)
+            axis.browsers.discard(q)
             self.sockets.discard(ws)
             sender.cancel()
             await asyncio.gather(sender, return_exceptions=True)
@@ -365,6 +432,7 @@ class Dashboard:
 
     async def recording(self, request: web.Request) -> web.StreamResponse:
         self._require(request)
+        feed = self.axis_of(request).feed
         q = request.query
         args = {}
         for key in ("t0_s", "t1_s"):
@@ -383,9 +451,9 @@ class Dashboard:
         fmt = q.get("format", "npz")
         if fmt not in ("npz", "csv"):
             raise _error(400, "bad_argument", f"format: must be one of 'npz', 'csv', got {fmt!r}")
-        data, enums = self.feed.window(args["t0_s"], args["t1_s"])
+        data, enums = feed.window(args["t0_s"], args["t1_s"])
         if not data or not len(data.get("t_s", ())):
-            kept = self.feed.kept_range()
+            kept = feed.kept_range()
             where = f"kept: {kept[0]:.3f} .. {kept[1]:.3f} s" if kept else "nothing kept yet"
             raise _error(
                 404,
@@ -395,7 +463,7 @@ class Dashboard:
             )
         from ssgmt_rt.service.recording import save_recording
 
-        name = f"ssgmt-dashboard-{args['t0_s']:.3f}-{args['t1_s']:.3f}.{fmt}"
+        name = f"ssgmt-dashboard-{self.axis_of(request).name}-{args['t0_s']:.3f}-{args['t1_s']:.3f}.{fmt}"
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / name
             save_recording(path, data, enums)
@@ -414,7 +482,8 @@ class Dashboard:
         if not hmac.compare_digest(sent.encode(), s.csrf.encode()):
             raise _error(403, "forbidden", f"missing or wrong {CSRF_HEADER} header")
         name = request.match_info["name"]
-        if not self.cfg.allow_commands or self.commander is None:
+        axis = self.axis_of(request)
+        if not self.cfg.allow_commands or axis.commander is None:
             raise _error(403, "forbidden", "commands are off (dashboard.allow_commands: false)")
         if name not in ACTIONS:
             raise _error(404, "unknown_command", f"{name}: not a dashboard action ({', '.join(ACTIONS)})")
@@ -452,9 +521,10 @@ class Dashboard:
             args = {"trajectory": dict(sc.trajectory), "label": f"scenario {scen} (dashboard)"}
             label = f"track scenario {scen}"
         who = f"browser {s.remote} (session {s.sid[:8]})"
+        label = f"axis {axis.name}: {label}"
         self.actions += 1
         try:
-            rid, result = await self.commander.call(name, **args)
+            rid, result = await axis.commander.call(name, **args)
         except DaemonError as exc:
             log.warning("%s by %s: refused: %s: %s", label, who, exc.code, exc.message)
             return web.json_response(

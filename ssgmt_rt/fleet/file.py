@@ -13,6 +13,7 @@
     timeout_s: 3
     interlock: {action: stop}
     opcua: {...}                           # ssgmt opcua (ssgmt_rt.opcua.settings)
+    dashboard: {...}                       # ssgmt dashboard --fleet (ssgmt_rt.dashboard.settings)
 
 Relative paths are from the fleet file's folder. Every error is a ConfigError naming the key
 (``axes.z.command_endpoint: ...``).
@@ -29,7 +30,7 @@ from ssgmt_rt.config import ConfigError, bounds, default_config_path, load_secti
 
 AXIS_RE = re.compile(r"[a-z][a-z0-9_-]{0,15}")  # as daemon.axis
 MAX_AXES = 64
-SECTIONS = ("axes", "timeout_s", "interlock", "opcua")
+SECTIONS = ("axes", "timeout_s", "interlock", "opcua", "dashboard")
 
 
 def default_fleet_path() -> Path:

@@ -506,3 +506,77 @@ def test_the_systemd_unit_runs_after_the_daemon_niced_and_off_the_loops_cpu(tmp_
         copy.write_text(unit.read_text().replace("/opt/ssgmt-rt/bin/ssgmt", exe))
         r = subprocess.run(["systemd-analyze", "verify", str(copy)], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
+
+
+@pytest.fixture(scope="module")
+def two_axes(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("dash-axes")
+    ds = {}
+    try:
+        for name in ("x", "z"):
+            cfg = sim_config(tmp / name)
+            cfg["loop"]["max_consecutive_misses"] = 20000  # two loops on a shared 2-core machine
+            cfg["daemon"]["axis"] = name
+            ds[name] = Running(tmp / name, config=cfg)
+        fleet = tmp / "fleet.yaml"
+        fleet.write_text(
+            json.dumps({"axes": {n: {"config": str(d.cfg_path)} for n, d in ds.items()}, "dashboard": {}})
+        )
+        yield ds, fleet
+    finally:
+        for d in ds.values():
+            d.stop()
+
+
+def test_one_page_several_axes_picked_by_name_each_commanded_alone(two_axes, tmp_path):
+    from ssgmt_rt.dashboard.run import axes_of_fleet
+    from ssgmt_rt.fleet.file import load_fleet
+
+    ds, fleet_path = two_axes
+    fleet = load_fleet(fleet_path)
+    cfg = load_settings({"dashboard": {"allow_commands": True}})
+    dash, feeds, _ = build({}, cfg, token=TOKEN, status_interval_s=0.2, axes=axes_of_fleet(fleet))
+    assert [f.axis for f in feeds] == ["x", "z"]
+
+    async def check(client, origin):
+        await login(client)
+        ws_x, hx = await hello(client, origin)  # no axis named: the first
+        assert hx["axis"] == "x" and set(hx["axes"]) == {"x", "z"} and hx["controls"] is True
+        ws_z = await client.ws_connect("/ws?axis=z", origin=origin)
+        hz = await until(ws_z, lambda m: m["type"] == "hello")
+        assert hz["axis"] == "z"
+        with pytest.raises(WSServerHandshakeError) as exc:
+            await client.ws_connect("/ws?axis=y", origin=origin)
+        assert exc.value.status == 404
+        # each socket carries its own axis's frames, and both see every axis's state
+        m = await until(ws_z, lambda m: m["type"] == "update" and m.get("buckets"))
+        assert m["axis"] == "z" and set(m["axes"]) == {"x", "z"}
+        r = await client.post(
+            "/api/command/arm?axis=z",
+            json={"confirm": True},
+            headers={"Origin": origin, CSRF_HEADER: hx["csrf"]},
+        )
+        assert r.status == 200, await r.text()
+        m = await until(ws_x, lambda m: m["type"] == "update" and m["axes"]["z"]["state"] == "armed")
+        assert m["axis"] == "x" and m["state"] == "idle" and m["axes"]["x"]["state"] == "idle"
+        r = await client.get("/api/recording?t0_s=0&t1_s=1&axis=nope")
+        assert r.status == 404 and "axis" in (await r.json())["error"]["message"]
+        r = await client.post(
+            "/api/command/disarm?axis=z", json={}, headers={"Origin": origin, CSRF_HEADER: hx["csrf"]}
+        )
+        assert r.status == 200
+        await ws_x.close()
+        await ws_z.close()
+
+    run(dash, check)
+    assert ds["x"].client.status()["state"] == "idle"  # only z was armed
+    assert "command arm (id 'dashboard:" in ds["z"].log() and "command arm" not in ds["x"].log()
+
+
+def test_two_daemons_of_one_axis_name_and_fleet_with_config_are_refused(two_axes, tmp_path):
+    ds, fleet_path = two_axes
+    args = ["dashboard", "--config", str(ds["x"].cfg_path), "--config", str(ds["x"].cfg_path)]
+    r = run_cli(*args, check=False)
+    assert r.returncode == 2 and "two daemons name their axis 'x'" in r.stderr, r.stderr
+    r = run_cli("dashboard", "--fleet", str(fleet_path), "--config", str(ds["x"].cfg_path), check=False)
+    assert r.returncode == 2 and "--fleet and --config" in r.stderr and "\n" not in r.stderr.strip()

@@ -15,7 +15,7 @@
     t: [], min: {}, max: {}, bucket_s: 0.01, history_s: 60, window_s: 10, paused: false,
     zoomed: false, csrf: null, plots: [], hist: null, weights: null, state: null, fault: null,
     status: null, latency: [], updates: 0, ws: null, motion: [], drawPending: false, lastDraw: 0,
-    drawMs: 0, draws: 0,
+    drawMs: 0, draws: 0, axis: null, axes: {}, serverAge: [],
   };
 
   // -- plots --------------------------------------------------------------------------------------
@@ -239,6 +239,48 @@
     }
   }
 
+  // every axis's state (one button each: a click watches it); the picker lists the same
+  function showAxes(axes) {
+    if (!axes) return;
+    S.axes = axes;
+    const names = Object.keys(axes);
+    const sel = $("axis");
+    if (sel.options.length !== names.length) {
+      sel.textContent = "";
+      for (const n of names) {
+        const o = document.createElement("option"); o.value = n; o.textContent = n; sel.appendChild(o);
+      }
+    }
+    sel.value = S.axis;
+    const nav = $("axes");
+    nav.hidden = names.length < 2;
+    // buttons kept and updated in place: one replaced under the pointer would lose its click
+    const have = [...nav.querySelectorAll("button")].map((b) => b.dataset.axis);
+    if (have.join("\u0000") !== names.join("\u0000")) {
+      for (const b of nav.querySelectorAll("button")) b.remove();
+      for (const n of names) {
+        const b = document.createElement("button");
+        b.type = "button"; b.dataset.axis = n;
+        b.addEventListener("click", () => pickAxis(n));
+        nav.appendChild(b);
+      }
+    }
+    for (const b of nav.querySelectorAll("button")) {
+      const n = b.dataset.axis, a = axes[n] || {}, st = a.state || "unknown";
+      b.className = "state-" + st + (n === S.axis ? " current" : "");
+      b.textContent = `${n}: ${st}` + (st === "fault" && a.fault ? ` (${a.fault})` : "");
+      b.title = a.error || a.fault || "";
+    }
+  }
+
+  function pickAxis(name) {
+    if (name === S.axis) return;
+    S.axis = name;
+    S.latency = []; S.serverAge = []; S.fault = null; S.status = null; S.state = null; S.mode = null;
+    if (S.ws) { S.ws.onclose = null; S.ws.close(); }
+    connect();
+  }
+
   function showView() {
     $("view").textContent = S.zoomed ? "zoomed (press live)" : S.paused ? "paused" : "live";
     $("pause").textContent = S.paused ? "resume" : "pause";
@@ -253,6 +295,7 @@
 
   // -- messages --------------------------------------------------------------------------------------
   function onHello(m) {
+    S.axis = m.axis; showAxes(m.axes); document.title = `ssgmt dashboard: axis ${m.axis}`;
     S.bucket_s = m.bucket_s; S.history_s = m.history_s; S.csrf = m.csrf; S.motion = m.motion || [];
     reset(m.traces);
     append(m.buckets);
@@ -276,11 +319,16 @@
   }
 
   function onUpdate(m) {
+    if (m.axis !== S.axis) return;  // a late update of the axis watched before
     S.updates++;
+    if (m.axes) showAxes(m.axes);
     append(m.buckets);
     // tick → page: the age of the oldest tick this update carries
-    if (m.buckets && m.t_wall_first) S.latency.push(Date.now() / 1000 - m.t_wall_first);
-    if (S.latency.length > 5000) S.latency.splice(0, 1000);
+    if (m.buckets && m.t_wall_first) {
+      S.latency.push(Date.now() / 1000 - m.t_wall_first);
+      S.serverAge.push(m.t_wall_sent - m.t_wall_first);  // the part spent before leaving the server
+    }
+    if (S.latency.length > 5000) { S.latency.splice(0, 1000); S.serverAge.splice(0, 1000); }
     if (m.state) S.state = m.state;
     if (m.mode) S.mode = m.mode;
     if (m.status) S.status = m.status;
@@ -295,7 +343,8 @@
   }
 
   function connect() {
-    const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws");
+    const q = S.axis ? "?axis=" + encodeURIComponent(S.axis) : "";
+    const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws" + q);
     S.ws = ws;
     ws.onopen = () => showConn("connected");
     ws.onmessage = (ev) => {
@@ -304,7 +353,7 @@
       else if (m.type === "update") onUpdate(m);
       else if (m.type === "queue") $("queue-dropped").textContent = String(m.dropped);
     };
-    ws.onclose = () => { showConn("disconnected: reconnecting…"); setTimeout(connect, 1000); };
+    ws.onclose = () => { showConn("disconnected: reconnecting…"); setTimeout(() => { if (S.ws === ws) connect(); }, 1000); };
   }
 
   // -- actions ---------------------------------------------------------------------------------------
@@ -315,12 +364,12 @@
     if (S.motion.includes(action)) {
       const what = action === "setpoint" ? `setpoint ${body.um} µm` : action === "track" ?
         `track scenario ${body.scenario}` : action;
-      if (!window.confirm(`${what}: this moves the tool. Go?`)) return;
+      if (!window.confirm(`axis ${S.axis}: ${what}: this moves the tool. Go?`)) return;
       body.confirm = true;
     }
     const out = $("action-result");
     try {
-      const r = await fetch("/api/command/" + action, {
+      const r = await fetch("/api/command/" + action + "?axis=" + encodeURIComponent(S.axis), {
         method: "POST", credentials: "same-origin",
         headers: { "Content-Type": "application/json", "X-CSRF-Token": S.csrf },
         body: JSON.stringify(body),
@@ -339,7 +388,8 @@
     const t0 = u.scales.x.min, t1 = u.scales.x.max;
     if (t0 == null || t1 == null) return;
     const a = document.createElement("a");
-    a.href = `/api/recording?t0_s=${t0}&t1_s=${t1}&format=${$("format").value}`;
+    a.href = `/api/recording?t0_s=${t0}&t1_s=${t1}&format=${$("format").value}` +
+      `&axis=${encodeURIComponent(S.axis)}`;
     a.download = "";
     document.body.appendChild(a); a.click(); a.remove();
   }
@@ -359,9 +409,11 @@
       for (const p of S.plots) p.u.setSize({ width: width(p.el), height: p.u.height });
     });
     window.ssgmtDashboard = {
-      latency: () => S.latency.slice(), updates: () => S.updates, points: () => S.t.length,
+      latency: () => S.latency.slice(), serverAge: () => S.serverAge.slice(), updates: () => S.updates, points: () => S.t.length,
       state: () => S.state, drawMs: () => S.drawMs, draws: () => S.draws,
+      axis: () => S.axis, axes: () => S.axes, pick: pickAxis,
     };
+    $("axis").addEventListener("change", (e) => pickAxis(e.target.value));
     showView();
     connect();
   }
