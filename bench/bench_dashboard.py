@@ -2,7 +2,7 @@
 and the daemon side by side without and with it, in one run on this machine.
 
     python bench/bench_dashboard.py [--duration 20] [--browsers 3] [--rate 1000] [--json]
-                                    [--viewers chromium|websocket]
+                                    [--viewers chromium|websocket] [--screenshot FILE]
 
 What it runs: ``ssgmt run`` (simulated rig, composite controller, cached calibration) tracking the
 3 Hz / 20 um sine. Phase A: ``--duration`` seconds with only this script's subscriber. Phase B:
@@ -14,11 +14,17 @@ browsers are instead processes that hold the page's WebSocket and time each upda
 does, without drawing (what the daemon's machine carries when the viewers are elsewhere).
 
 Printed: tick → browser latency p50/p99/max over all browsers (the page's receive time minus the
-capture time of the newest tick an update carries: decimation, the 25 Hz update period, the
-network and the page's own event loop); the dashboard process's CPU (% of one core, user + system
+capture time of the oldest tick an update carries: decimation, the update period, the network and
+the page's own event loop), and its part inside the dashboard (from that tick's capture to the
+update leaving the server); the dashboard process's CPU (% of one core, user + system
 over phase B); per phase the daemon's deadline misses, ticks it dropped, ticks and sequence gaps
 this script's subscriber saw, per-tick lateness p50/p99/max, and whether a fault latched.
-This machine is shared and has 2 cores: figures are noisy.
+This machine is shared and has 2 cores: figures are noisy. The stand-in viewers run at nice 19
+(they belong on other machines), the dashboard at nice 10 as its systemd unit runs it.
+
+``--screenshot FILE`` (with chromium viewers) saves the first browser's page at the end of phase B:
+the README's docs/img/dashboard.png is ``python bench/bench_dashboard.py --browsers 1 --duration 5
+--screenshot docs/img/dashboard.png``.
 """
 
 from __future__ import annotations
@@ -89,7 +95,7 @@ def ws_viewer_main(url: str, duration_s: float) -> int:
 
     base = url.split("/?", 1)[0]
 
-    async def run() -> list[float]:
+    async def run() -> list[list[float]]:
         async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as s:
             await s.get(url)
             ages = []
@@ -99,7 +105,8 @@ def ws_viewer_main(url: str, duration_s: float) -> int:
                     msg = await ws.receive(timeout=5)
                     m = json.loads(msg.data)
                     if m.get("type") == "update" and m.get("t_wall_first"):
-                        ages.append(time.time() - m["t_wall_first"])
+                        now = time.time()
+                        ages.append([now - m["t_wall_first"], m["t_wall_sent"] - m["t_wall_first"]])
             return ages
 
     print(json.dumps(asyncio.run(run())))
@@ -139,6 +146,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--viewers", choices=("chromium", "websocket"), default="chromium")
+    ap.add_argument("--screenshot", type=Path, default=None, help="save the first browser's page (PNG)")
     ap.add_argument("--ws-viewer", default=None, help=argparse.SUPPRESS)  # internal: child mode
     args = ap.parse_args(argv)
     if args.ws_viewer:
@@ -187,30 +195,44 @@ def main(argv=None) -> int:
                     stdout=subprocess.PIPE,
                     text=True,
                     env=env,
+                    preexec_fn=lambda: os.nice(19),  # viewers belong elsewhere, as the browsers
                 )
                 for _ in range(args.browsers)
             ]
         c0, t0 = cpu_s(dash.proc.pid), time.monotonic()
         result["with"] = phase(client, args.duration)
         cpu = (cpu_s(dash.proc.pid) - c0) / (time.monotonic() - t0)
-        lat, draw = [], []
+        lat, inside, draw = [], [], []
         for d in drivers:
             got = d.execute_script(
                 "return [window.ssgmtDashboard.latency().slice(window.__skip || 0),"
+                " window.ssgmtDashboard.serverAge().slice(window.__skip || 0),"
                 " window.ssgmtDashboard.drawMs(), window.ssgmtDashboard.updates()]"
             )
             lat += got[0]
-            draw.append(round(got[1], 1))
+            inside += got[1]
+            draw.append(round(got[2], 1))
+        if args.screenshot and drivers:
+            drivers[0].save_screenshot(str(args.screenshot))
         for v in viewers:
-            lat += json.loads(v.communicate(timeout=args.duration + 30)[0])
-        lat_ms = np.asarray(lat) * 1e3
+            for total, server in json.loads(v.communicate(timeout=args.duration + 30)[0]):
+                lat.append(total)
+                inside.append(server)
+        lat_ms, in_ms = np.asarray(lat) * 1e3, np.asarray(inside) * 1e3
+
+        def pct(a, q):
+            return round(float(np.percentile(a, q)), 1) if len(a) else None
+
         result["dashboard"] = {
             "cpu_percent_of_one_core": round(100 * cpu, 1),
-            "latency_ms_p50": round(float(np.percentile(lat_ms, 50)), 1) if lat else None,
-            "latency_ms_p99": round(float(np.percentile(lat_ms, 99)), 1) if lat else None,
+            "latency_ms_p50": pct(lat_ms, 50),
+            "latency_ms_p99": pct(lat_ms, 99),
             "latency_ms_max": round(float(lat_ms.max()), 1) if lat else None,
+            "inside_dashboard_ms_p50": pct(in_ms, 50),
+            "inside_dashboard_ms_p99": pct(in_ms, 99),
             "updates_measured": len(lat),
             "page_draw_ms": draw,
+            "load_average": os.getloadavg(),
         }
         client.stop()
         time.sleep(0.5)
@@ -236,8 +258,12 @@ def main(argv=None) -> int:
         f"max {d['latency_ms_max']} ms  ({d['updates_measured']} updates)"
     )
     print(
+        f"  of which in the dashboard p50 {d['inside_dashboard_ms_p50']} ms  p99 {d['inside_dashboard_ms_p99']} ms"
+    )
+    print(
         f"  dashboard CPU            {d['cpu_percent_of_one_core']} % of one core; page draw {d['page_draw_ms']} ms"
     )
+    print(f"  load average             {' '.join(f'{x:.1f}' for x in d['load_average'])}")
     print(f"  {'daemon':24s} {'without':>12s} {'with':>12s}")
     for k in (
         "ticks",
