@@ -12,8 +12,9 @@ run and keeps the black box (docs/ARCHIVE.md says why it is not in the daemon).
   event the window ``blackbox_pre_s`` before to ``blackbox_post_s`` after the latch is written
   with the cause and the event log.
 - **A failing archive** (read-only, full): the recorder goes on receiving (the ring stays), logs a
-  warning, shows it in its status file (``warning``, ``recording: false``) and tries again at the
-  next run.
+  warning, shows it in its status file (``warning``, ``recording: false``), reports it to the
+  daemon (the ``report`` command: a ``warning`` event in the telemetry's event log, where
+  ``ssgmt telemetry`` and the dashboard show it) and tries again at the next run.
 """
 
 from __future__ import annotations
@@ -134,6 +135,9 @@ class Recorder:
         self.max_lag_s = 0.0
         self.warning: str | None = None
         self.warnings: list[str] = []
+        self.outbox: collections.deque = collections.deque(maxlen=20)  # for the daemon's event log
+        self.reported = 0
+        self.report_refused: str | None = None
         self.last_files: collections.deque = collections.deque(maxlen=20)
         self._next_status = 0.0
         self._next_retention = 0.0
@@ -281,6 +285,8 @@ class Recorder:
         kind = msg.get("kind")
         tick = self._tick_of(msg.get("t_s"))
         if kind == "command":
+            if msg.get("cmd") == "report":  # this recorder's own warnings: not who started a run
+                return
             self.last_command = {"cmd": msg.get("cmd"), "by": msg.get("by"), "t_wall": msg.get("t_wall")}
             return
         if tick is None:
@@ -385,6 +391,7 @@ class Recorder:
         self.run = ActiveRun(w, rid, kind, label, tick, started_by)
         if self.warning and self.warning.startswith("archive: recording stopped"):
             log.warning("archive: recording again into %s", self.folder)
+            self.outbox.append(f"archive: recording again into {self.folder}")
             self.warning = None
         # the rows of the run that arrived before its event
         if self.ring is not None and self.ring.count:
@@ -584,6 +591,7 @@ class Recorder:
     def _warn(self, message: str) -> None:
         if message != self.warning:
             log.warning("%s", message)
+            self.outbox.append(message)
         self.warning = message
         self.warnings.append(f"{wall_iso(self.wall())} {message}")
         del self.warnings[:-20]
@@ -601,8 +609,33 @@ class Recorder:
             f"archive: recording stopped: {exc} (the recorder goes on; it tries again at the next run)"
         )
 
+    def send_reports(self) -> None:
+        """The warnings not yet told to the daemon, as ``report`` commands (a daemon that does not
+        answer: kept for later; one that refuses, e.g. an observer key: logged once, dropped)."""
+        from ssgmt_rt.service.client import DaemonError, DaemonUnavailable
+
+        while self.outbox and self.client is not None:
+            message = self.outbox[0]
+            text = message.split(": ", 1)[1] if message.startswith("archive: ") else message
+            try:
+                self.client.call("report", source="archive", message=text, timeout_s=1.0)
+            except DaemonUnavailable:
+                return
+            except DaemonError as exc:
+                if self.report_refused is None:
+                    log.warning("the daemon refuses the recorder's reports: %s: %s", exc.code, exc.message)
+                self.report_refused = f"{exc.code}: {exc.message}"
+            except Exception as exc:  # telling the daemon must never stop the recording
+                log.warning("cannot report to the daemon: %s: %s", type(exc).__name__, exc)
+                self.report_refused = f"{type(exc).__name__}: {exc}"
+            else:
+                self.reported += 1
+            self.outbox.popleft()
+
     def tick_housekeeping(self) -> None:
         now = self.clock()
+        if self.outbox:
+            self.send_reports()
         for run in list(self.closing):
             if now >= run.end_deadline:
                 self._finish_run(run)  # the end rows never came (a gap): close anyway
@@ -644,6 +677,8 @@ class Recorder:
             "recording": self.warning is None or not self.warning.startswith("archive: recording stopped"),
             "warning": self.warning,
             "warnings": list(self.warnings),
+            "reported": self.reported,
+            "report_refused": self.report_refused,
             "run": None
             if run is None
             else {

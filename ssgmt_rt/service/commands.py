@@ -7,7 +7,9 @@ thread; what changes the loop goes through ``Daemon._submit`` (applied at the st
 
 from __future__ import annotations
 
+import logging
 import os
+import re
 import time
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
@@ -24,6 +26,7 @@ if TYPE_CHECKING:  # the daemon imports this module
     from ssgmt_rt.service.daemon import Daemon
 
 Handler = Callable[..., Any]  # handler(daemon, **args) -> the reply's result
+log = logging.getLogger("ssgmt_rt.service.daemon")
 
 #: the commands still answered while the daemon shuts down
 WHILE_STOPPING = frozenset({"ping", "status", "get_params", "shutdown"})
@@ -140,6 +143,29 @@ def shutdown(d: Daemon) -> dict:
     return {"state": "stopping"}
 
 
+REPORT_SOURCE = re.compile(r"[a-z][a-z0-9_-]{0,31}")
+REPORTS_PER_MINUTE = 10
+
+
+def report(d: Daemon, *, source: str, message: str) -> dict:
+    """A companion process's warning (the recorder's "recording stopped") into the event log, so
+    that the operator sees it where the daemon's own warnings are; bounded in length and rate."""
+    if not REPORT_SOURCE.fullmatch(source):
+        raise ProtocolError(
+            "bad_argument", f"report: source must match {REPORT_SOURCE.pattern}, got {source[:40]!r}"
+        )
+    now = time.monotonic()
+    sent = [t for t in getattr(d, "_reports", []) if now - t < 60.0]
+    if len(sent) >= REPORTS_PER_MINUTE:
+        d._reports_dropped = getattr(d, "_reports_dropped", 0) + 1
+        return {"posted": False, "dropped": d._reports_dropped}
+    d._reports = [*sent, now]
+    text = " ".join(message.split())[:300]
+    log.warning("%s reports: %s", source, text)
+    d.publisher.post_event("warning", {"message": f"{source}: {text}", "source": source})
+    return {"posted": True}
+
+
 def debug_stall(d: Daemon, *, seconds: float) -> Any:
     """Test-only (daemon.allow_debug): the loop's thread sleeps ``seconds``."""
     if not d.dcfg.allow_debug:
@@ -196,6 +222,7 @@ COMMAND_HANDLERS: dict[str, Handler] = {
     "save_models": save_models,
     "load_models": load_models,
     "shutdown": shutdown,
+    "report": report,
     "debug_stall": debug_stall,
     "debug_fault": debug_fault,
 }

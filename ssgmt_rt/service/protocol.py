@@ -120,6 +120,7 @@ COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
     "save_models": {"path": (STR, False)},  # default: the daemon's saved-models file
     "load_models": {"path": (STR, True)},
     "shutdown": {},
+    "report": {"source": (STR, True), "message": (STR, True)},  # a companion process's warning
     # test-only (refused unless the daemon's config says daemon.allow_debug: true)
     "debug_stall": {"seconds": (NUM, True)},
     "debug_fault": {"fault": (MAP, True)},  # a drivers.injection entry, played from the next tick
@@ -315,6 +316,15 @@ COMMAND_DOCS: dict[str, dict[str, Any]] = {
         "args": {"path": Arg("a saved-models file on the daemon's machine")},
     },
     "shutdown": {"result": "`{state: stopping}`, then as SIGTERM"},
+    "report": {
+        "result": "`{posted}`: a `warning` event `{message, source}` in the telemetry's event log "
+        "(how `ssgmt recorder` tells the operator that recording stopped); at most 10 a minute, "
+        "the others answered `posted: false` and counted",
+        "args": {
+            "source": Arg("who reports: a short name (`archive`)", limit="a-z 0-9 _ -, at most 32"),
+            "message": Arg("one line", limit="cut to 300 characters"),
+        },
+    },
     "debug_stall": {
         "result": "blocks the loop's thread (for the watchdog test)",
         "test_only": True,

@@ -389,6 +389,7 @@ def test_a_read_only_or_full_archive_stops_recording_with_a_warning_and_nothing_
     daemon, tmp_path, request, case, options, needle
 ):
     d = daemon
+    events = d.client.subscribe(["event"])  # the operator's view: the daemon's event log
     with tmpfs(tmp_path / case, options) as folder:
         rec = Recorder(d, folder)
         try:
@@ -400,6 +401,16 @@ def test_a_read_only_or_full_archive_stops_recording_with_a_warning_and_nothing_
                 f"the recorder to report the {case} archive",
             )
             assert needle in st["warning"] and "recording stopped" in st["warning"], st["warning"]
+            seen: list[dict] = []
+
+            def warned():
+                while (m := events.next(0.05)) is not None:
+                    seen.append(m)
+                return [m for m in seen if m.get("kind") == "warning" and m.get("source") == "archive"]
+
+            (ev,) = wait_for(warned, 10, "the daemon's warning event")[:1]
+            assert ev["message"].startswith("archive: recording stopped") and needle in ev["message"]
+            assert ev["axis"] == d.client.status()["axis"]
             time.sleep(1.2)
             frames = rec.status()["frames"]
             assert rec.proc.poll() is None and frames > 0  # it goes on receiving
@@ -408,8 +419,10 @@ def test_a_read_only_or_full_archive_stops_recording_with_a_warning_and_nothing_
             park(d)
         finally:
             code = rec.stop()
+            events.close()
         assert code == 0, rec.text()
         assert "Traceback" not in rec.text() and needle in rec.text()
+        assert "archive reports: recording stopped" in d.log()
         if case == "full":  # what fitted is readable, up to the last flush
             (path,) = folder.glob("*-track.h5")
             with h5py.File(path, "r") as f:
@@ -419,7 +432,8 @@ def test_a_read_only_or_full_archive_stops_recording_with_a_warning_and_nothing_
         SECTION,
         f"{case} archive directory",
         nodeid(request),
-        f"recording stopped with a warning ({needle}); the recorder and the loop go on",
+        f"recording stopped with a warning ({needle}) in the recorder's status and as a `warning` "
+        f"event in the daemon's event log; the recorder and the loop go on",
     )
 
 

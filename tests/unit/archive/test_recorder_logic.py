@@ -30,8 +30,15 @@ STATUS = {
 
 class FakeClient:
     telemetry_endpoint = "inproc://fake"
+    reports: list = []  # the report commands sent (class-wide: the recorder makes the client)
+    report_error: Exception | None = None
 
     def call(self, cmd, timeout_s=None, **kw):
+        if cmd == "report":
+            if FakeClient.report_error is not None:
+                raise FakeClient.report_error
+            FakeClient.reports.append(kw)
+            return {"posted": True}
         return {"status": STATUS, "get_params": {"controller": {"kp": 1.0}}}[cmd]
 
     def subscribe(self, *a, **k):
@@ -187,3 +194,41 @@ def test_an_archive_that_cannot_be_made_is_a_warning_at_start(tmp_path):
     feed.frames(2000)
     assert rec.status()["ticks"] == 2000 and rec.runs_written == 0 and rec.blackboxes_written == 0
     assert "black box" in rec.status()["warning"]
+
+
+def test_a_failing_archive_is_reported_to_the_daemon_once_and_again_when_it_records(tmp_path, monkeypatch):
+    from ssgmt_rt.service.client import DaemonError, DaemonUnavailable
+
+    FakeClient.reports = []
+    rec, feed = make(tmp_path, flush_s=0.05)
+    feed.frames(100)
+    feed.event("state", 100, old="armed", new="running", why="track sine")
+    monkeypatch.setattr(
+        recorder_mod.RunWriter,
+        "flush",
+        lambda self: (_ for _ in ()).throw(ArchiveError("No space left on device")),
+    )
+    feed.frames(200)
+    rec.clock = lambda: 1e9
+    FakeClient.report_error = DaemonUnavailable("no daemon")  # kept until the daemon answers
+    rec.tick_housekeeping()
+    assert FakeClient.reports == [] and len(rec.outbox) == 1
+    FakeClient.report_error = None
+    rec.tick_housekeeping()
+    rec.tick_housekeeping()  # told once, not at every housekeeping
+    assert len(FakeClient.reports) == 1 and rec.status()["reported"] == 1
+    (r,) = FakeClient.reports
+    assert r["source"] == "archive" and r["message"].startswith("recording stopped")
+    assert "No space left on device" in r["message"]
+    monkeypatch.undo()
+    feed.event("state", 300, old="running", new="armed", why="stopped")
+    feed.event("state", 350, old="armed", new="running", why="track sine")
+    rec.tick_housekeeping()
+    assert FakeClient.reports[-1]["message"].startswith("recording again into")
+    # a daemon that refuses (an observer key): logged, dropped, shown in the status; the recorder goes on
+    FakeClient.report_error = DaemonError("forbidden", "report: needs the operator role")
+    rec._warn("archive: recording stopped: disk gone")
+    rec.tick_housekeeping()
+    FakeClient.report_error = None
+    st = rec.status()
+    assert not rec.outbox and st["report_refused"].startswith("forbidden") and st["reported"] == 2
