@@ -103,6 +103,11 @@ class Capabilities:
     extras: dict[str, Any] = field(default_factory=dict)
     has_spindle: bool = False  # the Sample's spindle_* fields are live
     spindle_counts_per_rev: int = 0  # encoder counts per revolution (the angle's quantum)
+    #: what each device said it is, read when the rig opened: ``{device: {model, serial, firmware,
+    #: ...}}`` with the fields the device reports (a lab rig: the amplifier's *IDN?, the lock-in's
+    #: serial, the cRIO's bitfile signature; the simulated rig: its own name and seed); the
+    #: daemon's ``status.rig.identity`` and every run file's attributes carry it
+    identity: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 class RigError(RuntimeError):
@@ -195,6 +200,10 @@ class PowerAmplifier(abc.ABC):
     def output_on(self) -> bool:
         """Whether the output stage is on."""
 
+    def device_identity(self) -> dict[str, Any]:
+        """What the device says it is (model, serial, firmware...), read at open; {} if unknown."""
+        return {}
+
     @abc.abstractmethod
     def faults(self) -> list[str]:
         """Active faults or errors reported by the device (empty when healthy)."""
@@ -226,6 +235,10 @@ class LockIn(abc.ABC):
     def settings(self) -> DemodSettings:
         """The settings in force."""
 
+    def device_identity(self) -> dict[str, Any]:
+        """What the device says it is (model, serial, firmware...), read at open; {} if unknown."""
+        return {}
+
     @abc.abstractmethod
     def poll(self) -> tuple[float, float, bool]:
         """The latest demodulator sample (x_v, y_v, overload) over the slow (polled) path."""
@@ -236,6 +249,10 @@ class LockIn(abc.ABC):
 
 class AnalogIO(abc.ABC):
     """Per-tick analog I/O (cRIO-like): named input channels in, named output channels out."""
+
+    def device_identity(self) -> dict[str, Any]:
+        """What the device says it is (model, serial, firmware...), read at open; {} if unknown."""
+        return {}
 
     @abc.abstractmethod
     def exchange(self, outputs: dict[str, float]) -> tuple[dict[str, float], Flag]:

@@ -22,7 +22,7 @@ from typing import Any, Callable, Mapping
 from ssgmt_rt.config import ConfigError, bounds, read_yaml
 
 from ..interface import PowerAmplifier, RigError
-from .common import require
+from .common import parse_idn, require
 
 DEFAULT_COMMANDS = Path(__file__).resolve().parent / "bp4610-commands.yaml"
 SIM_YAML = Path(__file__).resolve().parent / "bp4610-sim.yaml"
@@ -360,6 +360,10 @@ class Bp4610(PowerAmplifier):
 
     def identity(self) -> str:
         return self._identity
+
+    def device_identity(self) -> dict[str, str]:
+        """The *IDN? answer as fields (manufacturer, model, serial, firmware); {} before open."""
+        return parse_idn(self._identity) if self._identity else {}
 
 
 def parse_template(template: str) -> re.Pattern:

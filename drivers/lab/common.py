@@ -245,3 +245,13 @@ class SplitAnalogIO(AnalogIO):
 
     def status(self) -> dict[str, Any]:
         return {}
+
+
+def parse_idn(idn: str) -> dict[str, str]:
+    """An IEEE 488.2 ``*IDN?`` answer (``maker,model,serial,firmware``) as fields; what does not
+    split into four is kept whole under ``idn``."""
+    parts = [p.strip() for p in idn.split(",")]
+    out = {"idn": idn.strip()}
+    if len(parts) == 4:
+        out.update(zip(("manufacturer", "model", "serial", "firmware"), parts))
+    return out

@@ -9,6 +9,7 @@ nifpga is imported lazily; it needs NI-RIO's libNiFpga on the target.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -97,6 +98,7 @@ class CrioFpga(SplitAnalogIO):
         key = f"{self.prefix}.fpga.bitfile"
         try:
             bitfile = nifpga.Bitfile(self.cfg.bitfile)
+            self._signature = str(getattr(bitfile, "signature", "") or "")
         except FileNotFoundError:
             raise ConfigError(key, f"no such file: {self.cfg.bitfile}") from None
         except Exception as exc:
@@ -323,6 +325,16 @@ class CrioFpga(SplitAnalogIO):
         values, range_flags = scale_inputs(self.inputs, volts)
         self._last_inputs = values
         return values, flags | range_flags, count, count * self.period_s
+
+    def device_identity(self) -> dict[str, Any]:
+        """What the host knows of the target: the FPGA resource, the bitfile and its signature
+        (the compiled FPGA personality; a different build has another)."""
+        return {
+            "transport": "fpga",
+            "resource": self.cfg.resource,
+            "bitfile": Path(self.cfg.bitfile).name,
+            "signature": getattr(self, "_signature", ""),
+        }
 
     def status(self) -> dict[str, Any]:
         return {

@@ -402,6 +402,16 @@ class CrioUdp(SplitAnalogIO):
             self._answered = True
             return frame
 
+    def device_identity(self) -> dict[str, Any]:
+        """What the host knows of the target: its address and the frame protocol it answered in
+        (the sample frame carries no serial; adding one would be frame version 3)."""
+        return {
+            "transport": "udp",
+            "target": f"{self.cfg.host}:{self.cfg.port}",
+            "protocol": f"SSGS v{VERSION}",
+            "answered": self._last_sample_seq is not None,
+        }
+
     def status(self) -> dict[str, Any]:
         return {
             "transport": "udp",

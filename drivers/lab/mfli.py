@@ -412,6 +412,20 @@ class MfliLockIn(LockIn):
     def identity(self) -> dict[str, Any]:
         return dict(self._identity)
 
+    def device_identity(self) -> dict[str, Any]:
+        """Model (features/devtype), serial (the device id, ``devNNNN``), firmware, options."""
+        i = self._identity
+        if not i:
+            return {}
+        return {
+            "manufacturer": "Zurich Instruments",
+            "model": i.get("devtype"),
+            "serial": i.get("serial"),
+            "device": self.dev,
+            "firmware": i.get("fwrevision"),
+            "options": list(i.get("options") or []),
+        }
+
     def excitation_off(self) -> None:
         """Switch the signal output off (best effort, never raises)."""
         if self._daq is None:

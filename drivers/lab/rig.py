@@ -204,8 +204,18 @@ class LabRig(Rig):
             },
             has_spindle=self._encoder is not None,
             spindle_counts_per_rev=self._encoder.cpr if self._encoder is not None else 0,
+            identity=self._identity(),
         )
         return self._caps
+
+    def _identity(self) -> dict[str, dict[str, Any]]:
+        """What each device reported when it opened (``device_identity()`` of the interface)."""
+        out: dict[str, dict[str, Any]] = {}
+        for name, dev in (("amplifier", self.amplifier), ("lockin", self.lockin), ("crio", self.aio)):
+            ident = dev.device_identity() if dev is not None else {}
+            if ident:
+                out[name] = ident
+        return out
 
     def close(self) -> None:
         if self._open:

@@ -210,6 +210,14 @@ class SimRig(Rig):
             },
             has_spindle=self.spindle is not None,
             spindle_counts_per_rev=self.spindle.cpr if self.spindle is not None else 0,
+            identity={  # no serials to read: the seed and variation make this rig this one
+                "rig": {
+                    "manufacturer": "ssgmt-rt",
+                    "model": "simulated SSGMT rig (drivers.sim)",
+                    "serial": f"sim-seed-{self.config.seed}",
+                    "variation": self.config.variation,
+                }
+            },
         )
         return self._caps
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from ssgmt_rt.archive.ring import Ring
-from ssgmt_rt.archive.runfile import git_commit, wall_iso, write_window
+from ssgmt_rt.archive.runfile import git_commit, serials_of, wall_iso, write_window
 from ssgmt_rt.archive.trigger import EdgeDetector, Trigger
 
 
@@ -61,6 +61,7 @@ def capture(
             "models_sha256": models.get("sha256"),
             "rig_name": rig.get("name"),
             "rig": rig,
+            "rig_serials": serials_of(rig.get("identity")),
             "axis": st.get("axis") or "",
             "rate_hz": rate,
         }

@@ -127,6 +127,20 @@ def git_commit() -> str:
     return _GIT["commit"]
 
 
+def serials_of(identity: Any) -> str:
+    """``status.rig.identity`` in one line for h5dump and ``runs show``: ``device=serial`` each
+    (``device=model`` where a device reports no serial), '' when the rig reports nothing."""
+    if not isinstance(identity, dict):
+        return ""
+    out = []
+    for dev, ident in sorted(identity.items()):
+        if isinstance(ident, dict):
+            what = ident.get("serial") or ident.get("signature") or ident.get("model") or ident.get("target")
+            if what:
+                out.append(f"{dev}={what}")
+    return " ".join(out)
+
+
 def _attr(value: Any) -> Any:
     if value is None:
         return ""

@@ -499,6 +499,7 @@ class Daemon:
                 "simulated": caps.simulated,
                 "current_limit_a": caps.current_limit_a,
                 "stroke_um": caps.stroke_m * 1e6,
+                "identity": caps.identity,  # device serials where the adapters report them
             },
             "daemon": {
                 "pid": os.getpid(),

@@ -117,6 +117,24 @@ def test_open_reports_capabilities(make_rig):
         r.close()
 
 
+def test_open_reports_what_each_device_says_it_is(make_rig):
+    """Capabilities.identity: {device: {model, serial, ...}}, read at open; plain data (it goes
+    into the daemon's status and every run file's attributes as JSON)."""
+    import json
+
+    r = make_rig()
+    caps = r.open(PERIOD_S)
+    try:
+        ident = caps.identity
+        assert ident and all(isinstance(k, str) and isinstance(v, dict) and v for k, v in ident.items())
+        for dev, fields in ident.items():
+            assert fields.get("serial") or fields.get("signature") or fields.get("target"), (dev, fields)
+        assert json.loads(json.dumps(ident)) == ident
+        assert r.capabilities().identity == ident
+    finally:
+        r.close()
+
+
 @pytest.mark.parametrize("bad", [-1e-3, math.nan, 0.0])
 def test_open_refuses_an_impossible_period(make_rig, bad):
     with pytest.raises(ValueError, match="period_s"):

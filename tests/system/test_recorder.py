@@ -158,6 +158,11 @@ def test_a_run_is_archived_whole_with_its_context_and_plots_as_its_recording(
     st = d.client.status()
     assert a["models_source"] == st["models"]["source"] and a["package_version"] == st["daemon"]["version"]
     assert "git_commit" in a and a["rig_name"] == st["rig"]["name"] and "axis" in a
+    # the rig's identity as its driver reported it: in the daemon's status and the file's attributes
+    seed = d.config["rig"].get("seed", 0)
+    assert st["rig"]["identity"]["rig"]["serial"] == f"sim-seed-{seed}"
+    assert json.loads(a["rig_json"])["identity"] == st["rig"]["identity"]
+    assert a["rig_serials"] == f"rig=sim-seed-{seed}"
     assert a["started_by"] == "track from local (IPC)" and a["start_wall"] < a["stop_wall"]
     figures = json.loads(a["figures_json"])
     assert figures["rows"] == tick.size and figures["error_rms_um"] > 0

@@ -209,3 +209,19 @@ def test_without_pyvisa_the_error_says_what_to_install(monkeypatch):
     amp = Bp4610(sim_config())
     with pytest.raises(RigError, match=r"pip install 'ssgmt-rt\[lab\]'"):
         amp.open()
+
+
+def test_pyvisa_sim_identity_is_the_idn_answer_as_fields():
+    amp = Bp4610(sim_config())
+    assert amp.device_identity() == {}  # nothing known before open
+    amp.open()
+    try:
+        assert amp.device_identity() == {
+            "idn": "NF Corporation,BP4610,SIM0001,1.00",
+            "manufacturer": "NF Corporation",
+            "model": "BP4610",
+            "serial": "SIM0001",
+            "firmware": "1.00",
+        }
+    finally:
+        amp.close()

@@ -154,3 +154,18 @@ def test_without_nifpga_the_error_says_what_to_install(bitfile, monkeypatch):
     monkeypatch.setitem(sys.modules, "nifpga", None)
     with pytest.raises(RigError, match=r"nifpga.*pip install 'ssgmt-rt\[lab\]'"):
         io.open()
+
+
+def test_identity_is_the_resource_and_the_bitfiles_signature(bitfile):
+    io, _ = make(bitfile)
+    io.open()
+    try:
+        assert io.device_identity() == {
+            "transport": "fpga",
+            "resource": "RIO-FAKE",
+            "bitfile": "ssgmt_io.lvbitx",
+            "signature": nifpga.Bitfile(str(bitfile)).signature,
+        }
+        assert io.device_identity()["signature"]
+    finally:
+        io.close()

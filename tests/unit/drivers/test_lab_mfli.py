@@ -167,3 +167,13 @@ def test_without_zhinst_the_error_says_what_to_install(monkeypatch):
     cfg = load_section(MfliConfig, {}, "rig.lockin")
     with pytest.raises(RigError, match=r"zhinst-core.*pip install 'ssgmt-rt\[lab\]'"):
         MfliLockIn(cfg).connect()
+
+
+def test_identity_is_the_device_id_model_and_firmware(inst):
+    lock = make()
+    assert lock.device_identity() == {}
+    lock.connect()
+    ident = lock.device_identity()
+    assert ident["serial"] == "4321" and ident["device"] == "dev4321" and ident["model"] == "MFLI"
+    assert ident["manufacturer"] == "Zurich Instruments" and ident["firmware"] == 67629
+    lock.close()

@@ -36,8 +36,14 @@ def test_lab_rig_on_fakes_reproduces_the_simulated_rig(sim_port):
     """Same commands, same samples (to float32 volts): the fakes carry the physics faithfully."""
     lab = rig_from_config(lab_fakes_config(udp_port=sim_port))
     sim = rig_from_config(read_yaml(SIM_CONFIG)["rig"])
-    lab.open(1e-3)
+    caps = lab.open(1e-3)
     sim.open(1e-3)
+    # what each device said it is, read through the adapters: *IDN?, the MFLI's id, the target
+    assert (
+        caps.identity["amplifier"]["serial"] == "SIM0001" and caps.identity["amplifier"]["model"] == "BP4610"
+    )
+    assert caps.identity["lockin"]["model"] == "MFLI" and caps.identity["lockin"]["device"].startswith("dev")
+    assert caps.identity["crio"]["target"] == f"127.0.0.1:{sim_port}" and caps.identity["crio"]["answered"]
     sim.read()  # the lab rig's open handshake is one target period
     try:
         a, b = lab.read(), sim.read()
