@@ -1,6 +1,7 @@
 """``ssgmt opcua``: the OPC UA server over the axes of a fleet file (``--fleet FILE``, its
 ``opcua:`` section); ``--add-user NAME --role ROLE`` adds a password user (the password read
-from the terminal, or stdin when it is not one) to the users file and exits."""
+from the terminal, or stdin when it is not one) to the users file and exits; ``--trust FILE``
+puts a client application's certificate into the trust list and exits."""
 
 from __future__ import annotations
 
@@ -34,6 +35,12 @@ def cmd_opcua(args) -> int:
         raise UserError("needs asyncua: pip install 'ssgmt-rt[opcua]'") from None
     from ssgmt_rt.opcua.users import add_user, load_users
 
+    if args.trust:
+        from ssgmt_rt.opcua.trust import trust
+
+        out = trust(cfg.trusted_path(base), Path(args.trust))
+        print(f"ssgmt opcua: trusted {out} (a running server reads it at the next session)")
+        return 0
     if args.add_user:
         if users_path is None:
             raise UserError("--add-user: the fleet file's opcua.users_file is not set")
@@ -114,5 +121,11 @@ def register(subparsers, parent) -> None:
         help="add (or replace) a password user in opcua.users_file, then exit",
     )
     p.add_argument("--role", choices=("observer", "operator"), default=None)
+    p.add_argument(
+        "--trust",
+        default=None,
+        metavar="CERT",
+        help="trust a client application's certificate (DER or PEM; e.g. one of STATE/pki/rejected), then exit",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     p.set_defaults(func=cmd_opcua)

@@ -53,6 +53,22 @@ ITEM_STATE = {
     "stopping": "NotExecuting",
 }
 
+#: OPC 40502 (CNC Systems) CncAxisStatus from the daemon's state: InPosition 0, Moving 1, Parked 2
+CNC_AXIS_STATUS = {"armed": 0, "running": 1, "experiment": 1}
+#: the CncAxisType components mirrored by browse name under each axis → (source, variant kind)
+CNC_AXIS = {
+    "PosDirect": "reference_um",  # the direct measuring system: the reference sensor (laser)
+    "PosDirect/ActPos": "reference_um",
+    "PosDirect/CmdPos": "desired_um",
+    "PosDirect/RemDist": "remdist_direct_um",
+    "PosIndirect": "sensed_um",  # the indirect one: the self-sensed displacement (coil, GRNN)
+    "PosIndirect/ActPos": "sensed_um",
+    "PosIndirect/CmdPos": "desired_um",
+    "PosIndirect/RemDist": "remdist_indirect_um",
+    "ZeroOffset": "zero_offset_um",
+}
+CNC_FLAGS = {"ActStatus": "cnc_axis_status", "IsReferenced": "referenced", "IsRotational": "rotational"}
+
 _caller_role: contextvars.ContextVar[str | None] = contextvars.ContextVar("ssgmt_opcua_role", default=None)
 
 
@@ -122,7 +138,15 @@ def _values(st: dict, row: dict) -> dict:
     def num(v):
         return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else math.nan
 
+    desired, sensed, ref = num(st.get("desired_um")), num(st.get("sensed_um")), num(row.get("reference_um"))
     return {
+        "reference_um": ref,
+        "remdist_direct_um": desired - ref,
+        "remdist_indirect_um": desired - sensed,
+        "zero_offset_um": 0.0,
+        "cnc_axis_status": CNC_AXIS_STATUS.get(st.get("state", ""), 2),
+        "referenced": bool((st.get("models") or {}).get("sha256")),
+        "rotational": False,
         "state": st.get("state", ""),
         "mode": st.get("mode", ""),
         "fault": st.get("fault") or "",
@@ -212,6 +236,7 @@ class Bridge:
         self.nodes: dict[str, dict[str, Any]] = {}
         self.motion_methods: set = set()
         self.server = None
+        self.trust_list = None
 
     async def _build(self) -> None:
         from asyncua import Server, ua
@@ -222,9 +247,17 @@ class Bridge:
         server.set_endpoint(cfg.endpoint)
         server.set_server_name(cfg.server_name)
         await server.set_application_uri(cfg.application_uri)
-        cert, key = ensure_certificate(cfg.state_path(self.fleet.path.resolve().parent), cfg.application_uri)
+        base = self.fleet.path.resolve().parent
+        cert, key = ensure_certificate(cfg.state_path(base), cfg.application_uri)
         await server.load_certificate(str(cert))
         await server.load_private_key(str(key))
+        if cfg.trust_any_client:
+            log.warning("opcua.trust_any_client: every client certificate is accepted (a test bench only)")
+        else:  # a session only for a client whose certificate is in the trust list
+            from ssgmt_rt.opcua.trust import TrustList
+
+            self.trust_list = TrustList(cfg.pki_path(base), cfg.trusted_path(base))
+            server.set_certificate_validator(self.trust_list)
         policies = [ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt]
         if cfg.insecure:
             policies.append(ua.SecurityPolicyType.NoSecurity)
@@ -249,8 +282,24 @@ class Bridge:
                 idx, name, ua.LocalizedText(value) if name in ("Manufacturer", "Model") else value
             )
         axes = await tool.add_folder(idx, "Axes")
+        # the entry point of OPC 40502 (CNC Systems) by its browse names: CncInterface/CncAxisList
+        # organizes the same axis objects (docs/OPCUA.md: names only, not the nodeset's types)
+        cnc = await server.nodes.objects.add_object(idx, "CncInterface")
+        for pname, value in (
+            ("VendorName", cfg.manufacturer),
+            ("VendorRevision", __version__),
+            ("Version", "1.00"),
+            ("CncTypeName", "ssgmt-rt SSGMT tool (OPC 40502 browse names; types not instantiated)"),
+        ):
+            await cnc.add_property(idx, pname, value)
+        axis_list = await cnc.add_object(idx, "CncAxisList")
+        await cnc.add_object(idx, "CncChannelList")
+        await cnc.add_object(idx, "CncSpindleList")
         for name, ax in self.fleet.axes.items():
             self.nodes[name] = await self._axis(server, idx, axes, ax)
+            await axis_list.add_reference(
+                self.nodes[name]["_object"].nodeid, ua.ObjectIds.Organizes, forward=True, bidirectional=False
+            )
         # the ruleset sees the method ids: set it once they exist
         server.set_security_policy(policies, permission_ruleset=_ruleset(self.motion_methods))
         self.server = server
@@ -266,6 +315,7 @@ class Bridge:
         n: dict[str, Any] = {
             "CurrentState": await sm.add_variable(idx, "CurrentState", ua.LocalizedText("NotAvailable"))
         }
+        n["_object"] = obj
         n["Available"] = await obj.add_variable(idx, "Available", False)
         for var in TEXTS:
             n[var] = await obj.add_variable(idx, var, "", ua.VariantType.String)
@@ -284,6 +334,25 @@ class Bridge:
             n[var] = v
         for var in COUNTERS:
             n[var] = await obj.add_variable(idx, var, 0, ua.VariantType.UInt64)
+        um = ua.EUInformation(
+            NamespaceUri=UNECE,
+            UnitId=unece_id("4H"),
+            DisplayName=ua.LocalizedText("µm"),
+            Description=ua.LocalizedText("micrometre"),
+        )
+        for var in CNC_AXIS:  # OPC 40502 CncAxisType's components by name (µm: the axis's unit)
+            parent, _, leaf = var.rpartition("/")
+            holder = n[parent] if parent else obj
+            v = await holder.add_variable(idx, leaf, math.nan, ua.VariantType.Double)
+            await v.add_property(
+                ua.NodeId(f"{ax.name}.{var}.EngineeringUnits", idx),
+                ua.QualifiedName("EngineeringUnits", 0),
+                um,
+            )
+            n[var] = v
+        n["ActStatus"] = await obj.add_variable(idx, "ActStatus", 2, ua.VariantType.Int32)
+        n["IsReferenced"] = await obj.add_variable(idx, "IsReferenced", False, ua.VariantType.Boolean)
+        n["IsRotational"] = await obj.add_variable(idx, "IsRotational", False, ua.VariantType.Boolean)
         n["LastCommandResult"] = await obj.add_variable(idx, "LastCommandResult", "", ua.VariantType.String)
         for mname, cmd in (("Arm", "arm"), ("Disarm", "disarm"), ("Stop", "stop"), ("Reset", "reset")):
             m = await obj.add_method(idx, mname, self._method(ax, cmd, None), [], [ua.VariantType.String])
@@ -349,8 +418,18 @@ class Bridge:
             **{k: ua.VariantType.String for k in TEXTS},
             **{k: ua.VariantType.Double for k in MEASURED},
             **{k: ua.VariantType.UInt64 for k in COUNTERS},
+            **{k: ua.VariantType.Double for k in CNC_AXIS},
+            "ActStatus": ua.VariantType.Int32,
+            "IsReferenced": ua.VariantType.Boolean,
+            "IsRotational": ua.VariantType.Boolean,
         }
-        sources = {**TEXTS, **{k: s for k, (s, _, _) in MEASURED.items()}, **COUNTERS}
+        sources = {
+            **TEXTS,
+            **{k: s for k, (s, _, _) in MEASURED.items()},
+            **COUNTERS,
+            **CNC_AXIS,
+            **CNC_FLAGS,
+        }
         while True:
             for name, f in self.feeders.items():
                 with f.lock:
@@ -363,11 +442,12 @@ class Bridge:
                 for var, src in sources.items():
                     v = snap.values.get(src)
                     if v is None:
-                        v = (
-                            ""
-                            if kinds[var] == ua.VariantType.String
-                            else (0 if kinds[var] == ua.VariantType.UInt64 else math.nan)
-                        )
+                        v = {
+                            ua.VariantType.String: "",
+                            ua.VariantType.UInt64: 0,
+                            ua.VariantType.Int32: 2,
+                            ua.VariantType.Boolean: False,
+                        }.get(kinds[var], math.nan)
                     dv = ua.DataValue(ua.Variant(v, kinds[var]), StatusCode=status, SourceTimestamp=None)
                     await self.server.write_attribute_value(n[var].nodeid, dv)
             await asyncio.sleep(1.0 / self.cfg.rate_hz)
@@ -379,7 +459,9 @@ class Bridge:
         async with self.server:
             print(
                 f"ssgmt opcua: serving {', '.join(self.fleet.axes)} at {self.cfg.endpoint} "
-                f"(Basic256Sha256 SignAndEncrypt{', and None: insecure' if self.cfg.insecure else ''})",
+                f"(Basic256Sha256 SignAndEncrypt{', and None: insecure' if self.cfg.insecure else ''}; "
+                f"client certificates: "
+                f"{'any' if self.trust_list is None else self.trust_list.trusted})",
                 flush=True,
             )
             if ready is not None:

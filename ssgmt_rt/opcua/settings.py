@@ -38,6 +38,20 @@ class OpcuaConfig:
     allow_anonymous: bool = field(
         default=True, metadata=bounds(doc="anonymous sessions (read and subscribe only, like an observer)")
     )
+    trusted_clients_dir: str = field(
+        default="",
+        metadata=bounds(
+            doc="certificates (DER or PEM) of the client applications allowed to open a session; "
+            "'' = STATE/pki/trusted (ssgmt opcua --trust FILE puts one there). Refused clients' "
+            "certificates are kept in STATE/pki/rejected"
+        ),
+    )
+    trust_any_client: bool = field(
+        default=False,
+        metadata=bounds(
+            doc="accept any client certificate (no trust list): a test bench only, a warning at start"
+        ),
+    )
     insecure: bool = field(
         default=False,
         metadata=bounds(
@@ -64,6 +78,15 @@ class OpcuaConfig:
                 raise ConfigError(
                     f"user_certificates.{name}.role", f"must be observer or operator, got {entry['role']!r}"
                 )
+
+    def pki_path(self, base: Path) -> Path:
+        return self.state_path(base) / "pki"
+
+    def trusted_path(self, base: Path) -> Path:
+        if self.trusted_clients_dir:
+            p = Path(self.trusted_clients_dir).expanduser()
+            return p if p.is_absolute() else base / p
+        return self.pki_path(base) / "trusted"
 
     def state_path(self, base: Path) -> Path:
         if self.state_dir:

@@ -71,6 +71,24 @@ def bench(tmp_path_factory):
                 }
             )
         )
+        client_cert = _client_cert(tmp)
+        r = subprocess.run(  # the test client's application certificate into the trust list, as typed
+            [
+                sys.executable,
+                "-m",
+                "ssgmt_rt",
+                "opcua",
+                "--fleet",
+                str(fleet),
+                "--trust",
+                str(client_cert[0]),
+            ],
+            text=True,
+            capture_output=True,
+            env=env(),
+            timeout=60,
+        )
+        assert r.returncode == 0 and "trusted" in r.stdout, r.stderr
         for user, (role, pw) in PASSWORDS.items():  # as a user types it (password on stdin)
             r = subprocess.run(
                 [
@@ -112,7 +130,8 @@ def bench(tmp_path_factory):
             "eps": eps,
             "proc": proc,
             "loop_before": loop_before,
-            "client_cert": _client_cert(tmp),
+            "client_cert": client_cert,
+            "fleet": fleet,
         }
     finally:
         if proc is not None and proc.poll() is None:
@@ -125,12 +144,12 @@ def bench(tmp_path_factory):
             d.stop()
 
 
-def _client_cert(tmp: Path) -> tuple[Path, Path]:
+def _client_cert(tmp: Path, name: str = "client") -> tuple[Path, Path]:
     from cryptography.x509.oid import ExtendedKeyUsageOID
 
     from asyncua.crypto.cert_gen import setup_self_signed_certificate
 
-    key, cert = tmp / "client-key.pem", tmp / "client-cert.der"
+    key, cert = tmp / f"{name}-key.pem", tmp / f"{name}-cert.der"
     asyncio.run(
         setup_self_signed_certificate(
             key,
@@ -138,20 +157,20 @@ def _client_cert(tmp: Path) -> tuple[Path, Path]:
             "urn:ssgmt-test:client",
             "localhost",
             [ExtendedKeyUsageOID.CLIENT_AUTH],
-            {"commonName": "t"},
+            {"commonName": name},
         )
     )
     return cert, key
 
 
-async def _connect(bench, user: str | None = None, secure: bool = True) -> Client:
+async def _connect(bench, user: str | None = None, secure: bool = True, cert=None) -> Client:
     c = Client(bench["url"], timeout=10)
     c.application_uri = "urn:ssgmt-test:client"
     if user is not None:
         c.set_user(user)
         c.set_password(PASSWORDS[user][1])
     if secure:
-        cert, key = bench["client_cert"]
+        cert, key = cert or bench["client_cert"]
         await c.set_security(
             SecurityPolicyBasic256Sha256, str(cert), str(key), mode=ua.MessageSecurityMode.SignAndEncrypt
         )
@@ -248,6 +267,80 @@ def test_browse_read_and_engineering_units(bench):
     assert eu.UnitId == (ord("4") << 8 | ord("H")) and eu.DisplayName.Text == "µm"
     assert temp_eu.DisplayName.Text == "°C"
     assert state == "idle" and avail is True and item.Text == "NotExecuting"
+
+
+def test_the_axes_are_found_where_an_opc_40502_cnc_client_looks_for_them(bench):
+    """CncInterface/CncAxisList organizes the same axis objects, each with CncAxisType's
+    components by name: PosIndirect (the self-sensed position) and PosDirect (the reference
+    sensor), each with ActPos / CmdPos / RemDist in µm, ActStatus, IsReferenced, IsRotational."""
+    ds = bench["ds"]
+    to_idle(ds)
+    ds["x"].client.arm()
+    ds["x"].wait_state("armed")
+    ds["x"].client.setpoint(45.0)
+    ds["x"].wait_state("running")
+
+    async def go():
+        c = await _connect(bench)
+        try:
+            idx = await c.get_namespace_index("urn:ssgmt-rt")
+            cnc = await c.nodes.objects.get_child(f"{idx}:CncInterface")
+            props = await names_of(cnc)
+            axis_list = await cnc.get_child(f"{idx}:CncAxisList")
+            listed = sorted(await names_of(axis_list))
+            x = await axis_list.get_child(f"{idx}:x")
+            same = x.nodeid == (await _axis(c, "x"))[0].nodeid
+            got: dict = {}
+            end = time.monotonic() + 20.0
+            while time.monotonic() < end:  # the move to 45 µm done, the bridge updated
+                await asyncio.sleep(0.5)
+                for path in (
+                    "PosIndirect/ActPos",
+                    "PosIndirect/CmdPos",
+                    "PosIndirect/RemDist",
+                    "PosDirect/ActPos",
+                ):
+                    node = await x.get_child([f"{idx}:{p}" for p in path.split("/")])
+                    got[path] = await node.read_value()
+                for name in ("ActStatus", "IsReferenced", "IsRotational", "SensedDisplacement"):
+                    got[name] = await (await x.get_child(f"{idx}:{name}")).read_value()
+                got["state"] = ds["x"].client.status()["state"]
+                if got["state"] != "running":  # a stall of the shared machine latched a fault
+                    break
+                if abs(got["PosIndirect/CmdPos"] - 45.0) < 0.01 and abs(got["PosIndirect/ActPos"] - 45.0) < 2:
+                    break
+            eu = await (
+                await x.get_child([f"{idx}:PosDirect", f"{idx}:ActPos", "0:EngineeringUnits"])
+            ).read_value()
+            z_status = await (await axis_list.get_child([f"{idx}:z", f"{idx}:ActStatus"])).read_value()
+            return props, listed, same, got, eu, z_status
+        finally:
+            await c.disconnect()
+
+    try:
+        props, listed, same, got, eu, z_status = run(go())
+    finally:
+        to_idle(ds)
+    assert {
+        "VendorName",
+        "VendorRevision",
+        "Version",
+        "CncAxisList",
+        "CncChannelList",
+        "CncSpindleList",
+    } <= props
+    assert listed == ["x", "z"] and same
+    assert got["state"] == "running", f"the daemon left running: {ds['x'].client.status()['fault']}"
+    assert got["PosIndirect/CmdPos"] == pytest.approx(45.0, abs=0.01)
+    assert got["PosIndirect/ActPos"] == pytest.approx(45.0, abs=2.0)  # the self-sensed position
+    assert got["PosDirect/ActPos"] == pytest.approx(45.0, abs=2.0)  # the reference (laser) on the sim rig
+    assert got["PosIndirect/RemDist"] == pytest.approx(
+        got["PosIndirect/CmdPos"] - got["PosIndirect/ActPos"], abs=0.5
+    )
+    assert got["ActStatus"] == 1 and got["IsRotational"] is False
+    assert got["IsReferenced"] is bool((ds["x"].client.status()["models"] or {}).get("sha256"))  # calibrated
+    assert z_status == 2  # idle: Parked
+    assert eu.DisplayName.Text == "µm"
 
 
 def test_a_subscription_sees_sensed_displacement_change_at_the_configured_rate(bench):
@@ -373,6 +466,55 @@ def test_a_connection_without_the_security_policy_is_refused(bench, request):
         "a client without Basic256Sha256 SignAndEncrypt",
         nodeid(request),
         f"refused by the server ({refused[:80]}); opcua.insecure: false",
+    )
+
+
+def test_an_untrusted_client_certificate_is_refused_kept_in_rejected_and_trusted_without_restart(
+    bench, request
+):
+    stranger = _client_cert(bench["tmp"], "stranger")
+    rejected = bench["tmp"] / "opcua-state" / "pki" / "rejected"
+
+    async def attempt():
+        try:
+            c = await _connect(bench, "alice", cert=stranger)
+        except Exception as exc:
+            return type(exc).__name__ + ": " + str(exc)
+        try:
+            ax, idx = await _axis(c, "x")
+            return await (await ax.get_child(f"{idx}:State")).read_value()
+        finally:
+            await c.disconnect()
+
+    refused = run(attempt())
+    assert "BadCertificateUntrusted" in refused, refused  # even with an operator's password
+    (kept,) = [p for p in rejected.glob("*.der") if p.read_bytes() == stranger[0].read_bytes()]
+    r = subprocess.run(
+        [sys.executable, "-m", "ssgmt_rt", "opcua", "--fleet", str(bench["fleet"]), "--trust", str(kept)],
+        text=True,
+        capture_output=True,
+        env=env(),
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    state = run(attempt())  # the running server reads trusted/ again: no restart
+    assert state in ("idle", "armed", "running", "fault"), state
+    bad = bench["tmp"] / "not-a-cert.der"
+    bad.write_bytes(b"hello")
+    r = subprocess.run(
+        [sys.executable, "-m", "ssgmt_rt", "opcua", "--fleet", str(bench["fleet"]), "--trust", str(bad)],
+        text=True,
+        capture_output=True,
+        env=env(),
+        timeout=60,
+    )
+    assert r.returncode == 2 and "not an X.509 certificate" in r.stderr and "\n" not in r.stderr.strip()
+    record(
+        "opcua",
+        "a client application certificate not in the trust list",
+        nodeid(request),
+        f"session refused ({refused[:60]}), the certificate kept in pki/rejected; "
+        f"`ssgmt opcua --trust` it and the same client connects, no restart",
     )
 
 
