@@ -574,3 +574,25 @@ def test_a_killed_daemon_shows_unavailable_and_comes_back(bench, request):
         ticks_without_bridge=s1["ticks"] - s0["ticks"],
         ticks_with_bridge=s2["ticks"] - s1["ticks"],
     )
+
+
+def test_the_systemd_unit_serves_the_fleet_after_the_daemon_niced_and_off_the_loops_cpu(tmp_path):
+    import shutil
+
+    unit = Path(__file__).resolve().parents[2] / "systemd" / "ssgmt-opcua.service"
+    keys: dict[str, list[str]] = {}
+    for line in unit.read_text().splitlines():
+        if line and not line.startswith(("#", "[")):
+            k, _, v = line.partition("=")
+            keys.setdefault(k, []).append(v)
+    assert keys["After"][0].split()[0] == "ssgmt-rt.service" and keys["Nice"] == ["10"]
+    assert keys["ExecStart"][0].split()[1:3] == ["opcua", "--fleet"] and keys["User"] == ["ssgmt"]
+    assert keys["StateDirectory"] == ["ssgmt-opcua"]  # its certificate and trust list persist
+    lo, hi = map(int, keys["CPUAffinity"][0].split("-"))
+    assert 3 not in range(lo, hi + 1)  # config/lab.yaml's suggested loop core: loop.cpus [3]
+    if shutil.which("systemd-analyze"):
+        exe = shutil.which("ssgmt") or sys.executable
+        copy = tmp_path / unit.name
+        copy.write_text(unit.read_text().replace("/opt/ssgmt-rt/bin/ssgmt", exe))
+        r = subprocess.run(["systemd-analyze", "verify", str(copy)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
