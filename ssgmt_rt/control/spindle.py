@@ -224,6 +224,13 @@ class AngleEstimator:
         dt = t0_s - self._t_ref + period_s * np.arange(n)
         return self._th_ref + np.polyval(self._coef, dt)
 
+    def predict_array(self, t_s) -> np.ndarray:
+        """The unwrapped angles (rad) at rig times ``t_s`` (any shape)."""
+        t = np.asarray(t_s, dtype=float)
+        if self._coef is None:
+            return np.full(t.shape, self.predict(0.0))
+        return self._th_ref + np.polyval(self._coef, t - self._t_ref)
+
     @property
     def speed_hz(self) -> float:
         """The fitted speed at the latest reading (rev/s, signed); NaN before two readings."""

@@ -1,4 +1,6 @@
-"""Desired-displacement trajectories: hold, step, staircase, ramp, sine, sweep, triangle, multi-sine, samples.
+"""Desired-displacement trajectories: hold, step, staircase, ramp, sine, sweep, triangle, multi-sine, samples;
+and the angle-indexed kinds of the spindle (profile, profile_table, surface:
+ssgmt_rt.control.angle_trajectory).
 
 Build one from a mapping with :func:`trajectory_from_config` (ConfigError naming the dotted key);
 :func:`validate` checks it against stroke and slew limits before motion starts. The interface of a
@@ -18,6 +20,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ssgmt_rt.config import ConfigError, bounds, load_section
+from ssgmt_rt.control.angle_kinds import ANGLE_KIND_CONFIGS, ANGLE_KINDS
 
 __all__ = [
     "Trajectory",
@@ -579,7 +582,17 @@ class _SamplesCfg:
     file: str | None = None
 
 
-KINDS = ("hold", "step", "staircase", "ramp", "sine", "sweep", "triangle", "multisine", "samples")
+KINDS = (
+    "hold",
+    "step",
+    "staircase",
+    "ramp",
+    "sine",
+    "sweep",
+    "triangle",
+    "multisine",
+    "samples",
+) + ANGLE_KINDS
 #: kind → the dataclass of its keys (types, defaults, bounds: docs/PROTOCOL.md's table of kinds)
 KIND_CONFIGS = {
     "hold": _HoldCfg,
@@ -591,6 +604,7 @@ KIND_CONFIGS = {
     "triangle": _TriangleCfg,
     "multisine": _MultiSineCfg,
     "samples": _SamplesCfg,
+    **ANGLE_KIND_CONFIGS,
 }
 assert tuple(KIND_CONFIGS) == KINDS
 
@@ -699,6 +713,10 @@ def trajectory_from_config(
                 f"{prefix}.phases_rad", f"has {len(c.phases_rad)} entries, amplitudes_um has {n}"
             )
         return MultiSine(c.amplitudes_um, c.frequencies_hz, c.phases_rad, c.offset_um, spec)
+    if kind in ANGLE_KINDS:  # functions of the spindle angle (their module imports this one)
+        from ssgmt_rt.control.angle_trajectory import angle_trajectory_from_config
+
+        return angle_trajectory_from_config(kind, rest, prefix, spec, base_dir)
     # samples
     for name in ("t_s", "d_um"):
         _check_count(rest, name, prefix, MAX_SAMPLES, "samples")

@@ -88,6 +88,7 @@ class Scenario:
     cutting: dict | None = None
     thermal: ThermalProfile = field(default_factory=ThermalProfile)  # (not Optional: errors keep their key)
     control: dict = field(default_factory=dict)  # control: entries over the config's (coordinate, ...)
+    spindle: dict | None = None  # rig.spindle entries (drivers/sim/spindle.py): speed, ramp, encoder
     name: str = ""
 
     def validate(self) -> None:
@@ -108,6 +109,10 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
     scenario = load_section(Scenario, data, "")
     if scenario.cutting is not None:  # checked now: a bad entry names its key before any run
         load_section(CuttingConfig, scenario.cutting, "cutting")
+    if scenario.spindle is not None:
+        from drivers.sim.spindle import SpindleParams
+
+        load_section(SpindleParams, {**scenario.spindle, "enabled": True}, "spindle")
     if scenario.control:
         from ssgmt_rt.control.composite import ControlParams
 
@@ -118,7 +123,9 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
             cal = (path.parent / cal).resolve()
         scenario = Scenario(**{**scenario.__dict__, "calibration": str(cal)})
     traj = dict(scenario.trajectory)
-    if traj.get("kind") == "samples" and isinstance(traj.get("file"), str):
+    if traj.get("kind") in ("samples", "profile", "profile_table", "surface") and isinstance(
+        traj.get("file"), str
+    ):
         f = Path(traj["file"]).expanduser()  # as the calibration: from the scenario's folder
         traj["file"] = str(f if f.is_absolute() else (path.parent / f).resolve())
     scenario = Scenario(**{**scenario.__dict__, "trajectory": traj})

@@ -44,6 +44,7 @@ from ssgmt_rt.config import ConfigError, default_config_path, load_section, read
 from ssgmt_rt.control.composite import CompositeController
 from ssgmt_rt.control.params import ParamFileError, load_models, save_models
 from ssgmt_rt.control.trajectory import TrajectoryLimits, validate
+from ssgmt_rt.experiments import spindle_scoring
 from ssgmt_rt.experiments.metrics import tracking_metrics
 from ssgmt_rt.experiments.scenario import Scenario, scenario_trajectory
 from ssgmt_rt.runtime.fault_detection import FaultConfig
@@ -104,6 +105,7 @@ def build_rig(
     variation: float,
     ambient_c: float | None = None,
     time_compression: float = 1.0,
+    spindle: dict | None = None,
 ):
     """The rig of ``config``. The scenario's ``rig:`` entries (seed, spread, chamber temperature)
     shape the simulated rig; any other rig (the lab rig, on fakes or real) is built as configured.
@@ -112,6 +114,8 @@ def build_rig(
     if _is_sim(config):
         extra = {} if ambient_c is None else {"ambient_c": ambient_c}
         cfg = _sim_rig_config(config, config_path, seed=seed, variation=variation, **extra)
+        if spindle:  # a spindle scenario's speed and encoder (drivers/sim/spindle.py)
+            cfg = replace(cfg, spindle=spindle_scoring.spindle_params(spindle, cfg.spindle))
         if time_compression != 1.0:
             th, se = cfg.plant.thermal, cfg.sensors
             cfg = replace(
@@ -184,12 +188,17 @@ class Recording:
     force_est_n: np.ndarray | None = None  # the controller's self-sensed load, N
     rod_c: np.ndarray | None = None  # the rod's temperature, °C
     true_abs_um: np.ndarray | None = None  # true tool tip, absolute coordinate (µm)
+    extra: dict | None = None  # the recorder's probes (spindle angles), name → per-tick array
+    trajectory: Any = None  # the trajectory tracked (a spindle scenario's plots need it)
 
 
-def check_scenario_trajectory(scenario: Scenario, sup_cfg: Any) -> Any:
+def check_scenario_trajectory(scenario: Scenario, sup_cfg: Any, control: dict | None = None) -> Any:
     """The scenario's trajectory, refused (ConfigError naming ``trajectory``) beyond the
-    supervisor's stroke or slew limit over the scenario's duration."""
+    supervisor's stroke or slew limit over the scenario's duration (an angle-indexed one at the
+    scenario's spindle speed, against the controller's slew limit too)."""
     traj = scenario_trajectory(scenario)
+    if spindle_scoring.is_angle_indexed(traj):
+        spindle_scoring.check_trajectory(traj, scenario, sup_cfg, control or {})
     limits = TrajectoryLimits(sup_cfg.stroke_min_um, sup_cfg.stroke_max_um, sup_cfg.max_slew_um_per_s)
     validate(traj, limits, horizon_s=scenario.duration_s, key="trajectory")
     return traj
@@ -214,7 +223,8 @@ def run_scenario(
     mode = mode or scenario.mode
     period_s = 1.0 / scenario.loop_hz
     sup_cfg = load_section(SupervisorConfig, config.get("supervisor") or {}, "supervisor")
-    traj = check_scenario_trajectory(scenario, sup_cfg)  # before minutes of calibration
+    control_section = {**(config.get("control") or {}), **(scenario.control or {})}
+    traj = check_scenario_trajectory(scenario, sup_cfg, control_section)  # before minutes of calibration
     wall0 = time.perf_counter()
     models, cal_path, cal_cached = scenario_models(scenario, config, config_path, models, progress)
     wall_cal = time.perf_counter() - wall0
@@ -228,6 +238,7 @@ def run_scenario(
         variation=scenario.rig.variation,
         ambient_c=scenario.rig.temperature_c,
         time_compression=thermal.time_compression,
+        spindle=scenario.spindle,
     )
     truth = Truth.of(rig)
     rest_cfg = tare_rest_cfg(models)
@@ -236,7 +247,6 @@ def run_scenario(
         rest_cfg = load_section(CalibrationConfig, config.get("calibration") or {}, "calibration").rest
         rest_from = "config (the parameter file has no tare)"
     fault_cfg = load_section(FaultConfig, config.get("faults") or {}, "faults")
-    control_section = {**(config.get("control") or {}), **(scenario.control or {})}
     ctrl: Any = CompositeController.from_config(models, control_section, period_s)
     ctrl.set_mode(mode)
     n_settle = int(round(scenario.settle_s / period_s))
@@ -315,6 +325,8 @@ def run_scenario(
         (n_settle + total) * period_s,
         wall_run,
     )
+    if spindle_scoring.is_angle_indexed(traj) and r.extra:
+        report["form_error"] = spindle_scoring.report(r, r.extra, traj, scenario, base_rig.config.spindle)
     if end_state == "fault":
         report["fault"] = sup.status().get("fault")
     return report, r
@@ -406,6 +418,12 @@ class _Recorder:
         self.i = 0
         self.on = False
         self.load_of = None  # the applied load (the simulated rig's ``applied_load_n``), if any
+        self.probes: dict[str, Callable[[float, Any], float]] = {}
+
+    def add_probe(self, name: str, fn: Callable[[float, Any], float]) -> None:
+        """Record ``fn(t_s, sample)`` each tick as well (under ``name`` in Recording.extra)."""
+        self.probes[name] = fn
+        self.rec[name] = np.full(self.cap, np.nan)
 
     def observer(self, k: int, t_s: float, sample: Any, u: float, late_s: float, compute_s: float) -> None:
         if self.on and self.i < self.cap:
@@ -419,6 +437,8 @@ class _Recorder:
             rec["u"][i] = u
             rec["load"][i] = self.load_of() if self.load_of is not None else math.nan
             rec["fest"][i] = getattr(ctrl, "last_force_n", math.nan)
+            for name, fn in self.probes.items():
+                rec[name][i] = fn(t_s, sample)
             self.i = i + 1
 
 
@@ -444,6 +464,8 @@ def _track(
         sup.track(traj)
     except (OutOfRange, BadArgument) as exc:  # the controller's own limits, narrower
         raise ConfigError("trajectory", str(exc)) from None
+    if spindle_scoring.is_angle_indexed(traj):
+        spindle_scoring.attach(recorder, traj, base_rig)
     plan = sup.controller.trajectory
     track_start_s = float(getattr(plan, "t1_s", loop_time(loop, period_s)))
     # run the move to the trajectory's first value, then the scenario's duration
@@ -504,6 +526,8 @@ def _recording(
         force_est_n=rec["fest"][:n],
         rod_c=temp,
         true_abs_um=rec["x"][:n] - z_ref_um,
+        extra={k: rec[k][:n] for k in recorder.probes},
+        trajectory=getattr(recorder, "trajectory", None),
     )
     return r, {
         "z0_um": z0_um,

@@ -16,6 +16,7 @@ import numpy as np
 
 from drivers.interface import Capabilities, Flag, Sample
 from ssgmt_rt.config import ConfigError, bounds
+from ssgmt_rt.control.angle_trajectory import SPINDLE_FAULT_CLASSES
 from ssgmt_rt.runtime.controller import Controller
 from ssgmt_rt.runtime.supervisor import Supervisor
 
@@ -41,6 +42,7 @@ FAULT_CLASSES: dict[str, str] = {
 #: trajectory is dropped when the fault latches).
 SUPERVISOR_FAULT_CLASSES: dict[str, str] = {
     "trajectory.limit": "a running trajectory left the stroke or exceeded the slew limit it was accepted under",
+    **SPINDLE_FAULT_CLASSES,
 }
 
 #: Classes whose cause is gone once the supervisor resets (the condition is always False).

@@ -69,6 +69,7 @@ def build_pipeline(
         enable_output=rig.enable_output,
         on_event=on_event,
         on_experiment_done=on_experiment_done,
+        spindle_counts_per_rev=capabilities.spindle_counts_per_rev if capabilities.has_spindle else 0,
     )
     monitor = FaultMonitor(fault_config or FaultConfig(), period_s, capabilities=capabilities)
     if on_built is not None:

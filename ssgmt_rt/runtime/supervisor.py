@@ -17,6 +17,7 @@ from typing import Any, Callable, Mapping
 
 from drivers.interface import Flag, Sample
 from ssgmt_rt.config import ConfigError, bounds
+from ssgmt_rt.control.angle_trajectory import SpindleError, spindle_not_running
 from ssgmt_rt.control.trajectory import trajectory_from_config
 from ssgmt_rt.runtime.controller import Controller, suggest_bias_current_a
 
@@ -197,8 +198,11 @@ class Supervisor:
         enable_output: Callable[[bool], None] | None = None,
         on_event: Callable[[str, dict], None] | None = None,
         on_experiment_done: Callable[[str, dict, dict], None] | None = None,
+        spindle_counts_per_rev: int = 0,
     ):
         self.cfg = config or SupervisorConfig()
+        # the rig's spindle encoder (Capabilities.spindle_counts_per_rev; 0: no spindle)
+        self.spindle_counts_per_rev = int(spindle_counts_per_rev)
         self.controller = controller
         self.period_s = float(period_s)
         self.safe_current_a = float(safe_current_a)
@@ -381,10 +385,34 @@ class Supervisor:
                 raise BadArgument(str(exc)) from None
             if label == "trajectory":
                 label = f"track {trajectory.kind}"
+        if getattr(trajectory, "angle_indexed", False):
+            self._prepare_spindle(trajectory)
         checked = self.check_trajectory(trajectory)
         if start_s is not None and not (isinstance(start_s, (int, float)) and math.isfinite(start_s)):
             raise BadArgument(f"track: start_s must be a finite loop time, got {start_s!r}")
         return {"trajectory": trajectory, "label": label, "checked": checked, "start_s": start_s}
+
+    def _prepare_spindle(self, traj: Any) -> None:
+        """An angle-indexed kind: refused without a spindle, else checked at the spindle's speed
+        now (the latest sample's) against the stroke and the slew limit, before motion."""
+        if self.spindle_counts_per_rev <= 0:
+            raise BadArgument(
+                f"track {traj.kind}: the rig has no spindle (Capabilities.has_spindle is false): "
+                f"angle-indexed trajectories need one"
+            )
+        s = self.last_sample
+        speed = float(s.spindle_speed_hz) if s is not None else math.nan
+        lo, hi, slew = self.limits()
+        try:
+            traj.prepare(
+                speed,
+                counts_per_rev=self.spindle_counts_per_rev,
+                stroke_um=(lo, hi),
+                slew_limit_um_per_s=slew,
+                period_s=self.period_s,
+            )
+        except SpindleError as exc:
+            raise OutOfRange(f"track {exc} ({self._slew_key()})") from None
 
     def _prepare_mode(self, name: Any) -> dict:
         modes = getattr(self.controller, "MODES", None) or getattr(self.controller, "modes", None)
@@ -544,6 +572,13 @@ class Supervisor:
                 f"the trajectory ({start:.4g} -> {first:.4g} um) takes {plan.move_s:.3f} s "
                 f"at supervisor.move_speed_um_per_s: start later"
             )
+        if getattr(trajectory, "angle_indexed", False):
+            delay = 0.0
+            params = getattr(self.controller, "params", None)
+            if callable(params):
+                eff = (params() or {}).get("effective") or {}
+                delay = float(eff.get("sensing_delay_ticks", 0.0) or 0.0) * self.period_s
+            trajectory.bind(plan.t1_s, delay)
         self._start_plan(plan)
         self._event("track", label=label)
         return {
@@ -700,6 +735,13 @@ class Supervisor:
 
     def _tick_running(self, sample: Sample, t_s: float) -> float:
         plan = self.plan
+        spindle = plan.traj if plan is not None and getattr(plan.traj, "angle_indexed", False) else None
+        if spindle is not None:  # this tick's encoder reading, before the plan's value of it
+            why = spindle.feed(t_s, sample)
+            if why is not None:
+                p = spindle.estimator.p
+                self._latch(why, lambda x: spindle_not_running(x, p.min_speed_hz, p.direction))
+                return self._ramp(self.safe_current_a, self.cfg.fault_slew_a_per_s * self.period_s)
         if plan is not None:
             try:
                 broke = plan.advance(t_s)  # the desired value of this tick, held to the limits
@@ -713,6 +755,8 @@ class Supervisor:
             return self._fault_ramp(f"controller error: {type(exc).__name__}: {exc}")
         if not math.isfinite(u):
             return self._fault_ramp(f"controller output not finite: {u!r}")
+        if spindle is not None:  # spindle-synchronous learning from the self-sensed position
+            spindle.learn(t_s, float(getattr(self.controller, "last_sensed_um", math.nan)))
         if self.stopping and self.plan is not None and self.plan.done(t_s):
             self.stopping = False
             self.plan = None

@@ -1,0 +1,161 @@
+"""Spindle scenarios in ``ssgmt simulate``: the spindle's settings, the check of an angle-indexed
+trajectory before the run, what the recorder takes each tick (the angle the controller used and the
+true one) and the machinist's figures (``form_error`` in the report), with the plots of ``--plot``.
+
+The form error is the *true* tool tip (the simulated plant's, in the controller's coordinate)
+against the profile at the *true* spindle angle, per whole revolution and over the scored ones
+(those that start ``score_after_s`` after the trajectory does); revolutions for the learning
+figures are counted from the end of the lead-in (revolution 0 is the first whole one after it).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.sim.spindle import SpindleParams
+from ssgmt_rt.config import ConfigError, load_section
+from ssgmt_rt.control.form_error import form_error, per_revolution
+
+TWO_PI = 2.0 * math.pi
+
+
+def is_angle_indexed(traj: Any) -> bool:
+    return bool(getattr(traj, "angle_indexed", False))
+
+
+def spindle_params(section: dict, base: SpindleParams) -> SpindleParams:
+    """A scenario's ``spindle:`` section over the config's ``rig.spindle`` (switched on)."""
+    data = {**base.__dict__, "enabled": True, **section}
+    return load_section(SpindleParams, data, "spindle")
+
+
+def start_speed_hz(scenario: Any) -> float:
+    sp = scenario.spindle or {}
+    return float(sp.get("speed_rpm", 0.0)) / 60.0
+
+
+def check_trajectory(traj: Any, scenario: Any, sup_cfg: Any, control: dict) -> None:
+    """An angle-indexed trajectory checked before the run (and before any calibration) at the
+    scenario's starting spindle speed, as the supervisor checks it when the track starts."""
+    from ssgmt_rt.control.angle_trajectory import SpindleError
+    from ssgmt_rt.control.composite import ControlParams
+
+    if not scenario.spindle:
+        raise ConfigError(
+            "spindle", f"a {traj.kind} trajectory needs the scenario's spindle section (speed_rpm, ...)"
+        )
+    ctrl_slew = load_section(ControlParams, control, "control").max_trajectory_slew_um_per_s
+    counts = int(scenario.spindle.get("counts_per_rev", 16384))
+    try:
+        traj.prepare(
+            start_speed_hz(scenario),
+            counts_per_rev=counts,
+            stroke_um=(sup_cfg.stroke_min_um, sup_cfg.stroke_max_um),
+            slew_limit_um_per_s=min(sup_cfg.max_slew_um_per_s, ctrl_slew),
+            period_s=1.0 / scenario.loop_hz,
+        )
+    except SpindleError as exc:
+        raise ConfigError("trajectory", str(exc)) from None
+
+
+def attach(recorder: Any, traj: Any, base_rig: Any) -> None:
+    """The recorder takes, each tick, the angle the controller used (revolutions) and the true one."""
+    recorder.trajectory = traj
+    recorder.add_probe("rev_used", lambda t, s: traj.last_revs)
+    recorder.add_probe("rev_true", lambda t, s: base_rig.true_spindle_revolutions(s.t_s))
+
+
+def report(r: Any, extra: dict, traj: Any, scenario: Any, rig_spindle: SpindleParams) -> dict:
+    """The ``form_error`` figures of a spindle scenario's recording ``r``."""
+    rev_true, rev_used = extra["rev_true"], extra["rev_used"]
+    ref = traj.reference_um(rev_true)
+    win = r.t_s >= r.score_from_s
+    end_rev = traj.rev0 + traj.lead_in_revs
+    rel = rev_true - end_rev
+    scored = [int(k) for k in np.unique(np.floor(rel[win])) if k >= 0]
+    whole = {x.rev for x in per_revolution(rel, r.true_um * 1e-6, ref * 1e-6)}
+    scored = [k for k in scored if k in whole]
+    fe = form_error(rel, r.true_um * 1e-6, ref * 1e-6, score_revs=scored or None)
+    ang = (rev_used - rev_true) * 360.0
+    ok = win & np.isfinite(ang)
+    fe["angle_error_deg"] = {
+        "rms": float(np.sqrt(np.mean(ang[ok] ** 2))) if ok.any() else math.nan,
+        "max_abs": float(np.max(np.abs(ang[ok]))) if ok.any() else math.nan,
+        "note": "the angle the controller used (latency-compensated prediction) against the true angle",
+    }
+    by_rev = {x["rev"]: x for x in fe["per_revolution"]}
+    learn: dict = {"enabled": bool(traj.learning.enabled)}
+    for k in (2, 20):
+        if k in by_rev:
+            learn[f"rev{k}_pv_um"] = by_rev[k]["pv_um"]
+            learn[f"rev{k}_rms_um"] = by_rev[k]["rms_um"]
+    if "rev2_pv_um" in learn and "rev20_pv_um" in learn and learn["rev2_pv_um"] > 0:
+        learn["rev20_over_rev2_pv"] = learn["rev20_pv_um"] / learn["rev2_pv_um"]
+    fe["learning"] = learn
+    fe["spindle"] = {
+        "speed_rpm": rig_spindle.speed_rpm,
+        "ramp_to_rpm": rig_spindle.ramp_to_rpm,
+        "wobble_fraction": rig_spindle.wobble_fraction,
+        "counts_per_rev": rig_spindle.counts_per_rev,
+        "latency_s": rig_spindle.latency_s,
+    }
+    fe["scored_against"] = "true tool tip at the true spindle angle"
+    return fe
+
+
+def plot(r: Any, extra: dict, traj: Any, fe: dict, path: str | Path) -> None:
+    """The cut surface unrolled (θ × revolution, form error as colour) and the polar profile
+    (reference and true tool tip over the last scored revolution, the error magnified) as a PNG."""
+    from ssgmt_rt.extras import require
+
+    require("matplotlib", "plot")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rev_true = extra["rev_true"]
+    ref = traj.reference_um(rev_true)
+    err = r.true_um - ref
+    rel = rev_true - (traj.rev0 + traj.lead_in_revs)
+    ok = np.isfinite(err) & np.isfinite(rel) & (rel >= 0)
+    fig = plt.figure(figsize=(11, 4.5))
+    ax1 = fig.add_subplot(1, 2, 1)
+    th = np.degrees(np.mod(rev_true[ok], 1.0) * TWO_PI)
+    z = rel[ok]
+    if getattr(traj.profile, "feed_per_rev_m", 0.0):
+        z = traj.profile.z_m(rel[ok] + traj.lead_in_revs) * 1e3
+        ax1.set_ylabel("z (mm)")
+    else:
+        ax1.set_ylabel("revolution after the lead-in")
+    e = err[ok] - np.nanmean(err[ok])
+    lim = float(np.nanpercentile(np.abs(e), 99.5)) if e.size else 1.0
+    sc = ax1.scatter(th, z, c=e, s=2, cmap="coolwarm", vmin=-lim, vmax=lim, rasterized=True)
+    fig.colorbar(sc, ax=ax1, label="form error (µm)")
+    ax1.set_xlabel("spindle angle (°)")
+    ax1.set_title(f"unrolled surface: PV {fe['pv_um']:.3g} µm, RMS {fe['rms_um']:.3g} µm")
+    ax2 = fig.add_subplot(1, 2, 2, projection="polar")
+    revs = fe.get("scored_revs") or []
+    if revs:
+        last = (np.floor(rel) == revs[-1]) & ok
+        ang = np.mod(rev_true[last], 1.0) * TWO_PI
+        order = np.argsort(ang)
+        mid = traj.offset_um
+        ax2.plot(ang[order], (ref[last] - mid)[order], "k-", lw=1.0, label="profile")
+        gain = 10.0
+        ax2.plot(
+            ang[order],
+            (ref[last] - mid + gain * err[last])[order],
+            "C3-",
+            lw=0.8,
+            label=f"true tool tip (error ×{gain:g})",
+        )
+        ax2.set_title(f"polar profile, revolution {revs[-1]} (µm about {mid:g})")
+        ax2.legend(loc="lower left", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
