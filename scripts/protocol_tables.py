@@ -67,6 +67,17 @@ KIND_NOTES = {
     "increasing; the first value before, the last after. Over the protocol `t_s` and "
     "`d_um` are lists of numbers or `bin` of little-endian float64; `file` is refused "
     "(the daemon reads no client files; scenarios and `ssgmt track samples --file` read it)",
+    "profile": "angle-indexed (needs a spindle): `offset_um` + the harmonics `[[order, amplitude_um, "
+    "phase_rad], ...]` per revolution, or `lobes` of `pv_um` (2: an oval, 3: a cam) about it, at "
+    "the spindle angle predicted for each tick; faded in over `lead_in_revs`; checked at the "
+    "spindle's speed (+ `speed_margin`), refused naming the rpm up to which it is feasible; "
+    "`learning`: the angle-indexed repetitive feedforward (docs/CONTROL.md). `file` is refused over "
+    "the protocol (`ssgmt track profile --file F.yaml` sends its keys)",
+    "profile_table": "angle-indexed: one revolution's `depths_um` at `angles_deg` (increasing in "
+    "[0, 360)), a periodic cubic spline; the other keys as `profile`",
+    "surface": "angle-indexed free-form r(θ, z): `depths_um` rows at `z_mm`, columns at `angles_deg` "
+    "(periodic spline in θ, linear in z), the carriage feeding `feed_um_per_rev` from `z0_mm` "
+    "(default the first row); the other keys as `profile`",
 }
 
 #: meaning per state (ssgmt_rt.runtime.supervisor.STATES) and per mode of the shipped controller
@@ -99,6 +110,7 @@ COLUMN_NOTES = {
     "lockin_theta_rad": "lock-in θ",
     "temperature_c": "thermocouple",
     "force_n": "force sensor",
+    "spindle_angle_rad": "the spindle encoder's angle from its index mark, [0, 2π) in counts; NaN without a spindle",
     "late_us": "this tick's wake-up lateness",
     "compute_us": "this tick's read + control + write time",
     "flags": "`drivers.interface.Flag` bits of the sample (*enums*)",
@@ -177,7 +189,12 @@ def _type_name(tp) -> tuple[str, bool]:
         )
         return name, type(None) in args
     if origin in (list, tuple):
-        return f"list of {_type_name(args[0])[0]}s" if args else "list", False
+        if not args:
+            return "list", False
+        inner = _type_name(args[0])[0]
+        return (f"list of ({inner})" if inner.startswith("list") else f"list of {inner}s"), False
+    if dataclasses.is_dataclass(tp):  # a nested section (e.g. the profile's learning)
+        return f"map (`{tp.__name__}`)", False
     return {float: "number", int: "integer", str: "string", bool: "bool"}.get(tp, str(tp)), False
 
 
@@ -221,7 +238,8 @@ def trajectories_block() -> list[str]:
                 f"| `{kind}` | `{f.name}` | {name} | {need} | {unit_of(f.name)} | "
                 f"{_bounds_of(f.metadata, is_list)} |"
             )
-        checked = "stroke and slew" if classes[kind].continuous else "stroke only"
+        cls = classes.get(kind)  # the angle-indexed kinds share one class (continuous)
+        checked = "stroke and slew" if cls is None or cls.continuous else "stroke only"
         notes.append(f"- `{kind}` (checked: {checked}): {KIND_NOTES[kind]}.")
     return out + [""] + notes
 

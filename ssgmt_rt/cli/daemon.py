@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from ssgmt_rt.config import ConfigError, default_config_path, parse_yaml, read_yaml
+from ssgmt_rt.control.angle_kinds import ANGLE_KINDS
 from ssgmt_rt.service.recording import MAX_RECORDING_BYTES, load_recording, plot_recording, save_recording
 
 
@@ -190,9 +191,11 @@ def cmd_setpoint(args) -> int:
 
 def cmd_track(args) -> int:
     spec: dict[str, Any] = {"kind": args.kind, **_parse_kv(args.values, "track")}
+    if args.file and args.kind in ANGLE_KINDS:
+        return _track_angle_file(args, spec)
     if args.file:
         if args.kind != "samples":
-            raise _user_error("track: --file goes with the 'samples' kind")
+            raise _user_error("track: --file goes with the 'samples' kind or an angle-indexed kind")
         from ssgmt_rt.control.trajectory import trajectory_from_config
 
         try:  # read and check the file here; upload the samples (the daemon reads no client files)
@@ -201,6 +204,24 @@ def cmd_track(args) -> int:
             raise _user_error(str(exc).replace("track.file:", "track --file:", 1)) from None
         spec["t_s"], spec["d_um"] = traj.t.astype("<f8").tobytes(), traj.d.astype("<f8").tobytes()
         _check_request_size(args, "track", {"trajectory": spec}, f"track --file {args.file}")
+    extra = {} if args.start_at is None else {"start_at": args.start_at}
+    return _print_result(args, _call(args, "track", trajectory=spec, **extra))
+
+
+def _track_angle_file(args, spec: dict) -> int:
+    """``track profile|profile_table|surface --file F.yaml``: the file's keys (the command line's
+    over them), checked here, sent as the trajectory (the daemon reads no client files)."""
+    from ssgmt_rt.control.trajectory import trajectory_from_config
+
+    try:
+        data = read_yaml(Path(args.file))
+        if not isinstance(data, dict):
+            raise ConfigError("track --file", f"{args.file} must hold a mapping of the {args.kind} keys")
+        spec = {**{k: v for k, v in data.items() if k != "kind"}, **spec}
+        trajectory_from_config(spec, "track")
+    except ConfigError as exc:
+        raise _user_error(str(exc)) from None
+    _check_request_size(args, "track", {"trajectory": spec}, f"track --file {args.file}")
     extra = {} if args.start_at is None else {"start_at": args.start_at}
     return _print_result(args, _call(args, "track", trajectory=spec, **extra))
 
@@ -723,13 +744,18 @@ def register(subparsers, parent) -> None:
         "follow a trajectory: KIND key=value ... (e.g. sine amplitude_um=20 frequency_hz=3 offset_um=40)",
         cmd_track,
     )
-    sp.add_argument("kind", help="hold, step, staircase, ramp, sine, sweep, triangle, multisine, samples")
+    sp.add_argument(
+        "kind",
+        help="hold, step, staircase, ramp, sine, sweep, triangle, multisine, samples; with the spindle: "
+        "profile, profile_table, surface",
+    )
     sp.add_argument("values", nargs="*", metavar="KEY=VALUE")
     sp.add_argument(
         "--file",
         default=None,
         type=input_file(MAX_SAMPLES_UPLOAD_BYTES),
-        help="samples: a .csv/.txt/.npy of (t_s, d_um), uploaded",
+        help="samples: a .csv/.txt/.npy of (t_s, d_um), uploaded; profile, profile_table, surface: "
+        "a YAML file of the kind's keys (key=value on the command line over them)",
     )
     sp.add_argument(
         "--start-at",

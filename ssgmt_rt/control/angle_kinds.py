@@ -23,7 +23,10 @@ class _AngleCommon:
     )
     min_speed_hz: float = field(default=0.5, metadata=bounds(ge=0, doc="slower is a stopped spindle"))
     direction: int = field(default=1, metadata=bounds(choices=(1, -1), doc="expected sense of rotation"))
-    learning: RepetitiveParams = field(default_factory=lambda: RepetitiveParams(enabled=False))
+    learning: RepetitiveParams | None = field(
+        default=None,
+        metadata=bounds(doc="the repetitive feedforward's keys (control/repetitive.py); null: off"),
+    )
 
 
 @dataclass(frozen=True)

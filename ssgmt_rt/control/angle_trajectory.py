@@ -355,6 +355,6 @@ def angle_trajectory_from_config(
         spec,
         lead_in_revs=c.lead_in_revs,
         speed_margin=c.speed_margin,
-        learning=c.learning,
+        learning=c.learning if c.learning is not None else RepetitiveParams(enabled=False),
         estimator=est,
     )

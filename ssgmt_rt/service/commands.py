@@ -72,6 +72,12 @@ def parse_trajectory(spec: Mapping[str, Any]) -> Trajectory:
             raise ProtocolError(
                 "bad_argument", "track: upload the samples (t_s, d_um), the daemon does not read client files"
             )
+    elif "file" in spec:  # the angle-indexed kinds: `ssgmt track KIND --file` sends the file's keys
+        raise ProtocolError(
+            "bad_argument",
+            "track: send the profile's keys (ssgmt track KIND --file reads the file), "
+            "the daemon does not read client files",
+        )
     check_finite({k: v for k, v in spec.items() if not isinstance(v, np.ndarray)}, "track: trajectory")
     try:
         return trajectory_from_config(spec, "trajectory")

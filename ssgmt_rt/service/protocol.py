@@ -46,6 +46,7 @@ STATE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("lockin_theta_rad", "<f8"),
     ("temperature_c", "<f8"),
     ("force_n", "<f8"),
+    ("spindle_angle_rad", "<f8"),  # the spindle encoder's angle from the index, NaN without a spindle
     ("late_us", "<f4"),  # wake-up lateness of the tick
     ("compute_us", "<f4"),  # read + control + write
     ("flags", "<u4"),  # drivers.interface.Flag bits of the sample

@@ -458,6 +458,7 @@ def make_observer(daemon: "Daemon") -> Observer:
                 s.lockin_theta_rad,
                 s.temperature_c,
                 s.force_n,
+                s.spindle_angle_rad,
                 late * 1e6,
                 compute * 1e6,
                 int(s.flags),
