@@ -86,7 +86,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
         path = archive_simulation(args.archive, rec, report, args.scenario, args.config, t_wall0)
         print(f"simulate: archived as {path}", file=sys.stderr)
-    if args.plot:
+    if args.plot and "form_error" in report:  # a spindle scenario: the cut surface and the polar profile
+        from ssgmt_rt.experiments import spindle_scoring
+
+        spindle_scoring.plot(rec, rec.extra or {}, rec.trajectory, report["form_error"], args.plot)
+        print(f"simulate: plot written to {args.plot}", file=sys.stderr)
+    elif args.plot:
         simulate.plot_recording(rec, report, args.plot)
         print(f"simulate: plot written to {args.plot}", file=sys.stderr)
     if args.json:

@@ -107,6 +107,13 @@ class SpindleTrajectory(Trajectory):
         self.learning = learning if learning is not None else RepetitiveParams(enabled=False)
         self.estimator_params = estimator or AngleEstimatorParams()
         self.learner = RepetitiveLearner(self.learning)
+        # harmonics: the depth about the middle at one angle in plain floats (the per-tick path)
+        self._terms = (
+            [(float(n), a * 1e6, ph) for n, a, ph in profile.terms]
+            if isinstance(profile, HarmonicProfile)
+            else None
+        )
+        self._c_um = profile.offset_m * 1e6 - self._mid_um if isinstance(profile, HarmonicProfile) else 0.0
         self.speed_hz = math.nan  # the speed it was checked for (prepare)
         self.origin_s = 0.0  # loop time of the trajectory's time 0 (bind)
         self.delay_s = 0.0  # the controller's sensing delay (what learn aligns the error by)
@@ -249,11 +256,21 @@ class SpindleTrajectory(Trajectory):
             return self.offset_um
         x = (t - t0) / self.fade_s
         w = 1.0 if x >= 1.0 else 0.5 * (1.0 - math.cos(math.pi * x))
-        rev = self.estimator.predict(t) / TWO_PI
-        d = float(self._depth_um(np.asarray(rev)))
+        th = self.estimator.predict(t)
+        d = self._depth_at(th)
         if self.learning.enabled:
-            d += float(self.learner.correction_um(TWO_PI * rev))
+            d += self.learner.correction_at(th)
         return self.offset_um + w * d
+
+    def _depth_at(self, theta_rad: float) -> float:
+        """The profile's depth about its middle at one (unwrapped) angle."""
+        terms = self._terms
+        if terms is None:
+            return float(self._depth_um(np.asarray(theta_rad / TWO_PI)))
+        acc = self._c_um
+        for n, a, ph in terms:
+            acc += a * math.cos(n * theta_rad + ph)
+        return acc
 
     def reference_um(self, revolutions) -> np.ndarray:
         """The profile (no lead-in, no correction) at unwrapped ``revolutions``: what the part should
@@ -269,9 +286,9 @@ class SpindleTrajectory(Trajectory):
         if t < self.fade_t0_s + self.fade_s or not math.isfinite(sensed_um):
             return
         est = self.estimator
-        rev = est.predict(t) / TWO_PI
-        e = self.offset_um + float(self._depth_um(np.asarray(rev))) - sensed_um
-        self.learner.update(TWO_PI * rev, e, est.speed_hz, self.period_s)
+        th = est.predict(t)
+        e = self.offset_um + self._depth_at(th) - sensed_um
+        self.learner.update(th, e, est.speed_hz, self.period_s)
 
 
 # ------------------------------------------------------------------------------------------------

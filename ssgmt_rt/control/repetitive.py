@@ -60,9 +60,17 @@ class RepetitiveLearner:
         self.reset()
 
     def reset(self) -> None:
-        self.a_um = np.zeros(self.k.size)
-        self.b_um = np.zeros(self.k.size)
+        self._a = [0.0] * self.k.size  # plain floats: the per-tick scalar paths stay cheap
+        self._b = [0.0] * self.k.size
         self.updates = 0
+
+    @property
+    def a_um(self) -> np.ndarray:
+        return np.array(self._a)
+
+    @property
+    def b_um(self) -> np.ndarray:
+        return np.array(self._b)
 
     # bounds of what it can add (the caller's stroke and slew checks)
     @property
@@ -80,6 +88,15 @@ class RepetitiveLearner:
         th = np.asarray(theta_rad, dtype=float)[..., None] * self.k
         return (self.a_um * np.cos(th) + self.b_um * np.sin(th)).sum(-1)
 
+    def correction_at(self, theta_rad: float) -> float:
+        """c(θ) at one angle (cos kθ, sin kθ by the angle-addition recurrence)."""
+        c1, s1 = math.cos(theta_rad), math.sin(theta_rad)
+        ck, sk, acc = c1, s1, 0.0
+        for a, b in zip(self._a, self._b):
+            acc += a * ck + b * sk
+            ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
+        return acc
+
     def slope_um_per_rad(self, theta_rad) -> np.ndarray:
         th = np.asarray(theta_rad, dtype=float)[..., None] * self.k
         return (self.k * (self.b_um * np.cos(th) - self.a_um * np.sin(th))).sum(-1)
@@ -94,24 +111,28 @@ class RepetitiveLearner:
         f = abs(speed_hz)
         if not (math.isfinite(error_um) and math.isfinite(theta_rad) and f > 0.0):
             return
-        ticks_per_rev = 1.0 / (f * period_s)
-        g = 2.0 * self.p.gain / ticks_per_rev  # one revolution of updates removes `gain` of a harmonic
-        ph = self.k * theta_rad + self.k * (TWO_PI * speed_hz * self.p.lead_s)
-        live = self.k * f <= self.p.max_harmonic_hz
-        self.a_um += np.where(live, g * error_um * np.cos(ph), 0.0)
-        self.b_um += np.where(live, g * error_um * np.sin(ph), 0.0)
+        g = 2.0 * self.p.gain * f * period_s * error_um  # one revolution removes `gain` of a harmonic
+        ph = theta_rad + TWO_PI * speed_hz * self.p.lead_s  # the lead: per harmonic k, k × this
+        c1, s1 = math.cos(ph), math.sin(ph)
+        ck, sk = c1, s1
+        n_live = min(len(self._a), int(self.p.max_harmonic_hz / f))
+        a, b = self._a, self._b
+        tot = slope = 0.0
+        for i in range(len(a)):
+            if i < n_live:
+                a[i] += g * ck
+                b[i] += g * sk
+                ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
+            amp = math.hypot(a[i], b[i])
+            tot += amp
+            slope += (i + 1) * amp
         self.updates += 1
-        self._bound()
-
-    def _bound(self) -> None:
-        amp = np.hypot(self.a_um, self.b_um)
         scale = 1.0
-        s = float(amp.sum())
-        if s > self.p.max_um:
-            scale = self.p.max_um / s
-        sk = float((self.k * amp).sum()) * scale
-        if sk > self.max_slope_um_per_rad:
-            scale *= self.max_slope_um_per_rad / sk
+        if tot > self.p.max_um:
+            scale = self.p.max_um / tot
+        if slope * scale > self.max_slope_um_per_rad:
+            scale = self.max_slope_um_per_rad / slope
         if scale < 1.0:
-            self.a_um *= scale
-            self.b_um *= scale
+            for i in range(len(a)):
+                a[i] *= scale
+                b[i] *= scale

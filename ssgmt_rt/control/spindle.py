@@ -98,6 +98,7 @@ class AngleEstimator:
         self._t: deque[float] = deque(maxlen=self.p.window)
         self._th: deque[float] = deque(maxlen=self.p.window)
         self._coef: np.ndarray | None = None  # fit in (t - t_ref, theta - theta_ref)
+        self._coef_l: list[float] = []
         self._dt, self._even = math.nan, 0
         self._pinv: np.ndarray | None = None
         self._pinv_dt = math.nan
@@ -193,9 +194,11 @@ class AngleEstimator:
                 self._pinv_dt = self._dt
             assert self._pinv is not None
             self._coef = self._pinv @ y
+            self._coef_l = self._coef.tolist()
             return
         t = np.fromiter(self._t, float, n) - self._t_ref
         self._coef = self._solver(t, min(self.p.order, n - 1)) @ y
+        self._coef_l = self._coef.tolist()
 
     @staticmethod
     def _solver(t: np.ndarray, order: int) -> np.ndarray:
@@ -213,8 +216,8 @@ class AngleEstimator:
                 return math.nan
             return self._th[-1]
         d, acc = t_s - self._t_ref, 0.0
-        for c in self._coef:  # Horner, highest power first
-            acc = acc * d + float(c)
+        for c in self._coef_l:  # Horner, highest power first (plain floats: per-tick calls)
+            acc = acc * d + c
         return self._th_ref + acc
 
     def predict_ticks(self, t0_s: float, period_s: float, n: int) -> np.ndarray:

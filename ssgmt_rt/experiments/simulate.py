@@ -789,6 +789,8 @@ def format_report(rep: dict) -> str:
         f"  simulated {rep['sim_speed_x']:.1f}x faster than real time; state at end: {rep['state_at_end']}"
         + (f" ({rep['fault']})" if rep.get("fault") else ""),
     ]
+    if "form_error" in rep:
+        lines.append(spindle_scoring.format_line(rep["form_error"]))
     if "load_n" in rep:
         ld = rep["load_n"]
         lines.append(f"  load applied: {ld['min']:.1f} .. {ld['max']:.1f} N, RMS {ld['rms']:.1f} N")

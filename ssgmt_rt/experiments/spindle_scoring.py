@@ -104,7 +104,52 @@ def report(r: Any, extra: dict, traj: Any, scenario: Any, rig_spindle: SpindlePa
         "latency_s": rig_spindle.latency_s,
     }
     fe["scored_against"] = "true tool tip at the true spindle angle"
+    fe["retract"] = retract(r)
     return fe
+
+
+def retract(r: Any) -> dict | None:
+    """After a fault (the command held at the safe current to the end): how far the true tool tip
+    went back and how fast — from its position at the fault, to where it settled (the mean of the
+    last 20 ms), the time to 90 % of that and the peak speed. None if the run did not end in one."""
+    u = r.current_a
+    if u.size < 50 or not np.isfinite(u[-1]):
+        return None
+    safe = u[-1]
+    moving = np.flatnonzero(np.abs(u - safe) > 1e-12)
+    if moving.size == 0 or moving[-1] >= u.size - 30:
+        return None
+    k = int(moving[-1])  # the last tick before the output sat at the safe current: the fault's ramp
+    k0 = max(0, k - 1)
+    while k0 > 0 and abs(u[k0] - u[k0 - 1]) > 0.5 * abs(u[k0 + 1] - u[k0]) > 0:
+        k0 -= 1  # back to the start of the fast ramp
+    x = r.true_um
+    x0, x_end = float(x[k0]), float(np.mean(x[-20:]))
+    dist = x0 - x_end
+    t = r.t_s - r.t_s[k0]
+    after = np.flatnonzero(np.abs(x[k0:] - x_end) <= 0.1 * abs(dist))
+    v = np.abs(np.diff(x[k0:])) / np.diff(r.t_s[k0:])
+    return {
+        "fault_t_s": float(r.t_s[k0] - r.track_start_s),
+        "ramp_ticks": int(k - k0 + 1),
+        "from_um": x0,
+        "to_um": x_end,
+        "distance_um": dist,
+        "t90_s": float(t[k0 + after[0]]) if after.size else math.nan,
+        "peak_speed_um_per_s": float(v.max()) if v.size else math.nan,
+    }
+
+
+def format_line(fe: dict) -> str:
+    """The form error as a line of ``ssgmt simulate``'s text report."""
+    learn = fe.get("learning", {})
+    ratio = learn.get("rev20_over_rev2_pv")
+    return (
+        f"  form error (true tool tip, {len(fe['scored_revs'])} revolutions): PV {fe['pv_um']:.3f} µm   "
+        f"RMS {fe['rms_um']:.3f} µm   worst revolution PV {fe['worst_rev_pv_um']:.3f} µm;   angle used "
+        f"vs true: max {fe['angle_error_deg']['max_abs']:.4f}°"
+        + (f";   revolution 20 / 2 PV {ratio:.2f}" if ratio is not None else "")
+    )
 
 
 def plot(r: Any, extra: dict, traj: Any, fe: dict, path: str | Path) -> None:
@@ -112,11 +157,7 @@ def plot(r: Any, extra: dict, traj: Any, fe: dict, path: str | Path) -> None:
     (reference and true tool tip over the last scored revolution, the error magnified) as a PNG."""
     from ssgmt_rt.extras import require
 
-    require("matplotlib", "plot")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = require("matplotlib.pyplot", "plot", "simulate --plot")  # the [plot] extra
 
     rev_true = extra["rev_true"]
     ref = traj.reference_um(rev_true)
@@ -144,17 +185,19 @@ def plot(r: Any, extra: dict, traj: Any, fe: dict, path: str | Path) -> None:
         last = (np.floor(rel) == revs[-1]) & ok
         ang = np.mod(rev_true[last], 1.0) * TWO_PI
         order = np.argsort(ang)
-        mid = traj.offset_um
-        ax2.plot(ang[order], (ref[last] - mid)[order], "k-", lw=1.0, label="profile")
+        low = float(np.min(ref[last]))
+        base = 2.0 * float(np.ptp(ref[last])) + 1.0  # radii kept positive: the profile on a circle
         gain = 10.0
+        ax2.plot(ang[order], (ref[last] - low + base)[order], "k-", lw=1.0, label="profile")
         ax2.plot(
             ang[order],
-            (ref[last] - mid + gain * err[last])[order],
+            (ref[last] - low + base + gain * err[last])[order],
             "C3-",
             lw=0.8,
             label=f"true tool tip (error ×{gain:g})",
         )
-        ax2.set_title(f"polar profile, revolution {revs[-1]} (µm about {mid:g})")
+        ax2.set_yticklabels([])
+        ax2.set_title(f"polar profile, revolution {revs[-1]} (radius: depth + {base - low:.3g} µm)")
         ax2.legend(loc="lower left", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
