@@ -1,5 +1,5 @@
 # The 20 µm oval of oval20_1500rpm.yaml with the spindle ramping from 1 425 to 1 575 rpm (±5 %)
-# through the run: the angle prediction follows the acceleration, the learned correction is
+# through the run (from the trajectory's start, over 5.5 s): the angle prediction follows the acceleration, the learned correction is
 # indexed by angle and needs no relearning as the speed changes. speed_margin 0.15: the check
 # before motion allows for the ramp. Figures: docs/RESULTS.md, "Spindle machining".
 loop_hz: 1000
@@ -8,11 +8,9 @@ duration_s: 5.0
 score_after_s: 3.0
 spindle:
   speed_rpm: 1425
-  ramp_to_rpm: 1575
-  ramp_start_s: 0.0
-  ramp_duration_s: 6.5
   counts_per_rev: 16384
   latency_s: 0.001
+spindle_events: [{at_s: 0.0, rpm: 1575, ramp_s: 5.5}]
 trajectory:
   kind: profile
   offset_um: 40.0

@@ -89,6 +89,8 @@ class Scenario:
     thermal: ThermalProfile = field(default_factory=ThermalProfile)  # (not Optional: errors keep their key)
     control: dict = field(default_factory=dict)  # control: entries over the config's (coordinate, ...)
     spindle: dict | None = None  # rig.spindle entries (drivers/sim/spindle.py): speed, ramp, encoder
+    # speed changes in loop time from the trajectory's start: [{at_s, rpm, ramp_s}, ...]
+    spindle_events: list = field(default_factory=list)
     name: str = ""
 
     def validate(self) -> None:
@@ -113,6 +115,10 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
         from drivers.sim.spindle import SpindleParams
 
         load_section(SpindleParams, {**scenario.spindle, "enabled": True}, "spindle")
+    if scenario.spindle_events:
+        from ssgmt_rt.experiments.spindle_scoring import parse_events
+
+        parse_events(scenario.spindle_events, scenario.spindle)
     if scenario.control:
         from ssgmt_rt.control.composite import ControlParams
 

@@ -476,8 +476,15 @@ def _track(
     step = max(1, int(round((0.1 if scenario.thermal.ambient else 1.0) / period_s)))
     total = n_move + n_run
     done = 0
+    # the spindle's speed changes, at their ticks after the trajectory's start (spindle_scoring)
+    events = spindle_scoring.event_ticks(scenario, n_move, period_s)
     while done < total:
         n = min(step, total - done)
+        if events and events[0][0] < done + n:
+            n = max(0, events[0][0] - done)
+            if n == 0:
+                spindle_scoring.apply_event(base_rig, events.pop(0)[1])
+                continue
         if ambient:
             base_rig.set_ambient_c(scenario.thermal.ambient_c(loop_time(loop, period_s)))
         loop.run(n)

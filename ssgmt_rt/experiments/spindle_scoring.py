@@ -11,13 +11,14 @@ figures are counted from the end of the lead-in (revolution 0 is the first whole
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from drivers.sim.spindle import SpindleParams
-from ssgmt_rt.config import ConfigError, load_section
+from ssgmt_rt.config import ConfigError, bounds, load_section
 from ssgmt_rt.control.form_error import form_error, per_revolution
 
 TWO_PI = 2.0 * math.pi
@@ -36,6 +37,38 @@ def spindle_params(section: dict, base: SpindleParams) -> SpindleParams:
 def start_speed_hz(scenario: Any) -> float:
     sp = scenario.spindle or {}
     return float(sp.get("speed_rpm", 0.0)) / 60.0
+
+
+@dataclass(frozen=True)
+class SpindleEvent:
+    """A change of the spindle's speed during a scenario: from ``at_s`` after the trajectory's
+    start, ramp to ``rpm`` over ``ramp_s`` (0 rpm: a stop)."""
+
+    at_s: float = field(metadata=bounds(ge=0, le=3600))
+    rpm: float = field(metadata=bounds(ge=-12000, le=12000))
+    ramp_s: float = field(default=0.0, metadata=bounds(ge=0, le=3600))
+
+
+def parse_events(events: list, spindle: dict | None) -> list[SpindleEvent]:
+    """A scenario's ``spindle_events``; ConfigError naming ``spindle_events[i].key``."""
+    if not spindle:
+        raise ConfigError("spindle_events", "needs the scenario's spindle section")
+    out = [load_section(SpindleEvent, e, f"spindle_events[{i}]") for i, e in enumerate(events)]
+    return sorted(out, key=lambda e: e.at_s)
+
+
+def event_ticks(scenario: Any, n_move: int, period_s: float) -> list[tuple[int, SpindleEvent]]:
+    """The scenario's spindle events as (tick after the recording starts, event)."""
+    if not scenario.spindle_events:
+        return []
+    return [
+        (n_move + int(round(e.at_s / period_s)), e)
+        for e in parse_events(scenario.spindle_events, scenario.spindle)
+    ]
+
+
+def apply_event(rig: Any, e: SpindleEvent) -> None:
+    rig.set_spindle_speed_rpm(e.rpm, e.ramp_s)
 
 
 def check_trajectory(traj: Any, scenario: Any, sup_cfg: Any, control: dict) -> None:
@@ -119,10 +152,11 @@ def retract(r: Any) -> dict | None:
     moving = np.flatnonzero(np.abs(u - safe) > 1e-12)
     if moving.size == 0 or moving[-1] >= u.size - 30:
         return None
-    k = int(moving[-1])  # the last tick before the output sat at the safe current: the fault's ramp
-    k0 = max(0, k - 1)
-    while k0 > 0 and abs(u[k0] - u[k0 - 1]) > 0.5 * abs(u[k0 + 1] - u[k0]) > 0:
-        k0 -= 1  # back to the start of the fast ramp
+    k = int(moving[-1])  # the last tick before the output sat at the safe current
+    k0 = k  # back over the fast ramp's steps (each far above a tick's change while tracking)
+    step = abs(u[k + 1] - u[k])
+    while k0 > 0 and abs(u[k0] - u[k0 - 1]) >= 0.5 * step:
+        k0 -= 1
     x = r.true_um
     x0, x_end = float(x[k0]), float(np.mean(x[-20:]))
     dist = x0 - x_end

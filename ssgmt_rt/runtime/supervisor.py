@@ -412,7 +412,8 @@ class Supervisor:
                 period_s=self.period_s,
             )
         except SpindleError as exc:
-            raise OutOfRange(f"track {exc} ({self._slew_key()})") from None
+            key = f" ({self._slew_key()})" if "slew limit" in str(exc) else ""
+            raise OutOfRange(f"track {exc}{key}") from None
 
     def _prepare_mode(self, name: Any) -> dict:
         modes = getattr(self.controller, "MODES", None) or getattr(self.controller, "modes", None)
