@@ -61,6 +61,45 @@ DAEMON_TESTS = (
 
 #: the hostile test pass (issue 8): one section per class, what the daemon now does, then the rows
 #: its tests record under that section name
+#: the spindle's faults (written, with the figures of the command it names)
+SPINDLE_SECTION = [
+    "## The spindle (angle-indexed trajectories)",
+    "",
+    "While the tool tracks an angle-indexed kind (`profile`, `profile_table`, `surface`) the supervisor",
+    "feeds each sample's encoder reading to the trajectory's angle estimator before the tick's desired",
+    "value is taken, and latches a fault the same tick the estimator gives a cause (classes in",
+    "`SUPERVISOR_FAULT_CLASSES`):",
+    "",
+    "- `spindle.stopped` — the fitted speed below the trajectory's `min_speed_hz` (0.5 rev/s): a run-down",
+    "  is followed, angle-indexed, until then;",
+    "- `spindle.reversed` — turning against the trajectory's `direction` (a spindle already reversing",
+    "  is refused at `track`; a reversal during the cut passes through a stop and latches",
+    "  `spindle.stopped` there);",
+    "- `spindle.encoder` — no angle in the sample (NaN), no index pulse for 1.5 revolutions, a reading",
+    "  more than 64 counts from the prediction (a jump of the counter), or an index count that jumps.",
+    "",
+    "The output goes safe as for any fault: the current ramps to the safe value at",
+    "`supervisor.fault_slew_a_per_s` (2000 A/s: from the ≤ 2.5 A window in at most 2 ticks, 1 tick from",
+    "the oval's ≈ 1 A), the amplifier off once there. `reset` is refused while the latest sample shows",
+    "no usable spindle (no angle, or a speed stopped or reversed) and accepted once it runs again.",
+    "",
+    "How far and how fast the tool retracts: to its rest position at the safe current, 19.2 µm above",
+    "the tared zero on the simulated rig; from the 20 µm oval about 40 µm that is 11–31 µm depending on",
+    "where in the revolution the fault comes. Measured: 16.0 µm (35.3 → 19.2 µm), 90 % of it within",
+    "2 ms, peak 14.7 mm/s (`ssgmt simulate config/scenarios/oval20_600rpm_spindle_stop.yaml --json`,",
+    "`form_error.retract`: the spindle runs down from 600 rpm in 0.5 s, the fault latches at",
+    "0.499 rev/s). The retraction is the actuator's own response to the current step, not a controlled",
+    "move.",
+    "",
+    "| case | test | observed |",
+    "| --- | --- | --- |",
+    "| stop (600 → 0 rpm in 0.2 s), reversal through zero, index lost, counter jump of 500 counts | `tests/unit/runtime/test_supervisor_spindle.py::test_a_spindle_fault_latches_with_its_cause_goes_safe_and_reset_waits_for_the_spindle` | `spindle.stopped` / `spindle.stopped` / `spindle.encoder` / `spindle.encoder` latched; the current 0 A within ⌈\\|u\\| / (2000 A/s × 1 ms)⌉ + 1 ticks; reset refused while stopped, accepted once the spindle runs (index back) |",
+    "| no angle from the encoder | `tests/unit/runtime/test_supervisor_spindle.py::test_reset_is_refused_while_the_encoder_gives_no_angle` | `spindle.encoder: no angle …`; reset refused until the angle comes back |",
+    "| spindle turning the wrong way at `track` | `tests/unit/runtime/test_supervisor_spindle.py::test_a_spindle_turning_the_wrong_way_is_refused_before_motion` | refused out_of_range `spindle reversed …`, still armed; with `direction: -1` accepted |",
+    "| a rig without a spindle; a profile infeasible at the speed (daemon process, CLI as typed) | `tests/system/test_daemon_spindle.py` | one line: `… the rig has no spindle …` / `… feasible up to N rpm …`; nothing moves, the daemon keeps running |",
+    "",
+]
+
 HOSTILE_SECTIONS = (
     (
         "hostile: motion checks",
@@ -497,6 +536,7 @@ def build(
         "  the next `arm` finds the fault again within `faults.lockin_settle_s` or at once.",
         "",
         *daemon_sections(observations, failed, daemon_elapsed_s),
+        *SPINDLE_SECTION,
         "## Thresholds (`faults:` section defaults)",
         "",
         *config_table(),
