@@ -21,7 +21,6 @@ import numpy as np
 import yaml
 
 from ssgmt_rt.config import ConfigError, default_config_path, parse_yaml, read_yaml
-from ssgmt_rt.control.angle_kinds import ANGLE_KINDS
 from ssgmt_rt.service.recording import MAX_RECORDING_BYTES, load_recording, plot_recording, save_recording
 
 
@@ -191,8 +190,11 @@ def cmd_setpoint(args) -> int:
 
 def cmd_track(args) -> int:
     spec: dict[str, Any] = {"kind": args.kind, **_parse_kv(args.values, "track")}
-    if args.file and args.kind in ANGLE_KINDS:
-        return _track_angle_file(args, spec)
+    if args.file and args.kind != "samples":
+        from ssgmt_rt.control.angle_kinds import ANGLE_KINDS  # (the daemon's commands load no control core)
+
+        if args.kind in ANGLE_KINDS:
+            return _track_angle_file(args, spec)
     if args.file:
         if args.kind != "samples":
             raise _user_error("track: --file goes with the 'samples' kind or an angle-indexed kind")
