@@ -1,7 +1,8 @@
 /* The simulated rig's per-tick numerics in C: the same IEEE double arithmetic, in the same
  * order, as the Python they stand in for (drivers/sim/plant.py: ja_advance, the Langevin
  * functions, the block of sub-steps of Plant.step; drivers/sim/lockin.py: the linear block's
- * output index, oscillator and output phasor; drivers/sim/amplifier.py: the block), so the same results bit for bit (tests run both);
+ * output index, oscillator and output phasor; drivers/sim/amplifier.py: the block;
+ * drivers/sim/rig.py: the sensing-coil block's coefficients), so the same results bit for bit (tests run both);
  * the lock-in's matrix-vector product sums in index order, where numpy's BLAS did not (equal to
  * rounding). Built by `pip install` (setup.py, optional: without a
  * compiler the plant runs its Python code, only slower). Built with -ffp-contract=off and without
@@ -454,6 +455,46 @@ static int amp_block(double *i_out, double *v_out, Py_ssize_t n, const double *e
     return (hit_i ? 1 : 0) | (hit_v ? 2 : 0) | (tripped ? 4 : 0);
 }
 
+/* ------------------------------------------------------------------ the rig's coil block */
+/* SimRig.read's sensing-coil coefficients (drivers/sim/rig.py, _coil_coef_py): coef = [a_re,
+ * a_im, b_re, b_im, h_prev, hs..., m_prev, ms...]; returns bound + emf_h h_span + emf_m m_span,
+ * the spans as the Python takes them (max/min replace on > / <, as Python's max and min). */
+static double coil_coef(double *coef, const double *hs, const double *ms, Py_ssize_t n,
+                        const double *abab, double h_prev, double m_prev, double emf_h,
+                        double emf_m, int monotone, double bound)
+{
+    coef[0] = abab[0];
+    coef[1] = abab[1];
+    coef[2] = abab[2];
+    coef[3] = abab[3];
+    coef[4] = h_prev;
+    coef[5 + n] = m_prev;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        coef[5 + j] = hs[j];
+        coef[6 + n + j] = ms[j];
+    }
+    double h_span, m_span;
+    if (monotone) {
+        h_span = fabs(hs[0] - h_prev) + fabs(hs[n - 1] - hs[0]);
+        m_span = fabs(ms[0] - m_prev) + fabs(ms[n - 1] - ms[0]);
+    } else {
+        double h_hi = hs[0], h_lo = hs[0], m_hi = ms[0], m_lo = ms[0];
+        for (Py_ssize_t j = 1; j < n; j++) {
+            if (hs[j] > h_hi)
+                h_hi = hs[j];
+            if (hs[j] < h_lo)
+                h_lo = hs[j];
+            if (ms[j] > m_hi)
+                m_hi = ms[j];
+            if (ms[j] < m_lo)
+                m_lo = ms[j];
+        }
+        h_span = (h_hi > h_prev ? h_hi : h_prev) - (h_lo < h_prev ? h_lo : h_prev);
+        m_span = (m_hi > m_prev ? m_hi : m_prev) - (m_lo < m_prev ? m_lo : m_prev);
+    }
+    return bound + (emf_h * h_span + emf_m * m_span);
+}
+
 /* ---------------------------------------------------------------------------- Python glue */
 static int get_f8(PyObject *obj, Py_buffer *view, int writable, const char *name)
 {
@@ -691,6 +732,52 @@ static PyObject *py_langevin(PyObject *self, PyObject *const *args, Py_ssize_t n
     return PyFloat_FromDouble(langevin(d[0]));
 }
 
+static PyObject *py_coil_coef(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    /* coil_coef(coef, hs, ms, a_re, a_im, b_re, b_im, h_prev, m_prev, emf_h, emf_m, monotone,
+     *           bound) -> bound */
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError, "coil_coef(coef, hs, ms, a_re, a_im, b_re, b_im, h_prev, "
+                                         "m_prev, emf_h, emf_m, monotone, bound): 13 arguments");
+        return NULL;
+    }
+    double d[10];
+    for (int j = 0; j < 10; j++) {
+        if (j == 8)
+            continue;
+        d[j] = PyFloat_AsDouble(args[3 + j]);
+        if (d[j] == -1.0 && PyErr_Occurred())
+            return NULL;
+    }
+    int monotone = PyObject_IsTrue(args[11]);
+    if (monotone < 0)
+        return NULL;
+    Py_buffer cv, hv, mv;
+    PyObject *ret = NULL;
+    if (get_f8(args[0], &cv, 1, "coef") < 0)
+        return NULL;
+    if (get_f8(args[1], &hv, 0, "hs") < 0)
+        goto c_done;
+    if (get_f8(args[2], &mv, 0, "ms") < 0)
+        goto h_done;
+    Py_ssize_t n = hv.shape[0];
+    if (n < 1 || mv.shape[0] != n || cv.shape[0] < 6 + 2 * n) {
+        PyErr_SetString(PyExc_ValueError, "coil_coef: hs and ms need the same length n >= 1 and "
+                                          "coef at least 6 + 2 n");
+        goto m_done;
+    }
+    ret = PyFloat_FromDouble(coil_coef((double *)cv.buf, (const double *)hv.buf,
+                                       (const double *)mv.buf, n, d, d[4], d[5], d[6], d[7],
+                                       monotone, d[9]));
+m_done:
+    PyBuffer_Release(&mv);
+h_done:
+    PyBuffer_Release(&hv);
+c_done:
+    PyBuffer_Release(&cv);
+    return ret;
+}
+
 static PyMethodDef methods[] = {
     {"block", (PyCFunction)(void (*)(void))py_block, METH_FASTCALL,
      "block(current_a, par, io, hs, ms): the sub-steps of Plant.step (see plant.py)."},
@@ -709,6 +796,9 @@ static PyMethodDef methods[] = {
      "last, t_s, dt_s, i0, v0) -> (i_end, v_end, flag_bits): the amplifier's block (amplifier.py)."},
     {"output_index", (PyCFunction)(void (*)(void))py_output_index, METH_FASTCALL,
      "output_index(n0, n, q) -> the block's output sample or -1 (see lockin.py)."},
+    {"coil_coef", (PyCFunction)(void (*)(void))py_coil_coef, METH_FASTCALL,
+     "coil_coef(coef, hs, ms, a_re, a_im, b_re, b_im, h_prev, m_prev, emf_h, emf_m, monotone, "
+     "bound) -> bound: the rig's sensing-coil coefficients (see rig.py)."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -590,8 +590,8 @@ class BlockResult(NamedTuple):
     """What one block of sub-steps produced (lists have one entry per sub-step). A NamedTuple:
     built once per tick on the hot path."""
 
-    h_am: list[float]  # internal field
-    m_am: list[float]  # magnetisation
+    h_am: list[float] | np.ndarray  # internal field (Plant.step_block: the plant's array)
+    m_am: list[float] | np.ndarray  # magnetisation
     moved: bool  # whether H or M changed during the block
     x_mean_m: float  # mean total displacement over the block (incl. thermal growth)
     x_end_m: float  # total displacement at the end of the block
@@ -883,6 +883,14 @@ class Plant:
         The sub-steps run in C where the accelerator is built (``_fast.block``), else in Python
         (:meth:`_step_py`); the same arithmetic, bit for bit.
         """
+        res = self.step_block(current_a, dt_s, load_n)
+        if _fast is None:
+            return res
+        return res._replace(h_am=res.h_am.tolist(), m_am=res.m_am.tolist())
+
+    def step_block(self, current_a, dt_s: float, load_n=None) -> BlockResult:
+        """:meth:`step` for the rig's hot path: with the accelerator, ``h_am`` and ``m_am`` are the
+        plant's own float64 buffers (valid until the next step of the same length), not lists."""
         if _fast is None:
             return self._step_py(current_a, dt_s, load_n)
         p, st = self.params, self.state
@@ -958,9 +966,7 @@ class Plant:
             st.h_eq_am = h_eq
             self._small = RodSmallSignal._make(io[_IO_SMALL:].tolist())
             self._small_alpha = alpha_end
-        return BlockResult(
-            hs_a.tolist(), ms_a.tolist(), moved != 0.0, x_sum / n + growth, x + growth, monotone != 0.0
-        )
+        return BlockResult(hs_a, ms_a, moved != 0.0, x_sum / n + growth, x + growth, monotone != 0.0)
 
     def _refresh_laws(self, load_end_n: float) -> None:
         """After a temperature change: the laws, and the magnetisation and state field under them."""

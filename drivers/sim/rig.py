@@ -28,6 +28,11 @@ from .sensing import EddyFactorCache, SensingParams, coil_phasor
 from .sensors import ForceSensor, Laser, SensorParams, Thermocouple
 from .spindle import SpindleModel, SpindleParams
 
+try:  # the C accelerator (setup.py; drivers/sim/_fast.c), else the Python below
+    from drivers.sim import _fast
+except ImportError:
+    _fast = None
+
 #: Minimum waveform samples per carrier period.
 MIN_SAMPLES_PER_PERIOD = 20
 PERIOD_MIN_S, PERIOD_MAX_S = 100e-6, 10e-3
@@ -91,6 +96,26 @@ class _Block(NamedTuple):
     coef: np.ndarray
     coil_noise_v: float  # coil noise per waveform sample (RMS), 0 without
     phase_mean: complex
+
+
+def _coil_coef_py(
+    coef, hs, ms, a_re, a_im, b_re, b_im, h_prev, m_prev, emf_h, emf_m, monotone, bound
+) -> float:
+    """The sensing-coil block's coefficients of a moved block into ``coef`` (carrier ``a``, ``b``,
+    the field and magnetisation before and over the block) and ``bound`` plus the induced
+    voltage's bound from their spans: the reference of ``_fast.coil_coef`` (bit for bit, tests)."""
+    n = len(hs)
+    coef[0 : 6 + 2 * n] = [a_re, a_im, b_re, b_im, h_prev, *hs, m_prev, *ms]
+    if monotone:
+        # each step within the block is within its total change; the first step
+        # (from the last block's end: M differs after a temperature-law refresh) apart
+        h_span = abs(hs[0] - h_prev) + abs(hs[-1] - hs[0])
+        m_span = abs(ms[0] - m_prev) + abs(ms[-1] - ms[0])
+    else:
+        h_hi, h_lo, m_hi, m_lo = max(hs), min(hs), max(ms), min(ms)
+        h_span = (h_hi if h_hi > h_prev else h_prev) - (h_lo if h_lo < h_prev else h_prev)
+        m_span = (m_hi if m_hi > m_prev else m_prev) - (m_lo if m_lo < m_prev else m_prev)
+    return float(bound + (emf_h * h_span + emf_m * m_span))
 
 
 class SimRig(Rig):
@@ -279,12 +304,12 @@ class SimRig(Rig):
             self.time_s, dt, n, coil.resistance_ohm, coil.inductance_h, ramp=ramp
         )
         if self._cutting is None:
-            res = plant.step(i_a, dt)
+            res = plant.step_block(i_a, dt)
             self._load_mean_n = plant.state.load_force_n
         else:  # the cutting load of each sub-step, on top of the held one
             loads = self._cutting.forces_n(self.time_s - self._cut_t0_s, dt, n, self._true_x_m)
             loads += plant.state.load_force_n
-            res = plant.step(i_a, dt, loads)
+            res = plant.step_block(i_a, dt, loads)
             self._load_mean_n = float(loads.mean())
 
         # sensing coil: phasor at the new state, slow induced voltage from the sub-step flux
@@ -317,20 +342,14 @@ class SimRig(Rig):
         if res.moved:
             hs, ms = res.h_am, res.m_am
             h_prev, m_prev = self._hm_prev
-            self._hm_prev = (hs[-1], ms[-1])
+            self._hm_prev = (float(hs[-1]), float(ms[-1]))
             if self._emf_h != 0.0:
-                coef[0 : 6 + 2 * n] = [a.real, a.imag, b.real, b.imag, h_prev, *hs, m_prev, *ms]
                 self._emf_zero = False
-                if res.monotone:
-                    # each step within the block is within its total change; the first step
-                    # (from the last block's end: M differs after a temperature-law refresh) apart
-                    h_span = abs(hs[0] - h_prev) + abs(hs[-1] - hs[0])
-                    m_span = abs(ms[0] - m_prev) + abs(ms[-1] - ms[0])
-                else:
-                    h_hi, h_lo, m_hi, m_lo = max(hs), min(hs), max(ms), min(ms)
-                    h_span = (h_hi if h_hi > h_prev else h_prev) - (h_lo if h_lo < h_prev else h_prev)
-                    m_span = (m_hi if m_hi > m_prev else m_prev) - (m_lo if m_lo < m_prev else m_prev)
-                bound += self._emf_h * h_span + self._emf_m * m_span
+                fill = _coil_coef_py if _fast is None or isinstance(hs, list) else _fast.coil_coef
+                bound = fill(
+                    coef, hs, ms, a.real, a.imag, b.real, b.imag, h_prev, m_prev,
+                    self._emf_h, self._emf_m, res.monotone, bound,
+                )  # fmt: skip
             else:
                 coef[0:4] = (a.real, a.imag, b.real, b.imag)
         else:

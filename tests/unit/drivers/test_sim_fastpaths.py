@@ -134,7 +134,7 @@ def test_rig_block_is_the_synthesized_sensing_waveform(monkeypatch):
     rig.open(1e-3)
     rig.enable_output(True)
     got: dict = {}
-    real_phasor, real_step, li = rigmod.coil_phasor, rig.plant.step, rig.lockin
+    real_phasor, real_step, li = rigmod.coil_phasor, rig.plant.step_block, rig.lockin
     real_demod = li.demodulate_linear
 
     def phasor(*a, **k):
@@ -150,7 +150,7 @@ def test_rig_block_is_the_synthesized_sensing_waveform(monkeypatch):
         return real_demod(w, key, coef, bound)
 
     monkeypatch.setattr(rigmod, "coil_phasor", phasor)
-    rig.plant.step = step
+    rig.plant.step_block = step
     li.demodulate_linear = demod
     sens, area = cfg.sensing, rig.plant.small_signal().area_m2
     ov, n = cfg.waveform_oversample, 20
@@ -326,3 +326,69 @@ def test_the_c_amplifier_block_refuses_arrays_that_do_not_fit():
     ):
         with pytest.raises(ValueError):
             f(*bad, *scalars)
+
+
+def test_the_c_coil_coefficients_are_the_python_bit_for_bit():
+    """``_fast.coil_coef`` fills the rig's sensing-coil coefficients and the overload bound exactly
+    as ``_coil_coef_py``: monotone and turning blocks, ties, flat blocks, signed zeros."""
+    rng = np.random.default_rng(3)
+    cases = []
+    for n in (1, 2, 20, 40):
+        for kind in range(5):
+            hs = np.cumsum(rng.normal(0, 50, n)) + 1e3
+            ms = np.cumsum(rng.normal(0, 1e3, n)) + 4e5
+            if kind == 1:  # ties
+                hs, ms = np.round(hs, -2), np.round(ms, -4)
+            elif kind == 2:  # flat
+                hs, ms = np.full(n, 7.0), np.full(n, -3.0)
+            elif kind == 3:  # zeros of both signs
+                hs, ms = np.where(rng.random(n) < 0.5, 0.0, -0.0), np.zeros(n)
+            cases.append((hs, ms))
+    for hs, ms in cases:
+        for monotone in (True, False):
+            for h_prev, m_prev in ((float(hs[0]) - 5.0, float(ms[0]) + 9.0), (0.0, -0.0), (1e9, -1e9)):
+                args = (1.5, -2.25, 3e-3, -4e-4, h_prev, m_prev, 2.5e-3, 1.7e-4, monotone, 0.125)
+                c_coef, py_coef = np.full(6 + 2 * len(hs) + 3, 9.0), np.full(6 + 2 * len(hs) + 3, 9.0)
+                got = rigmod._fast.coil_coef(c_coef, hs, ms, *args)
+                want = rigmod._coil_coef_py(py_coef, hs.tolist(), ms.tolist(), *args)
+                assert got.hex() == want.hex()
+                assert c_coef.tobytes() == py_coef.tobytes()
+
+
+def test_the_c_coil_coefficients_refuse_arrays_that_do_not_fit():
+    f = rigmod._fast.coil_coef
+    args = (0.0,) * 8 + (True, 0.0)
+    assert f(np.zeros(10), np.zeros(2), np.zeros(2), *args) == 0.0
+    for coef, hs, ms in (
+        (np.zeros(9), np.zeros(2), np.zeros(2)),
+        (np.zeros(10), np.zeros(2), np.zeros(3)),
+        (np.zeros(10), np.zeros(0), np.zeros(0)),
+        (np.zeros(10), np.zeros(2, np.float32), np.zeros(2)),
+    ):
+        with pytest.raises((ValueError, TypeError)):
+            f(coef, hs, ms, *args)
+
+
+def test_the_rig_reads_the_same_with_and_without_the_c_coil_coefficients(monkeypatch):
+    """A run with a cutting load and a chamber jump: every Sample field the same bit for bit."""
+
+    def run():
+        cfg = load_sim_config()
+        cfg = replace(cfg, sensing=replace(cfg.sensing, drive_coupling=0.3))
+        rig = SimRig(cfg)
+        rig.open(1e-3)
+        rig.enable_output(True)
+        out = []
+        for k in range(300):
+            if k == 150:
+                rig.set_ambient_c(45.0)
+                rig.settle_thermal()
+                rig.set_load_force_n(20.0)
+            rig.write(0.6 + 0.4 * math.sin(2 * math.pi * 20 * k * 1e-3))
+            s = rig.read()
+            out.append([getattr(s, f) for f in s.__slots__] + [rig.true_displacement_m()])
+        return out
+
+    fast = run()
+    monkeypatch.setattr(rigmod, "_fast", None)
+    assert repr(run()) == repr(fast)
