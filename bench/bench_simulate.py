@@ -7,7 +7,9 @@ another source tree.
 Each run is a fresh process running ``ssgmt_rt.experiments.simulate.run_scenario`` on the scenario with the
 parameter file ``--calibration`` (default: the one ``ssgmt simulate`` caches for this tree, made
 first if missing) and prints ``sim_speed_x`` (simulated seconds per wall-clock second of the
-scenario's loop), the loop's compute p50 and the RRMS. With ``--against DIR`` (e.g. ``git worktree
+scenario's loop), ``cpu_x`` (simulated seconds per second of the process's CPU time over the whole
+``run_scenario``, setup included: less swayed by a loaded machine than the wall clock), the loop's
+compute p50 and the RRMS. With ``--against DIR`` (e.g. ``git worktree
 add /tmp/before COMMIT``) the two trees take turns with the same parameter file, so the ratio is
 measured under the same conditions. The machine is shared: figures are noisy; the load average is
 printed.
@@ -36,8 +38,13 @@ except ImportError:        # a tree from before the layers were folders (--again
     import importlib
     load_scenario = importlib.import_module("ssgmt_rt." + "scenario").load_scenario
     run_scenario = importlib.import_module("ssgmt_rt." + "simulate").run_scenario
-rep, _ = run_scenario(load_scenario(Path(sys.argv[1])), models=load_models(sys.argv[2]))
-print(json.dumps({"x": rep["sim_speed_x"], "rrms": rep["rrms_pct"], "c50": rep["loop"]["compute_us"]["p50"]}))
+import time
+sc, models = load_scenario(Path(sys.argv[1])), load_models(sys.argv[2])
+cpu0 = time.process_time()
+rep, _ = run_scenario(sc, models=models)
+cpu_x = rep["duration_s"] / (time.process_time() - cpu0)
+print(json.dumps({"x": rep["sim_speed_x"], "cpu_x": cpu_x, "rrms": rep["rrms_pct"],
+                  "c50": rep["loop"]["compute_us"]["p50"]}))
 """
 
 
@@ -87,13 +94,16 @@ def main() -> None:
             res[t].append(one_run(t, scenario, cal))
     for t in trees:
         xs = [r["x"] for r in res[t]]
+        cs = [r["cpu_x"] for r in res[t]]
         print(
             f"{str(t):24s} sim_speed_x median {statistics.median(xs):5.2f} (runs {', '.join(f'{x:.2f}' for x in xs)}); "
+            f"cpu_x median {statistics.median(cs):5.2f} (runs {', '.join(f'{x:.2f}' for x in cs)}); "
             f"compute p50 {statistics.median(r['c50'] for r in res[t]):.0f} us; RRMS {res[t][0]['rrms']:.4f} %"
         )
     if args.against:
-        a, b = (statistics.median(r["x"] for r in res[t]) for t in trees)
-        print(f"ratio this tree / against: {a / b:.3f}")
+        for key in ("x", "cpu_x"):
+            a, b = (statistics.median(r[key] for r in res[t]) for t in trees)
+            print(f"ratio this tree / against ({'sim_speed_x' if key == 'x' else key}): {a / b:.3f}")
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
 
