@@ -41,20 +41,17 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bench_loop import SINE, bench_config  # noqa: E402
-from dashboard_harness import DashboardProcess, chrome, missing_browser  # noqa: E402
-from ssgmt_rt.service.client import Client  # noqa: E402
-from ssgmt_rt.cli.daemon import (  # noqa: E402
+from bench_loop import SINE, bench_config
+from ssgmt_rt.service.client import Client
+from ssgmt_rt.testing.dashboard import DashboardProcess, chrome, missing_browser
+from ssgmt_rt.cli.daemon import (
     ensure_sim_calibration,
     start_daemon_process,
     stop_daemon_process,
     wait_ready,
 )
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def cpu_s(pid: int) -> float:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,8 +19,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent.parent
 
 _MEASURE = r"""
-import json, random, sys, timeit
-sys.path.insert(0, sys.argv[1])
+import json, random, timeit
 from ssgmt_rt.runtime.loop import LoopStats
 random.seed(1)
 st = LoopStats(2e-4)
@@ -33,8 +33,9 @@ print(json.dumps({"summary_us": summary, "record_us": record, "late_p99_us": st.
 
 
 def measure(tree: Path) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree))  # that tree's package, not this one's
     out = subprocess.run(
-        [sys.executable, "-c", _MEASURE, str(tree)], capture_output=True, text=True, check=True, cwd=tree
+        [sys.executable, "-c", _MEASURE], capture_output=True, text=True, check=True, cwd=tree, env=env
     )
     return json.loads(out.stdout)
 

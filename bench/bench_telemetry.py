@@ -28,17 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bench_loop import SINE, apply_override, bench_config, proc_memory_mb  # noqa: E402
-from ssgmt_rt.service.client import Client  # noqa: E402
-from ssgmt_rt.cli.daemon import (  # noqa: E402
+from bench_loop import SINE, apply_override, bench_config, proc_memory_mb
+from ssgmt_rt.service.client import Client
+from ssgmt_rt.cli.daemon import (
     ensure_sim_calibration,
     start_daemon_process,
     stop_daemon_process,
     wait_ready,
 )
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def subscriber_main(endpoint: str, duration_s: float) -> int:

@@ -19,7 +19,7 @@ of a device and of a FIFO. Each must be refused with a documented code (or, for 
 the size limit, the peer dropped), while ``status`` from another socket is answered within 0.5 s.
 
 The daemon it starts is the tests' one: the simulated rig with the stand-in PI controller
-(tests/standins_loop.py), ``daemon.allow_debug`` on, in a temporary directory.
+(ssgmt_rt/testing/standins.py), ``daemon.allow_debug`` on, in a temporary directory.
 """
 
 from __future__ import annotations
@@ -31,16 +31,12 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-# the daemon it starts is the tests' one (tests/daemon_harness.py and its stand-in controller)
-sys.path.insert(0, str(ROOT / "tests"))
+import msgpack
+import numpy as np
+import zmq
+from hypothesis import HealthCheck, given, seed as hyp_seed, settings
 
-import msgpack  # noqa: E402
-import numpy as np  # noqa: E402
-import zmq  # noqa: E402
-from hypothesis import HealthCheck, given, seed as hyp_seed, settings  # noqa: E402
-
-from ssgmt_rt.testing.protocol_strategies import check_reply, frames  # noqa: E402
+from ssgmt_rt.testing.protocol_strategies import check_reply, frames
 
 
 def main(argv=None) -> int:
@@ -60,7 +56,7 @@ def main(argv=None) -> int:
 
         client = Client.from_config(read_yaml(args.config), base_dir=Path(args.config).resolve().parent)
     else:
-        from daemon_harness import Running
+        from ssgmt_rt.testing.daemon import Running
 
         tmp = Path(tempfile.mkdtemp(prefix="ssgmt-fuzz-"))
         print(f"starting a daemon in {tmp}", file=sys.stderr)

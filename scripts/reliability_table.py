@@ -16,7 +16,7 @@ supervisor. Simulated time: the figures are ticks, deterministic, not wall-clock
 
 The daemon-level rows come from running the daemon tests (:data:`DAEMON_TESTS`, slow ones
 included) with ``SSGMT_RELIABILITY_OUT`` set: each test that injects a fault appends what it
-observed (tests/daemon_harness.py ``record``); a test that failed is shown as FAILED.
+observed (ssgmt_rt/testing/daemon.py ``record``); a test that failed is shown as FAILED.
 """
 
 from __future__ import annotations
@@ -307,7 +307,7 @@ def daemon_sections(
         "ticks from the first tick whose read the fault touched. Wall-clock time at 1 kHz on a shared",
         "machine, not simulated; `loop.max_consecutive_misses` is 1000 in these tests, so the stall",
         "(1.3 s) latches after 1000 misses. `controller.diverged` needs live weights: its daemon runs",
-        "the composite controller on a small synthetic parameter file (tests/standins_models.py, no",
+        "the composite controller on a small synthetic parameter file (ssgmt_rt/testing/standin_models.py, no",
         "calibration), and `controller_diverge` multiplies its Ĝ and C taps by 10⁶ after one step.",
         "",
         "| class | kind | test | observed |",
@@ -519,7 +519,7 @@ def main(argv=None) -> int:
         "--observations",
         metavar="FILE.jsonl",
         help="render the daemon-level rows from this record (one JSON object a line, as "
-        "tests/daemon_harness.py record writes) instead of running the tests",
+        "ssgmt_rt/testing/daemon.py record writes) instead of running the tests",
     )
     args = ap.parse_args(argv)
     if args.observations:

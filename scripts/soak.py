@@ -114,10 +114,9 @@ def main(argv=None) -> int:
     env = dict(os.environ)
     env.pop("NOTIFY_SOCKET", None)
     if args.standin:
-        env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests"), env.get("PYTHONPATH", "")])
         config["daemon"] = {
             **(config.get("daemon") or {}),
-            "controller_factory": "standins_loop:laser_pi_factory",
+            "controller_factory": "ssgmt_rt.testing.standins:laser_pi_factory",
         }
         config["supervisor"] = {**(config.get("supervisor") or {}), "bias_current_a": 1.2}
     else:
