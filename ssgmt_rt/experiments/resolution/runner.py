@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -257,14 +257,34 @@ def run_resolution(
     return result
 
 
+@dataclass
+class _Calibration:
+    """What the calibration triangle gave: the map inputs, every candidate map, the scored one,
+    the staircase's step current and the summary the result carries."""
+
+    names: tuple[str, ...]
+    candidates: list[tuple[tuple[str, ...], int]]
+    models: dict[tuple, LocalPolynomial]
+    step_a: float
+    summary: dict
+
+
 def _experiment(
     rig: Rig, rec: _Recorder, cfg: ResolutionConfig, applied: DemodSettings, progress: Progress
 ) -> dict:
-    """Kept as one function (not split this time): the staircase's steps share the loop and the recorded arrays; a candidate for named steps."""
-    tc, order, dt = applied.time_constant_s, applied.order, rec.period_s
-    settle_thermal = getattr(rig, "settle_thermal", None)
+    """The operating point, the calibration triangle, the staircase, then the result mapping."""
+    op, base = _operating_point(rig, rec, cfg, progress)
+    cal = _calibrate(rig, rec, cfg, applied, op["current_a"], base, progress)
+    levels, trace = _staircase(rec, cfg, op["current_a"], cal, progress)
+    return _result(cfg, applied, op, cal, levels, trace)
 
-    # --- 2. operating point, approached from below (rising branch)
+
+def _operating_point(
+    rig: Rig, rec: _Recorder, cfg: ResolutionConfig, progress: Progress
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """Step 2: the operating point, approached from below (rising branch), held after the coil's
+    heat settled; returns it and the hold's record."""
+    settle_thermal = getattr(rig, "settle_thermal", None)
     if cfg.operating_current_a is None:
         op = _find_operating_current(rec, cfg, progress)
     else:
@@ -279,8 +299,21 @@ def _experiment(
         rec.hold(cfg.thermal_wait_s, "thermal wait")
     base = rec.hold(max(2.0, cfg.settle_s + 1.0), "operating point")
     _check_flags(base, "operating point")
+    return op, base
 
-    # --- 3. gain probe, then the calibration triangle
+
+def _calibrate(
+    rig: Rig,
+    rec: _Recorder,
+    cfg: ResolutionConfig,
+    applied: DemodSettings,
+    i_op: float,
+    base: dict[str, np.ndarray],
+    progress: Progress,
+) -> _Calibration:
+    """Step 3: the gain probe, the calibration triangle, every candidate map fitted on it, and the
+    staircase's step current from the rising branches' gain."""
+    dt = rec.period_s
     tail = slice(-round(1.0 / dt), None)  # the last second of a hold
     x0 = float(np.mean(base["ref_displacement_m"][tail]))
     probe = rec.hold(cfg.settle_s + 1.0, "gain probe", i_op + cfg.probe_step_a)
@@ -314,7 +347,7 @@ def _experiment(
     keep = slice(base["command_a"].size, None)
 
     names = _input_names(cfg.inputs, rig, cal)
-    laser_f = lockin_filter(cal["ref_displacement_m"], dt, tc, order)
+    laser_f = lockin_filter(cal["ref_displacement_m"], dt, applied.time_constant_s, applied.order)
     target = laser_f[keep]
     # every candidate map on the same calibration data; the configured one is scored, the others
     # are reported beside it
@@ -325,8 +358,7 @@ def _experiment(
         if (n, d) != (names, cfg.degree) and (n == ("r",) or names == ("x", "y"))
     ]
     models = {c: fit_local_polynomial(_features(cal, c[0])[keep], target, c[1], c[0]) for c in candidates}
-    model = models[candidates[0]]
-    resid = model.predict(_features(cal, names)[keep]) - target
+    resid = models[candidates[0]].predict(_features(cal, names)[keep]) - target
     # which samples were on a rising current (the applied current is command n - 1)
     slope = np.gradient(_applied(cal))[keep]
     rising, falling = slope > 0, slope < 0
@@ -335,20 +367,9 @@ def _experiment(
         if rising.any() and falling.any()
         else math.nan
     )
-
-    # staircase gain: secant of the triangle's rising branches between i_op and the top step
-    i_top_guess = i_op + span_m / gain_probe
-    tri_applied = _applied(tri)
-    tri_rising = np.gradient(tri_applied) > 0
-    tri_rising[: first.size] = False  # the first descent, and its turn
-    sel = tri_rising & (tri_applied >= i_op) & (tri_applied <= i_top_guess)
-    if np.count_nonzero(sel) < 50:
-        raise RigError("resolution: too few rising calibration samples over the staircase range")
-    gain_stair = float(np.polyfit(tri_applied[sel], tri["ref_displacement_m"][sel], 1)[0])
-    if not gain_stair > 0:
-        raise RigError(f"resolution: rising-branch gain {gain_stair:g} m/A is not positive")
+    gain_stair = _staircase_gain(tri, first.size, i_op, i_op + span_m / gain_probe)
     di = cfg.step_nm * 1e-9 / gain_stair
-    cal_out = {
+    summary = {
         "inputs": list(names),
         "degree": cfg.degree,
         "samples": int(target.size),
@@ -361,22 +382,45 @@ def _experiment(
         "r_sensitivity_uv_per_nm": _sensitivity(models[(("r",), 1)]),
     }
     progress(
-        f"calibration: inputs {','.join(names)}, residual {cal_out['residual_rms_nm']:.1f} nm RMS, "
+        f"calibration: inputs {','.join(names)}, residual {summary['residual_rms_nm']:.1f} nm RMS, "
         f"staircase gain {gain_stair * 1e6:.2f} um/A, step {di * 1e3:.4f} mA"
     )
+    return _Calibration(names, candidates, models, di, summary)
 
-    # --- 4. the staircase, from the triangle's bottom up
+
+def _staircase_gain(tri: dict[str, np.ndarray], first_n: int, i_op: float, i_top_guess: float) -> float:
+    """The staircase's gain (m/A): the secant of the triangle's rising branches between the
+    operating current and the top step (``first_n``: the samples of the first descent)."""
+    tri_applied = _applied(tri)
+    tri_rising = np.gradient(tri_applied) > 0
+    tri_rising[:first_n] = False  # the first descent, and its turn
+    sel = tri_rising & (tri_applied >= i_op) & (tri_applied <= i_top_guess)
+    if np.count_nonzero(sel) < 50:
+        raise RigError("resolution: too few rising calibration samples over the staircase range")
+    gain_stair = float(np.polyfit(tri_applied[sel], tri["ref_displacement_m"][sel], 1)[0])
+    if not gain_stair > 0:
+        raise RigError(f"resolution: rising-branch gain {gain_stair:g} m/A is not positive")
+    return gain_stair
+
+
+def _staircase(
+    rec: _Recorder, cfg: ResolutionConfig, i_op: float, cal: _Calibration, progress: Progress
+) -> tuple[dict[tuple, list], list[dict]]:
+    """Step 4: the staircase from the triangle's bottom up; per candidate map the plateaus'
+    windows (laser, sensed, true), and the trace of the scored map."""
+    dt = rec.period_s
     rec.ramp(i_op, cfg.ramp_rate_a_per_s, "staircase start")
     n_settle = round(cfg.settle_s / dt)
     w = slice(n_settle, None)
-    levels: dict[tuple, list] = {c: [] for c in candidates}
+    model = cal.models[cal.candidates[0]]
+    levels: dict[tuple, list] = {c: [] for c in cal.candidates}
     trace = []
     t_off = 0.0
     for k in range(cfg.steps + 1):
-        lv = rec.hold(cfg.settle_s + cfg.average_s, f"level {k}", i_op + k * di)
+        lv = rec.hold(cfg.settle_s + cfg.average_s, f"level {k}", i_op + k * cal.step_a)
         _check_flags(lv, f"level {k}")
         have_true = bool(np.all(np.isfinite(lv["true_m"])))
-        for c, m in models.items():
+        for c, m in cal.models.items():
             entry = {"laser_m": lv["ref_displacement_m"][w], "sensed_m": m.predict(_features(lv, c[0]))[w]}
             if have_true:
                 entry["true_m"] = lv["true_m"][w]
@@ -386,12 +430,30 @@ def _experiment(
             {
                 "t_s": t_off + dt * np.arange(n),
                 "laser_m": lv["ref_displacement_m"],
-                "sensed_m": model.predict(_features(lv, names)),
+                "sensed_m": model.predict(_features(lv, cal.names)),
                 "true_m": lv["true_m"],
             }
         )
         t_off += dt * n
         progress(f"level {k}/{cfg.steps}")
+    return levels, trace
+
+
+_ALTERNATIVE_KEYS = ("max_abs_err_nm", "rms_err_nm", "sensed_noise_nm", "resolved_steps", "steps", "passes")
+
+
+def _result(
+    cfg: ResolutionConfig,
+    applied: DemodSettings,
+    op: dict,
+    cal: _Calibration,
+    levels: dict[tuple, list],
+    trace: list[dict],
+) -> dict:
+    """Every candidate map scored on the staircase; the result mapping of the scored one, with the
+    others' summaries as ``alternatives``."""
+    tc, order = applied.time_constant_s, applied.order
+    candidates = cal.candidates
     scores = {
         c: score_staircase(
             levels[c],
@@ -403,26 +465,14 @@ def _experiment(
         for c in candidates
     }
     scored = scores[candidates[0]]
-    alternatives = []
-    for c in candidates[1:]:
-        sm = scores[c]["summary"]
-        alternatives.append(
-            {
-                "inputs": list(c[0]),
-                "degree": c[1],
-                **{
-                    k: sm[k]
-                    for k in (
-                        "max_abs_err_nm",
-                        "rms_err_nm",
-                        "sensed_noise_nm",
-                        "resolved_steps",
-                        "steps",
-                        "passes",
-                    )
-                },
-            }
-        )
+    alternatives = [
+        {
+            "inputs": list(c[0]),
+            "degree": c[1],
+            **{k: scores[c]["summary"][k] for k in _ALTERNATIVE_KEYS},
+        }
+        for c in candidates[1:]
+    ]
     ref = float(np.mean(levels[candidates[0]][0]["laser_m"]))
     tr = {k: np.concatenate([t[k] for t in trace]) for k in trace[0]}
     return {
@@ -435,9 +485,9 @@ def _experiment(
             "bandwidth_hz": math.sqrt(2.0 ** (1.0 / order) - 1.0) / (2.0 * math.pi * tc),
         },
         "operating_point": {**op, "laser_um": ref * 1e6},
-        "calibration": cal_out,
+        "calibration": cal.summary,
         "staircase": {
-            "step_current_ma": di * 1e3,
+            "step_current_ma": cal.step_a * 1e3,
             "settle_s": cfg.settle_s,
             "average_s": cfg.average_s,
             "plateaus": scored["plateaus"],
