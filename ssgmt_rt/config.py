@@ -196,26 +196,50 @@ MAX_YAML_ALIAS_NODES = 10_000  # nodes reached again through aliases (*name), al
 _YAML_INT_LIMIT = 2**63  # any integer literal (keys bound theirs further: INT_LIMIT)
 
 
-def read_file_bytes(path: str | Path, key: str, max_bytes: int) -> bytes:
-    """The bytes of a regular file of at most ``max_bytes``, else a ConfigError naming ``key``
-    (and the file, when ``key`` is not the file itself).
+@dataclasses.dataclass(frozen=True)
+class FileWords:
+    """How :func:`read_file_bytes` words a refusal (``{where}``: the file, when the key is not the
+    file itself; ``{reason}``, ``{kind}``, ``{size}``, ``{limit}``). The default: a file that a
+    configuration names; ssgmt_rt.control.params has the parameter file's words."""
+
+    missing: str = "{where}cannot read: no such file"
+    unreadable: str = "{where}cannot read: {reason}"
+    not_regular: str = "{where}is {kind}, not a regular file"
+    too_large: str = "{where}{size} bytes, above the limit of {limit} bytes"
+    grew: str = "{where}larger than the limit of {limit} bytes"
+
+
+def read_file_bytes(
+    path: str | Path,
+    key: str,
+    max_bytes: int,
+    *,
+    error: type[ConfigError] = ConfigError,
+    words: FileWords = FileWords(),
+) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes``, else ``error`` (a ConfigError) naming
+    ``key`` (and the file, when ``key`` is not the file itself), worded by ``words``.
 
     FIFOs, devices and directories are refused by ``stat`` before opening, and the file is opened
     non-blocking (a FIFO swapped in meanwhile cannot hang the read), so ``/dev/zero`` or a named
-    pipe give an error at once instead of a hang."""
+    pipe give an error at once instead of a hang; the read stops at the cap even if the file grows."""
     path = Path(path)
     where = "" if key == str(path) else f"{path}: "
     if "\x00" in str(path):
-        raise ConfigError(key, f"{short_repr(str(path))}: not a valid path (NUL character)")
+        raise error(key, f"{short_repr(str(path))}: not a valid path (NUL character)")
+
+    def refuse(template: str, **kw: object) -> ConfigError:
+        return error(key, template.format(where=where, limit=max_bytes, **kw))
+
     try:
-        _check_regular(os.stat(path), where, key, max_bytes)
+        _check_regular(os.stat(path), refuse, words, max_bytes)
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    except FileNotFoundError:
-        raise ConfigError(key, f"{where}cannot read: no such file") from None
+    except FileNotFoundError as exc:
+        raise refuse(words.missing, reason=exc.strerror or exc) from None
     except OSError as exc:
-        raise ConfigError(key, f"{where}cannot read: {exc.strerror or exc}") from None
+        raise refuse(words.unreadable, reason=exc.strerror or exc) from None
     try:
-        _check_regular(os.fstat(fd), where, key, max_bytes)
+        _check_regular(os.fstat(fd), refuse, words, max_bytes)
         chunks, n = [], 0
         while n <= max_bytes:
             b = os.read(fd, min(1 << 20, max_bytes + 1 - n))
@@ -224,17 +248,19 @@ def read_file_bytes(path: str | Path, key: str, max_bytes: int) -> bytes:
             chunks.append(b)
             n += len(b)
     except OSError as exc:
-        raise ConfigError(key, f"{where}cannot read: {exc.strerror or exc}") from None
+        raise refuse(words.unreadable, reason=exc.strerror or exc) from None
     finally:
         os.close(fd)
     if n > max_bytes:
-        raise ConfigError(key, f"{where}larger than the limit of {max_bytes} bytes")
+        raise refuse(words.grew)
     return b"".join(chunks)
 
 
-def _check_regular(st: os.stat_result, where: str, key: str, max_bytes: int) -> None:
+def _check_regular(
+    st: os.stat_result, refuse: typing.Callable[..., ConfigError], words: FileWords, max_bytes: int
+) -> None:
     if not stat.S_ISREG(st.st_mode):
-        what = (
+        kind = (
             "a directory"
             if stat.S_ISDIR(st.st_mode)
             else "a FIFO"
@@ -245,9 +271,9 @@ def _check_regular(st: os.stat_result, where: str, key: str, max_bytes: int) -> 
             if stat.S_ISSOCK(st.st_mode)
             else "not a file"
         )
-        raise ConfigError(key, f"{where}is {what}, not a regular file")
+        raise refuse(words.not_regular, kind=kind)
     if st.st_size > max_bytes:
-        raise ConfigError(key, f"{where}{st.st_size} bytes, above the limit of {max_bytes} bytes")
+        raise refuse(words.too_large, size=st.st_size)
 
 
 _BOMS = (

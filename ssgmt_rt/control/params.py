@@ -12,7 +12,6 @@ import io
 import json
 import math
 import os
-import stat
 import tempfile
 import zipfile
 from dataclasses import dataclass, field, replace
@@ -21,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ssgmt_rt.config import ConfigError
+from ssgmt_rt.config import ConfigError, FileWords, read_file_bytes
 
 from .force import LoadModel
 from .grnn import GRNN, INPUT_FIELDS
@@ -211,36 +210,20 @@ def save_models(models: ControlModels, path: str | Path) -> Path:
 # ------------------------------------------------------------------------------------------------
 
 
+#: the parameter file's words for config.read_file_bytes's refusals
+_PARAM_FILE_WORDS = FileWords(
+    missing="cannot read parameter file: {reason}",
+    unreadable="cannot read parameter file: {reason}",
+    not_regular="not a regular file (a parameter file is a .npz file)",
+    too_large="file of {size} bytes exceeds the limit of {limit} bytes for a parameter file",
+    grew="file exceeds the limit of {limit} bytes for a parameter file",
+)
+
+
 def read_param_file(path: str | Path, max_bytes: int = MAX_FILE_BYTES) -> bytes:
     """The bytes of a parameter file: a regular file of at most ``max_bytes`` (a device, FIFO or
     directory is refused without blocking; the read stops at the cap even if the file grows)."""
-    key = str(path)
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    except OSError as exc:
-        raise ParamFileError(key, f"cannot read parameter file: {exc.strerror or exc}") from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise ParamFileError(key, "not a regular file (a parameter file is a .npz file)")
-        if st.st_size > max_bytes:
-            raise ParamFileError(
-                key, f"file of {st.st_size} bytes exceeds the limit of {max_bytes} bytes for a parameter file"
-            )
-        chunks, n = [], 0
-        while n <= max_bytes:
-            b = os.read(fd, min(1 << 20, max_bytes + 1 - n))
-            if not b:
-                break
-            chunks.append(b)
-            n += len(b)
-    except OSError as exc:
-        raise ParamFileError(key, f"cannot read parameter file: {exc.strerror or exc}") from None
-    finally:
-        os.close(fd)
-    if n > max_bytes:
-        raise ParamFileError(key, f"file exceeds the limit of {max_bytes} bytes for a parameter file")
-    return b"".join(chunks)
+    return read_file_bytes(path, str(path), max_bytes, error=ParamFileError, words=_PARAM_FILE_WORDS)
 
 
 def _read_npz(raw: bytes, key: str, max_bytes: int) -> dict[str, np.ndarray]:
