@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import os
 import sys
 import tempfile
 import time
@@ -36,6 +37,12 @@ import numpy as np
 import zmq
 from hypothesis import HealthCheck, given, seed as hyp_seed, settings
 
+from ssgmt_rt.config import read_yaml
+from ssgmt_rt.service.client import Client
+from ssgmt_rt.service.protocol import MAX_REQUEST_DEPTH, MAX_REQUEST_ITEMS
+from ssgmt_rt.service.security import make_curve_client
+from ssgmt_rt.service.settings import DaemonConfig
+from ssgmt_rt.testing.daemon import Running
 from ssgmt_rt.testing.protocol_strategies import check_reply, frames
 
 
@@ -49,27 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-cost", action="store_true", help="skip the cost cases")
     args = ap.parse_args(argv)
 
-    d = None
-    if args.config:
-        from ssgmt_rt.service.client import Client
-        from ssgmt_rt.config import read_yaml
-
-        client = Client.from_config(read_yaml(args.config), base_dir=Path(args.config).resolve().parent)
-    else:
-        from ssgmt_rt.testing.daemon import Running
-
-        tmp = Path(tempfile.mkdtemp(prefix="ssgmt-fuzz-"))
-        print(f"starting a daemon in {tmp}", file=sys.stderr)
-        d = Running(tmp)
-        client = d.client
-    ctx = zmq.Context()
-    sock = ctx.socket(zmq.DEALER)
-    sock.linger = 0
-    if client.curve is not None:
-        from ssgmt_rt.service.security import make_curve_client
-
-        make_curve_client(sock, client.curve)
-    sock.connect(client.command_endpoint)
+    d, client, ctx, sock = _connect(args.config)
     codes: collections.Counter = collections.Counter()
     st0 = client.status()
     t0 = time.monotonic()
@@ -111,6 +98,38 @@ def main(argv=None) -> int:
     print(f"{n} frames in {elapsed:.1f} s ({n / max(elapsed, 1e-9):.0f}/s), seed {args.seed}")
     for code, k in codes.most_common():
         print(f"  {code:<16} {k}")
+    healthy = _report_health(st0, st)
+    sock.close()
+    ctx.term()
+    if d is not None:
+        code = d.stop()
+        print(f"daemon stopped (SIGTERM), exit status {code}")
+        rc = rc or (code != 0)
+    return rc if healthy else 1
+
+
+def _connect(config: str | None):
+    """The daemon of ``config``, else one started like the tests' (ssgmt_rt.testing.daemon), and a
+    DEALER socket on its command endpoint: (the started daemon or None, client, context, socket)."""
+    d = None
+    if config:
+        client = Client.from_config(read_yaml(config), base_dir=Path(config).resolve().parent)
+    else:
+        tmp = Path(tempfile.mkdtemp(prefix="ssgmt-fuzz-"))
+        print(f"starting a daemon in {tmp}", file=sys.stderr)
+        d = Running(tmp)
+        client = d.client
+    ctx = zmq.Context()
+    sock = ctx.socket(zmq.DEALER)
+    sock.linger = 0
+    if client.curve is not None:
+        make_curve_client(sock, client.curve)
+    sock.connect(client.command_endpoint)
+    return d, client, ctx, sock
+
+
+def _report_health(st0: dict, st: dict) -> bool:
+    """Prints the daemon's state after the run against ``st0`` before it; True if undisturbed."""
     healthy = (
         st["state"] == st0["state"]
         and st["fault"] is None
@@ -125,21 +144,11 @@ def main(argv=None) -> int:
         f"+{st['telemetry']['ticks_dropped'] - st0['telemetry']['ticks_dropped']}, requests "
         f"+{st['daemon']['requests'] - st0['daemon']['requests']}: {'OK' if healthy else 'DISTURBED'}"
     )
-    sock.close()
-    ctx.term()
-    if d is not None:
-        code = d.stop()
-        print(f"daemon stopped (SIGTERM), exit status {code}")
-        rc = rc or (code != 0)
-    return rc if healthy else 1
+    return healthy
 
 
 def _daemon_key(config: str | None, key: str):
-    from ssgmt_rt.service.settings import DaemonConfig
-
     if config:
-        from ssgmt_rt.config import read_yaml
-
         value = (read_yaml(config).get("daemon") or {}).get(key)
         if value is not None:
             return value
@@ -148,10 +157,6 @@ def _daemon_key(config: str | None, key: str):
 
 def _cost_payloads(max_bytes: int) -> list[tuple[str, list[bytes], bool]]:
     """(name, frames after the delimiter-less envelope, a reply expected)."""
-    import os
-    import tempfile
-
-    from ssgmt_rt.service.protocol import MAX_REQUEST_DEPTH, MAX_REQUEST_ITEMS
 
     def req(cmd, **a):
         return msgpack.packb({"v": 1, "id": 99, "cmd": cmd, "args": a}, use_bin_type=True)
@@ -203,8 +208,6 @@ def cost_cases(client, sock, codes, max_bytes: int) -> None:
         s = ctx.socket(zmq.DEALER)
         s.linger = 0
         if client.curve is not None:
-            from ssgmt_rt.service.security import make_curve_client
-
             make_curve_client(s, client.curve)
         s.connect(client.command_endpoint)
         try:

@@ -28,6 +28,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import textwrap
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -272,113 +273,136 @@ def config_table() -> list[str]:
     return out
 
 
+_FAULT_CLASSES_INTRO = [
+    "## Fault classes in a real daemon process",
+    "",
+    "`ssgmt run` on the simulated rig with the tests' stand-in PI controller, running (setpoint",
+    "45 µm; a 5 µm / 5 Hz sine for `sensor.stuck`); each fault injected with the test-only",
+    "`debug_fault` command (`daemon.allow_debug: true`: the rig is wrapped in",
+    "`ssgmt_rt.service.debug_commands.DebugFaultRig`, which plays one `drivers.injection` entry from the next",
+    "tick). Observed through what a user sees: the `state` telemetry (the command written each",
+    "tick, the state, the amplifier's measured current), the `fault` event and `status`. `+N` counts",
+    "ticks from the first tick whose read the fault touched. Wall-clock time at 1 kHz on a shared",
+    "machine, not simulated; `loop.max_consecutive_misses` is 1000 in these tests, so the stall",
+    "(1.3 s) latches after 1000 misses. `controller.diverged` needs live weights: its daemon runs",
+    "the composite controller on a small synthetic parameter file (ssgmt_rt/testing/standin_models.py, no",
+    "calibration), and `controller_diverge` multiplies its Ĝ and C taps by 10⁶ after one step.",
+    "",
+    "| class | kind | test | observed |",
+    "| --- | --- | --- | --- |",
+]
+
+#: (section, title, introduction) of the daemon-level tables after the fault classes
+_DAEMON_SECTIONS = (
+    (
+        "process",
+        "Process faults (issue 6, part 3)",
+        "SIGKILL leaves nothing in the daemon to react: the drive's own watchdog must. The simulated "
+        "rig runs inside the daemon's process and dies with it, so it cannot show this; the lab rig "
+        "can: it runs on the fake cRIO target (tests/fakes/crio_server.py, another process), which "
+        "implements docs/CRIO-FRAMES.md's watchdog rule on a timer of its own (no frame needed) and "
+        "logs each trip (--trip-log): the time from the daemon's last frame to the trip is measured "
+        "and asserted within the watchdog time + 20 ms (wall clock on a shared machine). That the "
+        "real target does the same on its own clock (rule 2) is a property of the LabVIEW side, "
+        "to be checked on the hardware.",
+    ),
+    ("bad input", "Bad input (issue 6, part 4)", ""),
+    (
+        "access",
+        "Access control on the real daemon (issue 6, part 5)",
+        "CurveZMQ over tcp://127.0.0.1 with keys made by `ssgmt_rt.service.security.generate_keys` (what "
+        "`ssgmt keys generate` runs); the CLI used as typed with `--key FILE`.",
+    ),
+)
+
+
+def _cell_test(t: str, failed: dict[str, str]) -> str:
+    return f"`{t}`" + (" **FAILED**" if t in failed else "")
+
+
+def _fill(
+    obs: list[dict], not_run: bool, failed: dict[str, str], section: str, fault: str
+) -> tuple[str, str]:
+    """The test and observed cells of one required row."""
+    hits = [o for o in obs if o["section"] == section and o["fault"] == fault]
+    if not hits:
+        return (
+            "—",
+            "not run (`python scripts/reliability_table.py` runs the daemon tests)"
+            if not_run
+            else "**no observation: the test failed or did not run**",
+        )
+    return (
+        ", ".join(_cell_test(h["test"], failed) for h in hits),
+        " / ".join(md(h["observed"]) for h in hits),
+    )
+
+
+def _fault_class_rows(obs: list[dict], not_run: bool, failed: dict[str, str]) -> list[str]:
+    """One row per observed fault in the daemon process, then the classes without one."""
+    out: list[str] = []
+    seen = set()
+    for o in obs:
+        if o["section"] == "daemon fault":
+            seen.add(o["fault"])
+            out.append(
+                f"| `{o['fault']}` | `{o.get('kind', '')}` | {_cell_test(o['test'], failed)} | {md(o['observed'])} |"
+            )
+    for cls in FAULT_CLASSES:
+        if cls not in seen:
+            why = "not run" if not_run else "**no observation**"
+            out.append(f"| `{cls}` | — | — | {why} |")
+    out.append("")
+    return out
+
+
+def _daemon_section(
+    section: str, title: str, intro: str, obs: list[dict], not_run: bool, failed: dict[str, str]
+) -> list[str]:
+    """One daemon-level table: its required rows (REQUIRED), then the other observed ones."""
+    out = [f"## {title}", ""]
+    if intro:
+        out += [*textwrap.wrap(intro, 100), ""]
+    out += ["| fault | required behaviour | test | observed |", "| --- | --- | --- | --- |"]
+    required = [(f, b) for sec, f, b in REQUIRED if sec == section]
+    names = [f for f, _ in required]
+    extra = []
+    for o in obs:
+        if o["section"] == section and o["fault"] not in names and o["fault"] not in extra:
+            extra.append(o["fault"])
+    for f, b in required + [
+        (
+            f,
+            "refused at start with the key and the reason" if f.startswith("invalid configuration") else "",
+        )
+        for f in extra
+    ]:
+        test, seen_text = _fill(obs, not_run, failed, section, f)
+        out.append(f"| {md(f)} | {md(b)} | {test} | {seen_text} |")
+    if section == "access":
+        out += [
+            "",
+            "Unit level (tests/unit/service/test_security.py, a stand-in server over real sockets):",
+            "",
+            "| case | behaviour asserted | test |",
+            "| --- | --- | --- |",
+            *[f"| {md(c)} | {md(b)} | `{t}` |" for c, b, t in ACCESS_UNIT_ROWS],
+        ]
+    out.append("")
+    return out
+
+
 def daemon_sections(
     observations: list[dict] | None, failed: dict[str, str] | None, elapsed_s: float | None
 ) -> list[str]:
     """The daemon-level tables from the recorded observations (None: the tests were not run)."""
     failed = failed or {}
     obs = observations or []
-
-    def cell_test(t: str) -> str:
-        return f"`{t}`" + (" **FAILED**" if t in failed else "")
-
-    def fill(section: str, fault: str) -> tuple[str, str]:
-        hits = [o for o in obs if o["section"] == section and o["fault"] == fault]
-        if not hits:
-            return (
-                "—",
-                "not run (`python scripts/reliability_table.py` runs the daemon tests)"
-                if observations is None
-                else "**no observation: the test failed or did not run**",
-            )
-        return (", ".join(cell_test(h["test"]) for h in hits), " / ".join(md(h["observed"]) for h in hits))
-
-    out: list[str] = []
-    # fault classes in the daemon process
-    out += [
-        "## Fault classes in a real daemon process",
-        "",
-        "`ssgmt run` on the simulated rig with the tests' stand-in PI controller, running (setpoint",
-        "45 µm; a 5 µm / 5 Hz sine for `sensor.stuck`); each fault injected with the test-only",
-        "`debug_fault` command (`daemon.allow_debug: true`: the rig is wrapped in",
-        "`ssgmt_rt.service.debug_commands.DebugFaultRig`, which plays one `drivers.injection` entry from the next",
-        "tick). Observed through what a user sees: the `state` telemetry (the command written each",
-        "tick, the state, the amplifier's measured current), the `fault` event and `status`. `+N` counts",
-        "ticks from the first tick whose read the fault touched. Wall-clock time at 1 kHz on a shared",
-        "machine, not simulated; `loop.max_consecutive_misses` is 1000 in these tests, so the stall",
-        "(1.3 s) latches after 1000 misses. `controller.diverged` needs live weights: its daemon runs",
-        "the composite controller on a small synthetic parameter file (ssgmt_rt/testing/standin_models.py, no",
-        "calibration), and `controller_diverge` multiplies its Ĝ and C taps by 10⁶ after one step.",
-        "",
-        "| class | kind | test | observed |",
-        "| --- | --- | --- | --- |",
-    ]
-    seen = set()
-    for o in obs:
-        if o["section"] == "daemon fault":
-            seen.add(o["fault"])
-            out.append(
-                f"| `{o['fault']}` | `{o.get('kind', '')}` | {cell_test(o['test'])} | {md(o['observed'])} |"
-            )
-    for cls in FAULT_CLASSES:
-        if cls not in seen:
-            why = "not run" if observations is None else "**no observation**"
-            out.append(f"| `{cls}` | — | — | {why} |")
-    out.append("")
-    for section, title, intro in (
-        (
-            "process",
-            "Process faults (issue 6, part 3)",
-            "SIGKILL leaves nothing in the daemon to react: the drive's own watchdog must. The simulated "
-            "rig runs inside the daemon's process and dies with it, so it cannot show this; the lab rig "
-            "can: it runs on the fake cRIO target (tests/fakes/crio_server.py, another process), which "
-            "implements docs/CRIO-FRAMES.md's watchdog rule on a timer of its own (no frame needed) and "
-            "logs each trip (--trip-log): the time from the daemon's last frame to the trip is measured "
-            "and asserted within the watchdog time + 20 ms (wall clock on a shared machine). That the "
-            "real target does the same on its own clock (rule 2) is a property of the LabVIEW side, "
-            "to be checked on the hardware.",
-        ),
-        ("bad input", "Bad input (issue 6, part 4)", ""),
-        (
-            "access",
-            "Access control on the real daemon (issue 6, part 5)",
-            "CurveZMQ over tcp://127.0.0.1 with keys made by `ssgmt_rt.service.security.generate_keys` (what "
-            "`ssgmt keys generate` runs); the CLI used as typed with `--key FILE`.",
-        ),
-    ):
-        out += [f"## {title}", ""]
-        if intro:
-            import textwrap
-
-            out += [*textwrap.wrap(intro, 100), ""]
-        out += ["| fault | required behaviour | test | observed |", "| --- | --- | --- | --- |"]
-        required = [(f, b) for sec, f, b in REQUIRED if sec == section]
-        names = [f for f, _ in required]
-        extra = []
-        for o in obs:
-            if o["section"] == section and o["fault"] not in names and o["fault"] not in extra:
-                extra.append(o["fault"])
-        for f, b in required + [
-            (
-                f,
-                "refused at start with the key and the reason"
-                if f.startswith("invalid configuration")
-                else "",
-            )
-            for f in extra
-        ]:
-            test, seen_text = fill(section, f)
-            out.append(f"| {md(f)} | {md(b)} | {test} | {seen_text} |")
-        if section == "access":
-            out += [
-                "",
-                "Unit level (tests/unit/service/test_security.py, a stand-in server over real sockets):",
-                "",
-                "| case | behaviour asserted | test |",
-                "| --- | --- | --- |",
-                *[f"| {md(c)} | {md(b)} | `{t}` |" for c, b, t in ACCESS_UNIT_ROWS],
-            ]
-        out.append("")
+    not_run = observations is None
+    out = list(_FAULT_CLASSES_INTRO)
+    out += _fault_class_rows(obs, not_run, failed)
+    for section, title, intro in _DAEMON_SECTIONS:
+        out += _daemon_section(section, title, intro, obs, not_run, failed)
     out += hostile_sections(observations, failed)
     if elapsed_s is not None:
         out += [
@@ -392,8 +416,6 @@ def daemon_sections(
 def hostile_sections(observations: list[dict] | None, failed: dict[str, str] | None) -> list[str]:
     """One section per class of the hostile test pass: its fixed paragraph, then the rows recorded
     under its name (in the order recorded; None: the tests were not run)."""
-    import textwrap
-
     failed = failed or {}
     out: list[str] = []
     for section, title, text in HOSTILE_SECTIONS:

@@ -191,18 +191,8 @@ def resolution_section() -> list[str]:
     ]
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--stdout", action="store_true")
-    ap.add_argument(
-        "--machining",
-        action="store_true",
-        help="only the machining section (printed; docs/RESULTS.md untouched)",
-    )
-    args = ap.parse_args()
-    scen_dir = ROOT / "config" / "scenarios"
-    t0 = time.perf_counter()
-    models_cache: dict[tuple, object] = {}
+def _scenario_runner(scen_dir: Path, t0: float, models_cache: dict[tuple, object]):
+    """``run(name, mode=None)``: the scenario's report, the calibration of each unit loaded once."""
 
     def run(name: str, mode: str | None = None) -> dict:
         if name.endswith("_tared"):  # the scenario with the loop in the tared coordinate
@@ -222,10 +212,12 @@ def main() -> int:
         )
         return rep
 
-    if args.machining:
-        print("\n".join(machining_section(run)))
-        return 0
-    out = [
+    return run
+
+
+def _intro() -> list[str]:
+    """The page's title and what its figures are."""
+    return [
         "# Results: tracking in simulation beside the paper's Table 3",
         "",
         "Produced by `python scripts/results_table.py` "
@@ -246,6 +238,12 @@ def main() -> int:
         "*current* is the drive current's range over the scoring window (the amplifier's DC "
         "compliance is 60 V / 22.4 Ω ≈ 2.68 A).",
         "",
+    ]
+
+
+def _table3_section(run) -> list[str]:
+    """The paper's Table 3 rows, hybrid mode, beside the paper's figures."""
+    out = [
         "## Table 3, hybrid mode (the paper's controller)",
         "",
         "| scenario | T °C | RMS µm | RRMS % | NRMSE_pp % | max abs err µm | sensed RMS err µm | "
@@ -265,7 +263,12 @@ def main() -> int:
             f"{paper[0]:.3f} | {paper[1]:.2f} | {'yes' if ok else '**no**'} | "
             f"`ssgmt simulate config/scenarios/{name}.yaml` |"
         )
-    out += [
+    return out
+
+
+def _robustness_section(run) -> list[str]:
+    """Between calibrated temperatures and on a unit with spread, against their bars."""
+    out = [
         "",
         "## Robustness",
         "",
@@ -284,7 +287,12 @@ def main() -> int:
             f"≤ {bar} % | {'yes' if r['rrms_pct'] <= bar else '**no**'} | "
             f"`ssgmt simulate config/scenarios/{name}.yaml` |"
         )
-    out += ["", "## Every mode beside the others", ""]
+    return out
+
+
+def _compare_section(run) -> list[str]:
+    """Every mode beside the others on the COMPARE scenarios."""
+    out = ["", "## Every mode beside the others", ""]
     for name in COMPARE:
         out += [
             f"`ssgmt compare config/scenarios/{name}.yaml`",
@@ -300,6 +308,28 @@ def main() -> int:
                 f"{r['sensed_rms_err_aligned_um']:.3f} |"
             )
         out.append("")
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--stdout", action="store_true")
+    ap.add_argument(
+        "--machining",
+        action="store_true",
+        help="only the machining section (printed; docs/RESULTS.md untouched)",
+    )
+    args = ap.parse_args()
+    scen_dir = ROOT / "config" / "scenarios"
+    t0 = time.perf_counter()
+    models_cache: dict[tuple, object] = {}
+
+    run = _scenario_runner(scen_dir, t0, models_cache)
+
+    if args.machining:
+        print("\n".join(machining_section(run)))
+        return 0
+    out = _intro() + _table3_section(run) + _robustness_section(run) + _compare_section(run)
     out += machining_section(run)
     out += resolution_section()
     out += calibration_section(models_cache)

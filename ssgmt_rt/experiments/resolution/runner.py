@@ -332,13 +332,7 @@ def _calibrate(
         f"probe gain {gain_probe * 1e6:.2f} um/A; calibration triangle "
         f"{lo_a:.4f} .. {hi_a:.4f} A, {cfg.calibration_cycles} x {cfg.calibration_period_s:g} s"
     )
-    half = max(2, round(0.5 * cfg.calibration_period_s / dt))
-    down = np.linspace(hi_a, lo_a, half + 1)[1:]
-    up = np.linspace(lo_a, hi_a, half + 1)[1:]
-    first = np.linspace(
-        rec.current_a, lo_a, max(2, round(abs(rec.current_a - lo_a) / (hi_a - lo_a) * half)) + 1
-    )[1:]
-    wave = np.concatenate([first] + [np.concatenate([up, down])] * cfg.calibration_cycles)
+    wave, first_n = _triangle(rec.current_a, lo_a, hi_a, cfg.calibration_cycles, cfg.calibration_period_s, dt)
     tri = rec.play(wave, "calibration triangle")
     _check_flags(tri, "calibration triangle")
     # the laser is filtered from the operating-point hold on, so that its filter and the lock-in's
@@ -367,7 +361,7 @@ def _calibrate(
         if rising.any() and falling.any()
         else math.nan
     )
-    gain_stair = _staircase_gain(tri, first.size, i_op, i_op + span_m / gain_probe)
+    gain_stair = _staircase_gain(tri, first_n, i_op, i_op + span_m / gain_probe)
     di = cfg.step_nm * 1e-9 / gain_stair
     summary = {
         "inputs": list(names),
@@ -386,6 +380,18 @@ def _calibrate(
         f"staircase gain {gain_stair * 1e6:.2f} um/A, step {di * 1e3:.4f} mA"
     )
     return _Calibration(names, candidates, models, di, summary)
+
+
+def _triangle(
+    from_a: float, lo_a: float, hi_a: float, cycles: int, period_s: float, dt: float
+) -> tuple[np.ndarray, int]:
+    """The calibration triangle's command: down from ``from_a`` to ``lo_a``, then ``cycles``
+    triangles between ``lo_a`` and ``hi_a``; and the number of samples of that first descent."""
+    half = max(2, round(0.5 * period_s / dt))
+    down = np.linspace(hi_a, lo_a, half + 1)[1:]
+    up = np.linspace(lo_a, hi_a, half + 1)[1:]
+    first = np.linspace(from_a, lo_a, max(2, round(abs(from_a - lo_a) / (hi_a - lo_a) * half)) + 1)[1:]
+    return np.concatenate([first] + [np.concatenate([up, down])] * cycles), first.size
 
 
 def _staircase_gain(tri: dict[str, np.ndarray], first_n: int, i_op: float, i_top_guess: float) -> float:

@@ -1,0 +1,102 @@
+#!/usr/bin/env python3
+"""Functions over 80 lines in ssgmt_rt/, drivers/, bench/ and scripts/, from the AST.
+
+    python scripts/long_functions.py [--limit 80] [--all]
+
+A long function is explained when its docstring says why it is kept whole: it contains
+``Kept as one`` and the reason (e.g. "Kept as one function: the paper's design equations in the
+paper's order."). Prints the unexplained ones (``--all``: every long one) and exits 1 if there is
+an unexplained one that is not in ``REMAINING``. tests/unit/scripts/test_long_functions.py runs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+FOLDERS = ("ssgmt_rt", "drivers", "bench", "scripts")
+LIMIT = 80
+REASON = "Kept as one"
+
+#: long functions not yet shortened nor explained, in files being changed by other work (issue 15's
+#: remaining items): this list only shrinks
+REMAINING = frozenset(
+    {
+        "bench/bench_dashboard.py::main",
+        "bench/bench_loop.py::main",
+        "bench/bench_recorder.py::main",
+        "bench/bench_telemetry.py::main",
+        "drivers/sim/plant.py::Plant.step",
+        "ssgmt_rt/archive/capture.py::capture",
+        "ssgmt_rt/cli/archive.py::register",
+        "ssgmt_rt/cli/fleet.py::register",
+        "ssgmt_rt/control/composite.py::CompositeController.step",
+        "ssgmt_rt/design/plot.py::plot_front",
+        "ssgmt_rt/experiments/simulate.py::run_scenario",
+        "ssgmt_rt/experiments/simulate.py::scenario_report",
+    }
+)
+
+
+@dataclass(frozen=True)
+class Long:
+    where: str  # path::Qualified.name
+    line: int
+    lines: int
+    explained: bool
+
+
+def long_functions(source: str, path: str, limit: int = LIMIT) -> list[Long]:
+    """The functions and methods of ``source`` longer than ``limit`` lines (decorators excluded)."""
+    out: list[Long] = []
+
+    def visit(node: ast.AST, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                name = f"{prefix}{child.name}"
+                n = (child.end_lineno or child.lineno) - child.lineno + 1
+                if n > limit:
+                    doc = ast.get_docstring(child) or ""
+                    out.append(Long(f"{path}::{name}", child.lineno, n, REASON in doc))
+                visit(child, f"{name}.")
+            elif isinstance(child, ast.ClassDef):
+                visit(child, f"{prefix}{child.name}.")
+            else:
+                visit(child, prefix)
+
+    visit(ast.parse(source), "")
+    return out
+
+
+def scan(root: Path = ROOT, limit: int = LIMIT) -> list[Long]:
+    found: list[Long] = []
+    for folder in FOLDERS:
+        for p in sorted((root / folder).rglob("*.py")):
+            found += long_functions(p.read_text(encoding="utf-8"), p.relative_to(root).as_posix(), limit)
+    return found
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--limit", type=int, default=LIMIT, help=f"lines (default {LIMIT})")
+    ap.add_argument("--all", action="store_true", help="also the explained ones")
+    args = ap.parse_args(argv)
+    found = scan(limit=args.limit)
+    new = [f for f in found if not f.explained and f.where not in REMAINING]
+    for f in found:
+        if args.all or not f.explained:
+            tag = "kept" if f.explained else ("remaining" if f.where in REMAINING else "NEW")
+            print(f"{f.lines:4d} lines  {f.where} (line {f.line})  {tag}")
+    if new:
+        print(
+            f"{len(new)} function(s) over {args.limit} lines without a reason in the docstring ({REASON}: …)"
+        )
+    return 1 if new else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
