@@ -3,6 +3,7 @@ nonlinear 'lock-in' reading), with models identified from the plant's own data t
 calibration does it. The stand-in is not the simulated rig: it checks the control law, the modes,
 the limits and the API, fast."""
 
+import functools
 import math
 
 import numpy as np
@@ -77,7 +78,15 @@ class StandinPlant:
 
 
 def identify(plant_factory=StandinPlant):
-    """Models from the stand-in's data: quasi-static sweeps (PI fits, GRNN) and random demand (FIR)."""
+    """Models from the stand-in's data: quasi-static sweeps (PI fits, GRNN) and random demand (FIR).
+    Identified once per plant factory in a test process and shared (the data are the same each
+    time: seconds of fitting that five test modules need; the models are frozen and a controller
+    copies what it adapts. Not a deep copy: the GRNN's per-tick buffers are views of each other)."""
+    return _identified(plant_factory)
+
+
+@functools.lru_cache(maxsize=None)
+def _identified(plant_factory):
     plant = plant_factory()
     t = np.arange(0, 30, PERIOD)
     cur = 1.0 - 1.4 * np.cos(2 * np.pi * 0.2 * t) * (0.65 + 0.35 * np.cos(2 * np.pi * 0.05 * t))
