@@ -1,12 +1,14 @@
 #!/usr/bin/env python3
-"""Functions over 80 lines in ssgmt_rt/, drivers/, bench/ and scripts/, from the AST.
+"""Functions over 80 lines in ssgmt_rt/, drivers/, bench/ and scripts/, from the AST; modules of
+ssgmt_rt/ and drivers/ over 600 lines.
 
     python scripts/long_functions.py [--limit 80] [--all]
 
 A long function is explained when its docstring says why it is kept whole: it contains
 ``Kept as one`` and the reason (e.g. "Kept as one function: the paper's design equations in the
-paper's order."). Prints the unexplained ones (``--all``: every long one) and exits 1 if there is
-an unexplained one that is not in ``REMAINING``. tests/unit/scripts/test_long_functions.py runs it.
+paper's order."). Prints the unexplained ones (``--all``: every long one) and the long modules,
+and exits 1 if there is an unexplained function not in ``REMAINING`` or a long module not in
+``REMAINING_MODULES``. tests/unit/scripts/test_long_functions.py runs it.
 """
 
 from __future__ import annotations
@@ -38,6 +40,29 @@ REMAINING = frozenset(
         "ssgmt_rt/design/plot.py::plot_front",
         "ssgmt_rt/experiments/simulate.py::run_scenario",
         "ssgmt_rt/experiments/simulate.py::scenario_report",
+    }
+)
+
+
+MODULE_FOLDERS = ("ssgmt_rt", "drivers")
+MODULE_LIMIT = 600
+
+#: modules over MODULE_LIMIT lines, not yet split, in files other work is changing today (or, for
+#: service/protocol.py, whose command table and telemetry frames would split only with a cycle or
+#: with changes to their importers): this list only shrinks
+REMAINING_MODULES = frozenset(
+    {
+        "drivers/sim/plant.py",
+        "ssgmt_rt/archive/recorder.py",
+        "ssgmt_rt/cli/daemon.py",
+        "ssgmt_rt/control/composite.py",
+        "ssgmt_rt/control/trajectory.py",
+        "ssgmt_rt/experiments/calibrate/runner.py",
+        "ssgmt_rt/experiments/characterize.py",
+        "ssgmt_rt/experiments/simulate.py",
+        "ssgmt_rt/runtime/supervisor.py",
+        "ssgmt_rt/service/daemon.py",
+        "ssgmt_rt/service/protocol.py",
     }
 )
 
@@ -80,6 +105,17 @@ def scan(root: Path = ROOT, limit: int = LIMIT) -> list[Long]:
     return found
 
 
+def long_modules(root: Path = ROOT, limit: int = MODULE_LIMIT) -> dict[str, int]:
+    """Path → line count of the modules over ``limit`` lines."""
+    out = {}
+    for folder in MODULE_FOLDERS:
+        for p in sorted((root / folder).rglob("*.py")):
+            n = len(p.read_text(encoding="utf-8").splitlines())
+            if n > limit:
+                out[p.relative_to(root).as_posix()] = n
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--limit", type=int, default=LIMIT, help=f"lines (default {LIMIT})")
@@ -91,11 +127,17 @@ def main(argv: list[str] | None = None) -> int:
         if args.all or not f.explained:
             tag = "kept" if f.explained else ("remaining" if f.where in REMAINING else "NEW")
             print(f"{f.lines:4d} lines  {f.where} (line {f.line})  {tag}")
+    modules = long_modules()
+    new_modules = sorted(m for m in modules if m not in REMAINING_MODULES)
+    for m, n in modules.items():
+        print(f"{n:4d} lines  {m} (module)  {'remaining' if m in REMAINING_MODULES else 'NEW'}")
+    if new_modules:
+        print(f"{len(new_modules)} module(s) over {MODULE_LIMIT} lines: split them along their seams")
     if new:
         print(
             f"{len(new)} function(s) over {args.limit} lines without a reason in the docstring ({REASON}: …)"
         )
-    return 1 if new else 0
+    return 1 if new or new_modules else 0
 
 
 if __name__ == "__main__":

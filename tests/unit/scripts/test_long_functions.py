@@ -1,4 +1,5 @@
-"""scripts/long_functions.py: functions over 80 lines need a reason in their docstring."""
+"""scripts/long_functions.py: functions over 80 lines need a reason in their docstring; modules
+over 600 lines are split (but the remaining ones)."""
 
 from __future__ import annotations
 
@@ -43,4 +44,14 @@ def test_no_function_of_the_tree_is_long_without_a_reason_but_the_remaining_ones
     found = lf.scan()
     new = [f"{f.where} ({f.lines} lines)" for f in found if not f.explained and f.where not in lf.REMAINING]
     assert new == [], "add 'Kept as one …: why' to the docstring, or shorten them"
+    modules = lf.long_modules()
+    assert sorted(set(modules) - lf.REMAINING_MODULES) == [], "split them along their seams"
     assert lf.main([]) == 0
+
+
+def test_a_module_over_the_limit_is_listed(tmp_path):
+    lf = _script()
+    (tmp_path / "ssgmt_rt").mkdir()
+    (tmp_path / "ssgmt_rt" / "big.py").write_text("x = 1\n" * 601)
+    (tmp_path / "ssgmt_rt" / "small.py").write_text("x = 1\n" * 600)
+    assert lf.long_modules(tmp_path) == {"ssgmt_rt/big.py": 601}
