@@ -35,19 +35,17 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bench_dashboard import cpu_s, phase  # noqa: E402
-from bench_loop import SINE, bench_config  # noqa: E402
-from ssgmt_rt.cli.daemon import (  # noqa: E402
+from bench_dashboard import cpu_s, phase
+from bench_loop import SINE, bench_config
+from ssgmt_rt.cli.daemon import (
     ensure_sim_calibration,
     start_daemon_process,
     stop_daemon_process,
     wait_ready,
 )
-from ssgmt_rt.service.client import Client  # noqa: E402
+from ssgmt_rt.service.client import Client
+
+ROOT = Path(__file__).resolve().parent.parent
 
 KEYS = ("misses", "daemon_dropped_ticks", "lost_ticks", "late_us_p50", "late_us_p99", "late_us_max")
 

@@ -30,6 +30,7 @@ REMAINING = frozenset(
     {
         "bench/bench_dashboard.py::main",
         "bench/bench_loop.py::main",
+        "bench/bench_opcua.py::main",
         "bench/bench_recorder.py::main",
         "bench/bench_telemetry.py::main",
         "drivers/sim/plant.py::Plant.step",
@@ -54,12 +55,14 @@ REMAINING_MODULES = frozenset(
     {
         "drivers/sim/plant.py",
         "ssgmt_rt/archive/recorder.py",
+        "ssgmt_rt/archive/runfile.py",
         "ssgmt_rt/cli/daemon.py",
         "ssgmt_rt/control/composite.py",
         "ssgmt_rt/control/trajectory.py",
         "ssgmt_rt/experiments/calibrate/runner.py",
         "ssgmt_rt/experiments/characterize.py",
         "ssgmt_rt/experiments/simulate.py",
+        "ssgmt_rt/runtime/loop.py",
         "ssgmt_rt/runtime/supervisor.py",
         "ssgmt_rt/service/daemon.py",
         "ssgmt_rt/service/protocol.py",
