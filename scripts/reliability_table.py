@@ -489,6 +489,10 @@ def build(
     failed: dict[str, str] | None = None,
     daemon_elapsed_s: float | None = None,
 ) -> str:
+    """The whole RELIABILITY.md text.
+
+    Kept as one: most of its length is the document's fixed prose, read top to bottom as the page.
+    """
     t0 = time.perf_counter()
     rows = []
     by_kind = {c["kind"]: c for c in DEFAULT_CASES}
