@@ -182,13 +182,14 @@ def first_ticks(centres: int, n: int = 5) -> None:
 def use_python_kernels() -> None:
     """Bind the control kernels' Python where the C accelerator (ssgmt_rt/control/_fast.c) was
     bound: what an install without a compiler runs."""
-    from ssgmt_rt.control import composite, grnn, hysteresis, nlms
+    from ssgmt_rt.control import composite, force, grnn, hysteresis, nlms
 
     hysteresis.pi_step = hysteresis._pi_step_py
     hysteresis.pi_step_levels = composite.pi_step_levels = hysteresis._pi_step_levels_py
     for name in ("_dot", "_nlms_update", "_ghat_update", "_fx_adapt", "_fx_output", "_hybrid"):
         setattr(nlms, name, getattr(nlms, f"{name}_py"))
     grnn.grnn_window = grnn._grnn_window_py
+    force._accel = None  # LoadModel.step takes step_py
 
 
 def main() -> None:

@@ -1,6 +1,7 @@
 /* The control law's per-tick numerics in C: H⁻¹ of every level (hysteresis.py: pi_step,
  * pi_step_levels), NLMS Ĝ and FxNLMS C (nlms.py: _dot, _nlms_update, _ghat_update, _fx_adapt,
- * _fx_output, _hybrid) and the GRNN window (grnn.py: grnn_window). Each does what the Python
+ * _fx_output, _hybrid), the GRNN window (grnn.py: grnn_window) and the load model's polynomial
+ * (force.py: LoadModel.step, bit for bit). Each does what the Python
  * function of the same name does (the reference, and what runs where this is not built), one
  * element at a time in index order: the PI step bit for bit, the NLMS and GRNN kernels to rounding
  * (the Python uses numpy's dot, exp and sums, whose order and last bits are their own;
@@ -505,6 +506,71 @@ done:
     return ret;
 }
 
+
+/* ------------------------------------------------------------------------ the load model */
+#define LOAD_MAX_TERMS 256
+#define LOAD_MAX_INPUTS 16
+
+/* force.LoadModel.step: z = clamp((x - mean) inv_std, ±zc); t[0] = 1, t[j + 1] = t[chain[2j]]
+ * z[chain[2j + 1]] (the chain's indices held as float64); f = Σ t cf, dx = Σ t cx in index order,
+ * bounded to [f_lo, f_hi] and ±dx_max. Bit for bit the Python's (the same operations in order). */
+static PyObject *py_load_poly(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Arr a[5];
+    PyObject *ret = NULL, *seq = NULL;
+    double z[LOAD_MAX_INPUTS], t[LOAD_MAX_TERMS];
+    double zc, f_lo, f_hi, dm;
+    for (int j = 0; j < 5; j++)
+        a[j].held = 0;
+    if (!nargs_is(nargs, 10, "load_poly(x, mean, inv_std, chain, cf, cx, zc, f_lo, f_hi, dx_max)"))
+        goto done;
+    if (arr_get(args[1], &a[0], 1, 0, "mean") < 0 || arr_get(args[2], &a[1], 1, 0, "inv_std") < 0
+        || arr_get(args[3], &a[2], 1, 0, "chain") < 0 || arr_get(args[4], &a[3], 1, 0, "cf") < 0
+        || arr_get(args[5], &a[4], 1, 0, "cx") < 0 || get_d(args[6], &zc) < 0 || get_d(args[7], &f_lo) < 0
+        || get_d(args[8], &f_hi) < 0 || get_d(args[9], &dm) < 0)
+        goto done;
+    seq = PySequence_Fast(args[0], "load_poly: x must be a sequence of floats");
+    if (seq == NULL)
+        goto done;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq), nt = LEN(a[3]);
+    if (n > LOAD_MAX_INPUTS || LEN(a[0]) != n || LEN(a[1]) != n || nt > LOAD_MAX_TERMS || nt < 1
+        || LEN(a[4]) != nt || LEN(a[2]) != 2 * (nt - 1)) {
+        PyErr_SetString(PyExc_ValueError, "load_poly: the inputs, means, coefficients and chain differ in length");
+        goto done;
+    }
+    PyObject **items = PySequence_Fast_ITEMS(seq);
+    const double *mean = D(a[0]), *is = D(a[1]), *ch = D(a[2]), *cf = D(a[3]), *cx = D(a[4]);
+    for (Py_ssize_t k = 0; k < n; k++) {
+        double v;
+        if (get_d(items[k], &v) < 0)
+            goto done;
+        v = (v - mean[k]) * is[k];
+        v = (-zc > v) ? -zc : v; /* max(v, -zc) then min(v, zc), as Python's (NaN passes) */
+        z[k] = (zc < v) ? zc : v;
+    }
+    t[0] = 1.0;
+    for (Py_ssize_t j = 1; j < nt; j++) {
+        Py_ssize_t p = (Py_ssize_t)ch[2 * (j - 1)], v = (Py_ssize_t)ch[2 * (j - 1) + 1];
+        if (p < 0 || p >= j || v < 0 || v >= n) {
+            PyErr_SetString(PyExc_ValueError, "load_poly: the chain's indices are out of range");
+            goto done;
+        }
+        t[j] = t[p] * z[v];
+    }
+    double f = 0.0, dx = 0.0;
+    for (Py_ssize_t j = 0; j < nt; j++)
+        f += t[j] * cf[j];
+    for (Py_ssize_t j = 0; j < nt; j++)
+        dx += t[j] * cx[j];
+    f = f < f_lo ? f_lo : (f > f_hi ? f_hi : f);
+    dx = dx < -dm ? -dm : (dx > dm ? dm : dx);
+    ret = Py_BuildValue("(dd)", f, dx);
+done:
+    Py_XDECREF(seq);
+    arr_release(a, 5);
+    return ret;
+}
+
 /* --------------------------------------------------------------------------- the module */
 #define FAST(name, doc) {#name, (PyCFunction)(void (*)(void))py_##name, METH_FASTCALL, doc}
 
@@ -521,6 +587,8 @@ static PyMethodDef methods[] = {
     FAST(hybrid, "_hybrid(...) -> (yh, eg, fv, u): nlms._hybrid"),
     FAST(grnn_window, "grnn_window(v, d, wd, half_inv2, tab, half, min_den_per_centre) -> y: "
                       "grnn.grnn_window"),
+    FAST(load_poly, "load_poly(x, mean, inv_std, chain, cf, cx, zc, f_lo, f_hi, dx_max) -> (f, dx): "
+                    "force.LoadModel.step"),
     {NULL, NULL, 0, NULL},
 };
 

@@ -22,7 +22,16 @@ from ssgmt_rt.config import ConfigError, bounds, load_section, to_mapping
 
 from .grnn import INPUT_FIELDS, TemperatureTable
 from .hysteresis import pack_levels, pi_step_levels
-from .nlms import FxNLMSController, GHatIdentifier, delayed_inverse_fir, hybrid_step, unit_impulse_inverse
+from .nlms import (
+    NLMS,
+    FxNLMSController,
+    GHatIdentifier,
+    _dot,
+    _nlms_update,
+    delayed_inverse_fir,
+    hybrid_step,
+    unit_impulse_inverse,
+)
 from .params import ControlModels, load_models
 from .thermal import ThermalCoordinate
 from .trajectory import Hold, Trajectory, TrajectoryLimits, trajectory_from_config, validate
@@ -32,6 +41,9 @@ __all__ = ["MODES", "ControlParams", "CompositeController", "SensorError"]
 MODES = ("open_loop", "feedforward", "hybrid", "hybrid_feedback")
 COORDINATES = ("tared", "absolute")
 _BAD_FLAGS = Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED | Flag.IO_ERROR
+#: the load measurement's line enhancer: taps, decorrelation delay (ticks; the fast estimate's
+#: noise is coloured over ~2 ticks by force_filter_s), regularisation (N²)
+ALE_TAPS, ALE_DELAY, ALE_TAU_N2 = 32, 3, 100.0
 _BAD_FLAGS_INT = int(_BAD_FLAGS)  # the per-tick test in plain ints (enum operators cost ~0.6 µs)
 
 
@@ -84,6 +96,27 @@ class ControlParams:
     force_in_loop: bool = False  # a lab dynamometer's force (sample.force_n) instead
     load_gate_n: float = field(default=10.0, metadata=bounds(gt=0, le=1000))
     force_filter_s: float = field(default=0.002, metadata=bounds(ge=0, le=1))
+    # the load fed forward through the compliance: force_filter_s's estimate filtered once more,
+    # steps (jumps beyond force_step_n) followed at once
+    force_ff_filter_s: float = field(default=0.01, metadata=bounds(ge=0, le=1))
+    # the load as a measurement (last_force_n, telemetry, scoring): the control path's estimate
+    # low-passed once more (the lock-in's noise through the load model; 0.04 s: ~4 Hz), plus an
+    # adaptive line enhancer's prediction of the rest (a periodic load passes, the noise not)
+    force_estimate_filter_s: float = field(default=0.04, metadata=bounds(ge=0, le=1))
+    mu_ale: float = field(default=0.005, metadata=bounds(ge=0, lt=1))  # its line enhancer's step
+    # the load's fast part (F̂ above force_hp_hz) into an FxNLMS filter of its own (K taps, as C) on
+    # the tracking error: it learns the gain and the lead a periodic load needs past the loop's delays
+    force_cancel: bool = True
+    mu_f: float = field(default=0.02, metadata=bounds(ge=0, lt=1))
+    tau_f_n2: float = field(default=100.0, metadata=bounds(gt=0))
+    force_hp_hz: float = field(default=1.0, metadata=bounds(gt=0, le=100))
+    # ...adapting only while |e| is below this: a step's transient is not a periodic load's error
+    force_cancel_max_err_um: float = field(default=3.0, metadata=bounds(gt=0))
+    # a jump of F̂ larger than this is a step: the feedforward follows it at once, and the
+    # canceller's slow part jumps with it (a step goes forward through the compliance alone)
+    force_step_n: float = field(default=15.0, metadata=bounds(gt=0))
+    # ...for this long after it: the feedforward on the fast estimate, the canceller not learning
+    force_step_hold_s: float = field(default=0.03, metadata=bounds(ge=0, le=1))
 
     def validate(self) -> None:
         if (
@@ -177,8 +210,15 @@ class CompositeController:
             all(m is not None for m in self._loads) and len({m.input_names for m in self._loads}) == 1
         )
         if self._has_load:  # the load model's inputs of a sample, in one call
-            lget = operator.attrgetter(*(INPUT_FIELDS[n] for n in self._loads[0].input_names))
-            self._load_inputs = lget if len(self._loads[0].input_names) > 1 else (lambda s: (lget(s),))
+            names = self._loads[0].input_names
+            lget = operator.attrgetter(*(INPUT_FIELDS[n] for n in names))
+            self._load_inputs = lget if len(names) > 1 else (lambda s: (lget(s),))
+            # the current input, current_delay_ticks late (force.delayed): a newest-first ring
+            self._cur_k = names.index("current") if "current" in names else -1
+            dly = self._loads[0].current_delay_ticks if self._cur_k >= 0 else 0.0
+            self._cur_n0 = int(math.floor(dly))
+            self._cur_frac = dly - self._cur_n0
+            self._cur_ring = [math.nan] * (self._cur_n0 + 2)
         self._thermal: ThermalCoordinate | None = None
         self._apply_params(params or ControlParams())
         self.reset_state()
@@ -268,6 +308,15 @@ class CompositeController:
             self._gate_hi = [max(p.load_gate_n, 4.0 * s_) for s_ in sig]
         self._load_w = 0.0
         self._f_k = 1.0 if p.force_filter_s <= 0 else self.period_s / (p.force_filter_s + self.period_s)
+        fq = p.force_ff_filter_s
+        self._f_ff_k = 1.0 if fq <= 0 else self.period_s / (fq + self.period_s)
+        self._f_step = p.force_step_n
+        self._f_hold_n = int(round(p.force_step_hold_s / self.period_s))
+        self._f_var_k = self.period_s / (0.2 + self.period_s)  # over ~0.2 s
+        fm = p.force_estimate_filter_s
+        self._f_meas_k = 1.0 if fm <= 0 else self.period_s / (fm + self.period_s)
+        self._f_hp_k = 1.0 - math.exp(-2.0 * math.pi * p.force_hp_hz * self.period_s)
+        self._fc_on = self._load_on and p.force_cancel
         self._cmin, self._cmax = float(cmin), float(cmax)
         self._smin, self._smax = float(smin), float(smax)
         self._dslew = p.slew_a_per_s * self.period_s
@@ -314,6 +363,7 @@ class CompositeController:
         g, c = self.g_hat.nlms, self.c.nlms
         g.set_step(new.mu_g, new.tau_g_um2)
         c.set_step(new.mu_c, new.tau_c_um2)
+        self.fc.nlms.set_step(new.mu_f, new.tau_f_n2)
         # C's and Ĝ's start depends on these: begin again from the calibrated filters
         if (new.bias_tap, new.bias_value_um, new.c_init, new.preview_ticks, new.sensing_delay_ticks) != (
             old.bias_tap,
@@ -394,6 +444,10 @@ class CompositeController:
         else:
             w0 = unit_impulse_inverse(k, dc if abs(dc) > 1e-6 else 1.0)
         self.c = FxNLMSController(w0, p.mu_c, p.tau_c_um2, bias=p.bias_tap, bias_value=p.bias_value_um)
+        # the load canceller (ControlParams.force_taps): starts at zero, learns in the loop
+        self.fc = FxNLMSController(np.zeros(k), p.mu_f, p.tau_f_n2)
+        self._f_slow = math.nan  # F̂'s slow part (the canceller's regressor is F̂ less it)
+        self.last_force_cancel_um = 0.0
         self.g_hat.shift_inputs(0.0)
         self._integ = 0.0
         self._last_i = math.nan
@@ -405,12 +459,22 @@ class CompositeController:
         self.last_current_a = math.nan
         self.last_temperature_c = math.nan
         self.last_saturated = False
-        self.last_force_n = 0.0  # self-sensed load, filtered (N); 0 without a load model
+        self.last_force_n = 0.0  # self-sensed load, the measurement (N; force_estimate_filter_s)
+        self._f_fast = 0.0  # the load the control path uses (force_filter_s)
+        self._f_ff = 0.0  # ...and its feedforward through the compliance (force_ff_filter_s)
+        self._f_hold = 0  # ticks left of a step's hold (force_step_hold_s)
+        self._f_var = 0.0  # running mean square of the fast estimate less the feedforward's (N²)
+        self._f_meas_lp = 0.0  # the measurement's slow part (N)
+        self._ale = NLMS(np.zeros(ALE_TAPS), self.p.mu_ale, ALE_TAU_N2)
+        self._ale_x = np.zeros(ALE_TAPS)  # its regressor: the fast part ALE_DELAY ticks ago and before
+        self._ale_q = [0.0] * ALE_DELAY
         self.last_force_used_n = 0.0  # the load fed forward (the dynamometer's with force_in_loop)
         self.last_thermal_state = "ok"
         self.thermal_warnings = 0  # ticks in the "warning" band
         self.bad_samples = 0
         self.ticks = 0
+        if self._has_load:
+            self._cur_ring = [math.nan] * (self._cur_n0 + 2)
         if self._traj is not None:
             traj, t0 = self._traj, self._traj_t0
             self._d_op = 0.0
@@ -475,8 +539,20 @@ class CompositeController:
             )
 
     def _load_step(self, sample: Sample, y: float) -> float:
-        """The load estimate of this tick (filtered into last_force_n); returns the corrected y."""
+        """The load estimate of this tick (filtered: _f_fast for the control path, last_force_n
+        the measurement); returns the corrected y."""
         xl = self._load_inputs(sample)
+        k = self._cur_k
+        if k >= 0 and (self._cur_n0 or self._cur_frac):
+            ring = self._cur_ring
+            ring.pop()
+            c = xl[k]
+            ring.insert(0, c)
+            if ring[-1] != ring[-1]:  # the first ticks: as if the current had been held
+                ring[:] = [c if v != v else v for v in ring]
+            n0 = self._cur_n0
+            c = ring[n0] + self._cur_frac * (ring[n0 + 1] - ring[n0])
+            xl = xl[:k] + (c,) + xl[k + 1 :]
         if not math.isfinite(sum(xl)):  # a bad input: the last estimate holds
             return y
         i, j = self._bracket
@@ -486,14 +562,45 @@ class CompositeController:
             fj, dxj = self._loads[j].step(xl)
             f += a * (fj - f)
             dx += a * (dxj - dx)
-        ff = self.last_force_n + self._f_k * (f - self.last_force_n)
-        self.last_force_n = ff
+        ff = self._f_fast + self._f_k * (f - self._f_fast)
+        self._f_fast = ff
         # the gate: nothing below 2 σ of the level's unloaded estimate, all above 4 σ (or load_gate_n)
         lo = self._gate_lo[i] + a * (self._gate_lo[j] - self._gate_lo[i])
         hi = self._gate_hi[i] + a * (self._gate_hi[j] - self._gate_hi[i])
         w = (abs(ff) - lo) / (hi - lo)
         w = 0.0 if w < 0.0 else (1.0 if w > 1.0 else w)
+        gated = w > 0.0 or self._load_w > 0.0  # loaded now or the tick before
         self._load_w = w
+        # the compliance's feedforward: slower still (the estimate's noise would go straight to the
+        # tool), but a jump beyond force_step_n is a step and is followed at once
+        fs = self._f_ff
+        # a step: the filtered estimate off the feedforward's by more than force_step_n and 4 x the
+        # running RMS of that difference (a periodic load's own swing), or this tick's by 3 x that
+        v = ff - fs
+        var = self._f_var
+        self._f_var = var + self._f_var_k * (v * v - var)
+        st = 4.0 * math.sqrt(var)
+        st = self._f_step if st < self._f_step else st
+        if gated and (v > st or -v > st or f - fs > 3.0 * st or fs - f > 3.0 * st):
+            self._f_hold = self._f_hold_n  # a step: followed at once, and for force_step_hold_s
+        if self._f_hold > 0:
+            self._f_hold -= 1
+            self._f_ff = ff
+        else:
+            self._f_ff = fs + self._f_ff_k * (ff - fs)
+        # the measurement: a slow part (followed at once on a step) plus what a line enhancer
+        # predicts of the rest from its past (a periodic load's part; the noise is not predictable)
+        m = self._f_meas_lp
+        m = ff if self._f_hold > 0 else m + self._f_meas_k * (ff - m)
+        self._f_meas_lp = m
+        r = ff - m
+        ale, buf = self._ale, self._ale_x
+        r_hat = _dot(ale.w, buf)
+        _nlms_update(ale.w, buf, ale.mu, ale.tau, r - r_hat)
+        buf[1:] = buf[:-1]  # the delay line: r of this tick enters ALE_DELAY ticks from now
+        self._ale_q.append(r)
+        buf[0] = self._ale_q.pop(0)
+        self.last_force_n = m + r_hat
         return y + w * dx
 
     def _sense(self, x: tuple, t: float) -> float:
@@ -578,6 +685,8 @@ class CompositeController:
             # trajectory, a pure function of time, is read first)
             d = traj.value_um(tt + self._preview_s)
             p = self.p
+            if self._f_hold > 0:  # a load step's transient: neither Ĝ nor C is to learn it
+                adapt_ok = False
             u_ff = d_op + hybrid_step(
                 self.g_hat,
                 self.c,
@@ -587,6 +696,18 @@ class CompositeController:
                 p.adapt_c and adapt_ok,
                 (smin if d < smin else (smax if d > smax else d)) - d_op,
             )
+            if self._fc_on:  # the load canceller: F̂'s fast part, its own FxNLMS on e
+                fw = self._f_fast * self._load_w
+                sl = self._f_slow
+                # after a step its slow part follows (adapt_ok is off then: nothing is learnt)
+                sl = fw if (sl != sl or self._f_hold > 0) else sl + self._f_hp_k * (fw - sl)
+                self._f_slow = sl
+                fc = self.fc
+                lim = p.force_cancel_max_err_um
+                fc.adapt(e, self.g_hat.taps_view, p.adapt_c and adapt_ok and -lim < e < lim)
+                uf = fc.output(fw - sl)
+                self.last_force_cancel_um = uf
+                u_ff += uf
             if mode == "hybrid_feedback":
                 if adapt_ok:
                     integ = self._integ + self._ki_dt * e
@@ -607,7 +728,7 @@ class CompositeController:
         # its input in the tared coordinate, plus the load's yield through the calibrated compliance
         inv_in = (u_ff if mode != "open_loop" else self._clamp_d(y)) - o
         if self._load_on and mode != "open_loop":
-            f_use = self.last_force_n * self._load_w  # below the gate, noise more than load
+            f_use = self._f_ff * self._load_w  # below the gate, noise more than load
             if self.p.force_in_loop:
                 f_use = self._dynamometer_n(sample, y - o, f_use)
             self.last_force_used_n = f_use

@@ -11,7 +11,10 @@ numbers for three unknowns (history, load, displacement): one calibrated tempera
     Δx̂     = P_x(z)                          correction of the unloaded GRNN's displacement, µm
     c(i)    = c0 + c1 i                       compliance under load, µm/N: x ≈ H(i) − c(i) F
 
-with ``z = (inputs − mean) / std``, the inputs the level's GRNN inputs plus ``current``. The
+with ``z = (inputs − mean) / std``, the inputs the level's GRNN inputs plus ``current``; the
+current taken ``current_delay_ticks`` ago (the lock-in's lag: R and θ of a sample show the rod as
+it was that long before, so a current read with them would lead them, and a fast change of the
+loop's own current would read as a load: :func:`delayed`). The
 controller applies the correction only in proportion to |F̂| up to a gate (unloaded, the GRNN alone
 is the better estimate), and feeds ``c(i) F̂`` forward into H⁻¹'s input.
 
@@ -24,12 +27,18 @@ from __future__ import annotations
 import itertools
 import math
 import operator
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["LoadModel", "exponents", "design_matrix"]
+_accel: Any
+try:  # the C accelerator (setup.py; ssgmt_rt/control/_fast.c), else LoadModel.step_py
+    from ssgmt_rt.control import _fast as _accel
+except ImportError:
+    _accel = None
+
+__all__ = ["LoadModel", "exponents", "design_matrix", "delayed"]
 
 MAX_DEGREE = 8
 MAX_TERMS = 256
@@ -63,6 +72,14 @@ def design_matrix(z: np.ndarray, exps: np.ndarray) -> np.ndarray:
     return out
 
 
+def delayed(v: np.ndarray, d: float) -> np.ndarray:
+    """``v`` (per tick) ``d`` ticks (fractional, ≥ 0) earlier, linear between ticks; the first
+    ticks see v[0]. The controller's per-tick ring (CompositeController) gives the same values."""
+    v = np.asarray(v, dtype=float)
+    k = np.arange(v.size) - float(d)
+    return np.interp(k, np.arange(v.size), v, left=v[0])
+
+
 def _pair(v) -> tuple[float, float]:
     a, b = (float(x) for x in v)
     return a, b
@@ -81,6 +98,7 @@ class LoadModel:
     compliance_um_per_n: tuple[float, float] = (0.0, 0.0)
     force_zero: tuple[float, float] = (math.nan, 0.0)  # force cell: f0 (N), k_sensor (N/µm)
     force_range_n: tuple[float, float] = (0.0, 0.0)  # the loads the calibration covered
+    current_delay_ticks: float = 0.0  # the current input's lag (ticks; 0 in files before it)
     fit: dict = field(default_factory=dict)
 
     if TYPE_CHECKING:  # derived in __post_init__ (not fields: not saved, not compared)
@@ -96,9 +114,14 @@ class LoadModel:
         _f_lo: ClassVar[float]
         _f_hi: ClassVar[float]
         _dx_max: ClassVar[float]
+        _packed: ClassVar[tuple]
 
     def __post_init__(self):
         n = len(self.input_names)
+        if not (0.0 <= self.current_delay_ticks <= 50.0):
+            raise ValueError(
+                f"load model current_delay_ticks must be in [0, 50], got {self.current_delay_ticks}"
+            )
         if not 1 <= self.degree <= MAX_DEGREE:
             raise ValueError(f"load model degree must be in [1, {MAX_DEGREE}], got {self.degree}")
         if len(self.mean) != n or len(self.std) != n:
@@ -142,6 +165,22 @@ class LoadModel:
         # the correction's bound: the compliance's yield at the largest load, with the margin
         c = max(abs(self.compliance_um_per_n[0]) + abs(self.compliance_um_per_n[1]) * 3.0, 0.01)
         object.__setattr__(self, "_dx_max", (1.0 + RANGE_MARGIN) * c * max(abs(f_lo), abs(f_hi), 1.0) + 1.0)
+        # the C kernel's arguments (force.LoadModel.step, _fast.c: load_poly), made once
+        object.__setattr__(
+            self,
+            "_packed",
+            (
+                np.array(self._mean_l),
+                np.array(self._inv_std_l),
+                np.array(chain, dtype=float).reshape(-1),
+                np.array(self._cf),
+                np.array(self._cx),
+                Z_CLAMP,
+                self._f_lo,
+                self._f_hi,
+                self._dx_max,
+            ),
+        )
 
     @property
     def n_terms(self) -> int:
@@ -157,8 +196,15 @@ class LoadModel:
         return np.clip(f, lo, hi), np.clip(dx, -self._dx_max, self._dx_max)
 
     def step(self, x) -> tuple[float, float]:
-        """(F̂ N, Δx̂ µm) of one input tuple (in ``input_names`` order), within the calibrated range.
-        Plain floats: each monomial is its parent's times one input (numpy costs more at this size)."""
+        """(F̂ N, Δx̂ µm) of one input tuple (in ``input_names`` order), within the calibrated range:
+        :meth:`step_py` in C where built (the same operations in order: bit for bit)."""
+        if _accel is None:
+            return self.step_py(x)
+        return _accel.load_poly(x, *self._packed)
+
+    def step_py(self, x) -> tuple[float, float]:
+        """:meth:`step` in Python, the reference. Plain floats: each monomial is its parent's times
+        one input (numpy costs more at this size)."""
         z = [min(max((v - m) * s, -Z_CLAMP), Z_CLAMP) for v, m, s in zip(x, self._mean_l, self._inv_std_l)]
         t = [1.0]
         for p, v in self._chain:
@@ -192,6 +238,7 @@ class LoadModel:
             "compliance_um_per_n": list(self.compliance_um_per_n),
             "force_zero": list(self.force_zero),
             "force_range_n": list(self.force_range_n),
+            "current_delay_ticks": self.current_delay_ticks,
             "fit": self.fit,
         }
 
@@ -207,5 +254,6 @@ class LoadModel:
             compliance_um_per_n=_pair(d.get("compliance_um_per_n", (0.0, 0.0))),
             force_zero=_pair(d.get("force_zero", (math.nan, 0.0))),
             force_range_n=_pair(d.get("force_range_n", (0.0, 0.0))),
+            current_delay_ticks=float(d.get("current_delay_ticks", 0.0)),
             fit=dict(d.get("fit", {})),
         )

@@ -29,7 +29,7 @@ import numpy as np
 
 from drivers.interface import Rig, Sample
 from ssgmt_rt.config import ConfigError, UserError, bounds, load_section
-from ssgmt_rt.control.force import LoadModel, design_matrix, exponents
+from ssgmt_rt.control.force import LoadModel, delayed, design_matrix, exponents
 from ssgmt_rt.control.waveforms import band_limited_noise
 
 __all__ = [
@@ -202,7 +202,14 @@ def fit_load_model(
     names = tuple(dict.fromkeys(tuple(level.sensor.input_names) + tuple(cfg.extra_inputs)))
     from ssgmt_rt.control.grnn import INPUT_FIELDS
 
-    feats = np.column_stack([data[INPUT_FIELDS[nm]] for nm in names])
+    # the current as it was when the rod showed what R and θ show (the lock-in's lag, fractional)
+    d_cur = max(0.0, float(delay_ticks))
+    feats = np.column_stack(
+        [
+            delayed(data[INPUT_FIELDS[nm]], d_cur) if nm == "current" else data[INPUT_FIELDS[nm]]
+            for nm in names
+        ]
+    )
     gcols = [names.index(nm) for nm in level.sensor.input_names]
     n = x.size
     n0 = int(round(cfg.unloaded_s / period_s))
@@ -266,6 +273,7 @@ def fit_load_model(
         compliance_um_per_n=(float(c0), float(c1)),
         force_zero=(float(f0), float(k_s)),
         force_range_n=(float(np.min(ff)), float(np.max(ff))),
+        current_delay_ticks=d_cur,
         fit=fit,
     )
 

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from ssgmt_rt.control import composite, grnn, hysteresis, nlms
+from ssgmt_rt.control import composite, force, grnn, hysteresis, nlms
 from ssgmt_rt.control.grnn import GRNN
 from ssgmt_rt.control.hysteresis import PIModel, bernstein_to_monomial, pack_levels, thresholds
 
@@ -21,6 +21,7 @@ def test_the_c_accelerator_is_built_and_used():
     assert C is not None, "ssgmt_rt.control._fast not built: pip install -e . again"
     assert hysteresis.pi_step is C.pi_step and hysteresis.pi_step_levels is C.pi_step_levels
     assert nlms._hybrid is C.hybrid and grnn.grnn_window is C.grnn_window
+    assert force._accel is C
 
 
 def _pi_model(seed, n_ops=11, order=4):
@@ -214,6 +215,7 @@ def test_without_the_c_accelerator_the_controller_runs_its_python(monkeypatch):
             for name in ("_dot", "_nlms_update", "_ghat_update", "_fx_adapt", "_fx_output", "_hybrid"):
                 monkeypatch.setattr(nlms, name, getattr(nlms, f"{name}_py"))
             monkeypatch.setattr(grnn, "grnn_window", grnn._grnn_window_py)
+            monkeypatch.setattr(force, "_accel", None)
         ctrl = composite.CompositeController(models, period_s=1e-3)
         ctrl.set_mode("hybrid")
         plant = StandinPlant()
@@ -229,3 +231,51 @@ def test_without_the_c_accelerator_the_controller_runs_its_python(monkeypatch):
     assert np.array(a) == pytest.approx(np.array(b), rel=1e-9, abs=1e-9)
     assert ga == pytest.approx(gb, rel=1e-9, abs=1e-12) and ca == pytest.approx(cb, rel=1e-9, abs=1e-12)
     assert max(abs(r[0]) for r in a) > 0.1  # it drove the plant
+
+
+def _load_model(seed, n_inputs=3, degree=5):
+    from ssgmt_rt.control.force import LoadModel, exponents
+
+    rng = np.random.default_rng(seed)
+    n = exponents(n_inputs, degree).shape[0]
+    return LoadModel(
+        input_names=("r", "theta", "current", "x")[:n_inputs],
+        mean=tuple(rng.uniform(-1, 1, n_inputs)),
+        std=tuple(rng.uniform(0.05, 2, n_inputs)),
+        degree=degree,
+        force_coef=tuple(rng.normal(0, 10, n) / np.arange(1, n + 1)),
+        disp_coef=tuple(rng.normal(0, 1, n) / np.arange(1, n + 1)),
+        compliance_um_per_n=(0.06, 0.01),
+        force_range_n=(0.0, 300.0),
+    )
+
+
+@pytest.mark.parametrize("shape", [(3, 5), (2, 3), (4, 4), (1, 1)])
+def test_load_poly_equals_the_python_bit_for_bit(shape):
+    """force.LoadModel.step in C and step_py: the same operations in the same order, so the same
+    bits, inside the clamp, beyond it, and on a NaN input (which passes both, as Python's min/max)."""
+    m = _load_model(sum(shape), *shape)
+    rng = np.random.default_rng(7)
+    mean, std = np.array(m.mean), np.array(m.std)
+    xs = mean + std * rng.standard_normal((3000, shape[0])) * np.where(rng.random((3000, 1)) < 0.8, 1.0, 6.0)
+    for x in map(tuple, xs.tolist()):
+        assert m.step(x) == m.step_py(x)
+    nan_in = (math.nan,) + tuple(m.mean[1:])
+    a, b = m.step(nan_in), m.step_py(nan_in)
+    assert np.array_equal(np.array(a), np.array(b), equal_nan=True)
+    assert m.step is not m.step_py and C is not None
+
+
+def test_load_poly_refuses_bad_arguments():
+    m = _load_model(1)
+    mean, inv, chain, cf, cx, zc, lo, hi, dm = m._packed
+    with pytest.raises(ValueError, match="differ in length"):
+        C.load_poly((0.1, 0.2), mean, inv, chain, cf, cx, zc, lo, hi, dm)
+    with pytest.raises(ValueError, match="differ in length"):
+        C.load_poly((0.1, 0.2, 0.3), mean, inv, chain[:-2], cf, cx, zc, lo, hi, dm)
+    bad = chain.copy()
+    bad[0] = 99.0
+    with pytest.raises(ValueError, match="out of range"):
+        C.load_poly((0.1, 0.2, 0.3), mean, inv, bad, cf, cx, zc, lo, hi, dm)
+    with pytest.raises(TypeError):
+        C.load_poly(5.0, mean, inv, chain, cf, cx, zc, lo, hi, dm)

@@ -185,3 +185,101 @@ def test_per_tick_step_equals_the_vectorised_prediction(loaded_models):
     f, dx = lm.predict(x)
     ticks = np.array([lm.step(tuple(row)) for row in x])
     assert np.allclose(ticks[:, 0], f, rtol=0, atol=1e-9) and np.allclose(ticks[:, 1], dx, rtol=0, atol=1e-9)
+
+
+def run_load(models, load_of, n=8000, **params):
+    """The loop on the loaded stand-in under ``load_of(k)`` (N) from tick 3000 of the sine."""
+    plant = LoadedStandin()
+    ctrl = CompositeController.from_models(models, PERIOD, mode="hybrid", **params)
+    ctrl.set_trajectory({"kind": "hold", "value_um": 40.0})
+    for _ in range(1000):
+        plant.current = ctrl.step(plant.step(), plant.t)
+    ctrl.set_trajectory(SINE)
+    err, fest, load = [], [], []
+    for k in range(n):
+        plant.load_n = load_of(k) if k >= 3000 else 0.0
+        plant.current = ctrl.step(plant.step(), plant.t)
+        err.append(ctrl.last_desired_um - plant.y)
+        fest.append(ctrl.last_force_n)
+        load.append(plant.load_n)
+    return np.array(err), np.array(fest), np.array(load), ctrl
+
+
+def test_the_load_canceller_learns_a_periodic_load_the_compliance_alone_lags(loaded_models):
+    """100 N with 20 N at 50 Hz: through the compliance alone the 50 Hz part arrives a few ticks
+    late (the lock-in's lag, the estimate's filter); the canceller (FxNLMS on F̂'s fast part)
+    learns the lead and the gain, and the rejection holds."""
+    _, with_load, _ = loaded_models
+    periodic = lambda k: 100.0 + 20.0 * np.sin(2 * np.pi * 50.0 * k * PERIOD)  # noqa: E731
+    e_on, _, _, ctrl = run_load(with_load, periodic)
+    e_off, _, _, _ = run_load(with_load, periodic, force_cancel=False)
+    late = slice(6000, 8000)
+    rms = lambda e: float(np.sqrt(np.mean(e[late] ** 2)))  # noqa: E731
+    assert rms(e_off) > 0.3  # 1.2 µm of 50 Hz yield, a few ticks late: most of it stays
+    assert rms(e_on) < 0.5 * rms(e_off)
+    assert np.abs(ctrl.fc.weights).sum() > 0.0
+
+
+def test_a_load_step_does_not_pass_through_the_canceller(loaded_models):
+    """A step is the compliance's (the canceller's slow part jumps with it): after weights learned
+    on a periodic load, a 100 N step still settles, and its estimate reads the step."""
+    _, with_load, _ = loaded_models
+    load = lambda k: (100.0 if k >= 6000 else 50.0) + 10.0 * np.sin(2 * np.pi * 50.0 * k * PERIOD)  # noqa: E731
+    e, fest, applied, _ = run_load(with_load, load, n=9000)
+    settled = slice(6300, 9000)
+    assert float(np.sqrt(np.mean(e[settled] ** 2))) < 0.5
+    assert np.mean(fest[settled]) == pytest.approx(100.0, abs=5.0)
+    assert np.max(np.abs(e[6030:6300])) < 1.5
+
+
+def test_the_load_models_current_lags_as_the_lock_in_and_the_loop_feeds_it_so(loaded_models):
+    """R and θ show the rod SENSE_DELAY ticks late; the fit pairs them with the current of then
+    (force.delayed), the file keeps that lag, and the controller's per-tick ring feeds the model
+    the same delayed current."""
+    from ssgmt_rt.control.force import delayed
+
+    models, _, lm = loaded_models
+    assert lm.current_delay_ticks == pytest.approx(SENSE_DELAY)
+    assert LoadModel.from_dict(lm.to_dict()).current_delay_ticks == lm.current_delay_ticks
+    v = np.array([0.0, 1.0, 3.0, 6.0])
+    assert delayed(v, 1.25).tolist() == [0.0, 0.0, 0.75, 2.5]
+    currents = 0.5 + 0.3 * np.sin(np.arange(50) * 0.7)
+    for model in (lm, replace(lm, current_delay_ticks=1.25)):
+        ctrl = CompositeController.from_models(
+            attach_load_models(models, [(models.levels[0].temperature_c, model)]), PERIOD, mode="hybrid"
+        )
+        seen = []
+
+        class Recording:
+            compliance = model.compliance
+
+            def step(self, x, seen=seen, model=model):
+                seen.append(x[2])
+                return model.step(x)
+
+        ctrl._loads = [Recording()]
+        ctrl.set_trajectory({"kind": "hold", "value_um": 40.0})
+        plant = LoadedStandin()
+        for c in currents:
+            ctrl.step(replace(plant.step(), current_a=float(c)), plant.t)
+        assert np.allclose(seen, delayed(currents, model.current_delay_ticks), rtol=0, atol=1e-15)
+
+
+def test_the_force_measurement_passes_a_periodic_load_and_settles_on_a_step(loaded_models):
+    """last_force_n, the load as a measurement: slow (the estimate's noise) but its line enhancer
+    passes the predictable periodic part; with the enhancer off, a 50 Hz part is lost."""
+    _, with_load, _ = loaded_models
+    periodic = lambda k: 100.0 + 20.0 * np.sin(2 * np.pi * 50.0 * k * PERIOD)  # noqa: E731
+    late = slice(6000, 8000)
+
+    def err(**kw):
+        _, fest, load, _ = run_load(with_load, periodic, **kw)
+        lag = np.roll(load, SENSE_DELAY)
+        return float(np.sqrt(np.mean((fest - lag)[late] ** 2)))
+
+    with_ale, without = err(), err(mu_ale=0.0)
+    assert without > 10.0  # 20 N at 50 Hz through a 40 ms filter: ~14 N RMS lost
+    assert with_ale < 0.5 * without
+    step = lambda k: 100.0  # noqa: E731
+    _, fest, _, _ = run_load(with_load, step, n=4000)
+    assert np.max(np.abs(fest[3150:4000] - 100.0)) < 5.0  # settled 150 ms after the step
