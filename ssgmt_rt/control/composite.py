@@ -26,8 +26,7 @@ from .nlms import (
     NLMS,
     FxNLMSController,
     GHatIdentifier,
-    _dot,
-    _nlms_update,
+    _ghat_update,
     delayed_inverse_fir,
     hybrid_step,
     unit_impulse_inverse,
@@ -569,7 +568,9 @@ class CompositeController:
         hi = self._gate_hi[i] + a * (self._gate_hi[j] - self._gate_hi[i])
         w = (abs(ff) - lo) / (hi - lo)
         w = 0.0 if w < 0.0 else (1.0 if w > 1.0 else w)
-        gated = w > 0.0 or self._load_w > 0.0  # loaded now or the tick before
+        # a step is looked for only with the gate open (now or the tick before): below it, the
+        # estimate's own noise (8.6 N at 70 °C) would make false steps
+        gated = w >= 1.0 or self._load_w >= 1.0
         self._load_w = w
         # the compliance's feedforward: slower still (the estimate's noise would go straight to the
         # tool), but a jump beyond force_step_n is a step and is followed at once
@@ -595,8 +596,7 @@ class CompositeController:
         self._f_meas_lp = m
         r = ff - m
         ale, buf = self._ale, self._ale_x
-        r_hat = _dot(ale.w, buf)
-        _nlms_update(ale.w, buf, ale.mu, ale.tau, r - r_hat)
+        r_hat = _ghat_update(ale.w, buf, r, ale.mu, ale.tau, True)[0]  # predict, then NLMS
         buf[1:] = buf[:-1]  # the delay line: r of this tick enters ALE_DELAY ticks from now
         self._ale_q.append(r)
         buf[0] = self._ale_q.pop(0)
