@@ -113,6 +113,10 @@ class ControlParams:
     force_cancel_max_err_um: float = field(default=3.0, metadata=bounds(gt=0))
     # a jump of F̂ larger than this is a step: the feedforward follows it at once, and the
     # canceller's slow part jumps with it (a step goes forward through the compliance alone)
+    # ...and its output bound: beyond it the canceller is fitting something that is not a load (an
+    # estimate that moves with the loop's own current, between calibrated temperatures): it starts
+    # again from zero
+    force_cancel_limit_um: float = field(default=3.0, metadata=bounds(gt=0, le=50))
     force_step_n: float = field(default=15.0, metadata=bounds(gt=0))
     # ...for this long after it: the feedforward on the fast estimate, the canceller not learning
     force_step_hold_s: float = field(default=0.03, metadata=bounds(ge=0, le=1))
@@ -447,6 +451,7 @@ class CompositeController:
         self.fc = FxNLMSController(np.zeros(k), p.mu_f, p.tau_f_n2)
         self._f_slow = math.nan  # F̂'s slow part (the canceller's regressor is F̂ less it)
         self.last_force_cancel_um = 0.0
+        self.cancel_resets = 0  # times the canceller's output passed force_cancel_limit_um
         self.g_hat.shift_inputs(0.0)
         self._integ = 0.0
         self._last_i = math.nan
@@ -706,6 +711,10 @@ class CompositeController:
                 lim = p.force_cancel_max_err_um
                 fc.adapt(e, self.g_hat.taps_view, p.adapt_c and adapt_ok and -lim < e < lim)
                 uf = fc.output(fw - sl)
+                if not -p.force_cancel_limit_um <= uf <= p.force_cancel_limit_um:
+                    fc.nlms.w.fill(0.0)
+                    self.cancel_resets += 1
+                    uf = 0.0
                 self.last_force_cancel_um = uf
                 u_ff += uf
             if mode == "hybrid_feedback":

@@ -283,3 +283,22 @@ def test_the_force_measurement_passes_a_periodic_load_and_settles_on_a_step(load
     step = lambda k: 100.0  # noqa: E731
     _, fest, _, _ = run_load(with_load, step, n=4000)
     assert np.max(np.abs(fest[3150:4000] - 100.0)) < 5.0  # settled 150 ms after the step
+
+
+def test_the_canceller_starts_again_when_its_output_passes_its_bound(loaded_models):
+    """force_cancel_limit_um: an output beyond it is not a load's (an estimate moving with the loop's
+    own current can make the canceller chase itself): the weights go back to zero, the output is
+    bounded and the loop holds."""
+    _, with_load, _ = loaded_models
+    periodic = lambda k: 100.0 + 20.0 * np.sin(2 * np.pi * 50.0 * k * PERIOD)  # noqa: E731
+    plant = LoadedStandin()
+    ctrl = CompositeController.from_models(with_load, PERIOD, mode="hybrid", force_cancel_limit_um=0.3)
+    ctrl.set_trajectory(SINE)
+    outs = []
+    for k in range(6000):
+        plant.load_n = periodic(k) if k >= 1000 else 0.0
+        plant.current = ctrl.step(plant.step(), plant.t)
+        outs.append(ctrl.last_force_cancel_um)
+    assert ctrl.cancel_resets > 0
+    assert max(abs(v) for v in outs) <= 0.3
+    assert abs(ctrl.last_desired_um - plant.y) < 3.0
