@@ -65,6 +65,10 @@ class LoadCalCfg:
     degree: int = field(default=5, metadata=bounds(ge=1, le=8))
     extra_inputs: list[str] = field(default_factory=lambda: ["theta", "current"])
     ridge: float = field(default=1e-9, metadata=bounds(ge=0))
+    # read the current input as late as the lock-in shows R and θ (LoadModel.current_delay_ticks):
+    # off by default: at 300 N it gained little (1.50 -> 1.49 % RRMS), and between calibrated
+    # temperatures it made the unloaded estimate swing (warm-up in the tared coordinate 2.0 % vs 0.5 %)
+    current_lag: bool = False
     seed: int = field(default=0, metadata=bounds(ge=0))
 
     def validate(self) -> None:
@@ -203,7 +207,7 @@ def fit_load_model(
     from ssgmt_rt.control.grnn import INPUT_FIELDS
 
     # the current as it was when the rod showed what R and θ show (the lock-in's lag, fractional)
-    d_cur = max(0.0, float(delay_ticks))
+    d_cur = max(0.0, float(delay_ticks)) if cfg.current_lag else 0.0
     feats = np.column_stack(
         [
             delayed(data[INPUT_FIELDS[nm]], d_cur) if nm == "current" else data[INPUT_FIELDS[nm]]

@@ -238,7 +238,10 @@ def test_the_load_models_current_lags_as_the_lock_in_and_the_loop_feeds_it_so(lo
     the same delayed current."""
     from ssgmt_rt.control.force import delayed
 
-    models, _, lm = loaded_models
+    models, _, lm0 = loaded_models
+    assert lm0.current_delay_ticks == 0.0  # LoadCalCfg.current_lag off by default
+    level = models.levels[0]
+    lm = fit_load_model(record(level), level, replace(CFG, current_lag=True), PERIOD, SENSE_DELAY)
     assert lm.current_delay_ticks == pytest.approx(SENSE_DELAY)
     assert LoadModel.from_dict(lm.to_dict()).current_delay_ticks == lm.current_delay_ticks
     v = np.array([0.0, 1.0, 3.0, 6.0])
