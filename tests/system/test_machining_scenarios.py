@@ -77,12 +77,12 @@ def test_ssgmt_simulate_refuses_them_in_one_line(tmp_path, body, key, bound):
 
 # ------------------------------------------------------------------------------------------ slow
 # the bars these scenarios reach (ssgmt simulate SCEN --json, true tool tip, self-sensing loop);
-# the ones not reached (docs/RESULTS.md: the 300 N RRMS at 1.50 %, the step recovery, the periodic
-# loads' RRMS, the aluminium cut's load estimate) are not asserted
+# the ones not reached (docs/RESULTS.md: the step recovery, the periodic loads' RRMS, the load
+# estimate of 6_30hz_rand10) are not asserted
 BARS = {
     "load100_step_3hz": {"rrms_pct": 1.0, "force_rms_err_n": 5.0, "force_pct": 10.0},
-    "load300_step_3hz": {"force_pct": 10.0},
-    "cut_al_finish_3hz": {"rrms_pct": 1.0},
+    "load300_step_3hz": {"rrms_pct": 1.5, "force_pct": 10.0},
+    "cut_al_finish_3hz": {"rrms_pct": 1.0, "force_pct": 10.0},
     "cut_steel_finish_3hz": {"rrms_pct": 1.0, "force_pct": 10.0},
     "load_periodic_2x10x_3hz": {"force_pct": 10.0},
     "warmup_22_45c": {"rrms_pct": 1.0, "drift_um": 1.0},
