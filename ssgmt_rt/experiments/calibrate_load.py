@@ -195,7 +195,11 @@ def load_experiment(
 def fit_load_model(
     data: dict[str, np.ndarray], level, cfg: LoadCalCfg, period_s: float, delay_ticks: float
 ) -> LoadModel:
-    """Fit the level's :class:`LoadModel` to a load experiment's record (see the module docstring)."""
+    """Fit the level's :class:`LoadModel` to a load experiment's record (see the module docstring).
+
+    Kept as one: the steps share the record's aligned columns and the tare (features, targets, the
+    fits, the model), and read as the procedure the module docstring describes.
+    """
     tare = (level.fit or {}).get("tare") or {}
     z0 = float(tare.get("ref_zero_um", 0.0))
     t_tare = float(tare.get("temperature_c", level.temperature_c))
