@@ -63,7 +63,6 @@ REMAINING_MODULES = frozenset(
         "ssgmt_rt/experiments/characterize.py",
         "ssgmt_rt/experiments/simulate.py",
         "ssgmt_rt/runtime/loop.py",
-        "ssgmt_rt/runtime/supervisor.py",
         "ssgmt_rt/service/daemon.py",
         "ssgmt_rt/service/protocol.py",
     }

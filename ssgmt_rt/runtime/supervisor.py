@@ -3,185 +3,52 @@
 :class:`Supervisor` owns the states (idle, armed, running, experiment, fault, off), checks every
 command before anything moves, and keeps the desired value within the stroke and slew limits.
 Commands from other threads go through ``submit``. States, transitions and threading:
-docs/ARCHITECTURE.md, "The supervisor"; the plans and experiments are ssgmt_rt.runtime.plans.
+docs/ARCHITECTURE.md, "The supervisor"; the plans and experiments are ssgmt_rt.runtime.plans. What
+changes the supervisor's state is here; beside it, stateless: the state names and command table
+(states), the config and limits (limits), the argument checks (command_checks), the hand-off
+(handoff), the sample's check (sample_checks), the angle-indexed trajectories' part (spindle_track).
 """
 
 from __future__ import annotations
 
-import collections
 import math
-import threading
 import time
-from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Callable
 
-from drivers.interface import Flag, Sample
-from ssgmt_rt.config import ConfigError, bounds
-from ssgmt_rt.control.angle_trajectory import SpindleError, spindle_not_running
-from ssgmt_rt.control.trajectory import trajectory_from_config
-from ssgmt_rt.runtime.controller import Controller, suggest_bias_current_a
+from drivers.interface import Sample
+from ssgmt_rt.runtime import spindle_track
+from ssgmt_rt.runtime.command_checks import prepare_mode, prepare_track
+from ssgmt_rt.runtime.controller import Controller
 
-# the refusals are re-exported: the service and the tests take them from here with the states
+# the states, the config, the request and the refusals are re-exported: the service, the experiments
+# and the tests take them from here
+from ssgmt_rt.runtime.handoff import CommandQueue, Request
+from ssgmt_rt.runtime.limits import (
+    SupervisorConfig,
+    bias_point_a,
+    check_start_um,
+    check_um,
+    current_window,
+    sensed_um,
+    slew_key,
+    stroke_and_slew,
+)
 from ssgmt_rt.runtime.plans import (
     BadArgument,
     Experiment,
     IllegalState,
     OutOfRange,
     Plan,
-    SupervisorError,
+    SupervisorError as SupervisorError,
     calibrate_experiment,
     check_trajectory,
     identify_experiment,
 )
-
-IDLE, ARMED, RUNNING, EXPERIMENT, FAULT, OFF = "idle", "armed", "running", "experiment", "fault", "off"
-STATES = (IDLE, ARMED, RUNNING, EXPERIMENT, FAULT, OFF)
-
-
-@dataclass(frozen=True)
-class SupervisorConfig:
-    """The ``supervisor:`` section. Displacements in µm as the controller senses them."""
-
-    stroke_min_um: float = field(default=0.0, metadata=bounds(ge=-1000, le=1000))
-    stroke_max_um: float = field(default=90.0, metadata=bounds(ge=-1000, le=1000))
-    move_speed_um_per_s: float = field(
-        default=200.0, metadata=bounds(gt=0, le=1e6, doc="peak speed of setpoint moves and transitions")
-    )
-    max_slew_um_per_s: float = field(
-        default=20000.0, metadata=bounds(gt=0, le=1e7, doc="steepest trajectory accepted")
-    )
-    # the armed state's current; None: the controller's suggestion (bias_current_a(), e.g. from its
-    # model at the middle of its stroke), else the middle of the current window
-    bias_current_a: float | None = field(default=None, metadata=bounds(ge=-20, le=20))
-    current_min_a: float = field(default=-2.5, metadata=bounds(ge=-20, le=20))
-    current_max_a: float = field(default=2.5, metadata=bounds(ge=-20, le=20))
-    current_slew_a_per_s: float = field(
-        default=20.0, metadata=bounds(gt=0, le=1e6, doc="arm/disarm/stop/shutdown current ramps")
-    )
-    fault_slew_a_per_s: float = field(
-        default=2000.0, metadata=bounds(gt=0, le=1e7, doc="ramp to safe on a fault (the coil cannot jump)")
-    )
-    rest_um: float | None = None  # where `stop` returns; None: where running began
-    validate_horizon_s: float = field(
-        default=120.0, metadata=bounds(gt=0, le=86400, doc="how far an endless trajectory is checked")
-    )
-    experiment_max_s: float = field(
-        default=120.0,
-        metadata=bounds(
-            gt=0,
-            le=3600,
-            doc="longest identify/calibrate run accepted (its programme "
-            "and record are built before it starts: 80 B a tick)",
-        ),
-    )
-
-    def validate(self) -> None:
-        if self.stroke_max_um <= self.stroke_min_um:
-            raise ConfigError(
-                "stroke_max_um", f"must be > stroke_min_um ({self.stroke_min_um}), got {self.stroke_max_um}"
-            )
-        if self.current_max_a <= self.current_min_a:
-            raise ConfigError(
-                "current_max_a", f"must be > current_min_a ({self.current_min_a}), got {self.current_max_a}"
-            )
-        if self.bias_current_a is not None and not (
-            self.current_min_a <= self.bias_current_a <= self.current_max_a
-        ):
-            raise ConfigError(
-                "bias_current_a",
-                f"must be within [current_min_a, current_max_a] = "
-                f"[{self.current_min_a}, {self.current_max_a}], got {self.bias_current_a}",
-            )
-        if self.rest_um is not None and not (self.stroke_min_um <= self.rest_um <= self.stroke_max_um):
-            raise ConfigError(
-                "rest_um",
-                f"must be within the stroke [{self.stroke_min_um}, "
-                f"{self.stroke_max_um}] um, got {self.rest_um}",
-            )
-
-
-# --------------------------------------------------------------------------------------------------
-# Requests (thread-safe hand-off)
-# --------------------------------------------------------------------------------------------------
-
-
-class Request:
-    """A queued command: ``wait(timeout_s)`` returns its result or raises its error."""
-
-    __slots__ = ("name", "kwargs", "result", "error", "_done", "_lock", "_state")
-
-    def __init__(self, name: str, kwargs: dict):
-        self.name = name
-        self.kwargs = kwargs
-        self.result: Any = None
-        self.error: BaseException | None = None
-        self._done = threading.Event()
-        self._lock = threading.Lock()
-        self._state = "queued"  # queued → started | cancelled
-
-    def take(self) -> bool:
-        """The loop's thread: claim the request for applying (False if it was cancelled)."""
-        with self._lock:
-            if self._state == "cancelled":
-                return False
-            self._state = "started"
-            return True
-
-    def cancel(self) -> bool:
-        """Withdraw a request that has not been applied (True); False if it is already applied."""
-        with self._lock:
-            if self._state == "queued":
-                self._state = "cancelled"
-                return True
-            return False
-
-    def finish(self, result: Any = None, error: BaseException | None = None) -> None:
-        self.result, self.error = result, error
-        self._done.set()
-
-    @property
-    def done(self) -> bool:
-        return self._done.is_set()
-
-    def wait(self, timeout_s: float | None = None) -> Any:
-        if not self._done.wait(timeout_s):
-            raise TimeoutError(
-                f"command {self.name!r} not applied within {timeout_s} s (is the loop running?)"
-            )
-        if self.error is not None:
-            raise self.error
-        return self.result
-
-
-# --------------------------------------------------------------------------------------------------
-# The supervisor
-# --------------------------------------------------------------------------------------------------
-
-_ALLOWED = {
-    "arm": (IDLE,),
-    "disarm": (ARMED, RUNNING),
-    "reset": (FAULT,),
-    "setpoint": (ARMED, RUNNING),
-    "track": (ARMED, RUNNING),
-    "stop": (RUNNING, EXPERIMENT),
-    "mode": (IDLE, ARMED, RUNNING),
-    "set_params": (IDLE, ARMED, RUNNING),
-    "identify": (ARMED,),
-    "calibrate": (ARMED,),
-    "load_models": (IDLE, ARMED),
-}
-
-_SENSOR_FIELDS = ("lockin_r_v",)
-_FATAL_FLAGS = {
-    Flag.AMP_FAULT: "amplifier fault",
-    Flag.IO_ERROR: "rig I/O error",
-    Flag.WATCHDOG_TRIPPED: "amplifier watchdog tripped",
-}
-
-
-def _flag_raised(flag: Flag) -> Callable[[Sample], bool]:
-    """The reset condition of a fault latched on ``flag``: whether a sample still raises it."""
-    return lambda x: bool(x.flags & flag)
+from ssgmt_rt.runtime.sample_checks import sample_fault
+from ssgmt_rt.runtime.states import ALLOWED as _ALLOWED
+from ssgmt_rt.runtime.states import ARMED, EXPERIMENT, FAULT, IDLE, OFF, RUNNING
+from ssgmt_rt.runtime.states import STATES as STATES
+from ssgmt_rt.runtime.states import COMMANDS as _COMMANDS
 
 
 class Supervisor:
@@ -206,18 +73,9 @@ class Supervisor:
         self.controller = controller
         self.period_s = float(period_s)
         self.safe_current_a = float(safe_current_a)
-        self.current_lo_a = max(self.cfg.current_min_a, -current_limit_a)
-        self.current_hi_a = min(self.cfg.current_max_a, current_limit_a)
-        if not (self.current_lo_a <= self.safe_current_a <= self.current_hi_a):
-            # the safe current always wins over the configured window
-            self.current_lo_a = min(self.current_lo_a, self.safe_current_a)
-            self.current_hi_a = max(self.current_hi_a, self.safe_current_a)
-        bias = self.cfg.bias_current_a
-        if bias is None:
-            bias = suggest_bias_current_a(controller)
-            if bias is None:
-                bias = 0.5 * (self.current_lo_a + self.current_hi_a)
-        self.bias_current_a = min(max(bias, self.current_lo_a), self.current_hi_a)
+        window = current_window(self.cfg, self.safe_current_a, current_limit_a)
+        self.current_lo_a, self.current_hi_a = window
+        self.bias_current_a = bias_point_a(self.cfg, controller, window)
         self.enable_output = enable_output
         self.on_event = on_event
         self.on_experiment_done = on_experiment_done
@@ -236,8 +94,7 @@ class Supervisor:
         self.activity = "safe"
         self.last_sample: Sample | None = None
         self.mode_name = getattr(controller, "mode", None) or "hybrid"
-        self._queue: collections.deque[Request] = collections.deque()
-        self.commands_applied = 0
+        self._queue = CommandQueue()
         self.debug_stall_s = 0.0
 
     # -- events --------------------------------------------------------------------------------------
@@ -266,25 +123,14 @@ class Supervisor:
         prepare = getattr(self, f"_prepare_{command}", None)
         if prepare is not None:
             kwargs = prepare(**kwargs)
-        req = Request(command, kwargs)
-        self._queue.append(req)
-        return req
+        return self._queue.put(command, kwargs)
 
-    def _drain(self) -> None:
-        q = self._queue
-        while q:
-            req = q.popleft()
-            if not req.take():
-                continue
-            try:
-                result = getattr(self, f"_apply_{req.name}")(**req.kwargs)
-            except SupervisorError as exc:
-                req.finish(error=exc)
-            except Exception as exc:  # a bug in a command must not kill the loop
-                req.finish(error=SupervisorError(f"{req.name}: {type(exc).__name__}: {exc}"))
-            else:
-                req.finish(result)
-            self.commands_applied += 1
+    def _apply(self, command: str, kwargs: dict) -> Any:
+        return getattr(self, f"_apply_{command}")(**kwargs)
+
+    @property
+    def commands_applied(self) -> int:
+        return self._queue.applied
 
     # -- public commands (act at once: the loop's own thread) ------------------------------------------
     def arm(self):
@@ -330,19 +176,8 @@ class Supervisor:
         self._latch(cause, condition)
 
     # -- argument checks (no state; may run in the caller's thread) -------------------------------------
-    def _check_um(self, um: Any, what: str) -> float:
-        if isinstance(um, bool) or not isinstance(um, (int, float)):
-            raise BadArgument(f"{what} must be a number (um), got {type(um).__name__} {um!r}")
-        um = float(um)
-        if not math.isfinite(um):
-            raise BadArgument(f"{what} must be finite, got {um!r}")
-        lo, hi, _ = self.limits()
-        if not (lo <= um <= hi):
-            raise OutOfRange(f"{what} {um:g} um is beyond the stroke [{lo:g}, {hi:g}] um")
-        return um
-
     def _prepare_setpoint(self, um: Any) -> dict:
-        return {"um": self._check_um(um, "setpoint")}
+        return {"um": check_um(um, "setpoint", self.limits())}
 
     def check_trajectory(self, traj: Any, chunk: int = 8192) -> dict:
         """Refuse a trajectory beyond the stroke or steeper than the slew limit, before motion
@@ -359,69 +194,29 @@ class Supervisor:
     def limits(self) -> tuple[float, float, float]:
         """(stroke min, stroke max, slew) in µm, µm/s: the supervisor's config intersected with the
         controller's own limits where it has them (so the controller never refuses a checked plan)."""
-        lo, hi, slew = self.cfg.stroke_min_um, self.cfg.stroke_max_um, self.cfg.max_slew_um_per_s
-        lim = getattr(self.controller, "limits", None)
-        if lim is not None:
-            lo = max(lo, float(getattr(lim, "min_um", lo)))
-            hi = min(hi, float(getattr(lim, "max_um", hi)))
-            slew = min(slew, float(getattr(lim, "max_slew_um_per_s", slew)))
-        return lo, hi, slew
+        return stroke_and_slew(self.cfg, self.controller)
 
     def _slew_key(self) -> str:
         """Where the slew limit that applies comes from (the smaller of ours and the controller's)."""
-        lim = getattr(self.controller, "limits", None)
-        ctrl = getattr(lim, "max_slew_um_per_s", None)
-        if ctrl is not None and float(ctrl) < self.cfg.max_slew_um_per_s:
-            return getattr(lim, "slew_key", "") or "the controller's slew limit"
-        return "supervisor.max_slew_um_per_s"
+        return slew_key(self.cfg, self.controller)
 
     def _prepare_track(
         self, trajectory: Any, label: str = "trajectory", start_s: float | None = None
     ) -> dict:
-        if isinstance(trajectory, Mapping):
-            try:
-                trajectory = trajectory_from_config(trajectory, "trajectory")
-            except ConfigError as exc:
-                raise BadArgument(str(exc)) from None
-            if label == "trajectory":
-                label = f"track {trajectory.kind}"
-        if getattr(trajectory, "angle_indexed", False):
-            self._prepare_spindle(trajectory)
-        checked = self.check_trajectory(trajectory)
-        if start_s is not None and not (isinstance(start_s, (int, float)) and math.isfinite(start_s)):
-            raise BadArgument(f"track: start_s must be a finite loop time, got {start_s!r}")
-        return {"trajectory": trajectory, "label": label, "checked": checked, "start_s": start_s}
-
-    def _prepare_spindle(self, traj: Any) -> None:
-        """An angle-indexed kind: refused without a spindle, else checked at the spindle's speed
-        now (the latest sample's) against the stroke and the slew limit, before motion."""
-        if self.spindle_counts_per_rev <= 0:
-            raise BadArgument(
-                f"track {traj.kind}: the rig has no spindle (Capabilities.has_spindle is false): "
-                f"angle-indexed trajectories need one"
-            )
-        s = self.last_sample
-        speed = float(s.spindle_speed_hz) if s is not None else math.nan
-        lo, hi, slew = self.limits()
-        try:
-            traj.prepare(
-                speed,
-                counts_per_rev=self.spindle_counts_per_rev,
-                stroke_um=(lo, hi),
-                slew_limit_um_per_s=slew,
-                period_s=self.period_s,
-            )
-        except SpindleError as exc:
-            key = f" ({self._slew_key()})" if "slew limit" in str(exc) else ""
-            raise OutOfRange(f"track {exc}{key}") from None
+        return prepare_track(
+            trajectory,
+            label,
+            start_s,
+            check=self.check_trajectory,
+            limits=self.limits(),
+            slew_key=self._slew_key(),
+            period_s=self.period_s,
+            counts_per_rev=self.spindle_counts_per_rev,
+            sample=self.last_sample,
+        )
 
     def _prepare_mode(self, name: Any) -> dict:
-        modes = getattr(self.controller, "MODES", None) or getattr(self.controller, "modes", None)
-        if not isinstance(name, str):
-            raise BadArgument(f"mode must be a string, got {type(name).__name__} {name!r}")
-        if modes and name not in modes:
-            raise BadArgument(f"unknown mode {name!r} (modes: {', '.join(modes)})")
-        return {"name": name}
+        return prepare_mode(self.controller, name)
 
     def _prepare_identify(self, **kw) -> dict:
         self._require("identify")  # the state before the programme is built
@@ -489,20 +284,7 @@ class Supervisor:
         """Where the tool is (the controller's estimate), or where the desired value is."""
         if self.state == RUNNING and self.plan is not None:
             return self.plan.value_um(self.t_s)
-        sense = getattr(self.controller, "sense_um", None)
-        if sense is not None and self.last_sample is not None:
-            try:
-                v = float(sense(self.last_sample))
-                if math.isfinite(v):
-                    return v
-            except Exception:
-                pass
-        v = getattr(self.controller, "last_sensed_um", math.nan)
-        if isinstance(v, (int, float)) and math.isfinite(v):
-            return float(v)
-        if self.cfg.rest_um is not None:
-            return self.cfg.rest_um
-        return 0.5 * (self.cfg.stroke_min_um + self.cfg.stroke_max_um)
+        return sensed_um(self.cfg, self.controller, self.last_sample)
 
     def _hand_plan(self, plan: Plan) -> None:
         try:
@@ -521,16 +303,7 @@ class Supervisor:
 
     def _start_um(self) -> float:
         """Where a move starts; refused (clearly) if the tool is outside the allowed stroke."""
-        start = self._sensed_now_um()
-        lo, hi, _ = self.limits()
-        if not (lo - 1e-6 <= start <= hi + 1e-6):
-            raise OutOfRange(
-                f"the tool is at {start:.4g} um, outside the stroke [{lo:.4g}, {hi:.4g}] "
-                f"um the controller allows: a move cannot start there (bias point "
-                f"{self.bias_current_a:.3g} A; check supervisor.bias_current_a and the "
-                f"calibrated range)"
-            )
-        return start
+        return check_start_um(self._sensed_now_um(), self.limits(), self.bias_current_a)
 
     def _plan(
         self,
@@ -573,13 +346,8 @@ class Supervisor:
                 f"the trajectory ({start:.4g} -> {first:.4g} um) takes {plan.move_s:.3f} s "
                 f"at supervisor.move_speed_um_per_s: start later"
             )
-        if getattr(trajectory, "angle_indexed", False):
-            delay = 0.0
-            params = getattr(self.controller, "params", None)
-            if callable(params):
-                eff = (params() or {}).get("effective") or {}
-                delay = float(eff.get("sensing_delay_ticks", 0.0) or 0.0) * self.period_s
-            trajectory.bind(plan.t1_s, delay)
+        if spindle_track.is_angle_indexed(trajectory):
+            spindle_track.bind(trajectory, self.controller, plan.t1_s, self.period_s)
         self._start_plan(plan)
         self._event("track", label=label)
         return {
@@ -678,38 +446,13 @@ class Supervisor:
         self._event("fault", cause=cause)
 
     # -- per tick ----------------------------------------------------------------------------------------
-    def _check_sample(self, s: Sample) -> None:
-        flags = s.flags
-        if flags:
-            for flag, what in _FATAL_FLAGS.items():
-                # a tripped watchdog matters with the output on *in this sample* (AMP_DISABLED
-                # clear): the sample of the tick that applies `arm` was taken before the output
-                # came on (a target still tripped after a host crash is re-armed by that tick's
-                # write, the lab rig's REARM)
-                if flags & flag and (flag != Flag.WATCHDOG_TRIPPED or not flags & Flag.AMP_DISABLED):
-                    self._latch(what, _flag_raised(flag))
-                    return
-            if self.state in (RUNNING, EXPERIMENT) and flags & (Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED):
-                self._latch(
-                    f"lock-in {'overload' if flags & Flag.LOCKIN_OVERLOAD else 'unlocked'}: "
-                    f"the sensed displacement is not trustworthy",
-                    lambda x: bool(x.flags & (Flag.LOCKIN_OVERLOAD | Flag.LOCKIN_UNLOCKED)),
-                )
-                return
-        if self.state == RUNNING:
-            r = s.lockin_r_v
-            if not math.isfinite(r):
-                self._latch(
-                    f"sensor value not finite: lockin_r_v = {r!r}", lambda x: not math.isfinite(x.lockin_r_v)
-                )
-
     def tick(self, sample: Sample, t_s: float) -> float:
         """The Loop's tick function: apply queued commands, check the sample, then the command of
         the state (the controller's while running, the experiment's programme, or a ramp)."""
         self.t_s = t_s
         self.last_sample = sample
         if self._queue:
-            self._drain()
+            self._queue.drain(self._apply)
         if self.debug_stall_s:  # test-only (the daemon gates it behind config)
             stall, self.debug_stall_s = self.debug_stall_s, 0.0
             time.sleep(stall)
@@ -719,8 +462,11 @@ class Supervisor:
             and st != OFF
             and (sample.flags or (st == RUNNING and not math.isfinite(sample.lockin_r_v)))
         ):
-            self._check_sample(sample)  # (a clean sample with a finite R passes it unchanged)
-            st = self.state
+            # (a clean sample with a finite R passes unchanged)
+            fault = sample_fault(sample, running=st == RUNNING, experiment=st == EXPERIMENT)
+            if fault is not None:
+                self._latch(*fault)
+                st = self.state
         if st == RUNNING:
             return self._tick_running(sample, t_s)
         if st == EXPERIMENT:
@@ -738,10 +484,9 @@ class Supervisor:
         plan = self.plan
         spindle = plan.traj if plan is not None and getattr(plan.traj, "angle_indexed", False) else None
         if spindle is not None:  # this tick's encoder reading, before the plan's value of it
-            why = spindle.feed(t_s, sample)
-            if why is not None:
-                p = spindle.estimator.p
-                self._latch(why, lambda x: spindle_not_running(x, p.min_speed_hz, p.direction))
+            fault = spindle_track.feed(spindle, t_s, sample)
+            if fault is not None:
+                self._latch(*fault)
                 return self._ramp(self.safe_current_a, self.cfg.fault_slew_a_per_s * self.period_s)
         if plan is not None:
             try:
@@ -757,7 +502,7 @@ class Supervisor:
         if not math.isfinite(u):
             return self._fault_ramp(f"controller output not finite: {u!r}")
         if spindle is not None:  # spindle-synchronous learning from the self-sensed position
-            spindle.learn(t_s, float(getattr(self.controller, "last_sensed_um", math.nan)))
+            spindle_track.learn(spindle, t_s, self.controller)
         if self.stopping and self.plan is not None and self.plan.done(t_s):
             self.stopping = False
             self.plan = None
@@ -847,21 +592,3 @@ class Supervisor:
 
 def _json_float(x: float) -> float | None:
     return float(x) if isinstance(x, (int, float)) and math.isfinite(x) else None
-
-
-_COMMANDS = (
-    "arm",
-    "disarm",
-    "reset",
-    "setpoint",
-    "track",
-    "stop",
-    "mode",
-    "set_params",
-    "identify",
-    "calibrate",
-    "load_models",
-    "shutdown",
-    "snapshot",
-    "debug_stall",
-)
