@@ -39,8 +39,6 @@ REMAINING = frozenset(
         "ssgmt_rt/cli/fleet.py::register",
         "ssgmt_rt/control/composite.py::CompositeController.step",
         "ssgmt_rt/design/plot.py::plot_front",
-        "ssgmt_rt/experiments/simulate.py::run_scenario",
-        "ssgmt_rt/experiments/simulate.py::scenario_report",
     }
 )
 
@@ -61,7 +59,6 @@ REMAINING_MODULES = frozenset(
         "ssgmt_rt/control/trajectory.py",
         "ssgmt_rt/experiments/calibrate/runner.py",
         "ssgmt_rt/experiments/characterize.py",
-        "ssgmt_rt/experiments/simulate.py",
         "ssgmt_rt/runtime/loop.py",
         "ssgmt_rt/runtime/supervisor.py",
         "ssgmt_rt/service/daemon.py",
