@@ -142,9 +142,8 @@ def machining_figures(
     applied and the self-sensed load's error, and the recovery after a load step."""
     t = r.t_s
     out: dict[str, Any] = {}
+    # in the tared coordinate the demand is read as a tool-tip position at the reference temperature
     e_abs = r.true_abs_um[win] - r.desired_um[win]
-    if coordinate == "tared":  # the tared demand, read as a tool-tip position at the reference
-        e_abs = e_abs + 0.0
     m_abs = tracking_metrics(r.desired_um[win], r.true_abs_um[win])
     out["absolute"] = {
         "rms_um": m_abs["rms_um"],

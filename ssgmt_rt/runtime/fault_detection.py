@@ -38,7 +38,8 @@ FAULT_CLASSES: dict[str, str] = {
     "loop.deadline_misses": "loop.max_consecutive_misses deadlines missed in a row (detected by the Loop)",
 }
 
-#: Classes the supervisor latches itself (ssgmt_rt/runtime/supervisor.py); gone once it resets (the
+#: Classes the supervisor latches itself (ssgmt_rt/runtime/supervisor.py; their causes are built in
+#: sample_checks.py and spindle_track.py); gone once it resets (the
 #: trajectory is dropped when the fault latches).
 SUPERVISOR_FAULT_CLASSES: dict[str, str] = {
     "trajectory.limit": "a running trajectory left the stroke or exceeded the slew limit it was accepted under",
