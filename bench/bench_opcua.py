@@ -56,14 +56,25 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_bridge(fleet: Path, env: dict, log: Path) -> subprocess.Popen:
+def off_the_loop(cpus: set[int], nice: int):
+    """A child's set-up: niced and, as the systemd units place it, on CPUs the loop thread leaves."""
+
+    def setup() -> None:
+        os.nice(nice)
+        if cpus:
+            os.sched_setaffinity(0, cpus)
+
+    return setup
+
+
+def start_bridge(fleet: Path, env: dict, log: Path, cpus: set[int]) -> subprocess.Popen:
     proc = subprocess.Popen(
         [sys.executable, "-m", "ssgmt_rt", "opcua", "--fleet", str(fleet)],
         stdout=subprocess.PIPE,
         stderr=open(log, "a"),
         text=True,
         env=env,
-        preexec_fn=lambda: os.nice(5),
+        preexec_fn=off_the_loop(cpus, 5),
     )
     line = proc.stdout.readline()
     if "serving" not in line:
@@ -129,6 +140,10 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--opcua-rate", type=float, default=10.0, help="the bridge's updates per second")
     ap.add_argument("--client", action="store_true", help="also an OPC UA client subscribed (nice 19)")
+    ap.add_argument("--priority", type=int, default=0, help="the loop's SCHED_FIFO priority (0: normal)")
+    ap.add_argument(
+        "--anywhere", action="store_true", help="leave the bridge and client free to run on the loop's CPU"
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--ua-client", default=None, help=argparse.SUPPRESS)  # internal: child mode
     args = ap.parse_args(argv)
@@ -140,7 +155,9 @@ def main(argv=None) -> int:
         print("bench_opcua: needs asyncua: pip install 'ssgmt-rt[opcua]'", file=sys.stderr)
         return 2
     work = Path(tempfile.mkdtemp(prefix="bench-opcua-"))
-    cfg = bench_config(args.rate, 0, "sleep", work / "run", False)
+    cfg = bench_config(args.rate, args.priority, "sleep", work / "run", False)
+    loop_cpus = set(cfg["loop"].get("cpus") or [])
+    off = set() if args.anywhere or not loop_cpus else set(os.sched_getaffinity(0)) - loop_cpus
     cfg = ensure_sim_calibration(cfg, ROOT / "config" / "sim.yaml", "bench_opcua")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     proc, cfg_path = start_daemon_process(cfg, work, env=env)
@@ -161,7 +178,13 @@ def main(argv=None) -> int:
         )
     )
     client = Client(f"ipc://{work}/run/command.sock", f"ipc://{work}/run/telemetry.sock", timeout_s=10)
-    result: dict = {"rate_hz": args.rate, "window_s": args.window, "opcua_rate_hz": args.opcua_rate}
+    result: dict = {
+        "rate_hz": args.rate,
+        "window_s": args.window,
+        "opcua_rate_hz": args.opcua_rate,
+        "priority": args.priority,
+        "bridge_cpus": sorted(off) or "any",
+    }
     without, with_, bridge_cpu, bridge_s = [], [], 0.0, 0.0
     bridge = ua_client = None
     try:
@@ -174,14 +197,14 @@ def main(argv=None) -> int:
             w = phase(client, args.window)
             w["window"] = 2 * i
             without.append(w)
-            bridge = start_bridge(fleet, env, work / "opcua.log")
+            bridge = start_bridge(fleet, env, work / "opcua.log", off)
             if args.client:
                 ua_client = subprocess.Popen(
                     [sys.executable, __file__, "--ua-client", url],
                     env=env,
                     stdout=subprocess.DEVNULL,
                     stderr=open(work / "client.log", "a"),
-                    preexec_fn=lambda: os.nice(19),
+                    preexec_fn=off_the_loop(off, 19),
                 )
             time.sleep(2.0)  # connected, polling, subscribed: its start-up is not measured
             c0, t0 = cpu_s(bridge.pid), time.monotonic()
@@ -212,6 +235,9 @@ def main(argv=None) -> int:
     print(
         f"OPC UA bridge at {args.rate:g} Hz, {args.windows} x 2 windows of {args.window:g} s "
         f"(bridge {args.opcua_rate:g} updates/s{', one OPC UA client subscribed' if args.client else ''}):"
+    )
+    print(
+        f"  loop         priority {args.priority}, CPUs {sorted(loop_cpus) or 'any'}; bridge CPUs {result['bridge_cpus']}"
     )
     print(f"  bridge CPU   {result['bridge_cpu_percent_of_one_core']} % of one core over its windows")
     print(f"  load average {' '.join(f'{x:.1f}' for x in result['load_average'])}")
