@@ -141,6 +141,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="seconds per phase")
     ap.add_argument("--browsers", type=int, default=3)
     ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--priority", type=int, default=0, help="the loop's SCHED_FIFO priority (0: normal)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--viewers", choices=("chromium", "websocket"), default="chromium")
     ap.add_argument("--screenshot", type=Path, default=None, help="save the first browser's page (PNG)")
@@ -153,7 +154,7 @@ def main(argv=None) -> int:
         print(f"bench_dashboard: {why}", file=sys.stderr)
         return 2
     work = Path(tempfile.mkdtemp(prefix="bench-dashboard-"))
-    cfg = bench_config(args.rate, 0, "sleep", work / "run", False)
+    cfg = bench_config(args.rate, args.priority, "sleep", work / "run", False)
     cfg = ensure_sim_calibration(cfg, ROOT / "config" / "sim.yaml", "bench_dashboard")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     proc, cfg_path = start_daemon_process(cfg, work, env=env)
