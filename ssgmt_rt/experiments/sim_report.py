@@ -77,9 +77,7 @@ def scenario_report(
         "sim_speed_x": sim_s / wall_run if wall_run > 0 else math.inf,
     }
     coordinate, ref_c, thermal = zero["coordinate"], zero["reference_c"], scenario.thermal
-    report.update(
-        machining_figures(r, win, delay_ticks * period_s, dict(scenario.trajectory), coordinate, ref_c)
-    )
+    report.update(machining_figures(r, win, delay_ticks * period_s, dict(scenario.trajectory), ref_c))
     report["displacement_coordinate"] = (
         "µm above the rest position at the scenario temperature"
         if coordinate == "tared"
@@ -136,7 +134,7 @@ def tare_section(zero: dict, tare0: Any, rest_cfg: Any, rest_from: str) -> dict:
 
 
 def machining_figures(
-    r: Recording, win: np.ndarray, delay_s: float, trajectory: dict, coordinate: str, reference_c: float
+    r: Recording, win: np.ndarray, delay_s: float, trajectory: dict, reference_c: float
 ) -> dict:
     """What a machinist reads: the true tool tip in the absolute coordinate (error, drift), the load
     applied and the self-sensed load's error, and the recovery after a load step."""
